@@ -1,0 +1,224 @@
+//! The simulated eye of SPEC §3: globe, retina with seeded bumps and thickness, trocar, target.
+//!
+//! Everything is expressed in frame W (eye centre, +z toward the microscope). Depth below the
+//! ILM is measured along the local radial normal, which is the tangent-plane distance of
+//! Eq. 5.9 for a sphere.
+
+use crate::config::{load_toml, parse_toml, ConfigError, Validator};
+use nalgebra::{Unit, Vector3};
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+pub const DEFAULT_EYE_TOML: &str = include_str!("../../specs/eye.toml");
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Globe {
+    pub radius: f64,
+    pub limbus_radius: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Retina {
+    pub ilm_radius: f64,
+    pub thickness: f64,
+    pub thickness_variation: f64,
+    pub bump_amplitude: f64,
+    pub bump_width: f64,
+    pub bump_count: u32,
+    pub max_indentation: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Trocar {
+    pub behind_limbus: f64,
+    pub azimuth_deg: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TargetSite {
+    pub polar_deg: f64,
+    pub azimuth_deg: f64,
+}
+
+/// `specs/eye.toml`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct EyeParams {
+    pub globe: Globe,
+    pub retina: Retina,
+    pub trocar: Trocar,
+    pub target: TargetSite,
+}
+
+impl EyeParams {
+    pub fn builtin() -> Self {
+        Self::from_toml_str(Path::new("specs/eye.toml"), DEFAULT_EYE_TOML).expect("the embedded specs/eye.toml is valid (checked by tests)")
+    }
+
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let p: EyeParams = load_toml(path)?;
+        p.validate(path)?;
+        Ok(p)
+    }
+
+    pub fn from_toml_str(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        let p: EyeParams = parse_toml(path, text)?;
+        p.validate(path)?;
+        Ok(p)
+    }
+
+    pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        let v = Validator::new(path);
+        v.range("globe.radius", self.globe.radius, 0.008, 0.016, "m")?;
+        v.range("globe.limbus_radius", self.globe.limbus_radius, 0.003, self.globe.radius * 0.9, "m")?;
+        let r = &self.retina;
+        v.range("retina.ilm_radius", r.ilm_radius, 0.005, self.globe.radius - 0.0005, "m (inside the globe by >= 0.5 mm)")?;
+        v.range("retina.thickness", r.thickness, 100e-6, 500e-6, "m")?;
+        v.range("retina.thickness_variation", r.thickness_variation, 0.0, 50e-6, "m")?;
+        v.range("retina.bump_amplitude", r.bump_amplitude, 0.0, 100e-6, "m")?;
+        v.range("retina.bump_width", r.bump_width, 100e-6, 0.005, "m")?;
+        v.range("retina.bump_count", r.bump_count as f64, 0.0, 64.0, "")?;
+        v.range("retina.max_indentation", r.max_indentation, 0.0, 200e-6, "m")?;
+        v.range("trocar.behind_limbus", self.trocar.behind_limbus, 0.0, 0.008, "m")?;
+        v.range("trocar.azimuth_deg", self.trocar.azimuth_deg, -180.0, 360.0, "deg")?;
+        v.range("target.polar_deg", self.target.polar_deg, 120.0, 180.0, "deg (posterior pole region)")?;
+        v.range("target.azimuth_deg", self.target.azimuth_deg, -180.0, 360.0, "deg")?;
+        Ok(())
+    }
+}
+
+/// One smooth Gaussian bump on the sphere, a function of the direction from the eye centre.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Bump {
+    centre: Unit<Vector3<f64>>,
+    amplitude: f64,
+    /// Width as an angle on the sphere (rad).
+    width: f64,
+}
+
+impl Bump {
+    fn at(&self, dir: &Unit<Vector3<f64>>) -> f64 {
+        let cos = self.centre.dot(dir).clamp(-1.0, 1.0);
+        let angle = cos.acos();
+        self.amplitude * (-(angle * angle) / (2.0 * self.width * self.width)).exp()
+    }
+}
+
+/// A seeded eye: the same seed gives the same retina.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EyeModel {
+    pub params: EyeParams,
+    pub seed: u64,
+    ilm_bumps: Vec<Bump>,
+    thickness_bumps: Vec<Bump>,
+}
+
+fn spherical(polar_deg: f64, azimuth_deg: f64) -> Unit<Vector3<f64>> {
+    let (st, ct) = polar_deg.to_radians().sin_cos();
+    let (sp, cp) = azimuth_deg.to_radians().sin_cos();
+    Unit::new_normalize(Vector3::new(st * cp, st * sp, ct))
+}
+
+impl EyeModel {
+    pub fn new(params: EyeParams, seed: u64) -> Self {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6579_655f_6d6f_6465);
+        let r = &params.retina;
+        let width = r.bump_width / r.ilm_radius;
+        // Bumps scattered within ~2 mm of the target so the OCT field sees them.
+        let scatter = |amplitude: f64, rng: &mut rand_chacha::ChaCha8Rng| {
+            let dp = rng.gen_range(-2.0e-3..2.0e-3) / r.ilm_radius;
+            let da = rng.gen_range(-2.0e-3..2.0e-3) / r.ilm_radius;
+            let centre = spherical(params.target.polar_deg + dp.to_degrees(), params.target.azimuth_deg + da.to_degrees());
+            Bump { centre, amplitude: amplitude * rng.gen_range(-1.0..1.0), width: width * rng.gen_range(0.7..1.5) }
+        };
+        let ilm_bumps = (0..r.bump_count).map(|_| scatter(r.bump_amplitude, &mut rng)).collect();
+        let thickness_bumps = (0..r.bump_count).map(|_| scatter(r.thickness_variation, &mut rng)).collect();
+        Self { params, seed, ilm_bumps, thickness_bumps }
+    }
+
+    /// Unit direction of a surface point from the eye centre.
+    pub fn direction(polar_deg: f64, azimuth_deg: f64) -> Unit<Vector3<f64>> {
+        spherical(polar_deg, azimuth_deg)
+    }
+
+    /// ILM radius along `dir` (undeformed).
+    pub fn ilm_radius(&self, dir: &Unit<Vector3<f64>>) -> f64 {
+        self.params.retina.ilm_radius + self.ilm_bumps.iter().map(|b| b.at(dir)).sum::<f64>()
+    }
+
+    /// Retina thickness (ILM to RPE) along `dir`.
+    pub fn retina_thickness(&self, dir: &Unit<Vector3<f64>>) -> f64 {
+        self.params.retina.thickness + self.thickness_bumps.iter().map(|b| b.at(dir)).sum::<f64>()
+    }
+
+    /// RPE radius along `dir` (farther from the centre than the ILM).
+    pub fn rpe_radius(&self, dir: &Unit<Vector3<f64>>) -> f64 {
+        self.ilm_radius(dir) + self.retina_thickness(dir)
+    }
+
+    /// Signed depth of `p` below the undeformed ILM (m, positive under the ILM).
+    pub fn depth_below_ilm(&self, p: &Vector3<f64>) -> f64 {
+        let dir = Unit::new_normalize(*p);
+        p.norm() - self.ilm_radius(&dir)
+    }
+
+    /// Signed distance of `p` above the RPE (m, positive while the RPE is still below `p`).
+    pub fn margin_to_rpe(&self, p: &Vector3<f64>) -> f64 {
+        let dir = Unit::new_normalize(*p);
+        self.rpe_radius(&dir) - p.norm()
+    }
+
+    /// The trocar entrance on the sclera (W).
+    pub fn trocar(&self) -> Vector3<f64> {
+        let g = &self.params.globe;
+        let polar = (g.limbus_radius / g.radius).asin() + self.params.trocar.behind_limbus / g.radius;
+        spherical(polar.to_degrees(), self.params.trocar.azimuth_deg).into_inner() * g.radius
+    }
+
+    /// Inward normal of the sclera at the trocar: the needle's orientation at registration.
+    pub fn trocar_axis(&self) -> Unit<Vector3<f64>> {
+        Unit::new_normalize(-self.trocar())
+    }
+
+    /// The target point on the (undeformed) ILM.
+    pub fn target_on_ilm(&self) -> Vector3<f64> {
+        let dir = spherical(self.params.target.polar_deg, self.params.target.azimuth_deg);
+        dir.into_inner() * self.ilm_radius(&dir)
+    }
+
+    /// Whether `p` is inside the globe (inside the sclera's outer surface).
+    pub fn inside_globe(&self, p: &Vector3<f64>) -> bool {
+        p.norm() < self.params.globe.radius
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builtin_eye_is_valid_and_geometric() {
+        let eye = EyeModel::new(EyeParams::builtin(), 1);
+        let t = eye.trocar();
+        assert!((t.norm() - 0.012).abs() < 1e-12);
+        let target = eye.target_on_ilm();
+        assert!(eye.depth_below_ilm(&target).abs() < 1e-12);
+        let thickness = eye.margin_to_rpe(&target);
+        assert!((200e-6..=300e-6).contains(&thickness), "thickness {thickness}");
+        assert!((target.norm() - 0.011).abs() <= 20e-6 * 6.0);
+    }
+
+    #[test]
+    fn same_seed_same_retina_different_seed_differs() {
+        let a = EyeModel::new(EyeParams::builtin(), 7);
+        let b = EyeModel::new(EyeParams::builtin(), 7);
+        let c = EyeModel::new(EyeParams::builtin(), 8);
+        assert_eq!(a.target_on_ilm(), b.target_on_ilm());
+        assert_ne!(a.target_on_ilm(), c.target_on_ilm());
+    }
+}

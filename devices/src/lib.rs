@@ -1,0 +1,16 @@
+//! Device models and adapters: the robot's kinematic model, its parameters, the eye, and the
+//! simulated hardware behind the same traits as real devices.
+//!
+//! `devices` depends on neither the workflow nor the safety monitor.
+
+pub mod config;
+pub mod eye;
+pub mod kinematics;
+pub mod params;
+pub mod robot;
+
+pub use config::ConfigError;
+pub use eye::{EyeModel, EyeParams};
+pub use kinematics::{IkError, MotorVector, NeedlePose, RobotGeometry};
+pub use params::RobotParams;
+pub use robot::{DeviceError, MotionMode, MotorCommand, Robot, RobotState, RobotStatus};

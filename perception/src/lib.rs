@@ -1,0 +1,9 @@
+//! OCT perception (SPEC §5): volumes in, estimates out. Every stage is a pure function.
+//!
+//! `perception` depends on no device or simulator code.
+
+pub mod estimate;
+pub mod volume;
+
+pub use estimate::{EstimatorKind, PerceptionResult, Rejection};
+pub use volume::{Distortion, GroundTruth, Volume, VolumeMeta};

@@ -1,0 +1,146 @@
+//! `specs/limits.toml`: the control and safety limits (SPEC §4, §8), validated at load
+//! (SR-CONFIG). The controller and the watchdog each hold their own validated copy.
+
+use devices::config::{load_toml, parse_toml, ConfigError, Validator};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+pub const DEFAULT_LIMITS_TOML: &str = include_str!("../../specs/limits.toml");
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ControlLimits {
+    pub rate_hz: f64,
+    pub eps1: f64,
+    pub eps2: f64,
+    pub max_halving_depth: u32,
+    pub max_iterations: u32,
+    pub kappa: f64,
+    pub rcm_tolerance: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SpeedLimits {
+    pub tip_outside: f64,
+    pub tip_inside: f64,
+    pub rotation_deg_s: f64,
+    pub slider_insertion: f64,
+    pub retract: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AccelLimits {
+    pub translation: f64,
+    pub rotation_deg_s2: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SafetyLimits {
+    pub rcm_warning_fraction: f64,
+    pub speed_tolerance: f64,
+    pub speed_cycles: u32,
+    pub accel_tolerance: f64,
+    pub depth_tolerance: f64,
+    pub rpe_margin: f64,
+    pub min_height_above_ilm: f64,
+    pub blind_advance: f64,
+    pub estimate_max_age: f64,
+    pub tracking_tolerance: f64,
+    pub tracking_cycles: u32,
+    pub plausible_step: f64,
+    pub state_deadline: f64,
+    pub loop_deadline: f64,
+    pub perception_deadline: f64,
+    pub heartbeat_timeout: f64,
+    pub consistency_tolerance: f64,
+    pub calibration_max_mean: f64,
+    pub calibration_max_max: f64,
+}
+
+/// Everything `specs/limits.toml` holds.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Limits {
+    pub control: ControlLimits,
+    pub speed: SpeedLimits,
+    pub accel: AccelLimits,
+    pub safety: SafetyLimits,
+}
+
+impl Limits {
+    pub fn builtin() -> Self {
+        Self::from_toml_str(Path::new("specs/limits.toml"), DEFAULT_LIMITS_TOML).expect("the embedded specs/limits.toml is valid (checked by tests)")
+    }
+
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let l: Limits = load_toml(path)?;
+        l.validate(path)?;
+        Ok(l)
+    }
+
+    pub fn from_toml_str(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        let l: Limits = parse_toml(path, text)?;
+        l.validate(path)?;
+        Ok(l)
+    }
+
+    pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        let v = Validator::new(path);
+        let c = &self.control;
+        v.range("control.rate_hz", c.rate_hz, 50.0, 2000.0, "Hz")?;
+        v.range("control.eps1", c.eps1, 1e-8, 1e-4, "m")?;
+        v.range("control.eps2", c.eps2, 1e-8, 1e-4, "m")?;
+        v.range("control.max_halving_depth", c.max_halving_depth as f64, 0.0, 16.0, "")?;
+        v.range("control.max_iterations", c.max_iterations as f64, 1.0, 100.0, "")?;
+        v.range("control.kappa", c.kappa, 0.0, 1.0, "")?;
+        v.positive("control.rcm_tolerance", c.rcm_tolerance, 5e-3, "m")?;
+        let s = &self.speed;
+        v.positive("speed.tip_outside", s.tip_outside, 0.02, "m/s")?;
+        v.positive("speed.tip_inside", s.tip_inside, 0.005, "m/s")?;
+        v.require(s.tip_inside <= s.tip_outside, "speed.tip_inside", s.tip_inside, "must not exceed speed.tip_outside")?;
+        v.positive("speed.rotation_deg_s", s.rotation_deg_s, 90.0, "deg/s")?;
+        v.positive("speed.slider_insertion", s.slider_insertion, 0.002, "m/s")?;
+        v.positive("speed.retract", s.retract, 0.005, "m/s")?;
+        let a = &self.accel;
+        v.positive("accel.translation", a.translation, 1.0, "m/s^2")?;
+        v.positive("accel.rotation_deg_s2", a.rotation_deg_s2, 3600.0, "deg/s^2")?;
+        let f = &self.safety;
+        v.range("safety.rcm_warning_fraction", f.rcm_warning_fraction, 0.0, 1.0, "")?;
+        v.range("safety.speed_tolerance", f.speed_tolerance, 0.0, 1.0, "(fraction)")?;
+        v.range("safety.speed_cycles", f.speed_cycles as f64, 1.0, 1000.0, "cycles")?;
+        v.range("safety.accel_tolerance", f.accel_tolerance, 0.0, 10.0, "(fraction)")?;
+        v.positive("safety.depth_tolerance", f.depth_tolerance, 100e-6, "m")?;
+        v.range("safety.rpe_margin", f.rpe_margin, 0.0, 200e-6, "m")?;
+        v.range("safety.min_height_above_ilm", f.min_height_above_ilm, 0.0, 2e-3, "m")?;
+        v.positive("safety.blind_advance", f.blind_advance, 200e-6, "m")?;
+        v.positive("safety.estimate_max_age", f.estimate_max_age, 60.0, "s")?;
+        v.positive("safety.tracking_tolerance", f.tracking_tolerance, 1e-3, "m")?;
+        v.range("safety.tracking_cycles", f.tracking_cycles as f64, 1.0, 10_000.0, "cycles")?;
+        v.positive("safety.plausible_step", f.plausible_step, 1e-3, "m")?;
+        v.positive("safety.state_deadline", f.state_deadline, 1.0, "s")?;
+        v.positive("safety.loop_deadline", f.loop_deadline, 1.0, "s")?;
+        v.positive("safety.perception_deadline", f.perception_deadline, 60.0, "s")?;
+        v.positive("safety.heartbeat_timeout", f.heartbeat_timeout, 1.0, "s")?;
+        v.positive("safety.consistency_tolerance", f.consistency_tolerance, 1e-3, "m")?;
+        v.positive("safety.calibration_max_mean", f.calibration_max_mean, 1e-3, "m")?;
+        v.positive("safety.calibration_max_max", f.calibration_max_max, 1e-3, "m")?;
+        v.require(f.calibration_max_max >= f.calibration_max_mean, "safety.calibration_max_max", f.calibration_max_max, "must be >= safety.calibration_max_mean")?;
+        Ok(())
+    }
+
+    /// Control period Δt (s).
+    pub fn period(&self) -> f64 {
+        1.0 / self.control.rate_hz
+    }
+
+    pub fn rotation_speed(&self) -> f64 {
+        self.speed.rotation_deg_s.to_radians()
+    }
+
+    pub fn rotation_accel(&self) -> f64 {
+        self.accel.rotation_deg_s2.to_radians()
+    }
+}
