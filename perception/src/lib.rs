@@ -3,7 +3,9 @@
 //! `perception` depends on no device or simulator code.
 
 pub mod estimate;
+pub mod needle;
 pub mod volume;
 
 pub use estimate::{EstimatorKind, PerceptionResult, Rejection};
+pub use needle::{NeedleKind, NeedleModel};
 pub use volume::{Distortion, GroundTruth, Volume, VolumeMeta};
