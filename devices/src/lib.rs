@@ -6,11 +6,15 @@
 pub mod config;
 pub mod eye;
 pub mod kinematics;
+pub mod master;
 pub mod params;
 pub mod robot;
+pub mod sim_robot;
 
 pub use config::ConfigError;
 pub use eye::{EyeModel, EyeParams};
 pub use kinematics::{IkError, MotorVector, NeedlePose, RobotGeometry};
 pub use params::RobotParams;
+pub use master::{MasterInput, MasterSample, ScriptedOperator};
+pub use sim_robot::{RobotFaults, SimRobot};
 pub use robot::{DeviceError, MotionMode, MotorCommand, Robot, RobotState, RobotStatus};

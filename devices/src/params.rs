@@ -40,6 +40,7 @@ pub struct PidGains {
     pub ki: f64,
     pub kd: f64,
     pub stick_slip_step: f64,
+    pub gain_spread: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -114,6 +115,7 @@ impl RobotParams {
         v.range("pid.ki", p.ki, 0.0, 1e7, "1/s^2")?;
         v.range("pid.kd", p.kd, 0.0, 1.0, "")?;
         v.range("pid.stick_slip_step", p.stick_slip_step, 0.0, 1e-6, "m")?;
+        v.range("pid.gain_spread", p.gain_spread, 0.0, 0.5, "(fraction)")?;
         for (i, t) in self.mount.translation.iter().enumerate() {
             v.range(&format!("mount.translation[{i}]"), *t, -1.0, 1.0, "m")?;
         }

@@ -1,0 +1,324 @@
+//! The simulated robot: five piezo stick-slip motors, each under a low-level position PID at
+//! `pid_rate_hz` (10 kHz, the thesis's FPGA loop), with speed and acceleration saturation,
+//! stick-slip step granularity, end stops and 0.05 µm encoder quantisation (SPEC §2).
+//!
+//! Motors are not identical: each has a seeded velocity-gain mismatch (`pid.gain_spread`), so
+//! unsynchronised joints show up as RCM deviation the way they do on hardware.
+//!
+//! The simulator advances only when [`SimRobot::advance`] is called, which is what makes the
+//! lockstep runner deterministic; in real time a driver task calls it from the wall clock.
+
+use crate::kinematics::MotorVector;
+use crate::params::RobotParams;
+use crate::robot::{DeviceError, MotorCommand, Robot, RobotState, RobotStatus};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+/// Faults the simulated hardware can be told to show (SPEC §9). All off by default.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RobotFaults {
+    /// Added to every encoder reading (m).
+    pub encoder_bias: MotorVector,
+    /// Encoder bias growing with time (m/s), from `drift_since`.
+    pub encoder_drift: MotorVector,
+    pub drift_since: f64,
+    /// Encoders report a frozen value.
+    pub encoder_freeze: [bool; 5],
+    /// Gaussian encoder noise, standard deviation (m).
+    pub encoder_noise: f64,
+    /// Encoder packets report NaN (dropout) for these motors.
+    pub encoder_dropout: [bool; 5],
+    /// Motor does not move.
+    pub motor_stall: [bool; 5],
+    /// Motor runs away at this velocity (m/s), ignoring its PID (0: off).
+    pub motor_runaway: MotorVector,
+    /// Motor moves opposite to its command.
+    pub motor_sign_flip: [bool; 5],
+}
+
+/// One piezo motor's low-level loop state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct MotorState {
+    /// True carriage position (m).
+    position: f64,
+    velocity: f64,
+    integral: f64,
+    /// Continuous displacement not yet realised as a whole stick-slip step.
+    pending: f64,
+    /// Velocity-gain mismatch factor (≈ 1).
+    gain: f64,
+    frozen_reading: f64,
+}
+
+/// The simulated robot.
+#[derive(Debug, Clone)]
+pub struct SimRobot {
+    params: RobotParams,
+    motors: [MotorState; 5],
+    setpoint: MotorVector,
+    min: MotorVector,
+    max: MotorVector,
+    time: f64,
+    seq: u64,
+    /// PID substeps not yet run (fractional part of dt·rate).
+    substep_carry: f64,
+    pub faults: RobotFaults,
+    noise_rng: ChaCha8Rng,
+    stopped: bool,
+}
+
+impl SimRobot {
+    /// A robot at its home position; `seed` fixes the motor mismatch and encoder noise.
+    pub fn new(params: RobotParams, seed: u64) -> Self {
+        let home = params.home_motors();
+        Self::at(params, home, seed)
+    }
+
+    /// A robot with its motors at `start`.
+    pub fn at(params: RobotParams, start: MotorVector, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5349_4d52_4f42_4f54);
+        let spread = params.pid.gain_spread;
+        let motors = std::array::from_fn(|i| MotorState {
+            position: start[i],
+            velocity: 0.0,
+            integral: 0.0,
+            pending: 0.0,
+            gain: 1.0 + if spread > 0.0 { rng.gen_range(-spread..=spread) } else { 0.0 },
+            frozen_reading: start[i],
+        });
+        let (min, max) = (params.motor_min(), params.motor_max());
+        Self {
+            params,
+            motors,
+            setpoint: start,
+            min,
+            max,
+            time: 0.0,
+            seq: 0,
+            substep_carry: 0.0,
+            faults: RobotFaults::default(),
+            noise_rng: rng,
+            stopped: false,
+        }
+    }
+
+    pub fn params(&self) -> &RobotParams {
+        &self.params
+    }
+
+    /// Simulated robot time (s).
+    pub fn time(&self) -> f64 {
+        self.time
+    }
+
+    /// True motor positions (ground truth; not available on hardware).
+    pub fn true_positions(&self) -> MotorVector {
+        MotorVector::from_fn(|i, _| self.motors[i].position)
+    }
+
+    /// True motor velocities (ground truth).
+    pub fn true_velocities(&self) -> MotorVector {
+        MotorVector::from_fn(|i, _| self.motors[i].velocity)
+    }
+
+    pub fn setpoint(&self) -> MotorVector {
+        self.setpoint
+    }
+
+    /// Advance the physics by `dt` seconds of PID substeps.
+    pub fn advance(&mut self, dt: f64) {
+        let rate = self.params.motors.pid_rate_hz;
+        let exact = dt * rate + self.substep_carry;
+        let steps = exact.floor();
+        self.substep_carry = exact - steps;
+        let h = 1.0 / rate;
+        for _ in 0..steps as u64 {
+            self.pid_substep(h);
+        }
+        self.time += dt;
+    }
+
+    fn pid_substep(&mut self, h: f64) {
+        let pid = self.params.pid.clone();
+        let (vmax, amax) = (self.params.motors.max_speed, self.params.motors.max_accel);
+        let step = pid.stick_slip_step;
+        for i in 0..5 {
+            let target = self.setpoint[i].clamp(self.min[i], self.max[i]);
+            let m = &mut self.motors[i];
+            let error = target - m.position;
+            // PI on position error gives a velocity demand; conditional integration (anti-windup).
+            let mut demand = pid.kp * error + pid.ki * m.integral - pid.kd * m.velocity;
+            if demand.abs() < vmax {
+                m.integral += error * h;
+            }
+            demand *= m.gain;
+            if self.faults.motor_sign_flip[i] {
+                demand = -demand;
+            }
+            if self.faults.motor_runaway[i] != 0.0 {
+                demand = self.faults.motor_runaway[i];
+            }
+            if self.faults.motor_stall[i] || self.stopped {
+                demand = 0.0;
+            }
+            let demand = demand.clamp(-vmax, vmax);
+            let dv = (demand - m.velocity).clamp(-amax * h, amax * h);
+            m.velocity += dv;
+            // Stick-slip: displacement happens in whole steps of the piezo.
+            m.pending += m.velocity * h;
+            let moved = if step > 0.0 { (m.pending / step).trunc() * step } else { m.pending };
+            m.pending -= moved;
+            m.position += moved;
+            // End stops.
+            if m.position < self.min[i] {
+                m.position = self.min[i];
+                m.velocity = m.velocity.max(0.0);
+            } else if m.position > self.max[i] {
+                m.position = self.max[i];
+                m.velocity = m.velocity.min(0.0);
+            }
+        }
+    }
+
+    /// What the encoders read now (quantised, with any injected encoder faults).
+    pub fn encoder_reading(&mut self) -> MotorVector {
+        let res = self.params.motors.encoder_resolution;
+        let mut out = MotorVector::zeros();
+        for i in 0..5 {
+            let f = &self.faults;
+            let mut value = self.motors[i].position + f.encoder_bias[i];
+            if self.time > f.drift_since {
+                value += f.encoder_drift[i] * (self.time - f.drift_since);
+            }
+            if f.encoder_noise > 0.0 {
+                let n: f64 = StandardNormal.sample(&mut self.noise_rng);
+                value += n * f.encoder_noise;
+            }
+            let mut reading = (value / res).round() * res;
+            if self.faults.encoder_freeze[i] {
+                reading = self.motors[i].frozen_reading;
+            } else {
+                self.motors[i].frozen_reading = reading;
+            }
+            if self.faults.encoder_dropout[i] {
+                reading = f64::NAN;
+            }
+            out[i] = reading;
+        }
+        out
+    }
+
+    /// The next state packet.
+    pub fn sample_state(&mut self) -> RobotState {
+        self.seq += 1;
+        let encoders = self.encoder_reading();
+        RobotState {
+            seq: self.seq,
+            time: self.time,
+            encoders,
+            status: if self.stopped { RobotStatus::Stopped } else { RobotStatus::Ok },
+        }
+    }
+
+    /// Accept new setpoints (non-finite setpoints are rejected, as a real controller would).
+    pub fn apply_command(&mut self, command: &MotorCommand) -> Result<(), DeviceError> {
+        if !command.setpoint.iter().all(|x| x.is_finite()) {
+            return Err(DeviceError::Rejected("non-finite setpoint".into()));
+        }
+        self.setpoint = command.setpoint;
+        Ok(())
+    }
+
+    /// Freeze the setpoint at the current true position.
+    pub fn halt(&mut self) {
+        self.setpoint = self.true_positions();
+    }
+
+    /// Release a previous [`Robot::stop`].
+    pub fn release(&mut self) {
+        self.stopped = false;
+    }
+}
+
+impl Robot for SimRobot {
+    async fn read_state(&mut self) -> Result<RobotState, DeviceError> {
+        Ok(self.sample_state())
+    }
+
+    async fn send_command(&mut self, command: &MotorCommand) -> Result<(), DeviceError> {
+        self.apply_command(command)
+    }
+
+    async fn stop(&mut self) -> Result<(), DeviceError> {
+        self.halt();
+        self.stopped = true;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::robot::{poll_ready, MotionMode};
+
+    fn command(setpoint: MotorVector) -> MotorCommand {
+        MotorCommand { seq: 1, time: 0.0, setpoint, mode: MotionMode::Free }
+    }
+
+    #[test]
+    fn motor_reaches_setpoint_within_a_micron() {
+        let mut robot = SimRobot::new(RobotParams::builtin(), 1);
+        let target = robot.params().home_motors() + MotorVector::repeat(1e-3);
+        poll_ready(robot.send_command(&command(target))).unwrap().unwrap();
+        for _ in 0..2000 {
+            robot.advance(1e-3);
+        }
+        let err = (robot.true_positions() - target).amax();
+        assert!(err < 1e-6, "error {err}");
+    }
+
+    #[test]
+    fn speed_and_acceleration_saturate() {
+        let params = RobotParams::builtin();
+        let (vmax, amax) = (params.motors.max_speed, params.motors.max_accel);
+        let mut robot = SimRobot::new(params, 2);
+        let target = robot.params().home_motors() + MotorVector::repeat(0.01);
+        robot.apply_command(&command(target)).unwrap();
+        let mut last_v = MotorVector::zeros();
+        for _ in 0..1000 {
+            robot.advance(1e-4);
+            let v = robot.true_velocities();
+            assert!(v.amax() <= vmax * (1.0 + 1e-12));
+            assert!((v - last_v).amax() <= amax * 1e-4 * (1.0 + 1e-9));
+            last_v = v;
+        }
+    }
+
+    #[test]
+    fn encoders_are_quantised_and_end_stops_hold() {
+        let params = RobotParams::builtin();
+        let res = params.motors.encoder_resolution;
+        let max = params.motor_max();
+        let mut robot = SimRobot::new(params, 3);
+        robot.apply_command(&command(MotorVector::repeat(1.0))).unwrap();
+        for _ in 0..20_000 {
+            robot.advance(1e-3);
+        }
+        let state = poll_ready(robot.read_state()).unwrap().unwrap();
+        for i in 0..5 {
+            assert!(robot.true_positions()[i] <= max[i]);
+            let q = state.encoders[i] / res;
+            assert!((q - q.round()).abs() < 1e-6);
+        }
+        assert!((robot.true_positions() - max).amax() < 1e-12);
+    }
+
+    #[test]
+    fn nan_command_is_rejected() {
+        let mut robot = SimRobot::new(RobotParams::builtin(), 4);
+        let mut sp = robot.setpoint();
+        sp[0] = f64::NAN;
+        assert!(robot.apply_command(&command(sp)).is_err());
+    }
+}
