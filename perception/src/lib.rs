@@ -2,8 +2,13 @@
 //!
 //! `perception` depends on no device or simulator code.
 
+pub mod distortion;
 pub mod estimate;
+pub mod geometry;
 pub mod needle;
+pub mod segmentation;
+pub mod shape;
+pub mod synthetic;
 pub mod volume;
 
 pub use estimate::{EstimatorKind, PerceptionResult, Rejection};

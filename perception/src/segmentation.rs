@@ -1,0 +1,451 @@
+//! Needle segmentation per B-scan (thesis §3.3.1, §4.3.2) and the point-cloud stages after it.
+//!
+//! Per B-scan (in parallel): an adaptive threshold from the B-scan's own statistics, a 3×3 median
+//! then a 3×3 Gaussian filter of the binary image, the topmost contour by scanning every column
+//! top to bottom, contour groups (connected runs of the topmost contour), an ellipse fit per group
+//! with the minor-axis filter m_e < m_t and the reflection filter of Eq. 3.1, and the groups'
+//! bounding boxes. Then the whole volume: a point cloud (x, y, z, vote), a voxel grid with a fixed
+//! origin, Euclidean clustering on a kd-tree (kiddo), the needle as the cluster with most votes,
+//! the visual tip as the centroid of that cluster in its first B-scan (at the tip end), and the
+//! retina as the remaining surface points.
+//!
+//! Speed: the binary image and its filters are never materialised. Each column is searched for
+//! its first raw above-threshold voxel with a vectorisable chunked scan, and the filtered binary
+//! is evaluated only around such candidates, so a column costs about one read of the voxels above
+//! the first surface.
+
+use crate::distortion;
+use crate::geometry::{fit_ellipse, Ellipse};
+use crate::volume::Volume;
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::Vector3;
+use rayon::prelude::*;
+
+/// Tuning of the segmentation. Lengths in metres.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SegmentationOptions {
+    /// Threshold = background level + max(k·σ_background, `min_contrast`).
+    pub threshold_k: f64,
+    pub min_contrast: f64,
+    /// Largest depth step between neighbouring columns inside one contour group.
+    pub max_contour_step: f64,
+    /// Fewest columns for a contour group to be fitted.
+    pub min_group_columns: usize,
+    /// Minor-axis filter: accept an ellipse when m_e (full minor axis) < m_t …
+    pub minor_axis_max: f64,
+    /// … and m_e > this (rejects noise specks).
+    pub minor_axis_min: f64,
+    /// Reflection filter tolerance μ (Eq. 3.1): a box whose top edge is within μ of the top of the
+    /// imaging range is the mirror artefact of a needle leaving the range.
+    pub reflection_margin: f64,
+    /// Voxel-grid leaf.
+    pub leaf: f64,
+    /// Euclidean clustering tolerance t (Eq. 4.2).
+    pub cluster_tolerance: f64,
+}
+
+impl SegmentationOptions {
+    /// Defaults for a needle of outer diameter `diameter` and thinnest diameter `thin`.
+    pub fn for_needle(diameter: f64, thin: f64) -> Self {
+        Self { threshold_k: 5.0, min_contrast: 40.0, max_contour_step: 20e-6, min_group_columns: 6, minor_axis_max: 1.5 * diameter, minor_axis_min: 0.4 * thin, reflection_margin: 10e-6, leaf: 20e-6, cluster_tolerance: 50e-6 }
+    }
+}
+
+/// A contour group's bounding box B = (Bx, By, Bz, w, h) in raw frame-O metres, with its ellipse.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoundingBox {
+    pub bscan: usize,
+    /// y of the B-scan.
+    pub y: f64,
+    pub x_min: f64,
+    pub x_max: f64,
+    /// Top edge (smallest z) and bottom edge of the contour.
+    pub z_top: f64,
+    pub z_bottom: f64,
+    pub ellipse: Ellipse,
+    /// Index of the group's first point in the raw cloud.
+    pub first_point: usize,
+}
+
+impl BoundingBox {
+    pub fn width(&self) -> f64 {
+        self.x_max - self.x_min
+    }
+    /// Middle of the top border, p_i of Eq. 3.2 (raw coordinates).
+    pub fn top_middle(&self) -> Vector3<f64> {
+        Vector3::new(0.5 * (self.x_min + self.x_max), self.y, self.z_top)
+    }
+}
+
+/// Per-B-scan statistics used for the threshold (and the noise gate).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BscanStats {
+    pub background: f64,
+    pub sigma: f64,
+    pub threshold: u8,
+}
+
+/// One surface point of the cloud P = (x, y, z, b).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurfacePoint {
+    pub position: Vector3<f64>,
+    pub vote: bool,
+    pub bscan: u32,
+}
+
+/// What segmentation hands to the later stages (frame O, metres, distortion-corrected).
+#[derive(Debug, Clone, Default)]
+pub struct Segmentation {
+    /// Voxelised needle cluster.
+    pub needle: Vec<SurfacePoint>,
+    /// Voxelised remaining surface points (the retina).
+    pub retina: Vec<SurfacePoint>,
+    /// Accepted (voted) bounding boxes that belong to the needle cluster, in raw coordinates.
+    pub boxes: Vec<BoundingBox>,
+    /// All voted boxes of the volume before clustering (raw), for diagnostics.
+    pub voted_boxes: usize,
+    pub visual_tip: Option<Vector3<f64>>,
+    /// B-scan of the visual tip, and whether the tip end is at the low-y end of the cluster.
+    pub tip_bscan: Option<usize>,
+    pub tip_at_low_y: bool,
+    pub needle_votes: usize,
+    pub stats: Vec<BscanStats>,
+}
+
+/// Threshold statistics of one B-scan from a subsample (every 4th A-scan): background level and
+/// spread from the low quantiles (the vitreous and the needle's shadow dominate them).
+pub fn bscan_stats(bscan: &[u8], nz: usize, opts: &SegmentationOptions) -> BscanStats {
+    let mut hist = [0u32; 256];
+    let nx = bscan.len() / nz.max(1);
+    for x in (0..nx).step_by(4) {
+        for &v in &bscan[x * nz..(x + 1) * nz] {
+            hist[v as usize] += 1;
+        }
+    }
+    let total: u32 = hist.iter().sum();
+    let quantile = |q: f64| -> f64 {
+        let target = (q * total as f64) as u32;
+        let mut acc = 0u32;
+        for (v, &c) in hist.iter().enumerate() {
+            acc += c;
+            if acc > target {
+                return v as f64;
+            }
+        }
+        255.0
+    };
+    let (p5, p25) = (quantile(0.05), quantile(0.25));
+    let sigma = ((p25 - p5) / 0.971).max(1.0);
+    let background = p25 + 0.674 * sigma;
+    let threshold = (background + (opts.threshold_k * sigma).max(opts.min_contrast)).clamp(1.0, 255.0) as u8;
+    BscanStats { background, sigma, threshold }
+}
+
+/// Filtered binary at (x, z): 3×3 median of the binary image, then 3×3 Gaussian (1-2-1) ≥ ½.
+#[inline]
+fn filtered(bscan: &[u8], nx: usize, nz: usize, x: usize, z: usize, t: u8) -> bool {
+    let median = |cx: isize, cz: isize| -> f64 {
+        let mut count = 0;
+        for dx in -1..=1isize {
+            let xx = (cx + dx).clamp(0, nx as isize - 1) as usize;
+            let col = &bscan[xx * nz..(xx + 1) * nz];
+            for dz in -1..=1isize {
+                let zz = (cz + dz).clamp(0, nz as isize - 1) as usize;
+                count += (col[zz] >= t) as u32;
+            }
+        }
+        if count >= 5 {
+            1.0
+        } else {
+            0.0
+        }
+    };
+    const W: [f64; 3] = [0.25, 0.5, 0.25];
+    let mut acc = 0.0;
+    for (i, dx) in (-1..=1isize).enumerate() {
+        for (j, dz) in (-1..=1isize).enumerate() {
+            acc += W[i] * W[j] * median(x as isize + dx, z as isize + dz);
+        }
+    }
+    acc >= 0.5
+}
+
+/// First index ≥ `from` with value ≥ t, scanning 32-byte chunks (auto-vectorised max).
+#[inline]
+fn first_at_least(col: &[u8], from: usize, t: u8) -> Option<usize> {
+    let mut i = from;
+    while i + 32 <= col.len() {
+        let chunk = &col[i..i + 32];
+        if chunk.iter().fold(0u8, |a, &v| a.max(v)) >= t {
+            return chunk.iter().position(|&v| v >= t).map(|k| i + k);
+        }
+        i += 32;
+    }
+    col[i.min(col.len())..].iter().position(|&v| v >= t).map(|k| i + k)
+}
+
+/// Topmost filtered-contour depth (voxels) of every column of one B-scan.
+pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, out: &mut Vec<Option<u32>>) {
+    out.clear();
+    for x in 0..nx {
+        let col = &bscan[x * nz..(x + 1) * nz];
+        let mut from = 0;
+        let mut found = None;
+        while let Some(c) = first_at_least(col, from, t) {
+            let lo = c.saturating_sub(1);
+            let hi = (c + 3).min(nz - 1);
+            if let Some(z) = (lo..=hi).find(|&z| filtered(bscan, nx, nz, x, z, t)) {
+                found = Some(z as u32);
+                break;
+            }
+            from = c + 1;
+        }
+        out.push(found);
+    }
+}
+
+/// Result of one B-scan.
+struct BscanResult {
+    points: Vec<SurfacePoint>,
+    boxes: Vec<BoundingBox>,
+}
+
+fn segment_bscan(volume: &Volume, y: usize, stats: BscanStats, opts: &SegmentationOptions) -> BscanResult {
+    let [nx, _, nz] = volume.dims;
+    let [sx, sy, sz] = volume.voxel_size;
+    let bscan = volume.bscan(y);
+    let mut top = Vec::with_capacity(nx);
+    topmost_contour(bscan, nx, nz, stats.threshold, &mut top);
+    let max_step = (opts.max_contour_step / sz).max(1.0);
+    let mut points = Vec::with_capacity(nx);
+    let mut boxes = Vec::new();
+    let mut x = 0;
+    let mut fit_buf: Vec<[f64; 2]> = Vec::with_capacity(nx);
+    while x < nx {
+        let Some(z0) = top[x] else {
+            x += 1;
+            continue;
+        };
+        // Contour group: connected run of topmost pixels.
+        let start = x;
+        let mut prev = z0 as f64;
+        let mut end = x + 1;
+        while end < nx {
+            match top[end] {
+                Some(z) if (z as f64 - prev).abs() <= max_step => {
+                    prev = z as f64;
+                    end += 1;
+                }
+                _ => break,
+            }
+        }
+        let first_point = points.len();
+        let mut zmin = u32::MAX;
+        let mut zmax = 0;
+        fit_buf.clear();
+        for (xx, z) in (start..end).filter_map(|xx| top[xx].map(|z| (xx, z))) {
+            zmin = zmin.min(z);
+            zmax = zmax.max(z);
+            fit_buf.push([xx as f64 * sx, z as f64 * sz]);
+            points.push(SurfacePoint { position: Vector3::new(xx as f64 * sx, y as f64 * sy, z as f64 * sz), vote: false, bscan: y as u32 });
+        }
+        let columns = end - start;
+        let width = columns as f64 * sx;
+        if columns >= opts.min_group_columns && width < 2.0 * opts.minor_axis_max {
+            if let Some(e) = fit_ellipse(&fit_buf) {
+                let m_e = 2.0 * e.semi_minor;
+                let z_top = zmin as f64 * sz;
+                let mean_z = fit_buf.iter().map(|p| p[1]).sum::<f64>() / fit_buf.len() as f64;
+                // Eq. 3.1: minor-axis filter and reflection filter; plus the arc must be the top of
+                // the ellipse (the needle's half-ellipse opens downward, the retina's arcs do not).
+                let accepted = m_e < opts.minor_axis_max && m_e > opts.minor_axis_min && z_top > opts.reflection_margin && e.center[1] > mean_z;
+                if accepted {
+                    for p in &mut points[first_point..] {
+                        p.vote = true;
+                    }
+                    boxes.push(BoundingBox { bscan: y, y: y as f64 * sy, x_min: start as f64 * sx, x_max: (end - 1) as f64 * sx, z_top, z_bottom: zmax as f64 * sz, ellipse: e, first_point });
+                }
+            }
+        }
+        x = end;
+    }
+    BscanResult { points, boxes }
+}
+
+/// Voxel grid with a FIXED origin: a point p falls in voxel floor(p / leaf) per axis (frame O's
+/// origin is a voxel corner), so the grid does not move with the data (unlike Open3D's
+/// min-bound − leaf/2). Each voxel keeps the centroid of its points, the OR of their votes and the
+/// smallest B-scan index. Returns the voxels and, per input point, its voxel index.
+pub fn voxel_grid(points: &[SurfacePoint], leaf: f64) -> (Vec<SurfacePoint>, Vec<u32>) {
+    let key = |p: &Vector3<f64>| -> (i64, i64, i64) { ((p.x / leaf).floor() as i64, (p.y / leaf).floor() as i64, (p.z / leaf).floor() as i64) };
+    let mut order: Vec<u32> = (0..points.len() as u32).collect();
+    order.sort_unstable_by_key(|&i| key(&points[i as usize].position));
+    let mut voxels = Vec::new();
+    let mut voxel_of = vec![0u32; points.len()];
+    let mut i = 0;
+    while i < order.len() {
+        let k = key(&points[order[i] as usize].position);
+        let mut sum = Vector3::zeros();
+        let mut vote = false;
+        let mut bscan = u32::MAX;
+        let mut j = i;
+        while j < order.len() && key(&points[order[j] as usize].position) == k {
+            let p = &points[order[j] as usize];
+            sum += p.position;
+            vote |= p.vote;
+            bscan = bscan.min(p.bscan);
+            voxel_of[order[j] as usize] = voxels.len() as u32;
+            j += 1;
+        }
+        voxels.push(SurfacePoint { position: sum / (j - i) as f64, vote, bscan });
+        i = j;
+    }
+    (voxels, voxel_of)
+}
+
+/// Euclidean cluster extraction (Eq. 4.2) on a kd-tree, grown only from voted points: a cluster
+/// without votes can never be the needle, so the (large) retina is not traversed unless it is
+/// connected to the needle. Returns per point its cluster id (u32::MAX: not reached) and the
+/// clusters' vote counts.
+pub fn cluster_from_votes(points: &[SurfacePoint], tolerance: f64) -> (Vec<u32>, Vec<usize>) {
+    let mut label = vec![u32::MAX; points.len()];
+    let mut votes = Vec::new();
+    if points.is_empty() {
+        return (label, votes);
+    }
+    let coords: Vec<[f64; 3]> = points.iter().map(|p| [p.position.x, p.position.y, p.position.z]).collect();
+    let Ok(tree) = ImmutableKdTree::<f64, 3>::new_from_slice(&coords) else {
+        return (label, votes);
+    };
+    let r2 = tolerance * tolerance;
+    let mut stack = Vec::new();
+    for seed in 0..points.len() {
+        if !points[seed].vote || label[seed] != u32::MAX {
+            continue;
+        }
+        let id = votes.len() as u32;
+        let mut count = 0;
+        label[seed] = id;
+        stack.push(seed);
+        while let Some(i) = stack.pop() {
+            count += points[i].vote as usize;
+            let neighbours = tree.query(&coords[i]).within::<SquaredEuclidean<f64>>(r2).unsorted().execute();
+            for n in neighbours {
+                let j = n.item as usize;
+                if label[j] == u32::MAX {
+                    label[j] = id;
+                    stack.push(j);
+                }
+            }
+        }
+        votes.push(count);
+    }
+    (label, votes)
+}
+
+/// Run segmentation on a volume. `stats` are the per-B-scan threshold statistics (from
+/// [`bscan_stats`], computed once for the quality gates too).
+pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions) -> Segmentation {
+    let [_, ny, _] = volume.dims;
+    let results: Vec<BscanResult> = (0..ny).into_par_iter().map(|y| segment_bscan(volume, y, stats[y], opts)).collect();
+    let mut raw = Vec::with_capacity(results.iter().map(|r| r.points.len()).sum());
+    let mut boxes = Vec::new();
+    for r in results {
+        let offset = raw.len();
+        raw.extend(r.points);
+        boxes.extend(r.boxes.into_iter().map(|mut b| {
+            b.first_point += offset;
+            b
+        }));
+    }
+    if let Some(d) = &volume.meta.distortion {
+        for p in &mut raw {
+            p.position = distortion::correct(d, &p.position);
+        }
+    }
+    let (voxels, voxel_of) = voxel_grid(&raw, opts.leaf);
+    let tolerance = opts.cluster_tolerance.max(1.6 * volume.voxel_size[1]);
+    let (label, votes) = cluster_from_votes(&voxels, tolerance);
+    let voted_boxes = boxes.len();
+    let mut seg = Segmentation { voted_boxes, stats: stats.to_vec(), ..Default::default() };
+    let Some((needle_id, &needle_votes)) = votes.iter().enumerate().max_by_key(|(i, v)| (**v, usize::MAX - *i)) else {
+        seg.retina = voxels;
+        return seg;
+    };
+    seg.needle_votes = needle_votes;
+    let needle_id = needle_id as u32;
+    for (p, l) in voxels.iter().zip(&label) {
+        if *l == needle_id {
+            seg.needle.push(*p);
+        } else {
+            seg.retina.push(*p);
+        }
+    }
+    seg.boxes = boxes.into_iter().filter(|b| label[voxel_of[b.first_point] as usize] == needle_id).collect();
+    // Visual tip: centroid of the cluster in its first B-scan at the tip end. The tip end is the
+    // end of the cluster that does not touch the edge of the scan (the needle enters the field
+    // from outside); if undecidable, the lowest B-scan as in the thesis.
+    let (bmin, bmax) = seg.needle.iter().fold((u32::MAX, 0), |a, p| (a.0.min(p.bscan), a.1.max(p.bscan)));
+    let low_touches = bmin == 0;
+    let high_touches = bmax as usize + 1 >= ny;
+    seg.tip_at_low_y = !(low_touches && !high_touches);
+    let tip_bscan = if seg.tip_at_low_y { bmin } else { bmax };
+    let slice: Vec<&SurfacePoint> = seg.needle.iter().filter(|p| p.bscan == tip_bscan).collect();
+    if !slice.is_empty() {
+        seg.visual_tip = Some(slice.iter().fold(Vector3::zeros(), |a, p| a + p.position) / slice.len() as f64);
+        seg.tip_bscan = Some(tip_bscan as usize);
+    }
+    seg
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synthetic::Scene;
+
+    fn stats_of(volume: &Volume, opts: &SegmentationOptions) -> Vec<BscanStats> {
+        (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), volume.dims[2], opts)).collect()
+    }
+
+    #[test]
+    fn voxel_grid_origin_is_fixed() {
+        let p = |x: f64| SurfacePoint { position: Vector3::new(x, 0.0, 0.0), vote: false, bscan: 0 };
+        let (v, of) = voxel_grid(&[p(1e-6), p(19e-6), p(21e-6), p(-1e-6)], 20e-6);
+        assert_eq!(v.len(), 3);
+        assert_eq!(of[0], of[1]);
+        assert_ne!(of[1], of[2]);
+        assert_ne!(of[0], of[3]);
+    }
+
+    #[test]
+    fn segments_needle_and_visual_tip_near_truth() {
+        let scene = Scene::needle_above_retina([512, 96, 512], 5);
+        let (volume, truth) = scene.render();
+        let truth = truth.unwrap();
+        let model = &scene.needle.as_ref().unwrap().0;
+        let opts = SegmentationOptions::for_needle(model.diameter, model.tip_diameter());
+        let seg = segment(&volume, &stats_of(&volume, &opts), &opts);
+        assert!(seg.needle_votes > 50, "{}", seg.needle_votes);
+        assert!(seg.tip_at_low_y);
+        assert!(seg.retina.len() > 5 * seg.needle.len(), "{} {}", seg.retina.len(), seg.needle.len());
+        // No retina point in the needle cluster: every needle point is above the ILM by > 50 µm.
+        for p in &seg.needle {
+            let ilm = scene.ilm_z(p.position.x, p.position.y).unwrap();
+            assert!(p.position.z < ilm - 50e-6, "{:?}", p.position);
+        }
+        let tv = seg.visual_tip.unwrap();
+        let err = (tv - truth.tip).norm();
+        assert!(err < 250e-6, "visual tip {tv} vs {} ({} µm)", truth.tip, err * 1e6);
+    }
+
+    #[test]
+    fn retina_alone_gives_no_votes() {
+        let scene = Scene { needle: None, ..Scene::needle_above_retina([512, 32, 512], 9) };
+        let (volume, _) = scene.render();
+        let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
+        let seg = segment(&volume, &stats_of(&volume, &opts), &opts);
+        assert_eq!(seg.needle_votes, 0);
+        assert!(seg.visual_tip.is_none());
+        assert!(seg.retina.len() > 1000);
+    }
+}
