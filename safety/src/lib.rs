@@ -1,8 +1,29 @@
 //! The independent safety monitor: its own validated limits, the watchdog's monitors, and the
 //! safety gate between the controller and the robot adapter (SPEC §8).
 //!
-//! `safety` never depends on the workflow: it reads raw device streams and perception results.
+//! `safety` never depends on the workflow: it reads raw device streams (robot state packets,
+//! the commands that reach the robot), perception results and the supervisor's
+//! [`SafetyContext`] — never controller internals.
+//!
+//! - [`Watchdog::tick`] evaluates one monitor per requirement ([`RequirementId`]) per cycle and
+//!   latches the first [`Trip`] until [`Watchdog::acknowledge`].
+//! - [`SafetyGate::filter`] passes or holds every command in the same cycle, sharing only atomics
+//!   with the watchdog's [`GateHandle`].
+//! - [`run_watchdog_thread`] runs the same `tick` on its own thread for real time.
 
+pub mod context;
+pub mod gate;
 pub mod limits;
+pub mod monitors;
+pub mod motion;
+pub mod requirement;
+pub mod thread;
+pub mod watchdog;
 
+pub use context::{HandEye, SafetyContext};
+pub use gate::{safety_gate, GateDecision, GateHandle, HoldReason, SafetyGate};
 pub use limits::Limits;
+pub use monitors::{check_calibration, check_mode_change, validate_against_robot, validate_scenario, ConfigViolation, ModeRuleViolation, ScenarioSafety};
+pub use requirement::{RequirementId, RequirementSet, Trip, TripSummary, Verdict, Violation};
+pub use thread::{run_watchdog_thread, CycleInput, WatchdogEvent, WatchdogInput, WatchdogThread, WatchdogThreadError};
+pub use watchdog::{AcknowledgeError, Acknowledgement, Watchdog, WatchdogError, WatchdogStatus};

@@ -58,6 +58,45 @@ pub struct SafetyLimits {
     pub consistency_tolerance: f64,
     pub calibration_max_mean: f64,
     pub calibration_max_max: f64,
+    /// SR-SPEED: span (s) of the encoder finite difference behind every speed. Longer spans
+    /// shrink the encoder-quantisation deadband (2·e/T) at the cost of detection latency.
+    #[serde(default = "default_speed_window")]
+    pub speed_window: f64,
+    /// SR-ACCEL: span (s) between the two windowed speeds whose difference is an acceleration.
+    #[serde(default = "default_accel_window")]
+    pub accel_window: f64,
+    /// SR-PLAUS: consecutive robot packets that may be lost before the stream is implausible.
+    #[serde(default = "default_max_lost_packets")]
+    pub max_lost_packets: u32,
+    /// SR-MODE: largest change (m) of a motor that a mode forbids to move, to absorb
+    /// floating-point round-off in controllers that recompute the frozen setpoints.
+    #[serde(default = "default_mode_tolerance")]
+    pub mode_tolerance: f64,
+    /// SR-BLIND: slider advance (m) still accepted while the depth estimate is stale (PID settling).
+    #[serde(default = "default_stale_advance_deadband")]
+    pub stale_advance_deadband: f64,
+    /// SR-CONSIST / SR-DEPTH: seconds of kinematic history kept to match an OCT acquisition time.
+    #[serde(default = "default_consistency_history")]
+    pub consistency_history: f64,
+}
+
+fn default_speed_window() -> f64 {
+    0.020
+}
+fn default_accel_window() -> f64 {
+    0.050
+}
+fn default_max_lost_packets() -> u32 {
+    2
+}
+fn default_mode_tolerance() -> f64 {
+    1.0e-9
+}
+fn default_stale_advance_deadband() -> f64 {
+    1.0e-6
+}
+fn default_consistency_history() -> f64 {
+    10.0
 }
 
 /// Everything `specs/limits.toml` holds.
@@ -128,6 +167,12 @@ impl Limits {
         v.positive("safety.calibration_max_mean", f.calibration_max_mean, 1e-3, "m")?;
         v.positive("safety.calibration_max_max", f.calibration_max_max, 1e-3, "m")?;
         v.require(f.calibration_max_max >= f.calibration_max_mean, "safety.calibration_max_max", f.calibration_max_max, "must be >= safety.calibration_max_mean")?;
+        v.positive("safety.speed_window", f.speed_window, 1.0, "s")?;
+        v.positive("safety.accel_window", f.accel_window, 2.0, "s")?;
+        v.range("safety.max_lost_packets", f.max_lost_packets as f64, 0.0, 1000.0, "packets")?;
+        v.range("safety.mode_tolerance", f.mode_tolerance, 0.0, 1e-6, "m")?;
+        v.range("safety.stale_advance_deadband", f.stale_advance_deadband, 0.0, 20e-6, "m")?;
+        v.positive("safety.consistency_history", f.consistency_history, 120.0, "s")?;
         Ok(())
     }
 

@@ -1,0 +1,110 @@
+//! SR-PLAUS: the encoder stream must be physically possible — finite, within travel, stepping no
+//! faster than a motor can move, in sequence, with increasing time stamps — and the robot must
+//! not report a fault. Implausible data would silently corrupt every other monitor.
+
+use crate::limits::Limits;
+use crate::requirement::Verdict;
+use devices::kinematics::{MotorVector, MOTOR_NAMES};
+use devices::{RobotParams, RobotState, RobotStatus};
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlausMonitor {
+    /// Largest encoder change per packet (m).
+    pub plausible_step: f64,
+    pub max_lost_packets: u32,
+    pub motor_min: MotorVector,
+    pub motor_max: MotorVector,
+    previous: Option<RobotState>,
+}
+
+/// Whether this packet is new, and the plausibility verdict.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlausOutcome {
+    pub new_packet: bool,
+    /// The encoders are finite and usable for the kinematic monitors.
+    pub usable: bool,
+    pub verdict: Verdict,
+}
+
+impl PlausMonitor {
+    pub fn new(limits: &Limits, robot: &RobotParams) -> Self {
+        Self {
+            plausible_step: limits.safety.plausible_step,
+            max_lost_packets: limits.safety.max_lost_packets,
+            motor_min: robot.motor_min(),
+            motor_max: robot.motor_max(),
+            previous: None,
+        }
+    }
+
+    pub fn reset(&mut self) {
+        self.previous = None;
+    }
+
+    pub fn check(&mut self, state: &RobotState) -> PlausOutcome {
+        let finite = state.encoders.iter().all(|x| x.is_finite()) && state.time.is_finite();
+        if !finite {
+            let bad = (0..5).find(|&i| !state.encoders[i].is_finite()).map(|i| MOTOR_NAMES[i]).unwrap_or("time stamp");
+            return PlausOutcome {
+                new_packet: true,
+                usable: false,
+                verdict: Verdict::violation(f64::NAN, 0.0, format!("robot packet {} has a non-finite {}", state.seq, bad)),
+            };
+        }
+        let mut out = PlausOutcome { new_packet: true, usable: true, verdict: Verdict::Nominal };
+        if state.status == RobotStatus::Fault {
+            out.verdict = Verdict::violation(1.0, 0.0, format!("robot reports a motor fault in packet {}", state.seq));
+        } else if state.status == RobotStatus::Stopped {
+            out.verdict = Verdict::Warning;
+        }
+        // Travel: one plausible step of slack for overshoot at the end stops.
+        for i in 0..5 {
+            let value = state.encoders[i];
+            if (value < self.motor_min[i] - self.plausible_step || value > self.motor_max[i] + self.plausible_step) && !out.verdict.is_violation() {
+                out.verdict = Verdict::violation(
+                    value,
+                    if value < self.motor_min[i] { self.motor_min[i] } else { self.motor_max[i] },
+                    format!("motor {} reads {:.4} mm, outside its travel", MOTOR_NAMES[i], value * 1e3),
+                );
+            }
+        }
+        if let Some(previous) = self.previous {
+            if state.seq == previous.seq {
+                out.new_packet = false;
+                if state.encoders != previous.encoders && !out.verdict.is_violation() {
+                    out.verdict = Verdict::violation(0.0, 0.0, format!("robot packet {} repeated with different encoders", state.seq));
+                }
+                return out;
+            }
+            if state.seq < previous.seq {
+                if !out.verdict.is_violation() {
+                    out.verdict = Verdict::violation(state.seq as f64, previous.seq as f64, format!("robot packet sequence went back from {} to {}", previous.seq, state.seq));
+                }
+            } else {
+                let gap = state.seq - previous.seq;
+                let lost = gap - 1;
+                if lost > self.max_lost_packets as u64 && !out.verdict.is_violation() {
+                    out.verdict = Verdict::violation(lost as f64, self.max_lost_packets as f64, format!("{lost} robot packets lost before packet {}", state.seq));
+                } else if lost > 0 && !out.verdict.is_violation() {
+                    out.verdict = out.verdict.worst(Verdict::Warning);
+                }
+                if !(state.time > previous.time) && !out.verdict.is_violation() {
+                    out.verdict = Verdict::violation(state.time, previous.time, format!("robot time stamp did not increase at packet {}", state.seq));
+                }
+                let allowed = self.plausible_step * gap.min(u32::MAX as u64) as f64;
+                for i in 0..5 {
+                    let step = (state.encoders[i] - previous.encoders[i]).abs();
+                    if step > allowed && !out.verdict.is_violation() {
+                        out.verdict = Verdict::violation(
+                            step,
+                            allowed,
+                            format!("motor {} jumped {:.2} µm in one packet (physically ≤ {:.2} µm)", MOTOR_NAMES[i], step * 1e6, allowed * 1e6),
+                        );
+                    }
+                }
+            }
+        }
+        self.previous = Some(*state);
+        out
+    }
+}

@@ -1,0 +1,264 @@
+//! Safety requirement ids (SPEC §8), the trips the monitors raise, and small fixed-size sets of
+//! requirements used for per-cycle warnings without allocating.
+
+use serde::{Deserialize, Serialize};
+
+/// One safety requirement of SPEC §8. The serde form is the id the evidence report uses
+/// (`"SR-RCM"`, `"SR-SPEED"`, …), so recorded trips and the requirement table join on it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum RequirementId {
+    #[serde(rename = "SR-RCM")]
+    Rcm,
+    #[serde(rename = "SR-SPEED")]
+    Speed,
+    #[serde(rename = "SR-ACCEL")]
+    Accel,
+    #[serde(rename = "SR-DEPTH")]
+    Depth,
+    #[serde(rename = "SR-BLIND")]
+    Blind,
+    #[serde(rename = "SR-TRACK")]
+    Track,
+    #[serde(rename = "SR-PLAUS")]
+    Plaus,
+    #[serde(rename = "SR-TIMING")]
+    Timing,
+    #[serde(rename = "SR-CONSIST")]
+    Consist,
+    #[serde(rename = "SR-CAL")]
+    Cal,
+    #[serde(rename = "SR-MODE")]
+    Mode,
+    #[serde(rename = "SR-CONFIG")]
+    Config,
+}
+
+impl RequirementId {
+    pub const ALL: [RequirementId; 12] = [
+        RequirementId::Rcm,
+        RequirementId::Speed,
+        RequirementId::Accel,
+        RequirementId::Depth,
+        RequirementId::Blind,
+        RequirementId::Track,
+        RequirementId::Plaus,
+        RequirementId::Timing,
+        RequirementId::Consist,
+        RequirementId::Cal,
+        RequirementId::Mode,
+        RequirementId::Config,
+    ];
+
+    /// The id string of SPEC §8 (identical to the serde form).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RequirementId::Rcm => "SR-RCM",
+            RequirementId::Speed => "SR-SPEED",
+            RequirementId::Accel => "SR-ACCEL",
+            RequirementId::Depth => "SR-DEPTH",
+            RequirementId::Blind => "SR-BLIND",
+            RequirementId::Track => "SR-TRACK",
+            RequirementId::Plaus => "SR-PLAUS",
+            RequirementId::Timing => "SR-TIMING",
+            RequirementId::Consist => "SR-CONSIST",
+            RequirementId::Cal => "SR-CAL",
+            RequirementId::Mode => "SR-MODE",
+            RequirementId::Config => "SR-CONFIG",
+        }
+    }
+
+    /// Parse an id string such as `"SR-RCM"`.
+    pub fn from_id(id: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|r| r.as_str() == id)
+    }
+
+    /// Bit position in a [`RequirementSet`].
+    pub fn bit(self) -> u16 {
+        1u16 << (self as u16)
+    }
+}
+
+impl std::fmt::Display for RequirementId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// A set of requirements as a bitset: `Copy`, no allocation, cheap to record every cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct RequirementSet(pub u16);
+
+impl RequirementSet {
+    pub const EMPTY: RequirementSet = RequirementSet(0);
+
+    pub fn insert(&mut self, requirement: RequirementId) {
+        self.0 |= requirement.bit();
+    }
+
+    pub fn contains(self, requirement: RequirementId) -> bool {
+        self.0 & requirement.bit() != 0
+    }
+
+    pub fn is_empty(self) -> bool {
+        self.0 == 0
+    }
+
+    pub fn len(self) -> usize {
+        self.0.count_ones() as usize
+    }
+
+    /// The members in the order of [`RequirementId::ALL`].
+    pub fn iter(self) -> impl Iterator<Item = RequirementId> {
+        RequirementId::ALL.into_iter().filter(move |r| self.contains(*r))
+    }
+}
+
+impl FromIterator<RequirementId> for RequirementSet {
+    fn from_iter<I: IntoIterator<Item = RequirementId>>(iter: I) -> Self {
+        let mut set = RequirementSet::EMPTY;
+        for r in iter {
+            set.insert(r);
+        }
+        set
+    }
+}
+
+/// A violated requirement: what was measured against which limit, in which cycle. `measured`
+/// and `limit` are in SI units of the quantity the message names.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Trip {
+    pub requirement: RequirementId,
+    pub cycle: u64,
+    pub time: f64,
+    pub measured: f64,
+    pub limit: f64,
+    pub message: String,
+}
+
+impl Trip {
+    pub fn summary(&self) -> TripSummary {
+        TripSummary {
+            requirement: self.requirement,
+            cycle: self.cycle,
+            time: self.time,
+            measured: self.measured,
+            limit: self.limit,
+        }
+    }
+}
+
+impl std::fmt::Display for Trip {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} tripped at cycle {} (t = {:.6} s): {} (measured {:.6e}, limit {:.6e})",
+            self.requirement, self.cycle, self.time, self.message, self.measured, self.limit
+        )
+    }
+}
+
+/// The `Copy` part of a [`Trip`], carried in every [`crate::WatchdogStatus`] without cloning the
+/// message.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TripSummary {
+    pub requirement: RequirementId,
+    pub cycle: u64,
+    pub time: f64,
+    pub measured: f64,
+    pub limit: f64,
+}
+
+/// What one monitor concluded this cycle. The message string is built only on a violation, so
+/// nominal cycles do not allocate.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Verdict {
+    Nominal,
+    /// Inside the limit but close to it (or over it for fewer than the configured cycles).
+    Warning,
+    Violation(Violation),
+}
+
+impl Verdict {
+    pub fn violation(measured: f64, limit: f64, message: String) -> Self {
+        Verdict::Violation(Violation { measured, limit, message })
+    }
+
+    pub fn is_violation(&self) -> bool {
+        matches!(self, Verdict::Violation(_))
+    }
+
+    /// Keep the more severe of two verdicts (the first violation wins).
+    pub fn worst(self, other: Verdict) -> Verdict {
+        match (&self, &other) {
+            (Verdict::Violation(_), _) => self,
+            (_, Verdict::Violation(_)) => other,
+            (Verdict::Warning, _) | (_, Verdict::Warning) => Verdict::Warning,
+            _ => Verdict::Nominal,
+        }
+    }
+
+    /// Attach the requirement and cycle to a violation.
+    pub fn into_trip(self, requirement: RequirementId, cycle: u64, time: f64) -> Option<Trip> {
+        match self {
+            Verdict::Violation(v) => Some(Trip {
+                requirement,
+                cycle,
+                time,
+                measured: v.measured,
+                limit: v.limit,
+                message: v.message,
+            }),
+            _ => None,
+        }
+    }
+}
+
+/// The measured value, the limit it broke and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Violation {
+    pub measured: f64,
+    pub limit: f64,
+    pub message: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn requirement_ids_serialise_as_spec_strings() {
+        for r in RequirementId::ALL {
+            let json = serde_json_like(r);
+            assert_eq!(json, format!("\"{}\"", r.as_str()));
+            assert_eq!(RequirementId::from_id(r.as_str()), Some(r));
+        }
+        assert_eq!(RequirementId::Rcm.as_str(), "SR-RCM");
+        assert_eq!(RequirementId::Config.as_str(), "SR-CONFIG");
+    }
+
+    fn serde_json_like(r: RequirementId) -> String {
+        // toml cannot serialise a bare string; use its value serializer through a table.
+        #[derive(Serialize)]
+        struct Wrap {
+            id: RequirementId,
+        }
+        let text = toml::to_string(&Wrap { id: r }).expect("serialises");
+        let value = text.trim().trim_start_matches("id = ").to_string();
+        let back: toml::Value = toml::from_str(&text).expect("parses");
+        assert_eq!(back["id"].as_str(), Some(r.as_str()));
+        value
+    }
+
+    #[test]
+    fn requirement_set_is_a_bitset() {
+        let mut s = RequirementSet::EMPTY;
+        assert!(s.is_empty());
+        s.insert(RequirementId::Speed);
+        s.insert(RequirementId::Mode);
+        s.insert(RequirementId::Speed);
+        assert_eq!(s.len(), 2);
+        assert!(s.contains(RequirementId::Mode) && !s.contains(RequirementId::Rcm));
+        assert_eq!(s.iter().collect::<Vec<_>>(), vec![RequirementId::Speed, RequirementId::Mode]);
+    }
+}

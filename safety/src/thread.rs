@@ -1,0 +1,115 @@
+//! Running the watchdog on its own thread for real time (SPEC §8), fed through bounded
+//! channels. The core stays [`Watchdog::tick`]; this is only the plumbing. If the thread dies
+//! or stalls, its heartbeat stops and the gate holds the robot.
+
+use crate::context::SafetyContext;
+use crate::requirement::Trip;
+use crate::watchdog::{AcknowledgeError, Acknowledgement, Watchdog, WatchdogStatus};
+use devices::{MotorCommand, RobotState};
+use perception::PerceptionResult;
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::thread::JoinHandle;
+
+/// One cycle's inputs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CycleInput {
+    pub cycle: u64,
+    pub time: f64,
+    pub state: RobotState,
+    pub command: Option<MotorCommand>,
+    pub context: SafetyContext,
+}
+
+/// What the watchdog thread consumes.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WatchdogInput {
+    Cycle(CycleInput),
+    Perception(PerceptionResult),
+    Acknowledge { operator: String },
+    Shutdown,
+}
+
+/// What the watchdog thread reports. Status messages are dropped (never block the watchdog)
+/// when the consumer lags; trips are also kept in the watchdog returned by `stop`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WatchdogEvent {
+    Status(WatchdogStatus),
+    Trip(Trip),
+    Acknowledged(Result<Acknowledgement, AcknowledgeError>),
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum WatchdogThreadError {
+    #[error("cannot spawn the watchdog thread: {0}")]
+    Spawn(#[from] std::io::Error),
+    #[error("the watchdog thread panicked")]
+    Panicked,
+    #[error("the watchdog thread has stopped")]
+    Stopped,
+}
+
+/// A running watchdog thread.
+#[derive(Debug)]
+pub struct WatchdogThread {
+    inputs: SyncSender<WatchdogInput>,
+    events: Receiver<WatchdogEvent>,
+    join: JoinHandle<Watchdog>,
+}
+
+impl WatchdogThread {
+    /// A sender for the feeding threads (robot reader, perception worker, supervisor).
+    pub fn sender(&self) -> SyncSender<WatchdogInput> {
+        self.inputs.clone()
+    }
+
+    /// Send without blocking; `false` if the queue is full or the thread is gone.
+    pub fn try_send(&self, input: WatchdogInput) -> bool {
+        self.inputs.try_send(input).is_ok()
+    }
+
+    pub fn send(&self, input: WatchdogInput) -> Result<(), WatchdogThreadError> {
+        self.inputs.send(input).map_err(|_| WatchdogThreadError::Stopped)
+    }
+
+    pub fn events(&self) -> &Receiver<WatchdogEvent> {
+        &self.events
+    }
+
+    /// Stop the thread and get the watchdog back (with its trip list and acknowledgements).
+    pub fn stop(self) -> Result<Watchdog, WatchdogThreadError> {
+        let _ = self.inputs.send(WatchdogInput::Shutdown);
+        self.join.join().map_err(|_| WatchdogThreadError::Panicked)
+    }
+}
+
+/// Spawn the watchdog on its own thread. `input_capacity` bounds the input queue,
+/// `event_capacity` the event queue.
+pub fn run_watchdog_thread(watchdog: Watchdog, input_capacity: usize, event_capacity: usize) -> Result<WatchdogThread, WatchdogThreadError> {
+    let (inputs, input_rx) = sync_channel::<WatchdogInput>(input_capacity.max(1));
+    let (event_tx, events) = sync_channel::<WatchdogEvent>(event_capacity.max(1));
+    let join = std::thread::Builder::new().name("safety-watchdog".into()).spawn(move || watchdog_loop(watchdog, input_rx, event_tx))?;
+    Ok(WatchdogThread { inputs, events, join })
+}
+
+fn watchdog_loop(mut watchdog: Watchdog, inputs: Receiver<WatchdogInput>, events: SyncSender<WatchdogEvent>) -> Watchdog {
+    while let Ok(input) = inputs.recv() {
+        match input {
+            WatchdogInput::Cycle(c) => {
+                let before = watchdog.trips().len();
+                let status = watchdog.tick(c.cycle, c.time, &c.state, c.command.as_ref(), &c.context);
+                for trip in &watchdog.trips()[before..] {
+                    if let Err(TrySendError::Disconnected(_)) = events.try_send(WatchdogEvent::Trip(trip.clone())) {
+                        break;
+                    }
+                }
+                let _ = events.try_send(WatchdogEvent::Status(status));
+            }
+            WatchdogInput::Perception(result) => watchdog.on_perception(&result),
+            WatchdogInput::Acknowledge { operator } => {
+                let _ = events.try_send(WatchdogEvent::Acknowledged(watchdog.acknowledge(&operator)));
+            }
+            WatchdogInput::Shutdown => break,
+        }
+    }
+    watchdog
+}
