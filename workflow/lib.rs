@@ -1,1 +1,8 @@
+//! subretinal: robot-assisted subretinal injection — the control core, the typestate surgical
+//! workflow and its orchestration, and the command-line tool.
 
+pub mod cli_support;
+pub mod control;
+pub mod pivot;
+pub mod planner;
+pub mod run;

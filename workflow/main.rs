@@ -1,1 +1,154 @@
-fn main(){}
+//! The `subretinal` command-line tool.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use nalgebra::Vector3;
+use std::path::PathBuf;
+use subretinal::cli_support::{load_limits, load_robot, parse_vector};
+
+#[derive(Parser)]
+#[command(name = "subretinal", version, about = "Robot-assisted subretinal injection: simulator, control, safety and evidence")]
+struct Cli {
+    /// Robot parameters (default: the built-in specs/robot.toml).
+    #[arg(long, global = true)]
+    robot: Option<PathBuf>,
+    /// Control and safety limits (default: the built-in specs/limits.toml).
+    #[arg(long, global = true)]
+    limits: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Robot kinematics: forward and inverse.
+    #[command(subcommand)]
+    Kin(KinCommand),
+    /// The thesis's RCM pivot experiment (Fig. 2.7) on the simulated robot.
+    Pivot(PivotArgs),
+    /// A full autonomous run on the built-in simulator.
+    Run(subretinal::run::RunArgs),
+}
+
+#[derive(Subcommand)]
+enum KinCommand {
+    /// Motors (m) → tip, base and unit axis in frame R (m).
+    Fk {
+        /// a1,a2,b1,b2,s in metres.
+        #[arg(long, allow_hyphen_values = true)]
+        motors: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Tip position and needle axis in frame R → motors (m).
+    Ik {
+        /// x,y,z in metres.
+        #[arg(long, allow_hyphen_values = true)]
+        tip: String,
+        /// ux,uy,uz (normalised internally), base → tip.
+        #[arg(long, allow_hyphen_values = true)]
+        axis: String,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Args)]
+struct PivotArgs {
+    /// RCM position along the needle (1 = at the tip).
+    #[arg(long, default_value_t = 1.0)]
+    lambda: f64,
+    /// Total pivot angle (deg), swept ±angle/2.
+    #[arg(long, default_value_t = 30.0)]
+    angle: f64,
+    /// Angular speed (deg/s).
+    #[arg(long, default_value_t = 10.0)]
+    speed: f64,
+    /// Control-loop rate (Hz); default from the limits file. The thesis's 15 ms loop is 66.67 Hz.
+    #[arg(long)]
+    rate: Option<f64>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    #[arg(long)]
+    json: bool,
+    /// Write the 1 ms time series (t_s, angle_deg, d_rcm_um, lambda) here.
+    #[arg(long)]
+    csv: Option<PathBuf>,
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if let Err(e) = dispatch(cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn dispatch(cli: Cli) -> Result<()> {
+    let robot = load_robot(cli.robot.as_deref())?;
+    let limits = load_limits(cli.limits.as_deref())?;
+    match cli.command {
+        Command::Kin(KinCommand::Fk { motors, json }) => {
+            let m = parse_vector::<5>(&motors).context("--motors expects a1,a2,b1,b2,s in metres")?;
+            let q = devices::MotorVector::from(m);
+            if !robot.within_travel(&q) {
+                bail!(
+                    "--motors {motors}: outside the motor travel (a1..b2 in [{}, {}] m, s in [{}, {}] m)",
+                    robot.motors.travel_min,
+                    robot.motors.travel_max,
+                    robot.motors.slider_min,
+                    robot.motors.slider_max
+                );
+            }
+            let pose = devices::RobotGeometry::from_params(&robot).forward(&q);
+            if json {
+                let out = serde_json::json!({ "tip": pose.tip.as_slice(), "base": pose.base.as_slice(), "axis": pose.axis.as_slice() });
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            } else {
+                let mm = |v: &Vector3<f64>| format!("({:.4}, {:.4}, {:.4}) mm", v.x * 1e3, v.y * 1e3, v.z * 1e3);
+                println!("tip   {}", mm(&pose.tip));
+                println!("base  {}", mm(&pose.base));
+                println!("axis  ({:.6}, {:.6}, {:.6})", pose.axis.x, pose.axis.y, pose.axis.z);
+            }
+        }
+        Command::Kin(KinCommand::Ik { tip, axis, json }) => {
+            let t = Vector3::from(parse_vector::<3>(&tip).context("--tip expects x,y,z in metres")?);
+            let a = Vector3::from(parse_vector::<3>(&axis).context("--axis expects ux,uy,uz")?);
+            let q = devices::RobotGeometry::from_params(&robot).inverse(&t, &a).context("no inverse-kinematics solution")?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "motors": q.as_slice() }))?);
+            } else {
+                for (name, v) in devices::kinematics::MOTOR_NAMES.iter().zip(q.iter()) {
+                    println!("{name:>2} = {:.6} mm", v * 1e3);
+                }
+            }
+        }
+        Command::Pivot(args) => {
+            let settings = subretinal::pivot::PivotSettings {
+                lambda: args.lambda,
+                angle_deg: args.angle,
+                speed_deg_s: args.speed,
+                rate_hz: args.rate.unwrap_or(limits.control.rate_hz),
+                seed: args.seed,
+            };
+            let report = subretinal::pivot::run_pivot(&settings, &robot, &limits)?;
+            if let Some(path) = &args.csv {
+                subretinal::pivot::write_csv(&report, path).with_context(|| format!("writing {}", path.display()))?;
+            }
+            if args.json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!(
+                    "pivot {:.1} deg at {:.1} deg/s about the RCM at lambda {:.2}, control loop {:.1} Hz, {:.2} s simulated",
+                    report.angle_deg, report.speed_deg_s, report.lambda, report.rate_hz, report.duration_s
+                );
+                println!("d_rcm: max {:.2} um, mean {:.2} um, p95 {:.2} um", report.max_d_rcm_um, report.mean_d_rcm_um, report.p95_d_rcm_um);
+                if let Some(path) = &args.csv {
+                    println!("time series: {}", path.display());
+                }
+            }
+        }
+        Command::Run(args) => subretinal::run::run_cli(&args, &robot, &limits)?,
+    }
+    Ok(())
+}
