@@ -2,12 +2,15 @@
 //!
 //! `perception` depends on no device or simulator code.
 
+pub mod axis;
 pub mod distortion;
 pub mod estimate;
 pub mod geometry;
 pub mod needle;
+pub mod pose;
 pub mod segmentation;
 pub mod shape;
+pub mod surface;
 pub mod synthetic;
 pub mod volume;
 

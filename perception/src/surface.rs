@@ -1,0 +1,275 @@
+//! Retinal surface reconstruction and signed tip depth (thesis §5.4.3, Eq. 5.8, 5.9), and the RPE
+//! surface (thesis future work 3) so the tip's margin above the RPE is known.
+//!
+//! Steps: uniform XY sampling of the retina points (one median-depth sample per grid cell),
+//! statistical outlier removal (mean distance to the k nearest samples beyond μ + α·σ, as in
+//! Rusu et al. [103]), natural-neighbour interpolation (Sibson, via `spade`) of the cells left
+//! empty by the needle's shadow and by the outliers, then tangent planes from the k = 20 nearest
+//! samples (centroid and least principal axis, Hoppe et al., Eq. 5.8). The depth of a point T is
+//! Eq. 5.9 — its z-distance to the tangent plane fitted to the k samples nearest to T in the XY
+//! projection, evaluated under T — positive below the surface (frame O's z points away from the
+//! microscope, into the eye).
+
+use crate::distortion;
+use crate::geometry::fit_plane;
+use crate::volume::Volume;
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::Vector3;
+use spade::{DelaunayTriangulation, HasPosition, Point2, Triangulation};
+use std::num::NonZeroUsize;
+
+/// Tuning of the surface stage (metres).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SurfaceOptions {
+    /// XY sampling cell.
+    pub cell: f64,
+    /// Statistical outlier removal: k neighbours and α.
+    pub outlier_k: usize,
+    pub outlier_alpha: f64,
+    /// Tangent-plane neighbourhood size (Eq. 5.8: k = 20).
+    pub tangent_k: usize,
+    /// RPE search window below the ILM.
+    pub rpe_min_depth: f64,
+    pub rpe_max_depth: f64,
+    /// Every n-th A-scan (x) of every B-scan is searched for the RPE.
+    pub rpe_column_stride: usize,
+}
+
+impl Default for SurfaceOptions {
+    fn default() -> Self {
+        Self { cell: 40e-6, outlier_k: 8, outlier_alpha: 2.5, tangent_k: 20, rpe_min_depth: 120e-6, rpe_max_depth: 500e-6, rpe_column_stride: 4 }
+    }
+}
+
+/// A reconstructed surface as samples on a regular XY grid (every cell filled).
+pub struct SurfaceGrid {
+    pub cell: f64,
+    pub nx: usize,
+    pub ny: usize,
+    /// Cell centres' z (m); NaN only outside the measured points' convex hull.
+    pub z: Vec<f64>,
+    /// Whether a cell was measured (false: interpolated or empty).
+    pub measured: Vec<bool>,
+    samples: Vec<[f64; 3]>,
+    tree_xy: Option<ImmutableKdTree<f64, 2>>,
+}
+
+impl std::fmt::Debug for SurfaceGrid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SurfaceGrid").field("cell", &self.cell).field("nx", &self.nx).field("ny", &self.ny).field("coverage", &self.coverage()).finish()
+    }
+}
+
+#[derive(Clone, Copy)]
+struct Sample {
+    pos: Point2<f64>,
+    z: f64,
+}
+
+impl HasPosition for Sample {
+    type Scalar = f64;
+    fn position(&self) -> Point2<f64> {
+        self.pos
+    }
+}
+
+impl SurfaceGrid {
+    /// Reconstruct from surface points (frame O, m) over a field `extent` = (x, y) size.
+    pub fn reconstruct(points: &[Vector3<f64>], extent: [f64; 2], opts: &SurfaceOptions) -> Self {
+        let nx = ((extent[0] / opts.cell).ceil() as usize).max(1);
+        let ny = ((extent[1] / opts.cell).ceil() as usize).max(1);
+        // Uniform XY sampling: per cell the median z of its points.
+        let mut buckets: Vec<Vec<f64>> = vec![Vec::new(); nx * ny];
+        for p in points {
+            let (ix, iy) = ((p.x / opts.cell).floor(), (p.y / opts.cell).floor());
+            if ix >= 0.0 && iy >= 0.0 && (ix as usize) < nx && (iy as usize) < ny {
+                buckets[iy as usize * nx + ix as usize].push(p.z);
+            }
+        }
+        let mut samples: Vec<[f64; 3]> = Vec::new();
+        let mut cell_of = Vec::new();
+        for (i, b) in buckets.iter_mut().enumerate() {
+            if b.is_empty() {
+                continue;
+            }
+            b.sort_by(f64::total_cmp);
+            let (ix, iy) = (i % nx, i / nx);
+            samples.push([(ix as f64 + 0.5) * opts.cell, (iy as f64 + 0.5) * opts.cell, b[b.len() / 2]]);
+            cell_of.push(i);
+        }
+        // Statistical outlier removal.
+        let keep = statistical_inliers(&samples, opts.outlier_k, opts.outlier_alpha);
+        let mut z = vec![f64::NAN; nx * ny];
+        let mut measured = vec![false; nx * ny];
+        let mut kept = Vec::new();
+        for ((s, &c), &k) in samples.iter().zip(&cell_of).zip(&keep) {
+            if k {
+                z[c] = s[2];
+                measured[c] = true;
+                kept.push(*s);
+            }
+        }
+        // Natural-neighbour filling of the gaps (needle shadow, outliers).
+        if kept.len() >= 3 {
+            let verts: Vec<Sample> = kept.iter().map(|s| Sample { pos: Point2::new(s[0], s[1]), z: s[2] }).collect();
+            if let Ok(tri) = DelaunayTriangulation::<Sample>::bulk_load(verts) {
+                let nn = tri.natural_neighbor();
+                for i in 0..nx * ny {
+                    if !measured[i] {
+                        let p = Point2::new(((i % nx) as f64 + 0.5) * opts.cell, ((i / nx) as f64 + 0.5) * opts.cell);
+                        if let Some(v) = nn.interpolate(|v| v.data().z, p) {
+                            z[i] = v;
+                        }
+                    }
+                }
+            }
+        }
+        let all: Vec<[f64; 3]> = (0..nx * ny).filter(|&i| z[i].is_finite()).map(|i| [((i % nx) as f64 + 0.5) * opts.cell, ((i / nx) as f64 + 0.5) * opts.cell, z[i]]).collect();
+        let xy: Vec<[f64; 2]> = all.iter().map(|s| [s[0], s[1]]).collect();
+        let tree_xy = if xy.is_empty() { None } else { ImmutableKdTree::<f64, 2>::new_from_slice(&xy).ok() };
+        Self { cell: opts.cell, nx, ny, z, measured, samples: all, tree_xy }
+    }
+
+    /// Fraction of cells measured (not interpolated).
+    pub fn coverage(&self) -> f64 {
+        self.measured.iter().filter(|m| **m).count() as f64 / self.measured.len().max(1) as f64
+    }
+
+    /// Tangent plane from the k samples nearest to (x, y) in the XY projection (Eq. 5.8), as
+    /// (centroid o_i, unit normal n_i with n_z > 0).
+    pub fn tangent_plane(&self, x: f64, y: f64, k: usize) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        let tree = self.tree_xy.as_ref()?;
+        let k = NonZeroUsize::new(k.max(3))?;
+        let nn = tree.query(&[x, y]).nearest_n::<SquaredEuclidean<f64>>(k).execute();
+        let pts: Vec<Vector3<f64>> = nn.iter().map(|n| { let s = self.samples[n.item as usize]; Vector3::new(s[0], s[1], s[2]) }).collect();
+        let plane = fit_plane(&pts)?;
+        let centroid = pts.iter().fold(Vector3::zeros(), |a, p| a + p) / pts.len() as f64;
+        let normal = if plane.normal.z < 0.0 { -plane.normal } else { plane.normal };
+        if normal.z < 0.2 {
+            return None;
+        }
+        Some((centroid, normal))
+    }
+
+    /// Surface z under (x, y): the tangent plane of Eq. 5.8 evaluated at (x, y).
+    pub fn z_at(&self, x: f64, y: f64, k: usize) -> Option<f64> {
+        let (o, n) = self.tangent_plane(x, y, k)?;
+        Some(o.z - (n.x * (x - o.x) + n.y * (y - o.y)) / n.z)
+    }
+
+    /// Signed depth of `p` below the surface along z (Eq. 5.9): positive under it.
+    pub fn depth_of(&self, p: &Vector3<f64>, k: usize) -> Option<f64> {
+        self.z_at(p.x, p.y, k).map(|z| p.z - z)
+    }
+}
+
+/// Mean distance to the k nearest neighbours; keep those within μ + α·σ (Rusu et al.).
+fn statistical_inliers(samples: &[[f64; 3]], k: usize, alpha: f64) -> Vec<bool> {
+    if samples.len() <= k + 1 {
+        return vec![true; samples.len()];
+    }
+    let Ok(tree) = ImmutableKdTree::<f64, 3>::new_from_slice(samples) else {
+        return vec![true; samples.len()];
+    };
+    let Some(kq) = NonZeroUsize::new(k + 1) else {
+        return vec![true; samples.len()];
+    };
+    let mean_d: Vec<f64> = samples.iter().map(|s| {
+        let nn = tree.query(s).nearest_n::<SquaredEuclidean<f64>>(kq).execute();
+        nn.iter().skip(1).map(|n| n.distance.sqrt()).sum::<f64>() / k as f64
+    }).collect();
+    let mu = mean_d.iter().sum::<f64>() / mean_d.len() as f64;
+    let sigma = (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / mean_d.len() as f64).sqrt();
+    mean_d.iter().map(|d| *d <= mu + alpha * sigma).collect()
+}
+
+/// RPE points: in every `stride`-th A-scan of every B-scan, the brightest band (5-voxel box
+/// average) between `rpe_min_depth` and `rpe_max_depth` below the ILM, its top edge at half
+/// height between the peak and the darkest level just above it. `ilm` gives the ILM z (m) at a
+/// raw (x, y). Only bands brighter than `min_level` count (none in the needle's shadow).
+pub fn rpe_points(volume: &Volume, ilm: &SurfaceGrid, opts: &SurfaceOptions, min_level: f64) -> Vec<Vector3<f64>> {
+    let [nx, ny, nz] = volume.dims;
+    let [sx, sy, sz] = volume.voxel_size;
+    let mut out = Vec::new();
+    let stride = opts.rpe_column_stride.max(1);
+    for y in 0..ny {
+        for x in (0..nx).step_by(stride) {
+            let (px, py) = (x as f64 * sx, y as f64 * sy);
+            let ci = ((px / ilm.cell) as usize).min(ilm.nx - 1) + ((py / ilm.cell) as usize).min(ilm.ny - 1) * ilm.nx;
+            let Some(z_ilm) = ilm.z.get(ci).copied().filter(|z| z.is_finite()) else { continue };
+            let lo = ((z_ilm + opts.rpe_min_depth) / sz).max(2.0) as usize;
+            let hi = (((z_ilm + opts.rpe_max_depth) / sz) as usize).min(nz.saturating_sub(3));
+            if lo >= hi {
+                continue;
+            }
+            let col = &volume.data[volume.index(x, y, 0)..volume.index(x, y, 0) + nz];
+            let box5 = |k: usize| -> f64 { col[k - 2..=k + 2].iter().map(|&v| v as f64).sum::<f64>() / 5.0 };
+            let (mut best_k, mut best_v) = (lo, f64::MIN);
+            for k in lo..hi {
+                let v = box5(k);
+                if v > best_v {
+                    best_v = v;
+                    best_k = k;
+                }
+            }
+            if best_v < min_level {
+                continue;
+            }
+            let above = (best_k.saturating_sub((30e-6 / sz) as usize).max(2)..best_k).map(box5).fold(best_v, f64::min);
+            let half = 0.5 * (best_v + above);
+            let mut k = best_k;
+            while k > lo && box5(k - 1) >= half {
+                k -= 1;
+            }
+            let (a, b) = (box5(k - 1), box5(k));
+            let frac = if b > a { ((half - a) / (b - a)).clamp(0.0, 1.0) } else { 0.5 };
+            // The box average spreads an edge by ±2 voxels symmetrically; the half-height
+            // crossing of the averaged profile stays at the edge.
+            let zr = (k as f64 - 1.0 + frac) * sz;
+            let raw = Vector3::new(px, py, zr);
+            out.push(match &volume.meta.distortion { Some(d) => distortion::correct(d, &raw), None => raw });
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::segmentation::{bscan_stats, segment, SegmentationOptions};
+    use crate::synthetic::Scene;
+
+    #[test]
+    fn ilm_and_rpe_recovered_under_the_needle_shadow() {
+        let scene = Scene::needle_above_retina([512, 96, 512], 8);
+        let (volume, truth) = scene.render();
+        let truth = truth.unwrap();
+        let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
+        let stats: Vec<_> = (0..96).map(|y| bscan_stats(volume.bscan(y), 512, &opts)).collect();
+        let seg = segment(&volume, &stats, &opts);
+        let pts: Vec<_> = seg.retina.iter().map(|p| p.position).collect();
+        let sopts = SurfaceOptions::default();
+        let grid = SurfaceGrid::reconstruct(&pts, [3e-3, 3e-3], &sopts);
+        assert!(grid.coverage() > 0.8, "{}", grid.coverage());
+        // The tip's (x, y) is in the shadow: the ILM there is interpolated.
+        let z = grid.z_at(truth.tip.x, truth.tip.y, 20).unwrap();
+        let err = z - truth.ilm_z_at_tip;
+        assert!(err.abs() < 5e-6, "ILM error {} µm", err * 1e6);
+        let depth = grid.depth_of(&truth.tip, 20).unwrap();
+        assert!((depth - truth.depth).abs() < 5e-6);
+        // Worst ILM error over the field.
+        let mut worst: f64 = 0.0;
+        for i in 1..14 {
+            for j in 1..14 {
+                let (x, y) = (i as f64 * 0.2e-3, j as f64 * 0.2e-3);
+                worst = worst.max((grid.z_at(x, y, 20).unwrap() - scene.ilm_z(x, y).unwrap()).abs());
+            }
+        }
+        assert!(worst < 8e-6, "worst ILM error {} µm", worst * 1e6);
+        let rpe = rpe_points(&volume, &grid, &sopts, 100.0);
+        let rgrid = SurfaceGrid::reconstruct(&rpe, [3e-3, 3e-3], &sopts);
+        let rz = rgrid.z_at(truth.tip.x, truth.tip.y, 20).unwrap();
+        let margin = rz - truth.tip.z;
+        assert!((margin - truth.rpe_margin).abs() < 8e-6, "RPE margin {} vs {} µm", margin * 1e6, truth.rpe_margin * 1e6);
+    }
+}
