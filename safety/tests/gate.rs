@@ -1,0 +1,251 @@
+//! The safety gate: holds in the same cycle on a trip, within 2 cycles of a stale heartbeat,
+//! and never passes a setpoint change that breaks the mode rule or the per-cycle step clamp.
+
+mod common;
+
+use common::*;
+use devices::kinematics::{MotorVector, A1, B2, SLIDER};
+use devices::{MotionMode, MotorCommand};
+use proptest::prelude::*;
+use safety::{check_mode_change, safety_gate, GateDecision, HoldReason, RequirementId, SafetyContext};
+
+fn command(seq: u64, time: f64, setpoint: MotorVector, mode: MotionMode) -> MotorCommand {
+    MotorCommand { seq, time, setpoint, mode }
+}
+
+#[test]
+fn gate_holds_until_the_watchdog_beats_then_passes_valid_commands() {
+    let (mut gate, handle) = safety_gate(&limits(), &robot());
+    let m = base_motors();
+    handle.grant(MotionMode::Rcm, true);
+    let d = gate.filter(command(1, 0.0, m, MotionMode::Rcm), 0.0, &m);
+    assert_eq!(d.hold_reason(), Some(HoldReason::NoHeartbeat));
+    assert_eq!(d.command().setpoint, m, "holds at the measured position before anything passed");
+    assert_eq!(d.command().mode, MotionMode::Hold);
+    handle.heartbeat(0.0);
+    let mut next = m;
+    next[A1] += 1e-6;
+    let d = gate.filter(command(2, 0.001, next, MotionMode::Rcm), 0.001, &m);
+    assert!(d.passed(), "{d:?}");
+    assert_eq!(handle.hold_setpoint(), Some(next));
+    assert_eq!(handle.rejections().0, 0);
+}
+
+#[test]
+fn gate_holds_in_the_same_cycle_the_watchdog_trips() {
+    let mut wd = watchdog();
+    let (mut gate, handle) = safety_gate(&limits(), &robot());
+    wd.attach_gate(handle.clone());
+    handle.grant(MotionMode::Hold, true);
+    let c = ctx(MotionMode::Hold, true);
+    let mut ls = Lockstep::new();
+    let m = base_motors();
+    let mut last_sent: Option<MotorCommand> = None;
+    for cycle in 0..20u64 {
+        // Lockstep order: state → watchdog tick → controller → gate → robot.
+        let mut encoders = quantise(&m);
+        if cycle == 10 {
+            encoders[SLIDER] = f64::NAN;
+        }
+        let state = ls.state(encoders);
+        let status = wd.tick(ls.cycle, ls.time, &state, last_sent.as_ref(), &c);
+        let decision = gate.filter(ls.command(m, MotionMode::Hold), ls.time, &m);
+        if cycle < 10 {
+            assert!(decision.passed(), "cycle {cycle}: {decision:?}");
+        } else {
+            assert!(status.tripped);
+            assert_eq!(decision.hold_reason(), Some(HoldReason::Tripped { requirement: Some(RequirementId::Plaus) }), "cycle {cycle}");
+        }
+        last_sent = Some(*decision.command());
+        ls.advance();
+    }
+    wd.acknowledge("op").expect("ack");
+    assert!(!handle.is_tripped());
+    let state = ls.state(quantise(&m));
+    wd.tick(ls.cycle, ls.time, &state, last_sent.as_ref(), &c);
+    assert!(gate.filter(ls.command(m, MotionMode::Hold), ls.time, &m).passed());
+}
+
+#[test]
+fn gate_holds_within_two_cycles_of_a_stale_heartbeat() {
+    let limits = limits();
+    let timeout = limits.safety.heartbeat_timeout;
+    let mut wd = watchdog();
+    let (mut gate, handle) = safety_gate(&limits, &robot());
+    wd.attach_gate(handle.clone());
+    handle.grant(MotionMode::Rcm, true);
+    let c = SafetyContext { rcm_point: Some(rcm_point()), ..ctx(MotionMode::Rcm, true) };
+    let mut ls = Lockstep::new();
+    let stop_after = 100u64;
+    let mut first_hold = None;
+    let mut last_beat = 0.0;
+    for cycle in 0..200u64 {
+        let motors = pivot_motors(ls.time, 0.2e-3, 2.0);
+        if cycle <= stop_after {
+            let state = ls.state(quantise(&motors));
+            wd.tick(ls.cycle, ls.time, &state, None, &c);
+            last_beat = ls.time;
+        }
+        let decision = gate.filter(ls.command(motors, MotionMode::Rcm), ls.time, &quantise(&motors));
+        if !decision.passed() && first_hold.is_none() {
+            first_hold = Some((ls.time, decision.hold_reason()));
+        }
+        if first_hold.is_some() {
+            assert!(!decision.passed(), "stays held while the watchdog is dead");
+        }
+        ls.advance();
+    }
+    let (held_at, reason) = first_hold.expect("held");
+    assert!(matches!(reason, Some(HoldReason::HeartbeatStale { .. })), "{reason:?}");
+    // The heartbeat goes stale once older than the timeout; the gate holds within 2 cycles of that.
+    let stale_at = last_beat + timeout;
+    assert!(held_at > stale_at - 1e-12 && held_at <= stale_at + 2.0 * DT + 1e-12, "held at {held_at}, stale at {stale_at}");
+}
+
+#[test]
+fn gate_rejections_reach_the_watchdog() {
+    let mut wd = watchdog();
+    let (mut gate, handle) = safety_gate(&limits(), &robot());
+    wd.attach_gate(handle.clone());
+    handle.grant(MotionMode::Insertion, true);
+    let c = insertion_ctx(200e-6);
+    wd.on_perception(&depth_result(1, 0.0, -100e-6, Some(350e-6)));
+    let mut ls = Lockstep::new();
+    let m = base_motors();
+    let state = ls.state(quantise(&m));
+    wd.tick(ls.cycle, ls.time, &state, None, &c);
+    let mut bad = m;
+    bad[B2] = f64::NAN;
+    let d = gate.filter(ls.command(bad, MotionMode::Insertion), ls.time, &m);
+    assert_eq!(d.hold_reason(), Some(HoldReason::NonFinite));
+    assert_eq!(d.command().setpoint, m);
+    ls.advance();
+    let state = ls.state(quantise(&m));
+    let s = wd.tick(ls.cycle, ls.time, &state, Some(d.command()), &c);
+    assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Plaus));
+    assert!(handle.is_tripped());
+}
+
+#[test]
+fn gate_rejects_wrong_mode_steps_out_of_travel_and_free_in_eye() {
+    let (mut gate, handle) = safety_gate(&limits(), &robot());
+    handle.heartbeat(0.0);
+    let m = base_motors();
+    handle.grant(MotionMode::Insertion, true);
+    assert!(matches!(gate.filter(command(1, 0.0, m, MotionMode::Rcm), 0.0, &m), GateDecision::Hold { reason: HoldReason::ModeMismatch { .. }, .. }));
+    let mut moved = m;
+    moved[A1] += 1e-7;
+    assert!(matches!(gate.filter(command(2, 0.0, moved, MotionMode::Insertion), 0.0, &m).hold_reason(), Some(HoldReason::ModeViolation(_))));
+    let mut spike = m;
+    spike[SLIDER] += 1e-3;
+    assert!(matches!(gate.filter(command(3, 0.0, spike, MotionMode::Insertion), 0.0, &m).hold_reason(), Some(HoldReason::StepTooLarge { motor: SLIDER, .. })));
+    handle.grant(MotionMode::Free, true);
+    assert!(matches!(gate.filter(command(4, 0.0, m, MotionMode::Free), 0.0, &m).hold_reason(), Some(HoldReason::ModeViolation(safety::ModeRuleViolation::FreeInEye))));
+    assert_eq!(handle.rejections(), (4, Some(RequirementId::Mode)));
+    // Out of travel, on a fresh gate held at the edge of the travel.
+    let (mut g, h) = safety_gate(&limits(), &robot());
+    h.heartbeat(0.0);
+    h.grant(MotionMode::Free, false);
+    let mut near = m;
+    near[A1] = robot().motors.travel_max - 1e-7;
+    let mut beyond = near;
+    beyond[A1] = robot().motors.travel_max + 1e-7;
+    assert!(matches!(g.filter(command(1, 0.0, beyond, MotionMode::Free), 0.0, &near).hold_reason(), Some(HoldReason::OutOfTravel { motor: A1, .. })));
+    assert!(g.filter(command(2, 0.0, near, MotionMode::Free), 0.0, &near).passed());
+}
+
+/// One generated command: a delta, a mode tag, and corruptions.
+#[derive(Debug, Clone)]
+struct Generated {
+    delta: [f64; 5],
+    mode: MotionMode,
+    nan_motor: Option<usize>,
+    spike: bool,
+    grant: Option<(MotionMode, bool)>,
+    stale_heartbeat: bool,
+}
+
+fn mode_strategy() -> impl Strategy<Value = MotionMode> {
+    prop::sample::select(MotionMode::ALL.to_vec())
+}
+
+fn generated() -> impl Strategy<Value = Generated> {
+    (
+        prop::array::uniform5(-1.5e-5f64..1.5e-5),
+        mode_strategy(),
+        prop::option::weighted(0.05, 0usize..5),
+        prop::bool::weighted(0.05),
+        prop::option::weighted(0.05, (mode_strategy(), any::<bool>())),
+        prop::bool::weighted(0.03),
+        prop::array::uniform5(prop::bool::weighted(0.5)),
+    )
+        .prop_map(|(mut delta, mode, nan_motor, spike, grant, stale_heartbeat, zero)| {
+            // Many commands leave some motors unchanged, so mode-conforming commands occur often.
+            for i in 0..5 {
+                if zero[i] {
+                    delta[i] = 0.0;
+                }
+            }
+            Generated { delta, mode, nan_motor, spike, grant, stale_heartbeat }
+        })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+    #[test]
+    fn gate_never_passes_a_change_that_breaks_the_mode_rule_or_the_step_clamp(
+        commands in prop::collection::vec(generated(), 1..120),
+        start_mode in mode_strategy(),
+        start_in_eye in any::<bool>(),
+    ) {
+        let limits = limits();
+        let (mut gate, handle) = safety_gate(&limits, &robot());
+        let max_step = robot().motors.max_speed * limits.period();
+        let tolerance = limits.safety.mode_tolerance;
+        let (mut granted, mut in_eye) = (start_mode, start_in_eye);
+        handle.grant(granted, in_eye);
+        let measured = base_motors();
+        let mut previous_passed = measured;
+        let mut setpoint = measured;
+        let mut passes = 0;
+        for (i, g) in commands.iter().enumerate() {
+            let now = i as f64 * DT;
+            if let Some((mode, eye)) = g.grant {
+                granted = mode;
+                in_eye = eye;
+                handle.grant(granted, in_eye);
+            }
+            if !g.stale_heartbeat {
+                handle.heartbeat(now);
+            }
+            let mut next = setpoint + MotorVector::from(g.delta);
+            if g.spike {
+                next[i % 5] += 5e-3;
+            }
+            if let Some(motor) = g.nan_motor {
+                next[motor] = f64::NAN;
+            }
+            let decision = gate.filter(MotorCommand { seq: i as u64, time: now, setpoint: next, mode: g.mode }, now, &measured);
+            match decision {
+                GateDecision::Pass(c) => {
+                    passes += 1;
+                    prop_assert!(c.mode == granted || c.mode == MotionMode::Hold);
+                    prop_assert!(c.setpoint.iter().all(|x| x.is_finite()));
+                    for m in 0..5 {
+                        prop_assert!((c.setpoint[m] - previous_passed[m]).abs() <= max_step * (1.0 + 1e-6), "step clamp");
+                    }
+                    prop_assert!(check_mode_change(c.mode, in_eye, &previous_passed, &c.setpoint, tolerance).is_ok(), "mode rule {:?}", c.mode);
+                    prop_assert!(!(c.mode == MotionMode::Free && in_eye));
+                    previous_passed = c.setpoint;
+                    setpoint = c.setpoint;
+                }
+                GateDecision::Hold { command, .. } => {
+                    prop_assert_eq!(command.setpoint, previous_passed, "hold at the last passed setpoint");
+                    prop_assert_eq!(command.mode, MotionMode::Hold);
+                }
+            }
+        }
+        let _ = passes;
+    }
+}

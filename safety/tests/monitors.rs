@@ -1,0 +1,584 @@
+//! Each monitor trips on a constructed violation of its requirement and stays quiet on a nominal
+//! trajectory.
+
+mod common;
+
+use common::*;
+use devices::kinematics::{MotorVector, A1, A2, B1, SLIDER};
+use devices::{MotionMode, RobotStatus};
+use nalgebra::{Point3, Vector3};
+use perception::{EstimatorKind, PerceptionResult};
+use safety::{RequirementId, SafetyContext, Watchdog};
+
+/// Run `cycles` cycles of `motors(t)` and return the first trip's requirement and cycle.
+fn run(wd: &mut Watchdog, ls: &mut Lockstep, cycles: u64, mode: MotionMode, ctx: &SafetyContext, motors: impl Fn(f64) -> MotorVector) -> Option<(RequirementId, u64)> {
+    for _ in 0..cycles {
+        let t = ls.time;
+        ls.tick(wd, motors(t), mode, ctx);
+    }
+    wd.latched_trip().map(|t| (t.requirement, t.cycle))
+}
+
+fn pivot_ctx() -> SafetyContext {
+    SafetyContext { rcm_point: Some(rcm_point()), ..ctx(MotionMode::Rcm, true) }
+}
+
+#[test]
+fn nominal_pivot_about_the_rcm_never_trips() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let c = pivot_ctx();
+    let mut peak_d_rcm = 0.0f64;
+    let mut peak_speed = 0.0f64;
+    for _ in 0..3000 {
+        let s = ls.tick(&mut wd, pivot_motors(ls.time, 0.2e-3, 2.0), MotionMode::Rcm, &c);
+        peak_d_rcm = peak_d_rcm.max(s.d_rcm.expect("registered"));
+        peak_speed = peak_speed.max(s.tip_speed);
+        assert!(s.warnings.is_empty(), "cycle {}: warnings {:?}", s.cycle, s.warnings.iter().collect::<Vec<_>>());
+    }
+    assert!(wd.trips().is_empty(), "{:?}", wd.trips());
+    assert!(peak_d_rcm < 1e-6, "d_rcm {peak_d_rcm}");
+    assert!(peak_speed > 0.2e-3 && peak_speed < 0.5e-3, "tip speed {peak_speed}");
+}
+
+#[test]
+fn rcm_trips_when_the_needle_translates_off_the_rcm_point_and_warns_first() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let c = pivot_ctx();
+    // Translate the whole needle along R.x at 0.4 mm/s (within the speed limit): no pivoting.
+    let translate = |t: f64| {
+        let mut m = base_motors();
+        m[A1] += 0.4e-3 * t;
+        m[A2] += 0.4e-3 * t;
+        m
+    };
+    let mut warned_at = None;
+    for _ in 0..4000 {
+        let t = ls.time;
+        let s = ls.tick(&mut wd, translate(t), MotionMode::Rcm, &c);
+        if warned_at.is_none() && s.warnings.contains(RequirementId::Rcm) {
+            warned_at = Some(s.d_rcm.expect("registered"));
+        }
+        if s.tripped {
+            break;
+        }
+    }
+    let trip = wd.latched_trip().expect("SR-RCM trips");
+    assert_eq!(trip.requirement, RequirementId::Rcm, "{trip}");
+    assert!(trip.measured > 1e-3 && trip.measured < 1.01e-3, "{trip}");
+    assert_eq!(trip.limit, 1e-3);
+    let warned = warned_at.expect("warning before the trip");
+    assert!((0.8e-3..0.81e-3).contains(&warned), "warning at κε: {warned}");
+}
+
+#[test]
+fn tip_speed_trips_inside_the_eye_but_not_outside() {
+    let fast = |t: f64| {
+        let mut m = base_motors();
+        m[A1] += 1.0e-3 * t;
+        m[A2] += 1.0e-3 * t;
+        m
+    };
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let trip = run(&mut wd, &mut ls, 200, MotionMode::Rcm, &ctx(MotionMode::Rcm, true), fast);
+    let (requirement, cycle) = trip.expect("1 mm/s inside the eye trips");
+    assert_eq!(requirement, RequirementId::Speed);
+    assert!(cycle <= 20 + 5 + 2, "detected within the window + speed_cycles: {cycle}");
+
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    assert_eq!(run(&mut wd, &mut ls, 500, MotionMode::Free, &ctx(MotionMode::Free, false), fast), None);
+}
+
+#[test]
+fn needle_angular_speed_trips() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    // Rotate the needle about its own tip at 12°/s (> 10°/s · 1.1): the tip stays put.
+    let g = geometry();
+    let pose = g.forward(&base_motors());
+    let rotate = move |t: f64| {
+        let rotation = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 12f64.to_radians() * t);
+        g.inverse(&pose.tip, &(rotation * pose.axis)).expect("in travel")
+    };
+    let trip = wd_trip(&mut wd, &mut ls, 300, MotionMode::Free, &ctx(MotionMode::Free, false), rotate);
+    assert_eq!(trip.requirement, RequirementId::Speed);
+    assert!(trip.message.contains("angular"), "{}", trip.message);
+}
+
+fn wd_trip(wd: &mut Watchdog, ls: &mut Lockstep, cycles: u64, mode: MotionMode, c: &SafetyContext, motors: impl Fn(f64) -> MotorVector) -> safety::Trip {
+    run(wd, ls, cycles, mode, c, motors);
+    wd.latched_trip().cloned().expect("tripped")
+}
+
+#[test]
+fn slider_speed_in_insertion_trips() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let c = insertion_ctx(200e-6);
+    let s0 = base_motors()[SLIDER];
+    wd.on_perception(&depth_result(1, 0.0, -100e-6, Some(350e-6)));
+    let trip = wd_trip(&mut wd, &mut ls, 100, MotionMode::Insertion, &c, |t| with_slider(base_motors(), s0 + 0.2e-3 * t));
+    assert_eq!(trip.requirement, RequirementId::Speed, "{trip}");
+    assert!(trip.message.contains("slider"), "{}", trip.message);
+}
+
+#[test]
+fn slider_within_insertion_speed_does_not_trip() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let c = insertion_ctx(200e-6);
+    let s0 = base_motors()[SLIDER];
+    wd.on_perception(&depth_result(1, 0.0, -100e-6, Some(350e-6)));
+    // 25 µm at 0.09 mm/s: under the 30 µm blind advance and the 0.1 mm/s limit.
+    assert_eq!(run(&mut wd, &mut ls, 270, MotionMode::Insertion, &c, |t| with_slider(base_motors(), s0 + 0.09e-3 * t)), None);
+}
+
+#[test]
+fn acceleration_trips_on_a_velocity_jump() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    // At rest, then 1.5 mm/s (under the 2 mm/s outside limit): a velocity step.
+    let jump = |t: f64| {
+        let mut m = base_motors();
+        let moving = (t - 0.1).max(0.0);
+        m[B1] += 1.5e-3 * moving;
+        m[devices::kinematics::B2] += 1.5e-3 * moving;
+        m
+    };
+    let trip = wd_trip(&mut wd, &mut ls, 300, MotionMode::Free, &ctx(MotionMode::Free, false), jump);
+    assert_eq!(trip.requirement, RequirementId::Accel, "{trip}");
+}
+
+#[test]
+fn motor_speed_limit_trips() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let max = robot().motors.max_speed;
+    // Opposite a1/a2 at 1.2·max rotate the needle mostly; check the motor limit fires (SR-SPEED).
+    let runaway = move |t: f64| {
+        let mut m = base_motors();
+        m[SLIDER] += 1.2 * max * t;
+        m
+    };
+    let trip = wd_trip(&mut wd, &mut ls, 50, MotionMode::Free, &ctx(MotionMode::Free, false), runaway);
+    assert_eq!(trip.requirement, RequirementId::Speed, "{trip}");
+}
+
+#[test]
+fn depth_trips_when_predicted_depth_passes_target_plus_tolerance() {
+    let mut limits = limits();
+    limits.safety.blind_advance = 150e-6; // isolate SR-DEPTH from SR-BLIND
+    let mut wd = watchdog_with(limits);
+    let mut ls = Lockstep::new();
+    let c = insertion_ctx(200e-6);
+    let s0 = base_motors()[SLIDER];
+    ls.tick(&mut wd, base_motors(), MotionMode::Insertion, &c);
+    wd.on_perception(&depth_result(1, 0.0, 150e-6, Some(500e-6)));
+    let mut predicted_at_trip = None;
+    for _ in 0..2000 {
+        let t = ls.time;
+        let s = ls.tick(&mut wd, with_slider(base_motors(), s0 + 0.08e-3 * t), MotionMode::Insertion, &c);
+        if s.tripped {
+            predicted_at_trip = s.predicted_depth;
+            break;
+        }
+        assert!(s.depth_margin.expect("margin") >= 0.0);
+    }
+    let trip = wd.latched_trip().expect("SR-DEPTH");
+    assert_eq!(trip.requirement, RequirementId::Depth, "{trip}");
+    assert!((trip.limit - 210e-6).abs() < 1e-12);
+    assert!(predicted_at_trip.expect("predicted") > 210e-6);
+}
+
+#[test]
+fn depth_trips_before_the_rpe_margin_is_used_up() {
+    let mut limits = limits();
+    limits.safety.blind_advance = 150e-6;
+    let mut wd = watchdog_with(limits);
+    let mut ls = Lockstep::new();
+    let c = insertion_ctx(200e-6);
+    let s0 = base_motors()[SLIDER];
+    ls.tick(&mut wd, base_motors(), MotionMode::Insertion, &c);
+    // Thin retina: 40 µm above the RPE already at 100 µm depth.
+    wd.on_perception(&depth_result(1, 0.0, 100e-6, Some(40e-6)));
+    let trip = wd_trip(&mut wd, &mut ls, 2000, MotionMode::Insertion, &c, |t| with_slider(base_motors(), s0 + 0.08e-3 * t));
+    assert_eq!(trip.requirement, RequirementId::Depth, "{trip}");
+    assert!(trip.message.contains("RPE"), "{}", trip.message);
+    assert!(trip.measured < 25e-6 && trip.measured > 24e-6, "{trip}");
+}
+
+#[test]
+fn height_above_ilm_trips_in_rcm_motion() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let c = ctx(MotionMode::Rcm, true);
+    ls.tick(&mut wd, base_motors(), MotionMode::Rcm, &c);
+    // 150 µm above the ILM; then descend along the needle 0.1 mm/s.
+    wd.on_perception(&depth_result(1, 0.0, -150e-6, None));
+    let s0 = base_motors()[SLIDER];
+    let trip = wd_trip(&mut wd, &mut ls, 2000, MotionMode::Rcm, &c, |t| with_slider(base_motors(), s0 + 0.1e-3 * t));
+    assert_eq!(trip.requirement, RequirementId::Depth, "{trip}");
+    assert!((trip.cycle as f64 * DT - 0.5).abs() < 0.03, "50 µm descent takes 0.5 s: {trip}");
+}
+
+#[test]
+fn height_above_ilm_uses_hand_eye_when_available() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let he = hand_eye();
+    let c = SafetyContext { hand_eye: Some(he), ..ctx(MotionMode::Rcm, true) };
+    ls.tick(&mut wd, base_motors(), MotionMode::Rcm, &c);
+    let tip_o = he.t_ro.inverse_transform_point(&Point3::from(geometry().forward(&base_motors()).tip));
+    let mut result = depth_result(1, 0.0, -300e-6, None);
+    result.ilm_z_at_tip = Some(tip_o.z + 300e-6);
+    wd.on_perception(&result);
+    let s = ls.tick(&mut wd, base_motors(), MotionMode::Rcm, &c);
+    assert!((s.height_above_ilm.expect("height") - 300e-6).abs() < 1e-6, "{:?}", s.height_above_ilm);
+}
+
+#[test]
+fn blind_advance_beyond_the_last_estimate_trips() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let c = insertion_ctx(200e-6);
+    let s0 = base_motors()[SLIDER];
+    ls.tick(&mut wd, base_motors(), MotionMode::Insertion, &c);
+    wd.on_perception(&depth_result(1, 0.0, -50e-6, Some(300e-6)));
+    // 0.05 mm/s: 30 µm after 0.6 s.
+    let trip = wd_trip(&mut wd, &mut ls, 2000, MotionMode::Insertion, &c, |t| with_slider(base_motors(), s0 + 0.05e-3 * t));
+    assert_eq!(trip.requirement, RequirementId::Blind, "{trip}");
+    assert!((trip.cycle as f64 * DT - 0.6).abs() < 0.01, "{trip}");
+}
+
+#[test]
+fn stale_estimate_blocks_advance_and_fresh_steps_do_not() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let c = insertion_ctx(200e-6);
+    let s0 = base_motors()[SLIDER];
+    // Steps of 20 µm, a fresh estimate after each (depth grows 20 µm per step): never trips.
+    let mut s = s0;
+    let mut depth = -100e-6;
+    for step in 0..5u64 {
+        wd.on_perception(&depth_result(step, ls.time, depth, Some(350e-6 - depth)));
+        for _ in 0..400 {
+            s = (s + 0.05e-3 * DT).min(s0 + 20e-6 * (step + 1) as f64);
+            ls.tick(&mut wd, with_slider(base_motors(), s), MotionMode::Insertion, &c);
+        }
+        depth += 20e-6;
+    }
+    assert!(wd.trips().is_empty(), "{:?}", wd.trips());
+    // Now wait past estimate_max_age, then advance 2 µm: blocked.
+    let hold_cycles = ((limits().safety.estimate_max_age + 0.1) / DT) as u64;
+    for _ in 0..hold_cycles {
+        ls.tick(&mut wd, with_slider(base_motors(), s), MotionMode::Insertion, &c);
+    }
+    assert!(wd.trips().is_empty(), "{:?}", wd.trips());
+    for _ in 0..100 {
+        s += 0.02e-3 * DT;
+        ls.tick(&mut wd, with_slider(base_motors(), s), MotionMode::Insertion, &c);
+    }
+    let trip = wd.latched_trip().expect("stale estimate blocks advance");
+    assert_eq!(trip.requirement, RequirementId::Blind, "{trip}");
+    assert!(trip.message.contains("old"), "{}", trip.message);
+}
+
+#[test]
+fn tracking_error_trips_after_tracking_cycles_only() {
+    let limits = limits();
+    let needed = limits.safety.tracking_cycles as u64;
+    for (offset, should_trip) in [(60e-6, true), (40e-6, false)] {
+        let mut wd = watchdog();
+        let mut ls = Lockstep::new();
+        let c = ctx(MotionMode::Rcm, true);
+        for i in 0..needed + 5 {
+            let state = ls.state(quantise(&base_motors()));
+            let mut setpoint = base_motors();
+            setpoint[B1] += offset;
+            let command = ls.command(setpoint, MotionMode::Rcm);
+            let s = wd.tick(ls.cycle, ls.time, &state, Some(&command), &c);
+            ls.advance();
+            if i + 1 < needed {
+                assert!(!s.tripped);
+            }
+        }
+        assert_eq!(wd.latched_trip().map(|t| t.requirement), should_trip.then_some(RequirementId::Track));
+        if should_trip {
+            assert_eq!(wd.latched_trip().map(|t| t.cycle), Some(needed - 1));
+        }
+    }
+}
+
+#[test]
+fn implausible_encoders_trip() {
+    let c = ctx(MotionMode::Hold, true);
+    // NaN encoder: immediate.
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    ls.tick(&mut wd, base_motors(), MotionMode::Hold, &c);
+    let mut bad = base_motors();
+    bad[A1] = f64::NAN;
+    let state = ls.state(bad);
+    let s = wd.tick(ls.cycle, ls.time, &state, None, &c);
+    assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Plaus));
+
+    // A 30 µm jump in one packet.
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    ls.tick(&mut wd, base_motors(), MotionMode::Hold, &c);
+    let mut jump = base_motors();
+    jump[SLIDER] += 30e-6;
+    let s = ls.tick(&mut wd, jump, MotionMode::Hold, &c);
+    assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Plaus));
+
+    // Lost packets: one is tolerated, four are not.
+    for (lost, trips) in [(1u64, false), (4, true)] {
+        let mut wd = watchdog();
+        let mut ls = Lockstep::new();
+        ls.tick(&mut wd, base_motors(), MotionMode::Hold, &c);
+        ls.seq += lost;
+        let s = ls.tick(&mut wd, base_motors(), MotionMode::Hold, &c);
+        assert_eq!(s.tripped, trips, "lost {lost}");
+    }
+
+    // The robot reports a fault.
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let mut state = ls.state(quantise(&base_motors()));
+    state.status = RobotStatus::Fault;
+    let s = wd.tick(0, 0.0, &state, None, &c);
+    assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Plaus));
+}
+
+#[test]
+fn late_robot_state_trips_timing() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let c = ctx(MotionMode::Hold, true);
+    let state = ls.state(quantise(&base_motors()));
+    // The same packet keeps being read while time moves on: the robot stream stopped.
+    let mut tripped_at = None;
+    for cycle in 0..20u64 {
+        let time = cycle as f64 * DT;
+        let s = wd.tick(cycle, time, &state, None, &c);
+        if s.tripped {
+            tripped_at = Some((cycle, s.latched.map(|t| t.requirement)));
+            break;
+        }
+    }
+    let (cycle, requirement) = tripped_at.expect("stale state trips");
+    assert_eq!(requirement, Some(RequirementId::Timing));
+    assert_eq!(cycle, 6, "first cycle with age > 5 ms");
+}
+
+#[test]
+fn stalled_control_loop_and_late_perception_trip_timing() {
+    // Control loop: the last command stops being renewed.
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let c = ctx(MotionMode::Hold, true);
+    let command = ls.command(base_motors(), MotionMode::Hold);
+    let mut tripped = None;
+    for _ in 0..20 {
+        let state = ls.state(quantise(&base_motors()));
+        let s = wd.tick(ls.cycle, ls.time, &state, Some(&command), &c);
+        if s.tripped {
+            tripped = Some(wd.latched_trip().cloned().expect("trip"));
+            break;
+        }
+        ls.advance();
+    }
+    let trip = tripped.expect("stalled control loop trips");
+    assert_eq!(trip.requirement, RequirementId::Timing);
+    assert!(trip.message.contains("control loop"), "{}", trip.message);
+
+    // Perception latency over the deadline.
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    ls.tick(&mut wd, base_motors(), MotionMode::Hold, &c);
+    let mut late = depth_result(1, 0.0, -100e-6, None);
+    late.produced_at = 6.0;
+    wd.on_perception(&late);
+    let s = ls.tick(&mut wd, base_motors(), MotionMode::Hold, &c);
+    assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Timing));
+
+    // No perception result at all while one is required.
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let required = SafetyContext { perception_required: true, ..c };
+    let cycles = ((limits().safety.perception_deadline + 0.01) / DT) as u64;
+    let trip = wd_trip(&mut wd, &mut ls, cycles, MotionMode::Hold, &required, |_| base_motors());
+    assert_eq!(trip.requirement, RequirementId::Timing);
+    assert!(trip.message.contains("perception"), "{}", trip.message);
+}
+
+fn tip_result(seq: u64, acquired_at: f64, tip_o: Vector3<f64>) -> PerceptionResult {
+    PerceptionResult {
+        volume_seq: seq,
+        acquired_at,
+        produced_at: acquired_at + 0.5,
+        tip: Some(tip_o),
+        axis: None,
+        roll: None,
+        depth: None,
+        rpe_margin: None,
+        ilm_z_at_tip: None,
+        confidence: 0.9,
+        rejected: None,
+        source: EstimatorKind::Image,
+    }
+}
+
+#[test]
+fn consistency_matches_the_acquisition_time_and_trips_on_a_50_um_disagreement() {
+    let he = hand_eye();
+    let c = SafetyContext { hand_eye: Some(he), rcm_point: Some(rcm_point()), ..ctx(MotionMode::Rcm, true) };
+    let trajectory = |t: f64| pivot_motors(t, 0.2e-3, 2.0);
+    let to_o = |p: Vector3<f64>| he.t_ro.inverse_transform_point(&Point3::from(p)).coords;
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    run(&mut wd, &mut ls, 2000, MotionMode::Rcm, &c, trajectory);
+    // A volume acquired at t = 1.2 s: the tip then, seen through T_RO, agrees.
+    let tip_then = geometry().forward(&quantise(&trajectory(1.2))).tip;
+    let tip_now = geometry().forward(&quantise(&trajectory(ls.time))).tip;
+    assert!((tip_now - tip_then).norm() > 100e-6, "the tip moved since the acquisition");
+    wd.on_perception(&tip_result(1, 1.2, to_o(tip_then + Vector3::new(0.0, 20e-6, 0.0))));
+    let s = ls.tick(&mut wd, trajectory(ls.time), MotionMode::Rcm, &c);
+    assert!(!s.tripped, "{:?}", wd.latched_trip());
+    assert!((s.consistency_error.expect("evaluated") - 20e-6).abs() < 2e-6);
+    // 60 µm off: eye motion or a broken calibration.
+    wd.on_perception(&tip_result(2, 1.5, to_o(geometry().forward(&quantise(&trajectory(1.5))).tip + Vector3::new(60e-6, 0.0, 0.0))));
+    let s = ls.tick(&mut wd, trajectory(ls.time), MotionMode::Rcm, &c);
+    assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Consist));
+}
+
+#[test]
+fn calibration_residual_over_limit_blocks_insertion() {
+    let mut c = insertion_ctx(200e-6);
+    c.granted_mode = MotionMode::Rcm;
+    let mut he = hand_eye();
+    he.residual_mean = 15e-6;
+    c.hand_eye = Some(he);
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let s = ls.tick(&mut wd, base_motors(), MotionMode::Rcm, &c);
+    assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Cal));
+    // Not armed: the calibration is not yet required.
+    c.insertion_armed = false;
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    assert!(!ls.tick(&mut wd, base_motors(), MotionMode::Rcm, &c).tripped);
+    // Armed without any calibration.
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let c = SafetyContext { hand_eye: None, ..insertion_ctx(200e-6) };
+    assert_eq!(ls.tick(&mut wd, base_motors(), MotionMode::Insertion, &c).latched.map(|t| t.requirement), Some(RequirementId::Cal));
+    // The supervisor's pre-check.
+    assert!(safety::check_calibration(&limits(), 5e-6, 12e-6).is_ok());
+    assert!(safety::check_calibration(&limits(), 5e-6, 30e-6).is_err());
+    assert!(safety::check_calibration(&limits(), f64::NAN, 1e-6).is_err());
+}
+
+#[test]
+fn mode_rules_trip_on_wrong_tag_frozen_motor_retract_advance_hold_motion_and_free_in_eye() {
+    let cases: [(MotionMode, bool, MotionMode, fn(&mut MotorVector)); 6] = [
+        (MotionMode::Insertion, true, MotionMode::Rcm, |_| {}),
+        (MotionMode::Insertion, true, MotionMode::Insertion, |m| m[A1] += 1e-6),
+        (MotionMode::Retract, true, MotionMode::Retract, |m| m[SLIDER] += 1e-6),
+        (MotionMode::Hold, true, MotionMode::Hold, |m| m[SLIDER] -= 1e-6),
+        (MotionMode::Free, true, MotionMode::Free, |_| {}),
+        (MotionMode::Rcm, true, MotionMode::Free, |m| m[A1] += 1e-6),
+    ];
+    for (granted, in_eye, tagged, change) in cases {
+        let mut wd = watchdog();
+        let mut ls = Lockstep::new();
+        let mut c = ctx(granted, in_eye);
+        c.target_depth = Some(200e-6);
+        c.hand_eye = Some(hand_eye());
+        ls.tick(&mut wd, base_motors(), granted, &c);
+        let mut next = base_motors();
+        change(&mut next);
+        let state = ls.state(quantise(&base_motors()));
+        let command = ls.command(next, tagged);
+        let s = wd.tick(ls.cycle, ls.time, &state, Some(&command), &c);
+        assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Mode), "granted {granted:?} tagged {tagged:?}");
+    }
+}
+
+#[test]
+fn mode_rules_accept_their_permitted_motions() {
+    let cases: [(MotionMode, MotionMode, fn(&mut MotorVector)); 4] = [
+        (MotionMode::Insertion, MotionMode::Insertion, |m| m[SLIDER] += 1e-6),
+        (MotionMode::Retract, MotionMode::Retract, |m| m[SLIDER] -= 1e-6),
+        // The gate's hold command is acceptable in any granted mode.
+        (MotionMode::Insertion, MotionMode::Hold, |_| {}),
+        (MotionMode::Rcm, MotionMode::Rcm, |m| m[B1] += 1e-6),
+    ];
+    for (granted, tagged, change) in cases {
+        let mut wd = watchdog();
+        let mut ls = Lockstep::new();
+        let c = SafetyContext { granted_mode: granted, ..insertion_ctx(200e-6) };
+        wd.on_perception(&depth_result(1, 0.0, -300e-6, None));
+        ls.tick(&mut wd, base_motors(), granted, &c);
+        let mut next = base_motors();
+        change(&mut next);
+        let state = ls.state(quantise(&next));
+        let command = ls.command(next, tagged);
+        let s = wd.tick(ls.cycle, ls.time, &state, Some(&command), &c);
+        assert!(!s.tripped, "granted {granted:?} tagged {tagged:?}: {:?}", wd.latched_trip());
+    }
+}
+
+#[test]
+fn scenario_and_robot_consistency_are_validated() {
+    use safety::{validate_against_robot, validate_scenario, ConfigViolation, ScenarioSafety};
+    let limits = limits();
+    let nominal = ScenarioSafety { target_depth: 200e-6, retina_thickness: 250e-6, insertion_step: 20e-6 };
+    assert_eq!(validate_scenario(&limits, &nominal), Ok(()));
+    let below_rpe = ScenarioSafety { target_depth: 240e-6, ..nominal };
+    let err = validate_scenario(&limits, &below_rpe).expect_err("target below the RPE margin");
+    assert!(matches!(err, ConfigViolation::TargetBelowRpeMargin { .. }));
+    assert!(err.to_string().contains("RPE"), "{err}");
+    let trip = err.to_trip(0, 0.0);
+    assert_eq!(trip.requirement, RequirementId::Config);
+    assert!(trip.measured > trip.limit);
+    assert!(matches!(validate_scenario(&limits, &ScenarioSafety { target_depth: -1e-6, ..nominal }), Err(ConfigViolation::TargetNotBelowIlm { .. })));
+    assert!(matches!(validate_scenario(&limits, &ScenarioSafety { insertion_step: 40e-6, ..nominal }), Err(ConfigViolation::InsertionStep { .. })));
+    assert!(matches!(validate_scenario(&limits, &ScenarioSafety { retina_thickness: f64::NAN, ..nominal }), Err(ConfigViolation::BadRetinaThickness { .. })));
+
+    assert_eq!(validate_against_robot(&limits, &robot()), Ok(()));
+    let mut bad = limits.clone();
+    bad.safety.heartbeat_timeout = 0.0005;
+    let err = validate_against_robot(&bad, &robot()).expect_err("heartbeat shorter than a period");
+    assert!(err.to_string().contains("heartbeat_timeout"), "{err}");
+    assert!(Watchdog::new(bad, &robot()).is_err());
+    let mut bad = limits.clone();
+    bad.safety.plausible_step = 1e-6;
+    assert!(validate_against_robot(&bad, &robot()).is_err());
+    // Range errors come from the limits file validation.
+    let mut bad = limits.clone();
+    bad.safety.speed_window = -1.0;
+    assert!(matches!(Watchdog::new(bad, &robot()), Err(safety::WatchdogError::Limits(_))));
+}
+
+#[test]
+fn limits_toml_keeps_old_files_loading_and_rejects_bad_new_keys() {
+    let text = safety::limits::DEFAULT_LIMITS_TOML;
+    let without_new: String = text.lines().filter(|l| !l.starts_with("speed_window") && !l.starts_with("accel_window")).map(|l| format!("{l}\n")).collect();
+    let l = safety::Limits::from_toml_str(std::path::Path::new("old.toml"), &without_new).expect("defaults fill new keys");
+    assert_eq!(l.safety.speed_window, 0.020);
+    let bad = text.replace("speed_window = 0.020", "speed_window = 5.0");
+    let err = safety::Limits::from_toml_str(std::path::Path::new("bad.toml"), &bad).expect_err("out of range");
+    assert_eq!(err.key(), Some("safety.speed_window"));
+}
+
+#[test]
+fn watchdog_geometry_forward_matches_devices() {
+    let wd = watchdog();
+    let m = base_motors();
+    assert_eq!(wd.geometry().forward(&m), geometry().forward(&m));
+    let _ = Vector3::<f64>::zeros();
+}
