@@ -3,11 +3,14 @@
 //! `perception` depends on no device or simulator code.
 
 pub mod axis;
+pub mod calibration;
 pub mod distortion;
 pub mod estimate;
 pub mod geometry;
+pub mod localize;
 pub mod needle;
 pub mod pose;
+pub mod quality;
 pub mod segmentation;
 pub mod shape;
 pub mod surface;
@@ -17,3 +20,5 @@ pub mod volume;
 pub use estimate::{EstimatorKind, PerceptionResult, Rejection};
 pub use needle::{NeedleKind, NeedleModel};
 pub use volume::{Distortion, GroundTruth, Volume, VolumeMeta};
+pub use calibration::NeedleCalibration;
+pub use localize::{calibrate_needle, localize, Localization, LocalizeOptions, StageTimings};

@@ -83,6 +83,8 @@ pub struct BscanStats {
     pub background: f64,
     pub sigma: f64,
     pub threshold: u8,
+    /// Noise σ estimated in the vitreous (grey levels).
+    pub noise: f64,
 }
 
 /// One surface point of the cloud P = (x, y, z, b).
@@ -109,6 +111,8 @@ pub struct Segmentation {
     pub tip_bscan: Option<usize>,
     pub tip_at_low_y: bool,
     pub needle_votes: usize,
+    /// The needle's cluster was joined to the retina's (contact or in tissue).
+    pub merged_with_retina: bool,
     pub stats: Vec<BscanStats>,
 }
 
@@ -138,7 +142,28 @@ pub fn bscan_stats(bscan: &[u8], nz: usize, opts: &SegmentationOptions) -> Bscan
     let sigma = ((p25 - p5) / 0.971).max(1.0);
     let background = p25 + 0.674 * sigma;
     let threshold = (background + (opts.threshold_k * sigma).max(opts.min_contrast)).clamp(1.0, 255.0) as u8;
-    BscanStats { background, sigma, threshold }
+    // Noise level from the top rows (vitreous): median |Δ| of neighbouring voxels along z; for
+    // Gaussian noise median|Δ| = 0.954 σ. Unlike the low quantiles it is not hidden by the
+    // clipping at 0 of a dark background.
+    let rows = (nz / 10).max(4).min(nz);
+    let mut diff_hist = [0u32; 256];
+    for x in (0..nx).step_by(4) {
+        let col = &bscan[x * nz..x * nz + rows];
+        for w in col.windows(2) {
+            diff_hist[w[0].abs_diff(w[1]) as usize] += 1;
+        }
+    }
+    let total_d: u32 = diff_hist.iter().sum();
+    let mut acc = 0;
+    let mut median_diff = 0.0;
+    for (v, &c) in diff_hist.iter().enumerate() {
+        acc += c;
+        if acc * 2 > total_d {
+            median_diff = v as f64;
+            break;
+        }
+    }
+    BscanStats { background, sigma, threshold, noise: median_diff / 0.954 }
 }
 
 /// Filtered binary at (x, z): 3×3 median of the binary image, then 3×3 Gaussian (1-2-1) ≥ ½.
@@ -374,8 +399,12 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
     };
     seg.needle_votes = needle_votes;
     let needle_id = needle_id as u32;
+    let cluster_size = label.iter().filter(|l| **l == needle_id).count();
+    // A needle touching the retina (in contact or in the tissue) joins the retina's cluster; then
+    // keep only the voted voxels of that cluster as the needle.
+    seg.merged_with_retina = cluster_size > 4 * needle_votes.max(1);
     for (p, l) in voxels.iter().zip(&label) {
-        if *l == needle_id {
+        if *l == needle_id && (!seg.merged_with_retina || p.vote) {
             seg.needle.push(*p);
         } else {
             seg.retina.push(*p);

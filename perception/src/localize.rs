@@ -1,0 +1,381 @@
+//! The whole pipeline of SPEC §5 on one volume: quality gates, segmentation, axis, SR-ICP pose,
+//! (for a microcannula in tissue) the tip from a calibration by Eq. 5.7, the retinal surface,
+//! the signed depth and the RPE margin — with the time each stage took.
+//!
+//! Honest failure: a volume that cannot support an estimate gives a `Rejection` with confidence 0.
+//! In particular a needle whose tip is in the tissue is never guessed: a straight (or flexible)
+//! needle has no visible feature at a known distance from its tip, so it gives
+//! `TipUndetermined`; a microcannula needs a calibration made above the retina (Eq. 5.7).
+
+use crate::axis::{needle_axis, AxisEstimate};
+use crate::calibration::{average, bevel_from_points, body_features, NeedleCalibration};
+use crate::estimate::{EstimatorKind, PerceptionResult, Rejection};
+use crate::needle::{NeedleKind, NeedleModel};
+use crate::pose::{estimate_pose, PoseEstimate, PoseOptions};
+use crate::quality::{assess, gate, QualityGates, QualityReport};
+use crate::segmentation::{bscan_stats, segment, BscanStats, Segmentation, SegmentationOptions};
+use crate::surface::{rpe_points, SurfaceGrid, SurfaceOptions};
+use crate::volume::Volume;
+use nalgebra::Vector3;
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// Options of [`localize`]. Lengths in metres.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LocalizeOptions {
+    /// None: derived from the needle model.
+    pub segmentation: Option<SegmentationOptions>,
+    /// RANSAC line threshold (thesis: 0.05 mm).
+    pub axis_threshold: f64,
+    pub pose: PoseOptions,
+    pub surface: SurfaceOptions,
+    pub gates: QualityGates,
+    /// Fewest accepted needle boxes for a needle to be present.
+    pub min_needle_boxes: usize,
+    /// The tip is taken as in the tissue when it is less than this above the ILM.
+    pub tissue_contact_margin: f64,
+    /// Whether to reconstruct the RPE.
+    pub rpe: bool,
+    pub volume_seq: u64,
+    /// Seed of every RANSAC.
+    pub seed: u64,
+}
+
+impl Default for LocalizeOptions {
+    fn default() -> Self {
+        Self { segmentation: None, axis_threshold: 0.05e-3, pose: PoseOptions::default(), surface: SurfaceOptions::default(), gates: QualityGates::default(), min_needle_boxes: 5, tissue_contact_margin: 15e-6, rpe: true, volume_seq: 0, seed: 0x5EED }
+    }
+}
+
+/// Wall time per stage (ms).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimings {
+    pub quality_ms: f64,
+    pub segmentation_ms: f64,
+    pub axis_ms: f64,
+    pub pose_ms: f64,
+    pub surface_ms: f64,
+    pub rpe_ms: f64,
+    pub total_ms: f64,
+}
+
+/// The result and what led to it.
+#[derive(Debug, Clone)]
+pub struct Localization {
+    pub result: PerceptionResult,
+    pub timings: StageTimings,
+    pub quality: Option<QualityReport>,
+    pub visual_tip: Option<Vector3<f64>>,
+    pub axis: Option<AxisEstimate>,
+    pub pose: Option<PoseEstimate>,
+    /// Whether the tip was judged to be in the tissue.
+    pub in_tissue: bool,
+    /// Whether the tip came from the calibration (Eq. 5.7).
+    pub from_calibration: bool,
+    pub needle_points: usize,
+    pub retina_points: usize,
+}
+
+fn ms(since: Instant) -> f64 {
+    since.elapsed().as_secs_f64() * 1e3
+}
+
+fn segmentation_options(model: &NeedleModel, options: &LocalizeOptions) -> SegmentationOptions {
+    options.segmentation.clone().unwrap_or_else(|| SegmentationOptions::for_needle(model.diameter, model.tip_diameter()))
+}
+
+fn check_volume(volume: &Volume) -> Result<(), Rejection> {
+    let [nx, ny, nz] = volume.dims;
+    if nx < 16 || ny < 4 || nz < 32 || volume.data.len() != nx * ny * nz {
+        return Err(Rejection::Other(format!("volume of {nx}×{ny}×{nz} with {} bytes cannot be processed", volume.data.len())));
+    }
+    if !volume.voxel_size.iter().all(|v| v.is_finite() && *v > 0.0) {
+        return Err(Rejection::Other(format!("invalid voxel size {:?}", volume.voxel_size)));
+    }
+    Ok(())
+}
+
+/// Stages shared by [`localize`] and [`calibrate_needle`]: checks, gates, segmentation.
+fn front_end(volume: &Volume, model: &NeedleModel, options: &LocalizeOptions, t: &mut StageTimings) -> Result<(Segmentation, QualityReport), (Rejection, Option<QualityReport>)> {
+    check_volume(volume).map_err(|r| (r, None))?;
+    let seg_opts = segmentation_options(model, options);
+    let t0 = Instant::now();
+    let nz = volume.dims[2];
+    let stats: Vec<BscanStats> = (0..volume.dims[1]).into_par_iter().map(|y| bscan_stats(volume.bscan(y), nz, &seg_opts)).collect();
+    let report = assess(volume, &stats, &options.gates);
+    t.quality_ms = ms(t0);
+    gate(&report, &options.gates).map_err(|r| (r, Some(report)))?;
+    let t1 = Instant::now();
+    let seg = segment(volume, &stats, &seg_opts);
+    t.segmentation_ms = ms(t1);
+    if seg.boxes.len() < options.min_needle_boxes || seg.visual_tip.is_none() {
+        return Err((Rejection::NeedleAbsent, Some(report)));
+    }
+    Ok((seg, report))
+}
+
+/// Localize the needle tip and its depth under the ILM in one volume (SPEC §5 steps 1–7).
+/// `calibration` is a needle calibration made above the retina (needed for a microcannula whose
+/// tip is in the tissue). `produced_at` is set to the acquisition end; the caller stamps its own
+/// clock over it.
+pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&NeedleCalibration>, options: &LocalizeOptions) -> Localization {
+    let start = Instant::now();
+    let mut timings = StageTimings::default();
+    let acquired_at = volume.meta.acquired_at + volume.meta.acquisition_time;
+    let reject = |reason: Rejection, timings: StageTimings, quality: Option<QualityReport>| Localization {
+        result: PerceptionResult::rejected(options.volume_seq, acquired_at, acquired_at, reason, EstimatorKind::Image),
+        timings,
+        quality,
+        visual_tip: None,
+        axis: None,
+        pose: None,
+        in_tissue: false,
+        from_calibration: false,
+        needle_points: 0,
+        retina_points: 0,
+    };
+    let (seg, quality) = match front_end(volume, model, options, &mut timings) {
+        Ok(v) => v,
+        Err((reason, quality)) => {
+            timings.total_ms = ms(start);
+            return reject(reason, timings, quality);
+        }
+    };
+    let distortion = volume.meta.distortion.as_ref();
+    let visual_tip = seg.visual_tip.unwrap_or_default();
+    let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
+
+    // Retinal surface (independent of the pose).
+    let t_s = Instant::now();
+    let retina: Vec<Vector3<f64>> = seg.retina.iter().map(|p| p.position).collect();
+    let ilm = SurfaceGrid::reconstruct(&retina, extent, &options.surface);
+    timings.surface_ms = ms(t_s);
+    let k = options.surface.tangent_k;
+    let visual_depth = ilm.depth_of(&visual_tip, k);
+
+    // Axis: the thin part of a microcannula, the whole needle otherwise.
+    let t_a = Instant::now();
+    let is_cannula = model.kind == NeedleKind::Microcannula;
+    let features = if is_cannula { body_features(&seg, model, distortion, true, options.seed).or_else(|| body_features(&seg, model, distortion, false, options.seed)) } else { None };
+    let axis = if is_cannula {
+        features.as_ref().and_then(|f| f.thin_axis).map(|line| AxisEstimate { line, centres: Vec::new(), inliers: Vec::new(), rms: 0.0 })
+    } else {
+        needle_axis(&seg.boxes, model.diameter, distortion, seg.tip_at_low_y, options.axis_threshold, options.seed)
+    };
+    timings.axis_ms = ms(t_a);
+
+    let t_p = Instant::now();
+    let needle_pts: Vec<Vector3<f64>> = seg.needle.iter().map(|p| p.position).collect();
+    let pose = axis.as_ref().and_then(|a| estimate_pose(&needle_pts, &a.line, &visual_tip, model, &options.pose));
+    timings.pose_ms = ms(t_p);
+
+    let margin = options.tissue_contact_margin;
+    let pose_depth = pose.as_ref().and_then(|p| ilm.depth_of(&p.pose.tip, k));
+    let in_tissue = seg.merged_with_retina || visual_depth.is_some_and(|d| d > -margin) || pose_depth.is_some_and(|d| d > -margin) || (is_cannula && axis.is_none());
+
+    let mut from_calibration = false;
+    let tip_and_axis: Result<(Vector3<f64>, Vector3<f64>, f64, f64), Rejection> = if !in_tissue {
+        match &pose {
+            // The CAD tip must stay near the visual tip (within a needle diameter plus a B-scan).
+            Some(p) if (p.pose.tip - visual_tip).norm() > model.tip_diameter() + 2.0 * volume.voxel_size[1] => Err(Rejection::Other("needle pose inconsistent with the visual tip".into())),
+            Some(p) => Ok((p.pose.tip, p.pose.axis, p.pose.roll, (-(p.rms / 8e-6).powi(2)).exp())),
+            None => Err(Rejection::Other("needle pose did not converge".into())),
+        }
+    } else {
+        match (model.kind, calibration, body_features(&seg, model, distortion, false, options.seed)) {
+            (NeedleKind::Microcannula, Some(cal), Some(f)) => {
+                from_calibration = true;
+                let tip = cal.tip_from_body(&f.body_axis.direction, &f.body_start);
+                let fit = (-(f.profile.mse.sqrt() / 20e-6).powi(2)).exp();
+                Ok((tip, f.body_axis.direction, cal.roll, 0.8 * fit))
+            }
+            _ => Err(Rejection::TipUndetermined),
+        }
+    };
+    let (tip, axis_dir, roll, fit_conf) = match tip_and_axis {
+        Ok(v) => v,
+        Err(reason) => {
+            timings.total_ms = ms(start);
+            let mut l = reject(reason, timings, Some(quality));
+            l.result.axis = axis.as_ref().map(|a| a.line.direction);
+            l.visual_tip = seg.visual_tip;
+            l.axis = axis;
+            l.pose = pose;
+            l.in_tissue = in_tissue;
+            l.needle_points = seg.needle.len();
+            l.retina_points = seg.retina.len();
+            return l;
+        }
+    };
+    let Some(ilm_z) = ilm.z_at(tip.x, tip.y, k) else {
+        timings.total_ms = ms(start);
+        return reject(Rejection::Other("no retinal surface under the tip".into()), timings, Some(quality));
+    };
+    let depth = Some(tip.z - ilm_z);
+    let ilm_z = Some(ilm_z);
+
+    let t_r = Instant::now();
+    let rpe_margin = if options.rpe {
+        let level = quality.background + 60.0;
+        let pts = rpe_points(volume, &ilm, &options.surface, level);
+        let rpe = SurfaceGrid::reconstruct(&pts, extent, &options.surface);
+        rpe.z_at(tip.x, tip.y, k).map(|z| z - tip.z)
+    } else {
+        None
+    };
+    timings.rpe_ms = ms(t_r);
+
+    let box_conf = (seg.boxes.len() as f64 / 20.0).min(1.0);
+    let surface_conf = if depth.is_some() { ilm.coverage().clamp(0.0, 1.0).sqrt() } else { 0.0 };
+    let confidence = (fit_conf * box_conf * surface_conf).clamp(0.0, 1.0);
+    timings.total_ms = ms(start);
+    Localization {
+        result: PerceptionResult { volume_seq: options.volume_seq, acquired_at, produced_at: acquired_at, tip: Some(tip), axis: Some(axis_dir), roll: Some(roll), depth, rpe_margin, ilm_z_at_tip: ilm_z, confidence, rejected: None, source: EstimatorKind::Image },
+        timings,
+        quality: Some(quality),
+        visual_tip: seg.visual_tip,
+        axis,
+        pose,
+        in_tissue,
+        from_calibration,
+        needle_points: seg.needle.len(),
+        retina_points: seg.retina.len(),
+    }
+}
+
+/// Calibrate a microcannula above the retina from several volumes of it (thesis: 5), averaging
+/// the per-volume results (Ch. 5, Eq. 5.2–5.6).
+pub fn calibrate_needle(volumes: &[Volume], model: &NeedleModel, options: &LocalizeOptions) -> Result<NeedleCalibration, Rejection> {
+    if model.kind != NeedleKind::Microcannula {
+        return Err(Rejection::Other(format!("needle `{}` has no body/thin-part feature to calibrate (Ch. 5 needs a microcannula)", model.name)));
+    }
+    let mut parts = Vec::new();
+    let mut last_err = Rejection::NeedleAbsent;
+    for volume in volumes {
+        let mut t = StageTimings::default();
+        let seg = match front_end(volume, model, options, &mut t) {
+            Ok((s, _)) => s,
+            Err((r, _)) => {
+                last_err = r;
+                continue;
+            }
+        };
+        let distortion = volume.meta.distortion.as_ref();
+        let Some(f) = body_features(&seg, model, distortion, true, options.seed) else {
+            last_err = Rejection::Other("width profile / body axis not found".into());
+            continue;
+        };
+        let (Some(thin), Some(visual_tip)) = (f.thin_axis, seg.visual_tip) else {
+            last_err = Rejection::Other("thin part not found".into());
+            continue;
+        };
+        let pts: Vec<Vector3<f64>> = seg.needle.iter().map(|p| p.position).collect();
+        let Some(pose) = estimate_pose(&pts, &thin, &visual_tip, model, &options.pose) else {
+            last_err = Rejection::Other("SR-ICP did not converge".into());
+            continue;
+        };
+        // Bevel plane from the tip segment's points (those ahead of the thin part's start).
+        let tip_end = f.profile.tip_end.unwrap_or(f.profile.thin_end);
+        let bevel_pts: Vec<Vector3<f64>> = seg
+            .needle
+            .iter()
+            .filter(|p| {
+                let t = if seg.tip_at_low_y { p.position.y } else { -p.position.y };
+                t < tip_end
+            })
+            .map(|p| p.position)
+            .collect();
+        let bevel = bevel_from_points(&bevel_pts, &pose.pose.axis, options.seed);
+        parts.push(NeedleCalibration {
+            needle: model.name.clone(),
+            body_axis: f.body_axis.direction,
+            body_start: f.body_start,
+            body_diameter: f.body_diameter,
+            thin_axis: pose.pose.axis,
+            thin_diameter: f.thin_diameter.unwrap_or(model.tip_diameter()),
+            bevel_roll: bevel.map(|b| b.0),
+            bevel_angle: bevel.map(|b| b.1),
+            tip: pose.pose.tip,
+            roll: pose.pose.roll,
+            volumes: 1,
+            tip_spread: 0.0,
+        });
+    }
+    average(&parts).ok_or(last_err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::shape::NeedlePose;
+    use crate::synthetic::{Background, Scene};
+
+    fn model() -> NeedleModel {
+        NeedleModel::builtin("30g").unwrap()
+    }
+
+    #[test]
+    fn end_to_end_tip_and_depth_above_retina() {
+        let mut errs = Vec::new();
+        for seed in [1u64, 2, 3] {
+            let scene = Scene::needle_above_retina([512, 96, 512], seed);
+            let (volume, truth) = scene.render();
+            let truth = truth.unwrap();
+            let l = localize(&volume, &model(), None, &LocalizeOptions::default());
+            let r = &l.result;
+            assert!(r.rejected.is_none(), "{:?}", r.rejected);
+            let tip_err = (r.tip.unwrap() - truth.tip).norm();
+            let depth_err = (r.depth.unwrap() - truth.depth).abs();
+            let rpe_err = (r.rpe_margin.unwrap() - truth.rpe_margin).abs();
+            let angle = r.axis.unwrap().dot(&truth.axis).clamp(-1.0, 1.0).acos().to_degrees();
+            println!("seed {seed}: tip {:.1} µm, depth {:.1} µm, rpe {:.1} µm, axis {:.3}°, conf {:.2}, {:?}", tip_err * 1e6, depth_err * 1e6, rpe_err * 1e6, angle, r.confidence, l.timings);
+            assert!(tip_err < 10e-6 && depth_err < 10e-6 && rpe_err < 10e-6 && angle < 0.5);
+            assert!(r.confidence > 0.3);
+            errs.push(tip_err);
+        }
+        let mean = errs.iter().sum::<f64>() / errs.len() as f64;
+        assert!(mean < 5e-6, "mean tip error {} µm", mean * 1e6);
+    }
+
+    #[test]
+    fn deterministic() {
+        let scene = Scene::needle_above_retina([512, 48, 512], 4);
+        let (volume, _) = scene.render();
+        let a = localize(&volume, &model(), None, &LocalizeOptions::default()).result;
+        let b = localize(&volume, &model(), None, &LocalizeOptions::default()).result;
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn rejections() {
+        let base = Scene::needle_above_retina([512, 32, 512], 9);
+        let opts = LocalizeOptions::default();
+        let blank = Scene { background: Background::Empty, needle: None, ..base.clone() }.render().0;
+        assert_eq!(localize(&blank, &model(), None, &opts).result.rejected, Some(Rejection::Blank));
+        let mut saturated = base.render().0;
+        saturated.data.iter_mut().for_each(|v| *v = 255);
+        assert_eq!(localize(&saturated, &model(), None, &opts).result.rejected, Some(Rejection::Saturated));
+        let noisy = Scene { noise_sigma: 40.0, ..base.clone() }.render().0;
+        assert_eq!(localize(&noisy, &model(), None, &opts).result.rejected, Some(Rejection::TooNoisy));
+        let absent = Scene { needle: None, ..base.clone() }.render().0;
+        let l = localize(&absent, &model(), None, &opts);
+        assert_eq!(l.result.rejected, Some(Rejection::NeedleAbsent));
+        assert_eq!(l.result.confidence, 0.0);
+        assert!(l.result.tip.is_none() && l.result.depth.is_none());
+        let mut truncated = base.render().0;
+        truncated.data.truncate(100);
+        assert!(matches!(localize(&truncated, &model(), None, &opts).result.rejected, Some(Rejection::Other(_))));
+    }
+
+    #[test]
+    fn straight_needle_in_tissue_is_undetermined() {
+        let mut scene = Scene::needle_above_retina([512, 96, 512], 12);
+        let (m, pose) = scene.needle.clone().unwrap();
+        let ilm = scene.ilm_z(pose.tip.x, pose.tip.y).unwrap();
+        scene.needle = Some((m, NeedlePose { tip: Vector3::new(pose.tip.x, pose.tip.y, ilm + 100e-6), ..pose }));
+        let (volume, _) = scene.render();
+        let l = localize(&volume, &model(), None, &LocalizeOptions::default());
+        assert_eq!(l.result.rejected, Some(Rejection::TipUndetermined), "{:?}", l.result);
+        assert!(l.result.tip.is_none() && l.result.depth.is_none() && l.result.confidence == 0.0);
+    }
+}
