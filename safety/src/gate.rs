@@ -8,6 +8,7 @@
 //!
 //! Fail-safe: the gate passes nothing until the watchdog has beaten at least once, and holds
 //! as soon as the heartbeat is older than `heartbeat_timeout` — a dead watchdog stops motion.
+//! A stale heartbeat latches the gate (as an SR-TIMING trip) until an operator acknowledges.
 
 use crate::limits::Limits;
 use crate::monitors::mode::{check_mode_change, ModeRuleViolation};
@@ -189,7 +190,7 @@ impl GateHandle {
             if v1 == 0 {
                 return None;
             }
-            if v1 % 2 == 1 {
+            if !v1.is_multiple_of(2) {
                 std::hint::spin_loop();
                 continue;
             }
@@ -222,6 +223,9 @@ pub struct SafetyGate {
     motor_min: MotorVector,
     motor_max: MotorVector,
     last_passed: Option<MotorVector>,
+    /// Granted mode at the previous `filter` call: one command still tagged with the mode
+    /// granted just before a change is held without counting as a rejection (grant race).
+    previous_granted: Option<MotionMode>,
 }
 
 /// Create a gate and its handle. The granted mode starts as hold (nothing moves until the
@@ -249,6 +253,7 @@ pub fn safety_gate(limits: &Limits, robot: &RobotParams) -> (SafetyGate, GateHan
         motor_min: robot.motor_min(),
         motor_max: robot.motor_max(),
         last_passed: None,
+        previous_granted: None,
     };
     (gate, GateHandle { shared })
 }
@@ -273,14 +278,23 @@ impl SafetyGate {
     /// command in this same cycle. `measured` is the hold point before anything has passed.
     pub fn filter(&mut self, command: MotorCommand, now: f64, measured: &MotorVector) -> GateDecision {
         let reference = self.last_passed.unwrap_or(*measured);
-        match self.check(&command, now, &reference) {
+        let granted = mode_from_code(self.shared.granted_mode.load(Ordering::Acquire));
+        let previous_granted = self.previous_granted.replace(granted);
+        match self.check(&command, now, &reference, granted) {
             Ok(()) => {
                 self.last_passed = Some(command.setpoint);
                 self.publish_hold_setpoint(&command.setpoint);
                 GateDecision::Pass(command)
             }
             Err(reason) => {
-                if let Some(requirement) = reason.requirement() {
+                let grant_race = matches!(reason, HoldReason::ModeMismatch { commanded, .. } if Some(commanded) == previous_granted && previous_granted != Some(granted));
+                if let HoldReason::HeartbeatStale { .. } = reason {
+                    // A watchdog that stopped beating is a fault: latch, so motion resumes only
+                    // after an operator acknowledges (the watchdog records it as SR-TIMING).
+                    let _ = self.shared.trip_requirement.compare_exchange(0, requirement_code(Some(RequirementId::Timing)), Ordering::AcqRel, Ordering::Acquire);
+                    self.shared.tripped.store(true, Ordering::Release);
+                }
+                if let Some(requirement) = reason.requirement().filter(|_| !grant_race) {
                     self.shared.last_rejection_requirement.store(requirement_code(Some(requirement)), Ordering::Release);
                     self.shared.rejections.fetch_add(1, Ordering::AcqRel);
                 }
@@ -292,7 +306,7 @@ impl SafetyGate {
         }
     }
 
-    fn check(&self, command: &MotorCommand, now: f64, reference: &MotorVector) -> Result<(), HoldReason> {
+    fn check(&self, command: &MotorCommand, now: f64, reference: &MotorVector, granted: MotionMode) -> Result<(), HoldReason> {
         if self.shared.tripped.load(Ordering::Acquire) {
             return Err(HoldReason::Tripped { requirement: requirement_from_code(self.shared.trip_requirement.load(Ordering::Acquire)) });
         }
@@ -310,7 +324,6 @@ impl SafetyGate {
         if !reference.iter().all(|x| x.is_finite()) {
             return Err(HoldReason::NonFinite);
         }
-        let granted = mode_from_code(self.shared.granted_mode.load(Ordering::Acquire));
         let in_eye = self.shared.in_eye.load(Ordering::Acquire);
         if command.mode != granted && command.mode != MotionMode::Hold {
             return Err(HoldReason::ModeMismatch { commanded: command.mode, granted });
@@ -332,7 +345,7 @@ impl SafetyGate {
     fn publish_hold_setpoint(&self, setpoint: &MotorVector) {
         // Single writer seqlock: odd version while writing.
         let version = self.shared.hold_version.load(Ordering::Relaxed);
-        let writing = if version % 2 == 0 { version + 1 } else { version };
+        let writing = if version.is_multiple_of(2) { version + 1 } else { version };
         self.shared.hold_version.store(writing, Ordering::Relaxed);
         fence(Ordering::Release);
         for i in 0..5 {

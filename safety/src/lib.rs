@@ -11,6 +11,11 @@
 //!   with the watchdog's [`GateHandle`].
 //! - [`run_watchdog_thread`] runs the same `tick` on its own thread for real time.
 
+// Limits are checked as `!(value <= limit)` on purpose: a NaN measurement must fail the check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+// Motor loops index several parallel 5-vectors (encoders, setpoints, names) by motor number.
+#![allow(clippy::needless_range_loop)]
+
 pub mod context;
 pub mod gate;
 pub mod limits;

@@ -225,8 +225,19 @@ impl Watchdog {
         if operator.is_empty() {
             return Err(AcknowledgeError::NoOperator);
         }
-        let Some(trip) = self.latched.take() else {
-            return Err(AcknowledgeError::NotTripped);
+        let gate_tripped = self.gate.as_ref().is_some_and(GateHandle::is_tripped);
+        let trip = match (self.latched.take(), gate_tripped) {
+            (Some(trip), _) => trip,
+            // The gate latched while this watchdog had not ticked since (stale heartbeat).
+            (None, true) => Trip {
+                requirement: RequirementId::Timing,
+                cycle: self.last_status.cycle,
+                time: self.last_status.time,
+                measured: f64::NAN,
+                limit: self.limits.safety.heartbeat_timeout,
+                message: "safety gate latched on a stale watchdog heartbeat".to_string(),
+            },
+            (None, false) => return Err(AcknowledgeError::NotTripped),
         };
         self.tripped_since_ack = RequirementSet::EMPTY;
         self.speed.reset();
@@ -311,7 +322,12 @@ impl Watchdog {
         let verdict = self.mode.check(last_command, context);
         self.apply(RequirementId::Mode, verdict, &mut status);
 
-        if let Some(gate) = &self.gate {
+        if let Some(gate) = self.gate.clone() {
+            // The gate latched on its own (stale heartbeat: this watchdog stalled).
+            if let (Some(requirement), None) = (gate.tripped_by(), &self.latched) {
+                let verdict = Verdict::violation(1.0, 0.0, format!("safety gate latched a hold ({requirement}): the watchdog heartbeat went stale"));
+                self.apply(requirement, verdict, &mut status);
+            }
             let (count, requirement) = gate.rejections();
             if count > self.seen_rejections {
                 let rejected = count - self.seen_rejections;

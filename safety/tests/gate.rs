@@ -249,3 +249,51 @@ proptest! {
         let _ = passes;
     }
 }
+
+#[test]
+fn stalled_watchdog_latches_the_gate_until_acknowledged() {
+    let mut wd = watchdog();
+    let (mut gate, handle) = safety_gate(&limits(), &robot());
+    wd.attach_gate(handle.clone());
+    handle.grant(MotionMode::Hold, true);
+    let c = ctx(MotionMode::Hold, true);
+    let mut ls = Lockstep::new();
+    let m = base_motors();
+    let mut held = 0;
+    for cycle in 0..30u64 {
+        // The watchdog misses cycles 10..15 (a stall), then resumes.
+        if !(10..15).contains(&cycle) {
+            let state = ls.state(quantise(&m));
+            wd.tick(ls.cycle, ls.time, &state, None, &c);
+        }
+        let d = gate.filter(ls.command(m, MotionMode::Hold), ls.time, &m);
+        if cycle >= 13 {
+            assert!(!d.passed(), "cycle {cycle}: latched after the stall");
+            held += 1;
+        }
+        ls.advance();
+    }
+    assert!(held > 0);
+    let trip = wd.latched_trip().expect("the watchdog records its own stall");
+    assert_eq!(trip.requirement, RequirementId::Timing, "{trip}");
+    wd.acknowledge("op").expect("ack");
+    let state = ls.state(quantise(&m));
+    wd.tick(ls.cycle, ls.time, &state, None, &c);
+    assert!(gate.filter(ls.command(m, MotionMode::Hold), ls.time, &m).passed());
+}
+
+#[test]
+fn one_command_tagged_with_the_previous_grant_is_held_without_a_rejection() {
+    let (mut gate, handle) = safety_gate(&limits(), &robot());
+    handle.heartbeat(0.0);
+    handle.grant(MotionMode::Rcm, true);
+    let m = base_motors();
+    assert!(gate.filter(command(1, 0.0, m, MotionMode::Rcm), 0.0, &m).passed());
+    handle.grant(MotionMode::Insertion, true);
+    let d = gate.filter(command(2, 0.0, m, MotionMode::Rcm), 0.0, &m);
+    assert!(matches!(d.hold_reason(), Some(HoldReason::ModeMismatch { .. })));
+    assert_eq!(handle.rejections().0, 0, "grant race is not a rejection");
+    let d = gate.filter(command(3, 0.0, m, MotionMode::Rcm), 0.0, &m);
+    assert!(!d.passed());
+    assert_eq!(handle.rejections().0, 1, "a controller stuck in the old mode is");
+}

@@ -19,6 +19,9 @@ fn run(wd: &mut Watchdog, ls: &mut Lockstep, cycles: u64, mode: MotionMode, ctx:
     wd.latched_trip().map(|t| (t.requirement, t.cycle))
 }
 
+/// A change applied to the motor vector by one test case.
+type Change = fn(&mut MotorVector);
+
 fn pivot_ctx() -> SafetyContext {
     SafetyContext { rcm_point: Some(rcm_point()), ..ctx(MotionMode::Rcm, true) }
 }
@@ -154,10 +157,13 @@ fn acceleration_trips_on_a_velocity_jump() {
 
 #[test]
 fn motor_speed_limit_trips() {
-    let mut wd = watchdog();
+    // Room above max_speed·Δt so that 1.2·max_speed is a speed excess, not an implausible jump.
+    let mut limits = limits();
+    limits.safety.plausible_step = 2.0 * robot().motors.max_speed * limits.period();
+    let mut wd = watchdog_with(limits);
     let mut ls = Lockstep::new();
     let max = robot().motors.max_speed;
-    // Opposite a1/a2 at 1.2·max rotate the needle mostly; check the motor limit fires (SR-SPEED).
+    // The slider runs away at 1.2·max_speed (outside the eye): the motor limit fires (SR-SPEED).
     let runaway = move |t: f64| {
         let mut m = base_motors();
         m[SLIDER] += 1.2 * max * t;
@@ -484,7 +490,7 @@ fn calibration_residual_over_limit_blocks_insertion() {
 
 #[test]
 fn mode_rules_trip_on_wrong_tag_frozen_motor_retract_advance_hold_motion_and_free_in_eye() {
-    let cases: [(MotionMode, bool, MotionMode, fn(&mut MotorVector)); 6] = [
+    let cases: [(MotionMode, bool, MotionMode, Change); 6] = [
         (MotionMode::Insertion, true, MotionMode::Rcm, |_| {}),
         (MotionMode::Insertion, true, MotionMode::Insertion, |m| m[A1] += 1e-6),
         (MotionMode::Retract, true, MotionMode::Retract, |m| m[SLIDER] += 1e-6),
@@ -510,7 +516,7 @@ fn mode_rules_trip_on_wrong_tag_frozen_motor_retract_advance_hold_motion_and_fre
 
 #[test]
 fn mode_rules_accept_their_permitted_motions() {
-    let cases: [(MotionMode, MotionMode, fn(&mut MotorVector)); 4] = [
+    let cases: [(MotionMode, MotionMode, Change); 4] = [
         (MotionMode::Insertion, MotionMode::Insertion, |m| m[SLIDER] += 1e-6),
         (MotionMode::Retract, MotionMode::Retract, |m| m[SLIDER] -= 1e-6),
         // The gate's hold command is acceptable in any granted mode.

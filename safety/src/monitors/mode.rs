@@ -61,18 +61,23 @@ pub fn check_mode_change(mode: MotionMode, in_eye: bool, previous: &MotorVector,
 pub struct ModeMonitor {
     pub tolerance: f64,
     previous: Option<(u64, MotorVector)>,
+    /// The mode granted at the previous tick: the command the watchdog sees was produced one
+    /// cycle earlier, so right after a grant changes it may still carry the old mode.
+    previous_granted: Option<MotionMode>,
 }
 
 impl ModeMonitor {
     pub fn new(limits: &Limits) -> Self {
-        Self { tolerance: limits.safety.mode_tolerance, previous: None }
+        Self { tolerance: limits.safety.mode_tolerance, previous: None, previous_granted: None }
     }
 
     pub fn reset(&mut self) {
         self.previous = None;
+        self.previous_granted = None;
     }
 
     pub fn check(&mut self, command: Option<&MotorCommand>, context: &SafetyContext) -> Verdict {
+        let previous_granted = self.previous_granted.replace(context.granted_mode);
         if context.granted_mode == MotionMode::Free && context.in_eye {
             return Verdict::violation(1.0, 0.0, format!("free motion granted inside the eye in phase {}", context.phase));
         }
@@ -87,7 +92,8 @@ impl ModeMonitor {
         if previous_seq == command.seq && previous_setpoint == command.setpoint {
             return Verdict::Nominal;
         }
-        if command.mode != context.granted_mode && command.mode != MotionMode::Hold {
+        let tag_allowed = command.mode == context.granted_mode || command.mode == MotionMode::Hold || Some(command.mode) == previous_granted;
+        if !tag_allowed {
             let v = ModeRuleViolation::WrongMode { commanded: command.mode, granted: context.granted_mode };
             return Verdict::violation(0.0, 0.0, format!("{v} (phase {})", context.phase));
         }
