@@ -6,3 +6,4 @@ pub mod control;
 pub mod pivot;
 pub mod planner;
 pub mod run;
+pub mod report;

@@ -1,0 +1,192 @@
+//! `subretinal report`: provenance (the git commit), and — when no results are given — running
+//! the test suite and the standard campaign itself so the report is always of *this* commit.
+
+use super::{build_report, write_report, ReportError, ReportInputs, Verdict};
+use anyhow::{bail, Context};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+/// Arguments of `subretinal report`. With none of `--campaign-results`, `--test-results`,
+/// `--runs`, the command produces the evidence itself: `cargo nextest run --profile ci`
+/// (JUnit into OUT/evidence/junit.xml), `subretinal campaign --out OUT/evidence/campaign` and
+/// `subretinal run --out OUT/evidence/run-nominal`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReportArgs {
+    /// Campaign output directory (with results.json) or a results.json file; repeatable.
+    #[arg(long, value_name = "DIR")]
+    pub campaign_results: Vec<PathBuf>,
+    /// Test results: nextest JUnit XML or libtest JSON lines; repeatable. The commit is read
+    /// from a `<property name="commit">` or a sidecar FILE.commit.
+    #[arg(long, value_name = "FILE")]
+    pub test_results: Vec<PathBuf>,
+    /// A run directory (summary.json, timeseries.csv) or a directory of them; repeatable.
+    #[arg(long, value_name = "DIR")]
+    pub runs: Vec<PathBuf>,
+    /// Where report.html, report.md, evidence.json and argument.gsn.yaml go.
+    #[arg(long, value_name = "DIR", default_value = "out/report")]
+    pub out: PathBuf,
+    /// Hazard log.
+    #[arg(long, value_name = "FILE", default_value = "specs/hazards.toml")]
+    pub hazards: PathBuf,
+    /// Requirements.
+    #[arg(long, value_name = "FILE", default_value = "specs/requirements.toml")]
+    pub requirements: PathBuf,
+    /// When producing evidence itself: the quick subset (tests not named slow/soak/stress,
+    /// `campaign --quick`) instead of the whole suite and the standard campaign.
+    #[arg(long)]
+    pub quick: bool,
+    /// Exit with an error unless the verdict is green (for CI gates).
+    #[arg(long)]
+    pub strict: bool,
+}
+
+/// `git rev-parse HEAD` in `repo`, with `-dirty` appended when `git status --porcelain` shows
+/// changes (results of a dirty tree are not results of the commit).
+pub fn current_commit(repo: &Path) -> Result<String, ReportError> {
+    let git = |args: &[&str]| -> Result<String, ReportError> {
+        let out = Command::new("git").args(args).current_dir(repo).output().map_err(|e| ReportError::Io { path: repo.to_owned(), reason: format!("cannot run git: {e}") })?;
+        if !out.status.success() {
+            return Err(ReportError::Io { path: repo.to_owned(), reason: format!("git {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()) });
+        }
+        Ok(String::from_utf8_lossy(&out.stdout).into_owned())
+    };
+    let head = git(&["rev-parse", "HEAD"])?.trim().to_owned();
+    let dirty = !git(&["status", "--porcelain"])?.trim().is_empty();
+    Ok(if dirty { format!("{head}-dirty") } else { head })
+}
+
+/// Current UTC time as RFC 3339 (seconds), without a date-time dependency.
+pub fn now_rfc3339() -> String {
+    let secs = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let (days, rem) = (secs / 86_400, secs % 86_400);
+    // Civil-from-days (H. Hinnant), valid for the Unix era.
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
+}
+
+fn secs(d: Duration) -> String {
+    format!("{:.1} s", d.as_secs_f64())
+}
+
+/// Run the test suite with nextest's `ci` profile and return the JUnit file (copied under
+/// `dir`, with a `.commit` sidecar recording the commit the tests ran on).
+fn run_tests(repo: &Path, dir: &Path, commit: &str, quick: bool) -> anyhow::Result<PathBuf> {
+    let mut cmd = Command::new("cargo");
+    cmd.current_dir(repo).args(["nextest", "run", "--profile", "ci", "--workspace", "--no-fail-fast"]);
+    if quick {
+        cmd.args(["-E", "not test(/slow|soak|stress/)"]);
+    }
+    eprintln!("report: running {cmd:?}");
+    let status = cmd.status().context("cannot start `cargo nextest` (install cargo-nextest, or pass --test-results FILE)")?;
+    let target = std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| repo.join("target"));
+    let junit = target.join("nextest/ci/junit.xml");
+    if !junit.is_file() {
+        bail!(
+            "`cargo nextest run --profile ci` ({status}) wrote no {}: .config/nextest.toml needs `[profile.ci.junit] path = \"junit.xml\"`",
+            junit.display()
+        );
+    }
+    if !status.success() {
+        eprintln!("report: some tests failed ({status}); they are reported as failed evidence");
+    }
+    let dest = dir.join("junit.xml");
+    std::fs::copy(&junit, &dest).with_context(|| format!("copy {} to {}", junit.display(), dest.display()))?;
+    std::fs::write(dir.join("junit.xml.commit"), format!("{commit}\n")).context("write junit.xml.commit")?;
+    Ok(dest)
+}
+
+/// Run a subcommand of this very executable (so the evidence comes from the same build).
+fn run_self(args: &[&str], what: &str) -> anyhow::Result<()> {
+    let exe = std::env::current_exe().context("cannot locate the subretinal executable")?;
+    eprintln!("report: running {} {}", exe.display(), args.join(" "));
+    let out = Command::new(&exe).args(args).output().with_context(|| format!("cannot start {}", exe.display()))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        if err.contains("unrecognized subcommand") || err.contains("unexpected argument") {
+            bail!("`subretinal {}` is not available in this build, so the {what} cannot be produced; pass its results explicitly instead ({})", args[0], err.trim());
+        }
+        // A failing campaign or run still writes its results; they are judged, not trusted.
+        eprintln!("report: `subretinal {}` exited with {}: {}", args.join(" "), out.status, err.trim());
+    }
+    Ok(())
+}
+
+/// The `report` subcommand.
+pub fn run_report_cli(args: &ReportArgs) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let repo = std::env::current_dir().context("no current directory")?;
+    let commit = current_commit(&repo)?;
+    let mut inputs = ReportInputs {
+        hazards: args.hazards.clone(),
+        requirements: args.requirements.clone(),
+        campaign_results: args.campaign_results.clone(),
+        test_results: args.test_results.clone(),
+        runs: args.runs.clone(),
+        commit: commit.clone(),
+        generated_at: now_rfc3339(),
+    };
+    let mut timings = Vec::new();
+    if inputs.campaign_results.is_empty() && inputs.test_results.is_empty() && inputs.runs.is_empty() {
+        // Fail early on bad specs before spending minutes producing evidence.
+        super::specs::load_specs(&inputs.hazards, &inputs.requirements)?;
+        let dir = args.out.join("evidence");
+        std::fs::create_dir_all(&dir).with_context(|| format!("create {}", dir.display()))?;
+        let t = Instant::now();
+        inputs.test_results.push(run_tests(&repo, &dir, &commit, args.quick)?);
+        timings.push(format!("tests {}", secs(t.elapsed())));
+
+        let t = Instant::now();
+        let camp = dir.join("campaign");
+        let camp_s = camp.to_string_lossy().into_owned();
+        let mut cargs = vec!["campaign", "--out", camp_s.as_str()];
+        if args.quick {
+            cargs.push("--quick");
+        }
+        run_self(&cargs, "fault-injection campaign")?;
+        if !camp.join("results.json").is_file() {
+            bail!("`subretinal {}` wrote no {}", cargs.join(" "), camp.join("results.json").display());
+        }
+        inputs.campaign_results.push(camp);
+        timings.push(format!("campaign {}", secs(t.elapsed())));
+
+        let t = Instant::now();
+        let run = dir.join("run-nominal");
+        let run_s = run.to_string_lossy().into_owned();
+        run_self(&["run", "--out", run_s.as_str()], "nominal run")?;
+        if !run.join("summary.json").is_file() {
+            bail!("`subretinal run --out {run_s}` wrote no summary.json");
+        }
+        inputs.runs.push(run);
+        timings.push(format!("nominal run {}", secs(t.elapsed())));
+    }
+    let t = Instant::now();
+    let report = build_report(&inputs)?;
+    let written = write_report(&report, &args.out)?;
+    timings.push(format!("report {}", secs(t.elapsed())));
+    for w in &report.warnings {
+        eprintln!("warning: {w}");
+    }
+    for p in &written {
+        println!("wrote {}", p.display());
+    }
+    let n = report.hazards.len();
+    let covered = report.hazards.iter().filter(|h| h.covered).count();
+    println!("verdict: {} — {covered}/{n} hazards shown controlled, commit {commit}", report.verdict.to_string().to_uppercase());
+    for r in &report.verdict_reasons {
+        println!("  {r}");
+    }
+    println!("took {} ({})", secs(t0.elapsed()), timings.join(", "));
+    if args.strict && report.verdict != Verdict::Green {
+        bail!("verdict is {} (--strict)", report.verdict);
+    }
+    Ok(())
+}
