@@ -7,6 +7,7 @@ pub mod calibration;
 pub mod distortion;
 pub mod estimate;
 pub mod geometry;
+pub mod io;
 pub mod localize;
 pub mod needle;
 pub mod pose;
