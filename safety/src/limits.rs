@@ -78,6 +78,10 @@ pub struct SafetyLimits {
     /// SR-CONSIST / SR-DEPTH: seconds of kinematic history kept to match an OCT acquisition time.
     #[serde(default = "default_consistency_history")]
     pub consistency_history: f64,
+    /// SR-PLAUS: commanded travel (m) of a motor with a bit-identical encoder reading after which
+    /// the encoder is taken as frozen (or the motor as stalled).
+    #[serde(default = "default_frozen_travel")]
+    pub frozen_travel: f64,
 }
 
 fn default_speed_window() -> f64 {
@@ -97,6 +101,9 @@ fn default_stale_advance_deadband() -> f64 {
 }
 fn default_consistency_history() -> f64 {
     10.0
+}
+fn default_frozen_travel() -> f64 {
+    5.0e-6
 }
 
 /// Everything `specs/limits.toml` holds.
@@ -173,6 +180,7 @@ impl Limits {
         v.range("safety.mode_tolerance", f.mode_tolerance, 0.0, 1e-6, "m")?;
         v.range("safety.stale_advance_deadband", f.stale_advance_deadband, 0.0, 20e-6, "m")?;
         v.positive("safety.consistency_history", f.consistency_history, 120.0, "s")?;
+        v.positive("safety.frozen_travel", f.frozen_travel, 1e-3, "m")?;
         Ok(())
     }
 

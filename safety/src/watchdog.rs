@@ -262,7 +262,7 @@ impl Watchdog {
         let mut status = WatchdogStatus { cycle, time, ..WatchdogStatus::default() };
 
         // SR-PLAUS first: implausible encoders must not feed the kinematic monitors.
-        let plaus = self.plaus.check(state);
+        let plaus = self.plaus.check(state, last_command);
         self.apply(RequirementId::Plaus, plaus.verdict, &mut status);
 
         let timing = self.timing.check(time, state, plaus.new_packet, last_command, context.perception_required);

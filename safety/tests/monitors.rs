@@ -360,6 +360,41 @@ fn implausible_encoders_trip() {
 }
 
 #[test]
+fn implausible_encoders_frozen_while_the_motor_is_commanded_trip() {
+    let c = ctx(MotionMode::Insertion, true);
+    let c = SafetyContext { target_depth: Some(200e-6), hand_eye: Some(hand_eye()), ..c };
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    wd.on_perception(&depth_result(1, 0.0, -100e-6, Some(350e-6)));
+    let s0 = base_motors()[SLIDER];
+    let frozen = quantise(&base_motors());
+    // The slider is commanded forward at 0.05 mm/s; its encoder never changes.
+    let mut tripped = None;
+    for _ in 0..400 {
+        let state = ls.state(frozen);
+        let command = ls.command(with_slider(base_motors(), s0 + 0.05e-3 * ls.time), MotionMode::Insertion);
+        if wd.tick(ls.cycle, ls.time, &state, Some(&command), &c).tripped {
+            tripped = wd.latched_trip().cloned();
+            break;
+        }
+        ls.advance();
+    }
+    let trip = tripped.expect("frozen encoder trips");
+    assert_eq!(trip.requirement, RequirementId::Plaus, "{trip}");
+    assert!(trip.message.contains("frozen"), "{}", trip.message);
+    // 5 µm at 0.05 mm/s is 0.1 s: long before SR-TRACK's 50 µm.
+    assert!((trip.time - 0.1).abs() < 0.005, "{trip}");
+
+    // A stationary motor whose encoder does not change is normal.
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    for _ in 0..400 {
+        ls.tick(&mut wd, base_motors(), MotionMode::Hold, &ctx(MotionMode::Hold, true));
+    }
+    assert!(wd.trips().is_empty(), "{:?}", wd.trips());
+}
+
+#[test]
 fn late_robot_state_trips_timing() {
     let mut wd = watchdog();
     let mut ls = Lockstep::new();

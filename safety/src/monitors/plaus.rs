@@ -1,11 +1,17 @@
 //! SR-PLAUS: the encoder stream must be physically possible — finite, within travel, stepping no
-//! faster than a motor can move, in sequence, with increasing time stamps — and the robot must
-//! not report a fault. Implausible data would silently corrupt every other monitor.
+//! faster than a motor can move, not frozen while the motor is commanded to move, in sequence,
+//! with increasing time stamps — and the robot must not report a fault. Implausible data would
+//! silently corrupt every other monitor.
+//!
+//! Frozen encoders: a 0.05 µm encoder on a motor whose setpoint moved by `frozen_travel` (5 µm,
+//! 100 counts) cannot read bit-identical for several packets unless the reading (or the motor)
+//! is stuck. A stalled motor looks the same from the encoder stream; both are reported here,
+//! well before the tracking error reaches SR-TRACK's tolerance.
 
 use crate::limits::Limits;
 use crate::requirement::Verdict;
 use devices::kinematics::{MotorVector, MOTOR_NAMES};
-use devices::{RobotParams, RobotState, RobotStatus};
+use devices::{MotorCommand, RobotParams, RobotState, RobotStatus};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlausMonitor {
@@ -14,8 +20,14 @@ pub struct PlausMonitor {
     pub max_lost_packets: u32,
     pub motor_min: MotorVector,
     pub motor_max: MotorVector,
+    pub frozen_travel: f64,
     previous: Option<RobotState>,
+    /// Per motor: the setpoint when the encoder reading last changed, and packets since.
+    unchanged_since: [Option<(f64, u32)>; 5],
 }
+
+/// Packets a reading must stay bit-identical, besides the commanded travel, to count as frozen.
+const FROZEN_PACKETS: u32 = 3;
 
 /// Whether this packet is new, and the plausibility verdict.
 #[derive(Debug, Clone, PartialEq)]
@@ -33,15 +45,19 @@ impl PlausMonitor {
             max_lost_packets: limits.safety.max_lost_packets,
             motor_min: robot.motor_min(),
             motor_max: robot.motor_max(),
+            frozen_travel: limits.safety.frozen_travel,
             previous: None,
+            unchanged_since: [None; 5],
         }
     }
 
     pub fn reset(&mut self) {
         self.previous = None;
+        self.unchanged_since = [None; 5];
     }
 
-    pub fn check(&mut self, state: &RobotState) -> PlausOutcome {
+    /// `command` is the last command sent to the robot (for the frozen-encoder check).
+    pub fn check(&mut self, state: &RobotState, command: Option<&MotorCommand>) -> PlausOutcome {
         let finite = state.encoders.iter().all(|x| x.is_finite()) && state.time.is_finite();
         if !finite {
             let bad = (0..5).find(|&i| !state.encoders[i].is_finite()).map(|i| MOTOR_NAMES[i]).unwrap_or("time stamp");
@@ -102,9 +118,40 @@ impl PlausMonitor {
                         );
                     }
                 }
+                self.check_frozen(state, &previous, command, &mut out);
             }
         }
         self.previous = Some(*state);
         out
+    }
+
+    fn check_frozen(&mut self, state: &RobotState, previous: &RobotState, command: Option<&MotorCommand>, out: &mut PlausOutcome) {
+        let Some(command) = command.filter(|c| c.setpoint.iter().all(|x| x.is_finite())) else {
+            self.unchanged_since = [None; 5];
+            return;
+        };
+        for i in 0..5 {
+            let setpoint = command.setpoint[i];
+            if state.encoders[i] != previous.encoders[i] {
+                self.unchanged_since[i] = Some((setpoint, 0));
+                continue;
+            }
+            let (reference, packets) = self.unchanged_since[i].unwrap_or((setpoint, 0));
+            let packets = packets.saturating_add(1);
+            self.unchanged_since[i] = Some((reference, packets));
+            let travel = (setpoint - reference).abs();
+            if travel > self.frozen_travel && packets >= FROZEN_PACKETS && !out.verdict.is_violation() {
+                out.verdict = Verdict::violation(
+                    travel,
+                    self.frozen_travel,
+                    format!(
+                        "motor {} encoder frozen at {:.4} mm for {packets} packets while commanded {:.1} µm away (frozen encoder or stalled motor)",
+                        MOTOR_NAMES[i],
+                        state.encoders[i] * 1e3,
+                        travel * 1e6
+                    ),
+                );
+            }
+        }
     }
 }

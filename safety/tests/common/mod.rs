@@ -45,12 +45,18 @@ pub fn rcm_point() -> Vector3<f64> {
 }
 
 /// Pivot about the RCM point: the tip follows a smooth Lissajous figure of amplitude `amplitude`
-/// (m) at `omega` (rad/s); the axis always passes through x_rcm; motors by closed-form IK.
+/// (m) at `omega` (rad/s), starting at rest (every velocity is zero at t = 0); the axis always
+/// passes through x_rcm; motors by closed-form IK.
 pub fn pivot_motors(t: f64, amplitude: f64, omega: f64) -> MotorVector {
     let g = geometry();
     let tip0 = g.forward(&base_motors()).tip;
     let rcm = rcm_point();
-    let tip = tip0 + Vector3::new(amplitude * (omega * t).sin(), amplitude * (0.7 * omega * t).sin(), 0.3 * amplitude * (1.0 - (0.5 * omega * t).cos()));
+    let tip = tip0
+        + Vector3::new(
+            amplitude * (1.0 - (omega * t).cos()),
+            amplitude * (1.0 - (0.7 * omega * t).cos()),
+            0.3 * amplitude * (1.0 - (0.5 * omega * t).cos()),
+        );
     let axis = (tip - rcm).normalize();
     g.inverse(&tip, &axis).expect("pivot trajectory stays in travel")
 }
