@@ -1,9 +1,11 @@
 //! subretinal: robot-assisted subretinal injection — the control core, the typestate surgical
 //! workflow and its orchestration, and the command-line tool.
 
+pub mod alloc_count;
+pub mod bench;
 pub mod cli_support;
 pub mod control;
 pub mod pivot;
 pub mod planner;
+pub mod realtime;
 pub mod run;
-pub mod report;

@@ -28,6 +28,28 @@ enum Command {
     Pivot(PivotArgs),
     /// A full autonomous run on the built-in simulator.
     Run(subretinal::run::RunArgs),
+    /// Benchmarks (see BENCHMARKS.md).
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Run time of one RCM step (Algorithm 1) along a pivot: median, p99, max.
+    Rcm {
+        #[arg(long, default_value_t = 200_000)]
+        steps: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The control thread at the control rate against the wall clock: wake-up latency
+    /// p50/p99/p99.9/max, missed deadlines, allocations in the loop.
+    Realtime {
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -75,6 +97,9 @@ struct PivotArgs {
     #[arg(long)]
     csv: Option<PathBuf>,
 }
+
+#[global_allocator]
+static ALLOCATOR: subretinal::alloc_count::CountingAllocator = subretinal::alloc_count::CountingAllocator;
 
 fn main() {
     let cli = Cli::parse();
@@ -149,6 +174,29 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
         }
         Command::Run(args) => subretinal::run::run_cli(&args, &robot, &limits)?,
+        Command::Bench(BenchCommand::Rcm { steps, json }) => {
+            let t = subretinal::bench::bench_rcm_step(&robot, &limits, steps.max(1));
+            if json {
+                println!("{}", serde_json::to_string_pretty(&t)?);
+            } else {
+                println!("RCM step over {} steps: median {:.2} us, p99 {:.2} us, max {:.2} us, {:.2} Newton iterations on average", t.steps, t.median_us, t.p99_us, t.max_us, t.mean_iterations);
+            }
+        }
+        Command::Bench(BenchCommand::Realtime { seconds, json }) => {
+            if !(seconds > 0.0 && seconds <= 3600.0) {
+                bail!("--seconds {seconds}: must be in (0, 3600]");
+            }
+            let r = subretinal::bench::bench_realtime(&robot, &limits, seconds);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                let s = &r.stats;
+                println!("control thread at {:.0} Hz for {:.0} s ({} cycles, SCHED_FIFO {}):", 1e6 / s.period_us, r.seconds, s.cycles, if s.sched_fifo { "on" } else { "not permitted" });
+                println!("  wake-up latency p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us", s.p50_us, s.p99_us, s.p999_us, s.max_us);
+                println!("  missed deadlines {}, allocations in the loop {}, records {} received / {} dropped", s.missed_deadlines, s.allocations_in_loop, r.records_received, r.records_dropped);
+                println!("  max d_rcm {:.2} um", r.max_d_rcm_um);
+            }
+        }
     }
     Ok(())
 }

@@ -266,16 +266,33 @@ mod tests {
         MotorCommand { seq: 1, time: 0.0, setpoint, mode: MotionMode::Free }
     }
 
+    /// The low-level loop expects the smooth setpoints the controller produces: a small step
+    /// settles to the encoder resolution, and a 5 mm/s ramp is tracked with a bounded lag.
     #[test]
-    fn motor_reaches_setpoint_within_a_micron() {
+    fn motor_settles_on_small_steps_and_tracks_ramps() {
         let mut robot = SimRobot::new(RobotParams::builtin(), 1);
-        let target = robot.params().home_motors() + MotorVector::repeat(1e-3);
+        let home = robot.params().home_motors();
+        let target = home + MotorVector::repeat(10e-6);
         poll_ready(robot.send_command(&command(target))).unwrap().unwrap();
-        for _ in 0..2000 {
+        for _ in 0..500 {
             robot.advance(1e-3);
         }
         let err = (robot.true_positions() - target).amax();
-        assert!(err < 1e-6, "error {err}");
+        assert!(err < 0.1e-6, "step error {err}");
+        let mut worst_lag: f64 = 0.0;
+        for k in 1..=500 {
+            let sp = target + MotorVector::repeat(5e-3 * k as f64 * 1e-3);
+            robot.apply_command(&command(sp)).unwrap();
+            robot.advance(1e-3);
+            // After the 25 ms the acceleration limit needs to reach 5 mm/s, the lag stays bounded.
+            if k > 100 {
+                worst_lag = worst_lag.max((sp - robot.true_positions()).amax());
+            }
+        }
+        assert!(worst_lag < 40e-6, "ramp lag {worst_lag}");
+        // Integral action pulls the steady lag below the proportional-only lag v/kp.
+        let final_lag = (target + MotorVector::repeat(5e-3 * 0.5) - robot.true_positions()).amax();
+        assert!(final_lag < 5e-3 / robot.params().pid.kp, "final lag {final_lag}");
     }
 
     #[test]

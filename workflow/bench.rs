@@ -1,0 +1,129 @@
+//! `subretinal bench`: measurements that belong in BENCHMARKS.md rather than in tests.
+//!
+//! - `rcm`: the distribution of one Algorithm 1 step's run time along a pivot.
+//! - `realtime`: the 1 kHz control thread against the wall clock for N seconds: wake-up latency,
+//!   missed deadlines and heap allocations inside the loop.
+
+use crate::alloc_count::thread_allocations;
+use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig, RcmSolver, RcmTolerances, TipMotion};
+use crate::realtime::{try_sched_fifo, LoopStats, PeriodicClock};
+use devices::{MotionMode, MotorVector, RobotGeometry, RobotParams, SimRobot};
+use hdrhistogram::Histogram;
+use safety::Limits;
+use serde::Serialize;
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StepTiming {
+    pub steps: u64,
+    pub median_us: f64,
+    pub p99_us: f64,
+    pub max_us: f64,
+    pub mean_iterations: f64,
+}
+
+/// Time `steps` RCM steps pivoting back and forth at 10°/s about λ = 0.8.
+pub fn bench_rcm_step(robot: &RobotParams, limits: &Limits, steps: u64) -> StepTiming {
+    let geometry = RobotGeometry::from_params(robot);
+    let c = &limits.control;
+    let solver = RcmSolver::new(geometry, RcmTolerances { eps1: c.eps1, eps2: c.eps2, max_halving_depth: c.max_halving_depth, max_iterations: c.max_iterations });
+    let mut q = MotorVector::new(0.0, 0.0, 0.0, 0.0, 0.015);
+    let pose = geometry.forward(&q);
+    let rcm = pose.base + (pose.tip - pose.base) * 0.8;
+    let angle = limits.rotation_speed() * limits.period();
+    let mut histogram = Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).expect("valid bounds");
+    let mut iterations = 0u64;
+    let mut direction = 1.0;
+    for i in 0..steps {
+        if i % 1500 == 0 {
+            direction = -direction;
+        }
+        let motion = TipMotion::Pivot { axis: nalgebra::Vector3::y_axis(), angle: angle * direction };
+        let start = Instant::now();
+        let step = std::hint::black_box(solver.step(std::hint::black_box(&q), motion, &rcm));
+        let elapsed = start.elapsed();
+        let _ = histogram.record((elapsed.as_nanos() as u64).max(1));
+        iterations += step.iterations as u64;
+        q += step.dq;
+    }
+    StepTiming {
+        steps,
+        median_us: histogram.value_at_quantile(0.5) as f64 / 1000.0,
+        p99_us: histogram.value_at_quantile(0.99) as f64 / 1000.0,
+        max_us: histogram.max() as f64 / 1000.0,
+        mean_iterations: iterations as f64 / steps as f64,
+    }
+}
+
+/// What the control thread hands the recorder each cycle (a `Copy` value: the bounded channel
+/// moves it without allocating).
+#[derive(Debug, Clone, Copy)]
+pub struct CycleRecord {
+    pub cycle: u64,
+    pub setpoint: MotorVector,
+    pub telemetry: ControlTelemetry,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RealtimeReport {
+    pub seconds: f64,
+    pub stats: LoopStats,
+    pub records_received: u64,
+    pub records_dropped: u64,
+    pub max_d_rcm_um: f64,
+}
+
+/// Run the controller and the simulated robot on a dedicated thread at the control rate for
+/// `seconds` of wall time, pivoting ±10° about λ = 0.8, with a recorder thread draining a bounded
+/// channel.
+pub fn bench_realtime(robot_params: &RobotParams, limits: &Limits, seconds: f64) -> RealtimeReport {
+    let geometry = RobotGeometry::from_params(robot_params);
+    let config = ControllerConfig { bound_pivot_tip_speed: false, ..ControllerConfig::from_limits(limits) };
+    let period = Duration::from_secs_f64(config.period);
+    let start = MotorVector::new(0.0, 0.0, 0.0, 0.0, 0.015);
+    let (tx, rx) = std::sync::mpsc::sync_channel::<CycleRecord>(4096);
+    let recorder = std::thread::spawn(move || {
+        let mut received = 0u64;
+        let mut max_d_rcm: f64 = 0.0;
+        while let Ok(record) = rx.recv() {
+            received += 1;
+            max_d_rcm = max_d_rcm.max(record.telemetry.d_rcm);
+        }
+        (received, max_d_rcm)
+    });
+    let params = robot_params.clone();
+    let total_cycles = (seconds / config.period).round() as u64;
+    let control = std::thread::Builder::new()
+        .name("control".into())
+        .spawn(move || {
+            let fifo = try_sched_fifo(80);
+            let mut robot = SimRobot::at(params, start, 1);
+            let mut controller = Controller::new(geometry, config, start);
+            controller.register_rcm_at_fraction(0.8);
+            controller.set_mode(MotionMode::Rcm);
+            let omega = 10f64.to_radians();
+            let mut clock = PeriodicClock::new(period);
+            let mut dropped = 0u64;
+            let before = thread_allocations();
+            for cycle in 0..total_cycles {
+                clock.wait();
+                let time = cycle as f64 * config.period;
+                // Pivot back and forth: 2 s each way at 10°/s (±10°).
+                let direction = if (time / 2.0).floor() as i64 % 2 == 0 { 1.0 } else { -1.0 };
+                let input = ControlInput { m: [0.0, 0.0, 0.0, 0.0, omega * direction], slider_speed: 0.0 };
+                let state = robot.sample_state();
+                let (command, telemetry) = controller.cycle(time, &state, &input);
+                let _ = robot.apply_command(&command);
+                robot.advance(config.period);
+                if tx.try_send(CycleRecord { cycle, setpoint: command.setpoint, telemetry }).is_err() {
+                    dropped += 1;
+                }
+            }
+            let allocations = thread_allocations() - before;
+            (clock.stats(fifo, allocations), dropped)
+        })
+        .expect("spawn the control thread");
+    let (stats, dropped) = control.join().expect("control thread");
+    let (received, max_d_rcm) = recorder.join().expect("recorder thread");
+    RealtimeReport { seconds, stats, records_received: received, records_dropped: dropped, max_d_rcm_um: max_d_rcm * 1e6 }
+}
