@@ -102,7 +102,7 @@ fn front_end(volume: &Volume, model: &NeedleModel, options: &LocalizeOptions, t:
     let t0 = Instant::now();
     let nz = volume.dims[2];
     let stats: Vec<BscanStats> = (0..volume.dims[1]).into_par_iter().map(|y| bscan_stats(volume.bscan(y), nz, &seg_opts)).collect();
-    let report = assess(volume, &stats, &options.gates);
+    let report = assess(&stats);
     t.quality_ms = ms(t0);
     gate(&report, &options.gates).map_err(|r| (r, Some(report)))?;
     let t1 = Instant::now();

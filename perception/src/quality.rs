@@ -4,14 +4,13 @@
 
 use crate::estimate::Rejection;
 use crate::segmentation::BscanStats;
-use crate::volume::Volume;
 
 /// Gate limits in grey levels of the u8 volume.
 #[derive(Debug, Clone, PartialEq)]
 pub struct QualityGates {
-    /// Blank: fewer than this fraction of sampled voxels are brighter than background + contrast.
+    /// Blank: fewer than this fraction of sampled voxels are brighter than background + the
+    /// segmentation's structure contrast.
     pub min_structure_fraction: f64,
-    pub structure_contrast: f64,
     /// Saturated: more than this fraction of sampled voxels at ≥ 250.
     pub max_saturated_fraction: f64,
     /// Too noisy: the median B-scan background σ exceeds this.
@@ -20,7 +19,7 @@ pub struct QualityGates {
 
 impl Default for QualityGates {
     fn default() -> Self {
-        Self { min_structure_fraction: 2e-3, structure_contrast: 60.0, max_saturated_fraction: 0.15, max_noise_sigma: 20.0 }
+        Self { min_structure_fraction: 2e-3, max_saturated_fraction: 0.15, max_noise_sigma: 20.0 }
     }
 }
 
@@ -34,26 +33,15 @@ pub struct QualityReport {
     pub saturated_fraction: f64,
 }
 
-/// Measure quality on a subsample (every 8th A-scan) using the per-B-scan statistics.
-pub fn assess(volume: &Volume, stats: &[BscanStats], gates: &QualityGates) -> QualityReport {
-    let mut sig: Vec<f64> = stats.iter().map(|s| s.noise).collect();
-    let mut bg: Vec<f64> = stats.iter().map(|s| s.background).collect();
-    sig.sort_by(f64::total_cmp);
-    bg.sort_by(f64::total_cmp);
-    let noise_sigma = sig.get(sig.len() / 2).copied().unwrap_or(0.0);
-    let background = bg.get(bg.len() / 2).copied().unwrap_or(0.0);
-    let nz = volume.dims[2];
-    let (mut total, mut saturated, mut structure) = (0usize, 0usize, 0usize);
-    let level = (background + gates.structure_contrast).min(250.0) as u8;
-    for col in volume.data.chunks_exact(nz.max(1)).step_by(8) {
-        total += col.len();
-        for &v in col {
-            saturated += (v >= 250) as usize;
-            structure += (v >= level) as usize;
-        }
-    }
-    let total = total.max(1) as f64;
-    QualityReport { background, noise_sigma, structure_fraction: structure as f64 / total, saturated_fraction: saturated as f64 / total }
+/// Summarise the per-B-scan statistics (computed once, on every 16th A-scan, for the thresholds).
+pub fn assess(stats: &[BscanStats]) -> QualityReport {
+    let median = |f: &dyn Fn(&BscanStats) -> f64| {
+        let mut v: Vec<f64> = stats.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(0.0)
+    };
+    let mean = |f: &dyn Fn(&BscanStats) -> f64| stats.iter().map(f).sum::<f64>() / stats.len().max(1) as f64;
+    QualityReport { background: median(&|s| s.background), noise_sigma: median(&|s| s.noise), structure_fraction: mean(&|s| s.structure), saturated_fraction: mean(&|s| s.saturated) }
 }
 
 /// Apply the gates.

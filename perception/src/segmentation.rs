@@ -27,6 +27,8 @@ pub struct SegmentationOptions {
     /// Threshold = background level + max(k·σ_background, `min_contrast`).
     pub threshold_k: f64,
     pub min_contrast: f64,
+    /// Contrast above background that counts as structure (for the blank-volume gate).
+    pub structure_contrast: f64,
     /// Largest depth step between neighbouring columns inside one contour group.
     pub max_contour_step: f64,
     /// Fewest columns for a contour group to be fitted.
@@ -47,7 +49,7 @@ pub struct SegmentationOptions {
 impl SegmentationOptions {
     /// Defaults for a needle of outer diameter `diameter` and thinnest diameter `thin`.
     pub fn for_needle(diameter: f64, thin: f64) -> Self {
-        Self { threshold_k: 5.0, min_contrast: 40.0, max_contour_step: 20e-6, min_group_columns: 6, minor_axis_max: 1.5 * diameter, minor_axis_min: 0.4 * thin, reflection_margin: 10e-6, leaf: 20e-6, cluster_tolerance: 50e-6 }
+        Self { threshold_k: 5.0, min_contrast: 40.0, structure_contrast: 60.0, max_contour_step: 20e-6, min_group_columns: 6, minor_axis_max: 1.5 * diameter, minor_axis_min: 0.4 * thin, reflection_margin: 10e-6, leaf: 20e-6, cluster_tolerance: 50e-6 }
     }
 }
 
@@ -85,6 +87,9 @@ pub struct BscanStats {
     pub threshold: u8,
     /// Noise σ estimated in the vitreous (grey levels).
     pub noise: f64,
+    /// Fractions of the sampled voxels at ≥ 250, and brighter than background + structure contrast.
+    pub saturated: f64,
+    pub structure: f64,
 }
 
 /// One surface point of the cloud P = (x, y, z, b).
@@ -116,12 +121,12 @@ pub struct Segmentation {
     pub stats: Vec<BscanStats>,
 }
 
-/// Threshold statistics of one B-scan from a subsample (every 4th A-scan): background level and
+/// Threshold statistics of one B-scan from a subsample (every 16th A-scan): background level and
 /// spread from the low quantiles (the vitreous and the needle's shadow dominate them).
 pub fn bscan_stats(bscan: &[u8], nz: usize, opts: &SegmentationOptions) -> BscanStats {
     let mut hist = [0u32; 256];
     let nx = bscan.len() / nz.max(1);
-    for x in (0..nx).step_by(4) {
+    for x in (0..nx).step_by(16) {
         for &v in &bscan[x * nz..(x + 1) * nz] {
             hist[v as usize] += 1;
         }
@@ -147,7 +152,7 @@ pub fn bscan_stats(bscan: &[u8], nz: usize, opts: &SegmentationOptions) -> Bscan
     // clipping at 0 of a dark background.
     let rows = (nz / 10).max(4).min(nz);
     let mut diff_hist = [0u32; 256];
-    for x in (0..nx).step_by(4) {
+    for x in (0..nx).step_by(16) {
         let col = &bscan[x * nz..x * nz + rows];
         for w in col.windows(2) {
             diff_hist[w[0].abs_diff(w[1]) as usize] += 1;
@@ -163,50 +168,73 @@ pub fn bscan_stats(bscan: &[u8], nz: usize, opts: &SegmentationOptions) -> Bscan
             break;
         }
     }
-    BscanStats { background, sigma, threshold, noise: median_diff / 0.954 }
+    let saturated = hist[250..].iter().sum::<u32>() as f64 / total.max(1) as f64;
+    let level = (background + opts.structure_contrast).min(255.0) as usize;
+    let structure = hist[level..].iter().sum::<u32>() as f64 / total.max(1) as f64;
+    BscanStats { background, sigma, threshold, noise: median_diff / 0.954, saturated, structure }
 }
 
-/// Filtered binary at (x, z): 3×3 median of the binary image, then 3×3 Gaussian (1-2-1) ≥ ½.
+/// The filtered binary (3×3 median of the binary image, then 3×3 Gaussian 1-2-1 ≥ ½) for
+/// column x at rows c−1 … c+3, from one read of the 5 × 9 binary neighbourhood. Returns the
+/// first of those rows that is set.
 #[inline]
-fn filtered(bscan: &[u8], nx: usize, nz: usize, x: usize, z: usize, t: u8) -> bool {
-    let median = |cx: isize, cz: isize| -> f64 {
-        let mut count = 0;
-        for dx in -1..=1isize {
-            let xx = (cx + dx).clamp(0, nx as isize - 1) as usize;
-            let col = &bscan[xx * nz..(xx + 1) * nz];
-            for dz in -1..=1isize {
-                let zz = (cz + dz).clamp(0, nz as isize - 1) as usize;
-                count += (col[zz] >= t) as u32;
-            }
-        }
-        if count >= 5 {
-            1.0
-        } else {
-            0.0
-        }
-    };
-    const W: [f64; 3] = [0.25, 0.5, 0.25];
-    let mut acc = 0.0;
-    for (i, dx) in (-1..=1isize).enumerate() {
-        for (j, dz) in (-1..=1isize).enumerate() {
-            acc += W[i] * W[j] * median(x as isize + dx, z as isize + dz);
+fn first_filtered_near(bscan: &[u8], nx: usize, nz: usize, x: usize, c: usize, t: u8) -> Option<usize> {
+    // Binary window: columns x−2..=x+2, rows c−3..=c+5 (clamped at the borders).
+    let mut bin = [[0u8; 9]; 5];
+    for (i, row) in bin.iter_mut().enumerate() {
+        let xx = (x as isize + i as isize - 2).clamp(0, nx as isize - 1) as usize;
+        let col = &bscan[xx * nz..(xx + 1) * nz];
+        for (j, b) in row.iter_mut().enumerate() {
+            let zz = (c as isize + j as isize - 3).clamp(0, nz as isize - 1) as usize;
+            *b = (col[zz] >= t) as u8;
         }
     }
-    acc >= 0.5
+    // Median (majority of 9) at columns x−1..=x+1 (i = 1..=3), rows c−2..=c+4 (j = 1..=7).
+    let mut med = [[0u8; 9]; 5];
+    for i in 1..=3 {
+        for j in 1..=7 {
+            let mut count = 0;
+            for di in 0..3 {
+                for dj in 0..3 {
+                    count += bin[i + di - 1][j + dj - 1];
+                }
+            }
+            med[i][j] = (count >= 5) as u8;
+        }
+    }
+    const W: [u32; 3] = [1, 2, 1];
+    for j in 2..=6 {
+        let mut acc = 0;
+        for di in 0..3 {
+            for dj in 0..3 {
+                acc += W[di] * W[dj] * med[1 + di][j + dj - 1] as u32;
+            }
+        }
+        let z = c as isize + j as isize - 3;
+        if acc >= 8 && z >= 0 && (z as usize) < nz {
+            return Some(z as usize);
+        }
+    }
+    None
 }
 
 /// First index ≥ `from` with value ≥ t, scanning 32-byte chunks (auto-vectorised max).
 #[inline]
 fn first_at_least(col: &[u8], from: usize, t: u8) -> Option<usize> {
-    let mut i = from;
-    while i + 32 <= col.len() {
-        let chunk = &col[i..i + 32];
-        if chunk.iter().fold(0u8, |a, &v| a.max(v)) >= t {
-            return chunk.iter().position(|&v| v >= t).map(|k| i + k);
+    let tail = col.get(from..)?;
+    let mut chunks = tail.chunks_exact(32);
+    let mut base = from;
+    for chunk in &mut chunks {
+        let mut m = 0u8;
+        for &v in chunk {
+            m = m.max(v);
         }
-        i += 32;
+        if m >= t {
+            return chunk.iter().position(|&v| v >= t).map(|k| base + k);
+        }
+        base += 32;
     }
-    col[i.min(col.len())..].iter().position(|&v| v >= t).map(|k| i + k)
+    chunks.remainder().iter().position(|&v| v >= t).map(|k| base + k)
 }
 
 /// Topmost filtered-contour depth (voxels) of every column of one B-scan.
@@ -217,9 +245,7 @@ pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, out: &mut Vec<
         let mut from = 0;
         let mut found = None;
         while let Some(c) = first_at_least(col, from, t) {
-            let lo = c.saturating_sub(1);
-            let hi = (c + 3).min(nz - 1);
-            if let Some(z) = (lo..=hi).find(|&z| filtered(bscan, nx, nz, x, z, t)) {
+            if let Some(z) = first_filtered_near(bscan, nx, nz, x, c, t) {
                 found = Some(z as u32);
                 break;
             }
@@ -302,24 +328,28 @@ fn segment_bscan(volume: &Volume, y: usize, stats: BscanStats, opts: &Segmentati
 /// min-bound − leaf/2). Each voxel keeps the centroid of its points, the OR of their votes and the
 /// smallest B-scan index. Returns the voxels and, per input point, its voxel index.
 pub fn voxel_grid(points: &[SurfacePoint], leaf: f64) -> (Vec<SurfacePoint>, Vec<u32>) {
-    let key = |p: &Vector3<f64>| -> (i64, i64, i64) { ((p.x / leaf).floor() as i64, (p.y / leaf).floor() as i64, (p.z / leaf).floor() as i64) };
-    let mut order: Vec<u32> = (0..points.len() as u32).collect();
-    order.sort_unstable_by_key(|&i| key(&points[i as usize].position));
+    // 21 bits per axis (offset so negative cells sort correctly): ±20 m at a 20 µm leaf.
+    let key = |p: &Vector3<f64>| -> u64 {
+        let cell = |v: f64| (((v / leaf).floor() as i64 + (1 << 20)).clamp(0, (1 << 21) - 1)) as u64;
+        (cell(p.y) << 42) | (cell(p.x) << 21) | cell(p.z)
+    };
+    let mut order: Vec<(u64, u32)> = points.iter().enumerate().map(|(i, p)| (key(&p.position), i as u32)).collect();
+    order.sort_unstable();
     let mut voxels = Vec::new();
     let mut voxel_of = vec![0u32; points.len()];
     let mut i = 0;
     while i < order.len() {
-        let k = key(&points[order[i] as usize].position);
+        let k = order[i].0;
         let mut sum = Vector3::zeros();
         let mut vote = false;
         let mut bscan = u32::MAX;
         let mut j = i;
-        while j < order.len() && key(&points[order[j] as usize].position) == k {
-            let p = &points[order[j] as usize];
+        while j < order.len() && order[j].0 == k {
+            let p = &points[order[j].1 as usize];
             sum += p.position;
             vote |= p.vote;
             bscan = bscan.min(p.bscan);
-            voxel_of[order[j] as usize] = voxels.len() as u32;
+            voxel_of[order[j].1 as usize] = voxels.len() as u32;
             j += 1;
         }
         voxels.push(SurfacePoint { position: sum / (j - i) as f64, vote, bscan });

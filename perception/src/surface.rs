@@ -37,7 +37,7 @@ pub struct SurfaceOptions {
 
 impl Default for SurfaceOptions {
     fn default() -> Self {
-        Self { cell: 40e-6, outlier_k: 8, outlier_alpha: 2.5, tangent_k: 20, rpe_min_depth: 120e-6, rpe_max_depth: 500e-6, rpe_column_stride: 4 }
+        Self { cell: 40e-6, outlier_k: 8, outlier_alpha: 2.5, tangent_k: 20, rpe_min_depth: 120e-6, rpe_max_depth: 500e-6, rpe_column_stride: 8 }
     }
 }
 
@@ -192,6 +192,7 @@ pub fn rpe_points(volume: &Volume, ilm: &SurfaceGrid, opts: &SurfaceOptions, min
     let [sx, sy, sz] = volume.voxel_size;
     let mut out = Vec::new();
     let stride = opts.rpe_column_stride.max(1);
+    let mut smooth: Vec<f64> = Vec::with_capacity(nz);
     for y in 0..ny {
         for x in (0..nx).step_by(stride) {
             let (px, py) = (x as f64 * sx, y as f64 * sy);
@@ -203,26 +204,37 @@ pub fn rpe_points(volume: &Volume, ilm: &SurfaceGrid, opts: &SurfaceOptions, min
                 continue;
             }
             let col = &volume.data[volume.index(x, y, 0)..volume.index(x, y, 0) + nz];
-            let box5 = |k: usize| -> f64 { col[k - 2..=k + 2].iter().map(|&v| v as f64).sum::<f64>() / 5.0 };
-            let (mut best_k, mut best_v) = (lo, f64::MIN);
-            for k in lo..hi {
-                let v = box5(k);
+            // 5-voxel box average by a running sum over [lo − 2, hi + 2).
+            smooth.clear();
+            let mut sum: u32 = col[lo - 2..lo + 3].iter().map(|&v| v as u32).sum();
+            smooth.push(sum as f64 / 5.0);
+            for k in lo + 1..hi {
+                sum = sum + col[k + 2] as u32 - col[k - 3] as u32;
+                smooth.push(sum as f64 / 5.0);
+            }
+            let (mut best_i, mut best_v) = (0usize, f64::MIN);
+            for (i, &v) in smooth.iter().enumerate() {
                 if v > best_v {
                     best_v = v;
-                    best_k = k;
+                    best_i = i;
                 }
             }
             if best_v < min_level {
                 continue;
             }
-            let above = (best_k.saturating_sub((30e-6 / sz) as usize).max(2)..best_k).map(box5).fold(best_v, f64::min);
+            let reach = (30e-6 / sz) as usize;
+            let above = smooth[best_i.saturating_sub(reach)..best_i].iter().copied().fold(best_v, f64::min);
             let half = 0.5 * (best_v + above);
-            let mut k = best_k;
-            while k > lo && box5(k - 1) >= half {
-                k -= 1;
+            let mut i = best_i;
+            while i > 0 && smooth[i - 1] >= half {
+                i -= 1;
             }
-            let (a, b) = (box5(k - 1), box5(k));
+            if i == 0 {
+                continue;
+            }
+            let (a, b) = (smooth[i - 1], smooth[i]);
             let frac = if b > a { ((half - a) / (b - a)).clamp(0.0, 1.0) } else { 0.5 };
+            let k = lo + i;
             // The box average spreads an edge by ±2 voxels symmetrically; the half-height
             // crossing of the averaged profile stays at the edge.
             let zr = (k as f64 - 1.0 + frac) * sz;

@@ -1,0 +1,47 @@
+//! Times `localize` on a synthetic full-size volume (512 × 128 × 1024 over 3 × 3 × 2 mm) and
+//! prints the per-stage wall times and the errors against the fixture's ground truth.
+//!
+//! cargo run --release -p perception --example bench_localize [-- RUNS]
+//! (RAYON_NUM_THREADS=2 to pin the 2-core target.)
+
+use perception::synthetic::Scene;
+use perception::{localize, LocalizeOptions, NeedleModel, StageTimings};
+
+fn main() {
+    let runs: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(7);
+    let scene = Scene::needle_above_retina([512, 128, 1024], 42);
+    let t = std::time::Instant::now();
+    let (volume, truth) = scene.render();
+    let truth = truth.expect("scene has a needle");
+    println!("rendered {:?} in {:.0} ms (fixture, not timed below)", volume.dims, t.elapsed().as_secs_f64() * 1e3);
+    let Some(model) = NeedleModel::builtin("30g") else { return };
+    let options = LocalizeOptions::default();
+    let mut all: Vec<StageTimings> = Vec::new();
+    let mut last = None;
+    for _ in 0..runs {
+        let l = localize(&volume, &model, None, &options);
+        all.push(l.timings);
+        last = Some(l);
+    }
+    let Some(l) = last else { return };
+    let median = |f: &dyn Fn(&StageTimings) -> f64| {
+        let mut v: Vec<f64> = all.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    println!("threads: {}", rayon::current_num_threads());
+    println!("median of {runs} runs (ms): quality {:.2}  segmentation {:.2}  axis {:.2}  pose {:.2}  surface {:.2}  rpe {:.2}  total {:.2}",
+        median(&|t| t.quality_ms), median(&|t| t.segmentation_ms), median(&|t| t.axis_ms), median(&|t| t.pose_ms), median(&|t| t.surface_ms), median(&|t| t.rpe_ms), median(&|t| t.total_ms));
+    let r = &l.result;
+    match (r.tip, r.depth) {
+        (Some(tip), Some(depth)) => println!(
+            "tip error {:.2} µm, depth error {:.2} µm, rpe margin error {:.2} µm, axis error {:.3}°, confidence {:.2}, needle points {}, retina points {}",
+            (tip - truth.tip).norm() * 1e6,
+            (depth - truth.depth).abs() * 1e6,
+            r.rpe_margin.map(|m| (m - truth.rpe_margin).abs() * 1e6).unwrap_or(f64::NAN),
+            r.axis.map(|a| a.dot(&truth.axis).clamp(-1.0, 1.0).acos().to_degrees()).unwrap_or(f64::NAN),
+            r.confidence, l.needle_points, l.retina_points
+        ),
+        _ => println!("rejected: {:?}", r.rejected),
+    }
+}
