@@ -125,6 +125,8 @@ struct GateShared {
     hold_setpoint: [AtomicU64; 5],
     rejections: AtomicU64,
     last_rejection_requirement: AtomicU8,
+    /// Incremented by every acknowledgement that clears a trip.
+    clears: AtomicU64,
 }
 
 /// The watchdog's (and supervisor's) side of the gate. Cheap to clone.
@@ -143,6 +145,7 @@ impl GateHandle {
 
     /// Clear the trip; only [`crate::Watchdog::acknowledge`] calls this.
     pub(crate) fn clear_trip(&self) {
+        self.shared.clears.fetch_add(1, Ordering::AcqRel);
         self.shared.tripped.store(false, Ordering::Release);
         self.shared.trip_requirement.store(0, Ordering::Release);
     }
@@ -226,6 +229,8 @@ pub struct SafetyGate {
     /// Granted mode at the previous `filter` call: one command still tagged with the mode
     /// granted just before a change is held without counting as a rejection (grant race).
     previous_granted: Option<MotionMode>,
+    /// The `clears` count this gate last saw.
+    seen_clears: u64,
 }
 
 /// Create a gate and its handle. The granted mode starts as hold (nothing moves until the
@@ -242,6 +247,7 @@ pub fn safety_gate(limits: &Limits, robot: &RobotParams) -> (SafetyGate, GateHan
         hold_setpoint: std::array::from_fn(|_| AtomicU64::new(0)),
         rejections: AtomicU64::new(0),
         last_rejection_requirement: AtomicU8::new(0),
+        clears: AtomicU64::new(0),
     });
     // A hair of slack so a controller stepping exactly at max speed is not rejected by round-off.
     let max_step = robot.motors.max_speed * limits.period() * (1.0 + 1e-9) + 1e-15;
@@ -254,6 +260,7 @@ pub fn safety_gate(limits: &Limits, robot: &RobotParams) -> (SafetyGate, GateHan
         motor_max: robot.motor_max(),
         last_passed: None,
         previous_granted: None,
+        seen_clears: 0,
     };
     (gate, GateHandle { shared })
 }
@@ -276,7 +283,16 @@ impl SafetyGate {
     /// is finite, tagged with the granted mode (or a hold that changes nothing), obeys the mode's
     /// rule (SR-MODE) and the per-cycle step clamp, and stays in travel. Otherwise return a hold
     /// command in this same cycle. `measured` is the hold point before anything has passed.
+    ///
+    /// After an acknowledged trip the reference restarts from `measured`: the robot may have
+    /// moved off the held setpoint (that is often why it tripped), and the first step must be
+    /// small relative to where it is, not where it was told to be.
     pub fn filter(&mut self, command: MotorCommand, now: f64, measured: &MotorVector) -> GateDecision {
+        let clears = self.shared.clears.load(Ordering::Acquire);
+        if clears != self.seen_clears {
+            self.seen_clears = clears;
+            self.last_passed = None;
+        }
         let reference = self.last_passed.unwrap_or(*measured);
         let granted = mode_from_code(self.shared.granted_mode.load(Ordering::Acquire));
         let previous_granted = self.previous_granted.replace(granted);

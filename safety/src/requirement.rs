@@ -131,9 +131,30 @@ pub struct Trip {
     pub requirement: RequirementId,
     pub cycle: u64,
     pub time: f64,
+    /// May be non-finite (a NaN encoder is what was measured); serialised as `null` then.
+    #[serde(with = "finite_or_null")]
     pub measured: f64,
+    #[serde(with = "finite_or_null")]
     pub limit: f64,
     pub message: String,
+}
+
+/// JSON has no NaN: write non-finite values as `null` and read `null` back as NaN, so trips
+/// round-trip through the recorder and the report.
+pub mod finite_or_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(value: &f64, serializer: S) -> Result<S::Ok, S::Error> {
+        if value.is_finite() {
+            serializer.serialize_f64(*value)
+        } else {
+            serializer.serialize_none()
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(deserializer: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(deserializer)?.unwrap_or(f64::NAN))
+    }
 }
 
 impl Trip {
@@ -165,7 +186,9 @@ pub struct TripSummary {
     pub requirement: RequirementId,
     pub cycle: u64,
     pub time: f64,
+    #[serde(with = "finite_or_null")]
     pub measured: f64,
+    #[serde(with = "finite_or_null")]
     pub limit: f64,
 }
 

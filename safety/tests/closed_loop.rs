@@ -137,3 +137,70 @@ fn closed_loop_frozen_slider_encoder_trips_plaus() {
     assert_eq!(first(&outcome), RequirementId::Plaus, "{:?}", outcome.trips);
     assert!(outcome.held_after_trip);
 }
+
+/// Insertion on the simulated robot: 20 µm slider steps at the insertion speed limit, a depth
+/// estimate (from the true slider) after each step, to the target; then hold.
+fn closed_loop_insertion(speed: f64) -> (Vec<safety::Trip>, f64) {
+    let limits = limits();
+    let dt = limits.period();
+    let start = base_motors();
+    let s0 = start[SLIDER];
+    let mut sim = SimRobot::at(robot(), start, 11);
+    let mut wd = watchdog();
+    let (mut gate, handle) = safety_gate(&limits, &robot());
+    wd.attach_gate(handle.clone());
+    let target = 200e-6;
+    let insertion = insertion_ctx(target);
+    let hold = SafetyContext { granted_mode: MotionMode::Hold, ..insertion };
+    let depth0 = -60e-6;
+    let true_depth = |s: f64| depth0 + (s - s0);
+    let mut setpoint = start;
+    let mut last_sent: Option<MotorCommand> = None;
+    let mut goal = s0;
+    let mut dwell_until = 0.3;
+    let mut volume = 0;
+    let mut peak_predicted = f64::NEG_INFINITY;
+    let mut c = insertion;
+    for cycle in 0..12_000u64 {
+        let state = sim.sample_state();
+        let t = state.time;
+        let status = wd.tick(cycle, t, &state, last_sent.as_ref(), &c);
+        peak_predicted = peak_predicted.max(status.predicted_depth.unwrap_or(f64::NEG_INFINITY));
+        if status.tripped {
+            break;
+        }
+        // Planner: at the end of a dwell take a volume, then plan the next step (or stop).
+        if t >= dwell_until && (setpoint[SLIDER] - goal).abs() < 1e-12 && c.granted_mode == MotionMode::Insertion {
+            volume += 1;
+            let measured = true_depth(sim.true_positions()[SLIDER]);
+            wd.on_perception(&depth_result(volume, t, measured, Some(250e-6 - measured)));
+            if measured >= target - 5e-6 {
+                c = hold;
+                handle.grant(MotionMode::Hold, true);
+            } else {
+                goal = s0 + (goal - s0) + (target - measured).min(20e-6);
+            }
+        }
+        if c.granted_mode == MotionMode::Insertion {
+            let next = (setpoint[SLIDER] + speed * dt).min(goal);
+            if next >= goal && setpoint[SLIDER] < goal {
+                dwell_until = t + 0.3;
+            }
+            setpoint[SLIDER] = next;
+        }
+        handle.grant(c.granted_mode, true);
+        let decision = gate.filter(MotorCommand { seq: cycle + 1, time: t, setpoint, mode: c.granted_mode }, t, &state.encoders);
+        sim.apply_command(decision.command()).expect("finite");
+        sim.advance(dt);
+        last_sent = Some(*decision.command());
+    }
+    (wd.trips().to_vec(), peak_predicted)
+}
+
+#[test]
+fn closed_loop_nominal_insertion_at_the_slider_limit_never_trips() {
+    let speed = limits().speed.slider_insertion;
+    let (trips, peak) = closed_loop_insertion(speed);
+    assert!(trips.is_empty(), "{trips:?}");
+    assert!(peak <= 210e-6 && peak > 190e-6, "peak predicted depth {peak}");
+}

@@ -297,3 +297,28 @@ fn one_command_tagged_with_the_previous_grant_is_held_without_a_rejection() {
     assert!(!d.passed());
     assert_eq!(handle.rejections().0, 1, "a controller stuck in the old mode is");
 }
+
+#[test]
+fn after_an_acknowledged_trip_the_gate_restarts_from_the_measured_position() {
+    let mut wd = watchdog();
+    let (mut gate, handle) = safety_gate(&limits(), &robot());
+    wd.attach_gate(handle.clone());
+    handle.grant(MotionMode::Rcm, true);
+    let c = ctx(MotionMode::Rcm, true);
+    let mut ls = Lockstep::new();
+    let m = base_motors();
+    let state = ls.state(quantise(&m));
+    wd.tick(ls.cycle, ls.time, &state, None, &c);
+    assert!(gate.filter(ls.command(m, MotionMode::Rcm), ls.time, &m).passed());
+    ls.advance();
+    // Something trips while the robot drifts 1 mm away from the held setpoint.
+    handle.trip(RequirementId::Track);
+    let mut drifted = m;
+    drifted[A1] += 1e-3;
+    assert!(!gate.filter(ls.command(drifted, MotionMode::Rcm), ls.time, &drifted).passed());
+    wd.raise(safety::Trip { requirement: RequirementId::Track, cycle: 1, time: ls.time, measured: 1e-3, limit: 50e-6, message: "test".into() });
+    wd.acknowledge("op").expect("ack");
+    // A command at the measured position passes: the reference is where the robot is.
+    let d = gate.filter(ls.command(drifted, MotionMode::Rcm), ls.time, &drifted);
+    assert!(d.passed(), "{d:?}");
+}

@@ -178,3 +178,22 @@ fn watchdog_thread_reports_trips_and_statuses() {
     }
     thread.stop().expect("joined");
 }
+
+#[test]
+fn trips_round_trip_through_json_even_with_nan_measurements() {
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let mut bad = base_motors();
+    bad[A1] = f64::NAN;
+    let state = ls.state(bad);
+    wd.tick(0, 0.0, &state, None, &ctx(MotionMode::Hold, true));
+    let trip = wd.latched_trip().expect("trip").clone();
+    assert!(trip.measured.is_nan());
+    let json = serde_json::to_string(&trip).expect("serialises");
+    assert!(json.contains("\"requirement\":\"SR-PLAUS\""), "{json}");
+    let back: safety::Trip = serde_json::from_str(&json).expect("deserialises");
+    assert!(back.measured.is_nan());
+    assert_eq!(back.message, trip.message);
+    let status = serde_json::to_string(wd.last_status()).expect("status serialises");
+    assert!(status.contains("SR-PLAUS") || status.contains("latched"), "{status}");
+}
