@@ -6,6 +6,7 @@
 pub mod config;
 pub mod eye;
 pub mod kinematics;
+pub mod oct;
 pub mod master;
 pub mod params;
 pub mod robot;
