@@ -252,25 +252,15 @@ mod tests {
     #[test]
     fn requirement_ids_serialise_as_spec_strings() {
         for r in RequirementId::ALL {
-            let json = serde_json_like(r);
+            let json = serde_json::to_string(&r).expect("serialises");
             assert_eq!(json, format!("\"{}\"", r.as_str()));
+            assert_eq!(serde_json::from_str::<RequirementId>(&json).expect("parses"), r);
             assert_eq!(RequirementId::from_id(r.as_str()), Some(r));
         }
         assert_eq!(RequirementId::Rcm.as_str(), "SR-RCM");
         assert_eq!(RequirementId::Config.as_str(), "SR-CONFIG");
-    }
-
-    fn serde_json_like(r: RequirementId) -> String {
-        // toml cannot serialise a bare string; use its value serializer through a table.
-        #[derive(Serialize)]
-        struct Wrap {
-            id: RequirementId,
-        }
-        let text = toml::to_string(&Wrap { id: r }).expect("serialises");
-        let value = text.trim().trim_start_matches("id = ").to_string();
-        let back: toml::Value = toml::from_str(&text).expect("parses");
-        assert_eq!(back["id"].as_str(), Some(r.as_str()));
-        value
+        let set: RequirementSet = [RequirementId::Rcm, RequirementId::Config].into_iter().collect();
+        assert_eq!(serde_json::to_string(&set).expect("set"), format!("{}", 1 | (1 << 11)));
     }
 
     #[test]

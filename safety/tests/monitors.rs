@@ -623,3 +623,30 @@ fn watchdog_geometry_forward_matches_devices() {
     assert_eq!(wd.geometry().forward(&m), geometry().forward(&m));
     let _ = Vector3::<f64>::zeros();
 }
+
+#[test]
+fn height_above_ilm_follows_the_oct_depth_axis_without_an_ilm_estimate() {
+    // With T_RO but no ILM z in the estimate, the height changes by the tip motion along O's
+    // depth axis (not by its full length, which would falsely trip after a withdrawal).
+    let he = hand_eye();
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let c = SafetyContext { hand_eye: Some(he), ..ctx(MotionMode::Rcm, true) };
+    let start = base_motors();
+    ls.tick(&mut wd, start, MotionMode::Rcm, &c);
+    wd.on_perception(&depth_result(1, 0.0, -300e-6, None));
+    let h0 = ls.tick(&mut wd, start, MotionMode::Rcm, &c).height_above_ilm.expect("height");
+    assert!((h0 - 300e-6).abs() < 1e-9, "{h0}");
+    // Withdraw the slider 0.5 mm at 0.1 mm/s.
+    let axis_o = he.t_ro.inverse_transform_vector(&geometry().forward(&start).axis);
+    let s0 = start[SLIDER];
+    let mut last = None;
+    for i in 1..=5000 {
+        let m = with_slider(start, s0 - 0.1e-6 * i as f64);
+        last = ls.tick(&mut wd, m, MotionMode::Rcm, &c).height_above_ilm;
+    }
+    // Tip moved by −axis·0.5 mm; its O depth changed by −axis_o.z·0.5 mm.
+    let expected = 300e-6 + 0.5e-3 * axis_o.z;
+    assert!((last.expect("height") - expected).abs() < 1e-6, "{last:?} vs {expected}");
+    assert_eq!(wd.is_tripped(), expected < 100e-6, "{:?}", wd.latched_trip());
+}

@@ -43,7 +43,11 @@ pub struct DepthOutcome {
 /// `d̂ = d_est + max(0, s − s_est)·c` (c = |axis · retina normal| when the normal is known,
 /// else 1 — a 1:1 slider-to-depth bound is conservative because the needle cannot go deeper
 /// than it advances) must stay ≤ target + tolerance and leave ≥ rpe_margin above the RPE.
-/// In free/RCM motion inside the eye the tip must stay ≥ min_height_above_ilm over the ILM.
+/// In free/RCM motion inside the eye the tip must stay ≥ min_height_above_ilm over the ILM: the
+/// height now is the estimate's height plus the kinematic tip motion since the volume, measured
+/// along the OCT depth axis when `T_RO` is known (absolutely against the estimate's ILM z when
+/// that is given too), along the supervisor's retina normal otherwise, or — with neither — as if
+/// all motion since the volume went toward the retina.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DepthMonitor {
     pub depth_tolerance: f64,
@@ -122,18 +126,18 @@ impl DepthMonitor {
                 let Some(est) = estimate else {
                     return out;
                 };
+                let moved = sample.tip - est.tip_at_acquisition;
                 let height = match (context.hand_eye, est.ilm_z_at_tip) {
                     // The ILM is taken as locally flat at z = ilm_z in O (+z = deeper): the
                     // kinematic tip mapped into O gives the height now.
                     (Some(hand_eye), Some(ilm_z)) => ilm_z - hand_eye.t_ro.inverse_transform_point(&sample.tip.into()).z,
-                    _ => {
-                        let moved = sample.tip - est.tip_at_acquisition;
-                        match context.retina_normal {
-                            Some(n) => -est.depth + moved.dot(&n),
-                            // Without a normal assume every metre moved went toward the retina.
-                            None => -est.depth - moved.norm(),
-                        }
-                    }
+                    // O's depth axis as the retina normal: motion along +z_O lowers the tip.
+                    (Some(hand_eye), None) => -est.depth - hand_eye.t_ro.inverse_transform_vector(&moved).z,
+                    (None, _) => match context.retina_normal {
+                        Some(n) => -est.depth + moved.dot(&n),
+                        // Without a normal assume every metre moved went toward the retina.
+                        None => -est.depth - moved.norm(),
+                    },
                 };
                 out.height_above_ilm = Some(height);
                 if height < self.min_height_above_ilm || !height.is_finite() {
