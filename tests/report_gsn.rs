@@ -58,7 +58,7 @@ fn check(yaml: &str) -> Vec<String> {
             continue;
         };
         let m = v.as_mapping().unwrap_or_else(|| panic!("{id} is not a mapping")).clone();
-        if !m.get("text").is_some_and(|t| t.as_str().is_some_and(|s| !s.is_empty())) {
+        if matches!(m.get("text").and_then(Value::as_str), None | Some("")) {
             errs.push(format!("{id}: no text"));
         }
         els.insert(id, (kd, m));

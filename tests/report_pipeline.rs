@@ -254,6 +254,8 @@ fn campaign_schema_round_trips() {
     let c = report::inputs::load_campaign(&fx("pass/campaign")).expect("campaign");
     let back: report::CampaignResults = serde_json::from_str(&serde_json::to_string(&c.results).expect("ser")).expect("de");
     assert_eq!(back, c.results);
+    let written = c.results.write_to(&scratch("campaign-write")).expect("write");
+    assert_eq!(report::inputs::load_campaign(&written).expect("reload").results, c.results);
     assert!(c.results.runs.iter().any(|r| r.fault.is_none() && r.trigger.is_none()));
     assert!(matches!(c.results.runs[1].trigger, Some(report::Trigger::Phase { .. } | report::Trigger::Time { .. })));
 }

@@ -120,6 +120,26 @@ fn run_self(args: &[&str], what: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Check, before minutes are spent on tests, that every tool the evidence run needs exists:
+/// `cargo nextest`, and the `campaign` and `run` subcommands of this executable.
+fn preflight() -> anyhow::Result<()> {
+    let nextest = Command::new("cargo").args(["nextest", "--version"]).output();
+    if !nextest.as_ref().is_ok_and(|o| o.status.success()) {
+        bail!("`cargo nextest` is not available: install cargo-nextest, or pass --test-results FILE (and --campaign-results DIR, --runs DIR)");
+    }
+    let exe = std::env::current_exe().context("cannot locate the subretinal executable")?;
+    for sub in ["campaign", "run"] {
+        let out = Command::new(&exe).args([sub, "--help"]).output().with_context(|| format!("cannot start {}", exe.display()))?;
+        if !out.status.success() {
+            bail!(
+                "`{} {sub}` is not available in this build, so `report` cannot produce its evidence itself; pass --test-results FILE, --campaign-results DIR and --runs DIR instead",
+                exe.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// The `report` subcommand.
 pub fn run_report_cli(args: &ReportArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
@@ -138,6 +158,7 @@ pub fn run_report_cli(args: &ReportArgs) -> anyhow::Result<()> {
     if inputs.campaign_results.is_empty() && inputs.test_results.is_empty() && inputs.runs.is_empty() {
         // Fail early on bad specs before spending minutes producing evidence.
         super::specs::load_specs(&inputs.hazards, &inputs.requirements)?;
+        preflight()?;
         let dir = args.out.join("evidence");
         std::fs::create_dir_all(&dir).with_context(|| format!("create {}", dir.display()))?;
         let t = Instant::now();
@@ -189,4 +210,17 @@ pub fn run_report_cli(args: &ReportArgs) -> anyhow::Result<()> {
         bail!("verdict is {} (--strict)", report.verdict);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timestamp_is_rfc3339_utc() {
+        let t = now_rfc3339();
+        assert_eq!(t.len(), 20, "{t}");
+        assert!(t.ends_with('Z') && &t[4..5] == "-" && &t[10..11] == "T", "{t}");
+        assert!(t.as_str() >= "2024-01-01T00:00:00Z");
+    }
 }

@@ -412,3 +412,33 @@ fn run_records(req: &Requirement, runs: &[RunRecord], commit: &str) -> Vec<Evide
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn glob_handles_stars_and_question_marks() {
+        assert!(glob_match("*", ""));
+        assert!(glob_match("a*c", "abbbc"));
+        assert!(glob_match("a?c", "abc"));
+        assert!(!glob_match("a?c", "ac"));
+        assert!(glob_match("encoder_*", "encoder_bias"));
+        assert!(!glob_match("encoder_*", "motor_stall"));
+        assert!(glob_match("*x*y*", "__x__y__"));
+    }
+
+    #[test]
+    fn rows_match_by_case_or_fault() {
+        assert!(row_matches("encoder_*", "case-7", Some("encoder_drift")));
+        assert!(row_matches("nominal*", "nominal", None));
+        assert!(!row_matches("eye_*", "nominal", None));
+    }
+
+    #[test]
+    fn status_order_puts_fail_last() {
+        assert!(EvidenceStatus::Pass < EvidenceStatus::Stale);
+        assert!(EvidenceStatus::Stale < EvidenceStatus::Missing);
+        assert!(EvidenceStatus::Missing < EvidenceStatus::Fail);
+    }
+}

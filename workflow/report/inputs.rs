@@ -29,10 +29,23 @@ fn default_schema() -> u32 {
     CAMPAIGN_SCHEMA_VERSION
 }
 
+impl CampaignResults {
+    /// Write `dir/results.json` (pretty JSON; `dir` is created). For the campaign writer, so
+    /// writer and report share one schema.
+    pub fn write_to(&self, dir: &Path) -> Result<PathBuf, ReportError> {
+        std::fs::create_dir_all(dir).map_err(|e| ReportError::Write { path: dir.to_owned(), reason: e.to_string() })?;
+        let path = dir.join("results.json");
+        let text = serde_json::to_string_pretty(self).map_err(|e| ReportError::Render(format!("results.json: {e}")))?;
+        std::fs::write(&path, text).map_err(|e| ReportError::Write { path: path.clone(), reason: e.to_string() })?;
+        Ok(path)
+    }
+}
+
 /// Provenance of a campaign: the report marks rows stale when `commit` is not the report's commit.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CampaignHeader {
-    /// `git rev-parse HEAD`, with `-dirty` appended when the tree had changes.
+    /// `git rev-parse HEAD`, with `-dirty` appended when the tree had changes: use
+    /// [`super::current_commit`] so the report compares like with like.
     pub commit: String,
     /// Path of the campaign definition (e.g. `specs/campaigns/standard.toml`).
     pub campaign_file: String,
@@ -166,6 +179,7 @@ pub struct RunSummary {
     pub digest: Option<String>,
     #[serde(default)]
     pub recording: Option<String>,
+    /// As [`CampaignHeader::commit`]; a summary without one counts as stale evidence.
     #[serde(default)]
     pub commit: Option<String>,
 }

@@ -110,18 +110,34 @@ impl PlotData {
 
 const COLORS: [&str; 6] = ["#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#17becf"];
 
-fn nice_ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
+fn nice_ticks(lo: f64, hi: f64, n: usize) -> Vec<(f64, String)> {
     let span = (hi - lo).max(1e-12);
     let raw = span / n as f64;
     let mag = 10f64.powf(raw.log10().floor());
     let step = [1.0, 2.0, 5.0, 10.0].iter().map(|m| m * mag).find(|s| *s >= raw).unwrap_or(10.0 * mag);
-    let mut t = (lo / step).ceil() * step;
+    let decimals = (-step.log10().floor()).max(0.0) as usize;
+    let mut k = (lo / step).ceil();
     let mut out = Vec::new();
-    while t <= hi + step * 1e-9 && out.len() < 50 {
-        out.push(t);
-        t += step;
+    while k * step <= hi + step * 1e-9 && out.len() < 50 {
+        let v = k * step;
+        // Multiples of the step, printed at the step's precision (no "-0", no 0.30000000000000004).
+        let v = if v.abs() < step * 1e-6 { 0.0 } else { v };
+        out.push((v, format!("{v:.decimals$}")));
+        k += 1.0;
     }
     out
+}
+
+/// Decade ticks for a log axis.
+fn log_ticks(lo: f64, hi: f64) -> Vec<(f64, String)> {
+    let (a, b) = (lo.log10().floor() as i32, hi.log10().ceil() as i32);
+    (a..=b)
+        .map(|e| {
+            let v = 10f64.powi(e);
+            let label = if e < 0 { format!("{v:.prec$}", prec = (-e) as usize) } else { format!("{v:.0}") };
+            (v, label)
+        })
+        .collect()
 }
 
 fn empty_plot(id: &str, title: &str, note: &str) -> String {
@@ -162,13 +178,13 @@ pub fn line_chart(id: &str, title: &str, x_label: &str, y_label: &str, series: &
         tt = esc(title),
         cx = (l + w - r) / 2.0
     );
-    for tx in nice_ticks(x0, x1, 8) {
+    for (tx, tx_label) in nice_ticks(x0, x1, 8) {
         let x = px(tx);
-        let _ = write!(s, r##"<line x1="{x:.1}" y1="{t}" x2="{x:.1}" y2="{yb}" stroke="#eee"/><text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="11">{tx}</text>"##, yb = h - b, ty = h - b + 15.0);
+        let _ = write!(s, r##"<line x1="{x:.1}" y1="{t}" x2="{x:.1}" y2="{yb}" stroke="#eee"/><text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="11">{tx_label}</text>"##, yb = h - b, ty = h - b + 15.0);
     }
-    for ty in nice_ticks(y0, y1, 6) {
+    for (ty, ty_label) in nice_ticks(y0, y1, 6) {
         let y = py(ty);
-        let _ = write!(s, r##"<line x1="{l}" y1="{y:.1}" x2="{xr}" y2="{y:.1}" stroke="#eee"/><text x="{tx}" y="{yy:.1}" text-anchor="end" font-size="11">{ty}</text>"##, xr = w - r, tx = l - 6.0, yy = y + 4.0);
+        let _ = write!(s, r##"<line x1="{l}" y1="{y:.1}" x2="{xr}" y2="{y:.1}" stroke="#eee"/><text x="{tx}" y="{yy:.1}" text-anchor="end" font-size="11">{ty_label}</text>"##, xr = w - r, tx = l - 6.0, yy = y + 4.0);
     }
     let _ = write!(s, r##"<rect x="{l}" y="{t}" width="{pw}" height="{ph}" fill="none" stroke="#444"/>"##, pw = w - l - r, ph = h - t - b);
     let _ = write!(s, r##"<text x="{cx}" y="{yy}" text-anchor="middle" font-size="12">{xl}</text>"##, cx = (l + w - r) / 2.0, yy = h - 8.0, xl = esc(x_label));
@@ -199,19 +215,23 @@ pub fn latency_chart(id: &str, bars: &[LatencyBar]) -> String {
     }
     let (w, l, r, t, row) = (720.0, 210.0, 90.0, 40.0, 20.0);
     let h = t + row * bars.len() as f64 + 40.0;
-    let xmax = bars.iter().flat_map(|b| [b.max_ms, b.limit_ms]).flatten().fold(1.0f64, f64::max) * 1.05;
-    let px = |v: f64| l + v / xmax * (w - l - r);
+    // Latencies span from sub-millisecond (encoder checks) to one OCT volume (2.4 s): log axis.
+    let values: Vec<f64> = bars.iter().flat_map(|b| [b.max_ms, b.limit_ms]).flatten().filter(|v| *v > 0.0).collect();
+    let vmin = values.iter().copied().fold(f64::INFINITY, f64::min).clamp(1e-3, 1.0);
+    let vmax = values.iter().copied().fold(1.0f64, f64::max);
+    let (d0, d1) = (10f64.powf(vmin.log10().floor()), 10f64.powf(vmax.log10().ceil().max(vmin.log10().floor() + 1.0)));
+    let px = |v: f64| l + ((v.max(d0).log10() - d0.log10()) / (d1.log10() - d0.log10())) * (w - l - r);
     let mut s = String::new();
     let _ = write!(
         s,
         r##"<svg id="{id}" class="plot" xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" role="img" aria-label="{title}"><title>{title}</title><rect x="0" y="0" width="{w}" height="{h}" fill="white"/><text x="{cx}" y="22" text-anchor="middle" font-size="15" font-weight="bold">{title}</text>"##,
         cx = w / 2.0
     );
-    for tx in nice_ticks(0.0, xmax, 6) {
+    for (tx, label) in log_ticks(d0, d1) {
         let x = px(tx);
-        let _ = write!(s, r##"<line x1="{x:.1}" y1="{t}" x2="{x:.1}" y2="{yb}" stroke="#eee"/><text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="11">{tx}</text>"##, yb = h - 34.0, ty = h - 20.0);
+        let _ = write!(s, r##"<line x1="{x:.1}" y1="{t}" x2="{x:.1}" y2="{yb}" stroke="#eee"/><text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="11">{label}</text>"##, yb = h - 34.0, ty = h - 20.0);
     }
-    let _ = write!(s, r##"<text x="{cx}" y="{yy}" text-anchor="middle" font-size="12">detection latency (ms, simulated time)</text>"##, cx = (l + w - r) / 2.0, yy = h - 5.0);
+    let _ = write!(s, r##"<text x="{cx}" y="{yy}" text-anchor="middle" font-size="12">detection latency (ms, simulated time, log scale); black tick: allowed latency</text>"##, cx = (l + w - r) / 2.0, yy = h - 5.0);
     for (i, b) in bars.iter().enumerate() {
         let y = t + row * i as f64;
         let missed = b.detected < b.runs;

@@ -464,3 +464,24 @@ pub fn validate(hazards_path: &Path, hazards: HazardsFile, requirements_path: &P
 fn looks_like_hazard_id(s: &str) -> bool {
     s.strip_prefix("H-").is_some_and(|rest| !rest.is_empty() && rest.chars().all(|c| c.is_ascii_alphanumeric() || c == '-'))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn risk_policy_classifies_scores() {
+        let p = RiskPolicy { acceptable_max: 4, alarp_max: 9 };
+        assert_eq!(p.classify(Severity::Critical, Probability::Improbable), RiskClass::Acceptable);
+        assert_eq!(p.classify(Severity::Serious, Probability::Remote), RiskClass::Alarp);
+        assert_eq!(p.classify(Severity::Catastrophic, Probability::Occasional), RiskClass::Unacceptable);
+        assert_eq!(Severity::Catastrophic.to_string(), "catastrophic");
+    }
+
+    #[test]
+    fn hazard_ids_are_recognised_in_derived_from() {
+        assert!(looks_like_hazard_id("H-01"));
+        assert!(!looks_like_hazard_id("SPEC §8"));
+        assert!(!looks_like_hazard_id("H-"));
+    }
+}
