@@ -8,13 +8,22 @@ use perception::synthetic::Scene;
 use perception::{localize, LocalizeOptions, NeedleModel, StageTimings};
 
 fn main() {
-    let runs: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(7);
+    let runs: usize = std::env::args()
+        .nth(1)
+        .and_then(|a| a.parse().ok())
+        .unwrap_or(7);
     let scene = Scene::needle_above_retina([512, 128, 1024], 42);
     let t = std::time::Instant::now();
     let (volume, truth) = scene.render();
     let truth = truth.expect("scene has a needle");
-    println!("rendered {:?} in {:.0} ms (fixture, not timed below)", volume.dims, t.elapsed().as_secs_f64() * 1e3);
-    let Some(model) = NeedleModel::builtin("30g") else { return };
+    println!(
+        "rendered {:?} in {:.0} ms (fixture, not timed below)",
+        volume.dims,
+        t.elapsed().as_secs_f64() * 1e3
+    );
+    let Some(model) = NeedleModel::builtin("30g") else {
+        return;
+    };
     let options = LocalizeOptions::default();
     let mut all: Vec<StageTimings> = Vec::new();
     let mut last = None;

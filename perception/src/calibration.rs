@@ -50,25 +50,45 @@ pub struct NeedleCalibration {
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrationFileError {
     #[error("{file}: cannot read or write: {source}")]
-    Io { file: PathBuf, source: std::io::Error },
+    Io {
+        file: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{file}: not a needle calibration: {message}")]
     Parse { file: PathBuf, message: String },
 }
 
 impl NeedleCalibration {
     /// Eq. 5.7: the tip for a main body now at (n2*, C2*).
-    pub fn tip_from_body(&self, body_axis_now: &Vector3<f64>, body_start_now: &Vector3<f64>) -> Vector3<f64> {
-        body_start_now + rotation_between(&self.body_axis, body_axis_now) * (self.tip - self.body_start)
+    pub fn tip_from_body(
+        &self,
+        body_axis_now: &Vector3<f64>,
+        body_start_now: &Vector3<f64>,
+    ) -> Vector3<f64> {
+        body_start_now
+            + rotation_between(&self.body_axis, body_axis_now) * (self.tip - self.body_start)
     }
 
     pub fn save(&self, path: &Path) -> Result<(), CalibrationFileError> {
-        let text = serde_json::to_string_pretty(self).map_err(|e| CalibrationFileError::Parse { file: path.to_path_buf(), message: e.to_string() })?;
-        std::fs::write(path, text).map_err(|source| CalibrationFileError::Io { file: path.to_path_buf(), source })
+        let text = serde_json::to_string_pretty(self).map_err(|e| CalibrationFileError::Parse {
+            file: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        std::fs::write(path, text).map_err(|source| CalibrationFileError::Io {
+            file: path.to_path_buf(),
+            source,
+        })
     }
 
     pub fn load(path: &Path) -> Result<Self, CalibrationFileError> {
-        let text = std::fs::read_to_string(path).map_err(|source| CalibrationFileError::Io { file: path.to_path_buf(), source })?;
-        serde_json::from_str(&text).map_err(|e| CalibrationFileError::Parse { file: path.to_path_buf(), message: e.to_string() })
+        let text = std::fs::read_to_string(path).map_err(|source| CalibrationFileError::Io {
+            file: path.to_path_buf(),
+            source,
+        })?;
+        serde_json::from_str(&text).map_err(|e| CalibrationFileError::Parse {
+            file: path.to_path_buf(),
+            message: e.to_string(),
+        })
     }
 }
 
@@ -99,10 +119,24 @@ struct Sums {
 
 impl Sums {
     fn add(&self, t: f64, w: f64) -> Sums {
-        Sums { n: self.n + 1.0, t: self.t + t, w: self.w + w, tt: self.tt + t * t, tw: self.tw + t * w, ww: self.ww + w * w }
+        Sums {
+            n: self.n + 1.0,
+            t: self.t + t,
+            w: self.w + w,
+            tt: self.tt + t * t,
+            tw: self.tw + t * w,
+            ww: self.ww + w * w,
+        }
     }
     fn sub(&self, o: &Sums) -> Sums {
-        Sums { n: self.n - o.n, t: self.t - o.t, w: self.w - o.w, tt: self.tt - o.tt, tw: self.tw - o.tw, ww: self.ww - o.ww }
+        Sums {
+            n: self.n - o.n,
+            t: self.t - o.t,
+            w: self.w - o.w,
+            tt: self.tt - o.tt,
+            tw: self.tw - o.tw,
+            ww: self.ww - o.ww,
+        }
     }
     /// (SSE, c) of a constant fit.
     fn constant(&self) -> (f64, f64) {
@@ -125,7 +159,10 @@ impl Sums {
         }
         let k = (self.n * self.tw - self.t * self.w) / den;
         let c = (self.w - k * self.t) / self.n;
-        let sse = self.ww - 2.0 * k * self.tw - 2.0 * c * self.w + k * k * self.tt + 2.0 * k * c * self.t + c * c * self.n;
+        let sse = self.ww - 2.0 * k * self.tw - 2.0 * c * self.w
+            + k * k * self.tt
+            + 2.0 * k * c * self.t
+            + c * c * self.n;
         (sse.max(0.0), k, c)
     }
 }
@@ -145,7 +182,11 @@ pub fn fit_width_profile(samples: &[(f64, f64)], with_tip: bool) -> Option<Width
     }
     let seg = |a: usize, b: usize| prefix[b].sub(&prefix[a]);
     let mut best: Option<(f64, usize, usize, usize)> = None;
-    let o_range: Vec<usize> = if with_tip { (min_seg..n).collect() } else { vec![0] };
+    let o_range: Vec<usize> = if with_tip {
+        (min_seg..n).collect()
+    } else {
+        vec![0]
+    };
     for &o in &o_range {
         let e1 = if with_tip { seg(0, o).linear().0 } else { 0.0 };
         for p in (o + min_seg)..n {
@@ -166,7 +207,13 @@ pub fn fit_width_profile(samples: &[(f64, f64)], with_tip: bool) -> Option<Width
     let (_, k2, c3) = seg(p, q).linear();
     let (_, c4) = seg(q, n).constant();
     // Break points from the intersections of adjacent lines.
-    let cross = |k: f64, c: f64, level: f64, fallback: f64| if k.abs() > 1e-12 { (level - c) / k } else { fallback };
+    let cross = |k: f64, c: f64, level: f64, fallback: f64| {
+        if k.abs() > 1e-12 {
+            (level - c) / k
+        } else {
+            fallback
+        }
+    };
     let thin_end = cross(k2, c3, c2, samples[p].0);
     let body_start = cross(k2, c3, c4, samples[q].0);
     let tip_end = if with_tip {
@@ -175,7 +222,14 @@ pub fn fit_width_profile(samples: &[(f64, f64)], with_tip: bool) -> Option<Width
     } else {
         None
     };
-    Some(WidthProfile { tip_end, thin_end, body_start, thin_width: c2, body_width: c4, mse: e / n as f64 })
+    Some(WidthProfile {
+        tip_end,
+        thin_end,
+        body_start,
+        thin_width: c2,
+        body_width: c4,
+        mse: e / n as f64,
+    })
 }
 
 /// The main-body features of one volume.
@@ -199,7 +253,13 @@ fn along(b: &BoundingBox, tip_at_low_y: bool) -> f64 {
 
 /// Width profile, body axis and start point C2 (and the thin part, where visible) from the
 /// segmentation of a microcannula.
-pub fn body_features(seg: &Segmentation, model: &NeedleModel, distortion: Option<&Distortion>, with_tip: bool, seed: u64) -> Option<BodyFeatures> {
+pub fn body_features(
+    seg: &Segmentation,
+    model: &NeedleModel,
+    distortion: Option<&Distortion>,
+    with_tip: bool,
+    seed: u64,
+) -> Option<BodyFeatures> {
     // One box per B-scan: the widest voted group (the needle's).
     let mut per_scan: Vec<&BoundingBox> = Vec::new();
     for b in &seg.boxes {
@@ -210,13 +270,20 @@ pub fn body_features(seg: &Segmentation, model: &NeedleModel, distortion: Option
         }
     }
     per_scan.sort_by(|a, b| along(a, seg.tip_at_low_y).total_cmp(&along(b, seg.tip_at_low_y)));
-    let samples: Vec<(f64, f64)> = per_scan.iter().map(|b| (along(b, seg.tip_at_low_y), b.width())).collect();
+    let samples: Vec<(f64, f64)> = per_scan
+        .iter()
+        .map(|b| (along(b, seg.tip_at_low_y), b.width()))
+        .collect();
     let profile = fit_width_profile(&samples, with_tip)?;
     let body_diameter_nominal = model.diameter;
     let thin_nominal = model.tip_diameter();
     // Main body boxes: past the body start by a margin of one B-scan.
     let margin = 1.5 * (samples.last()?.0 - samples.first()?.0) / samples.len().max(2) as f64;
-    let body: Vec<BoundingBox> = per_scan.iter().filter(|b| along(b, seg.tip_at_low_y) > profile.body_start + margin).map(|b| (*b).clone()).collect();
+    let body: Vec<BoundingBox> = per_scan
+        .iter()
+        .filter(|b| along(b, seg.tip_at_low_y) > profile.body_start + margin)
+        .map(|b| (*b).clone())
+        .collect();
     let thin: Vec<BoundingBox> = per_scan
         .iter()
         .filter(|b| {
@@ -225,29 +292,60 @@ pub fn body_features(seg: &Segmentation, model: &NeedleModel, distortion: Option
         })
         .map(|b| (*b).clone())
         .collect();
-    let body_axis = needle_axis(&body, body_diameter_nominal, distortion, seg.tip_at_low_y, 0.05e-3, seed)?.line;
+    let body_axis = needle_axis(
+        &body,
+        body_diameter_nominal,
+        distortion,
+        seg.tip_at_low_y,
+        0.05e-3,
+        seed,
+    )?
+    .line;
     let diameter = |boxes: &[BoundingBox]| -> Option<f64> {
         let mut m: Vec<f64> = boxes.iter().map(|b| 2.0 * b.ellipse.semi_minor).collect();
         m.sort_by(f64::total_cmp);
         m.get(m.len() / 2).copied()
     };
     let body_diameter = diameter(&body)?;
-    let thin_axis = needle_axis(&thin, thin_nominal, distortion, seg.tip_at_low_y, 0.05e-3, seed).map(|a| a.line);
+    let thin_axis = needle_axis(
+        &thin,
+        thin_nominal,
+        distortion,
+        seg.tip_at_low_y,
+        0.05e-3,
+        seed,
+    )
+    .map(|a| a.line);
     // C2: the point of l2 at the body-start break (t → y).
-    let y_break = if seg.tip_at_low_y { profile.body_start } else { -profile.body_start };
+    let y_break = if seg.tip_at_low_y {
+        profile.body_start
+    } else {
+        -profile.body_start
+    };
     let dir = body_axis.direction;
     if dir.y.abs() < 1e-3 {
         return None;
     }
     let body_start = body_axis.point + dir * ((y_break - body_axis.point.y) / dir.y);
-    Some(BodyFeatures { profile, body_axis, body_start, body_diameter, thin_axis, thin_diameter: diameter(&thin) })
+    Some(BodyFeatures {
+        profile,
+        body_axis,
+        body_start,
+        body_diameter,
+        thin_axis,
+        thin_diameter: diameter(&thin),
+    })
 }
 
 /// The bevel plane (RANSAC, 0.01 mm) of the tip segment's points: roll and bevel angle
 /// (Eq. 5.5). β is the angle between the plane and the thin axis; the roll is that of the tip's
 /// radial direction, opposite to the plane normal's radial part (the bevel faces away from the
 /// tip side).
-pub fn bevel_from_points(points: &[Vector3<f64>], thin_axis: &Vector3<f64>, seed: u64) -> Option<(f64, f64)> {
+pub fn bevel_from_points(
+    points: &[Vector3<f64>],
+    thin_axis: &Vector3<f64>,
+    seed: u64,
+) -> Option<(f64, f64)> {
     let (plane, mask) = ransac_plane(points, 0.01e-3, 300, seed)?;
     if mask.iter().filter(|m| **m).count() < 10 {
         return None;
@@ -266,10 +364,17 @@ pub fn bevel_from_points(points: &[Vector3<f64>], thin_axis: &Vector3<f64>, seed
 pub fn average(parts: &[NeedleCalibration]) -> Option<NeedleCalibration> {
     let first = parts.first()?;
     let n = parts.len() as f64;
-    let mean3 = |f: &dyn Fn(&NeedleCalibration) -> Vector3<f64>| parts.iter().fold(Vector3::zeros(), |a, p| a + f(p)) / n;
+    let mean3 = |f: &dyn Fn(&NeedleCalibration) -> Vector3<f64>| {
+        parts.iter().fold(Vector3::zeros(), |a, p| a + f(p)) / n
+    };
     let mean1 = |f: &dyn Fn(&NeedleCalibration) -> f64| parts.iter().map(f).sum::<f64>() / n;
     let tip = mean3(&|p| p.tip);
-    let spread = (parts.iter().map(|p| (p.tip - tip).norm_squared()).sum::<f64>() / n).sqrt();
+    let spread = (parts
+        .iter()
+        .map(|p| (p.tip - tip).norm_squared())
+        .sum::<f64>()
+        / n)
+        .sqrt();
     let opt_mean = |f: &dyn Fn(&NeedleCalibration) -> Option<f64>| {
         let v: Vec<f64> = parts.iter().filter_map(f).collect();
         (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
@@ -299,12 +404,23 @@ mod tests {
         let mut s = Vec::new();
         for i in 0..80 {
             let t = i as f64 * 30e-6;
-            let w = if t < 0.6e-3 { 0.235e-3 * t / 0.6e-3 } else if t < 1.5e-3 { 0.235e-3 } else if t < 1.9e-3 { 0.235e-3 + (0.908e-3 - 0.235e-3) * (t - 1.5e-3) / 0.4e-3 } else { 0.908e-3 };
+            let w = if t < 0.6e-3 {
+                0.235e-3 * t / 0.6e-3
+            } else if t < 1.5e-3 {
+                0.235e-3
+            } else if t < 1.9e-3 {
+                0.235e-3 + (0.908e-3 - 0.235e-3) * (t - 1.5e-3) / 0.4e-3
+            } else {
+                0.908e-3
+            };
             s.push((t, w));
         }
         let p = fit_width_profile(&s, true).unwrap();
         assert!((p.tip_end.unwrap() - 0.6e-3).abs() < 5e-6, "{p:?}");
-        assert!((p.thin_end - 1.5e-3).abs() < 5e-6 && (p.body_start - 1.9e-3).abs() < 5e-6, "{p:?}");
+        assert!(
+            (p.thin_end - 1.5e-3).abs() < 5e-6 && (p.body_start - 1.9e-3).abs() < 5e-6,
+            "{p:?}"
+        );
         let tail: Vec<_> = s.iter().copied().filter(|x| x.0 > 0.9e-3).collect();
         let q = fit_width_profile(&tail, false).unwrap();
         assert!((q.body_start - 1.9e-3).abs() < 5e-6, "{q:?}");
@@ -312,7 +428,20 @@ mod tests {
 
     #[test]
     fn eq_5_7_moves_the_tip_with_the_body() {
-        let cal = NeedleCalibration { needle: "m".into(), body_axis: Vector3::new(0.0, -1.0, 0.2).normalize(), body_start: Vector3::new(1e-3, 3e-3, 0.5e-3), body_diameter: 0.9e-3, thin_axis: Vector3::new(0.0, -1.0, 0.2).normalize(), thin_diameter: 0.235e-3, bevel_roll: None, bevel_angle: None, tip: Vector3::new(1e-3, 0.0, 1.1e-3), roll: 0.0, volumes: 1, tip_spread: 0.0 };
+        let cal = NeedleCalibration {
+            needle: "m".into(),
+            body_axis: Vector3::new(0.0, -1.0, 0.2).normalize(),
+            body_start: Vector3::new(1e-3, 3e-3, 0.5e-3),
+            body_diameter: 0.9e-3,
+            thin_axis: Vector3::new(0.0, -1.0, 0.2).normalize(),
+            thin_diameter: 0.235e-3,
+            bevel_roll: None,
+            bevel_angle: None,
+            tip: Vector3::new(1e-3, 0.0, 1.1e-3),
+            roll: 0.0,
+            volumes: 1,
+            tip_spread: 0.0,
+        };
         // Advance by 100 µm along the axis: the tip follows.
         let adv = cal.body_axis * 100e-6;
         let t = cal.tip_from_body(&cal.body_axis, &(cal.body_start + adv));
@@ -322,6 +451,9 @@ mod tests {
         assert_eq!(NeedleCalibration::load(&dir).unwrap(), cal);
         std::fs::write(&dir, "{").unwrap();
         let err = NeedleCalibration::load(&dir).unwrap_err().to_string();
-        assert!(err.contains("perception_cal_test.json") && err.contains("not a needle calibration"), "{err}");
+        assert!(
+            err.contains("perception_cal_test.json") && err.contains("not a needle calibration"),
+            "{err}"
+        );
     }
 }

@@ -18,8 +18,8 @@ pub mod surface;
 pub mod synthetic;
 pub mod volume;
 
+pub use calibration::NeedleCalibration;
 pub use estimate::{EstimatorKind, PerceptionResult, Rejection};
+pub use localize::{calibrate_needle, localize, Localization, LocalizeOptions, StageTimings};
 pub use needle::{NeedleKind, NeedleModel};
 pub use volume::{Distortion, GroundTruth, Volume, VolumeMeta};
-pub use calibration::NeedleCalibration;
-pub use localize::{calibrate_needle, localize, Localization, LocalizeOptions, StageTimings};

@@ -43,7 +43,18 @@ pub struct LocalizeOptions {
 
 impl Default for LocalizeOptions {
     fn default() -> Self {
-        Self { segmentation: None, axis_threshold: 0.05e-3, pose: PoseOptions::default(), surface: SurfaceOptions::default(), gates: QualityGates::default(), min_needle_boxes: 5, tissue_contact_margin: 15e-6, rpe: true, volume_seq: 0, seed: 0x5EED }
+        Self {
+            segmentation: None,
+            axis_threshold: 0.05e-3,
+            pose: PoseOptions::default(),
+            surface: SurfaceOptions::default(),
+            gates: QualityGates::default(),
+            min_needle_boxes: 5,
+            tissue_contact_margin: 15e-6,
+            rpe: true,
+            volume_seq: 0,
+            seed: 0x5EED,
+        }
     }
 }
 
@@ -81,27 +92,44 @@ fn ms(since: Instant) -> f64 {
 }
 
 fn segmentation_options(model: &NeedleModel, options: &LocalizeOptions) -> SegmentationOptions {
-    options.segmentation.clone().unwrap_or_else(|| SegmentationOptions::for_needle(model.diameter, model.tip_diameter()))
+    options
+        .segmentation
+        .clone()
+        .unwrap_or_else(|| SegmentationOptions::for_needle(model.diameter, model.tip_diameter()))
 }
 
 fn check_volume(volume: &Volume) -> Result<(), Rejection> {
     let [nx, ny, nz] = volume.dims;
     if nx < 16 || ny < 4 || nz < 32 || volume.data.len() != nx * ny * nz {
-        return Err(Rejection::Other(format!("volume of {nx}×{ny}×{nz} with {} bytes cannot be processed", volume.data.len())));
+        return Err(Rejection::Other(format!(
+            "volume of {nx}×{ny}×{nz} with {} bytes cannot be processed",
+            volume.data.len()
+        )));
     }
     if !volume.voxel_size.iter().all(|v| v.is_finite() && *v > 0.0) {
-        return Err(Rejection::Other(format!("invalid voxel size {:?}", volume.voxel_size)));
+        return Err(Rejection::Other(format!(
+            "invalid voxel size {:?}",
+            volume.voxel_size
+        )));
     }
     Ok(())
 }
 
 /// Stages shared by [`localize`] and [`calibrate_needle`]: checks, gates, segmentation.
-fn front_end(volume: &Volume, model: &NeedleModel, options: &LocalizeOptions, t: &mut StageTimings) -> Result<(Segmentation, QualityReport), (Rejection, Option<QualityReport>)> {
+fn front_end(
+    volume: &Volume,
+    model: &NeedleModel,
+    options: &LocalizeOptions,
+    t: &mut StageTimings,
+) -> Result<(Segmentation, QualityReport), (Rejection, Option<QualityReport>)> {
     check_volume(volume).map_err(|r| (r, None))?;
     let seg_opts = segmentation_options(model, options);
     let t0 = Instant::now();
     let nz = volume.dims[2];
-    let stats: Vec<BscanStats> = (0..volume.dims[1]).into_par_iter().map(|y| bscan_stats(volume.bscan(y), nz, &seg_opts)).collect();
+    let stats: Vec<BscanStats> = (0..volume.dims[1])
+        .into_par_iter()
+        .map(|y| bscan_stats(volume.bscan(y), nz, &seg_opts))
+        .collect();
     let report = assess(&stats);
     t.quality_ms = ms(t0);
     gate(&report, &options.gates).map_err(|r| (r, Some(report)))?;
@@ -118,22 +146,34 @@ fn front_end(volume: &Volume, model: &NeedleModel, options: &LocalizeOptions, t:
 /// `calibration` is a needle calibration made above the retina (needed for a microcannula whose
 /// tip is in the tissue). `produced_at` is set to the acquisition end; the caller stamps its own
 /// clock over it.
-pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&NeedleCalibration>, options: &LocalizeOptions) -> Localization {
+pub fn localize(
+    volume: &Volume,
+    model: &NeedleModel,
+    calibration: Option<&NeedleCalibration>,
+    options: &LocalizeOptions,
+) -> Localization {
     let start = Instant::now();
     let mut timings = StageTimings::default();
     let acquired_at = volume.meta.acquired_at + volume.meta.acquisition_time;
-    let reject = |reason: Rejection, timings: StageTimings, quality: Option<QualityReport>| Localization {
-        result: PerceptionResult::rejected(options.volume_seq, acquired_at, acquired_at, reason, EstimatorKind::Image),
-        timings,
-        quality,
-        visual_tip: None,
-        axis: None,
-        pose: None,
-        in_tissue: false,
-        from_calibration: false,
-        needle_points: 0,
-        retina_points: 0,
-    };
+    let reject =
+        |reason: Rejection, timings: StageTimings, quality: Option<QualityReport>| Localization {
+            result: PerceptionResult::rejected(
+                options.volume_seq,
+                acquired_at,
+                acquired_at,
+                reason,
+                EstimatorKind::Image,
+            ),
+            timings,
+            quality,
+            visual_tip: None,
+            axis: None,
+            pose: None,
+            in_tissue: false,
+            from_calibration: false,
+            needle_points: 0,
+            retina_points: 0,
+        };
     let (seg, quality) = match front_end(volume, model, options, &mut timings) {
         Ok(v) => v,
         Err((reason, quality)) => {
@@ -143,7 +183,10 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     };
     let distortion = volume.meta.distortion.as_ref();
     let visual_tip = seg.visual_tip.unwrap_or_default();
-    let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
+    let extent = [
+        volume.dims[0] as f64 * volume.voxel_size[0],
+        volume.dims[1] as f64 * volume.voxel_size[1],
+    ];
 
     // Retinal surface (independent of the pose).
     let t_s = Instant::now();
@@ -156,33 +199,74 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     // Axis: the thin part of a microcannula, the whole needle otherwise.
     let t_a = Instant::now();
     let is_cannula = model.kind == NeedleKind::Microcannula;
-    let features = if is_cannula { body_features(&seg, model, distortion, true, options.seed).or_else(|| body_features(&seg, model, distortion, false, options.seed)) } else { None };
-    let axis = if is_cannula {
-        features.as_ref().and_then(|f| f.thin_axis).map(|line| AxisEstimate { line, centres: Vec::new(), inliers: Vec::new(), rms: 0.0 })
+    let features = if is_cannula {
+        body_features(&seg, model, distortion, true, options.seed)
+            .or_else(|| body_features(&seg, model, distortion, false, options.seed))
     } else {
-        needle_axis(&seg.boxes, model.diameter, distortion, seg.tip_at_low_y, options.axis_threshold, options.seed)
+        None
+    };
+    let axis = if is_cannula {
+        features
+            .as_ref()
+            .and_then(|f| f.thin_axis)
+            .map(|line| AxisEstimate {
+                line,
+                centres: Vec::new(),
+                inliers: Vec::new(),
+                rms: 0.0,
+            })
+    } else {
+        needle_axis(
+            &seg.boxes,
+            model.diameter,
+            distortion,
+            seg.tip_at_low_y,
+            options.axis_threshold,
+            options.seed,
+        )
     };
     timings.axis_ms = ms(t_a);
 
     let t_p = Instant::now();
     let needle_pts: Vec<Vector3<f64>> = seg.needle.iter().map(|p| p.position).collect();
-    let pose = axis.as_ref().and_then(|a| estimate_pose(&needle_pts, &a.line, &visual_tip, model, &options.pose));
+    let pose = axis
+        .as_ref()
+        .and_then(|a| estimate_pose(&needle_pts, &a.line, &visual_tip, model, &options.pose));
     timings.pose_ms = ms(t_p);
 
     let margin = options.tissue_contact_margin;
     let pose_depth = pose.as_ref().and_then(|p| ilm.depth_of(&p.pose.tip, k));
-    let in_tissue = seg.merged_with_retina || visual_depth.is_some_and(|d| d > -margin) || pose_depth.is_some_and(|d| d > -margin) || (is_cannula && axis.is_none());
+    let in_tissue = seg.merged_with_retina
+        || visual_depth.is_some_and(|d| d > -margin)
+        || pose_depth.is_some_and(|d| d > -margin)
+        || (is_cannula && axis.is_none());
 
     let mut from_calibration = false;
     let tip_and_axis: Result<(Vector3<f64>, Vector3<f64>, f64, f64), Rejection> = if !in_tissue {
         match &pose {
             // The CAD tip must stay near the visual tip (within a needle diameter plus a B-scan).
-            Some(p) if (p.pose.tip - visual_tip).norm() > model.tip_diameter() + 2.0 * volume.voxel_size[1] => Err(Rejection::Other("needle pose inconsistent with the visual tip".into())),
-            Some(p) => Ok((p.pose.tip, p.pose.axis, p.pose.roll, (-(p.rms / 8e-6).powi(2)).exp())),
+            Some(p)
+                if (p.pose.tip - visual_tip).norm()
+                    > model.tip_diameter() + 2.0 * volume.voxel_size[1] =>
+            {
+                Err(Rejection::Other(
+                    "needle pose inconsistent with the visual tip".into(),
+                ))
+            }
+            Some(p) => Ok((
+                p.pose.tip,
+                p.pose.axis,
+                p.pose.roll,
+                (-(p.rms / 8e-6).powi(2)).exp(),
+            )),
             None => Err(Rejection::Other("needle pose did not converge".into())),
         }
     } else {
-        match (model.kind, calibration, body_features(&seg, model, distortion, false, options.seed)) {
+        match (
+            model.kind,
+            calibration,
+            body_features(&seg, model, distortion, false, options.seed),
+        ) {
             (NeedleKind::Microcannula, Some(cal), Some(f)) => {
                 from_calibration = true;
                 let tip = cal.tip_from_body(&f.body_axis.direction, &f.body_start);
@@ -209,7 +293,11 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     };
     let Some(ilm_z) = ilm.z_at(tip.x, tip.y, k) else {
         timings.total_ms = ms(start);
-        return reject(Rejection::Other("no retinal surface under the tip".into()), timings, Some(quality));
+        return reject(
+            Rejection::Other("no retinal surface under the tip".into()),
+            timings,
+            Some(quality),
+        );
     };
     let depth = Some(tip.z - ilm_z);
     let ilm_z = Some(ilm_z);
@@ -226,11 +314,28 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     timings.rpe_ms = ms(t_r);
 
     let box_conf = (seg.boxes.len() as f64 / 20.0).min(1.0);
-    let surface_conf = if depth.is_some() { ilm.coverage().clamp(0.0, 1.0).sqrt() } else { 0.0 };
+    let surface_conf = if depth.is_some() {
+        ilm.coverage().clamp(0.0, 1.0).sqrt()
+    } else {
+        0.0
+    };
     let confidence = (fit_conf * box_conf * surface_conf).clamp(0.0, 1.0);
     timings.total_ms = ms(start);
     Localization {
-        result: PerceptionResult { volume_seq: options.volume_seq, acquired_at, produced_at: acquired_at, tip: Some(tip), axis: Some(axis_dir), roll: Some(roll), depth, rpe_margin, ilm_z_at_tip: ilm_z, confidence, rejected: None, source: EstimatorKind::Image },
+        result: PerceptionResult {
+            volume_seq: options.volume_seq,
+            acquired_at,
+            produced_at: acquired_at,
+            tip: Some(tip),
+            axis: Some(axis_dir),
+            roll: Some(roll),
+            depth,
+            rpe_margin,
+            ilm_z_at_tip: ilm_z,
+            confidence,
+            rejected: None,
+            source: EstimatorKind::Image,
+        },
         timings,
         quality: Some(quality),
         visual_tip: seg.visual_tip,
@@ -245,9 +350,16 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
 
 /// Calibrate a microcannula above the retina from several volumes of it (thesis: 5), averaging
 /// the per-volume results (Ch. 5, Eq. 5.2–5.6).
-pub fn calibrate_needle(volumes: &[Volume], model: &NeedleModel, options: &LocalizeOptions) -> Result<NeedleCalibration, Rejection> {
+pub fn calibrate_needle(
+    volumes: &[Volume],
+    model: &NeedleModel,
+    options: &LocalizeOptions,
+) -> Result<NeedleCalibration, Rejection> {
     if model.kind != NeedleKind::Microcannula {
-        return Err(Rejection::Other(format!("needle `{}` has no body/thin-part feature to calibrate (Ch. 5 needs a microcannula)", model.name)));
+        return Err(Rejection::Other(format!(
+            "needle `{}` has no body/thin-part feature to calibrate (Ch. 5 needs a microcannula)",
+            model.name
+        )));
     }
     let mut parts = Vec::new();
     let mut last_err = Rejection::NeedleAbsent;
@@ -280,7 +392,11 @@ pub fn calibrate_needle(volumes: &[Volume], model: &NeedleModel, options: &Local
             .needle
             .iter()
             .filter(|p| {
-                let t = if seg.tip_at_low_y { p.position.y } else { -p.position.y };
+                let t = if seg.tip_at_low_y {
+                    p.position.y
+                } else {
+                    -p.position.y
+                };
                 t < tip_end
             })
             .map(|p| p.position)
@@ -327,7 +443,13 @@ mod tests {
             let tip_err = (r.tip.unwrap() - truth.tip).norm();
             let depth_err = (r.depth.unwrap() - truth.depth).abs();
             let rpe_err = (r.rpe_margin.unwrap() - truth.rpe_margin).abs();
-            let angle = r.axis.unwrap().dot(&truth.axis).clamp(-1.0, 1.0).acos().to_degrees();
+            let angle = r
+                .axis
+                .unwrap()
+                .dot(&truth.axis)
+                .clamp(-1.0, 1.0)
+                .acos()
+                .to_degrees();
             println!("seed {seed}: tip {:.1} µm, depth {:.1} µm, rpe {:.1} µm, axis {:.3}°, conf {:.2}, {:?}", tip_err * 1e6, depth_err * 1e6, rpe_err * 1e6, angle, r.confidence, l.timings);
             assert!(tip_err < 10e-6 && depth_err < 10e-6 && rpe_err < 10e-6 && angle < 0.5);
             assert!(r.confidence > 0.3);
@@ -350,21 +472,49 @@ mod tests {
     fn rejections() {
         let base = Scene::needle_above_retina([512, 32, 512], 9);
         let opts = LocalizeOptions::default();
-        let blank = Scene { background: Background::Empty, needle: None, ..base.clone() }.render().0;
-        assert_eq!(localize(&blank, &model(), None, &opts).result.rejected, Some(Rejection::Blank));
+        let blank = Scene {
+            background: Background::Empty,
+            needle: None,
+            ..base.clone()
+        }
+        .render()
+        .0;
+        assert_eq!(
+            localize(&blank, &model(), None, &opts).result.rejected,
+            Some(Rejection::Blank)
+        );
         let mut saturated = base.render().0;
         saturated.data.iter_mut().for_each(|v| *v = 255);
-        assert_eq!(localize(&saturated, &model(), None, &opts).result.rejected, Some(Rejection::Saturated));
-        let noisy = Scene { noise_sigma: 40.0, ..base.clone() }.render().0;
-        assert_eq!(localize(&noisy, &model(), None, &opts).result.rejected, Some(Rejection::TooNoisy));
-        let absent = Scene { needle: None, ..base.clone() }.render().0;
+        assert_eq!(
+            localize(&saturated, &model(), None, &opts).result.rejected,
+            Some(Rejection::Saturated)
+        );
+        let noisy = Scene {
+            noise_sigma: 40.0,
+            ..base.clone()
+        }
+        .render()
+        .0;
+        assert_eq!(
+            localize(&noisy, &model(), None, &opts).result.rejected,
+            Some(Rejection::TooNoisy)
+        );
+        let absent = Scene {
+            needle: None,
+            ..base.clone()
+        }
+        .render()
+        .0;
         let l = localize(&absent, &model(), None, &opts);
         assert_eq!(l.result.rejected, Some(Rejection::NeedleAbsent));
         assert_eq!(l.result.confidence, 0.0);
         assert!(l.result.tip.is_none() && l.result.depth.is_none());
         let mut truncated = base.render().0;
         truncated.data.truncate(100);
-        assert!(matches!(localize(&truncated, &model(), None, &opts).result.rejected, Some(Rejection::Other(_))));
+        assert!(matches!(
+            localize(&truncated, &model(), None, &opts).result.rejected,
+            Some(Rejection::Other(_))
+        ));
     }
 
     #[test]
@@ -372,10 +522,21 @@ mod tests {
         let mut scene = Scene::needle_above_retina([512, 96, 512], 12);
         let (m, pose) = scene.needle.clone().unwrap();
         let ilm = scene.ilm_z(pose.tip.x, pose.tip.y).unwrap();
-        scene.needle = Some((m, NeedlePose { tip: Vector3::new(pose.tip.x, pose.tip.y, ilm + 100e-6), ..pose }));
+        scene.needle = Some((
+            m,
+            NeedlePose {
+                tip: Vector3::new(pose.tip.x, pose.tip.y, ilm + 100e-6),
+                ..pose
+            },
+        ));
         let (volume, _) = scene.render();
         let l = localize(&volume, &model(), None, &LocalizeOptions::default());
-        assert_eq!(l.result.rejected, Some(Rejection::TipUndetermined), "{:?}", l.result);
+        assert_eq!(
+            l.result.rejected,
+            Some(Rejection::TipUndetermined),
+            "{:?}",
+            l.result
+        );
         assert!(l.result.tip.is_none() && l.result.depth.is_none() && l.result.confidence == 0.0);
     }
 }

@@ -15,6 +15,7 @@ use crate::geometry::fit_plane;
 use crate::volume::Volume;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::Vector3;
+use rayon::prelude::*;
 use spade::{DelaunayTriangulation, HasPosition, Point2, Triangulation};
 use std::num::NonZeroUsize;
 
@@ -37,7 +38,15 @@ pub struct SurfaceOptions {
 
 impl Default for SurfaceOptions {
     fn default() -> Self {
-        Self { cell: 40e-6, outlier_k: 8, outlier_alpha: 2.5, tangent_k: 20, rpe_min_depth: 120e-6, rpe_max_depth: 500e-6, rpe_column_stride: 8 }
+        Self {
+            cell: 40e-6,
+            outlier_k: 8,
+            outlier_alpha: 2.5,
+            tangent_k: 20,
+            rpe_min_depth: 120e-6,
+            rpe_max_depth: 500e-6,
+            rpe_column_stride: 8,
+        }
     }
 }
 
@@ -56,7 +65,12 @@ pub struct SurfaceGrid {
 
 impl std::fmt::Debug for SurfaceGrid {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SurfaceGrid").field("cell", &self.cell).field("nx", &self.nx).field("ny", &self.ny).field("coverage", &self.coverage()).finish()
+        f.debug_struct("SurfaceGrid")
+            .field("cell", &self.cell)
+            .field("nx", &self.nx)
+            .field("ny", &self.ny)
+            .field("coverage", &self.coverage())
+            .finish()
     }
 }
 
@@ -94,7 +108,11 @@ impl SurfaceGrid {
             }
             b.sort_by(f64::total_cmp);
             let (ix, iy) = (i % nx, i / nx);
-            samples.push([(ix as f64 + 0.5) * opts.cell, (iy as f64 + 0.5) * opts.cell, b[b.len() / 2]]);
+            samples.push([
+                (ix as f64 + 0.5) * opts.cell,
+                (iy as f64 + 0.5) * opts.cell,
+                b[b.len() / 2],
+            ]);
             cell_of.push(i);
         }
         // Statistical outlier removal.
@@ -111,12 +129,21 @@ impl SurfaceGrid {
         }
         // Natural-neighbour filling of the gaps (needle shadow, outliers).
         if kept.len() >= 3 {
-            let verts: Vec<Sample> = kept.iter().map(|s| Sample { pos: Point2::new(s[0], s[1]), z: s[2] }).collect();
+            let verts: Vec<Sample> = kept
+                .iter()
+                .map(|s| Sample {
+                    pos: Point2::new(s[0], s[1]),
+                    z: s[2],
+                })
+                .collect();
             if let Ok(tri) = DelaunayTriangulation::<Sample>::bulk_load(verts) {
                 let nn = tri.natural_neighbor();
                 for i in 0..nx * ny {
                     if !measured[i] {
-                        let p = Point2::new(((i % nx) as f64 + 0.5) * opts.cell, ((i / nx) as f64 + 0.5) * opts.cell);
+                        let p = Point2::new(
+                            ((i % nx) as f64 + 0.5) * opts.cell,
+                            ((i / nx) as f64 + 0.5) * opts.cell,
+                        );
                         if let Some(v) = nn.interpolate(|v| v.data().z, p) {
                             z[i] = v;
                         }
@@ -124,10 +151,31 @@ impl SurfaceGrid {
                 }
             }
         }
-        let all: Vec<[f64; 3]> = (0..nx * ny).filter(|&i| z[i].is_finite()).map(|i| [((i % nx) as f64 + 0.5) * opts.cell, ((i / nx) as f64 + 0.5) * opts.cell, z[i]]).collect();
+        let all: Vec<[f64; 3]> = (0..nx * ny)
+            .filter(|&i| z[i].is_finite())
+            .map(|i| {
+                [
+                    ((i % nx) as f64 + 0.5) * opts.cell,
+                    ((i / nx) as f64 + 0.5) * opts.cell,
+                    z[i],
+                ]
+            })
+            .collect();
         let xy: Vec<[f64; 2]> = all.iter().map(|s| [s[0], s[1]]).collect();
-        let tree_xy = if xy.is_empty() { None } else { ImmutableKdTree::<f64, 2>::new_from_slice(&xy).ok() };
-        Self { cell: opts.cell, nx, ny, z, measured, samples: all, tree_xy }
+        let tree_xy = if xy.is_empty() {
+            None
+        } else {
+            ImmutableKdTree::<f64, 2>::new_from_slice(&xy).ok()
+        };
+        Self {
+            cell: opts.cell,
+            nx,
+            ny,
+            z,
+            measured,
+            samples: all,
+            tree_xy,
+        }
     }
 
     /// Fraction of cells measured (not interpolated).
@@ -140,11 +188,24 @@ impl SurfaceGrid {
     pub fn tangent_plane(&self, x: f64, y: f64, k: usize) -> Option<(Vector3<f64>, Vector3<f64>)> {
         let tree = self.tree_xy.as_ref()?;
         let k = NonZeroUsize::new(k.max(3))?;
-        let nn = tree.query(&[x, y]).nearest_n::<SquaredEuclidean<f64>>(k).execute();
-        let pts: Vec<Vector3<f64>> = nn.iter().map(|n| { let s = self.samples[n.item as usize]; Vector3::new(s[0], s[1], s[2]) }).collect();
+        let nn = tree
+            .query(&[x, y])
+            .nearest_n::<SquaredEuclidean<f64>>(k)
+            .execute();
+        let pts: Vec<Vector3<f64>> = nn
+            .iter()
+            .map(|n| {
+                let s = self.samples[n.item as usize];
+                Vector3::new(s[0], s[1], s[2])
+            })
+            .collect();
         let plane = fit_plane(&pts)?;
         let centroid = pts.iter().fold(Vector3::zeros(), |a, p| a + p) / pts.len() as f64;
-        let normal = if plane.normal.z < 0.0 { -plane.normal } else { plane.normal };
+        let normal = if plane.normal.z < 0.0 {
+            -plane.normal
+        } else {
+            plane.normal
+        };
         if normal.z < 0.2 {
             return None;
         }
@@ -174,10 +235,16 @@ fn statistical_inliers(samples: &[[f64; 3]], k: usize, alpha: f64) -> Vec<bool> 
     let Some(kq) = NonZeroUsize::new(k + 1) else {
         return vec![true; samples.len()];
     };
-    let mean_d: Vec<f64> = samples.iter().map(|s| {
-        let nn = tree.query(s).nearest_n::<SquaredEuclidean<f64>>(kq).execute();
-        nn.iter().skip(1).map(|n| n.distance.sqrt()).sum::<f64>() / k as f64
-    }).collect();
+    let mean_d: Vec<f64> = samples
+        .par_iter()
+        .map(|s| {
+            let nn = tree
+                .query(s)
+                .nearest_n::<SquaredEuclidean<f64>>(kq)
+                .execute();
+            nn.iter().skip(1).map(|n| n.distance.sqrt()).sum::<f64>() / k as f64
+        })
+        .collect();
     let mu = mean_d.iter().sum::<f64>() / mean_d.len() as f64;
     let sigma = (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / mean_d.len() as f64).sqrt();
     mean_d.iter().map(|d| *d <= mu + alpha * sigma).collect()
@@ -187,62 +254,87 @@ fn statistical_inliers(samples: &[[f64; 3]], k: usize, alpha: f64) -> Vec<bool> 
 /// average) between `rpe_min_depth` and `rpe_max_depth` below the ILM, its top edge at half
 /// height between the peak and the darkest level just above it. `ilm` gives the ILM z (m) at a
 /// raw (x, y). Only bands brighter than `min_level` count (none in the needle's shadow).
-pub fn rpe_points(volume: &Volume, ilm: &SurfaceGrid, opts: &SurfaceOptions, min_level: f64) -> Vec<Vector3<f64>> {
+pub fn rpe_points(
+    volume: &Volume,
+    ilm: &SurfaceGrid,
+    opts: &SurfaceOptions,
+    min_level: f64,
+) -> Vec<Vector3<f64>> {
     let [nx, ny, nz] = volume.dims;
     let [sx, sy, sz] = volume.voxel_size;
-    let mut out = Vec::new();
     let stride = opts.rpe_column_stride.max(1);
-    let mut smooth: Vec<f64> = Vec::with_capacity(nz);
-    for y in 0..ny {
-        for x in (0..nx).step_by(stride) {
-            let (px, py) = (x as f64 * sx, y as f64 * sy);
-            let ci = ((px / ilm.cell) as usize).min(ilm.nx - 1) + ((py / ilm.cell) as usize).min(ilm.ny - 1) * ilm.nx;
-            let Some(z_ilm) = ilm.z.get(ci).copied().filter(|z| z.is_finite()) else { continue };
-            let lo = ((z_ilm + opts.rpe_min_depth) / sz).max(2.0) as usize;
-            let hi = (((z_ilm + opts.rpe_max_depth) / sz) as usize).min(nz.saturating_sub(3));
-            if lo >= hi {
-                continue;
-            }
-            let col = &volume.data[volume.index(x, y, 0)..volume.index(x, y, 0) + nz];
-            // 5-voxel box average by a running sum over [lo − 2, hi + 2).
-            smooth.clear();
-            let mut sum: u32 = col[lo - 2..lo + 3].iter().map(|&v| v as u32).sum();
-            smooth.push(sum as f64 / 5.0);
-            for k in lo + 1..hi {
-                sum = sum + col[k + 2] as u32 - col[k - 3] as u32;
-                smooth.push(sum as f64 / 5.0);
-            }
-            let (mut best_i, mut best_v) = (0usize, f64::MIN);
-            for (i, &v) in smooth.iter().enumerate() {
-                if v > best_v {
-                    best_v = v;
-                    best_i = i;
+    let per_bscan: Vec<Vec<Vector3<f64>>> = (0..ny)
+        .into_par_iter()
+        .map(|y| {
+            let mut out = Vec::new();
+            let mut smooth: Vec<f64> = Vec::with_capacity(nz);
+            {
+                for x in (0..nx).step_by(stride) {
+                    let (px, py) = (x as f64 * sx, y as f64 * sy);
+                    let ci = ((px / ilm.cell) as usize).min(ilm.nx - 1)
+                        + ((py / ilm.cell) as usize).min(ilm.ny - 1) * ilm.nx;
+                    let Some(z_ilm) = ilm.z.get(ci).copied().filter(|z| z.is_finite()) else {
+                        continue;
+                    };
+                    let lo = ((z_ilm + opts.rpe_min_depth) / sz).max(2.0) as usize;
+                    let hi =
+                        (((z_ilm + opts.rpe_max_depth) / sz) as usize).min(nz.saturating_sub(3));
+                    if lo >= hi {
+                        continue;
+                    }
+                    let col = &volume.data[volume.index(x, y, 0)..volume.index(x, y, 0) + nz];
+                    // 5-voxel box average by a running sum over [lo − 2, hi + 2).
+                    smooth.clear();
+                    let mut sum: u32 = col[lo - 2..lo + 3].iter().map(|&v| v as u32).sum();
+                    smooth.push(sum as f64 / 5.0);
+                    for k in lo + 1..hi {
+                        sum = sum + col[k + 2] as u32 - col[k - 3] as u32;
+                        smooth.push(sum as f64 / 5.0);
+                    }
+                    let (mut best_i, mut best_v) = (0usize, f64::MIN);
+                    for (i, &v) in smooth.iter().enumerate() {
+                        if v > best_v {
+                            best_v = v;
+                            best_i = i;
+                        }
+                    }
+                    if best_v < min_level {
+                        continue;
+                    }
+                    let reach = (30e-6 / sz) as usize;
+                    let above = smooth[best_i.saturating_sub(reach)..best_i]
+                        .iter()
+                        .copied()
+                        .fold(best_v, f64::min);
+                    let half = 0.5 * (best_v + above);
+                    let mut i = best_i;
+                    while i > 0 && smooth[i - 1] >= half {
+                        i -= 1;
+                    }
+                    if i == 0 {
+                        continue;
+                    }
+                    let (a, b) = (smooth[i - 1], smooth[i]);
+                    let frac = if b > a {
+                        ((half - a) / (b - a)).clamp(0.0, 1.0)
+                    } else {
+                        0.5
+                    };
+                    let k = lo + i;
+                    // The box average spreads an edge by ±2 voxels symmetrically; the half-height
+                    // crossing of the averaged profile stays at the edge.
+                    let zr = (k as f64 - 1.0 + frac) * sz;
+                    let raw = Vector3::new(px, py, zr);
+                    out.push(match &volume.meta.distortion {
+                        Some(d) => distortion::correct(d, &raw),
+                        None => raw,
+                    });
                 }
             }
-            if best_v < min_level {
-                continue;
-            }
-            let reach = (30e-6 / sz) as usize;
-            let above = smooth[best_i.saturating_sub(reach)..best_i].iter().copied().fold(best_v, f64::min);
-            let half = 0.5 * (best_v + above);
-            let mut i = best_i;
-            while i > 0 && smooth[i - 1] >= half {
-                i -= 1;
-            }
-            if i == 0 {
-                continue;
-            }
-            let (a, b) = (smooth[i - 1], smooth[i]);
-            let frac = if b > a { ((half - a) / (b - a)).clamp(0.0, 1.0) } else { 0.5 };
-            let k = lo + i;
-            // The box average spreads an edge by ±2 voxels symmetrically; the half-height
-            // crossing of the averaged profile stays at the edge.
-            let zr = (k as f64 - 1.0 + frac) * sz;
-            let raw = Vector3::new(px, py, zr);
-            out.push(match &volume.meta.distortion { Some(d) => distortion::correct(d, &raw), None => raw });
-        }
-    }
-    out
+            out
+        })
+        .collect();
+    per_bscan.into_iter().flatten().collect()
 }
 
 #[cfg(test)]
@@ -257,7 +349,9 @@ mod tests {
         let (volume, truth) = scene.render();
         let truth = truth.unwrap();
         let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
-        let stats: Vec<_> = (0..96).map(|y| bscan_stats(volume.bscan(y), 512, &opts)).collect();
+        let stats: Vec<_> = (0..96)
+            .map(|y| bscan_stats(volume.bscan(y), 512, &opts))
+            .collect();
         let seg = segment(&volume, &stats, &opts);
         let pts: Vec<_> = seg.retina.iter().map(|p| p.position).collect();
         let sopts = SurfaceOptions::default();
@@ -274,7 +368,8 @@ mod tests {
         for i in 1..14 {
             for j in 1..14 {
                 let (x, y) = (i as f64 * 0.2e-3, j as f64 * 0.2e-3);
-                worst = worst.max((grid.z_at(x, y, 20).unwrap() - scene.ilm_z(x, y).unwrap()).abs());
+                worst =
+                    worst.max((grid.z_at(x, y, 20).unwrap() - scene.ilm_z(x, y).unwrap()).abs());
             }
         }
         assert!(worst < 8e-6, "worst ILM error {} µm", worst * 1e6);
@@ -282,6 +377,11 @@ mod tests {
         let rgrid = SurfaceGrid::reconstruct(&rpe, [3e-3, 3e-3], &sopts);
         let rz = rgrid.z_at(truth.tip.x, truth.tip.y, 20).unwrap();
         let margin = rz - truth.tip.z;
-        assert!((margin - truth.rpe_margin).abs() < 8e-6, "RPE margin {} vs {} µm", margin * 1e6, truth.rpe_margin * 1e6);
+        assert!(
+            (margin - truth.rpe_margin).abs() < 8e-6,
+            "RPE margin {} vs {} µm",
+            margin * 1e6,
+            truth.rpe_margin * 1e6
+        );
     }
 }
