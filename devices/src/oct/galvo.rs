@@ -60,6 +60,14 @@ impl GalvoDistortion {
         Self { params }
     }
 
+    /// Table 4.1 was calibrated on the 3 × 3 mm field; for another field keep the pivots at the
+    /// same place relative to the field centre (the galvanometers do not move when the range
+    /// changes, the field grows about its centre).
+    pub fn thesis_for_field(scan_range: [f64; 3]) -> Self {
+        let p = Distortion::THESIS;
+        Self { params: Distortion { x_c: p.x_c + (scan_range[0] - 3e-3) / 2.0, y_c: p.y_c + (scan_range[1] - 3e-3) / 2.0, ..p } }
+    }
+
     /// Eq. 4.1: true position of the raw voxel position `raw` (frame O, metres). This is the
     /// distortion *correction* a perception stage applies.
     pub fn true_from_raw(&self, raw: &Vector3<f64>) -> Vector3<f64> {

@@ -49,8 +49,6 @@ pub enum OctError {
     NonFinite { what: &'static str },
     #[error("needle axis must be a non-zero finite vector")]
     ZeroNeedleAxis,
-    #[error("the A-scan ray never reaches the retina (target outside the eye or scanner pointing away)")]
-    RetinaNotInView,
 }
 
 /// Range check shared by the configuration types of this module.

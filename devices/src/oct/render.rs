@@ -165,7 +165,8 @@ pub fn render(eye: &EyeModel, needle: &NeedleModel, needle_state: Option<&Needle
         match geometry.and_then(|g| g.first_hit(&o, &d, -LOOK_ABOVE, range_z)) {
             Some(hit) => {
                 apply_needle(app, &hit, &d, bounds.ilm, dz, range_z, diffuse, specular);
-                1
+                // Seen directly or as its mirror ghost (a needle high above only shadows).
+                u32::from(hit.t > -range_z)
             }
             None => 0,
         }

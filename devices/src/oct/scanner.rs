@@ -1,7 +1,7 @@
 //! The OCT engine's scan configuration (SPEC §3): dimensions, scan range, A-scan rate and the pose
 //! `T_WO` of the volume frame O in the eye frame W.
 
-use super::{check_range, OctError};
+use super::{check_range, GalvoDistortion, OctError};
 use crate::eye::EyeModel;
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
@@ -64,6 +64,9 @@ impl OctScanner {
         let [nx, ny, nz] = self.dims;
         if nx < 4 || ny < 1 || nz < 16 || nx > 4096 || ny > 4096 || nz > 4096 {
             return Err(OctError::InvalidDims { dims: self.dims, reason: "need 4..=4096 A-scans, 1..=4096 B-scans, 16..=4096 pixels per A-scan".into() });
+        }
+        if nx * ny * nz > 1 << 31 {
+            return Err(OctError::InvalidDims { dims: self.dims, reason: "more than 2^31 voxels".into() });
         }
         check_range("scan_range.x", self.scan_range[0], 0.1e-3, 20e-3, "m")?;
         check_range("scan_range.y", self.scan_range[1], 0.0, 20e-3, "m")?;
@@ -142,6 +145,15 @@ impl OctScanner {
     /// A point of frame O expressed in frame W.
     pub fn w_from_o(&self, p_o: &Vector3<f64>) -> Vector3<f64> {
         self.pose_wo.transform_point(&Point3::from(*p_o)).coords
+    }
+
+    /// Fractional voxel indices (x, y, z) at which the frame-W point `p_w` appears in the raw
+    /// volume, through the galvanometer distortion when there is one (inverse of Eq. 4.1).
+    pub fn voxel_of_w(&self, p_w: &Vector3<f64>, distortion: Option<&GalvoDistortion>) -> Vector3<f64> {
+        let p_o = self.o_from_w(p_w);
+        let raw = distortion.map_or(p_o, |g| g.raw_from_true(&p_o));
+        let vs = self.voxel_size();
+        Vector3::new(raw.x / vs[0], raw.y / vs[1], raw.z / vs[2])
     }
 
     /// Microscope direction (toward the microscope, −O.z) in frame W: the reference of the needle

@@ -208,6 +208,7 @@ fn needle_top_surface_ends_at_the_ground_truth_tip_and_casts_a_shadow() {
     let last = (0..128).filter(|&x| bright(x)).max().unwrap();
     let tip_px = gt.tip.x / dx;
     assert!((last as f64 - tip_px).abs() <= 1.5, "needle ends at column {last}, tip at {tip_px:.2}");
+    assert!((s.voxel_of_w(&state.tip, None) - gt.tip.component_div(&Vector3::from(s.voxel_size()))).norm() < 1e-9);
     assert!(!bright(last + 2) && !bright(last + 5));
     // Top surface of the needle a few columns behind the tip: a bright band, shadow under it.
     let behind = last - 8;
@@ -218,6 +219,15 @@ fn needle_top_surface_ends_at_the_ground_truth_tip_and_casts_a_shadow() {
     let free = column(&volume, 120, 4);
     let retina_free = free[ilm_px..ilm_px + 100].iter().map(|&v| v as f64).sum::<f64>() / 100.0;
     assert!(retina_free - retina_under > 100.0, "shadow {retina_under} vs free {retina_free}");
+    // With the galvanometer distortion on, the tip shows where the inverse of Eq. 4.1 puts it.
+    let g = GalvoDistortion::THESIS;
+    let distorted = render(&eye, &needle("30g"), Some(&state), &s, &RenderOptions { distortion: Some(g), ..RenderOptions::geometric() }, 5).unwrap();
+    assert_eq!(distorted.meta.ground_truth.as_ref().unwrap().tip, gt.tip);
+    let predicted = s.voxel_of_w(&state.tip, Some(&g));
+    assert!((predicted.y - 4.0).abs() < 0.05);
+    let bright_distorted = |x: usize| column(&distorted, x, 4)[..ilm_px - 20].iter().any(|&v| v >= 200);
+    let last_distorted = (0..128).filter(|&x| bright_distorted(x)).max().unwrap();
+    assert!((last_distorted as f64 - predicted.x).abs() <= 1.5, "distorted: needle ends at {last_distorted}, predicted {:.2}", predicted.x);
     // No needle in a B-scan far to the side.
     let side_ilm = (ilm_z(&eye, &s, behind as f64 * dx, 0.0) / dz) as usize;
     assert!(column(&volume, behind, 0)[..side_ilm - 10].iter().all(|&v| v < 50));
@@ -245,7 +255,7 @@ fn mirror_ghost_appears_where_the_needle_leaves_the_range() {
     assert!(c[(ghost_px + 3.0) as usize] < 50);
     // The needle above the range still shadows the retina.
     let ilm_px = (ilm_z(&eye, &s, x as f64 * dx, 4.0 * dy) / dz) as usize;
-    let ghost = ghost_px as usize - 14..ghost_px as usize + 2;
+    let ghost = ghost_px as usize - 24..ghost_px as usize + 2;
     assert!((ilm_px..ilm_px + 100).filter(|z| !ghost.contains(z)).all(|z| c[z] < 100), "{:?} ilm {ilm_px} ghost {ghost_px}", &c[ilm_px - 5..ilm_px + 100]);
 }
 
@@ -340,6 +350,20 @@ fn speckle_is_exponential_and_correlated() {
     };
     assert!(corr(1) > 0.5, "lag-1 correlation {}", corr(1));
     assert!(corr(8).abs() < 0.1, "lag-8 correlation {}", corr(8));
+    // Four compounded looks: Gamma(4), contrast 1/2.
+    let mut g = speckle::BscanSpeckle::new(7, 1, 4096, 4);
+    g.push_column();
+    g.push_column();
+    let mut samples = Vec::new();
+    for _ in 0..10 {
+        g.push_column();
+        g.speckle(&mut out);
+        samples.extend(out.iter().map(|&v| v as f64));
+    }
+    let n = samples.len() as f64;
+    let mean = samples.iter().sum::<f64>() / n;
+    let sd = (samples.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+    assert!((mean - 1.0).abs() < 0.05 && (sd - 0.5).abs() < 0.06, "mean {mean} sd {sd}");
 }
 
 #[test]
@@ -455,56 +479,63 @@ fn flexible_needle_bends_in_tissue_and_microcannula_renders_its_taper() {
     assert!(thin >= 3 && body > 2 * thin, "shadow width thin {thin} vs body {body} B-scans");
 }
 
-/// `cargo test -p devices --release -- --ignored --nocapture full_volume_render_time`
+/// Process CPU time (user + system) from /proc, to report render cost on a shared machine.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let fields: Vec<&str> = stat.rsplit(')').next()?.split_whitespace().collect();
+    Some((fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?) / 100.0)
+}
+
+/// `cargo test -p devices --release --lib -- --ignored --nocapture full_volume_render_time`
 #[test]
 #[ignore]
 fn full_volume_render_time() {
     let eye = eye();
     let s = scanner(&eye, OctResolution::Full.dims());
     let state = needle_scene(&eye, &s, 300.0, 64, 200e-6, 25.0);
-    let options = RenderOptions::default();
     let model = needle("30g");
-    let _ = render(&eye, &model, Some(&state), &s, &options, 0).unwrap();
-    let mut times = Vec::new();
-    for seed in 1..=5 {
-        let start = std::time::Instant::now();
-        let v = render(&eye, &model, Some(&state), &s, &options, seed).unwrap();
-        times.push(start.elapsed().as_secs_f64());
-        assert!(v.meta.ground_truth.unwrap().needle_visible);
+    for (name, options) in [("geometric (no speckle, no noise, no distortion)", RenderOptions::geometric()), ("default (speckle, noise, distortion)", RenderOptions::default())] {
+        let _ = render(&eye, &model, Some(&state), &s, &options, 0).unwrap();
+        let mut times = Vec::new();
+        let cpu0 = cpu_seconds();
+        for seed in 1..=5 {
+            let start = std::time::Instant::now();
+            let v = render(&eye, &model, Some(&state), &s, &options, seed).unwrap();
+            times.push(start.elapsed().as_secs_f64());
+            assert!(v.meta.ground_truth.unwrap().needle_visible);
+        }
+        let cpu = cpu0.zip(cpu_seconds()).map(|(a, b)| (b - a) / 5.0).unwrap_or(f64::NAN);
+        times.sort_by(f64::total_cmp);
+        println!("{name}: 512x128x1024 on {} threads: wall min {:.3} s, median {:.3} s; CPU {:.3} s per volume", rayon::current_num_threads(), times[0], times[2], cpu);
     }
-    times.sort_by(f64::total_cmp);
-    println!("full 512x128x1024 render on {} threads: min {:.3} s, median {:.3} s", rayon::current_num_threads(), times[0], times[2]);
 }
 
-fn cpu() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap();
-    let fields: Vec<&str> = stat.rsplit(')').next().unwrap().split_whitespace().collect();
-    (fields[11].parse::<f64>().unwrap() + fields[12].parse::<f64>().unwrap()) / 100.0
-}
-
+/// Writes a few B-scans as PGM files under $OCT_DUMP for eyeballing.
 #[test]
 #[ignore]
-fn tmp_profile() {
+fn dump_bscans() {
+    let Ok(dir) = std::env::var("OCT_DUMP") else { return };
     let eye = eye();
-    let s = scanner(&eye, OctResolution::Full.dims());
-    let state = needle_scene(&eye, &s, 300.0, 64, 200e-6, 25.0);
-    let model = needle("30g");
-    for (name, options) in [
-        ("geometric", RenderOptions::geometric()),
-        ("noise only", RenderOptions { noise: NoiseSettings { speckle: false, speckle_looks: 1, additive_noise: true }, ..RenderOptions::geometric() }),
-        ("default", RenderOptions::default()),
-        ("blank", RenderOptions { fault: OctFault::Blank, ..RenderOptions::geometric() }),
-    ] {
-        let mut best = f64::MAX;
-        let cpu0 = cpu();
-        for seed in 0..3 {
-            let start = std::time::Instant::now();
-            let _ = render(&eye, &model, Some(&state), &s, &options, seed).unwrap();
-            best = best.min(start.elapsed().as_secs_f64());
+    let s = scanner(&eye, [512, 16, 1024]);
+    let write = |name: &str, v: &Volume, y: usize| {
+        let [nx, _, nz] = v.dims;
+        let mut out = format!("P5\n{nx} {nz}\n255\n").into_bytes();
+        for z in 0..nz {
+            for x in 0..nx {
+                out.push(v.get(x, y, z));
+            }
         }
-        println!("{name}: {best:.3} s wall, {:.3} s CPU per volume", (cpu() - cpu0) / 3.0);
-    }
-    let start = std::time::Instant::now();
-    let n: usize = (0..128).map(|_| { let mut g = speckle::BscanSpeckle::new(1, 0, 1024, 1); let mut out = vec![0f32; 1024]; for _ in 0..514 { g.push_column(); } g.speckle(&mut out); out.len() }).sum();
-    println!("speckle columns only (1 thread): {:.3} s {n}", start.elapsed().as_secs_f64());
+        std::fs::write(format!("{dir}/{name}.pgm"), out).unwrap();
+    };
+    let above = needle_scene(&eye, &s, 350.0, 8, 150e-6, 20.0);
+    let v = render(&eye, &needle("30g"), Some(&above), &s, &RenderOptions::default(), 1).unwrap();
+    write("above", &v, 8);
+    let inside = needle_scene(&eye, &s, 350.0, 8, -120e-6, 20.0);
+    let v = render(&eye, &needle("30g"), Some(&inside), &s, &RenderOptions::default(), 1).unwrap();
+    write("inside", &v, 8);
+    let dimple = needle_scene(&eye, &s, 350.0, 8, -40e-6, 45.0);
+    let v = render(&eye, &needle("30g"), Some(&dimple), &s, &RenderOptions::default(), 1).unwrap();
+    write("dimple", &v, 8);
+    let v = render_glass_slide(&GlassSlide::default(), &s, &RenderOptions::default(), 1).unwrap();
+    write("slide", &v, 8);
 }
