@@ -292,7 +292,7 @@ pub fn body_features(
         })
         .map(|b| (*b).clone())
         .collect();
-    let body_axis = needle_axis(
+    let box_axis = needle_axis(
         &body,
         body_diameter_nominal,
         distortion,
@@ -301,6 +301,22 @@ pub fn body_features(
         seed,
     )?
     .line;
+    // Refine n2 on the body's surface points (thousands, against a few dozen box centres): the
+    // tip is 2–3 mm from C2, so every 0.1° of n2 is 4–5 µm at the tip under Eq. 5.7.
+    let body_points: Vec<Vector3<f64>> = seg
+        .needle
+        .iter()
+        .filter(|p| {
+            (if seg.tip_at_low_y {
+                p.position.y
+            } else {
+                -p.position.y
+            }) > profile.body_start + margin
+        })
+        .map(|p| p.position)
+        .collect();
+    let body_axis =
+        fit_cylinder_axis(&body_points, &box_axis, body_diameter_nominal / 2.0).unwrap_or(box_axis);
     let diameter = |boxes: &[BoundingBox]| -> Option<f64> {
         let mut m: Vec<f64> = boxes.iter().map(|b| 2.0 * b.ellipse.semi_minor).collect();
         m.sort_by(f64::total_cmp);
@@ -335,6 +351,40 @@ pub fn body_features(
         thin_axis,
         thin_diameter: diameter(&thin),
     })
+}
+
+/// Least-squares cylinder axis of known `radius` through surface points (LM on two direction
+/// angles and two lateral offsets, residual = distance to the axis − radius, clamped at 30 µm).
+pub fn fit_cylinder_axis(points: &[Vector3<f64>], initial: &Line3, radius: f64) -> Option<Line3> {
+    if points.len() < 20 {
+        return None;
+    }
+    let n0 = initial.direction;
+    let u = crate::shape::roll_reference(&n0);
+    let v = n0.cross(&u);
+    let build = |q: &[f64]| -> Line3 {
+        let rot = nalgebra::Rotation3::from_scaled_axis(u * q[0] + v * q[1]);
+        Line3 {
+            point: initial.point + u * q[2] + v * q[3],
+            direction: (rot * n0).normalize(),
+        }
+    };
+    let (q, _) = crate::geometry::levenberg_marquardt(
+        vec![0.0; 4],
+        &[1e-5, 1e-5, 0.2e-6, 0.2e-6],
+        40,
+        |q, r| {
+            let line = build(q);
+            r.clear();
+            r.extend(
+                points
+                    .iter()
+                    .map(|p| (line.distance(p) - radius).clamp(-30e-6, 30e-6) * 1e6),
+            );
+        },
+    );
+    let line = build(&q);
+    (line.direction.angle(&n0) < 0.1).then_some(line)
 }
 
 /// The bevel plane (RANSAC, 0.01 mm) of the tip segment's points: roll and bevel angle

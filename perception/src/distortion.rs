@@ -57,9 +57,10 @@ pub enum CalibrationError {
 }
 
 /// Pivot from the circle fitted to one raw profile of a flat surface: returns (lateral centre,
-/// pivot distance). With the apex at depth c and radius ρ, the model gives ρ = z_p²/(c + z_p).
+/// pivot distance). The raw profile is an arch (edges deeper), so the circle's centre lies ρ below
+/// its apex at depth c; the model gives ρ = z_p²/(c + z_p).
 fn pivot_from_circle(center: [f64; 2], radius: f64) -> (f64, f64) {
-    let apex = center[1] + radius;
+    let apex = center[1] - radius;
     let z_p = 0.5 * (radius + (radius * radius + 4.0 * radius * apex.max(0.0)).sqrt());
     (center[0], z_p)
 }

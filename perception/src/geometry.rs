@@ -206,7 +206,7 @@ pub fn fit_shallow_arc(points: &[[f64; 2]]) -> Option<([f64; 2], f64)> {
     let xv = -b / (2.0 * c);
     let zv = a + b * xv + c * xv * xv;
     let radius = 1.0 / (2.0 * c.abs());
-    Some(([xv + mx, zv - radius * c.signum()], radius))
+    Some(([xv + mx, zv + radius * c.signum()], radius))
 }
 
 /// A 3-D line through `point` with unit `direction`.
