@@ -80,7 +80,8 @@ fn secs(d: Duration) -> String {
 /// Run the test suite with nextest's `ci` profile and return the JUnit file (copied under
 /// `dir`, with a `.commit` sidecar recording the commit the tests ran on).
 fn run_tests(repo: &Path, dir: &Path, commit: &str, quick: bool) -> anyhow::Result<PathBuf> {
-    let mut cmd = Command::new("cargo");
+    // Under `cargo run`, CARGO names the cargo that built us; otherwise the one on PATH.
+    let mut cmd = Command::new(std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into()));
     cmd.current_dir(repo).args(["nextest", "run", "--profile", "ci", "--workspace", "--no-fail-fast"]);
     if quick {
         cmd.args(["-E", "not test(/slow|soak|stress/)"]);
@@ -123,7 +124,7 @@ fn run_self(args: &[&str], what: &str) -> anyhow::Result<()> {
 /// Check, before minutes are spent on tests, that every tool the evidence run needs exists:
 /// `cargo nextest`, and the `campaign` and `run` subcommands of this executable.
 fn preflight() -> anyhow::Result<()> {
-    let nextest = Command::new("cargo").args(["nextest", "--version"]).output();
+    let nextest = Command::new(std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into())).args(["nextest", "--version"]).output();
     if !nextest.as_ref().is_ok_and(|o| o.status.success()) {
         bail!("`cargo nextest` is not available: install cargo-nextest, or pass --test-results FILE (and --campaign-results DIR, --runs DIR)");
     }

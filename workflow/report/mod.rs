@@ -10,6 +10,17 @@
 //! Pipeline: [`build_report`] (pure: files in, [`Report`] out) → [`write_report`] (report.html,
 //! report.md, evidence.json, argument.gsn.yaml). [`cli::run_report_cli`] adds provenance (the
 //! git commit) and, with no inputs given, runs the test suite and the campaign itself.
+//!
+//! Usage (from the repository root):
+//! - `subretinal report` — runs `cargo nextest run --profile ci --workspace`, `subretinal campaign`
+//!   and a nominal `subretinal run` itself (`--quick`: the quick subset), then writes the report
+//!   to `out/report/`, printing the verdict and how long it took.
+//! - `subretinal report --test-results target/nextest/ci/junit.xml --campaign-results
+//!   out/campaign --runs out/runs --out out/report` — from results produced earlier. Test
+//!   results need their commit: a `<property name="commit">` in the JUnit or a sidecar
+//!   `junit.xml.commit` (`git rev-parse HEAD > target/nextest/ci/junit.xml.commit`, with
+//!   `-dirty` appended for a dirty tree); without it they count as stale.
+//! - `--strict` exits non-zero unless the verdict is green.
 
 pub mod cli;
 pub mod evidence;
@@ -398,7 +409,9 @@ pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
             }
         }
     }
-    warnings.dedup();
+    // One line per distinct problem, in first-seen order (rows repeat per seed).
+    let mut seen = std::collections::BTreeSet::new();
+    warnings.retain(|w| seen.insert(w.clone()));
 
     let gsn = gsn::build(&specs, &hazards, &records, commit, &inputs.generated_at, &hazards_sha);
     let plots = plots::PlotData::from_inputs(&specs, &campaigns, &runs);
