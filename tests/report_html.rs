@@ -21,7 +21,10 @@ fn chromium() -> Option<PathBuf> {
 }
 
 fn dump_dom(browser: &Path, page: &Path, profile: &Path) -> (String, String) {
-    let out = Command::new(browser)
+    // coreutils' timeout keeps a wedged browser from hanging the suite.
+    let out = Command::new("timeout")
+        .arg("120")
+        .arg(browser)
         .args(["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-dev-shm-usage"])
         .arg(format!("--user-data-dir={}", profile.display()))
         .args(["--enable-logging=stderr", "--v=0", "--dump-dom"])

@@ -293,3 +293,11 @@ fn cli_writes_the_report_from_given_results() {
     let strict = report::ReportArgs { strict: true, ..args };
     assert!(report::run_report_cli(&strict).is_err());
 }
+
+#[test]
+fn current_commit_is_head_with_dirty_marker() {
+    let c = report::current_commit(&root()).expect("inside a git checkout");
+    let head = c.strip_suffix("-dirty").unwrap_or(&c);
+    assert_eq!(head.len(), 40, "{c}");
+    assert!(head.chars().all(|ch| ch.is_ascii_hexdigit()), "{c}");
+}
