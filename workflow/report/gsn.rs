@@ -127,7 +127,7 @@ pub fn build(specs: &Specs, hazards: &[HazardAssessment], records: &[EvidenceRec
         let claims = [
             (&h.implemented, format!("The controls of {} are implemented: {}", h.id, controls.join("; "))),
             (&h.effective, format!("The controls of {} are effective: injected faults are detected within their latency and a safe state is reached", h.id)),
-            (&h.residual, format!("The residual risk of {} ({} after control) is acceptable", h.id, h.risk_after)),
+            (&h.residual, format!("The residual risk of {} (severity {} × probability {} after control = {}, {}) is acceptable", h.id, spec.severity, spec.probability_after, h.score_after, h.risk_after)),
         ];
         for (c, text) in claims {
             push_claim(&mut els, &mut solutions, c, text);
