@@ -103,6 +103,7 @@ pub fn html(report: &Report) -> String {
         let _ = write!(s, "<li>{}</li>", esc(r));
     }
     s.push_str("</ul>");
+    let _ = write!(s, r#"<p class="small">Reproduce: <code>git checkout {} &amp;&amp; subretinal report</code> (runs the tests and the standard campaign itself); each register entry lists its own command.</p>"#, esc(report.commit.trim_end_matches("-dirty")));
     s.push_str(r#"<p class="small">Only passing evidence recorded on this commit supports a goal. Failed, missing or stale (other-commit) evidence leaves its goal <b>undeveloped</b>.</p>"#);
     s.push_str(r##"<p class="small">Sections: <a href="#argument">GSN argument</a> · <a href="#hazards">hazards</a> · <a href="#trace">trace matrix</a> · <a href="#coverage">coverage</a> · <a href="#requirements">requirements</a> · <a href="#register">evidence register</a> · <a href="#plots">plots</a> · <a href="#inputs">inputs</a></p>"##);
 
@@ -266,6 +267,7 @@ pub fn markdown(report: &Report) -> String {
         Verdict::Red => "🔴",
     };
     let _ = writeln!(s, "**Verdict: {mark} {}**\n", report.verdict.to_string().to_uppercase());
+    let _ = writeln!(s, "Reproduce: `git checkout {} && subretinal report`\n", report.commit.trim_end_matches("-dirty"));
     for r in &report.verdict_reasons {
         let _ = writeln!(s, "- {}", md_cell(r));
     }
