@@ -9,3 +9,4 @@ pub mod pivot;
 pub mod planner;
 pub mod realtime;
 pub mod run;
+pub mod report;
