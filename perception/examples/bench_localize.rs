@@ -27,18 +27,20 @@ fn main() {
     let options = LocalizeOptions::default();
     let mut all: Vec<StageTimings> = Vec::new();
     let mut last = None;
+    let cpu_start = process_cpu_seconds();
     for _ in 0..runs {
         let l = localize(&volume, &model, None, &options);
         all.push(l.timings);
         last = Some(l);
     }
+    let cpu_per_run_ms = process_cpu_seconds().zip(cpu_start).map(|(b, a)| (b - a) / runs as f64 * 1e3);
     let Some(l) = last else { return };
     let median = |f: &dyn Fn(&StageTimings) -> f64| {
         let mut v: Vec<f64> = all.iter().map(f).collect();
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    println!("threads: {}", rayon::current_num_threads());
+    println!("threads: {}; CPU time per localize (all threads): {} ms", rayon::current_num_threads(), cpu_per_run_ms.map(|c| format!("{c:.1}")).unwrap_or_else(|| "n/a".into()));
     println!("median of {runs} runs (ms): quality {:.2}  segmentation {:.2}  axis {:.2}  pose {:.2}  surface {:.2}  rpe {:.2}  total {:.2}",
         median(&|t| t.quality_ms), median(&|t| t.segmentation_ms), median(&|t| t.axis_ms), median(&|t| t.pose_ms), median(&|t| t.surface_ms), median(&|t| t.rpe_ms), median(&|t| t.total_ms));
     let r = &l.result;
@@ -53,4 +55,15 @@ fn main() {
         ),
         _ => println!("rejected: {:?}", r.rejected),
     }
+}
+
+/// User + system CPU time of this process (all threads) from /proc/self/stat (Linux; clock ticks
+/// of 1/100 s), so a loaded machine's wall-clock noise can be told apart from the work done.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let after = stat.rsplit_once(')')?.1;
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / 100.0)
 }

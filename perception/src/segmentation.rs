@@ -244,45 +244,83 @@ fn first_filtered_near(
     None
 }
 
-/// First index ≥ `from` with value ≥ t, scanning 32-byte chunks (auto-vectorised max).
+/// Whether any byte of `word` is ≥ t (SWAR: eight bytes per test, no carries between bytes).
+/// For t ≤ 128 a byte b < 128 gets bit 7 from b + (128 − t) iff b ≥ t, and bytes ≥ 128 are
+/// caught by their own bit 7; for t > 128 the byte needs bit 7 and its low 7 bits ≥ t − 128.
+#[inline]
+fn any_byte_at_least(word: u64, t: u8) -> bool {
+    const L: u64 = 0x0101_0101_0101_0101;
+    const H: u64 = 0x8080_8080_8080_8080;
+    if t == 0 {
+        return true;
+    }
+    if t <= 128 {
+        ((word & !H).wrapping_add(L * (128 - t as u64)) | word) & H != 0
+    } else {
+        ((word & !H).wrapping_add(L * (256 - t as u64)) & word & H) != 0
+    }
+}
+
+/// First index ≥ `from` with value ≥ t, testing 32 bytes at a time as four 64-bit words.
 #[inline]
 fn first_at_least(col: &[u8], from: usize, t: u8) -> Option<usize> {
     let tail = col.get(from..)?;
     let mut chunks = tail.chunks_exact(32);
     let mut base = from;
     for chunk in &mut chunks {
-        // Fixed-size lanes so the compiler emits packed byte maxima.
-        let mut lanes = [0u8; 16];
-        for (i, &v) in chunk.iter().enumerate() {
-            lanes[i & 15] = lanes[i & 15].max(v);
-        }
-        if lanes.iter().fold(0u8, |a, &b| a.max(b)) >= t {
+        let hit = chunk.chunks_exact(8).any(|w| {
+            let mut bytes = [0u8; 8];
+            bytes.copy_from_slice(w);
+            any_byte_at_least(u64::from_le_bytes(bytes), t)
+        });
+        if hit {
             return chunk.iter().position(|&v| v >= t).map(|k| base + k);
         }
         base += 32;
     }
-    chunks
-        .remainder()
-        .iter()
-        .position(|&v| v >= t)
-        .map(|k| base + k)
+    chunks.remainder().iter().position(|&v| v >= t).map(|k| base + k)
 }
 
-/// Topmost filtered-contour depth (voxels) of every column of one B-scan.
-pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, out: &mut Vec<Option<u32>>) {
-    out.clear();
-    for x in 0..nx {
-        let col = &bscan[x * nz..(x + 1) * nz];
-        let mut from = 0;
-        let mut found = None;
-        while let Some(c) = first_at_least(col, from, t) {
-            if let Some(z) = first_filtered_near(bscan, nx, nz, x, c, t) {
-                found = Some(z as u32);
-                break;
-            }
-            from = c + 1;
+/// Topmost filtered-contour depth (voxels) of column x, searching from depth `from`.
+#[inline]
+fn topmost_in_column(bscan: &[u8], nx: usize, nz: usize, x: usize, mut from: usize, t: u8) -> Option<u32> {
+    let col = &bscan[x * nz..(x + 1) * nz];
+    while let Some(c) = first_at_least(col, from, t) {
+        if let Some(z) = first_filtered_near(bscan, nx, nz, x, c, t) {
+            return Some(z as u32);
         }
-        out.push(found);
+        from = c + 1;
+    }
+    None
+}
+
+/// Topmost filtered-contour depth (voxels) of every column of one B-scan, coarse to fine: every
+/// `COARSE`-th column is scanned from the top; a column between two coarse ones starts
+/// `margin` voxels above the shallower of their surfaces. Any contour group wide enough to be
+/// fitted (≥ `COARSE` columns) contains a coarse column, and inside a group neighbouring columns
+/// differ by at most the group step, so with `margin` ≥ `COARSE` × step nothing fittable is
+/// missed — while the vitreous above the surface (most of the voxels) is read for a quarter of
+/// the columns only.
+pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, margin: usize, out: &mut Vec<Option<u32>>) {
+    const COARSE: usize = 4;
+    out.clear();
+    out.resize(nx, None);
+    let last = nx.saturating_sub(1);
+    for x in (0..nx).step_by(COARSE).chain(std::iter::once(last)) {
+        out[x] = topmost_in_column(bscan, nx, nz, x, 0, t);
+    }
+    for x in 0..nx {
+        if x % COARSE == 0 || x == last {
+            continue;
+        }
+        let left = x - x % COARSE;
+        let right = (left + COARSE).min(last);
+        let start = match (out[left], out[right]) {
+            (Some(a), Some(b)) => (a.min(b) as usize).saturating_sub(margin),
+            (Some(a), None) | (None, Some(a)) => (a as usize).saturating_sub(margin),
+            (None, None) => 0,
+        };
+        out[x] = topmost_in_column(bscan, nx, nz, x, start, t);
     }
 }
 
@@ -302,8 +340,8 @@ fn segment_bscan(
     let [sx, sy, sz] = volume.voxel_size;
     let bscan = volume.bscan(y);
     let mut top = Vec::with_capacity(nx);
-    topmost_contour(bscan, nx, nz, stats.threshold, &mut top);
     let max_step = (opts.max_contour_step / sz).max(1.0);
+    topmost_contour(bscan, nx, nz, stats.threshold, (4.0 * max_step).ceil() as usize + 4, &mut top);
     let mut points = Vec::with_capacity(nx);
     let mut boxes = Vec::new();
     let mut x = 0;
@@ -552,6 +590,20 @@ mod tests {
         (0..volume.dims[1])
             .map(|y| bscan_stats(volume.bscan(y), volume.dims[2], opts))
             .collect()
+    }
+
+    #[test]
+    fn swar_byte_test_matches_scalar() {
+        let mut rng = crate::geometry::SplitMix64::new(3);
+        for _ in 0..20_000 {
+            let word = rng.next_u64();
+            let t = (rng.next_u64() & 0xFF) as u8;
+            let scalar = word.to_le_bytes().iter().any(|&b| b >= t);
+            assert_eq!(any_byte_at_least(word, t), scalar, "{word:x} {t}");
+        }
+        let col: Vec<u8> = (0..100).map(|i| if i == 77 { 200 } else { 10 }).collect();
+        assert_eq!(first_at_least(&col, 0, 150), Some(77));
+        assert_eq!(first_at_least(&col, 78, 150), None);
     }
 
     #[test]
