@@ -4,7 +4,7 @@
 
 use super::galvo::{a_scan_ray, GalvoDistortion};
 use super::needle_geometry::{needle_contact, NeedleContact, NeedleGeometry, NeedleHit, NeedleState, DIMPLE_SIGMA_BASE};
-use super::retina::{add_line, fill_retina, ilm_crossing, lin, retina_boundaries, Dimple, TissueAppearance};
+use super::retina::{add_line, fill_retina, ilm_crossing, lin, retina_boundaries, Dimple, Levels, TissueAppearance};
 use super::scanner::OctScanner;
 use super::slide::GlassSlide;
 use super::speckle::{BscanSpeckle, LogCompressor};
@@ -152,6 +152,8 @@ pub fn render(eye: &EyeModel, needle: &NeedleModel, needle_state: Option<&Needle
     let galvo = options.distortion.as_ref();
     let pose = scanner.pose_wo;
     let vitreous = lin(app.vitreous_db) as f32;
+    let levels = Levels::new(app);
+    let needle_levels = NeedleLevels::new(app);
 
     let fill = |ix: usize, iy: usize, diffuse: &mut [f32], specular: &mut [f32]| -> u32 {
         let ray = a_scan_ray(galvo, ix as f64 * dx, iy as f64 * dy);
@@ -161,10 +163,10 @@ pub fn render(eye: &EyeModel, needle: &NeedleModel, needle_state: Option<&Needle
             diffuse.iter_mut().for_each(|v| *v = vitreous);
             return 0;
         };
-        fill_retina(app, &bounds, dz, diffuse);
+        fill_retina(app, &levels, &bounds, dz, diffuse);
         match geometry.and_then(|g| g.first_hit(&o, &d, -LOOK_ABOVE, range_z)) {
             Some(hit) => {
-                apply_needle(app, &hit, &d, bounds.ilm, dz, range_z, diffuse, specular);
+                apply_needle(app, &needle_levels, &hit, &d, bounds.ilm, dz, range_z, diffuse, specular);
                 // Seen directly or as its mirror ghost (a needle high above only shadows).
                 u32::from(hit.t > -range_z)
             }
@@ -264,25 +266,43 @@ fn volume(scanner: &OctScanner, options: &RenderOptions, data: Vec<u8>, ground_t
 /// inside the retina (thesis Fig. 5.3); when the top surface is above the imaging range, a mirror
 /// ghost at the conjugate depth (thesis Fig. 3.1b) and the shadow over the whole A-scan.
 #[allow(clippy::too_many_arguments)]
-fn apply_needle(app: &TissueAppearance, hit: &NeedleHit, d: &Vector3<f64>, ilm: f64, dz: f64, range_z: f64, diffuse: &mut [f32], specular: &mut [f32]) {
+fn apply_needle(app: &TissueAppearance, levels: &NeedleLevels, hit: &NeedleHit, d: &Vector3<f64>, ilm: f64, dz: f64, range_z: f64, diffuse: &mut [f32], specular: &mut [f32]) {
     let n = diffuse.len();
     let first_below = |t: f64| ((t.max(0.0) / dz).ceil() as usize).min(n);
     let cos = hit.normal.dot(d).abs();
-    let metal = lin(app.needle_db) * (app.needle_oblique_floor + (1.0 - app.needle_oblique_floor) * cos.powi(4));
+    let metal = levels.metal * (app.needle_oblique_floor + (1.0 - app.needle_oblique_floor) * cos.powi(4));
+    let start = first_below(hit.t);
     if hit.t > ilm && hit.t < range_z {
-        let start = first_below(hit.t);
         let local = diffuse.get(start).copied().unwrap_or(0.0) as f64;
-        let shadow = lin(app.needle_in_tissue_shadow_db) as f32;
-        diffuse[start..].iter_mut().for_each(|v| *v *= shadow);
-        add_line(diffuse, dz, hit.t, app.needle_band, local * lin(app.needle_in_tissue_gain_db), false);
+        diffuse[start..].iter_mut().for_each(|v| *v *= levels.tissue_shadow);
+        add_line(diffuse, dz, hit.t, app.needle_band, local * levels.tissue_gain, false);
     } else {
-        let start = first_below(hit.t);
-        let shadow = lin(app.needle_shadow_db) as f32;
-        diffuse[start..].iter_mut().for_each(|v| *v *= shadow);
+        diffuse[start..].iter_mut().for_each(|v| *v *= levels.shadow);
         if hit.t >= 0.0 {
             add_line(specular, dz, hit.t, app.needle_band, metal, false);
         } else if -hit.t < range_z {
-            add_line(specular, dz, -hit.t, app.needle_band, metal * lin(app.mirror_db), true);
+            add_line(specular, dz, -hit.t, app.needle_band, metal * levels.mirror, true);
+        }
+    }
+}
+
+/// Linear needle levels, once per volume.
+struct NeedleLevels {
+    metal: f64,
+    shadow: f32,
+    tissue_shadow: f32,
+    tissue_gain: f64,
+    mirror: f64,
+}
+
+impl NeedleLevels {
+    fn new(app: &TissueAppearance) -> Self {
+        Self {
+            metal: lin(app.needle_db),
+            shadow: lin(app.needle_shadow_db) as f32,
+            tissue_shadow: lin(app.needle_in_tissue_shadow_db) as f32,
+            tissue_gain: lin(app.needle_in_tissue_gain_db),
+            mirror: lin(app.mirror_db),
         }
     }
 }
@@ -342,18 +362,20 @@ where
                             g.speckle(&mut speckle);
                         }
                         let white = g.noise();
-                        for z in 0..nz {
-                            let s = speckle[z];
+                        // Intensity into `diffuse` (a vectorisable pass), then the table pass.
+                        for ((((d, &sp), &s), &r), &w) in diffuse.iter_mut().zip(&specular).zip(&speckle).zip(&rolloff).zip(white) {
                             // Metal reflects specularly: much less speckle than tissue.
-                            let signal = (diffuse[z] * s + specular[z] * (0.75 + 0.25 * s)) * rolloff[z];
-                            out[z] = compressor.grey(signal + noise_level * white[z] + floor);
+                            *d = (*d * s + sp * (0.75 + 0.25 * s)) * r + noise_level * w + floor;
                         }
                     }
                     None => {
-                        for z in 0..nz {
-                            out[z] = compressor.grey((diffuse[z] + specular[z]) * rolloff[z] + floor);
+                        for ((d, &sp), &r) in diffuse.iter_mut().zip(&specular).zip(&rolloff) {
+                            *d = (*d + sp) * r + floor;
                         }
                     }
+                }
+                for (o, &i) in out.iter_mut().zip(&diffuse) {
+                    *o = compressor.grey(i);
                 }
             }
             count

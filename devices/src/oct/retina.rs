@@ -224,26 +224,55 @@ struct Span {
     attenuation: f64,
 }
 
+/// The linear levels of a [`TissueAppearance`], computed once per volume (not per A-scan).
+#[derive(Debug, Clone)]
+pub(crate) struct Levels {
+    vitreous: f64,
+    ilm_line: f64,
+    /// (thickness fraction, level, top line level).
+    layers: Vec<(f64, f64, Option<f64>)>,
+    rpe: f64,
+    rpe_line: f64,
+    choroid: f64,
+    sclera: f64,
+    orbit: f64,
+}
+
+impl Levels {
+    pub(crate) fn new(app: &TissueAppearance) -> Self {
+        Self {
+            vitreous: lin(app.vitreous_db),
+            ilm_line: lin(app.ilm_line_db),
+            layers: app.retina_layers.iter().map(|l| (l.thickness_fraction, lin(l.level_db), l.top_line_db.map(lin))).collect(),
+            rpe: lin(app.rpe_db),
+            rpe_line: lin(app.rpe_line_db),
+            choroid: lin(app.choroid_db),
+            sclera: lin(app.sclera_db),
+            orbit: lin(app.orbit_db),
+        }
+    }
+}
+
 /// Fill `profile` (pixel i at path length i·dz) with the layered reflectivity of `b`.
-pub(crate) fn fill_retina(app: &TissueAppearance, b: &RetinaBoundaries, dz: f64, profile: &mut [f32]) {
+pub(crate) fn fill_retina(app: &TissueAppearance, levels: &Levels, b: &RetinaBoundaries, dz: f64, profile: &mut [f32]) {
     let thickness = (b.rpe - b.ilm).max(1e-6);
     let mut spans: Vec<Span> = Vec::with_capacity(16);
     let mut lines: Vec<(f64, f64)> = Vec::with_capacity(8);
-    spans.push(Span { start: f64::NEG_INFINITY, level: lin(app.vitreous_db), attenuation: 0.0 });
+    spans.push(Span { start: f64::NEG_INFINITY, level: levels.vitreous, attenuation: 0.0 });
     let mut t = b.ilm;
-    lines.push((b.ilm, lin(app.ilm_line_db)));
-    for layer in &app.retina_layers {
-        spans.push(Span { start: t, level: lin(layer.level_db), attenuation: app.retina_attenuation });
-        if let Some(db) = layer.top_line_db {
-            lines.push((t, lin(db)));
+    lines.push((b.ilm, levels.ilm_line));
+    for &(fraction, level, line) in &levels.layers {
+        spans.push(Span { start: t, level, attenuation: app.retina_attenuation });
+        if let Some(line) = line {
+            lines.push((t, line));
         }
-        t += layer.thickness_fraction * thickness;
+        t += fraction * thickness;
     }
-    spans.push(Span { start: b.rpe, level: lin(app.rpe_db), attenuation: app.retina_attenuation });
-    lines.push((b.rpe, lin(app.rpe_line_db)));
-    spans.push(Span { start: b.choroid, level: lin(app.choroid_db), attenuation: app.choroid_attenuation });
-    spans.push(Span { start: b.sclera, level: lin(app.sclera_db), attenuation: app.sclera_attenuation });
-    spans.push(Span { start: b.globe, level: lin(app.orbit_db), attenuation: app.sclera_attenuation });
+    spans.push(Span { start: b.rpe, level: levels.rpe, attenuation: app.retina_attenuation });
+    lines.push((b.rpe, levels.rpe_line));
+    spans.push(Span { start: b.choroid, level: levels.choroid, attenuation: app.choroid_attenuation });
+    spans.push(Span { start: b.sclera, level: levels.sclera, attenuation: app.sclera_attenuation });
+    spans.push(Span { start: b.globe, level: levels.orbit, attenuation: app.sclera_attenuation });
     // Guard against layer fractions that overshoot the RPE.
     for i in 1..spans.len() {
         if spans[i].start < spans[i - 1].start {
@@ -279,10 +308,22 @@ pub(crate) fn fill_retina(app: &TissueAppearance, b: &RetinaBoundaries, dz: f64,
         let end = end.max(i + 1);
         let s = spans[j];
         let mut value = s.level * att_at(t_i);
-        let step = (-2.0 * s.attenuation * dz).exp();
-        for p in &mut profile[i..end] {
-            *p = value as f32;
-            value *= step;
+        if s.attenuation == 0.0 {
+            profile[i..end].iter_mut().for_each(|p| *p = value as f32);
+        } else {
+            // value·stepᵏ in blocks of 8 with precomputed powers: no serial multiply chain.
+            let step = (-2.0 * s.attenuation * dz).exp();
+            let mut powers = [1.0f64; 8];
+            for k in 1..8 {
+                powers[k] = powers[k - 1] * step;
+            }
+            let block = powers[7] * step;
+            for chunk in profile[i..end].chunks_mut(8) {
+                for (p, power) in chunk.iter_mut().zip(&powers) {
+                    *p = (value * power) as f32;
+                }
+                value *= block;
+            }
         }
         i = end;
     }

@@ -538,4 +538,11 @@ fn dump_bscans() {
     write("dimple", &v, 8);
     let v = render_glass_slide(&GlassSlide::default(), &s, &RenderOptions::default(), 1).unwrap();
     write("slide", &v, 8);
+    // Needle across the B-scans (along +y): half-ellipse top surface and shadow per B-scan.
+    let [dx, dy, _] = s.voxel_size();
+    let tip = Vector3::new(256.0 * dx, 12.0 * dy, ilm_z(&eye, &s, 256.0 * dx, 12.0 * dy) - 150e-6);
+    let across = state_in_o(&s, tip, Vector3::new(0.0, 20f64.to_radians().cos(), 20f64.to_radians().sin()), 0.0);
+    let v = render(&eye, &needle("30g"), Some(&across), &s, &RenderOptions::default(), 1).unwrap();
+    write("across", &v, 10);
+    write("across_body", &v, 3);
 }
