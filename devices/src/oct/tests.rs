@@ -546,3 +546,25 @@ fn dump_bscans() {
     write("across", &v, 10);
     write("across_body", &v, 3);
 }
+
+#[test]
+fn rotated_scanner_keeps_ground_truth_in_its_own_frame() {
+    let eye = eye();
+    // B-scans along W.y, looking along the retina's inward normal at the target (tilted 8°).
+    let target = eye.target_on_ilm();
+    let s = OctScanner::centred_on_looking(&target, &target.normalize(), &Vector3::y(), [128, 9, 1024], SCAN_RANGE_3MM).unwrap();
+    let [dx, _, dz] = s.voxel_size();
+    assert!((s.pose_wo.rotation * Vector3::x() - Vector3::y()).norm() < 0.02);
+    let state = needle_scene(&eye, &s, 70.6, 4, 200e-6, 25.0);
+    let volume = render(&eye, &needle("30g"), Some(&state), &s, &RenderOptions::geometric(), 2).unwrap();
+    let gt = volume.meta.ground_truth.clone().unwrap();
+    assert!((gt.tip - Vector3::new(70.6 * dx, gt.tip.y, gt.tip.z)).norm() < 1e-12);
+    assert!((gt.axis - Vector3::new(25f64.to_radians().cos(), 0.0, 25f64.to_radians().sin())).norm() < 1e-12);
+    let dy = s.voxel_size()[1];
+    let bright = |x: usize| {
+        let ilm_px = (ilm_z(&eye, &s, x as f64 * dx, 4.0 * dy) / dz) as usize;
+        column(&volume, x, 4)[..ilm_px - 10].iter().any(|&v| v >= 200)
+    };
+    let last = (0..128).filter(|&x| bright(x)).max().unwrap();
+    assert!((last as f64 - 70.6).abs() <= 1.5, "needle ends at {last}");
+}
