@@ -33,14 +33,22 @@ fn main() {
         all.push(l.timings);
         last = Some(l);
     }
-    let cpu_per_run_ms = process_cpu_seconds().zip(cpu_start).map(|(b, a)| (b - a) / runs as f64 * 1e3);
+    let cpu_per_run_ms = process_cpu_seconds()
+        .zip(cpu_start)
+        .map(|(b, a)| (b - a) / runs as f64 * 1e3);
     let Some(l) = last else { return };
     let median = |f: &dyn Fn(&StageTimings) -> f64| {
         let mut v: Vec<f64> = all.iter().map(f).collect();
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    println!("threads: {}; CPU time per localize (all threads): {} ms", rayon::current_num_threads(), cpu_per_run_ms.map(|c| format!("{c:.1}")).unwrap_or_else(|| "n/a".into()));
+    println!(
+        "threads: {}; CPU time per localize (all threads): {} ms",
+        rayon::current_num_threads(),
+        cpu_per_run_ms
+            .map(|c| format!("{c:.1}"))
+            .unwrap_or_else(|| "n/a".into())
+    );
     println!("median of {runs} runs (ms): quality {:.2}  segmentation {:.2}  axis {:.2}  pose {:.2}  surface {:.2}  rpe {:.2}  total {:.2}",
         median(&|t| t.quality_ms), median(&|t| t.segmentation_ms), median(&|t| t.axis_ms), median(&|t| t.pose_ms), median(&|t| t.surface_ms), median(&|t| t.rpe_ms), median(&|t| t.total_ms));
     let r = &l.result;

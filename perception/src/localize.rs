@@ -306,7 +306,11 @@ pub fn localize(
     let rpe_margin = if options.rpe {
         let level = quality.background + 60.0;
         let pts = rpe_points(volume, &ilm, &options.surface, level);
-        let rpe = SurfaceGrid::reconstruct(&pts, extent, &options.surface);
+        let rpe_opts = SurfaceOptions {
+            cell: options.surface.rpe_cell,
+            ..options.surface.clone()
+        };
+        let rpe = SurfaceGrid::reconstruct(&pts, extent, &rpe_opts);
         rpe.z_at(tip.x, tip.y, k).map(|z| z - tip.z)
     } else {
         None
@@ -631,5 +635,45 @@ mod cannula_tests {
         // turns the main body's direction noise (≈ 0.15°) into most of it.
         assert!(depth_err < 15e-6, "depth error {} µm", depth_err * 1e6);
         assert!(tip_err < 15e-6, "tip error {} µm", tip_err * 1e6);
+    }
+}
+
+#[cfg(test)]
+mod distortion_tests {
+    use super::*;
+    use crate::synthetic::Scene;
+    use crate::volume::Distortion;
+
+    /// A volume rendered through the galvanometer distortion (Eq. 4.1) and carrying it in its
+    /// metadata is localized in true coordinates; ignoring the distortion costs tens of µm.
+    #[test]
+    fn distorted_volume_is_corrected() {
+        let scene = Scene {
+            distortion: Some(Distortion::THESIS),
+            ..Scene::needle_above_retina([512, 96, 512], 17)
+        };
+        let (volume, truth) = scene.render();
+        let truth = truth.unwrap();
+        let model = NeedleModel::builtin("30g").unwrap();
+        let l = localize(&volume, &model, None, &LocalizeOptions::default());
+        let r = &l.result;
+        assert!(r.rejected.is_none(), "{:?}", r.rejected);
+        let tip_err = (r.tip.unwrap() - truth.tip).norm();
+        let depth_err = (r.depth.unwrap() - truth.depth).abs();
+        let mut raw = volume.clone();
+        raw.meta.distortion = None;
+        let uncorrected = localize(&raw, &model, None, &LocalizeOptions::default()).result;
+        let raw_err = uncorrected
+            .tip
+            .map(|t| (t - truth.tip).norm())
+            .unwrap_or(f64::INFINITY);
+        println!(
+            "distorted: tip error {:.1} µm (uncorrected {:.1} µm), depth error {:.1} µm",
+            tip_err * 1e6,
+            raw_err * 1e6,
+            depth_err * 1e6
+        );
+        assert!(tip_err < 10e-6 && depth_err < 10e-6);
+        assert!(raw_err > tip_err);
     }
 }

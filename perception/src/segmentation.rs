@@ -278,12 +278,23 @@ fn first_at_least(col: &[u8], from: usize, t: u8) -> Option<usize> {
         }
         base += 32;
     }
-    chunks.remainder().iter().position(|&v| v >= t).map(|k| base + k)
+    chunks
+        .remainder()
+        .iter()
+        .position(|&v| v >= t)
+        .map(|k| base + k)
 }
 
 /// Topmost filtered-contour depth (voxels) of column x, searching from depth `from`.
 #[inline]
-fn topmost_in_column(bscan: &[u8], nx: usize, nz: usize, x: usize, mut from: usize, t: u8) -> Option<u32> {
+fn topmost_in_column(
+    bscan: &[u8],
+    nx: usize,
+    nz: usize,
+    x: usize,
+    mut from: usize,
+    t: u8,
+) -> Option<u32> {
     let col = &bscan[x * nz..(x + 1) * nz];
     while let Some(c) = first_at_least(col, from, t) {
         if let Some(z) = first_filtered_near(bscan, nx, nz, x, c, t) {
@@ -301,7 +312,14 @@ fn topmost_in_column(bscan: &[u8], nx: usize, nz: usize, x: usize, mut from: usi
 /// differ by at most the group step, so with `margin` ≥ `COARSE` × step nothing fittable is
 /// missed — while the vitreous above the surface (most of the voxels) is read for a quarter of
 /// the columns only.
-pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, margin: usize, out: &mut Vec<Option<u32>>) {
+pub fn topmost_contour(
+    bscan: &[u8],
+    nx: usize,
+    nz: usize,
+    t: u8,
+    margin: usize,
+    out: &mut Vec<Option<u32>>,
+) {
     const COARSE: usize = 4;
     out.clear();
     out.resize(nx, None);
@@ -341,7 +359,14 @@ fn segment_bscan(
     let bscan = volume.bscan(y);
     let mut top = Vec::with_capacity(nx);
     let max_step = (opts.max_contour_step / sz).max(1.0);
-    topmost_contour(bscan, nx, nz, stats.threshold, (4.0 * max_step).ceil() as usize + 4, &mut top);
+    topmost_contour(
+        bscan,
+        nx,
+        nz,
+        stats.threshold,
+        (4.0 * max_step).ceil() as usize + 4,
+        &mut top,
+    );
     let mut points = Vec::with_capacity(nx);
     let mut boxes = Vec::new();
     let mut x = 0;
@@ -648,6 +673,67 @@ mod tests {
             "visual tip {tv} vs {} ({} µm)",
             truth.tip,
             err * 1e6
+        );
+    }
+
+    /// A volume of 4 identical B-scans showing one needle-like arc (half ellipse, semi-axes
+    /// 150 µm) whose top is `top` (m) below the top of the imaging range.
+    fn arc_volume(top: f64) -> Volume {
+        let dims = [256, 4, 256];
+        let voxel = [5.86e-6, 23e-6, 1.95e-6];
+        let meta = crate::volume::VolumeMeta {
+            distortion: None,
+            scan_range: [256.0 * voxel[0], 4.0 * voxel[1], 256.0 * voxel[2]],
+            acquired_at: 0.0,
+            acquisition_time: 0.0,
+            ground_truth: None,
+        };
+        let mut v = Volume::zeros(dims, voxel, meta);
+        v.data.iter_mut().for_each(|x| *x = 20);
+        let (xc, a, b) = (128.0 * voxel[0], 150e-6, 150e-6);
+        for y in 0..4 {
+            for x in 0..256 {
+                let u = (x as f64 * voxel[0] - xc) / a;
+                if u.abs() < 0.9 {
+                    let z = top + b - b * (1.0 - u * u).sqrt();
+                    let k0 = (z / voxel[2]).round() as usize;
+                    for k in k0..(k0 + 8).min(256) {
+                        let i = v.index(x, y, k);
+                        v.data[i] = 230;
+                    }
+                }
+            }
+        }
+        v
+    }
+
+    /// Eq. 3.1: the arc of a needle reaching the top of the imaging range (where the mirror
+    /// artefact appears) is not voted; the same arc lower down is. The minor-axis filter
+    /// m_e < m_t drops arcs wider than the needle.
+    #[test]
+    fn reflection_and_minor_axis_filters() {
+        let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
+        let mut no_filter = opts.clone();
+        no_filter.reflection_margin = -1.0;
+        let at_top = arc_volume(0.0);
+        assert_eq!(
+            segment(&at_top, &stats_of(&at_top, &opts), &opts).voted_boxes,
+            0
+        );
+        assert_eq!(
+            segment(&at_top, &stats_of(&at_top, &no_filter), &no_filter).voted_boxes,
+            4
+        );
+        let lower = arc_volume(100e-6);
+        let seg = segment(&lower, &stats_of(&lower, &opts), &opts);
+        assert_eq!(seg.voted_boxes, 4);
+        let m_e = 2.0 * seg.boxes[0].ellipse.semi_minor;
+        assert!((m_e - 0.3e-3).abs() < 20e-6, "m_e {m_e}");
+        let mut narrow = opts.clone();
+        narrow.minor_axis_max = 0.2e-3;
+        assert_eq!(
+            segment(&lower, &stats_of(&lower, &narrow), &narrow).voted_boxes,
+            0
         );
     }
 

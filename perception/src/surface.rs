@@ -34,6 +34,8 @@ pub struct SurfaceOptions {
     pub rpe_max_depth: f64,
     /// Every n-th A-scan (x) of every B-scan is searched for the RPE.
     pub rpe_column_stride: usize,
+    /// XY sampling cell of the RPE surface (smoother than the ILM, so coarser).
+    pub rpe_cell: f64,
 }
 
 impl Default for SurfaceOptions {
@@ -46,6 +48,7 @@ impl Default for SurfaceOptions {
             rpe_min_depth: 120e-6,
             rpe_max_depth: 500e-6,
             rpe_column_stride: 8,
+            rpe_cell: 80e-6,
         }
     }
 }
@@ -93,27 +96,36 @@ impl SurfaceGrid {
         let nx = ((extent[0] / opts.cell).ceil() as usize).max(1);
         let ny = ((extent[1] / opts.cell).ceil() as usize).max(1);
         // Uniform XY sampling: per cell the median z of its points.
-        let mut buckets: Vec<Vec<f64>> = vec![Vec::new(); nx * ny];
-        for p in points {
-            let (ix, iy) = ((p.x / opts.cell).floor(), (p.y / opts.cell).floor());
-            if ix >= 0.0 && iy >= 0.0 && (ix as usize) < nx && (iy as usize) < ny {
-                buckets[iy as usize * nx + ix as usize].push(p.z);
-            }
-        }
+        let mut keyed: Vec<(usize, f64)> = points
+            .iter()
+            .filter_map(|p| {
+                let (ix, iy) = ((p.x / opts.cell).floor(), (p.y / opts.cell).floor());
+                (ix >= 0.0
+                    && iy >= 0.0
+                    && (ix as usize) < nx
+                    && (iy as usize) < ny
+                    && p.z.is_finite())
+                .then(|| (iy as usize * nx + ix as usize, p.z))
+            })
+            .collect();
+        keyed.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
         let mut samples: Vec<[f64; 3]> = Vec::new();
         let mut cell_of = Vec::new();
-        for (i, b) in buckets.iter_mut().enumerate() {
-            if b.is_empty() {
-                continue;
+        let mut i = 0;
+        while i < keyed.len() {
+            let cell = keyed[i].0;
+            let mut j = i;
+            while j < keyed.len() && keyed[j].0 == cell {
+                j += 1;
             }
-            b.sort_by(f64::total_cmp);
-            let (ix, iy) = (i % nx, i / nx);
+            let (ix, iy) = (cell % nx, cell / nx);
             samples.push([
                 (ix as f64 + 0.5) * opts.cell,
                 (iy as f64 + 0.5) * opts.cell,
-                b[b.len() / 2],
+                keyed[(i + j) / 2].1,
             ]);
-            cell_of.push(i);
+            cell_of.push(cell);
+            i = j;
         }
         // Statistical outlier removal.
         let keep = statistical_inliers(&samples, opts.outlier_k, opts.outlier_alpha);
