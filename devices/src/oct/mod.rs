@@ -19,6 +19,25 @@
 //! Rendering works per A-scan: each A-scan is a straight ray in true space (also under Eq. 4.1,
 //! see [`GalvoDistortion`]), intersected analytically with the layered retina and the needle;
 //! speckle and noise are seeded per B-scan so rayon's scheduling order never changes a byte.
+//!
+//! ```
+//! use devices::oct::{render, NeedleState, OctResolution, OctScanner, RenderOptions, SCAN_RANGE_3MM};
+//! use devices::{EyeModel, EyeParams};
+//! use nalgebra::Vector3;
+//! use perception::NeedleModel;
+//!
+//! let eye = EyeModel::new(EyeParams::builtin(), 1);
+//! let scanner = OctScanner::centred_on_retina(&eye, OctResolution::Quarter.dims(), SCAN_RANGE_3MM)?;
+//! // A 30G needle 200 µm above the target, descending at 25° along the B-scans (frame W).
+//! let tip = eye.target_on_ilm() + Vector3::new(0.0, 0.0, 200e-6);
+//! let axis = Vector3::new(25f64.to_radians().cos(), 0.0, -25f64.to_radians().sin());
+//! let needle = NeedleModel::builtin("30g").expect("built-in model");
+//! let volume = render(&eye, &needle, Some(&NeedleState::new(tip, axis, 0.0)), &scanner, &RenderOptions::default(), 7)?;
+//! let truth = volume.meta.ground_truth.expect("a needle was rendered");
+//! assert!(truth.needle_visible && truth.depth < 0.0);
+//! assert_eq!(volume.meta.acquisition_time, 128.0 * 32.0 / 27_000.0);
+//! # Ok::<(), devices::oct::OctError>(())
+//! ```
 
 mod galvo;
 mod needle_geometry;
@@ -34,7 +53,7 @@ mod tests;
 pub use galvo::{AScanRay, GalvoDistortion};
 pub use needle_geometry::{needle_contact, NeedleBend, NeedleContact, NeedleGeometry, NeedleHit, NeedleState};
 pub use render::{render, render_glass_slide, NoiseSettings, OctFault, RenderOptions};
-pub use retina::TissueAppearance;
+pub use retina::{RetinalLayer, TissueAppearance};
 pub use scanner::{OctResolution, OctScanner, A_SCAN_RATE_HZ, SCAN_RANGE_3MM, SCAN_RANGE_4MM};
 pub use slide::GlassSlide;
 

@@ -508,6 +508,15 @@ fn full_volume_render_time() {
         times.sort_by(f64::total_cmp);
         println!("{name}: 512x128x1024 on {} threads: wall min {:.3} s, median {:.3} s; CPU {:.3} s per volume", rayon::current_num_threads(), times[0], times[2], cpu);
     }
+    for resolution in [OctResolution::Half, OctResolution::Quarter] {
+        let s = scanner(&eye, resolution.dims());
+        let state = needle_scene(&eye, &s, resolution.dims()[0] as f64 * 0.6, resolution.dims()[1] / 2, 200e-6, 25.0);
+        let start = std::time::Instant::now();
+        for seed in 0..10 {
+            let _ = render(&eye, &model, Some(&state), &s, &RenderOptions::default(), seed).unwrap();
+        }
+        println!("default {:?}: wall {:.4} s per volume", resolution.dims(), start.elapsed().as_secs_f64() / 10.0);
+    }
 }
 
 /// Writes a few B-scans as PGM files under $OCT_DUMP for eyeballing.
