@@ -80,7 +80,7 @@ fn surface_crossing(column: &[u8], threshold: u8) -> Option<f64> {
         .take(8)
         .map(|&v| v as f64)
         .sum::<f64>()
-        / (k.min(8).max(1)) as f64;
+        / (k.clamp(1, 8)) as f64;
     let half = 0.5 * (peak + floor);
     // Walk back/forward to the half-maximum crossing and interpolate linearly.
     let mut j = k;

@@ -69,7 +69,7 @@ pub fn fit_ellipse(points: &[[f64; 2]]) -> Option<Ellipse> {
         .sum::<f64>()
         / n)
         .sqrt();
-    if !(scale > 0.0) || !scale.is_finite() {
+    if !scale.is_finite() || scale <= 0.0 {
         return None;
     }
     let mut s1 = Matrix3::<f64>::zeros();
@@ -174,7 +174,7 @@ pub fn fit_circle(points: &[[f64; 2]]) -> Option<([f64; 2], f64)> {
     let sol = ata.lu().solve(&atb)?;
     let (cx, cy) = (-sol[0] / 2.0, -sol[1] / 2.0);
     let r2 = cx * cx + cy * cy - sol[2];
-    if !(r2 > 0.0) {
+    if r2.is_nan() || r2 <= 0.0 {
         return None;
     }
     Some(([cx + mx, cy + my], r2.sqrt()))
@@ -258,7 +258,7 @@ pub fn fit_line(points: &[Vector3<f64>]) -> Option<Line3> {
     let se = cov.symmetric_eigen();
     let imax = se.eigenvalues.imax();
     let dir = se.eigenvectors.column(imax).into_owned();
-    if !(dir.norm() > 0.5) {
+    if dir.norm().is_nan() || dir.norm() <= 0.5 {
         return None;
     }
     Some(Line3 {

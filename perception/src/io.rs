@@ -347,7 +347,7 @@ pub fn read_cirrus_img(
     scan_range: [f64; 3],
 ) -> Result<Volume, VolumeIoError> {
     let [nx, ny, nz] = dims;
-    if dims.iter().any(|&d| d == 0) || !scan_range.iter().all(|r| r.is_finite() && *r > 0.0) {
+    if dims.contains(&0) || !scan_range.iter().all(|r| r.is_finite() && *r > 0.0) {
         return Err(VolumeIoError::Invalid {
             file: path.to_path_buf(),
             what: format!("dimensions {dims:?} and scan range {scan_range:?} must be positive"),

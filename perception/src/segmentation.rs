@@ -595,7 +595,7 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
         .fold((u32::MAX, 0), |a, p| (a.0.min(p.bscan), a.1.max(p.bscan)));
     let low_touches = bmin == 0;
     let high_touches = bmax as usize + 1 >= ny;
-    seg.tip_at_low_y = !(low_touches && !high_touches);
+    seg.tip_at_low_y = !low_touches || high_touches;
     let tip_bscan = if seg.tip_at_low_y { bmin } else { bmax };
     let slice: Vec<&SurfacePoint> = seg.needle.iter().filter(|p| p.bscan == tip_bscan).collect();
     if !slice.is_empty() {
