@@ -74,7 +74,7 @@ fn cycle(i: u64) -> CycleRecord {
         depth_margin: f64::NAN,
         true_depth: 1e-7 * i as f64 - 1e-4,
         true_rpe_margin: 1e-4,
-        gate_held: i % 100 == 0,
+        gate_held: i.is_multiple_of(100),
         tripped: i >= 2500,
     }
 }
@@ -242,6 +242,7 @@ fn recording_roundtrip_every_channel_counts_and_final_depth() {
     assert_eq!(cycle_phases, ["approach", "register", "insert"]);
 
     let text = replay_text(&c);
+    eprintln!("{text}");
     for needle in ["complete", "approach", "register", "insert", "SR-DEPTH", "oct-noise", "final depth (last estimate", "outcome tripped", "seed 7"] {
         assert!(text.contains(needle), "replay text lacks {needle:?}:\n{text}");
     }
@@ -411,4 +412,36 @@ fn recording_rejects_zero_capacity_and_reports_bad_paths() {
     let garbage = temp_path("garbage.mcap");
     std::fs::write(&garbage, b"not an mcap file at all").expect("write");
     assert!(read_recording(&garbage).map(|c| !c.is_complete()).unwrap_or(true));
+}
+
+/// Throughput of the writer thread (cycles per second of wall time), for sizing the queue:
+/// `cargo test --test recording_roundtrip recording_throughput -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn recording_throughput() {
+    let path = temp_path("throughput.mcap");
+    let n = 100_000u64;
+    let (handle, _join) = Recorder::start(&path, metadata(), scene(), n as usize + 10).expect("start");
+    let start = std::time::Instant::now();
+    for i in 0..n {
+        handle.record(RecordEvent::Cycle(cycle(i)));
+    }
+    let queued = start.elapsed();
+    let stats = handle.finish().expect("finish");
+    let total = start.elapsed();
+    assert_eq!(stats.dropped, 0);
+    eprintln!(
+        "{n} cycles: record() {:.1} ns each; written in {:.2} s = {:.0} cycles/s; {} bytes ({:.0} B/cycle)",
+        queued.as_nanos() as f64 / n as f64,
+        total.as_secs_f64(),
+        n as f64 / total.as_secs_f64(),
+        stats.bytes,
+        stats.bytes as f64 / n as f64
+    );
+}
+
+#[test]
+fn recording_event_size_is_bounded() {
+    // The queue preallocates capacity × this many bytes.
+    assert!(std::mem::size_of::<RecordEvent>() <= 512, "{}", std::mem::size_of::<RecordEvent>());
 }

@@ -375,7 +375,7 @@ fn interpret(out: &mut RecordingContents, topic: &str, data: &[u8], last_phase: 
         topics::SAFETY_STATUS => {
             let Ok(row) = serde_json::from_slice::<SafetyRow>(data) else { return false };
             let c = &mut out.cycles;
-            let keep = c.total % c.stride.max(1) as u64 == 0;
+            let keep = c.total.is_multiple_of(c.stride.max(1) as u64);
             c.total += 1;
             c.gate_held_cycles += u64::from(row.gate_held);
             c.tripped_cycles += u64::from(row.tripped);

@@ -95,7 +95,7 @@ pub struct RecorderOptions {
 impl Default for RecorderOptions {
     fn default() -> Self {
         Self {
-            queue_capacity: 65_536,
+            queue_capacity: 16_384,
             scene_rate_hz: 20.0,
             flush_interval: Duration::from_secs(1),
             chunk_size: 768 * 1024,
@@ -148,8 +148,10 @@ pub struct RecordingStats {
     pub bytes: u64,
 }
 
+/// Unboxed: the bounded channel preallocates its slots, so `record` never allocates.
+#[allow(clippy::large_enum_variant)]
 enum Command {
-    Event(Box<RecordEvent>),
+    Event(RecordEvent),
     Finish,
 }
 
@@ -211,7 +213,7 @@ impl RecorderHandle {
     /// Queue an event; never blocks. A full queue (or a writer that already stopped) drops the
     /// event and counts it.
     pub fn record(&self, event: RecordEvent) {
-        if self.tx.try_send(Command::Event(Box::new(event))).is_err() {
+        if self.tx.try_send(Command::Event(event)).is_err() {
             self.dropped.fetch_add(1, Ordering::Relaxed);
         }
     }
@@ -322,7 +324,7 @@ struct WriterState {
 }
 
 fn nanos(t: f64) -> Option<u64> {
-    if t.is_finite() && t >= 0.0 && t < 1.8e10 {
+    if (0.0..1.8e10).contains(&t) {
         Some((t * 1e9).round() as u64)
     } else {
         None
@@ -644,7 +646,8 @@ impl WriterState {
         let pose = PoseInFrameMsg { timestamp: stamp(tip_time), frame_id: FRAME, pose: Pose { position: c.tip_w.into(), orientation: tip_rotation } };
         self.emit_json(topics::TIP_POSE, Some(tip_time), &pose)?;
         // Downsampled: the needle in the 3-D scene and its frame.
-        let due = !(c.t - self.last_scene_t < self.scene_period);
+        // The first cycle is always due (the last update is at -inf); a NaN time never is.
+        let due = c.t.is_finite() && c.t - self.last_scene_t >= self.scene_period;
         if due {
             self.last_scene_t = c.t;
             let tf_time = self.log_time_for(topics::TF, c.t);
