@@ -350,6 +350,18 @@ fn recording_capacity_one_flood_counts_drops() {
 }
 
 #[test]
+fn recording_blocking_record_loses_nothing_with_capacity_one() {
+    let path = temp_path("blocking.mcap");
+    let (handle, _join) = Recorder::start(&path, metadata(), scene(), 1).expect("start");
+    for i in 0..5_000 {
+        handle.record_blocking(RecordEvent::Cycle(cycle(i)));
+    }
+    let stats = handle.finish().expect("finish");
+    assert_eq!((stats.events, stats.dropped), (5_000, 0));
+    assert_eq!(read_recording(&path).expect("read").cycles.total, 5_000);
+}
+
+#[test]
 fn recording_valid_after_handles_dropped_without_finish() {
     let path = temp_path("abort.mcap");
     let (handle, join) = Recorder::start(&path, metadata(), scene(), 10_000).expect("start");

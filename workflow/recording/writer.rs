@@ -218,6 +218,16 @@ impl RecorderHandle {
         }
     }
 
+    /// Queue an event, waiting for room when the queue is full. For lockstep simulation, where
+    /// the run clock is not wall time and a complete, deterministic recording matters more than
+    /// latency; never call it from a real-time control thread. Counts a drop only when the
+    /// writer has already stopped.
+    pub fn record_blocking(&self, event: RecordEvent) {
+        if self.tx.send(Command::Event(event)).is_err() {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
     /// Events dropped so far.
     pub fn dropped(&self) -> u64 {
         self.dropped.load(Ordering::Relaxed)
