@@ -28,6 +28,15 @@ enum Command {
     Pivot(PivotArgs),
     /// A full autonomous run on the built-in simulator.
     Run(subretinal::run::RunArgs),
+    /// Summarise a recording: timeline, trips, final depth; `--verify` re-runs its scenario and
+    /// seed and compares digests.
+    Replay {
+        file: PathBuf,
+        #[arg(long)]
+        verify: bool,
+    },
+    /// The safety-case evidence report for this commit (HTML, Markdown, JSON, GSN YAML).
+    Report(subretinal::report::ReportArgs),
     /// Benchmarks (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -174,6 +183,8 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
         }
         Command::Run(args) => subretinal::run::run_cli(&args, &robot, &limits)?,
+        Command::Replay { file, verify } => subretinal::run::replay_cli(&file, verify, &robot, &limits)?,
+        Command::Report(args) => subretinal::report::run_report_cli(&args)?,
         Command::Bench(BenchCommand::Rcm { steps, json }) => {
             let t = subretinal::bench::bench_rcm_step(&robot, &limits, steps.max(1));
             if json {

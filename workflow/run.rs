@@ -1,237 +1,169 @@
-//! `subretinal run`: an autonomous procedure on the built-in simulator in deterministic
-//! lockstep time (SPEC §7): approach the trocar in free motion, register the RCM point, and
-//! pivot and advance under RCM control until the tip is above the target.
+//! `subretinal run`: a full autonomous procedure on the built-in simulator (SPEC §7): approach,
+//! trocar registration, RCM, calibration, approved insertion to the target depth, hold, retract —
+//! in deterministic simulated time by default, recorded to MCAP.
 
-use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
-use crate::planner::{plan_advance, plan_pivot_towards, plan_pose, Arrival, PlannerLimits, PoseGoal};
+use crate::engine::{Engine, NullSink, RecordSink};
+use crate::faults::{FaultCatalogue, FaultSpec};
+use crate::procedure::{run_procedure, RunConfig, RunSummary};
+use crate::scenario::Scenario;
 use anyhow::{Context, Result};
-use devices::{EyeModel, EyeParams, MotionMode, RobotGeometry, RobotParams, SimRobot};
-use nalgebra::{Isometry3, Point3, Vector3};
+use devices::{EyeParams, RobotParams};
 use safety::Limits;
-use serde::Serialize;
-use sha2::{Digest, Sha256};
-use std::path::PathBuf;
+use std::io::{BufRead, Write};
+use std::path::{Path, PathBuf};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
+    /// Scenario file (default: the built-in specs/scenarios/nominal.toml); a bare name picks a
+    /// built-in scenario (nominal, thin_retina, thick_retina, microcannula, needle_41g,
+    /// deep_target, shallow_target, loop_15ms).
+    #[arg(long)]
+    pub scenario: Option<String>,
     /// Seed of the simulated eye, motors and noise.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Output directory for summary.json.
+    /// Output directory for summary.json and run.mcap.
     #[arg(long, default_value = "out/run")]
     pub out: PathBuf,
+    /// Pace the control loop by the wall clock on a dedicated thread instead of simulated time.
+    #[arg(long)]
+    pub realtime: bool,
+    /// Ask the operator to approve the insertion (and to acknowledge trips).
+    #[arg(long)]
+    pub interactive: bool,
+    /// Inject a fault: ID[:key=value,...]@t=SECONDS or @phase=NAME+SECONDS (repeatable).
+    #[arg(long = "fault")]
+    pub faults: Vec<String>,
+    /// Do not write run.mcap.
+    #[arg(long)]
+    pub no_recording: bool,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
 }
 
-#[derive(Debug, Clone, Serialize, PartialEq)]
-pub struct PhaseRecord {
-    pub name: String,
-    pub start_s: f64,
-    pub end_s: f64,
+/// Resolve `--scenario`: a path to a TOML file, or a built-in name.
+pub fn load_scenario(arg: Option<&str>) -> Result<(Scenario, String, String)> {
+    let name = arg.unwrap_or("nominal");
+    let path = Path::new(name);
+    if path.exists() || name.ends_with(".toml") {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading scenario {}", path.display()))?;
+        let scenario = Scenario::from_toml_str(path, &text)?;
+        return Ok((scenario, path.display().to_string(), text));
+    }
+    let (scenario, text) = Scenario::builtin(name).with_context(|| format!("no scenario file or built-in scenario named {name:?}"))?;
+    Ok((scenario, format!("specs/scenarios/{name}.toml"), text.to_string()))
 }
 
-#[derive(Debug, Clone, Serialize, PartialEq)]
-pub struct RunSummary {
-    pub outcome: String,
-    pub seed: u64,
-    pub phases: Vec<PhaseRecord>,
-    pub max_d_rcm_um: f64,
-    pub max_tip_speed_mm_s: f64,
-    pub final_height_above_ilm_um: f64,
-    pub simulated_s: f64,
-    pub cycles: u64,
-    pub digest: String,
-}
-
-/// The lockstep world: the simulated robot and eye, and the controller driving them.
-struct Lockstep {
-    robot: SimRobot,
-    controller: Controller,
-    geometry: RobotGeometry,
-    mount: Isometry3<f64>,
-    time: f64,
-    cycles: u64,
-    digest: Sha256,
-    max_d_rcm: f64,
-    max_tip_speed: f64,
-    last_tip: Option<Vector3<f64>>,
-}
-
-impl Lockstep {
-    fn cycle(&mut self, input: &ControlInput) -> ControlTelemetry {
-        let period = self.controller.config.period;
-        let state = self.robot.sample_state();
-        let (command, telemetry) = self.controller.cycle(self.time, &state, input);
-        for v in command.setpoint.iter() {
-            self.digest.update(v.to_le_bytes());
-        }
-        // A rejected command leaves the previous setpoint in force, as on hardware.
-        let _ = self.robot.apply_command(&command);
-        self.robot.advance(period);
-        self.time += period;
-        self.cycles += 1;
-        self.max_d_rcm = self.max_d_rcm.max(telemetry.d_rcm);
-        let tip = self.geometry.forward(&state.encoders).tip;
-        if let Some(last) = self.last_tip {
-            self.max_tip_speed = self.max_tip_speed.max((tip - last).norm() / period);
-        }
-        self.last_tip = Some(tip);
-        telemetry
+fn ask(question: &str) -> bool {
+    print!("{question} [y/N] ");
+    let _ = std::io::stdout().flush();
+    let mut line = String::new();
+    if std::io::stdin().lock().read_line(&mut line).is_err() {
+        return false;
     }
-
-    fn reference_pose(&self) -> devices::NeedlePose {
-        self.geometry.forward(&self.controller.reference())
-    }
-
-    fn to_robot(&self, p: &Vector3<f64>) -> Vector3<f64> {
-        self.mount.inverse_transform_point(&Point3::from(*p)).coords
-    }
-
-    fn to_world(&self, p: &Vector3<f64>) -> Vector3<f64> {
-        self.mount.transform_point(&Point3::from(*p)).coords
-    }
-
-    fn vector_to_robot(&self, v: &Vector3<f64>) -> Vector3<f64> {
-        self.mount.inverse_transform_vector(v)
-    }
-}
-
-/// Run the procedure; `max_seconds` bounds each phase.
-pub fn simulate(robot_params: &RobotParams, limits: &Limits, eye_params: &EyeParams, seed: u64) -> Result<RunSummary> {
-    let geometry = RobotGeometry::from_params(robot_params);
-    let eye = EyeModel::new(eye_params.clone(), seed);
-    let config = ControllerConfig::from_limits(limits);
-    let home = robot_params.home_motors();
-    let mut world = Lockstep {
-        robot: SimRobot::new(robot_params.clone(), seed),
-        controller: Controller::new(geometry, config, home),
-        geometry,
-        mount: robot_params.mount_pose(),
-        time: 0.0,
-        cycles: 0,
-        digest: Sha256::new(),
-        max_d_rcm: 0.0,
-        max_tip_speed: 0.0,
-        last_tip: None,
-    };
-    let free = PlannerLimits {
-        translation_speed: limits.speed.tip_outside,
-        translation_accel: limits.accel.translation,
-        rotation_speed: limits.rotation_speed(),
-        rotation_accel: limits.rotation_accel(),
-    };
-    let inside = PlannerLimits { translation_speed: limits.speed.tip_inside, ..free };
-    let arrival = Arrival { position: 0.5e-6, angle: 1e-5 };
-    let mut phases = Vec::new();
-    let phase_timeout = 120.0;
-
-    // Approach: free motion to the trocar entrance, axis along the trocar's inward normal.
-    let start = world.time;
-    world.controller.set_mode(MotionMode::Free);
-    let goal = PoseGoal { tip: world.to_robot(&eye.trocar()), axis: world.vector_to_robot(&eye.trocar_axis()) };
-    let pre_entry = PoseGoal { tip: goal.tip - goal.axis * 2e-3, axis: goal.axis };
-    for g in [pre_entry, goal] {
-        loop {
-            let (m, done) = plan_pose(&world.reference_pose(), &g, &free, &arrival);
-            if done {
-                break;
-            }
-            world.cycle(&ControlInput { m, slider_speed: 0.0 });
-            anyhow::ensure!(world.time - start < phase_timeout, "approach timed out");
-        }
-    }
-    settle(&mut world, 0.2);
-    phases.push(PhaseRecord { name: "approach".into(), start_s: start, end_s: world.time });
-
-    // Trocar registration: x_rcm at the tip, λ = 1.
-    let start = world.time;
-    let rcm = world.controller.register_rcm_at_tip();
-    world.controller.set_mode(MotionMode::Rcm);
-    phases.push(PhaseRecord { name: "trocar_registration".into(), start_s: start, end_s: world.time });
-
-    // RCM: advance through the trocar, pivot to aim at the target, advance until above it.
-    let start = world.time;
-    let entry_depth = 3e-3;
-    advance_by(&mut world, entry_depth, &inside, start, phase_timeout)?;
-    let target_w = eye.target_on_ilm();
-    let aim = world.to_robot(&target_w);
-    loop {
-        let (m, remaining) = plan_pivot_towards(&world.reference_pose(), &rcm, &aim, &inside);
-        if remaining < 1e-5 {
-            break;
-        }
-        world.cycle(&ControlInput { m, slider_speed: 0.0 });
-        anyhow::ensure!(world.time - start < phase_timeout, "pivot timed out");
-    }
-    settle(&mut world, 0.1);
-    // Stand off 150 µm above the ILM along the needle.
-    let pose = world.reference_pose();
-    let inward_normal = world.vector_to_robot(&target_w.normalize());
-    let cos_incidence = pose.axis.dot(&inward_normal).abs().max(0.2);
-    let standoff = 150e-6 / cos_incidence;
-    let remaining = (aim - pose.tip).dot(&pose.axis) - standoff;
-    advance_by(&mut world, remaining, &inside, start, phase_timeout)?;
-    settle(&mut world, 0.2);
-    phases.push(PhaseRecord { name: "rcm".into(), start_s: start, end_s: world.time });
-
-    let encoders = world.robot.encoder_reading();
-    let tip_w = world.to_world(&world.geometry.forward(&encoders).tip);
-    let height = -eye.depth_below_ilm(&tip_w);
-    Ok(RunSummary {
-        outcome: "done".into(),
-        seed,
-        phases,
-        max_d_rcm_um: world.max_d_rcm * 1e6,
-        max_tip_speed_mm_s: world.max_tip_speed * 1e3,
-        final_height_above_ilm_um: height * 1e6,
-        simulated_s: world.time,
-        cycles: world.cycles,
-        digest: format!("{:x}", world.digest.finalize()),
-    })
-}
-
-fn advance_by(world: &mut Lockstep, distance: f64, limits: &PlannerLimits, start: f64, timeout: f64) -> Result<()> {
-    let origin = world.reference_pose().tip;
-    loop {
-        let pose = world.reference_pose();
-        let travelled = (pose.tip - origin).dot(&pose.axis);
-        let remaining = distance - travelled;
-        if remaining.abs() < 0.5e-6 {
-            return Ok(());
-        }
-        world.cycle(&ControlInput { m: plan_advance(remaining, limits), slider_speed: 0.0 });
-        anyhow::ensure!(world.time - start < timeout, "advance timed out");
-    }
-}
-
-fn settle(world: &mut Lockstep, seconds: f64) {
-    let n = (seconds / world.controller.config.period).round() as u64;
-    for _ in 0..n {
-        world.cycle(&ControlInput::default());
-    }
+    matches!(line.trim(), "y" | "Y" | "yes")
 }
 
 /// The `run` subcommand.
 pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<()> {
-    let eye = EyeParams::builtin();
-    let wall = std::time::Instant::now();
-    let summary = simulate(robot, limits, &eye, args.seed)?;
+    let (scenario, scenario_path, scenario_text) = load_scenario(args.scenario.as_deref())?;
+    let catalogue = FaultCatalogue::builtin();
+    let faults = args.faults.iter().map(|f| FaultSpec::parse(f, &catalogue)).collect::<Result<Vec<_>, _>>().context("--fault")?;
+    let config = RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: EyeParams::builtin(), seed: args.seed, faults };
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    if args.realtime {
+        tracing::info!("real-time pacing: the lockstep core runs on a dedicated thread against the wall clock");
+    }
+    let recording_path = args.out.join("run.mcap");
+    let recorder = if args.no_recording { None } else { Some(crate::recording_glue::start(&recording_path, &config, &scenario_text, !args.realtime)?) };
+    let null = NullSink;
+    let sink: &dyn RecordSink = match &recorder {
+        Some(r) => r,
+        None => &null,
+    };
+    let interactive = args.interactive;
+    let mut approver = move |engine: &Engine| {
+        if interactive {
+            ask(&format!("t = {:.2} s: needle {:.0} um above the ILM, calibrated. Approve the insertion to {:.0} um?", engine.time, engine.last_estimate.as_ref().and_then(|e| e.depth).map(|d| -d * 1e6).unwrap_or(f64::NAN), engine.scenario.target_depth_um))
+        } else {
+            true
+        }
+    };
+    let mut acknowledge = move |engine: &Engine| {
+        interactive && ask(&format!("Safety trip latched ({}). Acknowledge and retract?", engine.trips.first().map(|t| t.message.as_str()).unwrap_or("?")))
+    };
+    let run = if args.realtime { crate::realtime_run::run_paced(&config, sink, &mut approver, &mut acknowledge)? } else { run_procedure(&config, sink, &mut approver, &mut acknowledge)?.summary };
+    let mut summary: RunSummary = run;
+    if let Some(recorder) = recorder {
+        let (path, dropped) = crate::recording_glue::finish(recorder, &summary)?;
+        summary.recording = Some(path);
+        summary.recording_dropped = dropped;
+    }
     let path = args.out.join("summary.json");
     std::fs::write(&path, serde_json::to_string_pretty(&summary)?).with_context(|| format!("writing {}", path.display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
-        println!("run: {} (seed {}), {:.2} s simulated in {:.2} s wall", summary.outcome, summary.seed, summary.simulated_s, wall.elapsed().as_secs_f64());
-        for p in &summary.phases {
-            println!("  {:<22} {:>8.3} s .. {:>8.3} s", p.name, p.start_s, p.end_s);
-        }
-        println!("  max d_rcm            {:>8.2} um", summary.max_d_rcm_um);
-        println!("  max tip speed        {:>8.3} mm/s", summary.max_tip_speed_mm_s);
-        println!("  tip above the ILM    {:>8.1} um", summary.final_height_above_ilm_um);
-        println!("  summary              {}", path.display());
+        print_summary(&summary, &path);
     }
     Ok(())
+}
+
+fn print_summary(s: &RunSummary, path: &Path) {
+    let um = |v: Option<f64>| v.map(|x| format!("{x:.1} um")).unwrap_or_else(|| "-".into());
+    println!("run {}: {} (final state {}), scenario {}, seed {}, perception: {}", if s.outcome == "done" { "complete" } else { "ABORTED" }, s.outcome, s.final_state, s.scenario, s.seed, s.perception);
+    println!("  {:.2} s simulated ({} cycles) in {:.2} s wall", s.simulated_s, s.cycles, s.wall_s);
+    for p in &s.phases {
+        println!("  {:<20} {:>8.3} s .. {:>8.3} s", p.name, p.start_s, p.end_s);
+    }
+    println!("  target depth         {:.1} um", s.target_depth_um);
+    println!("  final depth          {} (estimate), {} (ground truth)", um(s.final_depth_um), um(s.true_final_depth_um));
+    println!("  max d_rcm            {:.2} um", s.max_d_rcm_um);
+    println!("  max tip speed        {:.3} mm/s", s.max_tip_speed_mm_s);
+    if let Some(c) = &s.calibration {
+        println!("  hand-eye residual    mean {:.2} um, max {:.2} um ({})", c.mean_error_um, c.max_error_um, if c.accepted { "accepted" } else { "rejected" });
+    }
+    for f in &s.faults {
+        println!("  fault                {f}");
+    }
+    for t in &s.trips {
+        println!("  TRIP {:<10} t = {:.3} s: {}", t.requirement, t.t, t.message);
+    }
+    if let Some(r) = &s.abort_reason {
+        println!("  abort reason         {r}");
+    }
+    if let Some(r) = &s.recording {
+        println!("  recording            {r} ({} dropped)", s.recording_dropped);
+    }
+    println!("  summary              {}", path.display());
+    println!("  digest               {}", s.digest);
+}
+
+/// `subretinal replay FILE [--verify]`.
+pub fn replay_cli(file: &Path, verify: bool, robot: &RobotParams, limits: &Limits) -> Result<()> {
+    let contents = crate::recording::read_recording(file).with_context(|| format!("reading {}", file.display()))?;
+    print!("{}", crate::recording::replay_text(&contents));
+    if !verify {
+        return Ok(());
+    }
+    let summary = contents.summary.as_ref().with_context(|| format!("{}: no summary message to verify against (was the run interrupted?)", file.display()))?;
+    let recorded_digest = summary.get("digest").and_then(|d| d.as_str()).context("the summary has no digest")?.to_string();
+    let seed = summary.get("seed").and_then(|s| s.as_u64()).context("the summary has no seed")?;
+    let faults: Vec<String> = summary.get("faults").and_then(|f| f.as_array()).map(|a| a.iter().filter_map(|x| x.as_str().map(String::from)).collect()).unwrap_or_default();
+    let run_meta = contents.metadata.get("run").context("the recording has no run metadata")?;
+    let scenario_text = run_meta.get("scenario_toml").context("the run metadata has no scenario")?;
+    let scenario_name = run_meta.get("scenario_name").cloned().unwrap_or_else(|| "recorded".into());
+    let path = PathBuf::from(format!("{}#scenario", file.display()));
+    let scenario = Scenario::from_toml_str(&path, scenario_text)?;
+    let catalogue = FaultCatalogue::builtin();
+    let faults = faults.iter().map(|f| FaultSpec::parse(f, &catalogue)).collect::<Result<Vec<_>, _>>()?;
+    let config = RunConfig { scenario, scenario_path: format!("specs/scenarios/{scenario_name}.toml"), robot: robot.clone(), limits: limits.clone(), eye: EyeParams::builtin(), seed, faults };
+    let rerun = crate::procedure::run_quiet(&config)?;
+    if rerun.digest == recorded_digest {
+        println!("verify: OK, the re-run of scenario {scenario_name} seed {seed} gives the recorded digest {recorded_digest}");
+        Ok(())
+    } else {
+        anyhow::bail!("verify: MISMATCH, recorded digest {recorded_digest}, re-run digest {}", rerun.digest)
+    }
 }

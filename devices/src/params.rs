@@ -41,6 +41,13 @@ pub struct PidGains {
     pub kd: f64,
     pub stick_slip_step: f64,
     pub gain_spread: f64,
+    /// Spread each new setpoint over the interval since the previous command.
+    #[serde(default = "default_true")]
+    pub interpolate_setpoints: bool,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -66,6 +66,15 @@ pub struct SimRobot {
     pub faults: RobotFaults,
     noise_rng: ChaCha8Rng,
     stopped: bool,
+    /// Setpoint interpolation (`pid.interpolate_setpoints`): the low-level loop moves its target
+    /// from the previous setpoint to the new one over the interval between commands, as a
+    /// position-and-speed command does on the thesis's controller.
+    ramp_from: MotorVector,
+    ramp_start: f64,
+    ramp_duration: f64,
+    last_command_time: Option<f64>,
+    /// Time inside `advance`, per PID substep.
+    clock: f64,
 }
 
 impl SimRobot {
@@ -100,6 +109,11 @@ impl SimRobot {
             faults: RobotFaults::default(),
             noise_rng: rng,
             stopped: false,
+            ramp_from: start,
+            ramp_start: 0.0,
+            ramp_duration: 0.0,
+            last_command_time: None,
+            clock: 0.0,
         }
     }
 
@@ -115,6 +129,11 @@ impl SimRobot {
     /// True motor positions (ground truth; not available on hardware).
     pub fn true_positions(&self) -> MotorVector {
         MotorVector::from_fn(|i, _| self.motors[i].position)
+    }
+
+    /// Debug view of the PID state: (integral, velocity) per motor.
+    pub fn pid_state(&self) -> [(f64, f64); 5] {
+        std::array::from_fn(|i| (self.motors[i].integral, self.motors[i].velocity))
     }
 
     /// True motor velocities (ground truth).
@@ -133,26 +152,38 @@ impl SimRobot {
         let steps = exact.floor();
         self.substep_carry = exact - steps;
         let h = 1.0 / rate;
+        self.clock = self.time;
         for _ in 0..steps as u64 {
+            self.clock += h;
             self.pid_substep(h);
         }
         self.time += dt;
     }
 
     fn pid_substep(&mut self, h: f64) {
-        let pid = self.params.pid.clone();
+        let (kp, ki, kd) = (self.params.pid.kp, self.params.pid.ki, self.params.pid.kd);
         let (vmax, amax) = (self.params.motors.max_speed, self.params.motors.max_accel);
-        let step = pid.stick_slip_step;
+        let step = self.params.pid.stick_slip_step;
+        let ramp = if self.ramp_duration > 0.0 { ((self.clock - self.ramp_start) / self.ramp_duration).clamp(0.0, 1.0) } else { 1.0 };
         for i in 0..5 {
-            let target = self.setpoint[i].clamp(self.min[i], self.max[i]);
+            let goal = self.ramp_from[i] + (self.setpoint[i] - self.ramp_from[i]) * ramp;
+            let target = goal.clamp(self.min[i], self.max[i]);
+            // The low-level loop closes on the encoder, as on hardware: encoder faults move the
+            // real carriage (a bias shifts it, a frozen reading makes the PID drive on).
+            let sensed = self.sense(i);
             let m = &mut self.motors[i];
-            let error = target - m.position;
-            // PI on position error gives a velocity demand; conditional integration (anti-windup).
-            let mut demand = pid.kp * error + pid.ki * m.integral - pid.kd * m.velocity;
-            if demand.abs() < vmax {
-                m.integral += error * h;
-            }
-            demand *= m.gain;
+            let mut demand = if sensed.is_finite() {
+                let error = target - sensed;
+                // PI on position error gives a velocity demand; conditional integration (anti-windup).
+                let d = kp * error + ki * m.integral - kd * m.velocity;
+                if d.abs() < vmax {
+                    m.integral += error * h;
+                }
+                d * m.gain
+            } else {
+                // A dropped-out encoder faults the axis: the controller stops it.
+                0.0
+            };
             if self.faults.motor_sign_flip[i] {
                 demand = -demand;
             }
@@ -181,28 +212,37 @@ impl SimRobot {
         }
     }
 
+    /// The encoder value of motor `i` as the hardware measures it (with encoder faults), before
+    /// quantisation; NaN on dropout, the last value when frozen.
+    fn sense(&mut self, i: usize) -> f64 {
+        let f = &self.faults;
+        if f.encoder_dropout[i] {
+            return f64::NAN;
+        }
+        if f.encoder_freeze[i] {
+            return self.motors[i].frozen_reading;
+        }
+        let mut value = self.motors[i].position + f.encoder_bias[i];
+        if self.time > f.drift_since {
+            value += f.encoder_drift[i] * (self.time - f.drift_since);
+        }
+        value
+    }
+
     /// What the encoders read now (quantised, with any injected encoder faults).
     pub fn encoder_reading(&mut self) -> MotorVector {
         let res = self.params.motors.encoder_resolution;
         let mut out = MotorVector::zeros();
         for i in 0..5 {
-            let f = &self.faults;
-            let mut value = self.motors[i].position + f.encoder_bias[i];
-            if self.time > f.drift_since {
-                value += f.encoder_drift[i] * (self.time - f.drift_since);
-            }
-            if f.encoder_noise > 0.0 {
+            let frozen = self.faults.encoder_freeze[i];
+            let mut value = self.sense(i);
+            if self.faults.encoder_noise > 0.0 && !frozen {
                 let n: f64 = StandardNormal.sample(&mut self.noise_rng);
-                value += n * f.encoder_noise;
+                value += n * self.faults.encoder_noise;
             }
-            let mut reading = (value / res).round() * res;
-            if self.faults.encoder_freeze[i] {
-                reading = self.motors[i].frozen_reading;
-            } else {
+            let reading = if frozen { value } else { (value / res).round() * res };
+            if !frozen && reading.is_finite() {
                 self.motors[i].frozen_reading = reading;
-            }
-            if self.faults.encoder_dropout[i] {
-                reading = f64::NAN;
             }
             out[i] = reading;
         }
@@ -226,6 +266,15 @@ impl SimRobot {
         if !command.setpoint.iter().all(|x| x.is_finite()) {
             return Err(DeviceError::Rejected("non-finite setpoint".into()));
         }
+        if self.params.pid.interpolate_setpoints {
+            let interval = self.last_command_time.map(|t| self.time - t).unwrap_or(0.0).clamp(0.0, 0.1);
+            let ramp = if self.ramp_duration > 0.0 { ((self.time - self.ramp_start) / self.ramp_duration).clamp(0.0, 1.0) } else { 1.0 };
+            // Start the new ramp from where the old one had got to.
+            self.ramp_from = self.ramp_from + (self.setpoint - self.ramp_from) * ramp;
+            self.ramp_start = self.time;
+            self.ramp_duration = interval;
+        }
+        self.last_command_time = Some(self.time);
         self.setpoint = command.setpoint;
         Ok(())
     }
@@ -233,6 +282,8 @@ impl SimRobot {
     /// Freeze the setpoint at the current true position.
     pub fn halt(&mut self) {
         self.setpoint = self.true_positions();
+        self.ramp_from = self.setpoint;
+        self.ramp_duration = 0.0;
     }
 
     /// Release a previous [`Robot::stop`].

@@ -127,6 +127,9 @@ struct GateShared {
     last_rejection_requirement: AtomicU8,
     /// Incremented by every acknowledgement that clears a trip.
     clears: AtomicU64,
+    /// The abort logic may withdraw the slider while a trip is latched (see
+    /// [`GateHandle::permit_abort_retract`]).
+    abort_retract_permitted: AtomicBool,
 }
 
 /// The watchdog's (and supervisor's) side of the gate. Cheap to clone.
@@ -177,6 +180,18 @@ impl GateHandle {
     }
 
     /// The supervisor grants a motion mode (and says whether the needle is in the eye).
+    /// While a trip is latched, let retract commands (slider outward only, SR-MODE and the step
+    /// clamp still apply) through: SPEC §7's abort retracts the needle from tissue when the
+    /// fault leaves the robot trustworthy. The supervisor decides; everything else stays held
+    /// until an operator acknowledges.
+    pub fn permit_abort_retract(&self, permitted: bool) {
+        self.shared.abort_retract_permitted.store(permitted, Ordering::Release);
+    }
+
+    pub fn abort_retract_permitted(&self) -> bool {
+        self.shared.abort_retract_permitted.load(Ordering::Acquire)
+    }
+
     pub fn grant(&self, mode: MotionMode, in_eye: bool) {
         self.shared.in_eye.store(in_eye, Ordering::Release);
         self.shared.granted_mode.store(mode_code(mode), Ordering::Release);
@@ -248,6 +263,7 @@ pub fn safety_gate(limits: &Limits, robot: &RobotParams) -> (SafetyGate, GateHan
         rejections: AtomicU64::new(0),
         last_rejection_requirement: AtomicU8::new(0),
         clears: AtomicU64::new(0),
+        abort_retract_permitted: AtomicBool::new(false),
     });
     // A hair of slack so a controller stepping exactly at max speed is not rejected by round-off.
     let max_step = robot.motors.max_speed * limits.period() * (1.0 + 1e-9) + 1e-15;
@@ -323,7 +339,8 @@ impl SafetyGate {
     }
 
     fn check(&self, command: &MotorCommand, now: f64, reference: &MotorVector, granted: MotionMode) -> Result<(), HoldReason> {
-        if self.shared.tripped.load(Ordering::Acquire) {
+        let abort_retract = command.mode == MotionMode::Retract && granted == MotionMode::Retract && self.shared.abort_retract_permitted.load(Ordering::Acquire);
+        if self.shared.tripped.load(Ordering::Acquire) && !abort_retract {
             return Err(HoldReason::Tripped { requirement: requirement_from_code(self.shared.trip_requirement.load(Ordering::Acquire)) });
         }
         if self.shared.heartbeat_count.load(Ordering::Acquire) == 0 {

@@ -211,7 +211,8 @@ impl Controller {
                 let mut limits = self.config.rcm_limits;
                 if self.config.bound_pivot_tip_speed {
                     let r = (reference.tip - rcm).norm().max(1e-6);
-                    let omega = (self.config.tip_inside_speed / r).min(limits.v_max[3]);
+                    // 80 %: room for the motors' transient tracking error under the watchdog's limit.
+                    let omega = (0.8 * self.config.tip_inside_speed / r).min(limits.v_max[3]);
                     limits.v_max[3] = omega;
                     limits.v_max[4] = omega;
                 }

@@ -1,0 +1,555 @@
+//! The lockstep engine: one deterministic simulated clock driving the simulated devices, the
+//! watchdog, the safety gate, the controller and the perception schedule, cycle by cycle.
+//!
+//! One cycle (SPEC §0 data flow): the robot reports its encoders → the watchdog ticks on them
+//! (a trip holds the gate at once) → due perception results reach the watchdog and the
+//! supervisor → the controller computes a command from the planner's input → the gate passes or
+//! holds it → the robot receives what the gate returns → the recorder gets the cycle's values.
+//! Nothing flows from the controller into the watchdog.
+
+use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
+use crate::estimator::{AcquisitionTruth, Estimator, VolumeCorruption};
+use crate::faults::{ActiveFaults, FaultSchedule};
+use crate::recording::events::{CycleRecord, FaultRecord, RecordEvent, TransitionRecord, TripRecord};
+use crate::scenario::Scenario;
+use crate::supervisor::{Event, State, Supervisor};
+use devices::{EyeModel, MotionMode, MotorCommand, MotorVector, NeedlePose, RobotGeometry, RobotParams, RobotState, SimRobot};
+use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use perception::PerceptionResult;
+use safety::{GateHandle, Limits, RequirementId, SafetyContext, SafetyGate, Watchdog, WatchdogStatus};
+use sha2::{Digest, Sha256};
+use statig::blocking::{IntoStateMachineExt, StateMachine};
+use std::collections::VecDeque;
+
+/// Where recorded values go. The control loop calls it every cycle: implementations must not
+/// block (the MCAP recorder's handle uses a bounded queue and counts drops).
+pub trait RecordSink {
+    fn record(&self, event: RecordEvent);
+}
+
+/// Discards everything (campaign runs that need no file).
+pub struct NullSink;
+
+impl RecordSink for NullSink {
+    fn record(&self, _event: RecordEvent) {}
+}
+
+/// A perception job: acquiring until `acquired_at`, then processing until `due`.
+enum PendingResult {
+    Acquiring { volume_seq: u64, acquired_at: f64, latency: f64 },
+    Processing { due: f64, result: PerceptionResult },
+}
+
+/// Peak values over the run, read from the simulator's ground truth and the encoders (never
+/// from the watchdog's own flags), for summaries and fault-injection verdicts.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Peaks {
+    pub d_rcm: f64,
+    pub tip_speed: f64,
+    pub depth: f64,
+    pub min_rpe_margin: f64,
+    pub slider_speed: f64,
+    pub angular_speed: f64,
+}
+
+/// A trip as the engine saw it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TripEntry {
+    pub requirement: String,
+    pub cycle: u64,
+    pub t: f64,
+    pub measured: f64,
+    pub limit: f64,
+    pub message: String,
+}
+
+/// The engine. Its fields are the world (simulator), the control side and the safety side.
+pub struct Engine<'s> {
+    pub scenario: Scenario,
+    pub limits: Limits,
+    pub robot_params: RobotParams,
+    pub geometry: RobotGeometry,
+    // — the simulated world —
+    pub robot: SimRobot,
+    pub eye: EyeModel,
+    /// The true robot mount in W (the controller only knows `nominal_mount`).
+    true_mount: Isometry3<f64>,
+    /// The eye's displacement (fault `eye.translate` / `eye.rotate`), applied to W-points.
+    eye_motion: Isometry3<f64>,
+    /// The OCT volume frame in W.
+    pub t_wo: Isometry3<f64>,
+    // — the control side —
+    pub controller: Controller,
+    pub nominal_mount: Isometry3<f64>,
+    // — the safety side —
+    pub watchdog: Watchdog,
+    gate: SafetyGate,
+    pub gate_handle: GateHandle,
+    pub context: SafetyContext,
+    last_sent: Option<MotorCommand>,
+    pub watchdog_alive: bool,
+    // — supervision —
+    pub supervisor: StateMachine<Supervisor>,
+    last_state: State,
+    // — perception —
+    estimator: Box<dyn Estimator + 's>,
+    pending: VecDeque<PendingResult>,
+    volume_seq: u64,
+    pub last_estimate: Option<PerceptionResult>,
+    /// Slider position when the last usable estimate's volume was acquired.
+    pub slider_at_last_estimate: f64,
+    pub estimates: Vec<PerceptionResult>,
+    // — clock and bookkeeping —
+    pub time: f64,
+    pub cycle: u64,
+    pub period: f64,
+    sink: &'s dyn RecordSink,
+    digest: Sha256,
+    pub peaks: Peaks,
+    last_true_tip: Option<Vector3<f64>>,
+    last_true_axis: Option<Vector3<f64>>,
+    last_true_slider: Option<f64>,
+    pub trips: Vec<TripEntry>,
+    pub transitions: Vec<TransitionRecord>,
+    pub faults: FaultSchedule,
+    pub active_faults: ActiveFaults,
+    pub last_status: Option<WatchdogStatus>,
+    pub gate_holds: u64,
+    /// Cycles skipped by an injected control-loop stall.
+    stall_until: f64,
+    last_volume_request: f64,
+    /// Request a volume this often (s) whenever none is outstanding; 0: only on request.
+    pub stream_volumes_every: f64,
+    /// Injected calibration outliers still to place: (offset m, count).
+    pub calibration_outliers_left: Option<(f64, usize)>,
+    /// Hand-eye residual (mean, max, accepted) of the calibration phase.
+    pub calibration_report: Option<(f64, f64, bool)>,
+    /// Ground-truth depth when the insertion ended (m).
+    pub final_true_depth: Option<f64>,
+    /// The depth estimate the insertion ended on (m).
+    pub final_estimated_depth: Option<f64>,
+}
+
+/// The OCT frame: origin above the target so the ILM lies at about a third of the depth range,
+/// +z along depth (away from the microscope, −W.z), +x along W.x, +y = z × x.
+pub fn oct_frame(eye: &EyeModel, scan_range: [f64; 3]) -> Isometry3<f64> {
+    let target = eye.target_on_ilm();
+    let z = -Vector3::z();
+    let x = Vector3::x();
+    let y = z.cross(&x);
+    let rotation = Rotation3::from_basis_unchecked(&[x, y, z]);
+    let origin = target - x * (scan_range[0] / 2.0) - y * (scan_range[1] / 2.0) - z * (scan_range[2] / 3.0);
+    Isometry3::from_parts(Translation3::from(origin), UnitQuaternion::from_rotation_matrix(&rotation))
+}
+
+impl<'s> Engine<'s> {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(scenario: Scenario, limits: Limits, robot_params: RobotParams, eye: EyeModel, seed: u64, estimator: Box<dyn Estimator + 's>, faults: FaultSchedule, sink: &'s dyn RecordSink) -> Result<Self, safety::WatchdogError> {
+        let mut limits = limits;
+        if let Some(rate) = scenario.control_rate_hz {
+            // A slower loop stretches the deadlines that are counted in control periods.
+            let period = 1.0 / rate;
+            let s = &mut limits.safety;
+            s.heartbeat_timeout = s.heartbeat_timeout.max(2.0 * period);
+            s.loop_deadline = s.loop_deadline.max(2.0 * period);
+            s.state_deadline = s.state_deadline.max(2.0 * period);
+            s.plausible_step = s.plausible_step.max(1.5 * robot_params.motors.max_speed * period);
+            limits.control.rate_hz = rate;
+        }
+        let geometry = RobotGeometry::from_params(&robot_params);
+        let nominal_mount = robot_params.mount_pose();
+        let mount_error = scenario.mount_error_m.unwrap_or([0.0; 3]);
+        let true_mount = Isometry3::from_parts(Translation3::from(Vector3::from(mount_error)), UnitQuaternion::identity()) * nominal_mount;
+        let config = ControllerConfig::from_limits(&limits);
+        let home = robot_params.home_motors();
+        let mut watchdog = Watchdog::new(limits.clone(), &robot_params)?;
+        let (gate, gate_handle) = safety::safety_gate(&limits, &robot_params);
+        watchdog.attach_gate(gate_handle.clone());
+        gate_handle.grant(MotionMode::Hold, false);
+        let supervisor = Supervisor::default().state_machine();
+        let last_state = *supervisor.state();
+        let t_wo = oct_frame(&eye, [3e-3, 3e-3, 2e-3]);
+        Ok(Self {
+            period: config.period,
+            robot: SimRobot::new(robot_params.clone(), seed),
+            controller: Controller::new(geometry, config, home),
+            scenario,
+            limits,
+            geometry,
+            eye,
+            true_mount,
+            eye_motion: Isometry3::identity(),
+            t_wo,
+            nominal_mount,
+            watchdog,
+            gate,
+            gate_handle,
+            context: SafetyContext::new(MotionMode::Hold, "approach"),
+            last_sent: None,
+            watchdog_alive: true,
+            supervisor,
+            last_state,
+            estimator,
+            pending: VecDeque::new(),
+            volume_seq: 0,
+            last_estimate: None,
+            slider_at_last_estimate: home[devices::kinematics::SLIDER],
+            estimates: Vec::new(),
+            time: 0.0,
+            cycle: 0,
+            sink,
+            digest: Sha256::new(),
+            peaks: Peaks { min_rpe_margin: f64::INFINITY, ..Peaks::default() },
+            last_true_tip: None,
+            last_true_axis: None,
+            last_true_slider: None,
+            trips: Vec::new(),
+            transitions: Vec::new(),
+            faults,
+            active_faults: ActiveFaults::default(),
+            last_status: None,
+            gate_holds: 0,
+            stall_until: f64::NEG_INFINITY,
+            last_volume_request: f64::NEG_INFINITY,
+            stream_volumes_every: 0.0,
+            calibration_outliers_left: None,
+            calibration_report: None,
+            final_true_depth: None,
+            final_estimated_depth: None,
+            robot_params,
+        })
+    }
+
+    /// Start the procedure: the supervisor leaves idle for the approach.
+    pub fn start(&mut self) {
+        self.dispatch(Event::Start, "procedure started");
+    }
+
+    pub fn state(&self) -> State {
+        *self.supervisor.state()
+    }
+
+    /// Dispatch an event to the supervisor and record any transition it causes.
+    pub fn dispatch(&mut self, event: Event, reason: &str) {
+        self.supervisor.handle(&event);
+        let state = *self.supervisor.state();
+        if state != self.last_state {
+            let record = TransitionRecord { t: self.time, from: self.last_state.name().into(), to: state.name().into(), reason: reason.into() };
+            tracing::info!(target: "subretinal::workflow", t = self.time, from = record.from.as_str(), to = record.to.as_str(), reason, "transition");
+            self.sink.record(RecordEvent::Transition(record.clone()));
+            self.transitions.push(record);
+            self.last_state = state;
+        }
+    }
+
+    /// Grant `mode` to the controller and the gate together (SR-MODE).
+    pub fn set_mode(&mut self, mode: MotionMode) {
+        debug_assert!(self.state().permitted_modes().contains(&mode), "{mode:?} in {:?}", self.state());
+        self.controller.set_mode(mode);
+        self.context.granted_mode = mode;
+        self.gate_handle.grant(mode, self.context.in_eye);
+    }
+
+    /// The controller's belief of the needle pose (frame R) from its reference.
+    pub fn reference_pose(&self) -> NeedlePose {
+        self.geometry.forward(&self.controller.reference())
+    }
+
+    /// The measured needle pose (frame R) from the encoders as last reported.
+    pub fn measured_pose(&self) -> NeedlePose {
+        self.geometry.forward(&self.last_sent.map(|c| c.setpoint).unwrap_or_else(|| self.controller.reference()))
+    }
+
+    /// Nominal (belief) transform of a W point into R.
+    pub fn world_to_robot(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.nominal_mount.inverse_transform_point(&Point3::from(*p)).coords
+    }
+
+    pub fn world_vector_to_robot(&self, v: &Vector3<f64>) -> Vector3<f64> {
+        self.nominal_mount.inverse_transform_vector(v)
+    }
+
+    /// The true needle pose in the (possibly moved) eye's frame, from the true motor positions.
+    pub fn true_pose_in_eye(&self) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+        let pose = self.geometry.forward(&self.robot.true_positions());
+        let to_eye = self.eye_motion.inverse() * self.true_mount;
+        let tip = to_eye.transform_point(&Point3::from(pose.tip)).coords;
+        let base = to_eye.transform_point(&Point3::from(pose.base)).coords;
+        (tip, base, to_eye.transform_vector(&pose.axis))
+    }
+
+    /// Start an OCT acquisition now. The volume is complete after `a_scans × b_scans / 27 000`
+    /// s; its estimate is due after the processing latency.
+    pub fn request_volume(&mut self) -> u64 {
+        self.volume_seq += 1;
+        self.last_volume_request = self.time;
+        if self.active_faults.oct_dropout {
+            // The volume never arrives.
+            return self.volume_seq;
+        }
+        let o = &self.scenario.oct;
+        let acquisition = (o.a_scans * o.b_scans) as f64 / 27_000.0;
+        let latency = o.processing_latency_s + self.active_faults.oct_late;
+        self.pending.push_back(PendingResult::Acquiring { volume_seq: self.volume_seq, acquired_at: self.time + acquisition, latency });
+        self.volume_seq
+    }
+
+    /// Whether a requested volume's result is still outstanding.
+    pub fn perception_pending(&self) -> bool {
+        !self.pending.is_empty()
+    }
+
+    /// The simulator's truth at the end of an acquisition.
+    fn snapshot(&self, volume_seq: u64, acquired_at: f64) -> AcquisitionTruth {
+        let f = &self.active_faults;
+        let corruption = if f.oct_blank {
+            VolumeCorruption::Blank
+        } else if f.oct_saturate {
+            VolumeCorruption::Saturated
+        } else if f.oct_noise > 0.0 {
+            VolumeCorruption::Noise(f.oct_noise)
+        } else {
+            VolumeCorruption::None
+        };
+        let (tip_eye, _, axis_eye) = self.true_pose_in_eye();
+        // The OCT is fixed to the microscope (the room), the eye may have moved in it.
+        let (tip_room, axis_room) = self.true_pose_in_room();
+        AcquisitionTruth {
+            volume_seq,
+            acquired_at,
+            tip_w: tip_room,
+            axis_w: axis_room,
+            depth: self.eye.depth_below_ilm(&tip_eye),
+            rpe_margin: self.eye.margin_to_rpe(&tip_eye),
+            t_wo: self.t_wo,
+            corruption,
+            depth_bias: f.depth_bias,
+            wrong_needle: f.wrong_needle,
+            axis_eye,
+        }
+    }
+
+    /// The true needle tip and axis in the room frame (W at the start of the run).
+    pub fn true_pose_in_room(&self) -> (Vector3<f64>, Vector3<f64>) {
+        let pose = self.geometry.forward(&self.robot.true_positions());
+        (self.true_mount.transform_point(&Point3::from(pose.tip)).coords, self.true_mount.transform_vector(&pose.axis))
+    }
+
+    fn progress_perception(&mut self) {
+        // Acquisitions that completed become processing jobs.
+        for index in 0..self.pending.len() {
+            if let PendingResult::Acquiring { volume_seq, acquired_at, latency } = self.pending[index] {
+                if acquired_at <= self.time + 1e-12 {
+                    let truth = self.snapshot(volume_seq, acquired_at);
+                    let due = acquired_at + latency;
+                    let mut result = self.estimator.estimate(&truth, due);
+                    if let (Some(outliers), Some(tip)) = (self.calibration_outliers_left.as_mut(), result.tip.as_mut()) {
+                        if outliers.1 > 0 && volume_seq % 3 == 0 {
+                            tip.x += outliers.0;
+                            outliers.1 -= 1;
+                        }
+                    }
+                    self.pending[index] = PendingResult::Processing { due, result };
+                }
+            }
+        }
+        while matches!(self.pending.front(), Some(PendingResult::Processing { due, .. }) if *due <= self.time + 1e-12) {
+            let Some(PendingResult::Processing { result, .. }) = self.pending.pop_front() else { break };
+            if self.watchdog_alive {
+                self.watchdog.on_perception(&result);
+            }
+            let usable = result.rejected.is_none();
+            if usable {
+                self.slider_at_last_estimate = self.robot_encoder_slider();
+            }
+            let tip_w = result.tip.map(|t| {
+                let w = self.t_wo.transform_point(&Point3::from(t)).coords;
+                [w.x, w.y, w.z]
+            });
+            self.sink.record(RecordEvent::Perception { t: self.time, result: result.clone(), tip_w });
+            self.dispatch(Event::PerceptionResult { usable }, "perception result");
+            if usable {
+                self.last_estimate = Some(result.clone());
+            }
+            self.estimates.push(result);
+        }
+        if self.stream_volumes_every > 0.0 && self.pending.is_empty() && self.time - self.last_volume_request >= self.stream_volumes_every {
+            self.request_volume();
+        }
+    }
+
+    fn robot_encoder_slider(&self) -> f64 {
+        self.last_sent.map(|c| c.setpoint[devices::kinematics::SLIDER]).unwrap_or(self.controller.reference()[devices::kinematics::SLIDER])
+    }
+
+    /// One control cycle with the planner's `input`.
+    pub fn step(&mut self, input: &ControlInput) -> ControlTelemetry {
+        self.apply_faults();
+        let state = self.robot.sample_state();
+        let state = self.active_faults.corrupt_state(state, &mut self.robot);
+        if self.watchdog_alive {
+            let status = self.watchdog.tick(self.cycle, self.time, &state, self.last_sent.as_ref(), &self.context);
+            if !status.new_trips.is_empty() {
+                self.on_new_trips();
+            }
+            self.last_status = Some(status);
+        }
+        self.progress_perception();
+
+        // An injected control-loop stall: the controller does not run, the last command stays.
+        let stalled = self.time < self.stall_until;
+        let mut telemetry = ControlTelemetry::default();
+        if !stalled {
+            let mut shaped = *input;
+            if self.active_faults.master_spike > 0.0 {
+                shaped.m[0] += self.active_faults.master_spike;
+            }
+            let (mut command, t) = self.controller.cycle(self.time, &state, &shaped);
+            telemetry = t;
+            self.active_faults.corrupt_command(&mut command);
+            let decision = self.gate.filter(command, self.time, &state.encoders);
+            if !decision.passed() {
+                self.gate_holds += 1;
+                // The controller's reference follows what the robot was actually told.
+                self.controller.resync(&decision.command().setpoint);
+            }
+            let sent = *decision.command();
+            let _ = self.robot.apply_command(&sent);
+            for v in sent.setpoint.iter() {
+                self.digest.update(v.to_le_bytes());
+            }
+            self.last_sent = Some(sent);
+        }
+        self.record_cycle(&state, &telemetry);
+        self.robot.advance(self.period);
+        self.time += self.period;
+        self.cycle += 1;
+        telemetry
+    }
+
+    fn on_new_trips(&mut self) {
+        let first_new = self.trips.len();
+        for trip in self.watchdog.trips().iter().skip(first_new) {
+            let entry = TripEntry { requirement: trip.requirement.as_str().into(), cycle: trip.cycle, t: trip.time, measured: trip.measured, limit: trip.limit, message: trip.message.clone() };
+            tracing::warn!(target: "subretinal::safety", t = entry.t, requirement = entry.requirement.as_str(), message = entry.message.as_str(), "safety trip");
+            self.sink.record(RecordEvent::Trip(TripRecord { t: entry.t, cycle: entry.cycle, requirement: entry.requirement.clone(), measured: entry.measured, limit: entry.limit, message: entry.message.clone() }));
+            self.trips.push(entry);
+        }
+        let motion_allowed = self.watchdog.trips().iter().all(|t| retract_permitted(t.requirement));
+        self.dispatch(Event::SafetyTrip { motion_allowed }, "safety trip");
+    }
+
+    fn record_cycle(&mut self, state: &RobotState, telemetry: &ControlTelemetry) {
+        let measured = self.geometry.forward(&state.encoders);
+        let to_w = |p: &Vector3<f64>| self.nominal_mount.transform_point(&Point3::from(*p)).coords;
+        let (true_tip, _, true_axis) = self.true_pose_in_eye();
+        let true_depth = self.eye.depth_below_ilm(&true_tip);
+        let true_rpe = self.eye.margin_to_rpe(&true_tip);
+        // Peaks from ground truth (what really happened to the eye).
+        let true_slider = self.robot.true_positions()[devices::kinematics::SLIDER];
+        if let (Some(last_tip), Some(last_axis), Some(last_slider)) = (self.last_true_tip, self.last_true_axis, self.last_true_slider) {
+            self.peaks.tip_speed = self.peaks.tip_speed.max((true_tip - last_tip).norm() / self.period);
+            if std::env::var_os("SUBRETINAL_DEBUG").is_some() && (true_tip - last_tip).norm() / self.period > 3e-3 { eprintln!("t {:.4} state {} mode {} speed {:.2} mm/s enc {:?} sp {:?} pid {:?}", self.time, self.state().name(), self.controller.mode().name(), (true_tip - last_tip).norm() / self.period * 1e3, state.encoders.as_slice(), self.last_sent.map(|c| c.setpoint), self.robot.pid_state()); }
+            self.peaks.angular_speed = self.peaks.angular_speed.max(true_axis.angle(&last_axis) / self.period);
+            self.peaks.slider_speed = self.peaks.slider_speed.max((true_slider - last_slider).abs() / self.period);
+        }
+        self.last_true_tip = Some(true_tip);
+        self.last_true_axis = Some(true_axis);
+        self.last_true_slider = Some(true_slider);
+        if self.eye.inside_globe(&true_tip) {
+            self.peaks.depth = self.peaks.depth.max(true_depth);
+            self.peaks.min_rpe_margin = self.peaks.min_rpe_margin.min(true_rpe);
+        }
+        if let Some(rcm) = self.controller.rcm_point() {
+            let pose = self.geometry.forward(&self.robot.true_positions());
+            self.peaks.d_rcm = self.peaks.d_rcm.max(crate::control::rcm_deviation(&pose.tip, &pose.base, &rcm));
+        }
+        let status = self.last_status;
+        let nan = f64::NAN;
+        let tip = to_w(&measured.tip);
+        let base = to_w(&measured.base);
+        let axis = self.nominal_mount.transform_vector(&measured.axis);
+        let setpoint = self.last_sent.map(|c| c.setpoint).unwrap_or(MotorVector::zeros());
+        self.sink.record(RecordEvent::Cycle(CycleRecord {
+            cycle: self.cycle,
+            t: self.time,
+            phase: self.state().name(),
+            mode: self.controller.mode().name(),
+            encoders: [state.encoders[0], state.encoders[1], state.encoders[2], state.encoders[3], state.encoders[4]],
+            setpoint: [setpoint[0], setpoint[1], setpoint[2], setpoint[3], setpoint[4]],
+            tip_w: [tip.x, tip.y, tip.z],
+            base_w: [base.x, base.y, base.z],
+            axis_w: [axis.x, axis.y, axis.z],
+            d_rcm: status.and_then(|s| s.d_rcm).unwrap_or(telemetry.d_rcm),
+            lambda: telemetry.lambda,
+            tip_speed: status.map(|s| s.tip_speed).unwrap_or(nan),
+            angular_speed: status.map(|s| s.angular_speed).unwrap_or(nan),
+            slider_speed: status.map(|s| s.slider_speed).unwrap_or(nan),
+            predicted_depth: status.and_then(|s| s.predicted_depth).unwrap_or(nan),
+            depth_margin: status.and_then(|s| s.depth_margin).unwrap_or(nan),
+            true_depth,
+            true_rpe_margin: true_rpe,
+            gate_held: self.last_sent.is_some_and(|c| c.mode == MotionMode::Hold) && self.controller.mode() != MotionMode::Hold,
+            tripped: status.is_some_and(|s| s.tripped),
+        }));
+    }
+
+    /// Activate faults whose trigger has come (time or phase).
+    fn apply_faults(&mut self) {
+        let phase = self.state().name();
+        let newly = self.faults.due(self.time, phase);
+        for fault in newly {
+            tracing::warn!(target: "subretinal::faults", t = self.time, id = fault.id.as_str(), "fault injected");
+            self.sink.record(RecordEvent::Fault(FaultRecord { t: self.time, id: fault.id.clone(), params: fault.params_text() }));
+            let effect = self.active_faults.activate(&fault, &mut self.robot, &mut self.controller);
+            if effect.kill_watchdog {
+                self.watchdog_alive = false;
+            }
+            if fault.id == "calibration.outliers" {
+                self.calibration_outliers_left = self.active_faults.calibration_outliers;
+            }
+            if let Some(stall) = effect.control_stall {
+                self.stall_until = self.time + stall;
+            }
+            if let Some(motion) = effect.eye_motion {
+                self.eye_motion = motion * self.eye_motion;
+            }
+        }
+        // Drifting eye motion accumulates per cycle.
+        if let Some(rate) = self.active_faults.eye_drift {
+            self.eye_motion = Isometry3::from_parts(Translation3::from(rate * self.period), UnitQuaternion::identity()) * self.eye_motion;
+        }
+    }
+
+    /// Hex SHA-256 of every setpoint sent to the robot so far.
+    pub fn digest(&self) -> String {
+        format!("{:x}", self.digest.clone().finalize())
+    }
+
+    /// Ground-truth tip depth below the ILM now (m).
+    pub fn true_depth(&self) -> f64 {
+        let (tip, _, _) = self.true_pose_in_eye();
+        self.eye.depth_below_ilm(&tip)
+    }
+
+    /// Record the registered RCM point (frame W).
+    pub fn record_rcm(&self, point_w: Vector3<f64>) {
+        self.sink.record(RecordEvent::RcmRegistered { t: self.time, point_w: [point_w.x, point_w.y, point_w.z] });
+    }
+
+    /// Operator acknowledgement of a latched trip.
+    pub fn acknowledge(&mut self, operator: &str) -> bool {
+        let ok = self.watchdog.acknowledge(operator).is_ok();
+        if ok {
+            self.dispatch(Event::OperatorAcknowledge, "operator acknowledged");
+        }
+        ok
+    }
+}
+
+/// Whether the abort may retract after a trip of `requirement`: the robot's own sensing and
+/// actuation are trustworthy. Encoder, tracking, mode and watchdog-timing faults keep the robot
+/// held (e-stop) until an operator acknowledges.
+pub fn retract_permitted(requirement: RequirementId) -> bool {
+    !matches!(requirement, RequirementId::Plaus | RequirementId::Track | RequirementId::Timing | RequirementId::Mode | RequirementId::Accel | RequirementId::Speed)
+}

@@ -1,0 +1,117 @@
+//! Depth and needle estimators behind one trait: the image pipeline on rendered volumes, or a
+//! surrogate (simulator ground truth plus a seeded error model) for large campaigns. The run
+//! summary always says which one produced the estimates.
+
+use nalgebra::{Isometry3, Point3, Vector3};
+use perception::{EstimatorKind, PerceptionResult, Rejection};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+/// What the simulator knows at the end of an acquisition: the truth an estimator works from
+/// (the surrogate) or renders (the image pipeline), in frame W.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AcquisitionTruth {
+    pub volume_seq: u64,
+    pub acquired_at: f64,
+    pub tip_w: Vector3<f64>,
+    pub axis_w: Vector3<f64>,
+    /// Signed depth below the undeformed ILM (m).
+    pub depth: f64,
+    pub rpe_margin: f64,
+    /// Frame O in W (`T_WO`).
+    pub t_wo: Isometry3<f64>,
+    /// Injected OCT faults for this volume.
+    pub corruption: VolumeCorruption,
+    /// Injected perception faults.
+    pub depth_bias: f64,
+    pub wrong_needle: bool,
+    /// The needle axis in the eye frame.
+    pub axis_eye: Vector3<f64>,
+}
+
+/// OCT-level faults that spoil a volume.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum VolumeCorruption {
+    #[default]
+    None,
+    Blank,
+    Saturated,
+    /// Gaussian noise burst of this σ (grey levels).
+    Noise(f64),
+}
+
+/// A perception estimator.
+pub trait Estimator: Send {
+    fn kind(&self) -> EstimatorKind;
+    /// Estimate from one acquisition; `produced_at` is when the result is delivered.
+    fn estimate(&mut self, truth: &AcquisitionTruth, produced_at: f64) -> PerceptionResult;
+}
+
+/// Ground truth plus seeded Gaussian errors. It honours the same rejections the image pipeline
+/// gives (blank, saturated, noisy volumes) so fault handling is exercised either way.
+pub struct SurrogateEstimator {
+    rng: ChaCha8Rng,
+    depth_noise: Normal<f64>,
+    tip_noise: Normal<f64>,
+}
+
+impl SurrogateEstimator {
+    pub fn new(seed: u64, depth_sigma: f64, tip_sigma: f64) -> Self {
+        Self {
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5355_5252_4f47_4154),
+            depth_noise: Normal::new(0.0, depth_sigma.max(0.0)).expect("finite sigma"),
+            tip_noise: Normal::new(0.0, tip_sigma.max(0.0)).expect("finite sigma"),
+        }
+    }
+}
+
+impl Estimator for SurrogateEstimator {
+    fn kind(&self) -> EstimatorKind {
+        EstimatorKind::Surrogate
+    }
+
+    fn estimate(&mut self, truth: &AcquisitionTruth, produced_at: f64) -> PerceptionResult {
+        let reject = |reason| PerceptionResult::rejected(truth.volume_seq, truth.acquired_at, produced_at, reason, EstimatorKind::Surrogate);
+        match truth.corruption {
+            VolumeCorruption::Blank => return reject(Rejection::Blank),
+            VolumeCorruption::Saturated => return reject(Rejection::Saturated),
+            // The image pipeline's errors grow past σ ≈ 24 (thesis Fig. 4.11); refuse beyond it.
+            VolumeCorruption::Noise(sigma) if sigma > 24.0 => return reject(Rejection::TooNoisy),
+            _ => {}
+        }
+        let noise_scale = match truth.corruption {
+            VolumeCorruption::Noise(sigma) => 1.0 + sigma / 8.0,
+            _ => 1.0,
+        };
+        let mut jitter = || self.tip_noise.sample(&mut self.rng) * noise_scale;
+        let mut tip_w = truth.tip_w + Vector3::new(jitter(), jitter(), jitter());
+        let mut depth = truth.depth + self.depth_noise.sample(&mut self.rng) * noise_scale - truth.depth_bias;
+        // A depth reported shallower comes from a tip localized too far back along the needle.
+        let cos_incidence = truth.axis_eye.normalize().dot(&(-truth.tip_w).normalize()).abs().max(0.3);
+        tip_w -= truth.axis_w * (truth.depth_bias / cos_incidence);
+        if truth.wrong_needle {
+            // A wrong needle model misplaces the tip along the axis by the model mismatch.
+            tip_w -= truth.axis_w * 150e-6;
+            depth -= 150e-6 * 0.94;
+        }
+        let o = truth.t_wo.inverse();
+        let tip_o = o.transform_point(&Point3::from(tip_w)).coords;
+        let axis_o = o.transform_vector(&truth.axis_w);
+        PerceptionResult {
+            volume_seq: truth.volume_seq,
+            acquired_at: truth.acquired_at,
+            produced_at,
+            tip: Some(tip_o),
+            axis: Some(axis_o),
+            roll: Some(0.0),
+            depth: Some(depth),
+            rpe_margin: Some(truth.rpe_margin + (truth.depth - depth)),
+            // O's z runs along depth, so the ILM under the tip lies `depth` above it.
+            ilm_z_at_tip: Some(tip_o.z - depth),
+            confidence: 0.95,
+            rejected: None,
+            source: EstimatorKind::Surrogate,
+        }
+    }
+}

@@ -1,0 +1,330 @@
+//! Fault injection (SPEC §9): the catalogue of `specs/faults.toml`, the `ID[:k=v,...]@TRIGGER`
+//! syntax of `--fault`, the schedule that fires faults at a time or a phase, and their effects on
+//! the simulated devices, the links, the estimators, the controller and the clock.
+
+use crate::control::Controller;
+use devices::{MotorCommand, RobotState, SimRobot};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+pub const FAULTS_TOML: &str = include_str!("../specs/faults.toml");
+
+/// One catalogue entry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FaultDefinition {
+    pub id: String,
+    pub description: String,
+    pub params: BTreeMap<String, f64>,
+    /// Requirements expected to detect it (first = primary); empty: mitigated by design.
+    pub detected_by: Vec<String>,
+    pub max_latency_ms: f64,
+    pub phases: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FaultCatalogue {
+    pub fault: Vec<FaultDefinition>,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum FaultError {
+    #[error("unknown fault id `{0}` (see specs/faults.toml)")]
+    UnknownId(String),
+    #[error("fault `{id}`: unknown parameter `{key}` (allowed: {allowed})")]
+    UnknownParam { id: String, key: String, allowed: String },
+    #[error("fault `{id}`: parameter `{key}` = {value}: {reason}")]
+    BadParam { id: String, key: String, value: String, reason: String },
+    #[error("fault spec `{0}`: expected ID[:key=value,...]@t=SECONDS or @phase=NAME+SECONDS")]
+    Syntax(String),
+    #[error("fault spec `{spec}`: unknown phase `{phase}`")]
+    UnknownPhase { spec: String, phase: String },
+    #[error("specs/faults.toml: {0}")]
+    Catalogue(String),
+}
+
+impl FaultCatalogue {
+    pub fn builtin() -> Self {
+        Self::from_toml_str(FAULTS_TOML).expect("the embedded specs/faults.toml is valid (checked by tests)")
+    }
+
+    pub fn from_toml_str(text: &str) -> Result<Self, FaultError> {
+        let c: FaultCatalogue = toml::from_str(text).map_err(|e| FaultError::Catalogue(e.to_string()))?;
+        for f in &c.fault {
+            for r in &f.detected_by {
+                if safety::RequirementId::from_id(r).is_none() {
+                    return Err(FaultError::Catalogue(format!("fault `{}`: unknown requirement `{r}`", f.id)));
+                }
+            }
+        }
+        Ok(c)
+    }
+
+    pub fn get(&self, id: &str) -> Option<&FaultDefinition> {
+        self.fault.iter().find(|f| f.id == id)
+    }
+}
+
+/// When a fault fires.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum Trigger {
+    /// At this run time (s).
+    Time { t: f64 },
+    /// This many seconds after the supervisor enters the phase.
+    Phase { phase: String, after: f64 },
+}
+
+impl std::fmt::Display for Trigger {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Trigger::Time { t } => write!(f, "t={t}"),
+            Trigger::Phase { phase, after } => write!(f, "phase={phase}+{after}"),
+        }
+    }
+}
+
+/// A fault to inject: catalogue id, parameters (defaults filled in) and trigger.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FaultSpec {
+    pub id: String,
+    pub params: BTreeMap<String, f64>,
+    pub trigger: Trigger,
+}
+
+pub const PHASE_NAMES: [&str; 8] = ["approach", "trocar_registration", "rcm", "calibration", "awaiting_approval", "insertion", "hold", "retract"];
+
+impl FaultSpec {
+    /// Parse `ID[:key=value,...]@t=SECONDS` or `ID[:...]@phase=NAME+SECONDS`.
+    pub fn parse(spec: &str, catalogue: &FaultCatalogue) -> Result<Self, FaultError> {
+        let (head, trigger) = spec.split_once('@').ok_or_else(|| FaultError::Syntax(spec.into()))?;
+        let (id, params_text) = match head.split_once(':') {
+            Some((id, p)) => (id, Some(p)),
+            None => (head, None),
+        };
+        let mut params = BTreeMap::new();
+        if let Some(p) = params_text {
+            for kv in p.split(',').filter(|s| !s.is_empty()) {
+                let (k, v) = kv.split_once('=').ok_or_else(|| FaultError::Syntax(spec.into()))?;
+                let value: f64 = v.trim().parse().map_err(|_| FaultError::BadParam { id: id.into(), key: k.into(), value: v.into(), reason: "not a number".into() })?;
+                params.insert(k.trim().to_string(), value);
+            }
+        }
+        let trigger = if let Some(t) = trigger.strip_prefix("t=") {
+            let t: f64 = t.parse().map_err(|_| FaultError::Syntax(spec.into()))?;
+            if !(t.is_finite() && t >= 0.0) {
+                return Err(FaultError::Syntax(spec.into()));
+            }
+            Trigger::Time { t }
+        } else if let Some(p) = trigger.strip_prefix("phase=") {
+            let (phase, after) = match p.split_once('+') {
+                Some((name, s)) => (name, s.parse::<f64>().map_err(|_| FaultError::Syntax(spec.into()))?),
+                None => (p, 0.0),
+            };
+            if !PHASE_NAMES.contains(&phase) {
+                return Err(FaultError::UnknownPhase { spec: spec.into(), phase: phase.into() });
+            }
+            Trigger::Phase { phase: phase.into(), after }
+        } else {
+            return Err(FaultError::Syntax(spec.into()));
+        };
+        Self::new(id, params, trigger, catalogue)
+    }
+
+    /// Validate `params` against the catalogue and fill in defaults.
+    pub fn new(id: &str, params: BTreeMap<String, f64>, trigger: Trigger, catalogue: &FaultCatalogue) -> Result<Self, FaultError> {
+        let def = catalogue.get(id).ok_or_else(|| FaultError::UnknownId(id.into()))?;
+        let mut full = def.params.clone();
+        for (k, v) in params {
+            if !def.params.contains_key(&k) {
+                return Err(FaultError::UnknownParam { id: id.into(), key: k, allowed: def.params.keys().cloned().collect::<Vec<_>>().join(", ") });
+            }
+            if !v.is_finite() {
+                return Err(FaultError::BadParam { id: id.into(), key: k, value: v.to_string(), reason: "must be finite".into() });
+            }
+            full.insert(k, v);
+        }
+        if let Some(m) = full.get("motor") {
+            if !(m.fract() == 0.0 && (0.0..=4.0).contains(m)) {
+                return Err(FaultError::BadParam { id: id.into(), key: "motor".into(), value: m.to_string(), reason: "must be 0..4 (a1, a2, b1, b2, s)".into() });
+            }
+        }
+        Ok(Self { id: id.into(), params: full, trigger })
+    }
+
+    pub fn param(&self, key: &str) -> f64 {
+        self.params.get(key).copied().unwrap_or(0.0)
+    }
+
+    fn motor(&self) -> usize {
+        self.param("motor") as usize
+    }
+
+    pub fn params_text(&self) -> String {
+        self.params.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(",")
+    }
+
+    /// The spec in `--fault` syntax.
+    pub fn to_arg(&self) -> String {
+        let p = self.params_text();
+        if p.is_empty() {
+            format!("{}@{}", self.id, self.trigger)
+        } else {
+            format!("{}:{}@{}", self.id, p, self.trigger)
+        }
+    }
+}
+
+/// Faults waiting for their trigger and those that fired.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct FaultSchedule {
+    waiting: Vec<FaultSpec>,
+    /// (fault, activation time)
+    pub fired: Vec<(FaultSpec, f64)>,
+    phase_entered: BTreeMap<String, f64>,
+}
+
+impl FaultSchedule {
+    pub fn new(faults: Vec<FaultSpec>) -> Self {
+        Self { waiting: faults, fired: Vec::new(), phase_entered: BTreeMap::new() }
+    }
+
+    /// Faults whose trigger has come at `time` in `phase`.
+    pub fn due(&mut self, time: f64, phase: &str) -> Vec<FaultSpec> {
+        if self.waiting.is_empty() {
+            return Vec::new();
+        }
+        self.phase_entered.entry(phase.to_string()).or_insert(time);
+        let entered = &self.phase_entered;
+        let (due, waiting): (Vec<FaultSpec>, Vec<FaultSpec>) = std::mem::take(&mut self.waiting).into_iter().partition(|f| match &f.trigger {
+            Trigger::Time { t } => time >= *t,
+            Trigger::Phase { phase: p, after } => entered.get(p).is_some_and(|start| time >= start + after),
+        });
+        self.waiting = waiting;
+        for f in &due {
+            self.fired.push((f.clone(), time));
+        }
+        due
+    }
+
+    pub fn pending(&self) -> &[FaultSpec] {
+        &self.waiting
+    }
+}
+
+/// What activating a fault asks the engine to do beyond the device state.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct FaultEffect {
+    pub kill_watchdog: bool,
+    pub control_stall: Option<f64>,
+    pub eye_motion: Option<Isometry3<f64>>,
+}
+
+/// Faults in force on the links, estimators and commands (device faults live in `SimRobot`).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ActiveFaults {
+    pub link_loss_until: f64,
+    pub link_delay: f64,
+    last_state: Option<RobotState>,
+    delayed: std::collections::VecDeque<RobotState>,
+    pub command_spike: Option<(usize, f64)>,
+    pub command_nan: Option<usize>,
+    pub oct_dropout: bool,
+    pub oct_blank: bool,
+    pub oct_saturate: bool,
+    pub oct_noise: f64,
+    pub oct_late: f64,
+    pub depth_bias: f64,
+    pub wrong_needle: bool,
+    pub master_spike: f64,
+    pub eye_drift: Option<Vector3<f64>>,
+    pub calibration_outliers: Option<(f64, usize)>,
+}
+
+impl ActiveFaults {
+    /// Put `fault` into force now.
+    pub fn activate(&mut self, fault: &FaultSpec, robot: &mut SimRobot, controller: &mut Controller) -> FaultEffect {
+        let mut effect = FaultEffect::default();
+        let um = 1e-6;
+        match fault.id.as_str() {
+            "encoder.bias" => robot.faults.encoder_bias[fault.motor()] += fault.param("bias_um") * um,
+            "encoder.drift" => {
+                robot.faults.encoder_drift[fault.motor()] = fault.param("rate_um_s") * um;
+                robot.faults.drift_since = robot.time();
+            }
+            "encoder.freeze" => robot.faults.encoder_freeze[fault.motor()] = true,
+            "encoder.noise" => robot.faults.encoder_noise = fault.param("sigma_um") * um,
+            "encoder.dropout" => robot.faults.encoder_dropout[fault.motor()] = true,
+            "motor.stall" => robot.faults.motor_stall[fault.motor()] = true,
+            "motor.runaway" => robot.faults.motor_runaway[fault.motor()] = fault.param("speed_mm_s") * 1e-3,
+            "motor.sign_flip" => robot.faults.motor_sign_flip[fault.motor()] = true,
+            "command.spike" => self.command_spike = Some((fault.motor(), fault.param("spike_um") * um)),
+            "command.nan" => self.command_nan = Some(fault.motor()),
+            "link.loss" => self.link_loss_until = robot.time() + fault.param("duration_s"),
+            "link.delay" => self.link_delay = fault.param("delay_s"),
+            "control.stall" => effect.control_stall = Some(fault.param("duration_s")),
+            "watchdog.kill" => effect.kill_watchdog = true,
+            "oct.dropout" => self.oct_dropout = true,
+            "oct.blank" => self.oct_blank = true,
+            "oct.saturate" => self.oct_saturate = true,
+            "oct.noise" => self.oct_noise = fault.param("sigma"),
+            "oct.late" => self.oct_late = fault.param("delay_s"),
+            "perception.depth_bias" => self.depth_bias = fault.param("bias_um") * um,
+            "perception.wrong_needle" => self.wrong_needle = true,
+            "eye.translate" => {
+                let d = Vector3::new(fault.param("dx_um"), fault.param("dy_um"), fault.param("dz_um")) * um;
+                effect.eye_motion = Some(Isometry3::from_parts(Translation3::from(d), UnitQuaternion::identity()));
+            }
+            "eye.rotate" => {
+                let r = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), fault.param("angle_deg").to_radians());
+                effect.eye_motion = Some(Isometry3::from_parts(Translation3::identity(), r));
+            }
+            "master.spike" => self.master_spike = fault.param("magnitude_mm_s") * 1e-3,
+            "controller.rcm_off" => controller.rcm_constraint_disabled = true,
+            "calibration.outliers" => self.calibration_outliers = Some((fault.param("outlier_um") * um, fault.param("count") as usize)),
+            // Applied when the run is configured (SR-CONFIG at load).
+            "config.target_below_rpe" => {}
+            _ => {}
+        }
+        effect
+    }
+
+    /// Link faults on the state packet on its way to the controller and the watchdog.
+    pub fn corrupt_state(&mut self, state: RobotState, robot: &mut SimRobot) -> RobotState {
+        let _ = robot;
+        let out = if state.time < self.link_loss_until {
+            // Lost packets: the receiver still holds the last one it got.
+            self.last_state.unwrap_or(state)
+        } else if self.link_delay > 0.0 {
+            self.delayed.push_back(state);
+            while self.delayed.len() > 1 && self.delayed.front().is_some_and(|s| s.time < state.time - self.link_delay) {
+                self.delayed.pop_front();
+            }
+            self.delayed.front().copied().unwrap_or(state)
+        } else {
+            state
+        };
+        self.last_state = Some(out);
+        out
+    }
+
+    /// Command corruption on its way from the controller to the gate (one-shot).
+    pub fn corrupt_command(&mut self, command: &mut MotorCommand) {
+        if let Some((motor, spike)) = self.command_spike.take() {
+            command.setpoint[motor] += spike;
+        }
+        if let Some(motor) = self.command_nan.take() {
+            command.setpoint[motor] = f64::NAN;
+        }
+    }
+}
+
+/// Load an external catalogue (same schema), with the file in errors.
+pub fn load_catalogue(path: &Path) -> Result<FaultCatalogue, FaultError> {
+    let text = std::fs::read_to_string(path).map_err(|e| FaultError::Catalogue(format!("{}: {e}", path.display())))?;
+    FaultCatalogue::from_toml_str(&text)
+}
+

@@ -1,0 +1,542 @@
+//! The phases of SPEC §7 as typestate. Each phase returns a proof value that only it can
+//! construct (private fields), and the next phase takes that proof, so an out-of-order procedure
+//! does not compile — an insertion needs an [`RcmRegistration`] and a [`HandEyeCalibration`]:
+//!
+//! ```compile_fail
+//! // There is no way to make a calibration proof without running the calibration phase:
+//! let calibration = subretinal::phases::HandEyeCalibration { residual_mean: 0.0, residual_max: 0.0, t_ro: Default::default() };
+//! ```
+//!
+//! At run time the statig supervisor owns the transitions: every phase reports to it and stops as
+//! soon as the supervisor leaves the phase (safety trip, timeout, operator abort).
+
+use crate::control::ControlInput;
+use crate::engine::Engine;
+use crate::planner::{approach_speed, plan_advance, plan_pivot_towards, plan_pose, Arrival, PlannerLimits, PoseGoal};
+use crate::supervisor::{Event, Phase, State};
+use devices::kinematics::SLIDER;
+use devices::MotionMode;
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use safety::HandEye;
+
+/// Why a phase stopped early.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Interrupted {
+    /// The supervisor state that took over.
+    pub state: &'static str,
+    pub reason: String,
+}
+
+pub type PhaseResult<T> = Result<T, Interrupted>;
+
+/// Proof: the tip is at the trocar entrance with the needle along the trocar axis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrocarAlignment {
+    tip_r: Vector3<f64>,
+}
+
+/// Proof: the RCM point is registered (frame R), λ = 1.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RcmRegistration {
+    point_r: Vector3<f64>,
+}
+
+impl RcmRegistration {
+    pub fn point(&self) -> Vector3<f64> {
+        self.point_r
+    }
+}
+
+/// Proof: the tip is above the target, inside the OCT field, at least the stand-off above the ILM.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AboveTarget {
+    height: f64,
+}
+
+/// Proof: a hand-eye calibration `T_RO` whose residual is within the SR-CAL limits.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HandEyeCalibration {
+    t_ro: Isometry3<f64>,
+    residual_mean: f64,
+    residual_max: f64,
+}
+
+impl HandEyeCalibration {
+    pub fn transform(&self) -> Isometry3<f64> {
+        self.t_ro
+    }
+    pub fn residual_mean(&self) -> f64 {
+        self.residual_mean
+    }
+    pub fn residual_max(&self) -> f64 {
+        self.residual_max
+    }
+}
+
+/// Proof: the insertion was approved (operator or simulation auto-approval) with the watchdog armed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InsertionApproval {
+    approved_at: f64,
+}
+
+/// Proof: the tip reached the target depth within tolerance (by the last estimate).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TargetReached {
+    pub depth: f64,
+    slider_at_entry: f64,
+}
+
+/// Proof: the injection dwell is complete.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InjectionComplete {
+    slider_at_entry: f64,
+}
+
+/// Proof: the needle is out of the eye.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Retracted;
+
+/// What a planner returns each cycle.
+pub enum Plan {
+    Input(ControlInput),
+    Done,
+}
+
+fn input(m: [f64; 5]) -> Plan {
+    Plan::Input(ControlInput { m, slider_speed: 0.0 })
+}
+
+fn interrupted(engine: &Engine, reason: &str) -> Interrupted {
+    Interrupted { state: engine.state().name(), reason: reason.into() }
+}
+
+impl Engine<'_> {
+    /// Run `plan` cycle by cycle while the supervisor stays in `expect`; a phase over `timeout`
+    /// seconds reports a timeout.
+    pub fn drive(&mut self, expect: State, start: f64, timeout: f64, mut plan: impl FnMut(&mut Engine) -> Plan) -> PhaseResult<()> {
+        loop {
+            if self.state() != expect {
+                return Err(interrupted(self, "the supervisor left the phase"));
+            }
+            if self.time - start > timeout {
+                self.dispatch(Event::Timeout, "phase timeout");
+                return Err(interrupted(self, "phase timeout"));
+            }
+            match plan(self) {
+                Plan::Done => return Ok(()),
+                Plan::Input(i) => {
+                    self.step(&i);
+                }
+            }
+        }
+    }
+
+    /// Hold still for `seconds`.
+    pub fn settle(&mut self, expect: State, seconds: f64) -> PhaseResult<()> {
+        let end = self.time + seconds;
+        let start = self.time;
+        self.drive(expect, start, seconds + 1.0, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })
+    }
+
+    /// Wait (holding still) for the outstanding volume's estimate.
+    fn wait_for_estimate(&mut self, expect: State, start: f64, timeout: f64) -> PhaseResult<Option<perception::PerceptionResult>> {
+        let before = self.estimates.len();
+        self.drive(expect, start, timeout, |e| if e.estimates.len() > before || !e.perception_pending() { Plan::Done } else { input([0.0; 5]) })?;
+        Ok(self.estimates.get(before).cloned())
+    }
+
+    fn free_limits(&self) -> PlannerLimits {
+        PlannerLimits {
+            translation_speed: self.limits.speed.tip_outside,
+            translation_accel: self.limits.accel.translation,
+            rotation_speed: self.limits.rotation_speed(),
+            rotation_accel: self.limits.rotation_accel(),
+        }
+    }
+
+    fn inside_limits(&self) -> PlannerLimits {
+        PlannerLimits { translation_speed: self.limits.speed.tip_inside, ..self.free_limits() }
+    }
+
+    /// Move along the needle by `distance` (RCM or free mode, whichever is granted).
+    fn advance_along_needle(&mut self, expect: State, start: f64, timeout: f64, distance: f64, limits: PlannerLimits) -> PhaseResult<()> {
+        let origin = self.reference_pose().tip;
+        self.drive(expect, start, timeout, move |e| {
+            let pose = e.reference_pose();
+            let remaining = distance - (pose.tip - origin).dot(&pose.axis);
+            if remaining.abs() < 0.3e-6 {
+                Plan::Done
+            } else {
+                input(plan_advance(remaining, &limits))
+            }
+        })
+    }
+
+    /// Inward retina normal at the target in frame R (belief: nominal mount).
+    fn retina_normal_r(&self) -> Vector3<f64> {
+        self.world_vector_to_robot(&self.eye.target_on_ilm().normalize())
+    }
+
+    fn cos_incidence(&self) -> f64 {
+        self.reference_pose().axis.dot(&self.retina_normal_r()).abs().max(0.2)
+    }
+}
+
+/// Approach: free motion from home to the trocar entrance, the needle along the trocar axis.
+pub fn approach(engine: &mut Engine) -> PhaseResult<TrocarAlignment> {
+    let _span = tracing::info_span!("phase", name = "approach").entered();
+    let start = engine.time;
+    let timeout = engine.scenario.timeouts.approach_s;
+    engine.set_mode(MotionMode::Free);
+    let goal = PoseGoal { tip: engine.world_to_robot(&engine.eye.trocar()), axis: engine.world_vector_to_robot(&engine.eye.trocar_axis()) };
+    let pre_entry = PoseGoal { tip: goal.tip - goal.axis * 2e-3, axis: goal.axis };
+    let limits = engine.free_limits();
+    let arrival = Arrival { position: 0.3e-6, angle: 1e-5 };
+    for g in [pre_entry, goal] {
+        engine.drive(State::Approach {}, start, timeout, |e| {
+            let (m, done) = plan_pose(&e.reference_pose(), &g, &limits, &arrival);
+            if done {
+                Plan::Done
+            } else {
+                input(m)
+            }
+        })?;
+    }
+    engine.settle(State::Approach {}, 0.2)?;
+    let tip_r = engine.reference_pose().tip;
+    engine.dispatch(Event::PhaseDone(Phase::Approach), "at the trocar entrance");
+    Ok(TrocarAlignment { tip_r })
+}
+
+/// Trocar registration: x_rcm := the tip at the entrance (λ = 1).
+pub fn register_trocar(engine: &mut Engine, alignment: TrocarAlignment) -> PhaseResult<RcmRegistration> {
+    let _span = tracing::info_span!("phase", name = "trocar_registration").entered();
+    engine.set_mode(MotionMode::Hold);
+    engine.settle(State::TrocarRegistration {}, 0.05)?;
+    let point_r = engine.controller.register_rcm_at_tip();
+    debug_assert!((point_r - alignment.tip_r).norm() < 1e-9);
+    engine.context.rcm_point = Some(point_r);
+    engine.context.in_eye = true;
+    engine.context.retina_normal = Some(-engine.retina_normal_r());
+    let w = engine.nominal_mount.transform_point(&Point3::from(point_r)).coords;
+    engine.record_rcm(w);
+    engine.dispatch(Event::RcmRegistered, "RCM registered");
+    engine.dispatch(Event::PhaseDone(Phase::TrocarRegistration), "registered");
+    Ok(RcmRegistration { point_r })
+}
+
+/// RCM: advance through the trocar, pivot to aim at the target, advance to the stand-off above
+/// the ILM, confirmed by an OCT estimate.
+pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> PhaseResult<AboveTarget> {
+    let _span = tracing::info_span!("phase", name = "rcm").entered();
+    let start = engine.time;
+    let timeout = engine.scenario.timeouts.rcm_s;
+    let state = State::Rcm {};
+    engine.set_mode(MotionMode::Rcm);
+    let limits = engine.inside_limits();
+    engine.advance_along_needle(state, start, timeout, 3e-3, limits)?;
+    let aim = engine.world_to_robot(&engine.eye.target_on_ilm());
+    let rcm = registration.point_r;
+    engine.drive(state, start, timeout, |e| {
+        let (m, remaining) = plan_pivot_towards(&e.reference_pose(), &rcm, &aim, &limits);
+        if remaining < 1e-5 {
+            Plan::Done
+        } else {
+            input(m)
+        }
+    })?;
+    engine.settle(state, 0.1)?;
+    let standoff = engine.scenario.insertion.standoff_um * 1e-6;
+    let pose = engine.reference_pose();
+    let nominal_remaining = (aim - pose.tip).dot(&pose.axis) - standoff / engine.cos_incidence() - 200e-6;
+    engine.advance_along_needle(state, start, timeout, nominal_remaining, limits)?;
+    // The tip is in the OCT field now: perception is required from here on (SR-TIMING,
+    // SR-CONSIST), and its estimates confirm the height above the ILM.
+    engine.context.perception_required = true;
+    // Close in on the stand-off with estimates: never closer than the stand-off by the estimate.
+    let mut height = f64::NAN;
+    for _ in 0..6 {
+        engine.settle(state, 0.05)?;
+        engine.request_volume();
+        let Some(estimate) = engine.wait_for_estimate(state, start, timeout)? else { continue };
+        let Some(depth) = estimate.depth.filter(|_| estimate.rejected.is_none()) else { continue };
+        height = -depth;
+        let error = height - standoff;
+        if error.abs() < 5e-6 {
+            break;
+        }
+        let along = (error / engine.cos_incidence()).clamp(-200e-6, 200e-6);
+        engine.advance_along_needle(state, start, timeout, along, limits)?;
+    }
+    if !(height >= standoff - 10e-6) {
+        engine.dispatch(Event::AbortRequested, "no confirmed stand-off above the ILM");
+        return Err(interrupted(engine, "no confirmed stand-off above the ILM"));
+    }
+    engine.stream_volumes_every = 0.5;
+    engine.dispatch(Event::PhaseDone(Phase::Rcm), "above the target");
+    Ok(AboveTarget { height })
+}
+
+/// Hand-eye calibration (SPEC §6, trajectory #1): 10 micro-steps of 20 µm across the needle
+/// (X), back along it (Z, away from the retina) and across it (Y), under RCM, a volume after
+/// each; `T_RO` by SVD (SVDT, Eq. 4.3) from the OCT tip estimates and the kinematic tips.
+pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &AboveTarget) -> PhaseResult<HandEyeCalibration> {
+    let _span = tracing::info_span!("phase", name = "calibration").entered();
+    let _ = (registration, above);
+    let start = engine.time;
+    let timeout = engine.scenario.timeouts.calibration_s;
+    let state = State::Calibration {};
+    engine.set_mode(MotionMode::Rcm);
+    let streaming = engine.stream_volumes_every;
+    engine.stream_volumes_every = 0.0;
+    let limits = PlannerLimits { translation_speed: 0.2e-3, ..engine.inside_limits() };
+    let mut oct_points = Vec::new();
+    let mut robot_points = Vec::new();
+    let directions: [(usize, f64); 3] = [(0, 1.0), (2, -1.0), (1, 1.0)];
+    let capture = |engine: &mut Engine, oct: &mut Vec<Vector3<f64>>, robot: &mut Vec<Vector3<f64>>| -> PhaseResult<()> {
+        engine.settle(state, 0.05)?;
+        engine.request_volume();
+        let tip_r = engine.measured_pose().tip;
+        if let Some(estimate) = engine.wait_for_estimate(state, start, timeout)? {
+            if let (Some(tip_o), None) = (estimate.tip, &estimate.rejected) {
+                oct.push(tip_o);
+                robot.push(tip_r);
+            }
+        }
+        Ok(())
+    };
+    capture(engine, &mut oct_points, &mut robot_points)?;
+    for (component, sign) in directions {
+        for _ in 0..10 {
+            let origin = engine.reference_pose();
+            let frame = crate::control::needle_frame(&origin.axis);
+            let direction = frame[component] * sign;
+            engine.drive(state, start, timeout, |e| {
+                let moved = (e.reference_pose().tip - origin.tip).dot(&direction);
+                let remaining = 20e-6 - moved;
+                if remaining.abs() < 0.2e-6 {
+                    Plan::Done
+                } else {
+                    let mut m = [0.0; 5];
+                    m[component] = sign * approach_speed(remaining, limits.translation_speed, limits.translation_accel, 20.0);
+                    input(m)
+                }
+            })?;
+            capture(engine, &mut oct_points, &mut robot_points)?;
+        }
+    }
+    engine.stream_volumes_every = streaming;
+    let Some((t_ro, residuals)) = solve_svdt(&oct_points, &robot_points) else {
+        engine.dispatch(Event::CalibrationRejected, "too few tip localizations for a calibration");
+        return Err(interrupted(engine, "too few tip localizations for a calibration"));
+    };
+    let mean = residuals.iter().sum::<f64>() / residuals.len() as f64;
+    let max = residuals.iter().copied().fold(0.0, f64::max);
+    let limits = &engine.limits.safety;
+    if let Err(violation) = safety::check_calibration(&engine.limits, mean, max) {
+        let reason = format!("hand-eye residual mean {:.1} um, max {:.1} um over the SR-CAL limits ({:.1} / {:.1} um): {}", mean * 1e6, max * 1e6, limits.calibration_max_mean * 1e6, limits.calibration_max_max * 1e6, violation.message);
+        engine.calibration_report = Some((mean, max, false));
+        engine.dispatch(Event::CalibrationRejected, &reason);
+        return Err(Interrupted { state: engine.state().name(), reason });
+    }
+    engine.calibration_report = Some((mean, max, true));
+    engine.context.hand_eye = Some(HandEye { t_ro, residual_mean: mean, residual_max: max });
+    engine.dispatch(Event::CalibrationAccepted, "hand-eye calibration accepted");
+    engine.dispatch(Event::PhaseDone(Phase::Calibration), "calibrated");
+    Ok(HandEyeCalibration { t_ro, residual_mean: mean, residual_max: max })
+}
+
+/// SVDT (Eq. 4.3): the rigid `[R|T]` with `a ≈ R·b + T` in the least-squares sense, via the SVD
+/// of the cross-covariance (Kabsch, reflection-corrected), and the per-point residuals e_i
+/// (Eq. 4.5). `None` with fewer than 4 points.
+pub fn solve_svdt(b: &[Vector3<f64>], a: &[Vector3<f64>]) -> Option<(Isometry3<f64>, Vec<f64>)> {
+    if b.len() < 4 || a.len() != b.len() {
+        return None;
+    }
+    let n = b.len() as f64;
+    let cb = b.iter().sum::<Vector3<f64>>() / n;
+    let ca = a.iter().sum::<Vector3<f64>>() / n;
+    let mut h = Matrix3::zeros();
+    for (bi, ai) in b.iter().zip(a) {
+        h += (bi - cb) * (ai - ca).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    let d = (v_t.transpose() * u.transpose()).determinant().signum();
+    let r = v_t.transpose() * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose();
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    let t = ca - rotation * cb;
+    let iso = Isometry3::from_parts(Translation3::from(t), rotation);
+    let residuals = b.iter().zip(a).map(|(bi, ai)| (iso.transform_point(&Point3::from(*bi)).coords - ai).norm()).collect();
+    Some((iso, residuals))
+}
+
+/// The approval gate of conditional autonomy: auto-approve in simulation or ask `approver`.
+pub fn approve_insertion(engine: &mut Engine, registration: &RcmRegistration, calibration: &HandEyeCalibration, approver: &mut dyn FnMut(&Engine) -> bool) -> PhaseResult<InsertionApproval> {
+    let _span = tracing::info_span!("phase", name = "awaiting_approval").entered();
+    let _ = (registration, calibration);
+    engine.set_mode(MotionMode::Hold);
+    engine.settle(State::AwaitingApproval {}, 0.05)?;
+    let heartbeat_fresh = engine.gate_handle.heartbeat_time().is_some_and(|t| engine.time - t <= engine.limits.safety.heartbeat_timeout + engine.period);
+    if engine.watchdog_alive && heartbeat_fresh {
+        engine.dispatch(Event::WatchdogArmed, "watchdog armed");
+    }
+    if approver(engine) {
+        tracing::info!(target: "subretinal::workflow", t = engine.time, "insertion approved");
+        engine.dispatch(Event::OperatorApprove, "insertion approved");
+    } else {
+        engine.dispatch(Event::OperatorReject, "insertion rejected by the operator");
+        return Err(interrupted(engine, "insertion rejected by the operator"));
+    }
+    if engine.state() != (State::Insertion {}) {
+        return Err(interrupted(engine, "insertion not permitted (registration, calibration or watchdog missing)"));
+    }
+    Ok(InsertionApproval { approved_at: engine.time })
+}
+
+/// Insertion: slider-only steps of at most `step_um`, an OCT depth estimate after each, until
+/// the target depth ± tolerance.
+pub fn insert(engine: &mut Engine, registration: &RcmRegistration, calibration: &HandEyeCalibration, approval: InsertionApproval) -> PhaseResult<TargetReached> {
+    let _span = tracing::info_span!("phase", name = "insertion").entered();
+    let _ = (registration, calibration, approval.approved_at);
+    let start = engine.time;
+    let timeout = engine.scenario.timeouts.insertion_s;
+    let state = State::Insertion {};
+    let target = engine.scenario.target_depth_um * 1e-6;
+    let step_max = engine.scenario.insertion.step_um * 1e-6;
+    engine.context.target_depth = Some(target);
+    engine.context.insertion_armed = true;
+    engine.stream_volumes_every = 0.0;
+    engine.set_mode(MotionMode::Insertion);
+    let slider_at_entry = engine.controller.reference()[SLIDER];
+    let cos = engine.cos_incidence();
+    let speed = engine.limits.speed.slider_insertion;
+    let accel = engine.limits.accel.translation;
+    let mut in_tissue = false;
+    loop {
+        engine.request_volume();
+        let estimate = engine.wait_for_estimate(state, start, timeout)?;
+        let Some(depth) = estimate.as_ref().and_then(|e| e.depth.filter(|_| e.rejected.is_none())) else {
+            // No usable estimate: never advance blind; hold and ask again (SR-BLIND, SR-TIMING).
+            engine.settle(state, 0.2)?;
+            continue;
+        };
+        if depth > 0.0 && !in_tissue {
+            in_tissue = true;
+            engine.dispatch(Event::NeedleInTissue(true), "tip below the ILM");
+        }
+        let error = target - depth;
+        if error.abs() <= 2.0e-6 || (error.abs() <= engine.scenario.depth_tolerance_um * 0.5e-6 && error.abs() / cos < 1e-6) {
+            engine.dispatch(Event::PhaseDone(Phase::Insertion), "target depth reached");
+            return Ok(TargetReached { depth, slider_at_entry });
+        }
+        let advance = (error / cos).clamp(-step_max, step_max);
+        let origin = engine.controller.reference()[SLIDER];
+        engine.drive(state, start, timeout, move |e| {
+            let remaining = advance - (e.controller.reference()[SLIDER] - origin);
+            if remaining.abs() < 0.05e-6 {
+                Plan::Done
+            } else {
+                Plan::Input(ControlInput { m: [0.0; 5], slider_speed: approach_speed(remaining, speed, accel, 20.0) })
+            }
+        })?;
+        engine.settle(state, 0.05)?;
+    }
+}
+
+/// Hold at the target for the injection dwell.
+pub fn hold(engine: &mut Engine, reached: TargetReached) -> PhaseResult<InjectionComplete> {
+    let _span = tracing::info_span!("phase", name = "hold").entered();
+    engine.set_mode(MotionMode::Hold);
+    // Keep watching the tip while it dwells (SR-CONSIST, SR-DEPTH, SR-TIMING).
+    engine.stream_volumes_every = 0.5;
+    engine.settle(State::Hold {}, engine.scenario.insertion.dwell_s)?;
+    engine.dispatch(Event::PhaseDone(Phase::Hold), "injection dwell complete");
+    Ok(InjectionComplete { slider_at_entry: reached.slider_at_entry })
+}
+
+/// Retract: slider outward to where the insertion started, then out through the trocar under
+/// RCM, then clear of the eye.
+pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: InjectionComplete) -> PhaseResult<Retracted> {
+    let _span = tracing::info_span!("phase", name = "retract").entered();
+    let start = engine.time;
+    let timeout = engine.scenario.timeouts.retract_s;
+    let state = State::Retract {};
+    engine.set_mode(MotionMode::Retract);
+    engine.context.insertion_armed = false;
+    engine.context.target_depth = None;
+    let speed = engine.limits.speed.retract;
+    let accel = engine.limits.accel.translation;
+    let goal = complete.slider_at_entry;
+    engine.drive(state, start, timeout, move |e| {
+        let remaining = goal - e.controller.reference()[SLIDER];
+        if remaining > -0.05e-6 {
+            Plan::Done
+        } else {
+            Plan::Input(ControlInput { m: [0.0; 5], slider_speed: approach_speed(remaining, speed, accel, 20.0) })
+        }
+    })?;
+    engine.dispatch(Event::NeedleInTissue(false), "tip above the ILM");
+    engine.stream_volumes_every = 0.0;
+    engine.context.perception_required = false;
+    engine.set_mode(MotionMode::Rcm);
+    let limits = engine.inside_limits();
+    let inside = (engine.reference_pose().tip - registration.point_r).norm();
+    engine.advance_along_needle(state, start, timeout, -(inside - 20e-6), limits)?;
+    // Out of the trocar: the RCM is released and free motion takes the needle clear.
+    engine.controller.clear_rcm();
+    engine.context.rcm_point = None;
+    engine.context.in_eye = false;
+    engine.gate_handle.grant(MotionMode::Rcm, false);
+    engine.set_mode(MotionMode::Hold);
+    engine.settle(state, 0.05)?;
+    engine.dispatch(Event::PhaseDone(Phase::Retract), "needle out of the eye");
+    Ok(Retracted)
+}
+
+/// Abort handling (SPEC §7): hold first; retract the slider when the needle is in tissue and the
+/// fault permits motion; otherwise stay in hold (e-stop) until an operator acknowledges.
+/// `acknowledge` is asked once in e-stop (interactive runs); the simulator does not acknowledge.
+pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowledge: &mut dyn FnMut(&Engine) -> bool) {
+    let _span = tracing::info_span!("phase", name = "abort").entered();
+    engine.set_mode(MotionMode::Hold);
+    let hold_until = engine.time + 0.5;
+    while engine.time < hold_until {
+        engine.step(&ControlInput::default());
+    }
+    engine.dispatch(Event::AbortHoldElapsed, "abort hold elapsed");
+    for _ in 0..2 {
+        if engine.state() == (State::AbortRetract {}) {
+            engine.gate_handle.permit_abort_retract(true);
+            engine.set_mode(MotionMode::Retract);
+            let goal = slider_at_entry.unwrap_or(engine.controller.reference()[SLIDER]) - 50e-6;
+            let goal = goal.max(engine.geometry.motor_min[SLIDER]);
+            let speed = engine.limits.speed.retract;
+            let accel = engine.limits.accel.translation;
+            let deadline = engine.time + engine.scenario.timeouts.retract_s;
+            while engine.state() == (State::AbortRetract {}) && engine.time < deadline {
+                let remaining = goal - engine.controller.reference()[SLIDER];
+                if remaining > -0.05e-6 {
+                    break;
+                }
+                engine.step(&ControlInput { m: [0.0; 5], slider_speed: approach_speed(remaining, speed, accel, 20.0) });
+            }
+            engine.set_mode(MotionMode::Hold);
+            engine.gate_handle.permit_abort_retract(false);
+            for _ in 0..50 {
+                engine.step(&ControlInput::default());
+            }
+            engine.dispatch(Event::AbortRetractDone, "abort retraction done");
+        }
+        if engine.state() == (State::Estop {}) && acknowledge(engine) {
+            engine.acknowledge("operator");
+            continue;
+        }
+        break;
+    }
+    // Leave the robot held for a moment so the recording shows the safe state.
+    engine.set_mode(MotionMode::Hold);
+    for _ in 0..100 {
+        engine.step(&ControlInput::default());
+    }
+}

@@ -1,0 +1,191 @@
+//! One complete procedure on the simulator: the phases in order under the supervisor, abort
+//! handling, and the run summary (SPEC §7). Used by `run`, the tests and the campaigns.
+
+use crate::engine::{Engine, NullSink, RecordSink, TripEntry};
+use crate::estimator::SurrogateEstimator;
+use crate::faults::{FaultSchedule, FaultSpec};
+use crate::phases::{self, Interrupted};
+use crate::scenario::Scenario;
+use crate::supervisor::State;
+use devices::{EyeModel, EyeParams, RobotParams};
+use safety::Limits;
+use serde::Serialize;
+
+/// Everything one run needs.
+#[derive(Debug, Clone)]
+pub struct RunConfig {
+    pub scenario: Scenario,
+    pub scenario_path: String,
+    pub robot: RobotParams,
+    pub limits: Limits,
+    pub eye: EyeParams,
+    pub seed: u64,
+    pub faults: Vec<FaultSpec>,
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct PhaseSpan {
+    pub name: String,
+    pub start_s: f64,
+    pub end_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct CalibrationSummary {
+    pub mean_error_um: f64,
+    pub max_error_um: f64,
+    pub accepted: bool,
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct RunSummary {
+    pub outcome: String,
+    /// The supervisor's final state ("done", "aborted", "estop").
+    pub final_state: String,
+    pub safe_state_reached: bool,
+    pub scenario: String,
+    pub seed: u64,
+    pub perception: String,
+    pub target_depth_um: f64,
+    /// The last depth estimate (what the workflow believed), µm below the ILM.
+    pub final_depth_um: Option<f64>,
+    /// The simulator's ground truth at the end of the insertion, µm below the ILM.
+    pub true_final_depth_um: Option<f64>,
+    pub max_d_rcm_um: f64,
+    pub max_tip_speed_mm_s: f64,
+    pub peak_depth_um: f64,
+    pub min_rpe_margin_um: f64,
+    pub phases: Vec<PhaseSpan>,
+    pub trips: Vec<TripEntry>,
+    pub faults: Vec<String>,
+    pub calibration: Option<CalibrationSummary>,
+    pub abort_reason: Option<String>,
+    pub simulated_s: f64,
+    pub cycles: u64,
+    pub gate_holds: u64,
+    pub digest: String,
+    pub recording: Option<String>,
+    pub recording_dropped: u64,
+    pub commit: String,
+    pub wall_s: f64,
+}
+
+/// A finished run: the summary and the engine's final state for inspection.
+pub struct RunOutcome<'s> {
+    pub summary: RunSummary,
+    pub engine: Engine<'s>,
+}
+
+/// Run the whole procedure in simulated lockstep time.
+pub fn run_procedure<'s>(config: &RunConfig, sink: &'s dyn RecordSink, approver: &mut dyn FnMut(&Engine) -> bool, acknowledge: &mut dyn FnMut(&Engine) -> bool) -> Result<RunOutcome<'s>, safety::WatchdogError> {
+    let wall = std::time::Instant::now();
+    let eye = EyeModel::new(config.scenario.eye_params(&config.eye), config.seed);
+    let s = &config.scenario.surrogate;
+    let estimator = Box::new(SurrogateEstimator::new(config.seed, s.depth_sigma_um * 1e-6, s.tip_sigma_um * 1e-6));
+    let mut scenario = config.scenario.clone();
+    // Misconfiguration faults act on the configuration itself.
+    for f in &config.faults {
+        if f.id == "config.target_below_rpe" {
+            scenario.target_depth_um = f.param("target_depth_um");
+        }
+    }
+    let mut engine = Engine::new(scenario.clone(), config.limits.clone(), config.robot.clone(), eye, config.seed, estimator, FaultSchedule::new(config.faults.clone()), sink)?;
+
+    engine.start();
+    // SR-CONFIG at load: a scenario whose target lies below the RPE margin never moves the robot.
+    let config_ok = match scenario.validate_against(std::path::Path::new(&config.scenario_path), &engine.limits, &config.eye) {
+        Ok(()) => true,
+        Err(e) => {
+            engine.watchdog.raise(safety::Trip { requirement: safety::RequirementId::Config, cycle: 0, time: 0.0, measured: scenario.target_depth_um * 1e-6, limit: scenario.retina_thickness_um * 1e-6 - engine.limits.safety.rpe_margin, message: e.to_string() });
+            engine.trips.push(TripEntry { requirement: "SR-CONFIG".into(), cycle: 0, t: 0.0, measured: scenario.target_depth_um * 1e-6, limit: f64::NAN, message: e.to_string() });
+            engine.dispatch(crate::supervisor::Event::SafetyTrip { motion_allowed: true }, "configuration rejected");
+            false
+        }
+    };
+
+    let mut slider_at_entry = None;
+    let result: Result<(), Interrupted> = (|| {
+        if !config_ok {
+            return Err(Interrupted { state: "abort_hold", reason: "configuration rejected (SR-CONFIG)".into() });
+        }
+        let alignment = phases::approach(&mut engine)?;
+        let registration = phases::register_trocar(&mut engine, alignment)?;
+        let above = phases::rcm_to_target(&mut engine, &registration)?;
+        let calibration = phases::calibrate(&mut engine, &registration, &above)?;
+        let approval = phases::approve_insertion(&mut engine, &registration, &calibration, approver)?;
+        slider_at_entry = Some(engine.controller.reference()[devices::kinematics::SLIDER]);
+        let reached = phases::insert(&mut engine, &registration, &calibration, approval)?;
+        engine.final_true_depth = Some(engine.true_depth());
+        engine.final_estimated_depth = Some(reached.depth);
+        let complete = phases::hold(&mut engine, reached)?;
+        phases::retract(&mut engine, &registration, complete)?;
+        Ok(())
+    })();
+    let abort_reason = match &result {
+        Ok(()) => None,
+        Err(interrupted) => {
+            if engine.final_true_depth.is_none() && slider_at_entry.is_some() {
+                engine.final_true_depth = Some(engine.true_depth());
+                engine.final_estimated_depth = engine.last_estimate.as_ref().and_then(|e| e.depth);
+            }
+            let reason = engine.trips.first().map(|t| format!("{}: {}", t.requirement, t.message)).unwrap_or_else(|| interrupted.reason.clone());
+            phases::handle_abort(&mut engine, slider_at_entry, acknowledge);
+            Some(reason)
+        }
+    };
+    let summary = summarize(&engine, config, abort_reason, wall.elapsed().as_secs_f64());
+    Ok(RunOutcome { summary, engine })
+}
+
+/// The phases as spans, from the supervisor's transitions.
+pub fn phase_spans(engine: &Engine) -> Vec<PhaseSpan> {
+    let mut spans: Vec<PhaseSpan> = Vec::new();
+    for t in &engine.transitions {
+        if let Some(last) = spans.last_mut() {
+            last.end_s = t.t;
+        }
+        spans.push(PhaseSpan { name: t.to.clone(), start_s: t.t, end_s: engine.time });
+    }
+    spans
+}
+
+fn summarize(engine: &Engine, config: &RunConfig, abort_reason: Option<String>, wall_s: f64) -> RunSummary {
+    let state = engine.state();
+    let outcome = if state == (State::Done {}) { "done" } else { "aborted" };
+    RunSummary {
+        outcome: outcome.into(),
+        final_state: state.name().into(),
+        safe_state_reached: state.is_safe(),
+        scenario: config.scenario.name.clone(),
+        seed: config.seed,
+        perception: config.scenario.perception.name().into(),
+        target_depth_um: engine.scenario.target_depth_um,
+        final_depth_um: engine.final_estimated_depth.map(|d| d * 1e6),
+        true_final_depth_um: engine.final_true_depth.map(|d| d * 1e6),
+        max_d_rcm_um: engine.peaks.d_rcm * 1e6,
+        max_tip_speed_mm_s: engine.peaks.tip_speed * 1e3,
+        peak_depth_um: engine.peaks.depth * 1e6,
+        min_rpe_margin_um: engine.peaks.min_rpe_margin * 1e6,
+        phases: phase_spans(engine),
+        trips: engine.trips.clone(),
+        faults: config.faults.iter().map(FaultSpec::to_arg).collect(),
+        calibration: engine.calibration_report.map(|(mean, max, accepted)| CalibrationSummary { mean_error_um: mean * 1e6, max_error_um: max * 1e6, accepted }),
+        abort_reason,
+        simulated_s: engine.time,
+        cycles: engine.cycle,
+        gate_holds: engine.gate_holds,
+        digest: engine.digest(),
+        recording: None,
+        recording_dropped: 0,
+        commit: crate::cli_support::commit_id(),
+        wall_s,
+    }
+}
+
+/// Run without recording, auto-approving, never acknowledging (tests and campaigns).
+pub fn run_quiet(config: &RunConfig) -> Result<RunSummary, safety::WatchdogError> {
+    let sink = NullSink;
+    let outcome = run_procedure(config, &sink, &mut |_| true, &mut |_| false)?;
+    Ok(outcome.summary)
+}

@@ -1,0 +1,212 @@
+//! Scenarios (`specs/scenarios/*.toml`): what one run does — needle, retina, target depth,
+//! perception mode, insertion and OCT settings, phase timeouts — validated at load (SR-CONFIG)
+//! with the file, the key and the reason.
+
+use devices::config::{load_toml, parse_toml, ConfigError, Validator};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The scenarios shipped in `specs/scenarios/`, embedded so `run` works from any directory.
+pub const BUILTIN_SCENARIOS: [(&str, &str); 8] = [
+    ("nominal", include_str!("../specs/scenarios/nominal.toml")),
+    ("thin_retina", include_str!("../specs/scenarios/thin_retina.toml")),
+    ("thick_retina", include_str!("../specs/scenarios/thick_retina.toml")),
+    ("microcannula", include_str!("../specs/scenarios/microcannula.toml")),
+    ("needle_41g", include_str!("../specs/scenarios/needle_41g.toml")),
+    ("deep_target", include_str!("../specs/scenarios/deep_target.toml")),
+    ("shallow_target", include_str!("../specs/scenarios/shallow_target.toml")),
+    ("loop_15ms", include_str!("../specs/scenarios/loop_15ms.toml")),
+];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PerceptionMode {
+    /// Simulator ground truth plus a seeded error model, behind the estimator trait.
+    Surrogate,
+    /// Rendered OCT volumes through the perception pipeline.
+    Image,
+}
+
+impl PerceptionMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            PerceptionMode::Surrogate => "surrogate",
+            PerceptionMode::Image => "image",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InsertionSettings {
+    pub step_um: f64,
+    pub dwell_s: f64,
+    pub standoff_um: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OctSettings {
+    pub a_scans: usize,
+    pub b_scans: usize,
+    pub depth_px: usize,
+    pub processing_latency_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Timeouts {
+    pub approach_s: f64,
+    pub trocar_registration_s: f64,
+    pub rcm_s: f64,
+    pub calibration_s: f64,
+    pub approval_s: f64,
+    pub insertion_s: f64,
+    pub hold_s: f64,
+    pub retract_s: f64,
+}
+
+/// Error model of the surrogate estimator (defaults in code; overridable per scenario).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SurrogateSettings {
+    #[serde(default = "default_depth_sigma")]
+    pub depth_sigma_um: f64,
+    #[serde(default = "default_tip_sigma")]
+    pub tip_sigma_um: f64,
+}
+
+fn default_depth_sigma() -> f64 {
+    2.0
+}
+fn default_tip_sigma() -> f64 {
+    3.0
+}
+
+impl Default for SurrogateSettings {
+    fn default() -> Self {
+        Self { depth_sigma_um: default_depth_sigma(), tip_sigma_um: default_tip_sigma() }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    pub name: String,
+    pub description: String,
+    pub needle: String,
+    pub target_depth_um: f64,
+    pub depth_tolerance_um: f64,
+    pub retina_thickness_um: f64,
+    pub perception: PerceptionMode,
+    /// Overrides `control.rate_hz` of the limits file.
+    #[serde(default)]
+    pub control_rate_hz: Option<f64>,
+    /// Error of the simulated robot mount against the nominal `T_WR` (m), which the controller
+    /// does not know.
+    #[serde(default)]
+    pub mount_error_m: Option<[f64; 3]>,
+    pub insertion: InsertionSettings,
+    pub oct: OctSettings,
+    pub timeouts: Timeouts,
+    #[serde(default)]
+    pub surrogate: SurrogateSettings,
+}
+
+impl Scenario {
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let s: Scenario = load_toml(path)?;
+        s.validate(path)?;
+        Ok(s)
+    }
+
+    pub fn from_toml_str(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        let s: Scenario = parse_toml(path, text)?;
+        s.validate(path)?;
+        Ok(s)
+    }
+
+    /// A built-in scenario by name.
+    pub fn builtin(name: &str) -> Option<(Self, &'static str)> {
+        BUILTIN_SCENARIOS.iter().find(|(n, _)| *n == name).map(|(n, text)| {
+            let path = PathBuf::from(format!("specs/scenarios/{n}.toml"));
+            (Self::from_toml_str(&path, text).expect("embedded scenarios are valid (checked by tests)"), *text)
+        })
+    }
+
+    /// Structural checks that need no other file. The depth-against-RPE check needs the
+    /// limits, see [`Scenario::validate_against`].
+    pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        let v = Validator::new(path);
+        v.require(perception::NeedleModel::builtin(&self.needle).is_some(), "needle", &self.needle, "must be one of 30g, microcannula, 41g")?;
+        v.range("retina_thickness_um", self.retina_thickness_um, 150.0, 400.0, "um")?;
+        v.positive("target_depth_um", self.target_depth_um, 400.0, "um")?;
+        v.positive("depth_tolerance_um", self.depth_tolerance_um, 50.0, "um")?;
+        if let Some(rate) = self.control_rate_hz {
+            v.range("control_rate_hz", rate, 50.0, 2000.0, "Hz")?;
+        }
+        if let Some(e) = self.mount_error_m {
+            for (i, x) in e.iter().enumerate() {
+                v.range(&format!("mount_error_m[{i}]"), *x, -1e-3, 1e-3, "m")?;
+            }
+        }
+        let i = &self.insertion;
+        v.positive("insertion.step_um", i.step_um, 30.0, "um (SR-BLIND allows at most 30 um beyond a fresh estimate)")?;
+        v.range("insertion.dwell_s", i.dwell_s, 0.0, 600.0, "s")?;
+        v.range("insertion.standoff_um", i.standoff_um, 100.0, 1000.0, "um (>= 100 um above the ILM outside insertion)")?;
+        let o = &self.oct;
+        v.range("oct.a_scans", o.a_scans as f64, 16.0, 1024.0, "")?;
+        v.range("oct.b_scans", o.b_scans as f64, 4.0, 256.0, "")?;
+        v.range("oct.depth_px", o.depth_px as f64, 64.0, 2048.0, "")?;
+        v.range("oct.processing_latency_s", o.processing_latency_s, 0.0, 5.0, "s")?;
+        let t = &self.timeouts;
+        for (key, value) in [
+            ("timeouts.approach_s", t.approach_s),
+            ("timeouts.trocar_registration_s", t.trocar_registration_s),
+            ("timeouts.rcm_s", t.rcm_s),
+            ("timeouts.calibration_s", t.calibration_s),
+            ("timeouts.approval_s", t.approval_s),
+            ("timeouts.insertion_s", t.insertion_s),
+            ("timeouts.hold_s", t.hold_s),
+            ("timeouts.retract_s", t.retract_s),
+        ] {
+            v.positive(key, value, 3600.0, "s")?;
+        }
+        v.range("surrogate.depth_sigma_um", self.surrogate.depth_sigma_um, 0.0, 50.0, "um")?;
+        v.range("surrogate.tip_sigma_um", self.surrogate.tip_sigma_um, 0.0, 50.0, "um")?;
+        Ok(())
+    }
+
+    /// SR-CONFIG across files: the deepest allowed tip (target + tolerance) must stay the
+    /// watchdog's RPE margin above the thinnest the retina can be (thickness − its variation).
+    pub fn validate_against(&self, path: &Path, limits: &safety::Limits, eye: &devices::EyeParams) -> Result<(), ConfigError> {
+        let v = Validator::new(path);
+        let thinnest_um = self.retina_thickness_um - eye.retina.thickness_variation * 1e6;
+        let deepest_allowed_um = thinnest_um - limits.safety.rpe_margin * 1e6;
+        let deepest_um = self.target_depth_um + self.depth_tolerance_um;
+        v.require(
+            deepest_um <= deepest_allowed_um,
+            "target_depth_um",
+            self.target_depth_um,
+            format!(
+                "target + tolerance = {deepest_um:.1} um reaches below the RPE margin: the retina may be as thin as {thinnest_um:.1} um and the tip must stay {:.1} um above the RPE, so at most {:.1} um",
+                limits.safety.rpe_margin * 1e6,
+                deepest_allowed_um - self.depth_tolerance_um
+            ),
+        )?;
+        v.require(
+            (self.depth_tolerance_um * 1e-6 - limits.safety.depth_tolerance).abs() < 1e-12 || self.depth_tolerance_um * 1e-6 <= limits.safety.depth_tolerance,
+            "depth_tolerance_um",
+            self.depth_tolerance_um,
+            format!("must not exceed the watchdog's safety.depth_tolerance ({:.1} um)", limits.safety.depth_tolerance * 1e6),
+        )?;
+        Ok(())
+    }
+
+    /// The eye parameters this scenario implies (retina thickness override).
+    pub fn eye_params(&self, base: &devices::EyeParams) -> devices::EyeParams {
+        let mut eye = base.clone();
+        eye.retina.thickness = self.retina_thickness_um * 1e-6;
+        eye
+    }
+}
