@@ -49,7 +49,7 @@ impl Default for LocalizeOptions {
             pose: PoseOptions::default(),
             surface: SurfaceOptions::default(),
             gates: QualityGates::default(),
-            min_needle_boxes: 5,
+            min_needle_boxes: 4,
             tissue_contact_margin: 15e-6,
             rpe: true,
             volume_seq: 0,

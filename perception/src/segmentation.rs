@@ -571,10 +571,19 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
     };
     seg.needle_votes = needle_votes;
     let needle_id = needle_id as u32;
-    let cluster_size = label.iter().filter(|l| **l == needle_id).count();
     // A needle touching the retina (in contact or in the tissue) joins the retina's cluster; then
-    // keep only the voted voxels of that cluster as the needle.
-    seg.merged_with_retina = cluster_size > 4 * needle_votes.max(1);
+    // keep only the voted voxels of that cluster as the needle. The retina spans the field while
+    // the needle (inserted along the B-scans) is narrow in x — its unvoted bevel slices and the
+    // mirror ghost where it leaves the range (Eq. 3.1) stay within its own width.
+    let (xmin, xmax) = voxels
+        .iter()
+        .zip(&label)
+        .filter(|(_, l)| **l == needle_id)
+        .fold((f64::MAX, f64::MIN), |a, (p, _)| {
+            (a.0.min(p.position.x), a.1.max(p.position.x))
+        });
+    let field_x = volume.dims[0] as f64 * volume.voxel_size[0];
+    seg.merged_with_retina = xmax - xmin > 0.5 * field_x;
     for (p, l) in voxels.iter().zip(&label) {
         if *l == needle_id && (!seg.merged_with_retina || p.vote) {
             seg.needle.push(*p);
