@@ -1,6 +1,22 @@
 //! OCT perception (SPEC §5): volumes in, estimates out. Every stage is a pure function.
 //!
 //! `perception` depends on no device or simulator code.
+//!
+//! The pipeline, stage by stage (each module has its own tests on synthetic volumes):
+//! - [`io`]: NIfTI-1 `.nii`/`.nii.gz` + sidecar JSON, raw Cirrus `.img`, typed errors.
+//! - [`quality`]: blank / saturated / noise-burst gates → [`Rejection`].
+//! - [`distortion`]: Eq. 4.1 correction and its flat-slide calibration.
+//! - [`segmentation`]: per-B-scan threshold, median + Gaussian, topmost contours, ellipse fit with
+//!   the Eq. 3.1 filters, point cloud, fixed-origin voxel grid, Euclidean clustering (kiddo),
+//!   needle cluster, visual tip, retina points.
+//! - [`axis`]: Eq. 3.2 centres, RANSAC line. [`pose`]: SR-ICP (Eq. 3.3–3.13, LM / grid) and
+//!   6-DOF ICP. [`calibration`]: Ch. 5 needle calibration and Eq. 5.7.
+//! - [`surface`]: ILM by XY sampling, outlier removal, natural-neighbour filling (spade),
+//!   tangent planes (Eq. 5.8), signed depth (Eq. 5.9); the RPE.
+//! - [`localize()`]: all of it on one volume → [`PerceptionResult`] + [`StageTimings`].
+//!
+//! [`synthetic`] is a TEST FIXTURE (a small generator with ground truth for these tests and the
+//! bench), not the product's simulator.
 
 pub mod axis;
 pub mod calibration;

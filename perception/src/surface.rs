@@ -3,7 +3,7 @@
 //!
 //! Steps: uniform XY sampling of the retina points (one median-depth sample per grid cell),
 //! statistical outlier removal (mean distance to the k nearest samples beyond μ + α·σ, as in
-//! Rusu et al. [103]), natural-neighbour interpolation (Sibson, via `spade`) of the cells left
+//! Rusu et al., thesis ref. 103), natural-neighbour interpolation (Sibson, via `spade`) of the cells left
 //! empty by the needle's shadow and by the outliers, then tangent planes from the k = 20 nearest
 //! samples (centroid and least principal axis, Hoppe et al., Eq. 5.8). The depth of a point T is
 //! Eq. 5.9 — its z-distance to the tangent plane fitted to the k samples nearest to T in the XY
