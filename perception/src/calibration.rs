@@ -232,6 +232,9 @@ pub fn fit_width_profile(samples: &[(f64, f64)], with_tip: bool) -> Option<Width
     })
 }
 
+/// Length of main body (after C2) used for its axis, in the along-needle coordinate (m).
+pub const BODY_FIT_LENGTH: f64 = 0.5e-3;
+
 /// The main-body features of one volume.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BodyFeatures {
@@ -281,7 +284,10 @@ pub fn body_features(
     let margin = 1.5 * (samples.last()?.0 - samples.first()?.0) / samples.len().max(2) as f64;
     let body: Vec<BoundingBox> = per_scan
         .iter()
-        .filter(|b| along(b, seg.tip_at_low_y) > profile.body_start + margin)
+        .filter(|b| {
+            let t = along(b, seg.tip_at_low_y) - profile.body_start - margin;
+            (0.0..BODY_FIT_LENGTH).contains(&t)
+        })
         .map(|b| (*b).clone())
         .collect();
     let thin: Vec<BoundingBox> = per_scan
@@ -302,16 +308,19 @@ pub fn body_features(
     )?
     .line;
     // Refine n2 on the body's surface points (thousands, against a few dozen box centres): the
-    // tip is 2–3 mm from C2, so every 0.1° of n2 is 4–5 µm at the tip under Eq. 5.7.
+    // tip is 2–3 mm from C2, so every 0.1° of n2 is 4–5 µm at the tip under Eq. 5.7. Above and
+    // under the retina the same length of body next to C2 is used, so that the fit's bias from
+    // seeing only the top of a short stretch of cylinder is the same in both and cancels.
     let body_points: Vec<Vector3<f64>> = seg
         .needle
         .iter()
         .filter(|p| {
-            (if seg.tip_at_low_y {
+            let t = if seg.tip_at_low_y {
                 p.position.y
             } else {
                 -p.position.y
-            }) > profile.body_start + margin
+            };
+            (0.0..BODY_FIT_LENGTH).contains(&(t - profile.body_start - margin))
         })
         .map(|p| p.position)
         .collect();

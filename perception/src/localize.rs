@@ -10,6 +10,7 @@
 use crate::axis::{needle_axis, AxisEstimate};
 use crate::calibration::{average, bevel_from_points, body_features, NeedleCalibration};
 use crate::estimate::{EstimatorKind, PerceptionResult, Rejection};
+use crate::geometry::rotation_between;
 use crate::needle::{NeedleKind, NeedleModel};
 use crate::pose::{estimate_pose, PoseEstimate, PoseOptions};
 use crate::quality::{assess, gate, QualityGates, QualityReport};
@@ -271,7 +272,12 @@ pub fn localize(
                 from_calibration = true;
                 let tip = cal.tip_from_body(&f.body_axis.direction, &f.body_start);
                 let fit = (-(f.profile.mse.sqrt() / 20e-6).powi(2)).exp();
-                Ok((tip, f.body_axis.direction, cal.roll, 0.8 * fit))
+                Ok((
+                    tip,
+                    rotation_between(&cal.body_axis, &f.body_axis.direction) * cal.thin_axis,
+                    cal.roll,
+                    0.8 * fit,
+                ))
             }
             _ => Err(Rejection::TipUndetermined),
         }
@@ -597,6 +603,11 @@ mod cannula_tests {
         let cal = calibrate_needle(&volumes, &model, &opts).unwrap();
         let tip_err = (cal.tip - above).norm();
         println!("calibration: tip error {:.1} µm, body Ø {:.1} µm, thin Ø {:.1} µm, bevel {:?}°, spread {:.1} µm", tip_err * 1e6, cal.body_diameter * 1e6, cal.thin_diameter * 1e6, cal.bevel_angle.map(f64::to_degrees), cal.tip_spread * 1e6);
+        println!(
+            "calibration n2 error {:.3}°, n1 error {:.3}°",
+            cal.body_axis.angle(&axis).to_degrees(),
+            cal.thin_axis.angle(&axis).to_degrees()
+        );
         assert!(tip_err < 10e-6, "calibrated tip error {} µm", tip_err * 1e6);
         assert!(
             (cal.body_diameter - 0.908e-3).abs() < 40e-6
@@ -628,13 +639,19 @@ mod cannula_tests {
         assert!(r.rejected.is_none(), "{:?}", r.rejected);
         assert!(l.from_calibration && l.in_tissue);
         let tip_err = (r.tip.unwrap() - truth.tip).norm();
+        println!(
+            "reported axis error {:.3}°",
+            r.axis.unwrap().angle(&axis).to_degrees()
+        );
         let depth_err = (r.depth.unwrap() - truth.depth).abs();
         let rpe_err = (r.rpe_margin.unwrap() - truth.rpe_margin).abs();
         println!("under the retina: tip error {:.1} µm, depth error {:.1} µm (depth {:.1} µm), RPE margin error {:.1} µm, confidence {:.2}", tip_err * 1e6, depth_err * 1e6, truth.depth * 1e6, rpe_err * 1e6, r.confidence);
-        // Measured here: tip ≈ 8 µm, depth ≈ 11 µm — the lever arm of Eq. 5.7 (T − C2 ≈ 1.9 mm)
-        // turns the main body's direction noise (≈ 0.15°) into most of it.
-        assert!(depth_err < 15e-6, "depth error {} µm", depth_err * 1e6);
-        assert!(tip_err < 15e-6, "tip error {} µm", tip_err * 1e6);
+        // Measured here: tip ≈ 3 µm, depth ≈ 3 µm. The lever arm of Eq. 5.7 (T − C2 ≈ 1.9 mm)
+        // makes the main body's direction the critical quantity; fitting it on the same stretch
+        // of body in both volumes makes its bias cancel.
+        assert!(depth_err < 10e-6, "depth error {} µm", depth_err * 1e6);
+        assert!(tip_err < 10e-6, "tip error {} µm", tip_err * 1e6);
+        assert!(r.axis.unwrap().angle(&axis) < 0.5f64.to_radians());
     }
 }
 
