@@ -66,7 +66,9 @@ pub struct StageTimings {
     pub segmentation_ms: f64,
     pub axis_ms: f64,
     pub pose_ms: f64,
+    /// ILM reconstruction and, concurrently, the RPE (wall time of both).
     pub surface_ms: f64,
+    /// The RPE branch alone (runs inside `surface_ms`).
     pub rpe_ms: f64,
     pub total_ms: f64,
 }
@@ -190,10 +192,31 @@ pub fn localize(
     ];
 
     // Retinal surface (independent of the pose).
+    // Retinal surface (independent of the pose), and in parallel the RPE, whose search window
+    // needs only the sampled ILM.
     let t_s = Instant::now();
     let retina: Vec<Vector3<f64>> = seg.retina.iter().map(|p| p.position).collect();
-    let ilm = SurfaceGrid::reconstruct(&retina, extent, &options.surface);
+    let (ilm, (rpe, rpe_ms)) = rayon::join(
+        || SurfaceGrid::reconstruct(&retina, extent, &options.surface),
+        || {
+            let t_r = Instant::now();
+            if !options.rpe {
+                return (None, 0.0);
+            }
+            let coarse = SurfaceGrid::sampled(&retina, extent, &options.surface);
+            let pts = rpe_points(volume, &coarse, &options.surface, quality.background + 60.0);
+            let rpe_opts = SurfaceOptions {
+                cell: options.surface.rpe_cell,
+                ..options.surface.clone()
+            };
+            (
+                Some(SurfaceGrid::reconstruct(&pts, extent, &rpe_opts)),
+                ms(t_r),
+            )
+        },
+    );
     timings.surface_ms = ms(t_s);
+    timings.rpe_ms = rpe_ms;
     let k = options.surface.tangent_k;
     let visual_depth = ilm.depth_of(&visual_tip, k);
 
@@ -308,20 +331,10 @@ pub fn localize(
     let depth = Some(tip.z - ilm_z);
     let ilm_z = Some(ilm_z);
 
-    let t_r = Instant::now();
-    let rpe_margin = if options.rpe {
-        let level = quality.background + 60.0;
-        let pts = rpe_points(volume, &ilm, &options.surface, level);
-        let rpe_opts = SurfaceOptions {
-            cell: options.surface.rpe_cell,
-            ..options.surface.clone()
-        };
-        let rpe = SurfaceGrid::reconstruct(&pts, extent, &rpe_opts);
-        rpe.z_at(tip.x, tip.y, k).map(|z| z - tip.z)
-    } else {
-        None
-    };
-    timings.rpe_ms = ms(t_r);
+    let rpe_margin = rpe
+        .as_ref()
+        .and_then(|g| g.z_at(tip.x, tip.y, k))
+        .map(|z| z - tip.z);
 
     let box_conf = (seg.boxes.len() as f64 / 20.0).min(1.0);
     let surface_conf = if depth.is_some() {

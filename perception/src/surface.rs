@@ -92,41 +92,31 @@ impl HasPosition for Sample {
 
 impl SurfaceGrid {
     /// Reconstruct from surface points (frame O, m) over a field `extent` = (x, y) size.
-    pub fn reconstruct(points: &[Vector3<f64>], extent: [f64; 2], opts: &SurfaceOptions) -> Self {
-        let nx = ((extent[0] / opts.cell).ceil() as usize).max(1);
-        let ny = ((extent[1] / opts.cell).ceil() as usize).max(1);
-        // Uniform XY sampling: per cell the median z of its points.
-        let mut keyed: Vec<(usize, f64)> = points
-            .iter()
-            .filter_map(|p| {
-                let (ix, iy) = ((p.x / opts.cell).floor(), (p.y / opts.cell).floor());
-                (ix >= 0.0
-                    && iy >= 0.0
-                    && (ix as usize) < nx
-                    && (iy as usize) < ny
-                    && p.z.is_finite())
-                .then(|| (iy as usize * nx + ix as usize, p.z))
-            })
-            .collect();
-        keyed.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
-        let mut samples: Vec<[f64; 3]> = Vec::new();
-        let mut cell_of = Vec::new();
-        let mut i = 0;
-        while i < keyed.len() {
-            let cell = keyed[i].0;
-            let mut j = i;
-            while j < keyed.len() && keyed[j].0 == cell {
-                j += 1;
-            }
-            let (ix, iy) = (cell % nx, cell / nx);
-            samples.push([
-                (ix as f64 + 0.5) * opts.cell,
-                (iy as f64 + 0.5) * opts.cell,
-                keyed[(i + j) / 2].1,
-            ]);
-            cell_of.push(cell);
-            i = j;
+    /// Uniform XY sampling only (per cell the median z of its points; NaN where empty): a
+    /// quick look-up of the surface depth, e.g. to place the RPE search window while the full
+    /// reconstruction runs.
+    pub fn sampled(points: &[Vector3<f64>], extent: [f64; 2], opts: &SurfaceOptions) -> Self {
+        let (nx, ny, samples, cell_of) = sample_cells(points, extent, opts.cell);
+        let mut z = vec![f64::NAN; nx * ny];
+        let mut measured = vec![false; nx * ny];
+        for (s, &c) in samples.iter().zip(&cell_of) {
+            z[c] = s[2];
+            measured[c] = true;
         }
+        Self {
+            cell: opts.cell,
+            nx,
+            ny,
+            z,
+            measured,
+            samples,
+            tree_xy: None,
+        }
+    }
+
+    /// Reconstruct from surface points (frame O, m) over a field `extent` = (x, y) size.
+    pub fn reconstruct(points: &[Vector3<f64>], extent: [f64; 2], opts: &SurfaceOptions) -> Self {
+        let (nx, ny, samples, cell_of) = sample_cells(points, extent, opts.cell);
         // Statistical outlier removal.
         let keep = statistical_inliers(&samples, opts.outlier_k, opts.outlier_alpha);
         let mut z = vec![f64::NAN; nx * ny];
@@ -234,6 +224,46 @@ impl SurfaceGrid {
     pub fn depth_of(&self, p: &Vector3<f64>, k: usize) -> Option<f64> {
         self.z_at(p.x, p.y, k).map(|z| p.z - z)
     }
+}
+
+/// Uniform XY sampling: grid size and, per non-empty cell, (cell centre x, y, median z) and the
+/// cell index.
+#[allow(clippy::type_complexity)]
+fn sample_cells(
+    points: &[Vector3<f64>],
+    extent: [f64; 2],
+    cell: f64,
+) -> (usize, usize, Vec<[f64; 3]>, Vec<usize>) {
+    let nx = ((extent[0] / cell).ceil() as usize).max(1);
+    let ny = ((extent[1] / cell).ceil() as usize).max(1);
+    let mut keyed: Vec<(usize, f64)> = points
+        .iter()
+        .filter_map(|p| {
+            let (ix, iy) = ((p.x / cell).floor(), (p.y / cell).floor());
+            (ix >= 0.0 && iy >= 0.0 && (ix as usize) < nx && (iy as usize) < ny && p.z.is_finite())
+                .then(|| (iy as usize * nx + ix as usize, p.z))
+        })
+        .collect();
+    keyed.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    let mut samples: Vec<[f64; 3]> = Vec::new();
+    let mut cell_of = Vec::new();
+    let mut i = 0;
+    while i < keyed.len() {
+        let c = keyed[i].0;
+        let mut j = i;
+        while j < keyed.len() && keyed[j].0 == c {
+            j += 1;
+        }
+        let (ix, iy) = (c % nx, c / nx);
+        samples.push([
+            (ix as f64 + 0.5) * cell,
+            (iy as f64 + 0.5) * cell,
+            keyed[(i + j) / 2].1,
+        ]);
+        cell_of.push(c);
+        i = j;
+    }
+    (nx, ny, samples, cell_of)
 }
 
 /// Mean distance to the k nearest neighbours; keep those within μ + α·σ (Rusu et al.).
