@@ -260,9 +260,25 @@ pub fn localize(
 
     let margin = options.tissue_contact_margin;
     let pose_depth = pose.as_ref().and_then(|p| ilm.depth_of(&p.pose.tip, k));
+    // The visual tip (top surface of the needle's first B-scan) lies well within half a tip
+    // diameter of the true tip when that B-scan is the tip's own (above the retina), so a pose in the tissue under a visual tip far above the ILM
+    // is a failed fit, not a needle in the tissue.
+    let visual_far_above = visual_depth.is_some_and(|d| d < -(0.5 * model.tip_diameter() + margin));
+    let pose_in_tissue = pose_depth.is_some_and(|d| d > -margin);
+    if pose_in_tissue && visual_far_above && !seg.merged_with_retina {
+        timings.total_ms = ms(start);
+        let mut l = reject(
+            Rejection::Other("needle pose inconsistent with the visible needle".into()),
+            timings,
+            Some(quality),
+        );
+        l.visual_tip = seg.visual_tip;
+        l.pose = pose;
+        return l;
+    }
     let in_tissue = seg.merged_with_retina
         || visual_depth.is_some_and(|d| d > -margin)
-        || pose_depth.is_some_and(|d| d > -margin)
+        || pose_in_tissue
         || (is_cannula && axis.is_none());
 
     let mut from_calibration = false;
