@@ -723,3 +723,33 @@ mod distortion_tests {
         assert!(raw_err > tip_err);
     }
 }
+
+#[cfg(test)]
+mod noise_tests {
+    use super::*;
+    use crate::synthetic::Scene;
+
+    /// Accuracy holds under stronger additive noise (below the TooNoisy gate).
+    #[test]
+    fn accuracy_under_noise() {
+        let model = NeedleModel::builtin("30g").unwrap();
+        for sigma in [12.0, 16.0] {
+            let scene = Scene {
+                noise_sigma: sigma,
+                ..Scene::needle_above_retina([512, 96, 512], 23)
+            };
+            let (volume, truth) = scene.render();
+            let truth = truth.unwrap();
+            let r = localize(&volume, &model, None, &LocalizeOptions::default()).result;
+            assert!(r.rejected.is_none(), "σ {sigma}: {:?}", r.rejected);
+            let tip_err = (r.tip.unwrap() - truth.tip).norm();
+            let depth_err = (r.depth.unwrap() - truth.depth).abs();
+            println!(
+                "noise σ {sigma}: tip error {:.1} µm, depth error {:.1} µm",
+                tip_err * 1e6,
+                depth_err * 1e6
+            );
+            assert!(tip_err < 10e-6 && depth_err < 10e-6);
+        }
+    }
+}
