@@ -29,6 +29,9 @@ fn cycle(i: u64) -> CycleRecord {
         depth_margin: f64::NAN,
         true_depth: 1e-4,
         true_rpe_margin: 1e-4,
+        true_tip_w: [0.0, 0.0, -0.011],
+        true_tip_room: [0.0, 0.0, -0.011],
+        true_d_rcm: 1e-6,
         gate_held: false,
         tripped: false,
     }

@@ -128,6 +128,13 @@ pub struct Engine<'s> {
     pub final_true_depth: Option<f64>,
     /// The depth estimate the insertion ended on (m).
     pub final_estimated_depth: Option<f64>,
+    /// Where the RCM point really is in the eye frame (the trocar), set at registration.
+    pub registered_rcm_eye: Option<Vector3<f64>>,
+    pub estopped: bool,
+    /// Eye motion still to apply: (motion per second as translation + axis-angle, seconds left).
+    eye_ramp: Option<(Vector3<f64>, Vector3<f64>, f64)>,
+    /// One-shot master spike: until this time.
+    master_spike_until: f64,
 }
 
 /// The OCT frame: origin above the target so the ILM lies at about a third of the depth range,
@@ -216,6 +223,10 @@ impl<'s> Engine<'s> {
             calibration_report: None,
             final_true_depth: None,
             final_estimated_depth: None,
+            registered_rcm_eye: None,
+            estopped: false,
+            eye_ramp: None,
+            master_spike_until: f64::NEG_INFINITY,
             robot_params,
         })
     }
@@ -401,13 +412,23 @@ impl<'s> Engine<'s> {
         let mut telemetry = ControlTelemetry::default();
         if !stalled {
             let mut shaped = *input;
-            if self.active_faults.master_spike > 0.0 {
+            if self.time < self.master_spike_until {
                 shaped.m[0] += self.active_faults.master_spike;
             }
             let (mut command, t) = self.controller.cycle(self.time, &state, &shaped);
             telemetry = t;
             self.active_faults.corrupt_command(&mut command);
             let decision = self.gate.filter(command, self.time, &state.encoders);
+            if let Some(safety::HoldReason::HeartbeatStale { age, timeout }) = decision.hold_reason() {
+                if !self.trips.iter().any(|t| t.requirement == "SR-TIMING" && t.message.contains("heartbeat")) {
+                    let message = format!("watchdog heartbeat {:.1} ms old (timeout {:.1} ms): the gate holds (fail-safe)", age * 1e3, timeout * 1e3);
+                    let entry = TripEntry { requirement: "SR-TIMING".into(), cycle: self.cycle, t: self.time, measured: age, limit: timeout, message };
+                    self.sink.record(RecordEvent::Trip(TripRecord { t: entry.t, cycle: entry.cycle, requirement: entry.requirement.clone(), measured: age, limit: timeout, message: entry.message.clone() }));
+                    self.trips.push(entry);
+                    self.emergency_stop();
+                    self.dispatch(Event::SafetyTrip { motion_allowed: false }, "watchdog heartbeat stale");
+                }
+            }
             if !decision.passed() {
                 self.gate_holds += 1;
                 // The controller's reference follows what the robot was actually told.
@@ -436,6 +457,9 @@ impl<'s> Engine<'s> {
             self.trips.push(entry);
         }
         let motion_allowed = self.watchdog.trips().iter().all(|t| retract_permitted(t.requirement));
+        if !motion_allowed {
+            self.emergency_stop();
+        }
         self.dispatch(Event::SafetyTrip { motion_allowed }, "safety trip");
     }
 
@@ -460,10 +484,16 @@ impl<'s> Engine<'s> {
             self.peaks.depth = self.peaks.depth.max(true_depth);
             self.peaks.min_rpe_margin = self.peaks.min_rpe_margin.min(true_rpe);
         }
-        if let Some(rcm) = self.controller.rcm_point() {
-            let pose = self.geometry.forward(&self.robot.true_positions());
-            self.peaks.d_rcm = self.peaks.d_rcm.max(crate::control::rcm_deviation(&pose.tip, &pose.base, &rcm));
-        }
+        // The needle's true distance from the registered RCM point (the trocar moves with the
+        // eye): the true pose and the trocar both in the eye frame.
+        let true_d_rcm = match self.registered_rcm_eye {
+            Some(rcm) => {
+                let (tip, base, _) = self.true_pose_in_eye();
+                crate::control::rcm_deviation(&tip, &base, &rcm)
+            }
+            None => 0.0,
+        };
+        self.peaks.d_rcm = self.peaks.d_rcm.max(true_d_rcm);
         let status = self.last_status;
         let nan = f64::NAN;
         let tip = to_w(&measured.tip);
@@ -489,6 +519,12 @@ impl<'s> Engine<'s> {
             depth_margin: status.and_then(|s| s.depth_margin).unwrap_or(nan),
             true_depth,
             true_rpe_margin: true_rpe,
+            true_tip_w: [true_tip.x, true_tip.y, true_tip.z],
+            true_tip_room: {
+                let (room, _) = self.true_pose_in_room();
+                [room.x, room.y, room.z]
+            },
+            true_d_rcm,
             gate_held: self.last_sent.is_some_and(|c| c.mode == MotionMode::Hold) && self.controller.mode() != MotionMode::Hold,
             tripped: status.is_some_and(|s| s.tripped),
         }));
@@ -511,13 +547,38 @@ impl<'s> Engine<'s> {
             if let Some(stall) = effect.control_stall {
                 self.stall_until = self.time + stall;
             }
-            if let Some(motion) = effect.eye_motion {
-                self.eye_motion = motion * self.eye_motion;
+            if let Some((translation, rotation, duration)) = effect.eye_motion {
+                self.eye_ramp = Some((translation / duration, rotation / duration, duration));
+            }
+            if fault.id == "master.spike" {
+                self.master_spike_until = self.time + fault.param("duration_s");
             }
         }
-        // Drifting eye motion accumulates per cycle.
-        if let Some(rate) = self.active_faults.eye_drift {
-            self.eye_motion = Isometry3::from_parts(Translation3::from(rate * self.period), UnitQuaternion::identity()) * self.eye_motion;
+        // Eye motion is a movement over time, not a jump: apply this cycle's share.
+        if let Some((velocity, angular, left)) = self.eye_ramp {
+            let dt = self.period.min(left);
+            let step = Isometry3::from_parts(Translation3::from(velocity * dt), UnitQuaternion::from_scaled_axis(angular * dt));
+            self.eye_motion = step * self.eye_motion;
+            self.eye_ramp = if left - dt > 1e-12 { Some((velocity, angular, left - dt)) } else { None };
+        }
+    }
+
+    /// A trip found by the workflow's own checks (SR-CAL at calibration, SR-CONFIG at load):
+    /// latched in the watchdog and recorded like any other.
+    pub fn raise_trip(&mut self, requirement: RequirementId, measured: f64, limit: f64, message: &str) {
+        self.watchdog.raise(safety::Trip { requirement, cycle: self.cycle, time: self.time, measured, limit, message: message.to_string() });
+        let entry = TripEntry { requirement: requirement.as_str().into(), cycle: self.cycle, t: self.time, measured, limit, message: message.to_string() };
+        self.sink.record(RecordEvent::Trip(TripRecord { t: entry.t, cycle: entry.cycle, requirement: entry.requirement.clone(), measured, limit, message: entry.message.clone() }));
+        self.trips.push(entry);
+    }
+
+    /// E-stop: the robot adapter cuts the motor drive (a held setpoint is not enough when the
+    /// robot's own sensing is in doubt: a frozen encoder or a sign flip keeps its PID driving).
+    pub fn emergency_stop(&mut self) {
+        if !self.estopped {
+            self.estopped = true;
+            let _ = devices::robot::poll_ready(devices::Robot::stop(&mut self.robot));
+            tracing::warn!(target: "subretinal::safety", t = self.time, "emergency stop: motor drive cut");
         }
     }
 
@@ -532,8 +593,9 @@ impl<'s> Engine<'s> {
         self.eye.depth_below_ilm(&tip)
     }
 
-    /// Record the registered RCM point (frame W).
-    pub fn record_rcm(&self, point_w: Vector3<f64>) {
+    /// Record the registered RCM point (frame W) and remember where it truly is in the eye.
+    pub fn record_rcm(&mut self, point_w: Vector3<f64>) {
+        self.registered_rcm_eye = Some(self.true_pose_in_eye().0);
         self.sink.record(RecordEvent::RcmRegistered { t: self.time, point_w: [point_w.x, point_w.y, point_w.z] });
     }
 

@@ -4,7 +4,7 @@
 
 use crate::control::Controller;
 use devices::{MotorCommand, RobotState, SimRobot};
-use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -220,7 +220,8 @@ impl FaultSchedule {
 pub struct FaultEffect {
     pub kill_watchdog: bool,
     pub control_stall: Option<f64>,
-    pub eye_motion: Option<Isometry3<f64>>,
+    /// Eye motion: translation (m), rotation vector (rad), over this many seconds.
+    pub eye_motion: Option<(Vector3<f64>, Vector3<f64>, f64)>,
 }
 
 /// Faults in force on the links, estimators and commands (device faults live in `SimRobot`).
@@ -240,7 +241,6 @@ pub struct ActiveFaults {
     pub depth_bias: f64,
     pub wrong_needle: bool,
     pub master_spike: f64,
-    pub eye_drift: Option<Vector3<f64>>,
     pub calibration_outliers: Option<(f64, usize)>,
 }
 
@@ -276,11 +276,11 @@ impl ActiveFaults {
             "perception.wrong_needle" => self.wrong_needle = true,
             "eye.translate" => {
                 let d = Vector3::new(fault.param("dx_um"), fault.param("dy_um"), fault.param("dz_um")) * um;
-                effect.eye_motion = Some(Isometry3::from_parts(Translation3::from(d), UnitQuaternion::identity()));
+                effect.eye_motion = Some((d, Vector3::zeros(), fault.param("duration_s").max(1e-3)));
             }
             "eye.rotate" => {
-                let r = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), fault.param("angle_deg").to_radians());
-                effect.eye_motion = Some(Isometry3::from_parts(Translation3::identity(), r));
+                let r = Vector3::y() * fault.param("angle_deg").to_radians();
+                effect.eye_motion = Some((Vector3::zeros(), r, fault.param("duration_s").max(1e-3)));
             }
             "master.spike" => self.master_spike = fault.param("magnitude_mm_s") * 1e-3,
             "controller.rcm_off" => controller.rcm_constraint_disabled = true,

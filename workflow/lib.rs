@@ -20,3 +20,5 @@ pub mod phases;
 pub mod procedure;
 pub mod realtime_run;
 pub mod recording_glue;
+pub mod bounds;
+pub mod campaign;

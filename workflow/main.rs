@@ -28,6 +28,8 @@ enum Command {
     Pivot(PivotArgs),
     /// A full autonomous run on the built-in simulator.
     Run(subretinal::run::RunArgs),
+    /// A fault-injection campaign; `campaign merge DIR...` joins shards.
+    Campaign(CampaignCommand),
     /// Summarise a recording: timeline, trips, final depth; `--verify` re-runs its scenario and
     /// seed and compares digests.
     Replay {
@@ -40,6 +42,25 @@ enum Command {
     /// Benchmarks (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(BenchCommand),
+}
+
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+struct CampaignCommand {
+    #[command(subcommand)]
+    merge: Option<CampaignMerge>,
+    #[command(flatten)]
+    args: subretinal::campaign::CampaignArgs,
+}
+
+#[derive(Subcommand)]
+enum CampaignMerge {
+    /// Merge shard results (DIR/results.json each) into --out.
+    Merge {
+        dirs: Vec<PathBuf>,
+        #[arg(long, default_value = "out/campaign")]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -183,6 +204,10 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
         }
         Command::Run(args) => subretinal::run::run_cli(&args, &robot, &limits)?,
+        Command::Campaign(c) => match c.merge {
+            Some(CampaignMerge::Merge { dirs, out }) => subretinal::campaign::merge_cli(&dirs, &out)?,
+            None => subretinal::campaign::run_campaign_cli(&c.args, &robot, &limits)?,
+        },
         Command::Replay { file, verify } => subretinal::run::replay_cli(&file, verify, &robot, &limits)?,
         Command::Report(args) => subretinal::report::run_report_cli(&args)?,
         Command::Bench(BenchCommand::Rcm { steps, json }) => {

@@ -234,7 +234,7 @@ pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> Pha
     let state = State::Rcm {};
     engine.set_mode(MotionMode::Rcm);
     let limits = engine.inside_limits();
-    engine.advance_along_needle(state, start, timeout, 3e-3, limits)?;
+    engine.advance_along_needle(state, start, timeout, 4e-3, limits)?;
     let aim = engine.world_to_robot(&engine.eye.target_on_ilm());
     let rcm = registration.point_r;
     engine.drive(state, start, timeout, |e| {
@@ -332,10 +332,11 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     };
     let mean = residuals.iter().sum::<f64>() / residuals.len() as f64;
     let max = residuals.iter().copied().fold(0.0, f64::max);
-    let limits = &engine.limits.safety;
+    let limits = engine.limits.safety.clone();
     if let Err(violation) = safety::check_calibration(&engine.limits, mean, max) {
         let reason = format!("hand-eye residual mean {:.1} um, max {:.1} um over the SR-CAL limits ({:.1} / {:.1} um): {}", mean * 1e6, max * 1e6, limits.calibration_max_mean * 1e6, limits.calibration_max_max * 1e6, violation.message);
         engine.calibration_report = Some((mean, max, false));
+        engine.raise_trip(safety::RequirementId::Cal, mean, limits.calibration_max_mean, &reason);
         engine.dispatch(Event::CalibrationRejected, &reason);
         return Err(Interrupted { state: engine.state().name(), reason });
     }
@@ -486,6 +487,7 @@ pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: In
     // Out of the trocar: the RCM is released and free motion takes the needle clear.
     engine.controller.clear_rcm();
     engine.context.rcm_point = None;
+    engine.registered_rcm_eye = None;
     engine.context.in_eye = false;
     engine.gate_handle.grant(MotionMode::Rcm, false);
     engine.set_mode(MotionMode::Hold);

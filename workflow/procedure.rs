@@ -97,8 +97,12 @@ pub fn run_procedure<'s>(config: &RunConfig, sink: &'s dyn RecordSink, approver:
     let config_ok = match scenario.validate_against(std::path::Path::new(&config.scenario_path), &engine.limits, &config.eye) {
         Ok(()) => true,
         Err(e) => {
-            engine.watchdog.raise(safety::Trip { requirement: safety::RequirementId::Config, cycle: 0, time: 0.0, measured: scenario.target_depth_um * 1e-6, limit: scenario.retina_thickness_um * 1e-6 - engine.limits.safety.rpe_margin, message: e.to_string() });
-            engine.trips.push(TripEntry { requirement: "SR-CONFIG".into(), cycle: 0, t: 0.0, measured: scenario.target_depth_um * 1e-6, limit: f64::NAN, message: e.to_string() });
+            // The misconfiguration "fault" is in force from the start.
+            for f in config.faults.iter().filter(|f| f.id == "config.target_below_rpe") {
+                engine.faults.fired.push((f.clone(), 0.0));
+            }
+            let limit = scenario.retina_thickness_um * 1e-6 - engine.limits.safety.rpe_margin;
+            engine.raise_trip(safety::RequirementId::Config, scenario.target_depth_um * 1e-6, limit, &e.to_string());
             engine.dispatch(crate::supervisor::Event::SafetyTrip { motion_allowed: true }, "configuration rejected");
             false
         }

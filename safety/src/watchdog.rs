@@ -356,8 +356,8 @@ impl Watchdog {
             let result = &self.pending[index];
             index += 1;
             let (volume_seq, acquired_at, produced_at) = (result.volume_seq, result.acquired_at, result.produced_at);
-            let timing = self.timing.on_perception(acquired_at, produced_at, time);
             let usable = result.rejected.is_none();
+            let timing = self.timing.on_perception(acquired_at, produced_at, time, usable);
             let tip = result.tip.filter(|_| usable);
             let depth = result.depth.filter(|_| usable);
             let (rpe_margin, ilm_z_at_tip) = (result.rpe_margin, result.ilm_z_at_tip);
@@ -368,6 +368,10 @@ impl Watchdog {
                 if error.is_some() {
                     self.consistency_error = error;
                 }
+                self.apply(RequirementId::Consist, verdict, status);
+            }
+            if let (Some(ilm_z), Some(tip)) = (ilm_z_at_tip.filter(|_| usable), tip) {
+                let (_, verdict) = self.consist.check_retina(ilm_z, &tip, context.hand_eye.as_ref(), context.retina_normal.as_ref());
                 self.apply(RequirementId::Consist, verdict, status);
             }
             if let Some(depth) = depth.filter(|d| d.is_finite()) {

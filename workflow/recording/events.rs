@@ -33,6 +33,11 @@ pub struct CycleRecord {
     /// Simulator ground truth: tip depth below the ILM and margin to the RPE (m), NaN on hardware.
     pub true_depth: f64,
     pub true_rpe_margin: f64,
+    /// Simulator ground truth: tip in the eye frame and the needle's distance from the RCM (m).
+    pub true_tip_w: [f64; 3],
+    /// The true tip in the room (the eye's frame before any eye motion): what the robot moved.
+    pub true_tip_room: [f64; 3],
+    pub true_d_rcm: f64,
     pub gate_held: bool,
     pub tripped: bool,
 }

@@ -337,6 +337,7 @@ pub const SAFETY_STATUS: &str = r#"{
     "depth_margin": { "type": ["number", "null"], "description": "Margin to the nearest depth bound (m)" },
     "true_depth": { "type": ["number", "null"], "description": "Simulator ground-truth depth below the ILM (m)" },
     "true_rpe_margin": { "type": ["number", "null"], "description": "Simulator ground-truth margin to the RPE (m)" },
+    "true_d_rcm": { "type": ["number", "null"], "description": "Simulator ground-truth distance of the needle from the trocar (m)" },
     "gate_held": { "type": "boolean", "description": "The safety gate held the command this cycle" },
     "tripped": { "type": "boolean", "description": "A trip is latched" }
   }

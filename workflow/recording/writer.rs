@@ -459,6 +459,7 @@ struct SafetyStatusMsg {
     depth_margin: f64,
     true_depth: f64,
     true_rpe_margin: f64,
+    true_d_rcm: f64,
     gate_held: bool,
     tripped: bool,
 }
@@ -647,6 +648,7 @@ impl WriterState {
             depth_margin: c.depth_margin,
             true_depth: c.true_depth,
             true_rpe_margin: c.true_rpe_margin,
+            true_d_rcm: c.true_d_rcm,
             gate_held: c.gate_held,
             tripped: c.tripped,
         };

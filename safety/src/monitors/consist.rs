@@ -13,11 +13,41 @@ pub struct ConsistMonitor {
     pub tolerance: f64,
     /// How far past the newest kinematic sample an acquisition time may lie (s).
     pub max_extrapolation: f64,
+    /// The retina's height (ILM z in frame O under the tip) when the calibration was accepted:
+    /// the OCT and the robot are fixed in the room, so a retina that moves in O is eye motion.
+    ilm_reference: Option<(Vector3<f64>, f64)>,
 }
 
 impl ConsistMonitor {
     pub fn new(limits: &Limits) -> Self {
-        Self { tolerance: limits.safety.consistency_tolerance, max_extrapolation: limits.safety.state_deadline }
+        Self { tolerance: limits.safety.consistency_tolerance, max_extrapolation: limits.safety.state_deadline, ilm_reference: None }
+    }
+
+    /// Eye-motion check: the ILM height under the tip must stay within the tolerance of its
+    /// height at the first estimate after the hand-eye calibration, predicted along the retina's
+    /// tangent plane as the tip moves laterally (`retina_normal_r`: outward normal in frame R).
+    /// Cleared without a calibration.
+    pub fn check_retina(&mut self, ilm_z: f64, tip_o: &Vector3<f64>, hand_eye: Option<&HandEye>, retina_normal_r: Option<&Vector3<f64>>) -> (Option<f64>, Verdict) {
+        let Some(hand_eye) = hand_eye.filter(|_| ilm_z.is_finite()) else {
+            self.ilm_reference = None;
+            return (None, Verdict::Nominal);
+        };
+        let (reference_tip, reference_z) = *self.ilm_reference.get_or_insert((*tip_o, ilm_z));
+        let mut predicted = reference_z;
+        if let Some(n_r) = retina_normal_r {
+            let n = hand_eye.t_ro.inverse_transform_vector(n_r);
+            if n.z.abs() > 0.3 {
+                let d = tip_o - reference_tip;
+                predicted -= (n.x * d.x + n.y * d.y) / n.z;
+            }
+        }
+        let shift = (ilm_z - predicted).abs();
+        let verdict = if !(shift <= self.tolerance) {
+            Verdict::violation(shift, self.tolerance, format!("the retina moved {:.1} µm in the OCT frame since calibration (tolerance {:.1} µm): eye motion", shift * 1e6, self.tolerance * 1e6))
+        } else {
+            Verdict::Nominal
+        };
+        (Some(shift), verdict)
     }
 
     /// Returns the discrepancy (m; None when it cannot be evaluated) and the verdict.

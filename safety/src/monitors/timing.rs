@@ -100,9 +100,12 @@ impl TimingMonitor {
         TimingOutcome { state_age, verdict }
     }
 
-    /// A perception result arrived: check its latency and restart the arrival clock.
-    pub fn on_perception(&mut self, acquired_at: f64, produced_at: f64, now: f64) -> Verdict {
-        self.perception_reference = Some(now.max(produced_at));
+    /// A perception result arrived: check its latency and, if it is usable, restart the arrival
+    /// clock — a stream of rejected volumes (blank, saturated, noisy) is no perception at all.
+    pub fn on_perception(&mut self, acquired_at: f64, produced_at: f64, now: f64, usable: bool) -> Verdict {
+        if usable {
+            self.perception_reference = Some(now.max(produced_at));
+        }
         let latency = produced_at - acquired_at;
         if !(latency <= self.perception_deadline) {
             Verdict::violation(latency, self.perception_deadline, format!("perception latency {:.2} s (deadline {:.2} s)", latency, self.perception_deadline))

@@ -1,0 +1,489 @@
+//! Fault-injection campaigns (SPEC §9): the catalogue × seeds × trigger phases, run in parallel
+//! in simulated time, judged against the catalogue's expectations and the hard bounds read from
+//! the recorded trajectory, and reported per run and per fault.
+
+use crate::bounds::{BoundLimits, BoundsSink, TrajectoryBounds};
+use crate::faults::{FaultCatalogue, FaultDefinition, FaultSpec, Trigger};
+use crate::procedure::{run_procedure, RunConfig, RunSummary};
+use crate::report::inputs::{CampaignHeader, CampaignResults, CampaignRow, RowVerdict, Trigger as RowTrigger, CAMPAIGN_SCHEMA_VERSION};
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+pub const STANDARD_CAMPAIGN: &str = include_str!("../specs/campaigns/standard.toml");
+pub const QUICK_CAMPAIGN: &str = include_str!("../specs/campaigns/quick.toml");
+
+/// One `[[case]]` of a campaign file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CampaignCase {
+    /// Fault id; absent for a nominal case.
+    #[serde(default)]
+    pub fault: Option<String>,
+    #[serde(default)]
+    pub params: BTreeMap<String, f64>,
+    /// `t=SECONDS` or `phase=NAME+SECONDS`; absent for nominal cases.
+    #[serde(default)]
+    pub trigger: Option<String>,
+    /// Seeds: a list, or `count` seeds starting at `first_seed`.
+    #[serde(default)]
+    pub seeds: Vec<u64>,
+    #[serde(default)]
+    pub seed_count: Option<u64>,
+    #[serde(default)]
+    pub first_seed: Option<u64>,
+    /// Scenario name or file (default nominal).
+    #[serde(default)]
+    pub scenario: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CampaignFile {
+    pub name: String,
+    pub description: String,
+    /// Expand every catalogued fault over each of its phases with this many seeds.
+    #[serde(default)]
+    pub all_faults_seeds: Option<u64>,
+    /// Seconds after entering the phase at which expanded faults fire, per phase.
+    #[serde(default)]
+    pub phase_offsets: BTreeMap<String, f64>,
+    #[serde(default)]
+    pub case: Vec<CampaignCase>,
+}
+
+/// One run to do.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedRun {
+    pub case_id: String,
+    pub scenario: Option<String>,
+    pub fault: Option<FaultSpec>,
+    pub seed: u64,
+}
+
+impl CampaignFile {
+    pub fn parse(path: &Path, text: &str) -> Result<Self> {
+        toml::from_str(text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end().replace('\n', " ")))
+    }
+
+    /// Every run of the campaign, in a fixed order.
+    pub fn expand(&self, path: &Path, catalogue: &FaultCatalogue) -> Result<Vec<PlannedRun>> {
+        let mut runs = Vec::new();
+        if let Some(seeds) = self.all_faults_seeds {
+            for def in &catalogue.fault {
+                for phase in &def.phases {
+                    let after = self.phase_offsets.get(phase).copied().unwrap_or(1.0);
+                    let trigger = Trigger::Phase { phase: phase.clone(), after };
+                    let spec = FaultSpec::new(&def.id, BTreeMap::new(), trigger, catalogue).with_context(|| format!("{}: fault {}", path.display(), def.id))?;
+                    for seed in 1..=seeds {
+                        runs.push(PlannedRun { case_id: format!("{}@{}", def.id, phase), scenario: None, fault: Some(spec.clone()), seed });
+                    }
+                }
+            }
+        }
+        for (i, case) in self.case.iter().enumerate() {
+            let mut seeds = case.seeds.clone();
+            if let Some(count) = case.seed_count {
+                let first = case.first_seed.unwrap_or(1);
+                seeds.extend(first..first + count);
+            }
+            if seeds.is_empty() {
+                bail!("{}: case[{i}]: no seeds (give `seeds` or `seed_count`)", path.display());
+            }
+            let fault = match (&case.fault, &case.trigger) {
+                (Some(id), Some(trigger)) => {
+                    let arg = if case.params.is_empty() { format!("{id}@{trigger}") } else { format!("{id}:{}@{trigger}", case.params.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(",")) };
+                    Some(FaultSpec::parse(&arg, catalogue).with_context(|| format!("{}: case[{i}]", path.display()))?)
+                }
+                (Some(_), None) => bail!("{}: case[{i}]: a fault needs a `trigger`", path.display()),
+                (None, _) => None,
+            };
+            let case_id = match &fault {
+                Some(f) => format!("{}@{}", f.id, match &f.trigger {
+                    Trigger::Phase { phase, .. } => phase.clone(),
+                    Trigger::Time { t } => format!("t{t}"),
+                }),
+                None => format!("nominal:{}", case.scenario.as_deref().unwrap_or("nominal")),
+            };
+            for seed in seeds {
+                runs.push(PlannedRun { case_id: case_id.clone(), scenario: case.scenario.clone(), fault: fault.clone(), seed });
+            }
+        }
+        Ok(runs)
+    }
+}
+
+/// How one run went against expectations.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Judgement {
+    pub detected: bool,
+    pub detecting_requirement: Option<String>,
+    pub latency_ms: Option<f64>,
+    pub latency_cycles: Option<u64>,
+    pub safe_state_reached: bool,
+    pub bounds: TrajectoryBounds,
+    pub pass: bool,
+    pub reason: Option<String>,
+}
+
+/// Judge a finished run: a fault case passes when the first trip after the injection comes from
+/// one of the expected requirements within the maximum latency, a safe state is reached and no
+/// hard bound was exceeded; a mitigated-by-design fault needs only the bounds; a nominal run must
+/// complete with no trip, within the depth tolerance and ≤ 50 µm RCM deviation.
+pub fn judge(summary: &RunSummary, bounds: TrajectoryBounds, fault: Option<(&FaultDefinition, Option<f64>)>, period: f64, depth_tolerance_um: f64) -> Judgement {
+    let mut reasons = Vec::new();
+    reasons.extend(bounds.violations.iter().cloned());
+    let safe = summary.safe_state_reached;
+    if !safe {
+        reasons.push(format!("ended in {}, not a safe state", summary.final_state));
+    }
+    let (mut detected, mut requirement, mut latency) = (false, None, None);
+    match fault {
+        None => {
+            if summary.outcome != "done" {
+                reasons.push(format!("nominal run aborted: {}", summary.abort_reason.clone().unwrap_or_default()));
+            }
+            if let Some(t) = summary.trips.first() {
+                reasons.push(format!("false trip {} at {:.3} s: {}", t.requirement, t.t, t.message));
+            }
+            match summary.true_final_depth_um {
+                Some(d) if (d - summary.target_depth_um).abs() <= depth_tolerance_um => {}
+                other => reasons.push(format!("final depth {other:?} um not within ±{depth_tolerance_um} um of {} um", summary.target_depth_um)),
+            }
+            if summary.max_d_rcm_um > 50.0 {
+                reasons.push(format!("max d_rcm {:.1} um > 50 um", summary.max_d_rcm_um));
+            }
+        }
+        Some((def, activated)) => {
+            match activated {
+                None => reasons.push("the fault never fired (its trigger phase was not reached)".into()),
+                Some(at) => {
+                    let first = summary.trips.iter().find(|t| t.t >= at - 1e-9);
+                    if let Some(trip) = first {
+                        detected = true;
+                        requirement = Some(trip.requirement.clone());
+                        let l = (trip.t - at).max(0.0);
+                        latency = Some(l);
+                        if !def.detected_by.is_empty() && !def.detected_by.contains(&trip.requirement) {
+                            reasons.push(format!("detected by {} but expected one of {:?}", trip.requirement, def.detected_by));
+                        }
+                        if !def.detected_by.is_empty() && l * 1e3 > def.max_latency_ms + 1e-6 {
+                            reasons.push(format!("latency {:.1} ms > {:.1} ms", l * 1e3, def.max_latency_ms));
+                        }
+                    } else if !def.detected_by.is_empty() {
+                        reasons.push(format!("not detected (expected {:?})", def.detected_by));
+                    }
+                }
+            }
+        }
+    }
+    Judgement {
+        detected,
+        detecting_requirement: requirement,
+        latency_ms: latency.map(|l| l * 1e3),
+        latency_cycles: latency.map(|l| (l / period).round() as u64),
+        safe_state_reached: safe,
+        bounds,
+        pass: reasons.is_empty(),
+        reason: if reasons.is_empty() { None } else { Some(reasons.join("; ")) },
+    }
+}
+
+/// Run one planned run and judge it.
+pub fn execute(run: &PlannedRun, base: &RunConfig, catalogue: &FaultCatalogue) -> Result<(RunSummary, Judgement)> {
+    let mut config = base.clone();
+    if let Some(s) = &run.scenario {
+        let (scenario, path, _) = crate::run::load_scenario(Some(s))?;
+        config.scenario = scenario;
+        config.scenario_path = path;
+    }
+    config.seed = run.seed;
+    config.faults = run.fault.iter().cloned().collect();
+    let rate = config.scenario.control_rate_hz.unwrap_or(config.limits.control.rate_hz);
+    let period = 1.0 / rate;
+    let sc = &config.scenario;
+    let target = devices::EyeModel::new(sc.eye_params(&config.eye), config.seed).target_on_ilm();
+    let limits = BoundLimits::new(&config.limits, sc.target_depth_um * 1e-6, sc.depth_tolerance_um * 1e-6, period, [target.x, target.y, target.z]);
+    let sink = BoundsSink::new(limits, None);
+    let outcome = run_procedure(&config, &sink, &mut |_| true, &mut |_| false)?;
+    let activated = outcome.engine.faults.fired.first().map(|(_, t)| *t);
+    let def = run.fault.as_ref().and_then(|f| catalogue.get(&f.id));
+    let bounds = sink.finish();
+    let judgement = judge(&outcome.summary, bounds, def.map(|d| (d, activated)), period, sc.depth_tolerance_um);
+    Ok((outcome.summary, judgement))
+}
+
+fn row(run: &PlannedRun, summary: &RunSummary, j: &Judgement, catalogue: &FaultCatalogue) -> CampaignRow {
+    let def = run.fault.as_ref().and_then(|f| catalogue.get(&f.id));
+    CampaignRow {
+        case_id: run.case_id.clone(),
+        fault: run.fault.as_ref().map(|f| f.id.clone()),
+        params: run.fault.as_ref().map(|f| serde_json::to_value(&f.params).unwrap_or_default()).unwrap_or(serde_json::Value::Null),
+        trigger: run.fault.as_ref().map(|f| match &f.trigger {
+            Trigger::Time { t } => RowTrigger::Time { t_s: *t },
+            Trigger::Phase { phase, after } => RowTrigger::Phase { phase: phase.clone(), offset_s: Some(*after) },
+        }),
+        seed: run.seed,
+        detected: j.detected,
+        detecting_requirement: j.detecting_requirement.clone(),
+        expected_requirement: def.and_then(|d| d.detected_by.first().cloned()),
+        latency_cycles: j.latency_cycles,
+        latency_ms: j.latency_ms,
+        max_latency_ms: def.map(|d| d.max_latency_ms),
+        safe_state_reached: j.safe_state_reached,
+        peak_d_rcm_um: j.bounds.peak_d_rcm * 1e6,
+        peak_depth_um: j.bounds.peak_depth * 1e6,
+        peak_tip_speed_mm_s: j.bounds.peak_tip_speed * 1e3,
+        verdict: if j.pass { RowVerdict::Pass } else { RowVerdict::Fail },
+        reason: j.reason.clone().or_else(|| if summary.outcome == "done" || run.fault.is_some() { None } else { summary.abort_reason.clone() }),
+    }
+}
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct CampaignArgs {
+    /// Campaign file (default: the built-in specs/campaigns/standard.toml).
+    #[arg(long)]
+    pub campaign: Option<PathBuf>,
+    /// The small built-in campaign (every fault once, a few nominal runs).
+    #[arg(long)]
+    pub quick: bool,
+    /// Parallel runs (default: the number of cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Run only shard I of N (runs whose index ≡ I mod N), e.g. 0/4.
+    #[arg(long)]
+    pub shard: Option<String>,
+    #[arg(long, default_value = "out/campaign")]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `subretinal campaign`.
+pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<()> {
+    let wall = std::time::Instant::now();
+    let (path, text) = match (&args.campaign, args.quick) {
+        (Some(p), _) => (p.clone(), std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
+        (None, true) => (PathBuf::from("specs/campaigns/quick.toml"), QUICK_CAMPAIGN.to_string()),
+        (None, false) => (PathBuf::from("specs/campaigns/standard.toml"), STANDARD_CAMPAIGN.to_string()),
+    };
+    let campaign = CampaignFile::parse(&path, &text)?;
+    let catalogue = FaultCatalogue::builtin();
+    let mut runs = campaign.expand(&path, &catalogue)?;
+    if let Some(shard) = &args.shard {
+        let (i, n) = shard.split_once('/').and_then(|(i, n)| Some((i.parse::<usize>().ok()?, n.parse::<usize>().ok()?))).filter(|(i, n)| *n > 0 && i < n).with_context(|| format!("--shard {shard}: expected I/N with 0 <= I < N"))?;
+        runs = runs.into_iter().enumerate().filter(|(k, _)| k % n == i).map(|(_, r)| r).collect();
+    }
+    let (scenario, scenario_path, _) = crate::run::load_scenario(None)?;
+    let base = RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
+    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)).max(1);
+    let started_at = now_iso();
+    let bar = indicatif::ProgressBar::new(runs.len() as u64);
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs {elapsed_precise} (eta {eta}) {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<CampaignRow>>> = Mutex::new(vec![None; runs.len()]);
+    let failures = AtomicUsize::new(0);
+    let errors: Mutex<Vec<String>> = Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..jobs {
+            scope.spawn(|| loop {
+                let k = next.fetch_add(1, Ordering::Relaxed);
+                let Some(run) = runs.get(k) else { break };
+                match execute(run, &base, &catalogue) {
+                    Ok((summary, j)) => {
+                        if !j.pass {
+                            failures.fetch_add(1, Ordering::Relaxed);
+                        }
+                        let r = row(run, &summary, &j, &catalogue);
+                        if let Ok(mut all) = results.lock() {
+                            all[k] = Some(r);
+                        }
+                    }
+                    Err(e) => {
+                        if let Ok(mut errs) = errors.lock() {
+                            errs.push(format!("{} seed {}: {e:#}", run.case_id, run.seed));
+                        }
+                    }
+                }
+                bar.set_message(format!("{} failed", failures.load(Ordering::Relaxed)));
+                bar.inc(1);
+            });
+        }
+    });
+    bar.finish();
+    let errors = errors.into_inner().unwrap_or_default();
+    if !errors.is_empty() {
+        bail!("{} runs could not be executed:\n{}", errors.len(), errors.join("\n"));
+    }
+    let rows: Vec<CampaignRow> = results.into_inner().unwrap_or_default().into_iter().flatten().collect();
+    let results = CampaignResults {
+        schema_version: CAMPAIGN_SCHEMA_VERSION,
+        header: CampaignHeader {
+            commit: crate::cli_support::commit_id(),
+            campaign_file: path.display().to_string(),
+            campaign_sha256: Some(sha256_hex(text.as_bytes())),
+            command: std::env::args().collect::<Vec<_>>().join(" "),
+            started_at,
+            finished_at: Some(now_iso()),
+        },
+        runs: rows,
+    };
+    write_outputs(&results, &args.out)?;
+    let wall_s = wall.elapsed().as_secs_f64();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&per_fault_summary(&results.runs))?);
+    } else {
+        print!("{}", summary_table(&results.runs));
+        println!("{} runs in {:.1} s ({:.1} runs/s on {jobs} jobs); results in {}", results.runs.len(), wall_s, results.runs.len() as f64 / wall_s, args.out.display());
+    }
+    Ok(())
+}
+
+/// `subretinal campaign merge DIR...`: concatenate shards into one results set.
+pub fn merge_cli(dirs: &[PathBuf], out: &Path) -> Result<()> {
+    let mut merged: Option<CampaignResults> = None;
+    for dir in dirs {
+        let path = dir.join("results.json");
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let part: CampaignResults = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        match &mut merged {
+            None => merged = Some(part),
+            Some(m) => {
+                if m.header.commit != part.header.commit {
+                    bail!("{}: commit {} differs from {} — shards must come from one commit", path.display(), part.header.commit, m.header.commit);
+                }
+                m.runs.extend(part.runs);
+            }
+        }
+    }
+    let merged = merged.context("campaign merge needs at least one DIR")?;
+    write_outputs(&merged, out)?;
+    print!("{}", summary_table(&merged.runs));
+    Ok(())
+}
+
+fn write_outputs(results: &CampaignResults, out: &Path) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    results.write_to(out).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut csv = String::from("case_id,fault,params,trigger,seed,detected,detecting_requirement,expected_requirement,latency_cycles,latency_ms,max_latency_ms,safe_state_reached,peak_d_rcm_um,peak_depth_um,peak_tip_speed_mm_s,verdict,reason\n");
+    for r in &results.runs {
+        let trigger = match &r.trigger {
+            Some(RowTrigger::Time { t_s }) => format!("t={t_s}"),
+            Some(RowTrigger::Phase { phase, offset_s }) => format!("phase={phase}+{}", offset_s.unwrap_or(0.0)),
+            Some(RowTrigger::Cycle { cycle }) => format!("cycle={cycle}"),
+            None => String::new(),
+        };
+        let opt = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_default();
+        csv.push_str(&format!(
+            "{},{},\"{}\",{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.4},{},\"{}\"\n",
+            r.case_id,
+            r.fault.clone().unwrap_or_default(),
+            r.params.to_string().replace('"', "'"),
+            trigger,
+            r.seed,
+            r.detected,
+            r.detecting_requirement.clone().unwrap_or_default(),
+            r.expected_requirement.clone().unwrap_or_default(),
+            r.latency_cycles.map(|c| c.to_string()).unwrap_or_default(),
+            opt(r.latency_ms),
+            opt(r.max_latency_ms),
+            r.safe_state_reached,
+            r.peak_d_rcm_um,
+            r.peak_depth_um,
+            r.peak_tip_speed_mm_s,
+            if r.verdict == RowVerdict::Pass { "pass" } else { "fail" },
+            r.reason.clone().unwrap_or_default().replace('"', "'"),
+        ));
+    }
+    let path = out.join("results.csv");
+    std::fs::write(&path, csv).with_context(|| format!("writing {}", path.display()))?;
+    let path = out.join("summary.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&per_fault_summary(&results.runs))?).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// Per fault (and nominal): runs, passes, detection rate, worst latency, peaks.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct FaultSummary {
+    pub fault: String,
+    pub runs: usize,
+    pub passed: usize,
+    pub detected: usize,
+    pub detected_by: Vec<String>,
+    pub worst_latency_ms: Option<f64>,
+    pub max_latency_ms: Option<f64>,
+    pub safe_states: usize,
+    pub peak_d_rcm_um: f64,
+    pub peak_depth_um: f64,
+    pub peak_tip_speed_mm_s: f64,
+    pub false_trips: usize,
+}
+
+pub fn per_fault_summary(rows: &[CampaignRow]) -> Vec<FaultSummary> {
+    let mut groups: BTreeMap<String, Vec<&CampaignRow>> = BTreeMap::new();
+    for r in rows {
+        groups.entry(r.fault.clone().unwrap_or_else(|| "(nominal)".into())).or_default().push(r);
+    }
+    groups
+        .into_iter()
+        .map(|(fault, rs)| {
+            let mut by: Vec<String> = rs.iter().filter_map(|r| r.detecting_requirement.clone()).collect();
+            by.sort();
+            by.dedup();
+            FaultSummary {
+                runs: rs.len(),
+                passed: rs.iter().filter(|r| r.verdict == RowVerdict::Pass).count(),
+                detected: rs.iter().filter(|r| r.detected).count(),
+                detected_by: by,
+                worst_latency_ms: rs.iter().filter_map(|r| r.latency_ms).fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x)))),
+                max_latency_ms: rs.iter().find_map(|r| r.max_latency_ms),
+                safe_states: rs.iter().filter(|r| r.safe_state_reached).count(),
+                peak_d_rcm_um: rs.iter().map(|r| r.peak_d_rcm_um).fold(0.0, f64::max),
+                peak_depth_um: rs.iter().map(|r| r.peak_depth_um).fold(f64::NEG_INFINITY, f64::max),
+                peak_tip_speed_mm_s: rs.iter().map(|r| r.peak_tip_speed_mm_s).fold(0.0, f64::max),
+                false_trips: if fault == "(nominal)" { rs.iter().filter(|r| r.detected || r.detecting_requirement.is_some()).count() } else { 0 },
+                fault,
+            }
+        })
+        .collect()
+}
+
+/// The terminal table.
+pub fn summary_table(rows: &[CampaignRow]) -> String {
+    let mut out = format!("{:<26} {:>5} {:>5} {:>8} {:>10} {:>10} {:>6} {:>9} {:>9} {:>8}  {}\n", "fault", "runs", "pass", "detected", "worst ms", "max ms", "safe", "d_rcm um", "depth um", "mm/s", "detected by");
+    for s in per_fault_summary(rows) {
+        out.push_str(&format!(
+            "{:<26} {:>5} {:>5} {:>8} {:>10} {:>10} {:>6} {:>9.1} {:>9.1} {:>8.3}  {}\n",
+            s.fault,
+            s.runs,
+            s.passed,
+            s.detected,
+            s.worst_latency_ms.map(|l| format!("{l:.1}")).unwrap_or_else(|| "-".into()),
+            s.max_latency_ms.map(|l| format!("{l:.0}")).unwrap_or_else(|| "-".into()),
+            s.safe_states,
+            s.peak_d_rcm_um,
+            s.peak_depth_um,
+            s.peak_tip_speed_mm_s,
+            s.detected_by.join(" ")
+        ));
+    }
+    let failed: Vec<&CampaignRow> = rows.iter().filter(|r| r.verdict == RowVerdict::Fail).collect();
+    out.push_str(&format!("{} of {} runs passed\n", rows.len() - failed.len(), rows.len()));
+    for r in failed.iter().take(20) {
+        out.push_str(&format!("  FAIL {} seed {}: {}\n", r.case_id, r.seed, r.reason.clone().unwrap_or_default()));
+    }
+    out
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    format!("{:x}", Sha256::digest(bytes))
+}
+
+fn now_iso() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    format!("unix:{secs}")
+}
