@@ -30,5 +30,32 @@ fn benches(c: &mut Criterion) {
     c.bench_function("controller_cycle_rcm", |b| b.iter(|| controller.cycle(0.0, black_box(&state), black_box(&input))));
 }
 
-criterion_group!(control, benches);
+/// One watchdog tick (all twelve monitors) on a state stream of a slow pivot.
+fn watchdog(c: &mut Criterion) {
+    let params = RobotParams::builtin();
+    let limits = Limits::builtin();
+    let mut watchdog = safety::Watchdog::new(limits.clone(), &params).expect("valid limits");
+    let (_gate, handle) = safety::safety_gate(&limits, &params);
+    watchdog.attach_gate(handle);
+    let geometry = RobotGeometry::from_params(&params);
+    let q0 = MotorVector::new(0.002, 0.004, -0.001, 0.0, 0.015);
+    let pose = geometry.forward(&q0);
+    let mut context = safety::SafetyContext::new(MotionMode::Rcm, "rcm");
+    context.in_eye = true;
+    context.rcm_point = Some(pose.base + (pose.tip - pose.base) * 0.8);
+    let mut cycle = 0u64;
+    c.bench_function("watchdog_tick_rcm", |b| {
+        b.iter(|| {
+            cycle += 1;
+            let time = cycle as f64 * limits.period();
+            let mut q = q0;
+            q[4] += (cycle % 1000) as f64 * 1e-9;
+            let state = RobotState { seq: cycle, time, encoders: q, status: RobotStatus::Ok };
+            let command = devices::MotorCommand { seq: cycle, time, setpoint: q, mode: MotionMode::Rcm };
+            black_box(watchdog.tick(cycle, time, &state, Some(&command), &context))
+        })
+    });
+}
+
+criterion_group!(control, benches, watchdog);
 criterion_main!(control);

@@ -135,6 +135,8 @@ pub struct Engine<'s> {
     eye_ramp: Option<(Vector3<f64>, Vector3<f64>, f64)>,
     /// One-shot master spike: until this time.
     master_spike_until: f64,
+    /// Real-time pacing (`run --realtime`): each cycle waits for its wall-clock deadline.
+    pub pacer: Option<crate::realtime::PeriodicClock>,
 }
 
 /// The OCT frame: origin above the target so the ILM lies at about a third of the depth range,
@@ -227,6 +229,7 @@ impl<'s> Engine<'s> {
             estopped: false,
             eye_ramp: None,
             master_spike_until: f64::NEG_INFINITY,
+            pacer: None,
             robot_params,
         })
     }
@@ -351,6 +354,7 @@ impl<'s> Engine<'s> {
         for index in 0..self.pending.len() {
             if let PendingResult::Acquiring { volume_seq, acquired_at, latency } = self.pending[index] {
                 if acquired_at <= self.time + 1e-12 {
+                    let _span = tracing::debug_span!("perception", volume_seq, estimator = ?self.estimator.kind()).entered();
                     let truth = self.snapshot(volume_seq, acquired_at);
                     let due = acquired_at + latency;
                     let mut result = self.estimator.estimate(&truth, due);
@@ -395,6 +399,9 @@ impl<'s> Engine<'s> {
 
     /// One control cycle with the planner's `input`.
     pub fn step(&mut self, input: &ControlInput) -> ControlTelemetry {
+        if let Some(pacer) = self.pacer.as_mut() {
+            pacer.wait();
+        }
         self.apply_faults();
         let state = self.robot.sample_state();
         let state = self.active_faults.corrupt_state(state, &mut self.robot);

@@ -22,3 +22,5 @@ pub mod realtime_run;
 pub mod recording_glue;
 pub mod bounds;
 pub mod campaign;
+pub mod calibration_cli;
+pub mod perception_cli;

@@ -15,6 +15,13 @@ struct Cli {
     /// Control and safety limits (default: the built-in specs/limits.toml).
     #[arg(long, global = true)]
     limits: Option<PathBuf>,
+    /// Log format on stderr: human or json.
+    #[arg(long, global = true, default_value = "human", value_parser = ["human", "json"])]
+    log_format: String,
+    /// Log level (error, warn, info, debug, trace) or a tracing filter; default warn (error for
+    /// campaigns, whose runs trip on purpose).
+    #[arg(long, global = true)]
+    log_level: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -30,6 +37,14 @@ enum Command {
     Run(subretinal::run::RunArgs),
     /// A fault-injection campaign; `campaign merge DIR...` joins shards.
     Campaign(CampaignCommand),
+    /// Render a simulated OCT volume (NIfTI + sidecar JSON with ground truth).
+    SimVolume(subretinal::perception_cli::SimVolumeArgs),
+    /// Localize the needle and its tip depth in a volume file.
+    Perceive(subretinal::perception_cli::PerceiveArgs),
+    /// OCT galvanometer-distortion calibration from a flat glass-slide scan (Eq. 4.1).
+    CalibrateOct(subretinal::calibration_cli::CalibrateOctArgs),
+    /// Marker-free hand-eye calibration on the simulator (thesis Ch. 4).
+    Calibrate(subretinal::calibration_cli::CalibrateArgs),
     /// Summarise a recording: timeline, trips, final depth; `--verify` re-runs its scenario and
     /// seed and compares digests.
     Replay {
@@ -139,7 +154,19 @@ fn main() {
     }
 }
 
+fn init_logging(cli: &Cli) {
+    let default = if matches!(cli.command, Command::Campaign(_)) { "error" } else { "warn" };
+    let filter = tracing_subscriber::EnvFilter::try_new(cli.log_level.as_deref().unwrap_or(default)).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    if cli.log_format == "json" {
+        builder.json().init();
+    } else {
+        builder.init();
+    }
+}
+
 fn dispatch(cli: Cli) -> Result<()> {
+    init_logging(&cli);
     let robot = load_robot(cli.robot.as_deref())?;
     let limits = load_limits(cli.limits.as_deref())?;
     match cli.command {
@@ -208,6 +235,10 @@ fn dispatch(cli: Cli) -> Result<()> {
             Some(CampaignMerge::Merge { dirs, out }) => subretinal::campaign::merge_cli(&dirs, &out)?,
             None => subretinal::campaign::run_campaign_cli(&c.args, &robot, &limits)?,
         },
+        Command::SimVolume(a) => subretinal::perception_cli::sim_volume_cli(&a)?,
+        Command::Perceive(a) => subretinal::perception_cli::perceive_cli(&a)?,
+        Command::CalibrateOct(a) => subretinal::calibration_cli::calibrate_oct_cli(&a)?,
+        Command::Calibrate(a) => subretinal::calibration_cli::calibrate_cli(&a)?,
         Command::Replay { file, verify } => subretinal::run::replay_cli(&file, verify, &robot, &limits)?,
         Command::Report(args) => subretinal::report::run_report_cli(&args)?,
         Command::Bench(BenchCommand::Rcm { steps, json }) => {

@@ -212,7 +212,9 @@ pub fn approach(engine: &mut Engine) -> PhaseResult<TrocarAlignment> {
 pub fn register_trocar(engine: &mut Engine, alignment: TrocarAlignment) -> PhaseResult<RcmRegistration> {
     let _span = tracing::info_span!("phase", name = "trocar_registration").entered();
     engine.set_mode(MotionMode::Hold);
-    engine.settle(State::TrocarRegistration {}, 0.05)?;
+    let start = engine.time;
+    let end = start + 0.05;
+    engine.drive(State::TrocarRegistration {}, start, engine.scenario.timeouts.trocar_registration_s, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })?;
     let point_r = engine.controller.register_rcm_at_tip();
     debug_assert!((point_r - alignment.tip_r).norm() < 1e-9);
     engine.context.rcm_point = Some(point_r);
@@ -451,7 +453,9 @@ pub fn hold(engine: &mut Engine, reached: TargetReached) -> PhaseResult<Injectio
     engine.set_mode(MotionMode::Hold);
     // Keep watching the tip while it dwells (SR-CONSIST, SR-DEPTH, SR-TIMING).
     engine.stream_volumes_every = 0.5;
-    engine.settle(State::Hold {}, engine.scenario.insertion.dwell_s)?;
+    let start = engine.time;
+    let end = start + engine.scenario.insertion.dwell_s;
+    engine.drive(State::Hold {}, start, engine.scenario.timeouts.hold_s, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })?;
     engine.dispatch(Event::PhaseDone(Phase::Hold), "injection dwell complete");
     Ok(InjectionComplete { slider_at_entry: reached.slider_at_entry })
 }

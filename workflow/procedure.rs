@@ -79,6 +79,11 @@ pub struct RunOutcome<'s> {
 
 /// Run the whole procedure in simulated lockstep time.
 pub fn run_procedure<'s>(config: &RunConfig, sink: &'s dyn RecordSink, approver: &mut dyn FnMut(&Engine) -> bool, acknowledge: &mut dyn FnMut(&Engine) -> bool) -> Result<RunOutcome<'s>, safety::WatchdogError> {
+    run_procedure_paced(config, sink, approver, acknowledge, false)
+}
+
+/// [`run_procedure`], optionally paced by the wall clock (one control period per cycle).
+pub fn run_procedure_paced<'s>(config: &RunConfig, sink: &'s dyn RecordSink, approver: &mut dyn FnMut(&Engine) -> bool, acknowledge: &mut dyn FnMut(&Engine) -> bool, realtime: bool) -> Result<RunOutcome<'s>, safety::WatchdogError> {
     let wall = std::time::Instant::now();
     let eye = EyeModel::new(config.scenario.eye_params(&config.eye), config.seed);
     let s = &config.scenario.surrogate;
@@ -92,6 +97,9 @@ pub fn run_procedure<'s>(config: &RunConfig, sink: &'s dyn RecordSink, approver:
     }
     let mut engine = Engine::new(scenario.clone(), config.limits.clone(), config.robot.clone(), eye, config.seed, estimator, FaultSchedule::new(config.faults.clone()), sink)?;
 
+    if realtime {
+        engine.pacer = Some(crate::realtime::PeriodicClock::new(std::time::Duration::from_secs_f64(engine.period)));
+    }
     engine.start();
     // SR-CONFIG at load: a scenario whose target lies below the RPE margin never moves the robot.
     let config_ok = match scenario.validate_against(std::path::Path::new(&config.scenario_path), &engine.limits, &config.eye) {

@@ -72,13 +72,10 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<(
     let faults = args.faults.iter().map(|f| FaultSpec::parse(f, &catalogue)).collect::<Result<Vec<_>, _>>().context("--fault")?;
     let config = RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: EyeParams::builtin(), seed: args.seed, faults };
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    if args.realtime {
-        tracing::info!("real-time pacing: the lockstep core runs on a dedicated thread against the wall clock");
-    }
     let recording_path = args.out.join("run.mcap");
     let recorder = if args.no_recording { None } else { Some(crate::recording_glue::start(&recording_path, &config, &scenario_text, !args.realtime)?) };
     let null = NullSink;
-    let sink: &dyn RecordSink = match &recorder {
+    let sink: &(dyn RecordSink + Sync) = match &recorder {
         Some(r) => r,
         None => &null,
     };
@@ -93,7 +90,11 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<(
     let mut acknowledge = move |engine: &Engine| {
         interactive && ask(&format!("Safety trip latched ({}). Acknowledge and retract?", engine.trips.first().map(|t| t.message.as_str()).unwrap_or("?")))
     };
-    let run = if args.realtime { crate::realtime_run::run_paced(&config, sink, &mut approver, &mut acknowledge)? } else { run_procedure(&config, sink, &mut approver, &mut acknowledge)?.summary };
+    let run = if args.realtime {
+        crate::realtime_run::run_paced(&config, sink, &mut approver, &mut acknowledge)?
+    } else {
+        run_procedure(&config, sink, &mut approver, &mut acknowledge)?.summary
+    };
     let mut summary: RunSummary = run;
     if let Some(recorder) = recorder {
         let (path, dropped) = crate::recording_glue::finish(recorder, &summary)?;

@@ -68,10 +68,20 @@ pub struct Supervisor {
 
 #[state_machine(initial = "State::idle()", state(derive(Debug, Clone, Copy, PartialEq, Eq, Hash)), superstate(derive(Debug)))]
 impl Supervisor {
+    /// Before the procedure: a trip latched here (e.g. SR-CONFIG at load) keeps it from starting
+    /// until an operator acknowledges.
     #[state]
-    fn idle(event: &Event) -> Outcome<State> {
+    fn idle(&mut self, event: &Event) -> Outcome<State> {
         match event {
-            Event::Start => Transition(State::approach()),
+            Event::Start if !self.trip_latched => Transition(State::approach()),
+            Event::SafetyTrip { .. } => {
+                self.trip_latched = true;
+                Handled
+            }
+            Event::OperatorAcknowledge => {
+                self.trip_latched = false;
+                Handled
+            }
             _ => Handled,
         }
     }
@@ -294,7 +304,7 @@ impl State {
 
     /// Safe states: no forward motion, the needle held or out.
     pub fn is_safe(&self) -> bool {
-        matches!(self, State::Hold {} | State::AbortHold {} | State::Estop {} | State::Done {} | State::Aborted {})
+        matches!(self, State::Idle {} | State::Hold {} | State::AbortHold {} | State::Estop {} | State::Done {} | State::Aborted {})
     }
 
     /// States that move the needle forward (into the eye or the tissue).

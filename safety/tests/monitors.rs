@@ -331,12 +331,12 @@ fn implausible_encoders_trip() {
     let s = wd.tick(ls.cycle, ls.time, &state, None, &c);
     assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Plaus));
 
-    // A 30 µm jump in one packet.
+    // A 40 µm jump in one packet (plausible_step is 30 µm).
     let mut wd = watchdog();
     let mut ls = Lockstep::new();
     ls.tick(&mut wd, base_motors(), MotionMode::Hold, &c);
     let mut jump = base_motors();
-    jump[SLIDER] += 30e-6;
+    jump[SLIDER] += 40e-6;
     let s = ls.tick(&mut wd, jump, MotionMode::Hold, &c);
     assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Plaus));
 

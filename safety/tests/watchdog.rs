@@ -45,12 +45,13 @@ fn first_trip_wins_and_later_trips_are_listed_once() {
     let mut ls = Lockstep::new();
     let c = ctx(MotionMode::Hold, true);
     ls.tick(&mut wd, base_motors(), MotionMode::Hold, &c);
-    // Cycle 1: a 30 µm jump (SR-PLAUS). Then the setpoint stays 60 µm away (SR-TRACK after 20).
+    // Cycle 1: a 40 µm jump (SR-PLAUS, plausible_step 30 µm). Then the setpoint stays 50 µm
+    // away (SR-TRACK after 20).
     let mut jumped = base_motors();
-    jumped[SLIDER] += 30e-6;
+    jumped[SLIDER] += 40e-6;
     for _ in 0..40 {
         let state = ls.state(quantise(&jumped));
-        let command = ls.command(base_motors() + MotorVector::new(0.0, 0.0, 0.0, 0.0, 90e-6), MotionMode::Hold);
+        let command = ls.command(base_motors() + MotorVector::new(0.0, 0.0, 0.0, 0.0, 100e-6), MotionMode::Hold);
         wd.tick(ls.cycle, ls.time, &state, Some(&command), &c);
         ls.advance();
     }

@@ -1,0 +1,140 @@
+//! End-to-end runs of the workflow on the simulator (SPEC §7, §10): nominal runs of every
+//! scenario reach the target depth, runs are deterministic, phase timeouts abort safely, and the
+//! recording reads back.
+
+use subretinal::procedure::{run_quiet, RunConfig, RunSummary};
+use subretinal::scenario::{Scenario, BUILTIN_SCENARIOS};
+
+fn config(scenario: &str, seed: u64) -> RunConfig {
+    let (scenario, _) = Scenario::builtin(scenario).expect("built-in scenario");
+    RunConfig {
+        scenario_path: format!("specs/scenarios/{}.toml", scenario.name),
+        scenario,
+        robot: devices::RobotParams::builtin(),
+        limits: safety::Limits::builtin(),
+        eye: devices::EyeParams::builtin(),
+        seed,
+        faults: Vec::new(),
+    }
+}
+
+fn run(scenario: &str, seed: u64) -> RunSummary {
+    run_quiet(&config(scenario, seed)).expect("run")
+}
+
+/// 20 seeded nominal runs: every scenario twice, the nominal one six times. Each must end done
+/// with the true final depth within ±10 µm of the target and the RCM deviation ≤ 50 µm.
+#[test]
+fn twenty_nominal_runs_reach_the_target_depth() {
+    let mut jobs: Vec<(String, u64)> = Vec::new();
+    for (name, _) in BUILTIN_SCENARIOS {
+        jobs.push((name.to_string(), 11));
+        jobs.push((name.to_string(), 12));
+    }
+    for seed in [21, 22, 23, 24] {
+        jobs.push(("nominal".to_string(), seed));
+    }
+    assert_eq!(jobs.len(), 20);
+    let results: Vec<(String, u64, RunSummary)> = std::thread::scope(|s| {
+        let handles: Vec<_> = jobs.chunks(10).map(|chunk| s.spawn(move || chunk.iter().map(|(n, seed)| (n.clone(), *seed, run(n, *seed))).collect::<Vec<_>>())).collect();
+        handles.into_iter().flat_map(|h| h.join().expect("worker")).collect()
+    });
+    for (name, seed, s) in &results {
+        let depth = s.true_final_depth_um.expect("a final depth");
+        println!("{name:<15} seed {seed}: {} final {depth:.1} um (estimate {:.1}) target {:.0} um, max d_rcm {:.2} um, {:.1} s simulated", s.outcome, s.final_depth_um.unwrap_or(f64::NAN), s.target_depth_um, s.max_d_rcm_um, s.simulated_s);
+        assert_eq!(s.outcome, "done", "{name} seed {seed}: {:?}", s.abort_reason);
+        assert!(s.trips.is_empty(), "{name} seed {seed}: false trips {:?}", s.trips);
+        assert!((depth - s.target_depth_um).abs() <= 10.0, "{name} seed {seed}: final depth {depth} um vs target {}", s.target_depth_um);
+        assert!(s.max_d_rcm_um <= 50.0, "{name} seed {seed}: d_rcm {}", s.max_d_rcm_um);
+        assert_eq!(s.perception, "surrogate");
+        let names: Vec<&str> = s.phases.iter().map(|p| p.name.as_str()).collect();
+        assert_eq!(names, ["approach", "trocar_registration", "rcm", "calibration", "awaiting_approval", "insertion", "hold", "retract", "done"]);
+    }
+}
+
+#[test]
+fn same_seed_same_digest_different_seed_different_digest() {
+    let a = run("nominal", 5);
+    let b = run("nominal", 5);
+    let c = run("nominal", 6);
+    assert_eq!(a.digest, b.digest);
+    assert_eq!(a.true_final_depth_um, b.true_final_depth_um);
+    assert_ne!(a.digest, c.digest);
+}
+
+/// Every phase with a time budget, squeezed below what it needs, times out into Abort and ends
+/// in a safe state.
+#[test]
+fn every_phase_timeout_aborts_into_a_safe_state() {
+    type Squeeze = fn(&mut subretinal::scenario::Timeouts);
+    let cases: [(&str, Squeeze); 6] = [
+        ("approach", |t| t.approach_s = 1.0),
+        ("rcm", |t| t.rcm_s = 5.0),
+        ("calibration", |t| t.calibration_s = 2.0),
+        ("insertion", |t| t.insertion_s = 2.0),
+        ("hold", |t| t.hold_s = 0.5),
+        ("retract", |t| t.retract_s = 2.0),
+    ];
+    for (phase, squeeze) in cases {
+        let mut c = config("nominal", 3);
+        squeeze(&mut c.scenario.timeouts);
+        let s = run_quiet(&c).expect("run");
+        println!("{phase}: {} in {} ({:?})", s.outcome, s.final_state, s.abort_reason);
+        assert_eq!(s.outcome, "aborted", "{phase}");
+        assert!(s.safe_state_reached, "{phase}: ended in {}", s.final_state);
+        assert!(s.phases.iter().any(|p| p.name == phase), "{phase} was never entered");
+        assert!(s.phases.iter().any(|p| p.name == "abort_hold"), "{phase}: no abort");
+        assert!(s.abort_reason.as_deref().unwrap_or("").contains("timeout"), "{phase}: {:?}", s.abort_reason);
+    }
+}
+
+#[test]
+fn invalid_scenarios_are_rejected_with_file_key_and_reason() {
+    let (_, nominal) = Scenario::builtin("nominal").unwrap();
+    let path = std::path::Path::new("specs/scenarios/bad.toml");
+    let unknown = nominal.replace("needle = \"30g\"", "needle = \"30g\"\nneedel_gauge = 30");
+    let e = Scenario::from_toml_str(path, &unknown).unwrap_err().to_string();
+    assert!(e.contains("bad.toml") && e.contains("needel_gauge"), "{e}");
+    let negative = nominal.replace("step_um = 20.0", "step_um = -5.0");
+    let e = Scenario::from_toml_str(path, &negative).unwrap_err().to_string();
+    assert!(e.contains("insertion.step_um") && e.contains("(0, 30]"), "{e}");
+    let deep = nominal.replace("target_depth_um = 200.0", "target_depth_um = 240.0");
+    let s = Scenario::from_toml_str(path, &deep).unwrap();
+    let e = s.validate_against(path, &safety::Limits::builtin(), &devices::EyeParams::builtin()).unwrap_err().to_string();
+    assert!(e.contains("target_depth_um") && e.contains("RPE"), "{e}");
+    // And a run with it never moves: SR-CONFIG at load.
+    let mut c = config("nominal", 1);
+    c.scenario = s;
+    let summary = run_quiet(&c).unwrap();
+    assert_eq!(summary.outcome, "aborted");
+    assert_eq!(summary.trips.first().map(|t| t.requirement.as_str()), Some("SR-CONFIG"));
+    assert!(summary.max_tip_speed_mm_s < 1e-9, "the robot moved");
+}
+
+/// The recording of a run has every channel, monotonic log times, and the summary's final depth
+/// equals the last estimate recorded during the insertion.
+#[test]
+fn recording_reads_back_with_every_channel() {
+    let dir = std::env::temp_dir().join(format!("subretinal-rec-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("run.mcap");
+    let c = config("nominal", 7);
+    let recorder = subretinal::recording_glue::start(&path, &c, "name = \"nominal\"", true).unwrap();
+    let outcome = subretinal::procedure::run_procedure(&c, &recorder, &mut |_| true, &mut |_| false).unwrap();
+    let summary = outcome.summary.clone();
+    drop(outcome);
+    let (file, dropped) = subretinal::recording_glue::finish(recorder, &summary).unwrap();
+    assert_eq!(dropped, 0);
+    let contents = subretinal::recording::read_recording(std::path::Path::new(&file)).unwrap();
+    for topic in ["/robot/state", "/safety/status", "/tip/pose", "/tf", "/workflow/transitions", "/perception/estimates", "/scene", "/summary"] {
+        assert!(contents.message_count(topic) > 0, "no messages on {topic}");
+    }
+    assert!(subretinal::recording::check_monotonic_log_times(&contents));
+    assert!(contents.metadata.contains_key("run"));
+    let insertion = contents.phases().into_iter().find(|p| p.name == "insertion").expect("insertion phase");
+    let insertion_end = insertion.end;
+    let last = contents.estimates.iter().filter(|e| e.t <= insertion_end + 1e-9).filter_map(|e| e.depth).last().expect("an insertion estimate");
+    let final_depth = summary.final_depth_um.expect("final depth") * 1e-6;
+    assert!((last - final_depth).abs() < 1e-9, "last insertion estimate {last} vs summary {final_depth}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

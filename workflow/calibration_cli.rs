@@ -1,0 +1,744 @@
+//! `subretinal calibrate-oct` and `subretinal calibrate` (issue 6, thesis Ch. 4, SPEC §5.1, §6).
+//!
+//! `calibrate-oct` calibrates the galvanometer distortion of Eq. 4.1 from a flat glass-slide scan
+//! (a NIfTI file, or a simulated slide whose pivots are known, so the error is reported too).
+//!
+//! `calibrate` runs the marker-free hand-eye calibration on the simulator: a 30G needle held by
+//! the robot above the retina near the target, pivoting about the trocar (RCM), is moved along
+//! one of the micro-trajectories of SPEC §6; after each step a volume is rendered and the tip
+//! localized by [`perception::localize`]; `A' = [R|T]·B` (Eq. 4.3) is solved by SVDT, QT and QKT
+//! ([`perception::handeye`]) and the per-point error e_i (Eq. 4.5) reported, with the error of
+//! the solved `T_RO` against the simulator's truth `T_RO = T_RW·T_WO`. The marker-based
+//! reference (a 0.5 mm steel ball on the tip, RANSAC sphere fit) uses points sampled on the
+//! ball's visible half-sphere — the OCT simulator does not render a ball.
+
+use anyhow::{bail, Context, Result};
+use devices::oct::{render, render_glass_slide, GalvoDistortion, GlassSlide, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
+use devices::{EyeModel, EyeParams, MotorVector, RobotGeometry, RobotParams};
+use nalgebra::{Isometry3, Point3, SMatrix, SVector, Vector3};
+use perception::distortion::{calibrate_distortion, correct};
+use perception::geometry::SplitMix64;
+use perception::handeye::{self, fit_sphere_ransac, transform_error, ErrorStats, HandEyeSolution, Method};
+use perception::{localize, Distortion, LocalizeOptions, NeedleModel, Volume};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::time::Instant;
+
+// ---------------------------------------------------------------------------------------------
+// calibrate-oct
+// ---------------------------------------------------------------------------------------------
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct CalibrateOctArgs {
+    /// A raw NIfTI scan of a flat glass slide; without it a simulated slide is rendered.
+    pub file: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+    /// Seed of the simulated slide's speckle and flatness error.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// The result of a distortion calibration (mm, µm and % at the edges only).
+#[derive(Debug, Clone, Serialize)]
+pub struct OctCalibrationReport {
+    pub source: String,
+    pub x_c_mm: f64,
+    pub z_xc_mm: f64,
+    pub y_c_mm: f64,
+    pub z_yc_mm: f64,
+    /// Only for a simulated slide: |estimate − truth| / truth per parameter (%).
+    pub error_pct: Option<[f64; 4]>,
+    /// Apparent curvature of the slide (peak-to-valley of the quadratic part of a quadric fitted
+    /// to the detected top surface over the field), raw and after Eq. 4.1 with the calibration.
+    pub curvature_pv_before_um: f64,
+    pub curvature_pv_after_um: f64,
+    /// Only for a simulated slide: peak-to-valley of an ideally flat plane seen through the
+    /// true distortion and corrected with the estimated one (the model's residual).
+    pub model_flatness_pv_um: Option<f64>,
+    pub wall_ms: f64,
+}
+
+/// Raw top surface of a slide per A-scan (sub-voxel half-maximum crossing), as raw positions.
+fn slide_surface_raw(volume: &Volume) -> Vec<Vector3<f64>> {
+    let [nx, ny, nz] = volume.dims;
+    let [sx, sy, sz] = volume.voxel_size;
+    let max = volume.data.iter().copied().max().unwrap_or(0) as f64;
+    let threshold = (max + 40.0) / 2.0;
+    let mut out = Vec::with_capacity(nx * ny);
+    for y in 0..ny {
+        for x in 0..nx {
+            let start = volume.index(x, y, 0);
+            let col = &volume.data[start..start + nz];
+            let Some(k) = col.iter().position(|&v| v as f64 >= threshold) else { continue };
+            if k == 0 {
+                continue;
+            }
+            let peak = col[k..nz.min(k + 6)].iter().copied().max().unwrap_or(col[k]) as f64;
+            let floor = col[k.saturating_sub(8)..k].iter().map(|&v| v as f64).sum::<f64>() / k.min(8) as f64;
+            let half = 0.5 * (peak + floor);
+            let mut j = k;
+            while j > 0 && col[j] as f64 > half {
+                j -= 1;
+            }
+            let (a, b) = (col[j] as f64, col[(j + 1).min(nz - 1)] as f64);
+            let frac = if (b - a).abs() > 1e-9 { ((half - a) / (b - a)).clamp(0.0, 1.0) } else { 0.0 };
+            out.push(Vector3::new(x as f64 * sx, y as f64 * sy, (j as f64 + frac) * sz));
+        }
+    }
+    out
+}
+
+/// Peak-to-valley (m) over the points' lateral extent of the quadratic part of the quadric
+/// z = c0 + c1 x + c2 y + c3 x² + c4 y² + c5 xy fitted by least squares.
+fn curvature_pv(points: &[Vector3<f64>]) -> Option<f64> {
+    if points.len() < 12 {
+        return None;
+    }
+    let n = points.len() as f64;
+    let (mx, my) = (points.iter().map(|p| p.x).sum::<f64>() / n, points.iter().map(|p| p.y).sum::<f64>() / n);
+    let row = |p: &Vector3<f64>| {
+        let (x, y) = ((p.x - mx) * 1e3, (p.y - my) * 1e3);
+        SVector::<f64, 6>::from([1.0, x, y, x * x, y * y, x * y])
+    };
+    let mut ata = SMatrix::<f64, 6, 6>::zeros();
+    let mut atb = SVector::<f64, 6>::zeros();
+    for p in points {
+        let r = row(p);
+        ata += r * r.transpose();
+        atb += r * p.z;
+    }
+    let c = ata.lu().solve(&atb)?;
+    let (lo, hi) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+        let r = row(p);
+        let q = c[3] * r[3] + c[4] * r[4] + c[5] * r[5];
+        (lo.min(q), hi.max(q))
+    });
+    Some(hi - lo)
+}
+
+/// Calibrate the distortion of a slide volume and measure the curvature before and after.
+pub fn calibrate_slide(volume: &Volume, truth: Option<&Distortion>, source: &str) -> Result<OctCalibrationReport> {
+    let t0 = Instant::now();
+    let d = calibrate_distortion(volume).context("distortion calibration failed")?;
+    let wall_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let raw = slide_surface_raw(volume);
+    let corrected: Vec<Vector3<f64>> = raw.iter().map(|p| correct(&d, p)).collect();
+    let before = curvature_pv(&raw).context("too few slide surface points to measure the curvature")?;
+    let after = curvature_pv(&corrected).context("too few slide surface points to measure the curvature")?;
+    let (error_pct, model_flatness_pv_um) = match truth {
+        Some(t) => {
+            let pct = |e: f64, t: f64| (e - t).abs() / t.abs() * 100.0;
+            let g = GalvoDistortion::new(*t);
+            let [nx, ny, _] = volume.dims;
+            let [sx, sy, _] = volume.voxel_size;
+            let depth = 0.3e-3;
+            let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+            for iy in (0..ny).step_by(4) {
+                for ix in (0..nx).step_by(4) {
+                    let raw = g.raw_from_true(&Vector3::new(ix as f64 * sx, iy as f64 * sy, depth));
+                    let z = correct(&d, &raw).z;
+                    lo = lo.min(z);
+                    hi = hi.max(z);
+                }
+            }
+            (Some([pct(d.x_c, t.x_c), pct(d.z_xc, t.z_xc), pct(d.y_c, t.y_c), pct(d.z_yc, t.z_yc)]), Some((hi - lo) * 1e6))
+        }
+        None => (None, None),
+    };
+    Ok(OctCalibrationReport {
+        source: source.to_string(),
+        x_c_mm: d.x_c * 1e3,
+        z_xc_mm: d.z_xc * 1e3,
+        y_c_mm: d.y_c * 1e3,
+        z_yc_mm: d.z_yc * 1e3,
+        error_pct,
+        curvature_pv_before_um: before * 1e6,
+        curvature_pv_after_um: after * 1e6,
+        model_flatness_pv_um,
+        wall_ms,
+    })
+}
+
+/// Render the simulated glass slide (26 × 76 × 1 mm, ±3 µm flatness, thesis §4.3.1) through the
+/// Table 4.1 distortion, over the 3 × 3 mm field.
+pub fn simulated_slide(dims: [usize; 3], seed: u64) -> Result<(Volume, Distortion)> {
+    let scanner = OctScanner::new(dims, SCAN_RANGE_3MM, Isometry3::identity())?;
+    let options = RenderOptions::default();
+    let truth = options.distortion.map(|g| g.params).unwrap_or(Distortion::THESIS);
+    let slide = GlassSlide { seed, ..GlassSlide::default() };
+    Ok((render_glass_slide(&slide, &scanner, &options, seed)?, truth))
+}
+
+pub fn calibrate_oct_cli(args: &CalibrateOctArgs) -> Result<()> {
+    let report = match &args.file {
+        Some(path) => {
+            let volume = perception::io::read_nifti(path).with_context(|| format!("reading {}", path.display()))?;
+            calibrate_slide(&volume, None, &path.display().to_string())?
+        }
+        None => {
+            let (volume, truth) = simulated_slide([256, 64, 1024], args.seed)?;
+            calibrate_slide(&volume, Some(&truth), "simulated glass slide (±3 µm flatness, Table 4.1 pivots)")?
+        }
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    println!("distortion calibration from {}", report.source);
+    println!("  x_c  = {:9.3} mm", report.x_c_mm);
+    println!("  z_xc = {:9.3} mm", report.z_xc_mm);
+    println!("  y_c  = {:9.3} mm", report.y_c_mm);
+    println!("  z_yc = {:9.3} mm", report.z_yc_mm);
+    if let Some(e) = report.error_pct {
+        println!("  error vs simulated pivots: x_c {:.2} %, z_xc {:.2} %, y_c {:.2} %, z_yc {:.2} %", e[0], e[1], e[2], e[3]);
+    }
+    println!("  apparent curvature p-v: {:.2} µm raw → {:.2} µm corrected", report.curvature_pv_before_um, report.curvature_pv_after_um);
+    if let Some(f) = report.model_flatness_pv_um {
+        println!("  ideal flat plane corrected with the estimate: {f:.2} µm p-v");
+    }
+    println!("  calibration wall time {:.1} ms", report.wall_ms);
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// calibrate (hand-eye)
+// ---------------------------------------------------------------------------------------------
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct CalibrateArgs {
+    /// Micro-trajectory of SPEC §6: 1 = 10 × 20 µm in X, then Z, then Y; 2 = zigzag of
+    /// 5 × 20 µm in X, Z, Y, repeated.
+    #[arg(long, default_value_t = 1)]
+    pub trajectory: u8,
+    /// svdt | qt | qkt | marker | all
+    #[arg(long, default_value = "all")]
+    pub method: String,
+    /// Gaussian noise σ (grey levels) added to every B-scan.
+    #[arg(long, conflicts_with = "noise_sweep")]
+    pub noise: Option<f64>,
+    /// Noise sweep FROM:TO:STEP (thesis Fig. 4.11: 0:40:4).
+    #[arg(long)]
+    pub noise_sweep: Option<String>,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long)]
+    pub json: bool,
+    /// Write the sweep's error-vs-σ plot (Fig. 4.11 style) as SVG.
+    #[arg(long)]
+    pub svg: Option<PathBuf>,
+    /// Time each solver (µs per solve, median of many runs) on the captured points.
+    #[arg(long)]
+    pub bench: bool,
+}
+
+/// A solver choice of the CLI: the three marker-free methods or the marker-based reference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Solver {
+    Svdt,
+    Qt,
+    Qkt,
+    /// Ball centres (RANSAC sphere fit), solved by SVDT.
+    Marker,
+}
+
+impl Solver {
+    pub const ALL: [Solver; 4] = [Solver::Svdt, Solver::Qt, Solver::Qkt, Solver::Marker];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Solver::Svdt => "SVDT",
+            Solver::Qt => "QT",
+            Solver::Qkt => "QKT",
+            Solver::Marker => "marker",
+        }
+    }
+
+    pub fn parse_list(text: &str) -> Result<Vec<Solver>> {
+        Ok(match text.to_ascii_lowercase().as_str() {
+            "svdt" => vec![Solver::Svdt],
+            "qt" => vec![Solver::Qt],
+            "qkt" => vec![Solver::Qkt],
+            "marker" => vec![Solver::Marker],
+            "all" => Solver::ALL.to_vec(),
+            other => bail!("unknown method {other:?}: expected svdt, qt, qkt, marker or all"),
+        })
+    }
+}
+
+/// Tip displacements (frame R, m) of micro-trajectory `which` (SPEC §6), starting at zero; the
+/// Z steps go along `z_sign`·R.z (away from the retina).
+pub fn micro_trajectory(which: u8, z_sign: f64) -> Result<Vec<Vector3<f64>>> {
+    let step = 20e-6;
+    let (steps, repeats) = match which {
+        1 => (10, 1),
+        2 => (5, 2),
+        other => bail!("unknown trajectory {other}: expected 1 or 2"),
+    };
+    let mut p = Vector3::zeros();
+    let mut out = vec![p];
+    for _ in 0..repeats {
+        for axis in [0usize, 2, 1] {
+            for _ in 0..steps {
+                p[axis] += if axis == 2 { z_sign * step } else { step };
+                out.push(p);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The simulated scene of the calibration: eye, scanner, needle, robot and the truth `T_RO`.
+#[derive(Debug, Clone)]
+pub struct CalibrationSim {
+    pub eye: EyeModel,
+    pub scanner: OctScanner,
+    pub needle: NeedleModel,
+    pub geometry: RobotGeometry,
+    /// `T_WR` (robot mount pose).
+    pub t_wr: Isometry3<f64>,
+    /// The RCM (trocar) in W.
+    pub rcm_w: Vector3<f64>,
+    /// Start tip in R.
+    pub start_r: Vector3<f64>,
+    /// Sign of R.z that moves the tip away from the retina.
+    pub z_sign: f64,
+    pub seed: u64,
+}
+
+/// One captured micro-trajectory.
+#[derive(Debug, Clone, Default)]
+pub struct Capture {
+    /// Robot tip positions A' (frame R, from the forward kinematics of the encoder readings).
+    pub robot: Vec<Vector3<f64>>,
+    /// Localized OCT tips B (frame O), None where the volume was rejected.
+    pub oct: Vec<Option<Vector3<f64>>>,
+    /// True tips (frame O).
+    pub truth_oct: Vec<Vector3<f64>>,
+    /// Marker-ball centres (frame O) by RANSAC sphere fit, None where the fit failed.
+    pub marker: Vec<Option<Vector3<f64>>>,
+    /// Simulated procedure time (s): motion, settling and acquisitions.
+    pub sim_time_s: f64,
+    /// Wall time of rendering and of localization (s).
+    pub render_s: f64,
+    pub localize_s: f64,
+}
+
+impl Capture {
+    /// Pairs (B, A') of the accepted localizations.
+    pub fn tip_pairs(&self) -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
+        self.oct.iter().zip(&self.robot).filter_map(|(b, a)| b.map(|b| (b, *a))).unzip()
+    }
+
+    pub fn marker_pairs(&self) -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
+        self.marker.iter().zip(&self.robot).filter_map(|(b, a)| b.map(|b| (b, *a))).unzip()
+    }
+
+    pub fn rejected(&self) -> usize {
+        self.oct.iter().filter(|b| b.is_none()).count()
+    }
+}
+
+/// Encoder resolution (SPEC §2).
+const ENCODER: f64 = 0.05e-6;
+/// Marker ball radius (0.5 mm diameter, thesis §4.4).
+pub const BALL_RADIUS: f64 = 0.25e-3;
+
+impl CalibrationSim {
+    /// Volume size of the simulated calibration: the 3 × 3 × 2 mm field at 512 × 96 × 512.
+    pub const DIMS: [usize; 3] = [512, 96, 512];
+
+    pub fn new(seed: u64, dims: [usize; 3]) -> Result<Self> {
+        let eye = EyeModel::new(EyeParams::builtin(), seed);
+        let params = RobotParams::builtin();
+        let geometry = RobotGeometry::from_params(&params);
+        let t_wr = params.mount_pose();
+        let rcm_w = eye.trocar();
+        let target = eye.target_on_ilm();
+        let axis_w = (target - rcm_w).normalize();
+        // B-scans along the insertion direction (thesis §4.3.2).
+        let scanner = OctScanner::centred_on_looking(&target, &Vector3::new(0.0, 0.0, -1.0), &axis_w, dims, SCAN_RANGE_3MM)?;
+        let up_w = scanner.up_w();
+        // Start 150 µm above the ILM, 100 µm short of the target along the B-scans.
+        let start_w = target + up_w * 150e-6 - scanner.pose_wo.rotation * Vector3::new(100e-6, 100e-6, 0.0);
+        let start_r = t_wr.inverse_transform_point(&Point3::from(start_w)).coords;
+        let z_w = t_wr.rotation * Vector3::z();
+        let z_sign = if z_w.dot(&up_w) >= 0.0 { 1.0 } else { -1.0 };
+        let needle = NeedleModel::builtin("30g").context("built-in 30G needle model missing")?;
+        Ok(Self { eye, scanner, needle, geometry, t_wr, rcm_w, start_r, z_sign, seed })
+    }
+
+    /// The truth `T_RO = T_RW·T_WO`.
+    pub fn t_ro(&self) -> Isometry3<f64> {
+        self.t_wr.inverse() * self.scanner.pose_wo
+    }
+
+    /// Motors for a tip at `tip_r` (frame R) with the needle through the RCM, quantized to the
+    /// encoder resolution.
+    fn motors_for(&self, tip_r: &Vector3<f64>) -> Result<MotorVector> {
+        let rcm_r = self.t_wr.inverse_transform_point(&Point3::from(self.rcm_w)).coords;
+        let axis = (tip_r - rcm_r).normalize();
+        let m = self.geometry.inverse(tip_r, &axis)?;
+        Ok(m.map(|v| (v / ENCODER).round() * ENCODER))
+    }
+
+    /// Points on the visible (microscope-side) half of the marker ball centred at `centre_o`,
+    /// with the depth localisation noise of an A-scan surface (voxel-size quantisation plus
+    /// `sigma`-dependent jitter) and 10 % clutter.
+    fn marker_points(&self, centre_o: &Vector3<f64>, sigma: f64, rng: &mut SplitMix64) -> Vec<Vector3<f64>> {
+        let vs = self.scanner.voxel_size();
+        let radial = 0.5 * vs[2] + 0.1e-6 * sigma;
+        let mut pts = Vec::with_capacity(440);
+        for _ in 0..400 {
+            let phi = std::f64::consts::TAU * rng.uniform();
+            let cos_t = rng.uniform();
+            let sin_t = (1.0 - cos_t * cos_t).sqrt();
+            let dir = Vector3::new(sin_t * phi.cos(), sin_t * phi.sin(), -cos_t);
+            pts.push(centre_o + dir * (BALL_RADIUS + radial * rng.normal()));
+        }
+        for _ in 0..40 {
+            pts.push(centre_o + Vector3::new(rng.uniform() - 0.5, rng.uniform() - 0.5, rng.uniform() - 0.5) * 0.8e-3);
+        }
+        pts
+    }
+
+    /// Move along micro-trajectory `which`, render a volume after each step with B-scan noise
+    /// `sigma` (0: the default speckle and noise only), and localize the tip.
+    pub fn capture(&self, which: u8, sigma: f64, seed: u64) -> Result<Capture> {
+        let path = micro_trajectory(which, self.z_sign)?;
+        let mut cap = Capture::default();
+        let mut options = RenderOptions::default();
+        if sigma > 0.0 {
+            options.fault = OctFault::noise_burst(sigma);
+        }
+        let localize_options = LocalizeOptions { rpe: false, seed, ..LocalizeOptions::default() };
+        let mut rng = SplitMix64::new(seed ^ 0xBA11);
+        let mut previous: Option<Vector3<f64>> = None;
+        for (k, d) in path.iter().enumerate() {
+            let m = self.motors_for(&(self.start_r + d))?;
+            let pose = self.geometry.forward(&m);
+            let tip_w = self.t_wr.transform_point(&Point3::from(pose.tip)).coords;
+            let axis_w = self.t_wr.rotation * pose.axis;
+            // Motion at 0.2 mm/s, 50 ms settling, then the acquisition.
+            if let Some(p) = previous {
+                cap.sim_time_s += (pose.tip - p).norm() / 0.2e-3 + 0.05;
+            }
+            previous = Some(pose.tip);
+            options.acquired_at = cap.sim_time_s;
+            let t0 = Instant::now();
+            let volume = render(&self.eye, &self.needle, Some(&NeedleState::new(tip_w, axis_w, 0.0)), &self.scanner, &options, seed.wrapping_mul(1000).wrapping_add(k as u64))?;
+            cap.render_s += t0.elapsed().as_secs_f64();
+            cap.sim_time_s += volume.meta.acquisition_time;
+            let truth = volume.meta.ground_truth.as_ref().map(|g| g.tip).unwrap_or_else(|| self.scanner.o_from_w(&tip_w));
+            let t1 = Instant::now();
+            let l = localize(&volume, &self.needle, None, &LocalizeOptions { volume_seq: k as u64, ..localize_options.clone() });
+            cap.localize_s += t1.elapsed().as_secs_f64();
+            if std::env::var_os("CAL_DEBUG").is_some() { eprintln!("{k}: {:?} tip {:?} truth {:?} vt {:?}", l.result.rejected, l.result.tip.map(|t| (t - truth) * 1e6), truth, l.visual_tip.map(|t| (t - truth) * 1e6)); }
+            cap.oct.push(if l.result.rejected.is_none() { l.result.tip } else { None });
+            let ball = self.marker_points(&truth, sigma, &mut rng);
+            cap.marker.push(fit_sphere_ransac(&ball, BALL_RADIUS, 3.0 * (0.5 * self.scanner.voxel_size()[2] + 0.1e-6 * sigma), seed ^ k as u64).ok().map(|s| s.centre));
+            cap.truth_oct.push(truth);
+            cap.robot.push(pose.tip);
+        }
+        Ok(cap)
+    }
+}
+
+/// One method's result on one capture.
+#[derive(Debug, Clone, Serialize)]
+pub struct MethodReport {
+    pub method: Solver,
+    pub points: usize,
+    pub mean_error_um: f64,
+    pub max_error_um: f64,
+    pub median_error_um: f64,
+    pub q1_error_um: f64,
+    pub q3_error_um: f64,
+    /// Rotation matrix R (rows) and translation T (mm) of Eq. 4.4.
+    pub rotation: [[f64; 3]; 3],
+    pub translation_mm: [f64; 3],
+    /// Against the simulator's truth T_RO: rotation angle (deg), translation (µm) and the mean
+    /// distance (µm) at which the solved and true transforms map the true tip track.
+    pub rotation_error_deg: f64,
+    pub translation_error_um: f64,
+    pub truth_error_um: f64,
+    /// Whether safety::check_calibration (SR-CAL) accepts the residual.
+    pub accepted: bool,
+    pub solve_us: f64,
+}
+
+/// Solve `solver` on a capture.
+pub fn solve_capture(cap: &Capture, solver: Solver, truth: &Isometry3<f64>, limits: &safety::Limits) -> Result<(HandEyeSolution, MethodReport)> {
+    let (b, a) = match solver {
+        Solver::Marker => cap.marker_pairs(),
+        _ => cap.tip_pairs(),
+    };
+    let method = match solver {
+        Solver::Svdt | Solver::Marker => Method::Svdt,
+        Solver::Qt => Method::Qt,
+        Solver::Qkt => Method::Qkt,
+    };
+    let t0 = Instant::now();
+    let s = handeye::solve(method, &b, &a).with_context(|| format!("{} calibration", solver.name()))?;
+    let solve_us = t0.elapsed().as_secs_f64() * 1e6;
+    let (angle, dt, truth_err) = transform_error(&s.transform, truth, &cap.truth_oct);
+    let r = s.rotation_matrix();
+    let t = s.transform.translation.vector * 1e3;
+    let st: ErrorStats = s.stats;
+    let report = MethodReport {
+        method: solver,
+        points: b.len(),
+        mean_error_um: st.mean * 1e6,
+        max_error_um: st.max * 1e6,
+        median_error_um: st.median * 1e6,
+        q1_error_um: st.q1 * 1e6,
+        q3_error_um: st.q3 * 1e6,
+        rotation: [0, 1, 2].map(|i| [0, 1, 2].map(|j| r[(i, j)])),
+        translation_mm: [t.x, t.y, t.z],
+        rotation_error_deg: angle.to_degrees(),
+        translation_error_um: dt * 1e6,
+        truth_error_um: truth_err * 1e6,
+        accepted: safety::check_calibration(limits, st.mean, st.max).is_ok(),
+        solve_us,
+    };
+    Ok((s, report))
+}
+
+/// Median solve time (µs) of `solver` on the capture's points over `runs` runs.
+pub fn bench_solver(cap: &Capture, solver: Solver, runs: usize) -> Result<f64> {
+    let (b, a) = match solver {
+        Solver::Marker => cap.marker_pairs(),
+        _ => cap.tip_pairs(),
+    };
+    let method = match solver {
+        Solver::Qt => Method::Qt,
+        Solver::Qkt => Method::Qkt,
+        _ => Method::Svdt,
+    };
+    let mut times = Vec::with_capacity(runs);
+    for _ in 0..runs.max(1) {
+        let t0 = Instant::now();
+        let s = handeye::solve(method, &b, &a)?;
+        std::hint::black_box(&s);
+        times.push(t0.elapsed().as_secs_f64() * 1e6);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+/// Median time (µs) of one RANSAC sphere fit of the marker reference.
+pub fn bench_sphere(sim: &CalibrationSim, runs: usize) -> Result<f64> {
+    let mut rng = SplitMix64::new(5);
+    let pts = sim.marker_points(&Vector3::new(1.5e-3, 1.5e-3, 0.6e-3), 0.0, &mut rng);
+    let mut times = Vec::with_capacity(runs);
+    for k in 0..runs.max(1) {
+        let t0 = Instant::now();
+        let s = fit_sphere_ransac(&pts, BALL_RADIUS, 6e-6, k as u64)?;
+        std::hint::black_box(&s);
+        times.push(t0.elapsed().as_secs_f64() * 1e6);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times[times.len() / 2])
+}
+
+/// Parse FROM:TO:STEP.
+pub fn parse_sweep(text: &str) -> Result<Vec<f64>> {
+    let parts: Vec<f64> = text.split(':').map(|p| p.trim().parse::<f64>().with_context(|| format!("{p:?} in {text:?} is not a number"))).collect::<Result<_>>()?;
+    let [from, to, step] = parts[..] else { bail!("noise sweep must be FROM:TO:STEP, got {text:?}") };
+    if !(from.is_finite() && to.is_finite() && step.is_finite() && step > 0.0 && from >= 0.0 && to >= from && to <= 128.0) {
+        bail!("noise sweep {text:?}: need 0 <= FROM <= TO <= 128 and STEP > 0");
+    }
+    let n = ((to - from) / step + 1e-9).floor() as usize;
+    Ok((0..=n).map(|i| from + i as f64 * step).collect())
+}
+
+/// Hand-written SVG of the sweep: calibration error (µm) vs σ, one polyline per method.
+pub fn sweep_svg(sigmas: &[f64], rows: &[(Solver, Vec<Option<f64>>)], title: &str) -> String {
+    let (w, h, left, right, top, bottom) = (640.0, 400.0, 60.0, 130.0, 40.0, 50.0);
+    let xmax = sigmas.iter().copied().fold(1.0, f64::max);
+    let ymax = rows.iter().flat_map(|(_, v)| v.iter().flatten().copied()).fold(5.0, f64::max) * 1.1;
+    let px = |s: f64| left + (w - left - right) * s / xmax;
+    let py = |e: f64| h - bottom - (h - top - bottom) * e / ymax;
+    let colours = ["#1f77b4", "#d62728", "#2ca02c", "#7f7f7f"];
+    let mut s = format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"{}\" y=\"20\" text-anchor=\"middle\" font-size=\"14\">{title}</text>\n", w / 2.0);
+    s += &format!("<line x1=\"{left}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/>\n<line x1=\"{left}\" y1=\"{top}\" x2=\"{left}\" y2=\"{}\" stroke=\"black\"/>\n", h - bottom, w - right, h - bottom, h - bottom);
+    for &sg in sigmas {
+        s += &format!("<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{sg}</text>\n", px(sg), h - bottom + 16.0);
+    }
+    let ticks = 5;
+    for i in 0..=ticks {
+        let e = ymax * i as f64 / ticks as f64;
+        s += &format!("<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{e:.1}</text>\n<line x1=\"{left}\" y1=\"{:.1}\" x2=\"{}\" y2=\"{:.1}\" stroke=\"#ddd\"/>\n", left - 6.0, py(e) + 4.0, py(e), w - right, py(e));
+    }
+    s += &format!("<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">noise σ (grey levels)</text>\n", (left + w - right) / 2.0, h - 12.0);
+    s += &format!("<text x=\"16\" y=\"{}\" transform=\"rotate(-90 16 {})\" text-anchor=\"middle\">mean error e (µm)</text>\n", (top + h - bottom) / 2.0, (top + h - bottom) / 2.0);
+    for (i, (solver, values)) in rows.iter().enumerate() {
+        let c = colours[i % colours.len()];
+        let pts: Vec<String> = sigmas.iter().zip(values).filter_map(|(sg, v)| v.map(|e| format!("{:.1},{:.1}", px(*sg), py(e)))).collect();
+        s += &format!("<polyline fill=\"none\" stroke=\"{c}\" stroke-width=\"2\" points=\"{}\"/>\n", pts.join(" "));
+        for p in &pts {
+            let (x, y) = p.split_once(',').unwrap_or(("0", "0"));
+            s += &format!("<circle cx=\"{x}\" cy=\"{y}\" r=\"3\" fill=\"{c}\"/>\n");
+        }
+        let ly = top + 10.0 + 18.0 * i as f64;
+        s += &format!("<line x1=\"{}\" y1=\"{ly}\" x2=\"{}\" y2=\"{ly}\" stroke=\"{c}\" stroke-width=\"2\"/><text x=\"{}\" y=\"{}\">{}</text>\n", w - right + 10.0, w - right + 30.0, w - right + 36.0, ly + 4.0, solver.name());
+    }
+    s += "</svg>\n";
+    s
+}
+
+#[derive(Debug, Serialize)]
+struct RunReport {
+    trajectory: u8,
+    noise_sigma: f64,
+    volumes: usize,
+    rejected_volumes: usize,
+    sim_time_s: f64,
+    wall_s: f64,
+    render_s: f64,
+    localize_s: f64,
+    truth_rotation: [[f64; 3]; 3],
+    truth_translation_mm: [f64; 3],
+    methods: Vec<MethodReport>,
+    errors: Vec<String>,
+}
+
+fn run_once(sim: &CalibrationSim, args: &CalibrateArgs, solvers: &[Solver], sigma: f64, limits: &safety::Limits) -> Result<(RunReport, Capture)> {
+    let t0 = Instant::now();
+    let cap = sim.capture(args.trajectory, sigma, args.seed)?;
+    let truth = sim.t_ro();
+    let mut methods = Vec::new();
+    let mut errors = Vec::new();
+    for &solver in solvers {
+        match solve_capture(&cap, solver, &truth, limits) {
+            Ok((_, mut r)) => {
+                if args.bench {
+                    r.solve_us = bench_solver(&cap, solver, 2000)?;
+                }
+                methods.push(r);
+            }
+            Err(e) => errors.push(format!("{}: {e:#}", solver.name())),
+        }
+    }
+    let rt = truth.rotation.to_rotation_matrix().into_inner();
+    let tt = truth.translation.vector * 1e3;
+    Ok((
+        RunReport {
+            trajectory: args.trajectory,
+            noise_sigma: sigma,
+            volumes: cap.robot.len(),
+            rejected_volumes: cap.rejected(),
+            sim_time_s: cap.sim_time_s,
+            wall_s: t0.elapsed().as_secs_f64(),
+            render_s: cap.render_s,
+            localize_s: cap.localize_s,
+            truth_rotation: [0, 1, 2].map(|i| [0, 1, 2].map(|j| rt[(i, j)])),
+            truth_translation_mm: [tt.x, tt.y, tt.z],
+            methods,
+            errors,
+        },
+        cap,
+    ))
+}
+
+fn print_run(r: &RunReport) {
+    println!(
+        "hand-eye calibration, trajectory #{}, noise σ {}: {} volumes ({} rejected), simulated {:.1} s, wall {:.1} s (render {:.1} s, localize {:.1} s)",
+        r.trajectory, r.noise_sigma, r.volumes, r.rejected_volumes, r.sim_time_s, r.wall_s, r.render_s, r.localize_s
+    );
+    println!("{:<7} {:>6} {:>13} {:>12} {:>10} {:>11} {:>12} {:>13} {:>9} {:>9}", "method", "points", "mean_error_um", "max_error_um", "median_um", "rot_err_deg", "trans_err_um", "truth_err_um", "SR-CAL", "solve_us");
+    for m in &r.methods {
+        println!(
+            "{:<7} {:>6} {:>13.2} {:>12.2} {:>10.2} {:>11.4} {:>12.1} {:>13.2} {:>9} {:>9.1}",
+            m.method_name(),
+            m.points,
+            m.mean_error_um,
+            m.max_error_um,
+            m.median_error_um,
+            m.rotation_error_deg,
+            m.translation_error_um,
+            m.truth_error_um,
+            if m.accepted { "accepted" } else { "REFUSED" },
+            m.solve_us
+        );
+    }
+    for m in &r.methods {
+        println!("{} transform T_RO: R = [{}], T = [{:.4}, {:.4}, {:.4}] mm", m.method_name(), m.rotation.iter().map(|row| format!("[{:+.5}, {:+.5}, {:+.5}]", row[0], row[1], row[2])).collect::<Vec<_>>().join(", "), m.translation_mm[0], m.translation_mm[1], m.translation_mm[2]);
+    }
+    let t = &r.truth_rotation;
+    println!("truth  T_RO: R = [[{:+.5}, {:+.5}, {:+.5}], [{:+.5}, {:+.5}, {:+.5}], [{:+.5}, {:+.5}, {:+.5}]], T = [{:.4}, {:.4}, {:.4}] mm", t[0][0], t[0][1], t[0][2], t[1][0], t[1][1], t[1][2], t[2][0], t[2][1], t[2][2], r.truth_translation_mm[0], r.truth_translation_mm[1], r.truth_translation_mm[2]);
+    for e in &r.errors {
+        println!("failed: {e}");
+    }
+}
+
+impl MethodReport {
+    pub fn method_name(&self) -> &'static str {
+        self.method.name()
+    }
+}
+
+pub fn calibrate_cli(args: &CalibrateArgs) -> Result<()> {
+    let solvers = Solver::parse_list(&args.method)?;
+    micro_trajectory(args.trajectory, 1.0)?;
+    let sim = CalibrationSim::new(args.seed, CalibrationSim::DIMS)?;
+    let limits = safety::Limits::builtin();
+    if let Some(sweep) = &args.noise_sweep {
+        let sigmas = parse_sweep(sweep)?;
+        let mut runs = Vec::new();
+        for &sg in &sigmas {
+            let (r, _) = run_once(&sim, args, &solvers, sg, &limits)?;
+            if !args.json {
+                eprintln!("σ {sg}: done in {:.1} s", r.wall_s);
+            }
+            runs.push(r);
+        }
+        let rows: Vec<(Solver, Vec<Option<f64>>)> = solvers.iter().map(|&s| (s, runs.iter().map(|r| r.methods.iter().find(|m| m.method == s).map(|m| m.mean_error_um)).collect())).collect();
+        if let Some(path) = &args.svg {
+            std::fs::write(path, sweep_svg(&sigmas, &rows, &format!("Hand-eye calibration error vs B-scan noise, trajectory #{}", args.trajectory))).with_context(|| format!("writing {}", path.display()))?;
+        }
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&runs)?);
+            return Ok(());
+        }
+        println!("noise sweep, trajectory #{}: mean error e (µm) [truth error µm]", args.trajectory);
+        print!("{:>6}", "σ");
+        for s in &solvers {
+            print!(" {:>18}", s.name());
+        }
+        println!(" {:>9}", "rejected");
+        for r in &runs {
+            print!("{:>6}", r.noise_sigma);
+            for s in &solvers {
+                match r.methods.iter().find(|m| m.method == *s) {
+                    Some(m) => print!(" {:>8.2} [{:>7.2}]", m.mean_error_um, m.truth_error_um),
+                    None => print!(" {:>18}", "failed"),
+                }
+            }
+            println!(" {:>9}", r.rejected_volumes);
+        }
+        if let Some(path) = &args.svg {
+            println!("plot written to {}", path.display());
+        }
+        return Ok(());
+    }
+    let sigma = args.noise.unwrap_or(0.0);
+    if !(sigma.is_finite() && (0.0..=128.0).contains(&sigma)) {
+        bail!("--noise must be in [0, 128] grey levels");
+    }
+    let (r, _) = run_once(&sim, args, &solvers, sigma, &limits)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        print_run(&r);
+        if args.bench {
+            println!("RANSAC sphere fit (marker reference): {:.1} µs", bench_sphere(&sim, 200)?);
+        }
+    }
+    if let Some(path) = &args.svg {
+        let rows: Vec<(Solver, Vec<Option<f64>>)> = r.methods.iter().map(|m| (m.method, vec![Some(m.mean_error_um)])).collect();
+        std::fs::write(path, sweep_svg(&[sigma], &rows, "Hand-eye calibration error")).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
