@@ -104,7 +104,7 @@ fn failing_campaign_row_makes_its_goal_undeveloped_and_the_verdict_red() {
     assert_eq!(failed.len(), 1, "{failed:#?}");
     assert_eq!(failed[0].requirement, "SR-PLAUS");
     assert_eq!(failed[0].counts.failed, 1);
-    assert!(failed[0].reason.contains("encoder_bias"), "{}", failed[0].reason);
+    assert!(failed[0].reason.contains("encoder.bias"), "{}", failed[0].reason);
     let h6 = r.hazard("H-06").expect("H-06");
     assert!(!h6.covered && !h6.effective.supported);
     assert_eq!(h6.effective.status, EvidenceStatus::Fail);
@@ -196,7 +196,7 @@ fn metric_over_its_limit_fails_even_when_the_campaign_said_pass() {
     let text = std::fs::read_to_string(fx("pass/campaign/results.json")).expect("fixture");
     let mut v: serde_json::Value = serde_json::from_str(&text).expect("json");
     for row in v["runs"].as_array_mut().expect("runs") {
-        if row["fault"] == "perception_bias" {
+        if row["fault"] == "perception.depth_bias" {
             row["peak_depth_um"] = serde_json::json!(240.0);
         }
     }
