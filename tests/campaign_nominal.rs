@@ -1,0 +1,39 @@
+//! No false alarms: every nominal run of the standard campaign (200 runs across all scenarios)
+//! completes with zero trips, within the depth tolerance and the RCM bound, judged by the same
+//! referee as the campaign (hard bounds from the recorded ground truth).
+
+use std::path::Path;
+use subretinal::campaign::{execute, CampaignFile, STANDARD_CAMPAIGN};
+use subretinal::faults::FaultCatalogue;
+use subretinal::procedure::RunConfig;
+
+#[test]
+fn nominal_part_of_the_standard_campaign_never_trips() {
+    let catalogue = FaultCatalogue::builtin();
+    let campaign = CampaignFile::parse(Path::new("specs/campaigns/standard.toml"), STANDARD_CAMPAIGN).unwrap();
+    let runs: Vec<_> = campaign.expand(Path::new("specs/campaigns/standard.toml"), &catalogue).unwrap().into_iter().filter(|r| r.fault.is_none()).collect();
+    assert!(runs.len() >= 200, "the standard campaign has {} nominal runs", runs.len());
+    let (scenario, _) = subretinal::scenario::Scenario::builtin("nominal").unwrap();
+    let base = RunConfig { scenario_path: "specs/scenarios/nominal.toml".into(), scenario, robot: devices::RobotParams::builtin(), limits: safety::Limits::builtin(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
+    let jobs = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).max(1);
+    let failures: Vec<String> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..jobs)
+            .map(|j| {
+                let (runs, base, catalogue) = (&runs, &base, &catalogue);
+                s.spawn(move || {
+                    let mut failed = Vec::new();
+                    for run in runs.iter().skip(j).step_by(jobs) {
+                        let (summary, judgement) = execute(run, base, catalogue).expect("run executes");
+                        if !judgement.pass || !summary.trips.is_empty() {
+                            failed.push(format!("{} seed {}: {:?} trips {:?}", run.case_id, run.seed, judgement.reason, summary.trips.iter().map(|t| &t.requirement).collect::<Vec<_>>()));
+                        }
+                    }
+                    failed
+                })
+            })
+            .collect();
+        handles.into_iter().flat_map(|h| h.join().expect("worker")).collect()
+    });
+    println!("{} nominal runs, {} with a trip or outside the bounds", runs.len(), failures.len());
+    assert!(failures.is_empty(), "{failures:#?}");
+}
