@@ -127,3 +127,48 @@ pub fn bench_realtime(robot_params: &RobotParams, limits: &Limits, seconds: f64)
     let (received, max_d_rcm) = recorder.join().expect("recorder thread");
     RealtimeReport { seconds, stats, records_received: received, records_dropped: dropped, max_d_rcm_um: max_d_rcm * 1e6 }
 }
+
+/// Time `ticks` watchdog ticks (all twelve monitors) on the encoder stream of a 10°/s pivot about
+/// λ = 0.8 in RCM mode, per-tick into an HDR histogram.
+pub fn bench_watchdog_tick(robot: &RobotParams, limits: &Limits, ticks: u64) -> StepTiming {
+    let geometry = RobotGeometry::from_params(robot);
+    let config = ControllerConfig { bound_pivot_tip_speed: false, ..ControllerConfig::from_limits(limits) };
+    let start = MotorVector::new(0.0, 0.0, 0.0, 0.0, 0.015);
+    let mut controller = Controller::new(geometry, config, start);
+    let rcm = controller.register_rcm_at_fraction(0.8);
+    controller.set_mode(MotionMode::Rcm);
+    let mut watchdog = match safety::Watchdog::new(limits.clone(), robot) {
+        Ok(w) => w,
+        Err(_) => return StepTiming { steps: 0, median_us: f64::NAN, p99_us: f64::NAN, max_us: f64::NAN, mean_iterations: 0.0 },
+    };
+    let (_gate, handle) = safety::safety_gate(limits, robot);
+    watchdog.attach_gate(handle.clone());
+    handle.grant(MotionMode::Rcm, true);
+    let mut context = safety::SafetyContext::new(MotionMode::Rcm, "rcm");
+    context.in_eye = true;
+    context.rcm_point = Some(rcm);
+    let mut histogram = Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).expect("valid bounds");
+    let mut last = None;
+    let period = config.period;
+    for cycle in 0..ticks {
+        let time = cycle as f64 * period;
+        let direction = if (time / 2.0).floor() as i64 % 2 == 0 { 1.0 } else { -1.0 };
+        let input = ControlInput { m: [0.0, 0.0, 0.0, 0.0, 5f64.to_radians() * direction], slider_speed: 0.0 };
+        // Ideal tracking: the encoders read the previous setpoint, quantised.
+        let encoders = last.map(|c: devices::MotorCommand| c.setpoint.map(|x| (x / 5e-8).round() * 5e-8)).unwrap_or(start);
+        let state = devices::RobotState { seq: cycle + 1, time, encoders, status: devices::RobotStatus::Ok };
+        let begin = Instant::now();
+        let status = std::hint::black_box(watchdog.tick(cycle, time, &state, last.as_ref(), &context));
+        let _ = histogram.record((begin.elapsed().as_nanos() as u64).max(1));
+        let _ = status;
+        let (command, _) = controller.cycle(time, &state, &input);
+        last = Some(command);
+    }
+    StepTiming {
+        steps: ticks,
+        median_us: histogram.value_at_quantile(0.5) as f64 / 1000.0,
+        p99_us: histogram.value_at_quantile(0.99) as f64 / 1000.0,
+        max_us: histogram.max() as f64 / 1000.0,
+        mean_iterations: 0.0,
+    }
+}

@@ -87,6 +87,13 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Run time of one watchdog tick (all monitors) on a pivot's encoder stream: median, p99, max.
+    Watchdog {
+        #[arg(long, default_value_t = 200_000)]
+        ticks: u64,
+        #[arg(long)]
+        json: bool,
+    },
     /// The control thread at the control rate against the wall clock: wake-up latency
     /// p50/p99/p99.9/max, missed deadlines, allocations in the loop.
     Realtime {
@@ -247,6 +254,14 @@ fn dispatch(cli: Cli) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&t)?);
             } else {
                 println!("RCM step over {} steps: median {:.2} us, p99 {:.2} us, max {:.2} us, {:.2} Newton iterations on average", t.steps, t.median_us, t.p99_us, t.max_us, t.mean_iterations);
+            }
+        }
+        Command::Bench(BenchCommand::Watchdog { ticks, json }) => {
+            let t = subretinal::bench::bench_watchdog_tick(&robot, &limits, ticks.max(1));
+            if json {
+                println!("{}", serde_json::to_string_pretty(&t)?);
+            } else {
+                println!("watchdog tick over {} ticks: median {:.2} us, p99 {:.2} us, max {:.2} us", t.steps, t.median_us, t.p99_us, t.max_us);
             }
         }
         Command::Bench(BenchCommand::Realtime { seconds, json }) => {
