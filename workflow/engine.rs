@@ -340,7 +340,25 @@ impl<'s> Engine<'s> {
             depth_bias: f.depth_bias,
             wrong_needle: f.wrong_needle,
             axis_eye,
+            tip_eye,
+            oct_in_eye: self.eye_motion.inverse() * self.t_wo,
+            predicted_tip_o: self.predicted_tip_o(),
         }
+    }
+
+    /// The encoder prediction of the tip in O (SPEC §5.6): the last usable estimate's tip
+    /// advanced by the slider travel since that estimate along the needle axis the controller
+    /// believes (its reference pose in R), mapped into O through the hand-eye `T_RO` once it is
+    /// calibrated, else through the nominal mount and `T_WO` — never through the simulator's truth.
+    fn predicted_tip_o(&self) -> Option<Vector3<f64>> {
+        let tip = self.last_estimate.as_ref()?.tip?;
+        let advance = self.robot_encoder_slider() - self.slider_at_last_estimate;
+        let axis_r = self.reference_pose().axis;
+        let axis_o = match self.context.hand_eye.as_ref() {
+            Some(hand_eye) => hand_eye.t_ro.inverse_transform_vector(&axis_r),
+            None => self.t_wo.inverse_transform_vector(&self.nominal_mount.transform_vector(&axis_r)),
+        };
+        Some(tip + axis_o * advance)
     }
 
     /// The true needle tip and axis in the room frame (W at the start of the run).

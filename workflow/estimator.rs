@@ -28,6 +28,16 @@ pub struct AcquisitionTruth {
     pub wrong_needle: bool,
     /// The needle axis in the eye frame.
     pub axis_eye: Vector3<f64>,
+    /// The true tip in the eye frame (what the image estimator renders; the eye may have moved
+    /// in the room, see `oct_in_eye`).
+    pub tip_eye: Vector3<f64>,
+    /// Frame O in the eye frame: `T_WO` carried along by any eye motion (the OCT is fixed to the
+    /// microscope, the eye moves under it).
+    pub oct_in_eye: Isometry3<f64>,
+    /// What the workflow believes the tip to be now, in O: the last usable estimate's tip plus
+    /// the slider advance since then along the needle axis of the controller's kinematics
+    /// (SPEC §5.6: the encoder prediction fused with the image). `None` before any estimate.
+    pub predicted_tip_o: Option<Vector3<f64>>,
 }
 
 /// OCT-level faults that spoil a volume.

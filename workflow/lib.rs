@@ -13,6 +13,7 @@ pub mod report;
 pub mod scenario;
 pub mod supervisor;
 pub mod estimator;
+pub mod image_estimator;
 pub mod engine;
 pub mod recording;
 pub mod faults;

@@ -1,32 +1,233 @@
-//! `subretinal sim-volume` and `subretinal perceive` (issue 5). Placeholder: filled in by the
-//! perception integration.
+//! `subretinal sim-volume` and `subretinal perceive` (issue 5): render a simulated OCT volume with
+//! its ground truth, and run the perception pipeline (SPEC §5) on a volume file.
+//!
+//! Frame O of a simulated volume is the scanner's own frame (SPEC §1: origin at voxel (0,0,0), +x
+//! along the A-scans, +y along the B-scan index, +z along depth). Its B-scans are turned so that
+//! the needle runs along the B-scan index, tip first, as the thesis sets the scanner (§3.3.1,
+//! §4.3.2) and as the image estimator does in a run ([`crate::image_estimator`]). All CLI
+//! lengths are mm (tip, axis point, ILM height) or µm where the key says so.
 
-use anyhow::{bail, Result};
-use std::path::PathBuf;
+use crate::engine::oct_frame;
+use crate::image_estimator::{nominal_approach, scan_pattern_in_o, NEEDLE_ROLL};
+use anyhow::{bail, Context, Result};
+use devices::oct::{render, NeedleState, OctResolution, OctScanner, RenderOptions, SCAN_RANGE_3MM};
+use devices::{EyeModel, EyeParams};
+use nalgebra::Vector3;
+use perception::{localize, LocalizeOptions, NeedleCalibration, NeedleModel, PerceptionResult, StageTimings, Volume};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct SimVolumeArgs {
+    /// Scenario file or built-in name (default: nominal): eye, retina, needle and `[oct]` size.
     #[arg(long)]
     pub scenario: Option<String>,
+    /// Seed of the eye's retina and of the speckle and noise.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Needle pose in the volume's frame O (mm): tip_x,tip_y,tip_z,axis_x,axis_y,axis_z (axis
+    /// base → tip). Default: 150 µm above the ILM at the target along the nominal approach.
+    #[arg(long, allow_hyphen_values = true)]
+    pub pose: Option<String>,
+    /// Needle model: a built-in name (30g, microcannula, 41g) or specs/needles/NAME.toml
+    /// (default: the scenario's needle).
+    #[arg(long)]
+    pub needle: Option<String>,
+    /// full (512 × 128 × 1024), half or quarter (128 × 32 × 256); default: the scenario's `[oct]`.
+    #[arg(long)]
+    pub resolution: Option<Resolution>,
+    /// Output `.nii` or `.nii.gz`; the sidecar `<name>.json` is written beside it.
     #[arg(long)]
     pub out: PathBuf,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Resolution {
+    Full,
+    Half,
+    Quarter,
+}
+
+impl Resolution {
+    fn dims(self) -> [usize; 3] {
+        match self {
+            Resolution::Full => OctResolution::Full.dims(),
+            Resolution::Half => OctResolution::Half.dims(),
+            Resolution::Quarter => OctResolution::Quarter.dims(),
+        }
+    }
+}
+
 #[derive(Debug, Clone, clap::Args)]
 pub struct PerceiveArgs {
+    /// A `.nii`, `.nii.gz` (with its sidecar JSON if present) or raw Cirrus `.img` volume.
     pub file: PathBuf,
+    /// Needle model: specs/needles/NAME.toml or a built-in name (default: the sidecar's ground
+    /// truth needle, else 30g).
     #[arg(long)]
-    pub needle: Option<PathBuf>,
+    pub needle: Option<String>,
+    /// A needle calibration made above the retina (JSON, Ch. 5), for a microcannula in tissue.
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+    /// Dimensions nx,ny,nz of a raw `.img` (default 512,128,1024).
+    #[arg(long)]
+    pub dims: Option<String>,
+    /// Print the result as JSON.
     #[arg(long)]
     pub json: bool,
 }
 
-pub fn sim_volume_cli(_args: &SimVolumeArgs) -> Result<()> {
-    bail!("sim-volume is not implemented yet")
+/// Load a needle model from a file path or a built-in name.
+pub fn load_needle(arg: &str) -> Result<NeedleModel> {
+    let path = Path::new(arg);
+    if path.exists() || arg.ends_with(".toml") {
+        return NeedleModel::load(path).with_context(|| format!("needle model {}", path.display()));
+    }
+    NeedleModel::builtin(arg).with_context(|| format!("no needle file or built-in needle named {arg:?} (30g, microcannula, 41g)"))
 }
 
-pub fn perceive_cli(_args: &PerceiveArgs) -> Result<()> {
-    bail!("perceive is not implemented yet")
+/// The scanner a simulated volume is taken with: the engine's `T_WO` (the field centred on the
+/// target, ILM at a third of the depth), its B-scans turned along the nominal approach.
+pub fn sim_scanner(eye: &EyeModel, dims: [usize; 3]) -> Result<OctScanner> {
+    let t_wo = oct_frame(eye, SCAN_RANGE_3MM);
+    let approach_o = t_wo.inverse_transform_vector(&nominal_approach(eye));
+    let pattern = scan_pattern_in_o(&-approach_o, SCAN_RANGE_3MM);
+    OctScanner::new(dims, SCAN_RANGE_3MM, t_wo * pattern).context("OCT scanner")
+}
+
+/// The default needle pose (frame W): tip 150 µm above the ILM at the target (measured along
+/// the retina's normal), axis along the nominal approach from the trocar.
+pub fn default_pose(eye: &EyeModel) -> (Vector3<f64>, Vector3<f64>) {
+    let target = eye.target_on_ilm();
+    let axis = nominal_approach(eye);
+    let cos = axis.dot(&target.normalize()).abs().max(0.2);
+    (target - axis * (150e-6 / cos), axis)
+}
+
+pub fn sim_volume_cli(args: &SimVolumeArgs) -> Result<()> {
+    let (scenario, _, _) = crate::run::load_scenario(args.scenario.as_deref())?;
+    let eye = EyeModel::new(scenario.eye_params(&EyeParams::builtin()), args.seed);
+    let needle = load_needle(args.needle.as_deref().unwrap_or(&scenario.needle))?;
+    let dims = args.resolution.map(Resolution::dims).unwrap_or([scenario.oct.a_scans, scenario.oct.b_scans, scenario.oct.depth_px]);
+    let scanner = sim_scanner(&eye, dims)?;
+    let (tip_w, axis_w) = match &args.pose {
+        Some(text) => {
+            let v: [f64; 6] = crate::cli_support::parse_vector(text).context("--pose tip_x,tip_y,tip_z,axis_x,axis_y,axis_z (mm, frame O)")?;
+            let tip_o = Vector3::new(v[0], v[1], v[2]) * 1e-3;
+            let axis_o = Vector3::new(v[3], v[4], v[5]);
+            let Some(axis_o) = axis_o.try_normalize(1e-12) else { bail!("--pose: the needle axis must not be zero") };
+            (scanner.w_from_o(&tip_o), scanner.pose_wo.rotation * axis_o)
+        }
+        None => default_pose(&eye),
+    };
+    let volume = render(&eye, &needle, Some(&NeedleState::new(tip_w, axis_w, NEEDLE_ROLL)), &scanner, &RenderOptions::default(), args.seed).context("rendering the volume")?;
+    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    perception::io::write_nifti(&args.out, &volume).with_context(|| format!("writing {}", args.out.display()))?;
+    let [nx, ny, nz] = volume.dims;
+    println!("wrote {} ({nx} × {ny} × {nz}) and {}", args.out.display(), perception::io::sidecar_path(&args.out).display());
+    if let Some(gt) = &volume.meta.ground_truth {
+        let mm = |v: &Vector3<f64>| format!("({:.4}, {:.4}, {:.4})", v.x * 1e3, v.y * 1e3, v.z * 1e3);
+        println!("  ground truth (frame O, mm): tip {}, axis ({:.4}, {:.4}, {:.4}), ILM z at tip {:.4}, depth {:.1} um, RPE margin {:.1} um, visible {}", mm(&gt.tip), gt.axis.x, gt.axis.y, gt.axis.z, gt.ilm_z_at_tip * 1e3, gt.depth * 1e6, gt.rpe_margin * 1e6, gt.needle_visible);
+    }
+    Ok(())
+}
+
+/// `perceive --json` output: frame O, mm (µm where the key says so).
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct PerceiveReport {
+    pub tip: Option<[f64; 3]>,
+    pub axis: Option<[f64; 3]>,
+    pub roll_deg: Option<f64>,
+    pub ilm_z_at_tip: Option<f64>,
+    pub depth_um: Option<f64>,
+    pub rpe_margin_um: Option<f64>,
+    pub confidence: f64,
+    /// The rejection reason, or null.
+    pub rejected: Option<String>,
+    pub timings_ms: StageTimingsMs,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct StageTimingsMs {
+    pub quality: f64,
+    pub segmentation: f64,
+    pub axis: f64,
+    pub pose: f64,
+    pub surface: f64,
+    pub rpe: f64,
+    pub total: f64,
+}
+
+impl PerceiveReport {
+    pub fn new(r: &PerceptionResult, t: &StageTimings) -> Self {
+        let mm = |v: Vector3<f64>| [v.x * 1e3, v.y * 1e3, v.z * 1e3];
+        Self {
+            tip: r.tip.map(mm),
+            axis: r.axis.map(|a| [a.x, a.y, a.z]),
+            roll_deg: r.roll.map(f64::to_degrees),
+            ilm_z_at_tip: r.ilm_z_at_tip.map(|z| z * 1e3),
+            depth_um: r.depth.map(|d| d * 1e6),
+            rpe_margin_um: r.rpe_margin.map(|d| d * 1e6),
+            confidence: r.confidence,
+            rejected: r.rejected.as_ref().map(|j| j.to_string()),
+            timings_ms: StageTimingsMs { quality: t.quality_ms, segmentation: t.segmentation_ms, axis: t.axis_ms, pose: t.pose_ms, surface: t.surface_ms, rpe: t.rpe_ms, total: t.total_ms },
+        }
+    }
+}
+
+/// Read a volume file by its extension.
+pub fn read_volume(path: &Path, dims: Option<&str>) -> Result<Volume> {
+    let name = path.to_string_lossy();
+    if name.ends_with(".img") {
+        let dims: [usize; 3] = match dims {
+            Some(text) => {
+                let v: [f64; 3] = crate::cli_support::parse_vector(text).context("--dims nx,ny,nz")?;
+                if v.iter().any(|x| *x < 1.0 || x.fract() != 0.0) {
+                    bail!("--dims {text}: dimensions must be positive integers");
+                }
+                [v[0] as usize, v[1] as usize, v[2] as usize]
+            }
+            None => OctResolution::Full.dims(),
+        };
+        return Ok(perception::io::read_cirrus_img(path, dims, SCAN_RANGE_3MM)?);
+    }
+    if dims.is_some() {
+        bail!("{}: --dims applies to raw .img volumes only (a NIfTI file carries its dimensions)", path.display());
+    }
+    // The I/O errors name the file themselves.
+    Ok(perception::io::read_nifti(path)?)
+}
+
+pub fn perceive_cli(args: &PerceiveArgs) -> Result<()> {
+    let volume = read_volume(&args.file, args.dims.as_deref())?;
+    let needle_name = args.needle.clone().or_else(|| volume.meta.ground_truth.as_ref().map(|g| g.needle.clone())).unwrap_or_else(|| "30g".into());
+    let needle = load_needle(&needle_name).with_context(|| format!("perceiving {}", args.file.display()))?;
+    let calibration = match &args.calibration {
+        Some(p) => Some(NeedleCalibration::load(p).with_context(|| format!("needle calibration for {}", args.file.display()))?),
+        None => None,
+    };
+    let l = localize(&volume, &needle, calibration.as_ref(), &LocalizeOptions::default());
+    let report = PerceiveReport::new(&l.result, &l.timings);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    let opt = |v: Option<f64>, unit: &str, digits: usize| v.map(|x| format!("{x:.digits$} {unit}")).unwrap_or_else(|| "-".into());
+    let vec3 = |v: Option<[f64; 3]>, digits: usize| v.map(|a| format!("({:.digits$}, {:.digits$}, {:.digits$})", a[0], a[1], a[2])).unwrap_or_else(|| "-".into());
+    println!("{} ({:?}, needle {}): {}", args.file.display(), volume.dims, needle.name, report.rejected.as_deref().map(|r| format!("REJECTED: {r}")).unwrap_or_else(|| "estimate".into()));
+    println!("  tip (frame O)      {} mm", vec3(report.tip, 4));
+    println!("  axis               {}", vec3(report.axis, 4));
+    println!("  roll               {}", opt(report.roll_deg, "deg", 1));
+    println!("  ILM z at tip       {}", opt(report.ilm_z_at_tip, "mm", 4));
+    println!("  depth              {}", opt(report.depth_um, "um", 1));
+    println!("  RPE margin         {}", opt(report.rpe_margin_um, "um", 1));
+    println!("  confidence         {:.2}", report.confidence);
+    let t = &report.timings_ms;
+    println!("  timings (ms)       quality {:.2}, segmentation {:.2}, axis {:.2}, pose {:.2}, surface {:.2} (rpe {:.2}), total {:.2}", t.quality, t.segmentation, t.axis, t.pose, t.surface, t.rpe, t.total);
+    if let (Some(gt), Some(tip)) = (&volume.meta.ground_truth, l.result.tip) {
+        println!("  vs ground truth    tip error {:.1} um, depth error {}", (tip - gt.tip).norm() * 1e6, opt(l.result.depth.map(|d| (d - gt.depth) * 1e6), "um", 1));
+    }
+    Ok(())
 }

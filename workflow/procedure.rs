@@ -2,10 +2,11 @@
 //! handling, and the run summary (SPEC §7). Used by `run`, the tests and the campaigns.
 
 use crate::engine::{Engine, NullSink, RecordSink, TripEntry};
-use crate::estimator::SurrogateEstimator;
+use crate::estimator::{Estimator, SurrogateEstimator};
+use crate::image_estimator::{ImageEstimator, RejectingEstimator};
 use crate::faults::{FaultSchedule, FaultSpec};
 use crate::phases::{self, Interrupted};
-use crate::scenario::Scenario;
+use crate::scenario::{PerceptionMode, Scenario};
 use crate::supervisor::State;
 use devices::{EyeModel, EyeParams, RobotParams};
 use safety::Limits;
@@ -87,7 +88,18 @@ pub fn run_procedure_paced<'s>(config: &RunConfig, sink: &'s dyn RecordSink, app
     let wall = std::time::Instant::now();
     let eye = EyeModel::new(config.scenario.eye_params(&config.eye), config.seed);
     let s = &config.scenario.surrogate;
-    let estimator = Box::new(SurrogateEstimator::new(config.seed, s.depth_sigma_um * 1e-6, s.tip_sigma_um * 1e-6));
+    let estimator: Box<dyn Estimator> = match config.scenario.perception {
+        PerceptionMode::Surrogate => Box::new(SurrogateEstimator::new(config.seed, s.depth_sigma_um * 1e-6, s.tip_sigma_um * 1e-6)),
+        PerceptionMode::Image => {
+            let o = &config.scenario.oct;
+            // A validated scenario always sets up; if one does not, every volume is rejected with
+            // the reason and the run aborts safely rather than running on no perception.
+            match ImageEstimator::new(eye.clone(), &config.scenario.needle, [o.a_scans, o.b_scans, o.depth_px], config.seed) {
+                Ok(e) => Box::new(e),
+                Err(e) => Box::new(RejectingEstimator::new(format!("image estimator: {e}"))),
+            }
+        }
+    };
     let mut scenario = config.scenario.clone();
     // Misconfiguration faults act on the configuration itself.
     for f in &config.faults {

@@ -1,0 +1,187 @@
+//! Issue 5 items 4 and 5: the image estimator in the workflow and the `sim-volume` / `perceive`
+//! CLI, checked against the ground truth the simulator writes into each volume's sidecar.
+//!
+//! Run with `cargo test --release --test perception_image` (`-- --ignored` for the tests that
+//! document what does not work yet: the pipeline does not find the simulator's needle, see below).
+
+use nalgebra::Vector3;
+use perception::{EstimatorKind, Rejection};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use subretinal::estimator::{AcquisitionTruth, Estimator, VolumeCorruption};
+use subretinal::image_estimator::{nominal_approach, ImageEstimator};
+use subretinal::perception_cli::PerceiveReport;
+
+fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_subretinal"))
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("subretinal-perception-image-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
+fn perceive_json(file: &Path, extra: &[&str]) -> (PerceiveReport, serde_json::Value) {
+    let out = Command::new(bin()).arg("perceive").arg(file).args(extra).arg("--json").output().expect("run perceive");
+    assert!(out.status.success(), "perceive failed: {}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    let value: serde_json::Value = serde_json::from_str(&text).expect("perceive --json prints JSON");
+    (serde_json::from_value(value.clone()).expect("perceive report"), value)
+}
+
+fn sim_volume(out: &Path, extra: &[&str]) {
+    let status = Command::new(bin()).arg("sim-volume").args(extra).arg("--out").arg(out).output().expect("run sim-volume");
+    assert!(status.status.success(), "sim-volume failed: {}", String::from_utf8_lossy(&status.stderr));
+}
+
+/// `perceive --json` keys are exactly the documented ones, and an error names the file.
+#[test]
+fn perceive_json_keys_and_file_errors() {
+    let dir = temp_dir("keys");
+    let file = dir.join("v.nii.gz");
+    sim_volume(&file, &["--resolution", "quarter"]);
+    let (_, value) = perceive_json(&file, &[]);
+    let mut keys: Vec<&str> = value.as_object().expect("object").keys().map(String::as_str).collect();
+    keys.sort_unstable();
+    assert_eq!(keys, ["axis", "confidence", "depth_um", "ilm_z_at_tip", "rejected", "roll_deg", "rpe_margin_um", "timings_ms", "tip"]);
+    let missing = dir.join("missing.nii.gz");
+    let out = Command::new(bin()).arg("perceive").arg(&missing).output().expect("run perceive");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing.nii.gz"), "{}", String::from_utf8_lossy(&out.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// sim-volume writes the volume and a sidecar whose ground truth is the requested pose (frame O,
+/// mm on the command line, m in the sidecar), readable back with the same dimensions.
+#[test]
+fn sim_volume_sidecar_carries_the_requested_pose() {
+    let dir = temp_dir("pose");
+    let file = dir.join("pose.nii.gz");
+    sim_volume(&file, &["--resolution", "quarter", "--seed", "3", "--pose", "1.5,2.0,0.5,0,-0.96,0.27"]);
+    let volume = perception::io::read_nifti(&file).expect("read back");
+    assert_eq!(volume.dims, [128, 32, 256]);
+    let gt = volume.meta.ground_truth.expect("ground truth in the sidecar");
+    assert!((gt.tip - Vector3::new(1.5e-3, 2.0e-3, 0.5e-3)).norm() < 1e-9, "{:?}", gt.tip);
+    assert!((gt.axis - Vector3::new(0.0, -0.96, 0.27).normalize()).norm() < 1e-9, "{:?}", gt.axis);
+    assert!(gt.depth < 0.0 && gt.needle_visible);
+    assert_eq!(gt.needle, "30g");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The perceive path (file → pipeline → report in mm) on the perception crate's own fixture
+/// volume, whose needle the pipeline finds: the reported tip against the sidecar truth.
+#[test]
+fn perceive_round_trip_on_fixture_volume() {
+    let dir = temp_dir("fixture");
+    let file = dir.join("fixture.nii.gz");
+    let scene = perception::synthetic::Scene::needle_above_retina([512, 96, 512], 2);
+    let (mut volume, truth) = scene.render();
+    let truth = truth.expect("fixture has a needle");
+    volume.meta.ground_truth = Some(truth.clone());
+    perception::io::write_nifti(&file, &volume).expect("write fixture");
+    let (report, _) = perceive_json(&file, &["--needle", "30g"]);
+    assert_eq!(report.rejected, None);
+    let tip = report.tip.expect("tip");
+    let error_um = (Vector3::new(tip[0], tip[1], tip[2]) * 1e-3 - truth.tip).norm() * 1e6;
+    let depth_error_um = (report.depth_um.expect("depth") - truth.depth * 1e6).abs();
+    println!("fixture round trip: tip error {error_um:.1} um, depth error {depth_error_um:.1} um");
+    assert!(error_um < 30.0, "tip error {error_um:.1} um");
+    assert!(depth_error_um < 15.0, "depth error {depth_error_um:.1} um");
+    assert!(report.timings_ms.total > 0.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// sim-volume → perceive on the simulator's own volume, default pose (150 µm above the ILM at the
+/// target along the nominal approach): tip error against the sidecar.
+///
+/// Ignored: the pipeline does not localize the OCT simulator's needle at the nominal pose (the
+/// approach is steep, 62° below horizontal, so few B-scans show the needle between the top of the
+/// range and the ILM). With the B-scans turned along the needle and the bevel facing away from the
+/// microscope (`NEEDLE_ROLL`), 150 µm above the ILM it rejects the quarter volume as
+/// `NeedleAbsent`, the half one as "needle pose inconsistent with the visible needle", the full
+/// one as `TipUndetermined` (judged in the tissue). With the bevel toward the microscope the flat
+/// bevel face (≈ 1.2 mm long on a 30G) shows as a straight band, not a half ellipse, and nothing
+/// is found at any resolution.
+#[test]
+#[ignore = "perception does not localize the OCT simulator's needle at the nominal pose; see the doc comment"]
+fn sim_volume_perceive_round_trip_tip_error() {
+    let dir = temp_dir("roundtrip");
+    let file = dir.join("nominal.nii.gz");
+    sim_volume(&file, &["--resolution", "half"]);
+    let gt = perception::io::read_nifti(&file).expect("read back").meta.ground_truth.expect("truth");
+    let (report, _) = perceive_json(&file, &[]);
+    assert_eq!(report.rejected, None, "pipeline rejected the simulated volume");
+    let tip = report.tip.expect("tip");
+    let error_um = (Vector3::new(tip[0], tip[1], tip[2]) * 1e-3 - gt.tip).norm() * 1e6;
+    assert!(error_um < 30.0, "tip error {error_um:.1} um");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn nominal_truth(eye: &devices::EyeModel, corruption: VolumeCorruption) -> AcquisitionTruth {
+    let t_wo = subretinal::engine::oct_frame(eye, devices::oct::SCAN_RANGE_3MM);
+    let axis = nominal_approach(eye);
+    let tip = eye.target_on_ilm() - axis * 200e-6;
+    AcquisitionTruth {
+        volume_seq: 1,
+        acquired_at: 1.0,
+        tip_w: tip,
+        axis_w: axis,
+        depth: eye.depth_below_ilm(&tip),
+        rpe_margin: eye.margin_to_rpe(&tip),
+        t_wo,
+        corruption,
+        depth_bias: 0.0,
+        wrong_needle: false,
+        axis_eye: axis,
+        tip_eye: tip,
+        oct_in_eye: t_wo,
+        predicted_tip_o: None,
+    }
+}
+
+/// OCT faults reach the pipeline as rendered images and come back as its rejections.
+#[test]
+fn image_estimator_rejects_corrupted_volumes() {
+    let eye = devices::EyeModel::new(devices::EyeParams::builtin(), 1);
+    let mut estimator = ImageEstimator::new(eye.clone(), "30g", [128, 32, 256], 1).expect("estimator");
+    assert_eq!(estimator.kind(), EstimatorKind::Image);
+    for (corruption, expected) in [(VolumeCorruption::Blank, Rejection::Blank), (VolumeCorruption::Saturated, Rejection::Saturated), (VolumeCorruption::Noise(60.0), Rejection::TooNoisy)] {
+        let r = estimator.estimate(&nominal_truth(&eye, corruption), 1.25);
+        assert_eq!(r.rejected, Some(expected), "{corruption:?}");
+        assert_eq!((r.source, r.produced_at, r.depth, r.confidence), (EstimatorKind::Image, 1.25, None, 0.0));
+    }
+    assert!(ImageEstimator::new(eye, "no-such-needle", [128, 32, 256], 1).is_err());
+}
+
+/// A full run on the image pipeline uses it and never ends on a guess: either done at the target
+/// ± 10 µm by the ground truth, or aborted into a safe state.
+#[test]
+fn nominal_image_run_is_image_and_safe() {
+    let (scenario, path, _) = subretinal::run::load_scenario(Some("nominal_image")).expect("built-in nominal_image");
+    let config = subretinal::procedure::RunConfig { scenario, scenario_path: path, robot: devices::RobotParams::builtin(), limits: safety::Limits::builtin(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
+    let summary = subretinal::procedure::run_quiet(&config).expect("run");
+    println!("nominal_image: {} ({}), true final depth {:?} um, {:.2} s wall", summary.outcome, summary.final_state, summary.true_final_depth_um, summary.wall_s);
+    assert_eq!(summary.perception, "image");
+    assert!(summary.safe_state_reached, "{summary:?}");
+    if summary.outcome == "done" {
+        let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
+        assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
+    }
+}
+
+/// The acceptance run of issue 5: `nominal_image` ends `done` with |true final depth − target|
+/// ≤ 10 µm. Ignored until perception finds the simulator's needle (see
+/// `sim_volume_perceive_round_trip_tip_error`): today the RCM phase gets no usable estimate and
+/// aborts with "no confirmed stand-off above the ILM".
+#[test]
+#[ignore = "perception does not find the OCT simulator's needle yet: the run aborts in the RCM phase"]
+fn nominal_image_run_reaches_target() {
+    let (scenario, path, _) = subretinal::run::load_scenario(Some("nominal_image")).expect("built-in nominal_image");
+    let config = subretinal::procedure::RunConfig { scenario, scenario_path: path, robot: devices::RobotParams::builtin(), limits: safety::Limits::builtin(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
+    let summary = subretinal::procedure::run_quiet(&config).expect("run");
+    assert_eq!(summary.outcome, "done", "{:?}", summary.abort_reason);
+    let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
+    assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
+    assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
+}

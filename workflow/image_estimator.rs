@@ -1,0 +1,291 @@
+//! The image estimator (SPEC §5, issue 5): every acquisition is rendered by the OCT simulator
+//! (`devices::oct::render`) from the simulator's truth and goes through the perception pipeline
+//! (`perception::localize`) — the same code a real volume would meet.
+//!
+//! Why not only `localize`: a straight needle in the tissue has no visible feature at a known
+//! distance from its tip, so one volume cannot determine the tip (`TipUndetermined`, SPEC §5.6).
+//! The workflow then knows more than the volume: the tip it last saw above the retina and the
+//! slider travel since (encoders). That encoder prediction (`AcquisitionTruth::predicted_tip_o`,
+//! computed by the engine from the controller's kinematics) is cross-checked against the
+//! needle axis the volume does show, and its depth is measured in the volume: the ILM z under the
+//! predicted tip from the reconstructed retinal surface (§5.4.3, Eq. 5.8, 5.9). Such results carry
+//! a lower confidence. A microcannula in the tissue uses Eq. 5.7 with a needle calibration the
+//! estimator makes itself from its first confident volumes above the retina (Ch. 5, averaged over
+//! 5 volumes). Whatever the pipeline cannot support is returned as its rejection — never a guess.
+//!
+//! Scan pattern: the thesis turns the B-scans so that the needle runs along the B-scan index
+//! (§3.3.1, §4.3.2: "the B-scan direction can be adjusted … to match with the needle insertion
+//! direction", so the tip lies in the first B-scan of the needle). The estimator does the same: it
+//! scans in a pattern frame S, frame O turned about its depth axis through the field centre so
+//! that S's slow axis runs from the tip back toward the trocar along the nominal approach
+//! direction, and reports every result in frame O. Depth (z) is the same in S and O.
+
+use crate::estimator::{AcquisitionTruth, Estimator, VolumeCorruption};
+use devices::oct::{needle_contact, render, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
+use devices::EyeModel;
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use perception::quality::assess;
+use perception::segmentation::{bscan_stats, segment, SegmentationOptions};
+use perception::surface::{rpe_points, SurfaceGrid, SurfaceOptions};
+use perception::{localize, EstimatorKind, LocalizeOptions, NeedleCalibration, NeedleKind, NeedleModel, PerceptionResult, Rejection, Volume};
+
+/// The needle's roll about its axis (rad, `NeedleState::roll`): the bevel faces away from the
+/// microscope, so the OCT sees the shaft's round top (the half ellipse per B-scan that the
+/// segmentation fits, thesis Fig. 3.2, 4.4) rather than the flat bevel face, which on a 15° bevel
+/// covers the front d/tan 15° ≈ 1.2 mm of a 30G needle and shows as a straight line.
+pub const NEEDLE_ROLL: f64 = std::f64::consts::PI;
+
+/// Volumes averaged into the microcannula calibration (thesis Ch. 5: 5).
+const CALIBRATION_VOLUMES: usize = 5;
+
+/// Confidence factor of an encoder-predicted tip against an imaged one: the depth is measured,
+/// the tip position along the axis is not.
+const FUSED_CONFIDENCE: f64 = 0.5;
+
+/// Why an image estimator could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum ImageEstimatorError {
+    #[error("needle `{0}` is not a built-in needle model (30g, microcannula, 41g)")]
+    UnknownNeedle(String),
+    #[error("OCT scanner: {0}")]
+    Scanner(#[from] devices::oct::OctError),
+}
+
+/// The scan-pattern frame S in O: O turned about its z axis through the centre of the field so
+/// that S.y runs along the horizontal part of `tip_to_base_o` (the needle's direction from its tip
+/// back toward the trocar, frame O). Identity when that direction is vertical.
+pub fn scan_pattern_in_o(tip_to_base_o: &Vector3<f64>, scan_range: [f64; 3]) -> Isometry3<f64> {
+    let h = Vector3::new(tip_to_base_o.x, tip_to_base_o.y, 0.0);
+    if h.norm() < 1e-9 {
+        return Isometry3::identity();
+    }
+    // Rz(θ)·ŷ = (−sin θ, cos θ, 0) = ĥ.
+    let theta = (-h.x).atan2(h.y);
+    let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), theta);
+    let centre = Vector3::new(scan_range[0] / 2.0, scan_range[1] / 2.0, 0.0);
+    Isometry3::from_parts(Translation3::from(centre - rotation * centre), rotation)
+}
+
+/// The nominal approach direction (W, unit, base → tip): from the trocar to the target on the
+/// ILM, as the RCM phase aims the needle.
+pub fn nominal_approach(eye: &EyeModel) -> Vector3<f64> {
+    (eye.target_on_ilm() - eye.trocar()).normalize()
+}
+
+/// Stands in for an image estimator that could not be set up: every volume is rejected with the
+/// reason, so the run holds and aborts safely instead of moving on estimates it does not have.
+pub struct RejectingEstimator {
+    reason: String,
+}
+
+impl RejectingEstimator {
+    pub fn new(reason: impl Into<String>) -> Self {
+        Self { reason: reason.into() }
+    }
+}
+
+impl Estimator for RejectingEstimator {
+    fn kind(&self) -> EstimatorKind {
+        EstimatorKind::Image
+    }
+
+    fn estimate(&mut self, truth: &AcquisitionTruth, produced_at: f64) -> PerceptionResult {
+        PerceptionResult::rejected(truth.volume_seq, truth.acquired_at, produced_at, Rejection::Other(self.reason.clone()), EstimatorKind::Image)
+    }
+}
+
+/// Renders each acquisition and localizes the needle in it (see the module docs).
+pub struct ImageEstimator {
+    eye: EyeModel,
+    needle: NeedleModel,
+    /// A different model for the `perception.wrong_needle` fault.
+    wrong_needle: NeedleModel,
+    dims: [usize; 3],
+    scan_range: [f64; 3],
+    render_options: RenderOptions,
+    options: LocalizeOptions,
+    seed: u64,
+    /// The scan pattern S in O (fixed at construction from the nominal approach and `T_WO`).
+    pattern: Option<Isometry3<f64>>,
+    /// Once punctured, the ILM stays open around the needle (membrane hysteresis).
+    punctured: bool,
+    /// The last confident tip estimate above the retina (frame O): the anchor of the encoder
+    /// prediction. No prediction is fused before there is one.
+    anchor: Option<Vector3<f64>>,
+    /// Microcannula: volumes above the retina collected for the calibration, and the result.
+    calibration_volumes: Vec<Volume>,
+    calibration: Option<NeedleCalibration>,
+}
+
+impl ImageEstimator {
+    /// `needle`: the scenario's needle name; `dims`: the scenario's `[oct]` a_scans × b_scans ×
+    /// depth_px over the 3 × 3 × 2 mm field of `T_WO`.
+    pub fn new(eye: EyeModel, needle: &str, dims: [usize; 3], seed: u64) -> Result<Self, ImageEstimatorError> {
+        let model = NeedleModel::builtin(needle).ok_or_else(|| ImageEstimatorError::UnknownNeedle(needle.to_string()))?;
+        let wrong = if model.kind == NeedleKind::Microcannula { "30g" } else { "microcannula" };
+        let wrong_needle = NeedleModel::builtin(wrong).ok_or_else(|| ImageEstimatorError::UnknownNeedle(wrong.to_string()))?;
+        // Validate the dimensions once, so a bad scenario fails at construction, not per volume.
+        OctScanner::new(dims, SCAN_RANGE_3MM, Isometry3::identity())?;
+        Ok(Self {
+            eye,
+            needle: model,
+            wrong_needle,
+            dims,
+            scan_range: SCAN_RANGE_3MM,
+            render_options: RenderOptions::default(),
+            options: LocalizeOptions::default(),
+            seed,
+            pattern: None,
+            punctured: false,
+            anchor: None,
+            calibration_volumes: Vec::new(),
+            calibration: None,
+        })
+    }
+
+    /// The microcannula calibration made so far (Ch. 5).
+    pub fn calibration(&self) -> Option<&NeedleCalibration> {
+        self.calibration.as_ref()
+    }
+
+    fn fault(corruption: VolumeCorruption) -> OctFault {
+        match corruption {
+            VolumeCorruption::None => OctFault::None,
+            VolumeCorruption::Blank => OctFault::Blank,
+            VolumeCorruption::Saturated => OctFault::Saturated,
+            VolumeCorruption::Noise(sigma) => OctFault::noise_burst(sigma.clamp(0.0, 128.0)),
+        }
+    }
+
+    /// Render the acquisition in the scan pattern frame S.
+    fn acquire(&mut self, truth: &AcquisitionTruth, pattern: &Isometry3<f64>) -> Result<Volume, devices::oct::OctError> {
+        let scanner = OctScanner::new(self.dims, self.scan_range, truth.oct_in_eye * pattern)?;
+        let mut state = NeedleState::new(truth.tip_eye, truth.axis_eye, NEEDLE_ROLL);
+        if self.punctured {
+            state.punctured = Some(true);
+        }
+        self.punctured |= needle_contact(&self.eye, &state)?.punctured;
+        let options = RenderOptions { fault: Self::fault(truth.corruption), acquired_at: truth.acquired_at, ..self.render_options.clone() };
+        render(&self.eye, &self.needle, Some(&state), &scanner, &options, self.seed ^ truth.volume_seq.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+    }
+
+    /// SPEC §5.6 fusion for a tip the volume cannot determine: the encoder-predicted tip
+    /// (frame S here), cross-checked against the imaged needle axis, its depth under the ILM
+    /// reconstructed from this volume (Eq. 5.8, 5.9) and its margin to the RPE.
+    fn fuse(&self, volume: &Volume, model: &NeedleModel, predicted_s: &Vector3<f64>, axis_line: Option<&perception::geometry::Line3>) -> Result<(Vector3<f64>, f64, Option<f64>, f64), Rejection> {
+        let Some(line) = axis_line else {
+            return Err(Rejection::TipUndetermined);
+        };
+        // The prediction must lie on the needle the volume shows (within its radius plus the
+        // RANSAC threshold of §5.3), else the encoders and the image disagree.
+        let off_axis = line.distance(predicted_s);
+        let allowed = 0.5 * model.diameter + self.options.axis_threshold;
+        if !(off_axis <= allowed) {
+            return Err(Rejection::Other(format!("encoder-predicted tip {:.0} um off the imaged needle axis (allowed {:.0} um)", off_axis * 1e6, allowed * 1e6)));
+        }
+        let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
+        if !(predicted_s.x >= 0.0 && predicted_s.y >= 0.0 && predicted_s.x <= extent[0] && predicted_s.y <= extent[1]) {
+            return Err(Rejection::Other("encoder-predicted tip outside the OCT field".into()));
+        }
+        let seg_opts = self.options.segmentation.clone().unwrap_or_else(|| SegmentationOptions::for_needle(model.diameter, model.tip_diameter()));
+        let nz = volume.dims[2];
+        let stats: Vec<_> = (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), nz, &seg_opts)).collect();
+        let quality = assess(&stats);
+        let seg = segment(volume, &stats, &seg_opts);
+        let retina: Vec<Vector3<f64>> = seg.retina.iter().map(|p| p.position).collect();
+        let surface: &SurfaceOptions = &self.options.surface;
+        let ilm = SurfaceGrid::reconstruct(&retina, extent, surface);
+        let k = surface.tangent_k;
+        let Some(ilm_z) = ilm.z_at(predicted_s.x, predicted_s.y, k) else {
+            return Err(Rejection::Other("no retinal surface under the predicted tip".into()));
+        };
+        let rpe_margin = if self.options.rpe {
+            let coarse = SurfaceGrid::sampled(&retina, extent, surface);
+            let pts = rpe_points(volume, &coarse, surface, quality.background + 60.0);
+            let rpe = SurfaceGrid::reconstruct(&pts, extent, &SurfaceOptions { cell: surface.rpe_cell, ..surface.clone() });
+            rpe.z_at(predicted_s.x, predicted_s.y, k).map(|z| z - predicted_s.z)
+        } else {
+            None
+        };
+        let confidence = FUSED_CONFIDENCE * ilm.coverage().clamp(0.0, 1.0).sqrt();
+        Ok((*predicted_s, ilm_z, rpe_margin, confidence))
+    }
+}
+
+impl Estimator for ImageEstimator {
+    fn kind(&self) -> EstimatorKind {
+        EstimatorKind::Image
+    }
+
+    fn estimate(&mut self, truth: &AcquisitionTruth, produced_at: f64) -> PerceptionResult {
+        let reject = |reason| PerceptionResult::rejected(truth.volume_seq, truth.acquired_at, produced_at, reason, EstimatorKind::Image);
+        // S in O, from what the workflow knows: the nominal approach direction and T_WO.
+        let pattern = *self.pattern.get_or_insert_with(|| {
+            let approach_o = truth.t_wo.inverse_transform_vector(&nominal_approach(&self.eye));
+            scan_pattern_in_o(&-approach_o, SCAN_RANGE_3MM)
+        });
+        let volume = match self.acquire(truth, &pattern) {
+            Ok(v) => v,
+            Err(e) => return reject(Rejection::Other(format!("OCT simulator: {e}"))),
+        };
+        let model = if truth.wrong_needle { self.wrong_needle.clone() } else { self.needle.clone() };
+        let options = LocalizeOptions { volume_seq: truth.volume_seq, ..self.options.clone() };
+        let localization = localize(&volume, &model, self.calibration.as_ref(), &options);
+        let mut result = localization.result.clone();
+        result.acquired_at = truth.acquired_at;
+        result.produced_at = produced_at;
+        result.source = EstimatorKind::Image;
+        let to_o = |p: &Vector3<f64>| pattern.transform_point(&Point3::from(*p)).coords;
+
+        match &result.rejected {
+            None => {
+                // A confident volume above the retina anchors later encoder predictions and, for
+                // a microcannula, feeds the Ch. 5 calibration.
+                if !localization.in_tissue {
+                    self.anchor = result.tip.map(|t| to_o(&t));
+                    if model.kind == NeedleKind::Microcannula && self.calibration.is_none() && !truth.wrong_needle {
+                        self.calibration_volumes.push(volume);
+                        if self.calibration_volumes.len() >= CALIBRATION_VOLUMES {
+                            self.calibration = perception::calibrate_needle(&self.calibration_volumes, &model, &options).ok();
+                            self.calibration_volumes.clear();
+                        }
+                    }
+                }
+            }
+            Some(Rejection::TipUndetermined) => {
+                if let (Some(predicted_o), Some(_)) = (truth.predicted_tip_o, self.anchor) {
+                    let predicted_s = pattern.inverse_transform_point(&Point3::from(predicted_o)).coords;
+                    let line = localization.axis.as_ref().map(|a| &a.line);
+                    result = match self.fuse(&volume, &model, &predicted_s, line) {
+                        Ok((tip_s, ilm_z, rpe_margin, confidence)) => PerceptionResult {
+                            volume_seq: truth.volume_seq,
+                            acquired_at: truth.acquired_at,
+                            produced_at,
+                            tip: Some(tip_s),
+                            axis: localization.axis.as_ref().map(|a| a.line.direction),
+                            roll: None,
+                            depth: Some(tip_s.z - ilm_z),
+                            rpe_margin,
+                            ilm_z_at_tip: Some(ilm_z),
+                            confidence,
+                            rejected: None,
+                            source: EstimatorKind::Image,
+                        },
+                        Err(reason) => reject(reason),
+                    };
+                }
+            }
+            Some(_) => {}
+        }
+        // Frame S → frame O (z, and so depth and the ILM height, are shared).
+        result.tip = result.tip.map(|t| to_o(&t));
+        result.axis = result.axis.map(|a| pattern.rotation * a);
+        if result.rejected.is_none() {
+            if let Some(depth) = result.depth.as_mut() {
+                // The `perception.depth_bias` fault: the depth reported too shallow.
+                *depth -= truth.depth_bias;
+            }
+        }
+        result
+    }
+}
