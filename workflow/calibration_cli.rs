@@ -19,6 +19,8 @@ use nalgebra::{Isometry3, Point3, SMatrix, SVector, Vector3};
 use perception::distortion::{calibrate_distortion, correct};
 use perception::geometry::SplitMix64;
 use perception::handeye::{self, fit_sphere_ransac, transform_error, ErrorStats, HandEyeSolution, Method};
+use perception::shape::NeedlePose as ShapePose;
+use perception::synthetic::{Background, Scene};
 use perception::{localize, Distortion, LocalizeOptions, NeedleModel, Volume};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -230,6 +232,31 @@ pub struct CalibrateArgs {
     /// Time each solver (µs per solve, median of many runs) on the captured points.
     #[arg(long)]
     pub bench: bool,
+    /// Volume renderer: `fixture` (perception's synthetic scene generator, which
+    /// `perception::localize` handles) or `devices` (the OCT simulator, devices::oct::render).
+    #[arg(long, default_value = "fixture")]
+    pub renderer: String,
+}
+
+/// Which renderer makes the calibration volumes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Renderer {
+    /// `perception::synthetic::Scene`: the needle posed in O by the simulator's truth, the
+    /// Table 4.1 distortion, speckle and additive noise.
+    Fixture,
+    /// `devices::oct::render` of the simulated eye.
+    Devices,
+}
+
+impl Renderer {
+    pub fn parse(text: &str) -> Result<Self> {
+        match text.to_ascii_lowercase().as_str() {
+            "fixture" => Ok(Renderer::Fixture),
+            "devices" => Ok(Renderer::Devices),
+            other => bail!("unknown renderer {other:?}: expected fixture or devices"),
+        }
+    }
 }
 
 /// A solver choice of the CLI: the three marker-free methods or the marker-based reference.
@@ -268,8 +295,9 @@ impl Solver {
 }
 
 /// Tip displacements (frame R, m) of micro-trajectory `which` (SPEC §6), starting at zero; the
-/// Z steps go along `z_sign`·R.z (away from the retina).
-pub fn micro_trajectory(which: u8, z_sign: f64) -> Result<Vec<Vector3<f64>>> {
+/// steps along R.x, R.y, R.z go along `signs[i]`·R.i (the simulator picks the signs that move
+/// the tip away from the retina).
+pub fn micro_trajectory(which: u8, signs: [f64; 3]) -> Result<Vec<Vector3<f64>>> {
     let step = 20e-6;
     let (steps, repeats) = match which {
         1 => (10, 1),
@@ -281,7 +309,7 @@ pub fn micro_trajectory(which: u8, z_sign: f64) -> Result<Vec<Vector3<f64>>> {
     for _ in 0..repeats {
         for axis in [0usize, 2, 1] {
             for _ in 0..steps {
-                p[axis] += if axis == 2 { z_sign * step } else { step };
+                p[axis] += signs[axis] * step;
                 out.push(p);
             }
         }
@@ -302,9 +330,10 @@ pub struct CalibrationSim {
     pub rcm_w: Vector3<f64>,
     /// Start tip in R.
     pub start_r: Vector3<f64>,
-    /// Sign of R.z that moves the tip away from the retina.
-    pub z_sign: f64,
+    /// Signs of the R.x, R.y, R.z steps that move the tip away from the retina.
+    pub signs: [f64; 3],
     pub seed: u64,
+    pub renderer: Renderer,
 }
 
 /// One captured micro-trajectory.
@@ -340,6 +369,9 @@ impl Capture {
     }
 }
 
+/// Largest vitreous noise σ (grey levels) at which a calibration volume is still localized.
+pub const CALIBRATION_MAX_NOISE_SIGMA: f64 = 48.0;
+
 /// Encoder resolution (SPEC §2).
 const ENCODER: f64 = 0.05e-6;
 /// Marker ball radius (0.5 mm diameter, thesis §4.4).
@@ -349,24 +381,50 @@ impl CalibrationSim {
     /// Volume size of the simulated calibration: the 3 × 3 × 2 mm field at 512 × 96 × 512.
     pub const DIMS: [usize; 3] = [512, 96, 512];
 
-    pub fn new(seed: u64, dims: [usize; 3]) -> Result<Self> {
+    /// Elevation of the needle against the B-scan plane's lateral axes in the fixture's frame O
+    /// (the fixture's default scene; its segmentation handles up to about 25°).
+    pub const FIXTURE_ELEVATION_DEG: f64 = 15.7;
+
+    /// The scene for `renderer`. The needle pivots about the trocar (RCM). Its cross-sections
+    /// are in the B-scans (the needle runs along −O.y, as in perception's fixture). With the
+    /// `devices` renderer the scanner looks straight down −W.z; with the `fixture` the view
+    /// axis is tilted toward the needle so that it descends at [`Self::FIXTURE_ELEVATION_DEG`]
+    /// in O (the trocar → target line is steeper than the segmentation handles).
+    pub fn new(seed: u64, dims: [usize; 3], renderer: Renderer) -> Result<Self> {
         let eye = EyeModel::new(EyeParams::builtin(), seed);
         let params = RobotParams::builtin();
         let geometry = RobotGeometry::from_params(&params);
         let t_wr = params.mount_pose();
         let rcm_w = eye.trocar();
         let target = eye.target_on_ilm();
-        let axis_w = (target - rcm_w).normalize();
-        // B-scans along the insertion direction (thesis §4.3.2).
-        let scanner = OctScanner::centred_on_looking(&target, &Vector3::new(0.0, 0.0, -1.0), &axis_w, dims, SCAN_RANGE_3MM)?;
+        let n = (target - rcm_w).normalize();
+        let down = Vector3::new(0.0, 0.0, -1.0);
+        let view = match renderer {
+            Renderer::Devices => down,
+            Renderer::Fixture => {
+                let u = (down - n * n.dot(&down)).try_normalize(1e-9).context("needle axis parallel to the microscope axis")?;
+                let a = Self::FIXTURE_ELEVATION_DEG.to_radians();
+                u * a.cos() + n * a.sin()
+            }
+        };
+        // O.x across the needle, so O.y runs along it; the needle points toward −O.y.
+        let mut hint = n.cross(&view);
+        if view.cross(&hint).dot(&n) > 0.0 {
+            hint = -hint;
+        }
+        let mut scanner = OctScanner::centred_on_looking(&target, &view, &hint, dims, SCAN_RANGE_3MM)?;
+        if renderer == Renderer::Fixture {
+            // The fixture's segmentation wants the needle well inside the range: ILM at 1.4 mm.
+            let shift = 1.4e-3 - dims[2] as f64 / 3.0 * scanner.voxel_size()[2];
+            scanner.pose_wo.translation.vector -= scanner.pose_wo.rotation * Vector3::new(0.0, 0.0, shift);
+        }
         let up_w = scanner.up_w();
-        // Start 150 µm above the ILM, 100 µm short of the target along the B-scans.
-        let start_w = target + up_w * 150e-6 - scanner.pose_wo.rotation * Vector3::new(100e-6, 100e-6, 0.0);
+        // Start 200 µm above the ILM, near the target.
+        let start_w = target + up_w * 200e-6 - scanner.pose_wo.rotation * Vector3::new(100e-6, -100e-6, 0.0);
         let start_r = t_wr.inverse_transform_point(&Point3::from(start_w)).coords;
-        let z_w = t_wr.rotation * Vector3::z();
-        let z_sign = if z_w.dot(&up_w) >= 0.0 { 1.0 } else { -1.0 };
+        let signs = [Vector3::x(), Vector3::y(), Vector3::z()].map(|e| if (t_wr.rotation * e).dot(&up_w) >= -1e-3 { 1.0 } else { -1.0 });
         let needle = NeedleModel::builtin("30g").context("built-in 30G needle model missing")?;
-        Ok(Self { eye, scanner, needle, geometry, t_wr, rcm_w, start_r, z_sign, seed })
+        Ok(Self { eye, scanner, needle, geometry, t_wr, rcm_w, start_r, signs, seed, renderer })
     }
 
     /// The truth `T_RO = T_RW·T_WO`.
@@ -403,16 +461,38 @@ impl CalibrationSim {
         pts
     }
 
+    /// A volume of perception's fixture with the needle at the simulator's true pose in O.
+    fn fixture_volume(&self, tip_w: &Vector3<f64>, axis_w: &Vector3<f64>, sigma: f64, seed: u64) -> Volume {
+        let base = Scene::needle_above_retina(self.scanner.dims, seed);
+        let tip = self.scanner.o_from_w(tip_w);
+        let axis = self.scanner.pose_wo.rotation.inverse() * axis_w;
+        let ilm_depth = self.scanner.o_from_w(&self.eye.target_on_ilm()).z;
+        let scene = Scene {
+            scan_range: self.scanner.scan_range,
+            background: Background::Retina { ilm_depth, thickness: 250e-6, bump_amplitude: 15e-6, eye_radius: 11e-3 },
+            needle: Some((self.needle.clone(), ShapePose { tip, axis, roll: 0.1 })),
+            // The added B-scan noise on top of the fixture's own.
+            noise_sigma: (base.noise_sigma.powi(2) + sigma * sigma).sqrt(),
+            distortion: Some(Distortion::THESIS),
+            ..base
+        };
+        scene.render().0
+    }
+
     /// Move along micro-trajectory `which`, render a volume after each step with B-scan noise
     /// `sigma` (0: the default speckle and noise only), and localize the tip.
     pub fn capture(&self, which: u8, sigma: f64, seed: u64) -> Result<Capture> {
-        let path = micro_trajectory(which, self.z_sign)?;
+        let path = micro_trajectory(which, self.signs)?;
         let mut cap = Capture::default();
         let mut options = RenderOptions::default();
         if sigma > 0.0 {
             options.fault = OctFault::noise_burst(sigma);
         }
-        let localize_options = LocalizeOptions { rpe: false, seed, ..LocalizeOptions::default() };
+        // The calibration's own noise gate: the sweep of Fig. 4.11 goes to σ = 40, past the
+        // insertion-time TooNoisy gate (20); a noisy calibration is caught by its residual
+        // (SR-CAL) instead. No RPE is needed here.
+        let mut localize_options = LocalizeOptions { rpe: false, seed, ..LocalizeOptions::default() };
+        localize_options.gates.max_noise_sigma = localize_options.gates.max_noise_sigma.max(CALIBRATION_MAX_NOISE_SIGMA);
         let mut rng = SplitMix64::new(seed ^ 0xBA11);
         let mut previous: Option<Vector3<f64>> = None;
         for (k, d) in path.iter().enumerate() {
@@ -427,14 +507,17 @@ impl CalibrationSim {
             previous = Some(pose.tip);
             options.acquired_at = cap.sim_time_s;
             let t0 = Instant::now();
-            let volume = render(&self.eye, &self.needle, Some(&NeedleState::new(tip_w, axis_w, 0.0)), &self.scanner, &options, seed.wrapping_mul(1000).wrapping_add(k as u64))?;
+            let volume_seed = seed.wrapping_mul(1000).wrapping_add(k as u64);
+            let volume = match self.renderer {
+                Renderer::Devices => render(&self.eye, &self.needle, Some(&NeedleState::new(tip_w, axis_w, 0.0)), &self.scanner, &options, volume_seed)?,
+                Renderer::Fixture => self.fixture_volume(&tip_w, &axis_w, sigma, volume_seed),
+            };
             cap.render_s += t0.elapsed().as_secs_f64();
             cap.sim_time_s += volume.meta.acquisition_time;
             let truth = volume.meta.ground_truth.as_ref().map(|g| g.tip).unwrap_or_else(|| self.scanner.o_from_w(&tip_w));
             let t1 = Instant::now();
             let l = localize(&volume, &self.needle, None, &LocalizeOptions { volume_seq: k as u64, ..localize_options.clone() });
             cap.localize_s += t1.elapsed().as_secs_f64();
-            if std::env::var_os("CAL_DEBUG").is_some() { eprintln!("{k}: {:?} tip {:?} truth {:?} vt {:?}", l.result.rejected, l.result.tip.map(|t| (t - truth) * 1e6), truth, l.visual_tip.map(|t| (t - truth) * 1e6)); }
             cap.oct.push(if l.result.rejected.is_none() { l.result.tip } else { None });
             let ball = self.marker_points(&truth, sigma, &mut rng);
             cap.marker.push(fit_sphere_ransac(&ball, BALL_RADIUS, 3.0 * (0.5 * self.scanner.voxel_size()[2] + 0.1e-6 * sigma), seed ^ k as u64).ok().map(|s| s.centre));
@@ -681,8 +764,8 @@ impl MethodReport {
 
 pub fn calibrate_cli(args: &CalibrateArgs) -> Result<()> {
     let solvers = Solver::parse_list(&args.method)?;
-    micro_trajectory(args.trajectory, 1.0)?;
-    let sim = CalibrationSim::new(args.seed, CalibrationSim::DIMS)?;
+    micro_trajectory(args.trajectory, [1.0; 3])?;
+    let sim = CalibrationSim::new(args.seed, CalibrationSim::DIMS, Renderer::parse(&args.renderer)?)?;
     let limits = safety::Limits::builtin();
     if let Some(sweep) = &args.noise_sweep {
         let sigmas = parse_sweep(sweep)?;

@@ -23,6 +23,7 @@ pub mod calibration;
 pub mod distortion;
 pub mod estimate;
 pub mod geometry;
+pub mod handeye;
 pub mod io;
 pub mod localize;
 pub mod needle;

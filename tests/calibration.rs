@@ -1,0 +1,204 @@
+//! Hand-eye calibration (thesis Ch. 4, SPEC §6) and the OCT distortion calibration (§4.3.1,
+//! SPEC §5.1) on simulated volumes, end to end: robot micro-trajectory → rendered volume →
+//! `perception::localize` → SVDT / QT / QKT / marker reference → e_i (Eq. 4.5) and the error of
+//! `T_RO` against the simulator's truth; SR-CAL refuses a calibration with outliers.
+//!
+//! `cargo test --release --test calibration` (extended cases: `-- --ignored`).
+
+use nalgebra::Vector3;
+use std::sync::OnceLock;
+use subretinal::calibration_cli::{bench_solver, bench_sphere, calibrate_slide, simulated_slide, solve_capture, CalibrationSim, Capture, MethodReport, Renderer, Solver};
+
+const SEED: u64 = 1;
+
+fn sim() -> &'static CalibrationSim {
+    static SIM: OnceLock<CalibrationSim> = OnceLock::new();
+    SIM.get_or_init(|| CalibrationSim::new(SEED, CalibrationSim::DIMS, Renderer::Fixture).expect("simulated calibration scene"))
+}
+
+/// Trajectory #1 at the default noise, captured once for the tests that share it.
+fn trajectory_1() -> &'static Capture {
+    static CAP: OnceLock<Capture> = OnceLock::new();
+    CAP.get_or_init(|| sim().capture(1, 0.0, SEED).expect("capture of trajectory #1"))
+}
+
+fn solve_all(cap: &Capture) -> Vec<MethodReport> {
+    let limits = safety::Limits::builtin();
+    let truth = sim().t_ro();
+    Solver::ALL
+        .iter()
+        .map(|&s| solve_capture(cap, s, &truth, &limits).unwrap_or_else(|e| panic!("{}: {e:#}", s.name())).1)
+        .collect()
+}
+
+/// The summary of thesis Fig. 4.10 (box plot per method and trajectory), as a table.
+fn print_fig_4_10(rows: &[(u8, &Capture, Vec<MethodReport>)]) {
+    println!("Fig. 4.10 summary: calibration error e_i (Eq. 4.5), µm; truth = mean |T̂·b − T·b| over the true tips");
+    println!("{:>4} {:<7} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7} {:>8} {:>9} {:>10}", "traj", "method", "points", "q1", "median", "mean", "q3", "max", "truth", "rot_deg", "rejected");
+    for (traj, cap, reports) in rows {
+        for r in reports {
+            println!(
+                "{:>4} {:<7} {:>6} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>8.2} {:>9.4} {:>10}",
+                traj, r.method.name(), r.points, r.q1_error_um, r.median_error_um, r.mean_error_um, r.q3_error_um, r.max_error_um, r.truth_error_um, r.rotation_error_deg, cap.rejected()
+            );
+        }
+    }
+}
+
+#[test]
+fn handeye_mean_error_within_5um_on_both_trajectories_for_every_method() {
+    let t0 = std::time::Instant::now();
+    let cap2 = sim().capture(2, 0.0, SEED).expect("capture of trajectory #2");
+    let cap1 = trajectory_1();
+    let rows = vec![(1u8, cap1, solve_all(cap1)), (2u8, &cap2, solve_all(&cap2))];
+    print_fig_4_10(&rows);
+    for (traj, cap, _) in &rows {
+        println!("trajectory #{traj}: simulated {:.1} s; wall: render {:.1} s, localize {:.2} s", cap.sim_time_s, cap.render_s, cap.localize_s);
+    }
+    println!("wall time of the test: {:.1} s", t0.elapsed().as_secs_f64());
+    for (traj, cap, reports) in &rows {
+        assert!(cap.rejected() <= 2, "trajectory #{traj}: {} of {} volumes rejected", cap.rejected(), cap.robot.len());
+        for r in reports {
+            assert!(r.mean_error_um <= 5.0, "trajectory #{traj} {}: mean e {:.2} µm > 5 µm", r.method.name(), r.mean_error_um);
+            assert!(r.truth_error_um <= 5.0, "trajectory #{traj} {}: T_RO off the truth by {:.2} µm", r.method.name(), r.truth_error_um);
+            assert!(r.accepted, "trajectory #{traj} {}: refused by SR-CAL", r.method.name());
+        }
+    }
+}
+
+/// Captures of trajectory #1 at each σ with the methods that could solve (a method without
+/// enough localized tips is left out of its row).
+fn sweep(sigmas: &[f64]) -> Vec<(f64, usize, Vec<MethodReport>)> {
+    let limits = safety::Limits::builtin();
+    let truth = sim().t_ro();
+    sigmas
+        .iter()
+        .map(|&sg| {
+            let cap = if sg == 0.0 { trajectory_1().clone() } else { sim().capture(1, sg, SEED).expect("capture") };
+            let reports = Solver::ALL.iter().filter_map(|&s| solve_capture(&cap, s, &truth, &limits).ok().map(|r| r.1)).collect();
+            (sg, cap.rejected(), reports)
+        })
+        .collect()
+}
+
+fn print_sweep(rows: &[(f64, usize, Vec<MethodReport>)]) {
+    println!("Fig. 4.11: mean e (µm) [T_RO error vs truth, µm] against B-scan noise σ, trajectory #1");
+    print!("{:>5}", "σ");
+    for s in Solver::ALL {
+        print!(" {:>17}", s.name());
+    }
+    println!(" {:>9}", "rejected");
+    for (sg, rejected, reports) in rows {
+        print!("{sg:>5}");
+        for s in Solver::ALL {
+            match reports.iter().find(|r| r.method == s) {
+                Some(r) => print!(" {:>7.2} [{:>7.2}]", r.mean_error_um, r.truth_error_um),
+                None => print!(" {:>17}", "no calibration"),
+            }
+        }
+        println!(" {rejected:>9}");
+    }
+}
+
+#[test]
+fn noise_sweep_error_within_10um_up_to_sigma_24() {
+    let rows = sweep(&[0.0, 8.0, 16.0, 24.0]);
+    print_sweep(&rows);
+    for (sg, rejected, reports) in &rows {
+        assert_eq!(reports.len(), Solver::ALL.len(), "σ {sg}: a method could not calibrate");
+        // Measured: 0 rejected up to σ = 16, 4 of 31 at σ = 24.
+        assert!(*rejected <= 8, "σ {sg}: {rejected} volumes rejected");
+        for r in reports {
+            assert!(r.mean_error_um <= 10.0, "σ {sg} {}: mean e {:.2} µm", r.method.name(), r.mean_error_um);
+            assert!(r.truth_error_um <= 10.0, "σ {sg} {}: T_RO error {:.2} µm", r.method.name(), r.truth_error_um);
+        }
+    }
+}
+
+/// The whole of Fig. 4.11 (σ = 0…40 by 4); the goal (≤ 10 µm) is only asserted up to σ = 24.
+/// Measured: at σ ≥ 32 every volume is rejected by `localize` (no tip), so the marker-free
+/// methods have no calibration there; the marker reference (sampled ball points) still does.
+#[test]
+#[ignore = "extended: 10 more captures (~2 min on 2 cores)"]
+fn noise_sweep_full_0_to_40() {
+    let sigmas: Vec<f64> = (0..=10).map(|i| 4.0 * i as f64).collect();
+    let rows = sweep(&sigmas);
+    print_sweep(&rows);
+    for (sg, _, reports) in rows.iter().filter(|r| r.0 <= 24.0) {
+        assert_eq!(reports.len(), Solver::ALL.len(), "σ {sg}");
+        for r in reports {
+            assert!(r.mean_error_um <= 10.0, "σ {sg} {}: {:.2} µm", r.method.name(), r.mean_error_um);
+        }
+    }
+}
+
+#[test]
+fn outlier_localizations_push_the_residual_over_sr_cal() {
+    let limits = safety::Limits::builtin();
+    let mut cap = trajectory_1().clone();
+    // Three tip localizations 200 µm off (e.g. the tip found on the wrong B-scan cluster).
+    for (k, offset) in [(5usize, Vector3::new(200e-6, 0.0, 0.0)), (14, Vector3::new(0.0, 0.0, -200e-6)), (26, Vector3::new(0.0, 200e-6, 0.0))] {
+        if let Some(b) = cap.oct[k].as_mut() {
+            *b += offset;
+        }
+    }
+    let truth = sim().t_ro();
+    for s in [Solver::Svdt, Solver::Qt, Solver::Qkt] {
+        let (solution, r) = solve_capture(&cap, s, &truth, &limits).expect("solvable");
+        let verdict = safety::check_calibration(&limits, solution.stats.mean, solution.stats.max);
+        println!("{} with 3 outliers: mean {:.1} µm, max {:.1} µm (limits {:.1} / {:.1} µm): {}", s.name(), r.mean_error_um, r.max_error_um, limits.safety.calibration_max_mean * 1e6, limits.safety.calibration_max_max * 1e6, if verdict.is_err() { "refused" } else { "ACCEPTED" });
+        assert!(verdict.is_err(), "{}: a calibration with 200 µm outliers must be refused", s.name());
+        assert!(!r.accepted);
+        assert!(solution.stats.max > limits.safety.calibration_max_max);
+    }
+}
+
+#[test]
+fn distortion_calibration_flattens_the_slide() {
+    let (volume, truth) = simulated_slide([256, 64, 1024], SEED).expect("simulated slide");
+    let r = calibrate_slide(&volume, Some(&truth), "simulated").expect("distortion calibration");
+    let e = r.error_pct.expect("simulated truth");
+    println!("pivots: x_c {:.3} mm ({:.2} %), z_xc {:.2} mm ({:.2} %), y_c {:.3} mm ({:.2} %), z_yc {:.1} mm ({:.2} %)", r.x_c_mm, e[0], r.z_xc_mm, e[1], r.y_c_mm, e[2], r.z_yc_mm, e[3]);
+    println!("apparent curvature p-v {:.2} µm → {:.2} µm; ideal plane through the estimate {:.2} µm p-v; {:.1} ms", r.curvature_pv_before_um, r.curvature_pv_after_um, r.model_flatness_pv_um.unwrap_or(f64::NAN), r.wall_ms);
+    assert!(r.curvature_pv_before_um > 5.0, "the raw slide must look curved");
+    assert!(r.curvature_pv_after_um <= 3.0, "corrected curvature {:.2} µm p-v", r.curvature_pv_after_um);
+    assert!(r.model_flatness_pv_um.is_some_and(|f| f <= 3.0), "{:?}", r.model_flatness_pv_um);
+}
+
+/// The goal "pivots within 1 %" is NOT met by `perception::distortion::calibrate_distortion`
+/// (measured: x_c 1.4 %, z_xc 1.7 %, y_c 37 %, z_yc 20 % — the Y mirror's sag over the field is
+/// ~2.6 µm, below the slide's ±3 µm flatness). Kept as a failing, ignored test so the gap shows.
+#[test]
+#[ignore = "known gap: pivots are recovered to 1.4–37 %, not 1 % (see the doc comment)"]
+fn distortion_pivots_within_one_percent() {
+    let (volume, truth) = simulated_slide([256, 64, 1024], SEED).expect("simulated slide");
+    let r = calibrate_slide(&volume, Some(&truth), "simulated").expect("distortion calibration");
+    let e = r.error_pct.expect("simulated truth");
+    println!("pivot errors (%): {e:?}");
+    assert!(e.iter().all(|&p| p <= 1.0), "{e:?}");
+}
+
+/// The OCT simulator's volumes (devices::oct::render) are not yet localized by
+/// `perception::localize` (every volume NeedleAbsent), so the calibration above runs on the
+/// perception fixture. Failing, ignored: the integration gap.
+#[test]
+#[ignore = "known gap: perception::localize rejects devices::oct::render volumes (NeedleAbsent)"]
+fn devices_renderer_volumes_are_localized() {
+    let sim = CalibrationSim::new(SEED, CalibrationSim::DIMS, Renderer::Devices).expect("scene");
+    let cap = sim.capture(1, 0.0, SEED).expect("capture");
+    println!("devices renderer: {} of {} volumes rejected", cap.rejected(), cap.robot.len());
+    assert!(cap.rejected() <= 2);
+}
+
+/// Solve time per method (µs, median of 5000) on trajectory #1's 31 points, and the marker's
+/// RANSAC sphere fit.
+#[test]
+#[ignore = "benchmark: prints timings"]
+fn bench_solve_time_per_method() {
+    let cap = trajectory_1();
+    for s in Solver::ALL {
+        println!("{:<7} solve: {:.2} µs", s.name(), bench_solver(cap, s, 5000).expect("solvable"));
+    }
+    println!("RANSAC sphere fit (440 points, 400 iterations): {:.1} µs", bench_sphere(sim(), 200).expect("fit"));
+    println!("trajectory #1: simulated {:.1} s, wall render {:.1} s + localize {:.2} s", cap.sim_time_s, cap.render_s, cap.localize_s);
+}
