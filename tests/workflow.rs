@@ -27,7 +27,8 @@ fn run(scenario: &str, seed: u64) -> RunSummary {
 #[test]
 fn twenty_nominal_runs_reach_the_target_depth() {
     let mut jobs: Vec<(String, u64)> = Vec::new();
-    for (name, _) in BUILTIN_SCENARIOS {
+    // The scenarios of issue 3 (surrogate perception); the image-pipeline scenario is tested apart.
+    for (name, _) in BUILTIN_SCENARIOS.iter().filter(|(n, _)| Scenario::builtin(n).is_some_and(|(s, _)| s.perception == subretinal::scenario::PerceptionMode::Surrogate)) {
         jobs.push((name.to_string(), 11));
         jobs.push((name.to_string(), 12));
     }
