@@ -78,7 +78,7 @@ fn hazard_without_control_is_an_error() {
 
 #[test]
 fn requirement_without_evidence_links_is_an_error() {
-    let strip = |r: String| r.replacen("tests = [\"monitors::mode_rules_*\", \"gate::gate_rejects_wrong_mode_*\"]\ncampaign = [\"rcm_constraint_off*\"]", "", 1);
+    let strip = |r: String| r.replacen("tests = [\"monitors::mode_rules_*\", \"gate::gate_rejects_wrong_mode_*\", \"fault_injection::command_spike\", \"supervisor_model::*\"]\ncampaign = [\"command.spike*\"]", "", 1);
     let (res, _, rp) = load_edited("noevidence", |h| h, strip);
     let v = issues(res.err().unwrap_or_else(|| panic!("a requirement without evidence links must fail")));
     assert!(v.iter().any(|(f, id, why)| f == &rp && id == "SR-MODE" && why.contains("no evidence link")), "{v:?}");
