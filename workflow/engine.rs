@@ -447,9 +447,7 @@ impl<'s> Engine<'s> {
             if let Some(safety::HoldReason::HeartbeatStale { age, timeout }) = decision.hold_reason() {
                 if !self.trips.iter().any(|t| t.requirement == "SR-TIMING" && t.message.contains("heartbeat")) {
                     let message = format!("watchdog heartbeat {:.1} ms old (timeout {:.1} ms): the gate holds (fail-safe)", age * 1e3, timeout * 1e3);
-                    let entry = TripEntry { requirement: "SR-TIMING".into(), cycle: self.cycle, t: self.time, measured: age, limit: timeout, message };
-                    self.sink.record(RecordEvent::Trip(TripRecord { t: entry.t, cycle: entry.cycle, requirement: entry.requirement.clone(), measured: age, limit: timeout, message: entry.message.clone() }));
-                    self.trips.push(entry);
+                    self.log_trip(TripEntry { requirement: "SR-TIMING".into(), cycle: self.cycle, t: self.time, measured: age, limit: timeout, message });
                     self.emergency_stop();
                     self.dispatch(Event::SafetyTrip { motion_allowed: false }, "watchdog heartbeat stale");
                 }
@@ -475,11 +473,15 @@ impl<'s> Engine<'s> {
 
     fn on_new_trips(&mut self) {
         let first_new = self.trips.len();
-        for trip in self.watchdog.trips().iter().skip(first_new) {
-            let entry = TripEntry { requirement: trip.requirement.as_str().into(), cycle: trip.cycle, t: trip.time, measured: trip.measured, limit: trip.limit, message: trip.message.clone() };
-            tracing::warn!(target: "subretinal::safety", t = entry.t, requirement = entry.requirement.as_str(), message = entry.message.as_str(), "safety trip");
-            self.sink.record(RecordEvent::Trip(TripRecord { t: entry.t, cycle: entry.cycle, requirement: entry.requirement.clone(), measured: entry.measured, limit: entry.limit, message: entry.message.clone() }));
-            self.trips.push(entry);
+        let new: Vec<TripEntry> = self
+            .watchdog
+            .trips()
+            .iter()
+            .skip(first_new)
+            .map(|trip| TripEntry { requirement: trip.requirement.as_str().into(), cycle: trip.cycle, t: trip.time, measured: trip.measured, limit: trip.limit, message: trip.message.clone() })
+            .collect();
+        for entry in new {
+            self.log_trip(entry);
         }
         let motion_allowed = self.watchdog.trips().iter().all(|t| retract_permitted(t.requirement));
         if !motion_allowed {
@@ -592,8 +594,13 @@ impl<'s> Engine<'s> {
     /// latched in the watchdog and recorded like any other.
     pub fn raise_trip(&mut self, requirement: RequirementId, measured: f64, limit: f64, message: &str) {
         self.watchdog.raise(safety::Trip { requirement, cycle: self.cycle, time: self.time, measured, limit, message: message.to_string() });
-        let entry = TripEntry { requirement: requirement.as_str().into(), cycle: self.cycle, t: self.time, measured, limit, message: message.to_string() };
-        self.sink.record(RecordEvent::Trip(TripRecord { t: entry.t, cycle: entry.cycle, requirement: entry.requirement.clone(), measured, limit, message: entry.message.clone() }));
+        self.log_trip(TripEntry { requirement: requirement.as_str().into(), cycle: self.cycle, t: self.time, measured, limit, message: message.to_string() });
+    }
+
+    /// Log, record and keep one trip.
+    fn log_trip(&mut self, entry: TripEntry) {
+        tracing::warn!(target: "subretinal::safety", t = entry.t, requirement = entry.requirement.as_str(), message = entry.message.as_str(), "safety trip");
+        self.sink.record(RecordEvent::Trip(TripRecord { t: entry.t, cycle: entry.cycle, requirement: entry.requirement.clone(), measured: entry.measured, limit: entry.limit, message: entry.message.clone() }));
         self.trips.push(entry);
     }
 
