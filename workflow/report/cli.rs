@@ -105,9 +105,17 @@ fn run_tests(repo: &Path, dir: &Path, commit: &str, quick: bool) -> anyhow::Resu
     Ok(dest)
 }
 
-/// Run a subcommand of this very executable (so the evidence comes from the same build).
-fn run_self(args: &[&str], what: &str) -> anyhow::Result<()> {
+/// Copy this very executable next to the evidence before anything runs, so a rebuild during the
+/// minutes the test suite takes cannot replace (or delete) the binary the campaign must come from.
+fn snapshot_self(dir: &std::path::Path) -> anyhow::Result<std::path::PathBuf> {
     let exe = std::env::current_exe().context("cannot locate the subretinal executable")?;
+    let copy = dir.join("subretinal-evidence");
+    std::fs::copy(&exe, &copy).with_context(|| format!("copy {} to {}", exe.display(), copy.display()))?;
+    Ok(copy)
+}
+
+/// Run a subcommand of the snapshot of this executable (so the evidence comes from the same build).
+fn run_self(exe: &std::path::Path, args: &[&str], what: &str) -> anyhow::Result<()> {
     eprintln!("report: running {} {}", exe.display(), args.join(" "));
     let out = Command::new(&exe).args(args).output().with_context(|| format!("cannot start {}", exe.display()))?;
     if !out.status.success() {
@@ -162,6 +170,7 @@ pub fn run_report_cli(args: &ReportArgs) -> anyhow::Result<()> {
         preflight()?;
         let dir = args.out.join("evidence");
         std::fs::create_dir_all(&dir).with_context(|| format!("create {}", dir.display()))?;
+        let exe = snapshot_self(&dir)?;
         let t = Instant::now();
         inputs.test_results.push(run_tests(&repo, &dir, &commit, args.quick)?);
         timings.push(format!("tests {}", secs(t.elapsed())));
@@ -173,7 +182,7 @@ pub fn run_report_cli(args: &ReportArgs) -> anyhow::Result<()> {
         if args.quick {
             cargs.push("--quick");
         }
-        run_self(&cargs, "fault-injection campaign")?;
+        run_self(&exe, &cargs, "fault-injection campaign")?;
         if !camp.join("results.json").is_file() {
             bail!("`subretinal {}` wrote no {}", cargs.join(" "), camp.join("results.json").display());
         }
@@ -183,7 +192,7 @@ pub fn run_report_cli(args: &ReportArgs) -> anyhow::Result<()> {
         let t = Instant::now();
         let run = dir.join("run-nominal");
         let run_s = run.to_string_lossy().into_owned();
-        run_self(&["run", "--out", run_s.as_str()], "nominal run")?;
+        run_self(&exe, &["run", "--out", run_s.as_str()], "nominal run")?;
         if !run.join("summary.json").is_file() {
             bail!("`subretinal run --out {run_s}` wrote no summary.json");
         }
