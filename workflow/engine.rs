@@ -269,8 +269,8 @@ impl<'s> Engine<'s> {
         self.geometry.forward(&self.controller.reference())
     }
 
-    /// The measured needle pose (frame R) from the encoders as last reported.
-    pub fn measured_pose(&self) -> NeedlePose {
+    /// The needle pose (frame R) of the setpoint last sent through the gate.
+    pub fn commanded_pose(&self) -> NeedlePose {
         self.geometry.forward(&self.last_sent.map(|c| c.setpoint).unwrap_or_else(|| self.controller.reference()))
     }
 
@@ -352,7 +352,7 @@ impl<'s> Engine<'s> {
     /// calibrated, else through the nominal mount and `T_WO` — never through the simulator's truth.
     fn predicted_tip_o(&self) -> Option<Vector3<f64>> {
         let tip = self.last_estimate.as_ref()?.tip?;
-        let advance = self.robot_encoder_slider() - self.slider_at_last_estimate;
+        let advance = self.commanded_slider() - self.slider_at_last_estimate;
         let axis_r = self.reference_pose().axis;
         let axis_o = match self.context.hand_eye.as_ref() {
             Some(hand_eye) => hand_eye.t_ro.inverse_transform_vector(&axis_r),
@@ -393,7 +393,7 @@ impl<'s> Engine<'s> {
             }
             let usable = result.rejected.is_none();
             if usable {
-                self.slider_at_last_estimate = self.robot_encoder_slider();
+                self.slider_at_last_estimate = self.commanded_slider();
             }
             let tip_w = result.tip.map(|t| {
                 let w = self.t_wo.transform_point(&Point3::from(t)).coords;
@@ -411,7 +411,8 @@ impl<'s> Engine<'s> {
         }
     }
 
-    fn robot_encoder_slider(&self) -> f64 {
+    /// The slider setpoint last sent through the gate.
+    fn commanded_slider(&self) -> f64 {
         self.last_sent.map(|c| c.setpoint[devices::kinematics::SLIDER]).unwrap_or(self.controller.reference()[devices::kinematics::SLIDER])
     }
 
@@ -422,7 +423,7 @@ impl<'s> Engine<'s> {
         }
         self.apply_faults();
         let state = self.robot.sample_state();
-        let state = self.active_faults.corrupt_state(state, &mut self.robot);
+        let state = self.active_faults.corrupt_state(state);
         if self.watchdog_alive {
             let status = self.watchdog.tick(self.cycle, self.time, &state, self.last_sent.as_ref(), &self.context);
             if !status.new_trips.is_empty() {
@@ -493,7 +494,7 @@ impl<'s> Engine<'s> {
     fn record_cycle(&mut self, state: &RobotState, telemetry: &ControlTelemetry) {
         let measured = self.geometry.forward(&state.encoders);
         let to_w = |p: &Vector3<f64>| self.nominal_mount.transform_point(&Point3::from(*p)).coords;
-        let (true_tip, _, true_axis) = self.true_pose_in_eye();
+        let (true_tip, true_base, true_axis) = self.true_pose_in_eye();
         let true_depth = self.eye.depth_below_ilm(&true_tip);
         let true_rpe = self.eye.margin_to_rpe(&true_tip);
         // Peaks from ground truth (what really happened to the eye).
@@ -514,10 +515,7 @@ impl<'s> Engine<'s> {
         // The needle's true distance from the registered RCM point (the trocar moves with the
         // eye): the true pose and the trocar both in the eye frame.
         let true_d_rcm = match self.registered_rcm_eye {
-            Some(rcm) => {
-                let (tip, base, _) = self.true_pose_in_eye();
-                crate::control::rcm_deviation(&tip, &base, &rcm)
-            }
+            Some(rcm) => crate::control::rcm_deviation(&true_tip, &true_base, &rcm),
             None => 0.0,
         };
         self.peaks.d_rcm = self.peaks.d_rcm.max(true_d_rcm);

@@ -293,8 +293,7 @@ impl ActiveFaults {
     }
 
     /// Link faults on the state packet on its way to the controller and the watchdog.
-    pub fn corrupt_state(&mut self, state: RobotState, robot: &mut SimRobot) -> RobotState {
-        let _ = robot;
+    pub fn corrupt_state(&mut self, state: RobotState) -> RobotState {
         let out = if state.time < self.link_loss_until {
             // Lost packets: the receiver still holds the last one it got.
             self.last_state.unwrap_or(state)

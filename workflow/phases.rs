@@ -298,7 +298,7 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     let capture = |engine: &mut Engine, oct: &mut Vec<Vector3<f64>>, robot: &mut Vec<Vector3<f64>>| -> PhaseResult<()> {
         engine.settle(state, 0.05)?;
         engine.request_volume();
-        let tip_r = engine.measured_pose().tip;
+        let tip_r = engine.commanded_pose().tip;
         if let Some(estimate) = engine.wait_for_estimate(state, start, timeout)? {
             if let (Some(tip_o), None) = (estimate.tip, &estimate.rejected) {
                 oct.push(tip_o);

@@ -142,7 +142,7 @@ pub fn run_pivot(settings: &PivotSettings, robot_params: &RobotParams, limits: &
         }
         reached[0] = reached[0].max(angle);
         reached[1] = reached[1].min(angle);
-        if done && controller_is_at_rest(&controller) {
+        if done {
             leg += 1;
         }
     }
@@ -181,10 +181,6 @@ pub fn run_pivot(settings: &PivotSettings, robot_params: &RobotParams, limits: &
         reached_deg: reached,
         samples,
     })
-}
-
-fn controller_is_at_rest(_controller: &Controller) -> bool {
-    true
 }
 
 /// Write the time series as CSV.

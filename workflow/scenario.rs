@@ -196,7 +196,7 @@ impl Scenario {
             ),
         )?;
         v.require(
-            (self.depth_tolerance_um * 1e-6 - limits.safety.depth_tolerance).abs() < 1e-12 || self.depth_tolerance_um * 1e-6 <= limits.safety.depth_tolerance,
+            self.depth_tolerance_um * 1e-6 <= limits.safety.depth_tolerance + 1e-12,
             "depth_tolerance_um",
             self.depth_tolerance_um,
             format!("must not exceed the watchdog's safety.depth_tolerance ({:.1} um)", limits.safety.depth_tolerance * 1e6),
