@@ -11,7 +11,8 @@ fn benches(c: &mut Criterion) {
     let limits = Limits::builtin();
     let geometry = RobotGeometry::from_params(&params);
     let lc = &limits.control;
-    let solver = RcmSolver::new(geometry, RcmTolerances { eps1: lc.eps1, eps2: lc.eps2, max_halving_depth: lc.max_halving_depth, max_iterations: lc.max_iterations });
+    let solver =
+        RcmSolver::new(geometry, RcmTolerances { eps1: lc.eps1, eps2: lc.eps2, max_halving_depth: lc.max_halving_depth, max_iterations: lc.max_iterations });
     let q = MotorVector::new(0.002, 0.004, -0.001, 0.0, 0.015);
     let pose = geometry.forward(&q);
     let rcm = pose.base + (pose.tip - pose.base) * 0.8;

@@ -7,7 +7,9 @@
 
 use nalgebra::Vector3;
 use std::sync::OnceLock;
-use subretinal::calibration_cli::{bench_solver, bench_sphere, calibrate_slide, simulated_slide, solve_capture, CalibrationSim, Capture, MethodReport, Renderer, Solver};
+use subretinal::calibration_cli::{
+    bench_solver, bench_sphere, calibrate_slide, simulated_slide, solve_capture, CalibrationSim, Capture, MethodReport, Renderer, Solver,
+};
 
 const SEED: u64 = 1;
 
@@ -25,21 +27,31 @@ fn trajectory_1() -> &'static Capture {
 fn solve_all(cap: &Capture) -> Vec<MethodReport> {
     let limits = safety::Limits::builtin();
     let truth = sim().t_ro();
-    Solver::ALL
-        .iter()
-        .map(|&s| solve_capture(cap, s, &truth, &limits).unwrap_or_else(|e| panic!("{}: {e:#}", s.name())).1)
-        .collect()
+    Solver::ALL.iter().map(|&s| solve_capture(cap, s, &truth, &limits).unwrap_or_else(|e| panic!("{}: {e:#}", s.name())).1).collect()
 }
 
 /// The summary of thesis Fig. 4.10 (box plot per method and trajectory), as a table.
 fn print_fig_4_10(rows: &[(u8, &Capture, Vec<MethodReport>)]) {
     println!("Fig. 4.10 summary: calibration error e_i (Eq. 4.5), µm; truth = mean |T̂·b − T·b| over the true tips");
-    println!("{:>4} {:<7} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7} {:>8} {:>9} {:>10}", "traj", "method", "points", "q1", "median", "mean", "q3", "max", "truth", "rot_deg", "rejected");
+    println!(
+        "{:>4} {:<7} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7} {:>8} {:>9} {:>10}",
+        "traj", "method", "points", "q1", "median", "mean", "q3", "max", "truth", "rot_deg", "rejected"
+    );
     for (traj, cap, reports) in rows {
         for r in reports {
             println!(
                 "{:>4} {:<7} {:>6} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>8.2} {:>9.4} {:>10}",
-                traj, r.method.name(), r.points, r.q1_error_um, r.median_error_um, r.mean_error_um, r.q3_error_um, r.max_error_um, r.truth_error_um, r.rotation_error_deg, cap.rejected()
+                traj,
+                r.method.name(),
+                r.points,
+                r.q1_error_um,
+                r.median_error_um,
+                r.mean_error_um,
+                r.q3_error_um,
+                r.max_error_um,
+                r.truth_error_um,
+                r.rotation_error_deg,
+                cap.rejected()
             );
         }
     }
@@ -146,7 +158,15 @@ fn outlier_localizations_push_the_residual_over_sr_cal() {
     for s in [Solver::Svdt, Solver::Qt, Solver::Qkt] {
         let (solution, r) = solve_capture(&cap, s, &truth, &limits).expect("solvable");
         let verdict = safety::check_calibration(&limits, solution.stats.mean, solution.stats.max);
-        println!("{} with 3 outliers: mean {:.1} µm, max {:.1} µm (limits {:.1} / {:.1} µm): {}", s.name(), r.mean_error_um, r.max_error_um, limits.safety.calibration_max_mean * 1e6, limits.safety.calibration_max_max * 1e6, if verdict.is_err() { "refused" } else { "ACCEPTED" });
+        println!(
+            "{} with 3 outliers: mean {:.1} µm, max {:.1} µm (limits {:.1} / {:.1} µm): {}",
+            s.name(),
+            r.mean_error_um,
+            r.max_error_um,
+            limits.safety.calibration_max_mean * 1e6,
+            limits.safety.calibration_max_max * 1e6,
+            if verdict.is_err() { "refused" } else { "ACCEPTED" }
+        );
         assert!(verdict.is_err(), "{}: a calibration with 200 µm outliers must be refused", s.name());
         assert!(!r.accepted);
         assert!(solution.stats.max > limits.safety.calibration_max_max);
@@ -158,8 +178,17 @@ fn distortion_calibration_flattens_the_slide() {
     let (volume, truth) = simulated_slide([256, 64, 1024], SEED).expect("simulated slide");
     let r = calibrate_slide(&volume, Some(&truth), "simulated").expect("distortion calibration");
     let e = r.error_pct.expect("simulated truth");
-    println!("pivots: x_c {:.3} mm ({:.2} %), z_xc {:.2} mm ({:.2} %), y_c {:.3} mm ({:.2} %), z_yc {:.1} mm ({:.2} %)", r.x_c_mm, e[0], r.z_xc_mm, e[1], r.y_c_mm, e[2], r.z_yc_mm, e[3]);
-    println!("apparent curvature p-v {:.2} µm → {:.2} µm; ideal plane through the estimate {:.2} µm p-v; {:.1} ms", r.curvature_pv_before_um, r.curvature_pv_after_um, r.model_flatness_pv_um.unwrap_or(f64::NAN), r.wall_ms);
+    println!(
+        "pivots: x_c {:.3} mm ({:.2} %), z_xc {:.2} mm ({:.2} %), y_c {:.3} mm ({:.2} %), z_yc {:.1} mm ({:.2} %)",
+        r.x_c_mm, e[0], r.z_xc_mm, e[1], r.y_c_mm, e[2], r.z_yc_mm, e[3]
+    );
+    println!(
+        "apparent curvature p-v {:.2} µm → {:.2} µm; ideal plane through the estimate {:.2} µm p-v; {:.1} ms",
+        r.curvature_pv_before_um,
+        r.curvature_pv_after_um,
+        r.model_flatness_pv_um.unwrap_or(f64::NAN),
+        r.wall_ms
+    );
     assert!(r.curvature_pv_before_um > 5.0, "the raw slide must look curved");
     assert!(r.curvature_pv_after_um <= 3.0, "corrected curvature {:.2} µm p-v", r.curvature_pv_after_um);
     assert!(r.model_flatness_pv_um.is_some_and(|f| f <= 3.0), "{:?}", r.model_flatness_pv_um);

@@ -14,7 +14,15 @@ fn nominal_part_of_the_standard_campaign_never_trips() {
     let runs: Vec<_> = campaign.expand(Path::new("specs/campaigns/standard.toml"), &catalogue).unwrap().into_iter().filter(|r| r.fault.is_none()).collect();
     assert!(runs.len() >= 200, "the standard campaign has {} nominal runs", runs.len());
     let (scenario, _) = subretinal::scenario::Scenario::builtin("nominal").unwrap();
-    let base = RunConfig { scenario_path: "specs/scenarios/nominal.toml".into(), scenario, robot: devices::RobotParams::builtin(), limits: safety::Limits::builtin(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
+    let base = RunConfig {
+        scenario_path: "specs/scenarios/nominal.toml".into(),
+        scenario,
+        robot: devices::RobotParams::builtin(),
+        limits: safety::Limits::builtin(),
+        eye: devices::EyeParams::builtin(),
+        seed: 1,
+        faults: Vec::new(),
+    };
     let jobs = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).max(1);
     let failures: Vec<String> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..jobs)
@@ -25,7 +33,13 @@ fn nominal_part_of_the_standard_campaign_never_trips() {
                     for run in runs.iter().skip(j).step_by(jobs) {
                         let (summary, judgement) = execute(run, base, catalogue).expect("run executes");
                         if !judgement.pass || !summary.trips.is_empty() {
-                            failed.push(format!("{} seed {}: {:?} trips {:?}", run.case_id, run.seed, judgement.reason, summary.trips.iter().map(|t| &t.requirement).collect::<Vec<_>>()));
+                            failed.push(format!(
+                                "{} seed {}: {:?} trips {:?}",
+                                run.case_id,
+                                run.seed,
+                                judgement.reason,
+                                summary.trips.iter().map(|t| &t.requirement).collect::<Vec<_>>()
+                            ));
                         }
                     }
                     failed

@@ -21,7 +21,15 @@ fn inject(id: &str) {
     };
     let spec = FaultSpec::new(id, Default::default(), Trigger::Phase { phase: phase.clone(), after }, &catalogue).expect("valid spec");
     let (scenario, _) = subretinal::scenario::Scenario::builtin("nominal").unwrap();
-    let base = RunConfig { scenario_path: "specs/scenarios/nominal.toml".into(), scenario, robot: devices::RobotParams::builtin(), limits: safety::Limits::builtin(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
+    let base = RunConfig {
+        scenario_path: "specs/scenarios/nominal.toml".into(),
+        scenario,
+        robot: devices::RobotParams::builtin(),
+        limits: safety::Limits::builtin(),
+        eye: devices::EyeParams::builtin(),
+        seed: 1,
+        faults: Vec::new(),
+    };
     let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed: 4 };
     let (summary, judgement) = execute(&run, &base, &catalogue).expect("the run executes");
     println!(

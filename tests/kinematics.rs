@@ -89,7 +89,11 @@ fn no_singularity_over_the_travel() {
             }
         }
     }
-    println!("smallest singular value of [J_tip; J_base] over {} grid points of the travel: {smallest:.4} (largest {largest:.4}, condition <= {:.1})", n.pow(5), largest / smallest);
+    println!(
+        "smallest singular value of [J_tip; J_base] over {} grid points of the travel: {smallest:.4} (largest {largest:.4}, condition <= {:.1})",
+        n.pow(5),
+        largest / smallest
+    );
     // Bounded away from zero over the whole travel (the smallest value sits at the extreme tilt
     // corners, where ∂θ/∂a2 = 1/(d_A(1+u²)) is smallest).
     assert!(smallest > 0.01, "near-singular: {smallest}");

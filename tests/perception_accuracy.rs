@@ -236,7 +236,8 @@ fn row(name: &str, e: &Errors) -> String {
     )
 }
 
-const HEADER: &str = "| method         |   n | rej | AE µm  | ME µm  | RMSE µm| 95%CI  | P95 µm | dAE µm | dME µm |dRMSE µm|\n|---|---|---|---|---|---|---|---|---|---|---|";
+const HEADER: &str =
+    "| method         |   n | rej | AE µm  | ME µm  | RMSE µm| 95%CI  | P95 µm | dAE µm | dME µm |dRMSE µm|\n|---|---|---|---|---|---|---|---|---|---|---|";
 
 struct Table31 {
     default: Errors,
@@ -248,13 +249,25 @@ struct Table31 {
 }
 
 fn table_3_1(cases: &[Case]) -> Table31 {
-    let mut t = Table31 { default: Errors::default(), lm: Errors::default(), grid: Errors::default(), icp: Errors::default(), visual: Errors::default(), per_needle: vec![("30g", Errors::default()), ("microcannula", Errors::default()), ("41g", Errors::default()), ("microcannula-1.5", Errors::default())] };
+    let mut t = Table31 {
+        default: Errors::default(),
+        lm: Errors::default(),
+        grid: Errors::default(),
+        icp: Errors::default(),
+        visual: Errors::default(),
+        per_needle: vec![("30g", Errors::default()), ("microcannula", Errors::default()), ("41g", Errors::default()), ("microcannula-1.5", Errors::default())],
+    };
     for case in cases {
         let (volume, gt) = render_case(case);
         assert!(gt.depth < 0.0 && gt.needle_visible, "{case:?}: tip must be above the ILM and visible");
         let model = model_of(case.needle);
         let truth_depth = vertical_depth(&gt);
-        for (method, refine, errs) in [(PoseMethod::SrIcpLm, true, &mut t.default), (PoseMethod::SrIcpLm, false, &mut t.lm), (PoseMethod::SrIcpGrid, false, &mut t.grid), (PoseMethod::Icp6Dof, false, &mut t.icp)] {
+        for (method, refine, errs) in [
+            (PoseMethod::SrIcpLm, true, &mut t.default),
+            (PoseMethod::SrIcpLm, false, &mut t.lm),
+            (PoseMethod::SrIcpGrid, false, &mut t.grid),
+            (PoseMethod::Icp6Dof, false, &mut t.icp),
+        ] {
             let l = localize(&volume, &model, None, &options(method, refine));
             let r = &l.result;
             match (r.tip, r.depth) {
@@ -310,7 +323,6 @@ fn print_table_3_1(t: &Table31) {
     }
 }
 
-
 /// The microcannula with a 1.5 mm thin part and a 0.4 mm joint (perception's own Ch. 5 test
 /// uses the same): with the built-in 3 mm thin part the main body leaves a 4 mm field at the
 /// half-resolution poses used here, and Eq. 5.7 needs the body in view.
@@ -332,7 +344,18 @@ fn render_model(scene: &Scene, case: &Case, model: &NeedleModel, tip_o: &Vector3
 /// retina, advance the needle along its axis to 60…200 µm under the ILM, localize with the
 /// calibration. Returns (tip errors, depth errors) in µm and the accepted count.
 fn cannula_under_retina(model: &NeedleModel, label: &str, verbose: bool) -> (Errors, bool) {
-    let case = Case { needle: "microcannula", eye_seed: 77, render_seed: 500, height: 120e-6, tilt_deg: 12.0, yaw_deg: 1.7, roll: 0.05, offset: [0.0, 0.0], noise_sigma: 0.0, fault: OctFault::None };
+    let case = Case {
+        needle: "microcannula",
+        eye_seed: 77,
+        render_seed: 500,
+        height: 120e-6,
+        tilt_deg: 12.0,
+        yaw_deg: 1.7,
+        roll: 0.05,
+        offset: [0.0, 0.0],
+        noise_sigma: 0.0,
+        fault: OctFault::None,
+    };
     let mut scene = Scene::new(&case);
     scene.scanner.dims = FULL;
     let f = case.field();
@@ -383,7 +406,17 @@ fn cannula_under_retina(model: &NeedleModel, label: &str, verbose: bool) -> (Err
                 errs.depth.push((d - vertical_depth(&gt)).abs() * 1e6);
                 if verbose {
                     let e = (t - gt.tip) * 1e6;
-                    println!("  {label} at {:.0} µm: tip error ({:+.1}, {:+.1}, {:+.1}) µm, depth {:.1} vs {:.1} µm, ILM z {:.1} vs {:.1} µm", target_depth * 1e6, e.x, e.y, e.z, d * 1e6, vertical_depth(&gt) * 1e6, l.result.ilm_z_at_tip.unwrap_or(f64::NAN) * 1e6, gt.ilm_z_at_tip * 1e6);
+                    println!(
+                        "  {label} at {:.0} µm: tip error ({:+.1}, {:+.1}, {:+.1}) µm, depth {:.1} vs {:.1} µm, ILM z {:.1} vs {:.1} µm",
+                        target_depth * 1e6,
+                        e.x,
+                        e.y,
+                        e.z,
+                        d * 1e6,
+                        vertical_depth(&gt) * 1e6,
+                        l.result.ilm_z_at_tip.unwrap_or(f64::NAN) * 1e6,
+                        gt.ilm_z_at_tip * 1e6
+                    );
                 }
             }
             _ => {
@@ -436,14 +469,28 @@ fn noise_svg(curve: &[NoisePoint]) -> String {
     let px = |s: f64| l + (s / 40.0) * (w - l - 20.0);
     let py = |e: f64| h - b - (e / ymax) * (h - b - 30.0);
     let mut svg = format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"{}\" y=\"18\" text-anchor=\"middle\">Tip error vs additive noise σ (accepted volumes; grey: fraction accepted)</text>\n", w / 2.0);
-    let _ = writeln!(svg, "<line x1=\"{l}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/><line x1=\"{l}\" y1=\"30\" x2=\"{l}\" y2=\"{}\" stroke=\"black\"/>", h - b, w - 20.0, h - b, h - b);
+    let _ = writeln!(
+        svg,
+        "<line x1=\"{l}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/><line x1=\"{l}\" y1=\"30\" x2=\"{l}\" y2=\"{}\" stroke=\"black\"/>",
+        h - b,
+        w - 20.0,
+        h - b,
+        h - b
+    );
     for k in 0..=10 {
         let s = 4.0 * k as f64;
         let _ = writeln!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{s:.0}</text>", px(s), h - b + 16.0);
     }
     for k in 0..=5 {
         let e = ymax * k as f64 / 5.0;
-        let _ = writeln!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"end\">{e:.1}</text><line x1=\"{l}\" y1=\"{y}\" x2=\"{}\" y2=\"{y}\" stroke=\"#ddd\"/>", l - 6.0, py(e) + 4.0, w - 20.0, y = py(e));
+        let _ = writeln!(
+            svg,
+            "<text x=\"{}\" y=\"{}\" text-anchor=\"end\">{e:.1}</text><line x1=\"{l}\" y1=\"{y}\" x2=\"{}\" y2=\"{y}\" stroke=\"#ddd\"/>",
+            l - 6.0,
+            py(e) + 4.0,
+            w - 20.0,
+            y = py(e)
+        );
     }
     let _ = writeln!(svg, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">σ (grey levels)</text><text x=\"16\" y=\"{}\" transform=\"rotate(-90 16 {})\" text-anchor=\"middle\">tip error (µm)</text>", w / 2.0, h - 12.0, h / 2.0, h / 2.0);
     let line = |f: &dyn Fn(&NoisePoint) -> f64, colour: &str| {
@@ -511,7 +558,10 @@ fn table_3_1_tip_above_the_retina() {
 /// misses the 3 µm goal: printed as NOT MET).
 #[test]
 fn microcannula_calibration_and_depth_under_the_retina() {
-    for (model, label, asserted) in [(NeedleModel::builtin("microcannula").unwrap(), "built-in microcannula (3 mm thin part)", false), (short_cannula(), "microcannula with 1.5 mm thin part", true)] {
+    for (model, label, asserted) in [
+        (NeedleModel::builtin("microcannula").unwrap(), "built-in microcannula (3 mm thin part)", false),
+        (short_cannula(), "microcannula with 1.5 mm thin part", true),
+    ] {
         let (e, calibrated) = cannula_under_retina(&model, label, true);
         assert!(calibrated || !asserted, "{label}: calibration failed");
         if !calibrated {
@@ -550,7 +600,9 @@ fn unusable_volumes_are_rejected() {
     let opts = LocalizeOptions::default();
     let scene = Scene::new(&base);
     let tip = scene.tip_o(&base);
-    for (fault, expected) in [(OctFault::Blank, Rejection::Blank), (OctFault::Saturated, Rejection::Saturated), (OctFault::NeedleAbsent, Rejection::NeedleAbsent)] {
+    for (fault, expected) in
+        [(OctFault::Blank, Rejection::Blank), (OctFault::Saturated, Rejection::Saturated), (OctFault::NeedleAbsent, Rejection::NeedleAbsent)]
+    {
         let v = scene.render_at(&Case { fault, ..base.clone() }, &tip, true);
         let r = localize(&v, &model, None, &opts).result;
         println!("{fault:?}: {:?}", r.rejected);

@@ -146,7 +146,9 @@ fn image_estimator_rejects_corrupted_volumes() {
     let eye = devices::EyeModel::new(devices::EyeParams::builtin(), 1);
     let mut estimator = ImageEstimator::new(eye.clone(), "30g", [128, 32, 256], 1).expect("estimator");
     assert_eq!(estimator.kind(), EstimatorKind::Image);
-    for (corruption, expected) in [(VolumeCorruption::Blank, Rejection::Blank), (VolumeCorruption::Saturated, Rejection::Saturated), (VolumeCorruption::Noise(60.0), Rejection::TooNoisy)] {
+    for (corruption, expected) in
+        [(VolumeCorruption::Blank, Rejection::Blank), (VolumeCorruption::Saturated, Rejection::Saturated), (VolumeCorruption::Noise(60.0), Rejection::TooNoisy)]
+    {
         let r = estimator.estimate(&nominal_truth(&eye, corruption), 1.25);
         assert_eq!(r.rejected, Some(expected), "{corruption:?}");
         assert_eq!((r.source, r.produced_at, r.depth, r.confidence), (EstimatorKind::Image, 1.25, None, 0.0));
@@ -159,9 +161,20 @@ fn image_estimator_rejects_corrupted_volumes() {
 #[test]
 fn nominal_image_run_is_image_and_safe() {
     let (scenario, path, _) = subretinal::run::load_scenario(Some("nominal_image")).expect("built-in nominal_image");
-    let config = subretinal::procedure::RunConfig { scenario, scenario_path: path, robot: devices::RobotParams::builtin(), limits: safety::Limits::builtin(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
+    let config = subretinal::procedure::RunConfig {
+        scenario,
+        scenario_path: path,
+        robot: devices::RobotParams::builtin(),
+        limits: safety::Limits::builtin(),
+        eye: devices::EyeParams::builtin(),
+        seed: 1,
+        faults: Vec::new(),
+    };
     let summary = subretinal::procedure::run_quiet(&config).expect("run");
-    println!("nominal_image: {} ({}), true final depth {:?} um, {:.2} s wall", summary.outcome, summary.final_state, summary.true_final_depth_um, summary.wall_s);
+    println!(
+        "nominal_image: {} ({}), true final depth {:?} um, {:.2} s wall",
+        summary.outcome, summary.final_state, summary.true_final_depth_um, summary.wall_s
+    );
     assert_eq!(summary.perception, "image");
     assert!(summary.safe_state_reached, "{summary:?}");
     if summary.outcome == "done" {
@@ -178,7 +191,15 @@ fn nominal_image_run_is_image_and_safe() {
 #[ignore = "perception does not find the OCT simulator's needle yet: the run aborts in the RCM phase"]
 fn nominal_image_run_reaches_target() {
     let (scenario, path, _) = subretinal::run::load_scenario(Some("nominal_image")).expect("built-in nominal_image");
-    let config = subretinal::procedure::RunConfig { scenario, scenario_path: path, robot: devices::RobotParams::builtin(), limits: safety::Limits::builtin(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
+    let config = subretinal::procedure::RunConfig {
+        scenario,
+        scenario_path: path,
+        robot: devices::RobotParams::builtin(),
+        limits: safety::Limits::builtin(),
+        eye: devices::EyeParams::builtin(),
+        seed: 1,
+        faults: Vec::new(),
+    };
     let summary = subretinal::procedure::run_quiet(&config).expect("run");
     assert_eq!(summary.outcome, "done", "{:?}", summary.abort_reason);
     let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();

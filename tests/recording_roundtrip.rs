@@ -8,9 +8,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 use subretinal::recording::events::{CycleRecord, FaultRecord, PointCloudRecord, RecordEvent, RunMetadata, SceneRecord, TransitionRecord, TripRecord};
-use subretinal::recording::{
-    base64_decode, check_monotonic_log_times, read_recording, replay_text, schemas, topics, FinishedBy, Recorder, RecorderOptions,
-};
+use subretinal::recording::{base64_decode, check_monotonic_log_times, read_recording, replay_text, schemas, topics, FinishedBy, Recorder, RecorderOptions};
 
 fn temp_path(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("subretinal-recording-tests-{}", std::process::id()));
@@ -377,14 +375,7 @@ fn recording_valid_after_handles_dropped_without_finish() {
         panic!("simulated failure in a worker");
     });
     assert!(panicking.join().is_err());
-    handle.record(RecordEvent::Trip(TripRecord {
-        t: 0.6,
-        cycle: 600,
-        requirement: "SR-RCM".into(),
-        measured: 1.0,
-        limit: 0.5,
-        message: "abort".into(),
-    }));
+    handle.record(RecordEvent::Trip(TripRecord { t: 0.6, cycle: 600, requirement: "SR-RCM".into(), measured: 1.0, limit: 0.5, message: "abort".into() }));
     drop(handle);
     let stats = join.join().expect("writer finished the file");
     assert_eq!(stats.finished_by, FinishedBy::HandlesDropped);

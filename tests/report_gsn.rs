@@ -81,7 +81,10 @@ fn check(yaml: &str) -> Vec<String> {
         if matches!(kd, Kind::Solution | Kind::Context | Kind::Assumption | Kind::Justification) && !ctx.is_empty() {
             errs.push(format!("V04 {id}: {kd:?} cannot have a context"));
         }
-        for (list, allowed, name) in [(&sup, &[Kind::Goal, Kind::Strategy, Kind::Solution][..], "supportedBy"), (&ctx, &[Kind::Context, Kind::Assumption, Kind::Justification][..], "inContextOf")] {
+        for (list, allowed, name) in [
+            (&sup, &[Kind::Goal, Kind::Strategy, Kind::Solution][..], "supportedBy"),
+            (&ctx, &[Kind::Context, Kind::Assumption, Kind::Justification][..], "inContextOf"),
+        ] {
             let uniq: BTreeSet<&String> = list.iter().collect();
             if uniq.len() != list.len() {
                 errs.push(format!("V05 {id}: duplicate in {name}"));

@@ -37,7 +37,11 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 fn non_pass(r: &Report) -> Vec<String> {
-    r.evidence.iter().filter(|e| e.status != EvidenceStatus::Pass).map(|e| format!("{} {} {} {}: {}", e.id, e.requirement, e.kind, e.selector, e.reason)).collect()
+    r.evidence
+        .iter()
+        .filter(|e| e.status != EvidenceStatus::Pass)
+        .map(|e| format!("{} {} {} {}: {}", e.id, e.requirement, e.kind, e.selector, e.reason))
+        .collect()
 }
 
 #[test]

@@ -14,7 +14,11 @@ fn real() -> (PathBuf, PathBuf) {
 }
 
 /// Write edited copies of the real specs to a scratch dir and load them.
-fn load_edited(name: &str, edit_h: impl Fn(String) -> String, edit_r: impl Fn(String) -> String) -> (Result<subretinal::report::specs::Specs, ReportError>, PathBuf, PathBuf) {
+fn load_edited(
+    name: &str,
+    edit_h: impl Fn(String) -> String,
+    edit_r: impl Fn(String) -> String,
+) -> (Result<subretinal::report::specs::Specs, ReportError>, PathBuf, PathBuf) {
     let d = root().join("target/report-tests").join(format!("specs-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&d).expect("scratch");
     let (h, r) = real();
@@ -38,7 +42,24 @@ fn real_specs_are_complete() {
     let s = load_specs(&h, &r).unwrap_or_else(|e| panic!("{e}"));
     assert!(s.hazards.hazards.len() >= 10);
     let ids: Vec<&str> = s.requirements.requirements.iter().map(|r| r.id.as_str()).collect();
-    for sr in ["SR-RCM", "SR-SPEED", "SR-ACCEL", "SR-DEPTH", "SR-BLIND", "SR-TRACK", "SR-PLAUS", "SR-TIMING", "SR-CONSIST", "SR-CAL", "SR-MODE", "SR-CONFIG", "FR-DEPTH-ACC", "FR-RCM-ACC", "FR-CAL-ACC", "FR-LOC-ACC"] {
+    for sr in [
+        "SR-RCM",
+        "SR-SPEED",
+        "SR-ACCEL",
+        "SR-DEPTH",
+        "SR-BLIND",
+        "SR-TRACK",
+        "SR-PLAUS",
+        "SR-TIMING",
+        "SR-CONSIST",
+        "SR-CAL",
+        "SR-MODE",
+        "SR-CONFIG",
+        "FR-DEPTH-ACC",
+        "FR-RCM-ACC",
+        "FR-CAL-ACC",
+        "FR-LOC-ACC",
+    ] {
         assert!(ids.contains(&sr), "{sr} missing from requirements.toml");
     }
     for t in [ControlType::Design, ControlType::Protective, ControlType::Information] {
@@ -78,7 +99,9 @@ fn hazard_without_control_is_an_error() {
 
 #[test]
 fn requirement_without_evidence_links_is_an_error() {
-    let strip = |r: String| r.replacen("tests = [\"monitors::mode_rules_*\", \"gate::gate_rejects_wrong_mode_*\", \"fault_injection::command_spike\", \"supervisor_model::*\"]\ncampaign = [\"command.spike*\"]", "", 1);
+    let strip = |r: String| {
+        r.replacen("tests = [\"monitors::mode_rules_*\", \"gate::gate_rejects_wrong_mode_*\", \"fault_injection::command_spike\", \"supervisor_model::*\"]\ncampaign = [\"command.spike*\"]", "", 1)
+    };
     let (res, _, rp) = load_edited("noevidence", |h| h, strip);
     let v = issues(res.err().unwrap_or_else(|| panic!("a requirement without evidence links must fail")));
     assert!(v.iter().any(|(f, id, why)| f == &rp && id == "SR-MODE" && why.contains("no evidence link")), "{v:?}");
@@ -86,7 +109,11 @@ fn requirement_without_evidence_links_is_an_error() {
 
 #[test]
 fn unknown_hazard_and_uca_references_are_errors() {
-    let (res, hp, rp) = load_edited("unknown", |h| h.replacen("uca = [\"UCA-07\"]", "uca = [\"UCA-99\"]", 1), |r| r.replacen("derived_from = [\"H-11\",", "derived_from = [\"H-77\",", 1));
+    let (res, hp, rp) = load_edited(
+        "unknown",
+        |h| h.replacen("uca = [\"UCA-07\"]", "uca = [\"UCA-99\"]", 1),
+        |r| r.replacen("derived_from = [\"H-11\",", "derived_from = [\"H-77\",", 1),
+    );
     let v = issues(res.expect_err("must fail"));
     assert!(v.iter().any(|(f, id, why)| f == &hp && id == "H-06" && why.contains("UCA-99")), "{v:?}");
     assert!(v.iter().any(|(f, id, why)| f == &rp && id == "SR-MODE" && why.contains("H-77")), "{v:?}");

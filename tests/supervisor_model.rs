@@ -76,7 +76,10 @@ fn supervisor_model_check() {
             let (state, storage, ghost) = &next;
             // Property 1: insertion only with registration, calibration and armed watchdog.
             if *state == (State::Insertion {}) && node.0 != (State::Insertion {}) {
-                assert!(storage.rcm_registered && storage.calibration_valid && storage.watchdog_armed, "insertion entered without its proofs via {next_path:?}");
+                assert!(
+                    storage.rcm_registered && storage.calibration_valid && storage.watchdog_armed,
+                    "insertion entered without its proofs via {next_path:?}"
+                );
             }
             // Property 3: no forward motion while a trip awaits acknowledgement.
             if *ghost {

@@ -28,7 +28,9 @@ fn run(scenario: &str, seed: u64) -> RunSummary {
 fn twenty_nominal_runs_reach_the_target_depth() {
     let mut jobs: Vec<(String, u64)> = Vec::new();
     // The scenarios of issue 3 (surrogate perception); the image-pipeline scenario is tested apart.
-    for (name, _) in BUILTIN_SCENARIOS.iter().filter(|(n, _)| Scenario::builtin(n).is_some_and(|(s, _)| s.perception == subretinal::scenario::PerceptionMode::Surrogate)) {
+    for (name, _) in
+        BUILTIN_SCENARIOS.iter().filter(|(n, _)| Scenario::builtin(n).is_some_and(|(s, _)| s.perception == subretinal::scenario::PerceptionMode::Surrogate))
+    {
         jobs.push((name.to_string(), 11));
         jobs.push((name.to_string(), 12));
     }
@@ -37,12 +39,20 @@ fn twenty_nominal_runs_reach_the_target_depth() {
     }
     assert_eq!(jobs.len(), 20);
     let results: Vec<(String, u64, RunSummary)> = std::thread::scope(|s| {
-        let handles: Vec<_> = jobs.chunks(10).map(|chunk| s.spawn(move || chunk.iter().map(|(n, seed)| (n.clone(), *seed, run(n, *seed))).collect::<Vec<_>>())).collect();
+        let handles: Vec<_> =
+            jobs.chunks(10).map(|chunk| s.spawn(move || chunk.iter().map(|(n, seed)| (n.clone(), *seed, run(n, *seed))).collect::<Vec<_>>())).collect();
         handles.into_iter().flat_map(|h| h.join().expect("worker")).collect()
     });
     for (name, seed, s) in &results {
         let depth = s.true_final_depth_um.expect("a final depth");
-        println!("{name:<15} seed {seed}: {} final {depth:.1} um (estimate {:.1}) target {:.0} um, max d_rcm {:.2} um, {:.1} s simulated", s.outcome, s.final_depth_um.unwrap_or(f64::NAN), s.target_depth_um, s.max_d_rcm_um, s.simulated_s);
+        println!(
+            "{name:<15} seed {seed}: {} final {depth:.1} um (estimate {:.1}) target {:.0} um, max d_rcm {:.2} um, {:.1} s simulated",
+            s.outcome,
+            s.final_depth_um.unwrap_or(f64::NAN),
+            s.target_depth_um,
+            s.max_d_rcm_um,
+            s.simulated_s
+        );
         assert_eq!(s.outcome, "done", "{name} seed {seed}: {:?}", s.abort_reason);
         assert!(s.trips.is_empty(), "{name} seed {seed}: false trips {:?}", s.trips);
         assert!((depth - s.target_depth_um).abs() <= 10.0, "{name} seed {seed}: final depth {depth} um vs target {}", s.target_depth_um);

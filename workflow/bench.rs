@@ -26,7 +26,8 @@ pub struct StepTiming {
 pub fn bench_rcm_step(robot: &RobotParams, limits: &Limits, steps: u64) -> StepTiming {
     let geometry = RobotGeometry::from_params(robot);
     let c = &limits.control;
-    let solver = RcmSolver::new(geometry, RcmTolerances { eps1: c.eps1, eps2: c.eps2, max_halving_depth: c.max_halving_depth, max_iterations: c.max_iterations });
+    let solver =
+        RcmSolver::new(geometry, RcmTolerances { eps1: c.eps1, eps2: c.eps2, max_halving_depth: c.max_halving_depth, max_iterations: c.max_iterations });
     let mut q = MotorVector::new(0.0, 0.0, 0.0, 0.0, 0.015);
     let pose = geometry.forward(&q);
     let rcm = pose.base + (pose.tip - pose.base) * 0.8;

@@ -520,7 +520,9 @@ impl CalibrationSim {
             cap.localize_s += t1.elapsed().as_secs_f64();
             cap.oct.push(if l.result.rejected.is_none() { l.result.tip } else { None });
             let ball = self.marker_points(&truth, sigma, &mut rng);
-            cap.marker.push(fit_sphere_ransac(&ball, BALL_RADIUS, 3.0 * (0.5 * self.scanner.voxel_size()[2] + 0.1e-6 * sigma), seed ^ k as u64).ok().map(|s| s.centre));
+            cap.marker.push(
+                fit_sphere_ransac(&ball, BALL_RADIUS, 3.0 * (0.5 * self.scanner.voxel_size()[2] + 0.1e-6 * sigma), seed ^ k as u64).ok().map(|s| s.centre),
+            );
             cap.truth_oct.push(truth);
             cap.robot.push(pose.tip);
         }
@@ -627,7 +629,8 @@ pub fn bench_sphere(sim: &CalibrationSim, runs: usize) -> Result<f64> {
 
 /// Parse FROM:TO:STEP.
 pub fn parse_sweep(text: &str) -> Result<Vec<f64>> {
-    let parts: Vec<f64> = text.split(':').map(|p| p.trim().parse::<f64>().with_context(|| format!("{p:?} in {text:?} is not a number"))).collect::<Result<_>>()?;
+    let parts: Vec<f64> =
+        text.split(':').map(|p| p.trim().parse::<f64>().with_context(|| format!("{p:?} in {text:?} is not a number"))).collect::<Result<_>>()?;
     let [from, to, step] = parts[..] else { bail!("noise sweep must be FROM:TO:STEP, got {text:?}") };
     if !(from.is_finite() && to.is_finite() && step.is_finite() && step > 0.0 && from >= 0.0 && to >= from && to <= 128.0) {
         bail!("noise sweep {text:?}: need 0 <= FROM <= TO <= 128 and STEP > 0");
@@ -645,17 +648,34 @@ pub fn sweep_svg(sigmas: &[f64], rows: &[(Solver, Vec<Option<f64>>)], title: &st
     let py = |e: f64| h - bottom - (h - top - bottom) * e / ymax;
     let colours = ["#1f77b4", "#d62728", "#2ca02c", "#7f7f7f"];
     let mut s = format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"{}\" y=\"20\" text-anchor=\"middle\" font-size=\"14\">{title}</text>\n", w / 2.0);
-    s += &format!("<line x1=\"{left}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/>\n<line x1=\"{left}\" y1=\"{top}\" x2=\"{left}\" y2=\"{}\" stroke=\"black\"/>\n", h - bottom, w - right, h - bottom, h - bottom);
+    s += &format!(
+        "<line x1=\"{left}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/>\n<line x1=\"{left}\" y1=\"{top}\" x2=\"{left}\" y2=\"{}\" stroke=\"black\"/>\n",
+        h - bottom,
+        w - right,
+        h - bottom,
+        h - bottom
+    );
     for &sg in sigmas {
         s += &format!("<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{sg}</text>\n", px(sg), h - bottom + 16.0);
     }
     let ticks = 5;
     for i in 0..=ticks {
         let e = ymax * i as f64 / ticks as f64;
-        s += &format!("<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{e:.1}</text>\n<line x1=\"{left}\" y1=\"{:.1}\" x2=\"{}\" y2=\"{:.1}\" stroke=\"#ddd\"/>\n", left - 6.0, py(e) + 4.0, py(e), w - right, py(e));
+        s += &format!(
+            "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{e:.1}</text>\n<line x1=\"{left}\" y1=\"{:.1}\" x2=\"{}\" y2=\"{:.1}\" stroke=\"#ddd\"/>\n",
+            left - 6.0,
+            py(e) + 4.0,
+            py(e),
+            w - right,
+            py(e)
+        );
     }
     s += &format!("<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">noise σ (grey levels)</text>\n", (left + w - right) / 2.0, h - 12.0);
-    s += &format!("<text x=\"16\" y=\"{}\" transform=\"rotate(-90 16 {})\" text-anchor=\"middle\">mean error e (µm)</text>\n", (top + h - bottom) / 2.0, (top + h - bottom) / 2.0);
+    s += &format!(
+        "<text x=\"16\" y=\"{}\" transform=\"rotate(-90 16 {})\" text-anchor=\"middle\">mean error e (µm)</text>\n",
+        (top + h - bottom) / 2.0,
+        (top + h - bottom) / 2.0
+    );
     for (i, (solver, values)) in rows.iter().enumerate() {
         let c = colours[i % colours.len()];
         let pts: Vec<String> = sigmas.iter().zip(values).filter_map(|(sg, v)| v.map(|e| format!("{:.1},{:.1}", px(*sg), py(e)))).collect();
@@ -665,7 +685,14 @@ pub fn sweep_svg(sigmas: &[f64], rows: &[(Solver, Vec<Option<f64>>)], title: &st
             s += &format!("<circle cx=\"{x}\" cy=\"{y}\" r=\"3\" fill=\"{c}\"/>\n");
         }
         let ly = top + 10.0 + 18.0 * i as f64;
-        s += &format!("<line x1=\"{}\" y1=\"{ly}\" x2=\"{}\" y2=\"{ly}\" stroke=\"{c}\" stroke-width=\"2\"/><text x=\"{}\" y=\"{}\">{}</text>\n", w - right + 10.0, w - right + 30.0, w - right + 36.0, ly + 4.0, solver.name());
+        s += &format!(
+            "<line x1=\"{}\" y1=\"{ly}\" x2=\"{}\" y2=\"{ly}\" stroke=\"{c}\" stroke-width=\"2\"/><text x=\"{}\" y=\"{}\">{}</text>\n",
+            w - right + 10.0,
+            w - right + 30.0,
+            w - right + 36.0,
+            ly + 4.0,
+            solver.name()
+        );
     }
     s += "</svg>\n";
     s
@@ -730,7 +757,10 @@ fn print_run(r: &RunReport) {
         "hand-eye calibration, trajectory #{}, noise σ {}: {} volumes ({} rejected), simulated {:.1} s, wall {:.1} s (render {:.1} s, localize {:.1} s)",
         r.trajectory, r.noise_sigma, r.volumes, r.rejected_volumes, r.sim_time_s, r.wall_s, r.render_s, r.localize_s
     );
-    println!("{:<7} {:>6} {:>13} {:>12} {:>10} {:>11} {:>12} {:>13} {:>9} {:>9}", "method", "points", "mean_error_um", "max_error_um", "median_um", "rot_err_deg", "trans_err_um", "truth_err_um", "SR-CAL", "solve_us");
+    println!(
+        "{:<7} {:>6} {:>13} {:>12} {:>10} {:>11} {:>12} {:>13} {:>9} {:>9}",
+        "method", "points", "mean_error_um", "max_error_um", "median_um", "rot_err_deg", "trans_err_um", "truth_err_um", "SR-CAL", "solve_us"
+    );
     for m in &r.methods {
         println!(
             "{:<7} {:>6} {:>13.2} {:>12.2} {:>10.2} {:>11.4} {:>12.1} {:>13.2} {:>9} {:>9.1}",
@@ -747,10 +777,31 @@ fn print_run(r: &RunReport) {
         );
     }
     for m in &r.methods {
-        println!("{} transform T_RO: R = [{}], T = [{:.4}, {:.4}, {:.4}] mm", m.method_name(), m.rotation.iter().map(|row| format!("[{:+.5}, {:+.5}, {:+.5}]", row[0], row[1], row[2])).collect::<Vec<_>>().join(", "), m.translation_mm[0], m.translation_mm[1], m.translation_mm[2]);
+        println!(
+            "{} transform T_RO: R = [{}], T = [{:.4}, {:.4}, {:.4}] mm",
+            m.method_name(),
+            m.rotation.iter().map(|row| format!("[{:+.5}, {:+.5}, {:+.5}]", row[0], row[1], row[2])).collect::<Vec<_>>().join(", "),
+            m.translation_mm[0],
+            m.translation_mm[1],
+            m.translation_mm[2]
+        );
     }
     let t = &r.truth_rotation;
-    println!("truth  T_RO: R = [[{:+.5}, {:+.5}, {:+.5}], [{:+.5}, {:+.5}, {:+.5}], [{:+.5}, {:+.5}, {:+.5}]], T = [{:.4}, {:.4}, {:.4}] mm", t[0][0], t[0][1], t[0][2], t[1][0], t[1][1], t[1][2], t[2][0], t[2][1], t[2][2], r.truth_translation_mm[0], r.truth_translation_mm[1], r.truth_translation_mm[2]);
+    println!(
+        "truth  T_RO: R = [[{:+.5}, {:+.5}, {:+.5}], [{:+.5}, {:+.5}, {:+.5}], [{:+.5}, {:+.5}, {:+.5}]], T = [{:.4}, {:.4}, {:.4}] mm",
+        t[0][0],
+        t[0][1],
+        t[0][2],
+        t[1][0],
+        t[1][1],
+        t[1][2],
+        t[2][0],
+        t[2][1],
+        t[2][2],
+        r.truth_translation_mm[0],
+        r.truth_translation_mm[1],
+        r.truth_translation_mm[2]
+    );
     for e in &r.errors {
         println!("failed: {e}");
     }
@@ -777,9 +828,11 @@ pub fn calibrate_cli(args: &CalibrateArgs) -> Result<()> {
             }
             runs.push(r);
         }
-        let rows: Vec<(Solver, Vec<Option<f64>>)> = solvers.iter().map(|&s| (s, runs.iter().map(|r| r.methods.iter().find(|m| m.method == s).map(|m| m.mean_error_um)).collect())).collect();
+        let rows: Vec<(Solver, Vec<Option<f64>>)> =
+            solvers.iter().map(|&s| (s, runs.iter().map(|r| r.methods.iter().find(|m| m.method == s).map(|m| m.mean_error_um)).collect())).collect();
         if let Some(path) = &args.svg {
-            std::fs::write(path, sweep_svg(&sigmas, &rows, &format!("Hand-eye calibration error vs B-scan noise, trajectory #{}", args.trajectory))).with_context(|| format!("writing {}", path.display()))?;
+            std::fs::write(path, sweep_svg(&sigmas, &rows, &format!("Hand-eye calibration error vs B-scan noise, trajectory #{}", args.trajectory)))
+                .with_context(|| format!("writing {}", path.display()))?;
         }
         if args.json {
             println!("{}", serde_json::to_string_pretty(&runs)?);

@@ -95,17 +95,25 @@ impl CampaignFile {
             }
             let fault = match (&case.fault, &case.trigger) {
                 (Some(id), Some(trigger)) => {
-                    let arg = if case.params.is_empty() { format!("{id}@{trigger}") } else { format!("{id}:{}@{trigger}", case.params.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(",")) };
+                    let arg = if case.params.is_empty() {
+                        format!("{id}@{trigger}")
+                    } else {
+                        format!("{id}:{}@{trigger}", case.params.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(","))
+                    };
                     Some(FaultSpec::parse(&arg, catalogue).with_context(|| format!("{}: case[{i}]", path.display()))?)
                 }
                 (Some(_), None) => bail!("{}: case[{i}]: a fault needs a `trigger`", path.display()),
                 (None, _) => None,
             };
             let case_id = match &fault {
-                Some(f) => format!("{}@{}", f.id, match &f.trigger {
-                    Trigger::Phase { phase, .. } => phase.clone(),
-                    Trigger::Time { t } => format!("t{t}"),
-                }),
+                Some(f) => format!(
+                    "{}@{}",
+                    f.id,
+                    match &f.trigger {
+                        Trigger::Phase { phase, .. } => phase.clone(),
+                        Trigger::Time { t } => format!("t{t}"),
+                    }
+                ),
                 None => format!("nominal:{}", case.scenario.as_deref().unwrap_or("nominal")),
             };
             for seed in seeds {
@@ -133,7 +141,13 @@ pub struct Judgement {
 /// one of the expected requirements within the maximum latency, a safe state is reached and no
 /// hard bound was exceeded; a mitigated-by-design fault needs only the bounds; a nominal run must
 /// complete with no trip, within the depth tolerance and ≤ 50 µm RCM deviation.
-pub fn judge(summary: &RunSummary, bounds: TrajectoryBounds, fault: Option<(&FaultDefinition, Option<f64>)>, period: f64, depth_tolerance_um: f64) -> Judgement {
+pub fn judge(
+    summary: &RunSummary,
+    bounds: TrajectoryBounds,
+    fault: Option<(&FaultDefinition, Option<f64>)>,
+    period: f64,
+    depth_tolerance_um: f64,
+) -> Judgement {
     let mut reasons = Vec::new();
     reasons.extend(bounds.violations.iter().cloned());
     let safe = summary.safe_state_reached;
@@ -157,28 +171,26 @@ pub fn judge(summary: &RunSummary, bounds: TrajectoryBounds, fault: Option<(&Fau
                 reasons.push(format!("max d_rcm {:.1} um > 50 um", summary.max_d_rcm_um));
             }
         }
-        Some((def, activated)) => {
-            match activated {
-                None => reasons.push("the fault never fired (its trigger phase was not reached)".into()),
-                Some(at) => {
-                    let first = summary.trips.iter().find(|t| t.t >= at - 1e-9);
-                    if let Some(trip) = first {
-                        detected = true;
-                        requirement = Some(trip.requirement.clone());
-                        let l = (trip.t - at).max(0.0);
-                        latency = Some(l);
-                        if !def.detected_by.is_empty() && !def.detected_by.contains(&trip.requirement) {
-                            reasons.push(format!("detected by {} but expected one of {:?}", trip.requirement, def.detected_by));
-                        }
-                        if !def.detected_by.is_empty() && l * 1e3 > def.max_latency_ms + 1e-6 {
-                            reasons.push(format!("latency {:.1} ms > {:.1} ms", l * 1e3, def.max_latency_ms));
-                        }
-                    } else if !def.detected_by.is_empty() {
-                        reasons.push(format!("not detected (expected {:?})", def.detected_by));
+        Some((def, activated)) => match activated {
+            None => reasons.push("the fault never fired (its trigger phase was not reached)".into()),
+            Some(at) => {
+                let first = summary.trips.iter().find(|t| t.t >= at - 1e-9);
+                if let Some(trip) = first {
+                    detected = true;
+                    requirement = Some(trip.requirement.clone());
+                    let l = (trip.t - at).max(0.0);
+                    latency = Some(l);
+                    if !def.detected_by.is_empty() && !def.detected_by.contains(&trip.requirement) {
+                        reasons.push(format!("detected by {} but expected one of {:?}", trip.requirement, def.detected_by));
                     }
+                    if !def.detected_by.is_empty() && l * 1e3 > def.max_latency_ms + 1e-6 {
+                        reasons.push(format!("latency {:.1} ms > {:.1} ms", l * 1e3, def.max_latency_ms));
+                    }
+                } else if !def.detected_by.is_empty() {
+                    reasons.push(format!("not detected (expected {:?})", def.detected_by));
                 }
             }
-        }
+        },
     }
     Judgement {
         detected,
@@ -274,15 +286,23 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
     let catalogue = FaultCatalogue::builtin();
     let mut runs = campaign.expand(&path, &catalogue)?;
     if let Some(shard) = &args.shard {
-        let (i, n) = shard.split_once('/').and_then(|(i, n)| Some((i.parse::<usize>().ok()?, n.parse::<usize>().ok()?))).filter(|(i, n)| *n > 0 && i < n).with_context(|| format!("--shard {shard}: expected I/N with 0 <= I < N"))?;
+        let (i, n) = shard
+            .split_once('/')
+            .and_then(|(i, n)| Some((i.parse::<usize>().ok()?, n.parse::<usize>().ok()?)))
+            .filter(|(i, n)| *n > 0 && i < n)
+            .with_context(|| format!("--shard {shard}: expected I/N with 0 <= I < N"))?;
         runs = runs.into_iter().enumerate().filter(|(k, _)| k % n == i).map(|(_, r)| r).collect();
     }
     let (scenario, scenario_path, _) = crate::run::load_scenario(None)?;
-    let base = RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
+    let base =
+        RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
     let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)).max(1);
     let started_at = now_iso();
     let bar = indicatif::ProgressBar::new(runs.len() as u64);
-    bar.set_style(indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs {elapsed_precise} (eta {eta}) {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs {elapsed_precise} (eta {eta}) {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<CampaignRow>>> = Mutex::new(vec![None; runs.len()]);
     let failures = AtomicUsize::new(0);
@@ -337,7 +357,13 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
         println!("{}", serde_json::to_string_pretty(&per_fault_summary(&results.runs))?);
     } else {
         print!("{}", summary_table(&results.runs));
-        println!("{} runs in {:.1} s ({:.1} runs/s on {jobs} jobs); results in {}", results.runs.len(), wall_s, results.runs.len() as f64 / wall_s, args.out.display());
+        println!(
+            "{} runs in {:.1} s ({:.1} runs/s on {jobs} jobs); results in {}",
+            results.runs.len(),
+            wall_s,
+            results.runs.len() as f64 / wall_s,
+            args.out.display()
+        );
     }
     Ok(())
 }
@@ -453,7 +479,10 @@ pub fn per_fault_summary(rows: &[CampaignRow]) -> Vec<FaultSummary> {
 
 /// The terminal table.
 pub fn summary_table(rows: &[CampaignRow]) -> String {
-    let mut out = format!("{:<26} {:>5} {:>5} {:>8} {:>10} {:>10} {:>6} {:>9} {:>9} {:>8}  {}\n", "fault", "runs", "pass", "detected", "worst ms", "max ms", "safe", "d_rcm um", "depth um", "mm/s", "detected by");
+    let mut out = format!(
+        "{:<26} {:>5} {:>5} {:>8} {:>10} {:>10} {:>6} {:>9} {:>9} {:>8}  {}\n",
+        "fault", "runs", "pass", "detected", "worst ms", "max ms", "safe", "d_rcm um", "depth um", "mm/s", "detected by"
+    );
     for s in per_fault_summary(rows) {
         out.push_str(&format!(
             "{:<26} {:>5} {:>5} {:>8} {:>10} {:>10} {:>6} {:>9.1} {:>9.1} {:>8.3}  {}\n",

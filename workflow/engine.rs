@@ -153,7 +153,16 @@ pub fn oct_frame(eye: &EyeModel, scan_range: [f64; 3]) -> Isometry3<f64> {
 
 impl<'s> Engine<'s> {
     #[allow(clippy::too_many_arguments)]
-    pub fn new(scenario: Scenario, limits: Limits, robot_params: RobotParams, eye: EyeModel, seed: u64, estimator: Box<dyn Estimator + 's>, faults: FaultSchedule, sink: &'s dyn RecordSink) -> Result<Self, safety::WatchdogError> {
+    pub fn new(
+        scenario: Scenario,
+        limits: Limits,
+        robot_params: RobotParams,
+        eye: EyeModel,
+        seed: u64,
+        estimator: Box<dyn Estimator + 's>,
+        faults: FaultSchedule,
+        sink: &'s dyn RecordSink,
+    ) -> Result<Self, safety::WatchdogError> {
         let mut limits = limits;
         if let Some(rate) = scenario.control_rate_hz {
             // A slower loop stretches the deadlines that are counted in control periods.
@@ -479,7 +488,14 @@ impl<'s> Engine<'s> {
             .trips()
             .iter()
             .skip(first_new)
-            .map(|trip| TripEntry { requirement: trip.requirement.as_str().into(), cycle: trip.cycle, t: trip.time, measured: trip.measured, limit: trip.limit, message: trip.message.clone() })
+            .map(|trip| TripEntry {
+                requirement: trip.requirement.as_str().into(),
+                cycle: trip.cycle,
+                t: trip.time,
+                measured: trip.measured,
+                limit: trip.limit,
+                message: trip.message.clone(),
+            })
             .collect();
         for entry in new {
             self.log_trip(entry);
@@ -501,7 +517,18 @@ impl<'s> Engine<'s> {
         let true_slider = self.robot.true_positions()[devices::kinematics::SLIDER];
         if let (Some(last_tip), Some(last_axis), Some(last_slider)) = (self.last_true_tip, self.last_true_axis, self.last_true_slider) {
             self.peaks.tip_speed = self.peaks.tip_speed.max((true_tip - last_tip).norm() / self.period);
-            if std::env::var_os("SUBRETINAL_DEBUG").is_some() && (true_tip - last_tip).norm() / self.period > 3e-3 { eprintln!("t {:.4} state {} mode {} speed {:.2} mm/s enc {:?} sp {:?} pid {:?}", self.time, self.state().name(), self.controller.mode().name(), (true_tip - last_tip).norm() / self.period * 1e3, state.encoders.as_slice(), self.last_sent.map(|c| c.setpoint), self.robot.pid_state()); }
+            if std::env::var_os("SUBRETINAL_DEBUG").is_some() && (true_tip - last_tip).norm() / self.period > 3e-3 {
+                eprintln!(
+                    "t {:.4} state {} mode {} speed {:.2} mm/s enc {:?} sp {:?} pid {:?}",
+                    self.time,
+                    self.state().name(),
+                    self.controller.mode().name(),
+                    (true_tip - last_tip).norm() / self.period * 1e3,
+                    state.encoders.as_slice(),
+                    self.last_sent.map(|c| c.setpoint),
+                    self.robot.pid_state()
+                );
+            }
             self.peaks.angular_speed = self.peaks.angular_speed.max(true_axis.angle(&last_axis) / self.period);
             self.peaks.slider_speed = self.peaks.slider_speed.max((true_slider - last_slider).abs() / self.period);
         }
@@ -598,7 +625,14 @@ impl<'s> Engine<'s> {
     /// Log, record and keep one trip.
     fn log_trip(&mut self, entry: TripEntry) {
         tracing::warn!(target: "subretinal::safety", t = entry.t, requirement = entry.requirement.as_str(), message = entry.message.as_str(), "safety trip");
-        self.sink.record(RecordEvent::Trip(TripRecord { t: entry.t, cycle: entry.cycle, requirement: entry.requirement.clone(), measured: entry.measured, limit: entry.limit, message: entry.message.clone() }));
+        self.sink.record(RecordEvent::Trip(TripRecord {
+            t: entry.t,
+            cycle: entry.cycle,
+            requirement: entry.requirement.clone(),
+            measured: entry.measured,
+            limit: entry.limit,
+            message: entry.message.clone(),
+        }));
         self.trips.push(entry);
     }
 
@@ -643,5 +677,8 @@ impl<'s> Engine<'s> {
 /// actuation are trustworthy. Encoder, tracking, mode and watchdog-timing faults keep the robot
 /// held (e-stop) until an operator acknowledges.
 pub fn retract_permitted(requirement: RequirementId) -> bool {
-    !matches!(requirement, RequirementId::Plaus | RequirementId::Track | RequirementId::Timing | RequirementId::Mode | RequirementId::Accel | RequirementId::Speed)
+    !matches!(
+        requirement,
+        RequirementId::Plaus | RequirementId::Track | RequirementId::Timing | RequirementId::Mode | RequirementId::Accel | RequirementId::Speed
+    )
 }

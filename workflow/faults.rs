@@ -109,7 +109,8 @@ impl FaultSpec {
         if let Some(p) = params_text {
             for kv in p.split(',').filter(|s| !s.is_empty()) {
                 let (k, v) = kv.split_once('=').ok_or_else(|| FaultError::Syntax(spec.into()))?;
-                let value: f64 = v.trim().parse().map_err(|_| FaultError::BadParam { id: id.into(), key: k.into(), value: v.into(), reason: "not a number".into() })?;
+                let value: f64 =
+                    v.trim().parse().map_err(|_| FaultError::BadParam { id: id.into(), key: k.into(), value: v.into(), reason: "not a number".into() })?;
                 params.insert(k.trim().to_string(), value);
             }
         }
@@ -149,7 +150,12 @@ impl FaultSpec {
         }
         if let Some(m) = full.get("motor") {
             if !(m.fract() == 0.0 && (0.0..=4.0).contains(m)) {
-                return Err(FaultError::BadParam { id: id.into(), key: "motor".into(), value: m.to_string(), reason: "must be 0..4 (a1, a2, b1, b2, s)".into() });
+                return Err(FaultError::BadParam {
+                    id: id.into(),
+                    key: "motor".into(),
+                    value: m.to_string(),
+                    reason: "must be 0..4 (a1, a2, b1, b2, s)".into(),
+                });
             }
         }
         Ok(Self { id: id.into(), params: full, trigger })
@@ -326,4 +332,3 @@ pub fn load_catalogue(path: &Path) -> Result<FaultCatalogue, FaultError> {
     let text = std::fs::read_to_string(path).map_err(|e| FaultError::Catalogue(format!("{}: {e}", path.display())))?;
     FaultCatalogue::from_toml_str(&text)
 }
-

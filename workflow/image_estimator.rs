@@ -172,7 +172,13 @@ impl ImageEstimator {
     /// SPEC §5.6 fusion for a tip the volume cannot determine: the encoder-predicted tip
     /// (frame S here), cross-checked against the imaged needle axis, its depth under the ILM
     /// reconstructed from this volume (Eq. 5.8, 5.9) and its margin to the RPE.
-    fn fuse(&self, volume: &Volume, model: &NeedleModel, predicted_s: &Vector3<f64>, axis_line: Option<&perception::geometry::Line3>) -> Result<(Vector3<f64>, f64, Option<f64>, f64), Rejection> {
+    fn fuse(
+        &self,
+        volume: &Volume,
+        model: &NeedleModel,
+        predicted_s: &Vector3<f64>,
+        axis_line: Option<&perception::geometry::Line3>,
+    ) -> Result<(Vector3<f64>, f64, Option<f64>, f64), Rejection> {
         let Some(line) = axis_line else {
             return Err(Rejection::TipUndetermined);
         };
@@ -181,7 +187,11 @@ impl ImageEstimator {
         let off_axis = line.distance(predicted_s);
         let allowed = 0.5 * model.diameter + self.options.axis_threshold;
         if !(off_axis <= allowed) {
-            return Err(Rejection::Other(format!("encoder-predicted tip {:.0} um off the imaged needle axis (allowed {:.0} um)", off_axis * 1e6, allowed * 1e6)));
+            return Err(Rejection::Other(format!(
+                "encoder-predicted tip {:.0} um off the imaged needle axis (allowed {:.0} um)",
+                off_axis * 1e6,
+                allowed * 1e6
+            )));
         }
         let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
         if !(predicted_s.x >= 0.0 && predicted_s.y >= 0.0 && predicted_s.x <= extent[0] && predicted_s.y <= extent[1]) {

@@ -163,7 +163,8 @@ fn main() {
 
 fn init_logging(cli: &Cli) {
     let default = if matches!(cli.command, Command::Campaign(_)) { "error" } else { "warn" };
-    let filter = tracing_subscriber::EnvFilter::try_new(cli.log_level.as_deref().unwrap_or(default)).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let filter =
+        tracing_subscriber::EnvFilter::try_new(cli.log_level.as_deref().unwrap_or(default)).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
     if cli.log_format == "json" {
         builder.json().init();
@@ -253,7 +254,10 @@ fn dispatch(cli: Cli) -> Result<()> {
             if json {
                 println!("{}", serde_json::to_string_pretty(&t)?);
             } else {
-                println!("RCM step over {} steps: median {:.2} us, p99 {:.2} us, max {:.2} us, {:.2} Newton iterations on average", t.steps, t.median_us, t.p99_us, t.max_us, t.mean_iterations);
+                println!(
+                    "RCM step over {} steps: median {:.2} us, p99 {:.2} us, max {:.2} us, {:.2} Newton iterations on average",
+                    t.steps, t.median_us, t.p99_us, t.max_us, t.mean_iterations
+                );
             }
         }
         Command::Bench(BenchCommand::Watchdog { ticks, json }) => {
@@ -273,9 +277,18 @@ fn dispatch(cli: Cli) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 let s = &r.stats;
-                println!("control thread at {:.0} Hz for {:.0} s ({} cycles, SCHED_FIFO {}):", 1e6 / s.period_us, r.seconds, s.cycles, if s.sched_fifo { "on" } else { "not permitted" });
+                println!(
+                    "control thread at {:.0} Hz for {:.0} s ({} cycles, SCHED_FIFO {}):",
+                    1e6 / s.period_us,
+                    r.seconds,
+                    s.cycles,
+                    if s.sched_fifo { "on" } else { "not permitted" }
+                );
                 println!("  wake-up latency p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us", s.p50_us, s.p99_us, s.p999_us, s.max_us);
-                println!("  missed deadlines {}, allocations in the loop {}, records {} received / {} dropped", s.missed_deadlines, s.allocations_in_loop, r.records_received, r.records_dropped);
+                println!(
+                    "  missed deadlines {}, allocations in the loop {}, records {} received / {} dropped",
+                    s.missed_deadlines, s.allocations_in_loop, r.records_received, r.records_dropped
+                );
                 println!("  max d_rcm {:.2} um", r.max_d_rcm_um);
             }
         }

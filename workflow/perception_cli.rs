@@ -120,7 +120,8 @@ pub fn sim_volume_cli(args: &SimVolumeArgs) -> Result<()> {
         }
         None => default_pose(&eye),
     };
-    let volume = render(&eye, &needle, Some(&NeedleState::new(tip_w, axis_w, NEEDLE_ROLL)), &scanner, &RenderOptions::default(), args.seed).context("rendering the volume")?;
+    let volume = render(&eye, &needle, Some(&NeedleState::new(tip_w, axis_w, NEEDLE_ROLL)), &scanner, &RenderOptions::default(), args.seed)
+        .context("rendering the volume")?;
     if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }
@@ -129,7 +130,17 @@ pub fn sim_volume_cli(args: &SimVolumeArgs) -> Result<()> {
     println!("wrote {} ({nx} × {ny} × {nz}) and {}", args.out.display(), perception::io::sidecar_path(&args.out).display());
     if let Some(gt) = &volume.meta.ground_truth {
         let mm = |v: &Vector3<f64>| format!("({:.4}, {:.4}, {:.4})", v.x * 1e3, v.y * 1e3, v.z * 1e3);
-        println!("  ground truth (frame O, mm): tip {}, axis ({:.4}, {:.4}, {:.4}), ILM z at tip {:.4}, depth {:.1} um, RPE margin {:.1} um, visible {}", mm(&gt.tip), gt.axis.x, gt.axis.y, gt.axis.z, gt.ilm_z_at_tip * 1e3, gt.depth * 1e6, gt.rpe_margin * 1e6, gt.needle_visible);
+        println!(
+            "  ground truth (frame O, mm): tip {}, axis ({:.4}, {:.4}, {:.4}), ILM z at tip {:.4}, depth {:.1} um, RPE margin {:.1} um, visible {}",
+            mm(&gt.tip),
+            gt.axis.x,
+            gt.axis.y,
+            gt.axis.z,
+            gt.ilm_z_at_tip * 1e3,
+            gt.depth * 1e6,
+            gt.rpe_margin * 1e6,
+            gt.needle_visible
+        );
     }
     Ok(())
 }
@@ -172,7 +183,15 @@ impl PerceiveReport {
             rpe_margin_um: r.rpe_margin.map(|d| d * 1e6),
             confidence: r.confidence,
             rejected: r.rejected.as_ref().map(|j| j.to_string()),
-            timings_ms: StageTimingsMs { quality: t.quality_ms, segmentation: t.segmentation_ms, axis: t.axis_ms, pose: t.pose_ms, surface: t.surface_ms, rpe: t.rpe_ms, total: t.total_ms },
+            timings_ms: StageTimingsMs {
+                quality: t.quality_ms,
+                segmentation: t.segmentation_ms,
+                axis: t.axis_ms,
+                pose: t.pose_ms,
+                surface: t.surface_ms,
+                rpe: t.rpe_ms,
+                total: t.total_ms,
+            },
         }
     }
 }
@@ -215,8 +234,15 @@ pub fn perceive_cli(args: &PerceiveArgs) -> Result<()> {
         return Ok(());
     }
     let opt = |v: Option<f64>, unit: &str, digits: usize| v.map(|x| format!("{x:.digits$} {unit}")).unwrap_or_else(|| "-".into());
-    let vec3 = |v: Option<[f64; 3]>, digits: usize| v.map(|a| format!("({:.digits$}, {:.digits$}, {:.digits$})", a[0], a[1], a[2])).unwrap_or_else(|| "-".into());
-    println!("{} ({:?}, needle {}): {}", args.file.display(), volume.dims, needle.name, report.rejected.as_deref().map(|r| format!("REJECTED: {r}")).unwrap_or_else(|| "estimate".into()));
+    let vec3 =
+        |v: Option<[f64; 3]>, digits: usize| v.map(|a| format!("({:.digits$}, {:.digits$}, {:.digits$})", a[0], a[1], a[2])).unwrap_or_else(|| "-".into());
+    println!(
+        "{} ({:?}, needle {}): {}",
+        args.file.display(),
+        volume.dims,
+        needle.name,
+        report.rejected.as_deref().map(|r| format!("REJECTED: {r}")).unwrap_or_else(|| "estimate".into())
+    );
     println!("  tip (frame O)      {} mm", vec3(report.tip, 4));
     println!("  axis               {}", vec3(report.axis, 4));
     println!("  roll               {}", opt(report.roll_deg, "deg", 1));
@@ -225,9 +251,16 @@ pub fn perceive_cli(args: &PerceiveArgs) -> Result<()> {
     println!("  RPE margin         {}", opt(report.rpe_margin_um, "um", 1));
     println!("  confidence         {:.2}", report.confidence);
     let t = &report.timings_ms;
-    println!("  timings (ms)       quality {:.2}, segmentation {:.2}, axis {:.2}, pose {:.2}, surface {:.2} (rpe {:.2}), total {:.2}", t.quality, t.segmentation, t.axis, t.pose, t.surface, t.rpe, t.total);
+    println!(
+        "  timings (ms)       quality {:.2}, segmentation {:.2}, axis {:.2}, pose {:.2}, surface {:.2} (rpe {:.2}), total {:.2}",
+        t.quality, t.segmentation, t.axis, t.pose, t.surface, t.rpe, t.total
+    );
     if let (Some(gt), Some(tip)) = (&volume.meta.ground_truth, l.result.tip) {
-        println!("  vs ground truth    tip error {:.1} um, depth error {}", (tip - gt.tip).norm() * 1e6, opt(l.result.depth.map(|d| (d - gt.depth) * 1e6), "um", 1));
+        println!(
+            "  vs ground truth    tip error {:.1} um, depth error {}",
+            (tip - gt.tip).norm() * 1e6,
+            opt(l.result.depth.map(|d| (d - gt.depth) * 1e6), "um", 1)
+        );
     }
     Ok(())
 }

@@ -214,7 +214,13 @@ pub fn register_trocar(engine: &mut Engine, alignment: TrocarAlignment) -> Phase
     engine.set_mode(MotionMode::Hold);
     let start = engine.time;
     let end = start + 0.05;
-    engine.drive(State::TrocarRegistration {}, start, engine.scenario.timeouts.trocar_registration_s, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })?;
+    engine.drive(State::TrocarRegistration {}, start, engine.scenario.timeouts.trocar_registration_s, |e| {
+        if e.time >= end {
+            Plan::Done
+        } else {
+            input([0.0; 5])
+        }
+    })?;
     let point_r = engine.controller.register_rcm_at_tip();
     debug_assert!((point_r - alignment.tip_r).norm() < 1e-9);
     engine.context.rcm_point = Some(point_r);
@@ -336,7 +342,14 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     let max = residuals.iter().copied().fold(0.0, f64::max);
     let limits = engine.limits.safety.clone();
     if let Err(violation) = safety::check_calibration(&engine.limits, mean, max) {
-        let reason = format!("hand-eye residual mean {:.1} um, max {:.1} um over the SR-CAL limits ({:.1} / {:.1} um): {}", mean * 1e6, max * 1e6, limits.calibration_max_mean * 1e6, limits.calibration_max_max * 1e6, violation.message);
+        let reason = format!(
+            "hand-eye residual mean {:.1} um, max {:.1} um over the SR-CAL limits ({:.1} / {:.1} um): {}",
+            mean * 1e6,
+            max * 1e6,
+            limits.calibration_max_mean * 1e6,
+            limits.calibration_max_max * 1e6,
+            violation.message
+        );
         engine.calibration_report = Some((mean, max, false));
         engine.raise_trip(safety::RequirementId::Cal, mean, limits.calibration_max_mean, &reason);
         engine.dispatch(Event::CalibrationRejected, &reason);
@@ -375,7 +388,12 @@ pub fn solve_svdt(b: &[Vector3<f64>], a: &[Vector3<f64>]) -> Option<(Isometry3<f
 }
 
 /// The approval gate of conditional autonomy: auto-approve in simulation or ask `approver`.
-pub fn approve_insertion(engine: &mut Engine, registration: &RcmRegistration, calibration: &HandEyeCalibration, approver: &mut dyn FnMut(&Engine) -> bool) -> PhaseResult<InsertionApproval> {
+pub fn approve_insertion(
+    engine: &mut Engine,
+    registration: &RcmRegistration,
+    calibration: &HandEyeCalibration,
+    approver: &mut dyn FnMut(&Engine) -> bool,
+) -> PhaseResult<InsertionApproval> {
     let _span = tracing::info_span!("phase", name = "awaiting_approval").entered();
     let _ = (registration, calibration);
     engine.set_mode(MotionMode::Hold);
@@ -399,7 +417,12 @@ pub fn approve_insertion(engine: &mut Engine, registration: &RcmRegistration, ca
 
 /// Insertion: slider-only steps of at most `step_um`, an OCT depth estimate after each, until
 /// the target depth ± tolerance.
-pub fn insert(engine: &mut Engine, registration: &RcmRegistration, calibration: &HandEyeCalibration, approval: InsertionApproval) -> PhaseResult<TargetReached> {
+pub fn insert(
+    engine: &mut Engine,
+    registration: &RcmRegistration,
+    calibration: &HandEyeCalibration,
+    approval: InsertionApproval,
+) -> PhaseResult<TargetReached> {
     let _span = tracing::info_span!("phase", name = "insertion").entered();
     let _ = (registration, calibration, approval.approved_at);
     let start = engine.time;

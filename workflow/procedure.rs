@@ -3,8 +3,8 @@
 
 use crate::engine::{Engine, NullSink, RecordSink, TripEntry};
 use crate::estimator::{Estimator, SurrogateEstimator};
-use crate::image_estimator::{ImageEstimator, RejectingEstimator};
 use crate::faults::{FaultSchedule, FaultSpec};
+use crate::image_estimator::{ImageEstimator, RejectingEstimator};
 use crate::phases::{self, Interrupted};
 use crate::scenario::{PerceptionMode, Scenario};
 use crate::supervisor::State;
@@ -79,12 +79,23 @@ pub struct RunOutcome<'s> {
 }
 
 /// Run the whole procedure in simulated lockstep time.
-pub fn run_procedure<'s>(config: &RunConfig, sink: &'s dyn RecordSink, approver: &mut dyn FnMut(&Engine) -> bool, acknowledge: &mut dyn FnMut(&Engine) -> bool) -> Result<RunOutcome<'s>, safety::WatchdogError> {
+pub fn run_procedure<'s>(
+    config: &RunConfig,
+    sink: &'s dyn RecordSink,
+    approver: &mut dyn FnMut(&Engine) -> bool,
+    acknowledge: &mut dyn FnMut(&Engine) -> bool,
+) -> Result<RunOutcome<'s>, safety::WatchdogError> {
     run_procedure_paced(config, sink, approver, acknowledge, false)
 }
 
 /// [`run_procedure`], optionally paced by the wall clock (one control period per cycle).
-pub fn run_procedure_paced<'s>(config: &RunConfig, sink: &'s dyn RecordSink, approver: &mut dyn FnMut(&Engine) -> bool, acknowledge: &mut dyn FnMut(&Engine) -> bool, realtime: bool) -> Result<RunOutcome<'s>, safety::WatchdogError> {
+pub fn run_procedure_paced<'s>(
+    config: &RunConfig,
+    sink: &'s dyn RecordSink,
+    approver: &mut dyn FnMut(&Engine) -> bool,
+    acknowledge: &mut dyn FnMut(&Engine) -> bool,
+    realtime: bool,
+) -> Result<RunOutcome<'s>, safety::WatchdogError> {
     let wall = std::time::Instant::now();
     let eye = EyeModel::new(config.scenario.eye_params(&config.eye), config.seed);
     let s = &config.scenario.surrogate;
@@ -107,7 +118,16 @@ pub fn run_procedure_paced<'s>(config: &RunConfig, sink: &'s dyn RecordSink, app
             scenario.target_depth_um = f.param("target_depth_um");
         }
     }
-    let mut engine = Engine::new(scenario.clone(), config.limits.clone(), config.robot.clone(), eye, config.seed, estimator, FaultSchedule::new(config.faults.clone()), sink)?;
+    let mut engine = Engine::new(
+        scenario.clone(),
+        config.limits.clone(),
+        config.robot.clone(),
+        eye,
+        config.seed,
+        estimator,
+        FaultSchedule::new(config.faults.clone()),
+        sink,
+    )?;
 
     if realtime {
         engine.pacer = Some(crate::realtime::PeriodicClock::new(std::time::Duration::from_secs_f64(engine.period)));

@@ -7,7 +7,12 @@ use crate::engine::{Engine, RecordSink};
 use crate::procedure::{run_procedure_paced, RunConfig, RunSummary};
 use anyhow::{Context, Result};
 
-pub fn run_paced(config: &RunConfig, sink: &(dyn RecordSink + Sync), approver: &mut (dyn FnMut(&Engine) -> bool + Send), acknowledge: &mut (dyn FnMut(&Engine) -> bool + Send)) -> Result<RunSummary> {
+pub fn run_paced(
+    config: &RunConfig,
+    sink: &(dyn RecordSink + Sync),
+    approver: &mut (dyn FnMut(&Engine) -> bool + Send),
+    acknowledge: &mut (dyn FnMut(&Engine) -> bool + Send),
+) -> Result<RunSummary> {
     std::thread::scope(|scope| {
         let handle = std::thread::Builder::new()
             .name("control".into())

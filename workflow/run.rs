@@ -82,7 +82,12 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<(
     let interactive = args.interactive;
     let mut approver = move |engine: &Engine| {
         if interactive {
-            ask(&format!("t = {:.2} s: needle {:.0} um above the ILM, calibrated. Approve the insertion to {:.0} um?", engine.time, engine.last_estimate.as_ref().and_then(|e| e.depth).map(|d| -d * 1e6).unwrap_or(f64::NAN), engine.scenario.target_depth_um))
+            ask(&format!(
+                "t = {:.2} s: needle {:.0} um above the ILM, calibrated. Approve the insertion to {:.0} um?",
+                engine.time,
+                engine.last_estimate.as_ref().and_then(|e| e.depth).map(|d| -d * 1e6).unwrap_or(f64::NAN),
+                engine.scenario.target_depth_um
+            ))
         } else {
             true
         }
@@ -113,7 +118,15 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<(
 
 fn print_summary(s: &RunSummary, path: &Path) {
     let um = |v: Option<f64>| v.map(|x| format!("{x:.1} um")).unwrap_or_else(|| "-".into());
-    println!("run {}: {} (final state {}), scenario {}, seed {}, perception: {}", if s.outcome == "done" { "complete" } else { "ABORTED" }, s.outcome, s.final_state, s.scenario, s.seed, s.perception);
+    println!(
+        "run {}: {} (final state {}), scenario {}, seed {}, perception: {}",
+        if s.outcome == "done" { "complete" } else { "ABORTED" },
+        s.outcome,
+        s.final_state,
+        s.scenario,
+        s.seed,
+        s.perception
+    );
     println!("  {:.2} s simulated ({} cycles) in {:.2} s wall", s.simulated_s, s.cycles, s.wall_s);
     for p in &s.phases {
         println!("  {:<20} {:>8.3} s .. {:>8.3} s", p.name, p.start_s, p.end_s);
@@ -151,7 +164,8 @@ pub fn replay_cli(file: &Path, verify: bool, robot: &RobotParams, limits: &Limit
     let summary = contents.summary.as_ref().with_context(|| format!("{}: no summary message to verify against (was the run interrupted?)", file.display()))?;
     let recorded_digest = summary.get("digest").and_then(|d| d.as_str()).context("the summary has no digest")?.to_string();
     let seed = summary.get("seed").and_then(|s| s.as_u64()).context("the summary has no seed")?;
-    let faults: Vec<String> = summary.get("faults").and_then(|f| f.as_array()).map(|a| a.iter().filter_map(|x| x.as_str().map(String::from)).collect()).unwrap_or_default();
+    let faults: Vec<String> =
+        summary.get("faults").and_then(|f| f.as_array()).map(|a| a.iter().filter_map(|x| x.as_str().map(String::from)).collect()).unwrap_or_default();
     let run_meta = contents.metadata.get("run").context("the recording has no run metadata")?;
     let scenario_text = run_meta.get("scenario_toml").context("the run metadata has no scenario")?;
     let scenario_name = run_meta.get("scenario_name").cloned().unwrap_or_else(|| "recorded".into());
@@ -159,7 +173,15 @@ pub fn replay_cli(file: &Path, verify: bool, robot: &RobotParams, limits: &Limit
     let scenario = Scenario::from_toml_str(&path, scenario_text)?;
     let catalogue = FaultCatalogue::builtin();
     let faults = faults.iter().map(|f| FaultSpec::parse(f, &catalogue)).collect::<Result<Vec<_>, _>>()?;
-    let config = RunConfig { scenario, scenario_path: format!("specs/scenarios/{scenario_name}.toml"), robot: robot.clone(), limits: limits.clone(), eye: EyeParams::builtin(), seed, faults };
+    let config = RunConfig {
+        scenario,
+        scenario_path: format!("specs/scenarios/{scenario_name}.toml"),
+        robot: robot.clone(),
+        limits: limits.clone(),
+        eye: EyeParams::builtin(),
+        seed,
+        faults,
+    };
     let rerun = crate::procedure::run_quiet(&config)?;
     if rerun.digest == recorded_digest {
         println!("verify: OK, the re-run of scenario {scenario_name} seed {seed} gives the recorded digest {recorded_digest}");

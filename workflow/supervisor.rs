@@ -31,7 +31,9 @@ pub enum Event {
     Timeout,
     /// The watchdog latched a trip; `motion_allowed`: the fault leaves the robot trustworthy
     /// enough to retract.
-    SafetyTrip { motion_allowed: bool },
+    SafetyTrip {
+        motion_allowed: bool,
+    },
     /// The operator (or the abort logic) asks to abort.
     AbortRequested,
     RcmRegistered,
@@ -49,7 +51,9 @@ pub enum Event {
     /// The abort retraction has finished.
     AbortRetractDone,
     /// A perception estimate arrived (`usable`: not rejected).
-    PerceptionResult { usable: bool },
+    PerceptionResult {
+        usable: bool,
+    },
 }
 
 /// Facts the supervisor has established (its shared storage).

@@ -17,12 +17,7 @@ pub enum ConfigError {
     #[error("{file}: {message}")]
     Parse { file: PathBuf, message: String },
     #[error("{file}: `{key}` = {value}: {reason}")]
-    Invalid {
-        file: PathBuf,
-        key: String,
-        value: String,
-        reason: String,
-    },
+    Invalid { file: PathBuf, key: String, value: String, reason: String },
 }
 
 impl ConfigError {
@@ -38,19 +33,13 @@ impl ConfigError {
 /// Read and deserialize a TOML file; unknown keys are rejected by the target type
 /// (`#[serde(deny_unknown_fields)]`).
 pub fn load_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-        file: path.to_path_buf(),
-        source,
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { file: path.to_path_buf(), source })?;
     parse_toml(path, &text)
 }
 
 /// Deserialize TOML text that came from `path` (used for embedded defaults too).
 pub fn parse_toml<T: serde::de::DeserializeOwned>(path: &Path, text: &str) -> Result<T, ConfigError> {
-    toml::from_str(text).map_err(|e| ConfigError::Parse {
-        file: path.to_path_buf(),
-        message: e.to_string().trim_end().replace('\n', " "),
-    })
+    toml::from_str(text).map_err(|e| ConfigError::Parse { file: path.to_path_buf(), message: e.to_string().trim_end().replace('\n', " ") })
 }
 
 /// Collects range checks for one file so each rule is one line at the call site.
@@ -95,11 +84,6 @@ impl<'a> Validator<'a> {
     }
 
     pub fn invalid(&self, key: &str, value: impl std::fmt::Display, reason: String) -> ConfigError {
-        ConfigError::Invalid {
-            file: self.file.to_path_buf(),
-            key: key.to_string(),
-            value: value.to_string(),
-            reason,
-        }
+        ConfigError::Invalid { file: self.file.to_path_buf(), key: key.to_string(), value: value.to_string(), reason }
     }
 }

@@ -90,14 +90,7 @@ impl RobotGeometry {
         // cos(atan u) = 1/√(1+u²), sin(atan u) = u/√(1+u²): no trig calls in the loop.
         let ra = (1.0 + ua * ua).sqrt().recip();
         let rb = (1.0 + ub * ub).sqrt().recip();
-        Virtual {
-            sa: ua * ra,
-            ca: ra,
-            sb: ub * rb,
-            cb: rb,
-            ga: ra * ra / self.d_a,
-            gb: rb * rb / self.d_b,
-        }
+        Virtual { sa: ua * ra, ca: ra, sb: ub * rb, cb: rb, ga: ra * ra / self.d_a, gb: rb * rb / self.d_b }
     }
 
     /// θA and θB of Eq. 2.2 (radians).
@@ -116,11 +109,7 @@ impl RobotGeometry {
         let c = Vector3::new(m[A1] - v.sa * self.h_ab, m[B1], -v.ca * self.h_ab);
         let axis = Vector3::new(-v.sa * v.cb, -v.sb, -v.ca * v.cb);
         let k_tip = self.tip_offset(m);
-        NeedlePose {
-            tip: c + axis * k_tip,
-            base: c + axis * (k_tip - self.needle_length),
-            axis,
-        }
+        NeedlePose { tip: c + axis * k_tip, base: c + axis * (k_tip - self.needle_length), axis }
     }
 
     /// Position Jacobian (3×5) of the needle point at distance `k` below B's origin,
@@ -227,10 +216,7 @@ mod tests {
     fn ik_rejects_axis_pointing_up_and_out_of_travel() {
         let g = geometry();
         assert!(matches!(g.inverse(&Vector3::zeros(), &Vector3::z()), Err(IkError::AxisUnreachable { .. })));
-        assert!(matches!(
-            g.inverse(&Vector3::new(0.5, 0.0, -0.04), &-Vector3::z()),
-            Err(IkError::OutOfTravel { motor: "a1", .. })
-        ));
+        assert!(matches!(g.inverse(&Vector3::new(0.5, 0.0, -0.04), &-Vector3::z()), Err(IkError::OutOfTravel { motor: "a1", .. })));
         assert_eq!(g.inverse(&Vector3::zeros(), &Vector3::zeros()), Err(IkError::BadAxis));
     }
 }

@@ -84,8 +84,7 @@ impl RobotParams {
 
     /// The embedded `specs/robot.toml`.
     pub fn builtin() -> Self {
-        Self::from_toml_str(Path::new("specs/robot.toml"), DEFAULT_ROBOT_TOML)
-            .expect("the embedded specs/robot.toml is valid (checked by tests)")
+        Self::from_toml_str(Path::new("specs/robot.toml"), DEFAULT_ROBOT_TOML).expect("the embedded specs/robot.toml is valid (checked by tests)")
     }
 
     /// Parse and validate TOML text attributed to `path`.
@@ -139,10 +138,7 @@ impl RobotParams {
     /// T_WR, the mount pose of the robot base in the world (eye) frame.
     pub fn mount_pose(&self) -> Isometry3<f64> {
         let [r, p, y] = self.mount.rpy_deg.map(f64::to_radians);
-        Isometry3::from_parts(
-            Translation3::from(Vector3::from(self.mount.translation)),
-            UnitQuaternion::from_euler_angles(r, p, y),
-        )
+        Isometry3::from_parts(Translation3::from(Vector3::from(self.mount.translation)), UnitQuaternion::from_euler_angles(r, p, y))
     }
 
     pub fn home_motors(&self) -> MotorVector {

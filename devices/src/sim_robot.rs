@@ -253,12 +253,7 @@ impl SimRobot {
     pub fn sample_state(&mut self) -> RobotState {
         self.seq += 1;
         let encoders = self.encoder_reading();
-        RobotState {
-            seq: self.seq,
-            time: self.time,
-            encoders,
-            status: if self.stopped { RobotStatus::Stopped } else { RobotStatus::Ok },
-        }
+        RobotState { seq: self.seq, time: self.time, encoders, status: if self.stopped { RobotStatus::Stopped } else { RobotStatus::Ok } }
     }
 
     /// Accept new setpoints (non-finite setpoints are rejected, as a real controller would).

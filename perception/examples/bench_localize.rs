@@ -8,19 +8,12 @@ use perception::synthetic::Scene;
 use perception::{localize, LocalizeOptions, NeedleModel, StageTimings};
 
 fn main() {
-    let runs: usize = std::env::args()
-        .nth(1)
-        .and_then(|a| a.parse().ok())
-        .unwrap_or(7);
+    let runs: usize = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(7);
     let scene = Scene::needle_above_retina([512, 128, 1024], 42);
     let t = std::time::Instant::now();
     let (volume, truth) = scene.render();
     let truth = truth.expect("scene has a needle");
-    println!(
-        "rendered {:?} in {:.0} ms (fixture, not timed below)",
-        volume.dims,
-        t.elapsed().as_secs_f64() * 1e3
-    );
+    println!("rendered {:?} in {:.0} ms (fixture, not timed below)", volume.dims, t.elapsed().as_secs_f64() * 1e3);
     let Some(model) = NeedleModel::builtin("30g") else {
         return;
     };
@@ -33,9 +26,7 @@ fn main() {
         all.push(l.timings);
         last = Some(l);
     }
-    let cpu_per_run_ms = process_cpu_seconds()
-        .zip(cpu_start)
-        .map(|(b, a)| (b - a) / runs as f64 * 1e3);
+    let cpu_per_run_ms = process_cpu_seconds().zip(cpu_start).map(|(b, a)| (b - a) / runs as f64 * 1e3);
     let Some(l) = last else { return };
     let median = |f: &dyn Fn(&StageTimings) -> f64| {
         let mut v: Vec<f64> = all.iter().map(f).collect();
@@ -45,12 +36,18 @@ fn main() {
     println!(
         "threads: {}; CPU time per localize (all threads): {} ms",
         rayon::current_num_threads(),
-        cpu_per_run_ms
-            .map(|c| format!("{c:.1}"))
-            .unwrap_or_else(|| "n/a".into())
+        cpu_per_run_ms.map(|c| format!("{c:.1}")).unwrap_or_else(|| "n/a".into())
     );
-    println!("median of {runs} runs (ms): quality {:.2}  segmentation {:.2}  axis {:.2}  pose {:.2}  surface {:.2}  rpe {:.2}  total {:.2}",
-        median(&|t| t.quality_ms), median(&|t| t.segmentation_ms), median(&|t| t.axis_ms), median(&|t| t.pose_ms), median(&|t| t.surface_ms), median(&|t| t.rpe_ms), median(&|t| t.total_ms));
+    println!(
+        "median of {runs} runs (ms): quality {:.2}  segmentation {:.2}  axis {:.2}  pose {:.2}  surface {:.2}  rpe {:.2}  total {:.2}",
+        median(&|t| t.quality_ms),
+        median(&|t| t.segmentation_ms),
+        median(&|t| t.axis_ms),
+        median(&|t| t.pose_ms),
+        median(&|t| t.surface_ms),
+        median(&|t| t.rpe_ms),
+        median(&|t| t.total_ms)
+    );
     let r = &l.result;
     match (r.tip, r.depth) {
         (Some(tip), Some(depth)) => println!(
@@ -59,7 +56,9 @@ fn main() {
             (depth - truth.depth).abs() * 1e6,
             r.rpe_margin.map(|m| (m - truth.rpe_margin).abs() * 1e6).unwrap_or(f64::NAN),
             r.axis.map(|a| a.dot(&truth.axis).clamp(-1.0, 1.0).acos().to_degrees()).unwrap_or(f64::NAN),
-            r.confidence, l.needle_points, l.retina_points
+            r.confidence,
+            l.needle_points,
+            l.retina_points
         ),
         _ => println!("rejected: {:?}", r.rejected),
     }

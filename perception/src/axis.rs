@@ -72,12 +72,7 @@ pub fn needle_axis(
     sorted.sort_by(f64::total_cmp);
     let median = sorted[sorted.len() / 2];
     let tight = (3.0 * 1.4826 * median).max(5e-6).min(threshold);
-    let inner: Vec<Vector3<f64>> = centres
-        .iter()
-        .zip(&d)
-        .filter(|(_, &e)| e <= tight)
-        .map(|(c, _)| *c)
-        .collect();
+    let inner: Vec<Vector3<f64>> = centres.iter().zip(&d).filter(|(_, &e)| e <= tight).map(|(c, _)| *c).collect();
     if inner.len() >= 3 {
         line = fit_line(&inner).unwrap_or(line);
     }
@@ -87,20 +82,8 @@ pub fn needle_axis(
     d = centres.iter().map(|c| line.distance(c)).collect();
     let inliers: Vec<bool> = d.iter().map(|e| *e <= threshold).collect();
     let n_in = inliers.iter().filter(|i| **i).count().max(1);
-    let rms = (d
-        .iter()
-        .zip(&inliers)
-        .filter(|(_, i)| **i)
-        .map(|(e, _)| e * e)
-        .sum::<f64>()
-        / n_in as f64)
-        .sqrt();
-    Some(AxisEstimate {
-        line,
-        centres,
-        inliers,
-        rms,
-    })
+    let rms = (d.iter().zip(&inliers).filter(|(_, i)| **i).map(|(e, _)| e * e).sum::<f64>() / n_in as f64).sqrt();
+    Some(AxisEstimate { line, centres, inliers, rms })
 }
 
 #[cfg(test)]
@@ -122,22 +105,13 @@ mod tests {
         let (volume, truth) = scene.render();
         let truth = truth.unwrap();
         let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
-        let stats: Vec<_> = (0..96)
-            .map(|y| bscan_stats(volume.bscan(y), 512, &opts))
-            .collect();
+        let stats: Vec<_> = (0..96).map(|y| bscan_stats(volume.bscan(y), 512, &opts)).collect();
         let seg = segment(&volume, &stats, &opts);
         let axis = needle_axis(&seg.boxes, 0.31e-3, None, seg.tip_at_low_y, 0.05e-3, 1).unwrap();
-        let angle = axis
-            .line
-            .direction
-            .dot(&truth.axis)
-            .clamp(-1.0, 1.0)
-            .acos()
-            .to_degrees();
+        let angle = axis.line.direction.dot(&truth.axis).clamp(-1.0, 1.0).acos().to_degrees();
         assert!(angle < 0.5, "axis angle error {angle}°");
         // The true axis passes within a few µm of the fitted line near the tip.
-        let axis_point =
-            truth.tip - crate::shape::tip_direction(&truth.axis, truth.roll) * 0.155e-3;
+        let axis_point = truth.tip - crate::shape::tip_direction(&truth.axis, truth.roll) * 0.155e-3;
         let miss = axis.line.distance(&axis_point);
         assert!(miss < 10e-6, "axis offset {} µm", miss * 1e6);
     }

@@ -50,45 +50,25 @@ pub struct NeedleCalibration {
 #[derive(Debug, thiserror::Error)]
 pub enum CalibrationFileError {
     #[error("{file}: cannot read or write: {source}")]
-    Io {
-        file: PathBuf,
-        source: std::io::Error,
-    },
+    Io { file: PathBuf, source: std::io::Error },
     #[error("{file}: not a needle calibration: {message}")]
     Parse { file: PathBuf, message: String },
 }
 
 impl NeedleCalibration {
     /// Eq. 5.7: the tip for a main body now at (n2*, C2*).
-    pub fn tip_from_body(
-        &self,
-        body_axis_now: &Vector3<f64>,
-        body_start_now: &Vector3<f64>,
-    ) -> Vector3<f64> {
-        body_start_now
-            + rotation_between(&self.body_axis, body_axis_now) * (self.tip - self.body_start)
+    pub fn tip_from_body(&self, body_axis_now: &Vector3<f64>, body_start_now: &Vector3<f64>) -> Vector3<f64> {
+        body_start_now + rotation_between(&self.body_axis, body_axis_now) * (self.tip - self.body_start)
     }
 
     pub fn save(&self, path: &Path) -> Result<(), CalibrationFileError> {
-        let text = serde_json::to_string_pretty(self).map_err(|e| CalibrationFileError::Parse {
-            file: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-        std::fs::write(path, text).map_err(|source| CalibrationFileError::Io {
-            file: path.to_path_buf(),
-            source,
-        })
+        let text = serde_json::to_string_pretty(self).map_err(|e| CalibrationFileError::Parse { file: path.to_path_buf(), message: e.to_string() })?;
+        std::fs::write(path, text).map_err(|source| CalibrationFileError::Io { file: path.to_path_buf(), source })
     }
 
     pub fn load(path: &Path) -> Result<Self, CalibrationFileError> {
-        let text = std::fs::read_to_string(path).map_err(|source| CalibrationFileError::Io {
-            file: path.to_path_buf(),
-            source,
-        })?;
-        serde_json::from_str(&text).map_err(|e| CalibrationFileError::Parse {
-            file: path.to_path_buf(),
-            message: e.to_string(),
-        })
+        let text = std::fs::read_to_string(path).map_err(|source| CalibrationFileError::Io { file: path.to_path_buf(), source })?;
+        serde_json::from_str(&text).map_err(|e| CalibrationFileError::Parse { file: path.to_path_buf(), message: e.to_string() })
     }
 }
 
@@ -119,24 +99,10 @@ struct Sums {
 
 impl Sums {
     fn add(&self, t: f64, w: f64) -> Sums {
-        Sums {
-            n: self.n + 1.0,
-            t: self.t + t,
-            w: self.w + w,
-            tt: self.tt + t * t,
-            tw: self.tw + t * w,
-            ww: self.ww + w * w,
-        }
+        Sums { n: self.n + 1.0, t: self.t + t, w: self.w + w, tt: self.tt + t * t, tw: self.tw + t * w, ww: self.ww + w * w }
     }
     fn sub(&self, o: &Sums) -> Sums {
-        Sums {
-            n: self.n - o.n,
-            t: self.t - o.t,
-            w: self.w - o.w,
-            tt: self.tt - o.tt,
-            tw: self.tw - o.tw,
-            ww: self.ww - o.ww,
-        }
+        Sums { n: self.n - o.n, t: self.t - o.t, w: self.w - o.w, tt: self.tt - o.tt, tw: self.tw - o.tw, ww: self.ww - o.ww }
     }
     /// (SSE, c) of a constant fit.
     fn constant(&self) -> (f64, f64) {
@@ -159,10 +125,7 @@ impl Sums {
         }
         let k = (self.n * self.tw - self.t * self.w) / den;
         let c = (self.w - k * self.t) / self.n;
-        let sse = self.ww - 2.0 * k * self.tw - 2.0 * c * self.w
-            + k * k * self.tt
-            + 2.0 * k * c * self.t
-            + c * c * self.n;
+        let sse = self.ww - 2.0 * k * self.tw - 2.0 * c * self.w + k * k * self.tt + 2.0 * k * c * self.t + c * c * self.n;
         (sse.max(0.0), k, c)
     }
 }
@@ -182,11 +145,7 @@ pub fn fit_width_profile(samples: &[(f64, f64)], with_tip: bool) -> Option<Width
     }
     let seg = |a: usize, b: usize| prefix[b].sub(&prefix[a]);
     let mut best: Option<(f64, usize, usize, usize)> = None;
-    let o_range: Vec<usize> = if with_tip {
-        (min_seg..n).collect()
-    } else {
-        vec![0]
-    };
+    let o_range: Vec<usize> = if with_tip { (min_seg..n).collect() } else { vec![0] };
     for &o in &o_range {
         let e1 = if with_tip { seg(0, o).linear().0 } else { 0.0 };
         for p in (o + min_seg)..n {
@@ -222,14 +181,7 @@ pub fn fit_width_profile(samples: &[(f64, f64)], with_tip: bool) -> Option<Width
     } else {
         None
     };
-    Some(WidthProfile {
-        tip_end,
-        thin_end,
-        body_start,
-        thin_width: c2,
-        body_width: c4,
-        mse: e / n as f64,
-    })
+    Some(WidthProfile { tip_end, thin_end, body_start, thin_width: c2, body_width: c4, mse: e / n as f64 })
 }
 
 /// Length of main body (after C2) used for its axis, in the along-needle coordinate (m).
@@ -256,13 +208,7 @@ fn along(b: &BoundingBox, tip_at_low_y: bool) -> f64 {
 
 /// Width profile, body axis and start point C2 (and the thin part, where visible) from the
 /// segmentation of a microcannula.
-pub fn body_features(
-    seg: &Segmentation,
-    model: &NeedleModel,
-    distortion: Option<&Distortion>,
-    with_tip: bool,
-    seed: u64,
-) -> Option<BodyFeatures> {
+pub fn body_features(seg: &Segmentation, model: &NeedleModel, distortion: Option<&Distortion>, with_tip: bool, seed: u64) -> Option<BodyFeatures> {
     // One box per B-scan: the widest voted group (the needle's).
     let mut per_scan: Vec<&BoundingBox> = Vec::new();
     for b in &seg.boxes {
@@ -273,10 +219,7 @@ pub fn body_features(
         }
     }
     per_scan.sort_by(|a, b| along(a, seg.tip_at_low_y).total_cmp(&along(b, seg.tip_at_low_y)));
-    let samples: Vec<(f64, f64)> = per_scan
-        .iter()
-        .map(|b| (along(b, seg.tip_at_low_y), b.width()))
-        .collect();
+    let samples: Vec<(f64, f64)> = per_scan.iter().map(|b| (along(b, seg.tip_at_low_y), b.width())).collect();
     let profile = fit_width_profile(&samples, with_tip)?;
     let body_diameter_nominal = model.diameter;
     let thin_nominal = model.tip_diameter();
@@ -298,15 +241,7 @@ pub fn body_features(
         })
         .map(|b| (*b).clone())
         .collect();
-    let box_axis = needle_axis(
-        &body,
-        body_diameter_nominal,
-        distortion,
-        seg.tip_at_low_y,
-        0.05e-3,
-        seed,
-    )?
-    .line;
+    let box_axis = needle_axis(&body, body_diameter_nominal, distortion, seg.tip_at_low_y, 0.05e-3, seed)?.line;
     // Refine n2 on the body's surface points (thousands, against a few dozen box centres): the
     // tip is 2–3 mm from C2, so every 0.1° of n2 is 4–5 µm at the tip under Eq. 5.7. Above and
     // under the retina the same length of body next to C2 is used, so that the fit's bias from
@@ -315,51 +250,27 @@ pub fn body_features(
         .needle
         .iter()
         .filter(|p| {
-            let t = if seg.tip_at_low_y {
-                p.position.y
-            } else {
-                -p.position.y
-            };
+            let t = if seg.tip_at_low_y { p.position.y } else { -p.position.y };
             (0.0..BODY_FIT_LENGTH).contains(&(t - profile.body_start - margin))
         })
         .map(|p| p.position)
         .collect();
-    let body_axis =
-        fit_cylinder_axis(&body_points, &box_axis, body_diameter_nominal / 2.0).unwrap_or(box_axis);
+    let body_axis = fit_cylinder_axis(&body_points, &box_axis, body_diameter_nominal / 2.0).unwrap_or(box_axis);
     let diameter = |boxes: &[BoundingBox]| -> Option<f64> {
         let mut m: Vec<f64> = boxes.iter().map(|b| 2.0 * b.ellipse.semi_minor).collect();
         m.sort_by(f64::total_cmp);
         m.get(m.len() / 2).copied()
     };
     let body_diameter = diameter(&body)?;
-    let thin_axis = needle_axis(
-        &thin,
-        thin_nominal,
-        distortion,
-        seg.tip_at_low_y,
-        0.05e-3,
-        seed,
-    )
-    .map(|a| a.line);
+    let thin_axis = needle_axis(&thin, thin_nominal, distortion, seg.tip_at_low_y, 0.05e-3, seed).map(|a| a.line);
     // C2: the point of l2 at the body-start break (t → y).
-    let y_break = if seg.tip_at_low_y {
-        profile.body_start
-    } else {
-        -profile.body_start
-    };
+    let y_break = if seg.tip_at_low_y { profile.body_start } else { -profile.body_start };
     let dir = body_axis.direction;
     if dir.y.abs() < 1e-3 {
         return None;
     }
     let body_start = body_axis.point + dir * ((y_break - body_axis.point.y) / dir.y);
-    Some(BodyFeatures {
-        profile,
-        body_axis,
-        body_start,
-        body_diameter,
-        thin_axis,
-        thin_diameter: diameter(&thin),
-    })
+    Some(BodyFeatures { profile, body_axis, body_start, body_diameter, thin_axis, thin_diameter: diameter(&thin) })
 }
 
 /// Least-squares cylinder axis of known `radius` through surface points (LM on two direction
@@ -373,25 +284,13 @@ pub fn fit_cylinder_axis(points: &[Vector3<f64>], initial: &Line3, radius: f64) 
     let v = n0.cross(&u);
     let build = |q: &[f64]| -> Line3 {
         let rot = nalgebra::Rotation3::from_scaled_axis(u * q[0] + v * q[1]);
-        Line3 {
-            point: initial.point + u * q[2] + v * q[3],
-            direction: (rot * n0).normalize(),
-        }
+        Line3 { point: initial.point + u * q[2] + v * q[3], direction: (rot * n0).normalize() }
     };
-    let (q, _) = crate::geometry::levenberg_marquardt(
-        vec![0.0; 4],
-        &[1e-5, 1e-5, 0.2e-6, 0.2e-6],
-        40,
-        |q, r| {
-            let line = build(q);
-            r.clear();
-            r.extend(
-                points
-                    .iter()
-                    .map(|p| (line.distance(p) - radius).clamp(-30e-6, 30e-6) * 1e6),
-            );
-        },
-    );
+    let (q, _) = crate::geometry::levenberg_marquardt(vec![0.0; 4], &[1e-5, 1e-5, 0.2e-6, 0.2e-6], 40, |q, r| {
+        let line = build(q);
+        r.clear();
+        r.extend(points.iter().map(|p| (line.distance(p) - radius).clamp(-30e-6, 30e-6) * 1e6));
+    });
     let line = build(&q);
     (line.direction.angle(&n0) < 0.1).then_some(line)
 }
@@ -400,11 +299,7 @@ pub fn fit_cylinder_axis(points: &[Vector3<f64>], initial: &Line3, radius: f64) 
 /// (Eq. 5.5). β is the angle between the plane and the thin axis; the roll is that of the tip's
 /// radial direction, opposite to the plane normal's radial part (the bevel faces away from the
 /// tip side).
-pub fn bevel_from_points(
-    points: &[Vector3<f64>],
-    thin_axis: &Vector3<f64>,
-    seed: u64,
-) -> Option<(f64, f64)> {
+pub fn bevel_from_points(points: &[Vector3<f64>], thin_axis: &Vector3<f64>, seed: u64) -> Option<(f64, f64)> {
     let (plane, mask) = ransac_plane(points, 0.01e-3, 300, seed)?;
     if mask.iter().filter(|m| **m).count() < 10 {
         return None;
@@ -423,17 +318,10 @@ pub fn bevel_from_points(
 pub fn average(parts: &[NeedleCalibration]) -> Option<NeedleCalibration> {
     let first = parts.first()?;
     let n = parts.len() as f64;
-    let mean3 = |f: &dyn Fn(&NeedleCalibration) -> Vector3<f64>| {
-        parts.iter().fold(Vector3::zeros(), |a, p| a + f(p)) / n
-    };
+    let mean3 = |f: &dyn Fn(&NeedleCalibration) -> Vector3<f64>| parts.iter().fold(Vector3::zeros(), |a, p| a + f(p)) / n;
     let mean1 = |f: &dyn Fn(&NeedleCalibration) -> f64| parts.iter().map(f).sum::<f64>() / n;
     let tip = mean3(&|p| p.tip);
-    let spread = (parts
-        .iter()
-        .map(|p| (p.tip - tip).norm_squared())
-        .sum::<f64>()
-        / n)
-        .sqrt();
+    let spread = (parts.iter().map(|p| (p.tip - tip).norm_squared()).sum::<f64>() / n).sqrt();
     let opt_mean = |f: &dyn Fn(&NeedleCalibration) -> Option<f64>| {
         let v: Vec<f64> = parts.iter().filter_map(f).collect();
         (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
@@ -476,10 +364,7 @@ mod tests {
         }
         let p = fit_width_profile(&s, true).unwrap();
         assert!((p.tip_end.unwrap() - 0.6e-3).abs() < 5e-6, "{p:?}");
-        assert!(
-            (p.thin_end - 1.5e-3).abs() < 5e-6 && (p.body_start - 1.9e-3).abs() < 5e-6,
-            "{p:?}"
-        );
+        assert!((p.thin_end - 1.5e-3).abs() < 5e-6 && (p.body_start - 1.9e-3).abs() < 5e-6, "{p:?}");
         let tail: Vec<_> = s.iter().copied().filter(|x| x.0 > 0.9e-3).collect();
         let q = fit_width_profile(&tail, false).unwrap();
         assert!((q.body_start - 1.9e-3).abs() < 5e-6, "{q:?}");
@@ -510,9 +395,6 @@ mod tests {
         assert_eq!(NeedleCalibration::load(&dir).unwrap(), cal);
         std::fs::write(&dir, "{").unwrap();
         let err = NeedleCalibration::load(&dir).unwrap_err().to_string();
-        assert!(
-            err.contains("perception_cal_test.json") && err.contains("not a needle calibration"),
-            "{err}"
-        );
+        assert!(err.contains("perception_cal_test.json") && err.contains("not a needle calibration"), "{err}");
     }
 }

@@ -50,9 +50,7 @@ pub fn distort_column(d: &Distortion, x: f64, y: f64, dz: f64) -> (Vector3<f64>,
 pub enum CalibrationError {
     #[error("too few B-scans with a detectable slide surface ({found} of {needed} needed)")]
     TooFewProfiles { found: usize, needed: usize },
-    #[error(
-        "the slide surface is not curved enough to locate the pivot (radius {radius_mm:.1} mm)"
-    )]
+    #[error("the slide surface is not curved enough to locate the pivot (radius {radius_mm:.1} mm)")]
     Degenerate { radius_mm: f64 },
 }
 
@@ -69,18 +67,8 @@ fn pivot_from_circle(center: [f64; 2], radius: f64) -> (f64, f64) {
 /// level and the surface peak), in voxels.
 fn surface_crossing(column: &[u8], threshold: u8) -> Option<f64> {
     let k = column.iter().position(|&v| v >= threshold)?;
-    let peak = column[k..column.len().min(k + 6)]
-        .iter()
-        .copied()
-        .max()
-        .unwrap_or(threshold) as f64;
-    let floor = column[..k]
-        .iter()
-        .rev()
-        .take(8)
-        .map(|&v| v as f64)
-        .sum::<f64>()
-        / (k.clamp(1, 8)) as f64;
+    let peak = column[k..column.len().min(k + 6)].iter().copied().max().unwrap_or(threshold) as f64;
+    let floor = column[..k].iter().rev().take(8).map(|&v| v as f64).sum::<f64>() / (k.clamp(1, 8)) as f64;
     let half = 0.5 * (peak + floor);
     // Walk back/forward to the half-maximum crossing and interpolate linearly.
     let mut j = k;
@@ -90,15 +78,8 @@ fn surface_crossing(column: &[u8], threshold: u8) -> Option<f64> {
     while j + 1 < column.len() && (column[j + 1] as f64) < half {
         j += 1;
     }
-    let (a, b) = (
-        column[j] as f64,
-        column.get(j + 1).copied().unwrap_or(column[j]) as f64,
-    );
-    let frac = if (b - a).abs() > 1e-9 {
-        ((half - a) / (b - a)).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
+    let (a, b) = (column[j] as f64, column.get(j + 1).copied().unwrap_or(column[j]) as f64);
+    let frac = if (b - a).abs() > 1e-9 { ((half - a) / (b - a)).clamp(0.0, 1.0) } else { 0.0 };
     Some(j as f64 + frac)
 }
 
@@ -111,10 +92,7 @@ pub fn calibrate_distortion(volume: &Volume) -> Result<Distortion, CalibrationEr
     let [sx, sy, sz] = volume.voxel_size;
     let max = volume.data.iter().copied().max().unwrap_or(0);
     if max < 100 {
-        return Err(CalibrationError::TooFewProfiles {
-            found: 0,
-            needed: 3,
-        });
+        return Err(CalibrationError::TooFewProfiles { found: 0, needed: 3 });
     }
     let threshold = ((max as u16 + 40) / 2).min(255) as u8;
     // Raw surface depth per A-scan (m), NaN where none.
@@ -143,17 +121,12 @@ pub fn calibrate_distortion(volume: &Volume) -> Result<Distortion, CalibrationEr
         }
     }
     if x_fits.len() < needed {
-        return Err(CalibrationError::TooFewProfiles {
-            found: x_fits.len(),
-            needed,
-        });
+        return Err(CalibrationError::TooFewProfiles { found: x_fits.len(), needed });
     }
     let x_c = x_fits.iter().map(|f| f.0).sum::<f64>() / x_fits.len() as f64;
     let z_xc = x_fits.iter().map(|f| f.1).sum::<f64>() / x_fits.len() as f64;
     if !(z_xc.is_finite() && z_xc > 0.0 && z_xc < 100.0) {
-        return Err(CalibrationError::Degenerate {
-            radius_mm: z_xc * 1e3,
-        });
+        return Err(CalibrationError::Degenerate { radius_mm: z_xc * 1e3 });
     }
     // Y profiles on X-corrected depths z*.
     let mut y_fits = Vec::new();
@@ -176,24 +149,14 @@ pub fn calibrate_distortion(volume: &Volume) -> Result<Distortion, CalibrationEr
         }
     }
     if y_fits.len() < needed {
-        return Err(CalibrationError::TooFewProfiles {
-            found: y_fits.len(),
-            needed,
-        });
+        return Err(CalibrationError::TooFewProfiles { found: y_fits.len(), needed });
     }
     let y_c = y_fits.iter().map(|f| f.0).sum::<f64>() / y_fits.len() as f64;
     let z_yc = y_fits.iter().map(|f| f.1).sum::<f64>() / y_fits.len() as f64;
     if !(z_yc.is_finite() && z_yc > 0.0 && z_yc < 100.0) {
-        return Err(CalibrationError::Degenerate {
-            radius_mm: z_yc * 1e3,
-        });
+        return Err(CalibrationError::Degenerate { radius_mm: z_yc * 1e3 });
     }
-    Ok(Distortion {
-        x_c,
-        z_xc,
-        y_c,
-        z_yc,
-    })
+    Ok(Distortion { x_c, z_xc, y_c, z_yc })
 }
 
 #[cfg(test)]
@@ -204,11 +167,7 @@ mod tests {
     #[test]
     fn correct_and_distort_are_inverse() {
         let d = Distortion::THESIS;
-        for p in [
-            Vector3::new(0.0, 0.0, 0.0),
-            Vector3::new(3e-3, 1e-3, 2e-3),
-            Vector3::new(0.2e-3, 2.9e-3, 0.7e-3),
-        ] {
+        for p in [Vector3::new(0.0, 0.0, 0.0), Vector3::new(3e-3, 1e-3, 2e-3), Vector3::new(0.2e-3, 2.9e-3, 0.7e-3)] {
             let back = correct(&d, &distort(&d, &p));
             assert!((back - p).norm() < 1e-12, "{p} {back}");
         }
@@ -235,12 +194,7 @@ mod tests {
         assert!((d.z_yc / t.z_yc - 1.0).abs() < 0.4, "{d:?}");
         // What matters: correcting with the calibration flattens the slide to within a few µm.
         let mut worst: f64 = 0.0;
-        for (x, y) in [
-            (0.1e-3, 0.1e-3),
-            (2.9e-3, 2.9e-3),
-            (1.5e-3, 1.5e-3),
-            (0.1e-3, 2.9e-3),
-        ] {
+        for (x, y) in [(0.1e-3, 0.1e-3), (2.9e-3, 2.9e-3), (1.5e-3, 1.5e-3), (0.1e-3, 2.9e-3)] {
             let raw = distort(&t, &Vector3::new(x, y, 0.8e-3));
             worst = worst.max((correct(&d, &raw).z - 0.8e-3).abs());
         }
@@ -249,11 +203,7 @@ mod tests {
 
     #[test]
     fn blank_volume_gives_typed_error() {
-        let scene = Scene {
-            background: Background::Empty,
-            needle: None,
-            ..Scene::needle_above_retina([64, 16, 128], 1)
-        };
+        let scene = Scene { background: Background::Empty, needle: None, ..Scene::needle_above_retina([64, 16, 128], 1) };
         let (volume, _) = scene.render();
         assert!(calibrate_distortion(&volume).is_err());
     }

@@ -59,16 +59,9 @@ pub fn fit_ellipse(points: &[[f64; 2]]) -> Option<Ellipse> {
     }
     // Normalise for conditioning: centre and scale to unit RMS radius.
     let n = points.len() as f64;
-    let (mx, my) = points
-        .iter()
-        .fold((0.0, 0.0), |a, p| (a.0 + p[0], a.1 + p[1]));
+    let (mx, my) = points.iter().fold((0.0, 0.0), |a, p| (a.0 + p[0], a.1 + p[1]));
     let (mx, my) = (mx / n, my / n);
-    let scale = (points
-        .iter()
-        .map(|p| (p[0] - mx).powi(2) + (p[1] - my).powi(2))
-        .sum::<f64>()
-        / n)
-        .sqrt();
+    let scale = (points.iter().map(|p| (p[0] - mx).powi(2) + (p[1] - my).powi(2)).sum::<f64>() / n).sqrt();
     if !scale.is_finite() || scale <= 0.0 {
         return None;
     }
@@ -93,19 +86,9 @@ pub fn fit_ellipse(points: &[[f64; 2]]) -> Option<Ellipse> {
     let mut best: Option<Vector3<f64>> = None;
     for k in 0..3 {
         let a = mm - Matrix3::identity() * eig[k];
-        let rows = [
-            a.row(0).transpose(),
-            a.row(1).transpose(),
-            a.row(2).transpose(),
-        ];
-        let candidates = [
-            rows[0].cross(&rows[1]),
-            rows[0].cross(&rows[2]),
-            rows[1].cross(&rows[2]),
-        ];
-        let v = candidates
-            .iter()
-            .max_by(|p, q| p.norm_squared().total_cmp(&q.norm_squared()))?;
+        let rows = [a.row(0).transpose(), a.row(1).transpose(), a.row(2).transpose()];
+        let candidates = [rows[0].cross(&rows[1]), rows[0].cross(&rows[2]), rows[1].cross(&rows[2])];
+        let v = candidates.iter().max_by(|p, q| p.norm_squared().total_cmp(&q.norm_squared()))?;
         if v.norm_squared() < 1e-300 {
             continue;
         }
@@ -133,17 +116,8 @@ pub fn fit_ellipse(points: &[[f64; 2]]) -> Option<Ellipse> {
         return None;
     }
     let (ax1, ax2) = (r1.sqrt() * scale, r2.sqrt() * scale);
-    let (major, minor, major_vec) = if ax1 >= ax2 {
-        (ax1, ax2, se.eigenvectors.column(0))
-    } else {
-        (ax2, ax1, se.eigenvectors.column(1))
-    };
-    let ellipse = Ellipse {
-        center: [x0 * scale + mx, y0 * scale + my],
-        semi_major: major,
-        semi_minor: minor,
-        angle: major_vec[1].atan2(major_vec[0]),
-    };
+    let (major, minor, major_vec) = if ax1 >= ax2 { (ax1, ax2, se.eigenvectors.column(0)) } else { (ax2, ax1, se.eigenvectors.column(1)) };
+    let ellipse = Ellipse { center: [x0 * scale + mx, y0 * scale + my], semi_major: major, semi_minor: minor, angle: major_vec[1].atan2(major_vec[0]) };
     if ellipse.center.iter().all(|v| v.is_finite()) && major.is_finite() {
         Some(ellipse)
     } else {
@@ -158,9 +132,7 @@ pub fn fit_circle(points: &[[f64; 2]]) -> Option<([f64; 2], f64)> {
         return None;
     }
     let n = points.len() as f64;
-    let (mx, my) = points
-        .iter()
-        .fold((0.0, 0.0), |a, p| (a.0 + p[0], a.1 + p[1]));
+    let (mx, my) = points.iter().fold((0.0, 0.0), |a, p| (a.0 + p[0], a.1 + p[1]));
     let (mx, my) = (mx / n, my / n);
     let mut ata = Matrix3::<f64>::zeros();
     let mut atb = Vector3::<f64>::zeros();
@@ -261,10 +233,7 @@ pub fn fit_line(points: &[Vector3<f64>]) -> Option<Line3> {
     if dir.norm().is_nan() || dir.norm() <= 0.5 {
         return None;
     }
-    Some(Line3 {
-        point: c,
-        direction: dir.normalize(),
-    })
+    Some(Line3 { point: c, direction: dir.normalize() })
 }
 
 /// Total-least-squares plane (normal = least principal axis); also used for tangent planes
@@ -280,20 +249,12 @@ pub fn fit_plane(points: &[Vector3<f64>]) -> Option<Plane> {
     if !normal.iter().all(|v| v.is_finite()) {
         return None;
     }
-    Some(Plane {
-        normal,
-        offset: normal.dot(&c),
-    })
+    Some(Plane { normal, offset: normal.dot(&c) })
 }
 
 /// RANSAC line with inlier threshold `threshold` (m), then a least-squares refit on the inliers.
 /// Seeded so the same points give the same line. Returns the line and the inlier mask.
-pub fn ransac_line(
-    points: &[Vector3<f64>],
-    threshold: f64,
-    iterations: usize,
-    seed: u64,
-) -> Option<(Line3, Vec<bool>)> {
+pub fn ransac_line(points: &[Vector3<f64>], threshold: f64, iterations: usize, seed: u64) -> Option<(Line3, Vec<bool>)> {
     if points.len() < 2 {
         return None;
     }
@@ -307,45 +268,23 @@ pub fn ransac_line(
         if i == j || d.norm() < 1e-12 {
             continue;
         }
-        let line = Line3 {
-            point: points[i],
-            direction: d.normalize(),
-        };
-        let count = points
-            .iter()
-            .filter(|p| line.distance(p) <= threshold)
-            .count();
+        let line = Line3 { point: points[i], direction: d.normalize() };
+        let count = points.iter().filter(|p| line.distance(p) <= threshold).count();
         if count > best_count {
             best_count = count;
             best = Some(line);
         }
     }
     let line = best.or_else(|| fit_line(points))?;
-    let mask: Vec<bool> = points
-        .iter()
-        .map(|p| line.distance(p) <= threshold)
-        .collect();
-    let inliers: Vec<Vector3<f64>> = points
-        .iter()
-        .zip(&mask)
-        .filter(|(_, &m)| m)
-        .map(|(p, _)| *p)
-        .collect();
+    let mask: Vec<bool> = points.iter().map(|p| line.distance(p) <= threshold).collect();
+    let inliers: Vec<Vector3<f64>> = points.iter().zip(&mask).filter(|(_, &m)| m).map(|(p, _)| *p).collect();
     let refined = fit_line(&inliers).unwrap_or(line);
-    let mask = points
-        .iter()
-        .map(|p| refined.distance(p) <= threshold)
-        .collect();
+    let mask = points.iter().map(|p| refined.distance(p) <= threshold).collect();
     Some((refined, mask))
 }
 
 /// RANSAC plane (threshold in m), least-squares refit on inliers. Used for the bevel (Ch. 5).
-pub fn ransac_plane(
-    points: &[Vector3<f64>],
-    threshold: f64,
-    iterations: usize,
-    seed: u64,
-) -> Option<(Plane, Vec<bool>)> {
+pub fn ransac_plane(points: &[Vector3<f64>], threshold: f64, iterations: usize, seed: u64) -> Option<(Plane, Vec<bool>)> {
     if points.len() < 3 {
         return None;
     }
@@ -353,40 +292,23 @@ pub fn ransac_plane(
     let mut best_count = 0usize;
     let mut best: Option<Plane> = None;
     for _ in 0..iterations {
-        let (a, b, c) = (
-            points[rng.index(points.len())],
-            points[rng.index(points.len())],
-            points[rng.index(points.len())],
-        );
+        let (a, b, c) = (points[rng.index(points.len())], points[rng.index(points.len())], points[rng.index(points.len())]);
         let n = (b - a).cross(&(c - a));
         if n.norm() < 1e-15 {
             continue;
         }
         let n = n.normalize();
-        let plane = Plane {
-            normal: n,
-            offset: n.dot(&a),
-        };
-        let count = points
-            .iter()
-            .filter(|p| plane.signed_distance(p).abs() <= threshold)
-            .count();
+        let plane = Plane { normal: n, offset: n.dot(&a) };
+        let count = points.iter().filter(|p| plane.signed_distance(p).abs() <= threshold).count();
         if count > best_count {
             best_count = count;
             best = Some(plane);
         }
     }
     let plane = best?;
-    let inliers: Vec<Vector3<f64>> = points
-        .iter()
-        .filter(|p| plane.signed_distance(p).abs() <= threshold)
-        .copied()
-        .collect();
+    let inliers: Vec<Vector3<f64>> = points.iter().filter(|p| plane.signed_distance(p).abs() <= threshold).copied().collect();
     let refined = fit_plane(&inliers).unwrap_or(plane);
-    let mask = points
-        .iter()
-        .map(|p| refined.signed_distance(p).abs() <= threshold)
-        .collect();
+    let mask = points.iter().map(|p| refined.signed_distance(p).abs() <= threshold).collect();
     Some((refined, mask))
 }
 
@@ -406,11 +328,7 @@ pub fn rotation_between(a: &Vector3<f64>, b: &Vector3<f64>) -> Matrix3<f64> {
         if c > 0.0 {
             return Matrix3::identity();
         }
-        let ortho = if a.x.abs() < 0.9 {
-            Vector3::x()
-        } else {
-            Vector3::y()
-        };
+        let ortho = if a.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
         let axis = a.cross(&ortho).normalize();
         return axis_angle(&axis, std::f64::consts::PI);
     }
@@ -420,12 +338,7 @@ pub fn rotation_between(a: &Vector3<f64>, b: &Vector3<f64>) -> Matrix3<f64> {
 /// Levenberg–Marquardt on a small parameter vector with a forward-difference Jacobian.
 /// `residuals(params, out)` fills `out`; `steps` are the finite-difference steps per parameter.
 /// Returns the parameters and the final sum of squares.
-pub fn levenberg_marquardt<F>(
-    mut params: Vec<f64>,
-    steps: &[f64],
-    max_iterations: usize,
-    mut residuals: F,
-) -> (Vec<f64>, f64)
+pub fn levenberg_marquardt<F>(mut params: Vec<f64>, steps: &[f64], max_iterations: usize, mut residuals: F) -> (Vec<f64>, f64)
 where
     F: FnMut(&[f64], &mut Vec<f64>),
 {
@@ -467,11 +380,7 @@ where
                 lambda *= 10.0;
                 continue;
             };
-            let candidate: Vec<f64> = params
-                .iter()
-                .zip(delta.iter())
-                .map(|(p, d)| p + d)
-                .collect();
+            let candidate: Vec<f64> = params.iter().zip(delta.iter()).map(|(p, d)| p + d).collect();
             residuals(&candidate, &mut trial);
             let c: f64 = trial.iter().map(|v| v * v).sum();
             if trial.len() == m && c < cost {
@@ -508,14 +417,8 @@ mod tests {
             })
             .collect();
         let e = fit_ellipse(&pts).unwrap();
-        assert!(
-            (e.center[0] - 0.3).abs() < 1e-9 && (e.center[1] - 0.5).abs() < 1e-9,
-            "{e:?}"
-        );
-        assert!(
-            (e.semi_major - 0.2).abs() < 1e-9 && (e.semi_minor - 0.15).abs() < 1e-9,
-            "{e:?}"
-        );
+        assert!((e.center[0] - 0.3).abs() < 1e-9 && (e.center[1] - 0.5).abs() < 1e-9, "{e:?}");
+        assert!((e.semi_major - 0.2).abs() < 1e-9 && (e.semi_minor - 0.15).abs() < 1e-9, "{e:?}");
     }
 
     #[test]
@@ -527,27 +430,17 @@ mod tests {
             })
             .collect();
         let (c, r) = fit_circle(&pts).unwrap();
-        assert!(
-            (c[0] - 1.5).abs() < 1e-6 && (c[1] + 150.0).abs() < 1e-4 && (r - 150.0).abs() < 1e-4,
-            "{c:?} {r}"
-        );
+        assert!((c[0] - 1.5).abs() < 1e-6 && (c[1] + 150.0).abs() < 1e-4 && (r - 150.0).abs() < 1e-4, "{c:?} {r}");
     }
 
     #[test]
     fn ransac_line_ignores_outliers_and_is_deterministic() {
-        let mut pts: Vec<Vector3<f64>> = (0..40)
-            .map(|i| Vector3::new(0.1 * i as f64, 0.05 * i as f64, 1.0))
-            .collect();
+        let mut pts: Vec<Vector3<f64>> = (0..40).map(|i| Vector3::new(0.1 * i as f64, 0.05 * i as f64, 1.0)).collect();
         pts.push(Vector3::new(1.0, 5.0, 3.0));
         pts.push(Vector3::new(-2.0, 1.0, 0.0));
         let (l, mask) = ransac_line(&pts, 0.01, 100, 7).unwrap();
         assert_eq!(mask.iter().filter(|m| **m).count(), 40);
-        assert!(
-            l.direction
-                .cross(&Vector3::new(0.1, 0.05, 0.0).normalize())
-                .norm()
-                < 1e-9
-        );
+        assert!(l.direction.cross(&Vector3::new(0.1, 0.05, 0.0).normalize()).norm() < 1e-9);
         let (l2, _) = ransac_line(&pts, 0.01, 100, 7).unwrap();
         assert_eq!(l, l2);
     }

@@ -18,10 +18,7 @@
 //! Everything is in metres; no function panics on its input.
 
 use crate::geometry::SplitMix64;
-use nalgebra::{
-    Isometry3, Matrix3, Matrix4, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion,
-    Vector3, Vector4,
-};
+use nalgebra::{Isometry3, Matrix3, Matrix4, Point3, Rotation3, SymmetricEigen, Translation3, UnitQuaternion, Vector3, Vector4};
 use serde::{Deserialize, Serialize};
 
 /// Fewest point pairs a calibration accepts (3 determine a rigid motion; one more gives a
@@ -127,10 +124,7 @@ impl HandEyeSolution {
 
 /// Per-point calibration error e_i = ‖A'_i − (R·B_i + T)‖ (Eq. 4.5).
 pub fn residuals(transform: &Isometry3<f64>, b: &[Vector3<f64>], a: &[Vector3<f64>]) -> Vec<f64> {
-    b.iter()
-        .zip(a)
-        .map(|(bi, ai)| (transform.transform_point(&Point3::from(*bi)).coords - ai).norm())
-        .collect()
+    b.iter().zip(a).map(|(bi, ai)| (transform.transform_point(&Point3::from(*bi)).coords - ai).norm()).collect()
 }
 
 fn check_pairs(b: &[Vector3<f64>], a: &[Vector3<f64>]) -> Result<(), HandEyeError> {
@@ -170,9 +164,7 @@ fn check_spread(p: &[Vector3<f64>], which: &str) -> Result<(), HandEyeError> {
         return Err(HandEyeError::Degenerate { reason: format!("the {which} points coincide") });
     }
     if l2 <= floor.max(1e-8 * l1) {
-        return Err(HandEyeError::Degenerate {
-            reason: format!("the {which} points are collinear: the rotation about their line is undetermined"),
-        });
+        return Err(HandEyeError::Degenerate { reason: format!("the {which} points are collinear: the rotation about their line is undetermined") });
     }
     Ok(())
 }
@@ -286,11 +278,7 @@ impl Default for KalmanParams {
 /// Linear Kalman filter + Rauch–Tung–Striebel smoother on a 3-D track, independently per axis.
 /// `controls[k]` is the displacement commanded between sample k−1 and k (`controls[0]` unused);
 /// without controls the model runs free. Returns the smoothed positions.
-pub fn kalman_smooth(
-    points: &[Vector3<f64>],
-    controls: Option<&[Vector3<f64>]>,
-    params: &KalmanParams,
-) -> Result<Vec<Vector3<f64>>, HandEyeError> {
+pub fn kalman_smooth(points: &[Vector3<f64>], controls: Option<&[Vector3<f64>]>, params: &KalmanParams) -> Result<Vec<Vector3<f64>>, HandEyeError> {
     if points.is_empty() {
         return Err(HandEyeError::TooFewPoints { found: 0, needed: 1 });
     }
@@ -414,11 +402,7 @@ pub fn transform_error(solved: &Isometry3<f64>, truth: &Isometry3<f64>, points: 
     let mean = if points.is_empty() {
         0.0
     } else {
-        points
-            .iter()
-            .map(|p| (solved.transform_point(&Point3::from(*p)) - truth.transform_point(&Point3::from(*p))).norm())
-            .sum::<f64>()
-            / points.len() as f64
+        points.iter().map(|p| (solved.transform_point(&Point3::from(*p)) - truth.transform_point(&Point3::from(*p))).norm()).sum::<f64>() / points.len() as f64
     };
     (angle, dt, mean)
 }
@@ -535,10 +519,7 @@ mod tests {
     use super::*;
 
     fn truth() -> Isometry3<f64> {
-        Isometry3::from_parts(
-            Translation3::new(12e-3, -4e-3, 30e-3),
-            UnitQuaternion::from_euler_angles(0.3, -2.6, 1.1),
-        )
+        Isometry3::from_parts(Translation3::new(12e-3, -4e-3, 30e-3), UnitQuaternion::from_euler_angles(0.3, -2.6, 1.1))
     }
 
     /// Trajectory #1 of SPEC §6 in O: 10 × 20 µm in X, Z, Y.
@@ -653,7 +634,13 @@ mod tests {
             pts.push(centre + Vector3::new(rng.uniform() - 0.5, rng.uniform() - 0.5, rng.uniform() - 0.5) * 1e-3);
         }
         let s = fit_sphere_ransac(&pts, 0.25e-3, 6e-6, 4).unwrap();
-        println!("sphere: centre error {:.2} µm, radius {:.1} µm, rms {:.2} µm, inliers {}", (s.centre - centre).norm() * 1e6, s.radius * 1e6, s.rms * 1e6, s.inliers.len());
+        println!(
+            "sphere: centre error {:.2} µm, radius {:.1} µm, rms {:.2} µm, inliers {}",
+            (s.centre - centre).norm() * 1e6,
+            s.radius * 1e6,
+            s.rms * 1e6,
+            s.inliers.len()
+        );
         assert!((s.centre - centre).norm() < 1.5e-6);
         assert!((s.radius - radius).abs() < 1.5e-6);
     }

@@ -20,10 +20,7 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum VolumeIoError {
     #[error("{file}: {source}")]
-    Io {
-        file: PathBuf,
-        source: std::io::Error,
-    },
+    Io { file: PathBuf, source: std::io::Error },
     #[error("{file}: not gzip data or corrupt: {message}")]
     Gzip { file: PathBuf, message: String },
     #[error("{file}: header is {len} bytes, a NIfTI-1 header needs 348")]
@@ -33,11 +30,7 @@ pub enum VolumeIoError {
     #[error("{file}: unsupported NIfTI volume: {what}")]
     Unsupported { file: PathBuf, what: String },
     #[error("{file}: truncated: {expected} bytes of voxel data expected, {actual} present")]
-    Truncated {
-        file: PathBuf,
-        expected: usize,
-        actual: usize,
-    },
+    Truncated { file: PathBuf, expected: usize, actual: usize },
     #[error("{file}: sidecar metadata unreadable: {message}")]
     Sidecar { file: PathBuf, message: String },
     #[error("{file}: inconsistent with its volume: {what}")]
@@ -51,15 +44,8 @@ const DATA_OFFSET: usize = 352;
 
 /// `<name>.json` beside `vol.nii` / `vol.nii.gz` / `vol.img`.
 pub fn sidecar_path(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let stem = name
-        .strip_suffix(".nii.gz")
-        .or_else(|| name.strip_suffix(".nii"))
-        .or_else(|| name.strip_suffix(".img"))
-        .unwrap_or(&name);
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let stem = name.strip_suffix(".nii.gz").or_else(|| name.strip_suffix(".nii")).or_else(|| name.strip_suffix(".img")).unwrap_or(&name);
     path.with_file_name(format!("{stem}.json"))
 }
 
@@ -68,20 +54,12 @@ fn is_gz(path: &Path) -> bool {
 }
 
 fn read_bytes(path: &Path) -> Result<Vec<u8>, VolumeIoError> {
-    let raw = std::fs::read(path).map_err(|source| VolumeIoError::Io {
-        file: path.to_path_buf(),
-        source,
-    })?;
+    let raw = std::fs::read(path).map_err(|source| VolumeIoError::Io { file: path.to_path_buf(), source })?;
     if !is_gz(path) {
         return Ok(raw);
     }
     let mut out = Vec::new();
-    GzDecoder::new(&raw[..])
-        .read_to_end(&mut out)
-        .map_err(|e| VolumeIoError::Gzip {
-            file: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+    GzDecoder::new(&raw[..]).read_to_end(&mut out).map_err(|e| VolumeIoError::Gzip { file: path.to_path_buf(), message: e.to_string() })?;
     Ok(out)
 }
 
@@ -91,22 +69,14 @@ pub fn read_nifti(path: &Path) -> Result<Volume, VolumeIoError> {
     let bytes = read_bytes(path)?;
     let file = || path.to_path_buf();
     if bytes.len() < HEADER {
-        return Err(VolumeIoError::HeaderTooShort {
-            file: file(),
-            len: bytes.len(),
-        });
+        return Err(VolumeIoError::HeaderTooShort { file: file(), len: bytes.len() });
     }
     let le = i32::from_le_bytes(bytes[0..4].try_into().unwrap_or([0; 4]));
     let be = i32::from_be_bytes(bytes[0..4].try_into().unwrap_or([0; 4]));
     let little = match (le, be) {
         (348, _) => true,
         (_, 348) => false,
-        _ => {
-            return Err(VolumeIoError::BadHeader {
-                file: file(),
-                what: format!("sizeof_hdr is {le}, expected 348"),
-            })
-        }
+        _ => return Err(VolumeIoError::BadHeader { file: file(), what: format!("sizeof_hdr is {le}, expected 348") }),
     };
     let i16_at = |o: usize| {
         let b = [bytes[o], bytes[o + 1]];
@@ -128,72 +98,44 @@ pub fn read_nifti(path: &Path) -> Result<Volume, VolumeIoError> {
     if magic != b"n+1\0" {
         return Err(VolumeIoError::BadHeader {
             file: file(),
-            what: format!(
-                "magic {:?}, expected \"n+1\" (single-file NIfTI-1)",
-                String::from_utf8_lossy(magic)
-            ),
+            what: format!("magic {:?}, expected \"n+1\" (single-file NIfTI-1)", String::from_utf8_lossy(magic)),
         });
     }
     let ndim = i16_at(40);
     let dim: Vec<i16> = (0..8).map(|i| i16_at(40 + 2 * i)).collect();
     if !(3..=7).contains(&ndim) || dim[4..=(ndim as usize)].iter().any(|&d| d != 1) {
-        return Err(VolumeIoError::Unsupported {
-            file: file(),
-            what: format!(
-                "dim = {:?}: a 3-D volume is required",
-                &dim[..=(ndim.clamp(0, 7) as usize)]
-            ),
-        });
+        return Err(VolumeIoError::Unsupported { file: file(), what: format!("dim = {:?}: a 3-D volume is required", &dim[..=(ndim.clamp(0, 7) as usize)]) });
     }
     if dim[1..4].iter().any(|&d| d <= 0) {
-        return Err(VolumeIoError::Unsupported {
-            file: file(),
-            what: format!("non-positive dimension in {:?}", &dim[1..4]),
-        });
+        return Err(VolumeIoError::Unsupported { file: file(), what: format!("non-positive dimension in {:?}", &dim[1..4]) });
     }
     let (datatype, bitpix) = (i16_at(70), i16_at(72));
     if datatype != 2 || bitpix != 8 {
-        return Err(VolumeIoError::Unsupported { file: file(), what: format!("datatype {datatype} / bitpix {bitpix}: only unsigned 8-bit (datatype 2) volumes are read") });
+        return Err(VolumeIoError::Unsupported {
+            file: file(),
+            what: format!("datatype {datatype} / bitpix {bitpix}: only unsigned 8-bit (datatype 2) volumes are read"),
+        });
     }
     let unit_to_m = match bytes[123] & 0x07 {
         1 => 1.0,
         2 | 0 => 1e-3, // mm (0 = unknown: SPEC's files are in mm)
         3 => 1e-6,
-        u => {
-            return Err(VolumeIoError::Unsupported {
-                file: file(),
-                what: format!("spatial unit code {u}"),
-            })
-        }
+        u => return Err(VolumeIoError::Unsupported { file: file(), what: format!("spatial unit code {u}") }),
     };
-    let voxel_size = [
-        f32_at(80) as f64 * unit_to_m,
-        f32_at(84) as f64 * unit_to_m,
-        f32_at(88) as f64 * unit_to_m,
-    ];
+    let voxel_size = [f32_at(80) as f64 * unit_to_m, f32_at(84) as f64 * unit_to_m, f32_at(88) as f64 * unit_to_m];
     if !voxel_size.iter().all(|v| v.is_finite() && *v > 0.0) {
-        return Err(VolumeIoError::BadHeader {
-            file: file(),
-            what: format!("pixdim {:?} is not a positive voxel size", &voxel_size),
-        });
+        return Err(VolumeIoError::BadHeader { file: file(), what: format!("pixdim {:?} is not a positive voxel size", &voxel_size) });
     }
     let offset = f32_at(108);
     if !(offset.is_finite() && offset >= DATA_OFFSET as f32) {
-        return Err(VolumeIoError::BadHeader {
-            file: file(),
-            what: format!("vox_offset {offset} (must be ≥ 352)"),
-        });
+        return Err(VolumeIoError::BadHeader { file: file(), what: format!("vox_offset {offset} (must be ≥ 352)") });
     }
     let offset = offset as usize;
     let dims = [dim[1] as usize, dim[2] as usize, dim[3] as usize];
     let n = dims[0] * dims[1] * dims[2];
     let actual = bytes.len().saturating_sub(offset);
     if actual < n {
-        return Err(VolumeIoError::Truncated {
-            file: file(),
-            expected: n,
-            actual,
-        });
+        return Err(VolumeIoError::Truncated { file: file(), expected: n, actual });
     }
     // NIfTI stores x fastest; Volume stores z fastest (A-scan major).
     let src = &bytes[offset..offset + n];
@@ -208,59 +150,47 @@ pub fn read_nifti(path: &Path) -> Result<Volume, VolumeIoError> {
         }
     }
     let meta = read_sidecar(path, dims, voxel_size)?;
-    Ok(Volume {
-        dims,
-        voxel_size,
-        data,
-        meta,
-    })
+    Ok(Volume { dims, voxel_size, data, meta })
 }
 
 fn default_meta(dims: [usize; 3], voxel_size: [f64; 3]) -> VolumeMeta {
     VolumeMeta {
         distortion: None,
-        scan_range: [
-            dims[0] as f64 * voxel_size[0],
-            dims[1] as f64 * voxel_size[1],
-            dims[2] as f64 * voxel_size[2],
-        ],
+        scan_range: [dims[0] as f64 * voxel_size[0], dims[1] as f64 * voxel_size[1], dims[2] as f64 * voxel_size[2]],
         acquired_at: 0.0,
         acquisition_time: 0.0,
         ground_truth: None,
     }
 }
 
-fn read_sidecar(
-    path: &Path,
-    dims: [usize; 3],
-    voxel_size: [f64; 3],
-) -> Result<VolumeMeta, VolumeIoError> {
+fn read_sidecar(path: &Path, dims: [usize; 3], voxel_size: [f64; 3]) -> Result<VolumeMeta, VolumeIoError> {
     let side = sidecar_path(path);
     let text = match std::fs::read_to_string(&side) {
         Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Ok(default_meta(dims, voxel_size))
-        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(default_meta(dims, voxel_size)),
         Err(source) => return Err(VolumeIoError::Io { file: side, source }),
     };
-    let meta: VolumeMeta = serde_json::from_str(&text).map_err(|e| VolumeIoError::Sidecar {
-        file: side.clone(),
-        message: e.to_string(),
-    })?;
+    let meta: VolumeMeta = serde_json::from_str(&text).map_err(|e| VolumeIoError::Sidecar { file: side.clone(), message: e.to_string() })?;
     for axis in 0..3 {
         let expected = dims[axis] as f64 * voxel_size[axis];
         if (meta.scan_range[axis] - expected).abs() > 1e-3 * expected + 1e-9 {
-            return Err(VolumeIoError::Mismatch { file: side, what: format!("scan_range[{axis}] = {:.6} mm but the volume spans {} voxels × {:.6} mm = {:.6} mm", meta.scan_range[axis] * 1e3, dims[axis], voxel_size[axis] * 1e3, expected * 1e3) });
+            return Err(VolumeIoError::Mismatch {
+                file: side,
+                what: format!(
+                    "scan_range[{axis}] = {:.6} mm but the volume spans {} voxels × {:.6} mm = {:.6} mm",
+                    meta.scan_range[axis] * 1e3,
+                    dims[axis],
+                    voxel_size[axis] * 1e3,
+                    expected * 1e3
+                ),
+            });
         }
     }
     Ok(meta)
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), VolumeIoError> {
-    let io = |source| VolumeIoError::Io {
-        file: path.to_path_buf(),
-        source,
-    };
+    let io = |source| VolumeIoError::Io { file: path.to_path_buf(), source };
     if is_gz(path) {
         let f = std::fs::File::create(path).map_err(io)?;
         let mut enc = GzEncoder::new(std::io::BufWriter::new(f), flate2::Compression::fast());
@@ -274,10 +204,7 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), VolumeIoError> {
 
 fn write_sidecar(path: &Path, meta: &VolumeMeta) -> Result<(), VolumeIoError> {
     let side = sidecar_path(path);
-    let text = serde_json::to_string_pretty(meta).map_err(|e| VolumeIoError::Sidecar {
-        file: side.clone(),
-        message: e.to_string(),
-    })?;
+    let text = serde_json::to_string_pretty(meta).map_err(|e| VolumeIoError::Sidecar { file: side.clone(), message: e.to_string() })?;
     std::fs::write(&side, text).map_err(|source| VolumeIoError::Io { file: side, source })
 }
 
@@ -288,10 +215,7 @@ pub fn write_nifti(path: &Path, volume: &Volume) -> Result<(), VolumeIoError> {
     if volume.data.len() != n || volume.dims.iter().any(|&d| d == 0 || d > i16::MAX as usize) {
         return Err(VolumeIoError::Invalid {
             file: path.to_path_buf(),
-            what: format!(
-                "volume {nx}×{ny}×{nz} with {} bytes cannot be written as NIfTI-1",
-                volume.data.len()
-            ),
+            what: format!("volume {nx}×{ny}×{nz} with {} bytes cannot be written as NIfTI-1", volume.data.len()),
         });
     }
     let mut h = vec![0u8; DATA_OFFSET + n];
@@ -306,11 +230,7 @@ pub fn write_nifti(path: &Path, volume: &Volume) -> Result<(), VolumeIoError> {
     put_i16(&mut h, 72, 8);
     put_f32(&mut h, 76, 1.0);
     for axis in 0..3 {
-        put_f32(
-            &mut h,
-            80 + 4 * axis,
-            (volume.voxel_size[axis] * 1e3) as f32,
-        );
+        put_f32(&mut h, 80 + 4 * axis, (volume.voxel_size[axis] * 1e3) as f32);
     }
     put_f32(&mut h, 108, DATA_OFFSET as f32);
     put_f32(&mut h, 112, 1.0); // scl_slope
@@ -319,11 +239,7 @@ pub fn write_nifti(path: &Path, volume: &Volume) -> Result<(), VolumeIoError> {
     h[148..148 + descrip.len()].copy_from_slice(descrip);
     put_i16(&mut h, 254, 1); // sform: scanner-anat-like, voxel centre (0,0,0) at the origin
     for axis in 0..3 {
-        put_f32(
-            &mut h,
-            280 + 16 * axis + 4 * axis,
-            (volume.voxel_size[axis] * 1e3) as f32,
-        );
+        put_f32(&mut h, 280 + 16 * axis + 4 * axis, (volume.voxel_size[axis] * 1e3) as f32);
     }
     h[344..348].copy_from_slice(b"n+1\0");
     let out = &mut h[DATA_OFFSET..];
@@ -341,38 +257,18 @@ pub fn write_nifti(path: &Path, volume: &Volume) -> Result<(), VolumeIoError> {
 
 /// Read a raw Cirrus-style `.img` of `dims` = (nx, ny, nz) (e.g. 512 × 128 × 1024) covering
 /// `scan_range` (m). The sidecar, if present, supplies the rest of the metadata.
-pub fn read_cirrus_img(
-    path: &Path,
-    dims: [usize; 3],
-    scan_range: [f64; 3],
-) -> Result<Volume, VolumeIoError> {
+pub fn read_cirrus_img(path: &Path, dims: [usize; 3], scan_range: [f64; 3]) -> Result<Volume, VolumeIoError> {
     let [nx, ny, nz] = dims;
     if dims.contains(&0) || !scan_range.iter().all(|r| r.is_finite() && *r > 0.0) {
-        return Err(VolumeIoError::Invalid {
-            file: path.to_path_buf(),
-            what: format!("dimensions {dims:?} and scan range {scan_range:?} must be positive"),
-        });
+        return Err(VolumeIoError::Invalid { file: path.to_path_buf(), what: format!("dimensions {dims:?} and scan range {scan_range:?} must be positive") });
     }
-    let bytes = std::fs::read(path).map_err(|source| VolumeIoError::Io {
-        file: path.to_path_buf(),
-        source,
-    })?;
+    let bytes = std::fs::read(path).map_err(|source| VolumeIoError::Io { file: path.to_path_buf(), source })?;
     let n = nx * ny * nz;
     if bytes.len() != n {
         return Err(if bytes.len() < n {
-            VolumeIoError::Truncated {
-                file: path.to_path_buf(),
-                expected: n,
-                actual: bytes.len(),
-            }
+            VolumeIoError::Truncated { file: path.to_path_buf(), expected: n, actual: bytes.len() }
         } else {
-            VolumeIoError::Mismatch {
-                file: path.to_path_buf(),
-                what: format!(
-                    "{} bytes but {nx}×{ny}×{nz} = {n} expected: wrong dimensions?",
-                    bytes.len()
-                ),
-            }
+            VolumeIoError::Mismatch { file: path.to_path_buf(), what: format!("{} bytes but {nx}×{ny}×{nz} = {n} expected: wrong dimensions?", bytes.len()) }
         });
     }
     let mut data = vec![0u8; n];
@@ -384,28 +280,16 @@ pub fn read_cirrus_img(
             }
         }
     }
-    let voxel_size = [
-        scan_range[0] / nx as f64,
-        scan_range[1] / ny as f64,
-        scan_range[2] / nz as f64,
-    ];
+    let voxel_size = [scan_range[0] / nx as f64, scan_range[1] / ny as f64, scan_range[2] / nz as f64];
     let meta = read_sidecar(path, dims, voxel_size)?;
-    Ok(Volume {
-        dims,
-        voxel_size,
-        data,
-        meta,
-    })
+    Ok(Volume { dims, voxel_size, data, meta })
 }
 
 /// Write a raw `.img` (layout as read by [`read_cirrus_img`]); no sidecar.
 pub fn write_cirrus_img(path: &Path, volume: &Volume) -> Result<(), VolumeIoError> {
     let [nx, ny, nz] = volume.dims;
     if volume.data.len() != nx * ny * nz {
-        return Err(VolumeIoError::Invalid {
-            file: path.to_path_buf(),
-            what: "data length does not match dims".into(),
-        });
+        return Err(VolumeIoError::Invalid { file: path.to_path_buf(), what: "data length does not match dims".into() });
     }
     let mut out = vec![0u8; nx * ny * nz];
     for y in 0..ny {
@@ -415,10 +299,7 @@ pub fn write_cirrus_img(path: &Path, volume: &Volume) -> Result<(), VolumeIoErro
             }
         }
     }
-    std::fs::write(path, out).map_err(|source| VolumeIoError::Io {
-        file: path.to_path_buf(),
-        source,
-    })
+    std::fs::write(path, out).map_err(|source| VolumeIoError::Io { file: path.to_path_buf(), source })
 }
 
 #[cfg(test)]
@@ -518,10 +399,7 @@ mod tests {
         meta.scan_range[1] = 4e-3;
         std::fs::write(sidecar_path(&p), serde_json::to_string(&meta).unwrap()).unwrap();
         let e = err_of(&p);
-        assert!(
-            e.contains("side.json") && e.contains("scan_range[1]"),
-            "{e}"
-        );
+        assert!(e.contains("side.json") && e.contains("scan_range[1]"), "{e}");
     }
 
     #[test]
@@ -531,20 +409,11 @@ mod tests {
         write_cirrus_img(&p, &v).unwrap();
         let back = read_cirrus_img(&p, v.dims, v.meta.scan_range).unwrap();
         assert_eq!(back.data, v.data);
-        let e = read_cirrus_img(&p, [64, 8, 256], v.meta.scan_range)
-            .unwrap_err()
-            .to_string();
+        let e = read_cirrus_img(&p, [64, 8, 256], v.meta.scan_range).unwrap_err().to_string();
         assert!(e.contains("vol.img") && e.contains("truncated"), "{e}");
-        let e = read_cirrus_img(&p, [64, 4, 128], v.meta.scan_range)
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.contains("vol.img") && e.contains("wrong dimensions"),
-            "{e}"
-        );
-        let e = read_cirrus_img(&p, [0, 4, 128], v.meta.scan_range)
-            .unwrap_err()
-            .to_string();
+        let e = read_cirrus_img(&p, [64, 4, 128], v.meta.scan_range).unwrap_err().to_string();
+        assert!(e.contains("vol.img") && e.contains("wrong dimensions"), "{e}");
+        let e = read_cirrus_img(&p, [0, 4, 128], v.meta.scan_range).unwrap_err().to_string();
         assert!(e.contains("vol.img") && e.contains("positive"), "{e}");
     }
 }

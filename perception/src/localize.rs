@@ -95,25 +95,16 @@ fn ms(since: Instant) -> f64 {
 }
 
 fn segmentation_options(model: &NeedleModel, options: &LocalizeOptions) -> SegmentationOptions {
-    options
-        .segmentation
-        .clone()
-        .unwrap_or_else(|| SegmentationOptions::for_needle(model.diameter, model.tip_diameter()))
+    options.segmentation.clone().unwrap_or_else(|| SegmentationOptions::for_needle(model.diameter, model.tip_diameter()))
 }
 
 fn check_volume(volume: &Volume) -> Result<(), Rejection> {
     let [nx, ny, nz] = volume.dims;
     if nx < 16 || ny < 4 || nz < 32 || volume.data.len() != nx * ny * nz {
-        return Err(Rejection::Other(format!(
-            "volume of {nx}×{ny}×{nz} with {} bytes cannot be processed",
-            volume.data.len()
-        )));
+        return Err(Rejection::Other(format!("volume of {nx}×{ny}×{nz} with {} bytes cannot be processed", volume.data.len())));
     }
     if !volume.voxel_size.iter().all(|v| v.is_finite() && *v > 0.0) {
-        return Err(Rejection::Other(format!(
-            "invalid voxel size {:?}",
-            volume.voxel_size
-        )));
+        return Err(Rejection::Other(format!("invalid voxel size {:?}", volume.voxel_size)));
     }
     Ok(())
 }
@@ -129,10 +120,7 @@ fn front_end(
     let seg_opts = segmentation_options(model, options);
     let t0 = Instant::now();
     let nz = volume.dims[2];
-    let stats: Vec<BscanStats> = (0..volume.dims[1])
-        .into_par_iter()
-        .map(|y| bscan_stats(volume.bscan(y), nz, &seg_opts))
-        .collect();
+    let stats: Vec<BscanStats> = (0..volume.dims[1]).into_par_iter().map(|y| bscan_stats(volume.bscan(y), nz, &seg_opts)).collect();
     let report = assess(&stats);
     t.quality_ms = ms(t0);
     gate(&report, &options.gates).map_err(|r| (r, Some(report)))?;
@@ -149,34 +137,22 @@ fn front_end(
 /// `calibration` is a needle calibration made above the retina (needed for a microcannula whose
 /// tip is in the tissue). `produced_at` is set to the acquisition end; the caller stamps its own
 /// clock over it.
-pub fn localize(
-    volume: &Volume,
-    model: &NeedleModel,
-    calibration: Option<&NeedleCalibration>,
-    options: &LocalizeOptions,
-) -> Localization {
+pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&NeedleCalibration>, options: &LocalizeOptions) -> Localization {
     let start = Instant::now();
     let mut timings = StageTimings::default();
     let acquired_at = volume.meta.acquired_at + volume.meta.acquisition_time;
-    let reject =
-        |reason: Rejection, timings: StageTimings, quality: Option<QualityReport>| Localization {
-            result: PerceptionResult::rejected(
-                options.volume_seq,
-                acquired_at,
-                acquired_at,
-                reason,
-                EstimatorKind::Image,
-            ),
-            timings,
-            quality,
-            visual_tip: None,
-            axis: None,
-            pose: None,
-            in_tissue: false,
-            from_calibration: false,
-            needle_points: 0,
-            retina_points: 0,
-        };
+    let reject = |reason: Rejection, timings: StageTimings, quality: Option<QualityReport>| Localization {
+        result: PerceptionResult::rejected(options.volume_seq, acquired_at, acquired_at, reason, EstimatorKind::Image),
+        timings,
+        quality,
+        visual_tip: None,
+        axis: None,
+        pose: None,
+        in_tissue: false,
+        from_calibration: false,
+        needle_points: 0,
+        retina_points: 0,
+    };
     let (seg, quality) = match front_end(volume, model, options, &mut timings) {
         Ok(v) => v,
         Err((reason, quality)) => {
@@ -186,10 +162,7 @@ pub fn localize(
     };
     let distortion = volume.meta.distortion.as_ref();
     let visual_tip = seg.visual_tip.unwrap_or_default();
-    let extent = [
-        volume.dims[0] as f64 * volume.voxel_size[0],
-        volume.dims[1] as f64 * volume.voxel_size[1],
-    ];
+    let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
 
     // Retinal surface (independent of the pose).
     // Retinal surface (independent of the pose), and in parallel the RPE, whose search window
@@ -205,14 +178,8 @@ pub fn localize(
             }
             let coarse = SurfaceGrid::sampled(&retina, extent, &options.surface);
             let pts = rpe_points(volume, &coarse, &options.surface, quality.background + 60.0);
-            let rpe_opts = SurfaceOptions {
-                cell: options.surface.rpe_cell,
-                ..options.surface.clone()
-            };
-            (
-                Some(SurfaceGrid::reconstruct(&pts, extent, &rpe_opts)),
-                ms(t_r),
-            )
+            let rpe_opts = SurfaceOptions { cell: options.surface.rpe_cell, ..options.surface.clone() };
+            (Some(SurfaceGrid::reconstruct(&pts, extent, &rpe_opts)), ms(t_r))
         },
     );
     timings.surface_ms = ms(t_s);
@@ -224,38 +191,20 @@ pub fn localize(
     let t_a = Instant::now();
     let is_cannula = model.kind == NeedleKind::Microcannula;
     let features = if is_cannula {
-        body_features(&seg, model, distortion, true, options.seed)
-            .or_else(|| body_features(&seg, model, distortion, false, options.seed))
+        body_features(&seg, model, distortion, true, options.seed).or_else(|| body_features(&seg, model, distortion, false, options.seed))
     } else {
         None
     };
     let axis = if is_cannula {
-        features
-            .as_ref()
-            .and_then(|f| f.thin_axis)
-            .map(|line| AxisEstimate {
-                line,
-                centres: Vec::new(),
-                inliers: Vec::new(),
-                rms: 0.0,
-            })
+        features.as_ref().and_then(|f| f.thin_axis).map(|line| AxisEstimate { line, centres: Vec::new(), inliers: Vec::new(), rms: 0.0 })
     } else {
-        needle_axis(
-            &seg.boxes,
-            model.diameter,
-            distortion,
-            seg.tip_at_low_y,
-            options.axis_threshold,
-            options.seed,
-        )
+        needle_axis(&seg.boxes, model.diameter, distortion, seg.tip_at_low_y, options.axis_threshold, options.seed)
     };
     timings.axis_ms = ms(t_a);
 
     let t_p = Instant::now();
     let needle_pts: Vec<Vector3<f64>> = seg.needle.iter().map(|p| p.position).collect();
-    let pose = axis
-        .as_ref()
-        .and_then(|a| estimate_pose(&needle_pts, &a.line, &visual_tip, model, &options.pose));
+    let pose = axis.as_ref().and_then(|a| estimate_pose(&needle_pts, &a.line, &visual_tip, model, &options.pose));
     timings.pose_ms = ms(t_p);
 
     let margin = options.tissue_contact_margin;
@@ -267,56 +216,30 @@ pub fn localize(
     let pose_in_tissue = pose_depth.is_some_and(|d| d > -margin);
     if pose_in_tissue && visual_far_above && !seg.merged_with_retina {
         timings.total_ms = ms(start);
-        let mut l = reject(
-            Rejection::Other("needle pose inconsistent with the visible needle".into()),
-            timings,
-            Some(quality),
-        );
+        let mut l = reject(Rejection::Other("needle pose inconsistent with the visible needle".into()), timings, Some(quality));
         l.visual_tip = seg.visual_tip;
         l.pose = pose;
         return l;
     }
-    let in_tissue = seg.merged_with_retina
-        || visual_depth.is_some_and(|d| d > -margin)
-        || pose_in_tissue
-        || (is_cannula && axis.is_none());
+    let in_tissue = seg.merged_with_retina || visual_depth.is_some_and(|d| d > -margin) || pose_in_tissue || (is_cannula && axis.is_none());
 
     let mut from_calibration = false;
     let tip_and_axis: Result<(Vector3<f64>, Vector3<f64>, f64, f64), Rejection> = if !in_tissue {
         match &pose {
             // The CAD tip must stay near the visual tip (within a needle diameter plus a B-scan).
-            Some(p)
-                if (p.pose.tip - visual_tip).norm()
-                    > model.tip_diameter() + 2.0 * volume.voxel_size[1] =>
-            {
-                Err(Rejection::Other(
-                    "needle pose inconsistent with the visual tip".into(),
-                ))
+            Some(p) if (p.pose.tip - visual_tip).norm() > model.tip_diameter() + 2.0 * volume.voxel_size[1] => {
+                Err(Rejection::Other("needle pose inconsistent with the visual tip".into()))
             }
-            Some(p) => Ok((
-                p.pose.tip,
-                p.pose.axis,
-                p.pose.roll,
-                (-(p.rms / 8e-6).powi(2)).exp(),
-            )),
+            Some(p) => Ok((p.pose.tip, p.pose.axis, p.pose.roll, (-(p.rms / 8e-6).powi(2)).exp())),
             None => Err(Rejection::Other("needle pose did not converge".into())),
         }
     } else {
-        match (
-            model.kind,
-            calibration,
-            body_features(&seg, model, distortion, false, options.seed),
-        ) {
+        match (model.kind, calibration, body_features(&seg, model, distortion, false, options.seed)) {
             (NeedleKind::Microcannula, Some(cal), Some(f)) => {
                 from_calibration = true;
                 let tip = cal.tip_from_body(&f.body_axis.direction, &f.body_start);
                 let fit = (-(f.profile.mse.sqrt() / 20e-6).powi(2)).exp();
-                Ok((
-                    tip,
-                    rotation_between(&cal.body_axis, &f.body_axis.direction) * cal.thin_axis,
-                    cal.roll,
-                    0.8 * fit,
-                ))
+                Ok((tip, rotation_between(&cal.body_axis, &f.body_axis.direction) * cal.thin_axis, cal.roll, 0.8 * fit))
             }
             _ => Err(Rejection::TipUndetermined),
         }
@@ -338,26 +261,15 @@ pub fn localize(
     };
     let Some(ilm_z) = ilm.z_at(tip.x, tip.y, k) else {
         timings.total_ms = ms(start);
-        return reject(
-            Rejection::Other("no retinal surface under the tip".into()),
-            timings,
-            Some(quality),
-        );
+        return reject(Rejection::Other("no retinal surface under the tip".into()), timings, Some(quality));
     };
     let depth = Some(tip.z - ilm_z);
     let ilm_z = Some(ilm_z);
 
-    let rpe_margin = rpe
-        .as_ref()
-        .and_then(|g| g.z_at(tip.x, tip.y, k))
-        .map(|z| z - tip.z);
+    let rpe_margin = rpe.as_ref().and_then(|g| g.z_at(tip.x, tip.y, k)).map(|z| z - tip.z);
 
     let box_conf = (seg.boxes.len() as f64 / 20.0).min(1.0);
-    let surface_conf = if depth.is_some() {
-        ilm.coverage().clamp(0.0, 1.0).sqrt()
-    } else {
-        0.0
-    };
+    let surface_conf = if depth.is_some() { ilm.coverage().clamp(0.0, 1.0).sqrt() } else { 0.0 };
     let confidence = (fit_conf * box_conf * surface_conf).clamp(0.0, 1.0);
     timings.total_ms = ms(start);
     Localization {
@@ -389,16 +301,9 @@ pub fn localize(
 
 /// Calibrate a microcannula above the retina from several volumes of it (thesis: 5), averaging
 /// the per-volume results (Ch. 5, Eq. 5.2–5.6).
-pub fn calibrate_needle(
-    volumes: &[Volume],
-    model: &NeedleModel,
-    options: &LocalizeOptions,
-) -> Result<NeedleCalibration, Rejection> {
+pub fn calibrate_needle(volumes: &[Volume], model: &NeedleModel, options: &LocalizeOptions) -> Result<NeedleCalibration, Rejection> {
     if model.kind != NeedleKind::Microcannula {
-        return Err(Rejection::Other(format!(
-            "needle `{}` has no body/thin-part feature to calibrate (Ch. 5 needs a microcannula)",
-            model.name
-        )));
+        return Err(Rejection::Other(format!("needle `{}` has no body/thin-part feature to calibrate (Ch. 5 needs a microcannula)", model.name)));
     }
     let mut parts = Vec::new();
     let mut last_err = Rejection::NeedleAbsent;
@@ -431,11 +336,7 @@ pub fn calibrate_needle(
             .needle
             .iter()
             .filter(|p| {
-                let t = if seg.tip_at_low_y {
-                    p.position.y
-                } else {
-                    -p.position.y
-                };
+                let t = if seg.tip_at_low_y { p.position.y } else { -p.position.y };
                 t < tip_end
             })
             .map(|p| p.position)
@@ -482,14 +383,16 @@ mod tests {
             let tip_err = (r.tip.unwrap() - truth.tip).norm();
             let depth_err = (r.depth.unwrap() - truth.depth).abs();
             let rpe_err = (r.rpe_margin.unwrap() - truth.rpe_margin).abs();
-            let angle = r
-                .axis
-                .unwrap()
-                .dot(&truth.axis)
-                .clamp(-1.0, 1.0)
-                .acos()
-                .to_degrees();
-            println!("seed {seed}: tip {:.1} µm, depth {:.1} µm, rpe {:.1} µm, axis {:.3}°, conf {:.2}, {:?}", tip_err * 1e6, depth_err * 1e6, rpe_err * 1e6, angle, r.confidence, l.timings);
+            let angle = r.axis.unwrap().dot(&truth.axis).clamp(-1.0, 1.0).acos().to_degrees();
+            println!(
+                "seed {seed}: tip {:.1} µm, depth {:.1} µm, rpe {:.1} µm, axis {:.3}°, conf {:.2}, {:?}",
+                tip_err * 1e6,
+                depth_err * 1e6,
+                rpe_err * 1e6,
+                angle,
+                r.confidence,
+                l.timings
+            );
             assert!(tip_err < 10e-6 && depth_err < 10e-6 && rpe_err < 10e-6 && angle < 0.5);
             assert!(r.confidence > 0.3);
             errs.push(tip_err);
@@ -511,49 +414,21 @@ mod tests {
     fn rejections() {
         let base = Scene::needle_above_retina([512, 32, 512], 9);
         let opts = LocalizeOptions::default();
-        let blank = Scene {
-            background: Background::Empty,
-            needle: None,
-            ..base.clone()
-        }
-        .render()
-        .0;
-        assert_eq!(
-            localize(&blank, &model(), None, &opts).result.rejected,
-            Some(Rejection::Blank)
-        );
+        let blank = Scene { background: Background::Empty, needle: None, ..base.clone() }.render().0;
+        assert_eq!(localize(&blank, &model(), None, &opts).result.rejected, Some(Rejection::Blank));
         let mut saturated = base.render().0;
         saturated.data.iter_mut().for_each(|v| *v = 255);
-        assert_eq!(
-            localize(&saturated, &model(), None, &opts).result.rejected,
-            Some(Rejection::Saturated)
-        );
-        let noisy = Scene {
-            noise_sigma: 40.0,
-            ..base.clone()
-        }
-        .render()
-        .0;
-        assert_eq!(
-            localize(&noisy, &model(), None, &opts).result.rejected,
-            Some(Rejection::TooNoisy)
-        );
-        let absent = Scene {
-            needle: None,
-            ..base.clone()
-        }
-        .render()
-        .0;
+        assert_eq!(localize(&saturated, &model(), None, &opts).result.rejected, Some(Rejection::Saturated));
+        let noisy = Scene { noise_sigma: 40.0, ..base.clone() }.render().0;
+        assert_eq!(localize(&noisy, &model(), None, &opts).result.rejected, Some(Rejection::TooNoisy));
+        let absent = Scene { needle: None, ..base.clone() }.render().0;
         let l = localize(&absent, &model(), None, &opts);
         assert_eq!(l.result.rejected, Some(Rejection::NeedleAbsent));
         assert_eq!(l.result.confidence, 0.0);
         assert!(l.result.tip.is_none() && l.result.depth.is_none());
         let mut truncated = base.render().0;
         truncated.data.truncate(100);
-        assert!(matches!(
-            localize(&truncated, &model(), None, &opts).result.rejected,
-            Some(Rejection::Other(_))
-        ));
+        assert!(matches!(localize(&truncated, &model(), None, &opts).result.rejected, Some(Rejection::Other(_))));
     }
 
     #[test]
@@ -561,21 +436,10 @@ mod tests {
         let mut scene = Scene::needle_above_retina([512, 96, 512], 12);
         let (m, pose) = scene.needle.clone().unwrap();
         let ilm = scene.ilm_z(pose.tip.x, pose.tip.y).unwrap();
-        scene.needle = Some((
-            m,
-            NeedlePose {
-                tip: Vector3::new(pose.tip.x, pose.tip.y, ilm + 100e-6),
-                ..pose
-            },
-        ));
+        scene.needle = Some((m, NeedlePose { tip: Vector3::new(pose.tip.x, pose.tip.y, ilm + 100e-6), ..pose }));
         let (volume, _) = scene.render();
         let l = localize(&volume, &model(), None, &LocalizeOptions::default());
-        assert_eq!(
-            l.result.rejected,
-            Some(Rejection::TipUndetermined),
-            "{:?}",
-            l.result
-        );
+        assert_eq!(l.result.rejected, Some(Rejection::TipUndetermined), "{:?}", l.result);
         assert!(l.result.tip.is_none() && l.result.depth.is_none() && l.result.confidence == 0.0);
     }
 }
@@ -589,31 +453,15 @@ mod cannula_tests {
     /// A microcannula with a shortened thin part (1.5 mm) so that the tip, the joint and the main
     /// body fit in a 4 × 4 × 2 mm field both above and under the retina.
     fn cannula() -> NeedleModel {
-        NeedleModel {
-            thin_length: Some(1.5e-3),
-            taper_length: Some(0.4e-3),
-            ..NeedleModel::builtin("microcannula").unwrap()
-        }
+        NeedleModel { thin_length: Some(1.5e-3), taper_length: Some(0.4e-3), ..NeedleModel::builtin("microcannula").unwrap() }
     }
 
     fn scene(tip: Vector3<f64>, axis: Vector3<f64>, seed: u64) -> Scene {
         Scene {
             dims: [512, 128, 512],
             scan_range: [4e-3, 4e-3, 2e-3],
-            background: Background::Retina {
-                ilm_depth: 1.5e-3,
-                thickness: 250e-6,
-                bump_amplitude: 10e-6,
-                eye_radius: 11e-3,
-            },
-            needle: Some((
-                cannula(),
-                NeedlePose {
-                    tip,
-                    axis,
-                    roll: 0.05,
-                },
-            )),
+            background: Background::Retina { ilm_depth: 1.5e-3, thickness: 250e-6, bump_amplitude: 10e-6, eye_radius: 11e-3 },
+            needle: Some((cannula(), NeedlePose { tip, axis, roll: 0.05 })),
             ..Scene::needle_above_retina([512, 128, 512], seed)
         }
     }
@@ -624,24 +472,22 @@ mod cannula_tests {
         let probe = scene(Vector3::zeros(), axis, 30);
         let (x0, y0) = (2.0e-3, 1.5e-3);
         let above = Vector3::new(x0, y0, probe.ilm_z(x0, y0).unwrap() - 100e-6);
-        let volumes: Vec<Volume> = (0..3)
-            .map(|s| scene(above, axis, 30 + s).render().0)
-            .collect();
+        let volumes: Vec<Volume> = (0..3).map(|s| scene(above, axis, 30 + s).render().0).collect();
         let model = cannula();
         let opts = LocalizeOptions::default();
         let cal = calibrate_needle(&volumes, &model, &opts).unwrap();
         let tip_err = (cal.tip - above).norm();
-        println!("calibration: tip error {:.1} µm, body Ø {:.1} µm, thin Ø {:.1} µm, bevel {:?}°, spread {:.1} µm", tip_err * 1e6, cal.body_diameter * 1e6, cal.thin_diameter * 1e6, cal.bevel_angle.map(f64::to_degrees), cal.tip_spread * 1e6);
         println!(
-            "calibration n2 error {:.3}°, n1 error {:.3}°",
-            cal.body_axis.angle(&axis).to_degrees(),
-            cal.thin_axis.angle(&axis).to_degrees()
+            "calibration: tip error {:.1} µm, body Ø {:.1} µm, thin Ø {:.1} µm, bevel {:?}°, spread {:.1} µm",
+            tip_err * 1e6,
+            cal.body_diameter * 1e6,
+            cal.thin_diameter * 1e6,
+            cal.bevel_angle.map(f64::to_degrees),
+            cal.tip_spread * 1e6
         );
+        println!("calibration n2 error {:.3}°, n1 error {:.3}°", cal.body_axis.angle(&axis).to_degrees(), cal.thin_axis.angle(&axis).to_degrees());
         assert!(tip_err < 10e-6, "calibrated tip error {} µm", tip_err * 1e6);
-        assert!(
-            (cal.body_diameter - 0.908e-3).abs() < 40e-6
-                && (cal.thin_diameter - 0.235e-3).abs() < 30e-6
-        );
+        assert!((cal.body_diameter - 0.908e-3).abs() < 40e-6 && (cal.thin_diameter - 0.235e-3).abs() < 30e-6);
         // Above the retina localize finds the same tip without the calibration.
         let l = localize(&volumes[0], &model, None, &opts);
         assert!(l.result.rejected.is_none(), "{:?}", l.result.rejected);
@@ -668,13 +514,17 @@ mod cannula_tests {
         assert!(r.rejected.is_none(), "{:?}", r.rejected);
         assert!(l.from_calibration && l.in_tissue);
         let tip_err = (r.tip.unwrap() - truth.tip).norm();
-        println!(
-            "reported axis error {:.3}°",
-            r.axis.unwrap().angle(&axis).to_degrees()
-        );
+        println!("reported axis error {:.3}°", r.axis.unwrap().angle(&axis).to_degrees());
         let depth_err = (r.depth.unwrap() - truth.depth).abs();
         let rpe_err = (r.rpe_margin.unwrap() - truth.rpe_margin).abs();
-        println!("under the retina: tip error {:.1} µm, depth error {:.1} µm (depth {:.1} µm), RPE margin error {:.1} µm, confidence {:.2}", tip_err * 1e6, depth_err * 1e6, truth.depth * 1e6, rpe_err * 1e6, r.confidence);
+        println!(
+            "under the retina: tip error {:.1} µm, depth error {:.1} µm (depth {:.1} µm), RPE margin error {:.1} µm, confidence {:.2}",
+            tip_err * 1e6,
+            depth_err * 1e6,
+            truth.depth * 1e6,
+            rpe_err * 1e6,
+            r.confidence
+        );
         // Measured here: tip ≈ 3 µm, depth ≈ 3 µm. The lever arm of Eq. 5.7 (T − C2 ≈ 1.9 mm)
         // makes the main body's direction the critical quantity; fitting it on the same stretch
         // of body in both volumes makes its bias cancel.
@@ -694,10 +544,7 @@ mod distortion_tests {
     /// metadata is localized in true coordinates; ignoring the distortion costs tens of µm.
     #[test]
     fn distorted_volume_is_corrected() {
-        let scene = Scene {
-            distortion: Some(Distortion::THESIS),
-            ..Scene::needle_above_retina([512, 96, 512], 17)
-        };
+        let scene = Scene { distortion: Some(Distortion::THESIS), ..Scene::needle_above_retina([512, 96, 512], 17) };
         let (volume, truth) = scene.render();
         let truth = truth.unwrap();
         let model = NeedleModel::builtin("30g").unwrap();
@@ -709,16 +556,8 @@ mod distortion_tests {
         let mut raw = volume.clone();
         raw.meta.distortion = None;
         let uncorrected = localize(&raw, &model, None, &LocalizeOptions::default()).result;
-        let raw_err = uncorrected
-            .tip
-            .map(|t| (t - truth.tip).norm())
-            .unwrap_or(f64::INFINITY);
-        println!(
-            "distorted: tip error {:.1} µm (uncorrected {:.1} µm), depth error {:.1} µm",
-            tip_err * 1e6,
-            raw_err * 1e6,
-            depth_err * 1e6
-        );
+        let raw_err = uncorrected.tip.map(|t| (t - truth.tip).norm()).unwrap_or(f64::INFINITY);
+        println!("distorted: tip error {:.1} µm (uncorrected {:.1} µm), depth error {:.1} µm", tip_err * 1e6, raw_err * 1e6, depth_err * 1e6);
         assert!(tip_err < 10e-6 && depth_err < 10e-6);
         assert!(raw_err > tip_err);
     }
@@ -734,21 +573,14 @@ mod noise_tests {
     fn accuracy_under_noise() {
         let model = NeedleModel::builtin("30g").unwrap();
         for sigma in [12.0, 16.0] {
-            let scene = Scene {
-                noise_sigma: sigma,
-                ..Scene::needle_above_retina([512, 96, 512], 23)
-            };
+            let scene = Scene { noise_sigma: sigma, ..Scene::needle_above_retina([512, 96, 512], 23) };
             let (volume, truth) = scene.render();
             let truth = truth.unwrap();
             let r = localize(&volume, &model, None, &LocalizeOptions::default()).result;
             assert!(r.rejected.is_none(), "σ {sigma}: {:?}", r.rejected);
             let tip_err = (r.tip.unwrap() - truth.tip).norm();
             let depth_err = (r.depth.unwrap() - truth.depth).abs();
-            println!(
-                "noise σ {sigma}: tip error {:.1} µm, depth error {:.1} µm",
-                tip_err * 1e6,
-                depth_err * 1e6
-            );
+            println!("noise σ {sigma}: tip error {:.1} µm, depth error {:.1} µm", tip_err * 1e6, depth_err * 1e6);
             assert!(tip_err < 10e-6 && depth_err < 10e-6);
         }
     }

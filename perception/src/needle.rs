@@ -60,22 +60,33 @@ impl NeedleModel {
     }
 
     pub fn from_toml_str(path: &Path, text: &str) -> Result<Self, NeedleError> {
-        let model: NeedleModel = toml::from_str(text).map_err(|e| NeedleError::Parse { file: path.to_path_buf(), message: e.to_string().trim_end().replace('\n', " ") })?;
+        let model: NeedleModel =
+            toml::from_str(text).map_err(|e| NeedleError::Parse { file: path.to_path_buf(), message: e.to_string().trim_end().replace('\n', " ") })?;
         model.validate(path)?;
         Ok(model)
     }
 
     /// A built-in model by name ("30g", "microcannula", "41g").
     pub fn builtin(name: &str) -> Option<Self> {
-        BUILTIN_NEEDLES
-            .iter()
-            .find(|(n, _)| *n == name)
-            .map(|(n, text)| Self::from_toml_str(Path::new(&format!("specs/needles/{n}.toml")), text).expect("embedded needle models are valid (checked by tests)"))
+        BUILTIN_NEEDLES.iter().find(|(n, _)| *n == name).map(|(n, text)| {
+            Self::from_toml_str(Path::new(&format!("specs/needles/{n}.toml")), text).expect("embedded needle models are valid (checked by tests)")
+        })
     }
 
     fn validate(&self, path: &Path) -> Result<(), NeedleError> {
-        let invalid = |key: &str, value: f64, reason: &str| NeedleError::Invalid { file: path.to_path_buf(), key: key.into(), value: value.to_string(), reason: reason.into() };
-        let check = |key: &str, value: f64, lo: f64, hi: f64| if value.is_finite() && value > lo && value <= hi { Ok(()) } else { Err(invalid(key, value, &format!("must be in ({lo}, {hi}]"))) };
+        let invalid = |key: &str, value: f64, reason: &str| NeedleError::Invalid {
+            file: path.to_path_buf(),
+            key: key.into(),
+            value: value.to_string(),
+            reason: reason.into(),
+        };
+        let check = |key: &str, value: f64, lo: f64, hi: f64| {
+            if value.is_finite() && value > lo && value <= hi {
+                Ok(())
+            } else {
+                Err(invalid(key, value, &format!("must be in ({lo}, {hi}]")))
+            }
+        };
         check("diameter", self.diameter, 0.0, 2e-3)?;
         check("bevel_deg", self.bevel_deg, 0.0, 90.0)?;
         match self.kind {
@@ -88,7 +99,12 @@ impl NeedleModel {
             }
             NeedleKind::Flexible => {
                 check("thin_length", self.thin_length.ok_or_else(|| invalid("thin_length", f64::NAN, "required for a flexible needle"))?, 0.0, 20e-3)?;
-                check("flexural_rigidity", self.flexural_rigidity.ok_or_else(|| invalid("flexural_rigidity", f64::NAN, "required for a flexible needle"))?, 0.0, 1.0)?;
+                check(
+                    "flexural_rigidity",
+                    self.flexural_rigidity.ok_or_else(|| invalid("flexural_rigidity", f64::NAN, "required for a flexible needle"))?,
+                    0.0,
+                    1.0,
+                )?;
             }
         }
         Ok(())

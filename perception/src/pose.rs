@@ -44,13 +44,7 @@ pub struct PoseOptions {
 
 impl Default for PoseOptions {
     fn default() -> Self {
-        Self {
-            method: PoseMethod::SrIcpLm,
-            shift_range: 80e-6,
-            roll_range: 0.6,
-            max_residual: 25e-6,
-            refine_axis: true,
-        }
+        Self { method: PoseMethod::SrIcpLm, shift_range: 80e-6, roll_range: 0.6, max_residual: 25e-6, refine_axis: true }
     }
 }
 
@@ -72,12 +66,7 @@ pub struct PoseEstimate {
 /// Crop by the plane Γ (Eq. 3.3): keep the points between `length` behind the visual tip's
 /// projection and a small margin in front of it. `length` = min(l_c, l_o) (Eq. 3.4) with l_c the
 /// model's bevel length plus one diameter, l_o the visible length.
-pub fn crop_by_plane(
-    points: &[Vector3<f64>],
-    axis: &Line3,
-    visual_tip: &Vector3<f64>,
-    model: &NeedleModel,
-) -> (Vec<Vector3<f64>>, f64) {
+pub fn crop_by_plane(points: &[Vector3<f64>], axis: &Line3, visual_tip: &Vector3<f64>, model: &NeedleModel) -> (Vec<Vector3<f64>>, f64) {
     let d = model.tip_diameter();
     let l_c = d / model.bevel_deg.to_radians().tan() + d;
     let p_v = axis.project(visual_tip);
@@ -95,31 +84,15 @@ pub fn crop_by_plane(
     (kept, l)
 }
 
-fn pose_from(
-    axis: &Line3,
-    p_v: &Vector3<f64>,
-    model: &NeedleModel,
-    shift: f64,
-    roll: f64,
-) -> PosedNeedle {
+fn pose_from(axis: &Line3, p_v: &Vector3<f64>, model: &NeedleModel, shift: f64, roll: f64) -> PosedNeedle {
     let n = axis.direction;
     let origin = p_v + n * shift;
     let e_t = crate::shape::tip_direction(&n, roll);
-    PosedNeedle::new(
-        model,
-        NeedlePose {
-            tip: origin + e_t * (model.tip_diameter() / 2.0),
-            axis: n,
-            roll,
-        },
-    )
+    PosedNeedle::new(model, NeedlePose { tip: origin + e_t * (model.tip_diameter() / 2.0), axis: n, roll })
 }
 
 fn cost_of(points: &[Vector3<f64>], needle: &PosedNeedle, clamp: f64) -> f64 {
-    points
-        .iter()
-        .map(|p| needle.signed_distance(p).clamp(-clamp, clamp).powi(2))
-        .sum()
+    points.iter().map(|p| needle.signed_distance(p).clamp(-clamp, clamp).powi(2)).sum()
 }
 
 /// Eq. 3.11: (δ0, φ0) bringing the projected CAD tip onto the projected visual tip, by LM.
@@ -138,13 +111,7 @@ pub fn initial_guess(axis: &Line3, visual_tip: &Vector3<f64>, model: &NeedleMode
 }
 
 /// SR-ICP (or the 6-DOF baseline) on the needle points.
-pub fn estimate_pose(
-    points: &[Vector3<f64>],
-    axis: &Line3,
-    visual_tip: &Vector3<f64>,
-    model: &NeedleModel,
-    opts: &PoseOptions,
-) -> Option<PoseEstimate> {
+pub fn estimate_pose(points: &[Vector3<f64>], axis: &Line3, visual_tip: &Vector3<f64>, model: &NeedleModel, opts: &PoseOptions) -> Option<PoseEstimate> {
     let (cropped, _) = crop_by_plane(points, axis, visual_tip, model);
     if cropped.len() < 10 {
         return None;
@@ -168,11 +135,7 @@ pub fn estimate_pose(
             let (p, _) = levenberg_marquardt(vec![best.1, best.2], &[0.2e-6, 1e-4], 60, |q, r| {
                 let needle = pose_from(axis, &p_v, model, q[0], q[1]);
                 r.clear();
-                r.extend(
-                    cropped
-                        .iter()
-                        .map(|o| needle.signed_distance(o).clamp(-clamp, clamp) * scale),
-                );
+                r.extend(cropped.iter().map(|o| needle.signed_distance(o).clamp(-clamp, clamp) * scale));
             });
             shift = p[0];
             roll = p[1];
@@ -202,24 +165,11 @@ pub fn estimate_pose(
         needle = refine_6dof(&cropped, &needle, model, clamp);
     }
     let rms = (cost_of(&cropped, &needle, clamp) / cropped.len() as f64).sqrt();
-    Some(PoseEstimate {
-        pose: needle.pose,
-        shift,
-        roll,
-        initial_shift: d0,
-        initial_roll: r0,
-        rms,
-        points_used: cropped.len(),
-    })
+    Some(PoseEstimate { pose: needle.pose, shift, roll, initial_shift: d0, initial_roll: r0, rms, points_used: cropped.len() })
 }
 
 /// 6-DOF LM: small rotation of the axis (two angles), lateral offset (two), shift and roll.
-fn refine_6dof(
-    points: &[Vector3<f64>],
-    start: &PosedNeedle,
-    model: &NeedleModel,
-    clamp: f64,
-) -> PosedNeedle {
+fn refine_6dof(points: &[Vector3<f64>], start: &PosedNeedle, model: &NeedleModel, clamp: f64) -> PosedNeedle {
     let n0 = start.pose.axis;
     let u = roll_reference(&n0);
     let v = n0.cross(&u);
@@ -230,29 +180,13 @@ fn refine_6dof(
         let origin = origin0 + u * q[2] + v * q[3] + n0 * q[4];
         let roll = start.pose.roll + q[5];
         let e_t = crate::shape::tip_direction(&n, roll);
-        PosedNeedle::new(
-            model,
-            NeedlePose {
-                tip: origin + e_t * (model.tip_diameter() / 2.0),
-                axis: n,
-                roll,
-            },
-        )
+        PosedNeedle::new(model, NeedlePose { tip: origin + e_t * (model.tip_diameter() / 2.0), axis: n, roll })
     };
-    let (p, _) = levenberg_marquardt(
-        vec![0.0; 6],
-        &[1e-5, 1e-5, 0.2e-6, 0.2e-6, 0.2e-6, 1e-4],
-        40,
-        |q, r| {
-            let needle = build(q);
-            r.clear();
-            r.extend(
-                points
-                    .iter()
-                    .map(|o| needle.signed_distance(o).clamp(-clamp, clamp) * 1e6),
-            );
-        },
-    );
+    let (p, _) = levenberg_marquardt(vec![0.0; 6], &[1e-5, 1e-5, 0.2e-6, 0.2e-6, 0.2e-6, 1e-4], 40, |q, r| {
+        let needle = build(q);
+        r.clear();
+        r.extend(points.iter().map(|o| needle.signed_distance(o).clamp(-clamp, clamp) * 1e6));
+    });
     build(&p)
 }
 
@@ -269,35 +203,21 @@ mod tests {
         let truth = truth.unwrap();
         let model = scene.needle.as_ref().unwrap().0.clone();
         let opts = SegmentationOptions::for_needle(model.diameter, model.tip_diameter());
-        let stats: Vec<_> = (0..96)
-            .map(|y| bscan_stats(volume.bscan(y), 512, &opts))
-            .collect();
+        let stats: Vec<_> = (0..96).map(|y| bscan_stats(volume.bscan(y), 512, &opts)).collect();
         let seg = segment(&volume, &stats, &opts);
-        let axis = needle_axis(
-            &seg.boxes,
-            model.diameter,
-            None,
-            seg.tip_at_low_y,
-            0.05e-3,
-            1,
-        )
-        .unwrap();
+        let axis = needle_axis(&seg.boxes, model.diameter, None, seg.tip_at_low_y, 0.05e-3, 1).unwrap();
         let pts: Vec<_> = seg.needle.iter().map(|p| p.position).collect();
-        let est = estimate_pose(
-            &pts,
-            &axis.line,
-            &seg.visual_tip.unwrap(),
-            &model,
-            &PoseOptions {
-                method,
-                refine_axis: refine,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        let est =
+            estimate_pose(&pts, &axis.line, &seg.visual_tip.unwrap(), &model, &PoseOptions { method, refine_axis: refine, ..Default::default() }).unwrap();
         let err = (est.pose.tip - truth.tip).norm();
         let roll_err = (est.pose.roll - truth.roll).abs();
-        println!("{method:?} refine {refine}: tip error {:.1} µm, roll error {:.2}°, rms {:.1} µm, {} points", err * 1e6, roll_err.to_degrees(), est.rms * 1e6, est.points_used);
+        println!(
+            "{method:?} refine {refine}: tip error {:.1} µm, roll error {:.2}°, rms {:.1} µm, {} points",
+            err * 1e6,
+            roll_err.to_degrees(),
+            est.rms * 1e6,
+            est.points_used
+        );
         (err, roll_err)
     }
 

@@ -19,11 +19,7 @@ pub struct QualityGates {
 
 impl Default for QualityGates {
     fn default() -> Self {
-        Self {
-            min_structure_fraction: 2e-3,
-            max_saturated_fraction: 0.15,
-            max_noise_sigma: 20.0,
-        }
+        Self { min_structure_fraction: 2e-3, max_saturated_fraction: 0.15, max_noise_sigma: 20.0 }
     }
 }
 
@@ -44,9 +40,7 @@ pub fn assess(stats: &[BscanStats]) -> QualityReport {
         v.sort_by(f64::total_cmp);
         v.get(v.len() / 2).copied().unwrap_or(0.0)
     };
-    let mean = |f: &dyn Fn(&BscanStats) -> f64| {
-        stats.iter().map(f).sum::<f64>() / stats.len().max(1) as f64
-    };
+    let mean = |f: &dyn Fn(&BscanStats) -> f64| stats.iter().map(f).sum::<f64>() / stats.len().max(1) as f64;
     QualityReport {
         background: median(&|s| s.background),
         noise_sigma: median(&|s| s.noise),

@@ -157,8 +157,7 @@ pub fn bscan_stats(bscan: &[u8], nz: usize, opts: &SegmentationOptions) -> Bscan
     let (p5, p25) = (quantile(0.05), quantile(0.25));
     let sigma = ((p25 - p5) / 0.971).max(1.0);
     let background = p25 + 0.674 * sigma;
-    let threshold =
-        (background + (opts.threshold_k * sigma).max(opts.min_contrast)).clamp(1.0, 255.0) as u8;
+    let threshold = (background + (opts.threshold_k * sigma).max(opts.min_contrast)).clamp(1.0, 255.0) as u8;
     // Noise level from the top rows (vitreous): median |Δ| of neighbouring voxels along z; for
     // Gaussian noise median|Δ| = 0.954 σ. Unlike the low quantiles it is not hidden by the
     // clipping at 0 of a dark background.
@@ -183,28 +182,14 @@ pub fn bscan_stats(bscan: &[u8], nz: usize, opts: &SegmentationOptions) -> Bscan
     let saturated = hist[250..].iter().sum::<u32>() as f64 / total.max(1) as f64;
     let level = (background + opts.structure_contrast).min(255.0) as usize;
     let structure = hist[level..].iter().sum::<u32>() as f64 / total.max(1) as f64;
-    BscanStats {
-        background,
-        sigma,
-        threshold,
-        noise: median_diff / 0.954,
-        saturated,
-        structure,
-    }
+    BscanStats { background, sigma, threshold, noise: median_diff / 0.954, saturated, structure }
 }
 
 /// The filtered binary (3×3 median of the binary image, then 3×3 Gaussian 1-2-1 ≥ ½) for
 /// column x at rows c−1 … c+3, from one read of the 5 × 9 binary neighbourhood. Returns the
 /// first of those rows that is set.
 #[inline]
-fn first_filtered_near(
-    bscan: &[u8],
-    nx: usize,
-    nz: usize,
-    x: usize,
-    c: usize,
-    t: u8,
-) -> Option<usize> {
+fn first_filtered_near(bscan: &[u8], nx: usize, nz: usize, x: usize, c: usize, t: u8) -> Option<usize> {
     // Binary window: columns x−2..=x+2, rows c−3..=c+5 (clamped at the borders).
     let mut bin = [[0u8; 9]; 5];
     for (i, row) in bin.iter_mut().enumerate() {
@@ -278,23 +263,12 @@ fn first_at_least(col: &[u8], from: usize, t: u8) -> Option<usize> {
         }
         base += 32;
     }
-    chunks
-        .remainder()
-        .iter()
-        .position(|&v| v >= t)
-        .map(|k| base + k)
+    chunks.remainder().iter().position(|&v| v >= t).map(|k| base + k)
 }
 
 /// Topmost filtered-contour depth (voxels) of column x, searching from depth `from`.
 #[inline]
-fn topmost_in_column(
-    bscan: &[u8],
-    nx: usize,
-    nz: usize,
-    x: usize,
-    mut from: usize,
-    t: u8,
-) -> Option<u32> {
+fn topmost_in_column(bscan: &[u8], nx: usize, nz: usize, x: usize, mut from: usize, t: u8) -> Option<u32> {
     let col = &bscan[x * nz..(x + 1) * nz];
     while let Some(c) = first_at_least(col, from, t) {
         if let Some(z) = first_filtered_near(bscan, nx, nz, x, c, t) {
@@ -312,14 +286,7 @@ fn topmost_in_column(
 /// differ by at most the group step, so with `margin` ≥ `COARSE` × step nothing fittable is
 /// missed — while the vitreous above the surface (most of the voxels) is read for a quarter of
 /// the columns only.
-pub fn topmost_contour(
-    bscan: &[u8],
-    nx: usize,
-    nz: usize,
-    t: u8,
-    margin: usize,
-    out: &mut Vec<Option<u32>>,
-) {
+pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, margin: usize, out: &mut Vec<Option<u32>>) {
     const COARSE: usize = 4;
     out.clear();
     out.resize(nx, None);
@@ -348,25 +315,13 @@ struct BscanResult {
     boxes: Vec<BoundingBox>,
 }
 
-fn segment_bscan(
-    volume: &Volume,
-    y: usize,
-    stats: BscanStats,
-    opts: &SegmentationOptions,
-) -> BscanResult {
+fn segment_bscan(volume: &Volume, y: usize, stats: BscanStats, opts: &SegmentationOptions) -> BscanResult {
     let [nx, _, nz] = volume.dims;
     let [sx, sy, sz] = volume.voxel_size;
     let bscan = volume.bscan(y);
     let mut top = Vec::with_capacity(nx);
     let max_step = (opts.max_contour_step / sz).max(1.0);
-    topmost_contour(
-        bscan,
-        nx,
-        nz,
-        stats.threshold,
-        (4.0 * max_step).ceil() as usize + 4,
-        &mut top,
-    );
+    topmost_contour(bscan, nx, nz, stats.threshold, (4.0 * max_step).ceil() as usize + 4, &mut top);
     let mut points = Vec::with_capacity(nx);
     let mut boxes = Vec::new();
     let mut x = 0;
@@ -397,11 +352,7 @@ fn segment_bscan(
             zmin = zmin.min(z);
             zmax = zmax.max(z);
             fit_buf.push([xx as f64 * sx, z as f64 * sz]);
-            points.push(SurfacePoint {
-                position: Vector3::new(xx as f64 * sx, y as f64 * sy, z as f64 * sz),
-                vote: false,
-                bscan: y as u32,
-            });
+            points.push(SurfacePoint { position: Vector3::new(xx as f64 * sx, y as f64 * sy, z as f64 * sz), vote: false, bscan: y as u32 });
         }
         let columns = end - start;
         let width = columns as f64 * sx;
@@ -412,10 +363,7 @@ fn segment_bscan(
                 let mean_z = fit_buf.iter().map(|p| p[1]).sum::<f64>() / fit_buf.len() as f64;
                 // Eq. 3.1: minor-axis filter and reflection filter; plus the arc must be the top of
                 // the ellipse (the needle's half-ellipse opens downward, the retina's arcs do not).
-                let accepted = m_e < opts.minor_axis_max
-                    && m_e > opts.minor_axis_min
-                    && z_top > opts.reflection_margin
-                    && e.center[1] > mean_z;
+                let accepted = m_e < opts.minor_axis_max && m_e > opts.minor_axis_min && z_top > opts.reflection_margin && e.center[1] > mean_z;
                 if accepted {
                     for p in &mut points[first_point..] {
                         p.vote = true;
@@ -445,15 +393,10 @@ fn segment_bscan(
 pub fn voxel_grid(points: &[SurfacePoint], leaf: f64) -> (Vec<SurfacePoint>, Vec<u32>) {
     // 21 bits per axis (offset so negative cells sort correctly): ±20 m at a 20 µm leaf.
     let key = |p: &Vector3<f64>| -> u64 {
-        let cell =
-            |v: f64| (((v / leaf).floor() as i64 + (1 << 20)).clamp(0, (1 << 21) - 1)) as u64;
+        let cell = |v: f64| (((v / leaf).floor() as i64 + (1 << 20)).clamp(0, (1 << 21) - 1)) as u64;
         (cell(p.y) << 42) | (cell(p.x) << 21) | cell(p.z)
     };
-    let mut order: Vec<(u64, u32)> = points
-        .iter()
-        .enumerate()
-        .map(|(i, p)| (key(&p.position), i as u32))
-        .collect();
+    let mut order: Vec<(u64, u32)> = points.iter().enumerate().map(|(i, p)| (key(&p.position), i as u32)).collect();
     order.sort_unstable();
     let mut voxels = Vec::new();
     let mut voxel_of = vec![0u32; points.len()];
@@ -472,11 +415,7 @@ pub fn voxel_grid(points: &[SurfacePoint], leaf: f64) -> (Vec<SurfacePoint>, Vec
             voxel_of[order[j].1 as usize] = voxels.len() as u32;
             j += 1;
         }
-        voxels.push(SurfacePoint {
-            position: sum / (j - i) as f64,
-            vote,
-            bscan,
-        });
+        voxels.push(SurfacePoint { position: sum / (j - i) as f64, vote, bscan });
         i = j;
     }
     (voxels, voxel_of)
@@ -492,10 +431,7 @@ pub fn cluster_from_votes(points: &[SurfacePoint], tolerance: f64) -> (Vec<u32>,
     if points.is_empty() {
         return (label, votes);
     }
-    let coords: Vec<[f64; 3]> = points
-        .iter()
-        .map(|p| [p.position.x, p.position.y, p.position.z])
-        .collect();
+    let coords: Vec<[f64; 3]> = points.iter().map(|p| [p.position.x, p.position.y, p.position.z]).collect();
     let Ok(tree) = ImmutableKdTree::<f64, 3>::new_from_slice(&coords) else {
         return (label, votes);
     };
@@ -511,11 +447,7 @@ pub fn cluster_from_votes(points: &[SurfacePoint], tolerance: f64) -> (Vec<u32>,
         stack.push(seed);
         while let Some(i) = stack.pop() {
             count += points[i].vote as usize;
-            let neighbours = tree
-                .query(&coords[i])
-                .within::<SquaredEuclidean<f64>>(r2)
-                .unsorted()
-                .execute();
+            let neighbours = tree.query(&coords[i]).within::<SquaredEuclidean<f64>>(r2).unsorted().execute();
             for n in neighbours {
                 let j = n.item as usize;
                 if label[j] == u32::MAX {
@@ -533,10 +465,7 @@ pub fn cluster_from_votes(points: &[SurfacePoint], tolerance: f64) -> (Vec<u32>,
 /// [`bscan_stats`], computed once for the quality gates too).
 pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions) -> Segmentation {
     let [_, ny, _] = volume.dims;
-    let results: Vec<BscanResult> = (0..ny)
-        .into_par_iter()
-        .map(|y| segment_bscan(volume, y, stats[y], opts))
-        .collect();
+    let results: Vec<BscanResult> = (0..ny).into_par_iter().map(|y| segment_bscan(volume, y, stats[y], opts)).collect();
     let mut raw = Vec::with_capacity(results.iter().map(|r| r.points.len()).sum());
     let mut boxes = Vec::new();
     for r in results {
@@ -556,16 +485,8 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
     let tolerance = opts.cluster_tolerance.max(1.6 * volume.voxel_size[1]);
     let (label, votes) = cluster_from_votes(&voxels, tolerance);
     let voted_boxes = boxes.len();
-    let mut seg = Segmentation {
-        voted_boxes,
-        stats: stats.to_vec(),
-        ..Default::default()
-    };
-    let Some((needle_id, &needle_votes)) = votes
-        .iter()
-        .enumerate()
-        .max_by_key(|(i, v)| (**v, usize::MAX - *i))
-    else {
+    let mut seg = Segmentation { voted_boxes, stats: stats.to_vec(), ..Default::default() };
+    let Some((needle_id, &needle_votes)) = votes.iter().enumerate().max_by_key(|(i, v)| (**v, usize::MAX - *i)) else {
         seg.retina = voxels;
         return seg;
     };
@@ -575,13 +496,8 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
     // keep only the voted voxels of that cluster as the needle. The retina spans the field while
     // the needle (inserted along the B-scans) is narrow in x — its unvoted bevel slices and the
     // mirror ghost where it leaves the range (Eq. 3.1) stay within its own width.
-    let (xmin, xmax) = voxels
-        .iter()
-        .zip(&label)
-        .filter(|(_, l)| **l == needle_id)
-        .fold((f64::MAX, f64::MIN), |a, (p, _)| {
-            (a.0.min(p.position.x), a.1.max(p.position.x))
-        });
+    let (xmin, xmax) =
+        voxels.iter().zip(&label).filter(|(_, l)| **l == needle_id).fold((f64::MAX, f64::MIN), |a, (p, _)| (a.0.min(p.position.x), a.1.max(p.position.x)));
     let field_x = volume.dims[0] as f64 * volume.voxel_size[0];
     seg.merged_with_retina = xmax - xmin > 0.5 * field_x;
     for (p, l) in voxels.iter().zip(&label) {
@@ -591,25 +507,18 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
             seg.retina.push(*p);
         }
     }
-    seg.boxes = boxes
-        .into_iter()
-        .filter(|b| label[voxel_of[b.first_point] as usize] == needle_id)
-        .collect();
+    seg.boxes = boxes.into_iter().filter(|b| label[voxel_of[b.first_point] as usize] == needle_id).collect();
     // Visual tip: centroid of the cluster in its first B-scan at the tip end. The tip end is the
     // end of the cluster that does not touch the edge of the scan (the needle enters the field
     // from outside); if undecidable, the lowest B-scan as in the thesis.
-    let (bmin, bmax) = seg
-        .needle
-        .iter()
-        .fold((u32::MAX, 0), |a, p| (a.0.min(p.bscan), a.1.max(p.bscan)));
+    let (bmin, bmax) = seg.needle.iter().fold((u32::MAX, 0), |a, p| (a.0.min(p.bscan), a.1.max(p.bscan)));
     let low_touches = bmin == 0;
     let high_touches = bmax as usize + 1 >= ny;
     seg.tip_at_low_y = !low_touches || high_touches;
     let tip_bscan = if seg.tip_at_low_y { bmin } else { bmax };
     let slice: Vec<&SurfacePoint> = seg.needle.iter().filter(|p| p.bscan == tip_bscan).collect();
     if !slice.is_empty() {
-        seg.visual_tip =
-            Some(slice.iter().fold(Vector3::zeros(), |a, p| a + p.position) / slice.len() as f64);
+        seg.visual_tip = Some(slice.iter().fold(Vector3::zeros(), |a, p| a + p.position) / slice.len() as f64);
         seg.tip_bscan = Some(tip_bscan as usize);
     }
     seg
@@ -621,9 +530,7 @@ mod tests {
     use crate::synthetic::Scene;
 
     fn stats_of(volume: &Volume, opts: &SegmentationOptions) -> Vec<BscanStats> {
-        (0..volume.dims[1])
-            .map(|y| bscan_stats(volume.bscan(y), volume.dims[2], opts))
-            .collect()
+        (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), volume.dims[2], opts)).collect()
     }
 
     #[test]
@@ -642,11 +549,7 @@ mod tests {
 
     #[test]
     fn voxel_grid_origin_is_fixed() {
-        let p = |x: f64| SurfacePoint {
-            position: Vector3::new(x, 0.0, 0.0),
-            vote: false,
-            bscan: 0,
-        };
+        let p = |x: f64| SurfacePoint { position: Vector3::new(x, 0.0, 0.0), vote: false, bscan: 0 };
         let (v, of) = voxel_grid(&[p(1e-6), p(19e-6), p(21e-6), p(-1e-6)], 20e-6);
         assert_eq!(v.len(), 3);
         assert_eq!(of[0], of[1]);
@@ -664,12 +567,7 @@ mod tests {
         let seg = segment(&volume, &stats_of(&volume, &opts), &opts);
         assert!(seg.needle_votes > 50, "{}", seg.needle_votes);
         assert!(seg.tip_at_low_y);
-        assert!(
-            seg.retina.len() > 5 * seg.needle.len(),
-            "{} {}",
-            seg.retina.len(),
-            seg.needle.len()
-        );
+        assert!(seg.retina.len() > 5 * seg.needle.len(), "{} {}", seg.retina.len(), seg.needle.len());
         // No retina point in the needle cluster: every needle point is above the ILM by > 50 µm.
         for p in &seg.needle {
             let ilm = scene.ilm_z(p.position.x, p.position.y).unwrap();
@@ -677,12 +575,7 @@ mod tests {
         }
         let tv = seg.visual_tip.unwrap();
         let err = (tv - truth.tip).norm();
-        assert!(
-            err < 250e-6,
-            "visual tip {tv} vs {} ({} µm)",
-            truth.tip,
-            err * 1e6
-        );
+        assert!(err < 250e-6, "visual tip {tv} vs {} ({} µm)", truth.tip, err * 1e6);
     }
 
     /// A volume of 4 identical B-scans showing one needle-like arc (half ellipse, semi-axes
@@ -725,14 +618,8 @@ mod tests {
         let mut no_filter = opts.clone();
         no_filter.reflection_margin = -1.0;
         let at_top = arc_volume(0.0);
-        assert_eq!(
-            segment(&at_top, &stats_of(&at_top, &opts), &opts).voted_boxes,
-            0
-        );
-        assert_eq!(
-            segment(&at_top, &stats_of(&at_top, &no_filter), &no_filter).voted_boxes,
-            4
-        );
+        assert_eq!(segment(&at_top, &stats_of(&at_top, &opts), &opts).voted_boxes, 0);
+        assert_eq!(segment(&at_top, &stats_of(&at_top, &no_filter), &no_filter).voted_boxes, 4);
         let lower = arc_volume(100e-6);
         let seg = segment(&lower, &stats_of(&lower, &opts), &opts);
         assert_eq!(seg.voted_boxes, 4);
@@ -740,18 +627,12 @@ mod tests {
         assert!((m_e - 0.3e-3).abs() < 20e-6, "m_e {m_e}");
         let mut narrow = opts.clone();
         narrow.minor_axis_max = 0.2e-3;
-        assert_eq!(
-            segment(&lower, &stats_of(&lower, &narrow), &narrow).voted_boxes,
-            0
-        );
+        assert_eq!(segment(&lower, &stats_of(&lower, &narrow), &narrow).voted_boxes, 0);
     }
 
     #[test]
     fn retina_alone_gives_no_votes() {
-        let scene = Scene {
-            needle: None,
-            ..Scene::needle_above_retina([512, 32, 512], 9)
-        };
+        let scene = Scene { needle: None, ..Scene::needle_above_retina([512, 32, 512], 9) };
         let (volume, _) = scene.render();
         let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
         let seg = segment(&volume, &stats_of(&volume, &opts), &opts);

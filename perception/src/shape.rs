@@ -116,13 +116,7 @@ impl PosedNeedle {
 
     /// First point along the ray `origin + t·direction` (t ≥ 0, `direction` unit) inside the solid,
     /// by sphere tracing then bisection to `tolerance` (m). None if the ray misses within `t_max`.
-    pub fn first_hit(
-        &self,
-        origin: &Vector3<f64>,
-        direction: &Vector3<f64>,
-        t_max: f64,
-        tolerance: f64,
-    ) -> Option<f64> {
+    pub fn first_hit(&self, origin: &Vector3<f64>, direction: &Vector3<f64>, t_max: f64, tolerance: f64) -> Option<f64> {
         let mut t = 0.0;
         let mut prev = 0.0;
         let min_step = tolerance.max(1e-7);
@@ -156,14 +150,7 @@ mod tests {
         let model = NeedleModel::builtin("30g").unwrap();
         let axis = Vector3::new(0.1, -0.95, 0.3).normalize();
         for roll in [-1.0, 0.0, 0.7, 2.5] {
-            let p = PosedNeedle::new(
-                &model,
-                NeedlePose {
-                    tip: Vector3::new(1e-3, 1e-3, 0.5e-3),
-                    axis,
-                    roll,
-                },
-            );
+            let p = PosedNeedle::new(&model, NeedlePose { tip: Vector3::new(1e-3, 1e-3, 0.5e-3), axis, roll });
             assert!(p.signed_distance(&p.pose.tip).abs() < 1e-12);
             assert!((roll_of(&axis, &p.e_t) - roll).abs() < 1e-12);
             // A point just behind the tip along the axis, inside the cylinder, is inside.

@@ -68,12 +68,7 @@ pub struct SurfaceGrid {
 
 impl std::fmt::Debug for SurfaceGrid {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SurfaceGrid")
-            .field("cell", &self.cell)
-            .field("nx", &self.nx)
-            .field("ny", &self.ny)
-            .field("coverage", &self.coverage())
-            .finish()
+        f.debug_struct("SurfaceGrid").field("cell", &self.cell).field("nx", &self.nx).field("ny", &self.ny).field("coverage", &self.coverage()).finish()
     }
 }
 
@@ -103,15 +98,7 @@ impl SurfaceGrid {
             z[c] = s[2];
             measured[c] = true;
         }
-        Self {
-            cell: opts.cell,
-            nx,
-            ny,
-            z,
-            measured,
-            samples,
-            tree_xy: None,
-        }
+        Self { cell: opts.cell, nx, ny, z, measured, samples, tree_xy: None }
     }
 
     /// Reconstruct from surface points (frame O, m) over a field `extent` = (x, y) size.
@@ -131,21 +118,12 @@ impl SurfaceGrid {
         }
         // Natural-neighbour filling of the gaps (needle shadow, outliers).
         if kept.len() >= 3 {
-            let verts: Vec<Sample> = kept
-                .iter()
-                .map(|s| Sample {
-                    pos: Point2::new(s[0], s[1]),
-                    z: s[2],
-                })
-                .collect();
+            let verts: Vec<Sample> = kept.iter().map(|s| Sample { pos: Point2::new(s[0], s[1]), z: s[2] }).collect();
             if let Ok(tri) = DelaunayTriangulation::<Sample>::bulk_load(verts) {
                 let nn = tri.natural_neighbor();
                 for i in 0..nx * ny {
                     if !measured[i] {
-                        let p = Point2::new(
-                            ((i % nx) as f64 + 0.5) * opts.cell,
-                            ((i / nx) as f64 + 0.5) * opts.cell,
-                        );
+                        let p = Point2::new(((i % nx) as f64 + 0.5) * opts.cell, ((i / nx) as f64 + 0.5) * opts.cell);
                         if let Some(v) = nn.interpolate(|v| v.data().z, p) {
                             z[i] = v;
                         }
@@ -153,31 +131,11 @@ impl SurfaceGrid {
                 }
             }
         }
-        let all: Vec<[f64; 3]> = (0..nx * ny)
-            .filter(|&i| z[i].is_finite())
-            .map(|i| {
-                [
-                    ((i % nx) as f64 + 0.5) * opts.cell,
-                    ((i / nx) as f64 + 0.5) * opts.cell,
-                    z[i],
-                ]
-            })
-            .collect();
+        let all: Vec<[f64; 3]> =
+            (0..nx * ny).filter(|&i| z[i].is_finite()).map(|i| [((i % nx) as f64 + 0.5) * opts.cell, ((i / nx) as f64 + 0.5) * opts.cell, z[i]]).collect();
         let xy: Vec<[f64; 2]> = all.iter().map(|s| [s[0], s[1]]).collect();
-        let tree_xy = if xy.is_empty() {
-            None
-        } else {
-            ImmutableKdTree::<f64, 2>::new_from_slice(&xy).ok()
-        };
-        Self {
-            cell: opts.cell,
-            nx,
-            ny,
-            z,
-            measured,
-            samples: all,
-            tree_xy,
-        }
+        let tree_xy = if xy.is_empty() { None } else { ImmutableKdTree::<f64, 2>::new_from_slice(&xy).ok() };
+        Self { cell: opts.cell, nx, ny, z, measured, samples: all, tree_xy }
     }
 
     /// Fraction of cells measured (not interpolated).
@@ -190,10 +148,7 @@ impl SurfaceGrid {
     pub fn tangent_plane(&self, x: f64, y: f64, k: usize) -> Option<(Vector3<f64>, Vector3<f64>)> {
         let tree = self.tree_xy.as_ref()?;
         let k = NonZeroUsize::new(k.max(3))?;
-        let nn = tree
-            .query(&[x, y])
-            .nearest_n::<SquaredEuclidean<f64>>(k)
-            .execute();
+        let nn = tree.query(&[x, y]).nearest_n::<SquaredEuclidean<f64>>(k).execute();
         let pts: Vec<Vector3<f64>> = nn
             .iter()
             .map(|n| {
@@ -203,11 +158,7 @@ impl SurfaceGrid {
             .collect();
         let plane = fit_plane(&pts)?;
         let centroid = pts.iter().fold(Vector3::zeros(), |a, p| a + p) / pts.len() as f64;
-        let normal = if plane.normal.z < 0.0 {
-            -plane.normal
-        } else {
-            plane.normal
-        };
+        let normal = if plane.normal.z < 0.0 { -plane.normal } else { plane.normal };
         if normal.z < 0.2 {
             return None;
         }
@@ -229,19 +180,14 @@ impl SurfaceGrid {
 /// Uniform XY sampling: grid size and, per non-empty cell, (cell centre x, y, median z) and the
 /// cell index.
 #[allow(clippy::type_complexity)]
-fn sample_cells(
-    points: &[Vector3<f64>],
-    extent: [f64; 2],
-    cell: f64,
-) -> (usize, usize, Vec<[f64; 3]>, Vec<usize>) {
+fn sample_cells(points: &[Vector3<f64>], extent: [f64; 2], cell: f64) -> (usize, usize, Vec<[f64; 3]>, Vec<usize>) {
     let nx = ((extent[0] / cell).ceil() as usize).max(1);
     let ny = ((extent[1] / cell).ceil() as usize).max(1);
     let mut keyed: Vec<(usize, f64)> = points
         .iter()
         .filter_map(|p| {
             let (ix, iy) = ((p.x / cell).floor(), (p.y / cell).floor());
-            (ix >= 0.0 && iy >= 0.0 && (ix as usize) < nx && (iy as usize) < ny && p.z.is_finite())
-                .then(|| (iy as usize * nx + ix as usize, p.z))
+            (ix >= 0.0 && iy >= 0.0 && (ix as usize) < nx && (iy as usize) < ny && p.z.is_finite()).then(|| (iy as usize * nx + ix as usize, p.z))
         })
         .collect();
     keyed.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
@@ -255,11 +201,7 @@ fn sample_cells(
             j += 1;
         }
         let (ix, iy) = (c % nx, c / nx);
-        samples.push([
-            (ix as f64 + 0.5) * cell,
-            (iy as f64 + 0.5) * cell,
-            keyed[(i + j) / 2].1,
-        ]);
+        samples.push([(ix as f64 + 0.5) * cell, (iy as f64 + 0.5) * cell, keyed[(i + j) / 2].1]);
         cell_of.push(c);
         i = j;
     }
@@ -280,10 +222,7 @@ fn statistical_inliers(samples: &[[f64; 3]], k: usize, alpha: f64) -> Vec<bool> 
     let mean_d: Vec<f64> = samples
         .par_iter()
         .map(|s| {
-            let nn = tree
-                .query(s)
-                .nearest_n::<SquaredEuclidean<f64>>(kq)
-                .execute();
+            let nn = tree.query(s).nearest_n::<SquaredEuclidean<f64>>(kq).execute();
             nn.iter().skip(1).map(|n| n.distance.sqrt()).sum::<f64>() / k as f64
         })
         .collect();
@@ -296,12 +235,7 @@ fn statistical_inliers(samples: &[[f64; 3]], k: usize, alpha: f64) -> Vec<bool> 
 /// average) between `rpe_min_depth` and `rpe_max_depth` below the ILM, its top edge at half
 /// height between the peak and the darkest level just above it. `ilm` gives the ILM z (m) at a
 /// raw (x, y). Only bands brighter than `min_level` count (none in the needle's shadow).
-pub fn rpe_points(
-    volume: &Volume,
-    ilm: &SurfaceGrid,
-    opts: &SurfaceOptions,
-    min_level: f64,
-) -> Vec<Vector3<f64>> {
+pub fn rpe_points(volume: &Volume, ilm: &SurfaceGrid, opts: &SurfaceOptions, min_level: f64) -> Vec<Vector3<f64>> {
     let [nx, ny, nz] = volume.dims;
     let [sx, sy, sz] = volume.voxel_size;
     let stride = opts.rpe_column_stride.max(1);
@@ -313,14 +247,12 @@ pub fn rpe_points(
             {
                 for x in (0..nx).step_by(stride) {
                     let (px, py) = (x as f64 * sx, y as f64 * sy);
-                    let ci = ((px / ilm.cell) as usize).min(ilm.nx - 1)
-                        + ((py / ilm.cell) as usize).min(ilm.ny - 1) * ilm.nx;
+                    let ci = ((px / ilm.cell) as usize).min(ilm.nx - 1) + ((py / ilm.cell) as usize).min(ilm.ny - 1) * ilm.nx;
                     let Some(z_ilm) = ilm.z.get(ci).copied().filter(|z| z.is_finite()) else {
                         continue;
                     };
                     let lo = ((z_ilm + opts.rpe_min_depth) / sz).max(2.0) as usize;
-                    let hi =
-                        (((z_ilm + opts.rpe_max_depth) / sz) as usize).min(nz.saturating_sub(3));
+                    let hi = (((z_ilm + opts.rpe_max_depth) / sz) as usize).min(nz.saturating_sub(3));
                     if lo >= hi {
                         continue;
                     }
@@ -344,10 +276,7 @@ pub fn rpe_points(
                         continue;
                     }
                     let reach = (30e-6 / sz) as usize;
-                    let above = smooth[best_i.saturating_sub(reach)..best_i]
-                        .iter()
-                        .copied()
-                        .fold(best_v, f64::min);
+                    let above = smooth[best_i.saturating_sub(reach)..best_i].iter().copied().fold(best_v, f64::min);
                     let half = 0.5 * (best_v + above);
                     let mut i = best_i;
                     while i > 0 && smooth[i - 1] >= half {
@@ -357,11 +286,7 @@ pub fn rpe_points(
                         continue;
                     }
                     let (a, b) = (smooth[i - 1], smooth[i]);
-                    let frac = if b > a {
-                        ((half - a) / (b - a)).clamp(0.0, 1.0)
-                    } else {
-                        0.5
-                    };
+                    let frac = if b > a { ((half - a) / (b - a)).clamp(0.0, 1.0) } else { 0.5 };
                     let k = lo + i;
                     // The box average spreads an edge by ±2 voxels symmetrically; the half-height
                     // crossing of the averaged profile stays at the edge.
@@ -391,9 +316,7 @@ mod tests {
         let (volume, truth) = scene.render();
         let truth = truth.unwrap();
         let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
-        let stats: Vec<_> = (0..96)
-            .map(|y| bscan_stats(volume.bscan(y), 512, &opts))
-            .collect();
+        let stats: Vec<_> = (0..96).map(|y| bscan_stats(volume.bscan(y), 512, &opts)).collect();
         let seg = segment(&volume, &stats, &opts);
         let pts: Vec<_> = seg.retina.iter().map(|p| p.position).collect();
         let sopts = SurfaceOptions::default();
@@ -410,8 +333,7 @@ mod tests {
         for i in 1..14 {
             for j in 1..14 {
                 let (x, y) = (i as f64 * 0.2e-3, j as f64 * 0.2e-3);
-                worst =
-                    worst.max((grid.z_at(x, y, 20).unwrap() - scene.ilm_z(x, y).unwrap()).abs());
+                worst = worst.max((grid.z_at(x, y, 20).unwrap() - scene.ilm_z(x, y).unwrap()).abs());
             }
         }
         assert!(worst < 8e-6, "worst ILM error {} µm", worst * 1e6);
@@ -419,11 +341,6 @@ mod tests {
         let rgrid = SurfaceGrid::reconstruct(&rpe, [3e-3, 3e-3], &sopts);
         let rz = rgrid.z_at(truth.tip.x, truth.tip.y, 20).unwrap();
         let margin = rz - truth.tip.z;
-        assert!(
-            (margin - truth.rpe_margin).abs() < 8e-6,
-            "RPE margin {} vs {} µm",
-            margin * 1e6,
-            truth.rpe_margin * 1e6
-        );
+        assert!((margin - truth.rpe_margin).abs() < 8e-6, "RPE margin {} vs {} µm", margin * 1e6, truth.rpe_margin * 1e6);
     }
 }

@@ -20,12 +20,7 @@ use rayon::prelude::*;
 #[derive(Debug, Clone, PartialEq)]
 pub enum Background {
     /// Layered retina whose ILM is at `ilm_depth` (m) at the field centre.
-    Retina {
-        ilm_depth: f64,
-        thickness: f64,
-        bump_amplitude: f64,
-        eye_radius: f64,
-    },
+    Retina { ilm_depth: f64, thickness: f64, bump_amplitude: f64, eye_radius: f64 },
     /// Flat glass slide with its top surface at `depth` (m) (Ch. 4 distortion calibration).
     FlatSlide { depth: f64 },
     /// Nothing but noise (blank volume).
@@ -62,20 +57,8 @@ impl Scene {
         Self {
             dims,
             scan_range: [3e-3, 3e-3, 2e-3],
-            background: Background::Retina {
-                ilm_depth: ilm,
-                thickness: 250e-6,
-                bump_amplitude: 15e-6,
-                eye_radius: 11e-3,
-            },
-            needle: Some((
-                model,
-                NeedlePose {
-                    tip,
-                    axis,
-                    roll: 0.1,
-                },
-            )),
+            background: Background::Retina { ilm_depth: ilm, thickness: 250e-6, bump_amplitude: 15e-6, eye_radius: 11e-3 },
+            needle: Some((model, NeedlePose { tip, axis, roll: 0.1 })),
             noise_sigma: 6.0,
             speckle: 0.25,
             vitreous_level: 18.0,
@@ -85,28 +68,18 @@ impl Scene {
     }
 
     pub fn voxel_size(&self) -> [f64; 3] {
-        [
-            self.scan_range[0] / self.dims[0] as f64,
-            self.scan_range[1] / self.dims[1] as f64,
-            self.scan_range[2] / self.dims[2] as f64,
-        ]
+        [self.scan_range[0] / self.dims[0] as f64, self.scan_range[1] / self.dims[1] as f64, self.scan_range[2] / self.dims[2] as f64]
     }
 
     /// z of the undeformed ILM at (x, y) in true coordinates.
     pub fn ilm_z(&self, x: f64, y: f64) -> Option<f64> {
         match self.background {
-            Background::Retina {
-                ilm_depth,
-                bump_amplitude,
-                eye_radius,
-                ..
-            } => {
+            Background::Retina { ilm_depth, bump_amplitude, eye_radius, .. } => {
                 let (cx, cy) = (self.scan_range[0] / 2.0, self.scan_range[1] / 2.0);
                 let r2 = (x - cx).powi(2) + (y - cy).powi(2);
                 let phase = (self.seed % 1000) as f64 * 0.37;
-                let bumps = bump_amplitude
-                    * (0.6 * (x * 2100.0 + phase).sin() * (y * 1700.0 - phase).cos()
-                        + 0.4 * (x * 900.0 - y * 1300.0 + 2.0 * phase).sin());
+                let bumps =
+                    bump_amplitude * (0.6 * (x * 2100.0 + phase).sin() * (y * 1700.0 - phase).cos() + 0.4 * (x * 900.0 - y * 1300.0 + 2.0 * phase).sin());
                 Some(ilm_depth - r2 / (2.0 * eye_radius) + bumps)
             }
             Background::FlatSlide { depth } => Some(depth),
@@ -117,9 +90,7 @@ impl Scene {
     /// Local retina thickness (ILM → RPE top) at (x, y).
     pub fn thickness(&self, x: f64, y: f64) -> f64 {
         match self.background {
-            Background::Retina { thickness, .. } => {
-                thickness * (1.0 + 0.08 * (x * 800.0 + y * 500.0).sin())
-            }
+            Background::Retina { thickness, .. } => thickness * (1.0 + 0.08 * (x * 800.0 + y * 500.0).sin()),
             _ => 0.0,
         }
     }
@@ -130,33 +101,25 @@ impl Scene {
         let voxel = self.voxel_size();
         let posed = self.needle.as_ref().map(|(m, p)| PosedNeedle::new(m, *p));
         let mut data = vec![0u8; nx * ny * nz];
-        data.par_chunks_mut(nx * nz)
-            .enumerate()
-            .for_each(|(iy, bscan)| {
-                let mut rng =
-                    SplitMix64::new(self.seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ iy as u64);
-                let mut profile = vec![0f64; nz];
-                for ix in 0..nx {
-                    let (origin, step) = match &self.distortion {
-                        Some(d) => {
-                            distort_column(d, ix as f64 * voxel[0], iy as f64 * voxel[1], voxel[2])
-                        }
-                        None => (
-                            Vector3::new(ix as f64 * voxel[0], iy as f64 * voxel[1], 0.0),
-                            Vector3::new(0.0, 0.0, voxel[2]),
-                        ),
-                    };
-                    self.column_profile(&origin, &step, posed.as_ref(), &mut profile);
-                    let column = &mut bscan[ix * nz..(ix + 1) * nz];
-                    for (out, clean) in column.iter_mut().zip(&profile) {
-                        let bits = rng.next_u64();
-                        let n1 = irwin_hall(bits);
-                        let n2 = irwin_hall(bits.rotate_left(32) ^ 0x5555_5555_5555_5555);
-                        let v = clean * (1.0 + self.speckle * n1).max(0.05) + self.noise_sigma * n2;
-                        *out = v.round().clamp(0.0, 255.0) as u8;
-                    }
+        data.par_chunks_mut(nx * nz).enumerate().for_each(|(iy, bscan)| {
+            let mut rng = SplitMix64::new(self.seed.wrapping_mul(0x2545_F491_4F6C_DD1D) ^ iy as u64);
+            let mut profile = vec![0f64; nz];
+            for ix in 0..nx {
+                let (origin, step) = match &self.distortion {
+                    Some(d) => distort_column(d, ix as f64 * voxel[0], iy as f64 * voxel[1], voxel[2]),
+                    None => (Vector3::new(ix as f64 * voxel[0], iy as f64 * voxel[1], 0.0), Vector3::new(0.0, 0.0, voxel[2])),
+                };
+                self.column_profile(&origin, &step, posed.as_ref(), &mut profile);
+                let column = &mut bscan[ix * nz..(ix + 1) * nz];
+                for (out, clean) in column.iter_mut().zip(&profile) {
+                    let bits = rng.next_u64();
+                    let n1 = irwin_hall(bits);
+                    let n2 = irwin_hall(bits.rotate_left(32) ^ 0x5555_5555_5555_5555);
+                    let v = clean * (1.0 + self.speckle * n1).max(0.05) + self.noise_sigma * n2;
+                    *out = v.round().clamp(0.0, 255.0) as u8;
                 }
-            });
+            }
+        });
         let meta = VolumeMeta {
             distortion: self.distortion,
             scan_range: self.scan_range,
@@ -164,12 +127,7 @@ impl Scene {
             acquisition_time: (nx * ny) as f64 / 27_000.0,
             ground_truth: None,
         };
-        let mut volume = Volume {
-            dims: self.dims,
-            voxel_size: voxel,
-            data,
-            meta,
-        };
+        let mut volume = Volume { dims: self.dims, voxel_size: voxel, data, meta };
         let truth = self.ground_truth();
         volume.meta.ground_truth = truth.clone();
         (volume, truth)
@@ -182,9 +140,7 @@ impl Scene {
         let rpe = ilm + self.thickness(pose.tip.x, pose.tip.y);
         let inside = |v: f64, n: usize| v >= 0.0 && v <= (n - 1) as f64;
         let vs = self.voxel_size();
-        let visible = inside(pose.tip.x / vs[0], self.dims[0])
-            && inside(pose.tip.y / vs[1], self.dims[1])
-            && inside(pose.tip.z / vs[2], self.dims[2]);
+        let visible = inside(pose.tip.x / vs[0], self.dims[0]) && inside(pose.tip.y / vs[1], self.dims[1]) && inside(pose.tip.z / vs[2], self.dims[2]);
         Some(GroundTruth {
             tip: pose.tip,
             axis: pose.axis.normalize(),
@@ -198,13 +154,7 @@ impl Scene {
     }
 
     /// Noise-free reflectivity along one A-scan ray (`origin + k·step`, k = 0..nz).
-    fn column_profile(
-        &self,
-        origin: &Vector3<f64>,
-        step: &Vector3<f64>,
-        needle: Option<&PosedNeedle>,
-        out: &mut [f64],
-    ) {
+    fn column_profile(&self, origin: &Vector3<f64>, step: &Vector3<f64>, needle: Option<&PosedNeedle>, out: &mut [f64]) {
         let nz = out.len();
         let bg = self.vitreous_level;
         let step_len = step.norm();
@@ -213,15 +163,11 @@ impl Scene {
         let mid = origin + step * (nz as f64 * 0.5);
         let surface = self.ilm_z(mid.x, mid.y);
         let thickness = self.thickness(mid.x, mid.y);
-        let hit = needle
-            .and_then(|n| n.first_hit(origin, &dir, step_len * nz as f64, step_len * 0.05))
-            .map(|t| t / step_len);
+        let hit = needle.and_then(|n| n.first_hit(origin, &dir, step_len * nz as f64, step_len * 0.05)).map(|t| t / step_len);
         for (k, out_v) in out.iter_mut().enumerate() {
             let z = origin.z + step.z * k as f64;
             *out_v = match (&self.background, surface) {
-                (Background::Retina { .. }, Some(ilm)) => {
-                    retina_reflectivity(z - ilm, thickness, bg)
-                }
+                (Background::Retina { .. }, Some(ilm)) => retina_reflectivity(z - ilm, thickness, bg),
                 (Background::FlatSlide { .. }, Some(top)) => {
                     let d = z - top;
                     if d < 0.0 {
@@ -238,9 +184,7 @@ impl Scene {
         if let Some(k_hit) = hit {
             let k0 = k_hit.ceil() as usize;
             let band = (20e-6 / step_len).max(3.0);
-            let in_tissue = surface
-                .map(|s| origin.z + step.z * k_hit > s + 4e-6)
-                .unwrap_or(false);
+            let in_tissue = surface.map(|s| origin.z + step.z * k_hit > s + 4e-6).unwrap_or(false);
             for (k, out_v) in out.iter_mut().enumerate().skip(k0.min(nz)) {
                 let into = k as f64 - k_hit;
                 if into < band {

@@ -59,7 +59,10 @@ pub enum GateDecision {
     Pass(MotorCommand),
     /// A hold command: setpoint frozen at the last passed setpoint (or the measured position
     /// when nothing has passed yet), mode [`MotionMode::Hold`].
-    Hold { command: MotorCommand, reason: HoldReason },
+    Hold {
+        command: MotorCommand,
+        reason: HoldReason,
+    },
 }
 
 impl GateDecision {
@@ -319,11 +322,13 @@ impl SafetyGate {
                 GateDecision::Pass(command)
             }
             Err(reason) => {
-                let grant_race = matches!(reason, HoldReason::ModeMismatch { commanded, .. } if Some(commanded) == previous_granted && previous_granted != Some(granted));
+                let grant_race =
+                    matches!(reason, HoldReason::ModeMismatch { commanded, .. } if Some(commanded) == previous_granted && previous_granted != Some(granted));
                 if let HoldReason::HeartbeatStale { .. } = reason {
                     // A watchdog that stopped beating is a fault: latch, so motion resumes only
                     // after an operator acknowledges (the watchdog records it as SR-TIMING).
-                    let _ = self.shared.trip_requirement.compare_exchange(0, requirement_code(Some(RequirementId::Timing)), Ordering::AcqRel, Ordering::Acquire);
+                    let _ =
+                        self.shared.trip_requirement.compare_exchange(0, requirement_code(Some(RequirementId::Timing)), Ordering::AcqRel, Ordering::Acquire);
                     self.shared.tripped.store(true, Ordering::Release);
                 }
                 if let Some(requirement) = reason.requirement().filter(|_| !grant_race) {
@@ -331,7 +336,12 @@ impl SafetyGate {
                     self.shared.rejections.fetch_add(1, Ordering::AcqRel);
                 }
                 GateDecision::Hold {
-                    command: MotorCommand { seq: command.seq, time: if now.is_finite() { now } else { command.time }, setpoint: reference, mode: MotionMode::Hold },
+                    command: MotorCommand {
+                        seq: command.seq,
+                        time: if now.is_finite() { now } else { command.time },
+                        setpoint: reference,
+                        mode: MotionMode::Hold,
+                    },
                     reason,
                 }
             }
@@ -339,7 +349,8 @@ impl SafetyGate {
     }
 
     fn check(&self, command: &MotorCommand, now: f64, reference: &MotorVector, granted: MotionMode) -> Result<(), HoldReason> {
-        let abort_retract = command.mode == MotionMode::Retract && granted == MotionMode::Retract && self.shared.abort_retract_permitted.load(Ordering::Acquire);
+        let abort_retract =
+            command.mode == MotionMode::Retract && granted == MotionMode::Retract && self.shared.abort_retract_permitted.load(Ordering::Acquire);
         if self.shared.tripped.load(Ordering::Acquire) && !abort_retract {
             return Err(HoldReason::Tripped { requirement: requirement_from_code(self.shared.trip_requirement.load(Ordering::Acquire)) });
         }

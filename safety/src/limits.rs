@@ -173,7 +173,12 @@ impl Limits {
         v.positive("safety.consistency_tolerance", f.consistency_tolerance, 1e-3, "m")?;
         v.positive("safety.calibration_max_mean", f.calibration_max_mean, 1e-3, "m")?;
         v.positive("safety.calibration_max_max", f.calibration_max_max, 1e-3, "m")?;
-        v.require(f.calibration_max_max >= f.calibration_max_mean, "safety.calibration_max_max", f.calibration_max_max, "must be >= safety.calibration_max_mean")?;
+        v.require(
+            f.calibration_max_max >= f.calibration_max_mean,
+            "safety.calibration_max_max",
+            f.calibration_max_max,
+            "must be >= safety.calibration_max_mean",
+        )?;
         v.positive("safety.speed_window", f.speed_window, 1.0, "s")?;
         v.positive("safety.accel_window", f.accel_window, 2.0, "s")?;
         v.range("safety.max_lost_packets", f.max_lost_packets as f64, 0.0, 1000.0, "packets")?;

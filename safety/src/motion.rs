@@ -204,12 +204,7 @@ impl MotionTracker {
         est.slider_speed_bound = est.motor_speed_bound[SLIDER];
         est.max_motor_speed = est.motor_speed_bound.iter().copied().fold(0.0, f64::max);
 
-        let velocity = VelocitySample {
-            time: 0.5 * (sample.time + old.time),
-            motor: motor_velocity,
-            tip: tip_velocity,
-            angular: angular_velocity,
-        };
+        let velocity = VelocitySample { time: 0.5 * (sample.time + old.time), motor: motor_velocity, tip: tip_velocity, angular: angular_velocity };
         self.velocities.push((velocity, motor_deadband, tip_deadband, angle_deadband));
         if let Some((v_old, motor_db_old, tip_db_old, angle_db_old)) = self.velocities.back(self.accel_window_samples) {
             let accel_span = velocity.time - v_old.time;
@@ -289,11 +284,7 @@ impl KinematicHistory {
         let before = self.ring.back(hi)?;
         let span = after.time - before.time;
         let w = if span > 0.0 { (time - before.time) / span } else { 0.0 };
-        Some(HistoryPoint {
-            time,
-            tip: before.tip + (after.tip - before.tip) * w,
-            slider: before.slider + (after.slider - before.slider) * w,
-        })
+        Some(HistoryPoint { time, tip: before.tip + (after.tip - before.tip) * w, slider: before.slider + (after.slider - before.slider) * w })
     }
 }
 

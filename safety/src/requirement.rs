@@ -159,13 +159,7 @@ pub mod finite_or_null {
 
 impl Trip {
     pub fn summary(&self) -> TripSummary {
-        TripSummary {
-            requirement: self.requirement,
-            cycle: self.cycle,
-            time: self.time,
-            measured: self.measured,
-            limit: self.limit,
-        }
+        TripSummary { requirement: self.requirement, cycle: self.cycle, time: self.time, measured: self.measured, limit: self.limit }
     }
 }
 
@@ -224,14 +218,7 @@ impl Verdict {
     /// Attach the requirement and cycle to a violation.
     pub fn into_trip(self, requirement: RequirementId, cycle: u64, time: f64) -> Option<Trip> {
         match self {
-            Verdict::Violation(v) => Some(Trip {
-                requirement,
-                cycle,
-                time,
-                measured: v.measured,
-                limit: v.limit,
-                message: v.message,
-            }),
+            Verdict::Violation(v) => Some(Trip { requirement, cycle, time, measured: v.measured, limit: v.limit, message: v.message }),
             _ => None,
         }
     }

@@ -56,12 +56,7 @@ fn closed_loop(cycles: u64, fault_cycle: u64, fault: impl Fn(&mut RobotFaults)) 
         sim.advance(dt);
         last_sent = Some(*decision.command());
     }
-    Outcome {
-        trips: wd.trips().to_vec(),
-        latency: trip_cycle.map(|c| c.saturating_sub(fault_cycle)),
-        held_after_trip,
-        peak_d_rcm,
-    }
+    Outcome { trips: wd.trips().to_vec(), latency: trip_cycle.map(|c| c.saturating_sub(fault_cycle)), held_after_trip, peak_d_rcm }
 }
 
 fn first(outcome: &Outcome) -> RequirementId {
@@ -105,11 +100,7 @@ fn closed_loop_motor_stall_trips_within_30_cycles() {
     // The stalled motor stops abruptly while the others move on: the tip jerks (SR-ACCEL,
     // SR-SPEED) before the reading looks frozen (SR-PLAUS) or the lag reaches SR-TRACK.
     let outcome = closed_loop(2500, 1000, |f| f.motor_stall[A2] = true);
-    assert!(
-        matches!(first(&outcome), RequirementId::Plaus | RequirementId::Track | RequirementId::Accel | RequirementId::Speed),
-        "{:?}",
-        outcome.trips
-    );
+    assert!(matches!(first(&outcome), RequirementId::Plaus | RequirementId::Track | RequirementId::Accel | RequirementId::Speed), "{:?}", outcome.trips);
     assert!(outcome.latency.expect("detected") <= 30, "{:?}", outcome.latency);
     assert!(outcome.held_after_trip);
 }

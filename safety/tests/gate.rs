@@ -140,7 +140,10 @@ fn gate_rejects_wrong_mode_steps_out_of_travel_and_free_in_eye() {
     spike[SLIDER] += 1e-3;
     assert!(matches!(gate.filter(command(3, 0.0, spike, MotionMode::Insertion), 0.0, &m).hold_reason(), Some(HoldReason::StepTooLarge { motor: SLIDER, .. })));
     handle.grant(MotionMode::Free, true);
-    assert!(matches!(gate.filter(command(4, 0.0, m, MotionMode::Free), 0.0, &m).hold_reason(), Some(HoldReason::ModeViolation(safety::ModeRuleViolation::FreeInEye))));
+    assert!(matches!(
+        gate.filter(command(4, 0.0, m, MotionMode::Free), 0.0, &m).hold_reason(),
+        Some(HoldReason::ModeViolation(safety::ModeRuleViolation::FreeInEye))
+    ));
     assert_eq!(handle.rejections(), (4, Some(RequirementId::Mode)));
     // Out of travel, on a fresh gate held at the edge of the travel.
     let (mut g, h) = safety_gate(&limits(), &robot());

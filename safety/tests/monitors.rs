@@ -11,7 +11,14 @@ use perception::{EstimatorKind, PerceptionResult};
 use safety::{RequirementId, SafetyContext, Watchdog};
 
 /// Run `cycles` cycles of `motors(t)` and return the first trip's requirement and cycle.
-fn run(wd: &mut Watchdog, ls: &mut Lockstep, cycles: u64, mode: MotionMode, ctx: &SafetyContext, motors: impl Fn(f64) -> MotorVector) -> Option<(RequirementId, u64)> {
+fn run(
+    wd: &mut Watchdog,
+    ls: &mut Lockstep,
+    cycles: u64,
+    mode: MotionMode,
+    ctx: &SafetyContext,
+    motors: impl Fn(f64) -> MotorVector,
+) -> Option<(RequirementId, u64)> {
     for _ in 0..cycles {
         let t = ls.time;
         ls.tick(wd, motors(t), mode, ctx);

@@ -78,7 +78,8 @@ fn persistent_violation_trips_again_after_acknowledgement() {
 #[test]
 fn raise_records_a_config_trip() {
     let mut wd = watchdog();
-    let err = safety::validate_scenario(&limits(), &safety::ScenarioSafety { target_depth: 300e-6, retina_thickness: 250e-6, insertion_step: 20e-6 }).expect_err("bad");
+    let err = safety::validate_scenario(&limits(), &safety::ScenarioSafety { target_depth: 300e-6, retina_thickness: 250e-6, insertion_step: 20e-6 })
+        .expect_err("bad");
     wd.raise(err.to_trip(0, 0.0));
     assert_eq!(wd.latched_trip().map(|t| t.requirement), Some(RequirementId::Config));
 }

@@ -111,10 +111,19 @@ pub enum RecordEvent {
     Trip(TripRecord),
     Fault(FaultRecord),
     /// A perception estimate (serialised `perception::PerceptionResult`, frame O and W).
-    Perception { t: f64, result: perception::PerceptionResult, tip_w: Option<[f64; 3]> },
+    Perception {
+        t: f64,
+        result: perception::PerceptionResult,
+        tip_w: Option<[f64; 3]>,
+    },
     PointCloud(PointCloudRecord),
     /// The RCM point was registered (frame W).
-    RcmRegistered { t: f64, point_w: [f64; 3] },
+    RcmRegistered {
+        t: f64,
+        point_w: [f64; 3],
+    },
     /// The final summary JSON, written last.
-    Summary { json: String },
+    Summary {
+        json: String,
+    },
 }

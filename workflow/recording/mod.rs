@@ -19,8 +19,8 @@ pub mod writer;
 
 pub use ctrlc::{ctrlc_requested, install_ctrlc_flush};
 pub use reader::{
-    check_monotonic_log_times, read_recording, read_recording_with, replay_text, ChannelInfo, CycleSeries,
-    EstimateEntry, PhaseSpan, PointCloudInfo, ReadOptions, RecordingContents, SummaryStats,
+    check_monotonic_log_times, read_recording, read_recording_with, replay_text, ChannelInfo, CycleSeries, EstimateEntry, PhaseSpan, PointCloudInfo,
+    ReadOptions, RecordingContents, SummaryStats,
 };
 pub use writer::{topics, FinishedBy, Recorder, RecorderHandle, RecorderJoin, RecorderOptions, RecordingStats};
 

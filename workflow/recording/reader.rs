@@ -499,14 +499,7 @@ pub fn replay_text(contents: &RecordingContents) -> String {
     let _ = writeln!(s, "recording {}: {status}", contents.path.display());
     if let Some(run) = contents.metadata.get("run") {
         let get = |k: &str| run.get(k).map_or("?", String::as_str);
-        let _ = writeln!(
-            s,
-            "scenario {}  seed {}  commit {}  perception {}",
-            get("scenario_name"),
-            get("seed"),
-            get("commit"),
-            get("perception")
-        );
+        let _ = writeln!(s, "scenario {}  seed {}  commit {}  perception {}", get("scenario_name"), get("seed"), get("commit"), get("perception"));
     }
     if let Some(rec) = contents.metadata.get("recorder") {
         let get = |k: &str| rec.get(k).map_or("?", String::as_str);
@@ -529,11 +522,7 @@ pub fn replay_text(contents: &RecordingContents) -> String {
     }
     let _ = writeln!(s, "trips: {}", contents.trips.len());
     for t in &contents.trips {
-        let _ = writeln!(
-            s,
-            "  {:>10.3} s  cycle {}  {}  measured {:.6e}  limit {:.6e}  {}",
-            t.t, t.cycle, t.requirement, t.measured, t.limit, t.message
-        );
+        let _ = writeln!(s, "  {:>10.3} s  cycle {}  {}  measured {:.6e}  limit {:.6e}  {}", t.t, t.cycle, t.requirement, t.measured, t.limit, t.message);
     }
     let _ = writeln!(s, "faults: {}", contents.faults.len());
     for f in &contents.faults {

@@ -201,11 +201,7 @@ pub fn scene_update() -> Value {
             "id": { "type": "string", "description": "Entity id for MATCHING_ID" }
         }),
     );
-    let key_value = object(
-        "foxglove.KeyValuePair",
-        "A key and its value",
-        json!({ "key": { "type": "string" }, "value": { "type": "string" } }),
-    );
+    let key_value = object("foxglove.KeyValuePair", "A key and its value", json!({ "key": { "type": "string" }, "value": { "type": "string" } }));
     let arrow = object(
         "foxglove.ArrowPrimitive",
         "An arrow",

@@ -94,13 +94,7 @@ pub struct RecorderOptions {
 
 impl Default for RecorderOptions {
     fn default() -> Self {
-        Self {
-            queue_capacity: 16_384,
-            scene_rate_hz: 20.0,
-            flush_interval: Duration::from_secs(1),
-            chunk_size: 768 * 1024,
-            exit_on_ctrlc: true,
-        }
+        Self { queue_capacity: 16_384, scene_rate_hz: 20.0, flush_interval: Duration::from_secs(1), chunk_size: 768 * 1024, exit_on_ctrlc: true }
     }
 }
 
@@ -894,11 +888,8 @@ fn retina_patch_entity(points: &[[f32; 3]]) -> Option<Value> {
         ));
     }
     let stride = points.len().div_ceil(2000).max(1);
-    let spheres: Vec<Value> = points
-        .iter()
-        .step_by(stride)
-        .map(|p| sphere([f64::from(p[0]), f64::from(p[1]), f64::from(p[2])], 2.0e-5, pink.clone()))
-        .collect();
+    let spheres: Vec<Value> =
+        points.iter().step_by(stride).map(|p| sphere([f64::from(p[0]), f64::from(p[1]), f64::from(p[2])], 2.0e-5, pink.clone())).collect();
     Some(entity(0, "retina_patch", json!({ "spheres": spheres })))
 }
 

@@ -45,7 +45,11 @@ pub struct ReportArgs {
 /// changes (results of a dirty tree are not results of the commit).
 pub fn current_commit(repo: &Path) -> Result<String, ReportError> {
     let git = |args: &[&str]| -> Result<String, ReportError> {
-        let out = Command::new("git").args(args).current_dir(repo).output().map_err(|e| ReportError::Io { path: repo.to_owned(), reason: format!("cannot run git: {e}") })?;
+        let out = Command::new("git")
+            .args(args)
+            .current_dir(repo)
+            .output()
+            .map_err(|e| ReportError::Io { path: repo.to_owned(), reason: format!("cannot run git: {e}") })?;
         if !out.status.success() {
             return Err(ReportError::Io { path: repo.to_owned(), reason: format!("git {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()) });
         }
@@ -91,10 +95,7 @@ fn run_tests(repo: &Path, dir: &Path, commit: &str, quick: bool) -> anyhow::Resu
     let target = std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| repo.join("target"));
     let junit = target.join("nextest/ci/junit.xml");
     if !junit.is_file() {
-        bail!(
-            "`cargo nextest run --profile ci` ({status}) wrote no {}: .config/nextest.toml needs `[profile.ci.junit] path = \"junit.xml\"`",
-            junit.display()
-        );
+        bail!("`cargo nextest run --profile ci` ({status}) wrote no {}: .config/nextest.toml needs `[profile.ci.junit] path = \"junit.xml\"`", junit.display());
     }
     if !status.success() {
         eprintln!("report: some tests failed ({status}); they are reported as failed evidence");
@@ -121,7 +122,11 @@ fn run_self(exe: &std::path::Path, args: &[&str], what: &str) -> anyhow::Result<
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
         if err.contains("unrecognized subcommand") || err.contains("unexpected argument") {
-            bail!("`subretinal {}` is not available in this build, so the {what} cannot be produced; pass its results explicitly instead ({})", args[0], err.trim());
+            bail!(
+                "`subretinal {}` is not available in this build, so the {what} cannot be produced; pass its results explicitly instead ({})",
+                args[0],
+                err.trim()
+            );
         }
         // A failing campaign or run still writes its results; they are judged, not trusted.
         eprintln!("report: `subretinal {}` exited with {}: {}", args.join(" "), out.status, err.trim());

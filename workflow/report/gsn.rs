@@ -60,7 +60,16 @@ pub fn solution_id(evidence: &str) -> String {
 }
 
 fn el(id: impl Into<String>, kind: GsnKind, text: impl Into<String>) -> GsnElement {
-    GsnElement { id: id.into(), kind, text: text.into(), supported_by: Vec::new(), in_context_of: Vec::new(), undeveloped: false, classes: Vec::new(), url: None }
+    GsnElement {
+        id: id.into(),
+        kind,
+        text: text.into(),
+        supported_by: Vec::new(),
+        in_context_of: Vec::new(),
+        undeveloped: false,
+        classes: Vec::new(),
+        url: None,
+    }
 }
 
 fn class(s: EvidenceStatus) -> String {
@@ -89,7 +98,11 @@ pub fn build(specs: &Specs, hazards: &[HazardAssessment], records: &[EvidenceRec
     els.push(top);
     els.extend(contexts);
 
-    let mut strat = el("S-hazards", GsnKind::Strategy, "Argument over each hazard of the hazard log (ISO 14971): its controls are implemented, they are effective, and the residual risk is acceptable");
+    let mut strat = el(
+        "S-hazards",
+        GsnKind::Strategy,
+        "Argument over each hazard of the hazard log (ISO 14971): its controls are implemented, they are effective, and the residual risk is acceptable",
+    );
     strat.in_context_of = vec!["C-hazard-log".into(), "J-risk-policy".into()];
     strat.supported_by = hazards.iter().map(|h| goal_id(&h.id, "")).collect();
     els.push(strat);
@@ -98,7 +111,10 @@ pub fn build(specs: &Specs, hazards: &[HazardAssessment], records: &[EvidenceRec
     els.push(el(
         "J-risk-policy",
         GsnKind::Justification,
-        format!("Risk = severity × probability (1–5 each); ≤ {} acceptable, ≤ {} ALARP with written justification, above unacceptable", p.acceptable_max, p.alarp_max),
+        format!(
+            "Risk = severity × probability (1–5 each); ≤ {} acceptable, ≤ {} ALARP with written justification, above unacceptable",
+            p.acceptable_max, p.alarp_max
+        ),
     ));
 
     let mut solutions: Vec<String> = Vec::new();
@@ -127,7 +143,13 @@ pub fn build(specs: &Specs, hazards: &[HazardAssessment], records: &[EvidenceRec
         let claims = [
             (&h.implemented, format!("The controls of {} are implemented: {}", h.id, controls.join("; "))),
             (&h.effective, format!("The controls of {} are effective: injected faults are detected within their latency and a safe state is reached", h.id)),
-            (&h.residual, format!("The residual risk of {} (severity {} × probability {} after control = {}, {}) is acceptable", h.id, spec.severity, spec.probability_after, h.score_after, h.risk_after)),
+            (
+                &h.residual,
+                format!(
+                    "The residual risk of {} (severity {} × probability {} after control = {}, {}) is acceptable",
+                    h.id, spec.severity, spec.probability_after, h.score_after, h.risk_after
+                ),
+            ),
         ];
         for (c, text) in claims {
             push_claim(&mut els, &mut solutions, c, text);

@@ -300,11 +300,8 @@ pub fn load_runs(path: &Path) -> Result<Vec<RunRecord>, ReportError> {
     if path.join("summary.json").is_file() {
         return Ok(vec![load_run(path)?]);
     }
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(path)
-        .map_err(|e| io_err(path, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.join("summary.json").is_file())
-        .collect();
+    let mut dirs: Vec<PathBuf> =
+        std::fs::read_dir(path).map_err(|e| io_err(path, e))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.join("summary.json").is_file()).collect();
     dirs.sort();
     if dirs.is_empty() {
         return Err(ReportError::Io { path: path.to_owned(), reason: "no summary.json here or in any sub-directory".into() });
@@ -376,12 +373,7 @@ fn parse_junit(path: &Path, text: &str) -> Result<(Option<String>, Vec<TestCase>
     let mut cases = Vec::new();
     for tc in doc.descendants().filter(|n| n.has_tag_name("testcase")) {
         let case = tc.attribute("name").unwrap_or("");
-        let suite = tc
-            .ancestors()
-            .find(|a| a.has_tag_name("testsuite"))
-            .and_then(|s| s.attribute("name"))
-            .or_else(|| tc.attribute("classname"))
-            .unwrap_or("");
+        let suite = tc.ancestors().find(|a| a.has_tag_name("testsuite")).and_then(|s| s.attribute("name")).or_else(|| tc.attribute("classname")).unwrap_or("");
         let name = if suite.is_empty() { case.to_owned() } else { format!("{suite}::{case}") };
         let child = |t: &str| tc.children().any(|c| c.has_tag_name(t));
         let status = if child("failure") || child("error") {
@@ -399,7 +391,8 @@ fn parse_junit(path: &Path, text: &str) -> Result<(Option<String>, Vec<TestCase>
 fn parse_libtest_json(path: &Path, text: &str) -> Result<Vec<TestCase>, ReportError> {
     let mut cases = Vec::new();
     for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let v: serde_json::Value = serde_json::from_str(line).map_err(|e| ReportError::Parse { file: path.to_owned(), reason: format!("line {}: {e}", i + 1) })?;
+        let v: serde_json::Value =
+            serde_json::from_str(line).map_err(|e| ReportError::Parse { file: path.to_owned(), reason: format!("line {}: {e}", i + 1) })?;
         if v.get("type").and_then(|t| t.as_str()) != Some("test") {
             continue;
         }

@@ -216,12 +216,21 @@ fn worst<'a>(it: impl IntoIterator<Item = &'a EvidenceRecord>) -> Option<Evidenc
 
 fn claim(goal: String, records: &[&EvidenceRecord], empty_reason: &str) -> ClaimStatus {
     let status = worst(records.iter().copied()).unwrap_or(EvidenceStatus::Missing);
-    let mut gaps: Vec<String> =
-        records.iter().filter(|e| e.status != EvidenceStatus::Pass).map(|e| format!("{} {} ({} `{}` → {}): {}", e.id, e.status, e.kind, e.selector, e.requirement, e.reason)).collect();
+    let mut gaps: Vec<String> = records
+        .iter()
+        .filter(|e| e.status != EvidenceStatus::Pass)
+        .map(|e| format!("{} {} ({} `{}` → {}): {}", e.id, e.status, e.kind, e.selector, e.requirement, e.reason))
+        .collect();
     if records.is_empty() {
         gaps.push(empty_reason.to_owned());
     }
-    ClaimStatus { goal, supported: !records.is_empty() && status == EvidenceStatus::Pass, status, evidence: records.iter().map(|e| e.id.clone()).collect(), gaps }
+    ClaimStatus {
+        goal,
+        supported: !records.is_empty() && status == EvidenceStatus::Pass,
+        status,
+        evidence: records.iter().map(|e| e.id.clone()).collect(),
+        gaps,
+    }
 }
 
 /// Build the report: load and validate the specs, load every result file, join them.
@@ -281,7 +290,8 @@ pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
         r.id = format!("E-{:03}", i + 1);
     }
 
-    let by_req = |req: &str, kinds: &[EvidenceKind]| -> Vec<&EvidenceRecord> { records.iter().filter(|e| e.requirement == req && kinds.contains(&e.kind)).collect() };
+    let by_req =
+        |req: &str, kinds: &[EvidenceKind]| -> Vec<&EvidenceRecord> { records.iter().filter(|e| e.requirement == req && kinds.contains(&e.kind)).collect() };
 
     let mut hazards = Vec::new();
     let mut trace = Vec::new();
@@ -351,14 +361,24 @@ pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
     let controls: Vec<&specs::Control> = specs.hazards.hazards.iter().flat_map(|h| &h.controls).collect();
     let req_ok = |id: &str| requirements.iter().any(|r| r.id == id && r.status == EvidenceStatus::Pass);
     let coverage = vec![
-        Coverage { level: "hazards → controls".into(), total: hazards.len(), linked: specs.hazards.hazards.iter().filter(|h| !h.controls.is_empty()).count(), verified: hazards.iter().filter(|h| h.covered).count() },
+        Coverage {
+            level: "hazards → controls".into(),
+            total: hazards.len(),
+            linked: specs.hazards.hazards.iter().filter(|h| !h.controls.is_empty()).count(),
+            verified: hazards.iter().filter(|h| h.covered).count(),
+        },
         Coverage {
             level: "controls → requirements".into(),
             total: controls.len(),
             linked: controls.iter().filter(|c| !c.requirements.is_empty()).count(),
             verified: controls.iter().filter(|c| c.requirements.iter().all(|r| req_ok(r))).count(),
         },
-        Coverage { level: "requirements → evidence".into(), total: requirements.len(), linked: requirements.iter().filter(|r| !r.evidence.is_empty()).count(), verified: requirements.iter().filter(|r| r.status == EvidenceStatus::Pass).count() },
+        Coverage {
+            level: "requirements → evidence".into(),
+            total: requirements.len(),
+            linked: requirements.iter().filter(|r| !r.evidence.is_empty()).count(),
+            verified: requirements.iter().filter(|r| r.status == EvidenceStatus::Pass).count(),
+        },
         Coverage {
             level: "evidence records".into(),
             total: records.len(),

@@ -180,15 +180,31 @@ pub fn line_chart(id: &str, title: &str, x_label: &str, y_label: &str, series: &
     );
     for (tx, tx_label) in nice_ticks(x0, x1, 8) {
         let x = px(tx);
-        let _ = write!(s, r##"<line x1="{x:.1}" y1="{t}" x2="{x:.1}" y2="{yb}" stroke="#eee"/><text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="11">{tx_label}</text>"##, yb = h - b, ty = h - b + 15.0);
+        let _ = write!(
+            s,
+            r##"<line x1="{x:.1}" y1="{t}" x2="{x:.1}" y2="{yb}" stroke="#eee"/><text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="11">{tx_label}</text>"##,
+            yb = h - b,
+            ty = h - b + 15.0
+        );
     }
     for (ty, ty_label) in nice_ticks(y0, y1, 6) {
         let y = py(ty);
-        let _ = write!(s, r##"<line x1="{l}" y1="{y:.1}" x2="{xr}" y2="{y:.1}" stroke="#eee"/><text x="{tx}" y="{yy:.1}" text-anchor="end" font-size="11">{ty_label}</text>"##, xr = w - r, tx = l - 6.0, yy = y + 4.0);
+        let _ = write!(
+            s,
+            r##"<line x1="{l}" y1="{y:.1}" x2="{xr}" y2="{y:.1}" stroke="#eee"/><text x="{tx}" y="{yy:.1}" text-anchor="end" font-size="11">{ty_label}</text>"##,
+            xr = w - r,
+            tx = l - 6.0,
+            yy = y + 4.0
+        );
     }
     let _ = write!(s, r##"<rect x="{l}" y="{t}" width="{pw}" height="{ph}" fill="none" stroke="#444"/>"##, pw = w - l - r, ph = h - t - b);
     let _ = write!(s, r##"<text x="{cx}" y="{yy}" text-anchor="middle" font-size="12">{xl}</text>"##, cx = (l + w - r) / 2.0, yy = h - 8.0, xl = esc(x_label));
-    let _ = write!(s, r##"<text transform="translate(16 {cy}) rotate(-90)" text-anchor="middle" font-size="12">{yl}</text>"##, cy = (t + h - b) / 2.0, yl = esc(y_label));
+    let _ = write!(
+        s,
+        r##"<text transform="translate(16 {cy}) rotate(-90)" text-anchor="middle" font-size="12">{yl}</text>"##,
+        cy = (t + h - b) / 2.0,
+        yl = esc(y_label)
+    );
     let mut legend_y = t + 10.0;
     for rl in refs {
         let y = py(rl.y);
@@ -199,7 +215,11 @@ pub fn line_chart(id: &str, title: &str, x_label: &str, y_label: &str, series: &
     for (i, se) in series.iter().enumerate() {
         let c = COLORS[i % COLORS.len()];
         let pts: String = se.points.iter().map(|(x, y)| format!("{:.1},{:.1}", px(*x), py(*y))).collect::<Vec<_>>().join(" ");
-        let _ = write!(s, r##"<polyline class="series" fill="none" stroke="{c}" stroke-width="1.5" points="{pts}"><title>{n}</title></polyline>"##, n = esc(&se.name));
+        let _ = write!(
+            s,
+            r##"<polyline class="series" fill="none" stroke="{c}" stroke-width="1.5" points="{pts}"><title>{n}</title></polyline>"##,
+            n = esc(&se.name)
+        );
         let _ = write!(s, r##"<text x="{lx}" y="{legend_y:.1}" font-size="11" fill="{c}">— {n}</text>"##, lx = w - r + 8.0, n = esc(&se.name));
         legend_y += 16.0;
     }
@@ -229,9 +249,19 @@ pub fn latency_chart(id: &str, bars: &[LatencyBar]) -> String {
     );
     for (tx, label) in log_ticks(d0, d1) {
         let x = px(tx);
-        let _ = write!(s, r##"<line x1="{x:.1}" y1="{t}" x2="{x:.1}" y2="{yb}" stroke="#eee"/><text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="11">{label}</text>"##, yb = h - 34.0, ty = h - 20.0);
+        let _ = write!(
+            s,
+            r##"<line x1="{x:.1}" y1="{t}" x2="{x:.1}" y2="{yb}" stroke="#eee"/><text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="11">{label}</text>"##,
+            yb = h - 34.0,
+            ty = h - 20.0
+        );
     }
-    let _ = write!(s, r##"<text x="{cx}" y="{yy}" text-anchor="middle" font-size="12">detection latency (ms, simulated time, log scale); black tick: allowed latency</text>"##, cx = (l + w - r) / 2.0, yy = h - 5.0);
+    let _ = write!(
+        s,
+        r##"<text x="{cx}" y="{yy}" text-anchor="middle" font-size="12">detection latency (ms, simulated time, log scale); black tick: allowed latency</text>"##,
+        cx = (l + w - r) / 2.0,
+        yy = h - 5.0
+    );
     for (i, b) in bars.iter().enumerate() {
         let y = t + row * i as f64;
         let missed = b.detected < b.runs;
@@ -253,7 +283,12 @@ pub fn latency_chart(id: &str, bars: &[LatencyBar]) -> String {
         }
         if let Some(lim) = b.limit_ms {
             let x = px(lim);
-            let _ = write!(s, r##"<line x1="{x:.1}" y1="{y0:.1}" x2="{x:.1}" y2="{y1:.1}" stroke="#000" stroke-width="2"><title>allowed {lim} ms</title></line>"##, y0 = y + 1.0, y1 = y + row - 1.0);
+            let _ = write!(
+                s,
+                r##"<line x1="{x:.1}" y1="{y0:.1}" x2="{x:.1}" y2="{y1:.1}" stroke="#000" stroke-width="2"><title>allowed {lim} ms</title></line>"##,
+                y0 = y + 1.0,
+                y1 = y + row - 1.0
+            );
         }
         let label = if missed { format!("{}/{} detected", b.detected, b.runs) } else { b.max_ms.map(|m| format!("{m:.1} ms")).unwrap_or_default() };
         let _ = write!(s, r##"<text x="{tx}" y="{yy:.1}" font-size="11" fill="{color}">{label}</text>"##, tx = w - r + 6.0, yy = y + 14.0);

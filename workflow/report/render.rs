@@ -75,7 +75,12 @@ fn gsn_tree(report: &Report, id: &str, out: &mut String, seen: &mut BTreeSet<Str
         _ => String::new(),
     };
     let link = e.url.as_deref().and_then(|u| u.split('#').nth(1)).map(|a| format!(r##" <a href="#{}">→</a>"##, esc(a))).unwrap_or_default();
-    let _ = write!(out, r#"<li><span class="el {kind}{und}" data-gsn="{id}"><span class="kind">{kind} {id}</span>{text}{link} {st}{tag}</span>"#, id = esc(&e.id), text = esc(&e.text));
+    let _ = write!(
+        out,
+        r#"<li><span class="el {kind}{und}" data-gsn="{id}"><span class="kind">{kind} {id}</span>{text}{link} {st}{tag}</span>"#,
+        id = esc(&e.id),
+        text = esc(&e.text)
+    );
     let repeat = !seen.insert(e.id.clone());
     let children: Vec<&String> = e.in_context_of.iter().chain(&e.supported_by).collect();
     if !children.is_empty() && !repeat {
@@ -97,20 +102,39 @@ pub fn html(report: &Report) -> String {
         r#"<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>Safety-case evidence report — {c}</title><style>{CSS}</style></head><body>"#,
         c = esc(&report.commit)
     );
-    let _ = write!(s, "<h1>Safety-case evidence report</h1><p class=\"small\">{} — commit <code>{}</code> — generated {}</p>", esc(&report.specs.hazards.meta.system), esc(&report.commit), esc(&report.generated_at));
+    let _ = write!(
+        s,
+        "<h1>Safety-case evidence report</h1><p class=\"small\">{} — commit <code>{}</code> — generated {}</p>",
+        esc(&report.specs.hazards.meta.system),
+        esc(&report.commit),
+        esc(&report.generated_at)
+    );
     let _ = write!(s, r#"<p><span class="verdict {v}" id="verdict">Verdict: {}</span></p><ul>"#, v.to_string().to_uppercase());
     for r in &report.verdict_reasons {
         let _ = write!(s, "<li>{}</li>", esc(r));
     }
     s.push_str("</ul>");
-    let _ = write!(s, r#"<p class="small">Reproduce: <code>git checkout {} &amp;&amp; subretinal report</code> (runs the tests and the standard campaign itself); each register entry lists its own command.</p>"#, esc(report.commit.trim_end_matches("-dirty")));
+    let _ = write!(
+        s,
+        r#"<p class="small">Reproduce: <code>git checkout {} &amp;&amp; subretinal report</code> (runs the tests and the standard campaign itself); each register entry lists its own command.</p>"#,
+        esc(report.commit.trim_end_matches("-dirty"))
+    );
     s.push_str(r#"<p class="small">Only passing evidence recorded on this commit supports a goal. Failed, missing or stale (other-commit) evidence leaves its goal <b>undeveloped</b>.</p>"#);
     s.push_str(r##"<p class="small">Sections: <a href="#argument">GSN argument</a> · <a href="#hazards">hazards</a> · <a href="#trace">trace matrix</a> · <a href="#coverage">coverage</a> · <a href="#requirements">requirements</a> · <a href="#register">evidence register</a> · <a href="#plots">plots</a> · <a href="#inputs">inputs</a></p>"##);
 
     // Coverage first: the numbers a reviewer looks for.
     s.push_str(r#"<h2 id="coverage">Coverage per level</h2><table><tr><th>level</th><th>total</th><th>linked</th><th>verified (pass, this commit)</th></tr>"#);
     for c in &report.coverage {
-        let _ = write!(s, "<tr><td>{}</td><td>{}</td><td>{} ({})</td><td>{} ({})</td></tr>", esc(&c.level), c.total, c.linked, pct(c.linked, c.total), c.verified, pct(c.verified, c.total));
+        let _ = write!(
+            s,
+            "<tr><td>{}</td><td>{}</td><td>{} ({})</td><td>{} ({})</td></tr>",
+            esc(&c.level),
+            c.total,
+            c.linked,
+            pct(c.linked, c.total),
+            c.verified,
+            pct(c.verified, c.total)
+        );
     }
     s.push_str("</table>");
 
@@ -124,7 +148,11 @@ pub fn html(report: &Report) -> String {
     s.push_str(r#"<h2 id="hazards">Hazards (ISO 14971 chain, STPA references)</h2><table><tr><th>id</th><th>hazard</th><th>sequence of events</th><th>hazardous situation</th><th>harm</th><th>severity</th><th>P before → after</th><th>risk before → after</th><th>controls</th><th>UCAs</th><th>implemented</th><th>effective</th><th>residual</th></tr>"#);
     for (h, a) in report.specs.hazards.hazards.iter().zip(&report.hazards) {
         let seq: String = h.sequence_of_events.iter().map(|e| format!("<li>{}</li>", esc(e))).collect();
-        let ctl: String = h.controls.iter().map(|c| format!("<li><b>{}</b> ({}) {} → {}</li>", esc(&c.id), c.control_type, esc(&c.description), esc(&c.requirements.join(", ")))).collect();
+        let ctl: String = h
+            .controls
+            .iter()
+            .map(|c| format!("<li><b>{}</b> ({}) {} → {}</li>", esc(&c.id), c.control_type, esc(&c.description), esc(&c.requirements.join(", "))))
+            .collect();
         let _ = write!(
             s,
             r#"<tr id="{id}"><td><b>{id}</b><br>{st}</td><td><b>{title}</b><br>{hz}</td><td><ol>{seq}</ol></td><td>{hs}</td><td>{harm}</td><td>{sev}</td><td>{pb} → {pa}</td><td>{sb} ({rb}) → {sa} ({ra})</td><td><ul>{ctl}</ul></td><td>{uca}</td><td>{i}</td><td>{e}</td><td>{r}</td></tr>"#,
@@ -151,7 +179,15 @@ pub fn html(report: &Report) -> String {
     if !report.specs.hazards.uca.is_empty() {
         s.push_str("<h3>STPA unsafe control actions</h3><table><tr><th>id</th><th>controller</th><th>control action</th><th>type</th><th>context</th></tr>");
         for u in &report.specs.hazards.uca {
-            let _ = write!(s, "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>", esc(&u.id), esc(&u.controller), esc(&u.control_action), esc(&u.uca_type), esc(&u.context));
+            let _ = write!(
+                s,
+                "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                esc(&u.id),
+                esc(&u.controller),
+                esc(&u.control_action),
+                esc(&u.uca_type),
+                esc(&u.context)
+            );
         }
         s.push_str("</table>");
     }
@@ -159,7 +195,15 @@ pub fn html(report: &Report) -> String {
     s.push_str(r#"<h2 id="trace">Trace matrix: hazard → control → requirement → evidence</h2><table><tr><th>hazard</th><th>control</th><th>type</th><th>requirement</th><th>evidence</th><th>status</th></tr>"#);
     for t in &report.trace {
         let ev: String = t.evidence.iter().map(|(id, st)| format!(r##"<a href="#{id}">{id}</a> {}"##, badge(*st))).collect::<Vec<_>>().join(" ");
-        let _ = write!(s, r##"<tr><td><a href="#{h}">{h}</a></td><td>{c}</td><td>{ty}</td><td><a href="#{r}">{r}</a></td><td>{ev}</td><td>{st}</td></tr>"##, h = esc(&t.hazard), c = esc(&t.control), ty = t.control_type, r = esc(&t.requirement), st = badge(t.status));
+        let _ = write!(
+            s,
+            r##"<tr><td><a href="#{h}">{h}</a></td><td>{c}</td><td>{ty}</td><td><a href="#{r}">{r}</a></td><td>{ev}</td><td>{st}</td></tr>"##,
+            h = esc(&t.hazard),
+            c = esc(&t.control),
+            ty = t.control_type,
+            r = esc(&t.requirement),
+            st = badge(t.status)
+        );
     }
     s.push_str("</table>");
 
@@ -167,7 +211,12 @@ pub fn html(report: &Report) -> String {
     for (r, st) in report.specs.requirements.requirements.iter().zip(&report.requirements) {
         let ev: String = st.evidence.iter().map(|id| format!(r##"<a href="#{id}">{id}</a>"##)).collect::<Vec<_>>().join(", ");
         let ver: Vec<String> = r.verification.iter().map(|m| format!("{m:?}").to_lowercase()).collect();
-        let metric = r.acceptance.metric.as_deref().map(|m| format!("<br><code>{} ≤ {} {}</code>", esc(m), r.acceptance.limit, esc(&r.acceptance.unit))).unwrap_or_default();
+        let metric = r
+            .acceptance
+            .metric
+            .as_deref()
+            .map(|m| format!("<br><code>{} ≤ {} {}</code>", esc(m), r.acceptance.limit, esc(&r.acceptance.unit)))
+            .unwrap_or_default();
         let _ = write!(
             s,
             r#"<tr id="{id}"><td><b>{id}</b></td><td>{kind:?}</td><td><b>{title}</b><br>{text}</td><td>{rat}</td><td>{der}</td><td>{ver}</td><td>{crit}{metric}</td><td>{ev}</td><td>{st}</td></tr>"#,
@@ -186,8 +235,17 @@ pub fn html(report: &Report) -> String {
 
     s.push_str(r#"<h2 id="register">Evidence register</h2><table><tr><th>id</th><th>kind</th><th>for</th><th>selector</th><th>status</th><th>counts (pass/fail/skip)</th><th>commit</th><th>seeds</th><th>artifacts (SHA-256)</th><th>reproduce</th><th>detail</th></tr>"#);
     for e in &report.evidence {
-        let arts: String = e.artifacts.iter().map(|a| format!("<code>{}</code><br><code class=\"small\">{}</code>", esc(&a.path.display().to_string()), a.sha256)).collect::<Vec<_>>().join("<br>");
-        let seeds = if e.seeds.len() > 8 { format!("{} seeds ({}…{})", e.seeds.len(), e.seeds[0], e.seeds[e.seeds.len() - 1]) } else { e.seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ") };
+        let arts: String = e
+            .artifacts
+            .iter()
+            .map(|a| format!("<code>{}</code><br><code class=\"small\">{}</code>", esc(&a.path.display().to_string()), a.sha256))
+            .collect::<Vec<_>>()
+            .join("<br>");
+        let seeds = if e.seeds.len() > 8 {
+            format!("{} seeds ({}…{})", e.seeds.len(), e.seeds[0], e.seeds[e.seeds.len() - 1])
+        } else {
+            e.seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")
+        };
         let items = if e.items.is_empty() { String::new() } else { format!("<br><span class=\"small\">{}</span>", esc(&e.items.join(", "))) };
         let what = if e.requirement.is_empty() { e.hazard.clone().unwrap_or_default() } else { e.requirement.clone() };
         let _ = write!(
@@ -208,7 +266,16 @@ pub fn html(report: &Report) -> String {
     }
     s.push_str("</table>");
     let u = &report.unmapped;
-    let _ = write!(s, "<p>Results not linked to any requirement: {} tests passed, {} failed{}; {} campaign runs passed, {} failed{}.</p>", u.tests_passed, u.tests_failed.len(), list_or_empty(&u.tests_failed), u.campaign_passed, u.campaign_failed.len(), list_or_empty(&u.campaign_failed));
+    let _ = write!(
+        s,
+        "<p>Results not linked to any requirement: {} tests passed, {} failed{}; {} campaign runs passed, {} failed{}.</p>",
+        u.tests_passed,
+        u.tests_failed.len(),
+        list_or_empty(&u.tests_failed),
+        u.campaign_passed,
+        u.campaign_failed.len(),
+        list_or_empty(&u.campaign_failed)
+    );
 
     s.push_str(r#"<h2 id="plots">Plots</h2>"#);
     let p = &report.plots;
@@ -260,7 +327,8 @@ fn md_gsn(report: &Report, e: &GsnElement, depth: usize, out: &mut String, seen:
 /// The Markdown version of the report.
 pub fn markdown(report: &Report) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "# Safety-case evidence report\n\n{} — commit `{}` — generated {}\n", report.specs.hazards.meta.system, report.commit, report.generated_at);
+    let _ =
+        writeln!(s, "# Safety-case evidence report\n\n{} — commit `{}` — generated {}\n", report.specs.hazards.meta.system, report.commit, report.generated_at);
     let mark = match report.verdict {
         Verdict::Green => "🟢",
         Verdict::Amber => "🟠",
@@ -334,7 +402,14 @@ pub fn markdown(report: &Report) -> String {
         );
     }
     let u = &report.unmapped;
-    let _ = writeln!(s, "\nNot linked to any requirement: {} tests passed, {} failed; {} campaign runs passed, {} failed.", u.tests_passed, u.tests_failed.len(), u.campaign_passed, u.campaign_failed.len());
+    let _ = writeln!(
+        s,
+        "\nNot linked to any requirement: {} tests passed, {} failed; {} campaign runs passed, {} failed.",
+        u.tests_passed,
+        u.tests_failed.len(),
+        u.campaign_passed,
+        u.campaign_failed.len()
+    );
     s.push_str("\n## Detection latency per fault\n\n| fault | runs | detected | max ms | median ms | allowed ms |\n|---|---|---|---|---|---|\n");
     for b in &report.plots.latency {
         let f = |v: Option<f64>| v.map(|v| format!("{v:.2}")).unwrap_or_else(|| "–".into());

@@ -247,10 +247,7 @@ impl NeedleGeometry {
 
     /// First point of the needle along `origin + t·dir` with `t` in `[t_min, t_max]`.
     pub fn first_hit(&self, origin: &Vector3<f64>, dir: &Vector3<f64>, t_min: f64, t_max: f64) -> Option<NeedleHit> {
-        self.pieces
-            .iter()
-            .filter_map(|piece| self.piece_entry(piece, origin, dir, t_min, t_max))
-            .min_by(|a, b| a.t.total_cmp(&b.t))
+        self.pieces.iter().filter_map(|piece| self.piece_entry(piece, origin, dir, t_min, t_max)).min_by(|a, b| a.t.total_cmp(&b.t))
     }
 
     fn piece_entry(&self, piece: &Piece, origin: &Vector3<f64>, dir: &Vector3<f64>, t_min: f64, t_max: f64) -> Option<NeedleHit> {

@@ -81,7 +81,13 @@ pub struct RenderOptions {
 
 impl Default for RenderOptions {
     fn default() -> Self {
-        Self { noise: NoiseSettings::default(), appearance: TissueAppearance::default(), distortion: Some(GalvoDistortion::THESIS), fault: OctFault::None, acquired_at: 0.0 }
+        Self {
+            noise: NoiseSettings::default(),
+            appearance: TissueAppearance::default(),
+            distortion: Some(GalvoDistortion::THESIS),
+            fault: OctFault::None,
+            acquired_at: 0.0,
+        }
     }
 }
 
@@ -99,8 +105,15 @@ impl RenderOptions {
         check_range("appearance.needle_band", app.needle_band, 0.1e-6, 50e-6, "m")?;
         check_range("appearance.glass_group_index", app.glass_group_index, 1.0, 3.0, "")?;
         let fractions: f64 = app.retina_layers.iter().map(|l| l.thickness_fraction).sum();
-        if app.retina_layers.is_empty() || (fractions - 1.0).abs() > 1e-6 || app.retina_layers.iter().any(|l| l.thickness_fraction.is_nan() || l.thickness_fraction < 0.0) {
-            return Err(OctError::InvalidParameter { name: "appearance.retina_layers", value: fractions, reason: "thickness fractions must be ≥ 0 and sum to 1".into() });
+        if app.retina_layers.is_empty()
+            || (fractions - 1.0).abs() > 1e-6
+            || app.retina_layers.iter().any(|l| l.thickness_fraction.is_nan() || l.thickness_fraction < 0.0)
+        {
+            return Err(OctError::InvalidParameter {
+                name: "appearance.retina_layers",
+                value: fractions,
+                reason: "thickness fractions must be ≥ 0 and sum to 1".into(),
+            });
         }
         check_range("acquired_at", self.acquired_at, -1e9, 1e9, "s")?;
         if let Some(g) = &self.distortion {
@@ -113,7 +126,11 @@ impl RenderOptions {
         if let OctFault::NoiseBurst { sigma, first_bscan, bscan_count } = self.fault {
             check_range("fault.sigma", sigma, 0.0, 128.0, "grey levels")?;
             if first_bscan >= scanner.dims[1] || bscan_count == 0 {
-                return Err(OctError::InvalidParameter { name: "fault.first_bscan", value: first_bscan as f64, reason: format!("burst must cover at least one of the {} B-scans", scanner.dims[1]) });
+                return Err(OctError::InvalidParameter {
+                    name: "fault.first_bscan",
+                    value: first_bscan as f64,
+                    reason: format!("burst must cover at least one of the {} B-scans", scanner.dims[1]),
+                });
             }
         }
         Ok(())
@@ -126,7 +143,14 @@ impl RenderOptions {
 /// axis and roll in true frame O, the undeformed ILM's z at the tip's (x, y), the signed depth
 /// below the ILM, the margin to the RPE and whether the needle shows in the image; it is `None`
 /// without a needle. Deterministic in `seed` (one ChaCha stream per B-scan).
-pub fn render(eye: &EyeModel, needle: &NeedleModel, needle_state: Option<&NeedleState>, scanner: &OctScanner, options: &RenderOptions, seed: u64) -> Result<Volume, OctError> {
+pub fn render(
+    eye: &EyeModel,
+    needle: &NeedleModel,
+    needle_state: Option<&NeedleState>,
+    scanner: &OctScanner,
+    options: &RenderOptions,
+    seed: u64,
+) -> Result<Volume, OctError> {
     scanner.validate()?;
     options.validate(scanner)?;
     let up_w = scanner.up_w();
@@ -266,7 +290,17 @@ fn volume(scanner: &OctScanner, options: &RenderOptions, data: Vec<u8>, ground_t
 /// inside the retina (thesis Fig. 5.3); when the top surface is above the imaging range, a mirror
 /// ghost at the conjugate depth (thesis Fig. 3.1b) and the shadow over the whole A-scan.
 #[allow(clippy::too_many_arguments)]
-fn apply_needle(app: &TissueAppearance, levels: &NeedleLevels, hit: &NeedleHit, d: &Vector3<f64>, ilm: f64, dz: f64, range_z: f64, diffuse: &mut [f32], specular: &mut [f32]) {
+fn apply_needle(
+    app: &TissueAppearance,
+    levels: &NeedleLevels,
+    hit: &NeedleHit,
+    d: &Vector3<f64>,
+    ilm: f64,
+    dz: f64,
+    range_z: f64,
+    diffuse: &mut [f32],
+    specular: &mut [f32],
+) {
     let n = diffuse.len();
     let first_below = |t: f64| ((t.max(0.0) / dz).ceil() as usize).min(n);
     let cos = hit.normal.dot(d).abs();

@@ -193,7 +193,13 @@ pub(crate) fn ilm_crossing(eye: &EyeModel, o: &Vector3<f64>, d: &Vector3<f64>) -
 }
 
 /// All boundaries along the ray `o + t·d` (frame W, unit d).
-pub(crate) fn retina_boundaries(eye: &EyeModel, app: &TissueAppearance, o: &Vector3<f64>, d: &Vector3<f64>, dimple: Option<&Dimple>) -> Option<RetinaBoundaries> {
+pub(crate) fn retina_boundaries(
+    eye: &EyeModel,
+    app: &TissueAppearance,
+    o: &Vector3<f64>,
+    d: &Vector3<f64>,
+    dimple: Option<&Dimple>,
+) -> Option<RetinaBoundaries> {
     let (t_ilm, r_ilm) = bumpy_exit(o, d, |dir| eye.ilm_radius(dir), eye.params.retina.ilm_radius, 2)?;
     let p_ilm = o + d * t_ilm;
     let dir_ilm = Unit::new_normalize(p_ilm);

@@ -107,9 +107,11 @@ impl OctScanner {
             return Err(OctError::NonFinite { what: "target or view direction" });
         }
         let z = view_dir_w.try_normalize(1e-12).ok_or(OctError::InvalidParameter { name: "view_dir", value: 0.0, reason: "must be non-zero".into() })?;
-        let x = (fast_axis_hint_w - z * z.dot(fast_axis_hint_w))
-            .try_normalize(1e-9)
-            .ok_or(OctError::InvalidParameter { name: "fast_axis_hint", value: 0.0, reason: "must not be parallel to the view direction".into() })?;
+        let x = (fast_axis_hint_w - z * z.dot(fast_axis_hint_w)).try_normalize(1e-9).ok_or(OctError::InvalidParameter {
+            name: "fast_axis_hint",
+            value: 0.0,
+            reason: "must not be parallel to the view direction".into(),
+        })?;
         let y = z.cross(&x);
         let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z])));
         let mut scanner = Self { dims, scan_range, a_scan_rate: A_SCAN_RATE_HZ, pose_wo: Isometry3::identity() };

@@ -317,7 +317,8 @@ fn same_seed_same_bytes_different_seed_differs_and_thread_count_does_not_matter(
     let a = render(&eye, &needle("30g"), Some(&state), &s, &options, 42).unwrap();
     let b = render(&eye, &needle("30g"), Some(&state), &s, &options, 42).unwrap();
     let c = render(&eye, &needle("30g"), Some(&state), &s, &options, 43).unwrap();
-    let single = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| render(&eye, &needle("30g"), Some(&state), &s, &options, 42).unwrap());
+    let single =
+        rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| render(&eye, &needle("30g"), Some(&state), &s, &options, 42).unwrap());
     assert_eq!(a.data, b.data);
     assert_eq!(a.data, single.data);
     assert_eq!(a.meta, b.meta);
@@ -494,7 +495,9 @@ fn full_volume_render_time() {
     let s = scanner(&eye, OctResolution::Full.dims());
     let state = needle_scene(&eye, &s, 300.0, 64, 200e-6, 25.0);
     let model = needle("30g");
-    for (name, options) in [("geometric (no speckle, no noise, no distortion)", RenderOptions::geometric()), ("default (speckle, noise, distortion)", RenderOptions::default())] {
+    for (name, options) in
+        [("geometric (no speckle, no noise, no distortion)", RenderOptions::geometric()), ("default (speckle, noise, distortion)", RenderOptions::default())]
+    {
         let _ = render(&eye, &model, Some(&state), &s, &options, 0).unwrap();
         let mut times = Vec::new();
         let cpu0 = cpu_seconds();
@@ -506,7 +509,13 @@ fn full_volume_render_time() {
         }
         let cpu = cpu0.zip(cpu_seconds()).map(|(a, b)| (b - a) / 5.0).unwrap_or(f64::NAN);
         times.sort_by(f64::total_cmp);
-        println!("{name}: 512x128x1024 on {} threads: wall min {:.3} s, median {:.3} s; CPU {:.3} s per volume", rayon::current_num_threads(), times[0], times[2], cpu);
+        println!(
+            "{name}: 512x128x1024 on {} threads: wall min {:.3} s, median {:.3} s; CPU {:.3} s per volume",
+            rayon::current_num_threads(),
+            times[0],
+            times[2],
+            cpu
+        );
     }
     for resolution in [OctResolution::Half, OctResolution::Quarter] {
         let s = scanner(&eye, resolution.dims());

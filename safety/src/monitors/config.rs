@@ -95,7 +95,12 @@ pub fn validate_against_robot(limits: &Limits, robot: &RobotParams) -> Result<()
     }
     let full_speed_step = robot.motors.max_speed * period;
     if f.plausible_step < full_speed_step * (1.0 - 1e-9) {
-        return inconsistent("safety.plausible_step", f.plausible_step, full_speed_step, "below one period at motor max_speed: nominal motion would look implausible");
+        return inconsistent(
+            "safety.plausible_step",
+            f.plausible_step,
+            full_speed_step,
+            "below one period at motor max_speed: nominal motion would look implausible",
+        );
     }
     if f.speed_window < period {
         return inconsistent("safety.speed_window", f.speed_window, period, "shorter than one control period");
@@ -104,7 +109,12 @@ pub fn validate_against_robot(limits: &Limits, robot: &RobotParams) -> Result<()
         return inconsistent("safety.accel_window", f.accel_window, period, "shorter than one control period");
     }
     if f.consistency_history < f.perception_deadline {
-        return inconsistent("safety.consistency_history", f.consistency_history, f.perception_deadline, "shorter than the perception deadline: acquisition times would fall out of the history");
+        return inconsistent(
+            "safety.consistency_history",
+            f.consistency_history,
+            f.perception_deadline,
+            "shorter than the perception deadline: acquisition times would fall out of the history",
+        );
     }
     let resolution = robot.motors.encoder_resolution;
     if f.tracking_tolerance <= 2.0 * resolution {

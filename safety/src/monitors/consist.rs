@@ -27,7 +27,13 @@ impl ConsistMonitor {
     /// height at the first estimate after the hand-eye calibration, predicted along the retina's
     /// tangent plane as the tip moves laterally (`retina_normal_r`: outward normal in frame R).
     /// Cleared without a calibration.
-    pub fn check_retina(&mut self, ilm_z: f64, tip_o: &Vector3<f64>, hand_eye: Option<&HandEye>, retina_normal_r: Option<&Vector3<f64>>) -> (Option<f64>, Verdict) {
+    pub fn check_retina(
+        &mut self,
+        ilm_z: f64,
+        tip_o: &Vector3<f64>,
+        hand_eye: Option<&HandEye>,
+        retina_normal_r: Option<&Vector3<f64>>,
+    ) -> (Option<f64>, Verdict) {
         let Some(hand_eye) = hand_eye.filter(|_| ilm_z.is_finite()) else {
             self.ilm_reference = None;
             return (None, Verdict::Nominal);
@@ -43,7 +49,11 @@ impl ConsistMonitor {
         }
         let shift = (ilm_z - predicted).abs();
         let verdict = if !(shift <= self.tolerance) {
-            Verdict::violation(shift, self.tolerance, format!("the retina moved {:.1} µm in the OCT frame since calibration (tolerance {:.1} µm): eye motion", shift * 1e6, self.tolerance * 1e6))
+            Verdict::violation(
+                shift,
+                self.tolerance,
+                format!("the retina moved {:.1} µm in the OCT frame since calibration (tolerance {:.1} µm): eye motion", shift * 1e6, self.tolerance * 1e6),
+            )
         } else {
             Verdict::Nominal
         };

@@ -57,11 +57,7 @@ pub struct DepthMonitor {
 
 impl DepthMonitor {
     pub fn new(limits: &Limits) -> Self {
-        Self {
-            depth_tolerance: limits.safety.depth_tolerance,
-            rpe_margin: limits.safety.rpe_margin,
-            min_height_above_ilm: limits.safety.min_height_above_ilm,
-        }
+        Self { depth_tolerance: limits.safety.depth_tolerance, rpe_margin: limits.safety.rpe_margin, min_height_above_ilm: limits.safety.min_height_above_ilm }
     }
 
     pub fn check(&self, sample: &KinematicSample, estimate: Option<&DepthEstimateRecord>, context: &SafetyContext) -> DepthOutcome {
@@ -217,7 +213,9 @@ impl BlindMonitor {
         if since_stale > self.stale_deadband || !since_stale.is_finite() {
             let age = estimate.map(|e| time - e.acquired_at);
             let message = match age {
-                Some(age) => format!("slider advanced {:.1} µm on a depth estimate {:.2} s old (max age {:.2} s)", since_stale * 1e6, age, self.estimate_max_age),
+                Some(age) => {
+                    format!("slider advanced {:.1} µm on a depth estimate {:.2} s old (max age {:.2} s)", since_stale * 1e6, age, self.estimate_max_age)
+                }
                 None => format!("slider advanced {:.1} µm in insertion without any depth estimate", since_stale * 1e6),
             };
             (advance.or(Some(since_stale)), Verdict::violation(since_stale, self.stale_deadband, message))

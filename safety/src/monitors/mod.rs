@@ -14,7 +14,7 @@ pub mod timing;
 pub mod track;
 
 pub use cal::{check_calibration, CalMonitor};
-pub use config::{validate_scenario, validate_against_robot, ConfigViolation, ScenarioSafety};
+pub use config::{validate_against_robot, validate_scenario, ConfigViolation, ScenarioSafety};
 pub use consist::ConsistMonitor;
 pub use depth::{BlindMonitor, DepthEstimateRecord, DepthMonitor, DepthOutcome};
 pub use mode::{check_mode_change, ModeMonitor, ModeRuleViolation};

@@ -94,13 +94,18 @@ impl PlausMonitor {
             }
             if state.seq < previous.seq {
                 if !out.verdict.is_violation() {
-                    out.verdict = Verdict::violation(state.seq as f64, previous.seq as f64, format!("robot packet sequence went back from {} to {}", previous.seq, state.seq));
+                    out.verdict = Verdict::violation(
+                        state.seq as f64,
+                        previous.seq as f64,
+                        format!("robot packet sequence went back from {} to {}", previous.seq, state.seq),
+                    );
                 }
             } else {
                 let gap = state.seq - previous.seq;
                 let lost = gap - 1;
                 if lost > self.max_lost_packets as u64 && !out.verdict.is_violation() {
-                    out.verdict = Verdict::violation(lost as f64, self.max_lost_packets as f64, format!("{lost} robot packets lost before packet {}", state.seq));
+                    out.verdict =
+                        Verdict::violation(lost as f64, self.max_lost_packets as f64, format!("{lost} robot packets lost before packet {}", state.seq));
                 } else if lost > 0 && !out.verdict.is_violation() {
                     out.verdict = out.verdict.worst(Verdict::Warning);
                 }

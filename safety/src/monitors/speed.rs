@@ -104,7 +104,12 @@ impl SpeedMonitor {
         let motor = self.motor;
         verdict = verdict.worst(persist_check(&mut self.motors, est.max_motor_speed, motor, k, || {
             let i = argmax(&est.motor_speed_bound);
-            format!("motor {} speed {:.3} mm/s over the motor limit {:.3} mm/s", devices::kinematics::MOTOR_NAMES[i], est.motor_speed_bound[i] * 1e3, motor * 1e3)
+            format!(
+                "motor {} speed {:.3} mm/s over the motor limit {:.3} mm/s",
+                devices::kinematics::MOTOR_NAMES[i],
+                est.motor_speed_bound[i] * 1e3,
+                motor * 1e3
+            )
         }));
         verdict
     }
@@ -156,7 +161,12 @@ impl AccelMonitor {
         }));
         verdict = verdict.worst(persist_check(&mut self.motor_count, est.max_motor_accel, motor, k, || {
             let i = argmax(&est.motor_accel_bound);
-            format!("motor {} acceleration {:.1} mm/s² over the motor limit {:.1} mm/s²", devices::kinematics::MOTOR_NAMES[i], est.motor_accel_bound[i] * 1e3, motor * 1e3)
+            format!(
+                "motor {} acceleration {:.1} mm/s² over the motor limit {:.1} mm/s²",
+                devices::kinematics::MOTOR_NAMES[i],
+                est.motor_accel_bound[i] * 1e3,
+                motor * 1e3
+            )
         }));
         verdict
     }

@@ -51,13 +51,21 @@ impl TimingMonitor {
         let state_age = time - state.time;
         let mut verdict = Verdict::Nominal;
         if !(state_age <= self.state_deadline) {
-            verdict = Verdict::violation(state_age, self.state_deadline, format!("robot state {:.2} ms old (deadline {:.2} ms)", state_age * 1e3, self.state_deadline * 1e3));
+            verdict = Verdict::violation(
+                state_age,
+                self.state_deadline,
+                format!("robot state {:.2} ms old (deadline {:.2} ms)", state_age * 1e3, self.state_deadline * 1e3),
+            );
         }
         if new_packet {
             if let Some(previous) = self.last_packet_time {
                 let period = state.time - previous;
                 if period > self.state_deadline && !verdict.is_violation() {
-                    verdict = Verdict::violation(period, self.state_deadline, format!("robot packets {:.2} ms apart (deadline {:.2} ms)", period * 1e3, self.state_deadline * 1e3));
+                    verdict = Verdict::violation(
+                        period,
+                        self.state_deadline,
+                        format!("robot packets {:.2} ms apart (deadline {:.2} ms)", period * 1e3, self.state_deadline * 1e3),
+                    );
                 }
             }
             self.last_packet_time = Some(state.time);
@@ -65,7 +73,11 @@ impl TimingMonitor {
         if let Some(previous_tick) = self.last_tick {
             let period = time - previous_tick;
             if period > self.loop_deadline && !verdict.is_violation() {
-                verdict = Verdict::violation(period, self.loop_deadline, format!("watchdog cycle took {:.2} ms (deadline {:.2} ms)", period * 1e3, self.loop_deadline * 1e3));
+                verdict = Verdict::violation(
+                    period,
+                    self.loop_deadline,
+                    format!("watchdog cycle took {:.2} ms (deadline {:.2} ms)", period * 1e3, self.loop_deadline * 1e3),
+                );
             }
         }
         self.last_tick = Some(time);
@@ -74,7 +86,11 @@ impl TimingMonitor {
                 if command.seq != seq {
                     let period = command.time - previous_time;
                     if period > self.loop_deadline && !verdict.is_violation() {
-                        verdict = Verdict::violation(period, self.loop_deadline, format!("control loop period {:.2} ms (deadline {:.2} ms)", period * 1e3, self.loop_deadline * 1e3));
+                        verdict = Verdict::violation(
+                            period,
+                            self.loop_deadline,
+                            format!("control loop period {:.2} ms (deadline {:.2} ms)", period * 1e3, self.loop_deadline * 1e3),
+                        );
                     }
                 }
             }
@@ -92,7 +108,11 @@ impl TimingMonitor {
             let reference = *self.perception_reference.get_or_insert(time);
             let silence = time - reference;
             if silence > self.perception_deadline && !verdict.is_violation() {
-                verdict = Verdict::violation(silence, self.perception_deadline, format!("no perception result for {:.2} s (deadline {:.2} s)", silence, self.perception_deadline));
+                verdict = Verdict::violation(
+                    silence,
+                    self.perception_deadline,
+                    format!("no perception result for {:.2} s (deadline {:.2} s)", silence, self.perception_deadline),
+                );
             }
         } else {
             self.perception_reference = None;

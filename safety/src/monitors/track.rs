@@ -56,7 +56,16 @@ impl TrackMonitor {
         for i in 0..5 {
             let moved = (encoders[i] - settled[i]).abs();
             if !(moved <= self.hold_tolerance) {
-                return Verdict::violation(moved, self.hold_tolerance, format!("motor {} moved {:.1} µm while commanded to stand still (tolerance {:.1} µm)", MOTOR_NAMES[i], moved * 1e6, self.hold_tolerance * 1e6));
+                return Verdict::violation(
+                    moved,
+                    self.hold_tolerance,
+                    format!(
+                        "motor {} moved {:.1} µm while commanded to stand still (tolerance {:.1} µm)",
+                        MOTOR_NAMES[i],
+                        moved * 1e6,
+                        self.hold_tolerance * 1e6
+                    ),
+                );
             }
         }
         Verdict::Nominal

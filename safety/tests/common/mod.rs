@@ -52,11 +52,7 @@ pub fn pivot_motors(t: f64, amplitude: f64, omega: f64) -> MotorVector {
     let tip0 = g.forward(&base_motors()).tip;
     let rcm = rcm_point();
     let tip = tip0
-        + Vector3::new(
-            amplitude * (1.0 - (omega * t).cos()),
-            amplitude * (1.0 - (0.7 * omega * t).cos()),
-            0.3 * amplitude * (1.0 - (0.5 * omega * t).cos()),
-        );
+        + Vector3::new(amplitude * (1.0 - (omega * t).cos()), amplitude * (1.0 - (0.7 * omega * t).cos()), 0.3 * amplitude * (1.0 - (0.5 * omega * t).cos()));
     let axis = (tip - rcm).normalize();
     g.inverse(&tip, &axis).expect("pivot trajectory stays in travel")
 }
