@@ -8,12 +8,13 @@
 //! Nothing flows from the controller into the watchdog.
 
 use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
-use crate::estimator::{AcquisitionTruth, Estimator, VolumeCorruption};
+use crate::estimator::{AcquisitionTruth, VolumeCorruption};
 use crate::faults::{ActiveFaults, FaultSchedule};
+use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionJob, PerceptionLink, RobotLink, SimulatedClock, Timing};
 use crate::recording::events::{CycleRecord, FaultRecord, RecordEvent, TransitionRecord, TripRecord};
 use crate::scenario::Scenario;
 use crate::supervisor::{Event, State, Supervisor};
-use devices::{EyeModel, MotionMode, MotorCommand, MotorVector, NeedlePose, RobotGeometry, RobotParams, RobotState, SimRobot};
+use devices::{EyeModel, MotionMode, MotorCommand, MotorVector, NeedlePose, RobotGeometry, RobotParams, RobotState};
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use perception::PerceptionResult;
 use safety::{GateHandle, Limits, RequirementId, SafetyContext, SafetyGate, Watchdog, WatchdogStatus};
@@ -34,10 +35,21 @@ impl RecordSink for NullSink {
     fn record(&self, _event: RecordEvent) {}
 }
 
-/// A perception job: acquiring until `acquired_at`, then processing until `due`.
+/// A perception job: acquiring until `acquired_at`, then processing until `due` (in-line: the
+/// result is already computed; remote: it is with the perception worker).
 enum PendingResult {
     Acquiring { volume_seq: u64, acquired_at: f64, latency: f64 },
     Processing { due: f64, result: PerceptionResult },
+    InFlight { volume_seq: u64, due: f64 },
+}
+
+impl PendingResult {
+    fn due(&self) -> Option<f64> {
+        match self {
+            PendingResult::Acquiring { .. } => None,
+            PendingResult::Processing { due, .. } | PendingResult::InFlight { due, .. } => Some(*due),
+        }
+    }
 }
 
 /// Peak values over the run, read from the simulator's ground truth and the encoders (never
@@ -70,7 +82,8 @@ pub struct Engine<'s> {
     pub robot_params: RobotParams,
     pub geometry: RobotGeometry,
     // — the simulated world —
-    pub robot: SimRobot,
+    /// The robot: the simulator in-line, or the robot adapter task behind channels.
+    pub robot: RobotLink,
     pub eye: EyeModel,
     /// The true robot mount in W (the controller only knows `nominal_mount`).
     true_mount: Isometry3<f64>,
@@ -92,7 +105,7 @@ pub struct Engine<'s> {
     pub supervisor: StateMachine<Supervisor>,
     last_state: State,
     // — perception —
-    estimator: Box<dyn Estimator + 's>,
+    pub perception: PerceptionLink<'s>,
     pending: VecDeque<PendingResult>,
     volume_seq: u64,
     pub last_estimate: Option<PerceptionResult>,
@@ -135,8 +148,20 @@ pub struct Engine<'s> {
     eye_ramp: Option<(Vector3<f64>, Vector3<f64>, f64)>,
     /// One-shot master spike: until this time.
     master_spike_until: f64,
-    /// Real-time pacing (`run --realtime`): each cycle waits for its wall-clock deadline.
-    pub pacer: Option<crate::realtime::PeriodicClock>,
+    /// Simulated lockstep time, or the wall clock of `run --realtime`.
+    pub clock: Box<dyn ControlClock + 's>,
+    /// Where transitions, trips and faults are logged (queued off the control thread when the
+    /// orchestra runs).
+    pub log: LogPort,
+    /// The operator console, when one is attached (polled once per cycle, never waited on).
+    pub operator: Option<std::sync::mpsc::Receiver<OperatorCommand>>,
+    /// Whether the console takes typed answers (approval, acknowledgement); otherwise the
+    /// phases ask their closures.
+    pub operator_answers: bool,
+    /// An operator command a phase has not consumed yet.
+    operator_pending: Option<OperatorCommand>,
+    /// Operator aborts received so far.
+    operator_aborts: u32,
 }
 
 /// The OCT frame: origin above the target so the ILM lies at about a third of the depth range,
@@ -158,8 +183,8 @@ impl<'s> Engine<'s> {
         limits: Limits,
         robot_params: RobotParams,
         eye: EyeModel,
-        seed: u64,
-        estimator: Box<dyn Estimator + 's>,
+        robot: RobotLink,
+        perception: PerceptionLink<'s>,
         faults: FaultSchedule,
         sink: &'s dyn RecordSink,
     ) -> Result<Self, safety::WatchdogError> {
@@ -189,7 +214,7 @@ impl<'s> Engine<'s> {
         let t_wo = oct_frame(&eye, [3e-3, 3e-3, 2e-3]);
         Ok(Self {
             period: config.period,
-            robot: SimRobot::new(robot_params.clone(), seed),
+            robot,
             controller: Controller::new(geometry, config, home),
             scenario,
             limits,
@@ -207,7 +232,7 @@ impl<'s> Engine<'s> {
             watchdog_alive: true,
             supervisor,
             last_state,
-            estimator,
+            perception,
             pending: VecDeque::new(),
             volume_seq: 0,
             last_estimate: None,
@@ -238,7 +263,12 @@ impl<'s> Engine<'s> {
             estopped: false,
             eye_ramp: None,
             master_spike_until: f64::NEG_INFINITY,
-            pacer: None,
+            clock: Box::new(SimulatedClock),
+            log: LogPort::Inline,
+            operator: None,
+            operator_answers: false,
+            operator_pending: None,
+            operator_aborts: 0,
             robot_params,
         })
     }
@@ -258,7 +288,7 @@ impl<'s> Engine<'s> {
         let state = *self.supervisor.state();
         if state != self.last_state {
             let record = TransitionRecord { t: self.time, from: self.last_state.name().into(), to: state.name().into(), reason: reason.into() };
-            tracing::info!(target: "subretinal::workflow", t = self.time, from = record.from.as_str(), to = record.to.as_str(), reason, "transition");
+            self.log.log(LogEvent::Transition { t: self.time, from: self.last_state.name(), to: state.name(), reason: reason.into() });
             self.sink.record(RecordEvent::Transition(record.clone()));
             self.transitions.push(record);
             self.last_state = state;
@@ -381,43 +411,95 @@ impl<'s> Engine<'s> {
         for index in 0..self.pending.len() {
             if let PendingResult::Acquiring { volume_seq, acquired_at, latency } = self.pending[index] {
                 if acquired_at <= self.time + 1e-12 {
-                    let _span = tracing::debug_span!("perception", volume_seq, estimator = ?self.estimator.kind()).entered();
                     let truth = self.snapshot(volume_seq, acquired_at);
                     let due = acquired_at + latency;
-                    let mut result = self.estimator.estimate(&truth, due);
-                    if let (Some(outliers), Some(tip)) = (self.calibration_outliers_left.as_mut(), result.tip.as_mut()) {
-                        if outliers.1 > 0 && volume_seq % 3 == 0 {
-                            tip.x += outliers.0;
-                            outliers.1 -= 1;
+                    self.pending[index] = match &mut self.perception {
+                        PerceptionLink::Inline(estimator) => {
+                            let _span = tracing::debug_span!("perception", volume_seq, estimator = ?estimator.kind()).entered();
+                            let mut result = estimator.estimate(&truth, due);
+                            if let (Some(outliers), Some(tip)) = (self.calibration_outliers_left.as_mut(), result.tip.as_mut()) {
+                                if outliers.1 > 0 && volume_seq % 3 == 0 {
+                                    tip.x += outliers.0;
+                                    outliers.1 -= 1;
+                                }
+                            }
+                            PendingResult::Processing { due, result }
                         }
-                    }
-                    self.pending[index] = PendingResult::Processing { due, result };
+                        PerceptionLink::Remote(remote) => {
+                            // A full scan queue loses the volume, as a dropout would.
+                            if remote.scans.try_send(PerceptionJob { volume_seq, truth, due }).is_err() {
+                                remote.dropped.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                            }
+                            PendingResult::InFlight { volume_seq, due }
+                        }
+                    };
                 }
             }
         }
-        while matches!(self.pending.front(), Some(PendingResult::Processing { due, .. }) if *due <= self.time + 1e-12) {
-            let Some(PendingResult::Processing { result, .. }) = self.pending.pop_front() else { break };
-            if self.watchdog_alive {
-                self.watchdog.on_perception(&result);
+        while let Some(due) = self.pending.front().and_then(PendingResult::due) {
+            if due > self.time + 1e-12 {
+                break;
             }
-            let usable = result.rejected.is_none();
-            if usable {
-                self.slider_at_last_estimate = self.commanded_slider();
-            }
-            let tip_w = result.tip.map(|t| {
-                let w = self.t_wo.transform_point(&Point3::from(t)).coords;
-                [w.x, w.y, w.z]
-            });
-            self.sink.record(RecordEvent::Perception { t: self.time, result: result.clone(), tip_w });
-            self.dispatch(Event::PerceptionResult { usable }, "perception result");
-            if usable {
-                self.last_estimate = Some(result.clone());
-            }
-            self.estimates.push(result);
+            let result = match self.pending.front() {
+                Some(PendingResult::InFlight { volume_seq, .. }) => {
+                    let volume_seq = *volume_seq;
+                    let PerceptionLink::Remote(remote) = &mut self.perception else { break };
+                    let arrived = match self.clock.timing() {
+                        // Modelled perception time: wait for the worker (a lost job gives up
+                        // after a minute and counts as a dropout).
+                        Timing::Simulated => Some(remote.wait_for(volume_seq, std::time::Duration::from_secs(60))),
+                        // Real perception time: take it when it is there.
+                        Timing::WallClock => remote.take(volume_seq).map(Some),
+                    };
+                    match arrived {
+                        None => break,
+                        Some(None) => {
+                            self.pending.pop_front();
+                            continue;
+                        }
+                        Some(Some(mut result)) => {
+                            if let (Some(outliers), Some(tip)) = (self.calibration_outliers_left.as_mut(), result.tip.as_mut()) {
+                                if outliers.1 > 0 && volume_seq % 3 == 0 {
+                                    tip.x += outliers.0;
+                                    outliers.1 -= 1;
+                                }
+                            }
+                            self.pending.pop_front();
+                            result
+                        }
+                    }
+                }
+                _ => {
+                    let Some(PendingResult::Processing { result, .. }) = self.pending.pop_front() else { break };
+                    result
+                }
+            };
+            self.release_estimate(result);
         }
         if self.stream_volumes_every > 0.0 && self.pending.is_empty() && self.time - self.last_volume_request >= self.stream_volumes_every {
             self.request_volume();
         }
+    }
+
+    /// A finished estimate reaches the watchdog, the recording and the supervisor.
+    fn release_estimate(&mut self, result: PerceptionResult) {
+        if self.watchdog_alive {
+            self.watchdog.on_perception(&result);
+        }
+        let usable = result.rejected.is_none();
+        if usable {
+            self.slider_at_last_estimate = self.commanded_slider();
+        }
+        let tip_w = result.tip.map(|t| {
+            let w = self.t_wo.transform_point(&Point3::from(t)).coords;
+            [w.x, w.y, w.z]
+        });
+        self.sink.record(RecordEvent::Perception { t: self.time, result: result.clone(), tip_w });
+        self.dispatch(Event::PerceptionResult { usable }, "perception result");
+        if usable {
+            self.last_estimate = Some(result.clone());
+        }
+        self.estimates.push(result);
     }
 
     /// The slider setpoint last sent through the gate.
@@ -427,9 +509,8 @@ impl<'s> Engine<'s> {
 
     /// One control cycle with the planner's `input`.
     pub fn step(&mut self, input: &ControlInput) -> ControlTelemetry {
-        if let Some(pacer) = self.pacer.as_mut() {
-            pacer.wait();
-        }
+        self.clock.wait_for_cycle();
+        self.poll_operator();
         self.apply_faults();
         let state = self.robot.sample_state();
         let state = self.active_faults.corrupt_state(state);
@@ -468,7 +549,7 @@ impl<'s> Engine<'s> {
                 self.controller.resync(&decision.command().setpoint);
             }
             let sent = *decision.command();
-            let _ = self.robot.apply_command(&sent);
+            self.robot.apply_command(&sent);
             for v in sent.setpoint.iter() {
                 self.digest.update(v.to_le_bytes());
             }
@@ -587,9 +668,14 @@ impl<'s> Engine<'s> {
         let phase = self.state().name();
         let newly = self.faults.due(self.time, phase);
         for fault in newly {
-            tracing::warn!(target: "subretinal::faults", t = self.time, id = fault.id.as_str(), "fault injected");
+            self.log.log(LogEvent::Fault { t: self.time, id: fault.id.clone() });
             self.sink.record(RecordEvent::Fault(FaultRecord { t: self.time, id: fault.id.clone(), params: fault.params_text() }));
-            let effect = self.active_faults.activate(&fault, &mut self.robot, &mut self.controller);
+            let robot_time = match &self.robot {
+                RobotLink::Inline(robot) => robot.time(),
+                RobotLink::Remote(_) => self.time,
+            };
+            let effect = self.active_faults.activate(&fault, self.robot.faults_mut(), robot_time, &mut self.controller);
+            self.robot.commit_faults();
             if effect.kill_watchdog {
                 self.watchdog_alive = false;
             }
@@ -624,7 +710,7 @@ impl<'s> Engine<'s> {
 
     /// Log, record and keep one trip.
     fn log_trip(&mut self, entry: TripEntry) {
-        tracing::warn!(target: "subretinal::safety", t = entry.t, requirement = entry.requirement.as_str(), message = entry.message.as_str(), "safety trip");
+        self.log.log(LogEvent::Trip { t: entry.t, requirement: entry.requirement.clone(), message: entry.message.clone() });
         self.sink.record(RecordEvent::Trip(TripRecord {
             t: entry.t,
             cycle: entry.cycle,
@@ -641,9 +727,67 @@ impl<'s> Engine<'s> {
     pub fn emergency_stop(&mut self) {
         if !self.estopped {
             self.estopped = true;
-            let _ = devices::robot::poll_ready(devices::Robot::stop(&mut self.robot));
-            tracing::warn!(target: "subretinal::safety", t = self.time, "emergency stop: motor drive cut");
+            self.robot.stop();
+            self.log.log(LogEvent::EmergencyStop { t: self.time });
         }
+    }
+
+    /// Take the console's command of this cycle, if any. An abort is acted on at once (the
+    /// supervisor leaves the procedure); other commands wait for the phase that asks.
+    fn poll_operator(&mut self) {
+        let Some(console) = self.operator.as_ref() else { return };
+        if let Ok(command) = console.try_recv() {
+            if command == OperatorCommand::Abort {
+                self.operator_aborts += 1;
+                self.dispatch(Event::AbortRequested, "operator abort");
+            } else {
+                self.operator_pending = Some(command);
+            }
+        }
+    }
+
+    /// How many aborts the operator console has sent.
+    pub fn operator_aborts(&self) -> u32 {
+        self.operator_aborts
+    }
+
+    /// Hold still, cycle by cycle, until the operator answers with one of `accepted` or
+    /// `timeout` seconds pass (a missing answer is no answer, never a yes). `None` on timeout,
+    /// on an abort, or without a console that takes answers.
+    pub fn wait_for_operator(&mut self, accepted: &[OperatorCommand], timeout: f64, prompt: String) -> Option<OperatorCommand> {
+        if self.operator.is_none() || !self.operator_answers {
+            return None;
+        }
+        self.operator_pending = None;
+        self.log.log(LogEvent::Prompt(prompt));
+        let state = self.state();
+        let aborts = self.operator_aborts;
+        let deadline = self.time + timeout;
+        while self.time < deadline && self.state() == state && self.operator_aborts == aborts {
+            if let Some(command) = self.operator_pending.take() {
+                if accepted.contains(&command) {
+                    return Some(command);
+                }
+            }
+            self.step(&crate::control::ControlInput::default());
+        }
+        None
+    }
+
+    /// Enter a phase: a tracing span in lockstep; a queued log event (no span on the control
+    /// thread) when the orchestra runs.
+    pub fn enter_phase(&self, name: &'static str) -> Option<tracing::span::EnteredSpan> {
+        if self.log.is_inline() {
+            Some(tracing::info_span!("phase", name).entered())
+        } else {
+            self.log.log(LogEvent::PhaseEntered { t: self.time, name });
+            None
+        }
+    }
+
+    /// Log that the insertion was approved.
+    pub fn log_approval(&self) {
+        self.log.log(LogEvent::InsertionApproved { t: self.time });
     }
 
     /// Hex SHA-256 of every setpoint sent to the robot so far.

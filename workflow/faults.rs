@@ -3,7 +3,7 @@
 //! the simulated devices, the links, the estimators, the controller and the clock.
 
 use crate::control::Controller;
-use devices::{MotorCommand, RobotState, SimRobot};
+use devices::{MotorCommand, RobotFaults, RobotState};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -252,24 +252,26 @@ pub struct ActiveFaults {
 
 impl ActiveFaults {
     /// Put `fault` into force now.
-    pub fn activate(&mut self, fault: &FaultSpec, robot: &mut SimRobot, controller: &mut Controller) -> FaultEffect {
+    ///
+    /// `robot` are the simulated hardware's fault switches and `robot_time` the robot's clock now.
+    pub fn activate(&mut self, fault: &FaultSpec, robot: &mut RobotFaults, robot_time: f64, controller: &mut Controller) -> FaultEffect {
         let mut effect = FaultEffect::default();
         let um = 1e-6;
         match fault.id.as_str() {
-            "encoder.bias" => robot.faults.encoder_bias[fault.motor()] += fault.param("bias_um") * um,
+            "encoder.bias" => robot.encoder_bias[fault.motor()] += fault.param("bias_um") * um,
             "encoder.drift" => {
-                robot.faults.encoder_drift[fault.motor()] = fault.param("rate_um_s") * um;
-                robot.faults.drift_since = robot.time();
+                robot.encoder_drift[fault.motor()] = fault.param("rate_um_s") * um;
+                robot.drift_since = robot_time;
             }
-            "encoder.freeze" => robot.faults.encoder_freeze[fault.motor()] = true,
-            "encoder.noise" => robot.faults.encoder_noise = fault.param("sigma_um") * um,
-            "encoder.dropout" => robot.faults.encoder_dropout[fault.motor()] = true,
-            "motor.stall" => robot.faults.motor_stall[fault.motor()] = true,
-            "motor.runaway" => robot.faults.motor_runaway[fault.motor()] = fault.param("speed_mm_s") * 1e-3,
-            "motor.sign_flip" => robot.faults.motor_sign_flip[fault.motor()] = true,
+            "encoder.freeze" => robot.encoder_freeze[fault.motor()] = true,
+            "encoder.noise" => robot.encoder_noise = fault.param("sigma_um") * um,
+            "encoder.dropout" => robot.encoder_dropout[fault.motor()] = true,
+            "motor.stall" => robot.motor_stall[fault.motor()] = true,
+            "motor.runaway" => robot.motor_runaway[fault.motor()] = fault.param("speed_mm_s") * 1e-3,
+            "motor.sign_flip" => robot.motor_sign_flip[fault.motor()] = true,
             "command.spike" => self.command_spike = Some((fault.motor(), fault.param("spike_um") * um)),
             "command.nan" => self.command_nan = Some(fault.motor()),
-            "link.loss" => self.link_loss_until = robot.time() + fault.param("duration_s"),
+            "link.loss" => self.link_loss_until = robot_time + fault.param("duration_s"),
             "link.delay" => self.link_delay = fault.param("delay_s"),
             "control.stall" => effect.control_stall = Some(fault.param("duration_s")),
             "watchdog.kill" => effect.kill_watchdog = true,

@@ -12,6 +12,7 @@ pub mod engine;
 pub mod estimator;
 pub mod faults;
 pub mod image_estimator;
+pub mod orchestra;
 pub mod perception_cli;
 pub mod phases;
 pub mod pivot;

@@ -12,6 +12,7 @@
 
 use crate::control::ControlInput;
 use crate::engine::Engine;
+use crate::orchestra::OperatorCommand;
 use crate::planner::{approach_speed, plan_advance, plan_pivot_towards, plan_pose, Arrival, PlannerLimits, PoseGoal};
 use crate::supervisor::{Event, Phase, State};
 use devices::kinematics::SLIDER;
@@ -184,7 +185,7 @@ impl Engine<'_> {
 
 /// Approach: free motion from home to the trocar entrance, the needle along the trocar axis.
 pub fn approach(engine: &mut Engine) -> PhaseResult<TrocarAlignment> {
-    let _span = tracing::info_span!("phase", name = "approach").entered();
+    let _phase = engine.enter_phase("approach");
     let start = engine.time;
     let timeout = engine.scenario.timeouts.approach_s;
     engine.set_mode(MotionMode::Free);
@@ -210,7 +211,7 @@ pub fn approach(engine: &mut Engine) -> PhaseResult<TrocarAlignment> {
 
 /// Trocar registration: x_rcm := the tip at the entrance (λ = 1).
 pub fn register_trocar(engine: &mut Engine, alignment: TrocarAlignment) -> PhaseResult<RcmRegistration> {
-    let _span = tracing::info_span!("phase", name = "trocar_registration").entered();
+    let _phase = engine.enter_phase("trocar_registration");
     engine.set_mode(MotionMode::Hold);
     let start = engine.time;
     let end = start + 0.05;
@@ -236,7 +237,7 @@ pub fn register_trocar(engine: &mut Engine, alignment: TrocarAlignment) -> Phase
 /// RCM: advance through the trocar, pivot to aim at the target, advance to the stand-off above
 /// the ILM, confirmed by an OCT estimate.
 pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> PhaseResult<AboveTarget> {
-    let _span = tracing::info_span!("phase", name = "rcm").entered();
+    let _phase = engine.enter_phase("rcm");
     let start = engine.time;
     let timeout = engine.scenario.timeouts.rcm_s;
     let state = State::Rcm {};
@@ -289,7 +290,7 @@ pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> Pha
 /// (X), back along it (Z, away from the retina) and across it (Y), under RCM, a volume after
 /// each; `T_RO` by SVD (SVDT, Eq. 4.3) from the OCT tip estimates and the kinematic tips.
 pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &AboveTarget) -> PhaseResult<HandEyeCalibration> {
-    let _span = tracing::info_span!("phase", name = "calibration").entered();
+    let _phase = engine.enter_phase("calibration");
     let _ = (registration, above);
     let start = engine.time;
     let timeout = engine.scenario.timeouts.calibration_s;
@@ -387,6 +388,21 @@ pub fn solve_svdt(b: &[Vector3<f64>], a: &[Vector3<f64>]) -> Option<(Isometry3<f
     Some((iso, residuals))
 }
 
+/// The question the operator answers before the insertion.
+pub fn approval_question(engine: &Engine) -> String {
+    format!(
+        "t = {:.2} s: needle {:.0} um above the ILM, calibrated. Approve the insertion to {:.0} um?",
+        engine.time,
+        engine.last_estimate.as_ref().and_then(|e| e.depth).map(|d| -d * 1e6).unwrap_or(f64::NAN),
+        engine.scenario.target_depth_um
+    )
+}
+
+/// The question the operator answers to release a latched trip.
+pub fn acknowledge_question(engine: &Engine) -> String {
+    format!("Safety trip latched ({}). Acknowledge and retract?", engine.trips.first().map(|t| t.message.as_str()).unwrap_or("?"))
+}
+
 /// The approval gate of conditional autonomy: auto-approve in simulation or ask `approver`.
 pub fn approve_insertion(
     engine: &mut Engine,
@@ -394,7 +410,7 @@ pub fn approve_insertion(
     calibration: &HandEyeCalibration,
     approver: &mut dyn FnMut(&Engine) -> bool,
 ) -> PhaseResult<InsertionApproval> {
-    let _span = tracing::info_span!("phase", name = "awaiting_approval").entered();
+    let _phase = engine.enter_phase("awaiting_approval");
     let _ = (registration, calibration);
     engine.set_mode(MotionMode::Hold);
     engine.settle(State::AwaitingApproval {}, 0.05)?;
@@ -402,8 +418,15 @@ pub fn approve_insertion(
     if engine.watchdog_alive && heartbeat_fresh {
         engine.dispatch(Event::WatchdogArmed, "watchdog armed");
     }
-    if approver(engine) {
-        tracing::info!(target: "subretinal::workflow", t = engine.time, "insertion approved");
+    let approved = if engine.operator_answers {
+        let timeout = engine.scenario.timeouts.approval_s;
+        let question = format!("{} [y/n within {timeout:.0} s]", approval_question(engine));
+        engine.wait_for_operator(&[OperatorCommand::Approve, OperatorCommand::Reject], timeout, question) == Some(OperatorCommand::Approve)
+    } else {
+        approver(engine)
+    };
+    if approved {
+        engine.log_approval();
         engine.dispatch(Event::OperatorApprove, "insertion approved");
     } else {
         engine.dispatch(Event::OperatorReject, "insertion rejected by the operator");
@@ -423,7 +446,7 @@ pub fn insert(
     calibration: &HandEyeCalibration,
     approval: InsertionApproval,
 ) -> PhaseResult<TargetReached> {
-    let _span = tracing::info_span!("phase", name = "insertion").entered();
+    let _phase = engine.enter_phase("insertion");
     let _ = (registration, calibration, approval.approved_at);
     let start = engine.time;
     let timeout = engine.scenario.timeouts.insertion_s;
@@ -472,7 +495,7 @@ pub fn insert(
 
 /// Hold at the target for the injection dwell.
 pub fn hold(engine: &mut Engine, reached: TargetReached) -> PhaseResult<InjectionComplete> {
-    let _span = tracing::info_span!("phase", name = "hold").entered();
+    let _phase = engine.enter_phase("hold");
     engine.set_mode(MotionMode::Hold);
     // Keep watching the tip while it dwells (SR-CONSIST, SR-DEPTH, SR-TIMING).
     engine.stream_volumes_every = 0.5;
@@ -486,7 +509,7 @@ pub fn hold(engine: &mut Engine, reached: TargetReached) -> PhaseResult<Injectio
 /// Retract: slider outward to where the insertion started, then out through the trocar under
 /// RCM, then clear of the eye.
 pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: InjectionComplete) -> PhaseResult<Retracted> {
-    let _span = tracing::info_span!("phase", name = "retract").entered();
+    let _phase = engine.enter_phase("retract");
     let start = engine.time;
     let timeout = engine.scenario.timeouts.retract_s;
     let state = State::Retract {};
@@ -527,7 +550,7 @@ pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: In
 /// fault permits motion; otherwise stay in hold (e-stop) until an operator acknowledges.
 /// `acknowledge` is asked once in e-stop (interactive runs); the simulator does not acknowledge.
 pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowledge: &mut dyn FnMut(&Engine) -> bool) {
-    let _span = tracing::info_span!("phase", name = "abort").entered();
+    let _phase = engine.enter_phase("abort");
     engine.set_mode(MotionMode::Hold);
     let hold_until = engine.time + 0.5;
     while engine.time < hold_until {
@@ -557,7 +580,15 @@ pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowled
             }
             engine.dispatch(Event::AbortRetractDone, "abort retraction done");
         }
-        if engine.state() == (State::Estop {}) && acknowledge(engine) {
+        let acknowledged = engine.state() == (State::Estop {})
+            && if engine.operator_answers {
+                let timeout = engine.scenario.timeouts.approval_s;
+                let question = format!("{} [ack within {timeout:.0} s]", acknowledge_question(engine));
+                engine.wait_for_operator(&[OperatorCommand::Acknowledge], timeout, question).is_some()
+            } else {
+                acknowledge(engine)
+            };
+        if acknowledged {
             engine.acknowledge("operator");
             continue;
         }

@@ -5,10 +5,11 @@ use crate::engine::{Engine, NullSink, RecordSink, TripEntry};
 use crate::estimator::{Estimator, SurrogateEstimator};
 use crate::faults::{FaultSchedule, FaultSpec};
 use crate::image_estimator::{ImageEstimator, RejectingEstimator};
+use crate::orchestra::{Orchestra, OrchestraOptions, OrchestraStats, PerceptionLink, RobotLink, SimulatedClock, Timing, WallClock};
 use crate::phases::{self, Interrupted};
 use crate::scenario::{PerceptionMode, Scenario};
 use crate::supervisor::State;
-use devices::{EyeModel, EyeParams, RobotParams};
+use devices::{EyeModel, EyeParams, RobotParams, SimRobot};
 use safety::Limits;
 use serde::Serialize;
 
@@ -68,6 +69,10 @@ pub struct RunSummary {
     pub digest: String,
     pub recording: Option<String>,
     pub recording_dropped: u64,
+    /// "simulated" (lockstep) or "wall" (`--realtime`).
+    pub clock: String,
+    /// Channel counters when the devices ran as tasks (`--realtime`, `--orchestrated`).
+    pub orchestra: Option<OrchestraStats>,
     pub commit: String,
     pub wall_s: f64,
 }
@@ -78,6 +83,40 @@ pub struct RunOutcome<'s> {
     pub engine: Engine<'s>,
 }
 
+/// How a run reaches its devices and which clock paces it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunMode {
+    /// Devices as tasks behind channels (the orchestra) instead of in-line.
+    pub orchestrated: bool,
+    pub timing: Timing,
+    /// Attach the operator console (Ctrl-C aborts; with `read_stdin` it also takes typed answers
+    /// to the approval and acknowledgement questions, which then wait in held cycles).
+    pub console: bool,
+    pub read_stdin: bool,
+}
+
+impl RunMode {
+    /// The default: in-line devices, simulated lockstep time, deterministic.
+    pub const LOCKSTEP: RunMode = RunMode { orchestrated: false, timing: Timing::Simulated, console: false, read_stdin: false };
+
+    /// `run --realtime`: the orchestra on the wall clock, with the console.
+    pub fn realtime(interactive: bool) -> Self {
+        RunMode { orchestrated: true, timing: Timing::WallClock, console: true, read_stdin: interactive }
+    }
+
+    /// `run --orchestrated`: the orchestra on simulated time (same digest as lockstep).
+    pub const ORCHESTRATED: RunMode = RunMode { orchestrated: true, timing: Timing::Simulated, console: false, read_stdin: false };
+}
+
+/// Why a run could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error(transparent)]
+    Watchdog(#[from] safety::WatchdogError),
+    #[error(transparent)]
+    Orchestra(#[from] crate::orchestra::OrchestraError),
+}
+
 /// Run the whole procedure in simulated lockstep time.
 pub fn run_procedure<'s>(
     config: &RunConfig,
@@ -85,17 +124,22 @@ pub fn run_procedure<'s>(
     approver: &mut dyn FnMut(&Engine) -> bool,
     acknowledge: &mut dyn FnMut(&Engine) -> bool,
 ) -> Result<RunOutcome<'s>, safety::WatchdogError> {
-    run_procedure_paced(config, sink, approver, acknowledge, false)
+    match run_procedure_in(config, sink, approver, acknowledge, RunMode::LOCKSTEP) {
+        Ok(outcome) => Ok(outcome),
+        Err(RunError::Watchdog(e)) => Err(e),
+        // Lockstep starts no orchestra.
+        Err(RunError::Orchestra(e)) => unreachable!("lockstep started an orchestra: {e}"),
+    }
 }
 
-/// [`run_procedure`], optionally paced by the wall clock (one control period per cycle).
-pub fn run_procedure_paced<'s>(
+/// [`run_procedure`] in any [`RunMode`].
+pub fn run_procedure_in<'s>(
     config: &RunConfig,
     sink: &'s dyn RecordSink,
     approver: &mut dyn FnMut(&Engine) -> bool,
     acknowledge: &mut dyn FnMut(&Engine) -> bool,
-    realtime: bool,
-) -> Result<RunOutcome<'s>, safety::WatchdogError> {
+    mode: RunMode,
+) -> Result<RunOutcome<'s>, RunError> {
     let wall = std::time::Instant::now();
     let eye = EyeModel::new(config.scenario.eye_params(&config.eye), config.seed);
     let s = &config.scenario.surrogate;
@@ -118,19 +162,33 @@ pub fn run_procedure_paced<'s>(
             scenario.target_depth_um = f.param("target_depth_um");
         }
     }
-    let mut engine = Engine::new(
-        scenario.clone(),
-        config.limits.clone(),
-        config.robot.clone(),
-        eye,
-        config.seed,
-        estimator,
-        FaultSchedule::new(config.faults.clone()),
-        sink,
-    )?;
-
-    if realtime {
-        engine.pacer = Some(crate::realtime::PeriodicClock::new(std::time::Duration::from_secs_f64(engine.period)));
+    let robot = SimRobot::new(config.robot.clone(), config.seed);
+    let (robot, perception, orchestra, log, operator) = if mode.orchestrated {
+        let options = OrchestraOptions {
+            timing: mode.timing,
+            console: mode.console,
+            read_stdin: mode.read_stdin,
+            // Lockstep waits as long as the adapter needs; real time counts a late packet as lost.
+            robot_reply_timeout: match mode.timing {
+                Timing::Simulated => std::time::Duration::from_secs(10),
+                Timing::WallClock => std::time::Duration::from_secs_f64(0.9 / scenario.control_rate_hz.unwrap_or(config.limits.control.rate_hz)),
+            },
+        };
+        let (orchestra, ports) = Orchestra::start(robot, estimator, options)?;
+        (ports.robot, ports.perception, Some(orchestra), ports.log, ports.operator)
+    } else {
+        (RobotLink::Inline(robot), PerceptionLink::Inline(estimator), None, crate::orchestra::LogPort::Inline, None)
+    };
+    let mut engine =
+        Engine::new(scenario.clone(), config.limits.clone(), config.robot.clone(), eye, robot, perception, FaultSchedule::new(config.faults.clone()), sink)?;
+    engine.log = log;
+    engine.operator = operator;
+    engine.operator_answers = mode.console && mode.read_stdin;
+    if mode.timing == Timing::WallClock {
+        let fifo = crate::realtime::try_sched_fifo(80);
+        engine.clock = Box::new(WallClock::new(engine.period, fifo));
+    } else {
+        engine.clock = Box::new(SimulatedClock);
     }
     engine.start();
     // SR-CONFIG at load: a scenario whose target lies below the RPE margin never moves the robot.
@@ -173,12 +231,26 @@ pub fn run_procedure_paced<'s>(
                 engine.final_true_depth = Some(engine.true_depth());
                 engine.final_estimated_depth = engine.last_estimate.as_ref().and_then(|e| e.depth);
             }
-            let reason = engine.trips.first().map(|t| format!("{}: {}", t.requirement, t.message)).unwrap_or_else(|| interrupted.reason.clone());
+            let reason = match engine.trips.first() {
+                Some(t) => format!("{}: {}", t.requirement, t.message),
+                None if engine.operator_aborts() > 0 => "operator abort (console or Ctrl-C)".into(),
+                None => interrupted.reason.clone(),
+            };
             phases::handle_abort(&mut engine, slider_at_entry, acknowledge);
             Some(reason)
         }
     };
-    let summary = summarize(&engine, config, abort_reason, wall.elapsed().as_secs_f64());
+    let orchestra_stats = match orchestra {
+        Some(orchestra) => Some(orchestra.shutdown(&mut engine)?),
+        None => None,
+    };
+    let mut summary = summarize(&engine, config, abort_reason, wall.elapsed().as_secs_f64());
+    summary.clock = match mode.timing {
+        Timing::Simulated => "simulated",
+        Timing::WallClock => "wall",
+    }
+    .into();
+    summary.orchestra = orchestra_stats;
     Ok(RunOutcome { summary, engine })
 }
 
@@ -222,6 +294,8 @@ fn summarize(engine: &Engine, config: &RunConfig, abort_reason: Option<String>, 
         digest: engine.digest(),
         recording: None,
         recording_dropped: 0,
+        clock: "simulated".into(),
+        orchestra: None,
         commit: crate::cli_support::commit_id(),
         wall_s,
     }

@@ -41,6 +41,16 @@ pub fn try_sched_fifo(priority: i32) -> bool {
     }
 }
 
+/// Put the calling thread back on normal (SCHED_OTHER) scheduling.
+pub fn set_normal_scheduling() {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: plain syscall on the calling thread with a valid parameter struct.
+        let _ = unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) };
+    }
+}
+
 /// A periodic wake-up source with latency accounting. `wait` never allocates.
 pub struct PeriodicClock {
     period: Duration,

@@ -1,15 +1,17 @@
 //! `run --realtime`: the same control core against the wall clock. The procedure runs on a
 //! dedicated `control` thread (SCHED_FIFO where permitted) whose every cycle waits for its
-//! deadline with the spin-then-sleep clock of `realtime`; the recorder stays on its own thread
-//! behind a non-blocking bounded queue.
+//! deadline ([`crate::orchestra::WallClock`]); the robot adapter, the OCT adapter, the operator
+//! console and the logger are tokio tasks and perception a blocking-pool worker
+//! ([`crate::orchestra`]); the recorder stays on its own thread behind a non-blocking bounded queue.
 
 use crate::engine::{Engine, RecordSink};
-use crate::procedure::{run_procedure_paced, RunConfig, RunSummary};
+use crate::procedure::{run_procedure_in, RunConfig, RunMode, RunSummary};
 use anyhow::{Context, Result};
 
 pub fn run_paced(
     config: &RunConfig,
     sink: &(dyn RecordSink + Sync),
+    mode: RunMode,
     approver: &mut (dyn FnMut(&Engine) -> bool + Send),
     acknowledge: &mut (dyn FnMut(&Engine) -> bool + Send),
 ) -> Result<RunSummary> {
@@ -17,10 +19,8 @@ pub fn run_paced(
         let handle = std::thread::Builder::new()
             .name("control".into())
             .spawn_scoped(scope, move || {
-                let fifo = crate::realtime::try_sched_fifo(80);
-                tracing::info!(target: "subretinal::workflow", sched_fifo = fifo, "real-time control thread started");
                 let sink: &dyn RecordSink = sink;
-                run_procedure_paced(config, sink, approver, acknowledge, true).map(|o| o.summary)
+                run_procedure_in(config, sink, approver, acknowledge, mode).map(|o| o.summary)
             })
             .context("spawning the control thread")?;
         let summary = handle.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))??;

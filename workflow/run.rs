@@ -4,12 +4,12 @@
 
 use crate::engine::{Engine, NullSink, RecordSink};
 use crate::faults::{FaultCatalogue, FaultSpec};
-use crate::procedure::{run_procedure, RunConfig, RunSummary};
+use crate::procedure::{run_procedure_in, RunConfig, RunMode, RunSummary};
 use crate::scenario::Scenario;
 use anyhow::{Context, Result};
 use devices::{EyeParams, RobotParams};
 use safety::Limits;
-use std::io::{BufRead, Write};
+use std::io::BufRead;
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, Clone, clap::Args)]
@@ -25,9 +25,14 @@ pub struct RunArgs {
     /// Output directory for summary.json and run.mcap.
     #[arg(long, default_value = "out/run")]
     pub out: PathBuf,
-    /// Pace the control loop by the wall clock on a dedicated thread instead of simulated time.
+    /// Pace the control loop by the wall clock on a dedicated thread instead of simulated time;
+    /// the devices run as async tasks behind bounded channels, Ctrl-C aborts the procedure safely.
     #[arg(long)]
     pub realtime: bool,
+    /// Run the devices as async tasks behind bounded channels on simulated time (the same digest
+    /// as the default in-line lockstep run, slower: it exists to show that).
+    #[arg(long, conflicts_with = "realtime")]
+    pub orchestrated: bool,
     /// Ask the operator to approve the insertion (and to acknowledge trips).
     #[arg(long)]
     pub interactive: bool,
@@ -55,14 +60,24 @@ pub fn load_scenario(arg: Option<&str>) -> Result<(Scenario, String, String)> {
     Ok((scenario, format!("specs/scenarios/{name}.toml"), text.to_string()))
 }
 
-fn ask(question: &str) -> bool {
-    print!("{question} [y/N] ");
-    let _ = std::io::stdout().flush();
-    let mut line = String::new();
-    if std::io::stdin().lock().read_line(&mut line).is_err() {
-        return false;
+/// Ask on the terminal and wait at most `timeout_s` of wall time for the answer; no answer in
+/// time is a no (lockstep runs, whose simulated time stands still meanwhile).
+fn ask(question: &str, timeout_s: f64) -> bool {
+    println!("{question} [y/N, {timeout_s:.0} s]");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut line = String::new();
+        if std::io::stdin().lock().read_line(&mut line).is_ok() {
+            let _ = tx.send(line);
+        }
+    });
+    match rx.recv_timeout(std::time::Duration::from_secs_f64(timeout_s.max(0.0))) {
+        Ok(line) => matches!(line.trim(), "y" | "Y" | "yes"),
+        Err(_) => {
+            println!("no answer within {timeout_s:.0} s: taken as no");
+            false
+        }
     }
-    matches!(line.trim(), "y" | "Y" | "yes")
 }
 
 /// The `run` subcommand.
@@ -80,25 +95,16 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<(
         None => &null,
     };
     let interactive = args.interactive;
-    let mut approver = move |engine: &Engine| {
-        if interactive {
-            ask(&format!(
-                "t = {:.2} s: needle {:.0} um above the ILM, calibrated. Approve the insertion to {:.0} um?",
-                engine.time,
-                engine.last_estimate.as_ref().and_then(|e| e.depth).map(|d| -d * 1e6).unwrap_or(f64::NAN),
-                engine.scenario.target_depth_um
-            ))
-        } else {
-            true
-        }
-    };
-    let mut acknowledge = move |engine: &Engine| {
-        interactive && ask(&format!("Safety trip latched ({}). Acknowledge and retract?", engine.trips.first().map(|t| t.message.as_str()).unwrap_or("?")))
-    };
+    let approval_timeout = config.scenario.timeouts.approval_s;
+    // Lockstep runs ask here (simulated time stands still); orchestrated runs ask through the
+    // operator console while the control loop holds (see `phases::approve_insertion`).
+    let mut approver = move |engine: &Engine| if interactive { ask(&crate::phases::approval_question(engine), approval_timeout) } else { true };
+    let mut acknowledge = move |engine: &Engine| interactive && ask(&crate::phases::acknowledge_question(engine), approval_timeout);
     let run = if args.realtime {
-        crate::realtime_run::run_paced(&config, sink, &mut approver, &mut acknowledge)?
+        crate::realtime_run::run_paced(&config, sink, RunMode::realtime(interactive), &mut approver, &mut acknowledge)?
     } else {
-        run_procedure(&config, sink, &mut approver, &mut acknowledge)?.summary
+        let mode = if args.orchestrated { RunMode::ORCHESTRATED } else { RunMode::LOCKSTEP };
+        run_procedure_in(&config, sink, &mut approver, &mut acknowledge, mode)?.summary
     };
     let mut summary: RunSummary = run;
     if let Some(recorder) = recorder {

@@ -164,7 +164,12 @@ impl Supervisor {
                 self.approved = true;
                 Transition(State::insertion())
             }
-            Event::OperatorReject => Transition(State::retract()),
+            // A refused insertion ends the procedure by the abort path: hold, then out of the
+            // eye's way (the needle is still above the ILM, so no retraction is needed).
+            Event::OperatorReject => {
+                self.abort_motion_allowed = true;
+                Transition(State::abort_hold())
+            }
             _ => Super,
         }
     }

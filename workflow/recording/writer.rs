@@ -90,11 +90,22 @@ pub struct RecorderOptions {
     /// After Ctrl-C (see [`super::install_ctrlc_flush`]) exit the process with status 130 once
     /// the file is finished. Set false when the caller polls [`super::ctrlc_requested`] itself.
     pub exit_on_ctrlc: bool,
+    /// Finish the file when Ctrl-C arrives. Set false when the run itself turns Ctrl-C into a
+    /// safe abort and finishes the recording afterwards (`run --realtime`), so the abort is in
+    /// the file; a killed process then loses at most `flush_interval`.
+    pub finish_on_ctrlc: bool,
 }
 
 impl Default for RecorderOptions {
     fn default() -> Self {
-        Self { queue_capacity: 16_384, scene_rate_hz: 20.0, flush_interval: Duration::from_secs(1), chunk_size: 768 * 1024, exit_on_ctrlc: true }
+        Self {
+            queue_capacity: 16_384,
+            scene_rate_hz: 20.0,
+            flush_interval: Duration::from_secs(1),
+            chunk_size: 768 * 1024,
+            exit_on_ctrlc: true,
+            finish_on_ctrlc: true,
+        }
     }
 }
 
@@ -840,7 +851,7 @@ impl WriterState {
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => break FinishedBy::HandlesDropped,
             }
-            if ctrlc::ctrlc_requested() {
+            if options.finish_on_ctrlc && ctrlc::ctrlc_requested() {
                 // Write what is already queued, then finish.
                 while let Ok(Command::Event(event)) = rx.try_recv() {
                     if self.write_event(&event).is_err() {
