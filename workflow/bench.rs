@@ -173,3 +173,63 @@ pub fn bench_watchdog_tick(robot: &RobotParams, limits: &Limits, ticks: u64) -> 
         mean_iterations: 0.0,
     }
 }
+
+/// One control cycle of the whole engine (watchdog, controller, gate, robot link, recording
+/// hand-off), in-line and through the orchestra's channels on simulated time.
+#[derive(Debug, Clone, Serialize)]
+pub struct EngineCycleTiming {
+    pub mode: String,
+    pub cycles: u64,
+    pub median_us: f64,
+    pub p99_us: f64,
+    pub max_us: f64,
+    /// Heap allocations made on the control thread over the measured cycles.
+    pub allocations: u64,
+}
+
+/// Step the nominal scenario's engine `cycles` times holding still (after a warm-up), in
+/// lockstep and orchestrated: per-cycle time and allocations on the calling thread.
+pub fn bench_engine_cycles(cycles: u64) -> Result<Vec<EngineCycleTiming>, crate::procedure::RunError> {
+    use crate::procedure::{prepare, RunConfig, RunMode};
+    let (scenario, _) = crate::scenario::Scenario::builtin("nominal").expect("the nominal scenario is built in");
+    let config = RunConfig {
+        scenario_path: "specs/scenarios/nominal.toml".into(),
+        scenario,
+        robot: RobotParams::builtin(),
+        limits: Limits::builtin(),
+        eye: devices::EyeParams::builtin(),
+        seed: 1,
+        faults: Vec::new(),
+    };
+    let sink = crate::engine::NullSink;
+    let mut out = Vec::new();
+    for (name, mode) in [("lockstep", RunMode::LOCKSTEP), ("orchestrated", RunMode::ORCHESTRATED)] {
+        let (mut engine, orchestra, _) = prepare(&config, &sink, mode)?;
+        engine.start();
+        engine.set_mode(MotionMode::Hold);
+        let hold = ControlInput::default();
+        for _ in 0..2000 {
+            engine.step(&hold);
+        }
+        let mut histogram = Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3).expect("valid bounds");
+        let before = thread_allocations();
+        for _ in 0..cycles {
+            let start = Instant::now();
+            engine.step(&hold);
+            let _ = histogram.record((start.elapsed().as_nanos() as u64).max(1));
+        }
+        let allocations = thread_allocations() - before;
+        if let Some(orchestra) = orchestra {
+            orchestra.shutdown(&mut engine)?;
+        }
+        out.push(EngineCycleTiming {
+            mode: name.into(),
+            cycles,
+            median_us: histogram.value_at_quantile(0.5) as f64 / 1000.0,
+            p99_us: histogram.value_at_quantile(0.99) as f64 / 1000.0,
+            max_us: histogram.max() as f64 / 1000.0,
+            allocations,
+        });
+    }
+    Ok(out)
+}

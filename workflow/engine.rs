@@ -10,7 +10,7 @@
 use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
 use crate::estimator::{AcquisitionTruth, VolumeCorruption};
 use crate::faults::{ActiveFaults, FaultSchedule};
-use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionJob, PerceptionLink, RobotLink, SimulatedClock, Timing};
+use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionJob, PerceptionLink, RobotLink, SafetyLink, SimulatedClock, Timing};
 use crate::recording::events::{CycleRecord, FaultRecord, RecordEvent, TransitionRecord, TripRecord};
 use crate::scenario::Scenario;
 use crate::supervisor::{Event, State, Supervisor};
@@ -95,7 +95,8 @@ pub struct Engine<'s> {
     pub controller: Controller,
     pub nominal_mount: Isometry3<f64>,
     // — the safety side —
-    pub watchdog: Watchdog,
+    /// The watchdog: in-line, or on its own thread (`--realtime`).
+    pub watchdog: SafetyLink,
     gate: SafetyGate,
     pub gate_handle: GateHandle,
     pub context: SafetyContext,
@@ -224,7 +225,7 @@ impl<'s> Engine<'s> {
             eye_motion: Isometry3::identity(),
             t_wo,
             nominal_mount,
-            watchdog,
+            watchdog: SafetyLink::Inline(Box::new(watchdog)),
             gate,
             gate_handle,
             context: SafetyContext::new(MotionMode::Hold, "approach"),
@@ -515,11 +516,12 @@ impl<'s> Engine<'s> {
         let state = self.robot.sample_state();
         let state = self.active_faults.corrupt_state(state);
         if self.watchdog_alive {
-            let status = self.watchdog.tick(self.cycle, self.time, &state, self.last_sent.as_ref(), &self.context);
-            if !status.new_trips.is_empty() {
-                self.on_new_trips();
+            if let Some((status, tripped)) = self.watchdog.tick(self.cycle, self.time, &state, self.last_sent.as_ref(), &self.context) {
+                if tripped {
+                    self.on_new_trips();
+                }
+                self.last_status = Some(status);
             }
-            self.last_status = Some(status);
         }
         self.progress_perception();
 
@@ -809,7 +811,7 @@ impl<'s> Engine<'s> {
 
     /// Operator acknowledgement of a latched trip.
     pub fn acknowledge(&mut self, operator: &str) -> bool {
-        let ok = self.watchdog.acknowledge(operator).is_ok();
+        let ok = self.watchdog.acknowledge(operator);
         if ok {
             self.dispatch(Event::OperatorAcknowledge, "operator acknowledged");
         }

@@ -94,6 +94,14 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// One whole engine cycle held still, in-line and through the orchestra's channels:
+    /// median/p99/max time and allocations on the control thread.
+    Engine {
+        #[arg(long, default_value_t = 100_000)]
+        cycles: u64,
+        #[arg(long)]
+        json: bool,
+    },
     /// The control thread at the control rate against the wall clock: wake-up latency
     /// p50/p99/p99.9/max, missed deadlines, allocations in the loop.
     Realtime {
@@ -266,6 +274,19 @@ fn dispatch(cli: Cli) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&t)?);
             } else {
                 println!("watchdog tick over {} ticks: median {:.2} us, p99 {:.2} us, max {:.2} us", t.steps, t.median_us, t.p99_us, t.max_us);
+            }
+        }
+        Command::Bench(BenchCommand::Engine { cycles, json }) => {
+            let rows = subretinal::bench::bench_engine_cycles(cycles.max(1)).context("bench engine")?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            } else {
+                for r in rows {
+                    println!(
+                        "engine cycle, {:<12} over {} cycles: median {:.2} us, p99 {:.2} us, max {:.1} us, {} allocations",
+                        r.mode, r.cycles, r.median_us, r.p99_us, r.max_us, r.allocations
+                    );
+                }
             }
         }
         Command::Bench(BenchCommand::Realtime { seconds, json }) => {

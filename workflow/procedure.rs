@@ -117,30 +117,10 @@ pub enum RunError {
     Orchestra(#[from] crate::orchestra::OrchestraError),
 }
 
-/// Run the whole procedure in simulated lockstep time.
-pub fn run_procedure<'s>(
-    config: &RunConfig,
-    sink: &'s dyn RecordSink,
-    approver: &mut dyn FnMut(&Engine) -> bool,
-    acknowledge: &mut dyn FnMut(&Engine) -> bool,
-) -> Result<RunOutcome<'s>, safety::WatchdogError> {
-    match run_procedure_in(config, sink, approver, acknowledge, RunMode::LOCKSTEP) {
-        Ok(outcome) => Ok(outcome),
-        Err(RunError::Watchdog(e)) => Err(e),
-        // Lockstep starts no orchestra.
-        Err(RunError::Orchestra(e)) => unreachable!("lockstep started an orchestra: {e}"),
-    }
-}
-
-/// [`run_procedure`] in any [`RunMode`].
-pub fn run_procedure_in<'s>(
-    config: &RunConfig,
-    sink: &'s dyn RecordSink,
-    approver: &mut dyn FnMut(&Engine) -> bool,
-    acknowledge: &mut dyn FnMut(&Engine) -> bool,
-    mode: RunMode,
-) -> Result<RunOutcome<'s>, RunError> {
-    let wall = std::time::Instant::now();
+/// Build the engine of a run in `mode` (and start its orchestra when the mode has one): the
+/// eye, the estimator the scenario asks for, the devices in-line or as tasks, the clock.
+/// Returns the scenario as run (after configuration faults).
+pub fn prepare<'s>(config: &RunConfig, sink: &'s dyn RecordSink, mode: RunMode) -> Result<(Engine<'s>, Option<Orchestra>, Scenario), RunError> {
     let eye = EyeModel::new(config.scenario.eye_params(&config.eye), config.seed);
     let s = &config.scenario.surrogate;
     let estimator: Box<dyn Estimator> = match config.scenario.perception {
@@ -185,11 +165,42 @@ pub fn run_procedure_in<'s>(
     engine.operator = operator;
     engine.operator_answers = mode.console && mode.read_stdin;
     if mode.timing == Timing::WallClock {
+        // Real time: the watchdog gets its own thread (SPEC §8), real-time between the control
+        // thread (80) and the device adapters (70).
+        engine.watchdog.spawn_thread(75).map_err(crate::orchestra::OrchestraError::from)?;
         let fifo = crate::realtime::try_sched_fifo(80);
         engine.clock = Box::new(WallClock::new(engine.period, fifo));
     } else {
         engine.clock = Box::new(SimulatedClock);
     }
+    Ok((engine, orchestra, scenario))
+}
+
+/// Run the whole procedure in simulated lockstep time.
+pub fn run_procedure<'s>(
+    config: &RunConfig,
+    sink: &'s dyn RecordSink,
+    approver: &mut dyn FnMut(&Engine) -> bool,
+    acknowledge: &mut dyn FnMut(&Engine) -> bool,
+) -> Result<RunOutcome<'s>, safety::WatchdogError> {
+    match run_procedure_in(config, sink, approver, acknowledge, RunMode::LOCKSTEP) {
+        Ok(outcome) => Ok(outcome),
+        Err(RunError::Watchdog(e)) => Err(e),
+        // Lockstep starts no orchestra.
+        Err(RunError::Orchestra(e)) => unreachable!("lockstep started an orchestra: {e}"),
+    }
+}
+
+/// [`run_procedure`] in any [`RunMode`].
+pub fn run_procedure_in<'s>(
+    config: &RunConfig,
+    sink: &'s dyn RecordSink,
+    approver: &mut dyn FnMut(&Engine) -> bool,
+    acknowledge: &mut dyn FnMut(&Engine) -> bool,
+    mode: RunMode,
+) -> Result<RunOutcome<'s>, RunError> {
+    let wall = std::time::Instant::now();
+    let (mut engine, orchestra, scenario) = prepare(config, sink, mode)?;
     engine.start();
     // SR-CONFIG at load: a scenario whose target lies below the RPE margin never moves the robot.
     let config_ok = match scenario.validate_against(std::path::Path::new(&config.scenario_path), &engine.limits, &config.eye) {

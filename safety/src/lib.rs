@@ -63,5 +63,5 @@ pub use gate::{safety_gate, GateDecision, GateHandle, HoldReason, SafetyGate};
 pub use limits::Limits;
 pub use monitors::{check_calibration, check_mode_change, validate_against_robot, validate_scenario, ConfigViolation, ModeRuleViolation, ScenarioSafety};
 pub use requirement::{RequirementId, RequirementSet, Trip, TripSummary, Verdict, Violation};
-pub use thread::{run_watchdog_thread, CycleInput, WatchdogEvent, WatchdogInput, WatchdogThread, WatchdogThreadError};
+pub use thread::{run_watchdog_thread, run_watchdog_thread_with, CycleInput, WatchdogEvent, WatchdogInput, WatchdogThread, WatchdogThreadError};
 pub use watchdog::{AcknowledgeError, Acknowledgement, Watchdog, WatchdogError, WatchdogStatus};

@@ -25,7 +25,12 @@ pub struct CycleInput {
 pub enum WatchdogInput {
     Cycle(CycleInput),
     Perception(PerceptionResult),
-    Acknowledge { operator: String },
+    Acknowledge {
+        operator: String,
+    },
+    /// A trip found outside the watchdog's own monitors (SR-CAL at calibration, SR-CONFIG at
+    /// load): latched like its own. The sender already knows it, so no event comes back.
+    Raise(Trip),
     Shutdown,
 }
 
@@ -85,9 +90,23 @@ impl WatchdogThread {
 /// Spawn the watchdog on its own thread. `input_capacity` bounds the input queue,
 /// `event_capacity` the event queue.
 pub fn run_watchdog_thread(watchdog: Watchdog, input_capacity: usize, event_capacity: usize) -> Result<WatchdogThread, WatchdogThreadError> {
+    run_watchdog_thread_with(watchdog, input_capacity, event_capacity, || {})
+}
+
+/// [`run_watchdog_thread`], running `on_start` on the new thread first (a real-time caller sets
+/// the thread's scheduling class there, so the watchdog keeps its deadlines under load).
+pub fn run_watchdog_thread_with(
+    watchdog: Watchdog,
+    input_capacity: usize,
+    event_capacity: usize,
+    on_start: impl FnOnce() + Send + 'static,
+) -> Result<WatchdogThread, WatchdogThreadError> {
     let (inputs, input_rx) = sync_channel::<WatchdogInput>(input_capacity.max(1));
     let (event_tx, events) = sync_channel::<WatchdogEvent>(event_capacity.max(1));
-    let join = std::thread::Builder::new().name("safety-watchdog".into()).spawn(move || watchdog_loop(watchdog, input_rx, event_tx))?;
+    let join = std::thread::Builder::new().name("safety-watchdog".into()).spawn(move || {
+        on_start();
+        watchdog_loop(watchdog, input_rx, event_tx)
+    })?;
     Ok(WatchdogThread { inputs, events, join })
 }
 
@@ -108,6 +127,7 @@ fn watchdog_loop(mut watchdog: Watchdog, inputs: Receiver<WatchdogInput>, events
             WatchdogInput::Acknowledge { operator } => {
                 let _ = events.try_send(WatchdogEvent::Acknowledged(watchdog.acknowledge(&operator)));
             }
+            WatchdogInput::Raise(trip) => watchdog.raise(trip),
             WatchdogInput::Shutdown => break,
         }
     }

@@ -13,12 +13,14 @@ pub mod log;
 pub mod operator;
 pub mod perception_link;
 pub mod robot_link;
+pub mod safety_link;
 
 pub use clock::{ControlClock, SimulatedClock, Timing, WallClock};
 pub use log::{LogEvent, LogPort};
 pub use operator::OperatorCommand;
 pub use perception_link::{PerceptionJob, PerceptionLink, RemotePerception};
 pub use robot_link::{RemoteRobot, RobotLink, RobotPacket, ToRobot};
+pub use safety_link::SafetyLink;
 
 use crate::estimator::Estimator;
 use devices::SimRobot;
@@ -37,6 +39,8 @@ const LOG_QUEUE: usize = 1024;
 pub enum OrchestraError {
     #[error("cannot start the tokio runtime: {0}")]
     Runtime(#[from] std::io::Error),
+    #[error("the watchdog thread: {0}")]
+    Watchdog(#[from] safety::WatchdogThreadError),
     #[error("the {0} task failed: {1}")]
     Task(&'static str, String),
 }
@@ -66,6 +70,8 @@ pub struct OrchestraStats {
     pub robot_messages_lost: u64,
     pub oct_frames_dropped: u64,
     pub log_events_dropped: u64,
+    /// Cycle inputs the watchdog thread's full queue refused (`--realtime` only).
+    pub watchdog_inputs_lost: u64,
 }
 
 /// The running tasks.
