@@ -122,6 +122,44 @@ fn invalid_scenarios_are_rejected_with_file_key_and_reason() {
     assert!(summary.max_tip_speed_mm_s < 1e-9, "the robot moved");
 }
 
+/// The calibration phase runs the scenario's micro-trajectory and solver (SPEC §6): every
+/// method on both trajectories calibrates within the SR-CAL limits and the run reaches its
+/// target; an unknown trajectory or method is refused with file and key.
+#[test]
+fn calibration_phase_runs_each_method_on_each_trajectory() {
+    use perception::handeye::Method;
+    for method in Method::ALL {
+        for trajectory in [1u8, 2] {
+            let mut c = config("nominal", 7);
+            c.scenario.calibration.method = method;
+            c.scenario.calibration.trajectory = trajectory;
+            let summary = run_quiet(&c).expect("run");
+            let cal = summary.calibration.as_ref().expect("calibration summary");
+            let record = cal.run.expect("calibration record");
+            println!(
+                "{} #{trajectory}: mean {:.2} um, max {:.2} um, {} of {} volumes, {:.1} s simulated, {:.3} s wall",
+                method.name(),
+                cal.mean_error_um,
+                cal.max_error_um,
+                record.localized,
+                record.volumes,
+                record.simulated_s,
+                record.wall_s
+            );
+            assert!(cal.accepted && summary.outcome == "done", "{} #{trajectory}: {summary:?}", method.name());
+            assert_eq!((record.method, record.trajectory, record.volumes), (method, trajectory, 31));
+            let error = (summary.true_final_depth_um.expect("depth") - summary.target_depth_um).abs();
+            assert!(error <= 10.0, "{} #{trajectory}: {error:.1} um off the target", method.name());
+        }
+    }
+    let (_, nominal) = Scenario::builtin("nominal").unwrap();
+    let path = std::path::Path::new("specs/scenarios/bad.toml");
+    let e = Scenario::from_toml_str(path, &format!("{nominal}\n[calibration]\ntrajectory = 3\n")).unwrap_err().to_string();
+    assert!(e.contains("bad.toml") && e.contains("calibration.trajectory"), "{e}");
+    let e = Scenario::from_toml_str(path, &format!("{nominal}\n[calibration]\nmethod = \"icp\"\n")).unwrap_err().to_string();
+    assert!(e.contains("bad.toml") && e.contains("icp"), "{e}");
+}
+
 /// The recording of a run has every channel, monotonic log times, and the summary's final depth
 /// equals the last estimate recorded during the insertion.
 #[test]

@@ -64,6 +64,19 @@ pub struct Peaks {
     pub angular_speed: f64,
 }
 
+/// How the hand-eye calibration phase ran.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct CalibrationRecord {
+    pub method: perception::handeye::Method,
+    pub trajectory: u8,
+    /// Volumes requested (one per trajectory point).
+    pub volumes: usize,
+    /// Of those, tips localized (not rejected).
+    pub localized: usize,
+    pub simulated_s: f64,
+    pub wall_s: f64,
+}
+
 /// A trip as the engine saw it.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct TripEntry {
@@ -136,6 +149,8 @@ pub struct Engine<'s> {
     pub stream_volumes_every: f64,
     /// Injected calibration outliers still to place: (offset m, count).
     pub calibration_outliers_left: Option<(f64, usize)>,
+    /// How the calibration phase ran (method, trajectory, volumes, times).
+    pub calibration_record: Option<CalibrationRecord>,
     /// Hand-eye residual (mean, max, accepted) of the calibration phase.
     pub calibration_report: Option<(f64, f64, bool)>,
     /// Ground-truth depth when the insertion ended (m).
@@ -258,6 +273,7 @@ impl<'s> Engine<'s> {
             stream_volumes_every: 0.0,
             calibration_outliers_left: None,
             calibration_report: None,
+            calibration_record: None,
             final_true_depth: None,
             final_estimated_depth: None,
             registered_rcm_eye: None,

@@ -10,14 +10,16 @@
 //! At run time the statig supervisor owns the transitions: every phase reports to it and stops as
 //! soon as the supervisor leaves the phase (safety trip, timeout, operator abort).
 
+use crate::calibration_cli::micro_trajectory;
 use crate::control::ControlInput;
+use crate::engine::CalibrationRecord;
 use crate::engine::Engine;
 use crate::orchestra::OperatorCommand;
 use crate::planner::{approach_speed, plan_advance, plan_pivot_towards, plan_pose, Arrival, PlannerLimits, PoseGoal};
 use crate::supervisor::{Event, Phase, State};
 use devices::kinematics::SLIDER;
 use devices::MotionMode;
-use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, Vector3};
 use safety::HandEye;
 
 /// Why a phase stopped early.
@@ -301,7 +303,7 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     let limits = PlannerLimits { translation_speed: 0.2e-3, ..engine.inside_limits() };
     let mut oct_points = Vec::new();
     let mut robot_points = Vec::new();
-    let directions: [(usize, f64); 3] = [(0, 1.0), (2, -1.0), (1, 1.0)];
+    let wall = std::time::Instant::now();
     let capture = |engine: &mut Engine, oct: &mut Vec<Vector3<f64>>, robot: &mut Vec<Vector3<f64>>| -> PhaseResult<()> {
         engine.settle(state, 0.05)?;
         engine.request_volume();
@@ -315,32 +317,49 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
         Ok(())
     };
     capture(engine, &mut oct_points, &mut robot_points)?;
-    for (component, sign) in directions {
-        for _ in 0..10 {
-            let origin = engine.reference_pose();
-            let frame = crate::control::needle_frame(&origin.axis);
-            let direction = frame[component] * sign;
-            engine.drive(state, start, timeout, |e| {
-                let moved = (e.reference_pose().tip - origin.tip).dot(&direction);
-                let remaining = 20e-6 - moved;
-                if remaining.abs() < 0.2e-6 {
-                    Plan::Done
-                } else {
-                    let mut m = [0.0; 5];
-                    m[component] = sign * approach_speed(remaining, limits.translation_speed, limits.translation_accel, 20.0);
-                    input(m)
-                }
-            })?;
-            capture(engine, &mut oct_points, &mut robot_points)?;
-        }
+    // The micro-trajectory's steps in the needle frame: X forward, Z back along the needle
+    // (away from the retina), Y across it.
+    let settings = engine.scenario.calibration;
+    let path = micro_trajectory(settings.trajectory, [1.0, 1.0, -1.0]).map_err(|e| interrupted(engine, &e.to_string()))?;
+    for step in path.windows(2) {
+        let delta = step[1] - step[0];
+        let Some(component) = (0..3).max_by(|&i, &j| delta[i].abs().total_cmp(&delta[j].abs())) else { continue };
+        let sign = delta[component].signum();
+        let length = delta[component].abs();
+        let origin = engine.reference_pose();
+        let frame = crate::control::needle_frame(&origin.axis);
+        let direction = frame[component] * sign;
+        engine.drive(state, start, timeout, |e| {
+            let moved = (e.reference_pose().tip - origin.tip).dot(&direction);
+            let remaining = length - moved;
+            if remaining.abs() < 0.2e-6 {
+                Plan::Done
+            } else {
+                let mut m = [0.0; 5];
+                m[component] = sign * approach_speed(remaining, limits.translation_speed, limits.translation_accel, 20.0);
+                input(m)
+            }
+        })?;
+        capture(engine, &mut oct_points, &mut robot_points)?;
     }
     engine.stream_volumes_every = streaming;
-    let Some((t_ro, residuals)) = solve_svdt(&oct_points, &robot_points) else {
-        engine.dispatch(Event::CalibrationRejected, "too few tip localizations for a calibration");
-        return Err(interrupted(engine, "too few tip localizations for a calibration"));
+    let solution = match perception::handeye::solve(settings.method, &oct_points, &robot_points) {
+        Ok(solution) => solution,
+        Err(e) => {
+            let reason = format!("hand-eye calibration ({}) from {} tip localizations failed: {e}", settings.method.name(), oct_points.len());
+            engine.dispatch(Event::CalibrationRejected, &reason);
+            return Err(interrupted(engine, &reason));
+        }
     };
-    let mean = residuals.iter().sum::<f64>() / residuals.len() as f64;
-    let max = residuals.iter().copied().fold(0.0, f64::max);
+    let (t_ro, mean, max) = (solution.transform, solution.stats.mean, solution.stats.max);
+    engine.calibration_record = Some(CalibrationRecord {
+        method: settings.method,
+        trajectory: settings.trajectory,
+        volumes: path.len(),
+        localized: oct_points.len(),
+        simulated_s: engine.time - start,
+        wall_s: wall.elapsed().as_secs_f64(),
+    });
     let limits = engine.limits.safety.clone();
     if let Err(violation) = safety::check_calibration(&engine.limits, mean, max) {
         let reason = format!(
@@ -361,31 +380,6 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     engine.dispatch(Event::CalibrationAccepted, "hand-eye calibration accepted");
     engine.dispatch(Event::PhaseDone(Phase::Calibration), "calibrated");
     Ok(HandEyeCalibration { t_ro, residual_mean: mean, residual_max: max })
-}
-
-/// SVDT (Eq. 4.3): the rigid `[R|T]` with `a ≈ R·b + T` in the least-squares sense, via the SVD
-/// of the cross-covariance (Kabsch, reflection-corrected), and the per-point residuals e_i
-/// (Eq. 4.5). `None` with fewer than 4 points.
-pub fn solve_svdt(b: &[Vector3<f64>], a: &[Vector3<f64>]) -> Option<(Isometry3<f64>, Vec<f64>)> {
-    if b.len() < 4 || a.len() != b.len() {
-        return None;
-    }
-    let n = b.len() as f64;
-    let cb = b.iter().sum::<Vector3<f64>>() / n;
-    let ca = a.iter().sum::<Vector3<f64>>() / n;
-    let mut h = Matrix3::zeros();
-    for (bi, ai) in b.iter().zip(a) {
-        h += (bi - cb) * (ai - ca).transpose();
-    }
-    let svd = h.svd(true, true);
-    let (u, v_t) = (svd.u?, svd.v_t?);
-    let d = (v_t.transpose() * u.transpose()).determinant().signum();
-    let r = v_t.transpose() * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * u.transpose();
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    let t = ca - rotation * cb;
-    let iso = Isometry3::from_parts(Translation3::from(t), rotation);
-    let residuals = b.iter().zip(a).map(|(bi, ai)| (iso.transform_point(&Point3::from(*bi)).coords - ai).norm()).collect();
-    Some((iso, residuals))
 }
 
 /// The question the operator answers before the insertion.

@@ -37,6 +37,8 @@ pub struct CalibrationSummary {
     pub mean_error_um: f64,
     pub max_error_um: f64,
     pub accepted: bool,
+    /// Solver, trajectory, volumes and the phase's simulated and wall time.
+    pub run: Option<crate::engine::CalibrationRecord>,
 }
 
 /// `summary.json`.
@@ -297,7 +299,12 @@ fn summarize(engine: &Engine, config: &RunConfig, abort_reason: Option<String>, 
         phases: phase_spans(engine),
         trips: engine.trips.clone(),
         faults: config.faults.iter().map(FaultSpec::to_arg).collect(),
-        calibration: engine.calibration_report.map(|(mean, max, accepted)| CalibrationSummary { mean_error_um: mean * 1e6, max_error_um: max * 1e6, accepted }),
+        calibration: engine.calibration_report.map(|(mean, max, accepted)| CalibrationSummary {
+            mean_error_um: mean * 1e6,
+            max_error_um: max * 1e6,
+            accepted,
+            run: engine.calibration_record,
+        }),
         abort_reason,
         simulated_s: engine.time,
         cycles: engine.cycle,

@@ -84,6 +84,31 @@ fn default_tip_sigma() -> f64 {
     3.0
 }
 
+/// The hand-eye calibration phase (SPEC §6): which micro-trajectory and which solver.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationSettings {
+    /// 1: 10 × 20 µm in X, then Z, then Y; 2: 5 × 20 µm in X, Z, Y, twice.
+    #[serde(default = "default_trajectory")]
+    pub trajectory: u8,
+    /// "svdt", "qt" or "qkt".
+    #[serde(default = "default_method")]
+    pub method: perception::handeye::Method,
+}
+
+fn default_trajectory() -> u8 {
+    1
+}
+fn default_method() -> perception::handeye::Method {
+    perception::handeye::Method::Svdt
+}
+
+impl Default for CalibrationSettings {
+    fn default() -> Self {
+        Self { trajectory: default_trajectory(), method: default_method() }
+    }
+}
+
 impl Default for SurrogateSettings {
     fn default() -> Self {
         Self { depth_sigma_um: default_depth_sigma(), tip_sigma_um: default_tip_sigma() }
@@ -112,6 +137,8 @@ pub struct Scenario {
     pub timeouts: Timeouts,
     #[serde(default)]
     pub surrogate: SurrogateSettings,
+    #[serde(default)]
+    pub calibration: CalibrationSettings,
 }
 
 impl Scenario {
@@ -175,6 +202,7 @@ impl Scenario {
         }
         v.range("surrogate.depth_sigma_um", self.surrogate.depth_sigma_um, 0.0, 50.0, "um")?;
         v.range("surrogate.tip_sigma_um", self.surrogate.tip_sigma_um, 0.0, 50.0, "um")?;
+        v.require(matches!(self.calibration.trajectory, 1 | 2), "calibration.trajectory", self.calibration.trajectory, "must be 1 or 2")?;
         Ok(())
     }
 
