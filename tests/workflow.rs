@@ -147,7 +147,7 @@ fn calibration_phase_runs_each_method_on_each_trajectory() {
                 record.wall_s
             );
             assert!(cal.accepted && summary.outcome == "done", "{} #{trajectory}: {summary:?}", method.name());
-            assert_eq!((record.method, record.trajectory, record.volumes), (method, trajectory, 31));
+            assert_eq!((record.method, record.trajectory, record.volumes), (method, trajectory, 32));
             let error = (summary.true_final_depth_um.expect("depth") - summary.target_depth_um).abs();
             assert!(error <= 10.0, "{} #{trajectory}: {error:.1} um off the target", method.name());
         }
@@ -186,4 +186,32 @@ fn recording_reads_back_with_every_channel() {
     let final_depth = summary.final_depth_um.expect("final depth") * 1e-6;
     assert!((last - final_depth).abs() < 1e-9, "last insertion estimate {last} vs summary {final_depth}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A moved eye during the hand-eye calibration is caught: back at the first capture's tip
+/// position the ILM height must not have changed by more than SR-CAL's eye-motion limit, so the
+/// eye sinking 45 µm away from the needle refuses the calibration (no proof, a clear reason, a
+/// safe state) while 10 µm does not. (Moving 45 µm toward a needle at its stand-off trips
+/// SR-DEPTH first.)
+#[test]
+fn a_moved_eye_during_calibration_refuses_the_calibration() {
+    use subretinal::faults::{FaultCatalogue, FaultSpec};
+    let catalogue = FaultCatalogue::builtin();
+    for (dz_um, refused) in [(-45.0, true), (-10.0, false)] {
+        let mut c = config("nominal", 3);
+        c.faults = vec![FaultSpec::parse(&format!("eye.translate:dx_um=0,dy_um=0,dz_um={dz_um},duration_s=2@phase=calibration+5"), &catalogue).expect("fault")];
+        let summary = run_quiet(&c).expect("run");
+        let record = summary.calibration.as_ref().and_then(|cal| cal.run).expect("calibration record");
+        println!("eye moved {dz_um} um: {} ({:?}), measured retina drift {:.1} um", summary.outcome, summary.abort_reason, record.retina_drift_um);
+        assert!(summary.safe_state_reached);
+        if refused {
+            assert_eq!(summary.outcome, "aborted");
+            assert_eq!(summary.trips.first().map(|t| t.requirement.as_str()), Some("SR-CAL"));
+            assert!(summary.abort_reason.as_deref().is_some_and(|r| r.contains("eye moved")), "{:?}", summary.abort_reason);
+            assert!(!summary.calibration.as_ref().is_some_and(|cal| cal.accepted));
+            assert!(!summary.phases.iter().any(|p| p.name == "insertion"));
+        } else {
+            assert_eq!(summary.outcome, "done", "{:?}", summary.abort_reason);
+        }
+    }
 }

@@ -75,6 +75,8 @@ pub struct CalibrationRecord {
     pub localized: usize,
     pub simulated_s: f64,
     pub wall_s: f64,
+    /// Largest change of the ILM height under the tip over the captures (µm): eye motion.
+    pub retina_drift_um: f64,
 }
 
 /// A trip as the engine saw it.

@@ -304,7 +304,10 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     let mut oct_points = Vec::new();
     let mut robot_points = Vec::new();
     let wall = std::time::Instant::now();
-    let capture = |engine: &mut Engine, oct: &mut Vec<Vector3<f64>>, robot: &mut Vec<Vector3<f64>>| -> PhaseResult<()> {
+    // The ILM height under the tip at each capture: the retina must not move while the robot
+    // is calibrated against the OCT (a moving eye means a moving patient).
+    let mut ilm_heights: Vec<f64> = Vec::new();
+    let capture = |engine: &mut Engine, oct: &mut Vec<Vector3<f64>>, robot: &mut Vec<Vector3<f64>>, ilm: &mut Vec<f64>| -> PhaseResult<()> {
         engine.settle(state, 0.05)?;
         engine.request_volume();
         let tip_r = engine.commanded_pose().tip;
@@ -312,11 +315,12 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
             if let (Some(tip_o), None) = (estimate.tip, &estimate.rejected) {
                 oct.push(tip_o);
                 robot.push(tip_r);
+                ilm.extend(estimate.ilm_z_at_tip);
             }
         }
         Ok(())
     };
-    capture(engine, &mut oct_points, &mut robot_points)?;
+    capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
     // The micro-trajectory's steps in the needle frame: X forward, Z back along the needle
     // (away from the retina), Y across it.
     let settings = engine.scenario.calibration;
@@ -340,8 +344,36 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
                 input(m)
             }
         })?;
-        capture(engine, &mut oct_points, &mut robot_points)?;
+        capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
     }
+    // Back to the start, axis by axis, and one more volume there: at the same tip position the
+    // ILM height must be what it was at the first capture unless the eye moved (the retina's
+    // own shape cancels out).
+    let excursion = path.last().copied().unwrap_or_default() - path[0];
+    let first_ilm = ilm_heights.first().copied();
+    for component in [1usize, 2, 0] {
+        let length = excursion[component].abs();
+        if length < 0.5e-6 {
+            continue;
+        }
+        let sign = -excursion[component].signum();
+        let origin = engine.reference_pose();
+        let frame = crate::control::needle_frame(&origin.axis);
+        let direction = frame[component] * sign;
+        engine.drive(state, start, timeout, |e| {
+            let remaining = length - (e.reference_pose().tip - origin.tip).dot(&direction);
+            if remaining.abs() < 0.2e-6 {
+                Plan::Done
+            } else {
+                let mut m = [0.0; 5];
+                m[component] = sign * approach_speed(remaining, limits.translation_speed, limits.translation_accel, 20.0);
+                input(m)
+            }
+        })?;
+    }
+    let before_return = ilm_heights.len();
+    capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
+    let returned_ilm = (ilm_heights.len() > before_return).then(|| ilm_heights[ilm_heights.len() - 1]);
     engine.stream_volumes_every = streaming;
     let solution = match perception::handeye::solve(settings.method, &oct_points, &robot_points) {
         Ok(solution) => solution,
@@ -355,12 +387,32 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     engine.calibration_record = Some(CalibrationRecord {
         method: settings.method,
         trajectory: settings.trajectory,
-        volumes: path.len(),
+        volumes: path.len() + 1,
         localized: oct_points.len(),
         simulated_s: engine.time - start,
         wall_s: wall.elapsed().as_secs_f64(),
+        retina_drift_um: 0.0,
     });
     let limits = engine.limits.safety.clone();
+    // Without both ILM heights the eye-motion check cannot be made: refused, never assumed still.
+    let retina_drift = match (first_ilm, returned_ilm) {
+        (Some(first), Some(back)) => (back - first).abs(),
+        _ => f64::INFINITY,
+    };
+    if let Some(record) = engine.calibration_record.as_mut() {
+        record.retina_drift_um = retina_drift * 1e6;
+    }
+    if retina_drift > limits.calibration_max_eye_motion {
+        let reason = format!(
+            "the retina under the needle moved {:.1} um during the hand-eye calibration (limit {:.1} um): the eye moved, calibration refused",
+            retina_drift * 1e6,
+            limits.calibration_max_eye_motion * 1e6
+        );
+        engine.calibration_report = Some((mean, max, false));
+        engine.raise_trip(safety::RequirementId::Cal, retina_drift, limits.calibration_max_eye_motion, &reason);
+        engine.dispatch(Event::CalibrationRejected, &reason);
+        return Err(Interrupted { state: engine.state().name(), reason });
+    }
     if let Err(violation) = safety::check_calibration(&engine.limits, mean, max) {
         let reason = format!(
             "hand-eye residual mean {:.1} um, max {:.1} um over the SR-CAL limits ({:.1} / {:.1} um): {}",

@@ -151,9 +151,14 @@ impl EyeModel {
         self.params.retina.ilm_radius + self.ilm_bumps.iter().map(|b| b.at(dir)).sum::<f64>()
     }
 
-    /// Retina thickness (ILM to RPE) along `dir`.
+    /// Retina thickness (ILM to RPE) along `dir`: the nominal thickness plus the seeded bumps,
+    /// smoothly saturated (tanh) so it never leaves nominal ± `thickness_variation` — the bound
+    /// the scenario check of SR-CONFIG relies on (overlapping bumps would otherwise add up).
     pub fn retina_thickness(&self, dir: &Unit<Vector3<f64>>) -> f64 {
-        self.params.retina.thickness + self.thickness_bumps.iter().map(|b| b.at(dir)).sum::<f64>()
+        let r = &self.params.retina;
+        let bumps = self.thickness_bumps.iter().map(|b| b.at(dir)).sum::<f64>();
+        let variation = if r.thickness_variation > 0.0 { r.thickness_variation * (bumps / r.thickness_variation).tanh() } else { 0.0 };
+        r.thickness + variation
     }
 
     /// RPE radius along `dir` (farther from the centre than the ILM).
@@ -211,6 +216,27 @@ mod tests {
         let thickness = eye.margin_to_rpe(&target);
         assert!((200e-6..=300e-6).contains(&thickness), "thickness {thickness}");
         assert!((target.norm() - 0.011).abs() <= 20e-6 * 6.0);
+    }
+
+    /// The thickness stays within nominal ± variation everywhere, for many seeds, while still
+    /// varying (the bumps are not flattened away).
+    #[test]
+    fn retina_thickness_stays_within_its_variation() {
+        let params = EyeParams::builtin();
+        let (nominal, variation) = (params.retina.thickness, params.retina.thickness_variation);
+        let (mut lowest, mut highest) = (f64::INFINITY, f64::NEG_INFINITY);
+        for seed in 0..200 {
+            let eye = EyeModel::new(params.clone(), seed);
+            for i in 0..400 {
+                let polar = 150.0 + 30.0 * (i as f64 * 0.618_034).fract();
+                let azimuth = 360.0 * (i as f64 * 0.414_214).fract();
+                let t = eye.retina_thickness(&EyeModel::direction(polar, azimuth));
+                lowest = lowest.min(t);
+                highest = highest.max(t);
+            }
+        }
+        assert!(lowest >= nominal - variation && highest <= nominal + variation, "{lowest} .. {highest}");
+        assert!(highest - lowest > variation, "the thickness hardly varies: {lowest} .. {highest}");
     }
 
     #[test]

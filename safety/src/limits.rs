@@ -58,6 +58,9 @@ pub struct SafetyLimits {
     pub consistency_tolerance: f64,
     pub calibration_max_mean: f64,
     pub calibration_max_max: f64,
+    /// SR-CAL: largest change of the ILM height under the tip between the first capture of the
+    /// hand-eye calibration and the capture back at the same tip position (eye motion).
+    pub calibration_max_eye_motion: f64,
     /// SR-SPEED: span (s) of the encoder finite difference behind every speed. Longer spans
     /// shrink the encoder-quantisation deadband (2·e/T) at the cost of detection latency.
     #[serde(default = "default_speed_window")]
@@ -173,6 +176,7 @@ impl Limits {
         v.positive("safety.consistency_tolerance", f.consistency_tolerance, 1e-3, "m")?;
         v.positive("safety.calibration_max_mean", f.calibration_max_mean, 1e-3, "m")?;
         v.positive("safety.calibration_max_max", f.calibration_max_max, 1e-3, "m")?;
+        v.positive("safety.calibration_max_eye_motion", f.calibration_max_eye_motion, 1e-3, "m")?;
         v.require(
             f.calibration_max_max >= f.calibration_max_mean,
             "safety.calibration_max_max",
