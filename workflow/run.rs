@@ -14,9 +14,10 @@ use std::path::{Path, PathBuf};
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
-    /// Scenario file (default: the built-in specs/scenarios/nominal.toml); a bare name picks a
-    /// built-in scenario (nominal, thin_retina, thick_retina, microcannula, needle_41g,
-    /// deep_target, shallow_target, loop_15ms).
+    /// Scenario file (default: the built-in specs/scenarios/nominal_image.toml, the nominal
+    /// insertion on the image pipeline); a bare name picks a built-in scenario (nominal,
+    /// nominal_image, thin_retina, thick_retina, microcannula, needle_41g, deep_target,
+    /// shallow_target, loop_15ms).
     #[arg(long)]
     pub scenario: Option<String>,
     /// Seed of the simulated eye, motors and noise.
@@ -45,7 +46,15 @@ pub struct RunArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Where the depth and needle estimates come from, overriding the scenario's `perception`:
+    /// `image` renders OCT volumes and runs the perception pipeline; `surrogate` takes the
+    /// simulator's truth plus a seeded error model (fast, for large campaigns).
+    #[arg(long, value_parser = ["image", "surrogate"])]
+    pub perception: Option<String>,
 }
+
+/// The scenario `run` uses without `--scenario`: the nominal insertion on the image pipeline.
+pub const DEFAULT_RUN_SCENARIO: &str = "nominal_image";
 
 /// Resolve `--scenario`: a path to a TOML file, or a built-in name.
 pub fn load_scenario(arg: Option<&str>) -> Result<(Scenario, String, String)> {
@@ -82,7 +91,15 @@ fn ask(question: &str, timeout_s: f64) -> bool {
 
 /// The `run` subcommand.
 pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<()> {
-    let (scenario, scenario_path, scenario_text) = load_scenario(args.scenario.as_deref())?;
+    let (mut scenario, scenario_path, mut scenario_text) = load_scenario(Some(args.scenario.as_deref().unwrap_or(DEFAULT_RUN_SCENARIO)))?;
+    if let Some(perception) = args.perception.as_deref() {
+        let mode = if perception == "image" { crate::scenario::PerceptionMode::Image } else { crate::scenario::PerceptionMode::Surrogate };
+        if mode != scenario.perception {
+            scenario.perception = mode;
+            // The recording carries the scenario as run, so `replay --verify` re-runs this.
+            scenario_text = toml::to_string(&scenario).context("serialising the scenario with --perception")?;
+        }
+    }
     let catalogue = FaultCatalogue::builtin();
     let faults = args.faults.iter().map(|f| FaultSpec::parse(f, &catalogue)).collect::<Result<Vec<_>, _>>().context("--fault")?;
     let config = RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: EyeParams::builtin(), seed: args.seed, faults };
