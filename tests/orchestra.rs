@@ -3,22 +3,12 @@
 //! give exactly the lockstep run (same digest); on the wall clock it must be paced by it; an
 //! unanswered approval must end in a safe abort, never in an insertion.
 
-use subretinal::faults::{FaultCatalogue, FaultSpec};
+mod common;
+
 use subretinal::procedure::{run_procedure_in, RunConfig, RunMode, RunSummary};
-use subretinal::scenario::Scenario;
 
 fn config(scenario: &str, seed: u64, faults: &[&str]) -> RunConfig {
-    let (scenario, _) = Scenario::builtin(scenario).expect("built-in scenario");
-    let catalogue = FaultCatalogue::builtin();
-    RunConfig {
-        scenario_path: format!("specs/scenarios/{}.toml", scenario.name),
-        scenario,
-        robot: devices::RobotParams::builtin(),
-        limits: safety::Limits::builtin(),
-        eye: devices::EyeParams::builtin(),
-        seed,
-        faults: faults.iter().map(|f| FaultSpec::parse(f, &catalogue).expect("fault spec")).collect(),
-    }
+    common::builtin_config(scenario, seed, faults)
 }
 
 fn run(config: &RunConfig, mode: RunMode) -> RunSummary {

@@ -2,20 +2,13 @@
 //! scenario reach the target depth, runs are deterministic, phase timeouts abort safely, and the
 //! recording reads back.
 
+mod common;
+
 use subretinal::procedure::{run_quiet, RunConfig, RunSummary};
 use subretinal::scenario::{Scenario, BUILTIN_SCENARIOS};
 
 fn config(scenario: &str, seed: u64) -> RunConfig {
-    let (scenario, _) = Scenario::builtin(scenario).expect("built-in scenario");
-    RunConfig {
-        scenario_path: format!("specs/scenarios/{}.toml", scenario.name),
-        scenario,
-        robot: devices::RobotParams::builtin(),
-        limits: safety::Limits::builtin(),
-        eye: devices::EyeParams::builtin(),
-        seed,
-        faults: Vec::new(),
-    }
+    common::builtin_config(scenario, seed, &[])
 }
 
 fn run(scenario: &str, seed: u64) -> RunSummary {

@@ -135,6 +135,24 @@ impl Engine<'_> {
     }
 
     /// Hold still for `seconds`.
+    /// Move the tip by `distance` (signed, m) along axis `component` of the needle frame at the
+    /// start of the move (0: X, 1: Y, 2: Z along the needle), under the current mode.
+    fn step_tip_along(&mut self, expect: State, start: f64, timeout: f64, component: usize, distance: f64, limits: &PlannerLimits) -> PhaseResult<()> {
+        let (sign, length) = (distance.signum(), distance.abs());
+        let origin = self.reference_pose();
+        let direction = crate::control::needle_frame(&origin.axis)[component] * sign;
+        self.drive(expect, start, timeout, |e| {
+            let remaining = length - (e.reference_pose().tip - origin.tip).dot(&direction);
+            if remaining.abs() < 0.2e-6 {
+                Plan::Done
+            } else {
+                let mut m = [0.0; 5];
+                m[component] = sign * approach_speed(remaining, limits.translation_speed, limits.translation_accel, 20.0);
+                input(m)
+            }
+        })
+    }
+
     pub fn settle(&mut self, expect: State, seconds: f64) -> PhaseResult<()> {
         let end = self.time + seconds;
         let start = self.time;
@@ -328,22 +346,7 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     for step in path.windows(2) {
         let delta = step[1] - step[0];
         let Some(component) = (0..3).max_by(|&i, &j| delta[i].abs().total_cmp(&delta[j].abs())) else { continue };
-        let sign = delta[component].signum();
-        let length = delta[component].abs();
-        let origin = engine.reference_pose();
-        let frame = crate::control::needle_frame(&origin.axis);
-        let direction = frame[component] * sign;
-        engine.drive(state, start, timeout, |e| {
-            let moved = (e.reference_pose().tip - origin.tip).dot(&direction);
-            let remaining = length - moved;
-            if remaining.abs() < 0.2e-6 {
-                Plan::Done
-            } else {
-                let mut m = [0.0; 5];
-                m[component] = sign * approach_speed(remaining, limits.translation_speed, limits.translation_accel, 20.0);
-                input(m)
-            }
-        })?;
+        engine.step_tip_along(state, start, timeout, component, delta[component], &limits)?;
         capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
     }
     // Back to the start, axis by axis, and one more volume there: at the same tip position the
@@ -352,24 +355,10 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     let excursion = path.last().copied().unwrap_or_default() - path[0];
     let first_ilm = ilm_heights.first().copied();
     for component in [1usize, 2, 0] {
-        let length = excursion[component].abs();
-        if length < 0.5e-6 {
+        if excursion[component].abs() < 0.5e-6 {
             continue;
         }
-        let sign = -excursion[component].signum();
-        let origin = engine.reference_pose();
-        let frame = crate::control::needle_frame(&origin.axis);
-        let direction = frame[component] * sign;
-        engine.drive(state, start, timeout, |e| {
-            let remaining = length - (e.reference_pose().tip - origin.tip).dot(&direction);
-            if remaining.abs() < 0.2e-6 {
-                Plan::Done
-            } else {
-                let mut m = [0.0; 5];
-                m[component] = sign * approach_speed(remaining, limits.translation_speed, limits.translation_accel, 20.0);
-                input(m)
-            }
-        })?;
+        engine.step_tip_along(state, start, timeout, component, -excursion[component], &limits)?;
     }
     let before_return = ilm_heights.len();
     capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
