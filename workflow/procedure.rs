@@ -167,9 +167,10 @@ pub fn prepare<'s>(config: &RunConfig, sink: &'s dyn RecordSink, mode: RunMode) 
     engine.operator = operator;
     engine.operator_answers = mode.console && mode.read_stdin;
     if mode.timing == Timing::WallClock {
-        // Real time: the watchdog gets its own thread (SPEC §8), real-time between the control
-        // thread (80) and the device adapters (70).
-        engine.watchdog.spawn_thread(75).map_err(crate::orchestra::OrchestraError::from)?;
+        // Real time: the watchdog gets its own thread (SPEC §8), real-time above the control
+        // thread (80) so that after any stall it catches up before the controller runs on, and
+        // above the device adapters (70).
+        engine.watchdog.spawn_thread(85).map_err(crate::orchestra::OrchestraError::from)?;
         let fifo = crate::realtime::try_sched_fifo(80);
         engine.clock = Box::new(WallClock::new(engine.period, fifo));
     } else {
