@@ -5,10 +5,14 @@
 //!
 //! `cargo test --release --test calibration` (extended cases: `-- --ignored`).
 
-use nalgebra::Vector3;
+use devices::oct::{render_glass_slide, GlassSlide, OctScanner, RenderOptions, SlideOrientation, SCAN_RANGE_3MM, SCAN_RANGE_4MM};
+use nalgebra::{Isometry3, Vector3};
+use perception::distortion::calibrate_distortion;
+use perception::Distortion;
 use std::sync::OnceLock;
 use subretinal::calibration_cli::{
-    bench_solver, bench_sphere, calibrate_slide, simulated_slide, solve_capture, CalibrationSim, Capture, MethodReport, Renderer, Solver,
+    bench_solver, bench_sphere, calibrate_slide, calibrate_slide_reversal, simulated_slide, simulated_slides, solve_capture, CalibrationSim, Capture,
+    MethodReport, Renderer, Solver,
 };
 
 const SEED: u64 = 1;
@@ -194,17 +198,52 @@ fn distortion_calibration_flattens_the_slide() {
     assert!(r.model_flatness_pv_um.is_some_and(|f| f <= 3.0), "{:?}", r.model_flatness_pv_um);
 }
 
-/// The goal "pivots within 1 %" is NOT met by `perception::distortion::calibrate_distortion`
-/// (measured: x_c 1.4 %, z_xc 1.7 %, y_c 37 %, z_yc 20 % — the Y mirror's sag over the field is
-/// ~2.6 µm, below the slide's ±3 µm flatness). Kept as a failing, ignored test so the gap shows.
+/// Issue 6: "recover the simulated pivots within 1 %" — met with the reversal calibration.
+///
+/// Why one scan of the ±3 µm slide cannot do it (measured, BENCHMARKS.md "OCT distortion
+/// calibration"): the pivots are seen only through the arch a flat surface makes in the raw image,
+/// Δx²/(2·z_xc) ≈ 7.4 µm and Δy²/(2·z_yc) ≈ 2.6 µm over the 3 mm field; the slide's own form
+/// (±3 µm, wavelengths 3–20 mm) adds a bow of the same order (seed 1: 0.55 m⁻¹ of curvature in y
+/// against 1/z_yc = 2.33 m⁻¹, slopes of 8·10⁻⁴ that move the apex by 0.3 mm). One scan cannot
+/// tell the two apart: single-scan errors on seeds 1–6 are 3–38 % in y_c or z_yc whatever the
+/// detector, while on a perfectly flat slide the same single scan is unbiased with σ(z_yc) =
+/// 0.32 % (the noise floor: 0.27 µm RMS per A-scan over 14.5 k inlier A-scans). Turning the slide over
+/// inverts its form, turning it 180° inverts its slopes; the four scans of
+/// `SlideOrientation::REVERSAL` cancel every form term but the odd–odd ones (twist), which do
+/// not bias the pivots. Measured with `subretinal calibrate-oct --reversal [--field-mm 4] --seed N`,
+/// seeds 1–6 (256 × 128 × 1024): 4 mm field ≤ 0.46 % (this test, seed 1: x_c 0.02, z_xc 0.02,
+/// y_c 0.04, z_yc 0.30 %), 3 mm field ≤ 0.95 % (too little margin to assert).
 #[test]
-#[ignore = "known gap: pivots are recovered to 1.4–37 %, not 1 % (see the doc comment)"]
 fn distortion_pivots_within_one_percent() {
-    let (volume, truth) = simulated_slide([256, 64, 1024], SEED).expect("simulated slide");
-    let r = calibrate_slide(&volume, Some(&truth), "simulated").expect("distortion calibration");
+    let (volumes, truth) = simulated_slides([256, 128, 1024], SCAN_RANGE_4MM, &SlideOrientation::REVERSAL, SEED).expect("simulated slides");
+    let r = calibrate_slide_reversal(&volumes, Some(&truth), "simulated").expect("reversal calibration");
     let e = r.error_pct.expect("simulated truth");
-    println!("pivot errors (%): {e:?}");
+    println!(
+        "reversal, 4 mm field: x_c {:.3} mm ({:.2} %), z_xc {:.2} mm ({:.2} %), y_c {:.3} mm ({:.2} %), z_yc {:.1} mm ({:.2} %); {:.0} ms",
+        r.x_c_mm, e[0], r.z_xc_mm, e[1], r.y_c_mm, e[2], r.z_yc_mm, e[3], r.wall_ms
+    );
     assert!(e.iter().all(|&p| p <= 1.0), "{e:?}");
+    assert!(r.curvature_pv_after_um <= 3.0, "corrected curvature {:.2} µm p-v", r.curvature_pv_after_um);
+}
+
+/// The single-scan limit, both halves: on an ideally flat slide (no form error, full speckle and
+/// noise) one 3 mm scan recovers the pivots within 1 % (measured seeds 1–8: |z_yc| ≤ 0.52 %,
+/// σ 0.32 %; this test, seed 1: 0.06 / 0.17 / 0.08 / 0.17 %); on the ±3 µm slide the same scan is
+/// off by more than 5 % in y_c or z_yc (seed 1: y_c 34.4 %, z_yc 19.0 %), i.e. the slide's form,
+/// not resolution or noise, limits one scan.
+#[test]
+fn single_scan_limit_is_the_slide_form_not_the_noise() {
+    let scanner = OctScanner::new([256, 64, 1024], SCAN_RANGE_3MM, Isometry3::identity()).expect("scanner");
+    let truth = Distortion::THESIS;
+    let options = RenderOptions::default();
+    let pct = |d: &Distortion| [d.x_c / truth.x_c, d.z_xc / truth.z_xc, d.y_c / truth.y_c, d.z_yc / truth.z_yc].map(|r| (r - 1.0).abs() * 100.0);
+    let flat = render_glass_slide(&GlassSlide { flatness: 0.0, seed: SEED, ..GlassSlide::default() }, &scanner, &options, SEED).expect("flat slide");
+    let e_flat = pct(&calibrate_distortion(&flat).expect("flat calibration"));
+    let wavy = render_glass_slide(&GlassSlide { seed: SEED, ..GlassSlide::default() }, &scanner, &options, SEED).expect("±3 µm slide");
+    let e_wavy = pct(&calibrate_distortion(&wavy).expect("±3 µm calibration"));
+    println!("single 3 mm scan, pivot errors (%): ideal flat {e_flat:.3?}, ±3 µm slide {e_wavy:.2?}");
+    assert!(e_flat.iter().all(|&p| p <= 1.0), "{e_flat:?}");
+    assert!(e_wavy[2].max(e_wavy[3]) > 5.0, "{e_wavy:?}");
 }
 
 /// The OCT simulator's volumes (devices::oct::render) are not yet localized by

@@ -13,10 +13,12 @@
 //! ball's visible half-sphere — the OCT simulator does not render a ball.
 
 use anyhow::{bail, Context, Result};
-use devices::oct::{render, render_glass_slide, GalvoDistortion, GlassSlide, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
+use devices::oct::{
+    render, render_glass_slide, GalvoDistortion, GlassSlide, NeedleState, OctFault, OctScanner, RenderOptions, SlideOrientation, SCAN_RANGE_3MM, SCAN_RANGE_4MM,
+};
 use devices::{EyeModel, EyeParams, MotorVector, RobotGeometry, RobotParams};
 use nalgebra::{Isometry3, Point3, SMatrix, SVector, Vector3};
-use perception::distortion::{calibrate_distortion, correct};
+use perception::distortion::{calibrate_distortion, calibrate_distortion_reversal, correct, detect_slide_surface};
 use perception::geometry::SplitMix64;
 use perception::handeye::{self, fit_sphere_ransac, transform_error, ErrorStats, HandEyeSolution, Method};
 use perception::shape::NeedlePose as ShapePose;
@@ -32,19 +34,30 @@ use std::time::Instant;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct CalibrateOctArgs {
-    /// A raw NIfTI scan of a flat glass slide; without it a simulated slide is rendered.
-    pub file: Option<PathBuf>,
+    /// Raw NIfTI scans of a flat glass slide: one (single-scan calibration) or four, in the
+    /// reversal orientations (as placed, turned 180° about z, turned over about y, turned over
+    /// about x). Without files a simulated slide is rendered.
+    pub files: Vec<PathBuf>,
     #[arg(long)]
     pub json: bool,
     /// Seed of the simulated slide's speckle and flatness error.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Simulated slide: scan it in the four reversal orientations and calibrate from all four
+    /// (cancels the slide's own ±3 µm form; needed for pivots within 1 %).
+    #[arg(long)]
+    pub reversal: bool,
+    /// Simulated slide: lateral scan range, 3 or 4 mm.
+    #[arg(long, default_value_t = 3)]
+    pub field_mm: u8,
 }
 
 /// The result of a distortion calibration (mm, µm and % at the edges only).
 #[derive(Debug, Clone, Serialize)]
 pub struct OctCalibrationReport {
     pub source: String,
+    /// Number of slide scans used (1, or 4 for the reversal calibration).
+    pub scans: usize,
     pub x_c_mm: f64,
     pub z_xc_mm: f64,
     pub y_c_mm: f64,
@@ -52,7 +65,8 @@ pub struct OctCalibrationReport {
     /// Only for a simulated slide: |estimate − truth| / truth per parameter (%).
     pub error_pct: Option<[f64; 4]>,
     /// Apparent curvature of the slide (peak-to-valley of the quadratic part of a quadric fitted
-    /// to the detected top surface over the field), raw and after Eq. 4.1 with the calibration.
+    /// to the detected top surface over the field), raw and after Eq. 4.1 with the calibration
+    /// (first scan).
     pub curvature_pv_before_um: f64,
     pub curvature_pv_after_um: f64,
     /// Only for a simulated slide: peak-to-valley of an ideally flat plane seen through the
@@ -61,34 +75,9 @@ pub struct OctCalibrationReport {
     pub wall_ms: f64,
 }
 
-/// Raw top surface of a slide per A-scan (sub-voxel half-maximum crossing), as raw positions.
+/// Raw top surface of a slide per A-scan (sub-voxel line fit), as raw positions.
 fn slide_surface_raw(volume: &Volume) -> Vec<Vector3<f64>> {
-    let [nx, ny, nz] = volume.dims;
-    let [sx, sy, sz] = volume.voxel_size;
-    let max = volume.data.iter().copied().max().unwrap_or(0) as f64;
-    let threshold = (max + 40.0) / 2.0;
-    let mut out = Vec::with_capacity(nx * ny);
-    for y in 0..ny {
-        for x in 0..nx {
-            let start = volume.index(x, y, 0);
-            let col = &volume.data[start..start + nz];
-            let Some(k) = col.iter().position(|&v| v as f64 >= threshold) else { continue };
-            if k == 0 {
-                continue;
-            }
-            let peak = col[k..nz.min(k + 6)].iter().copied().max().unwrap_or(col[k]) as f64;
-            let floor = col[k.saturating_sub(8)..k].iter().map(|&v| v as f64).sum::<f64>() / k.min(8) as f64;
-            let half = 0.5 * (peak + floor);
-            let mut j = k;
-            while j > 0 && col[j] as f64 > half {
-                j -= 1;
-            }
-            let (a, b) = (col[j] as f64, col[(j + 1).min(nz - 1)] as f64);
-            let frac = if (b - a).abs() > 1e-9 { ((half - a) / (b - a)).clamp(0.0, 1.0) } else { 0.0 };
-            out.push(Vector3::new(x as f64 * sx, y as f64 * sy, (j as f64 + frac) * sz));
-        }
-    }
-    out
+    detect_slide_surface(volume)
 }
 
 /// Peak-to-valley (m) over the points' lateral extent of the quadratic part of the quadric
@@ -124,6 +113,20 @@ pub fn calibrate_slide(volume: &Volume, truth: Option<&Distortion>, source: &str
     let t0 = Instant::now();
     let d = calibrate_distortion(volume).context("distortion calibration failed")?;
     let wall_ms = t0.elapsed().as_secs_f64() * 1e3;
+    report(volume, 1, d, truth, source, wall_ms)
+}
+
+/// Calibrate from four slide scans in the reversal orientations
+/// ([`perception::distortion::calibrate_distortion_reversal`]); curvature on the first scan.
+pub fn calibrate_slide_reversal(volumes: &[Volume], truth: Option<&Distortion>, source: &str) -> Result<OctCalibrationReport> {
+    let t0 = Instant::now();
+    let d = calibrate_distortion_reversal(volumes).context("reversal distortion calibration failed")?;
+    let wall_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let first = volumes.first().context("no slide scans")?;
+    report(first, volumes.len(), d, truth, source, wall_ms)
+}
+
+fn report(volume: &Volume, scans: usize, d: Distortion, truth: Option<&Distortion>, source: &str, wall_ms: f64) -> Result<OctCalibrationReport> {
     let raw = slide_surface_raw(volume);
     let corrected: Vec<Vector3<f64>> = raw.iter().map(|p| correct(&d, p)).collect();
     let before = curvature_pv(&raw).context("too few slide surface points to measure the curvature")?;
@@ -150,6 +153,7 @@ pub fn calibrate_slide(volume: &Volume, truth: Option<&Distortion>, source: &str
     };
     Ok(OctCalibrationReport {
         source: source.to_string(),
+        scans,
         x_c_mm: d.x_c * 1e3,
         z_xc_mm: d.z_xc * 1e3,
         y_c_mm: d.y_c * 1e3,
@@ -165,29 +169,66 @@ pub fn calibrate_slide(volume: &Volume, truth: Option<&Distortion>, source: &str
 /// Render the simulated glass slide (26 × 76 × 1 mm, ±3 µm flatness, thesis §4.3.1) through the
 /// Table 4.1 distortion, over the 3 × 3 mm field.
 pub fn simulated_slide(dims: [usize; 3], seed: u64) -> Result<(Volume, Distortion)> {
-    let scanner = OctScanner::new(dims, SCAN_RANGE_3MM, Isometry3::identity())?;
-    let options = RenderOptions::default();
-    let truth = options.distortion.map(|g| g.params).unwrap_or(Distortion::THESIS);
-    let slide = GlassSlide { seed, ..GlassSlide::default() };
-    Ok((render_glass_slide(&slide, &scanner, &options, seed)?, truth))
+    let (mut volumes, truth) = simulated_slides(dims, SCAN_RANGE_3MM, &[SlideOrientation::AsPlaced], seed)?;
+    Ok((volumes.remove(0), truth))
+}
+
+/// The simulated slide scanned once per orientation (`SlideOrientation::REVERSAL` for the
+/// reversal calibration) over `scan_range` (3 or 4 mm; the pivots keep their place relative to
+/// the field centre, `GalvoDistortion::thesis_for_field`). Each scan has its own speckle seed.
+pub fn simulated_slides(dims: [usize; 3], scan_range: [f64; 3], orientations: &[SlideOrientation], seed: u64) -> Result<(Vec<Volume>, Distortion)> {
+    let scanner = OctScanner::new(dims, scan_range, Isometry3::identity())?;
+    let galvo = GalvoDistortion::thesis_for_field(scan_range);
+    let options = RenderOptions { distortion: Some(galvo), ..RenderOptions::default() };
+    let volumes = orientations
+        .iter()
+        .enumerate()
+        .map(|(k, &orientation)| {
+            let slide = GlassSlide { seed, orientation, ..GlassSlide::default() };
+            render_glass_slide(&slide, &scanner, &options, seed ^ ((k as u64) << 32))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok((volumes, galvo.params))
 }
 
 pub fn calibrate_oct_cli(args: &CalibrateOctArgs) -> Result<()> {
-    let report = match &args.file {
-        Some(path) => {
+    let report = match args.files.len() {
+        1 => {
+            let path = &args.files[0];
             let volume = perception::io::read_nifti(path).with_context(|| format!("reading {}", path.display()))?;
             calibrate_slide(&volume, None, &path.display().to_string())?
         }
-        None => {
-            let (volume, truth) = simulated_slide([256, 64, 1024], args.seed)?;
-            calibrate_slide(&volume, Some(&truth), "simulated glass slide (±3 µm flatness, Table 4.1 pivots)")?
+        4 => {
+            let volumes = args
+                .files
+                .iter()
+                .map(|path| perception::io::read_nifti(path).with_context(|| format!("reading {}", path.display())))
+                .collect::<Result<Vec<_>>>()?;
+            calibrate_slide_reversal(&volumes, None, &format!("{} reversal scans", volumes.len()))?
         }
+        0 => {
+            let range = match args.field_mm {
+                3 => SCAN_RANGE_3MM,
+                4 => SCAN_RANGE_4MM,
+                other => bail!("--field-mm must be 3 or 4, not {other}"),
+            };
+            let dims = [256, if args.reversal { 128 } else { 64 }, 1024];
+            let source = format!("simulated glass slide (±3 µm flatness, Table 4.1 pivots, {} mm field)", args.field_mm);
+            if args.reversal {
+                let (volumes, truth) = simulated_slides(dims, range, &SlideOrientation::REVERSAL, args.seed)?;
+                calibrate_slide_reversal(&volumes, Some(&truth), &format!("{source}, 4 reversal scans"))?
+            } else {
+                let (volumes, truth) = simulated_slides(dims, range, &[SlideOrientation::AsPlaced], args.seed)?;
+                calibrate_slide(&volumes[0], Some(&truth), &source)?
+            }
+        }
+        n => bail!("calibrate-oct takes one slide scan or four reversal scans, not {n}"),
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());
     }
-    println!("distortion calibration from {}", report.source);
+    println!("distortion calibration from {} ({} scan{})", report.source, report.scans, if report.scans == 1 { "" } else { "s" });
     println!("  x_c  = {:9.3} mm", report.x_c_mm);
     println!("  z_xc = {:9.3} mm", report.z_xc_mm);
     println!("  y_c  = {:9.3} mm", report.y_c_mm);

@@ -55,7 +55,7 @@ pub use needle_geometry::{needle_contact, NeedleBend, NeedleContact, NeedleGeome
 pub use render::{render, render_glass_slide, NoiseSettings, OctFault, RenderOptions};
 pub use retina::{RetinalLayer, TissueAppearance};
 pub use scanner::{OctResolution, OctScanner, A_SCAN_RATE_HZ, SCAN_RANGE_3MM, SCAN_RANGE_4MM};
-pub use slide::GlassSlide;
+pub use slide::{GlassSlide, SlideOrientation};
 
 /// Why an OCT scanner configuration, a scene or a render request was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -18,11 +18,44 @@ pub struct GlassSlide {
     pub flatness: f64,
     /// Seed of the (smooth) flatness error.
     pub seed: u64,
+    /// How the slide is placed (the reversal calibration scans all four).
+    pub orientation: SlideOrientation,
+}
+
+/// Placement of the slide on the stage, about the field centre. Turning the slide over shows the
+/// other face; the slide is modelled as a plate of uniform thickness whose form error is a
+/// bending, so the face-down form is the face-up one mirrored and inverted in z.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SlideOrientation {
+    #[default]
+    AsPlaced,
+    /// Turned 180° about O.z: (x, y) → (−x, −y).
+    Rotated180,
+    /// Turned over about the O.y axis: x → −x, form inverted.
+    FlippedAboutY,
+    /// Turned over about the O.x axis: y → −y, form inverted.
+    FlippedAboutX,
+}
+
+impl SlideOrientation {
+    /// The four reversal orientations in the order `calibrate_distortion_reversal` expects.
+    pub const REVERSAL: [SlideOrientation; 4] =
+        [SlideOrientation::AsPlaced, SlideOrientation::Rotated180, SlideOrientation::FlippedAboutY, SlideOrientation::FlippedAboutX];
+
+    /// (x sign, y sign, form sign) of the slide's own coordinates at a field point.
+    fn signs(self) -> (f64, f64, f64) {
+        match self {
+            SlideOrientation::AsPlaced => (1.0, 1.0, 1.0),
+            SlideOrientation::Rotated180 => (-1.0, -1.0, 1.0),
+            SlideOrientation::FlippedAboutY => (-1.0, 1.0, -1.0),
+            SlideOrientation::FlippedAboutX => (1.0, -1.0, -1.0),
+        }
+    }
 }
 
 impl Default for GlassSlide {
     fn default() -> Self {
-        Self { size: [26e-3, 76e-3, 1e-3], top_depth: 0.3e-3, tilt: [0.0, 0.0], flatness: 3e-6, seed: 0 }
+        Self { size: [26e-3, 76e-3, 1e-3], top_depth: 0.3e-3, tilt: [0.0, 0.0], flatness: 3e-6, seed: 0, orientation: SlideOrientation::AsPlaced }
     }
 }
 
@@ -36,6 +69,7 @@ pub(crate) struct SlideSurface {
     pub thickness: f64,
     /// Waviness: amplitude, wave numbers (x, y) and phase of three low-frequency components.
     waves: [(f64, f64, f64, f64); 3],
+    orientation: SlideOrientation,
 }
 
 impl GlassSlide {
@@ -65,6 +99,7 @@ impl GlassSlide {
             tilt: self.tilt,
             thickness: self.size[2],
             waves,
+            orientation: self.orientation,
         }
     }
 }
@@ -76,7 +111,10 @@ impl SlideSurface {
         if dx.abs() > self.half_size[0] || dy.abs() > self.half_size[1] {
             return None;
         }
-        let wave: f64 = self.waves.iter().map(|(a, kx, ky, phase)| a * (kx * dx + ky * dy + phase).sin()).sum();
+        // The form is the slide's own: evaluated in its coordinates, inverted when face down.
+        let (mx, my, mz) = self.orientation.signs();
+        let (u, v) = (mx * dx, my * dy);
+        let wave: f64 = mz * self.waves.iter().map(|(a, kx, ky, phase)| a * (kx * u + ky * v + phase).sin()).sum::<f64>();
         Some(self.top_depth + self.tilt[0] * dx + self.tilt[1] * dy + wave)
     }
 }
