@@ -20,6 +20,7 @@
 
 pub mod axis;
 pub mod calibration;
+pub mod deformed;
 pub mod distortion;
 pub mod estimate;
 pub mod geometry;
