@@ -8,7 +8,10 @@
 //!   φ = (y − y_c)/z_yc,  R_y = z_yc + z*,  y' = R_y sin φ + y_c,  z' = R_y cos φ − z_yc,
 //! which is Eq. 4.1 with R and the polar angles expressed in the raw coordinates. A flat surface
 //! therefore appears in every B-scan as a shallow concave-up arc whose apex is at x_c, which is
-//! what the calibration measures (fit a circle per B-scan, average).
+//! what the calibration measures: the thesis's per-B-scan circles (averaged) initialise a joint
+//! least-squares fit of Eq. 4.1 to every A-scan's sub-voxel surface depth ([`fit_pivots`]). One
+//! scan cannot separate the slide's own form from the pivots; four scans in the reversal
+//! orientations can ([`calibrate_distortion_reversal`]; numbers in BENCHMARKS.md).
 //!
 //! For a fixed raw A-scan (x, y) the map is affine in the raw depth z, so whole A-scans can be
 //! corrected (and, by the test fixture, distorted) as straight rays.
