@@ -93,18 +93,11 @@ fn perceive_round_trip_on_fixture_volume() {
 }
 
 /// sim-volume → perceive on the simulator's own volume, default pose (150 µm above the ILM at the
-/// target along the nominal approach): tip error against the sidecar.
-///
-/// Ignored: the pipeline does not localize the OCT simulator's needle at the nominal pose (the
-/// approach is steep, 62° below horizontal, so few B-scans show the needle between the top of the
-/// range and the ILM). With the B-scans turned along the needle and the bevel facing away from the
-/// microscope (`NEEDLE_ROLL`), 150 µm above the ILM it rejects the quarter volume as
-/// `NeedleAbsent`, the half one as "needle pose inconsistent with the visible needle", the full
-/// one as `TipUndetermined` (judged in the tissue). With the bevel toward the microscope the flat
-/// bevel face (≈ 1.2 mm long on a 30G) shows as a straight band, not a half ellipse, and nothing
-/// is found at any resolution.
+/// target along the nominal approach, 62° below horizontal, bevel away from the microscope):
+/// tip and depth error against the sidecar. The tip along the axis comes from the silhouette at
+/// the tip end (`perception::pose::fit_tip_end`): the mantle the OCT sees near the tip does not
+/// fix it (measured at half resolution: tip ≈ 9 µm, depth ≈ 5 µm).
 #[test]
-#[ignore = "perception does not localize the OCT simulator's needle at the nominal pose; see the doc comment"]
 fn sim_volume_perceive_round_trip_tip_error() {
     let dir = temp_dir("roundtrip");
     let file = dir.join("nominal.nii.gz");
@@ -114,7 +107,10 @@ fn sim_volume_perceive_round_trip_tip_error() {
     assert_eq!(report.rejected, None, "pipeline rejected the simulated volume");
     let tip = report.tip.expect("tip");
     let error_um = (Vector3::new(tip[0], tip[1], tip[2]) * 1e-3 - gt.tip).norm() * 1e6;
+    let depth_error_um = (report.depth_um.expect("depth") - gt.depth * 1e6).abs();
+    println!("simulator round trip (half): tip error {error_um:.1} um, depth error {depth_error_um:.1} um");
     assert!(error_um < 30.0, "tip error {error_um:.1} um");
+    assert!(depth_error_um < 15.0, "depth error {depth_error_um:.1} um");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

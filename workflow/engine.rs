@@ -139,15 +139,25 @@ pub struct Engine<'s> {
     pub pacer: Option<crate::realtime::PeriodicClock>,
 }
 
-/// The OCT frame: origin above the target so the ILM lies at about a third of the depth range,
-/// +z along depth (away from the microscope, −W.z), +x along W.x, +y = z × x.
+/// The OCT frame (SPEC §1), set up as the thesis sets the scanner (§3.3.1, §4.3.2: the B-scan
+/// direction matched to the insertion direction): +z along depth (away from the microscope,
+/// −W.z); +y the horizontal direction from the target toward the trocar, so that the needle
+/// (base → tip) runs toward −O.y, each B-scan (a plane y = const) cuts its cross-section and the
+/// visual tip is the needle's first B-scan at the low-y end; +x = y × z. The origin puts the
+/// target at the centre of the field, the ILM there at 0.6 of the depth range:
+/// deep enough that the steep needle (≈ 62° below horizontal from the trocar to the posterior
+/// pole) shows over about 1 mm of depth above the ILM, so that several B-scans cut it, shallow
+/// enough that the RPE (≈ 250–400 µm under the ILM) and the insertion target stay in the range.
+/// Falls back to +y = −W.y when the trocar is straight above the target.
 pub fn oct_frame(eye: &EyeModel, scan_range: [f64; 3]) -> Isometry3<f64> {
+    const ILM_DEPTH_FRACTION: f64 = 0.6;
     let target = eye.target_on_ilm();
     let z = -Vector3::z();
-    let x = Vector3::x();
-    let y = z.cross(&x);
+    let toward_trocar = eye.trocar() - target;
+    let y = (toward_trocar - z * z.dot(&toward_trocar)).try_normalize(1e-9).unwrap_or(-Vector3::y());
+    let x = y.cross(&z);
     let rotation = Rotation3::from_basis_unchecked(&[x, y, z]);
-    let origin = target - x * (scan_range[0] / 2.0) - y * (scan_range[1] / 2.0) - z * (scan_range[2] / 3.0);
+    let origin = target - x * (scan_range[0] / 2.0) - y * (scan_range[1] / 2.0) - z * (scan_range[2] * ILM_DEPTH_FRACTION);
     Isometry3::from_parts(Translation3::from(origin), UnitQuaternion::from_rotation_matrix(&rotation))
 }
 

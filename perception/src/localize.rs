@@ -11,15 +11,22 @@ use crate::axis::{needle_axis, AxisEstimate};
 use crate::calibration::{average, bevel_from_points, body_features, NeedleCalibration};
 use crate::estimate::{EstimatorKind, PerceptionResult, Rejection};
 use crate::geometry::rotation_between;
+use crate::geometry::Line3;
 use crate::needle::{NeedleKind, NeedleModel};
-use crate::pose::{estimate_pose, PoseEstimate, PoseOptions};
+use crate::pose::{axial_constraint, estimate_pose, fit_tip_end, PoseEstimate, PoseOptions, SectionObservation, TipEndFit};
 use crate::quality::{assess, gate, QualityGates, QualityReport};
-use crate::segmentation::{bscan_stats, segment, BscanStats, Segmentation, SegmentationOptions};
+use crate::segmentation::{bscan_stats, segment, topmost_columns, BscanStats, Segmentation, SegmentationOptions};
 use crate::surface::{rpe_points, SurfaceGrid, SurfaceOptions};
-use crate::volume::Volume;
+use crate::volume::{Distortion, Volume};
 use nalgebra::Vector3;
 use rayon::prelude::*;
 use std::time::Instant;
+
+/// Slide (m) of the SR-ICP pose along its axis used to test whether its points fix the tip there
+/// ([`axial_constraint`]), and the RMS residual increase (m) below which they do not: a visible
+/// bevel face (β = 15°) slid by 40 µm moves ≈ 10 µm off its points.
+const AXIAL_PROBE: f64 = 40e-6;
+const MIN_AXIAL_RMS: f64 = 3e-6;
 
 /// Options of [`localize`]. Lengths in metres.
 #[derive(Debug, Clone, PartialEq)]
@@ -82,6 +89,8 @@ pub struct Localization {
     pub visual_tip: Option<Vector3<f64>>,
     pub axis: Option<AxisEstimate>,
     pub pose: Option<PoseEstimate>,
+    /// The tip-end silhouette fit that placed the tip along the axis, when it ran.
+    pub tip_end: Option<TipEndFit>,
     /// Whether the tip was judged to be in the tissue.
     pub in_tissue: bool,
     /// Whether the tip came from the calibration (Eq. 5.7).
@@ -148,6 +157,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         visual_tip: None,
         axis: None,
         pose: None,
+        tip_end: None,
         in_tissue: false,
         from_calibration: false,
         needle_points: 0,
@@ -204,7 +214,29 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
 
     let t_p = Instant::now();
     let needle_pts: Vec<Vector3<f64>> = seg.needle.iter().map(|p| p.position).collect();
-    let pose = axis.as_ref().and_then(|a| estimate_pose(&needle_pts, &a.line, &visual_tip, model, &options.pose));
+    let mut pose = axis.as_ref().and_then(|a| estimate_pose(&needle_pts, &a.line, &visual_tip, model, &options.pose));
+    // The tip along the axis from the silhouette at the tip end (see `pose::fit_tip_end`), for a
+    // needle above the retina that crosses the B-scans.
+    let mut tip_end = None;
+    let axial_rms = match (&pose, &axis) {
+        (Some(p), Some(a)) => axial_constraint(&needle_pts, &a.line, &visual_tip, &p.pose, model, options.pose.max_residual, AXIAL_PROBE).sqrt(),
+        _ => f64::INFINITY,
+    };
+    if let (Some(p), false) = (pose.as_mut(), seg.merged_with_retina || is_cannula || axial_rms >= MIN_AXIAL_RMS) {
+        // The refined axis (SR-ICP's 6-DOF polish); its point: the axis point behind the tip.
+        let r_tip = model.tip_diameter() / 2.0;
+        let line = Line3 { point: p.pose.tip - crate::shape::tip_direction(&p.pose.axis, p.pose.roll) * r_tip, direction: p.pose.axis };
+        let (observations, half_width) = tip_end_observations(volume, &seg, &line, model, &ilm, k, distortion);
+        let sy = volume.voxel_size[1];
+        let range = 2.0 * sy / line.direction.y.abs().max(0.05) + model.tip_diameter();
+        let min_width = 2.5 * volume.voxel_size[0];
+        if let Some(fit) = fit_tip_end(&observations, &line, &visual_tip, model, p.pose.roll, range, min_width, half_width) {
+            p.pose = fit.pose;
+            p.shift = fit.shift;
+            p.roll = fit.roll;
+            tip_end = Some(fit);
+        }
+    }
     timings.pose_ms = ms(t_p);
 
     let margin = options.tissue_contact_margin;
@@ -219,6 +251,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         let mut l = reject(Rejection::Other("needle pose inconsistent with the visible needle".into()), timings, Some(quality));
         l.visual_tip = seg.visual_tip;
         l.pose = pose;
+        l.tip_end = tip_end;
         return l;
     }
     let in_tissue = seg.merged_with_retina || visual_depth.is_some_and(|d| d > -margin) || pose_in_tissue || (is_cannula && axis.is_none());
@@ -253,6 +286,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
             l.visual_tip = seg.visual_tip;
             l.axis = axis;
             l.pose = pose;
+            l.tip_end = tip_end;
             l.in_tissue = in_tissue;
             l.needle_points = seg.needle.len();
             l.retina_points = seg.retina.len();
@@ -292,11 +326,94 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         visual_tip: seg.visual_tip,
         axis,
         pose,
+        tip_end,
         in_tissue,
         from_calibration,
         needle_points: seg.needle.len(),
         retina_points: seg.retina.len(),
     }
+}
+
+/// B-scans cut at the tip end of the needle: from 3 ahead of the visual tip's B-scan to 8 behind
+/// it, the lateral extent of the needle's top surface seen in each (the topmost contour's
+/// columns that lie on the fitted cylinder of `line`, on its microscope side and above the ILM),
+/// in true frame O. Also the half-width that the needle's full cross-section shows (its
+/// flanks are too oblique to be seen), measured farther back (150–400 µm behind the visual tip
+/// along y), or the tip radius if nothing is seen there.
+pub fn tip_end_observations(
+    volume: &Volume,
+    seg: &Segmentation,
+    line: &Line3,
+    model: &NeedleModel,
+    ilm: &SurfaceGrid,
+    k: usize,
+    distortion: Option<&Distortion>,
+) -> (Vec<SectionObservation>, f64) {
+    let [nx, ny, nz] = volume.dims;
+    let [sx, sy, sz] = volume.voxel_size;
+    let r = model.tip_diameter() / 2.0;
+    let Some(tb) = seg.tip_bscan else { return (Vec::new(), r) };
+    let n = line.direction;
+    if n.y.abs() < 0.05 {
+        return (Vec::new(), r);
+    }
+    let correct = |p: Vector3<f64>| distortion.map_or(p, |d| crate::distortion::correct(d, &p));
+    let tol = 10e-6 + 2.0 * sz;
+    let ahead: isize = if seg.tip_at_low_y { -1 } else { 1 };
+    let mut top = Vec::with_capacity(nx);
+    let mut observe = |j: usize| -> Option<SectionObservation> {
+        let y_raw = j as f64 * sy;
+        let t = (line.point.y - y_raw) / n.y;
+        let centre = line.point - n * t;
+        let c_true = correct(centre);
+        let ilm_z = ilm.z_at(c_true.x, c_true.y, k)?;
+        let threshold = seg.stats.get(j)?.threshold;
+        let x0 = ((centre.x - r - 4.0 * sx) / sx).floor().max(0.0) as usize;
+        let x1 = (((centre.x + r + 4.0 * sx) / sx).ceil().max(0.0) as usize).min(nx - 1);
+        topmost_columns(volume.bscan(j), nx, nz, threshold, x0, x1, &mut top);
+        let on_needle = |x: usize| -> Option<Vector3<f64>> {
+            let z = top[x]? as f64 * sz;
+            let p = correct(Vector3::new(x as f64 * sx, y_raw, z));
+            let foot = line.project(&p);
+            (line.distance(&p) <= r + tol && p.z - foot.z <= tol && p.z < ilm_z - 20e-6).then_some(p)
+        };
+        // The run of needle columns nearest the section's centre.
+        let mut best: Option<(usize, usize, f64)> = None;
+        let mut x = x0;
+        while x <= x1 {
+            if on_needle(x).is_none() {
+                x += 1;
+                continue;
+            }
+            let start = x;
+            while x < x1 && on_needle(x + 1).is_some() {
+                x += 1;
+            }
+            let mid = 0.5 * (start + x) as f64 * sx;
+            let d = (mid - centre.x).abs();
+            if best.is_none_or(|b| d < b.2) {
+                best = Some((start, x, d));
+            }
+            x += 1;
+        }
+        let extent = best.and_then(|(a, b, _)| {
+            let (pa, pb) = (on_needle(a)?, on_needle(b)?);
+            Some((pa.x - 0.5 * sx, pb.x + 0.5 * sx))
+        });
+        Some(SectionObservation { y: c_true.y, extent })
+    };
+    let at = |offset: isize| -> Option<usize> {
+        let j = tb as isize + offset;
+        (j >= 0 && (j as usize) < ny).then_some(j as usize)
+    };
+    let observations: Vec<SectionObservation> = (-8..=3).filter_map(|o| at(o * ahead)).filter_map(&mut observe).collect();
+    let first_far = (150e-6 / sy).ceil() as isize;
+    let last_far = ((400e-6 / sy).floor() as isize).max(first_far);
+    let mut widths: Vec<f64> =
+        (first_far..=last_far).filter_map(|o| at(-o * ahead)).filter_map(&mut observe).filter_map(|o| o.extent.map(|(a, b)| 0.5 * (b - a))).collect();
+    widths.sort_by(f64::total_cmp);
+    let half_width = widths.get(widths.len() / 2).copied().unwrap_or(r).min(r);
+    (observations, half_width)
 }
 
 /// Calibrate a microcannula above the retina from several volumes of it (thesis: 5), averaging

@@ -241,3 +241,170 @@ mod tests {
         assert!(e < 50e-6, "{} µm", e * 1e6);
     }
 }
+
+/// What one B-scan near the tip shows of the needle from above: the true-frame y of the B-scan
+/// and the lateral extent `(x_min, x_max)` of the needle's top surface in it, `None` when the
+/// B-scan shows no needle there.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SectionObservation {
+    pub y: f64,
+    pub extent: Option<(f64, f64)>,
+}
+
+/// The tip-end silhouette fit (after SR-ICP) and its result.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TipEndFit {
+    pub pose: NeedlePose,
+    /// Shift along the axis from the visual tip's projection p_v and roll (as in Eq. 3.8).
+    pub shift: f64,
+    pub roll: f64,
+    /// RMS lateral mismatch per B-scan edge (m).
+    pub rms: f64,
+    pub sections: usize,
+}
+
+/// Lateral extent `(x_min, x_max, x_centre)` of the cross-section of the posed needle's bevelled
+/// tip part (cylinder of radius r_tip ∩ the bevel half-space, see `shape`) by the plane y = c,
+/// or `None` when the plane misses the solid. The cylinder's boundary in the plane is swept by
+/// the angle θ about the axis; the points on the solid side of the bevel plane and the two
+/// points where the bevel face's chord meets the mantle bound the (convex) section.
+pub fn section_extent(needle: &PosedNeedle, c: f64) -> Option<(f64, f64, f64)> {
+    const STEPS: usize = 96;
+    static ANGLES: std::sync::OnceLock<[(f64, f64); STEPS]> = std::sync::OnceLock::new();
+    let angles = ANGLES.get_or_init(|| std::array::from_fn(|k| (k as f64 * std::f64::consts::TAU / STEPS as f64).sin_cos()));
+    let n = needle.pose.axis;
+    if n.y.abs() < 0.05 {
+        return None;
+    }
+    let a = needle.e_t;
+    let b = n.cross(&a);
+    let r = needle.r_tip;
+    let origin = needle.axis_origin;
+    let x_centre = origin.x - n.x * (origin.y - c) / n.y;
+    // Boundary point at angle θ: origin − n·t + r(cos θ·a + sin θ·b), with t from y = c; it is in
+    // the solid when s·tan β + q_t − r ≥ 0 (s = t behind the tip plane, q_t = r cos θ).
+    let (ty0, tya, tyb) = ((origin.y - c) / n.y, r * a.y / n.y, r * b.y / n.y);
+    let (xa, xb) = (r * a.x - n.x * tya, r * b.x - n.x * tyb);
+    let x0 = origin.x - n.x * ty0;
+    let tan = needle.tan_bevel;
+    let at = |(sin, cos): (f64, f64)| -> (f64, f64) {
+        let t = ty0 + cos * tya + sin * tyb;
+        (x0 + cos * xa + sin * xb, t * tan + r * cos - r)
+    };
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut prev = at(angles[STEPS - 1]);
+    for &sc in angles {
+        let cur = at(sc);
+        if cur.1 >= 0.0 {
+            lo = lo.min(cur.0);
+            hi = hi.max(cur.0);
+        }
+        if (cur.1 >= 0.0) != (prev.1 >= 0.0) {
+            let f = prev.1 / (prev.1 - cur.1);
+            let x = prev.0 + f * (cur.0 - prev.0);
+            lo = lo.min(x);
+            hi = hi.max(x);
+        }
+        prev = cur;
+    }
+    (lo <= hi).then_some((lo, hi, x_centre))
+}
+
+/// Sum over the B-scans of the squared mismatch of the two lateral edges between what is seen and
+/// what the posed CAD model shows (an absent section counts as an empty extent at the section's
+/// centre); see [`fit_tip_end`].
+pub fn silhouette_cost(observations: &[SectionObservation], needle: &PosedNeedle, min_width: f64, visible_half_width: f64) -> f64 {
+    let n = needle.pose.axis;
+    let mut sum = 0.0;
+    for o in observations {
+        let centre = needle.axis_origin.x - n.x * (needle.axis_origin.y - o.y) / n.y;
+        let model_extent = section_extent(needle, o.y).and_then(|(lo, hi, cx)| {
+            let (lo, hi) = (lo.max(cx - visible_half_width), hi.min(cx + visible_half_width));
+            (hi - lo >= min_width).then_some((lo, hi))
+        });
+        let (ol, oh) = o.extent.unwrap_or((centre, centre));
+        let (ml, mh) = model_extent.unwrap_or((centre, centre));
+        sum += (ol - ml).powi(2) + (oh - mh).powi(2);
+    }
+    sum
+}
+
+/// Refine the tip along the axis (and the roll) by the needle's silhouette in the B-scans at
+/// its tip end. SR-ICP's point-to-surface cost (Eq. 3.7) cannot place the tip of a needle whose
+/// visible surface near the tip is its round mantle (the bevel facing away from the
+/// microscope): the mantle is invariant under a shift along the axis, so nothing there stops the
+/// CAD model from sliding past the visual tip. What does fix the tip is where the needle is *not*
+/// seen: in the B-scans that cut the tip, the visible cross-section is a cap whose width grows
+/// from zero at the tip, and the B-scans ahead of it show nothing. This fit finds the shift δ and
+/// roll φ (the unknowns of Eq. 3.8, same parametrisation) whose CAD cross-sections
+/// ([`section_extent`]) match the observed lateral extents, by a coarse-to-fine grid search
+/// around the Eq. 3.11 start; extents narrower than `min_width` (the segmentation's filters erase
+/// them) count as not seen, and wider ones are clipped to `visible_half_width` about the section
+/// centre (the steep flanks of the cross-section are too oblique to show).
+#[allow(clippy::too_many_arguments)]
+pub fn fit_tip_end(
+    observations: &[SectionObservation],
+    axis: &Line3,
+    visual_tip: &Vector3<f64>,
+    model: &NeedleModel,
+    roll_start: f64,
+    shift_range: f64,
+    min_width: f64,
+    visible_half_width: f64,
+) -> Option<TipEndFit> {
+    if observations.iter().filter(|o| o.extent.is_some()).count() < 2 || axis.direction.y.abs() < 0.05 {
+        return None;
+    }
+    let p_v = axis.project(visual_tip);
+    let d0 = 0.0;
+    let cost = |shift: f64, roll: f64| -> f64 { silhouette_cost(observations, &pose_from(axis, &p_v, model, shift, roll), min_width, visible_half_width) };
+    // Coarse: the whole roll circle and the shift range; then twice finer around the best.
+    let mut best = (f64::INFINITY, d0, roll_start);
+    const ROLLS: usize = 12;
+    let coarse_shift = 8e-6;
+    let shifts = (2.0 * shift_range / coarse_shift).ceil() as i32;
+    for i in 0..=shifts {
+        let shift = d0 - shift_range + i as f64 * coarse_shift;
+        for j in 0..ROLLS {
+            let roll = roll_start + j as f64 * std::f64::consts::TAU / ROLLS as f64;
+            let c = cost(shift, roll);
+            if c < best.0 {
+                best = (c, shift, roll);
+            }
+        }
+    }
+    let (mut ds, mut rs) = (coarse_shift, std::f64::consts::TAU / ROLLS as f64);
+    for _ in 0..5 {
+        let centre = best;
+        for i in -4..=4 {
+            for j in -4..=4 {
+                let (shift, roll) = (centre.1 + ds * i as f64 / 4.0, centre.2 + rs * j as f64 / 4.0);
+                let c = cost(shift, roll);
+                if c < best.0 {
+                    best = (c, shift, roll);
+                }
+            }
+        }
+        ds /= 4.0;
+        rs /= 4.0;
+    }
+    let (c, shift, roll) = best;
+    let roll = roll.rem_euclid(std::f64::consts::TAU);
+    let needle = pose_from(axis, &p_v, model, shift, roll);
+    Some(TipEndFit { pose: needle.pose, shift, roll, rms: (c / (2 * observations.len()) as f64).sqrt(), sections: observations.len() })
+}
+
+/// How firmly the SR-ICP points fix the tip along the axis: the smaller of the mean squared
+/// residual increases (Eq. 3.7, clamped as in the fit) when the posed needle is slid by ±`h`
+/// along its axis. Near zero when the points near the tip lie on the round mantle only (the
+/// bevel face out of view): then sliding the CAD model forward costs nothing and the SR-ICP
+/// shift is undetermined, whatever value the solver returned.
+pub fn axial_constraint(points: &[Vector3<f64>], axis: &Line3, visual_tip: &Vector3<f64>, pose: &NeedlePose, model: &NeedleModel, clamp: f64, h: f64) -> f64 {
+    let (cropped, _) = crop_by_plane(points, axis, visual_tip, model);
+    if cropped.is_empty() {
+        return 0.0;
+    }
+    let at = |d: f64| cost_of(&cropped, &PosedNeedle::new(model, NeedlePose { tip: pose.tip + pose.axis * d, ..*pose }), clamp);
+    let c0 = at(0.0);
+    (at(h).min(at(-h)) - c0).max(0.0) / cropped.len() as f64
+}

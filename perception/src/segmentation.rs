@@ -29,8 +29,12 @@ pub struct SegmentationOptions {
     pub min_contrast: f64,
     /// Contrast above background that counts as structure (for the blank-volume gate).
     pub structure_contrast: f64,
-    /// Largest depth step between neighbouring columns inside one contour group.
+    /// Largest depth step between neighbouring columns inside one contour group: this many
+    /// metres, or `max_contour_slope` × the column spacing if that is more (a steep needle's
+    /// cross-section is a tall ellipse whose top arc climbs faster than 20 µm per column on a
+    /// coarse lateral grid).
     pub max_contour_step: f64,
+    pub max_contour_slope: f64,
     /// Fewest columns for a contour group to be fitted.
     pub min_group_columns: usize,
     /// Minor-axis filter: accept an ellipse when m_e (full minor axis) < m_t …
@@ -54,6 +58,7 @@ impl SegmentationOptions {
             min_contrast: 40.0,
             structure_contrast: 60.0,
             max_contour_step: 20e-6,
+            max_contour_slope: 2.0,
             min_group_columns: 6,
             minor_axis_max: 1.5 * diameter,
             minor_axis_min: 0.4 * thin,
@@ -309,6 +314,16 @@ pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, margin: usize,
     }
 }
 
+/// Topmost filtered-contour depth (voxels) of the columns `x0..=x1` of one B-scan only, each
+/// scanned from the top (for a few columns where the full coarse-to-fine pass would be waste).
+pub fn topmost_columns(bscan: &[u8], nx: usize, nz: usize, t: u8, x0: usize, x1: usize, out: &mut Vec<Option<u32>>) {
+    out.clear();
+    out.resize(nx, None);
+    for (x, o) in out.iter_mut().enumerate().take(x1.min(nx.saturating_sub(1)) + 1).skip(x0) {
+        *o = topmost_in_column(bscan, nx, nz, x, 0, t);
+    }
+}
+
 /// Result of one B-scan.
 struct BscanResult {
     points: Vec<SurfacePoint>,
@@ -320,7 +335,7 @@ fn segment_bscan(volume: &Volume, y: usize, stats: BscanStats, opts: &Segmentati
     let [sx, sy, sz] = volume.voxel_size;
     let bscan = volume.bscan(y);
     let mut top = Vec::with_capacity(nx);
-    let max_step = (opts.max_contour_step / sz).max(1.0);
+    let max_step = (opts.max_contour_step / sz).max(opts.max_contour_slope * sx / sz).max(1.0);
     topmost_contour(bscan, nx, nz, stats.threshold, (4.0 * max_step).ceil() as usize + 4, &mut top);
     let mut points = Vec::with_capacity(nx);
     let mut boxes = Vec::new();
@@ -363,7 +378,18 @@ fn segment_bscan(volume: &Volume, y: usize, stats: BscanStats, opts: &Segmentati
                 let mean_z = fit_buf.iter().map(|p| p[1]).sum::<f64>() / fit_buf.len() as f64;
                 // Eq. 3.1: minor-axis filter and reflection filter; plus the arc must be the top of
                 // the ellipse (the needle's half-ellipse opens downward, the retina's arcs do not).
-                let accepted = m_e < opts.minor_axis_max && m_e > opts.minor_axis_min && z_top > opts.reflection_margin && e.center[1] > mean_z;
+                let needle_sized = m_e < opts.minor_axis_max && m_e > opts.minor_axis_min;
+                let accepted = needle_sized && z_top > opts.reflection_margin && e.center[1] > mean_z;
+                // The mirror ghost of a needle above the imaging range (thesis Fig. 3.1b) is the
+                // needle's top arc upside down: a needle-sized arc that opens upward. It is an
+                // artefact, neither needle nor retina: dropped from the cloud, so that the
+                // needle's cluster does not grow along it into the retina where the ghost, deeper
+                // in the B-scans farther from the tip, reaches the ILM.
+                if needle_sized && e.center[1] < mean_z {
+                    points.truncate(first_point);
+                    x = end;
+                    continue;
+                }
                 if accepted {
                     for p in &mut points[first_point..] {
                         p.vote = true;

@@ -1,0 +1,135 @@
+//! Per-stage dump of `perception::localize` on one volume file (a debugging aid for issue 5):
+//! the boxes per B-scan, the needle cluster, the visual tip, axis and pose against the sidecar's
+//! ground truth.
+//!
+//! ```text
+//! subretinal sim-volume --resolution half --out /tmp/v.nii.gz
+//! cargo run --release --example perception_debug -- /tmp/v.nii.gz [30g]
+//! ```
+
+use anyhow::{Context, Result};
+use perception::io::read_nifti;
+use perception::segmentation::{bscan_stats, segment, SegmentationOptions};
+use perception::{localize, LocalizeOptions, NeedleModel};
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let path = args.first().context("usage: perception_debug FILE [needle]")?;
+    let model = NeedleModel::builtin(args.get(1).map(String::as_str).unwrap_or("30g")).context("needle")?;
+    let volume = read_nifti(std::path::Path::new(path))?;
+    let gt = volume.meta.ground_truth.clone();
+    println!("dims {:?}, voxel {:?} um", volume.dims, volume.voxel_size.map(|v| v * 1e6));
+    if let Some(gt) = &gt {
+        println!("truth: tip {:.1?} um, axis {:.4?}, depth {:.1} um", (gt.tip * 1e6).as_slice(), gt.axis.as_slice(), gt.depth * 1e6);
+    }
+    let opts = SegmentationOptions::for_needle(model.diameter, model.tip_diameter());
+    let nz = volume.dims[2];
+    let stats: Vec<_> = (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), nz, &opts)).collect();
+    let seg = segment(&volume, &stats, &opts);
+    println!(
+        "segmentation: voted boxes {}, needle boxes {}, needle pts {}, retina pts {}, votes {}, merged {}, tip_at_low_y {}, tip bscan {:?}",
+        seg.voted_boxes,
+        seg.boxes.len(),
+        seg.needle.len(),
+        seg.retina.len(),
+        seg.needle_votes,
+        seg.merged_with_retina,
+        seg.tip_at_low_y,
+        seg.tip_bscan
+    );
+    for b in &seg.boxes {
+        println!(
+            "  box bscan {:3} y {:7.1} x [{:7.1}, {:7.1}] z [{:6.1}, {:6.1}] ellipse minor {:.1} major {:.1} centre ({:.1}, {:.1}) um",
+            b.bscan,
+            b.y * 1e6,
+            b.x_min * 1e6,
+            b.x_max * 1e6,
+            b.z_top * 1e6,
+            b.z_bottom * 1e6,
+            b.ellipse.semi_minor * 2e6,
+            b.ellipse.semi_major * 2e6,
+            b.ellipse.center[0] * 1e6,
+            b.ellipse.center[1] * 1e6
+        );
+    }
+    if let Some(gt) = &gt {
+        let tb = seg.tip_bscan.unwrap_or(((gt.tip.y / volume.voxel_size[1]) as usize).max(1));
+        let [nx, _, nz] = volume.dims;
+        let [sx, sy, sz] = volume.voxel_size;
+        let mut top = Vec::new();
+        let span: usize = std::env::var("SPAN").ok().and_then(|v| v.parse().ok()).unwrap_or(4);
+        for y in tb.saturating_sub(3)..(tb + span).min(volume.dims[1]) {
+            perception::segmentation::topmost_contour(volume.bscan(y), nx, nz, stats[y].threshold, 20, &mut top);
+            let x0 = ((gt.tip.x - 220e-6) / sx).max(0.0) as usize;
+            let x1 = (((gt.tip.x + 220e-6) / sx) as usize).min(nx - 1);
+            let row: Vec<String> = (x0..=x1).map(|x| top[x].map(|z| format!("{:.0}", z as f64 * sz * 1e6)).unwrap_or("-".into())).collect();
+            println!("  top y {:3} ({:6.1} um, {:+6.1} from tip): {}", y, y as f64 * sy * 1e6, (y as f64 * sy - gt.tip.y) * 1e6, row.join(" "));
+        }
+    }
+    if let Some(t) = seg.visual_tip {
+        println!("visual tip {:.1?} um", (t * 1e6).as_slice());
+    }
+    let l = localize(&volume, &model, None, &LocalizeOptions::default());
+    println!("result: rejected {:?}, in_tissue {}, tip {:?}", l.result.rejected, l.in_tissue, l.result.tip.map(|t| t * 1e6));
+    if let Some(a) = &l.axis {
+        println!(
+            "axis dir {:.4?}, point {:.1?}, rms {:.1} um, centres {}",
+            a.line.direction.as_slice(),
+            (a.line.point * 1e6).as_slice(),
+            a.rms * 1e6,
+            a.centres.len()
+        );
+    }
+    if let Some(p) = &l.pose {
+        println!(
+            "pose tip {:.1?} um, axis {:.4?}, roll {:.1} deg, rms {:.1} um",
+            (p.pose.tip * 1e6).as_slice(),
+            p.pose.axis.as_slice(),
+            p.pose.roll.to_degrees(),
+            p.rms * 1e6
+        );
+    }
+    if let Some(f) = &l.tip_end {
+        println!(
+            "tip-end fit: tip {:.1?} um, shift {:.1} um, roll {:.1} deg, rms {:.1} um over {} sections",
+            (f.pose.tip * 1e6).as_slice(),
+            f.shift * 1e6,
+            f.roll.to_degrees(),
+            f.rms * 1e6,
+            f.sections
+        );
+        if let Some(gt) = &gt {
+            println!("tip-end error {:.1} um (along axis {:.1} um)", (f.pose.tip - gt.tip).norm() * 1e6, (f.pose.tip - gt.tip).dot(&gt.axis) * 1e6);
+        }
+    }
+    if let (Some(gt), Some(p)) = (&gt, &l.pose) {
+        use perception::shape::{tip_direction, NeedlePose, PosedNeedle};
+        let r = model.tip_diameter() / 2.0;
+        let line = perception::geometry::Line3 { point: p.pose.tip - tip_direction(&p.pose.axis, p.pose.roll) * r, direction: p.pose.axis };
+        let retina: Vec<_> = seg.retina.iter().map(|p| p.position).collect();
+        let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
+        let so = perception::surface::SurfaceOptions::default();
+        let ilm = perception::surface::SurfaceGrid::reconstruct(&retina, extent, &so);
+        let (obs, hw) = perception::localize::tip_end_observations(&volume, &seg, &line, &model, &ilm, so.tangent_k, volume.meta.distortion.as_ref());
+        let truth = PosedNeedle::new(&model, NeedlePose { tip: gt.tip, axis: gt.axis, roll: gt.roll });
+        let fit = l.tip_end.as_ref().map(|f| PosedNeedle::new(&model, f.pose));
+        let mw = 2.5 * volume.voxel_size[0];
+        println!(
+            "visible half width {:.1} um; cost at truth {:.1}, at fit {:?}",
+            hw * 1e6,
+            perception::pose::silhouette_cost(&obs, &truth, mw, hw) * 1e12,
+            fit.as_ref().map(|f| perception::pose::silhouette_cost(&obs, f, mw, hw) * 1e12)
+        );
+        for o in &obs {
+            let t = perception::pose::section_extent(&truth, o.y);
+            let f = fit.as_ref().and_then(|f| perception::pose::section_extent(f, o.y));
+            let fmt = |e: Option<(f64, f64)>| e.map(|(a, b)| format!("[{:.1}, {:.1}]", a * 1e6, b * 1e6)).unwrap_or("-".into());
+            println!("  y {:7.1}: obs {:20} truth {:20} fit {:20}", o.y * 1e6, fmt(o.extent), fmt(t.map(|t| (t.0, t.1))), fmt(f.map(|t| (t.0, t.1))));
+        }
+    }
+    if let (Some(gt), Some(t)) = (&gt, l.result.tip) {
+        println!("tip error {:.1} um, depth error {:?} um", (t - gt.tip).norm() * 1e6, l.result.depth.map(|d| (d - gt.depth) * 1e6));
+    }
+    println!("timings {:?}", l.timings);
+    Ok(())
+}
