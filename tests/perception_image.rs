@@ -1,8 +1,7 @@
 //! Issue 5 items 4 and 5: the image estimator in the workflow and the `sim-volume` / `perceive`
 //! CLI, checked against the ground truth the simulator writes into each volume's sidecar.
 //!
-//! Run with `cargo test --release --test perception_image` (`-- --ignored` for the tests that
-//! document what does not work yet: the pipeline does not find the simulator's needle, see below).
+//! Run with `cargo test --release --test perception_image`.
 
 use nalgebra::Vector3;
 use perception::{EstimatorKind, Rejection};
@@ -180,11 +179,9 @@ fn nominal_image_run_is_image_and_safe() {
 }
 
 /// The acceptance run of issue 5: `nominal_image` ends `done` with |true final depth − target|
-/// ≤ 10 µm. Ignored until perception finds the simulator's needle (see
-/// `sim_volume_perceive_round_trip_tip_error`): today the RCM phase gets no usable estimate and
-/// aborts with "no confirmed stand-off above the ILM".
+/// ≤ 10 µm (seed 1: 196.2 µm for a 200 µm target when this was written; seeds 1–6 all done
+/// within 9.3 µm).
 #[test]
-#[ignore = "perception does not find the OCT simulator's needle yet: the run aborts in the RCM phase"]
 fn nominal_image_run_reaches_target() {
     let (scenario, path, _) = subretinal::run::load_scenario(Some("nominal_image")).expect("built-in nominal_image");
     let config = subretinal::procedure::RunConfig {

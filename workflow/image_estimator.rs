@@ -18,7 +18,14 @@
 //! direction", so the tip lies in the first B-scan of the needle). The estimator does the same: it
 //! scans in a pattern frame S, frame O turned about its depth axis through the field centre so
 //! that S's slow axis runs from the tip back toward the trocar along the nominal approach
-//! direction, and reports every result in frame O. Depth (z) is the same in S and O.
+//! direction, and reports every result in frame O. Depth (z) is the same in S and O. (The
+//! engine's `oct_frame` already puts O.y toward the trocar, so S is O up to rounding there.)
+//!
+//! Depth is measured from the undeformed ILM, as the target is: while the needle presses on the
+//! ILM before puncture, the dimple under it is not the retina's position. A fused estimate takes
+//! the ILM under the predicted tip from the last volume above the retina, moved by the retina's
+//! offset since then as measured away from the tip and its shadow ([`retina_offset`]), so eye
+//! motion still shows in it (SR-CONSIST) while the dimple does not.
 
 use crate::estimator::{AcquisitionTruth, Estimator, VolumeCorruption};
 use devices::oct::{needle_contact, render, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
@@ -37,6 +44,45 @@ pub const NEEDLE_ROLL: f64 = std::f64::consts::PI;
 
 /// Volumes averaged into the microcannula calibration (thesis Ch. 5: 5).
 const CALIBRATION_VOLUMES: usize = 5;
+
+/// The ILM dimple under a needle that presses on it before puncture (SPEC §3: up to
+/// `max_indentation`, spread over a few hundred µm) is a local deformation, not the retina's
+/// position: depth is measured from the undeformed ILM. Cells of the retinal surface farther than
+/// this from the predicted tip (and off the needle's shadow) compare the current volume with the
+/// last one taken above the retina.
+const DIMPLE_EXCLUSION: f64 = 0.9e-3;
+/// Half-width of the needle's shadow band on the retina excluded from that comparison.
+const SHADOW_EXCLUSION: f64 = 0.45e-3;
+/// Fewest compared cells for the offset.
+const MIN_COMPARED_CELLS: usize = 50;
+
+/// Median z offset (m) of the retinal surface `current` against `reference` over the cells both
+/// measured, away from the tip at `tip` and from the needle's shadow along the xy projection of
+/// `line` behind the tip; `None` with too few such cells. Eye motion moves the whole retina and
+/// shows here; a dimple under the tip does not.
+pub fn retina_offset(current: &SurfaceGrid, reference: &SurfaceGrid, tip: &Vector3<f64>, line: &perception::geometry::Line3) -> Option<f64> {
+    if current.nx != reference.nx || current.ny != reference.ny || current.cell != reference.cell {
+        return None;
+    }
+    let back = nalgebra::Vector2::new(-line.direction.x, -line.direction.y);
+    let back = back.try_normalize(1e-9);
+    let mut diffs: Vec<f64> = (0..current.nx * current.ny)
+        .filter(|&i| current.measured[i] && reference.measured[i] && current.z[i].is_finite() && reference.z[i].is_finite())
+        .filter(|&i| {
+            let c = nalgebra::Vector2::new(((i % current.nx) as f64 + 0.5) * current.cell, ((i / current.nx) as f64 + 0.5) * current.cell);
+            let d = c - nalgebra::Vector2::new(tip.x, tip.y);
+            let in_shadow = back.is_some_and(|b| d.dot(&b) > 0.0 && (d.x * b.y - d.y * b.x).abs() < SHADOW_EXCLUSION);
+            d.norm() > DIMPLE_EXCLUSION && !in_shadow
+        })
+        .map(|i| current.z[i] - reference.z[i])
+        .collect();
+    if diffs.len() < MIN_COMPARED_CELLS {
+        return None;
+    }
+    let mid = diffs.len() / 2;
+    diffs.select_nth_unstable_by(mid, f64::total_cmp);
+    Some(diffs[mid])
+}
 
 /// Confidence factor of an encoder-predicted tip against an imaged one: the depth is measured,
 /// the tip position along the axis is not.
@@ -115,6 +161,8 @@ pub struct ImageEstimator {
     /// Microcannula: volumes above the retina collected for the calibration, and the result.
     calibration_volumes: Vec<Volume>,
     calibration: Option<NeedleCalibration>,
+    /// The retinal surface of the anchor volume (above the retina, undeformed), frame S.
+    reference_ilm: Option<SurfaceGrid>,
 }
 
 impl ImageEstimator {
@@ -140,6 +188,7 @@ impl ImageEstimator {
             anchor: None,
             calibration_volumes: Vec::new(),
             calibration: None,
+            reference_ilm: None,
         })
     }
 
@@ -167,6 +216,18 @@ impl ImageEstimator {
         self.punctured |= needle_contact(&self.eye, &state)?.punctured;
         let options = RenderOptions { fault: Self::fault(truth.corruption), acquired_at: truth.acquired_at, ..self.render_options.clone() };
         render(&self.eye, &self.needle, Some(&state), &scanner, &options, self.seed ^ truth.volume_seq.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+    }
+
+    /// The volume's reconstructed ILM (§5.4.3), its retina points and quality report.
+    fn retina_surface(&self, volume: &Volume, model: &NeedleModel) -> (SurfaceGrid, Vec<Vector3<f64>>, perception::quality::QualityReport) {
+        let seg_opts = self.options.segmentation.clone().unwrap_or_else(|| SegmentationOptions::for_needle(model.diameter, model.tip_diameter()));
+        let nz = volume.dims[2];
+        let stats: Vec<_> = (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), nz, &seg_opts)).collect();
+        let quality = assess(&stats);
+        let seg = segment(volume, &stats, &seg_opts);
+        let retina: Vec<Vector3<f64>> = seg.retina.iter().map(|p| p.position).collect();
+        let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
+        (SurfaceGrid::reconstruct(&retina, extent, &self.options.surface), retina, quality)
     }
 
     /// SPEC §5.6 fusion for a tip the volume cannot determine: the encoder-predicted tip
@@ -197,16 +258,17 @@ impl ImageEstimator {
         if !(predicted_s.x >= 0.0 && predicted_s.y >= 0.0 && predicted_s.x <= extent[0] && predicted_s.y <= extent[1]) {
             return Err(Rejection::Other("encoder-predicted tip outside the OCT field".into()));
         }
-        let seg_opts = self.options.segmentation.clone().unwrap_or_else(|| SegmentationOptions::for_needle(model.diameter, model.tip_diameter()));
-        let nz = volume.dims[2];
-        let stats: Vec<_> = (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), nz, &seg_opts)).collect();
-        let quality = assess(&stats);
-        let seg = segment(volume, &stats, &seg_opts);
-        let retina: Vec<Vector3<f64>> = seg.retina.iter().map(|p| p.position).collect();
+        let (ilm, retina, quality) = self.retina_surface(volume, model);
         let surface: &SurfaceOptions = &self.options.surface;
-        let ilm = SurfaceGrid::reconstruct(&retina, extent, surface);
         let k = surface.tangent_k;
-        let Some(ilm_z) = ilm.z_at(predicted_s.x, predicted_s.y, k) else {
+        // The undeformed ILM under the predicted tip: the anchor volume's surface there, moved by
+        // the retina's offset since (measured away from the tip, see `retina_offset`); the
+        // current surface itself when there is no anchor surface or too little to compare.
+        let anchored = self.reference_ilm.as_ref().and_then(|reference| {
+            let offset = retina_offset(&ilm, reference, predicted_s, line)?;
+            Some(reference.z_at(predicted_s.x, predicted_s.y, k)? + offset)
+        });
+        let Some(ilm_z) = anchored.or_else(|| ilm.z_at(predicted_s.x, predicted_s.y, k)) else {
             return Err(Rejection::Other("no retinal surface under the predicted tip".into()));
         };
         let rpe_margin = if self.options.rpe {
@@ -253,6 +315,7 @@ impl Estimator for ImageEstimator {
                 // a microcannula, feeds the Ch. 5 calibration.
                 if !localization.in_tissue {
                     self.anchor = result.tip.map(|t| to_o(&t));
+                    self.reference_ilm = Some(self.retina_surface(&volume, &model).0);
                     if model.kind == NeedleKind::Microcannula && self.calibration.is_none() && !truth.wrong_needle {
                         self.calibration_volumes.push(volume);
                         if self.calibration_volumes.len() >= CALIBRATION_VOLUMES {

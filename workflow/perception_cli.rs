@@ -87,7 +87,8 @@ pub fn load_needle(arg: &str) -> Result<NeedleModel> {
 }
 
 /// The scanner a simulated volume is taken with: the engine's `T_WO` (the field centred on the
-/// target, ILM at a third of the depth), its B-scans turned along the nominal approach.
+/// target, ILM at 0.6 of the depth range, +y toward the trocar), its B-scans turned along the
+/// nominal approach (a no-op turn now that `T_WO` is set up that way).
 pub fn sim_scanner(eye: &EyeModel, dims: [usize; 3]) -> Result<OctScanner> {
     let t_wo = oct_frame(eye, SCAN_RANGE_3MM);
     let approach_o = t_wo.inverse_transform_vector(&nominal_approach(eye));
