@@ -12,8 +12,66 @@ use perception::io::read_nifti;
 use perception::segmentation::{bscan_stats, segment, SegmentationOptions};
 use perception::{localize, LocalizeOptions, NeedleModel};
 
+/// `calib OUT [ROLL_DEG]`: the devices-renderer volume of the hand-eye calibration scene
+/// (`calibration_cli::CalibrationSim`, `Renderer::Devices`) at its start pose.
+fn write_calibration_volume(out: &str, roll_deg: f64) -> Result<()> {
+    use subretinal::calibration_cli::{CalibrationSim, Renderer};
+    let sim = CalibrationSim::new(1, CalibrationSim::DIMS, Renderer::Devices)?;
+    let up = sim.scanner.up_w();
+    let tip = sim.eye.target_on_ilm() + up * 200e-6 - sim.scanner.pose_wo.rotation * nalgebra::Vector3::new(100e-6, -100e-6, 0.0);
+    let axis = (tip - sim.rcm_w).normalize();
+    let state = devices::oct::NeedleState::new(tip, axis, roll_deg.to_radians());
+    let volume = devices::oct::render(&sim.eye, &sim.needle, Some(&state), &sim.scanner, &devices::oct::RenderOptions::default(), 1)?;
+    perception::io::write_nifti(std::path::Path::new(out), &volume)?;
+    Ok(())
+}
+
+/// `time FILE [RUNS]`: median wall time per stage of `localize` over RUNS runs (ms).
+fn time_localize(file: &str, runs: usize) -> Result<()> {
+    let volume = read_nifti(std::path::Path::new(file))?;
+    let model = NeedleModel::builtin("30g").context("30g")?;
+    let options = LocalizeOptions::default();
+    let mut all = Vec::new();
+    let mut last = None;
+    for _ in 0..runs.max(1) {
+        let l = localize(&volume, &model, None, &options);
+        all.push(l.timings);
+        last = Some(l);
+    }
+    let median = |f: &dyn Fn(&perception::StageTimings) -> f64| {
+        let mut v: Vec<f64> = all.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let l = last.context("no run")?;
+    println!(
+        "{:?}, {} runs, {} threads: quality {:.2}, segmentation {:.2}, axis {:.3}, pose {:.2}, surface {:.2} (rpe {:.2}), total {:.2} ms; rejected {:?}",
+        volume.dims,
+        runs,
+        std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into()),
+        median(&|t| t.quality_ms),
+        median(&|t| t.segmentation_ms),
+        median(&|t| t.axis_ms),
+        median(&|t| t.pose_ms),
+        median(&|t| t.surface_ms),
+        median(&|t| t.rpe_ms),
+        median(&|t| t.total_ms),
+        l.result.rejected
+    );
+    if let (Some(gt), Some(t)) = (&volume.meta.ground_truth, l.result.tip) {
+        println!("tip error {:.1} um, depth error {:?} um", (t - gt.tip).norm() * 1e6, l.result.depth.map(|d| (d - gt.depth).abs() * 1e6));
+    }
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.first().map(String::as_str) == Some("time") {
+        return time_localize(args.get(1).context("time FILE [RUNS]")?, args.get(2).map(|r| r.parse()).transpose()?.unwrap_or(40));
+    }
+    if args.first().map(String::as_str) == Some("calib") {
+        return write_calibration_volume(args.get(1).context("calib OUT")?, args.get(2).map(|r| r.parse()).transpose()?.unwrap_or(0.0));
+    }
     let path = args.first().context("usage: perception_debug FILE [needle]")?;
     let model = NeedleModel::builtin(args.get(1).map(String::as_str).unwrap_or("30g")).context("needle")?;
     let volume = read_nifti(std::path::Path::new(path))?;
@@ -110,10 +168,25 @@ fn main() -> Result<()> {
         let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
         let so = perception::surface::SurfaceOptions::default();
         let ilm = perception::surface::SurfaceGrid::reconstruct(&retina, extent, &so);
+        let t0 = std::time::Instant::now();
         let (obs, hw) = perception::localize::tip_end_observations(&volume, &seg, &line, &model, &ilm, so.tangent_k, volume.meta.distortion.as_ref());
+        let t1 = std::time::Instant::now();
+        let vt = seg.visual_tip.unwrap_or_default();
+        let per = volume.voxel_size[1] / line.direction.y.abs();
+        let range = (per + model.tip_diameter() / 2.0, 2.0 * per + model.tip_diameter());
+        let _ = perception::pose::fit_tip_end(&obs, &line, &vt, &model, p.pose.roll, range, 3.5 * volume.voxel_size[0], hw);
+        let t2 = std::time::Instant::now();
+        let pts: Vec<_> = seg.needle.iter().map(|p| p.position).collect();
+        let _ = perception::pose::estimate_pose(&pts, &line, &vt, &model, &perception::pose::PoseOptions::default());
+        println!(
+            "observations {:.2} ms, fit {:.2} ms, sr-icp {:.2} ms",
+            (t1 - t0).as_secs_f64() * 1e3,
+            (t2 - t1).as_secs_f64() * 1e3,
+            t2.elapsed().as_secs_f64() * 1e3
+        );
         let truth = PosedNeedle::new(&model, NeedlePose { tip: gt.tip, axis: gt.axis, roll: gt.roll });
         let fit = l.tip_end.as_ref().map(|f| PosedNeedle::new(&model, f.pose));
-        let mw = 2.5 * volume.voxel_size[0];
+        let mw = 3.5 * volume.voxel_size[0];
         println!(
             "visible half width {:.1} um; cost at truth {:.1}, at fit {:?}",
             hw * 1e6,

@@ -228,8 +228,11 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         let line = Line3 { point: p.pose.tip - crate::shape::tip_direction(&p.pose.axis, p.pose.roll) * r_tip, direction: p.pose.axis };
         let (observations, half_width) = tip_end_observations(volume, &seg, &line, model, &ilm, k, distortion);
         let sy = volume.voxel_size[1];
-        let range = 2.0 * sy / line.direction.y.abs().max(0.05) + model.tip_diameter();
-        let min_width = 2.5 * volume.voxel_size[0];
+        // The tip lies at most about two B-scans ahead of its first visible section; the tip's
+        // side of the bevel is undecided, hence a diameter more either way.
+        let per_bscan = sy / line.direction.y.abs().max(0.05);
+        let range = (per_bscan + model.tip_diameter() / 2.0, 2.0 * per_bscan + model.tip_diameter());
+        let min_width = 3.5 * volume.voxel_size[0];
         if let Some(fit) = fit_tip_end(&observations, &line, &visual_tip, model, p.pose.roll, range, min_width, half_width) {
             p.pose = fit.pose;
             p.shift = fit.shift;
