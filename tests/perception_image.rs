@@ -179,8 +179,8 @@ fn nominal_image_run_is_image_and_safe() {
 }
 
 /// The acceptance run of issue 5: `nominal_image` ends `done` with |true final depth − target|
-/// ≤ 10 µm (seed 1: 200.7 µm for a 200 µm target when this was written; seeds 1–12 all done,
-/// within 8.9 µm of the target).
+/// ≤ 10 µm (seed 1: 202.2 µm for a 200 µm target when this was written; seeds 1–12 all done,
+/// within 9.3 µm of the target — seed 8 is the worst, 190.7 µm).
 #[test]
 fn nominal_image_run_reaches_target() {
     let (scenario, path, _) = subretinal::run::load_scenario(Some("nominal_image")).expect("built-in nominal_image");

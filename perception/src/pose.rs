@@ -422,19 +422,19 @@ pub fn fit_tip_end(
     let refine = |start: (f64, f64, f64)| {
         let mut best = start;
         let (mut ds, mut rs) = (2.0 * coarse_shift, roll_step);
-        for _ in 0..6 {
+        for _ in 0..7 {
             let centre = best;
-            for i in -4..=4 {
-                for j in -4..=4 {
-                    let (shift, roll) = (centre.1 + ds * i as f64 / 4.0, centre.2 + rs * j as f64 / 4.0);
+            for i in -2..=2 {
+                for j in -2..=2 {
+                    let (shift, roll) = (centre.1 + ds * i as f64 / 2.0, centre.2 + rs * j as f64 / 2.0);
                     let c = cost(shift, roll);
                     if c < best.0 {
                         best = (c, shift, roll);
                     }
                 }
             }
-            ds /= 4.0;
-            rs /= 4.0;
+            ds /= 2.0;
+            rs /= 2.0;
         }
         best
     };
