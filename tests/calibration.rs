@@ -208,10 +208,20 @@ fn distortion_pivots_within_one_percent() {
 }
 
 /// The OCT simulator's volumes (devices::oct::render) are not yet localized by
-/// `perception::localize` (every volume NeedleAbsent), so the calibration above runs on the
-/// perception fixture. Failing, ignored: the integration gap.
+/// `perception::localize` in the calibration scene, so the calibration above runs on the
+/// perception fixture. Failing, ignored: the integration gap. The scene
+/// (`CalibrationSim::new` with `Renderer::Devices`) renders the trocar → target approach (62°
+/// below horizontal) with the bevel toward the microscope (roll 0) and the ILM at a third of the
+/// depth range, 200 µm under the tip: the ≈ 0.47 mm of needle in the range is all bevel face
+/// (the 15° face spans ≈ 1.2 mm of depth here), which each B-scan shows as a flat band, not a
+/// half ellipse, and consecutive bands (31 µm apart) lie ≈ 140 µm apart in depth, beyond the
+/// clustering tolerance; farther back only the mirror ghost shows, also as flat bands. Measured
+/// with `cargo run --release --example perception_debug -- calib /tmp/c.nii` and
+/// `… perception_debug /tmp/c.nii`: 0 voted boxes, NeedleAbsent. The workflow's own volumes
+/// (bevel away from the microscope, ILM at 0.6 of the range) are localized
+/// (tests/perception_image.rs).
 #[test]
-#[ignore = "known gap: perception::localize rejects devices::oct::render volumes (NeedleAbsent)"]
+#[ignore = "known gap: a steep needle with its bevel face toward the microscope shows only flat face bands (NeedleAbsent)"]
 fn devices_renderer_volumes_are_localized() {
     let sim = CalibrationSim::new(SEED, CalibrationSim::DIMS, Renderer::Devices).expect("scene");
     let cap = sim.capture(1, 0.0, SEED).expect("capture");
