@@ -489,7 +489,7 @@ pub fn fit_sphere_ransac(points: &[Vector3<f64>], radius_hint: f64, threshold: f
             continue;
         }
         let count = points.iter().filter(|p| ((*p - c).norm() - r).abs() <= threshold).count();
-        if best.map_or(true, |(bc, _, _)| count > bc) {
+        if best.is_none_or(|(bc, _, _)| count > bc) {
             best = Some((count, c, r));
         }
     }
