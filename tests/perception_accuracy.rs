@@ -312,7 +312,7 @@ fn table_3_1(cases: &[Case]) -> Table31 {
 fn print_table_3_1(t: &Table31) {
     let [nx, ny, nz] = dims();
     println!("Table 3.1 (simulated, {nx}×{ny}×{nz}; microcannulas in 4 × 4 × 2 mm, the others 3 × 3 × 2 mm): tip error above the retina (AE, ME, RMSE, 95 % CI of the mean, P95) and depth error (dAE, dME, dRMSE)");
-    println!("(perception's PoseMethod::Icp6Dof starts its 6-DOF solve from the LM SR-ICP solution, so it is not an independent plain-ICP baseline; benches/peer/localize_peer.py's Open3D ICP is)");
+    println!("(perception's PoseMethod::Icp6Dof is plain 6-DOF ICP started from the Eq. 3.11 initial guess, independent of SR-ICP; benches/peer/localize_peer.py's Open3D ICP is the external baseline)");
     println!("{HEADER}");
     for (name, e) in [("LM+6DOF (dflt)", &t.default), ("LM SR-ICP", &t.lm), ("GS SR-ICP", &t.grid), ("Icp6Dof", &t.icp), ("visual tip", &t.visual)] {
         println!("{}", row(name, e));

@@ -26,7 +26,8 @@ pub enum PoseMethod {
     SrIcpLm,
     /// 2-DOF SR-ICP by coarse-to-fine grid search.
     SrIcpGrid,
-    /// Plain 6-DOF ICP (baseline), started from the Eq. 3.11 initial guess.
+    /// Plain 6-DOF ICP (baseline), started from the Eq. 3.11 initial guess, independent of the
+    /// 2-DOF SR-ICP solution.
     Icp6Dof,
 }
 
@@ -123,7 +124,10 @@ pub fn estimate_pose(points: &[Vector3<f64>], axis: &Line3, visual_tip: &Vector3
     let scale = 1e6; // residuals in µm for conditioning
     let (mut shift, mut roll) = (d0, r0);
     match opts.method {
-        PoseMethod::SrIcpLm | PoseMethod::Icp6Dof => {
+        // Plain 6-DOF ICP (the baseline): no 2-DOF SR-ICP solve, the 6-DOF LM below starts from
+        // the Eq. 3.11 initial guess itself.
+        PoseMethod::Icp6Dof => {}
+        PoseMethod::SrIcpLm => {
             // Start LM from the best of a few rolls: the roll cost has local minima far from φ0.
             let mut best = (f64::INFINITY, d0, r0);
             for k in -3..=3 {
