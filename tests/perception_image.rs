@@ -1,8 +1,7 @@
 //! Issue 5 items 4 and 5: the image estimator in the workflow and the `sim-volume` / `perceive`
 //! CLI, checked against the ground truth the simulator writes into each volume's sidecar.
 //!
-//! Run with `cargo test --release --test perception_image` (`-- --ignored` for the tests that
-//! document what does not work yet: the pipeline does not find the simulator's needle, see below).
+//! Run with `cargo test --release --test perception_image`.
 
 use nalgebra::Vector3;
 use perception::{EstimatorKind, Rejection};
@@ -93,18 +92,11 @@ fn perceive_round_trip_on_fixture_volume() {
 }
 
 /// sim-volume → perceive on the simulator's own volume, default pose (150 µm above the ILM at the
-/// target along the nominal approach): tip error against the sidecar.
-///
-/// Ignored: the pipeline does not localize the OCT simulator's needle at the nominal pose (the
-/// approach is steep, 62° below horizontal, so few B-scans show the needle between the top of the
-/// range and the ILM). With the B-scans turned along the needle and the bevel facing away from the
-/// microscope (`NEEDLE_ROLL`), 150 µm above the ILM it rejects the quarter volume as
-/// `NeedleAbsent`, the half one as "needle pose inconsistent with the visible needle", the full
-/// one as `TipUndetermined` (judged in the tissue). With the bevel toward the microscope the flat
-/// bevel face (≈ 1.2 mm long on a 30G) shows as a straight band, not a half ellipse, and nothing
-/// is found at any resolution.
+/// target along the nominal approach, 62° below horizontal, bevel away from the microscope):
+/// tip and depth error against the sidecar. The tip along the axis comes from the silhouette at
+/// the tip end (`perception::pose::fit_tip_end`): the mantle the OCT sees near the tip does not
+/// fix it (measured at half resolution: tip ≈ 9 µm, depth ≈ 5 µm).
 #[test]
-#[ignore = "perception does not localize the OCT simulator's needle at the nominal pose; see the doc comment"]
 fn sim_volume_perceive_round_trip_tip_error() {
     let dir = temp_dir("roundtrip");
     let file = dir.join("nominal.nii.gz");
@@ -114,7 +106,10 @@ fn sim_volume_perceive_round_trip_tip_error() {
     assert_eq!(report.rejected, None, "pipeline rejected the simulated volume");
     let tip = report.tip.expect("tip");
     let error_um = (Vector3::new(tip[0], tip[1], tip[2]) * 1e-3 - gt.tip).norm() * 1e6;
+    let depth_error_um = (report.depth_um.expect("depth") - gt.depth * 1e6).abs();
+    println!("simulator round trip (half): tip error {error_um:.1} um, depth error {depth_error_um:.1} um");
     assert!(error_um < 30.0, "tip error {error_um:.1} um");
+    assert!(depth_error_um < 15.0, "depth error {depth_error_um:.1} um");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -184,11 +179,9 @@ fn nominal_image_run_is_image_and_safe() {
 }
 
 /// The acceptance run of issue 5: `nominal_image` ends `done` with |true final depth − target|
-/// ≤ 10 µm. Ignored until perception finds the simulator's needle (see
-/// `sim_volume_perceive_round_trip_tip_error`): today the RCM phase gets no usable estimate and
-/// aborts with "no confirmed stand-off above the ILM".
+/// ≤ 10 µm (seed 1: 202.2 µm for a 200 µm target when this was written; seeds 1–12 all done,
+/// within 9.3 µm of the target — seed 8 is the worst, 190.7 µm).
 #[test]
-#[ignore = "perception does not find the OCT simulator's needle yet: the run aborts in the RCM phase"]
 fn nominal_image_run_reaches_target() {
     let (scenario, path, _) = subretinal::run::load_scenario(Some("nominal_image")).expect("built-in nominal_image");
     let config = subretinal::procedure::RunConfig {

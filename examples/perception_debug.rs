@@ -1,0 +1,208 @@
+//! Per-stage dump of `perception::localize` on one volume file (a debugging aid for issue 5):
+//! the boxes per B-scan, the needle cluster, the visual tip, axis and pose against the sidecar's
+//! ground truth.
+//!
+//! ```text
+//! subretinal sim-volume --resolution half --out /tmp/v.nii.gz
+//! cargo run --release --example perception_debug -- /tmp/v.nii.gz [30g]
+//! ```
+
+use anyhow::{Context, Result};
+use perception::io::read_nifti;
+use perception::segmentation::{bscan_stats, segment, SegmentationOptions};
+use perception::{localize, LocalizeOptions, NeedleModel};
+
+/// `calib OUT [ROLL_DEG]`: the devices-renderer volume of the hand-eye calibration scene
+/// (`calibration_cli::CalibrationSim`, `Renderer::Devices`) at its start pose.
+fn write_calibration_volume(out: &str, roll_deg: f64) -> Result<()> {
+    use subretinal::calibration_cli::{CalibrationSim, Renderer};
+    let sim = CalibrationSim::new(1, CalibrationSim::DIMS, Renderer::Devices)?;
+    let up = sim.scanner.up_w();
+    let tip = sim.eye.target_on_ilm() + up * 200e-6 - sim.scanner.pose_wo.rotation * nalgebra::Vector3::new(100e-6, -100e-6, 0.0);
+    let axis = (tip - sim.rcm_w).normalize();
+    let state = devices::oct::NeedleState::new(tip, axis, roll_deg.to_radians());
+    let volume = devices::oct::render(&sim.eye, &sim.needle, Some(&state), &sim.scanner, &devices::oct::RenderOptions::default(), 1)?;
+    perception::io::write_nifti(std::path::Path::new(out), &volume)?;
+    Ok(())
+}
+
+/// `time FILE [RUNS]`: median wall time per stage of `localize` over RUNS runs (ms).
+fn time_localize(file: &str, runs: usize) -> Result<()> {
+    let volume = read_nifti(std::path::Path::new(file))?;
+    let model = NeedleModel::builtin("30g").context("30g")?;
+    let options = LocalizeOptions::default();
+    let mut all = Vec::new();
+    let mut last = None;
+    for _ in 0..runs.max(1) {
+        let l = localize(&volume, &model, None, &options);
+        all.push(l.timings);
+        last = Some(l);
+    }
+    let median = |f: &dyn Fn(&perception::StageTimings) -> f64| {
+        let mut v: Vec<f64> = all.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let l = last.context("no run")?;
+    println!(
+        "{:?}, {} runs, {} threads: quality {:.2}, segmentation {:.2}, axis {:.3}, pose {:.2}, surface {:.2} (rpe {:.2}), total {:.2} ms; rejected {:?}",
+        volume.dims,
+        runs,
+        std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into()),
+        median(&|t| t.quality_ms),
+        median(&|t| t.segmentation_ms),
+        median(&|t| t.axis_ms),
+        median(&|t| t.pose_ms),
+        median(&|t| t.surface_ms),
+        median(&|t| t.rpe_ms),
+        median(&|t| t.total_ms),
+        l.result.rejected
+    );
+    if let (Some(gt), Some(t)) = (&volume.meta.ground_truth, l.result.tip) {
+        println!("tip error {:.1} um, depth error {:?} um", (t - gt.tip).norm() * 1e6, l.result.depth.map(|d| (d - gt.depth).abs() * 1e6));
+    }
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.first().map(String::as_str) == Some("time") {
+        return time_localize(args.get(1).context("time FILE [RUNS]")?, args.get(2).map(|r| r.parse()).transpose()?.unwrap_or(40));
+    }
+    if args.first().map(String::as_str) == Some("calib") {
+        return write_calibration_volume(args.get(1).context("calib OUT")?, args.get(2).map(|r| r.parse()).transpose()?.unwrap_or(0.0));
+    }
+    let path = args.first().context("usage: perception_debug FILE [needle]")?;
+    let model = NeedleModel::builtin(args.get(1).map(String::as_str).unwrap_or("30g")).context("needle")?;
+    let volume = read_nifti(std::path::Path::new(path))?;
+    let gt = volume.meta.ground_truth.clone();
+    println!("dims {:?}, voxel {:?} um", volume.dims, volume.voxel_size.map(|v| v * 1e6));
+    if let Some(gt) = &gt {
+        println!("truth: tip {:.1?} um, axis {:.4?}, depth {:.1} um", (gt.tip * 1e6).as_slice(), gt.axis.as_slice(), gt.depth * 1e6);
+    }
+    let opts = SegmentationOptions::for_needle(model.diameter, model.tip_diameter());
+    let nz = volume.dims[2];
+    let stats: Vec<_> = (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), nz, &opts)).collect();
+    let seg = segment(&volume, &stats, &opts);
+    println!(
+        "segmentation: voted boxes {}, needle boxes {}, needle pts {}, retina pts {}, votes {}, merged {}, tip_at_low_y {}, tip bscan {:?}",
+        seg.voted_boxes,
+        seg.boxes.len(),
+        seg.needle.len(),
+        seg.retina.len(),
+        seg.needle_votes,
+        seg.merged_with_retina,
+        seg.tip_at_low_y,
+        seg.tip_bscan
+    );
+    for b in &seg.boxes {
+        println!(
+            "  box bscan {:3} y {:7.1} x [{:7.1}, {:7.1}] z [{:6.1}, {:6.1}] ellipse minor {:.1} major {:.1} centre ({:.1}, {:.1}) um",
+            b.bscan,
+            b.y * 1e6,
+            b.x_min * 1e6,
+            b.x_max * 1e6,
+            b.z_top * 1e6,
+            b.z_bottom * 1e6,
+            b.ellipse.semi_minor * 2e6,
+            b.ellipse.semi_major * 2e6,
+            b.ellipse.center[0] * 1e6,
+            b.ellipse.center[1] * 1e6
+        );
+    }
+    if let Some(gt) = &gt {
+        let tb = seg.tip_bscan.unwrap_or(((gt.tip.y / volume.voxel_size[1]) as usize).max(1));
+        let [nx, _, nz] = volume.dims;
+        let [sx, sy, sz] = volume.voxel_size;
+        let mut top = Vec::new();
+        let span: usize = std::env::var("SPAN").ok().and_then(|v| v.parse().ok()).unwrap_or(4);
+        for y in tb.saturating_sub(3)..(tb + span).min(volume.dims[1]) {
+            perception::segmentation::topmost_contour(volume.bscan(y), nx, nz, stats[y].threshold, 20, &mut top);
+            let x0 = ((gt.tip.x - 220e-6) / sx).max(0.0) as usize;
+            let x1 = (((gt.tip.x + 220e-6) / sx) as usize).min(nx - 1);
+            let row: Vec<String> = (x0..=x1).map(|x| top[x].map(|z| format!("{:.0}", z as f64 * sz * 1e6)).unwrap_or("-".into())).collect();
+            println!("  top y {:3} ({:6.1} um, {:+6.1} from tip): {}", y, y as f64 * sy * 1e6, (y as f64 * sy - gt.tip.y) * 1e6, row.join(" "));
+        }
+    }
+    if let Some(t) = seg.visual_tip {
+        println!("visual tip {:.1?} um", (t * 1e6).as_slice());
+    }
+    let l = localize(&volume, &model, None, &LocalizeOptions::default());
+    println!("result: rejected {:?}, in_tissue {}, tip {:?}", l.result.rejected, l.in_tissue, l.result.tip.map(|t| t * 1e6));
+    if let Some(a) = &l.axis {
+        println!(
+            "axis dir {:.4?}, point {:.1?}, rms {:.1} um, centres {}",
+            a.line.direction.as_slice(),
+            (a.line.point * 1e6).as_slice(),
+            a.rms * 1e6,
+            a.centres.len()
+        );
+    }
+    if let Some(p) = &l.pose {
+        println!(
+            "pose tip {:.1?} um, axis {:.4?}, roll {:.1} deg, rms {:.1} um",
+            (p.pose.tip * 1e6).as_slice(),
+            p.pose.axis.as_slice(),
+            p.pose.roll.to_degrees(),
+            p.rms * 1e6
+        );
+    }
+    if let Some(f) = &l.tip_end {
+        println!(
+            "tip-end fit: tip {:.1?} um, shift {:.1} um, roll {:.1} deg, rms {:.1} um over {} sections",
+            (f.pose.tip * 1e6).as_slice(),
+            f.shift * 1e6,
+            f.roll.to_degrees(),
+            f.rms * 1e6,
+            f.sections
+        );
+        if let Some(gt) = &gt {
+            println!("tip-end error {:.1} um (along axis {:.1} um)", (f.pose.tip - gt.tip).norm() * 1e6, (f.pose.tip - gt.tip).dot(&gt.axis) * 1e6);
+        }
+    }
+    if let (Some(gt), Some(p)) = (&gt, &l.pose) {
+        use perception::shape::{tip_direction, NeedlePose, PosedNeedle};
+        let r = model.tip_diameter() / 2.0;
+        let line = perception::geometry::Line3 { point: p.pose.tip - tip_direction(&p.pose.axis, p.pose.roll) * r, direction: p.pose.axis };
+        let retina: Vec<_> = seg.retina.iter().map(|p| p.position).collect();
+        let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
+        let so = perception::surface::SurfaceOptions::default();
+        let ilm = perception::surface::SurfaceGrid::reconstruct(&retina, extent, &so);
+        let t0 = std::time::Instant::now();
+        let (obs, hw) = perception::localize::tip_end_observations(&volume, &seg, &line, &model, &ilm, so.tangent_k, volume.meta.distortion.as_ref());
+        let t1 = std::time::Instant::now();
+        let vt = seg.visual_tip.unwrap_or_default();
+        let per = volume.voxel_size[1] / line.direction.y.abs();
+        let range = (per + model.tip_diameter() / 2.0, 2.0 * per + model.tip_diameter());
+        let _ = perception::pose::fit_tip_end(&obs, &line, &vt, &model, p.pose.roll, range, 3.5 * volume.voxel_size[0], hw);
+        let t2 = std::time::Instant::now();
+        let pts: Vec<_> = seg.needle.iter().map(|p| p.position).collect();
+        let _ = perception::pose::estimate_pose(&pts, &line, &vt, &model, &perception::pose::PoseOptions::default());
+        println!(
+            "observations {:.2} ms, fit {:.2} ms, sr-icp {:.2} ms",
+            (t1 - t0).as_secs_f64() * 1e3,
+            (t2 - t1).as_secs_f64() * 1e3,
+            t2.elapsed().as_secs_f64() * 1e3
+        );
+        let truth = PosedNeedle::new(&model, NeedlePose { tip: gt.tip, axis: gt.axis, roll: gt.roll });
+        let fit = l.tip_end.as_ref().map(|f| PosedNeedle::new(&model, f.pose));
+        let mw = 3.5 * volume.voxel_size[0];
+        println!(
+            "visible half width {:.1} um; cost at truth {:.1}, at fit {:?}",
+            hw * 1e6,
+            perception::pose::silhouette_cost(&obs, &truth, mw, hw) * 1e12,
+            fit.as_ref().map(|f| perception::pose::silhouette_cost(&obs, f, mw, hw) * 1e12)
+        );
+        for o in &obs {
+            let t = perception::pose::section_extent(&truth, o.y);
+            let f = fit.as_ref().and_then(|f| perception::pose::section_extent(f, o.y));
+            let fmt = |e: Option<(f64, f64)>| e.map(|(a, b)| format!("[{:.1}, {:.1}]", a * 1e6, b * 1e6)).unwrap_or("-".into());
+            println!("  y {:7.1}: obs {:20} truth {:20} fit {:20}", o.y * 1e6, fmt(o.extent), fmt(t.map(|t| (t.0, t.1))), fmt(f.map(|t| (t.0, t.1))));
+        }
+    }
+    if let (Some(gt), Some(t)) = (&gt, l.result.tip) {
+        println!("tip error {:.1} um, depth error {:?} um", (t - gt.tip).norm() * 1e6, l.result.depth.map(|d| (d - gt.depth) * 1e6));
+    }
+    println!("timings {:?}", l.timings);
+    Ok(())
+}
