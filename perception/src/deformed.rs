@@ -303,7 +303,11 @@ pub fn fit_needle_curve(points: &[NeedlePoint], opts: &DeformedOptions) -> Resul
         let (Some(a), Some(b)) = (quadratic_through(trio.map(|p| (p.s, p.x))), quadratic_through(trio.map(|p| (p.s, p.z)))) else { continue };
         let c = curve_of(a, b);
         let value = cost(&c);
-        if best.as_ref().map_or(true, |(v, _)| value < *v) {
+        let better = match &best {
+            Some((v, _)) => value < *v,
+            None => true,
+        };
+        if better {
             best = Some((value, c));
         }
     }

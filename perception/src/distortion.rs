@@ -242,7 +242,10 @@ pub struct LineProfile {
 /// Samples of one A-scan's first bright line: from two voxels before the first voxel over
 /// `threshold` to five after its first maximum, above (peak − 60). Saturated samples (255) stay:
 /// the fit treats them as censored (the true value is ≥ 255).
-fn line_samples(column: &[u8], threshold: u8) -> Option<(Vec<(f64, f64)>, f64, usize)> {
+/// (samples (voxel, grey), peak grey, index of the first maximum).
+type LineSamples = (Vec<(f64, f64)>, f64, usize);
+
+fn line_samples(column: &[u8], threshold: u8) -> Option<LineSamples> {
     let k = column.iter().position(|&v| v >= threshold)?;
     let n = column.len();
     let mut m = k;
