@@ -19,7 +19,9 @@ const SEED: u64 = 1;
 
 fn sim() -> &'static CalibrationSim {
     static SIM: OnceLock<CalibrationSim> = OnceLock::new();
-    SIM.get_or_init(|| CalibrationSim::new(SEED, CalibrationSim::DIMS, Renderer::Fixture).expect("simulated calibration scene"))
+    // The OCT simulator (devices::oct::render) in the workflow's scene: its T_WO, scan pattern
+    // and needle roll.
+    SIM.get_or_init(|| CalibrationSim::new(SEED, CalibrationSim::DIMS, Renderer::Devices).expect("simulated calibration scene"))
 }
 
 /// Trajectory #1 at the default noise, captured once for the tests that share it.
@@ -246,26 +248,18 @@ fn single_scan_limit_is_the_slide_form_not_the_noise() {
     assert!(e_wavy[2].max(e_wavy[3]) > 5.0, "{e_wavy:?}");
 }
 
-/// The OCT simulator's volumes (devices::oct::render) are not yet localized by
-/// `perception::localize` in the calibration scene, so the calibration above runs on the
-/// perception fixture. Failing, ignored: the integration gap. The scene
-/// (`CalibrationSim::new` with `Renderer::Devices`) renders the trocar → target approach (62°
-/// below horizontal) with the bevel toward the microscope (roll 0) and the ILM at a third of the
-/// depth range, 200 µm under the tip: the ≈ 0.47 mm of needle in the range is all bevel face
-/// (the 15° face spans ≈ 1.2 mm of depth here), which each B-scan shows as a flat band, not a
-/// half ellipse, and consecutive bands (31 µm apart) lie ≈ 140 µm apart in depth, beyond the
-/// clustering tolerance; farther back only the mirror ghost shows, also as flat bands. Measured
-/// with `cargo run --release --example perception_debug -- calib /tmp/c.nii` and
-/// `… perception_debug /tmp/c.nii`: 0 voted boxes, NeedleAbsent. The workflow's own volumes
-/// (bevel away from the microscope, ILM at 0.6 of the range) are localized
-/// (tests/perception_image.rs).
+/// Perception's own fixture scene calibrates as well (the CLI's `--renderer fixture`), so the
+/// solvers are checked on two independent renderers.
 #[test]
-#[ignore = "known gap: a steep needle with its bevel face toward the microscope shows only flat face bands (NeedleAbsent)"]
-fn devices_renderer_volumes_are_localized() {
-    let sim = CalibrationSim::new(SEED, CalibrationSim::DIMS, Renderer::Devices).expect("scene");
+fn fixture_renderer_calibrates_within_5um() {
+    let sim = CalibrationSim::new(SEED, CalibrationSim::DIMS, Renderer::Fixture).expect("scene");
     let cap = sim.capture(1, 0.0, SEED).expect("capture");
-    println!("devices renderer: {} of {} volumes rejected", cap.rejected(), cap.robot.len());
-    assert!(cap.rejected() <= 2);
+    let limits = safety::Limits::builtin();
+    for s in Solver::ALL {
+        let (_, r) = solve_capture(&cap, s, &sim.t_ro(), &limits).unwrap_or_else(|e| panic!("{}: {e:#}", s.name()));
+        println!("fixture {}: mean e {:.2} µm, truth {:.2} µm", s.name(), r.mean_error_um, r.truth_error_um);
+        assert!(r.mean_error_um <= 5.0 && r.truth_error_um <= 5.0, "{}: {:.2} / {:.2} µm", s.name(), r.mean_error_um, r.truth_error_um);
+    }
 }
 
 /// Solve time per method (µs, median of 5000) on trajectory #1's 31 points, and the marker's

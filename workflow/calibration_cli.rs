@@ -273,9 +273,9 @@ pub struct CalibrateArgs {
     /// Time each solver (µs per solve, median of many runs) on the captured points.
     #[arg(long)]
     pub bench: bool,
-    /// Volume renderer: `fixture` (perception's synthetic scene generator, which
-    /// `perception::localize` handles) or `devices` (the OCT simulator, devices::oct::render).
-    #[arg(long, default_value = "fixture")]
+    /// Volume renderer: `devices` (the OCT simulator, devices::oct::render, in the workflow's
+    /// scene) or `fixture` (perception's synthetic scene generator).
+    #[arg(long, default_value = "devices")]
     pub renderer: String,
 }
 
@@ -426,11 +426,12 @@ impl CalibrationSim {
     /// (the fixture's default scene; its segmentation handles up to about 25°).
     pub const FIXTURE_ELEVATION_DEG: f64 = 15.7;
 
-    /// The scene for `renderer`. The needle pivots about the trocar (RCM). Its cross-sections
-    /// are in the B-scans (the needle runs along −O.y, as in perception's fixture). With the
-    /// `devices` renderer the scanner looks straight down −W.z; with the `fixture` the view
-    /// axis is tilted toward the needle so that it descends at [`Self::FIXTURE_ELEVATION_DEG`]
-    /// in O (the trocar → target line is steeper than the segmentation handles).
+    /// The scene for `renderer`. The needle pivots about the trocar (RCM). With the `devices`
+    /// renderer it is the workflow's scene: `engine::oct_frame`, the image estimator's scan
+    /// pattern (B-scans across the needle) and needle roll (bevel away from the microscope), the
+    /// steep trocar → target approach. With the `fixture` the view axis is tilted toward the
+    /// needle so that it descends at [`Self::FIXTURE_ELEVATION_DEG`] in O (the fixture's
+    /// segmentation handles up to about 25°) and its cross-sections are in the B-scans.
     pub fn new(seed: u64, dims: [usize; 3], renderer: Renderer) -> Result<Self> {
         let eye = EyeModel::new(EyeParams::builtin(), seed);
         let params = RobotParams::builtin();
@@ -453,7 +454,17 @@ impl CalibrationSim {
         if view.cross(&hint).dot(&n) > 0.0 {
             hint = -hint;
         }
-        let mut scanner = OctScanner::centred_on_looking(&target, &view, &hint, dims, SCAN_RANGE_3MM)?;
+        let mut scanner = match renderer {
+            // The workflow's own scene: its T_WO and the scan pattern the image estimator uses
+            // (B-scans across the nominal approach), so the CLI calibrates what a run calibrates.
+            Renderer::Devices => {
+                let t_wo = crate::engine::oct_frame(&eye, SCAN_RANGE_3MM);
+                let approach_o = t_wo.inverse_transform_vector(&crate::image_estimator::nominal_approach(&eye));
+                let pattern = crate::image_estimator::scan_pattern_in_o(&-approach_o, SCAN_RANGE_3MM);
+                OctScanner::new(dims, SCAN_RANGE_3MM, t_wo * pattern)?
+            }
+            Renderer::Fixture => OctScanner::centred_on_looking(&target, &view, &hint, dims, SCAN_RANGE_3MM)?,
+        };
         if renderer == Renderer::Fixture {
             // The fixture's segmentation wants the needle well inside the range: ILM at 1.4 mm.
             let shift = 1.4e-3 - dims[2] as f64 / 3.0 * scanner.voxel_size()[2];
@@ -550,7 +561,14 @@ impl CalibrationSim {
             let t0 = Instant::now();
             let volume_seed = seed.wrapping_mul(1000).wrapping_add(k as u64);
             let volume = match self.renderer {
-                Renderer::Devices => render(&self.eye, &self.needle, Some(&NeedleState::new(tip_w, axis_w, 0.0)), &self.scanner, &options, volume_seed)?,
+                Renderer::Devices => render(
+                    &self.eye,
+                    &self.needle,
+                    Some(&NeedleState::new(tip_w, axis_w, crate::image_estimator::NEEDLE_ROLL)),
+                    &self.scanner,
+                    &options,
+                    volume_seed,
+                )?,
                 Renderer::Fixture => self.fixture_volume(&tip_w, &axis_w, sigma, volume_seed),
             };
             cap.render_s += t0.elapsed().as_secs_f64();
