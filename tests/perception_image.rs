@@ -199,3 +199,26 @@ fn nominal_image_run_reaches_target() {
     assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
     assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
 }
+
+/// `perceive --deformed` on a simulated 41G volume with the needle above the retina: the curve
+/// follows the needle (its x at the tip's B-scan within 50 µm of the truth) and the ROIs that
+/// show it are NAR, none NUR.
+#[test]
+fn perceive_deformed_reports_the_41g_needle_above_the_retina() {
+    let dir = temp_dir("deformed");
+    let file = dir.join("n41.nii.gz");
+    sim_volume(&file, &["--scenario", "needle_41g", "--resolution", "half"]);
+    let gt = perception::io::read_nifti(&file).expect("read back").meta.ground_truth.expect("truth");
+    let out = Command::new(bin()).arg("perceive").arg(&file).args(["--deformed", "--json"]).output().expect("run perceive");
+    assert!(out.status.success(), "perceive --deformed failed: {}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let counts: Vec<u64> = v["counts"].as_array().expect("counts").iter().map(|c| c.as_u64().expect("count")).collect();
+    println!("deformed: counts NN/NAR/NUR {counts:?}, inliers {}", v["curve_inliers"]);
+    assert!(counts[1] >= 3, "too few NAR ROIs: {counts:?}");
+    assert_eq!(counts[2], 0, "NUR reported for a needle above the retina");
+    let a: Vec<f64> = v["curve_a"].as_array().expect("curve").iter().map(|c| c.as_f64().expect("coefficient")).collect();
+    let s = gt.tip.y * 1e3;
+    let x_mm = a[0] * s * s + a[1] * s + a[2];
+    assert!((x_mm - gt.tip.x * 1e3).abs() < 0.05, "curve x {x_mm:.3} mm at the tip's s, truth {:.3} mm", gt.tip.x * 1e3);
+    let _ = std::fs::remove_dir_all(&dir);
+}

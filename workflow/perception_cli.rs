@@ -75,6 +75,84 @@ pub struct PerceiveArgs {
     /// Print the result as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Deformed thin needle (thesis Ch. 6, 41G): the MSAC needle curve (Eq. 6.1), the ROIs
+    /// (Eq. 6.5) and the NN / NAR / NUR detector instead of the rigid-needle pipeline.
+    #[arg(long)]
+    pub deformed: bool,
+}
+
+/// `perceive --deformed`: the Ch. 6 curve and detections.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct DeformedReport {
+    /// x(s) = a2 s² + a1 s + a0 and z(s) = b2 s² + b1 s + b0, s along O.y (all mm).
+    pub curve_a: [f64; 3],
+    pub curve_b: [f64; 3],
+    pub curve_inliers: usize,
+    pub points: usize,
+    /// Per class: NN, NAR, NUR.
+    pub counts: [usize; 3],
+    pub detections: Vec<DeformedDetection>,
+    pub elapsed_ms: f64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct DeformedDetection {
+    pub bscan: usize,
+    pub class: &'static str,
+    pub score: f64,
+    /// [x_min, z_min, x_max, z_max] in B-scan pixels.
+    pub bbox: Option<[f64; 4]>,
+}
+
+fn deformed_cli(args: &PerceiveArgs, volume: &perception::Volume, needle: &NeedleModel) -> Result<()> {
+    use perception::deformed::{detect_deformed, DeformedOptions, RoiClass};
+    let r = detect_deformed(volume, needle, &DeformedOptions::default()).with_context(|| format!("deformed-needle detection in {}", args.file.display()))?;
+    let mm = |c: [f64; 3], scale: [f64; 3]| [c[0] * scale[0], c[1] * scale[1], c[2] * scale[2]];
+    // Coefficients of a quadratic in metres → the same curve in millimetres.
+    let scale = [1e-3, 1.0, 1e3];
+    let class_name = |c: RoiClass| match c {
+        RoiClass::Nn => "NN",
+        RoiClass::Nar => "NAR",
+        RoiClass::Nur => "NUR",
+    };
+    let mut counts = [0usize; 3];
+    for d in &r.detections {
+        counts[match d.class {
+            RoiClass::Nn => 0,
+            RoiClass::Nar => 1,
+            RoiClass::Nur => 2,
+        }] += 1;
+    }
+    let report = DeformedReport {
+        curve_a: mm(r.curve.a, scale),
+        curve_b: mm(r.curve.b, scale),
+        curve_inliers: r.curve.inliers,
+        points: r.points.len(),
+        counts,
+        detections: r.detections.iter().map(|d| DeformedDetection { bscan: d.roi.bscan, class: class_name(d.class), score: d.score, bbox: d.bbox }).collect(),
+        elapsed_ms: r.elapsed_ms,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    println!(
+        "{} ({:?}, needle {}): deformed-needle detection (thesis Ch. 6; a classical detector, not RetinaNet)",
+        args.file.display(),
+        volume.dims,
+        needle.name
+    );
+    println!("  curve x(s) = {:.4e} s² + {:.4} s + {:.4} mm", report.curve_a[0], report.curve_a[1], report.curve_a[2]);
+    println!(
+        "  curve z(s) = {:.4e} s² + {:.4} s + {:.4} mm ({} of {} points inliers)",
+        report.curve_b[0], report.curve_b[1], report.curve_b[2], report.curve_inliers, report.points
+    );
+    println!("  ROIs: {} NN, {} NAR, {} NUR; {:.1} ms", counts[0], counts[1], counts[2], report.elapsed_ms);
+    for d in report.detections.iter().filter(|d| d.class != "NN") {
+        let b = d.bbox.map(|b| format!("[{:.0}, {:.0}, {:.0}, {:.0}] px", b[0], b[1], b[2], b[3])).unwrap_or_else(|| "-".into());
+        println!("  B-scan {:>4}: {:<3} score {:.2} box {b}", d.bscan, d.class, d.score);
+    }
+    Ok(())
 }
 
 /// Load a needle model from a file path or a built-in name.
@@ -228,6 +306,9 @@ pub fn perceive_cli(args: &PerceiveArgs) -> Result<()> {
         Some(p) => Some(NeedleCalibration::load(p).with_context(|| format!("needle calibration for {}", args.file.display()))?),
         None => None,
     };
+    if args.deformed {
+        return deformed_cli(args, &volume, &needle);
+    }
     let l = localize(&volume, &needle, calibration.as_ref(), &LocalizeOptions::default());
     let report = PerceiveReport::new(&l.result, &l.timings);
     if args.json {
