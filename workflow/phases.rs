@@ -363,6 +363,14 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     let before_return = ilm_heights.len();
     capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
     let returned_ilm = (ilm_heights.len() > before_return).then(|| ilm_heights[ilm_heights.len() - 1]);
+    // And out to the trajectory's end again: the insertion starts from there, farther back along
+    // the needle, so the image pipeline sees the needle above the retina in more volumes before
+    // the puncture (from the stand-off itself half the seeds lost the tip after the puncture).
+    for component in [0usize, 2, 1] {
+        if excursion[component].abs() >= 0.5e-6 {
+            engine.step_tip_along(state, start, timeout, component, excursion[component], &limits)?;
+        }
+    }
     engine.stream_volumes_every = streaming;
     let solution = match perception::handeye::solve(settings.method, &oct_points, &robot_points) {
         Ok(solution) => solution,
