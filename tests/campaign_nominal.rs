@@ -5,7 +5,7 @@
 use std::path::Path;
 use subretinal::campaign::{execute, CampaignFile, STANDARD_CAMPAIGN};
 use subretinal::faults::FaultCatalogue;
-use subretinal::procedure::RunConfig;
+mod common;
 
 #[test]
 fn nominal_part_of_the_standard_campaign_never_trips() {
@@ -13,16 +13,7 @@ fn nominal_part_of_the_standard_campaign_never_trips() {
     let campaign = CampaignFile::parse(Path::new("specs/campaigns/standard.toml"), STANDARD_CAMPAIGN).unwrap();
     let runs: Vec<_> = campaign.expand(Path::new("specs/campaigns/standard.toml"), &catalogue).unwrap().into_iter().filter(|r| r.fault.is_none()).collect();
     assert!(runs.len() >= 200, "the standard campaign has {} nominal runs", runs.len());
-    let (scenario, _) = subretinal::scenario::Scenario::builtin("nominal").unwrap();
-    let base = RunConfig {
-        scenario_path: "specs/scenarios/nominal.toml".into(),
-        scenario,
-        robot: devices::RobotParams::builtin(),
-        limits: safety::Limits::builtin(),
-        eye: devices::EyeParams::builtin(),
-        seed: 1,
-        faults: Vec::new(),
-    };
+    let base = common::builtin_config("nominal", 1, &[]);
     let jobs = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).max(1);
     let failures: Vec<String> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..jobs)

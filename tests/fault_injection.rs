@@ -7,7 +7,7 @@
 
 use subretinal::campaign::{execute, PlannedRun};
 use subretinal::faults::{FaultCatalogue, FaultSpec, Trigger};
-use subretinal::procedure::RunConfig;
+mod common;
 
 fn inject(id: &str) {
     let catalogue = FaultCatalogue::builtin();
@@ -20,16 +20,7 @@ fn inject(id: &str) {
         _ => 3.0,
     };
     let spec = FaultSpec::new(id, Default::default(), Trigger::Phase { phase: phase.clone(), after }, &catalogue).expect("valid spec");
-    let (scenario, _) = subretinal::scenario::Scenario::builtin("nominal").unwrap();
-    let base = RunConfig {
-        scenario_path: "specs/scenarios/nominal.toml".into(),
-        scenario,
-        robot: devices::RobotParams::builtin(),
-        limits: safety::Limits::builtin(),
-        eye: devices::EyeParams::builtin(),
-        seed: 1,
-        faults: Vec::new(),
-    };
+    let base = common::builtin_config("nominal", 1, &[]);
     let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed: 4 };
     let (summary, judgement) = execute(&run, &base, &catalogue).expect("the run executes");
     println!(

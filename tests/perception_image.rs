@@ -3,6 +3,8 @@
 //!
 //! Run with `cargo test --release --test perception_image`.
 
+mod common;
+
 use nalgebra::Vector3;
 use perception::{EstimatorKind, Rejection};
 use std::path::{Path, PathBuf};
@@ -151,20 +153,12 @@ fn image_estimator_rejects_corrupted_volumes() {
     assert!(ImageEstimator::new(eye, "no-such-needle", [128, 32, 256], 1).is_err());
 }
 
-/// A full run on the image pipeline uses it and never ends on a guess: either done at the target
-/// ± 10 µm by the ground truth, or aborted into a safe state.
+/// The acceptance run of issue 5: `nominal_image` runs on the image pipeline and ends `done`
+/// with |true final depth − target| ≤ 10 µm (measured on main: seed 1 202.5 µm for a 200 µm
+/// target; seeds 1–12 all done, within 9.6 µm — seed 8 is the worst, 190.4 µm).
 #[test]
-fn nominal_image_run_is_image_and_safe() {
-    let (scenario, path, _) = subretinal::run::load_scenario(Some("nominal_image")).expect("built-in nominal_image");
-    let config = subretinal::procedure::RunConfig {
-        scenario,
-        scenario_path: path,
-        robot: devices::RobotParams::builtin(),
-        limits: safety::Limits::builtin(),
-        eye: devices::EyeParams::builtin(),
-        seed: 1,
-        faults: Vec::new(),
-    };
+fn nominal_image_run_reaches_target() {
+    let config = common::builtin_config("nominal_image", 1, &[]);
     let summary = subretinal::procedure::run_quiet(&config).expect("run");
     println!(
         "nominal_image: {} ({}), true final depth {:?} um, {:.2} s wall",
@@ -172,28 +166,6 @@ fn nominal_image_run_is_image_and_safe() {
     );
     assert_eq!(summary.perception, "image");
     assert!(summary.safe_state_reached, "{summary:?}");
-    if summary.outcome == "done" {
-        let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
-        assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
-    }
-}
-
-/// The acceptance run of issue 5: `nominal_image` ends `done` with |true final depth − target|
-/// ≤ 10 µm (seed 1: 202.2 µm for a 200 µm target when this was written; seeds 1–12 all done,
-/// within 9.3 µm of the target — seed 8 is the worst, 190.7 µm).
-#[test]
-fn nominal_image_run_reaches_target() {
-    let (scenario, path, _) = subretinal::run::load_scenario(Some("nominal_image")).expect("built-in nominal_image");
-    let config = subretinal::procedure::RunConfig {
-        scenario,
-        scenario_path: path,
-        robot: devices::RobotParams::builtin(),
-        limits: safety::Limits::builtin(),
-        eye: devices::EyeParams::builtin(),
-        seed: 1,
-        faults: Vec::new(),
-    };
-    let summary = subretinal::procedure::run_quiet(&config).expect("run");
     assert_eq!(summary.outcome, "done", "{:?}", summary.abort_reason);
     let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
     assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
