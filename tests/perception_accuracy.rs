@@ -433,26 +433,51 @@ fn cannula_under_retina(model: &NeedleModel, label: &str, verbose: bool) -> (Err
 /// One point of the noise curve: (σ, mean tip error µm, max µm, accepted, total).
 type NoisePoint = (f64, f64, f64, usize, usize);
 
+/// The noise curve twice over the same volumes: `raw` with the TooNoisy gate off (what the
+/// pipeline itself makes of the volume, the thesis's Fig. 4.11 view) and `gated` with the
+/// default gates (what a caller receives).
+struct NoiseCurve {
+    raw: Vec<NoisePoint>,
+    gated: Vec<NoisePoint>,
+    /// Measured noise σ (the gate's quantity) per added σ: (min, max) over the volumes.
+    measured: Vec<(f64, f64)>,
+}
+
 /// Error vs additive noise (thesis Fig. 4.11): σ = 0…40 in steps of 4 over `per_sigma` 30G and
-/// 41G volumes each. Returns (σ, mean tip error µm, max, accepted, total).
-fn noise_curve(per_sigma: usize) -> Vec<NoisePoint> {
+/// 41G volumes each.
+fn noise_curve(per_sigma: usize) -> NoiseCurve {
     let base: Vec<Case> = above_cases(3 * per_sigma).into_iter().filter(|c| !is_cannula(c.needle)).take(per_sigma).collect();
-    (0..=10)
-        .map(|k| {
-            let sigma = 4.0 * k as f64;
-            let mut e = Vec::new();
-            for c in &base {
-                let case = Case { noise_sigma: sigma, ..c.clone() };
-                let (v, gt) = render_case(&case);
-                let r = localize(&v, &model_of(c.needle), None, &LocalizeOptions::default()).result;
-                if let (Some(t), None) = (r.tip, &r.rejected) {
-                    e.push((t - gt.tip).norm() * 1e6);
+    let gated_options = LocalizeOptions::default();
+    let mut raw_options = LocalizeOptions::default();
+    raw_options.gates.max_noise_sigma = f64::INFINITY;
+    let mut curve = NoiseCurve { raw: Vec::new(), gated: Vec::new(), measured: Vec::new() };
+    for k in 0..=10 {
+        let sigma = 4.0 * k as f64;
+        let (mut raw, mut gated) = (Vec::new(), Vec::new());
+        let mut measured = (f64::INFINITY, f64::NEG_INFINITY);
+        for c in &base {
+            let case = Case { noise_sigma: sigma, ..c.clone() };
+            let (v, gt) = render_case(&case);
+            let model = model_of(c.needle);
+            for (options, errors) in [(&raw_options, &mut raw), (&gated_options, &mut gated)] {
+                let l = localize(&v, &model, None, options);
+                if let Some(q) = &l.quality {
+                    measured = (measured.0.min(q.noise_sigma), measured.1.max(q.noise_sigma));
+                }
+                if let (Some(t), None) = (l.result.tip, &l.result.rejected) {
+                    errors.push((t - gt.tip).norm() * 1e6);
                 }
             }
-            let s = summary(&e);
+        }
+        let point = |e: &[f64]| {
+            let s = summary(e);
             (sigma, s.ae, s.me, e.len(), base.len())
-        })
-        .collect()
+        };
+        curve.raw.push(point(&raw));
+        curve.gated.push(point(&gated));
+        curve.measured.push(measured);
+    }
+    curve
 }
 
 fn out_dir() -> PathBuf {
@@ -463,12 +488,12 @@ fn out_dir() -> PathBuf {
 
 /// A hand-written SVG of the noise curve (no plotting crate in Cargo.lock): mean and max tip
 /// error and the accepted fraction against σ, for a person to look at.
-fn noise_svg(curve: &[NoisePoint]) -> String {
+fn noise_svg(curve: &[NoisePoint], title: &str) -> String {
     let (w, h, l, b) = (640.0, 400.0, 60.0, 50.0);
     let ymax = curve.iter().map(|c| if c.2.is_finite() { c.2 } else { 0.0 }).fold(10.0f64, f64::max).ceil();
     let px = |s: f64| l + (s / 40.0) * (w - l - 20.0);
     let py = |e: f64| h - b - (e / ymax) * (h - b - 30.0);
-    let mut svg = format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"{}\" y=\"18\" text-anchor=\"middle\">Tip error vs additive noise σ (accepted volumes; grey: fraction accepted)</text>\n", w / 2.0);
+    let mut svg = format!("<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n<text x=\"{}\" y=\"18\" text-anchor=\"middle\">{title}</text>\n", w / 2.0);
     let _ = writeln!(
         svg,
         "<line x1=\"{l}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/><line x1=\"{l}\" y1=\"30\" x2=\"{l}\" y2=\"{}\" stroke=\"black\"/>",
@@ -506,16 +531,21 @@ fn noise_svg(curve: &[NoisePoint]) -> String {
     svg
 }
 
-fn print_noise(curve: &[NoisePoint]) {
-    println!("Noise robustness (OctFault::noise_burst on every B-scan; localize with defaults):");
-    println!("| σ | accepted | mean tip error µm | max µm |\n|---|---|---|---|");
-    for (s, m, x, a, n) in curve {
-        println!("| {s:.0} | {a}/{n} | {m:.2} | {x:.2} |");
+fn print_noise(curve: &NoiseCurve) {
+    println!("Noise robustness (OctFault::noise_burst on every B-scan): raw = TooNoisy gate off, gated = default gates (max measured σ {})", LocalizeOptions::default().gates.max_noise_sigma);
+    println!("| added σ | measured σ | raw accepted | raw mean µm | raw max µm | gated accepted | gated mean µm | gated max µm |\n|---|---|---|---|---|---|---|---|");
+    for ((r, g), m) in curve.raw.iter().zip(&curve.gated).zip(&curve.measured) {
+        println!("| {:.0} | {:.1}–{:.1} | {}/{} | {:.2} | {:.2} | {}/{} | {:.2} | {:.2} |", r.0, m.0, m.1, r.3, r.4, r.1, r.2, g.3, g.4, g.1, g.2);
     }
-    let path = out_dir().join("noise_curve.svg");
-    match std::fs::write(&path, noise_svg(curve)) {
-        Ok(()) => println!("noise curve: {}", path.display()),
-        Err(e) => println!("noise curve not written: {e}"),
+    for (name, points, title) in [
+        ("noise_curve_raw.svg", &curve.raw, "Tip error vs additive noise σ, TooNoisy gate off (grey: fraction localized)"),
+        ("noise_curve.svg", &curve.gated, "Tip error vs additive noise σ, default gates (grey: fraction accepted)"),
+    ] {
+        let path = out_dir().join(name);
+        match std::fs::write(&path, noise_svg(points, title)) {
+            Ok(()) => println!("noise curve: {}", path.display()),
+            Err(e) => println!("noise curve not written: {e}"),
+        }
     }
 }
 
@@ -579,17 +609,20 @@ fn microcannula_calibration_and_depth_under_the_retina() {
     }
 }
 
+/// Fig. 4.11 style. Asserted: every volume is localized within the goal up to σ 24 (where the
+/// thesis's needle-tip method is still stable); no accepted estimate at any σ is off by more
+/// than 10 µm (a volume too noisy to support one is refused, not guessed); σ 40 is refused.
 #[test]
 fn noise_robustness_curve() {
     let curve = noise_curve(3);
     print_noise(&curve);
-    // Low noise: every volume localized within the goal.
-    for c in curve.iter().filter(|c| c.0 <= 8.0) {
+    for c in curve.gated.iter().filter(|c| c.0 <= 24.0) {
         assert_eq!(c.3, c.4, "σ {}: rejected volumes", c.0);
-        assert!(c.2 <= 10.0, "σ {}: max tip error {:.2} µm", c.0, c.2);
     }
-    // The strongest noise is refused (TooNoisy), never turned into a confident guess.
-    let last = curve.last().unwrap();
+    for c in curve.gated.iter().filter(|c| c.3 > 0) {
+        assert!(c.2 <= 10.0, "σ {}: an accepted tip {:.2} µm off", c.0, c.2);
+    }
+    let last = curve.gated.last().unwrap();
     assert_eq!(last.3, 0, "σ 40 must be rejected");
 }
 

@@ -86,7 +86,9 @@ impl Estimator for SurrogateEstimator {
         match truth.corruption {
             VolumeCorruption::Blank => return reject(Rejection::Blank),
             VolumeCorruption::Saturated => return reject(Rejection::Saturated),
-            // The image pipeline's errors grow past σ ≈ 24 (thesis Fig. 4.11); refuse beyond it.
+            // The thesis's needle-tip errors grow past σ ≈ 24 (Fig. 4.11); the surrogate refuses
+            // beyond it, conservatively: this pipeline holds to an added σ of 32 and its TooNoisy
+            // gate refuses from about 34 (`perception::QualityGates::max_noise_sigma`).
             VolumeCorruption::Noise(sigma) if sigma > 24.0 => return reject(Rejection::TooNoisy),
             _ => {}
         }

@@ -14,7 +14,7 @@ use crate::geometry::rotation_between;
 use crate::geometry::Line3;
 use crate::needle::{NeedleKind, NeedleModel};
 use crate::pose::{axial_constraint, estimate_pose, fit_tip_end, PoseEstimate, PoseOptions, SectionObservation, TipEndFit};
-use crate::quality::{assess, gate, QualityGates, QualityReport};
+use crate::quality::{assess, gate, noise_confidence, QualityGates, QualityReport};
 use crate::segmentation::{bscan_stats, segment, topmost_columns, BscanStats, Segmentation, SegmentationOptions};
 use crate::surface::{rpe_points, SurfaceGrid, SurfaceOptions};
 use crate::volume::{Distortion, Volume};
@@ -307,7 +307,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
 
     let box_conf = (seg.boxes.len() as f64 / 20.0).min(1.0);
     let surface_conf = if depth.is_some() { ilm.coverage().clamp(0.0, 1.0).sqrt() } else { 0.0 };
-    let confidence = (fit_conf * box_conf * surface_conf).clamp(0.0, 1.0);
+    let confidence = (fit_conf * box_conf * surface_conf * noise_confidence(&quality, &options.gates)).clamp(0.0, 1.0);
     timings.total_ms = ms(start);
     Localization {
         result: PerceptionResult {

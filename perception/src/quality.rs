@@ -13,13 +13,18 @@ pub struct QualityGates {
     pub min_structure_fraction: f64,
     /// Saturated: more than this fraction of sampled voxels at ≥ 250.
     pub max_saturated_fraction: f64,
-    /// Too noisy: the median B-scan background σ exceeds this.
+    /// Too noisy: the median B-scan background σ exceeds this. The σ measured on the u8 volume
+    /// grows slower than the σ added (the dark vitreous clips at 0): on the OCT simulator's
+    /// volumes an added σ of 32 reads 26.2–27.3 and 36 reads 28.3. Up to an added 32 the tip
+    /// error is unchanged (mean 3.3–3.7, max ≤ 7 µm over 9 volumes); at 36 it reaches 18 µm, at
+    /// 40 the needle is lost (`tests/perception_accuracy.rs`, `noise_robustness_curve`). The gate
+    /// sits between the two, so the accepted range is where the estimate holds.
     pub max_noise_sigma: f64,
 }
 
 impl Default for QualityGates {
     fn default() -> Self {
-        Self { min_structure_fraction: 2e-3, max_saturated_fraction: 0.15, max_noise_sigma: 20.0 }
+        Self { min_structure_fraction: 2e-3, max_saturated_fraction: 0.15, max_noise_sigma: 27.5 }
     }
 }
 
@@ -61,4 +66,46 @@ pub fn gate(report: &QualityReport, gates: &QualityGates) -> Result<(), Rejectio
         return Err(Rejection::Blank);
     }
     Ok(())
+}
+
+/// Confidence factor for the measured noise: 1 up to `clean` σ, falling as the square to 0.5 at
+/// the gate. Within the gate the estimate holds, but a volume near it is nearer to the σ where
+/// the needle's top surface starts to be lost in the noise (thesis §4.4: the needle tip method's
+/// error "remains stable before σ = 24, and steadily increases with more noise").
+pub fn noise_confidence(report: &QualityReport, gates: &QualityGates) -> f64 {
+    const CLEAN_SIGMA: f64 = 15.0;
+    let span = (gates.max_noise_sigma - CLEAN_SIGMA).max(1e-9);
+    let excess = ((report.noise_sigma - CLEAN_SIGMA) / span).clamp(0.0, 1.0);
+    1.0 - 0.5 * excess * excess
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report(noise_sigma: f64) -> QualityReport {
+        QualityReport { background: 20.0, noise_sigma, structure_fraction: 0.05, saturated_fraction: 0.0 }
+    }
+
+    #[test]
+    fn gates_reject_with_their_reason() {
+        let g = QualityGates::default();
+        assert_eq!(gate(&report(12.0), &g), Ok(()));
+        assert_eq!(gate(&report(g.max_noise_sigma + 0.1), &g), Err(Rejection::TooNoisy));
+        assert_eq!(gate(&QualityReport { saturated_fraction: 0.5, ..report(12.0) }, &g), Err(Rejection::Saturated));
+        assert_eq!(gate(&QualityReport { structure_fraction: 0.0, ..report(12.0) }, &g), Err(Rejection::Blank));
+    }
+
+    #[test]
+    fn noise_confidence_falls_monotonically_to_one_half_at_the_gate() {
+        let g = QualityGates::default();
+        assert_eq!(noise_confidence(&report(10.0), &g), 1.0);
+        let mut last = 1.0;
+        for k in 0..=40 {
+            let c = noise_confidence(&report(15.0 + (g.max_noise_sigma - 15.0) * k as f64 / 40.0), &g);
+            assert!(c <= last && c >= 0.5, "{c} after {last}");
+            last = c;
+        }
+        assert!((last - 0.5).abs() < 1e-12);
+    }
 }
