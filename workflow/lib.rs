@@ -1,6 +1,7 @@
 //! subretinal: robot-assisted subretinal injection — the control core, the typestate surgical
 //! workflow and its orchestration, and the command-line tool.
 
+pub mod accuracy;
 pub mod alloc_count;
 pub mod bench;
 pub mod bounds;

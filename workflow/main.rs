@@ -102,6 +102,9 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Perception accuracy on the OCT simulator's volumes: Table 3.1, Table 5.1 / Eq. 5.7, the
+    /// noise curve (Fig. 4.11) and unusable volumes, as Markdown, JSON and SVG.
+    Perception(subretinal::perception_cli::BenchPerceptionArgs),
     /// The control thread at the control rate against the wall clock: wake-up latency
     /// p50/p99/p99.9/max, missed deadlines, allocations in the loop.
     Realtime {
@@ -289,6 +292,7 @@ fn dispatch(cli: Cli) -> Result<()> {
                 }
             }
         }
+        Command::Bench(BenchCommand::Perception(a)) => subretinal::perception_cli::bench_perception_cli(&a)?,
         Command::Bench(BenchCommand::Realtime { seconds, json }) => {
             if !(seconds > 0.0 && seconds <= 3600.0) {
                 bail!("--seconds {seconds}: must be in (0, 3600]");

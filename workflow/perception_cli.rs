@@ -346,3 +346,57 @@ pub fn perceive_cli(args: &PerceiveArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchPerceptionArgs {
+    /// Volumes above the retina for Table 3.1 (three needles and a short microcannula in turn).
+    #[arg(long, default_value_t = 60)]
+    pub volumes: usize,
+    /// 30G / 41G volumes per noise level σ = 0, 4, …, 40.
+    #[arg(long, default_value_t = 3)]
+    pub noise_volumes: usize,
+    /// half (256 × 64 × 512, the runs' size) or full (512 × 128 × 1024).
+    #[arg(long, value_enum, default_value_t = Resolution::Half)]
+    pub resolution: Resolution,
+    /// Directory for accuracy.md, accuracy.json and the noise-curve SVGs.
+    #[arg(long, default_value = "out/perception")]
+    pub out: PathBuf,
+}
+
+/// `subretinal bench perception`: the accuracy report of [`crate::accuracy`] on the simulator's
+/// volumes (Table 3.1, Table 5.1 / Eq. 5.7, the noise curve, unusable volumes), with a progress
+/// bar; written as Markdown, JSON and SVG, the Markdown also printed.
+pub fn bench_perception_cli(args: &BenchPerceptionArgs) -> Result<()> {
+    use crate::accuracy::{accuracy_report, noise_svgs, report_volumes, AccuracyConfig};
+    if !(1..=2000).contains(&args.volumes) {
+        bail!("--volumes {}: must be in 1..=2000", args.volumes);
+    }
+    if !(1..=100).contains(&args.noise_volumes) {
+        bail!("--noise-volumes {}: must be in 1..=100", args.noise_volumes);
+    }
+    if args.resolution == Resolution::Quarter {
+        bail!("--resolution quarter: the pipeline does not localize the needle at 128 × 32 × 256 (too few A-scans across it); use half or full");
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let config = AccuracyConfig { dims: args.resolution.dims(), volumes: args.volumes, noise_volumes: args.noise_volumes };
+    let bar = indicatif::ProgressBar::new(report_volumes(&config));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} volumes {elapsed_precise} (eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let report = accuracy_report(config, &mut || bar.inc(1)).context("perception accuracy sweep")?;
+    bar.finish_and_clear();
+    let markdown = report.markdown();
+    let write = |name: &str, content: &str| -> Result<()> {
+        let path = args.out.join(name);
+        std::fs::write(&path, content).with_context(|| format!("writing {}", path.display()))
+    };
+    write("accuracy.md", &markdown)?;
+    write("accuracy.json", &serde_json::to_string_pretty(&report)?)?;
+    for (name, svg) in noise_svgs(&report.noise) {
+        write(name, &svg)?;
+    }
+    println!("{markdown}");
+    println!("written: {}/accuracy.md, accuracy.json, noise_curve.svg, noise_curve_raw.svg", args.out.display());
+    Ok(())
+}
