@@ -112,6 +112,50 @@ fn unusable_volumes_are_rejected() {
     }
 }
 
+/// A noise burst on some B-scans (SPEC §9 `oct.noise` on part of a volume) never yields a
+/// confident wrong answer: on the needle's B-scans, at the tip or just ahead of it the volume is
+/// refused (TooNoisy); ahead of the tip with a clean gap, or too weak to matter, the estimate
+/// stays within the goal. Before the per-B-scan gate a σ 60 burst on two B-scans behind the tip
+/// put a 30G tip 801 µm off with confidence 0.76.
+#[test]
+fn partial_noise_bursts_are_refused_or_harmless() {
+    use devices::oct::OctFault;
+    use perception::{localize, LocalizeOptions, Rejection};
+    use subretinal::accuracy::{is_cannula, model_of, vertical_depth, Case, Scene};
+    let (mut accepted, mut refused) = (0, 0);
+    for c in above_cases(12).into_iter().filter(|c| !is_cannula(c.needle)).take(4) {
+        let scene = Scene::new(&c, HALF).unwrap();
+        let tip = scene.tip_o(&c);
+        let tip_b = (tip.y / scene.scanner.voxel_size()[1]) as usize;
+        let model = model_of(c.needle).unwrap();
+        for (first, count, sigma) in [(45, 2, 60.0), (tip_b + 4, 6, 100.0), (tip_b.saturating_sub(1), 3, 80.0), (0, 4, 80.0), (60, 4, 80.0), (45, 2, 20.0)] {
+            let case = Case { fault: OctFault::NoiseBurst { sigma, first_bscan: first, bscan_count: count }, ..c.clone() };
+            let v = scene.render_at(&case, &tip, true).unwrap();
+            let gt = v.meta.ground_truth.clone().unwrap();
+            let r = localize(&v, &model, None, &LocalizeOptions::default()).result;
+            match (r.tip, r.depth, &r.rejected) {
+                (Some(t), Some(d), None) => {
+                    let (te, de) = ((t - gt.tip).norm() * 1e6, (d - vertical_depth(&gt)).abs() * 1e6);
+                    println!("{} burst B-scans {first}+{count} σ {sigma}: tip {te:.1} µm, depth {de:.1} µm off, confidence {:.2}", c.needle, r.confidence);
+                    assert!(te <= 10.0 && de <= 10.0, "{}: burst {first}+{count} σ {sigma}: a confident wrong answer ({te:.1} µm)", c.needle);
+                    accepted += 1;
+                }
+                (_, _, reason) => {
+                    println!("{} burst B-scans {first}+{count} σ {sigma}: refused {reason:?}", c.needle);
+                    assert!(reason.is_some());
+                    refused += 1;
+                }
+            }
+            // A strong burst on the needle's B-scans behind the tip is refused for its noise.
+            if first == 45 && sigma >= 60.0 {
+                assert_eq!(r.rejected, Some(Rejection::TooNoisy), "{}: burst on the needle", c.needle);
+            }
+        }
+    }
+    println!("partial bursts: {accepted} accepted within the goal, {refused} refused");
+    assert!(accepted >= 8, "bursts ahead of the tip or weak ones should not cost the estimate");
+}
+
 /// Extended sweep: 150 volumes, noise curve over 9 volumes per σ. For full resolution:
 /// `PERCEPTION_ACCURACY_DIMS=full cargo test --release --test perception_accuracy -- --ignored --nocapture`
 /// (`subretinal bench perception` writes the same as a report).

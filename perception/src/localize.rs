@@ -14,7 +14,7 @@ use crate::geometry::rotation_between;
 use crate::geometry::Line3;
 use crate::needle::{NeedleKind, NeedleModel};
 use crate::pose::{axial_constraint, estimate_pose, fit_tip_end, PoseEstimate, PoseOptions, SectionObservation, TipEndFit};
-use crate::quality::{assess, gate, noise_confidence, QualityGates, QualityReport};
+use crate::quality::{assess, burst_bscans, bursts_clear_of_tip, gate, noise_confidence, QualityGates, QualityReport};
 use crate::segmentation::{bscan_stats, segment, topmost_columns, BscanStats, Segmentation, SegmentationOptions};
 use crate::surface::{rpe_points, SurfaceGrid, SurfaceOptions};
 use crate::volume::{Distortion, Volume};
@@ -136,6 +136,11 @@ fn front_end(
     let t1 = Instant::now();
     let seg = segment(volume, &stats, &seg_opts);
     t.segmentation_ms = ms(t1);
+    let bursts = burst_bscans(&stats, &options.gates);
+    let needle_found = seg.boxes.len() >= options.min_needle_boxes && seg.visual_tip.is_some();
+    if !bursts.is_empty() && !bursts_clear_of_tip(&bursts, seg.tip_bscan.filter(|_| needle_found), seg.tip_at_low_y) {
+        return Err((Rejection::TooNoisy, Some(report)));
+    }
     if seg.boxes.len() < options.min_needle_boxes || seg.visual_tip.is_none() {
         return Err((Rejection::NeedleAbsent, Some(report)));
     }

@@ -68,6 +68,27 @@ pub fn gate(report: &QualityReport, gates: &QualityGates) -> Result<(), Rejectio
     Ok(())
 }
 
+/// B-scans too noisy by themselves: a noise burst on some B-scans (SPEC §9 `oct.noise` on part
+/// of a volume) leaves the volume's median noise clean but can cut the needle's cluster in two,
+/// and a tip placed at the cut is a confident wrong answer (measured: 800 µm off with
+/// confidence 0.76 for a σ 60 burst on two B-scans behind the tip). The same gate as the
+/// volume's: on clean volumes no B-scan reads more than 2.1 over the volume's median.
+pub fn burst_bscans(stats: &[BscanStats], gates: &QualityGates) -> Vec<usize> {
+    stats.iter().enumerate().filter(|(_, s)| s.noise > gates.max_noise_sigma).map(|(i, _)| i).collect()
+}
+
+/// Whether a volume with noise-burst B-scans can still be trusted: only when every burst lies
+/// ahead of the tip with at least one clean, needle-free B-scan between them and the tip's
+/// first B-scan. A straight needle is continuous from its tip back to the field's edge, so a
+/// tip hidden in the burst would show in that clean B-scan; a burst on the needle's B-scans
+/// (or a needle not found at all) is refused.
+pub fn bursts_clear_of_tip(bursts: &[usize], tip_bscan: Option<usize>, tip_at_low_y: bool) -> bool {
+    let Some(tip) = tip_bscan else {
+        return bursts.is_empty();
+    };
+    bursts.iter().all(|&b| if tip_at_low_y { b + 1 < tip } else { b > tip + 1 })
+}
+
 /// Confidence factor for the measured noise: 1 up to `clean` σ, falling as the square to 0.5 at
 /// the gate. Within the gate the estimate holds, but a volume near it is nearer to the σ where
 /// the needle's top surface starts to be lost in the noise (thesis §4.4: the needle tip method's
@@ -94,6 +115,31 @@ mod tests {
         assert_eq!(gate(&report(g.max_noise_sigma + 0.1), &g), Err(Rejection::TooNoisy));
         assert_eq!(gate(&QualityReport { saturated_fraction: 0.5, ..report(12.0) }, &g), Err(Rejection::Saturated));
         assert_eq!(gate(&QualityReport { structure_fraction: 0.0, ..report(12.0) }, &g), Err(Rejection::Blank));
+    }
+
+    #[test]
+    fn bursts_only_ahead_of_the_tip_with_a_clean_gap_are_tolerated() {
+        // Tip at B-scan 20, needle toward higher B-scans.
+        assert!(bursts_clear_of_tip(&[], Some(20), true));
+        assert!(bursts_clear_of_tip(&[0, 1, 18], Some(20), true));
+        assert!(!bursts_clear_of_tip(&[19], Some(20), true), "no clean B-scan between the burst and the tip");
+        assert!(!bursts_clear_of_tip(&[20], Some(20), true));
+        assert!(!bursts_clear_of_tip(&[45, 46], Some(20), true), "a burst on the needle");
+        // Mirrored: tip at the high-y end.
+        assert!(bursts_clear_of_tip(&[22, 63], Some(20), false));
+        assert!(!bursts_clear_of_tip(&[21], Some(20), false));
+        assert!(!bursts_clear_of_tip(&[3], Some(20), false));
+        // No needle found while a burst is present: it may hide there.
+        assert!(!bursts_clear_of_tip(&[5], None, true));
+        assert!(bursts_clear_of_tip(&[], None, true));
+    }
+
+    #[test]
+    fn burst_bscans_are_those_over_the_gate() {
+        let g = QualityGates::default();
+        let clean = BscanStats { background: 20.0, sigma: 5.0, threshold: 60, noise: 11.5, saturated: 0.0, structure: 0.05 };
+        let stats = [clean.clone(), BscanStats { noise: g.max_noise_sigma + 1.0, ..clean.clone() }, clean];
+        assert_eq!(burst_bscans(&stats, &g), vec![1]);
     }
 
     #[test]
