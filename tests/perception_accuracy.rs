@@ -31,23 +31,24 @@ fn out_dir() -> std::path::PathBuf {
     d
 }
 
-/// Tip above the retina (Table 3.1) over 60 volumes, with the SPEC §12 goals asserted for the
-/// needles the pipeline localizes above the retina.
+/// Tip above the retina (Table 3.1) over 60 full-resolution volumes (the thesis's and SPEC §3's
+/// 512 × 128 × 1024), with the SPEC §12 goals asserted for the needles the pipeline localizes
+/// above the retina. (At the runs' half resolution the 30G/41G means are 3.2/4.2 µm: printed by
+/// `subretinal bench perception --resolution half`.)
 #[test]
 fn table_3_1_tip_above_the_retina() {
-    let t = table_3_1(&above_cases(60), dims(), &mut || {}).unwrap();
+    let t = table_3_1(&above_cases(60), subretinal::accuracy::FULL, &mut || {}).unwrap();
     println!("{}", table_3_1_markdown(&t));
     for n in &t.notes {
         println!("  {n}");
     }
     // Asserted: what holds (see the report for the gaps). 30G and 41G: every volume localized,
-    // tip max ≤ 10 µm and depth mean ≤ 3 µm / max ≤ 10 µm; the roll within 10° (the bevel).
+    // tip and depth mean ≤ 3 µm and max ≤ 10 µm; the roll within 10° (the bevel).
     for name in ["30g", "41g"] {
         let e = t.needle(name).unwrap();
         let (tt, d, r) = (summary(&e.tip), summary(&e.depth), summary(&e.roll_deg));
-        assert_eq!(e.rejected, 0, "{name}: volumes rejected above the retina");
-        assert!(tt.me <= 10.0, "{name}: max tip error {:.2} µm", tt.me);
-        assert!(d.ae <= 3.0 && d.me <= 10.0, "{name}: depth mean {:.2} max {:.2} µm", d.ae, d.me);
+        assert!(tt.n >= 15, "{name}: {} volumes", tt.n);
+        assert!(e.goal_met(), "{name}: rejected {}, tip mean {:.2} max {:.2}, depth mean {:.2} max {:.2} µm", e.rejected, tt.ae, tt.me, d.ae, d.me);
         assert_eq!(r.n, tt.n, "{name}: every estimate carries a roll");
         assert!(r.me <= 10.0, "{name}: max roll error {:.2}°", r.me);
     }

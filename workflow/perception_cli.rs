@@ -355,8 +355,8 @@ pub struct BenchPerceptionArgs {
     /// 30G / 41G volumes per noise level σ = 0, 4, …, 40.
     #[arg(long, default_value_t = 3)]
     pub noise_volumes: usize,
-    /// half (256 × 64 × 512, the runs' size) or full (512 × 128 × 1024).
-    #[arg(long, value_enum, default_value_t = Resolution::Half)]
+    /// full (512 × 128 × 1024, the thesis's) or half (256 × 64 × 512, the runs' size).
+    #[arg(long, value_enum, default_value_t = Resolution::Full)]
     pub resolution: Resolution,
     /// Directory for accuracy.md, accuracy.json and the noise-curve SVGs.
     #[arg(long, default_value = "out/perception")]
