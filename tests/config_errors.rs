@@ -100,3 +100,16 @@ fn missing_file_names_the_path() {
     let e = RobotParams::load(Path::new("specs/does-not-exist.toml")).unwrap_err().to_string();
     assert!(e.contains("specs/does-not-exist.toml") && e.contains("cannot read"), "{e}");
 }
+
+/// A scenario on the image pipeline at the quarter OCT size, where the pipeline cannot localize
+/// the needle, is refused up front with the file, key and range instead of aborting the run
+/// later for want of an estimate.
+#[test]
+fn image_perception_at_quarter_resolution_names_file_key_and_range() {
+    let text = include_str!("../specs/scenarios/nominal.toml").replace("perception = \"surrogate\"", "perception = \"image\"");
+    let e = subretinal::scenario::Scenario::from_toml_str(Path::new("my_image.toml"), &text).unwrap_err().to_string();
+    assert!(e.contains("my_image.toml") && e.contains("oct.a_scans") && e.contains("[256, 1024]"), "{e}");
+    // The half size is accepted.
+    let half = text.replace("a_scans = 128", "a_scans = 256").replace("b_scans = 32", "b_scans = 64").replace("depth_px = 256", "depth_px = 512");
+    subretinal::scenario::Scenario::from_toml_str(Path::new("my_image.toml"), &half).unwrap();
+}

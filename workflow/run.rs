@@ -96,6 +96,7 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<(
         let mode = if perception == "image" { crate::scenario::PerceptionMode::Image } else { crate::scenario::PerceptionMode::Surrogate };
         if mode != scenario.perception {
             scenario.perception = mode;
+            scenario.validate(std::path::Path::new(&scenario_path)).with_context(|| format!("--perception {perception}"))?;
             // The recording carries the scenario as run, so `replay --verify` re-runs this.
             scenario_text = toml::to_string(&scenario).context("serialising the scenario with --perception")?;
         }

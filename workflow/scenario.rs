@@ -187,6 +187,14 @@ impl Scenario {
         v.range("oct.b_scans", o.b_scans as f64, 4.0, 256.0, "")?;
         v.range("oct.depth_px", o.depth_px as f64, 64.0, 2048.0, "")?;
         v.range("oct.processing_latency_s", o.processing_latency_s, 0.0, 5.0, "s")?;
+        if self.perception == PerceptionMode::Image {
+            // The steep needle (62° at the workflow pose) shows only ~7 A-scans across its top at
+            // the quarter size (128 × 32): too few for its cross-sections and the tip-end
+            // silhouette; the pipeline is measured from the half size up (BENCHMARKS.md).
+            let why = "(perception = \"image\" needs at least the half-resolution volume, 256 A-scans x 64 B-scans)";
+            v.range("oct.a_scans", o.a_scans as f64, 256.0, 1024.0, why)?;
+            v.range("oct.b_scans", o.b_scans as f64, 64.0, 256.0, why)?;
+        }
         let t = &self.timeouts;
         for (key, value) in [
             ("timeouts.approach_s", t.approach_s),
