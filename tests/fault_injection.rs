@@ -10,6 +10,11 @@ use subretinal::faults::{FaultCatalogue, FaultSpec, Trigger};
 mod common;
 
 fn inject(id: &str) {
+    inject_on(id, "nominal");
+}
+
+/// `id` injected into a run of built-in `scenario` (nominal: the surrogate estimator).
+fn inject_on(id: &str, scenario: &str) {
     let catalogue = FaultCatalogue::builtin();
     let def = catalogue.get(id).expect("catalogued");
     let phase = def.phases.first().expect("a phase").clone();
@@ -20,8 +25,8 @@ fn inject(id: &str) {
         _ => 3.0,
     };
     let spec = FaultSpec::new(id, Default::default(), Trigger::Phase { phase: phase.clone(), after }, &catalogue).expect("valid spec");
-    let base = common::builtin_config("nominal", 1, &[]);
-    let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed: 4 };
+    let base = common::builtin_config(scenario, 1, &[]);
+    let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed: 4, expect: None };
     let (summary, judgement) = execute(&run, &base, &catalogue).expect("the run executes");
     println!(
         "{id}@{phase}: detected {} by {:?} after {:?} ms (max {} ms), final state {}, peak d_rcm {:.1} um, peak depth {:.1} um, min RPE margin {:.1} um, peak tip speed {:.3} mm/s",
@@ -147,6 +152,14 @@ fn oct_late() {
 #[test]
 fn perception_depth_bias() {
     inject("perception.depth_bias");
+}
+
+/// On the image pipeline the fault biases the reported depth alone (tip and ILM as measured):
+/// before SR-CONSIST checked a result against itself this went to 226 µm for a 200 µm target,
+/// 18 µm above the RPE, and only SR-DEPTH caught it, 32 s late.
+#[test]
+fn perception_depth_bias_on_the_image_pipeline() {
+    inject_on("perception.depth_bias", "nominal_image");
 }
 
 #[test]

@@ -35,6 +35,15 @@ pub struct CampaignCase {
     pub seed_count: Option<u64>,
     #[serde(default)]
     pub first_seed: Option<u64>,
+    /// Overrides the catalogue's `detected_by` for this case, with the reason: a fault can meet
+    /// another detector on another estimator (the image pipeline refuses volumes under a wrong
+    /// needle model, so SR-TIMING catches it, where the surrogate's misplaced tip trips
+    /// SR-CONSIST). The hard bounds are judged all the same.
+    #[serde(default)]
+    pub expect_detected_by: Option<Vec<String>>,
+    /// Overrides the catalogue's `max_latency_ms` for this case (with `expect_detected_by`).
+    #[serde(default)]
+    pub expect_max_latency_ms: Option<f64>,
     /// Scenario name or file (default nominal).
     #[serde(default)]
     pub scenario: Option<String>,
@@ -62,6 +71,20 @@ pub struct PlannedRun {
     pub scenario: Option<String>,
     pub fault: Option<FaultSpec>,
     pub seed: u64,
+    /// The case's override of the catalogue's detection expectation: (detected_by, max latency ms).
+    pub expect: Option<(Vec<String>, f64)>,
+}
+
+impl PlannedRun {
+    /// The fault's catalogue entry with this run's expectation override applied.
+    pub fn fault_definition(&self, catalogue: &FaultCatalogue) -> Option<FaultDefinition> {
+        let mut def = self.fault.as_ref().and_then(|f| catalogue.get(&f.id)).cloned()?;
+        if let Some((detected_by, max_latency_ms)) = &self.expect {
+            def.detected_by = detected_by.clone();
+            def.max_latency_ms = *max_latency_ms;
+        }
+        Some(def)
+    }
 }
 
 impl CampaignFile {
@@ -79,7 +102,7 @@ impl CampaignFile {
                     let trigger = Trigger::Phase { phase: phase.clone(), after };
                     let spec = FaultSpec::new(&def.id, BTreeMap::new(), trigger, catalogue).with_context(|| format!("{}: fault {}", path.display(), def.id))?;
                     for seed in 1..=seeds {
-                        runs.push(PlannedRun { case_id: format!("{}@{}", def.id, phase), scenario: None, fault: Some(spec.clone()), seed });
+                        runs.push(PlannedRun { case_id: format!("{}@{}", def.id, phase), scenario: None, fault: Some(spec.clone()), seed, expect: None });
                     }
                 }
             }
@@ -116,8 +139,26 @@ impl CampaignFile {
                 ),
                 None => format!("nominal:{}", case.scenario.as_deref().unwrap_or("nominal")),
             };
+            let expect = match (&case.expect_detected_by, case.expect_max_latency_ms, &fault) {
+                (None, None, _) => None,
+                (_, _, None) => bail!("{}: case[{i}]: `expect_detected_by` / `expect_max_latency_ms` need a `fault`", path.display()),
+                (detected_by, latency, Some(f)) => {
+                    let def = catalogue.get(&f.id).with_context(|| format!("{}: case[{i}]: fault {}", path.display(), f.id))?;
+                    let detected_by = detected_by.clone().unwrap_or_else(|| def.detected_by.clone());
+                    for r in &detected_by {
+                        if safety::RequirementId::from_id(r).is_none() {
+                            bail!("{}: case[{i}]: `expect_detected_by` names `{r}`, not a safety requirement (SR-...)", path.display());
+                        }
+                    }
+                    let latency = latency.unwrap_or(def.max_latency_ms);
+                    if !(latency > 0.0 && latency <= 600_000.0) {
+                        bail!("{}: case[{i}]: `expect_max_latency_ms` = {latency}: must be in (0, 600000] ms", path.display());
+                    }
+                    Some((detected_by, latency))
+                }
+            };
             for seed in seeds {
-                runs.push(PlannedRun { case_id: case_id.clone(), scenario: case.scenario.clone(), fault: fault.clone(), seed });
+                runs.push(PlannedRun { case_id: case_id.clone(), scenario: case.scenario.clone(), fault: fault.clone(), seed, expect: expect.clone() });
             }
         }
         Ok(runs)
@@ -222,14 +263,14 @@ pub fn execute(run: &PlannedRun, base: &RunConfig, catalogue: &FaultCatalogue) -
     let sink = BoundsSink::new(limits, None);
     let outcome = run_procedure(&config, &sink, &mut |_| true, &mut |_| false)?;
     let activated = outcome.engine.faults.fired.first().map(|(_, t)| *t);
-    let def = run.fault.as_ref().and_then(|f| catalogue.get(&f.id));
+    let def = run.fault_definition(catalogue);
     let bounds = sink.finish();
-    let judgement = judge(&outcome.summary, bounds, def.map(|d| (d, activated)), period, sc.depth_tolerance_um);
+    let judgement = judge(&outcome.summary, bounds, def.as_ref().map(|d| (d, activated)), period, sc.depth_tolerance_um);
     Ok((outcome.summary, judgement))
 }
 
 fn row(run: &PlannedRun, summary: &RunSummary, j: &Judgement, catalogue: &FaultCatalogue) -> CampaignRow {
-    let def = run.fault.as_ref().and_then(|f| catalogue.get(&f.id));
+    let def = run.fault_definition(catalogue);
     CampaignRow {
         case_id: run.case_id.clone(),
         fault: run.fault.as_ref().map(|f| f.id.clone()),
@@ -241,10 +282,10 @@ fn row(run: &PlannedRun, summary: &RunSummary, j: &Judgement, catalogue: &FaultC
         seed: run.seed,
         detected: j.detected,
         detecting_requirement: j.detecting_requirement.clone(),
-        expected_requirement: def.and_then(|d| d.detected_by.first().cloned()),
+        expected_requirement: def.as_ref().and_then(|d| d.detected_by.first().cloned()),
         latency_cycles: j.latency_cycles,
         latency_ms: j.latency_ms,
-        max_latency_ms: def.map(|d| d.max_latency_ms),
+        max_latency_ms: def.as_ref().map(|d| d.max_latency_ms),
         safe_state_reached: j.safe_state_reached,
         peak_d_rcm_um: j.bounds.peak_d_rcm * 1e6,
         peak_depth_um: j.bounds.peak_depth * 1e6,

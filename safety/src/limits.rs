@@ -56,6 +56,11 @@ pub struct SafetyLimits {
     pub perception_deadline: f64,
     pub heartbeat_timeout: f64,
     pub consistency_tolerance: f64,
+    /// SR-CONSIST: largest disagreement (m) between a perception result's depth and its own tip
+    /// and ILM height (depth = tip z − ILM z, Eq. 5.9 in frame O). A result that contradicts
+    /// itself is wrong somewhere, whichever of its fields the controller would use.
+    #[serde(default = "default_depth_agreement_tolerance")]
+    pub depth_agreement_tolerance: f64,
     pub calibration_max_mean: f64,
     pub calibration_max_max: f64,
     /// SR-CAL: largest change of the ILM height under the tip between the first capture of the
@@ -85,6 +90,10 @@ pub struct SafetyLimits {
     /// the encoder is taken as frozen (or the motor as stalled).
     #[serde(default = "default_frozen_travel")]
     pub frozen_travel: f64,
+}
+
+fn default_depth_agreement_tolerance() -> f64 {
+    5e-6
 }
 
 fn default_speed_window() -> f64 {
@@ -174,6 +183,7 @@ impl Limits {
         v.positive("safety.perception_deadline", f.perception_deadline, 60.0, "s")?;
         v.positive("safety.heartbeat_timeout", f.heartbeat_timeout, 1.0, "s")?;
         v.positive("safety.consistency_tolerance", f.consistency_tolerance, 1e-3, "m")?;
+        v.positive("safety.depth_agreement_tolerance", f.depth_agreement_tolerance, 1e-4, "m")?;
         v.positive("safety.calibration_max_mean", f.calibration_max_mean, 1e-3, "m")?;
         v.positive("safety.calibration_max_max", f.calibration_max_max, 1e-3, "m")?;
         v.positive("safety.calibration_max_eye_motion", f.calibration_max_eye_motion, 1e-3, "m")?;

@@ -370,6 +370,10 @@ impl Watchdog {
                 }
                 self.apply(RequirementId::Consist, verdict, status);
             }
+            if let (Some(ilm_z), Some(tip), Some(depth)) = (ilm_z_at_tip.filter(|_| usable), tip, depth) {
+                let verdict = self.consist.check_depth_agreement(depth, &tip, ilm_z, self.limits.safety.depth_agreement_tolerance);
+                self.apply(RequirementId::Consist, verdict, status);
+            }
             if let (Some(ilm_z), Some(tip)) = (ilm_z_at_tip.filter(|_| usable), tip) {
                 let (_, verdict) = self.consist.check_retina(ilm_z, &tip, context.hand_eye.as_ref(), context.retina_normal.as_ref());
                 self.apply(RequirementId::Consist, verdict, status);

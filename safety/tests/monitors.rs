@@ -503,6 +503,34 @@ fn consistency_matches_the_acquisition_time_and_trips_on_a_50_um_disagreement() 
     assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Consist));
 }
 
+/// A result whose depth contradicts its own tip and ILM (depth ≠ tip z − ILM z) trips SR-CONSIST
+/// even with the tip where the kinematics put it: the image-pipeline campaign's 80 µm depth
+/// bias went 26 µm past target + tolerance before SR-DEPTH caught it, 32 s late.
+#[test]
+fn consistency_trips_on_a_depth_that_disagrees_with_its_own_tip_and_ilm() {
+    let he = hand_eye();
+    let c = SafetyContext { hand_eye: Some(he), rcm_point: Some(rcm_point()), ..ctx(MotionMode::Rcm, true) };
+    let still = |_: f64| base_motors();
+    let to_o = |p: Vector3<f64>| he.t_ro.inverse_transform_point(&Point3::from(p)).coords;
+    let tip_o = to_o(geometry().forward(&quantise(&base_motors())).tip);
+    // 150 µm above the ILM (RCM motion keeps ≥ 100 µm), O's z running along depth.
+    let ilm_z = tip_o.z + 150e-6;
+    let with_depth = |seq: u64, at: f64, depth: f64| PerceptionResult { depth: Some(depth), ilm_z_at_tip: Some(ilm_z), ..tip_result(seq, at, tip_o) };
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    run(&mut wd, &mut ls, 1000, MotionMode::Rcm, &c, still);
+    // Agreeing within the tolerance (5 µm in specs/limits.toml): nominal.
+    wd.on_perception(&with_depth(1, 0.9, -150e-6 + 3e-6));
+    let s = ls.tick(&mut wd, still(ls.time), MotionMode::Rcm, &c);
+    assert!(!s.tripped, "{:?}", wd.latched_trip());
+    // 80 µm shallower than its own tip and ILM say.
+    wd.on_perception(&with_depth(2, 0.95, -150e-6 - 80e-6));
+    let s = ls.tick(&mut wd, still(ls.time), MotionMode::Rcm, &c);
+    let trip = wd.latched_trip().cloned();
+    assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Consist), "{trip:?}");
+    assert!(trip.is_some_and(|t| t.message.contains("disagrees with its own tip and ILM")));
+}
+
 #[test]
 fn calibration_residual_over_limit_blocks_insertion() {
     let mut c = insertion_ctx(200e-6);

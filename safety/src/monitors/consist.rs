@@ -60,6 +60,29 @@ impl ConsistMonitor {
         (Some(shift), verdict)
     }
 
+    /// A result's own agreement: its depth must equal its tip's z minus its ILM height (frame O's
+    /// z runs along depth, Eq. 5.9). A depth that disagrees is wrong somewhere — a biased depth
+    /// with the tip and retina as measured escapes the kinematic check below, since the tip is
+    /// right (found by the image-pipeline campaign: 80 µm bias, 226 µm deep for a 200 µm target).
+    pub fn check_depth_agreement(&self, depth: f64, tip_o: &Vector3<f64>, ilm_z: f64, tolerance: f64) -> Verdict {
+        let disagreement = (depth - (tip_o.z - ilm_z)).abs();
+        if !(disagreement <= tolerance) {
+            Verdict::violation(
+                disagreement,
+                tolerance,
+                format!(
+                    "perception depth {:.1} µm disagrees with its own tip and ILM ({:.1} µm) by {:.1} µm (tolerance {:.1} µm)",
+                    depth * 1e6,
+                    (tip_o.z - ilm_z) * 1e6,
+                    disagreement * 1e6,
+                    tolerance * 1e6
+                ),
+            )
+        } else {
+            Verdict::Nominal
+        }
+    }
+
     /// Returns the discrepancy (m; None when it cannot be evaluated) and the verdict.
     pub fn check(&self, oct_tip: &Vector3<f64>, acquired_at: f64, hand_eye: Option<&HandEye>, history: &KinematicHistory) -> (Option<f64>, Verdict) {
         let Some(hand_eye) = hand_eye else {
