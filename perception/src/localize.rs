@@ -28,6 +28,23 @@ use std::time::Instant;
 const AXIAL_PROBE: f64 = 40e-6;
 const MIN_AXIAL_RMS: f64 = 3e-6;
 
+/// How far along the axis (m) the tip may lie ahead of its first visible section, as
+/// `(least, most)`: the first B-scan in which the needle is found is the tip's own or up to two
+/// B-scans behind it (a thin needle's small sections at the tip end fall below the fit or off its
+/// cluster), each B-scan `s_y / |n_y|` along a needle crossing the B-scans with direction `n`,
+/// and the bevel's side of the tip is undecided (a tip diameter more). This is the range the
+/// tip-end fit searches and how far above the tip the visual tip may be.
+fn tip_lead(sy: f64, n: &Vector3<f64>, tip_diameter: f64) -> (f64, f64) {
+    let per_bscan = sy / n.y.abs().max(0.05);
+    (per_bscan + tip_diameter / 2.0, 2.0 * per_bscan + tip_diameter)
+}
+
+/// How far (m) the CAD tip may lie from the visual tip: a needle diameter plus two B-scan
+/// spacings `sy`; a pose whose tip is farther is inconsistent with the visible needle.
+fn visual_tip_reach(model: &NeedleModel, sy: f64) -> f64 {
+    model.tip_diameter() + 2.0 * sy
+}
+
 /// Options of [`localize`]. Lengths in metres.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LocalizeOptions {
@@ -230,8 +247,14 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         let sy = volume.voxel_size[1];
         // The tip lies at most about two B-scans ahead of its first visible section; the tip's
         // side of the bevel is undecided, hence a diameter more either way.
-        let per_bscan = sy / line.direction.y.abs().max(0.05);
-        let range = (per_bscan + model.tip_diameter() / 2.0, 2.0 * per_bscan + model.tip_diameter());
+        // … but no farther ahead than the check on the visual tip below accepts
+        // (`visual_tip_reach`). Beyond it lies, for a thin steep needle, the roll-flipped twin of
+        // the tip: with the bevel toward the microscope and the tip 2r·|n_z/n_y| farther ahead
+        // (≈ 310 µm for the 41G at 62°) the sections have the same lateral extents, so the
+        // silhouette cannot tell them apart, and the fit found the twin and the check rejected
+        // every volume of the 41G's stand-off on some seeds.
+        let lead = tip_lead(sy, &line.direction, model.tip_diameter());
+        let range = (lead.0, lead.1.min(visual_tip_reach(model, sy)));
         let min_width = 3.5 * volume.voxel_size[0];
         if let Some(fit) = fit_tip_end(&observations, &line, &visual_tip, model, p.pose.roll, range, min_width, half_width) {
             p.pose = fit.pose;
@@ -244,10 +267,15 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
 
     let margin = options.tissue_contact_margin;
     let pose_depth = pose.as_ref().and_then(|p| ilm.depth_of(&p.pose.tip, k));
-    // The visual tip (top surface of the needle's first B-scan) lies well within half a tip
-    // diameter of the true tip when that B-scan is the tip's own (above the retina), so a pose in the tissue under a visual tip far above the ILM
-    // is a failed fit, not a needle in the tissue.
-    let visual_far_above = visual_depth.is_some_and(|d| d < -(0.5 * model.tip_diameter() + margin));
+    // The visual tip (top surface of the needle's first visible B-scan) lies at most the tip's
+    // possible lead over it (`tip_lead`, its z part along the fitted axis) plus a tip radius
+    // above the true tip, so a pose in the tissue under a visual tip farther above the ILM is a
+    // failed fit, not a needle in the tissue. (Half a tip diameter alone is too little for a thin
+    // steep needle near the ILM — the 41G at 62°, whose first visible section there is a B-scan
+    // behind the tip's, ≈ 90 µm higher; then the needle is at the ILM and the tip is declined as
+    // undetermined, for the encoder fusion.)
+    let lead_z = pose.as_ref().map_or(0.0, |p| tip_lead(volume.voxel_size[1], &p.pose.axis, model.tip_diameter()).1 * p.pose.axis.z.abs());
+    let visual_far_above = visual_depth.is_some_and(|d| d < -(lead_z + 0.5 * model.tip_diameter() + margin));
     let pose_in_tissue = pose_depth.is_some_and(|d| d > -margin);
     if pose_in_tissue && visual_far_above && !seg.merged_with_retina {
         timings.total_ms = ms(start);
@@ -262,8 +290,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     let mut from_calibration = false;
     let tip_and_axis: Result<(Vector3<f64>, Vector3<f64>, f64, f64), Rejection> = if !in_tissue {
         match &pose {
-            // The CAD tip must stay near the visual tip (within a needle diameter plus a B-scan).
-            Some(p) if (p.pose.tip - visual_tip).norm() > model.tip_diameter() + 2.0 * volume.voxel_size[1] => {
+            Some(p) if (p.pose.tip - visual_tip).norm() > visual_tip_reach(model, volume.voxel_size[1]) => {
                 Err(Rejection::Other("needle pose inconsistent with the visual tip".into()))
             }
             Some(p) => Ok((p.pose.tip, p.pose.axis, p.pose.roll, (-(p.rms / 8e-6).powi(2)).exp())),
