@@ -134,6 +134,7 @@ fn nominal_truth(eye: &devices::EyeModel, corruption: VolumeCorruption) -> Acqui
         tip_eye: tip,
         oct_in_eye: t_wo,
         predicted_tip_o: None,
+        encoder: None,
     }
 }
 

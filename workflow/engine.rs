@@ -8,7 +8,7 @@
 //! Nothing flows from the controller into the watchdog.
 
 use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
-use crate::estimator::{AcquisitionTruth, VolumeCorruption};
+use crate::estimator::{AcquisitionTruth, EncoderTrack, VolumeCorruption};
 use crate::faults::{ActiveFaults, FaultSchedule};
 use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionJob, PerceptionLink, RobotLink, SafetyLink, SimulatedClock, Timing};
 use crate::recording::events::{CycleRecord, FaultRecord, RecordEvent, TransitionRecord, TripRecord};
@@ -149,6 +149,10 @@ pub struct Engine<'s> {
     last_volume_request: f64,
     /// Request a volume this often (s) whenever none is outstanding; 0: only on request.
     pub stream_volumes_every: f64,
+    /// Set by the phases while the needle moves only along its own axis (the RCM phase's
+    /// closing in on the stand-off, the insertion and its hold): the acquisitions then carry an
+    /// [`EncoderTrack`] for the image estimator's averaging and fusion (SPEC §5.6).
+    pub axial_track: bool,
     /// Injected calibration outliers still to place: (offset m, count).
     pub calibration_outliers_left: Option<(f64, usize)>,
     /// How the calibration phase ran (method, trajectory, volumes, times).
@@ -283,6 +287,7 @@ impl<'s> Engine<'s> {
             stall_until: f64::NEG_INFINITY,
             last_volume_request: f64::NEG_INFINITY,
             stream_volumes_every: 0.0,
+            axial_track: false,
             calibration_outliers_left: None,
             calibration_report: None,
             calibration_record: None,
@@ -411,6 +416,24 @@ impl<'s> Engine<'s> {
             tip_eye,
             oct_in_eye: self.eye_motion.inverse() * self.t_wo,
             predicted_tip_o: self.predicted_tip_o(),
+            encoder: self.encoder_track(),
+        }
+    }
+
+    /// Where the controller has the tip along its axis, and that axis in O, while the needle
+    /// moves only along its axis (`axial_track`).
+    fn encoder_track(&self) -> Option<EncoderTrack> {
+        let pose = self.reference_pose();
+        self.axial_track.then(|| EncoderTrack { along: pose.tip.dot(&pose.axis), axis_o: self.believed_axis_o() })
+    }
+
+    /// The needle axis the controller believes (its reference pose in R), in O through the
+    /// hand-eye `T_RO` once it is calibrated, else through the nominal mount and `T_WO`.
+    fn believed_axis_o(&self) -> Vector3<f64> {
+        let axis_r = self.reference_pose().axis;
+        match self.context.hand_eye.as_ref() {
+            Some(hand_eye) => hand_eye.t_ro.inverse_transform_vector(&axis_r),
+            None => self.t_wo.inverse_transform_vector(&self.nominal_mount.transform_vector(&axis_r)),
         }
     }
 
@@ -421,12 +444,7 @@ impl<'s> Engine<'s> {
     fn predicted_tip_o(&self) -> Option<Vector3<f64>> {
         let tip = self.last_estimate.as_ref()?.tip?;
         let advance = self.commanded_slider() - self.slider_at_last_estimate;
-        let axis_r = self.reference_pose().axis;
-        let axis_o = match self.context.hand_eye.as_ref() {
-            Some(hand_eye) => hand_eye.t_ro.inverse_transform_vector(&axis_r),
-            None => self.t_wo.inverse_transform_vector(&self.nominal_mount.transform_vector(&axis_r)),
-        };
-        Some(tip + axis_o * advance)
+        Some(tip + self.believed_axis_o() * advance)
     }
 
     /// The true needle tip and axis in the room frame (W at the start of the run).

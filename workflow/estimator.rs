@@ -38,6 +38,22 @@ pub struct AcquisitionTruth {
     /// the slider advance since then along the needle axis of the controller's kinematics
     /// (SPEC §5.6: the encoder prediction fused with the image). `None` before any estimate.
     pub predicted_tip_o: Option<Vector3<f64>>,
+    /// Where the controller has the tip along the needle axis at the acquisition, while the
+    /// needle moves only along that axis (the RCM phase's closing in on the stand-off, the
+    /// insertion and its hold: `None` in every other phase, where the tip also pivots). The image
+    /// estimator averages its tips over the volumes of one such track and fuses only within one
+    /// (SPEC §5.6).
+    pub encoder: Option<EncoderTrack>,
+}
+
+/// One point of an axial track (SPEC §5.6): the controller's tip position along its axis (m,
+/// from its reference kinematics, so the slider or an RCM advance along the needle) and that axis
+/// (unit, base → tip) in frame O, mapped as `predicted_tip_o` is. A tip seen at `along_i` lies at
+/// `tip_i + axis_o · (along − along_i)` at `along`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EncoderTrack {
+    pub along: f64,
+    pub axis_o: Vector3<f64>,
 }
 
 /// OCT-level faults that spoil a volume.

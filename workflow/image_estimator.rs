@@ -9,7 +9,15 @@
 //! computed by the engine from the controller's kinematics) is cross-checked against the
 //! needle axis the volume does show, and its depth is measured in the volume: the ILM z under the
 //! predicted tip from the reconstructed retinal surface (§5.4.3, Eq. 5.8, 5.9). Such results carry
-//! a lower confidence. A microcannula in the tissue uses Eq. 5.7 with a needle calibration the
+//! a lower confidence; they are made only along an axial track (`AcquisitionTruth::encoder`: the
+//! needle moving along its own axis only, in the RCM phase's closing in on the stand-off and in
+//! the insertion), never where the tip also pivots. Along such a track the confident tips above
+//! the retina are also averaged ([`TipTrack`]): one half-resolution volume places a steep
+//! needle's tip along its axis only to a lateral column's worth of its tip-end sections, and the
+//! encoder prediction carries the error of the tip it starts from to the end of the insertion. A
+//! confident tip farther off the track than [`TRACK_GATE`] is rejected, or, at the ILM, where the
+//! dimpled retina merges with the tip, taken as undetermined and fused.
+//! A microcannula in the tissue uses Eq. 5.7 with a needle calibration the
 //! estimator makes itself from its first confident volumes above the retina (Ch. 5, averaged over
 //! 5 volumes). Whatever the pipeline cannot support is returned as its rejection — never a guess.
 //!
@@ -27,7 +35,7 @@
 //! offset since then as measured away from the tip and its shadow ([`retina_offset`]), so eye
 //! motion still shows in it (SR-CONSIST) while the dimple does not.
 
-use crate::estimator::{AcquisitionTruth, Estimator, VolumeCorruption};
+use crate::estimator::{AcquisitionTruth, EncoderTrack, Estimator, VolumeCorruption};
 use devices::oct::{needle_contact, render, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
 use devices::EyeModel;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -87,6 +95,56 @@ pub fn retina_offset(current: &SurfaceGrid, reference: &SurfaceGrid, tip: &Vecto
 /// Confidence factor of an encoder-predicted tip against an imaged one: the depth is measured,
 /// the tip position along the axis is not.
 const FUSED_CONFIDENCE: f64 = 0.5;
+
+/// Confident tips above the retina averaged along one axial track (the latest this many).
+/// Along the axis a single volume at half resolution places a steep needle's tip only to about a
+/// lateral column's worth of its tip-end sections (11.7 µm columns: errors up to ≈ 25 µm for the
+/// 41G, ≈ 10 µm for the 30G, depending on where the columns fall on the sections); the slider
+/// steps move the needle by 20 µm between volumes, so these errors differ from volume to volume
+/// and their mean is better than the last one alone — and the last one alone is what an encoder
+/// prediction would otherwise start from, for the whole depth under the ILM.
+const TRACK_VOLUMES: usize = 8;
+/// Largest distance (m) between a confident image tip and the track of the earlier volumes
+/// (twice the largest single-volume error above): farther, the image and the encoders disagree.
+pub const TRACK_GATE: f64 = 50e-6;
+
+/// The tips seen along one axial track, each with the track position it was seen at.
+#[derive(Debug, Clone, Default)]
+pub struct TipTrack {
+    seen: Vec<(Vector3<f64>, f64)>,
+}
+
+impl TipTrack {
+    pub fn len(&self) -> usize {
+        self.seen.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.seen.is_empty()
+    }
+
+    pub fn clear(&mut self) {
+        self.seen.clear();
+    }
+
+    /// Add a tip (frame O) seen at `along` on the track, keeping the latest `TRACK_VOLUMES`.
+    pub fn push(&mut self, tip: Vector3<f64>, along: f64) {
+        if self.seen.len() == TRACK_VOLUMES {
+            self.seen.remove(0);
+        }
+        self.seen.push((tip, along));
+    }
+
+    /// The tip at `encoder`: the mean of the seen tips, each moved along the axis by the travel
+    /// since it was seen (SPEC §5.6). `None` when empty.
+    pub fn predict(&self, encoder: &EncoderTrack) -> Option<Vector3<f64>> {
+        if self.seen.is_empty() {
+            return None;
+        }
+        let sum = self.seen.iter().fold(Vector3::zeros(), |acc, (tip, s)| acc + tip + encoder.axis_o * (encoder.along - s));
+        Some(sum / self.seen.len() as f64)
+    }
+}
 
 /// Why an image estimator could not be set up.
 #[derive(Debug, thiserror::Error)]
@@ -163,6 +221,8 @@ pub struct ImageEstimator {
     calibration: Option<NeedleCalibration>,
     /// The retinal surface of the anchor volume (above the retina, undeformed), frame S.
     reference_ilm: Option<SurfaceGrid>,
+    /// The confident tips above the retina of the current axial track (frame O).
+    track: TipTrack,
 }
 
 impl ImageEstimator {
@@ -189,6 +249,7 @@ impl ImageEstimator {
             calibration_volumes: Vec::new(),
             calibration: None,
             reference_ilm: None,
+            track: TipTrack::default(),
         })
     }
 
@@ -303,19 +364,70 @@ impl Estimator for ImageEstimator {
         let model = if truth.wrong_needle { self.wrong_needle.clone() } else { self.needle.clone() };
         let options = LocalizeOptions { volume_seq: truth.volume_seq, ..self.options.clone() };
         let localization = localize(&volume, &model, self.calibration.as_ref(), &options);
+        // A debugging aid: `SUBRETINAL_DUMP_VOLUMES=DIR` writes every rejected volume (frame S,
+        // with its ground truth) as DIR/volume_SEQ.nii for `perception_debug`.
+        if let (Some(_), Ok(dir)) = (&localization.result.rejected, std::env::var("SUBRETINAL_DUMP_VOLUMES")) {
+            let path = std::path::Path::new(&dir).join(format!("volume_{:04}.nii", truth.volume_seq));
+            if let Err(e) = perception::io::write_nifti(&path, &volume) {
+                tracing::warn!(path = %path.display(), "could not dump the volume: {e}");
+            }
+        }
         let mut result = localization.result.clone();
         result.acquired_at = truth.acquired_at;
         result.produced_at = produced_at;
         result.source = EstimatorKind::Image;
         let to_o = |p: &Vector3<f64>| pattern.transform_point(&Point3::from(*p)).coords;
 
+        // Only an axial track lets the encoders predict the tip: elsewhere
+        // the tip also pivots, and a tip the volume cannot determine stays rejected.
+        if truth.encoder.is_none() {
+            self.track.clear();
+        }
+        let mut innovation = None;
         match &result.rejected {
-            None => {
-                // A confident volume above the retina anchors later encoder predictions and, for
-                // a microcannula, feeds the Ch. 5 calibration.
-                if !localization.in_tissue {
+            None if !localization.in_tissue => {
+                let seen_o = result.tip.map(|t| to_o(&t));
+                let predicted = truth.encoder.and_then(|e| self.track.predict(&e));
+                innovation = seen_o.zip(predicted).map(|(seen, p)| (seen - p).norm());
+                let (ilm, _, _) = self.retina_surface(&volume, &model);
+                if innovation.is_some_and(|d| d > TRACK_GATE) {
+                    // The image and the encoders disagree. At the ILM that is the contact itself
+                    // (the tip's sections merge with the dimpled retina, so the image places the
+                    // tip wrongly): then the tip is undetermined in this volume and the track's
+                    // prediction is fused, as in the tissue. Above it nothing decides which is
+                    // right: rejected. Neither anchors anything.
+                    let predicted_s = predicted.map(|p| pattern.inverse_transform_point(&Point3::from(p)).coords);
+                    let line = localization.axis.as_ref().map(|a| &a.line);
+                    let fused = predicted_s.ok_or(Rejection::TipUndetermined).and_then(|p| self.fuse(&volume, &model, &p, line));
+                    let contact_zone = -(TRACK_GATE + self.options.tissue_contact_margin);
+                    result = match fused {
+                        Ok(f) if f.0.z - f.1 > contact_zone => self.fused_result(truth, produced_at, &localization, f),
+                        _ => reject(Rejection::Other(format!(
+                            "image tip {:.0} um from the encoder track of {} volumes (gate {:.0} um)",
+                            innovation.unwrap_or(f64::NAN) * 1e6,
+                            self.track.len(),
+                            TRACK_GATE * 1e6
+                        ))),
+                    };
+                } else {
+                    if let (Some(encoder), Some(seen)) = (truth.encoder, seen_o) {
+                        // Consistent: the result's tip is the track's mean (see `TRACK_VOLUMES`),
+                        // its depth measured in this volume under it (Eq. 5.8, 5.9).
+                        self.track.push(seen, encoder.along);
+                        if let (Some(mean_o), Some(tip_s)) = (self.track.predict(&encoder), result.tip) {
+                            let mean_s = pattern.inverse_transform_point(&Point3::from(mean_o)).coords;
+                            if let Some(ilm_z) = ilm.z_at(mean_s.x, mean_s.y, self.options.surface.tangent_k) {
+                                result.rpe_margin = result.rpe_margin.map(|m| m - (mean_s.z - tip_s.z));
+                                result.tip = Some(mean_s);
+                                result.depth = Some(mean_s.z - ilm_z);
+                                result.ilm_z_at_tip = Some(ilm_z);
+                            }
+                        }
+                    }
+                    // A confident volume above the retina anchors later encoder predictions and,
+                    // for a microcannula, feeds the Ch. 5 calibration.
                     self.anchor = result.tip.map(|t| to_o(&t));
-                    self.reference_ilm = Some(self.retina_surface(&volume, &model).0);
+                    self.reference_ilm = Some(ilm);
                     if model.kind == NeedleKind::Microcannula && self.calibration.is_none() && !truth.wrong_needle {
                         self.calibration_volumes.push(volume);
                         if self.calibration_volumes.len() >= CALIBRATION_VOLUMES {
@@ -326,33 +438,74 @@ impl Estimator for ImageEstimator {
                 }
             }
             Some(Rejection::TipUndetermined) => {
-                if let (Some(predicted_o), Some(_)) = (truth.predicted_tip_o, self.anchor) {
+                let predicted_o = truth
+                    .encoder
+                    .and_then(|e| self.track.predict(&e).or(truth.predicted_tip_o.filter(|_| self.anchor.is_some())));
+                if let Some(predicted_o) = predicted_o {
                     let predicted_s = pattern.inverse_transform_point(&Point3::from(predicted_o)).coords;
                     let line = localization.axis.as_ref().map(|a| &a.line);
                     result = match self.fuse(&volume, &model, &predicted_s, line) {
-                        Ok((tip_s, ilm_z, rpe_margin, confidence)) => PerceptionResult {
-                            volume_seq: truth.volume_seq,
-                            acquired_at: truth.acquired_at,
-                            produced_at,
-                            tip: Some(tip_s),
-                            axis: localization.axis.as_ref().map(|a| a.line.direction),
-                            roll: None,
-                            depth: Some(tip_s.z - ilm_z),
-                            rpe_margin,
-                            ilm_z_at_tip: Some(ilm_z),
-                            confidence,
-                            rejected: None,
-                            source: EstimatorKind::Image,
-                        },
+                        Ok(f) => self.fused_result(truth, produced_at, &localization, f),
                         Err(reason) => reject(reason),
                     };
                 }
             }
-            Some(_) => {}
+            _ => {}
         }
+        self.finish(result, truth, &pattern, &localization, innovation)
+    }
+}
+
+impl ImageEstimator {
+    /// A fused result (frame S) from `fuse`'s tip, ILM z, RPE margin and confidence.
+    fn fused_result(
+        &self,
+        truth: &AcquisitionTruth,
+        produced_at: f64,
+        localization: &perception::Localization,
+        (tip_s, ilm_z, rpe_margin, confidence): (Vector3<f64>, f64, Option<f64>, f64),
+    ) -> PerceptionResult {
+        PerceptionResult {
+            volume_seq: truth.volume_seq,
+            acquired_at: truth.acquired_at,
+            produced_at,
+            tip: Some(tip_s),
+            axis: localization.axis.as_ref().map(|a| a.line.direction),
+            roll: None,
+            depth: Some(tip_s.z - ilm_z),
+            rpe_margin,
+            ilm_z_at_tip: Some(ilm_z),
+            confidence,
+            rejected: None,
+            source: EstimatorKind::Image,
+        }
+    }
+
+    /// Frame S → O, the depth-bias fault, the debug trace.
+    fn finish(
+        &self,
+        mut result: PerceptionResult,
+        truth: &AcquisitionTruth,
+        pattern: &Isometry3<f64>,
+        localization: &perception::Localization,
+        innovation: Option<f64>,
+    ) -> PerceptionResult {
+        let to_o = |p: &Vector3<f64>| pattern.transform_point(&Point3::from(*p)).coords;
         // Frame S → frame O (z, and so depth and the ILM height, are shared).
         result.tip = result.tip.map(|t| to_o(&t));
         result.axis = result.axis.map(|a| pattern.rotation * a);
+        // Each volume against the simulator's truth, for diagnosing runs (`--log-level debug`).
+        tracing::debug!(
+            volume_seq = truth.volume_seq,
+            true_depth_um = truth.depth * 1e6,
+            depth_um = ?result.depth.map(|d| d * 1e6),
+            in_tissue = localization.in_tissue,
+            confidence = result.confidence,
+            track = self.track.len(),
+            innovation_um = ?innovation.map(|d| d * 1e6),
+            rejected = ?result.rejected,
+            "image estimate"
+        );
         if result.rejected.is_none() {
             if let Some(depth) = result.depth.as_mut() {
                 // The `perception.depth_bias` fault: the depth reported too shallow.

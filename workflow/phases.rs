@@ -284,6 +284,8 @@ pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> Pha
     engine.context.perception_required = true;
     // Close in on the stand-off with estimates: never closer than the stand-off by the estimate.
     let mut height = f64::NAN;
+    // Moving along the needle only: the estimates average along the track (SPEC §5.6).
+    engine.axial_track = true;
     for _ in 0..6 {
         engine.settle(state, 0.05)?;
         engine.request_volume();
@@ -297,6 +299,7 @@ pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> Pha
         let along = (error / engine.cos_incidence()).clamp(-200e-6, 200e-6);
         engine.advance_along_needle(state, start, timeout, along, limits)?;
     }
+    engine.axial_track = false;
     if !(height >= standoff - 10e-6) {
         engine.dispatch(Event::AbortRequested, "no confirmed stand-off above the ILM");
         return Err(interrupted(engine, "no confirmed stand-off above the ILM"));
@@ -498,6 +501,8 @@ pub fn insert(
     let step_max = engine.scenario.insertion.step_um * 1e-6;
     engine.context.target_depth = Some(target);
     engine.context.insertion_armed = true;
+    // Slider-only from here to the retraction: the estimates average and fuse along the track.
+    engine.axial_track = true;
     engine.stream_volumes_every = 0.0;
     engine.set_mode(MotionMode::Insertion);
     let slider_at_entry = engine.controller.reference()[SLIDER];
@@ -558,6 +563,7 @@ pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: In
     let state = State::Retract {};
     engine.set_mode(MotionMode::Retract);
     engine.context.insertion_armed = false;
+    engine.axial_track = false;
     engine.context.target_depth = None;
     let speed = engine.limits.speed.retract;
     let accel = engine.limits.accel.translation;
