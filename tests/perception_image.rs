@@ -9,7 +9,7 @@ use nalgebra::Vector3;
 use perception::{EstimatorKind, Rejection};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use subretinal::estimator::{AcquisitionTruth, Estimator, VolumeCorruption};
+use subretinal::estimator::{AcquisitionTruth, EncoderTrack, Estimator, VolumeCorruption};
 use subretinal::image_estimator::{nominal_approach, ImageEstimator};
 use subretinal::perception_cli::PerceiveReport;
 
@@ -171,6 +171,69 @@ fn nominal_image_run_reaches_target() {
     let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
     assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
     assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
+}
+
+/// The 41G on the image pipeline (`needle_41g_image`) ends `done` with |true final depth −
+/// target| ≤ 10 µm. Before the fixes in `localize` and the image estimator's axial track it
+/// tripped SR-TIMING at the ILM (every volume there rejected as "needle pose inconsistent with
+/// the visible needle") or aborted at the stand-off; measured on the flex branch: seeds 1–5 done,
+/// 194.3–198.2 µm.
+#[test]
+fn needle_41g_image_run_reaches_target() {
+    let config = common::builtin_config("needle_41g_image", 1, &[]);
+    let summary = subretinal::procedure::run_quiet(&config).expect("run");
+    println!(
+        "needle_41g_image: {} ({}), true final depth {:?} um (estimate {:?}), {:.2} s wall",
+        summary.outcome, summary.final_state, summary.true_final_depth_um, summary.final_depth_um, summary.wall_s
+    );
+    assert_eq!(summary.perception, "image");
+    assert!(summary.safe_state_reached, "{summary:?}");
+    assert_eq!(summary.outcome, "done", "{:?}", summary.abort_reason);
+    assert!(summary.trips.is_empty(), "{:?}", summary.trips);
+    let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
+    assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
+    assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
+}
+
+/// The truth of an acquisition with the 30G `along` (m) down the nominal approach from 200 µm
+/// behind the target on the ILM, on an axial track whose encoders say `encoder_along`.
+fn track_truth(eye: &devices::EyeModel, seq: u64, along: f64, encoder_along: f64) -> AcquisitionTruth {
+    let mut truth = nominal_truth(eye, VolumeCorruption::None);
+    let tip = truth.tip_w + truth.axis_w * along;
+    truth.volume_seq = seq;
+    truth.tip_w = tip;
+    truth.tip_eye = tip;
+    truth.depth = eye.depth_below_ilm(&tip);
+    truth.rpe_margin = eye.margin_to_rpe(&tip);
+    truth.encoder = Some(EncoderTrack { along: encoder_along, axis_o: truth.t_wo.inverse_transform_vector(&truth.axis_w) });
+    truth
+}
+
+/// Goal 3 of the flex issue (a confident wrong depth that nothing caught): along an axial track
+/// the image estimator reports the track's mean tip, and a volume whose confident tip disagrees
+/// with the encoders by more than the gate is rejected with the reason, not reported. Here the
+/// encoders claim 120 µm more advance than the needle made (as a slipping slider would): the
+/// volume is declined. The consistent volumes' depths stay within 12 µm of the truth.
+#[test]
+fn image_estimator_rejects_a_tip_off_the_encoder_track() {
+    let eye = devices::EyeModel::new(devices::EyeParams::builtin(), 3);
+    let mut estimator = ImageEstimator::new(eye.clone(), "30g", [256, 64, 512], 3).expect("estimator");
+    for (i, along) in [-100e-6, -80e-6, -60e-6, -40e-6].into_iter().enumerate() {
+        let truth = track_truth(&eye, i as u64 + 1, along, along);
+        let r = estimator.estimate(&truth, 1.0);
+        assert_eq!(r.rejected, None, "volume {i}");
+        let error = (r.depth.expect("depth") - truth.depth).abs();
+        println!("track volume {i}: true depth {:.1} um, estimate {:.1} um", truth.depth * 1e6, r.depth.unwrap_or(f64::NAN) * 1e6);
+        assert!(error < 12e-6, "volume {i}: depth error {:.1} um", error * 1e6);
+    }
+    let truth = track_truth(&eye, 5, -20e-6, 100e-6);
+    let r = estimator.estimate(&truth, 1.0);
+    println!("off the track: {:?}", r.rejected);
+    assert!(r.depth.is_none() && r.confidence == 0.0, "{r:?}");
+    assert!(matches!(&r.rejected, Some(Rejection::Other(m)) if m.contains("encoder track")), "{:?}", r.rejected);
+    // Back on the track (the encoders agree again), the volume is accepted.
+    let truth = track_truth(&eye, 6, -20e-6, -20e-6);
+    assert_eq!(estimator.estimate(&truth, 1.0).rejected, None);
 }
 
 /// `perceive --deformed` on a simulated 41G volume with the needle above the retina: the curve
