@@ -177,7 +177,7 @@ fn nominal_image_run_reaches_target() {
 /// target| ≤ 10 µm. Before the fixes in `localize` and the image estimator's axial track it
 /// tripped SR-TIMING at the ILM (every volume there rejected as "needle pose inconsistent with
 /// the visible needle") or aborted at the stand-off; measured on the flex branch: seeds 1–5 done,
-/// 194.3–198.2 µm.
+/// 195.8–198.8 µm.
 #[test]
 fn needle_41g_image_run_reaches_target() {
     let config = common::builtin_config("needle_41g_image", 1, &[]);

@@ -325,11 +325,7 @@ impl ImageEstimator {
         // The undeformed ILM under the predicted tip: the anchor volume's surface there, moved by
         // the retina's offset since (measured away from the tip, see `retina_offset`); the
         // current surface itself when there is no anchor surface or too little to compare.
-        let anchored = self.reference_ilm.as_ref().and_then(|reference| {
-            let offset = retina_offset(&ilm, reference, predicted_s, line)?;
-            Some(reference.z_at(predicted_s.x, predicted_s.y, k)? + offset)
-        });
-        let Some(ilm_z) = anchored.or_else(|| ilm.z_at(predicted_s.x, predicted_s.y, k)) else {
+        let Some(ilm_z) = self.undeformed_ilm_z(&ilm, predicted_s, line) else {
             return Err(Rejection::Other("no retinal surface under the predicted tip".into()));
         };
         let rpe_margin = if self.options.rpe {
@@ -410,13 +406,22 @@ impl Estimator for ImageEstimator {
                         ))),
                     };
                 } else {
+                    let track_start = self.track.is_empty();
                     if let (Some(encoder), Some(seen)) = (truth.encoder, seen_o) {
                         // Consistent: the result's tip is the track's mean (see `TRACK_VOLUMES`),
-                        // its depth measured in this volume under it (Eq. 5.8, 5.9).
+                        // its depth under the undeformed ILM as a fused one's (Eq. 5.8, 5.9): a
+                        // needle tens of µm above the ILM already disturbs this volume's surface
+                        // under its tip (measured: 8 µm on the 30G 31 µm above it), which then
+                        // also stayed in every fused depth to the end.
                         self.track.push(seen, encoder.along);
+                        let line = localization.axis.as_ref().map(|a| a.line.clone());
                         if let (Some(mean_o), Some(tip_s)) = (self.track.predict(&encoder), result.tip) {
                             let mean_s = pattern.inverse_transform_point(&Point3::from(mean_o)).coords;
-                            if let Some(ilm_z) = ilm.z_at(mean_s.x, mean_s.y, self.options.surface.tangent_k) {
+                            let ilm_z = match (&line, track_start) {
+                                (Some(line), false) => self.undeformed_ilm_z(&ilm, &mean_s, line),
+                                _ => ilm.z_at(mean_s.x, mean_s.y, self.options.surface.tangent_k),
+                            };
+                            if let Some(ilm_z) = ilm_z {
                                 result.rpe_margin = result.rpe_margin.map(|m| m - (mean_s.z - tip_s.z));
                                 result.tip = Some(mean_s);
                                 result.depth = Some(mean_s.z - ilm_z);
@@ -425,9 +430,13 @@ impl Estimator for ImageEstimator {
                         }
                     }
                     // A confident volume above the retina anchors later encoder predictions and,
-                    // for a microcannula, feeds the Ch. 5 calibration.
+                    // for a microcannula, feeds the Ch. 5 calibration. Along a track the ILM of
+                    // its first volume (at the stand-off, farthest from the retina) stays the
+                    // reference of the undeformed ILM.
                     self.anchor = result.tip.map(|t| to_o(&t));
-                    self.reference_ilm = Some(ilm);
+                    if truth.encoder.is_none() || track_start {
+                        self.reference_ilm = Some(ilm);
+                    }
                     if model.kind == NeedleKind::Microcannula && self.calibration.is_none() && !truth.wrong_needle {
                         self.calibration_volumes.push(volume);
                         if self.calibration_volumes.len() >= CALIBRATION_VOLUMES {
@@ -457,6 +466,18 @@ impl Estimator for ImageEstimator {
 }
 
 impl ImageEstimator {
+    /// The undeformed ILM's z under `tip` (frame S): the reference volume's surface there,
+    /// moved by the retina's offset since (measured away from the tip, see `retina_offset`); the
+    /// current surface `ilm` itself when there is no reference or too little to compare.
+    fn undeformed_ilm_z(&self, ilm: &SurfaceGrid, tip: &Vector3<f64>, line: &perception::geometry::Line3) -> Option<f64> {
+        let k = self.options.surface.tangent_k;
+        let anchored = self.reference_ilm.as_ref().and_then(|reference| {
+            let offset = retina_offset(ilm, reference, tip, line)?;
+            Some(reference.z_at(tip.x, tip.y, k)? + offset)
+        });
+        anchored.or_else(|| ilm.z_at(tip.x, tip.y, k))
+    }
+
     /// A fused result (frame S) from `fuse`'s tip, ILM z, RPE margin and confidence.
     fn fused_result(
         &self,
