@@ -177,10 +177,11 @@ fn nominal_image_run_reaches_target() {
 /// target| ≤ 10 µm. Before the fixes in `localize` and the image estimator's axial track it
 /// tripped SR-TIMING at the ILM (every volume there rejected as "needle pose inconsistent with
 /// the visible needle") or aborted at the stand-off; measured on the flex branch: seeds 1–5 done,
-/// 195.8–198.8 µm.
+/// 195.8–198.8 µm. Seed 2 is the one run here: without the tip-end fit's cap it could not
+/// confirm the stand-off (the fit found the roll-flipped twin of the tip, ≈ 310 µm ahead).
 #[test]
 fn needle_41g_image_run_reaches_target() {
-    let config = common::builtin_config("needle_41g_image", 1, &[]);
+    let config = common::builtin_config("needle_41g_image", 2, &[]);
     let summary = subretinal::procedure::run_quiet(&config).expect("run");
     println!(
         "needle_41g_image: {} ({}), true final depth {:?} um (estimate {:?}), {:.2} s wall",
