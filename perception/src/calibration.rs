@@ -273,6 +273,38 @@ pub fn body_features(seg: &Segmentation, model: &NeedleModel, distortion: Option
     Some(BodyFeatures { profile, body_axis, body_start, body_diameter, thin_axis, thin_diameter: diameter(&thin) })
 }
 
+/// Length from the tip end (along the needle) whose median box width is taken as the thin
+/// part's width by [`thin_part_axis`]: shorter than any thin part (1.5–3 mm).
+const THIN_REFERENCE_LENGTH: f64 = 0.8e-3;
+
+/// The thin part's axis n1 of a microcannula above the retina, without the main body: the boxes
+/// from the tip end up to where the joint starts (two successive boxes wider than the thin
+/// part's width by 8 % + 8 µm, the width taken as the median over the first 0.8 mm), fitted as a
+/// straight needle of diameter d1 (Eq. 3.2, RANSAC 0.05 mm). The piecewise fit of Eq. 5.2/5.3
+/// needs all four segments; above the retina the tip is visible and the thin part is a straight
+/// 32G needle, so its axis (and SR-ICP on it) does not depend on the main body being in the
+/// field — which it is not when a 3 mm thin part crosses a 4 mm field, or the body rises out of
+/// the imaging range at a steep tilt.
+pub fn thin_part_axis(seg: &Segmentation, model: &NeedleModel, distortion: Option<&Distortion>, seed: u64) -> Option<Line3> {
+    let mut per_scan: Vec<&BoundingBox> = Vec::new();
+    for b in &seg.boxes {
+        match per_scan.iter_mut().find(|x| x.bscan == b.bscan) {
+            Some(slot) if slot.width() < b.width() => *slot = b,
+            Some(_) => {}
+            None => per_scan.push(b),
+        }
+    }
+    per_scan.sort_by(|a, b| along(a, seg.tip_at_low_y).total_cmp(&along(b, seg.tip_at_low_y)));
+    let t0 = along(per_scan.first()?, seg.tip_at_low_y);
+    let mut reference: Vec<f64> = per_scan.iter().filter(|b| along(b, seg.tip_at_low_y) - t0 < THIN_REFERENCE_LENGTH).map(|b| b.width()).collect();
+    reference.sort_by(f64::total_cmp);
+    let w_ref = *reference.get(reference.len() / 2)?;
+    let limit = 1.08 * w_ref + 8e-6;
+    let joint = per_scan.windows(2).position(|w| w[0].width() > limit && w[1].width() > limit).unwrap_or(per_scan.len());
+    let thin: Vec<BoundingBox> = per_scan[..joint].iter().filter(|b| b.width() <= limit).map(|b| (*b).clone()).collect();
+    needle_axis(&thin, model.tip_diameter(), distortion, seg.tip_at_low_y, 0.05e-3, seed).map(|a| a.line)
+}
+
 /// Least-squares cylinder axis of known `radius` through surface points (LM on two direction
 /// angles and two lateral offsets, residual = distance to the axis − radius, clamped at 30 µm).
 pub fn fit_cylinder_axis(points: &[Vector3<f64>], initial: &Line3, radius: f64) -> Option<Line3> {

@@ -8,7 +8,7 @@
 //! `TipUndetermined`; a microcannula needs a calibration made above the retina (Eq. 5.7).
 
 use crate::axis::{needle_axis, AxisEstimate};
-use crate::calibration::{average, bevel_from_points, body_features, NeedleCalibration};
+use crate::calibration::{average, bevel_from_points, body_features, thin_part_axis, NeedleCalibration};
 use crate::estimate::{EstimatorKind, PerceptionResult, Rejection};
 use crate::geometry::rotation_between;
 use crate::geometry::Line3;
@@ -206,7 +206,9 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         None
     };
     let axis = if is_cannula {
-        features.as_ref().and_then(|f| f.thin_axis).map(|line| AxisEstimate { line, centres: Vec::new(), inliers: Vec::new(), rms: 0.0 })
+        thin_part_axis(&seg, model, distortion, options.seed)
+            .or_else(|| features.as_ref().and_then(|f| f.thin_axis))
+            .map(|line| AxisEstimate { line, centres: Vec::new(), inliers: Vec::new(), rms: 0.0 })
     } else {
         needle_axis(&seg.boxes, model.diameter, distortion, seg.tip_at_low_y, options.axis_threshold, options.seed)
     };

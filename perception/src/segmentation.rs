@@ -520,12 +520,21 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
     let needle_id = needle_id as u32;
     // A needle touching the retina (in contact or in the tissue) joins the retina's cluster; then
     // keep only the voted voxels of that cluster as the needle. The retina spans the field while
-    // the needle (inserted along the B-scans) is narrow in x — its unvoted bevel slices and the
-    // mirror ghost where it leaves the range (Eq. 3.1) stay within its own width.
+    // the needle is narrow in x about its own voted boxes — its unvoted bevel slices and the
+    // mirror ghost where it leaves the range (Eq. 3.1) stay near them. The test is against the
+    // voted boxes' own x-span, not the field alone: a microcannula crossing the B-scans at a yaw
+    // of 30° spans half a 4 mm field with its 3 mm thin part and 0.9 mm body while well above the
+    // retina, and its bevel (d1 / tan β ≈ 0.9 mm long, flat in every B-scan it cuts, so never
+    // voted) must stay in its cluster for the visual tip to be at the tip.
     let (xmin, xmax) =
         voxels.iter().zip(&label).filter(|(_, l)| **l == needle_id).fold((f64::MAX, f64::MIN), |a, (p, _)| (a.0.min(p.position.x), a.1.max(p.position.x)));
+    let (bxmin, bxmax) = boxes
+        .iter()
+        .filter(|b| label[voxel_of[b.first_point] as usize] == needle_id)
+        .fold((f64::MAX, f64::MIN), |a, b| (a.0.min(b.x_min), a.1.max(b.x_max)));
     let field_x = volume.dims[0] as f64 * volume.voxel_size[0];
-    seg.merged_with_retina = xmax - xmin > 0.5 * field_x;
+    let box_span = (bxmax - bxmin).max(0.0);
+    seg.merged_with_retina = xmax - xmin > (0.5 * field_x).max((box_span + 0.25 * field_x).min(0.9 * field_x));
     for (p, l) in voxels.iter().zip(&label) {
         if *l == needle_id && (!seg.merged_with_retina || p.vote) {
             seg.needle.push(*p);
