@@ -245,11 +245,15 @@ pub fn body_features(seg: &Segmentation, model: &NeedleModel, distortion: Option
     // Refine n2 on the body's surface points (thousands, against a few dozen box centres): the
     // tip is 2–3 mm from C2, so every 0.1° of n2 is 4–5 µm at the tip under Eq. 5.7. Above and
     // under the retina the same length of body next to C2 is used, so that the fit's bias from
-    // seeing only the top of a short stretch of cylinder is the same in both and cancels.
+    // seeing only the top of a short stretch of cylinder is the same in both and cancels. Only
+    // voted points (those of accepted needle arcs): in the tissue the needle shares the retina's
+    // cluster and keeps only those, above the retina its cluster also holds unvoted contour
+    // points (the body's steep flanks), and fitting different point sets above and under the
+    // retina left n2 0.1° off between them — 5 µm at the tip by Eq. 5.7's 1.9 mm lever arm.
     let body_points: Vec<Vector3<f64>> = seg
         .needle
         .iter()
-        .filter(|p| {
+        .filter(|p| p.vote && {
             let t = if seg.tip_at_low_y { p.position.y } else { -p.position.y };
             (0.0..BODY_FIT_LENGTH).contains(&(t - profile.body_start - margin))
         })
@@ -280,7 +284,9 @@ const THIN_REFERENCE_LENGTH: f64 = 0.8e-3;
 /// The thin part's axis n1 of a microcannula above the retina, without the main body: the boxes
 /// from the tip end up to where the joint starts (two successive boxes wider than the thin
 /// part's width by 8 % + 8 µm, the width taken as the median over the first 0.8 mm), fitted as a
-/// straight needle of diameter d1 (Eq. 3.2, RANSAC 0.05 mm). The piecewise fit of Eq. 5.2/5.3
+/// straight needle of diameter d1 (Eq. 3.2, RANSAC 0.05 mm). The boxes within one bevel length
+/// (d1 / tan β) of the first are left out when six or more remain: the bevel cuts the top arc,
+/// so their top middles are not above the axis. The piecewise fit of Eq. 5.2/5.3
 /// needs all four segments; above the retina the tip is visible and the thin part is a straight
 /// 32G needle, so its axis (and SR-ICP on it) does not depend on the main body being in the
 /// field — which it is not when a 3 mm thin part crosses a 4 mm field, or the body rises out of
@@ -301,8 +307,11 @@ pub fn thin_part_axis(seg: &Segmentation, model: &NeedleModel, distortion: Optio
     let w_ref = *reference.get(reference.len() / 2)?;
     let limit = 1.08 * w_ref + 8e-6;
     let joint = per_scan.windows(2).position(|w| w[0].width() > limit && w[1].width() > limit).unwrap_or(per_scan.len());
+    let bevel = model.tip_diameter() / model.bevel_deg.to_radians().tan().max(0.05);
     let thin: Vec<BoundingBox> = per_scan[..joint].iter().filter(|b| b.width() <= limit).map(|b| (*b).clone()).collect();
-    needle_axis(&thin, model.tip_diameter(), distortion, seg.tip_at_low_y, 0.05e-3, seed).map(|a| a.line)
+    let clean: Vec<BoundingBox> = thin.iter().filter(|b| along(b, seg.tip_at_low_y) - t0 >= bevel).cloned().collect();
+    let use_boxes = if clean.len() >= 6 { &clean } else { &thin };
+    needle_axis(use_boxes, model.tip_diameter(), distortion, seg.tip_at_low_y, 0.05e-3, seed).map(|a| a.line)
 }
 
 /// Least-squares cylinder axis of known `radius` through surface points (LM on two direction

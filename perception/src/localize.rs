@@ -224,7 +224,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         (Some(p), Some(a)) => axial_constraint(&needle_pts, &a.line, &visual_tip, &p.pose, model, options.pose.max_residual, AXIAL_PROBE).sqrt(),
         _ => f64::INFINITY,
     };
-    if let (Some(p), false) = (pose.as_mut(), seg.merged_with_retina || is_cannula || axial_rms >= MIN_AXIAL_RMS) {
+    if let (Some(p), false) = (pose.as_mut(), seg.merged_with_retina || axial_rms >= MIN_AXIAL_RMS) {
         // The refined axis (SR-ICP's 6-DOF polish); its point: the axis point behind the tip.
         let r_tip = model.tip_diameter() / 2.0;
         let line = Line3 { point: p.pose.tip - crate::shape::tip_direction(&p.pose.axis, p.pose.roll) * r_tip, direction: p.pose.axis };
@@ -249,7 +249,15 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     // The visual tip (top surface of the needle's first B-scan) lies well within half a tip
     // diameter of the true tip when that B-scan is the tip's own (above the retina), so a pose in the tissue under a visual tip far above the ILM
     // is a failed fit, not a needle in the tissue.
-    let visual_far_above = visual_depth.is_some_and(|d| d < -(0.5 * model.tip_diameter() + margin));
+    // A steep needle is the exception: its first B-scan cuts a cross-section up to
+    // 2r·√(1 − n_x²)/|n_y| tall (Eq. 3.2's half-height, twice), whose top can be that much above
+    // a tip on the underside (bevel away from the microscope), plus the rise over the B-scan
+    // spacing — a 32G thin part at 62° has its visual tip ≈ 140 µm above a tip just in the tissue.
+    let steep_rise = axis.as_ref().map_or(0.0, |a| {
+        let n = a.line.direction;
+        2.0 * crate::axis::cross_section_half_height(0.5 * model.tip_diameter(), &n) + volume.voxel_size[1] * (n.z / n.y.abs().max(0.05)).abs()
+    });
+    let visual_far_above = visual_depth.is_some_and(|d| d < -((0.5 * model.tip_diameter()).max(steep_rise) + margin));
     let pose_in_tissue = pose_depth.is_some_and(|d| d > -margin);
     if pose_in_tissue && visual_far_above && !seg.merged_with_retina {
         timings.total_ms = ms(start);
@@ -274,10 +282,20 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     } else {
         match (model.kind, calibration, body_features(&seg, model, distortion, false, options.seed)) {
             (NeedleKind::Microcannula, Some(cal), Some(f)) => {
-                from_calibration = true;
                 let tip = cal.tip_from_body(&f.body_axis.direction, &f.body_start);
-                let fit = (-(f.profile.mse.sqrt() / 20e-6).powi(2)).exp();
-                Ok((tip, rotation_between(&cal.body_axis, &f.body_axis.direction) * cal.thin_axis, cal.roll, 0.8 * fit))
+                // Eq. 5.7 only from the calibrated body: the body seen now must have the
+                // calibrated diameter, and the tip it predicts must lie on the thin part's
+                // visible axis (its radius plus the RANSAC threshold off it at most) — else the
+                // "body" is something else (e.g. out of the field) and the tip is declined.
+                let same_body = (f.body_diameter - cal.body_diameter).abs() <= BODY_DIMENSION_TOLERANCE * cal.body_diameter;
+                let on_thin_axis = axis.as_ref().is_none_or(|a| a.line.distance(&tip) <= 0.5 * model.tip_diameter() + options.axis_threshold);
+                if same_body && on_thin_axis {
+                    from_calibration = true;
+                    let fit = (-(f.profile.mse.sqrt() / 20e-6).powi(2)).exp();
+                    Ok((tip, rotation_between(&cal.body_axis, &f.body_axis.direction) * cal.thin_axis, cal.roll, 0.8 * fit))
+                } else {
+                    Err(Rejection::TipUndetermined)
+                }
             }
             _ => Err(Rejection::TipUndetermined),
         }
@@ -421,6 +439,31 @@ pub fn tip_end_observations(
     (observations, half_width)
 }
 
+/// Largest relative deviation of a calibrated main-body diameter d2 or thin-part length l from
+/// the needle model's nominal value (manufacturing spread and deformation are a few per cent;
+/// thesis Table 5.1 measures both within 5 µm of the caliper).
+pub const BODY_DIMENSION_TOLERANCE: f64 = 0.15;
+
+/// Whether a main body of diameter `d2` whose start C2 lies `l` behind the tip is the needle's
+/// (see [`BODY_DIMENSION_TOLERANCE`]).
+fn check_body_dimensions(model: &NeedleModel, d2: f64, l: f64) -> Result<(), Rejection> {
+    let tol = BODY_DIMENSION_TOLERANCE;
+    if !((d2 - model.diameter).abs() <= tol * model.diameter) {
+        return Err(Rejection::Other(format!(
+            "main body not in view: fitted diameter {:.0} µm, the needle's {:.0} µm",
+            d2 * 1e6,
+            model.diameter * 1e6
+        )));
+    }
+    if let Some(thin) = model.thin_length {
+        let nominal = thin + model.taper_length.unwrap_or(0.0);
+        if !((l - nominal).abs() <= tol * nominal) {
+            return Err(Rejection::Other(format!("main body not in view: tip to body start {:.0} µm, the needle's {:.0} µm", l * 1e6, nominal * 1e6)));
+        }
+    }
+    Ok(())
+}
+
 /// Calibrate a microcannula above the retina from several volumes of it (thesis: 5), averaging
 /// the per-volume results (Ch. 5, Eq. 5.2–5.6).
 pub fn calibrate_needle(volumes: &[Volume], model: &NeedleModel, options: &LocalizeOptions) -> Result<NeedleCalibration, Rejection> {
@@ -463,6 +506,14 @@ pub fn calibrate_needle(volumes: &[Volume], model: &NeedleModel, options: &Local
             })
             .map(|p| p.position)
             .collect();
+        // The main body must really be in view: a width profile fitted to a needle whose body is
+        // out of the field (or above the imaging range) still returns four segments, but its
+        // "body" is the thin part or the joint. d2 and l = |T − C2| far from the needle's
+        // nominal dimensions (Table 5.1: within 5 µm of them on real needles) mark that case.
+        if let Err(reason) = check_body_dimensions(model, f.body_diameter, (pose.pose.tip - f.body_start).norm()) {
+            last_err = reason;
+            continue;
+        }
         let bevel = bevel_from_points(&bevel_pts, &pose.pose.axis, options.seed);
         parts.push(NeedleCalibration {
             needle: model.name.clone(),

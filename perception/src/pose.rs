@@ -67,10 +67,17 @@ pub struct PoseEstimate {
 
 /// Crop by the plane Γ (Eq. 3.3): keep the points between `length` behind the visual tip's
 /// projection and a small margin in front of it. `length` = min(l_c, l_o) (Eq. 3.4) with l_c the
-/// model's bevel length plus one diameter, l_o the visible length.
+/// model's bevel length plus one diameter, l_o the visible length. For a microcannula l_c is its
+/// whole thin part short of one diameter before the joint: the thin part is a straight cylinder
+/// (thesis Ch. 5), and its 32G top arc over only the bevel plus a diameter (1.1 mm) leaves the
+/// axis 0.1–0.5° off at half resolution — several µm at the tip.
 pub fn crop_by_plane(points: &[Vector3<f64>], axis: &Line3, visual_tip: &Vector3<f64>, model: &NeedleModel) -> (Vec<Vector3<f64>>, f64) {
     let d = model.tip_diameter();
-    let l_c = d / model.bevel_deg.to_radians().tan() + d;
+    let l_bevel = d / model.bevel_deg.to_radians().tan() + d;
+    let l_c = match (model.kind, model.thin_length) {
+        (crate::needle::NeedleKind::Microcannula, Some(thin)) => (thin - d).max(l_bevel),
+        _ => l_bevel,
+    };
     let p_v = axis.project(visual_tip);
     let s_of = |p: &Vector3<f64>| (p_v - p).dot(&axis.direction); // distance behind p_v
     let l_o = points.iter().map(s_of).fold(0.0, f64::max);
