@@ -172,6 +172,27 @@ fn nominal_image_run_reaches_target() {
     assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
 }
 
+/// The Ch. 5 microcannula on the image pipeline (`microcannula_image`) reaches `done` with
+/// |true final depth − target| ≤ 10 µm. Measured with `subretinal run --scenario
+/// microcannula_image --seed N --no-recording`: seeds 1–5 all done, true final depths 203.8,
+/// 199.9, 191.5, 200.0, 201.4 µm. Run once (seed 1, ~15 s wall).
+#[test]
+fn microcannula_image_run_reaches_target() {
+    let config = common::builtin_config("microcannula_image", 1, &[]);
+    let summary = subretinal::procedure::run_quiet(&config).expect("run");
+    println!(
+        "microcannula_image: {} ({}), true final depth {:?} um, {:.2} s wall",
+        summary.outcome, summary.final_state, summary.true_final_depth_um, summary.wall_s
+    );
+    assert_eq!(summary.perception, "image");
+    assert!(summary.safe_state_reached, "{summary:?}");
+    assert_eq!(summary.outcome, "done", "{:?}", summary.abort_reason);
+    assert!(summary.trips.is_empty(), "{:?}", summary.trips);
+    let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
+    assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
+    assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
+}
+
 /// `perceive --deformed` on a simulated 41G volume with the needle above the retina: the curve
 /// follows the needle (its x at the tip's B-scan within 50 µm of the truth) and the ROIs that
 /// show it are NAR, none NUR.

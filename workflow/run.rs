@@ -16,8 +16,8 @@ use std::path::{Path, PathBuf};
 pub struct RunArgs {
     /// Scenario file (default: the built-in specs/scenarios/nominal_image.toml, the nominal
     /// insertion on the image pipeline); a bare name picks a built-in scenario (nominal,
-    /// nominal_image, thin_retina, thick_retina, microcannula, needle_41g, deep_target,
-    /// shallow_target, loop_15ms).
+    /// nominal_image, thin_retina, thick_retina, microcannula, microcannula_image, needle_41g,
+    /// deep_target, shallow_target, loop_15ms).
     #[arg(long)]
     pub scenario: Option<String>,
     /// Seed of the simulated eye, motors and noise.

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// The scenarios shipped in `specs/scenarios/`, embedded so `run` works from any directory.
-pub const BUILTIN_SCENARIOS: [(&str, &str); 9] = [
+pub const BUILTIN_SCENARIOS: [(&str, &str); 10] = [
     ("nominal", include_str!("../specs/scenarios/nominal.toml")),
     ("thin_retina", include_str!("../specs/scenarios/thin_retina.toml")),
     ("thick_retina", include_str!("../specs/scenarios/thick_retina.toml")),
@@ -17,6 +17,7 @@ pub const BUILTIN_SCENARIOS: [(&str, &str); 9] = [
     ("shallow_target", include_str!("../specs/scenarios/shallow_target.toml")),
     ("loop_15ms", include_str!("../specs/scenarios/loop_15ms.toml")),
     ("nominal_image", include_str!("../specs/scenarios/nominal_image.toml")),
+    ("microcannula_image", include_str!("../specs/scenarios/microcannula_image.toml")),
 ];
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
