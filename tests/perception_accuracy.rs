@@ -71,14 +71,19 @@ struct Scene {
 
 impl Scene {
     fn new(case: &Case) -> Scene {
+        Self::with_field(case, case.field(), 0.6)
+    }
+
+    /// The scene in a `field` with the undeformed ILM at the target at `ilm_fraction` of the
+    /// depth range.
+    fn with_field(case: &Case, field: [f64; 3], ilm_fraction: f64) -> Scene {
         let eye = EyeModel::new(EyeParams::builtin(), case.eye_seed);
-        let field = case.field();
         // The ILM is put at 0.6 of the depth range (the scanner's default is a third): a needle
         // 100–400 µm above the ILM has its top surface 0.16–0.9 mm higher still (its diameter
         // plus the rise of the bevel or the microcannula's thin part), and that top surface — the
         // arcs SR-ICP fits — must stay inside the range, not only its mirror ghost.
         let target = eye.target_on_ilm();
-        let up = Vector3::new(0.0, 0.0, 1.0) * (0.6 - 1.0 / 3.0) * field[2];
+        let up = Vector3::new(0.0, 0.0, 1.0) * (ilm_fraction - 1.0 / 3.0) * field[2];
         let scanner = OctScanner::centred_on(&(target + up), dims(), field).unwrap();
         Scene { eye, scanner }
     }
@@ -340,26 +345,54 @@ fn render_model(scene: &Scene, case: &Case, model: &NeedleModel, tip_o: &Vector3
     render(&scene.eye, model, Some(&state), &scene.scanner, &RenderOptions::default(), seed).unwrap()
 }
 
+/// Where the bench experiment of Table 5.1 / Eq. 5.7 puts the needle and the field.
+struct BenchSetup {
+    field: [f64; 3],
+    /// The undeformed ILM at the target at this fraction of the depth range.
+    ilm_fraction: f64,
+    /// Tip above the retina (fractions of the field's x and y), its height above the ILM (m).
+    tip_xy: [f64; 2],
+    height: f64,
+    tilt_deg: f64,
+}
+
+/// The 1.5 mm cannula: the 4 × 4 × 2 mm field of thesis Ch. 5, tilt 12°.
+const BENCH_SHORT: BenchSetup = BenchSetup { field: SCAN_RANGE_4MM, ilm_fraction: 0.6, tip_xy: [0.5, 0.375], height: 120e-6, tilt_deg: 12.0 };
+
+/// The built-in cannula (3 mm thin part + 0.5 mm joint): Eq. 5.7 needs its main body in view
+/// both above the retina and with the tip 200 µm under the ILM, in the same field. In a 4 mm
+/// field that is impossible: with the tip in the field the body starts 3.5 mm·cos(tilt) behind
+/// it, at or beyond the field's edge, and at the 12° of the short cannula's bench it also rises
+/// 0.74 mm + its 0.45 mm radius above the tip, out of the 2 mm depth range. So, as a bench
+/// experiment like the thesis's (a micromanipulator over a phantom, Ch. 5.5.1), a 6 × 6 × 2 mm
+/// field (11.7 µm × 47 µm × 2 µm at 512 × 128 × 1024, iOCT engines scan up to 16 mm), the ILM at
+/// 0.75 of the depth range and a shallower approach of 10°: then the tip starts 100 µm above
+/// the ILM at y = 1.9 mm with C2 at y ≈ 5.3 mm, and 1.7 mm of advance along the axis take it
+/// 200 µm under the ILM at y ≈ 0.2 mm with the body still above the retina and in the range.
+/// The closed loop cannot use such a pose: the workflow approaches at ~62° (trocar to target),
+/// where the body is 3.1 mm above the tip; microcannula_image runs without the calibration.
+const BENCH_BUILTIN: BenchSetup = BenchSetup { field: [6e-3, 6e-3, 2e-3], ilm_fraction: 0.75, tip_xy: [0.5, 0.317], height: 100e-6, tilt_deg: 10.0 };
+
 /// Table 5.1 and the tip/depth under the retina by Eq. 5.7: calibrate from 5 volumes above the
-/// retina, advance the needle along its axis to 60…200 µm under the ILM, localize with the
-/// calibration. Returns (tip errors, depth errors) in µm and the accepted count.
-fn cannula_under_retina(model: &NeedleModel, label: &str, verbose: bool) -> (Errors, bool) {
+/// retina, advance the needle along its axis to 80…200 µm under the ILM, localize with the
+/// calibration. Returns (tip errors, depth errors) in µm and whether the calibration was made.
+fn cannula_under_retina(model: &NeedleModel, label: &str, bench: &BenchSetup, verbose: bool) -> (Errors, bool) {
     let case = Case {
         needle: "microcannula",
         eye_seed: 77,
         render_seed: 500,
-        height: 120e-6,
-        tilt_deg: 12.0,
+        height: bench.height,
+        tilt_deg: bench.tilt_deg,
         yaw_deg: 1.7,
         roll: 0.05,
         offset: [0.0, 0.0],
         noise_sigma: 0.0,
         fault: OctFault::None,
     };
-    let mut scene = Scene::new(&case);
+    let mut scene = Scene::with_field(&case, bench.field, bench.ilm_fraction);
     scene.scanner.dims = FULL;
-    let f = case.field();
-    let (x, y) = (0.5 * f[0], 0.375 * f[1]);
+    let f = bench.field;
+    let (x, y) = (bench.tip_xy[0] * f[0], bench.tip_xy[1] * f[1]);
     let above = Vector3::new(x, y, scene.ilm_z(x, y) - case.height);
     let volumes: Vec<Volume> = (0..5).map(|k| render_model(&scene, &case, model, &above, 500 + k)).collect();
     let truth = volumes[0].meta.ground_truth.clone().unwrap();
@@ -377,8 +410,18 @@ fn cannula_under_retina(model: &NeedleModel, label: &str, verbose: bool) -> (Err
     // l: tip to the main body's start C2 (truth: thin part + joint along the axis).
     let l_truth = (model.thin_length.unwrap_or(0.0) + model.taper_length.unwrap_or(0.0)) * 1e6;
     let l_est = (cal.tip - cal.body_start).norm() * 1e6;
+    // Table 5.1 against the truth (thesis: within 5 µm on real needles).
+    assert!((cal.thin_diameter * 1e6 - d1).abs() <= 10.0, "{label}: d1 {:.1} µm", cal.thin_diameter * 1e6);
+    assert!((cal.body_diameter * 1e6 - d2).abs() <= 10.0, "{label}: d2 {:.1} µm", cal.body_diameter * 1e6);
+    assert!((l_est - l_truth).abs() <= 15.0, "{label}: l {l_est:.1} µm");
     if verbose {
-        println!("Table 5.1 ({label}; 5 volumes above the retina):");
+        println!(
+            "Table 5.1 ({label}; 5 volumes above the retina, {:.0} × {:.0} × {:.0} mm at 512 × 128 × 1024, tilt {:.0}°):",
+            f[0] * 1e3,
+            f[1] * 1e3,
+            f[2] * 1e3,
+            bench.tilt_deg
+        );
         println!("| quantity | truth | calibrated | error |\n|---|---|---|---|");
         println!("| d1 thin Ø µm | {d1:.1} | {:.1} | {:+.1} |", cal.thin_diameter * 1e6, cal.thin_diameter * 1e6 - d1);
         println!("| d2 body Ø µm | {d2:.1} | {:.1} | {:+.1} |", cal.body_diameter * 1e6, cal.body_diameter * 1e6 - d2);
@@ -390,13 +433,23 @@ fn cannula_under_retina(model: &NeedleModel, label: &str, verbose: bool) -> (Err
     }
     let axis = Scene::axis_o(&case);
     for (k, target_depth) in [80e-6, 100e-6, 120e-6, 150e-6, 180e-6, 200e-6].into_iter().enumerate() {
-        // Advance along the axis until the tip is `target_depth` under the (undeformed) ILM.
-        let mut advance = 0.0;
-        for _ in 0..30 {
-            let t = above + axis * advance;
-            advance += (target_depth - (t.z - scene.ilm_z(t.x, t.y))) / axis.z;
+        // Advance along the axis until the tip is `target_depth` under the (undeformed) ILM, by
+        // bisection (the depth grows monotonically with the advance; a Newton step on axis.z
+        // alone diverges at a shallow tilt where the ILM's own slope matters).
+        let depth_at = |a: f64| {
+            let t = above + axis * a;
+            t.z - scene.ilm_z(t.x, t.y)
+        };
+        let (mut lo, mut hi) = (0.0, 6e-3);
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if depth_at(mid) < target_depth {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
         }
-        let tip = above + axis * advance;
+        let tip = above + axis * (0.5 * (lo + hi));
         let v = render_model(&scene, &case, model, &tip, 900 + k as u64);
         let gt = v.meta.ground_truth.clone().unwrap();
         let l = localize(&v, model, Some(&cal), &opts);
@@ -538,9 +591,14 @@ fn table_3_1_tip_above_the_retina() {
     for (name, e) in &t.per_needle {
         goal(name, e);
     }
-    // Asserted: what holds (see the report for the gaps). 30G and 41G: every volume localized,
-    // tip max ≤ 10 µm and depth mean ≤ 3 µm / max ≤ 10 µm.
-    for name in ["30g", "41g"] {
+    // Asserted: what holds (see the report for the gaps). 30G, 41G and both microcannulas
+    // (localized above the retina on their thin part, as straight needles): every volume
+    // localized, tip max ≤ 10 µm and depth mean ≤ 3 µm / max ≤ 10 µm. The built-in microcannula
+    // also meets the tip mean (measured 2.69 µm); the 1.5 mm variant does not (3.82 µm, its
+    // thin part short of the joint is only 1.27 mm of cylinder for the axis; printed NOT MET).
+    let cannula = &t.per_needle.iter().find(|(n, _)| *n == "microcannula").unwrap().1;
+    assert!(summary(&cannula.tip).ae <= 3.0, "microcannula: mean tip error {:.2} µm", summary(&cannula.tip).ae);
+    for name in ["30g", "41g", "microcannula", "microcannula-1.5"] {
         let e = &t.per_needle.iter().find(|(n, _)| *n == name).unwrap().1;
         let (tt, d) = (summary(&e.tip), summary(&e.depth));
         assert_eq!(e.rejected, 0, "{name}: volumes rejected above the retina");
@@ -551,31 +609,28 @@ fn table_3_1_tip_above_the_retina() {
     assert!(summary(&t.default.tip).ae * 3.0 < summary(&t.visual.tip).ae);
 }
 
-/// Table 5.1 and Eq. 5.7. The built-in microcannula (3 mm thin part) is reported, not asserted:
-/// its main body does not fit the 4 mm field with the tip in view at these poses, so its
-/// calibration is wrong (the gap is printed). The 1.5 mm variant is asserted: every volume under
-/// the retina localized, tip max ≤ 10 µm, depth mean ≤ 3 µm and max ≤ 10 µm (its tip mean, ≈ 6 µm,
-/// misses the 3 µm goal: printed as NOT MET).
+/// Table 5.1 and Eq. 5.7 for both microcannulas: the built-in one (3 mm thin part) on the
+/// 6 × 6 × 2 mm, 10° bench of [`BENCH_BUILTIN`] (its body cannot be in a 4 mm field with the
+/// tip), the 1.5 mm variant in the thesis's 4 × 4 × 2 mm field. Asserted, as measured: the
+/// calibration made, d1 and d2 within 10 µm and l within 15 µm of the truth (built-in: −4.4,
+/// −5.1, −8.3 µm; 1.5 mm: −1.1, −3.8, −9.8 µm); every volume under the retina localized, tip
+/// mean ≤ 3 / max ≤ 10 µm, depth mean ≤ 3 / max ≤ 10 µm (built-in: tip 2.92 / 5.04, depth
+/// 1.11 / 1.84; 1.5 mm: tip 2.37 / 3.45, depth 0.67 / 1.15).
 #[test]
 fn microcannula_calibration_and_depth_under_the_retina() {
-    for (model, label, asserted) in [
-        (NeedleModel::builtin("microcannula").unwrap(), "built-in microcannula (3 mm thin part)", false),
-        (short_cannula(), "microcannula with 1.5 mm thin part", true),
+    for (model, label, bench) in [
+        (NeedleModel::builtin("microcannula").unwrap(), "built-in microcannula (3 mm thin part)", &BENCH_BUILTIN),
+        (short_cannula(), "microcannula with 1.5 mm thin part", &BENCH_SHORT),
     ] {
-        let (e, calibrated) = cannula_under_retina(&model, label, true);
-        assert!(calibrated || !asserted, "{label}: calibration failed");
-        if !calibrated {
-            continue;
-        }
+        let (e, calibrated) = cannula_under_retina(&model, label, bench, true);
+        assert!(calibrated, "{label}: calibration failed");
         println!("Tip under the retina by Eq. 5.7 ({label}):\n{HEADER}\n{}", row("Eq. 5.7", &e));
         let (t, d) = (summary(&e.tip), summary(&e.depth));
         let ok = e.rejected == 0 && t.ae <= 3.0 && t.me <= 10.0 && d.ae <= 3.0 && d.me <= 10.0;
         println!("goal (under the retina: mean ≤ 3, max ≤ 10 µm) for {label}: {}", if ok { "MET" } else { "NOT MET" });
-        if asserted {
-            assert_eq!(e.rejected, 0, "{label}: volumes under the retina declined");
-            assert!(t.me <= 10.0, "{label}: tip max {:.2} µm", t.me);
-            assert!(d.ae <= 3.0 && d.me <= 10.0, "{label}: depth mean {:.2} max {:.2} µm", d.ae, d.me);
-        }
+        assert_eq!(e.rejected, 0, "{label}: volumes under the retina declined");
+        assert!(t.ae <= 3.0 && t.me <= 10.0, "{label}: tip mean {:.2} max {:.2} µm", t.ae, t.me);
+        assert!(d.ae <= 3.0 && d.me <= 10.0, "{label}: depth mean {:.2} max {:.2} µm", d.ae, d.me);
     }
 }
 
@@ -624,3 +679,4 @@ fn extended_sweep() {
     print_table_3_1(&t);
     print_noise(&noise_curve(9));
 }
+
