@@ -13,7 +13,7 @@
 use perception::NeedleModel;
 use subretinal::accuracy::{
     above_cases, accuracy_report, cannula_under_retina, noise_curve, noise_markdown, noise_svgs, short_cannula, summary, table_3_1, table_3_1_markdown,
-    unusable_volume_rejections, AccuracyConfig, HALF,
+    unusable_volume_rejections, AccuracyConfig, BENCH_BUILTIN, BENCH_SHORT, HALF,
 };
 
 /// `PERCEPTION_ACCURACY_DIMS=full` renders the sweep at full resolution (512 × 128 × 1024; for
@@ -56,28 +56,29 @@ fn table_3_1_tip_above_the_retina() {
     assert!(summary(&t.default.tip).ae * 3.0 < summary(&t.visual.tip).ae);
 }
 
-/// Table 5.1 and Eq. 5.7. The built-in microcannula (3 mm thin part) is reported, not asserted:
-/// its main body does not fit the 4 mm field with the tip in view at these poses, so its
-/// calibration is wrong (the gap is printed). The 1.5 mm variant is asserted: every volume under
-/// the retina localized, tip max ≤ 10 µm, depth mean ≤ 3 µm and max ≤ 10 µm (its tip mean, ≈ 6 µm,
-/// misses the 3 µm goal: printed as NOT MET).
+/// Table 5.1 and Eq. 5.7 for both microcannulas: the built-in one (3 mm thin part) on the
+/// 6 × 6 × 2 mm, 10° bench of [`BENCH_BUILTIN`] (its body cannot be in a 4 mm field with the
+/// tip), the 1.5 mm variant in the thesis's 4 × 4 × 2 mm field. Asserted: the calibration made,
+/// d1 and d2 within 10 µm and l within 15 µm of the truth; every volume under the retina
+/// localized, tip and depth mean ≤ 3 / max ≤ 10 µm; no tip in the tissue without the calibration.
 #[test]
 fn microcannula_calibration_and_depth_under_the_retina() {
-    for (model, label, asserted) in [
-        (NeedleModel::builtin("microcannula").unwrap(), "built-in microcannula (3 mm thin part)", false),
-        (short_cannula().unwrap(), "microcannula with 1.5 mm thin part", true),
+    for (model, label, bench) in [
+        (NeedleModel::builtin("microcannula").unwrap(), "built-in microcannula (3 mm thin part)", &BENCH_BUILTIN),
+        (short_cannula().unwrap(), "microcannula with 1.5 mm thin part", &BENCH_SHORT),
     ] {
-        let u = cannula_under_retina(&model, label).unwrap();
+        let u = cannula_under_retina(&model, label, bench).unwrap();
         println!("{}", u.text);
         // Without the calibration the tip in tissue is declined, never guessed.
         assert!(u.undetermined_without_calibration, "{label}: a tip in the tissue was estimated without a calibration");
-        assert!(u.calibrated || !asserted, "{label}: calibration failed");
-        if asserted {
-            let (t, d) = (summary(&u.errors.tip), summary(&u.errors.depth));
-            assert_eq!(u.errors.rejected, 0, "{label}: volumes under the retina declined");
-            assert!(t.me <= 10.0, "{label}: tip max {:.2} µm", t.me);
-            assert!(d.ae <= 3.0 && d.me <= 10.0, "{label}: depth mean {:.2} max {:.2} µm", d.ae, d.me);
-        }
+        let t51 = u.table_5_1.unwrap_or_else(|| panic!("{label}: calibration failed"));
+        assert!((t51.d1.1 - t51.d1.0).abs() <= 10.0, "{label}: d1 {:.1} µm", t51.d1.1);
+        assert!((t51.d2.1 - t51.d2.0).abs() <= 10.0, "{label}: d2 {:.1} µm", t51.d2.1);
+        assert!((t51.l.1 - t51.l.0).abs() <= 15.0, "{label}: l {:.1} µm", t51.l.1);
+        let (t, d) = (summary(&u.errors.tip), summary(&u.errors.depth));
+        assert_eq!(u.errors.rejected, 0, "{label}: volumes under the retina declined");
+        assert!(t.ae <= 3.0 && t.me <= 10.0, "{label}: tip mean {:.2} max {:.2} µm", t.ae, t.me);
+        assert!(d.ae <= 3.0 && d.me <= 10.0, "{label}: depth mean {:.2} max {:.2} µm", d.ae, d.me);
     }
 }
 

@@ -196,6 +196,27 @@ fn needle_41g_image_run_reaches_target() {
     assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
 }
 
+/// The Ch. 5 microcannula on the image pipeline (`microcannula_image`) reaches `done` with
+/// |true final depth − target| ≤ 10 µm. Measured with `subretinal run --scenario
+/// microcannula_image --seed N --no-recording`: seeds 1–5 all done, true final depths 203.8,
+/// 199.9, 191.5, 200.0, 201.4 µm. Run once (seed 1, ~15 s wall).
+#[test]
+fn microcannula_image_run_reaches_target() {
+    let config = common::builtin_config("microcannula_image", 1, &[]);
+    let summary = subretinal::procedure::run_quiet(&config).expect("run");
+    println!(
+        "microcannula_image: {} ({}), true final depth {:?} um, {:.2} s wall",
+        summary.outcome, summary.final_state, summary.true_final_depth_um, summary.wall_s
+    );
+    assert_eq!(summary.perception, "image");
+    assert!(summary.safe_state_reached, "{summary:?}");
+    assert_eq!(summary.outcome, "done", "{:?}", summary.abort_reason);
+    assert!(summary.trips.is_empty(), "{:?}", summary.trips);
+    let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
+    assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
+    assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
+}
+
 /// The truth of an acquisition with the 30G `along` (m) down the nominal approach from 200 µm
 /// behind the target on the ILM, on an axial track whose encoders say `encoder_along`.
 fn track_truth(eye: &devices::EyeModel, seq: u64, along: f64, encoder_along: f64) -> AcquisitionTruth {

@@ -8,7 +8,7 @@
 //! `TipUndetermined`; a microcannula needs a calibration made above the retina (Eq. 5.7).
 
 use crate::axis::{needle_axis, AxisEstimate};
-use crate::calibration::{average, bevel_from_points, body_features, NeedleCalibration};
+use crate::calibration::{average, bevel_from_points, body_features, thin_part_axis, NeedleCalibration};
 use crate::estimate::{EstimatorKind, PerceptionResult, Rejection};
 use crate::geometry::rotation_between;
 use crate::geometry::Line3;
@@ -26,6 +26,7 @@ use std::time::Instant;
 /// ([`axial_constraint`]), and the RMS residual increase (m) below which they do not: a visible
 /// bevel face (β = 15°) slid by 40 µm moves ≈ 10 µm off its points.
 const AXIAL_PROBE: f64 = 40e-6;
+const PAD: f64 = 0.5;
 const MIN_AXIAL_RMS: f64 = 3e-6;
 
 /// How far along the axis (m) the tip may lie ahead of its first visible section, as
@@ -228,7 +229,9 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         None
     };
     let axis = if is_cannula {
-        features.as_ref().and_then(|f| f.thin_axis).map(|line| AxisEstimate { line, centres: Vec::new(), inliers: Vec::new(), rms: 0.0 })
+        thin_part_axis(&seg, model, distortion, options.seed)
+            .or_else(|| features.as_ref().and_then(|f| f.thin_axis))
+            .map(|line| AxisEstimate { line, centres: Vec::new(), inliers: Vec::new(), rms: 0.0 })
     } else {
         needle_axis(&seg.boxes, model.diameter, distortion, seg.tip_at_low_y, options.axis_threshold, options.seed)
     };
@@ -244,7 +247,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         (Some(p), Some(a)) => axial_constraint(&needle_pts, &a.line, &visual_tip, &p.pose, model, options.pose.max_residual, AXIAL_PROBE).sqrt(),
         _ => f64::INFINITY,
     };
-    if let (Some(p), false) = (pose.as_mut(), seg.merged_with_retina || is_cannula || axial_rms >= MIN_AXIAL_RMS) {
+    if let (Some(p), false) = (pose.as_mut(), seg.merged_with_retina || axial_rms >= MIN_AXIAL_RMS) {
         // The refined axis (SR-ICP's 6-DOF polish); its point: the axis point behind the tip.
         let r_tip = model.tip_diameter() / 2.0;
         let line = Line3 { point: p.pose.tip - crate::shape::tip_direction(&p.pose.axis, p.pose.roll) * r_tip, direction: p.pose.axis };
@@ -280,7 +283,15 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     // behind the tip's, ≈ 90 µm higher; then the needle is at the ILM and the tip is declined as
     // undetermined, for the encoder fusion.)
     let lead_z = pose.as_ref().map_or(0.0, |p| tip_lead(volume.voxel_size[1], &p.pose.axis, model.tip_diameter()).1 * p.pose.axis.z.abs());
-    let visual_far_above = visual_depth.is_some_and(|d| d < -(lead_z + 0.5 * model.tip_diameter() + margin));
+    // A steep needle's first B-scan also cuts a cross-section up to 2r·√(1 − n_x²)/|n_y| tall
+    // (Eq. 3.2's half-height, twice), whose top can be that much above a tip on the underside
+    // (bevel away from the microscope), plus the rise over the B-scan spacing — a 32G thin part
+    // at 62° has its visual tip ≈ 140 µm above a tip just in the tissue.
+    let steep_rise = axis.as_ref().map_or(0.0, |a| {
+        let n = a.line.direction;
+        2.0 * crate::axis::cross_section_half_height(0.5 * model.tip_diameter(), &n) + volume.voxel_size[1] * (n.z / n.y.abs().max(0.05)).abs()
+    });
+    let visual_far_above = visual_depth.is_some_and(|d| d < -((lead_z + 0.5 * model.tip_diameter()).max(steep_rise) + margin));
     let pose_in_tissue = pose_depth.is_some_and(|d| d > -margin);
     if pose_in_tissue && visual_far_above && !seg.merged_with_retina {
         timings.total_ms = ms(start);
@@ -304,10 +315,20 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     } else {
         match (model.kind, calibration, body_features(&seg, model, distortion, false, options.seed)) {
             (NeedleKind::Microcannula, Some(cal), Some(f)) => {
-                from_calibration = true;
                 let tip = cal.tip_from_body(&f.body_axis.direction, &f.body_start);
-                let fit = (-(f.profile.mse.sqrt() / 20e-6).powi(2)).exp();
-                Ok((tip, rotation_between(&cal.body_axis, &f.body_axis.direction) * cal.thin_axis, cal.roll, 0.8 * fit))
+                // Eq. 5.7 only from the calibrated body: the body seen now must have the
+                // calibrated diameter, and the tip it predicts must lie on the thin part's
+                // visible axis (its radius plus the RANSAC threshold off it at most) — else the
+                // "body" is something else (e.g. out of the field) and the tip is declined.
+                let same_body = (f.body_diameter - cal.body_diameter).abs() <= BODY_DIMENSION_TOLERANCE * cal.body_diameter;
+                let on_thin_axis = axis.as_ref().is_none_or(|a| a.line.distance(&tip) <= 0.5 * model.tip_diameter() + options.axis_threshold);
+                if same_body && on_thin_axis {
+                    from_calibration = true;
+                    let fit = (-(f.profile.mse.sqrt() / 20e-6).powi(2)).exp();
+                    Ok((tip, rotation_between(&cal.body_axis, &f.body_axis.direction) * cal.thin_axis, cal.roll, 0.8 * fit))
+                } else {
+                    Err(Rejection::TipUndetermined)
+                }
             }
             _ => Err(Rejection::TipUndetermined),
         }
@@ -433,7 +454,7 @@ pub fn tip_end_observations(
         }
         let extent = best.and_then(|(a, b, _)| {
             let (pa, pb) = (on_needle(a)?, on_needle(b)?);
-            Some((pa.x - 0.5 * sx, pb.x + 0.5 * sx))
+            Some((pa.x - PAD * sx, pb.x + PAD * sx))
         });
         Some(SectionObservation { y: c_true.y, extent })
     };
@@ -449,6 +470,31 @@ pub fn tip_end_observations(
     widths.sort_by(f64::total_cmp);
     let half_width = widths.get(widths.len() / 2).copied().unwrap_or(r).min(r);
     (observations, half_width)
+}
+
+/// Largest relative deviation of a calibrated main-body diameter d2 or thin-part length l from
+/// the needle model's nominal value (manufacturing spread and deformation are a few per cent;
+/// thesis Table 5.1 measures both within 5 µm of the caliper).
+pub const BODY_DIMENSION_TOLERANCE: f64 = 0.15;
+
+/// Whether a main body of diameter `d2` whose start C2 lies `l` behind the tip is the needle's
+/// (see [`BODY_DIMENSION_TOLERANCE`]).
+fn check_body_dimensions(model: &NeedleModel, d2: f64, l: f64) -> Result<(), Rejection> {
+    let tol = BODY_DIMENSION_TOLERANCE;
+    if !((d2 - model.diameter).abs() <= tol * model.diameter) {
+        return Err(Rejection::Other(format!(
+            "main body not in view: fitted diameter {:.0} µm, the needle's {:.0} µm",
+            d2 * 1e6,
+            model.diameter * 1e6
+        )));
+    }
+    if let Some(thin) = model.thin_length {
+        let nominal = thin + model.taper_length.unwrap_or(0.0);
+        if !((l - nominal).abs() <= tol * nominal) {
+            return Err(Rejection::Other(format!("main body not in view: tip to body start {:.0} µm, the needle's {:.0} µm", l * 1e6, nominal * 1e6)));
+        }
+    }
+    Ok(())
 }
 
 /// Calibrate a microcannula above the retina from several volumes of it (thesis: 5), averaging
@@ -493,6 +539,14 @@ pub fn calibrate_needle(volumes: &[Volume], model: &NeedleModel, options: &Local
             })
             .map(|p| p.position)
             .collect();
+        // The main body must really be in view: a width profile fitted to a needle whose body is
+        // out of the field (or above the imaging range) still returns four segments, but its
+        // "body" is the thin part or the joint. d2 and l = |T − C2| far from the needle's
+        // nominal dimensions (Table 5.1: within 5 µm of them on real needles) mark that case.
+        if let Err(reason) = check_body_dimensions(model, f.body_diameter, (pose.pose.tip - f.body_start).norm()) {
+            last_err = reason;
+            continue;
+        }
         let bevel = bevel_from_points(&bevel_pts, &pose.pose.axis, options.seed);
         parts.push(NeedleCalibration {
             needle: model.name.clone(),
