@@ -154,37 +154,13 @@ fn image_estimator_rejects_corrupted_volumes() {
     assert!(ImageEstimator::new(eye, "no-such-needle", [128, 32, 256], 1).is_err());
 }
 
-/// The acceptance run of issue 5: `nominal_image` runs on the image pipeline and ends `done`
-/// with |true final depth − target| ≤ 10 µm (measured on main: seed 1 202.5 µm for a 200 µm
-/// target; seeds 1–12 all done, within 9.6 µm — seed 8 is the worst, 190.4 µm).
-#[test]
-fn nominal_image_run_reaches_target() {
-    let config = common::builtin_config("nominal_image", 1, &[]);
+/// Runs built-in `scenario` on `seed` and asserts a closed-loop success on the image pipeline:
+/// `done`, a safe state, no trip, |true final depth − target| ≤ 10 µm, under a minute of wall time.
+fn assert_image_run_reaches_target(scenario: &str, seed: u64) {
+    let config = common::builtin_config(scenario, seed, &[]);
     let summary = subretinal::procedure::run_quiet(&config).expect("run");
     println!(
-        "nominal_image: {} ({}), true final depth {:?} um, {:.2} s wall",
-        summary.outcome, summary.final_state, summary.true_final_depth_um, summary.wall_s
-    );
-    assert_eq!(summary.perception, "image");
-    assert!(summary.safe_state_reached, "{summary:?}");
-    assert_eq!(summary.outcome, "done", "{:?}", summary.abort_reason);
-    let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
-    assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
-    assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
-}
-
-/// The 41G on the image pipeline (`needle_41g_image`) ends `done` with |true final depth −
-/// target| ≤ 10 µm. Before the fixes in `localize` and the image estimator's axial track it
-/// tripped SR-TIMING at the ILM (every volume there rejected as "needle pose inconsistent with
-/// the visible needle") or aborted at the stand-off; measured on the flex branch: seeds 1–5 done,
-/// 195.8–198.8 µm. Seed 2 is the one run here: without the tip-end fit's cap it could not
-/// confirm the stand-off (the fit found the roll-flipped twin of the tip, ≈ 310 µm ahead).
-#[test]
-fn needle_41g_image_run_reaches_target() {
-    let config = common::builtin_config("needle_41g_image", 2, &[]);
-    let summary = subretinal::procedure::run_quiet(&config).expect("run");
-    println!(
-        "needle_41g_image: {} ({}), true final depth {:?} um (estimate {:?}), {:.2} s wall",
+        "{scenario} seed {seed}: {} ({}), true final depth {:?} um (estimate {:?}), {:.2} s wall",
         summary.outcome, summary.final_state, summary.true_final_depth_um, summary.final_depth_um, summary.wall_s
     );
     assert_eq!(summary.perception, "image");
@@ -196,25 +172,32 @@ fn needle_41g_image_run_reaches_target() {
     assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
 }
 
+/// The acceptance run of issue 5: `nominal_image` runs on the image pipeline and ends `done`
+/// with |true final depth − target| ≤ 10 µm (measured on main after the merges: seeds 1–12 all
+/// done, 200.5–206.9 µm for the 200 µm target; seed 1 206.0 µm).
+#[test]
+fn nominal_image_run_reaches_target() {
+    assert_image_run_reaches_target("nominal_image", 1);
+}
+
+/// The 41G on the image pipeline (`needle_41g_image`) ends `done` with |true final depth −
+/// target| ≤ 10 µm. Before the fixes in `localize` and the image estimator's axial track it
+/// tripped SR-TIMING at the ILM (every volume there rejected as "needle pose inconsistent with
+/// the visible needle") or aborted at the stand-off. Measured on main after the merges: seeds
+/// 1–5 done, 200.4–207.0 µm. Seed 2 is the one run here: without the tip-end fit's cap it could
+/// not confirm the stand-off (the fit found the roll-flipped twin of the tip, ≈ 310 µm ahead).
+#[test]
+fn needle_41g_image_run_reaches_target() {
+    assert_image_run_reaches_target("needle_41g_image", 2);
+}
+
 /// The Ch. 5 microcannula on the image pipeline (`microcannula_image`) reaches `done` with
-/// |true final depth − target| ≤ 10 µm. Measured with `subretinal run --scenario
-/// microcannula_image --seed N --no-recording`: seeds 1–5 all done, true final depths 203.8,
-/// 199.9, 191.5, 200.0, 201.4 µm. Run once (seed 1, ~15 s wall).
+/// |true final depth − target| ≤ 10 µm. Measured on main after the merges with `subretinal run
+/// --scenario microcannula_image --seed N --no-recording`: seeds 1–5 all done, 201.0–205.9 µm.
+/// Run once (seed 1, ~15 s wall).
 #[test]
 fn microcannula_image_run_reaches_target() {
-    let config = common::builtin_config("microcannula_image", 1, &[]);
-    let summary = subretinal::procedure::run_quiet(&config).expect("run");
-    println!(
-        "microcannula_image: {} ({}), true final depth {:?} um, {:.2} s wall",
-        summary.outcome, summary.final_state, summary.true_final_depth_um, summary.wall_s
-    );
-    assert_eq!(summary.perception, "image");
-    assert!(summary.safe_state_reached, "{summary:?}");
-    assert_eq!(summary.outcome, "done", "{:?}", summary.abort_reason);
-    assert!(summary.trips.is_empty(), "{:?}", summary.trips);
-    let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
-    assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
-    assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
+    assert_image_run_reaches_target("microcannula_image", 1);
 }
 
 /// The truth of an acquisition with the 30G `along` (m) down the nominal approach from 200 µm

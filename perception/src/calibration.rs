@@ -206,10 +206,8 @@ fn along(b: &BoundingBox, tip_at_low_y: bool) -> f64 {
     }
 }
 
-/// Width profile, body axis and start point C2 (and the thin part, where visible) from the
-/// segmentation of a microcannula.
-pub fn body_features(seg: &Segmentation, model: &NeedleModel, distortion: Option<&Distortion>, with_tip: bool, seed: u64) -> Option<BodyFeatures> {
-    // One box per B-scan: the widest voted group (the needle's).
+/// One box per B-scan — the widest voted group, the needle's — ordered from the tip back.
+fn widest_box_per_bscan(seg: &Segmentation) -> Vec<&BoundingBox> {
     let mut per_scan: Vec<&BoundingBox> = Vec::new();
     for b in &seg.boxes {
         match per_scan.iter_mut().find(|x| x.bscan == b.bscan) {
@@ -219,6 +217,13 @@ pub fn body_features(seg: &Segmentation, model: &NeedleModel, distortion: Option
         }
     }
     per_scan.sort_by(|a, b| along(a, seg.tip_at_low_y).total_cmp(&along(b, seg.tip_at_low_y)));
+    per_scan
+}
+
+/// Width profile, body axis and start point C2 (and the thin part, where visible) from the
+/// segmentation of a microcannula.
+pub fn body_features(seg: &Segmentation, model: &NeedleModel, distortion: Option<&Distortion>, with_tip: bool, seed: u64) -> Option<BodyFeatures> {
+    let per_scan = widest_box_per_bscan(seg);
     let samples: Vec<(f64, f64)> = per_scan.iter().map(|b| (along(b, seg.tip_at_low_y), b.width())).collect();
     let profile = fit_width_profile(&samples, with_tip)?;
     let body_diameter_nominal = model.diameter;
@@ -292,15 +297,7 @@ const THIN_REFERENCE_LENGTH: f64 = 0.8e-3;
 /// field — which it is not when a 3 mm thin part crosses a 4 mm field, or the body rises out of
 /// the imaging range at a steep tilt.
 pub fn thin_part_axis(seg: &Segmentation, model: &NeedleModel, distortion: Option<&Distortion>, seed: u64) -> Option<Line3> {
-    let mut per_scan: Vec<&BoundingBox> = Vec::new();
-    for b in &seg.boxes {
-        match per_scan.iter_mut().find(|x| x.bscan == b.bscan) {
-            Some(slot) if slot.width() < b.width() => *slot = b,
-            Some(_) => {}
-            None => per_scan.push(b),
-        }
-    }
-    per_scan.sort_by(|a, b| along(a, seg.tip_at_low_y).total_cmp(&along(b, seg.tip_at_low_y)));
+    let per_scan = widest_box_per_bscan(seg);
     let t0 = along(per_scan.first()?, seg.tip_at_low_y);
     let mut reference: Vec<f64> = per_scan.iter().filter(|b| along(b, seg.tip_at_low_y) - t0 < THIN_REFERENCE_LENGTH).map(|b| b.width()).collect();
     reference.sort_by(f64::total_cmp);
