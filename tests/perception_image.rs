@@ -110,8 +110,10 @@ fn sim_volume_perceive_round_trip_tip_error() {
     let error_um = (Vector3::new(tip[0], tip[1], tip[2]) * 1e-3 - gt.tip).norm() * 1e6;
     let depth_error_um = (report.depth_um.expect("depth") - gt.depth * 1e6).abs();
     println!("simulator round trip (half): tip error {error_um:.1} um, depth error {depth_error_um:.1} um");
-    assert!(error_um < 30.0, "tip error {error_um:.1} um");
-    assert!(depth_error_um < 15.0, "depth error {depth_error_um:.1} um");
+    // Measured 1.7 / 1.9 µm since the section-edge fix (9.3 / 5.5 µm before: the tip-end fit's
+    // forward bias along the axis).
+    assert!(error_um < 5.0, "tip error {error_um:.1} um");
+    assert!(depth_error_um < 5.0, "depth error {depth_error_um:.1} um");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
