@@ -94,19 +94,10 @@ impl Scene {
         Ok(Scene { eye, scanner })
     }
 
-    /// z (frame O) of the undeformed ILM on the O column (x, y), by bisection of the eye model.
+    /// z (frame O) of the undeformed ILM on the O column (x, y), as the ground truth measures it
+    /// (NaN off the retina, which no case reaches).
     pub fn ilm_z(&self, x: f64, y: f64) -> f64 {
-        let at = |z: f64| -self.eye.depth_below_ilm(&self.scanner.w_from_o(&Vector3::new(x, y, z)));
-        let (mut lo, mut hi) = (-2e-3, 4e-3);
-        for _ in 0..60 {
-            let mid = 0.5 * (lo + hi);
-            if at(mid) > 0.0 {
-                lo = mid;
-            } else {
-                hi = mid;
-            }
-        }
-        0.5 * (lo + hi)
+        devices::oct::ilm_z_in_o(&self.eye, &self.scanner, x, y).unwrap_or(f64::NAN)
     }
 
     /// Tip in O for a case: near the target laterally, `height` above the ILM.

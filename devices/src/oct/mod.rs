@@ -52,7 +52,7 @@ mod tests;
 
 pub use galvo::{AScanRay, GalvoDistortion};
 pub use needle_geometry::{needle_contact, NeedleBend, NeedleContact, NeedleGeometry, NeedleHit, NeedleState};
-pub use render::{render, render_glass_slide, NoiseSettings, OctFault, RenderOptions};
+pub use render::{ilm_z_in_o, render, render_glass_slide, NoiseSettings, OctFault, RenderOptions};
 pub use retina::{RetinalLayer, TissueAppearance};
 pub use scanner::{OctResolution, OctScanner, A_SCAN_RATE_HZ, SCAN_RANGE_3MM, SCAN_RANGE_4MM};
 pub use slide::{GlassSlide, SlideOrientation};

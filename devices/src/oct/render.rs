@@ -220,6 +220,13 @@ pub fn render(
 }
 
 /// A straight ray along O.z at true (x, y), in frame W.
+/// z (frame O) of the undeformed ILM on the O column (x, y): the same crossing as the ground
+/// truth's `ilm_z_at_tip`, for callers that place a needle relative to the retina.
+pub fn ilm_z_in_o(eye: &EyeModel, scanner: &OctScanner, x: f64, y: f64) -> Option<f64> {
+    let column = AScanRayW::vertical(scanner, x, y);
+    ilm_crossing(eye, &column.0, &column.1)
+}
+
 struct AScanRayW(Vector3<f64>, Vector3<f64>);
 
 impl AScanRayW {
