@@ -478,8 +478,14 @@ pub fn cannula_under_retina(model: &NeedleModel, label: &str, bench: &BenchSetup
     let volumes = (0..5).map(|k| render_model(&scene, &case, model, &above, 500 + k)).collect::<Result<Vec<_>, _>>()?;
     let truth = truth_of(&volumes[0], &|| label.to_string())?;
     let opts = LocalizeOptions::default();
-    let mut out =
-        UnderRetina { label: label.to_string(), bench: *bench, table_5_1: None, errors: Errors::default(), undetermined_without_calibration: true, text: String::new() };
+    let mut out = UnderRetina {
+        label: label.to_string(),
+        bench: *bench,
+        table_5_1: None,
+        errors: Errors::default(),
+        undetermined_without_calibration: true,
+        text: String::new(),
+    };
     let s = &mut out.text;
     let cal = match calibrate_needle(&volumes, model, &opts) {
         Ok(c) => c,
@@ -667,8 +673,15 @@ pub fn noise_svg(curve: &[NoisePoint], title: &str) -> String {
 
 pub fn noise_markdown(curve: &NoiseCurve) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "Noise robustness (OctFault::noise_burst on every B-scan): raw = TooNoisy gate off, gated = default gates (max measured σ {})\n", LocalizeOptions::default().gates.max_noise_sigma);
-    let _ = writeln!(s, "| added σ | measured σ | raw accepted | raw mean µm | raw max µm | gated accepted | gated mean µm | gated max µm |\n|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(
+        s,
+        "Noise robustness (OctFault::noise_burst on every B-scan): raw = TooNoisy gate off, gated = default gates (max measured σ {})\n",
+        LocalizeOptions::default().gates.max_noise_sigma
+    );
+    let _ = writeln!(
+        s,
+        "| added σ | measured σ | raw accepted | raw mean µm | raw max µm | gated accepted | gated mean µm | gated max µm |\n|---|---|---|---|---|---|---|---|"
+    );
     for ((r, g), m) in curve.raw.iter().zip(&curve.gated).zip(&curve.measured) {
         let _ = writeln!(s, "| {:.0} | {:.1}–{:.1} | {}/{} | {:.2} | {:.2} | {}/{} | {:.2} | {:.2} |", r.0, m.0, m.1, r.3, r.4, r.1, r.2, g.3, g.4, g.1, g.2);
     }

@@ -447,9 +447,7 @@ impl Estimator for ImageEstimator {
                 }
             }
             Some(Rejection::TipUndetermined) => {
-                let predicted_o = truth
-                    .encoder
-                    .and_then(|e| self.track.predict(&e).or(truth.predicted_tip_o.filter(|_| self.anchor.is_some())));
+                let predicted_o = truth.encoder.and_then(|e| self.track.predict(&e).or(truth.predicted_tip_o.filter(|_| self.anchor.is_some())));
                 if let Some(predicted_o) = predicted_o {
                     let predicted_s = pattern.inverse_transform_point(&Point3::from(predicted_o)).coords;
                     let line = localization.axis.as_ref().map(|a| &a.line);

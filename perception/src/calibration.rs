@@ -258,9 +258,11 @@ pub fn body_features(seg: &Segmentation, model: &NeedleModel, distortion: Option
     let body_points: Vec<Vector3<f64>> = seg
         .needle
         .iter()
-        .filter(|p| p.vote && {
-            let t = if seg.tip_at_low_y { p.position.y } else { -p.position.y };
-            (0.0..BODY_FIT_LENGTH).contains(&(t - profile.body_start - margin))
+        .filter(|p| {
+            p.vote && {
+                let t = if seg.tip_at_low_y { p.position.y } else { -p.position.y };
+                (0.0..BODY_FIT_LENGTH).contains(&(t - profile.body_start - margin))
+            }
         })
         .map(|p| p.position)
         .collect();

@@ -237,9 +237,12 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         None
     };
     let axis = if is_cannula {
-        thin_part_axis(&seg, model, distortion, options.seed)
-            .or_else(|| features.as_ref().and_then(|f| f.thin_axis))
-            .map(|line| AxisEstimate { line, centres: Vec::new(), inliers: Vec::new(), rms: 0.0 })
+        thin_part_axis(&seg, model, distortion, options.seed).or_else(|| features.as_ref().and_then(|f| f.thin_axis)).map(|line| AxisEstimate {
+            line,
+            centres: Vec::new(),
+            inliers: Vec::new(),
+            rms: 0.0,
+        })
     } else {
         needle_axis(&seg.boxes, model.diameter, distortion, seg.tip_at_low_y, options.axis_threshold, options.seed)
     };
@@ -490,11 +493,7 @@ pub const BODY_DIMENSION_TOLERANCE: f64 = 0.15;
 fn check_body_dimensions(model: &NeedleModel, d2: f64, l: f64) -> Result<(), Rejection> {
     let tol = BODY_DIMENSION_TOLERANCE;
     if !((d2 - model.diameter).abs() <= tol * model.diameter) {
-        return Err(Rejection::Other(format!(
-            "main body not in view: fitted diameter {:.0} µm, the needle's {:.0} µm",
-            d2 * 1e6,
-            model.diameter * 1e6
-        )));
+        return Err(Rejection::Other(format!("main body not in view: fitted diameter {:.0} µm, the needle's {:.0} µm", d2 * 1e6, model.diameter * 1e6)));
     }
     if let Some(thin) = model.thin_length {
         let nominal = thin + model.taper_length.unwrap_or(0.0);

@@ -528,10 +528,8 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
     // voted) must stay in its cluster for the visual tip to be at the tip.
     let (xmin, xmax) =
         voxels.iter().zip(&label).filter(|(_, l)| **l == needle_id).fold((f64::MAX, f64::MIN), |a, (p, _)| (a.0.min(p.position.x), a.1.max(p.position.x)));
-    let (bxmin, bxmax) = boxes
-        .iter()
-        .filter(|b| label[voxel_of[b.first_point] as usize] == needle_id)
-        .fold((f64::MAX, f64::MIN), |a, b| (a.0.min(b.x_min), a.1.max(b.x_max)));
+    let (bxmin, bxmax) =
+        boxes.iter().filter(|b| label[voxel_of[b.first_point] as usize] == needle_id).fold((f64::MAX, f64::MIN), |a, b| (a.0.min(b.x_min), a.1.max(b.x_max)));
     let field_x = volume.dims[0] as f64 * volume.voxel_size[0];
     let box_span = (bxmax - bxmin).max(0.0);
     seg.merged_with_retina = xmax - xmin > (0.5 * field_x).max((box_span + 0.25 * field_x).min(0.9 * field_x));
