@@ -38,24 +38,20 @@ fn time_localize(file: &str, runs: usize) -> Result<()> {
         all.push(l.timings);
         last = Some(l);
     }
-    let median = |f: &dyn Fn(&perception::StageTimings) -> f64| {
-        let mut v: Vec<f64> = all.iter().map(f).collect();
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
+    let m = perception::StageTimings::median_of(&all);
     let l = last.context("no run")?;
     println!(
         "{:?}, {} runs, {} threads: quality {:.2}, segmentation {:.2}, axis {:.3}, pose {:.2}, surface {:.2} (rpe {:.2}), total {:.2} ms; rejected {:?}",
         volume.dims,
         runs,
         std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "default".into()),
-        median(&|t| t.quality_ms),
-        median(&|t| t.segmentation_ms),
-        median(&|t| t.axis_ms),
-        median(&|t| t.pose_ms),
-        median(&|t| t.surface_ms),
-        median(&|t| t.rpe_ms),
-        median(&|t| t.total_ms),
+        m.quality_ms,
+        m.segmentation_ms,
+        m.axis_ms,
+        m.pose_ms,
+        m.surface_ms,
+        m.rpe_ms,
+        m.total_ms,
         l.result.rejected
     );
     if let (Some(gt), Some(t)) = (&volume.meta.ground_truth, l.result.tip) {

@@ -135,11 +135,7 @@ fn localize_dir(dir: &Path, runs: usize, needle: &str) -> Result<()> {
             }
         }
     }
-    let median = |f: &dyn Fn(&StageTimings) -> f64| {
-        let mut v: Vec<f64> = timings.iter().map(f).collect();
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
+    let m = StageTimings::median_of(&timings);
     let stats = |v: &[f64]| -> (f64, f64) {
         if v.is_empty() {
             (f64::NAN, f64::NAN)
@@ -150,12 +146,12 @@ fn localize_dir(dir: &Path, runs: usize, needle: &str) -> Result<()> {
     let (tm, tx) = stats(&tip_err);
     let (dm, dx) = stats(&depth_err);
     let stages = [
-        ("quality", median(&|t| t.quality_ms)),
-        ("segmentation", median(&|t| t.segmentation_ms)),
-        ("axis", median(&|t| t.axis_ms)),
-        ("pose", median(&|t| t.pose_ms)),
-        ("surface", median(&|t| t.surface_ms)),
-        ("total", median(&|t| t.total_ms)),
+        ("quality", m.quality_ms),
+        ("segmentation", m.segmentation_ms),
+        ("axis", m.axis_ms),
+        ("pose", m.pose_ms),
+        ("surface", m.surface_ms),
+        ("total", m.total_ms),
     ];
     println!("Rust localize: {} volumes × {runs} runs, threads {}", files.len(), std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     for (name, ms) in &stages {

@@ -28,11 +28,7 @@ fn main() {
     }
     let cpu_per_run_ms = process_cpu_seconds().zip(cpu_start).map(|(b, a)| (b - a) / runs as f64 * 1e3);
     let Some(l) = last else { return };
-    let median = |f: &dyn Fn(&StageTimings) -> f64| {
-        let mut v: Vec<f64> = all.iter().map(f).collect();
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
+    let m = StageTimings::median_of(&all);
     println!(
         "threads: {}; CPU time per localize (all threads): {} ms",
         rayon::current_num_threads(),
@@ -40,13 +36,7 @@ fn main() {
     );
     println!(
         "median of {runs} runs (ms): quality {:.2}  segmentation {:.2}  axis {:.2}  pose {:.2}  surface {:.2}  rpe {:.2}  total {:.2}",
-        median(&|t| t.quality_ms),
-        median(&|t| t.segmentation_ms),
-        median(&|t| t.axis_ms),
-        median(&|t| t.pose_ms),
-        median(&|t| t.surface_ms),
-        median(&|t| t.rpe_ms),
-        median(&|t| t.total_ms)
+        m.quality_ms, m.segmentation_ms, m.axis_ms, m.pose_ms, m.surface_ms, m.rpe_ms, m.total_ms
     );
     let r = &l.result;
     match (r.tip, r.depth) {

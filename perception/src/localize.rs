@@ -106,6 +106,27 @@ pub struct StageTimings {
     pub total_ms: f64,
 }
 
+impl StageTimings {
+    /// The per-stage median over repeated runs (each stage on its own, so the stages need not
+    /// add up to the total); zeros for none.
+    pub fn median_of(runs: &[StageTimings]) -> StageTimings {
+        let median = |f: fn(&StageTimings) -> f64| {
+            let mut v: Vec<f64> = runs.iter().map(f).collect();
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(0.0)
+        };
+        StageTimings {
+            quality_ms: median(|t| t.quality_ms),
+            segmentation_ms: median(|t| t.segmentation_ms),
+            axis_ms: median(|t| t.axis_ms),
+            pose_ms: median(|t| t.pose_ms),
+            surface_ms: median(|t| t.surface_ms),
+            rpe_ms: median(|t| t.rpe_ms),
+            total_ms: median(|t| t.total_ms),
+        }
+    }
+}
+
 /// The result and what led to it.
 #[derive(Debug, Clone)]
 pub struct Localization {
@@ -779,6 +800,14 @@ mod distortion_tests {
 #[cfg(test)]
 mod noise_tests {
     use super::*;
+
+    #[test]
+    fn stage_median_is_taken_per_stage() {
+        let run = |q: f64, t: f64| StageTimings { quality_ms: q, total_ms: t, ..StageTimings::default() };
+        let m = StageTimings::median_of(&[run(3.0, 10.0), run(1.0, 30.0), run(2.0, 20.0)]);
+        assert_eq!((m.quality_ms, m.total_ms), (2.0, 20.0));
+        assert_eq!(StageTimings::median_of(&[]), StageTimings::default());
+    }
     use crate::synthetic::Scene;
 
     /// Accuracy holds under stronger additive noise (below the TooNoisy gate).
