@@ -39,10 +39,9 @@ use crate::estimator::{AcquisitionTruth, EncoderTrack, Estimator, VolumeCorrupti
 use devices::oct::{needle_contact, render, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
 use devices::EyeModel;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
-use perception::quality::assess;
-use perception::segmentation::{bscan_stats, segment, SegmentationOptions};
-use perception::surface::{rpe_points, SurfaceGrid, SurfaceOptions};
-use perception::{localize, EstimatorKind, LocalizeOptions, NeedleCalibration, NeedleKind, NeedleModel, PerceptionResult, Rejection, Volume};
+use perception::surface::SurfaceGrid;
+use perception::{localize, EstimatorKind, Localization, LocalizeOptions, NeedleCalibration, NeedleKind, NeedleModel, PerceptionResult, Rejection, Volume};
+use std::sync::Arc;
 
 /// The needle's roll about its axis (rad, `NeedleState::roll`): the bevel faces away from the
 /// microscope, so the OCT sees the shaft's round top (the half ellipse per B-scan that the
@@ -220,7 +219,7 @@ pub struct ImageEstimator {
     calibration_volumes: Vec<Volume>,
     calibration: Option<NeedleCalibration>,
     /// The retinal surface of the anchor volume (above the retina, undeformed), frame S.
-    reference_ilm: Option<SurfaceGrid>,
+    reference_ilm: Option<Arc<SurfaceGrid>>,
     /// The confident tips above the retina of the current axial track (frame O).
     track: TipTrack,
 }
@@ -279,24 +278,13 @@ impl ImageEstimator {
         render(&self.eye, &self.needle, Some(&state), &scanner, &options, self.seed ^ truth.volume_seq.wrapping_mul(0x9E37_79B9_7F4A_7C15))
     }
 
-    /// The volume's reconstructed ILM (§5.4.3), its retina points and quality report.
-    fn retina_surface(&self, volume: &Volume, model: &NeedleModel) -> (SurfaceGrid, Vec<Vector3<f64>>, perception::quality::QualityReport) {
-        let seg_opts = self.options.segmentation.clone().unwrap_or_else(|| SegmentationOptions::for_needle(model.diameter, model.tip_diameter()));
-        let nz = volume.dims[2];
-        let stats: Vec<_> = (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), nz, &seg_opts)).collect();
-        let quality = assess(&stats);
-        let seg = segment(volume, &stats, &seg_opts);
-        let retina: Vec<Vector3<f64>> = seg.retina.iter().map(|p| p.position).collect();
-        let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
-        (SurfaceGrid::reconstruct(&retina, extent, &self.options.surface), retina, quality)
-    }
-
     /// SPEC §5.6 fusion for a tip the volume cannot determine: the encoder-predicted tip
     /// (frame S here), cross-checked against the imaged needle axis, its depth under the ILM
     /// reconstructed from this volume (Eq. 5.8, 5.9) and its margin to the RPE.
     fn fuse(
         &self,
         volume: &Volume,
+        localization: &Localization,
         model: &NeedleModel,
         predicted_s: &Vector3<f64>,
         axis_line: Option<&perception::geometry::Line3>,
@@ -319,23 +307,18 @@ impl ImageEstimator {
         if !(predicted_s.x >= 0.0 && predicted_s.y >= 0.0 && predicted_s.x <= extent[0] && predicted_s.y <= extent[1]) {
             return Err(Rejection::Other("encoder-predicted tip outside the OCT field".into()));
         }
-        let (ilm, retina, quality) = self.retina_surface(volume, model);
-        let surface: &SurfaceOptions = &self.options.surface;
-        let k = surface.tangent_k;
+        // The volume's own surfaces, as `localize` reconstructed them (§5.4.3).
+        let Some(ilm) = localization.ilm.as_deref() else {
+            return Err(Rejection::Other("no retinal surface in the volume".into()));
+        };
+        let k = self.options.surface.tangent_k;
         // The undeformed ILM under the predicted tip: the anchor volume's surface there, moved by
         // the retina's offset since (measured away from the tip, see `retina_offset`); the
         // current surface itself when there is no anchor surface or too little to compare.
-        let Some(ilm_z) = self.undeformed_ilm_z(&ilm, predicted_s, line) else {
+        let Some(ilm_z) = self.undeformed_ilm_z(ilm, predicted_s, line) else {
             return Err(Rejection::Other("no retinal surface under the predicted tip".into()));
         };
-        let rpe_margin = if self.options.rpe {
-            let coarse = SurfaceGrid::sampled(&retina, extent, surface);
-            let pts = rpe_points(volume, &coarse, surface, quality.background + 60.0);
-            let rpe = SurfaceGrid::reconstruct(&pts, extent, &SurfaceOptions { cell: surface.rpe_cell, ..surface.clone() });
-            rpe.z_at(predicted_s.x, predicted_s.y, k).map(|z| z - predicted_s.z)
-        } else {
-            None
-        };
+        let rpe_margin = localization.rpe.as_ref().and_then(|rpe| rpe.z_at(predicted_s.x, predicted_s.y, k)).map(|z| z - predicted_s.z);
         let confidence = FUSED_CONFIDENCE * ilm.coverage().clamp(0.0, 1.0).sqrt();
         Ok((*predicted_s, ilm_z, rpe_margin, confidence))
     }
@@ -385,7 +368,7 @@ impl Estimator for ImageEstimator {
                 let seen_o = result.tip.map(|t| to_o(&t));
                 let predicted = truth.encoder.and_then(|e| self.track.predict(&e));
                 innovation = seen_o.zip(predicted).map(|(seen, p)| (seen - p).norm());
-                let (ilm, _, _) = self.retina_surface(&volume, &model);
+                let ilm = localization.ilm.clone();
                 if innovation.is_some_and(|d| d > TRACK_GATE) {
                     // The image and the encoders disagree. At the ILM that is the contact itself
                     // (the tip's sections merge with the dimpled retina, so the image places the
@@ -394,7 +377,7 @@ impl Estimator for ImageEstimator {
                     // right: rejected. Neither anchors anything.
                     let predicted_s = predicted.map(|p| pattern.inverse_transform_point(&Point3::from(p)).coords);
                     let line = localization.axis.as_ref().map(|a| &a.line);
-                    let fused = predicted_s.ok_or(Rejection::TipUndetermined).and_then(|p| self.fuse(&volume, &model, &p, line));
+                    let fused = predicted_s.ok_or(Rejection::TipUndetermined).and_then(|p| self.fuse(&volume, &localization, &model, &p, line));
                     let contact_zone = -(TRACK_GATE + self.options.tissue_contact_margin);
                     result = match fused {
                         Ok(f) if f.0.z - f.1 > contact_zone => self.fused_result(truth, produced_at, &localization, f),
@@ -415,10 +398,10 @@ impl Estimator for ImageEstimator {
                         // also stayed in every fused depth to the end.
                         self.track.push(seen, encoder.along);
                         let line = localization.axis.as_ref().map(|a| a.line.clone());
-                        if let (Some(mean_o), Some(tip_s)) = (self.track.predict(&encoder), result.tip) {
+                        if let (Some(mean_o), Some(tip_s), Some(ilm)) = (self.track.predict(&encoder), result.tip, ilm.as_deref()) {
                             let mean_s = pattern.inverse_transform_point(&Point3::from(mean_o)).coords;
                             let ilm_z = match (&line, track_start) {
-                                (Some(line), false) => self.undeformed_ilm_z(&ilm, &mean_s, line),
+                                (Some(line), false) => self.undeformed_ilm_z(ilm, &mean_s, line),
                                 _ => ilm.z_at(mean_s.x, mean_s.y, self.options.surface.tangent_k),
                             };
                             if let Some(ilm_z) = ilm_z {
@@ -435,7 +418,7 @@ impl Estimator for ImageEstimator {
                     // reference of the undeformed ILM.
                     self.anchor = result.tip.map(|t| to_o(&t));
                     if truth.encoder.is_none() || track_start {
-                        self.reference_ilm = Some(ilm);
+                        self.reference_ilm = ilm;
                     }
                     if model.kind == NeedleKind::Microcannula && self.calibration.is_none() && !truth.wrong_needle {
                         self.calibration_volumes.push(volume);
@@ -451,7 +434,7 @@ impl Estimator for ImageEstimator {
                 if let Some(predicted_o) = predicted_o {
                     let predicted_s = pattern.inverse_transform_point(&Point3::from(predicted_o)).coords;
                     let line = localization.axis.as_ref().map(|a| &a.line);
-                    result = match self.fuse(&volume, &model, &predicted_s, line) {
+                    result = match self.fuse(&volume, &localization, &model, &predicted_s, line) {
                         Ok(f) => self.fused_result(truth, produced_at, &localization, f),
                         Err(reason) => reject(reason),
                     };

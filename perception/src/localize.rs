@@ -20,6 +20,7 @@ use crate::surface::{rpe_points, SurfaceGrid, SurfaceOptions};
 use crate::volume::{Distortion, Volume};
 use nalgebra::Vector3;
 use rayon::prelude::*;
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Slide (m) of the SR-ICP pose along its axis used to test whether its points fix the tip there
@@ -144,6 +145,11 @@ pub struct Localization {
     pub from_calibration: bool,
     pub needle_points: usize,
     pub retina_points: usize,
+    /// The reconstructed ILM and RPE surfaces (frame O), once the volume passed the quality
+    /// gates and the segmentation: callers that place a tip the volume cannot (SPEC §5.6 fusion)
+    /// measure its depth on these rather than segmenting the volume again.
+    pub ilm: Option<Arc<SurfaceGrid>>,
+    pub rpe: Option<Arc<SurfaceGrid>>,
 }
 
 fn ms(since: Instant) -> f64 {
@@ -214,6 +220,8 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         from_calibration: false,
         needle_points: 0,
         retina_points: 0,
+        ilm: None,
+        rpe: None,
     };
     let (seg, quality) = match front_end(volume, model, options, &mut timings) {
         Ok(v) => v,
@@ -331,6 +339,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         l.visual_tip = seg.visual_tip;
         l.pose = pose;
         l.tip_end = tip_end;
+        (l.ilm, l.rpe) = (Some(Arc::new(ilm)), rpe.map(Arc::new));
         return l;
     }
     let in_tissue = seg.merged_with_retina || visual_depth.is_some_and(|d| d > -margin) || pose_in_tissue || (is_cannula && axis.is_none());
@@ -378,6 +387,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
             l.in_tissue = in_tissue;
             l.needle_points = seg.needle.len();
             l.retina_points = seg.retina.len();
+            (l.ilm, l.rpe) = (Some(Arc::new(ilm)), rpe.map(Arc::new));
             return l;
         }
     };
@@ -419,6 +429,8 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
         from_calibration,
         needle_points: seg.needle.len(),
         retina_points: seg.retina.len(),
+        ilm: Some(Arc::new(ilm)),
+        rpe: rpe.map(Arc::new),
     }
 }
 
