@@ -97,7 +97,7 @@ fn perceive_round_trip_on_fixture_volume() {
 /// target along the nominal approach, 62° below horizontal, bevel away from the microscope):
 /// tip and depth error against the sidecar. The tip along the axis comes from the silhouette at
 /// the tip end (`perception::pose::fit_tip_end`): the mantle the OCT sees near the tip does not
-/// fix it (measured at half resolution: tip ≈ 9 µm, depth ≈ 5 µm).
+/// fix it (measured at half resolution: tip 1.7 µm, depth 1.9 µm).
 #[test]
 fn sim_volume_perceive_round_trip_tip_error() {
     let dir = temp_dir("roundtrip");

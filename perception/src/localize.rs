@@ -27,16 +27,17 @@ use std::time::Instant;
 /// ([`axial_constraint`]), and the RMS residual increase (m) below which they do not: a visible
 /// bevel face (β = 15°) slid by 40 µm moves ≈ 10 µm off its points.
 const AXIAL_PROBE: f64 = 40e-6;
+const MIN_AXIAL_RMS: f64 = 3e-6;
 /// Where a section's lateral edge lies past the centre of its outermost needle column, in
 /// A-scans (`tip_end_observations`). Half a column would be right for a column counted when its
 /// centre lies inside the section; the topmost-above-threshold test also counts the column just
 /// outside a blurred edge, and with half a column the tip-end fit matched these too-wide
-/// sections by placing the tip ahead of the truth: +5.0 µm along the axis at full resolution and
-/// +10.2 µm at half (6 / 3 simulator volumes at the workflow pose, `subretinal sim-volume`), −5.3
-/// and −6.5 µm with no pad. A quarter column leaves −0.4 µm at full and +1.9 µm at half — the
-/// same fraction of a column at both, so a property of the edge test, not of one resolution.
+/// sections by placing the tip ahead of the truth along the axis: +4.8…+5.0 µm at full
+/// resolution (3 `subretinal sim-volume` seeds at the workflow pose) and +9.3…+10.7 µm at half
+/// (6 seeds); −5.2…−5.3 and −5.2…−7.6 µm with no pad. A quarter column leaves −0.4…−0.5 µm at
+/// full and +1.1…+2.8 µm at half — the same fraction of a column at both, so a property of the
+/// edge test, not of one resolution.
 const SECTION_EDGE_PAD: f64 = 0.25;
-const MIN_AXIAL_RMS: f64 = 3e-6;
 
 /// How far along the axis (m) the tip may lie ahead of its first visible section, as
 /// `(least, most)`: the first B-scan in which the needle is found is the tip's own or up to two

@@ -16,7 +16,7 @@ pub struct QualityGates {
     /// Too noisy: the median B-scan background σ exceeds this. The σ measured on the u8 volume
     /// grows slower than the σ added (the dark vitreous clips at 0): on the OCT simulator's
     /// volumes an added σ of 32 reads 26.2–27.3 and 36 reads 28.3. Up to an added 32 the tip
-    /// error is unchanged (mean 3.3–3.7, max ≤ 7 µm over 9 volumes); at 36 it reaches 18 µm, at
+    /// error is unchanged (mean 3.3–3.7, max 7.1 µm over 9 volumes); at 36 it reaches 18 µm, at
     /// 40 the needle is lost (`tests/perception_accuracy.rs`, `noise_robustness_curve`). The gate
     /// sits between the two, so the accepted range is where the estimate holds.
     pub max_noise_sigma: f64,
