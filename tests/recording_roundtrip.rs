@@ -95,6 +95,7 @@ fn estimate(t: f64, seq: u64, depth: Option<f64>) -> RecordEvent {
             confidence: 0.9,
             rejected: None,
             source: EstimatorKind::Image,
+            retina_motion: None,
         },
         None => PerceptionResult::rejected(seq, t - 0.1, t, Rejection::TooNoisy, EstimatorKind::Image),
     };

@@ -140,6 +140,7 @@ impl Estimator for SurrogateEstimator {
             confidence: 0.95,
             rejected: None,
             source: EstimatorKind::Surrogate,
+            retina_motion: None,
         }
     }
 }

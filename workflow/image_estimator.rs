@@ -480,6 +480,7 @@ impl ImageEstimator {
             confidence,
             rejected: None,
             source: EstimatorKind::Image,
+            retina_motion: None,
         }
     }
 

@@ -53,6 +53,27 @@ pub struct PerceptionResult {
     pub rejected: Option<Rejection>,
     /// Which estimator produced it ("image" or "surrogate").
     pub source: EstimatorKind,
+    /// How the retina has moved in frame O since the estimator's reference volume, when the
+    /// volume shows enough of it to register (SR-CONSIST's eye-rotation check).
+    #[serde(default)]
+    pub retina_motion: Option<RetinaMotion>,
+}
+
+/// The rigid motion of the retina seen by the OCT since a reference volume. The OCT and the
+/// robot are fixed in the room, so a retina that moves in frame O is eye motion: a rotation of
+/// the globe about its centre slides the retina under the field and carries the trocar with it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RetinaMotion {
+    /// Sequence number of the reference volume.
+    pub reference_seq: u64,
+    /// Translation of the retina at `centre`, frame O (m): x, y lateral, z axial.
+    pub translation: Vector3<f64>,
+    /// Rotation of the retina about the axis through `centre` along O's z (rad, right-handed).
+    pub twist: f64,
+    /// The retinal point (frame O, on the ILM of the reference) the motion is measured at.
+    pub centre: Vector3<f64>,
+    /// One standard deviation of the lateral translation's measurement (m).
+    pub uncertainty: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -77,6 +98,7 @@ impl PerceptionResult {
             confidence: 0.0,
             rejected: Some(reason),
             source,
+            retina_motion: None,
         }
     }
 

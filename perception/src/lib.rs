@@ -37,7 +37,7 @@ pub mod synthetic;
 pub mod volume;
 
 pub use calibration::NeedleCalibration;
-pub use estimate::{EstimatorKind, PerceptionResult, Rejection};
+pub use estimate::{EstimatorKind, PerceptionResult, Rejection, RetinaMotion};
 pub use localize::{calibrate_needle, localize, Localization, LocalizeOptions, StageTimings};
 pub use needle::{NeedleKind, NeedleModel};
 pub use volume::{Distortion, GroundTruth, Volume, VolumeMeta};

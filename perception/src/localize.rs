@@ -419,6 +419,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
             confidence,
             rejected: None,
             source: EstimatorKind::Image,
+            retina_motion: None,
         },
         timings,
         quality: Some(quality),

@@ -477,6 +477,7 @@ fn tip_result(seq: u64, acquired_at: f64, tip_o: Vector3<f64>) -> PerceptionResu
         confidence: 0.9,
         rejected: None,
         source: EstimatorKind::Image,
+        retina_motion: None,
     }
 }
 

@@ -143,6 +143,7 @@ pub fn depth_result(volume_seq: u64, acquired_at: f64, depth: f64, rpe_margin: O
         confidence: 0.9,
         rejected: None,
         source: EstimatorKind::Surrogate,
+        retina_motion: None,
     }
 }
 
