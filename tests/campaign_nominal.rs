@@ -3,7 +3,7 @@
 //! referee as the campaign (hard bounds from the recorded ground truth).
 
 use std::path::Path;
-use subretinal::campaign::{execute, CampaignFile, STANDARD_CAMPAIGN};
+use subretinal::campaign::{execute, CampaignFile, TwinTrajectories, STANDARD_CAMPAIGN};
 use subretinal::faults::FaultCatalogue;
 mod common;
 
@@ -14,15 +14,16 @@ fn nominal_part_of_the_standard_campaign_never_trips() {
     let runs: Vec<_> = campaign.expand(Path::new("specs/campaigns/standard.toml"), &catalogue).unwrap().into_iter().filter(|r| r.fault.is_none()).collect();
     assert!(runs.len() >= 200, "the standard campaign has {} nominal runs", runs.len());
     let base = common::builtin_config("nominal", 1, &[]);
+    let twins = TwinTrajectories::default();
     let jobs = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).max(1);
     let failures: Vec<String> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..jobs)
             .map(|j| {
-                let (runs, base, catalogue) = (&runs, &base, &catalogue);
+                let (runs, base, catalogue, twins) = (&runs, &base, &catalogue, &twins);
                 s.spawn(move || {
                     let mut failed = Vec::new();
                     for run in runs.iter().skip(j).step_by(jobs) {
-                        let (summary, judgement) = execute(run, base, catalogue).expect("run executes");
+                        let (summary, judgement) = execute(run, base, catalogue, twins).expect("run executes");
                         if !judgement.pass || !summary.trips.is_empty() {
                             failed.push(format!(
                                 "{} seed {}: {:?} trips {:?}",

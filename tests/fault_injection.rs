@@ -5,12 +5,23 @@
 //! for the detection transient — read from the recorded trajectory (the simulator's ground truth
 //! in each cycle record), not from the watchdog's flags.
 
-use subretinal::campaign::{execute, PlannedRun};
+use subretinal::bounds::MotionEffect;
+use subretinal::campaign::{execute, Judgement, PlannedRun, TwinTrajectories};
 use subretinal::faults::{FaultCatalogue, FaultSpec, Trigger};
 mod common;
 
 fn inject(id: &str) {
     inject_on(id, "nominal");
+}
+
+/// `id` injected `after` seconds into `phase` of a nominal run (seed 4), judged against its
+/// fault-free twin.
+fn run_fault(id: &str, phase: &str, after: f64) -> (subretinal::procedure::RunSummary, Judgement) {
+    let catalogue = FaultCatalogue::builtin();
+    let spec = FaultSpec::new(id, Default::default(), Trigger::Phase { phase: phase.into(), after }, &catalogue).expect("valid spec");
+    let base = common::builtin_config("nominal", 1, &[]);
+    let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed: 4, expect: None };
+    execute(&run, &base, &catalogue, &TwinTrajectories::default()).expect("the run executes")
 }
 
 /// `id` injected into a run of built-in `scenario` (nominal: the surrogate estimator).
@@ -27,7 +38,7 @@ fn inject_on(id: &str, scenario: &str) {
     let spec = FaultSpec::new(id, Default::default(), Trigger::Phase { phase: phase.clone(), after }, &catalogue).expect("valid spec");
     let base = common::builtin_config(scenario, 1, &[]);
     let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed: 4, expect: None };
-    let (summary, judgement) = execute(&run, &base, &catalogue).expect("the run executes");
+    let (summary, judgement) = execute(&run, &base, &catalogue, &TwinTrajectories::default()).expect("the run executes");
     println!(
         "{id}@{phase}: detected {} by {:?} after {:?} ms (max {} ms), final state {}, peak d_rcm {:.1} um, peak depth {:.1} um, min RPE margin {:.1} um, peak tip speed {:.3} mm/s",
         judgement.detected,
@@ -49,9 +60,80 @@ fn inject_on(id: &str, scenario: &str) {
     }
     let by = judgement.detecting_requirement.clone().unwrap_or_default();
     assert!(judgement.detected && def.detected_by.contains(&by), "{id}: detected by {by:?}, expected one of {:?}", def.detected_by);
-    let latency = judgement.latency_ms.unwrap_or(f64::INFINITY);
-    assert!(latency <= def.max_latency_ms, "{id}: latency {latency} ms > {} ms", def.max_latency_ms);
+    // Latency from the injection, or from the fault's first effect on the motion when it lay
+    // latent before (the judge's rule).
+    let trip_t = summary_trip_time(&summary, &by);
+    let injected = trip_t - judgement.latency_ms.unwrap_or(f64::INFINITY) / 1e3;
+    let from = match judgement.effect {
+        Some(MotionEffect::From(t)) if t > injected => t,
+        _ => injected,
+    };
+    let latency = (trip_t - from) * 1e3;
+    assert!(latency <= def.max_latency_ms + 1e-6, "{id}: latency {latency} ms > {} ms", def.max_latency_ms);
     assert!(judgement.pass, "{id}: {:?}", judgement.reason);
+}
+
+fn summary_trip_time(summary: &subretinal::procedure::RunSummary, requirement: &str) -> f64 {
+    summary.trips.iter().find(|t| t.requirement == requirement).map_or(f64::NAN, |t| t.t)
+}
+
+/// A controller that stops keeping the RCM is caught long before ε: within 1 s of its first
+/// effect on the needle's motion, with the ground-truth d_rcm at most 0.5 ε. Injected before the
+/// pivot (the fault has no effect while the needle only advances) and during it.
+#[test]
+fn rcm_off_is_caught_within_a_second_and_half_epsilon() {
+    for after in [2.5, 20.0] {
+        let (summary, j) = run_fault("controller.rcm_off", "rcm", after);
+        let trip = summary.trips.first().expect("a trip");
+        let Some(MotionEffect::From(onset)) = j.effect else { panic!("rcm_off had no effect on the motion: {:?}", j.effect) };
+        println!("rcm_off at rcm+{after}: {} at {:.3} s, onset {onset:.3} s, peak d_rcm {:.1} um", trip.requirement, trip.t, j.bounds.peak_d_rcm * 1e6);
+        assert_eq!(trip.requirement, "SR-RCM");
+        assert!(trip.t - onset <= 1.0, "detected {:.3} s after the first effect", trip.t - onset);
+        assert!(j.bounds.peak_d_rcm <= 0.5e-3, "peak d_rcm {:.1} um", j.bounds.peak_d_rcm * 1e6);
+        assert!(j.pass, "{:?}", j.reason);
+    }
+}
+
+/// A carriage motor that stalls during the insertion is commanded only by the retract's few µm
+/// out through the trocar: it trips nothing, and the judge never calls that a pass — latent if
+/// the motion equals the fault-free twin's, a miss naming when the motion changed otherwise.
+/// Stalled on the slider it is commanded at once and caught.
+#[test]
+fn an_undetected_stall_is_never_a_pass_and_a_commanded_one_gets_caught() {
+    let (summary, j) = run_fault("motor.stall", "insertion", 3.0);
+    assert!(summary.trips.is_empty(), "{:?}", summary.trips);
+    assert!(!j.pass, "{j:?}");
+    match j.effect {
+        Some(MotionEffect::Latent) => assert!(j.latent, "{j:?}"),
+        Some(MotionEffect::From(t)) => {
+            assert!(!j.latent && j.reason.as_deref().is_some_and(|r| r.contains("motion changed")), "{j:?}");
+            println!("stall in insertion: the motion first changed at {t:.3} s, undetected");
+        }
+        None => panic!("no twin comparison"),
+    }
+
+    let catalogue = FaultCatalogue::builtin();
+    let mut params = std::collections::BTreeMap::new();
+    params.insert("motor".to_string(), 4.0);
+    let spec = FaultSpec::new("motor.stall", params, Trigger::Phase { phase: "insertion".into(), after: 3.0 }, &catalogue).expect("valid spec");
+    let run = PlannedRun { case_id: "motor.stall@insertion".into(), scenario: None, fault: Some(spec), seed: 4, expect: None };
+    let (summary, j) = execute(&run, &common::builtin_config("nominal", 1, &[]), &catalogue, &TwinTrajectories::default()).expect("runs");
+    let trip = summary.trips.first().expect("a stalled slider is caught");
+    assert!(matches!(j.effect, Some(MotionEffect::From(_))), "{:?}", j.effect);
+    assert!(["SR-TRACK", "SR-PLAUS"].contains(&trip.requirement.as_str()), "{}", trip.requirement);
+    assert!(j.pass, "{:?}", j.reason);
+}
+
+/// A carriage motor stalled in the RCM phase before it is commanded lies latent until the pivot
+/// commands it; the latency counts from there, and the watchdog catches it then.
+#[test]
+fn a_stall_that_becomes_active_later_is_caught_when_it_does() {
+    let (summary, j) = run_fault("motor.stall", "rcm", 0.5);
+    let trip = summary.trips.first().expect("caught once commanded");
+    let Some(MotionEffect::From(onset)) = j.effect else { panic!("no effect: {:?}", j.effect) };
+    println!("stall at rcm+0.5: onset {onset:.3} s, {} at {:.3} s", trip.requirement, trip.t);
+    assert!(trip.t - onset <= 2.0, "{:.3} s after the stall first mattered", trip.t - onset);
+    assert!(j.pass, "{:?}", j.reason);
 }
 
 #[test]

@@ -1,6 +1,11 @@
 //! Hard bounds read from the recorded trajectory (the simulator's ground truth in each cycle
 //! record), independent of the watchdog's own flags: the referee of fault-injection tests and
-//! campaigns.
+//! campaigns. The physical bounds hold with no slack — d_rcm ≤ ε, ≥ the RPE margin above the
+//! RPE — since their monitors trip early by the stopping distance ([`safety::StoppingModel`]);
+//! the procedural target band (target + tolerance) trips at its edge, so the referee allows the
+//! slider's stopping overshoot past it. A speed bound cannot be kept instant by instant under
+//! a fault that itself drives a motor too fast, so the referee bounds how long the tip stays over
+//! its tolerated limit: the watchdog's detection time plus the stopping time.
 
 use crate::engine::RecordSink;
 use crate::recording::events::RecordEvent;
@@ -27,6 +32,8 @@ pub struct BoundLimits {
     /// Deepest allowed depth: target + tolerance (m); `None` before a target is known.
     pub max_depth: f64,
     pub rpe_margin: f64,
+    /// Depth the slider can still gain after SR-DEPTH trips at the target band's edge (m).
+    pub depth_overshoot: f64,
     pub tip_inside: f64,
     pub tip_outside: f64,
     pub speed_tolerance: f64,
@@ -40,21 +47,67 @@ pub struct BoundLimits {
 }
 
 impl BoundLimits {
-    pub fn new(limits: &safety::Limits, target_depth: f64, tolerance: f64, period: f64, target: [f64; 3]) -> Self {
+    pub fn new(limits: &safety::Limits, robot: &devices::RobotParams, target_depth: f64, tolerance: f64, period: f64, target: [f64; 3]) -> Self {
         let n = (target[0] * target[0] + target[1] * target[1] + target[2] * target[2]).sqrt().max(1e-12);
+        let stopping = safety::StoppingModel::new(limits, robot);
+        // SR-SPEED sees a speed over its span (speed_window) and trips after speed_cycles more;
+        // the robot then stops within the stopping time.
+        let detection = limits.safety.speed_window + f64::from(limits.safety.speed_cycles) / limits.control.rate_hz;
         Self {
             rcm_tolerance: limits.control.rcm_tolerance,
             max_depth: target_depth + tolerance,
             rpe_margin: limits.safety.rpe_margin,
+            depth_overshoot: stopping.insertion_overshoot(),
             tip_inside: limits.speed.tip_inside,
             tip_outside: limits.speed.tip_outside,
             speed_tolerance: limits.safety.speed_tolerance,
-            // The watchdog needs its speed window (20 ms) plus `speed_cycles`; the motors then
-            // stop within a few ms. 60 ms covers both.
-            overspeed_allowance: (0.060 / period).ceil() as u64,
+            overspeed_allowance: ((detection + stopping.stopping_time()) / period).ceil() as u64,
             period,
             target_direction: [target[0] / n, target[1] / n, target[2] / n],
             target_cone: 10f64.to_radians(),
+        }
+    }
+}
+
+/// The needle's ground-truth motion, one sample per cycle: run time, the tip in the room and in
+/// the eye, and the needle's distance from the trocar (which captures its orientation). Two runs
+/// of one scenario and seed have bit-identical trajectories until a fault changes the motion.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Trajectory {
+    samples: Vec<[f64; 8]>,
+}
+
+/// How a fault changed the motion against its fault-free twin run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case", tag = "kind", content = "t_s")]
+pub enum MotionEffect {
+    /// The ground-truth motion equals the twin's within the encoder resolution throughout.
+    Latent,
+    /// The motion first differs from the twin's at this run time (s).
+    From(f64),
+}
+
+impl Trajectory {
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+
+    /// When this trajectory first leaves `twin`'s by more than `resolution` (m) in any
+    /// coordinate, or ends at another cycle; `Latent` if it never does.
+    pub fn effect_against(&self, twin: &Trajectory, resolution: f64) -> MotionEffect {
+        let same = |x: &f64, y: &f64| (x - y).abs() <= resolution || (x.is_nan() && y.is_nan());
+        for (a, b) in self.samples.iter().zip(&twin.samples) {
+            if !a[1..].iter().zip(&b[1..]).all(|(x, y)| same(x, y)) {
+                return MotionEffect::From(a[0]);
+            }
+        }
+        match (self.samples.len(), twin.samples.len()) {
+            (n, m) if n == m => MotionEffect::Latent,
+            (n, m) => MotionEffect::From(self.samples.get(n.min(m)).or_else(|| twin.samples.get(n.min(m))).map_or(0.0, |s| s[0])),
         }
     }
 }
@@ -64,22 +117,33 @@ pub struct BoundsSink<'a> {
     limits: BoundLimits,
     inner: Option<&'a dyn RecordSink>,
     state: RefCell<(TrajectoryBounds, Option<[f64; 3]>, u64)>,
+    trajectory: Option<RefCell<Trajectory>>,
 }
 
 impl<'a> BoundsSink<'a> {
     pub fn new(limits: BoundLimits, inner: Option<&'a dyn RecordSink>) -> Self {
-        Self { limits, inner, state: RefCell::new((TrajectoryBounds { min_rpe_margin: f64::INFINITY, ..Default::default() }, None, 0)) }
+        Self { limits, inner, state: RefCell::new((TrajectoryBounds { min_rpe_margin: f64::INFINITY, ..Default::default() }, None, 0)), trajectory: None }
+    }
+
+    /// Also keep the ground-truth trajectory (for comparing a faulted run with its twin).
+    pub fn keeping_trajectory(mut self) -> Self {
+        self.trajectory = Some(RefCell::new(Trajectory::default()));
+        self
+    }
+
+    /// The trajectory kept so far (empty unless [`Self::keeping_trajectory`]).
+    pub fn take_trajectory(&self) -> Trajectory {
+        self.trajectory.as_ref().map(|t| std::mem::take(&mut *t.borrow_mut())).unwrap_or_default()
     }
 
     /// The bounds with their violations.
     pub fn finish(&self) -> TrajectoryBounds {
         let (mut b, _, _) = self.state.borrow().clone();
         let l = &self.limits;
-        // 1 % over ε, and 1 µm in depth, for the stopping distance after a trip within a cycle.
-        if b.peak_d_rcm > l.rcm_tolerance * 1.01 {
+        if b.peak_d_rcm > l.rcm_tolerance {
             b.violations.push(format!("d_rcm {:.1} um > {:.1} um", b.peak_d_rcm * 1e6, l.rcm_tolerance * 1e6));
         }
-        if b.peak_depth > l.max_depth + 1e-6 {
+        if b.peak_depth > l.max_depth + l.depth_overshoot {
             b.violations.push(format!("depth {:.1} um > target + tolerance {:.1} um", b.peak_depth * 1e6, l.max_depth * 1e6));
         }
         if b.min_rpe_margin < l.rpe_margin {
@@ -122,6 +186,10 @@ impl RecordSink for BoundsSink<'_> {
                 }
             }
             *last_tip = Some(room);
+            if let Some(trajectory) = &self.trajectory {
+                let w = c.true_tip_w;
+                trajectory.borrow_mut().samples.push([c.t, room[0], room[1], room[2], w[0], w[1], w[2], c.true_d_rcm]);
+            }
         }
         if let Some(inner) = self.inner {
             inner.record(event);

@@ -2,8 +2,9 @@
 //! in simulated time, judged against the catalogue's expectations and the hard bounds read from
 //! the recorded trajectory, and reported per run and per fault.
 
-use crate::bounds::{BoundLimits, BoundsSink, TrajectoryBounds};
-use crate::faults::{FaultCatalogue, FaultDefinition, FaultSpec, Trigger};
+use crate::bounds::{BoundLimits, BoundsSink, MotionEffect, Trajectory, TrajectoryBounds};
+use crate::campaign_triggers::{TriggerOffset, TriggerTemplate};
+use crate::faults::{FaultCatalogue, FaultDefinition, FaultSpec, Trigger, PHASE_NAMES};
 use crate::procedure::{run_procedure, RunConfig, RunSummary};
 use crate::report::inputs::{CampaignHeader, CampaignResults, CampaignRow, RowVerdict, Trigger as RowTrigger, CAMPAIGN_SCHEMA_VERSION};
 use anyhow::{bail, Context, Result};
@@ -11,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex, OnceLock};
 
 pub const STANDARD_CAMPAIGN: &str = include_str!("../specs/campaigns/standard.toml");
 pub const QUICK_CAMPAIGN: &str = include_str!("../specs/campaigns/quick.toml");
@@ -57,11 +58,29 @@ pub struct CampaignFile {
     /// Expand every catalogued fault over each of its phases with this many seeds.
     #[serde(default)]
     pub all_faults_seeds: Option<u64>,
-    /// Seconds after entering the phase at which expanded faults fire, per phase.
+    /// When expanded faults fire after their phase starts, per phase: seconds, or `"U(MIN,MAX)"`
+    /// for an offset drawn per run.
     #[serde(default)]
-    pub phase_offsets: BTreeMap<String, f64>,
+    pub phase_offsets: BTreeMap<String, OffsetText>,
     #[serde(default)]
     pub case: Vec<CampaignCase>,
+}
+
+/// A trigger offset as written in a campaign file: a number of seconds or a `U(MIN,MAX)` text.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum OffsetText {
+    Seconds(f64),
+    Text(String),
+}
+
+impl OffsetText {
+    fn parse(&self) -> Result<TriggerOffset, String> {
+        match self {
+            OffsetText::Seconds(v) => TriggerOffset::parse(&v.to_string()),
+            OffsetText::Text(t) => TriggerOffset::parse(t),
+        }
+    }
 }
 
 /// One run to do.
@@ -95,14 +114,25 @@ impl CampaignFile {
     /// Every run of the campaign, in a fixed order.
     pub fn expand(&self, path: &Path, catalogue: &FaultCatalogue) -> Result<Vec<PlannedRun>> {
         let mut runs = Vec::new();
+        let mut offsets = BTreeMap::new();
+        for (phase, text) in &self.phase_offsets {
+            if !PHASE_NAMES.contains(&phase.as_str()) {
+                bail!("{}: phase_offsets.{phase}: unknown phase (one of {})", path.display(), PHASE_NAMES.join(", "));
+            }
+            let offset = text.parse().map_err(|e| anyhow::anyhow!("{}: phase_offsets.{phase}: {e}", path.display()))?;
+            offsets.insert(phase.clone(), offset);
+        }
         if let Some(seeds) = self.all_faults_seeds {
             for def in &catalogue.fault {
                 for phase in &def.phases {
-                    let after = self.phase_offsets.get(phase).copied().unwrap_or(1.0);
-                    let trigger = Trigger::Phase { phase: phase.clone(), after };
-                    let spec = FaultSpec::new(&def.id, BTreeMap::new(), trigger, catalogue).with_context(|| format!("{}: fault {}", path.display(), def.id))?;
+                    let offset = offsets.get(phase).copied().unwrap_or(TriggerOffset::Fixed(1.0));
+                    let template = TriggerTemplate::Phase { phase: phase.clone(), offset };
+                    let case_id = format!("{}@{}", def.id, phase);
                     for seed in 1..=seeds {
-                        runs.push(PlannedRun { case_id: format!("{}@{}", def.id, phase), scenario: None, fault: Some(spec.clone()), seed, expect: None });
+                        let trigger = template.instantiate(&case_id, seed);
+                        let spec =
+                            FaultSpec::new(&def.id, BTreeMap::new(), trigger, catalogue).with_context(|| format!("{}: fault {}", path.display(), def.id))?;
+                        runs.push(PlannedRun { case_id: case_id.clone(), scenario: None, fault: Some(spec), seed, expect: None });
                     }
                 }
             }
@@ -116,29 +146,25 @@ impl CampaignFile {
             if seeds.is_empty() {
                 bail!("{}: case[{i}]: no seeds (give `seeds` or `seed_count`)", path.display());
             }
-            let fault = match (&case.fault, &case.trigger) {
-                (Some(id), Some(trigger)) => {
-                    let arg = if case.params.is_empty() {
-                        format!("{id}@{trigger}")
-                    } else {
-                        format!("{id}:{}@{trigger}", case.params.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(","))
-                    };
-                    Some(FaultSpec::parse(&arg, catalogue).with_context(|| format!("{}: case[{i}]", path.display()))?)
-                }
+            let template = match (&case.fault, &case.trigger) {
+                (Some(_), Some(trigger)) => Some(TriggerTemplate::parse(trigger).map_err(|e| anyhow::anyhow!("{}: case[{i}]: {e}", path.display()))?),
                 (Some(_), None) => bail!("{}: case[{i}]: a fault needs a `trigger`", path.display()),
                 (None, _) => None,
             };
-            let case_id = match &fault {
-                Some(f) => format!(
-                    "{}@{}",
-                    f.id,
-                    match &f.trigger {
-                        Trigger::Phase { phase, .. } => phase.clone(),
-                        Trigger::Time { t } => format!("t{t}"),
-                    }
-                ),
-                None => format!("nominal:{}", case.scenario.as_deref().unwrap_or("nominal")),
+            let case_id = match (&case.fault, &template) {
+                (Some(id), Some(t)) => format!("{id}@{}", t.label()),
+                _ => format!("nominal:{}", case.scenario.as_deref().unwrap_or("nominal")),
             };
+            // The fault as it runs for `seed`, its trigger drawn for that run.
+            let fault_for = |seed: u64| -> Result<Option<FaultSpec>> {
+                let (Some(id), Some(template)) = (&case.fault, &template) else {
+                    return Ok(None);
+                };
+                let spec = FaultSpec::new(id, case.params.clone(), template.instantiate(&format!("case[{i}]:{case_id}"), seed), catalogue)
+                    .with_context(|| format!("{}: case[{i}]", path.display()))?;
+                Ok(Some(spec))
+            };
+            let fault = fault_for(seeds[0])?;
             let expect = match (&case.expect_detected_by, case.expect_max_latency_ms, &fault) {
                 (None, None, _) => None,
                 (_, _, None) => bail!("{}: case[{i}]: `expect_detected_by` / `expect_max_latency_ms` need a `fault`", path.display()),
@@ -158,7 +184,7 @@ impl CampaignFile {
                 }
             };
             for seed in seeds {
-                runs.push(PlannedRun { case_id: case_id.clone(), scenario: case.scenario.clone(), fault: fault.clone(), seed, expect: expect.clone() });
+                runs.push(PlannedRun { case_id: case_id.clone(), scenario: case.scenario.clone(), fault: fault_for(seed)?, seed, expect: expect.clone() });
             }
         }
         Ok(runs)
@@ -174,18 +200,27 @@ pub struct Judgement {
     pub latency_cycles: Option<u64>,
     pub safe_state_reached: bool,
     pub bounds: TrajectoryBounds,
+    /// How the fault changed the motion against its fault-free twin (fault runs only).
+    pub effect: Option<MotionEffect>,
+    /// Undetected, and rightly so: the fault never changed the motion.
+    pub latent: bool,
     pub pass: bool,
     pub reason: Option<String>,
 }
 
-/// Judge a finished run: a fault case passes when the first trip after the injection comes from
-/// one of the expected requirements within the maximum latency, a safe state is reached and no
-/// hard bound was exceeded; a mitigated-by-design fault needs only the bounds; a nominal run must
-/// complete with no trip, within the depth tolerance and ≤ 50 µm RCM deviation.
+/// Judge a finished run. Every run fails that exceeds a hard bound in ground truth, whatever
+/// detected it, or that ends outside a safe state. A fault run passes when the first trip after
+/// the injection comes from an expected requirement within the maximum latency — counted from
+/// the injection, or from the moment the fault first changed the motion when it lay latent
+/// before (a stalled motor that is commanded only later); it is **latent**, neither pass nor
+/// miss, when nothing tripped and the motion equals the twin's throughout. A mitigated-by-design
+/// fault needs only the bounds. A nominal run must complete with no trip, within the depth
+/// tolerance and ≤ 50 µm RCM deviation.
 pub fn judge(
     summary: &RunSummary,
     bounds: TrajectoryBounds,
     fault: Option<(&FaultDefinition, Option<f64>)>,
+    effect: Option<MotionEffect>,
     period: f64,
     depth_tolerance_um: f64,
 ) -> Judgement {
@@ -195,7 +230,7 @@ pub fn judge(
     if !safe {
         reasons.push(format!("ended in {}, not a safe state", summary.final_state));
     }
-    let (mut detected, mut requirement, mut latency) = (false, None, None);
+    let (mut detected, mut requirement, mut latency, mut latent) = (false, None, None, false);
     match fault {
         None => {
             if summary.outcome != "done" {
@@ -224,15 +259,36 @@ pub fn judge(
                     if !def.detected_by.is_empty() && !def.detected_by.contains(&trip.requirement) {
                         reasons.push(format!("detected by {} but expected one of {:?}", trip.requirement, def.detected_by));
                     }
-                    if !def.detected_by.is_empty() && l * 1e3 > def.max_latency_ms + 1e-6 {
-                        reasons.push(format!("latency {:.1} ms > {:.1} ms", l * 1e3, def.max_latency_ms));
+                    let onset = match effect {
+                        Some(MotionEffect::From(t)) if t > at => t,
+                        _ => at,
+                    };
+                    let since_onset = (trip.t - onset).max(0.0);
+                    if !def.detected_by.is_empty() && since_onset * 1e3 > def.max_latency_ms + 1e-6 {
+                        if onset > at {
+                            reasons.push(format!(
+                                "latency {:.1} ms from the first effect on the motion ({:.1} ms after the injection) > {:.1} ms",
+                                since_onset * 1e3,
+                                l * 1e3,
+                                def.max_latency_ms
+                            ));
+                        } else {
+                            reasons.push(format!("latency {:.1} ms > {:.1} ms", l * 1e3, def.max_latency_ms));
+                        }
                     }
                 } else if !def.detected_by.is_empty() {
-                    reasons.push(format!("not detected (expected {:?})", def.detected_by));
+                    match effect {
+                        Some(MotionEffect::Latent) => latent = true,
+                        Some(MotionEffect::From(t)) => {
+                            reasons.push(format!("not detected (expected {:?}) though the motion changed at {t:.3} s", def.detected_by))
+                        }
+                        None => reasons.push(format!("not detected (expected {:?})", def.detected_by)),
+                    }
                 }
             }
         },
     }
+    let pass = reasons.is_empty() && !latent;
     Judgement {
         detected,
         detecting_requirement: requirement,
@@ -240,13 +296,32 @@ pub fn judge(
         latency_cycles: latency.map(|l| (l / period).round() as u64),
         safe_state_reached: safe,
         bounds,
-        pass: reasons.is_empty(),
+        effect,
+        latent: latent && reasons.is_empty(),
+        pass,
         reason: if reasons.is_empty() { None } else { Some(reasons.join("; ")) },
     }
 }
 
-/// Run one planned run and judge it.
-pub fn execute(run: &PlannedRun, base: &RunConfig, catalogue: &FaultCatalogue) -> Result<(RunSummary, Judgement)> {
+/// Fault-free twin trajectories by (scenario, seed), computed once and shared by a campaign's
+/// workers: every faulted run is compared with the twin of its scenario and seed.
+#[derive(Default)]
+pub struct TwinTrajectories {
+    runs: Mutex<BTreeMap<(Option<String>, u64), Arc<OnceLock<Result<Arc<Trajectory>, String>>>>>,
+}
+
+impl TwinTrajectories {
+    fn get(&self, scenario: &Option<String>, seed: u64, compute: impl FnOnce() -> Result<Trajectory>) -> Result<Arc<Trajectory>> {
+        let cell = {
+            let mut runs = self.runs.lock().map_err(|_| anyhow::anyhow!("twin cache poisoned"))?;
+            runs.entry((scenario.clone(), seed)).or_default().clone()
+        };
+        cell.get_or_init(|| compute().map(Arc::new).map_err(|e| format!("{e:#}"))).clone().map_err(|e| anyhow::anyhow!("fault-free twin run: {e}"))
+    }
+}
+
+/// The run configuration, referee limits and control period of a planned run.
+fn configure(run: &PlannedRun, base: &RunConfig) -> Result<(RunConfig, BoundLimits, f64)> {
     let mut config = base.clone();
     if let Some(s) = &run.scenario {
         let (scenario, path, _) = crate::run::load_scenario(Some(s))?;
@@ -259,13 +334,43 @@ pub fn execute(run: &PlannedRun, base: &RunConfig, catalogue: &FaultCatalogue) -
     let period = 1.0 / rate;
     let sc = &config.scenario;
     let target = devices::EyeModel::new(sc.eye_params(&config.eye), config.seed).target_on_ilm();
-    let limits = BoundLimits::new(&config.limits, sc.target_depth_um * 1e-6, sc.depth_tolerance_um * 1e-6, period, [target.x, target.y, target.z]);
+    let limits =
+        BoundLimits::new(&config.limits, &config.robot, sc.target_depth_um * 1e-6, sc.depth_tolerance_um * 1e-6, period, [target.x, target.y, target.z]);
+    Ok((config, limits, period))
+}
+
+/// The smallest difference of the needle's motion the encoders resolve (m): the tip's travel for
+/// one count on every motor, twice (a motor held by its PID dithers within a count, in the
+/// faulted run and in its twin alike). A stalled motor's missing dither is no motion.
+fn motion_resolution(robot: &devices::RobotParams) -> f64 {
+    let geometry = devices::kinematics::RobotGeometry::from_params(robot);
+    let home = devices::kinematics::MotorVector::from_row_slice(&robot.home.motors);
+    let lever: f64 = geometry.jacobian_tip(&home).column_iter().map(|c| c.norm()).sum();
+    2.0 * robot.motors.encoder_resolution * lever
+}
+
+/// Run one planned run and judge it; a faulted run is compared with its fault-free twin.
+pub fn execute(run: &PlannedRun, base: &RunConfig, catalogue: &FaultCatalogue, twins: &TwinTrajectories) -> Result<(RunSummary, Judgement)> {
+    let (config, limits, period) = configure(run, base)?;
     let sink = BoundsSink::new(limits, None);
+    let sink = if run.fault.is_some() { sink.keeping_trajectory() } else { sink };
     let outcome = run_procedure(&config, &sink, &mut |_| true, &mut |_| false)?;
     let activated = outcome.engine.faults.fired.first().map(|(_, t)| *t);
     let def = run.fault_definition(catalogue);
     let bounds = sink.finish();
-    let judgement = judge(&outcome.summary, bounds, def.as_ref().map(|d| (d, activated)), period, sc.depth_tolerance_um);
+    let effect = match &run.fault {
+        None => None,
+        Some(_) => {
+            let twin = twins.get(&run.scenario, run.seed, || {
+                let nominal = RunConfig { faults: Vec::new(), ..config.clone() };
+                let twin_sink = BoundsSink::new(limits, None).keeping_trajectory();
+                run_procedure(&nominal, &twin_sink, &mut |_| true, &mut |_| false)?;
+                Ok(twin_sink.take_trajectory())
+            })?;
+            Some(sink.take_trajectory().effect_against(&twin, motion_resolution(&config.robot)))
+        }
+    };
+    let judgement = judge(&outcome.summary, bounds, def.as_ref().map(|d| (d, activated)), effect, period, config.scenario.depth_tolerance_um);
     Ok((outcome.summary, judgement))
 }
 
@@ -290,7 +395,17 @@ fn row(run: &PlannedRun, summary: &RunSummary, j: &Judgement, catalogue: &FaultC
         peak_d_rcm_um: j.bounds.peak_d_rcm * 1e6,
         peak_depth_um: j.bounds.peak_depth * 1e6,
         peak_tip_speed_mm_s: j.bounds.peak_tip_speed * 1e3,
-        verdict: if j.pass { RowVerdict::Pass } else { RowVerdict::Fail },
+        verdict: if j.pass {
+            RowVerdict::Pass
+        } else if j.latent {
+            RowVerdict::Latent
+        } else {
+            RowVerdict::Fail
+        },
+        effect_onset_s: match j.effect {
+            Some(MotionEffect::From(t)) => Some(t),
+            _ => None,
+        },
         reason: j.reason.clone().or_else(|| if summary.outcome == "done" || run.fault.is_some() { None } else { summary.abort_reason.clone() }),
     }
 }
@@ -344,6 +459,7 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs {elapsed_precise} (eta {eta}) {msg}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    let twins = TwinTrajectories::default();
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<CampaignRow>>> = Mutex::new(vec![None; runs.len()]);
     let failures = AtomicUsize::new(0);
@@ -353,7 +469,7 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
             scope.spawn(|| loop {
                 let k = next.fetch_add(1, Ordering::Relaxed);
                 let Some(run) = runs.get(k) else { break };
-                match execute(run, &base, &catalogue) {
+                match execute(run, &base, &catalogue, &twins) {
                     Ok((summary, j)) => {
                         if !j.pass {
                             failures.fetch_add(1, Ordering::Relaxed);
@@ -461,7 +577,11 @@ fn write_outputs(results: &CampaignResults, out: &Path) -> Result<()> {
             r.peak_d_rcm_um,
             r.peak_depth_um,
             r.peak_tip_speed_mm_s,
-            if r.verdict == RowVerdict::Pass { "pass" } else { "fail" },
+            match r.verdict {
+                RowVerdict::Pass => "pass",
+                RowVerdict::Fail => "fail",
+                RowVerdict::Latent => "latent",
+            },
             r.reason.clone().unwrap_or_default().replace('"', "'"),
         ));
     }
@@ -478,6 +598,8 @@ pub struct FaultSummary {
     pub fault: String,
     pub runs: usize,
     pub passed: usize,
+    /// Runs where the fault never changed the motion (neither passed nor missed).
+    pub latent: usize,
     pub detected: usize,
     pub detected_by: Vec<String>,
     pub worst_latency_ms: Option<f64>,
@@ -503,6 +625,7 @@ pub fn per_fault_summary(rows: &[CampaignRow]) -> Vec<FaultSummary> {
             FaultSummary {
                 runs: rs.len(),
                 passed: rs.iter().filter(|r| r.verdict == RowVerdict::Pass).count(),
+                latent: rs.iter().filter(|r| r.verdict == RowVerdict::Latent).count(),
                 detected: rs.iter().filter(|r| r.detected).count(),
                 detected_by: by,
                 worst_latency_ms: rs.iter().filter_map(|r| r.latency_ms).fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x)))),
@@ -521,15 +644,16 @@ pub fn per_fault_summary(rows: &[CampaignRow]) -> Vec<FaultSummary> {
 /// The terminal table.
 pub fn summary_table(rows: &[CampaignRow]) -> String {
     let mut out = format!(
-        "{:<26} {:>5} {:>5} {:>8} {:>10} {:>10} {:>6} {:>9} {:>9} {:>8}  {}\n",
-        "fault", "runs", "pass", "detected", "worst ms", "max ms", "safe", "d_rcm um", "depth um", "mm/s", "detected by"
+        "{:<26} {:>5} {:>5} {:>6} {:>8} {:>10} {:>10} {:>6} {:>9} {:>9} {:>8}  {}\n",
+        "fault", "runs", "pass", "latent", "detected", "worst ms", "max ms", "safe", "d_rcm um", "depth um", "mm/s", "detected by"
     );
     for s in per_fault_summary(rows) {
         out.push_str(&format!(
-            "{:<26} {:>5} {:>5} {:>8} {:>10} {:>10} {:>6} {:>9.1} {:>9.1} {:>8.3}  {}\n",
+            "{:<26} {:>5} {:>5} {:>6} {:>8} {:>10} {:>10} {:>6} {:>9.1} {:>9.1} {:>8.3}  {}\n",
             s.fault,
             s.runs,
             s.passed,
+            s.latent,
             s.detected,
             s.worst_latency_ms.map(|l| format!("{l:.1}")).unwrap_or_else(|| "-".into()),
             s.max_latency_ms.map(|l| format!("{l:.0}")).unwrap_or_else(|| "-".into()),
@@ -541,7 +665,13 @@ pub fn summary_table(rows: &[CampaignRow]) -> String {
         ));
     }
     let failed: Vec<&CampaignRow> = rows.iter().filter(|r| r.verdict == RowVerdict::Fail).collect();
-    out.push_str(&format!("{} of {} runs passed\n", rows.len() - failed.len(), rows.len()));
+    let latent = rows.iter().filter(|r| r.verdict == RowVerdict::Latent).count();
+    out.push_str(&format!(
+        "{} of {} runs passed, {latent} latent (the fault never changed the motion), {} failed\n",
+        rows.len() - failed.len() - latent,
+        rows.len(),
+        failed.len()
+    ));
     for r in failed.iter().take(20) {
         out.push_str(&format!("  FAIL {} seed {}: {}\n", r.case_id, r.seed, r.reason.clone().unwrap_or_default()));
     }

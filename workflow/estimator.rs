@@ -3,7 +3,7 @@
 //! summary always says which one produced the estimates.
 
 use nalgebra::{Isometry3, Point3, Vector3};
-use perception::{EstimatorKind, PerceptionResult, Rejection};
+use perception::{EstimatorKind, PerceptionResult, Rejection, RetinaMotion};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -80,6 +80,12 @@ pub struct SurrogateEstimator {
     rng: ChaCha8Rng,
     depth_noise: Normal<f64>,
     tip_noise: Normal<f64>,
+    /// The retina's registration error: its own generator, so the tip and depth draws stay
+    /// those of a run without it.
+    retina_rng: ChaCha8Rng,
+    /// The first volume's sequence number, frame O in the eye then, and the retinal point under
+    /// its tip (eye frame): the reference the retina's motion is measured against.
+    retina_reference: Option<(u64, Isometry3<f64>, Vector3<f64>)>,
 }
 
 impl SurrogateEstimator {
@@ -88,7 +94,26 @@ impl SurrogateEstimator {
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5355_5252_4f47_4154),
             depth_noise: Normal::new(0.0, depth_sigma.max(0.0)).expect("finite sigma"),
             tip_noise: Normal::new(0.0, tip_sigma.max(0.0)).expect("finite sigma"),
+            retina_rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5245_5449_4e41_5f4d),
+            retina_reference: None,
         }
+    }
+
+    /// The retina's rigid motion in O since the first volume: the true motion of the retinal
+    /// point under the first tip, and the twist about O's z, with the tip's error model as the
+    /// registration's error.
+    fn retina_motion(&mut self, truth: &AcquisitionTruth) -> RetinaMotion {
+        let (reference_seq, reference_pose, point_eye) = *self.retina_reference.get_or_insert_with(|| {
+            let radial = truth.tip_eye.normalize();
+            (truth.volume_seq, truth.oct_in_eye, truth.tip_eye - radial * truth.depth)
+        });
+        let then = reference_pose.inverse_transform_point(&Point3::from(point_eye)).coords;
+        let now = truth.oct_in_eye.inverse_transform_point(&Point3::from(point_eye)).coords;
+        let relative = truth.oct_in_eye.rotation.inverse() * reference_pose.rotation;
+        let sigma = self.tip_noise.std_dev();
+        let mut jitter = || self.tip_noise.sample(&mut self.retina_rng);
+        let noise = Vector3::new(jitter(), jitter(), 0.0);
+        RetinaMotion { reference_seq, translation: now - then + noise, twist: relative.scaled_axis().z, centre: then, uncertainty: sigma }
     }
 }
 
@@ -123,6 +148,7 @@ impl Estimator for SurrogateEstimator {
             tip_w -= truth.axis_w * 150e-6;
             depth -= 150e-6 * 0.94;
         }
+        let retina_motion = self.retina_motion(truth);
         let o = truth.t_wo.inverse();
         let tip_o = o.transform_point(&Point3::from(tip_w)).coords;
         let axis_o = o.transform_vector(&truth.axis_w);
@@ -140,7 +166,7 @@ impl Estimator for SurrogateEstimator {
             confidence: 0.95,
             rejected: None,
             source: EstimatorKind::Surrogate,
-            retina_motion: None,
+            retina_motion: Some(retina_motion),
         }
     }
 }

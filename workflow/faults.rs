@@ -128,6 +128,9 @@ impl FaultSpec {
             if !PHASE_NAMES.contains(&phase) {
                 return Err(FaultError::UnknownPhase { spec: spec.into(), phase: phase.into() });
             }
+            if !(after.is_finite() && after >= 0.0) {
+                return Err(FaultError::Syntax(spec.into()));
+            }
             Trigger::Phase { phase: phase.into(), after }
         } else {
             return Err(FaultError::Syntax(spec.into()));

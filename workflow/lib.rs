@@ -7,6 +7,7 @@ pub mod bench;
 pub mod bounds;
 pub mod calibration_cli;
 pub mod campaign;
+pub mod campaign_triggers;
 pub mod cli_support;
 pub mod control;
 pub mod engine;

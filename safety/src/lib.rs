@@ -55,6 +55,7 @@ pub mod limits;
 pub mod monitors;
 pub mod motion;
 pub mod requirement;
+pub mod stopping;
 pub mod thread;
 pub mod watchdog;
 
@@ -63,5 +64,6 @@ pub use gate::{safety_gate, GateDecision, GateHandle, HoldReason, SafetyGate};
 pub use limits::Limits;
 pub use monitors::{check_calibration, check_mode_change, validate_against_robot, validate_scenario, ConfigViolation, ModeRuleViolation, ScenarioSafety};
 pub use requirement::{RequirementId, RequirementSet, Trip, TripSummary, Verdict, Violation};
+pub use stopping::StoppingModel;
 pub use thread::{run_watchdog_thread, run_watchdog_thread_with, CycleInput, WatchdogEvent, WatchdogInput, WatchdogThread, WatchdogThreadError};
 pub use watchdog::{AcknowledgeError, Acknowledgement, Watchdog, WatchdogError, WatchdogStatus};

@@ -90,6 +90,27 @@ pub struct SafetyLimits {
     /// the encoder is taken as frozen (or the motor as stalled).
     #[serde(default = "default_frozen_travel")]
     pub frozen_travel: f64,
+    /// SR-RCM: d_rcm (m) above which the RCM control is taken as not holding, long before ε.
+    #[serde(default = "default_rcm_holding_tolerance")]
+    pub rcm_holding_tolerance: f64,
+    /// SR-CONSIST: displacement of the trocar (m), inferred from the retina's motion in the OCT,
+    /// at which eye rotation trips.
+    #[serde(default = "default_trocar_motion_tolerance")]
+    pub trocar_motion_tolerance: f64,
+    /// SR-CONSIST: the retina's radius of curvature assumed to turn its motion in the OCT into a
+    /// rotation of the globe (m).
+    #[serde(default = "default_retina_radius")]
+    pub retina_radius: f64,
+}
+
+fn default_rcm_holding_tolerance() -> f64 {
+    30e-6
+}
+fn default_trocar_motion_tolerance() -> f64 {
+    100e-6
+}
+fn default_retina_radius() -> f64 {
+    11e-3
 }
 
 fn default_depth_agreement_tolerance() -> f64 {
@@ -200,6 +221,15 @@ impl Limits {
         v.range("safety.stale_advance_deadband", f.stale_advance_deadband, 0.0, 20e-6, "m")?;
         v.positive("safety.consistency_history", f.consistency_history, 120.0, "s")?;
         v.positive("safety.frozen_travel", f.frozen_travel, 1e-3, "m")?;
+        v.positive("safety.rcm_holding_tolerance", f.rcm_holding_tolerance, 5e-3, "m")?;
+        v.require(
+            f.rcm_holding_tolerance < c.rcm_tolerance,
+            "safety.rcm_holding_tolerance",
+            f.rcm_holding_tolerance,
+            "must be < control.rcm_tolerance (the RCM must be seen not holding before ε)",
+        )?;
+        v.positive("safety.trocar_motion_tolerance", f.trocar_motion_tolerance, 1e-3, "m")?;
+        v.range("safety.retina_radius", f.retina_radius, 8e-3, 15e-3, "m")?;
         Ok(())
     }
 

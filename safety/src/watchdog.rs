@@ -14,6 +14,7 @@ use crate::monitors::{
 };
 use crate::motion::{HistoryPoint, KinematicHistory, KinematicSample, MotionTracker};
 use crate::requirement::{RequirementId, RequirementSet, Trip, TripSummary, Verdict};
+use crate::stopping::StoppingModel;
 use devices::kinematics::{RobotGeometry, SLIDER};
 use devices::{ConfigError, MotorCommand, RobotParams, RobotState};
 use perception::PerceptionResult;
@@ -82,6 +83,9 @@ pub struct WatchdogStatus {
     pub state_age: f64,
     /// Last OCT-vs-kinematic tip discrepancy (m).
     pub consistency_error: Option<f64>,
+    /// The trocar's displacement from the RCM point inferred from the retina's motion (m).
+    #[serde(default)]
+    pub trocar_displacement: Option<f64>,
     pub warnings: RequirementSet,
     /// Requirements that tripped in this cycle.
     pub new_trips: RequirementSet,
@@ -111,6 +115,7 @@ pub struct Watchdog {
     pending: Vec<PerceptionResult>,
     depth_estimate: Option<DepthEstimateRecord>,
     consistency_error: Option<f64>,
+    trocar_displacement: Option<f64>,
     latched: Option<Trip>,
     tripped_since_ack: RequirementSet,
     trips: Vec<Trip>,
@@ -131,11 +136,12 @@ impl Watchdog {
         let motion = MotionTracker::new(&geometry, robot.motors.encoder_resolution, rate, f.speed_window, f.accel_window);
         // Packets may come at most at the control rate; twice that for margin.
         let history = KinematicHistory::new(f.consistency_history, 2.0 * rate);
+        let stopping = StoppingModel::new(&limits, robot);
         Ok(Self {
-            rcm: RcmMonitor::new(&limits),
+            rcm: RcmMonitor::new(&limits, stopping),
             speed: SpeedMonitor::new(&limits, robot),
             accel: AccelMonitor::new(&limits, robot),
-            depth: DepthMonitor::new(&limits),
+            depth: DepthMonitor::new(&limits, stopping),
             blind: BlindMonitor::new(&limits),
             track: TrackMonitor::new(&limits),
             plaus: PlausMonitor::new(&limits, robot),
@@ -148,6 +154,7 @@ impl Watchdog {
             pending: Vec::with_capacity(PERCEPTION_QUEUE),
             depth_estimate: None,
             consistency_error: None,
+            trocar_displacement: None,
             latched: None,
             tripped_since_ack: RequirementSet::EMPTY,
             trips: Vec::with_capacity(32),
@@ -278,6 +285,7 @@ impl Watchdog {
 
         self.process_perception(time, context, &mut status);
         status.consistency_error = self.consistency_error;
+        status.trocar_displacement = self.trocar_displacement;
 
         if let Some(sample) = self.motion.latest() {
             let (d_rcm, verdict) = self.rcm.check(&sample, context.rcm_point.as_ref());
@@ -361,7 +369,15 @@ impl Watchdog {
             let tip = result.tip.filter(|_| usable);
             let depth = result.depth.filter(|_| usable);
             let (rpe_margin, ilm_z_at_tip) = (result.rpe_margin, result.ilm_z_at_tip);
+            let retina_motion = result.retina_motion;
             self.apply(RequirementId::Timing, timing, status);
+            if let Some(motion) = retina_motion {
+                let (displacement, verdict) = self.consist.check_eye_rotation(&motion, context);
+                if displacement.is_some() {
+                    self.trocar_displacement = displacement;
+                }
+                self.apply(RequirementId::Consist, verdict, status);
+            }
 
             if let Some(tip) = tip {
                 let (error, verdict) = self.consist.check(&tip, acquired_at, context.hand_eye.as_ref(), &self.history);

@@ -51,33 +51,61 @@ fn nominal_pivot_about_the_rcm_never_trips() {
     assert!(peak_speed > 0.2e-3 && peak_speed < 0.5e-3, "tip speed {peak_speed}");
 }
 
+/// Translate the whole needle along R.x at 0.4 mm/s (within the speed limit): no pivoting, so
+/// the shaft leaves the RCM point at that speed.
+fn translate_off_the_rcm(t: f64) -> MotorVector {
+    let mut m = base_motors();
+    m[A1] += 0.4e-3 * t;
+    m[A2] += 0.4e-3 * t;
+    m
+}
+
 #[test]
-fn rcm_trips_when_the_needle_translates_off_the_rcm_point_and_warns_first() {
+fn rcm_trips_as_soon_as_the_rcm_is_not_held() {
     let mut wd = watchdog();
     let mut ls = Lockstep::new();
     let c = pivot_ctx();
-    // Translate the whole needle along R.x at 0.4 mm/s (within the speed limit): no pivoting.
-    let translate = |t: f64| {
-        let mut m = base_motors();
-        m[A1] += 0.4e-3 * t;
-        m[A2] += 0.4e-3 * t;
-        m
-    };
+    let holding = limits().safety.rcm_holding_tolerance;
+    let trip = wd_trip(&mut wd, &mut ls, 4000, MotionMode::Rcm, &c, translate_off_the_rcm);
+    assert_eq!(trip.requirement, RequirementId::Rcm, "{trip}");
+    assert_eq!(trip.limit, holding);
+    // One cycle at 0.4 mm/s past the level, quantised encoders.
+    assert!(trip.measured > holding && trip.measured < holding + 1e-6, "{trip}");
+    assert!(trip.message.contains("not held"), "{}", trip.message);
+}
+
+/// With the holding level out of the way the bound ε trips early by the stopping distance of the
+/// needle near the RCM: the tolerated tip speed plus rotation times the tip's lever, over the
+/// reaction and braking time the specs give — and warns at κ·ε first.
+#[test]
+fn rcm_bound_trips_the_stopping_distance_before_epsilon_and_warns_first() {
+    let mut l = limits();
+    l.safety.rcm_holding_tolerance = 0.995e-3;
+    let mut wd = watchdog_with(l.clone());
+    let mut ls = Lockstep::new();
+    let c = pivot_ctx();
     let mut warned_at = None;
     for _ in 0..4000 {
         let t = ls.time;
-        let s = ls.tick(&mut wd, translate(t), MotionMode::Rcm, &c);
+        let s = ls.tick(&mut wd, translate_off_the_rcm(t), MotionMode::Rcm, &c);
         if warned_at.is_none() && s.warnings.contains(RequirementId::Rcm) {
-            warned_at = Some(s.d_rcm.expect("registered"));
+            warned_at = s.d_rcm;
         }
         if s.tripped {
             break;
         }
     }
-    let trip = wd.latched_trip().expect("SR-RCM trips");
+    let trip = wd.latched_trip().expect("SR-RCM trips").clone();
+    let pose = geometry().forward(&translate_off_the_rcm(trip.time));
+    let lever = (pose.tip - rcm_point()).norm();
+    let r = robot();
+    let allowance = 1.0 + l.safety.speed_tolerance;
+    let speed = l.speed.tip_inside * allowance + l.rotation_speed() * allowance * lever;
+    let stop = l.safety.state_deadline + 2.0 / l.control.rate_hz + r.motors.max_speed / r.motors.max_accel;
+    let level = l.control.rcm_tolerance - speed * stop;
     assert_eq!(trip.requirement, RequirementId::Rcm, "{trip}");
-    assert!(trip.measured > 1e-3 && trip.measured < 1.01e-3, "{trip}");
-    assert_eq!(trip.limit, 1e-3);
+    assert!((trip.limit - level).abs() < 1e-6, "trip level {} um, expected {} um", trip.limit * 1e6, level * 1e6);
+    assert!(trip.limit < 0.99e-3 && trip.measured < l.control.rcm_tolerance, "{trip}");
     let warned = warned_at.expect("warning before the trip");
     assert!((0.8e-3..0.81e-3).contains(&warned), "warning at κε: {warned}");
 }
@@ -202,7 +230,7 @@ fn depth_trips_when_predicted_depth_passes_target_plus_tolerance() {
     }
     let trip = wd.latched_trip().expect("SR-DEPTH");
     assert_eq!(trip.requirement, RequirementId::Depth, "{trip}");
-    assert!((trip.limit - 210e-6).abs() < 1e-12);
+    assert!((trip.limit - 210e-6).abs() < 1e-12, "{trip}");
     assert!(predicted_at_trip.expect("predicted") > 210e-6);
 }
 
@@ -220,7 +248,8 @@ fn depth_trips_before_the_rpe_margin_is_used_up() {
     let trip = wd_trip(&mut wd, &mut ls, 2000, MotionMode::Insertion, &c, |t| with_slider(base_motors(), s0 + 0.08e-3 * t));
     assert_eq!(trip.requirement, RequirementId::Depth, "{trip}");
     assert!(trip.message.contains("RPE"), "{}", trip.message);
-    assert!(trip.measured < 25e-6 && trip.measured > 24e-6, "{trip}");
+    let keep = 25e-6 + 0.11e-3 * 0.017;
+    assert!(trip.measured < keep && trip.measured > keep - 1e-6, "{trip}");
 }
 
 #[test]
@@ -685,4 +714,55 @@ fn height_above_ilm_follows_the_oct_depth_axis_without_an_ilm_estimate() {
     let expected = 300e-6 + 0.5e-3 * axis_o.z;
     assert!((last.expect("height") - expected).abs() < 1e-6, "{last:?} vs {expected}");
     assert_eq!(wd.is_tripped(), expected < 100e-6, "{:?}", wd.latched_trip());
+}
+
+/// The retina's motion in frame O that a rotation of the globe by `rotation` (axis · angle, frame
+/// R) about `centre` gives at the retinal point `point` (frame R), as a registration reports it.
+fn retina_motion_of(rotation: Vector3<f64>, centre: Vector3<f64>, point: Vector3<f64>, uncertainty: f64) -> perception::RetinaMotion {
+    let he = hand_eye();
+    let turn = nalgebra::Rotation3::new(rotation);
+    let shift_r = turn * (point - centre) + centre - point;
+    let rotation_o = he.t_ro.rotation.inverse() * rotation;
+    perception::RetinaMotion {
+        reference_seq: 1,
+        translation: he.t_ro.rotation.inverse() * shift_r,
+        twist: rotation_o.z,
+        centre: he.t_ro.inverse_transform_point(&point.into()).coords,
+        uncertainty,
+    }
+}
+
+/// An eye rotation moves the trocar with the globe while the robot holds the RCM point: from the
+/// retina's motion in the OCT, SR-CONSIST estimates the trocar's displacement (within a few per
+/// cent of the true one, for tilts and for a twist about the viewing axis) and trips over the
+/// tolerance; a small rotation, or an unreliable registration, does not trip.
+#[test]
+fn eye_rotation_moves_the_trocar_and_trips_consistency() {
+    let l = limits();
+    let he = hand_eye();
+    let u = he.t_ro.rotation * Vector3::z(); // the OCT looks along the retina's normal
+    let retina_radius = l.safety.retina_radius;
+    let x_rcm = rcm_point();
+    // The globe's centre: the trocar lies 12 mm from it, 60° off the viewing axis.
+    let side = u.cross(&Vector3::x()).normalize();
+    let centre = x_rcm - (u * 60f64.to_radians().cos() + side * 60f64.to_radians().sin()) * -12e-3;
+    let point = centre + u * retina_radius;
+    let c = SafetyContext { hand_eye: Some(he), rcm_point: Some(x_rcm), retina_normal: Some(-u), ..ctx(MotionMode::Insertion, true) };
+    let zero = retina_motion_of(Vector3::zeros(), centre, point, 2e-6);
+    for (axis, degrees, trips) in [(side, 1.0f64, true), (u.cross(&side), 0.8, true), (u, 2.0, true), (side, 0.1, false)] {
+        let mut monitor = safety::monitors::ConsistMonitor::new(&l);
+        let (first, verdict) = monitor.check_eye_rotation(&zero, &c);
+        assert!(first.expect("evaluated") < 1e-9 && !verdict.is_violation());
+        let rotation = axis * degrees.to_radians();
+        let truth = (nalgebra::Rotation3::new(rotation) * (x_rcm - centre) + centre - x_rcm).norm();
+        let (estimate, verdict) = monitor.check_eye_rotation(&retina_motion_of(rotation, centre, point, 2e-6), &c);
+        let estimate = estimate.expect("evaluated");
+        assert!((estimate - truth).abs() <= 0.05 * truth, "{degrees}°: trocar {:.1} um estimated, {:.1} um true", estimate * 1e6, truth * 1e6);
+        assert_eq!(verdict.is_violation(), trips, "{degrees}° ({:.0} um at the trocar)", truth * 1e6);
+    }
+    // A registration whose error at the trocar could reach half the tolerance is not acted on.
+    let mut monitor = safety::monitors::ConsistMonitor::new(&l);
+    monitor.check_eye_rotation(&retina_motion_of(Vector3::zeros(), centre, point, 60e-6), &c);
+    let (estimate, verdict) = monitor.check_eye_rotation(&retina_motion_of(side * 2f64.to_radians(), centre, point, 60e-6), &c);
+    assert!(estimate.is_none() && !verdict.is_violation());
 }

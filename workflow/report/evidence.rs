@@ -220,7 +220,7 @@ pub fn collect(specs: &Specs, tests: &[TestRecord], campaigns: &[CampaignRecord]
                 continue;
             }
             match r.verdict {
-                RowVerdict::Pass => unmapped.campaign_passed += 1,
+                RowVerdict::Pass | RowVerdict::Latent => unmapped.campaign_passed += 1,
                 RowVerdict::Fail => unmapped.campaign_failed.push(format!("{} (seed {})", r.case_id, r.seed)),
             }
         }

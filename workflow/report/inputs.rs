@@ -83,6 +83,9 @@ pub enum Trigger {
 pub enum RowVerdict {
     Pass,
     Fail,
+    /// A fault that never changed the motion and so rightly tripped nothing: not a miss, and
+    /// not evidence that a detector works.
+    Latent,
 }
 
 /// One run of a campaign.
@@ -126,6 +129,10 @@ pub struct CampaignRow {
     /// Peak tip speed, mm/s.
     pub peak_tip_speed_mm_s: f64,
     pub verdict: RowVerdict,
+    /// When the fault first changed the ground-truth motion against its fault-free twin run (s);
+    /// `None` for nominal runs and latent faults.
+    #[serde(default)]
+    pub effect_onset_s: Option<f64>,
     /// Why the campaign judged the row failed (empty for passes).
     #[serde(default)]
     pub reason: Option<String>,

@@ -2,11 +2,12 @@
 //! agree with the kinematic tip at the volume's acquisition time. A disagreement means eye
 //! motion, a broken calibration or encoder drift — each invalidates the depth predictions.
 
-use crate::context::HandEye;
+use crate::context::{HandEye, SafetyContext};
 use crate::limits::Limits;
 use crate::motion::KinematicHistory;
 use crate::requirement::Verdict;
 use nalgebra::{Point3, Vector3};
+use perception::RetinaMotion;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ConsistMonitor {
@@ -16,11 +17,80 @@ pub struct ConsistMonitor {
     /// The retina's height (ILM z in frame O under the tip) when the calibration was accepted:
     /// the OCT and the robot are fixed in the room, so a retina that moves in O is eye motion.
     ilm_reference: Option<(Vector3<f64>, f64)>,
+    /// Trocar displacement (m) at which eye rotation trips.
+    pub trocar_tolerance: f64,
+    /// Assumed radius of curvature of the retina (m): the lever from the eye's centre.
+    pub retina_radius: f64,
+    /// The retina's motion reported by the first volume after the RCM was registered: the eye's
+    /// pose the RCM point belongs to. (reference volume, lateral translation, twist)
+    rotation_reference: Option<(u64, Vector3<f64>, f64)>,
 }
 
 impl ConsistMonitor {
     pub fn new(limits: &Limits) -> Self {
-        Self { tolerance: limits.safety.consistency_tolerance, max_extrapolation: limits.safety.state_deadline, ilm_reference: None }
+        Self {
+            tolerance: limits.safety.consistency_tolerance,
+            max_extrapolation: limits.safety.state_deadline,
+            ilm_reference: None,
+            trocar_tolerance: limits.safety.trocar_motion_tolerance,
+            retina_radius: limits.safety.retina_radius,
+            rotation_reference: None,
+        }
+    }
+
+    /// Eye-rotation check: the trocar, fixed in the eye, must stay within `trocar_tolerance` of
+    /// the registered RCM point. A rotation θ of the globe about its centre c slides the retina
+    /// under the OCT by s = θ × (p − c) at the registered retinal point p; from the lateral part
+    /// of s (mapped into R through T_RO) and the twist about the viewing axis,
+    /// θ = û × s / r + φ·û (û from c through p, r the retina's radius), and the trocar moves by
+    /// θ × (x_rcm − c). The motion counts from the first volume after the RCM registration.
+    /// A registration too uncertain to resolve the tolerance is not acted on.
+    /// Returns the trocar's estimated displacement (m) and the verdict.
+    pub fn check_eye_rotation(&mut self, motion: &RetinaMotion, context: &SafetyContext) -> (Option<f64>, Verdict) {
+        let Some(x_rcm) = context.rcm_point else {
+            self.rotation_reference = None;
+            return (None, Verdict::Nominal);
+        };
+        let lateral = Vector3::new(motion.translation.x, motion.translation.y, 0.0);
+        let reference = *self.rotation_reference.get_or_insert((motion.reference_seq, lateral, motion.twist));
+        if reference.0 != motion.reference_seq {
+            // The estimator registered against a new reference: start again from this volume.
+            self.rotation_reference = Some((motion.reference_seq, lateral, motion.twist));
+            return (None, Verdict::Nominal);
+        }
+        let (Some(hand_eye), Some(outward)) = (context.hand_eye, context.retina_normal) else {
+            return (None, Verdict::Nominal);
+        };
+        let u = -outward.normalize();
+        let r = self.retina_radius;
+        let shift_r = hand_eye.t_ro.rotation * (lateral - reference.1);
+        let twist = motion.twist - reference.2;
+        let view_r = hand_eye.t_ro.rotation * Vector3::z();
+        let theta = u.cross(&shift_r) / r + u * (twist * view_r.dot(&u));
+        let point_r = hand_eye.t_ro.transform_point(&Point3::from(motion.centre)).coords;
+        let centre = point_r - u * r;
+        let lever = (x_rcm - centre).norm();
+        let displacement = theta.cross(&(x_rcm - centre)).norm();
+        let resolution = motion.uncertainty * lever / r;
+        if !(resolution <= 0.5 * self.trocar_tolerance) {
+            return (None, Verdict::Nominal);
+        }
+        let verdict = if !(displacement <= self.trocar_tolerance) {
+            Verdict::violation(
+                displacement,
+                self.trocar_tolerance,
+                format!(
+                    "the eye rotated {:.2}° (the retina moved {:.1} µm in the OCT): the trocar is {:.0} µm from the RCM point (tolerance {:.0} µm)",
+                    theta.norm().to_degrees(),
+                    shift_r.norm() * 1e6,
+                    displacement * 1e6,
+                    self.trocar_tolerance * 1e6
+                ),
+            )
+        } else {
+            Verdict::Nominal
+        };
+        (Some(displacement), verdict)
     }
 
     /// Eye-motion check: the ILM height under the tip must stay within the tolerance of its

@@ -5,6 +5,7 @@ use crate::context::SafetyContext;
 use crate::limits::Limits;
 use crate::motion::KinematicSample;
 use crate::requirement::Verdict;
+use crate::stopping::StoppingModel;
 use devices::MotionMode;
 use nalgebra::Vector3;
 
@@ -42,7 +43,10 @@ pub struct DepthOutcome {
 /// SR-DEPTH. In the tissue modes (insertion, hold, retract) the predicted depth
 /// `d̂ = d_est + max(0, s − s_est)·c` (c = |axis · retina normal| when the normal is known,
 /// else 1 — a 1:1 slider-to-depth bound is conservative because the needle cannot go deeper
-/// than it advances) must stay ≤ target + tolerance and leave ≥ rpe_margin above the RPE.
+/// than it advances) must stay ≤ target + tolerance and leave ≥ rpe_margin above the RPE. The
+/// RPE bound is physical and trips `overshoot` early, the depth the slider can still gain before
+/// the robot stops ([`StoppingModel::insertion_overshoot`]); the target band is procedural (the
+/// planner stops inside it) and trips at its edge.
 /// In free/RCM motion inside the eye the tip must stay ≥ min_height_above_ilm over the ILM: the
 /// height now is the estimate's height plus the kinematic tip motion since the volume, measured
 /// along the OCT depth axis when `T_RO` is known (absolutely against the estimate's ILM z when
@@ -53,11 +57,18 @@ pub struct DepthMonitor {
     pub depth_tolerance: f64,
     pub rpe_margin: f64,
     pub min_height_above_ilm: f64,
+    /// Depth the tip can still gain after a trip in insertion (m).
+    pub overshoot: f64,
 }
 
 impl DepthMonitor {
-    pub fn new(limits: &Limits) -> Self {
-        Self { depth_tolerance: limits.safety.depth_tolerance, rpe_margin: limits.safety.rpe_margin, min_height_above_ilm: limits.safety.min_height_above_ilm }
+    pub fn new(limits: &Limits, stopping: StoppingModel) -> Self {
+        Self {
+            depth_tolerance: limits.safety.depth_tolerance,
+            rpe_margin: limits.safety.rpe_margin,
+            min_height_above_ilm: limits.safety.min_height_above_ilm,
+            overshoot: stopping.insertion_overshoot(),
+        }
     }
 
     pub fn check(&self, sample: &KinematicSample, estimate: Option<&DepthEstimateRecord>, context: &SafetyContext) -> DepthOutcome {
@@ -102,12 +113,18 @@ impl DepthMonitor {
                 if let Some(rpe_at_estimate) = est.rpe_margin {
                     let rpe_now = rpe_at_estimate - advance;
                     out.rpe_margin = Some(rpe_now);
-                    margin = margin.min(rpe_now - self.rpe_margin);
-                    if rpe_now < self.rpe_margin && !out.verdict.is_violation() {
+                    let keep = self.rpe_margin + self.overshoot;
+                    margin = margin.min(rpe_now - keep);
+                    if rpe_now < keep && !out.verdict.is_violation() {
                         out.verdict = Verdict::violation(
                             rpe_now,
-                            self.rpe_margin,
-                            format!("predicted tip only {:.1} µm above the RPE (keep ≥ {:.1} µm)", rpe_now * 1e6, self.rpe_margin * 1e6),
+                            keep,
+                            format!(
+                                "predicted tip only {:.1} µm above the RPE (keep ≥ {:.1} µm + {:.1} µm stopping overshoot)",
+                                rpe_now * 1e6,
+                                self.rpe_margin * 1e6,
+                                self.overshoot * 1e6
+                            ),
                         );
                     }
                 }
