@@ -5,13 +5,18 @@
 use crate::bounds::{BoundLimits, BoundsSink, TrajectoryBounds};
 use crate::faults::{FaultCatalogue, FaultDefinition, FaultSpec, Trigger};
 use crate::procedure::{run_procedure, RunConfig, RunSummary};
-use crate::report::inputs::{CampaignHeader, CampaignResults, CampaignRow, RowVerdict, Trigger as RowTrigger, CAMPAIGN_SCHEMA_VERSION};
+use crate::report::inputs::{CampaignHeader, CampaignResults, CampaignRow, RowVerdict, ShardIdentity, Trigger as RowTrigger, CAMPAIGN_SCHEMA_VERSION};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
+
+pub mod merge;
+pub mod slurm;
+
+pub use merge::merge_cli;
 
 pub const STANDARD_CAMPAIGN: &str = include_str!("../specs/campaigns/standard.toml");
 pub const QUICK_CAMPAIGN: &str = include_str!("../specs/campaigns/quick.toml");
@@ -292,6 +297,7 @@ fn row(run: &PlannedRun, summary: &RunSummary, j: &Judgement, catalogue: &FaultC
         peak_tip_speed_mm_s: j.bounds.peak_tip_speed * 1e3,
         verdict: if j.pass { RowVerdict::Pass } else { RowVerdict::Fail },
         reason: j.reason.clone().or_else(|| if summary.outcome == "done" || run.fault.is_some() { None } else { summary.abort_reason.clone() }),
+        digest: Some(summary.digest.clone()),
     }
 }
 
@@ -313,26 +319,66 @@ pub struct CampaignArgs {
     pub out: PathBuf,
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub slurm: slurm::SlurmArgs,
 }
 
-/// `subretinal campaign`.
-pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<()> {
-    let wall = std::time::Instant::now();
+/// A campaign definition as read: where from, its text and its parsed form.
+pub struct LoadedCampaign {
+    pub path: PathBuf,
+    pub text: String,
+    pub file: CampaignFile,
+}
+
+/// The campaign `--campaign` / `--quick` name (default: the built-in standard campaign).
+pub fn load_campaign(args: &CampaignArgs) -> Result<LoadedCampaign> {
     let (path, text) = match (&args.campaign, args.quick) {
         (Some(p), _) => (p.clone(), std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
         (None, true) => (PathBuf::from("specs/campaigns/quick.toml"), QUICK_CAMPAIGN.to_string()),
         (None, false) => (PathBuf::from("specs/campaigns/standard.toml"), STANDARD_CAMPAIGN.to_string()),
     };
-    let campaign = CampaignFile::parse(&path, &text)?;
+    let file = CampaignFile::parse(&path, &text)?;
+    Ok(LoadedCampaign { path, text, file })
+}
+
+/// The campaign's identity: SHA-256 over the campaign text, the fault catalogue text and the
+/// robot parameters and limits the runs use, each length-prefixed so no two inputs collide.
+pub fn campaign_identity(campaign_text: &str, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    let robot = serde_json::to_string(robot).context("serialising the robot parameters")?;
+    let limits = serde_json::to_string(limits).context("serialising the limits")?;
+    let mut hasher = Sha256::new();
+    for part in [campaign_text, crate::faults::FAULTS_TOML, &robot, &limits] {
+        hasher.update((part.len() as u64).to_le_bytes());
+        hasher.update(part.as_bytes());
+    }
+    Ok(format!("{:x}", hasher.finalize()))
+}
+
+/// Parse `--shard I/N`.
+pub fn parse_shard(text: &str) -> Result<ShardIdentity> {
+    text.split_once('/')
+        .and_then(|(i, n)| Some(ShardIdentity { index: i.trim().parse().ok()?, count: n.trim().parse().ok()? }))
+        .filter(|s| s.count > 0 && s.index < s.count)
+        .with_context(|| format!("--shard {text}: expected I/N with 0 <= I < N"))
+}
+
+/// The runs of shard `shard`: those whose position k has k mod count = index.
+pub fn shard_runs<T>(runs: Vec<T>, shard: ShardIdentity) -> Vec<T> {
+    runs.into_iter().enumerate().filter(|(k, _)| k % shard.count == shard.index).map(|(_, r)| r).collect()
+}
+
+/// `subretinal campaign`.
+pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<()> {
+    let wall = std::time::Instant::now();
+    let LoadedCampaign { path, text, file: campaign } = load_campaign(args)?;
+    let identity = campaign_identity(&text, robot, limits)?;
     let catalogue = FaultCatalogue::builtin();
     let mut runs = campaign.expand(&path, &catalogue)?;
-    if let Some(shard) = &args.shard {
-        let (i, n) = shard
-            .split_once('/')
-            .and_then(|(i, n)| Some((i.parse::<usize>().ok()?, n.parse::<usize>().ok()?)))
-            .filter(|(i, n)| *n > 0 && i < n)
-            .with_context(|| format!("--shard {shard}: expected I/N with 0 <= I < N"))?;
-        runs = runs.into_iter().enumerate().filter(|(k, _)| k % n == i).map(|(_, r)| r).collect();
+    let campaign_runs = runs.len();
+    let shard = args.shard.as_deref().map(parse_shard).transpose()?;
+    if let Some(shard) = shard {
+        runs = shard_runs(runs, shard);
     }
     let (scenario, scenario_path, _) = crate::run::load_scenario(None)?;
     let base =
@@ -389,6 +435,9 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
             command: std::env::args().collect::<Vec<_>>().join(" "),
             started_at,
             finished_at: Some(now_iso()),
+            campaign_identity: Some(identity),
+            campaign_runs: Some(campaign_runs),
+            shard,
         },
         runs: rows,
     };
@@ -409,66 +458,74 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
     Ok(())
 }
 
-/// `subretinal campaign merge DIR...`: concatenate shards into one results set.
-pub fn merge_cli(dirs: &[PathBuf], out: &Path) -> Result<()> {
-    let mut merged: Option<CampaignResults> = None;
-    for dir in dirs {
-        let path = dir.join("results.json");
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        let part: CampaignResults = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-        match &mut merged {
-            None => merged = Some(part),
-            Some(m) => {
-                if m.header.commit != part.header.commit {
-                    bail!("{}: commit {} differs from {} — shards must come from one commit", path.display(), part.header.commit, m.header.commit);
-                }
-                m.runs.extend(part.runs);
-            }
-        }
-    }
-    let merged = merged.context("campaign merge needs at least one DIR")?;
-    write_outputs(&merged, out)?;
-    print!("{}", summary_table(&merged.runs));
+/// Write `results.json`, `results.csv` and `summary.json` into `out`.
+pub(crate) fn write_outputs(results: &CampaignResults, out: &Path) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    results.write_to(out).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let path = out.join("results.csv");
+    write_csv(&results.runs, &path).with_context(|| format!("writing {}", path.display()))?;
+    let path = out.join("summary.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&per_fault_summary(&results.runs))?).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
 
-fn write_outputs(results: &CampaignResults, out: &Path) -> Result<()> {
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    results.write_to(out).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let mut csv = String::from("case_id,fault,params,trigger,seed,detected,detecting_requirement,expected_requirement,latency_cycles,latency_ms,max_latency_ms,safe_state_reached,peak_d_rcm_um,peak_depth_um,peak_tip_speed_mm_s,verdict,reason\n");
-    for r in &results.runs {
+/// The column names of `results.csv`.
+pub const CSV_COLUMNS: [&str; 18] = [
+    "case_id",
+    "fault",
+    "params",
+    "trigger",
+    "seed",
+    "detected",
+    "detecting_requirement",
+    "expected_requirement",
+    "latency_cycles",
+    "latency_ms",
+    "max_latency_ms",
+    "safe_state_reached",
+    "peak_d_rcm_um",
+    "peak_depth_um",
+    "peak_tip_speed_mm_s",
+    "verdict",
+    "reason",
+    "digest",
+];
+
+/// One row per run, quoted by the `csv` crate (RFC 4180), so a value holding commas or quotes
+/// reads back unchanged.
+fn write_csv(rows: &[CampaignRow], path: &Path) -> Result<()> {
+    let mut w = csv::Writer::from_path(path)?;
+    w.write_record(CSV_COLUMNS)?;
+    let opt = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_default();
+    for r in rows {
         let trigger = match &r.trigger {
             Some(RowTrigger::Time { t_s }) => format!("t={t_s}"),
             Some(RowTrigger::Phase { phase, offset_s }) => format!("phase={phase}+{}", offset_s.unwrap_or(0.0)),
             Some(RowTrigger::Cycle { cycle }) => format!("cycle={cycle}"),
             None => String::new(),
         };
-        let opt = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_default();
-        csv.push_str(&format!(
-            "{},{},\"{}\",{},{},{},{},{},{},{},{},{},{:.3},{:.3},{:.4},{},\"{}\"\n",
-            r.case_id,
+        w.write_record([
+            r.case_id.clone(),
             r.fault.clone().unwrap_or_default(),
-            r.params.to_string().replace('"', "'"),
+            r.params.to_string(),
             trigger,
-            r.seed,
-            r.detected,
+            r.seed.to_string(),
+            r.detected.to_string(),
             r.detecting_requirement.clone().unwrap_or_default(),
             r.expected_requirement.clone().unwrap_or_default(),
             r.latency_cycles.map(|c| c.to_string()).unwrap_or_default(),
             opt(r.latency_ms),
             opt(r.max_latency_ms),
-            r.safe_state_reached,
-            r.peak_d_rcm_um,
-            r.peak_depth_um,
-            r.peak_tip_speed_mm_s,
-            if r.verdict == RowVerdict::Pass { "pass" } else { "fail" },
-            r.reason.clone().unwrap_or_default().replace('"', "'"),
-        ));
+            r.safe_state_reached.to_string(),
+            format!("{:.3}", r.peak_d_rcm_um),
+            format!("{:.3}", r.peak_depth_um),
+            format!("{:.4}", r.peak_tip_speed_mm_s),
+            if r.verdict == RowVerdict::Pass { "pass" } else { "fail" }.to_string(),
+            r.reason.clone().unwrap_or_default(),
+            r.digest.clone().unwrap_or_default(),
+        ])?;
     }
-    let path = out.join("results.csv");
-    std::fs::write(&path, csv).with_context(|| format!("writing {}", path.display()))?;
-    let path = out.join("summary.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&per_fault_summary(&results.runs))?).with_context(|| format!("writing {}", path.display()))?;
+    w.flush()?;
     Ok(())
 }
 
@@ -553,7 +610,7 @@ fn sha256_hex(bytes: &[u8]) -> String {
     format!("{:x}", Sha256::digest(bytes))
 }
 
-fn now_iso() -> String {
+pub(crate) fn now_iso() -> String {
     let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
     format!("unix:{secs}")
 }

@@ -35,7 +35,8 @@ enum Command {
     Pivot(PivotArgs),
     /// A full autonomous run on the built-in simulator.
     Run(subretinal::run::RunArgs),
-    /// A fault-injection campaign; `campaign merge DIR...` joins shards.
+    /// A fault-injection campaign; `--slurm` submits it to a Slurm cluster as a job array,
+    /// `campaign merge DIR...` joins shards, `campaign status DIR` shows a submitted one.
     Campaign(CampaignCommand),
     /// Render a simulated OCT volume (NIfTI + sidecar JSON with ground truth).
     SimVolume(subretinal::perception_cli::SimVolumeArgs),
@@ -76,6 +77,8 @@ enum CampaignMerge {
         #[arg(long, default_value = "out/campaign")]
         out: PathBuf,
     },
+    /// Progress of a campaign submitted with `--slurm --out DIR`, and its table once merged.
+    Status { dir: PathBuf },
 }
 
 #[derive(Subcommand)]
@@ -252,6 +255,8 @@ fn dispatch(cli: Cli) -> Result<()> {
         Command::Run(args) => subretinal::run::run_cli(&args, &robot, &limits)?,
         Command::Campaign(c) => match c.merge {
             Some(CampaignMerge::Merge { dirs, out }) => subretinal::campaign::merge_cli(&dirs, &out)?,
+            Some(CampaignMerge::Status { dir }) => subretinal::campaign::slurm::status_cli(&dir)?,
+            None if c.args.slurm.slurm => subretinal::campaign::slurm::submit_cli(&c.args, cli.robot.as_deref(), cli.limits.as_deref(), &robot, &limits)?,
             None => subretinal::campaign::run_campaign_cli(&c.args, &robot, &limits)?,
         },
         Command::SimVolume(a) => subretinal::perception_cli::sim_volume_cli(&a)?,

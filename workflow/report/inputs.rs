@@ -59,6 +59,25 @@ pub struct CampaignHeader {
     /// RFC 3339 UTC end time.
     #[serde(default)]
     pub finished_at: Option<String>,
+    /// SHA-256 (hex) over the campaign definition, the fault catalogue, the robot parameters and
+    /// the limits the runs used: every shard of one campaign carries the same identity, and a
+    /// merge refuses results of any other.
+    #[serde(default)]
+    pub campaign_identity: Option<String>,
+    /// Runs in the whole campaign, over all its shards.
+    #[serde(default)]
+    pub campaign_runs: Option<usize>,
+    /// Which share of the campaign's runs this file holds; `None` for a whole campaign.
+    #[serde(default)]
+    pub shard: Option<ShardIdentity>,
+}
+
+/// Shard `index` of `count`: the campaign's runs whose position k (in the campaign's fixed
+/// order) has k mod count = index.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardIdentity {
+    pub index: usize,
+    pub count: usize,
 }
 
 /// When a fault was injected.
@@ -129,6 +148,10 @@ pub struct CampaignRow {
     /// Why the campaign judged the row failed (empty for passes).
     #[serde(default)]
     pub reason: Option<String>,
+    /// The run's digest (its run summary's): the same scenario, seed and fault give the same
+    /// digest wherever the run is executed.
+    #[serde(default)]
+    pub digest: Option<String>,
 }
 
 impl CampaignRow {

@@ -32,7 +32,7 @@ pub mod specs;
 
 pub use cli::{current_commit, run_report_cli, ReportArgs};
 pub use evidence::{EvidenceKind, EvidenceRecord, EvidenceStatus};
-pub use inputs::{CampaignHeader, CampaignResults, CampaignRow, RowVerdict, RunSummary, Trigger};
+pub use inputs::{CampaignHeader, CampaignResults, CampaignRow, RowVerdict, RunSummary, ShardIdentity, Trigger};
 
 use evidence::{Counts, Unmapped};
 use inputs::Artifact;
