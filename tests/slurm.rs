@@ -180,6 +180,26 @@ fn shards_merge_into_the_local_run_and_mixed_evidence_is_refused() {
 }
 
 #[test]
+fn a_changed_scenario_file_makes_another_campaign() {
+    let dir = scratch("scenario");
+    let scenario = dir.join("mine.toml");
+    let nominal = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("specs/scenarios/nominal.toml")).unwrap();
+    std::fs::write(&scenario, &nominal).unwrap();
+    let campaign = dir.join("c.toml");
+    std::fs::write(&campaign, format!("name = \"c\"\ndescription = \"2 runs on a scenario file\"\n[[case]]\nscenario = {:?}\nseeds = [1, 2]\n", s(&scenario)))
+        .unwrap();
+    let shard = |i: usize| dir.join(format!("shard-{i}"));
+    let run_shard = |i: usize| ok(subretinal(&["campaign", "--campaign", s(&campaign), "--shard", &format!("{i}/2"), "--out", s(&shard(i))], &[]), "shard");
+    run_shard(0);
+    std::fs::write(&scenario, nominal.replace("target_depth_um = 200.0", "target_depth_um = 190.0")).unwrap();
+    run_shard(1);
+    let err =
+        refused(subretinal(&["campaign", "merge", s(&shard(0)), s(&shard(1)), "--out", s(&dir.join("merged"))], &[]), "shards over two versions of a scenario");
+    assert!(err.contains("campaign identity") && err.contains(s(&shard(1))), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn dry_run_prints_a_shard_array_and_a_merge_that_waits_for_it() {
     let dir = scratch("dry");
     let campaign = dir.join("tiny.toml");

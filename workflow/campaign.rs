@@ -341,14 +341,23 @@ pub fn load_campaign(args: &CampaignArgs) -> Result<LoadedCampaign> {
     Ok(LoadedCampaign { path, text, file })
 }
 
-/// The campaign's identity: SHA-256 over the campaign text, the fault catalogue text and the
-/// robot parameters and limits the runs use, each length-prefixed so no two inputs collide.
-pub fn campaign_identity(campaign_text: &str, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<String> {
+/// The campaign's identity: SHA-256 over the campaign text, the fault catalogue text, the text
+/// of every scenario its runs use (named or files) and the robot parameters and limits, each
+/// length-prefixed so no two inputs collide.
+pub fn campaign_identity(campaign: &LoadedCampaign, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<String> {
     use sha2::{Digest, Sha256};
     let robot = serde_json::to_string(robot).context("serialising the robot parameters")?;
     let limits = serde_json::to_string(limits).context("serialising the limits")?;
+    // Runs without a scenario use the default one.
+    let mut scenarios: std::collections::BTreeSet<&str> = campaign.file.case.iter().filter_map(|c| c.scenario.as_deref()).collect();
+    scenarios.insert("nominal");
+    let mut parts = vec![campaign.text.clone(), crate::faults::FAULTS_TOML.to_string(), robot, limits];
+    for name in scenarios {
+        let (_, _, text) = crate::run::load_scenario(Some(name)).with_context(|| format!("{}: scenario {name}", campaign.path.display()))?;
+        parts.extend([name.to_string(), text]);
+    }
     let mut hasher = Sha256::new();
-    for part in [campaign_text, crate::faults::FAULTS_TOML, &robot, &limits] {
+    for part in &parts {
         hasher.update((part.len() as u64).to_le_bytes());
         hasher.update(part.as_bytes());
     }
@@ -371,8 +380,9 @@ pub fn shard_runs<T>(runs: Vec<T>, shard: ShardIdentity) -> Vec<T> {
 /// `subretinal campaign`.
 pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<()> {
     let wall = std::time::Instant::now();
-    let LoadedCampaign { path, text, file: campaign } = load_campaign(args)?;
-    let identity = campaign_identity(&text, robot, limits)?;
+    let loaded = load_campaign(args)?;
+    let identity = campaign_identity(&loaded, robot, limits)?;
+    let LoadedCampaign { path, text, file: campaign } = loaded;
     let catalogue = FaultCatalogue::builtin();
     let mut runs = campaign.expand(&path, &catalogue)?;
     let campaign_runs = runs.len();
@@ -390,6 +400,9 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs {elapsed_precise} (eta {eta}) {msg}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
+    // Without a terminal (a batch job's log) the bar is hidden: progress lines every 5 %.
+    let log_every = (!std::io::IsTerminal::is_terminal(&std::io::stderr())).then(|| (runs.len() / 20).max(1));
+    let finished = AtomicUsize::new(0);
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<CampaignRow>>> = Mutex::new(vec![None; runs.len()]);
     let failures = AtomicUsize::new(0);
@@ -417,6 +430,10 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
                 }
                 bar.set_message(format!("{} failed", failures.load(Ordering::Relaxed)));
                 bar.inc(1);
+                let done = finished.fetch_add(1, Ordering::Relaxed) + 1;
+                if log_every.is_some_and(|every| done % every == 0 || done == runs.len()) {
+                    eprintln!("{done}/{} runs, {} failed, {:.0} s", runs.len(), failures.load(Ordering::Relaxed), wall.elapsed().as_secs_f64());
+                }
             });
         }
     });

@@ -1,6 +1,6 @@
 //! `subretinal campaign merge DIR...`: join the shards of one campaign into the results a single
 //! local run would have written, refusing anything that would mix evidence: shards of another
-//! campaign (file, catalogue, robot or limits) or commit, a shard twice, a shard missing, a shard
+//! campaign (file, catalogue, scenarios, robot or limits) or commit, a shard twice, a shard missing, a shard
 //! short of runs, or a results schema this binary does not read.
 
 use super::{per_fault_summary, summary_table, write_outputs};
@@ -68,7 +68,7 @@ pub fn merge_shards(dirs: &[PathBuf]) -> Result<CampaignResults> {
         let h = &s.results.header;
         if h.campaign_identity != header.campaign_identity {
             bail!(
-                "{}: campaign identity {} ({}) differs from {} ({}) of {}: shards of different campaigns, or of a campaign whose file, fault catalogue, robot or limits changed, cannot be merged",
+                "{}: campaign identity {} ({}) differs from {} ({}) of {}: shards of different campaigns, or of a campaign whose file, fault catalogue, scenarios, robot or limits changed, cannot be merged",
                 s.file.display(),
                 short(&h.campaign_identity),
                 h.campaign_file,

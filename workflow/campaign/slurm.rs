@@ -226,7 +226,7 @@ pub fn submit_cli(
 ) -> Result<()> {
     let loaded = load_campaign(args)?;
     let runs = loaded.file.expand(&loaded.path, &FaultCatalogue::builtin())?.len();
-    let identity = super::campaign_identity(&loaded.text, robot, limits)?;
+    let identity = super::campaign_identity(&loaded, robot, limits)?;
     let plan = plan(args, &loaded, runs, robot_path, limits_path)?;
     let (array_script, merge_script) = (plan.array_script(), plan.merge_script());
     let dir = plan.out.join("slurm");
@@ -361,6 +361,27 @@ fn from_scontrol(s: &Submission) -> BTreeMap<JobKey, JobState> {
     states
 }
 
+/// The last progress line (`K/N runs, F failed, T s`) a running shard wrote to its log.
+fn last_progress(log: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(log).ok()?;
+    text.lines().rev().find(|l| l.contains(" runs, ") && l.ends_with(" s")).map(|l| l.trim().to_string())
+}
+
+/// The last lines of a failed job's log, indented under its status line.
+fn print_log_if_failed(state: Option<&JobState>, log: &Path) {
+    let failed =
+        state.is_some_and(|s| matches!(s.state.as_str(), "FAILED" | "CANCELLED" | "TIMEOUT" | "OUT_OF_MEMORY" | "NODE_FAIL" | "BOOT_FAIL" | "DEADLINE"));
+    if !failed {
+        return;
+    }
+    let text = std::fs::read_to_string(log).unwrap_or_else(|e| format!("(no log: {e})"));
+    let lines: Vec<&str> = text.lines().filter(|l| !l.trim().is_empty()).collect();
+    println!("             {}:", log.display());
+    for line in &lines[lines.len().saturating_sub(5)..] {
+        println!("               {line}");
+    }
+}
+
 /// `subretinal campaign status DIR`.
 pub fn status_cli(dir: &Path) -> Result<()> {
     let record = dir.join("slurm").join("submission.json");
@@ -397,11 +418,17 @@ pub fn status_cli(dir: &Path) -> Result<()> {
                 }
                 Err(e) => format!("unreadable: {e}"),
             },
-            Err(_) => "no results yet".to_string(),
+            Err(_) => {
+                let log = dir.join("slurm").join(format!("shard-{i}.log"));
+                let progress = last_progress(&log).map(|p| format!(": {p}")).unwrap_or_default();
+                format!("no results yet ({} runs to do){progress}", (s.runs + s.tasks - 1 - i) / s.tasks)
+            }
         };
         println!("  shard {i:<4} {:<24} {results}", show(JobKey::Shard(i)));
+        print_log_if_failed(states.get(&JobKey::Shard(i)), &dir.join("slurm").join(format!("shard-{i}.log")));
     }
     println!("  merge      {:<24} log {}", show(JobKey::Merge), dir.join("slurm").join("merge.log").display());
+    print_log_if_failed(states.get(&JobKey::Merge), &dir.join("slurm").join("merge.log"));
     let merged = dir.join("results.json");
     match std::fs::read(&merged).ok().map(|b| serde_json::from_slice::<CampaignResults>(&b)) {
         Some(Ok(r)) if r.header.shard.is_none() && r.header.campaign_identity.as_deref() == Some(s.campaign_identity.as_str()) => {

@@ -59,8 +59,8 @@ pub struct CampaignHeader {
     /// RFC 3339 UTC end time.
     #[serde(default)]
     pub finished_at: Option<String>,
-    /// SHA-256 (hex) over the campaign definition, the fault catalogue, the robot parameters and
-    /// the limits the runs used: every shard of one campaign carries the same identity, and a
+    /// SHA-256 (hex) over the campaign definition, the fault catalogue, the scenarios, the robot
+    /// parameters and the limits the runs used: every shard of one campaign carries the same identity, and a
     /// merge refuses results of any other.
     #[serde(default)]
     pub campaign_identity: Option<String>,
