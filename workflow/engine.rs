@@ -720,7 +720,7 @@ impl<'s> Engine<'s> {
             self.sink.record(RecordEvent::Fault(FaultRecord { t: self.time, id: fault.id.clone(), params: fault.params_text() }));
             let robot_time = match &self.robot {
                 RobotLink::Inline(robot) => robot.time(),
-                RobotLink::Remote(_) => self.time,
+                RobotLink::Remote(_) | RobotLink::Network(_) => self.time,
             };
             let effect = self.active_faults.activate(&fault, self.robot.faults_mut(), robot_time, &mut self.controller);
             self.robot.commit_faults();

@@ -24,6 +24,7 @@ pub mod realtime_run;
 pub mod recording;
 pub mod recording_glue;
 pub mod report;
+pub mod robot_server;
 pub mod run;
 pub mod scenario;
 pub mod supervisor;

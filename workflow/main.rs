@@ -35,6 +35,8 @@ enum Command {
     Pivot(PivotArgs),
     /// A full autonomous run on the built-in simulator.
     Run(subretinal::run::RunArgs),
+    /// The simulated robot in its own process behind the wire protocol (docs/protocol.md).
+    RobotServer(subretinal::robot_server::RobotServerArgs),
     /// A fault-injection campaign; `campaign merge DIR...` joins shards.
     Campaign(CampaignCommand),
     /// Render a simulated OCT volume (NIfTI + sidecar JSON with ground truth).
@@ -250,6 +252,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
         }
         Command::Run(args) => subretinal::run::run_cli(&args, &robot, &limits)?,
+        Command::RobotServer(args) => subretinal::robot_server::robot_server_cli(&args, &robot)?,
         Command::Campaign(c) => match c.merge {
             Some(CampaignMerge::Merge { dirs, out }) => subretinal::campaign::merge_cli(&dirs, &out)?,
             None => subretinal::campaign::run_campaign_cli(&c.args, &robot, &limits)?,

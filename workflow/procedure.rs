@@ -75,6 +75,9 @@ pub struct RunSummary {
     pub clock: String,
     /// Channel counters when the devices ran as tasks (`--realtime`, `--orchestrated`).
     pub orchestra: Option<OrchestraStats>,
+    /// The network link's counters when the robot ran behind a robot server (`--robot-link`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub link: Option<devices::link::ClientStats>,
     pub commit: String,
     pub wall_s: f64,
 }
@@ -123,6 +126,17 @@ pub enum RunError {
 /// eye, the estimator the scenario asks for, the devices in-line or as tasks, the clock.
 /// Returns the scenario as run (after configuration faults).
 pub fn prepare<'s>(config: &RunConfig, sink: &'s dyn RecordSink, mode: RunMode) -> Result<(Engine<'s>, Option<Orchestra>, Scenario), RunError> {
+    prepare_with(config, sink, mode, None)
+}
+
+/// [`prepare`], with the robot behind a robot server's session instead of the simulator when
+/// `network` is given (the server holds the simulator; the OCT and the estimator stay here).
+pub fn prepare_with<'s>(
+    config: &RunConfig,
+    sink: &'s dyn RecordSink,
+    mode: RunMode,
+    network: Option<devices::link::LinkClient>,
+) -> Result<(Engine<'s>, Option<Orchestra>, Scenario), RunError> {
     let eye = EyeModel::new(config.scenario.eye_params(&config.eye), config.seed);
     let s = &config.scenario.surrogate;
     let estimator: Box<dyn Estimator> = match config.scenario.perception {
@@ -160,6 +174,11 @@ pub fn prepare<'s>(config: &RunConfig, sink: &'s dyn RecordSink, mode: RunMode) 
         (ports.robot, ports.perception, Some(orchestra), ports.log, ports.operator)
     } else {
         (RobotLink::Inline(robot), PerceptionLink::Inline(estimator), None, crate::orchestra::LogPort::Inline, None)
+    };
+    // The orchestra's robot adapter task, if any, ends at once when its unused port drops.
+    let robot = match network {
+        Some(client) => RobotLink::Network(Box::new(crate::orchestra::NetworkRobot::new(client))),
+        None => robot,
     };
     let mut engine =
         Engine::new(scenario.clone(), config.limits.clone(), config.robot.clone(), eye, robot, perception, FaultSchedule::new(config.faults.clone()), sink)?;
@@ -202,8 +221,21 @@ pub fn run_procedure_in<'s>(
     acknowledge: &mut dyn FnMut(&Engine) -> bool,
     mode: RunMode,
 ) -> Result<RunOutcome<'s>, RunError> {
+    run_procedure_with(config, sink, approver, acknowledge, mode, None)
+}
+
+/// [`run_procedure_in`], with the robot behind a robot server when `network` is given
+/// (`run --robot-link`).
+pub fn run_procedure_with<'s>(
+    config: &RunConfig,
+    sink: &'s dyn RecordSink,
+    approver: &mut dyn FnMut(&Engine) -> bool,
+    acknowledge: &mut dyn FnMut(&Engine) -> bool,
+    mode: RunMode,
+    network: Option<devices::link::LinkClient>,
+) -> Result<RunOutcome<'s>, RunError> {
     let wall = std::time::Instant::now();
-    let (mut engine, orchestra, scenario) = prepare(config, sink, mode)?;
+    let (mut engine, orchestra, scenario) = prepare_with(config, sink, mode, network)?;
     engine.start();
     // SR-CONFIG at load: a scenario whose target lies below the RPE margin never moves the robot.
     let config_ok = match scenario.validate_against(std::path::Path::new(&config.scenario_path), &engine.limits, &config.eye) {
@@ -254,6 +286,7 @@ pub fn run_procedure_in<'s>(
             Some(reason)
         }
     };
+    let link_stats = engine.robot.network_stats();
     let orchestra_stats = match orchestra {
         Some(orchestra) => Some(orchestra.shutdown(&mut engine)?),
         None => None,
@@ -265,6 +298,7 @@ pub fn run_procedure_in<'s>(
     }
     .into();
     summary.orchestra = orchestra_stats;
+    summary.link = link_stats;
     Ok(RunOutcome { summary, engine })
 }
 
@@ -315,6 +349,7 @@ fn summarize(engine: &Engine, config: &RunConfig, abort_reason: Option<String>, 
         recording_dropped: 0,
         clock: "simulated".into(),
         orchestra: None,
+        link: None,
         commit: crate::cli_support::commit_id(),
         wall_s,
     }

@@ -5,7 +5,7 @@
 //! ([`crate::orchestra`]); the recorder stays on its own thread behind a non-blocking bounded queue.
 
 use crate::engine::{Engine, RecordSink};
-use crate::procedure::{run_procedure_in, RunConfig, RunMode, RunSummary};
+use crate::procedure::{run_procedure_with, RunConfig, RunMode, RunSummary};
 use anyhow::{Context, Result};
 
 pub fn run_paced(
@@ -14,13 +14,14 @@ pub fn run_paced(
     mode: RunMode,
     approver: &mut (dyn FnMut(&Engine) -> bool + Send),
     acknowledge: &mut (dyn FnMut(&Engine) -> bool + Send),
+    network: Option<devices::link::LinkClient>,
 ) -> Result<RunSummary> {
     std::thread::scope(|scope| {
         let handle = std::thread::Builder::new()
             .name("control".into())
             .spawn_scoped(scope, move || {
                 let sink: &dyn RecordSink = sink;
-                run_procedure_in(config, sink, approver, acknowledge, mode).map(|o| o.summary)
+                run_procedure_with(config, sink, approver, acknowledge, mode, network).map(|o| o.summary)
             })
             .context("spawning the control thread")?;
         let summary = handle.join().map_err(|_| anyhow::anyhow!("the control thread panicked"))??;

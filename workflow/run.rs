@@ -4,7 +4,7 @@
 
 use crate::engine::{Engine, NullSink, RecordSink};
 use crate::faults::{FaultCatalogue, FaultSpec};
-use crate::procedure::{run_procedure_in, RunConfig, RunMode, RunSummary};
+use crate::procedure::{run_procedure_with, RunConfig, RunMode, RunSummary};
 use crate::scenario::Scenario;
 use anyhow::{Context, Result};
 use devices::{EyeParams, RobotParams};
@@ -51,6 +51,43 @@ pub struct RunArgs {
     /// simulator's truth plus a seeded error model (fast, for large campaigns).
     #[arg(long, value_parser = ["image", "surrogate"])]
     pub perception: Option<String>,
+    /// Drive the robot of a robot server (`subretinal robot-server`) over the wire protocol,
+    /// udp://HOST:PORT, instead of the in-process simulator: stepped (one exchange per control
+    /// cycle, deterministic) by default, on the wall clock with --realtime.
+    #[arg(long, value_name = "udp://ADDR", requires = "key")]
+    pub robot_link: Option<String>,
+    /// The link's key file (hex; `subretinal robot-server --new-key FILE` writes one).
+    #[arg(long, value_name = "FILE", requires = "robot_link")]
+    pub key: Option<PathBuf>,
+}
+
+/// Parse `udp://HOST:PORT`.
+pub fn parse_link_address(arg: &str) -> Result<std::net::SocketAddr> {
+    use std::net::ToSocketAddrs;
+    let rest = arg.strip_prefix("udp://").with_context(|| format!("--robot-link {arg}: expected udp://HOST:PORT"))?;
+    rest.to_socket_addrs()
+        .with_context(|| format!("--robot-link {arg}: cannot resolve {rest}"))?
+        .next()
+        .with_context(|| format!("--robot-link {arg}: {rest} resolves to no address"))
+}
+
+/// Open the session of `--robot-link`: stepped, or paced by the wall clock at `rate_hz`.
+fn connect_link(arg: &str, key_file: &Path, seed: u64, wall_clock: bool, rate_hz: f64, robot: &RobotParams) -> Result<devices::link::LinkClient> {
+    use devices::link::{ClientOptions, LinkClient, LinkKey, SessionMode};
+    use std::time::Duration;
+    let addr = parse_link_address(arg)?;
+    let key = LinkKey::load(key_file).context("--key")?;
+    let l = &robot.link;
+    // On the wall clock a report later than most of a period is a lost one (as in-process).
+    let wall_deadline = Duration::from_secs_f64(0.9 / rate_hz);
+    let options = ClientOptions {
+        mode: if wall_clock { SessionMode::WallClock } else { SessionMode::Stepped },
+        reset_simulator: Some(seed),
+        reply_timeout: if wall_clock { wall_deadline } else { Duration::from_secs_f64(l.stepped_reply_timeout_ms * 1e-3) },
+        degraded_timeout: wall_deadline,
+        handshake_timeout: Duration::from_secs_f64(l.handshake_timeout_ms * 1e-3),
+    };
+    Ok(LinkClient::connect(addr, &key, options)?)
 }
 
 /// The scenario `run` uses without `--scenario`: the nominal insertion on the image pipeline.
@@ -118,11 +155,18 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<(
     // operator console while the control loop holds (see `phases::approve_insertion`).
     let mut approver = move |engine: &Engine| if interactive { ask(&crate::phases::approval_question(engine), approval_timeout) } else { true };
     let mut acknowledge = move |engine: &Engine| interactive && ask(&crate::phases::acknowledge_question(engine), approval_timeout);
+    let network = match (&args.robot_link, &args.key) {
+        (Some(link), Some(key)) => {
+            let rate = config.scenario.control_rate_hz.unwrap_or(config.limits.control.rate_hz);
+            Some(connect_link(link, key, args.seed, args.realtime, rate, robot)?)
+        }
+        _ => None,
+    };
     let run = if args.realtime {
-        crate::realtime_run::run_paced(&config, sink, RunMode::realtime(interactive), &mut approver, &mut acknowledge)?
+        crate::realtime_run::run_paced(&config, sink, RunMode::realtime(interactive), &mut approver, &mut acknowledge, network)?
     } else {
         let mode = if args.orchestrated { RunMode::ORCHESTRATED } else { RunMode::LOCKSTEP };
-        run_procedure_in(&config, sink, &mut approver, &mut acknowledge, mode)?.summary
+        run_procedure_with(&config, sink, &mut approver, &mut acknowledge, mode, network)?.summary
     };
     let mut summary: RunSummary = run;
     if let Some(recorder) = recorder {

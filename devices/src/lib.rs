@@ -6,6 +6,7 @@
 pub mod config;
 pub mod eye;
 pub mod kinematics;
+pub mod link;
 pub mod master;
 pub mod oct;
 pub mod params;
@@ -16,6 +17,6 @@ pub use config::ConfigError;
 pub use eye::{EyeModel, EyeParams};
 pub use kinematics::{IkError, MotorVector, NeedlePose, RobotGeometry};
 pub use master::{MasterInput, MasterSample, ScriptedOperator};
-pub use params::RobotParams;
+pub use params::{LinkParams, RobotParams};
 pub use robot::{DeviceError, MotionMode, MotorCommand, Robot, RobotState, RobotStatus};
 pub use sim_robot::{RobotFaults, SimRobot};

@@ -72,6 +72,31 @@ pub struct RobotParams {
     pub pid: PidGains,
     pub mount: Mount,
     pub home: Home,
+    /// The robot server's link and its own command watchdog (`subretinal robot-server`).
+    #[serde(default)]
+    pub link: LinkParams,
+}
+
+/// `[link]`: timing of the robot link and the server's command watchdog.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LinkParams {
+    /// The server holds the motors when no valid command came for this long (ms): wall time in
+    /// a wall-clock session, robot time in a stepped one.
+    pub command_timeout_ms: f64,
+    /// A stepped session's robot time stands still while the client is silent, so the server
+    /// also holds when no valid datagram at all arrives for this long of wall time (ms).
+    pub stepped_idle_timeout_ms: f64,
+    /// How long a stepped client waits for its state reply before the exchange counts as lost (ms).
+    pub stepped_reply_timeout_ms: f64,
+    /// How long the client waits for the server's answer to its session request (ms).
+    pub handshake_timeout_ms: f64,
+}
+
+impl Default for LinkParams {
+    fn default() -> Self {
+        Self { command_timeout_ms: 10.0, stepped_idle_timeout_ms: 1000.0, stepped_reply_timeout_ms: 250.0, handshake_timeout_ms: 1000.0 }
+    }
 }
 
 impl RobotParams {
@@ -132,6 +157,11 @@ impl RobotParams {
             let (lo, hi) = if i == 4 { (m.slider_min, m.slider_max) } else { (m.travel_min, m.travel_max) };
             v.range(&format!("home.motors[{i}]"), *q, lo, hi, "m (motor travel)")?;
         }
+        let l = &self.link;
+        v.range("link.command_timeout_ms", l.command_timeout_ms, 1.0, 1000.0, "ms")?;
+        v.range("link.stepped_idle_timeout_ms", l.stepped_idle_timeout_ms, 10.0, 60_000.0, "ms")?;
+        v.range("link.stepped_reply_timeout_ms", l.stepped_reply_timeout_ms, 1.0, 10_000.0, "ms")?;
+        v.range("link.handshake_timeout_ms", l.handshake_timeout_ms, 10.0, 60_000.0, "ms")?;
         Ok(())
     }
 

@@ -1,13 +1,15 @@
 //! How the control core reaches the robot: in-line (the simulator stepped in lockstep on the
-//! control thread, the default for runs, tests and campaigns) or through the robot adapter task
+//! control thread, the default for runs, tests and campaigns), through the robot adapter task
 //! (bounded channels to an async task that owns the device behind [`devices::Robot`], the same
-//! trait real hardware implements).
+//! trait real hardware implements), or over the network to a robot server
+//! ([`devices::link`], one UDP exchange per cycle on the control thread).
 //!
 //! The channel protocol is one FIFO, so the adapter sees faults, samples, commands and clock
 //! advances in the order the control core issued them; only `Sample` waits for a reply. With
 //! the simulated clock the adapter advances the simulator by exactly the period it is told,
 //! which keeps a channel run bit-identical to the in-line one.
 
+use devices::link::{ClientStats, LinkClient};
 use devices::{MotorCommand, MotorVector, Robot, RobotFaults, RobotState, SimRobot};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
 use std::time::Duration;
@@ -72,11 +74,29 @@ impl RemoteRobot {
     }
 }
 
+/// The robot behind the wire protocol (`run --robot-link`): a [`LinkClient`] on the control
+/// thread, one exchange per cycle, and the simulated-hardware fault switches it forwards.
+pub struct NetworkRobot {
+    pub client: LinkClient,
+    faults: RobotFaults,
+}
+
+impl NetworkRobot {
+    pub fn new(client: LinkClient) -> Self {
+        Self { client, faults: RobotFaults::default() }
+    }
+}
+
 /// The robot as the engine sees it.
 pub enum RobotLink {
     Inline(SimRobot),
     Remote(RemoteRobot),
+    Network(Box<NetworkRobot>),
 }
+
+/// A state for a robot that never answered: non-finite, which SR-PLAUS refuses.
+const NO_STATE: RobotState =
+    RobotState { seq: 0, time: 0.0, encoders: MotorVector::new(f64::NAN, f64::NAN, f64::NAN, f64::NAN, f64::NAN), status: devices::RobotStatus::Stopped };
 
 impl RobotLink {
     /// The next raw state packet. A remote robot that does not answer in time repeats its last
@@ -101,16 +121,13 @@ impl RobotLink {
                         Ok(RobotPacket::Truth(_)) => continue,
                         Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => {
                             remote.lost_messages += 1;
-                            return remote.last_state.unwrap_or(RobotState {
-                                seq: 0,
-                                time: 0.0,
-                                encoders: MotorVector::from_element(f64::NAN),
-                                status: devices::RobotStatus::Stopped,
-                            });
+                            return remote.last_state.unwrap_or(NO_STATE);
                         }
                     }
                 }
             }
+            // A lost exchange repeats the last packet, as for the channel adapter.
+            RobotLink::Network(network) => network.client.exchange().unwrap_or_else(|_| network.client.last_state().unwrap_or(NO_STATE)),
         }
     }
 
@@ -122,6 +139,9 @@ impl RobotLink {
                 let _ = robot.apply_command(command);
             }
             RobotLink::Remote(remote) => remote.send(ToRobot::Command(*command)),
+            RobotLink::Network(network) => {
+                let _ = devices::robot::poll_ready(network.client.send_command(command));
+            }
         }
     }
 
@@ -132,12 +152,13 @@ impl RobotLink {
                 remote.send(ToRobot::Advance(dt));
                 remote.truth_behind.set(true);
             }
+            RobotLink::Network(network) => network.client.queue_advance(dt),
         }
     }
 
     /// The simulator's true motor positions now (ground truth side channel; a remote robot's
-    /// truth after an advance is read when first asked for). A link without ground truth
-    /// reports the encoders.
+    /// truth after an advance is read when first asked for; a network robot's is that of its
+    /// last state report). A link without ground truth reports the encoders.
     pub fn true_positions(&self) -> MotorVector {
         match self {
             RobotLink::Inline(robot) => robot.true_positions(),
@@ -157,6 +178,9 @@ impl RobotLink {
                 }
                 remote.truth.get().unwrap_or(MotorVector::from_element(f64::NAN))
             }
+            RobotLink::Network(network) => {
+                network.client.truth().or(network.client.last_state().map(|s| s.encoders)).unwrap_or(MotorVector::from_element(f64::NAN))
+            }
         }
     }
 
@@ -165,13 +189,21 @@ impl RobotLink {
         match self {
             RobotLink::Inline(robot) => &mut robot.faults,
             RobotLink::Remote(remote) => &mut remote.faults,
+            RobotLink::Network(network) => &mut network.faults,
         }
     }
 
     pub fn commit_faults(&mut self) {
-        if let RobotLink::Remote(remote) = self {
-            let faults = remote.faults;
-            remote.send(ToRobot::Faults(faults));
+        match self {
+            RobotLink::Inline(_) => {}
+            RobotLink::Remote(remote) => {
+                let faults = remote.faults;
+                remote.send(ToRobot::Faults(faults));
+            }
+            RobotLink::Network(network) => {
+                let faults = network.faults;
+                network.client.queue_faults(faults);
+            }
         }
     }
 
@@ -182,6 +214,9 @@ impl RobotLink {
                 let _ = devices::robot::poll_ready(Robot::stop(robot));
             }
             RobotLink::Remote(remote) => remote.send(ToRobot::Stop),
+            RobotLink::Network(network) => {
+                let _ = devices::robot::poll_ready(Robot::stop(&mut network.client));
+            }
         }
     }
 
@@ -189,7 +224,7 @@ impl RobotLink {
     pub fn pid_state(&self) -> Option<[(f64, f64); 5]> {
         match self {
             RobotLink::Inline(robot) => Some(robot.pid_state()),
-            RobotLink::Remote(_) => None,
+            RobotLink::Remote(_) | RobotLink::Network(_) => None,
         }
     }
 
@@ -198,6 +233,15 @@ impl RobotLink {
         match self {
             RobotLink::Inline(_) => 0,
             RobotLink::Remote(remote) => remote.lost_messages,
+            RobotLink::Network(network) => network.client.stats().replies_lost,
+        }
+    }
+
+    /// The network link's counters (`run --robot-link` only).
+    pub fn network_stats(&self) -> Option<ClientStats> {
+        match self {
+            RobotLink::Network(network) => Some(network.client.stats()),
+            _ => None,
         }
     }
 }
