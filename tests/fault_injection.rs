@@ -197,11 +197,17 @@ fn config_target_below_rpe() {
     inject("config.target_below_rpe");
 }
 
-/// Every catalogued fault has a test above.
+/// Every catalogued fault has a test above, or, for the network link's faults, in
+/// tests/robot_link.rs.
 #[test]
 fn every_catalogued_fault_has_a_test() {
     let source = include_str!("fault_injection.rs");
+    let link_source = include_str!("robot_link.rs");
     for def in FaultCatalogue::builtin().fault {
-        assert!(source.contains(&format!("inject(\"{}\")", def.id)), "no test for {}", def.id);
+        if def.link {
+            assert!(link_source.contains(&format!("\"{}\"", def.id)), "no robot-link test for {}", def.id);
+        } else {
+            assert!(source.contains(&format!("inject(\"{}\")", def.id)), "no test for {}", def.id);
+        }
     }
 }

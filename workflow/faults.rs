@@ -22,6 +22,10 @@ pub struct FaultDefinition {
     pub detected_by: Vec<String>,
     pub max_latency_ms: f64,
     pub phases: Vec<String>,
+    /// A fault of the network link to a robot server (datagrams, the server process): it has no
+    /// in-process form, so it lists no phases and the robot-link tests inject it.
+    #[serde(default)]
+    pub link: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -54,6 +58,9 @@ impl FaultCatalogue {
     pub fn from_toml_str(text: &str) -> Result<Self, FaultError> {
         let c: FaultCatalogue = toml::from_str(text).map_err(|e| FaultError::Catalogue(e.to_string()))?;
         for f in &c.fault {
+            if f.link && !f.phases.is_empty() {
+                return Err(FaultError::Catalogue(format!("fault `{}`: a link fault has no in-process phases (phases = [])", f.id)));
+            }
             for r in &f.detected_by {
                 if safety::RequirementId::from_id(r).is_none() {
                     return Err(FaultError::Catalogue(format!("fault `{}`: unknown requirement `{r}`", f.id)));

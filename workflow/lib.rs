@@ -13,6 +13,7 @@ pub mod engine;
 pub mod estimator;
 pub mod faults;
 pub mod image_estimator;
+pub mod link_bench;
 pub mod orchestra;
 pub mod perception_cli;
 pub mod phases;

@@ -107,6 +107,17 @@ enum BenchCommand {
     /// Perception accuracy on the OCT simulator's volumes: Table 3.1, Table 5.1 / Eq. 5.7, the
     /// noise curve (Fig. 4.11) and unusable volumes, as Markdown, JSON and SVG.
     Perception(subretinal::perception_cli::BenchPerceptionArgs),
+    /// The robot link on loopback: round trip p50/p99/p99.9, late or lost exchanges at the
+    /// control rate, bytes per cycle (a robot server thread and the client adapter).
+    Link {
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        /// Exchanges per second (default: the control rate of the limits file).
+        #[arg(long)]
+        rate: Option<f64>,
+        #[arg(long)]
+        json: bool,
+    },
     /// The control thread at the control rate against the wall clock: wake-up latency
     /// p50/p99/p99.9/max, missed deadlines, allocations in the loop.
     Realtime {
@@ -293,6 +304,33 @@ fn dispatch(cli: Cli) -> Result<()> {
                         r.mode, r.cycles, r.median_us, r.p99_us, r.max_us, r.allocations
                     );
                 }
+            }
+        }
+        Command::Bench(BenchCommand::Link { seconds, rate, json }) => {
+            if !(seconds > 0.0 && seconds <= 3600.0) {
+                bail!("--seconds {seconds}: must be in (0, 3600]");
+            }
+            let rate = rate.unwrap_or(limits.control.rate_hz);
+            if !(10.0..=10_000.0).contains(&rate) {
+                bail!("--rate {rate}: must be in [10, 10000] Hz");
+            }
+            let r = subretinal::link_bench::bench_link(&robot, seconds, rate)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "robot link on loopback, {} exchanges at {:.0} Hz over {:.0} s (SCHED_FIFO {}):",
+                    r.exchanges,
+                    r.rate_hz,
+                    r.seconds,
+                    if r.sched_fifo { "on" } else { "not permitted" }
+                );
+                println!("  round trip p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us", r.p50_us, r.p99_us, r.p999_us, r.max_us);
+                println!("  late or lost {} (reports arriving after their deadline {}), loop overruns {}", r.late_or_lost, r.late_reports, r.missed_periods);
+                println!(
+                    "  bytes per cycle: {:.1} out, {:.1} back; server executed {} commands, {} holds",
+                    r.request_bytes_per_cycle, r.report_bytes_per_cycle, r.server_commands_executed, r.server_holds
+                );
             }
         }
         Command::Bench(BenchCommand::Perception(a)) => subretinal::perception_cli::bench_perception_cli(&a)?,

@@ -215,6 +215,12 @@ fn print_summary(s: &RunSummary, path: &Path) {
     if let Some(r) = &s.abort_reason {
         println!("  abort reason         {r}");
     }
+    if let Some(l) = &s.link {
+        println!(
+            "  robot link           {} exchanges, {} lost, {} late; dropped {} corrupt, {} forged, {} replayed or reordered; server held: {}",
+            l.exchanges, l.replies_lost, l.replies_late, l.corrupt, l.forged, l.replayed_or_reordered, l.server_held
+        );
+    }
     if let Some(r) = &s.recording {
         println!("  recording            {r} ({} dropped)", s.recording_dropped);
     }

@@ -216,7 +216,12 @@ impl LinkClient {
                 return None;
             }
         };
-        if frame.header.kind != Kind::State || frame.header.session != self.session || frame.verify(&self.key).is_err() {
+        if frame.header.kind != Kind::State {
+            // A welcome once the session is open: repeated or replayed.
+            self.stats.replayed_or_reordered += 1;
+            return None;
+        }
+        if frame.header.session != self.session || frame.verify(&self.key).is_err() {
             self.stats.forged += 1;
             return None;
         }

@@ -313,6 +313,11 @@ pub struct Step {
 }
 
 impl Step {
+    /// An empty step; `want_state` asks the server for a state report.
+    pub fn new(want_state: bool) -> Self {
+        Step { want_state, ..Step::default() }
+    }
+
     /// Append an operation; `Err` when the step already holds [`MAX_OPS`].
     pub fn push(&mut self, op: Op) -> Result<(), Op> {
         if self.len == MAX_OPS {

@@ -75,6 +75,8 @@ pub struct ServerStats {
     pub replies_sent: u64,
     pub send_errors: u64,
     pub holds: Vec<HoldEvent>,
+    /// Whether the server loop ran real-time (SCHED_FIFO), set by the process that runs it.
+    pub sched_fifo: bool,
 }
 
 /// Options of a server.

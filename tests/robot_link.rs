@@ -1,0 +1,518 @@
+//! The robot over a real link: `subretinal robot-server` in its own process on loopback, the
+//! client adapter, and a proxy in between that drops, delays, reorders, duplicates, corrupts,
+//! replays and forges datagrams at set rates (the catalogue's link.* faults). What is asserted
+//! comes from the server's own counters and its executed-command log, the run's summary and its
+//! recording — never from what the client believes it sent.
+
+use devices::link::protocol::{encode, Frame, Message, Op, StateReport, Step, MAX_DATAGRAM, TAG_LEN};
+use devices::link::{ClientOptions, LinkClient, LinkKey, SessionMode};
+use devices::{MotionMode, MotorCommand, MotorVector, RobotParams, RobotState, RobotStatus};
+use rand::{Rng, SeedableRng};
+use std::collections::{BTreeMap, VecDeque};
+use std::io::{BufRead, BufReader, Read};
+use std::net::{SocketAddr, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+mod common;
+
+const BIN: &str = env!("CARGO_BIN_EXE_subretinal");
+/// Command sequence numbers of the proxy's forged commands (never sent by the client).
+const FORGED_COMMAND_SEQ: u64 = 1 << 62;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("subretinal-link-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    dir
+}
+
+fn write_key(dir: &Path) -> PathBuf {
+    let path = dir.join("link.key");
+    std::fs::write(&path, LinkKey::generate_hex()).expect("key file");
+    path
+}
+
+/// A `robot-server` process on an ephemeral loopback port.
+struct Server {
+    child: Child,
+    addr: SocketAddr,
+    stats: PathBuf,
+    log: PathBuf,
+}
+
+impl Server {
+    fn start(dir: &Path, key: &Path) -> Server {
+        let (stats, log) = (dir.join("server-stats.json"), dir.join("commands.log"));
+        let mut child = Command::new(BIN)
+            .args(["robot-server", "--listen", "127.0.0.1:0", "--key"])
+            .arg(key)
+            .arg("--stats")
+            .arg(&stats)
+            .arg("--command-log")
+            .arg(&log)
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("robot-server starts");
+        let mut stderr = BufReader::new(child.stderr.take().expect("stderr"));
+        let mut line = String::new();
+        stderr.read_line(&mut line).expect("the server announces its address");
+        let addr = line.trim().rsplit(' ').next().and_then(|a| a.parse().ok()).unwrap_or_else(|| panic!("no address in {line:?}"));
+        // Keep reading its stderr so that its last words never meet a closed pipe.
+        std::thread::spawn(move || {
+            for line in stderr.lines().map_while(Result::ok) {
+                eprintln!("{line}");
+            }
+        });
+        Server { child, addr, stats, log }
+    }
+
+    /// SIGTERM, then the counters it wrote.
+    fn terminate(mut self) -> serde_json::Value {
+        // SAFETY: signalling our own child process by its id.
+        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+        let status = self.child.wait().expect("server exits");
+        assert!(status.success(), "robot-server exit status {status}");
+        serde_json::from_str(&std::fs::read_to_string(&self.stats).expect("stats written on SIGTERM")).expect("stats JSON")
+    }
+}
+
+/// One executed command from the server's log.
+#[derive(Debug, Clone, PartialEq)]
+struct Executed {
+    session: String,
+    step_seq: u64,
+    command_seq: u64,
+    mode: String,
+    setpoint: [f64; 5],
+}
+
+fn parse_log_line(line: &str) -> Executed {
+    let f: Vec<&str> = line.split_whitespace().collect();
+    assert_eq!(f.len(), 10, "log line {line:?}");
+    Executed {
+        session: f[0].to_string(),
+        step_seq: f[1].parse().expect("step seq"),
+        command_seq: f[2].parse().expect("command seq"),
+        mode: f[4].to_string(),
+        setpoint: std::array::from_fn(|i| f[5 + i].parse().expect("setpoint")),
+    }
+}
+
+/// Reads the lines a growing log file gained since the last call.
+struct LogTail {
+    file: Option<std::fs::File>,
+    partial: String,
+}
+
+impl LogTail {
+    fn new() -> Self {
+        Self { file: None, partial: String::new() }
+    }
+
+    fn read(&mut self, path: &Path) -> Vec<String> {
+        if self.file.is_none() {
+            self.file = std::fs::File::open(path).ok();
+        }
+        let Some(file) = self.file.as_mut() else { return Vec::new() };
+        let mut text = String::new();
+        let _ = file.read_to_string(&mut text);
+        self.partial.push_str(&text);
+        let mut lines: Vec<String> = self.partial.split('\n').map(String::from).collect();
+        self.partial = lines.pop().unwrap_or_default();
+        lines
+    }
+}
+
+/// What the proxy did, per direction.
+#[derive(Debug, Clone, Copy, Default)]
+struct Injected {
+    forwarded: u64,
+    dropped: u64,
+    delayed: u64,
+    reordered: u64,
+    duplicated: u64,
+    corrupted: u64,
+    replayed: u64,
+    forged: u64,
+}
+
+/// Per-datagram fault rates of the proxy (one action at most per datagram).
+#[derive(Debug, Clone, Copy)]
+struct Chaos {
+    drop: f64,
+    delay: f64,
+    reorder: f64,
+    duplicate: f64,
+    corrupt: f64,
+    replay: f64,
+    forge: f64,
+}
+
+struct Direction {
+    to: SocketAddr,
+    history: VecDeque<Vec<u8>>,
+    held_back: Option<Vec<u8>>,
+    delayed: VecDeque<(Instant, Vec<u8>)>,
+    injected: Injected,
+    newest_seq: u64,
+    session: u64,
+}
+
+/// A chaos proxy between a client and the server: client → `front` → server, server → `back` →
+/// client. Forged datagrams carry the live session id and the next sequence number but are
+/// tagged with a key that is not the session's.
+fn spawn_proxy(server: SocketAddr, chaos: Chaos, seed: u64, stop: Arc<AtomicBool>) -> (SocketAddr, std::thread::JoinHandle<(Injected, Injected)>) {
+    let front = UdpSocket::bind("127.0.0.1:0").expect("proxy front");
+    let back = UdpSocket::bind("127.0.0.1:0").expect("proxy back");
+    front.set_nonblocking(true).expect("nonblocking");
+    back.set_nonblocking(true).expect("nonblocking");
+    let addr = front.local_addr().expect("addr");
+    let handle = std::thread::spawn(move || {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let wrong_key = LinkKey::from_bytes(&[0xA5; 32]).expect("key").derive_session(7, &[0; 16], &[0; 16]);
+        let mut client: Option<SocketAddr> = None;
+        let new_direction = |to| Direction {
+            to,
+            history: VecDeque::new(),
+            held_back: None,
+            delayed: VecDeque::new(),
+            injected: Injected::default(),
+            newest_seq: 0,
+            session: 0,
+        };
+        let mut up = new_direction(server);
+        let mut down = new_direction(addr);
+        let mut buf = [0u8; 2048];
+        while !stop.load(Ordering::Relaxed) {
+            let mut idle = true;
+            if let Ok((n, from)) = front.recv_from(&mut buf) {
+                client = Some(from);
+                idle = false;
+                relay(&back, &mut up, &buf[..n], chaos, &mut rng, &wrong_key, true);
+            }
+            if let Ok((n, _)) = back.recv_from(&mut buf) {
+                idle = false;
+                if let Some(c) = client {
+                    down.to = c;
+                    relay(&front, &mut down, &buf[..n], chaos, &mut rng, &wrong_key, false);
+                }
+            }
+            for (socket, dir) in [(&back, &mut up), (&front, &mut down)] {
+                while dir.delayed.front().is_some_and(|(t, _)| *t <= Instant::now()) {
+                    let (_, d) = dir.delayed.pop_front().expect("front");
+                    let _ = socket.send_to(&d, dir.to);
+                }
+            }
+            if idle {
+                std::thread::sleep(Duration::from_micros(20));
+            }
+        }
+        (up.injected, down.injected)
+    });
+    (addr, handle)
+}
+
+fn relay(out: &UdpSocket, dir: &mut Direction, datagram: &[u8], chaos: Chaos, rng: &mut impl Rng, wrong_key: &devices::link::SessionKey, to_server: bool) {
+    if let Ok(frame) = Frame::parse(datagram) {
+        if frame.header.session != 0 {
+            dir.session = frame.header.session;
+        }
+        dir.newest_seq = dir.newest_seq.max(frame.header.seq);
+    }
+    let release = dir.held_back.take();
+    let send = |d: &[u8]| {
+        let _ = out.send_to(d, dir.to);
+    };
+    let mut r: f64 = rng.gen();
+    let mut pick = |rate: f64| {
+        let hit = r < rate;
+        r -= rate;
+        hit
+    };
+    let i = &mut dir.injected;
+    if pick(chaos.drop) {
+        i.dropped += 1;
+    } else if pick(chaos.delay) {
+        i.delayed += 1;
+        dir.delayed.push_back((Instant::now() + Duration::from_micros(rng.gen_range(500..3000)), datagram.to_vec()));
+    } else if pick(chaos.reorder) {
+        i.reordered += 1;
+        dir.held_back = Some(datagram.to_vec());
+    } else if pick(chaos.duplicate) {
+        i.duplicated += 1;
+        send(datagram);
+        send(datagram);
+    } else if pick(chaos.corrupt) {
+        // One byte before the tag flipped: the CRC catches every such error (a damaged tag
+        // alone would read as a forgery, which the forge counts cover).
+        i.corrupted += 1;
+        let mut d = datagram.to_vec();
+        let at = rng.gen_range(0..d.len().saturating_sub(TAG_LEN).max(1));
+        d[at] ^= rng.gen_range(1..=255u8);
+        send(&d);
+    } else if pick(chaos.replay) && dir.history.len() > 2 {
+        i.replayed += 1;
+        send(datagram);
+        let old = rng.gen_range(0..dir.history.len() - 2);
+        send(&dir.history[old].clone());
+    } else if pick(chaos.forge) && dir.session != 0 {
+        i.forged += 1;
+        send(datagram);
+        let mut forged = [0u8; MAX_DATAGRAM];
+        let n = if to_server {
+            let mut step = Step::new(true);
+            let wild = MotorCommand { seq: FORGED_COMMAND_SEQ + i.forged, time: 0.0, setpoint: MotorVector::repeat(0.02), mode: MotionMode::Free };
+            step.push(Op::Command(wild)).expect("room");
+            encode(Message::Step(&step), dir.session, dir.newest_seq + 1, 0, wrong_key, &mut forged)
+        } else {
+            let state = RobotState { seq: u64::MAX / 2, time: 1e6, encoders: MotorVector::repeat(0.02), status: RobotStatus::Ok };
+            let report = StateReport { reply_to: 0, state, held: false, commands_executed: 0, truth: None };
+            encode(Message::State(&report), dir.session, dir.newest_seq + 1, 0, wrong_key, &mut forged)
+        };
+        send(&forged[..n]);
+    } else {
+        send(datagram);
+    }
+    i.forwarded += 1;
+    // A datagram held back by the previous one's reordering goes out after this one.
+    if let Some(held) = release {
+        send(&held);
+    }
+    dir.history.push_back(datagram.to_vec());
+    if dir.history.len() > 256 {
+        dir.history.pop_front();
+    }
+}
+
+fn catalogue_fault(id: &str) -> subretinal::faults::FaultDefinition {
+    let def = subretinal::faults::FaultCatalogue::builtin().get(id).cloned().unwrap_or_else(|| panic!("{id} catalogued"));
+    assert!(def.link, "{id} is a link fault");
+    def
+}
+
+fn stat(stats: &serde_json::Value, key: &str) -> u64 {
+    stats[key].as_u64().unwrap_or_else(|| panic!("stats has no {key}: {stats}"))
+}
+
+/// Through a proxy with every link fault at a few per cent in both directions, the server
+/// executes only commands the client sent, each once and in order; its counters account for
+/// every corrupted and forged datagram; the client drops every forged and corrupt report.
+#[test]
+fn no_forged_replayed_or_corrupt_command_is_ever_executed() {
+    let dir = scratch("chaos");
+    let key_path = write_key(&dir);
+    let server = Server::start(&dir, &key_path);
+    let stop = Arc::new(AtomicBool::new(false));
+    // The catalogue's rates for its link faults; loss, delay and duplication at the same rate.
+    let rate = |id: &str| catalogue_fault(id).params["rate"];
+    let chaos = Chaos {
+        drop: 0.03,
+        delay: 0.03,
+        reorder: rate("link.reorder"),
+        duplicate: 0.03,
+        corrupt: rate("link.corrupt"),
+        replay: rate("link.replay"),
+        forge: rate("link.forge"),
+    };
+    let (proxy, proxy_thread) = spawn_proxy(server.addr, chaos, 11, stop.clone());
+    let key = LinkKey::load(&key_path).expect("key");
+    let options = ClientOptions {
+        mode: SessionMode::Stepped,
+        reset_simulator: Some(1),
+        reply_timeout: Duration::from_millis(5),
+        degraded_timeout: Duration::from_millis(5),
+        handshake_timeout: Duration::from_secs(5),
+    };
+    let mut client = LinkClient::connect(proxy, &key, options).expect("session through the proxy");
+    let home = RobotParams::builtin().home_motors();
+    let mut sent = BTreeMap::new();
+    let exchanges = 4000u64;
+    for k in 1..=exchanges {
+        let setpoint = home + MotorVector::repeat(k as f64 * 1e-8);
+        let command = MotorCommand { seq: k, time: k as f64 * 1e-3, setpoint, mode: MotionMode::Rcm };
+        sent.insert(k, setpoint);
+        devices::robot::poll_ready(devices::Robot::send_command(&mut client, &command)).expect("ready").expect("queued");
+        client.queue_advance(1e-3);
+        let _ = client.exchange();
+    }
+    std::thread::sleep(Duration::from_millis(20));
+    stop.store(true, Ordering::Relaxed);
+    let (up, down) = proxy_thread.join().expect("proxy");
+    let log_path = server.log.clone();
+    let stats = server.terminate();
+    let log = std::fs::read_to_string(&log_path).unwrap_or_default();
+    let c = client.stats();
+    println!("proxy to server {up:?}\nproxy to client {down:?}\nserver {stats}\nclient {c:?}");
+
+    let executed: Vec<Executed> = log.lines().map(parse_log_line).collect();
+    assert_eq!(executed.len() as u64, stat(&stats, "commands_executed"));
+    assert!(executed.len() as u64 > exchanges * 8 / 10, "only {} of {exchanges} commands got through", executed.len());
+    for pair in executed.windows(2) {
+        assert!(pair[1].step_seq > pair[0].step_seq, "step {} executed after step {}", pair[1].step_seq, pair[0].step_seq);
+        assert!(pair[1].command_seq > pair[0].command_seq, "command {} executed after {}", pair[1].command_seq, pair[0].command_seq);
+    }
+    for e in &executed {
+        assert!(e.command_seq < FORGED_COMMAND_SEQ, "a forged command was executed: {e:?}");
+        let expected = sent.get(&e.command_seq).unwrap_or_else(|| panic!("executed a command the client never sent: {e:?}"));
+        assert_eq!(e.setpoint, <[f64; 5]>::from(*expected), "command {} executed with other setpoints than sent", e.command_seq);
+    }
+    // The counters account for what the proxy did to the server-bound traffic.
+    assert_eq!(stat(&stats, "forged"), up.forged, "forged datagrams counted");
+    assert_eq!(stat(&stats, "corrupt"), up.corrupted, "corrupted datagrams counted");
+    let seq_drops = stat(&stats, "duplicate") + stat(&stats, "out_of_order") + stat(&stats, "stale");
+    assert!(seq_drops >= up.duplicated + up.replayed, "{seq_drops} sequence drops for {} duplicates and {} replays", up.duplicated, up.replayed);
+    assert!(up.forged > 50 && up.corrupted > 50 && up.replayed > 50 && up.reordered > 50, "the proxy injected too little: {up:?}");
+    // And the client's for the reports.
+    assert!(c.forged <= down.forged && c.forged + 5 >= down.forged, "client counted {} of {} forged reports", c.forged, down.forged);
+    assert!(c.corrupt <= down.corrupted && c.corrupt + 5 >= down.corrupted, "client counted {} of {} corrupted reports", c.corrupt, down.corrupted);
+    assert!(c.replies_lost > 0 && c.replies_lost < exchanges / 4, "{} lost exchanges", c.replies_lost);
+}
+
+/// The robot behind the server, stepped, gives the in-process lockstep run's digest: one
+/// exchange per cycle carries exactly what the engine told the simulator, in order, including
+/// the simulated hardware's faults.
+#[test]
+fn stepped_run_over_the_link_gives_the_lockstep_digest() {
+    let dir = scratch("digest");
+    let key_path = write_key(&dir);
+    let server = Server::start(&dir, &key_path);
+    let key = LinkKey::load(&key_path).expect("key");
+    for faults in [&[][..], &["encoder.bias@phase=insertion+1.0"][..]] {
+        let config = common::builtin_config("nominal", 2, faults);
+        let link = &config.robot.link;
+        let options = ClientOptions {
+            mode: SessionMode::Stepped,
+            reset_simulator: Some(config.seed),
+            reply_timeout: Duration::from_secs_f64(link.stepped_reply_timeout_ms * 1e-3),
+            degraded_timeout: Duration::from_millis(1),
+            handshake_timeout: Duration::from_secs(5),
+        };
+        let client = LinkClient::connect(server.addr, &key, options).expect("session");
+        let sink = subretinal::engine::NullSink;
+        let mode = subretinal::procedure::RunMode::LOCKSTEP;
+        let linked = subretinal::procedure::run_procedure_with(&config, &sink, &mut |_| true, &mut |_| false, mode, Some(client)).expect("linked run").summary;
+        let local = subretinal::procedure::run_quiet(&config).expect("lockstep run");
+        let l = linked.link.expect("link stats in the summary");
+        println!(
+            "{faults:?}: {} over the link in {:.1} s wall ({} exchanges, {} lost), digest {}",
+            linked.outcome, linked.wall_s, l.exchanges, l.replies_lost, linked.digest
+        );
+        assert_eq!(l.replies_lost, 0);
+        assert_eq!(linked.outcome, local.outcome);
+        assert_eq!(linked.digest, local.digest, "with faults {faults:?}");
+        assert_eq!(linked.cycles, local.cycles);
+        assert_eq!(
+            linked.trips.iter().map(|t| (&t.requirement, t.cycle)).collect::<Vec<_>>(),
+            local.trips.iter().map(|t| (&t.requirement, t.cycle)).collect::<Vec<_>>()
+        );
+    }
+    let stats = server.terminate();
+    assert_eq!(stat(&stats, "sessions_opened"), 2);
+    assert_eq!(stat(&stats, "forged") + stat(&stats, "corrupt"), 0);
+}
+
+/// `kill -9` of the server during the insertion: the client's watchdog trips on SR-TIMING
+/// within the state deadline (specs/limits.toml) plus one cycle, and the run ends aborted with
+/// a complete summary.json and recording.
+#[test]
+fn server_killed_mid_insertion_client_trips_and_aborts_cleanly() {
+    let dir = scratch("server-kill");
+    let key_path = write_key(&dir);
+    let mut server = Server::start(&dir, &key_path);
+    let out = dir.join("run");
+    let mut client = Command::new(BIN)
+        .args(["run", "--scenario", "nominal", "--seed", "3", "--robot-link"])
+        .arg(format!("udp://{}", server.addr))
+        .arg("--key")
+        .arg(&key_path)
+        .arg("--out")
+        .arg(&out)
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("client run starts");
+    let mut tail = LogTail::new();
+    let started = Instant::now();
+    let mut insertion_commands = 0;
+    while insertion_commands < 300 {
+        assert!(started.elapsed() < Duration::from_secs(120), "the run never reached the insertion");
+        assert!(client.try_wait().expect("client").is_none(), "the client ended before the insertion");
+        insertion_commands += tail.read(&server.log).iter().filter(|l| parse_log_line(l).mode == "insertion").count();
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    server.child.kill().expect("kill -9 the server");
+    server.child.wait().expect("reaped");
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let status = loop {
+        if let Some(status) = client.try_wait().expect("client") {
+            break status;
+        }
+        assert!(Instant::now() < deadline, "the client did not finish after the server died");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "client exit {status}");
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary.json")).expect("JSON");
+    println!("{}", serde_json::to_string_pretty(&summary["trips"]).unwrap_or_default());
+    assert_eq!(summary["outcome"], "aborted");
+    assert_eq!(summary["safe_state_reached"], true);
+    let def = catalogue_fault("server.kill");
+    let trip = &summary["trips"][0];
+    assert_eq!(trip["requirement"], def.detected_by[0].as_str(), "first trip {trip}");
+    let limits = safety::Limits::builtin();
+    let period = 1.0 / limits.control.rate_hz;
+    let age = trip["measured"].as_f64().expect("measured state age");
+    let cycles = (age / period).round() as u64;
+    // The state deadline plus the cycle that sees it passed.
+    let bound = (limits.safety.state_deadline / period).floor() as u64 + 1;
+    println!("tripped {cycles} cycles ({:.1} ms) after the last state report (bound {bound} cycles, catalogue {} ms)", age * 1e3, def.max_latency_ms);
+    assert!(cycles <= bound, "SR-TIMING tripped {cycles} cycles after the last report, bound {bound}");
+    assert!(age * 1e3 <= def.max_latency_ms + 1e-6, "{:.2} ms after the last report, catalogue allows {} ms", age * 1e3, def.max_latency_ms);
+    assert!(summary["link"]["replies_lost"].as_u64().expect("link stats") >= cycles);
+    let recording = subretinal::recording::read_recording(&out.join("run.mcap")).expect("recording readable");
+    assert!(recording.is_complete(), "recording truncated: {:?}", recording.truncated);
+    assert_eq!(recording.summary.as_ref().expect("summary in the recording")["outcome"], "aborted");
+    assert!(recording.trips.iter().any(|t| t.requirement == "SR-TIMING"));
+}
+
+/// `kill -9` of a wall-clock client: the server's own watchdog holds the motors within its
+/// command timeout (specs/robot.toml) plus its 1 ms poll, and reports the hold.
+#[test]
+fn client_killed_server_holds_within_its_timeout() {
+    let dir = scratch("client-kill");
+    let key_path = write_key(&dir);
+    let server = Server::start(&dir, &key_path);
+    let mut client = Command::new(BIN)
+        .args(["run", "--scenario", "nominal", "--realtime", "--no-recording", "--robot-link"])
+        .arg(format!("udp://{}", server.addr))
+        .arg("--key")
+        .arg(&key_path)
+        .arg("--out")
+        .arg(dir.join("run"))
+        .stdout(Stdio::null())
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("client run starts");
+    let mut tail = LogTail::new();
+    let started = Instant::now();
+    let mut executed = 0;
+    // A second of commands (or the whole run, should the wall-clock client end sooner).
+    while executed < 1000 && started.elapsed() < Duration::from_secs(30) && client.try_wait().expect("client").is_none() {
+        executed += tail.read(&server.log).len();
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(executed >= 100, "only {executed} commands executed");
+    let _ = client.kill();
+    client.wait().expect("reaped");
+    std::thread::sleep(Duration::from_millis(100));
+    let stats = server.terminate();
+    let holds = stats["holds"].as_array().expect("holds");
+    println!("holds {holds:?}");
+    assert_eq!(holds.len(), 1, "one hold: {holds:?}");
+    assert_eq!(holds[0]["reason"], "command_timeout");
+    let timeout = RobotParams::builtin().link.command_timeout_ms;
+    let silence = holds[0]["silence_ms"].as_f64().expect("silence");
+    // The server's loop polls every 1 ms; the rest is scheduling on a loaded machine.
+    assert!(silence > timeout && silence <= timeout + 3.0, "held after {silence:.2} ms of silence (timeout {timeout} ms)");
+}
