@@ -5,7 +5,7 @@
 //! (forged), session id (stale: another session's), sequence window (duplicate, out of order,
 //! stale) — and only a datagram that passes all is executed; each refusal is counted.
 //!
-//! Its own command watchdog, like the dVRK's FPGA: when no valid command came for
+//! Its own command watchdog, like the dVRK's FPGA: once commanding has begun, when no valid command came for
 //! `link.command_timeout_ms` (wall time in a wall-clock session, robot time in a stepped one;
 //! and in a stepped session also no valid datagram at all for `link.stepped_idle_timeout_ms` of
 //! wall time) it stops the motors and reports the hold in every state packet until a fresh
@@ -96,8 +96,10 @@ struct Session {
     window: SeqWindow,
     send_seq: u64,
     last_datagram: Instant,
-    last_command_wall: Instant,
-    last_command_robot: f64,
+    /// The command watchdog arms with the session's first command (a robot at rest before it
+    /// has nothing to hold).
+    last_command_wall: Option<Instant>,
+    last_command_robot: Option<f64>,
     held: bool,
     commands_executed: u64,
 }
@@ -247,8 +249,8 @@ impl RobotServer {
             window: SeqWindow::default(),
             send_seq: 1,
             last_datagram: now,
-            last_command_wall: now,
-            last_command_robot: self.robot.time(),
+            last_command_wall: None,
+            last_command_robot: None,
             held: false,
             commands_executed: 0,
         };
@@ -288,8 +290,8 @@ impl RobotServer {
                     let _ = poll_ready(self.robot.send_command(command));
                     session.commands_executed += 1;
                     self.stats.commands_executed += 1;
-                    session.last_command_wall = Instant::now();
-                    session.last_command_robot = self.robot.time();
+                    session.last_command_wall = Some(Instant::now());
+                    session.last_command_robot = Some(self.robot.time());
                     self.log_command(session.id, step_seq, command);
                 }
                 Op::Advance(dt) => {
@@ -297,8 +299,8 @@ impl RobotServer {
                     if dt.is_finite() && *dt > 0.0 {
                         self.robot.advance(dt.min(1.0));
                     }
-                    if session.mode == SessionMode::Stepped && !session.held {
-                        let silence = self.robot.time() - session.last_command_robot;
+                    if let (SessionMode::Stepped, false, Some(last)) = (session.mode, session.held, session.last_command_robot) {
+                        let silence = self.robot.time() - last;
                         if silence > timeout {
                             self.hold(&mut session, HoldReason::CommandTimeout, silence);
                         }
@@ -335,7 +337,7 @@ impl RobotServer {
             let link = &self.options.params.link;
             match session.mode {
                 SessionMode::WallClock => {
-                    let silence = session.last_command_wall.elapsed().as_secs_f64();
+                    let silence = session.last_command_wall.map_or(0.0, |t| t.elapsed().as_secs_f64());
                     if silence > link.command_timeout_ms * 1e-3 {
                         self.hold(&mut session, HoldReason::CommandTimeout, silence);
                     }
