@@ -27,6 +27,23 @@ pub enum MotionMode {
 impl MotionMode {
     pub const ALL: [MotionMode; 5] = [MotionMode::Free, MotionMode::Rcm, MotionMode::Insertion, MotionMode::Hold, MotionMode::Retract];
 
+    /// One byte per mode, its index in [`Self::ALL`]: how the gate's atomic and the wire
+    /// protocol carry it.
+    pub fn code(self) -> u8 {
+        match self {
+            MotionMode::Free => 0,
+            MotionMode::Rcm => 1,
+            MotionMode::Insertion => 2,
+            MotionMode::Hold => 3,
+            MotionMode::Retract => 4,
+        }
+    }
+
+    /// The mode of a [`Self::code`]; `None` for any other byte.
+    pub fn from_code(code: u8) -> Option<MotionMode> {
+        Self::ALL.get(code as usize).copied()
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             MotionMode::Free => "free",

@@ -85,25 +85,9 @@ impl GateDecision {
     }
 }
 
-fn mode_code(mode: MotionMode) -> u8 {
-    match mode {
-        MotionMode::Free => 0,
-        MotionMode::Rcm => 1,
-        MotionMode::Insertion => 2,
-        MotionMode::Hold => 3,
-        MotionMode::Retract => 4,
-    }
-}
-
+/// Unknown codes read as the safest mode.
 fn mode_from_code(code: u8) -> MotionMode {
-    match code {
-        0 => MotionMode::Free,
-        1 => MotionMode::Rcm,
-        2 => MotionMode::Insertion,
-        4 => MotionMode::Retract,
-        // Unknown codes read as the safest mode.
-        _ => MotionMode::Hold,
-    }
+    MotionMode::from_code(code).unwrap_or(MotionMode::Hold)
 }
 
 fn requirement_code(requirement: Option<RequirementId>) -> u8 {
@@ -197,7 +181,7 @@ impl GateHandle {
 
     pub fn grant(&self, mode: MotionMode, in_eye: bool) {
         self.shared.in_eye.store(in_eye, Ordering::Release);
-        self.shared.granted_mode.store(mode_code(mode), Ordering::Release);
+        self.shared.granted_mode.store(mode.code(), Ordering::Release);
     }
 
     pub fn granted(&self) -> (MotionMode, bool) {
@@ -259,7 +243,7 @@ pub fn safety_gate(limits: &Limits, robot: &RobotParams) -> (SafetyGate, GateHan
         trip_requirement: AtomicU8::new(0),
         heartbeat_count: AtomicU64::new(0),
         heartbeat_time_bits: AtomicU64::new(0f64.to_bits()),
-        granted_mode: AtomicU8::new(mode_code(MotionMode::Hold)),
+        granted_mode: AtomicU8::new(MotionMode::Hold.code()),
         in_eye: AtomicBool::new(false),
         hold_version: AtomicU64::new(0),
         hold_setpoint: std::array::from_fn(|_| AtomicU64::new(0)),

@@ -205,7 +205,7 @@ impl<'a> Frame<'a> {
                 1 => {
                     r.need(COMMAND_LEN).ok_or(bad)?;
                     let (seq, time, setpoint) = (r.u64(), r.f64(), r.vector());
-                    let mode = mode_from_byte(r.u8()).ok_or(bad)?;
+                    let mode = MotionMode::from_code(r.u8()).ok_or(bad)?;
                     Op::Command(MotorCommand { seq, time, setpoint, mode })
                 }
                 2 => {
@@ -417,7 +417,7 @@ pub fn encode(message: Message<'_>, session: u64, seq: u64, send_time_ns: u64, k
                         w.u64(c.seq);
                         w.f64(c.time);
                         w.vector(&c.setpoint);
-                        w.u8(mode_byte(c.mode));
+                        w.u8(c.mode.code());
                     }
                     Op::Advance(dt) => {
                         w.u8(2);
@@ -465,20 +465,6 @@ pub fn encode(message: Message<'_>, session: u64, seq: u64, send_time_ns: u64, k
     let tag = key.tag(&out[..end + CRC_LEN]);
     out[end + CRC_LEN..end + OVERHEAD - HEADER_LEN].copy_from_slice(&tag);
     end + CRC_LEN + TAG_LEN
-}
-
-fn mode_byte(mode: MotionMode) -> u8 {
-    match mode {
-        MotionMode::Free => 0,
-        MotionMode::Rcm => 1,
-        MotionMode::Insertion => 2,
-        MotionMode::Hold => 3,
-        MotionMode::Retract => 4,
-    }
-}
-
-fn mode_from_byte(b: u8) -> Option<MotionMode> {
-    MotionMode::ALL.get(b as usize).copied()
 }
 
 fn write_faults(w: &mut Writer<'_>, f: &RobotFaults) {
