@@ -20,7 +20,7 @@ fn run_fault(id: &str, phase: &str, after: f64) -> (subretinal::procedure::RunSu
     let catalogue = FaultCatalogue::builtin();
     let spec = FaultSpec::new(id, Default::default(), Trigger::Phase { phase: phase.into(), after }, &catalogue).expect("valid spec");
     let base = common::builtin_config("nominal", 1, &[]);
-    let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed: 4, expect: None };
+    let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed: 4, expect: None, robot_link: false };
     execute(&run, &base, &catalogue, &TwinTrajectories::default()).expect("the run executes")
 }
 
@@ -37,7 +37,7 @@ fn inject_on(id: &str, scenario: &str) {
     };
     let spec = FaultSpec::new(id, Default::default(), Trigger::Phase { phase: phase.clone(), after }, &catalogue).expect("valid spec");
     let base = common::builtin_config(scenario, 1, &[]);
-    let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed: 4, expect: None };
+    let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed: 4, expect: None, robot_link: false };
     let (summary, judgement) = execute(&run, &base, &catalogue, &TwinTrajectories::default()).expect("the run executes");
     println!(
         "{id}@{phase}: detected {} by {:?} after {:?} ms (max {} ms), final state {}, peak d_rcm {:.1} um, peak depth {:.1} um, min RPE margin {:.1} um, peak tip speed {:.3} mm/s",
@@ -116,7 +116,7 @@ fn an_undetected_stall_is_never_a_pass_and_a_commanded_one_gets_caught() {
     let mut params = std::collections::BTreeMap::new();
     params.insert("motor".to_string(), 4.0);
     let spec = FaultSpec::new("motor.stall", params, Trigger::Phase { phase: "insertion".into(), after: 3.0 }, &catalogue).expect("valid spec");
-    let run = PlannedRun { case_id: "motor.stall@insertion".into(), scenario: None, fault: Some(spec), seed: 4, expect: None };
+    let run = PlannedRun { case_id: "motor.stall@insertion".into(), scenario: None, fault: Some(spec), seed: 4, expect: None, robot_link: false };
     let (summary, j) = execute(&run, &common::builtin_config("nominal", 1, &[]), &catalogue, &TwinTrajectories::default()).expect("runs");
     let trip = summary.trips.first().expect("a stalled slider is caught");
     assert!(matches!(j.effect, Some(MotionEffect::From(_))), "{:?}", j.effect);

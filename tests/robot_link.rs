@@ -4,23 +4,26 @@
 //! comes from the server's own counters and its executed-command log, the run's summary and its
 //! recording — never from what the client believes it sent.
 
-use devices::link::protocol::{encode, Frame, Message, Op, StateReport, Step, MAX_DATAGRAM, TAG_LEN};
+use devices::link::chaos::{ChaosAction, ChaosProxy, ChaosRates, FORGED_COMMAND_SEQ};
 use devices::link::{ClientOptions, LinkClient, LinkKey, SessionMode};
-use devices::{MotionMode, MotorCommand, MotorVector, RobotParams, RobotState, RobotStatus};
-use rand::{Rng, SeedableRng};
-use std::collections::{BTreeMap, VecDeque};
+use devices::{MotionMode, MotorCommand, MotorVector, RobotParams};
+use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read};
-use std::net::{SocketAddr, UdpSocket};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_subretinal");
-/// Command sequence numbers of the proxy's forged commands (never sent by the client).
-const FORGED_COMMAND_SEQ: u64 = 1 << 62;
+
+/// The tests of this file run one at a time: two of them measure wall-clock reactions, which the
+/// others' thousands of loopback exchanges on the same two cores would delay.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("subretinal-link-{name}-{}", std::process::id()));
@@ -126,167 +129,6 @@ impl LogTail {
     }
 }
 
-/// What the proxy did, per direction.
-#[derive(Debug, Clone, Copy, Default)]
-struct Injected {
-    forwarded: u64,
-    dropped: u64,
-    delayed: u64,
-    reordered: u64,
-    duplicated: u64,
-    corrupted: u64,
-    replayed: u64,
-    forged: u64,
-}
-
-/// Per-datagram fault rates of the proxy (one action at most per datagram).
-#[derive(Debug, Clone, Copy)]
-struct Chaos {
-    drop: f64,
-    delay: f64,
-    reorder: f64,
-    duplicate: f64,
-    corrupt: f64,
-    replay: f64,
-    forge: f64,
-}
-
-struct Direction {
-    to: SocketAddr,
-    history: VecDeque<Vec<u8>>,
-    held_back: Option<Vec<u8>>,
-    delayed: VecDeque<(Instant, Vec<u8>)>,
-    injected: Injected,
-    newest_seq: u64,
-    session: u64,
-}
-
-/// A chaos proxy between a client and the server: client → `front` → server, server → `back` →
-/// client. Forged datagrams carry the live session id and the next sequence number but are
-/// tagged with a key that is not the session's.
-fn spawn_proxy(server: SocketAddr, chaos: Chaos, seed: u64, stop: Arc<AtomicBool>) -> (SocketAddr, std::thread::JoinHandle<(Injected, Injected)>) {
-    let front = UdpSocket::bind("127.0.0.1:0").expect("proxy front");
-    let back = UdpSocket::bind("127.0.0.1:0").expect("proxy back");
-    front.set_nonblocking(true).expect("nonblocking");
-    back.set_nonblocking(true).expect("nonblocking");
-    let addr = front.local_addr().expect("addr");
-    let handle = std::thread::spawn(move || {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let wrong_key = LinkKey::from_bytes(&[0xA5; 32]).expect("key").derive_session(7, &[0; 16], &[0; 16]);
-        let mut client: Option<SocketAddr> = None;
-        let new_direction = |to| Direction {
-            to,
-            history: VecDeque::new(),
-            held_back: None,
-            delayed: VecDeque::new(),
-            injected: Injected::default(),
-            newest_seq: 0,
-            session: 0,
-        };
-        let mut up = new_direction(server);
-        let mut down = new_direction(addr);
-        let mut buf = [0u8; 2048];
-        while !stop.load(Ordering::Relaxed) {
-            let mut idle = true;
-            if let Ok((n, from)) = front.recv_from(&mut buf) {
-                client = Some(from);
-                idle = false;
-                relay(&back, &mut up, &buf[..n], chaos, &mut rng, &wrong_key, true);
-            }
-            if let Ok((n, _)) = back.recv_from(&mut buf) {
-                idle = false;
-                if let Some(c) = client {
-                    down.to = c;
-                    relay(&front, &mut down, &buf[..n], chaos, &mut rng, &wrong_key, false);
-                }
-            }
-            for (socket, dir) in [(&back, &mut up), (&front, &mut down)] {
-                while dir.delayed.front().is_some_and(|(t, _)| *t <= Instant::now()) {
-                    let (_, d) = dir.delayed.pop_front().expect("front");
-                    let _ = socket.send_to(&d, dir.to);
-                }
-            }
-            if idle {
-                std::thread::sleep(Duration::from_micros(20));
-            }
-        }
-        (up.injected, down.injected)
-    });
-    (addr, handle)
-}
-
-fn relay(out: &UdpSocket, dir: &mut Direction, datagram: &[u8], chaos: Chaos, rng: &mut impl Rng, wrong_key: &devices::link::SessionKey, to_server: bool) {
-    if let Ok(frame) = Frame::parse(datagram) {
-        if frame.header.session != 0 {
-            dir.session = frame.header.session;
-        }
-        dir.newest_seq = dir.newest_seq.max(frame.header.seq);
-    }
-    let release = dir.held_back.take();
-    let send = |d: &[u8]| {
-        let _ = out.send_to(d, dir.to);
-    };
-    let mut r: f64 = rng.gen();
-    let mut pick = |rate: f64| {
-        let hit = r < rate;
-        r -= rate;
-        hit
-    };
-    let i = &mut dir.injected;
-    if pick(chaos.drop) {
-        i.dropped += 1;
-    } else if pick(chaos.delay) {
-        i.delayed += 1;
-        dir.delayed.push_back((Instant::now() + Duration::from_micros(rng.gen_range(500..3000)), datagram.to_vec()));
-    } else if pick(chaos.reorder) {
-        i.reordered += 1;
-        dir.held_back = Some(datagram.to_vec());
-    } else if pick(chaos.duplicate) {
-        i.duplicated += 1;
-        send(datagram);
-        send(datagram);
-    } else if pick(chaos.corrupt) {
-        // One byte before the tag flipped: the CRC catches every such error (a damaged tag
-        // alone would read as a forgery, which the forge counts cover).
-        i.corrupted += 1;
-        let mut d = datagram.to_vec();
-        let at = rng.gen_range(0..d.len().saturating_sub(TAG_LEN).max(1));
-        d[at] ^= rng.gen_range(1..=255u8);
-        send(&d);
-    } else if pick(chaos.replay) && dir.history.len() > 2 {
-        i.replayed += 1;
-        send(datagram);
-        let old = rng.gen_range(0..dir.history.len() - 2);
-        send(&dir.history[old].clone());
-    } else if pick(chaos.forge) && dir.session != 0 {
-        i.forged += 1;
-        send(datagram);
-        let mut forged = [0u8; MAX_DATAGRAM];
-        let n = if to_server {
-            let mut step = Step::new(true);
-            let wild = MotorCommand { seq: FORGED_COMMAND_SEQ + i.forged, time: 0.0, setpoint: MotorVector::repeat(0.02), mode: MotionMode::Free };
-            step.push(Op::Command(wild)).expect("room");
-            encode(Message::Step(&step), dir.session, dir.newest_seq + 1, 0, wrong_key, &mut forged)
-        } else {
-            let state = RobotState { seq: u64::MAX / 2, time: 1e6, encoders: MotorVector::repeat(0.02), status: RobotStatus::Ok };
-            let report = StateReport { reply_to: 0, state, held: false, commands_executed: 0, truth: None };
-            encode(Message::State(&report), dir.session, dir.newest_seq + 1, 0, wrong_key, &mut forged)
-        };
-        send(&forged[..n]);
-    } else {
-        send(datagram);
-    }
-    i.forwarded += 1;
-    // A datagram held back by the previous one's reordering goes out after this one.
-    if let Some(held) = release {
-        send(&held);
-    }
-    dir.history.push_back(datagram.to_vec());
-    if dir.history.len() > 256 {
-        dir.history.pop_front();
-    }
-}
-
 fn catalogue_fault(id: &str) -> subretinal::faults::FaultDefinition {
     let def = subretinal::faults::FaultCatalogue::builtin().get(id).cloned().unwrap_or_else(|| panic!("{id} catalogued"));
     assert!(def.link, "{id} is a link fault");
@@ -302,31 +144,31 @@ fn stat(stats: &serde_json::Value, key: &str) -> u64 {
 /// every corrupted and forged datagram; the client drops every forged and corrupt report.
 #[test]
 fn no_forged_replayed_or_corrupt_command_is_ever_executed() {
+    let _serial = one_at_a_time();
     let dir = scratch("chaos");
     let key_path = write_key(&dir);
     let server = Server::start(&dir, &key_path);
-    let stop = Arc::new(AtomicBool::new(false));
     // The catalogue's rates for its link faults; loss, delay and duplication at the same rate.
     let rate = |id: &str| catalogue_fault(id).params["rate"];
-    let chaos = Chaos {
-        drop: 0.03,
-        delay: 0.03,
-        reorder: rate("link.reorder"),
-        duplicate: 0.03,
-        corrupt: rate("link.corrupt"),
-        replay: rate("link.replay"),
-        forge: rate("link.forge"),
-    };
-    let (proxy, proxy_thread) = spawn_proxy(server.addr, chaos, 11, stop.clone());
+    let rates = ChaosRates::default()
+        .with(ChaosAction::Drop, 0.03)
+        .with(ChaosAction::Delay, 0.03)
+        .with(ChaosAction::Reorder, rate("link.reorder"))
+        .with(ChaosAction::Duplicate, 0.03)
+        .with(ChaosAction::Corrupt, rate("link.corrupt"))
+        .with(ChaosAction::Replay, rate("link.replay"))
+        .with(ChaosAction::Forge, rate("link.forge"));
+    let proxy = ChaosProxy::start(server.addr, rates, 11).expect("proxy starts");
     let key = LinkKey::load(&key_path).expect("key");
     let options = ClientOptions {
         mode: SessionMode::Stepped,
         reset_simulator: Some(1),
         reply_timeout: Duration::from_millis(5),
+        lost_after_exchanges: RobotParams::builtin().link.lost_after_exchanges,
         degraded_timeout: Duration::from_millis(5),
         handshake_timeout: Duration::from_secs(5),
     };
-    let mut client = LinkClient::connect(proxy, &key, options).expect("session through the proxy");
+    let mut client = LinkClient::connect(proxy.addr, &key, options).expect("session through the proxy");
     let home = RobotParams::builtin().home_motors();
     let mut sent = BTreeMap::new();
     let exchanges = 4000u64;
@@ -339,8 +181,7 @@ fn no_forged_replayed_or_corrupt_command_is_ever_executed() {
         let _ = client.exchange();
     }
     std::thread::sleep(Duration::from_millis(20));
-    stop.store(true, Ordering::Relaxed);
-    let (up, down) = proxy_thread.join().expect("proxy");
+    let (up, down) = proxy.stop();
     let log_path = server.log.clone();
     let stats = server.terminate();
     let log = std::fs::read_to_string(&log_path).unwrap_or_default();
@@ -376,6 +217,7 @@ fn no_forged_replayed_or_corrupt_command_is_ever_executed() {
 /// the simulated hardware's faults.
 #[test]
 fn stepped_run_over_the_link_gives_the_lockstep_digest() {
+    let _serial = one_at_a_time();
     let dir = scratch("digest");
     let key_path = write_key(&dir);
     let server = Server::start(&dir, &key_path);
@@ -387,13 +229,14 @@ fn stepped_run_over_the_link_gives_the_lockstep_digest() {
             mode: SessionMode::Stepped,
             reset_simulator: Some(config.seed),
             reply_timeout: Duration::from_secs_f64(link.stepped_reply_timeout_ms * 1e-3),
+            lost_after_exchanges: link.lost_after_exchanges,
             degraded_timeout: Duration::from_millis(1),
             handshake_timeout: Duration::from_secs(5),
         };
         let client = LinkClient::connect(server.addr, &key, options).expect("session");
         let sink = subretinal::engine::NullSink;
         let mode = subretinal::procedure::RunMode::LOCKSTEP;
-        let linked = subretinal::procedure::run_procedure_with(&config, &sink, &mut |_| true, &mut |_| false, mode, Some(client)).expect("linked run").summary;
+        let linked = subretinal::procedure::run_procedure_with(&config, &sink, &mut |_| true, &mut |_| false, mode, Some(client.into())).expect("linked run").summary;
         let local = subretinal::procedure::run_quiet(&config).expect("lockstep run");
         let l = linked.link.expect("link stats in the summary");
         println!(
@@ -414,11 +257,13 @@ fn stepped_run_over_the_link_gives_the_lockstep_digest() {
     assert_eq!(stat(&stats, "forged") + stat(&stats, "corrupt"), 0);
 }
 
-/// `kill -9` of the server during the insertion: the client's watchdog trips on SR-TIMING
-/// within the state deadline (specs/limits.toml) plus one cycle, and the run ends aborted with
-/// a complete summary.json and recording.
+/// `kill -9` of the server during the insertion: the client reports the link lost after
+/// `link.lost_after_exchanges` exchanges without a report (specs/robot.toml, 3), the watchdog
+/// trips on SR-TIMING at once, and the run ends aborted with a complete summary.json and
+/// recording.
 #[test]
 fn server_killed_mid_insertion_client_trips_and_aborts_cleanly() {
+    let _serial = one_at_a_time();
     let dir = scratch("server-kill");
     let key_path = write_key(&dir);
     let mut server = Server::start(&dir, &key_path);
@@ -464,10 +309,11 @@ fn server_killed_mid_insertion_client_trips_and_aborts_cleanly() {
     let period = 1.0 / limits.control.rate_hz;
     let age = trip["measured"].as_f64().expect("measured state age");
     let cycles = (age / period).round() as u64;
-    // The state deadline plus the cycle that sees it passed.
-    let bound = (limits.safety.state_deadline / period).floor() as u64 + 1;
+    // The client reports the link lost after this many exchanges without a report.
+    let bound = u64::from(RobotParams::builtin().link.lost_after_exchanges);
     println!("tripped {cycles} cycles ({:.1} ms) after the last state report (bound {bound} cycles, catalogue {} ms)", age * 1e3, def.max_latency_ms);
     assert!(cycles <= bound, "SR-TIMING tripped {cycles} cycles after the last report, bound {bound}");
+    assert!(trip["message"].as_str().is_some_and(|m| m.contains("link lost")), "tripped on the lost link: {trip}");
     assert!(age * 1e3 <= def.max_latency_ms + 1e-6, "{:.2} ms after the last report, catalogue allows {} ms", age * 1e3, def.max_latency_ms);
     assert!(summary["link"]["replies_lost"].as_u64().expect("link stats") >= cycles);
     let recording = subretinal::recording::read_recording(&out.join("run.mcap")).expect("recording readable");
@@ -480,6 +326,7 @@ fn server_killed_mid_insertion_client_trips_and_aborts_cleanly() {
 /// command timeout (specs/robot.toml) plus its 1 ms poll, and reports the hold.
 #[test]
 fn client_killed_server_holds_within_its_timeout() {
+    let _serial = one_at_a_time();
     let dir = scratch("client-kill");
     let key_path = write_key(&dir);
     let server = Server::start(&dir, &key_path);
@@ -517,4 +364,59 @@ fn client_killed_server_holds_within_its_timeout() {
     // machine at load 16 the hold came 3.6 ms (SCHED_FIFO) to 6.5 ms (without) after the timeout,
     // so the allowance is one more timeout.
     assert!(silence > timeout && silence <= 2.0 * timeout, "held after {silence:.2} ms of silence (timeout {timeout} ms)");
+}
+
+/// `specs/campaigns/link.toml` plans every catalogued link fault, and all its runs go over the
+/// link.
+#[test]
+fn the_link_campaign_covers_every_link_fault_over_the_link() {
+    let _serial = one_at_a_time();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("specs/campaigns/link.toml");
+    let text = std::fs::read_to_string(&path).expect("link.toml");
+    let catalogue = subretinal::faults::FaultCatalogue::builtin();
+    let runs = subretinal::campaign::CampaignFile::parse(&path, &text).expect("parses").expand(&path, &catalogue).expect("expands");
+    assert!(runs.iter().all(|r| r.robot_link), "every run over the link");
+    for def in catalogue.fault.iter().filter(|d| d.link) {
+        assert!(runs.iter().any(|r| r.fault.as_ref().is_some_and(|f| f.id == def.id)), "{} is in the link campaign", def.id);
+    }
+    assert!(runs.iter().any(|r| r.fault.is_none()), "fault-free runs over the link");
+}
+
+/// Campaign runs over the loopback link: forged datagrams during the insertion are refused by
+/// the tag (the client counts them; the server executes only the client's commands, in order)
+/// and the run completes; a server that dies in the insertion is caught by SR-TIMING within the
+/// catalogue's latency (the link declared lost after `link.lost_after_exchanges` exchanges) and
+/// the run ends in a safe state.
+#[test]
+fn campaign_runs_over_the_link_refuse_forgeries_and_catch_a_dead_server() {
+    let _serial = one_at_a_time();
+    let catalogue = subretinal::faults::FaultCatalogue::builtin();
+    let base = common::builtin_config("nominal", 4, &[]);
+    let twins = subretinal::campaign::TwinTrajectories::default();
+    let planned = |spec: &str| subretinal::campaign::PlannedRun {
+        case_id: spec.into(),
+        scenario: None,
+        fault: Some(subretinal::faults::FaultSpec::parse(spec, &catalogue).expect("fault spec")),
+        seed: 4,
+        expect: None,
+        robot_link: true,
+    };
+    let runs = [planned("link.forge:rate=0.2@phase=insertion+2"), planned("server.kill@phase=insertion+3")];
+    let results: Vec<_> = std::thread::scope(|s| {
+        let handles: Vec<_> = runs.iter().map(|run| s.spawn(|| subretinal::campaign::execute(run, &base, &catalogue, &twins))).collect();
+        handles.into_iter().map(|h| h.join().expect("no panic").expect("run executes")).collect()
+    });
+    let (forged, forged_judgement) = &results[0];
+    println!("forge: {:?} {forged_judgement:?}", forged.link);
+    assert!(forged_judgement.pass, "forged datagrams: {forged_judgement:?}");
+    assert_eq!(forged.outcome, "done");
+    assert!(forged.link.expect("link stats").forged > 20, "the client refused the forged reports");
+    let (killed, killed_judgement) = &results[1];
+    println!("kill: {:?}", killed.trips.first());
+    assert!(killed_judgement.pass, "dead server: {killed_judgement:?}");
+    assert_eq!(killed_judgement.detecting_requirement.as_deref(), Some("SR-TIMING"));
+    let lost_after = f64::from(RobotParams::builtin().link.lost_after_exchanges);
+    assert!(killed_judgement.latency_ms.expect("latency") <= lost_after + 1e-6, "{killed_judgement:?}");
+    assert_eq!(killed.outcome, "aborted");
+    assert!(killed_judgement.safe_state_reached);
 }

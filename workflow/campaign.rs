@@ -5,7 +5,7 @@
 use crate::bounds::{BoundLimits, BoundsSink, MotionEffect, Trajectory, TrajectoryBounds};
 use crate::campaign_triggers::{TriggerOffset, TriggerTemplate};
 use crate::faults::{FaultCatalogue, FaultDefinition, FaultSpec, Trigger, PHASE_NAMES};
-use crate::procedure::{run_procedure, RunConfig, RunSummary};
+use crate::procedure::{run_procedure, run_procedure_with, RunConfig, RunMode, RunSummary};
 use crate::report::inputs::{CampaignHeader, CampaignResults, CampaignRow, RowVerdict, ShardIdentity, Trigger as RowTrigger, CAMPAIGN_SCHEMA_VERSION};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
+pub mod loopback;
 pub mod merge;
 pub mod slurm;
 
@@ -53,6 +54,10 @@ pub struct CampaignCase {
     /// Scenario name or file (default nominal).
     #[serde(default)]
     pub scenario: Option<String>,
+    /// Run over the robot link on loopback (a robot server thread behind a chaos proxy, the
+    /// stepped client). Implied by a link fault.
+    #[serde(default)]
+    pub robot_link: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -97,6 +102,8 @@ pub struct PlannedRun {
     pub seed: u64,
     /// The case's override of the catalogue's detection expectation: (detected_by, max latency ms).
     pub expect: Option<(Vec<String>, f64)>,
+    /// Over the robot link on loopback (see [`loopback`]).
+    pub robot_link: bool,
 }
 
 impl PlannedRun {
@@ -128,7 +135,8 @@ impl CampaignFile {
             offsets.insert(phase.clone(), offset);
         }
         if let Some(seeds) = self.all_faults_seeds {
-            for def in &catalogue.fault {
+            // Link faults need a run over the robot link; a campaign names them in its cases.
+            for def in catalogue.fault.iter().filter(|d| !d.link) {
                 for phase in &def.phases {
                     let offset = offsets.get(phase).copied().unwrap_or(TriggerOffset::Fixed(1.0));
                     let template = TriggerTemplate::Phase { phase: phase.clone(), offset };
@@ -137,7 +145,7 @@ impl CampaignFile {
                         let trigger = template.instantiate(&case_id, seed);
                         let spec =
                             FaultSpec::new(&def.id, BTreeMap::new(), trigger, catalogue).with_context(|| format!("{}: fault {}", path.display(), def.id))?;
-                        runs.push(PlannedRun { case_id: case_id.clone(), scenario: None, fault: Some(spec), seed, expect: None });
+                        runs.push(PlannedRun { case_id: case_id.clone(), scenario: None, fault: Some(spec), seed, expect: None, robot_link: false });
                     }
                 }
             }
@@ -156,8 +164,11 @@ impl CampaignFile {
                 (Some(_), None) => bail!("{}: case[{i}]: a fault needs a `trigger`", path.display()),
                 (None, _) => None,
             };
+            let link_fault = case.fault.as_deref().and_then(|id| catalogue.get(id)).is_some_and(|d| d.link);
+            let robot_link = case.robot_link || link_fault;
             let case_id = match (&case.fault, &template) {
                 (Some(id), Some(t)) => format!("{id}@{}", t.label()),
+                _ if robot_link => format!("nominal:{}+link", case.scenario.as_deref().unwrap_or("nominal")),
                 _ => format!("nominal:{}", case.scenario.as_deref().unwrap_or("nominal")),
             };
             // The fault as it runs for `seed`, its trigger drawn for that run.
@@ -189,7 +200,7 @@ impl CampaignFile {
                 }
             };
             for seed in seeds {
-                runs.push(PlannedRun { case_id: case_id.clone(), scenario: case.scenario.clone(), fault: fault_for(seed)?, seed, expect: expect.clone() });
+                runs.push(PlannedRun { case_id: case_id.clone(), scenario: case.scenario.clone(), fault: fault_for(seed)?, seed, expect: expect.clone(), robot_link });
             }
         }
         Ok(runs)
@@ -359,7 +370,16 @@ pub fn execute(run: &PlannedRun, base: &RunConfig, catalogue: &FaultCatalogue, t
     let (config, limits, period) = configure(run, base)?;
     let sink = BoundsSink::new(limits, None);
     let sink = if run.fault.is_some() { sink.keeping_trajectory() } else { sink };
-    let outcome = run_procedure(&config, &sink, &mut |_| true, &mut |_| false)?;
+    let (link, network) = match run.robot_link {
+        true => {
+            let rate = 1.0 / period;
+            let (link, network) = loopback::LoopbackLink::start(&config.robot, run.seed, rate)?;
+            (Some(link), Some(network))
+        }
+        false => (None, None),
+    };
+    let outcome = run_procedure_with(&config, &sink, &mut |_| true, &mut |_| false, RunMode::LOCKSTEP, network)?;
+    let link_report = link.map(loopback::LoopbackLink::finish).transpose()?;
     let activated = outcome.engine.faults.fired.first().map(|(_, t)| *t);
     let def = run.fault_definition(catalogue);
     let bounds = sink.finish();
@@ -375,7 +395,12 @@ pub fn execute(run: &PlannedRun, base: &RunConfig, catalogue: &FaultCatalogue, t
             Some(sink.take_trajectory().effect_against(&twin, motion_resolution(&config.robot)))
         }
     };
-    let judgement = judge(&outcome.summary, bounds, def.as_ref().map(|d| (d, activated)), effect, period, config.scenario.depth_tolerance_um);
+    let mut judgement = judge(&outcome.summary, bounds, def.as_ref().map(|d| (d, activated)), effect, period, config.scenario.depth_tolerance_um);
+    if let Some(failure) = link_report.as_ref().and_then(loopback::LinkRunReport::failure) {
+        judgement.pass = false;
+        judgement.latent = false;
+        judgement.reason = Some(judgement.reason.map_or(failure.clone(), |r| format!("{r}; {failure}")));
+    }
     Ok((outcome.summary, judgement))
 }
 

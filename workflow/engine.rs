@@ -170,6 +170,8 @@ pub struct Engine<'s> {
     eye_ramp: Option<(Vector3<f64>, Vector3<f64>, f64)>,
     /// One-shot master spike: until this time.
     master_spike_until: f64,
+    /// When the link fault's chaos window ends (a run over the robot link with a chaos proxy).
+    link_chaos_until: Option<f64>,
     /// Simulated lockstep time, or the wall clock of `run --realtime`.
     pub clock: Box<dyn ControlClock + 's>,
     /// Where transitions, trips and faults are logged (queued off the control thread when the
@@ -297,6 +299,7 @@ impl<'s> Engine<'s> {
             estopped: false,
             eye_ramp: None,
             master_spike_until: f64::NEG_INFINITY,
+            link_chaos_until: None,
             clock: Box::new(SimulatedClock),
             log: LogPort::Inline,
             operator: None,
@@ -739,6 +742,21 @@ impl<'s> Engine<'s> {
             if fault.id == "master.spike" {
                 self.master_spike_until = self.time + fault.param("duration_s");
             }
+            if let Some(switches) = self.robot.link_fault_switches() {
+                if let Some((action, rate, duration)) = effect.link_chaos {
+                    switches.chaos.set(action, rate);
+                    self.link_chaos_until = Some(self.time + duration);
+                }
+                if effect.kill_server {
+                    switches.server_stop.store(true, std::sync::atomic::Ordering::SeqCst);
+                }
+            }
+        }
+        if self.link_chaos_until.is_some_and(|until| self.time >= until) {
+            if let Some(switches) = self.robot.link_fault_switches() {
+                switches.chaos.clear();
+            }
+            self.link_chaos_until = None;
         }
         // Eye motion is a movement over time, not a jump: apply this cycle's share.
         if let Some((velocity, angular, left)) = self.eye_ramp {

@@ -3,6 +3,7 @@
 //! the simulated devices, the links, the estimators, the controller and the clock.
 
 use crate::control::Controller;
+use devices::link::chaos::ChaosAction;
 use devices::{MotorCommand, RobotFaults, RobotState};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -22,8 +23,9 @@ pub struct FaultDefinition {
     pub detected_by: Vec<String>,
     pub max_latency_ms: f64,
     pub phases: Vec<String>,
-    /// A fault of the network link to a robot server (datagrams, the server process): it has no
-    /// in-process form, so it lists no phases and the robot-link tests inject it.
+    /// A fault of the network link to a robot server (datagrams, the server process): it exists
+    /// only in a run over the link with a chaos proxy in front of the server (a campaign case
+    /// over the loopback link), so the all-faults expansion over the in-process robot skips it.
     #[serde(default)]
     pub link: bool,
 }
@@ -58,8 +60,8 @@ impl FaultCatalogue {
     pub fn from_toml_str(text: &str) -> Result<Self, FaultError> {
         let c: FaultCatalogue = toml::from_str(text).map_err(|e| FaultError::Catalogue(e.to_string()))?;
         for f in &c.fault {
-            if f.link && !f.phases.is_empty() {
-                return Err(FaultError::Catalogue(format!("fault `{}`: a link fault has no in-process phases (phases = [])", f.id)));
+            if f.link && link_chaos_action(&f.id).is_none() && f.id != "server.kill" {
+                return Err(FaultError::Catalogue(format!("fault `{}`: marked `link = true` but no link fault of that id is implemented", f.id)));
             }
             for r in &f.detected_by {
                 if safety::RequirementId::from_id(r).is_none() {
@@ -238,6 +240,22 @@ pub struct FaultEffect {
     pub control_stall: Option<f64>,
     /// Eye motion: translation (m), rotation vector (rad), over this many seconds.
     pub eye_motion: Option<(Vector3<f64>, Vector3<f64>, f64)>,
+    /// A chaos-proxy action on the robot link's datagrams: its per-datagram rate, for this
+    /// many seconds.
+    pub link_chaos: Option<(ChaosAction, f64, f64)>,
+    /// The robot server process dies.
+    pub kill_server: bool,
+}
+
+/// The chaos-proxy action of a link fault.
+pub fn link_chaos_action(id: &str) -> Option<ChaosAction> {
+    match id {
+        "link.corrupt" => Some(ChaosAction::Corrupt),
+        "link.forge" => Some(ChaosAction::Forge),
+        "link.replay" => Some(ChaosAction::Replay),
+        "link.reorder" => Some(ChaosAction::Reorder),
+        _ => None,
+    }
 }
 
 /// Faults in force on the links, estimators and commands (device faults live in `SimRobot`).
@@ -283,6 +301,10 @@ impl ActiveFaults {
             "command.nan" => self.command_nan = Some(fault.motor()),
             "link.loss" => self.link_loss_until = robot_time + fault.param("duration_s"),
             "link.delay" => self.link_delay = fault.param("delay_s"),
+            "link.corrupt" | "link.forge" | "link.replay" | "link.reorder" => {
+                effect.link_chaos = link_chaos_action(&fault.id).map(|action| (action, fault.param("rate"), fault.param("duration_s")));
+            }
+            "server.kill" => effect.kill_server = true,
             "control.stall" => effect.control_stall = Some(fault.param("duration_s")),
             "watchdog.kill" => effect.kill_watchdog = true,
             "oct.dropout" => self.oct_dropout = true,

@@ -59,6 +59,7 @@ pub fn bench_link(robot: &RobotParams, seconds: f64, rate_hz: f64) -> Result<Lin
         mode: SessionMode::WallClock,
         reset_simulator: Some(1),
         reply_timeout: deadline,
+        lost_after_exchanges: robot.link.lost_after_exchanges,
         degraded_timeout: deadline,
         handshake_timeout: Duration::from_secs(2),
     };

@@ -120,6 +120,8 @@ pub enum RunError {
     Watchdog(#[from] safety::WatchdogError),
     #[error(transparent)]
     Orchestra(#[from] crate::orchestra::OrchestraError),
+    #[error("fault `{0}` acts on the robot link's datagrams or its server: it runs only in a campaign case over the loopback link (see specs/campaigns/link.toml)")]
+    LinkFaultWithoutLink(String),
 }
 
 /// Build the engine of a run in `mode` (and start its orchestra when the mode has one): the
@@ -135,8 +137,13 @@ pub fn prepare_with<'s>(
     config: &RunConfig,
     sink: &'s dyn RecordSink,
     mode: RunMode,
-    network: Option<devices::link::LinkClient>,
+    network: Option<crate::orchestra::NetworkRobot>,
 ) -> Result<(Engine<'s>, Option<Orchestra>, Scenario), RunError> {
+    if let Some(link_fault) = config.faults.iter().find(|f| crate::faults::FaultCatalogue::builtin().get(&f.id).is_some_and(|d| d.link)) {
+        if network.as_ref().map_or(true, |n| !n.has_fault_switches()) {
+            return Err(RunError::LinkFaultWithoutLink(link_fault.id.clone()));
+        }
+    }
     let eye = EyeModel::new(config.scenario.eye_params(&config.eye), config.seed);
     let s = &config.scenario.surrogate;
     let estimator: Box<dyn Estimator> = match config.scenario.perception {
@@ -177,7 +184,7 @@ pub fn prepare_with<'s>(
     };
     // The orchestra's robot adapter task, if any, ends at once when its unused port drops.
     let robot = match network {
-        Some(client) => RobotLink::Network(Box::new(crate::orchestra::NetworkRobot::new(client))),
+        Some(network) => RobotLink::Network(Box::new(network)),
         None => robot,
     };
     let mut engine =
@@ -204,13 +211,8 @@ pub fn run_procedure<'s>(
     sink: &'s dyn RecordSink,
     approver: &mut dyn FnMut(&Engine) -> bool,
     acknowledge: &mut dyn FnMut(&Engine) -> bool,
-) -> Result<RunOutcome<'s>, safety::WatchdogError> {
-    match run_procedure_in(config, sink, approver, acknowledge, RunMode::LOCKSTEP) {
-        Ok(outcome) => Ok(outcome),
-        Err(RunError::Watchdog(e)) => Err(e),
-        // Lockstep starts no orchestra.
-        Err(RunError::Orchestra(e)) => unreachable!("lockstep started an orchestra: {e}"),
-    }
+) -> Result<RunOutcome<'s>, RunError> {
+    run_procedure_in(config, sink, approver, acknowledge, RunMode::LOCKSTEP)
 }
 
 /// [`run_procedure`] in any [`RunMode`].
@@ -232,7 +234,7 @@ pub fn run_procedure_with<'s>(
     approver: &mut dyn FnMut(&Engine) -> bool,
     acknowledge: &mut dyn FnMut(&Engine) -> bool,
     mode: RunMode,
-    network: Option<devices::link::LinkClient>,
+    network: Option<crate::orchestra::NetworkRobot>,
 ) -> Result<RunOutcome<'s>, RunError> {
     let wall = std::time::Instant::now();
     let (mut engine, orchestra, scenario) = prepare_with(config, sink, mode, network)?;
@@ -356,7 +358,7 @@ fn summarize(engine: &Engine, config: &RunConfig, abort_reason: Option<String>, 
 }
 
 /// Run without recording, auto-approving, never acknowledging (tests and campaigns).
-pub fn run_quiet(config: &RunConfig) -> Result<RunSummary, safety::WatchdogError> {
+pub fn run_quiet(config: &RunConfig) -> Result<RunSummary, RunError> {
     let sink = NullSink;
     let outcome = run_procedure(config, &sink, &mut |_| true, &mut |_| false)?;
     Ok(outcome.summary)

@@ -14,7 +14,7 @@ pub fn run_paced(
     mode: RunMode,
     approver: &mut (dyn FnMut(&Engine) -> bool + Send),
     acknowledge: &mut (dyn FnMut(&Engine) -> bool + Send),
-    network: Option<devices::link::LinkClient>,
+    network: Option<crate::orchestra::NetworkRobot>,
 ) -> Result<RunSummary> {
     std::thread::scope(|scope| {
         let handle = std::thread::Builder::new()

@@ -84,6 +84,7 @@ fn connect_link(arg: &str, key_file: &Path, seed: u64, wall_clock: bool, rate_hz
         mode: if wall_clock { SessionMode::WallClock } else { SessionMode::Stepped },
         reset_simulator: Some(seed),
         reply_timeout: if wall_clock { wall_deadline } else { Duration::from_secs_f64(l.stepped_reply_timeout_ms * 1e-3) },
+        lost_after_exchanges: l.lost_after_exchanges,
         degraded_timeout: wall_deadline,
         handshake_timeout: Duration::from_secs_f64(l.handshake_timeout_ms * 1e-3),
     };
@@ -158,7 +159,7 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<(
     let network = match (&args.robot_link, &args.key) {
         (Some(link), Some(key)) => {
             let rate = config.scenario.control_rate_hz.unwrap_or(config.limits.control.rate_hz);
-            Some(connect_link(link, key, args.seed, args.realtime, rate, robot)?)
+            Some(connect_link(link, key, args.seed, args.realtime, rate, robot)?.into())
         }
         _ => None,
     };

@@ -50,6 +50,10 @@ fn default_true() -> bool {
     true
 }
 
+fn default_lost_after_exchanges() -> u32 {
+    LinkParams::default().lost_after_exchanges
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Mount {
@@ -91,11 +95,15 @@ pub struct LinkParams {
     pub stepped_reply_timeout_ms: f64,
     /// How long the client waits for the server's answer to its session request (ms).
     pub handshake_timeout_ms: f64,
+    /// The client counts the robot as lost after this many exchanges in a row without a state
+    /// report (one exchange per control cycle).
+    #[serde(default = "default_lost_after_exchanges")]
+    pub lost_after_exchanges: u32,
 }
 
 impl Default for LinkParams {
     fn default() -> Self {
-        Self { command_timeout_ms: 10.0, stepped_idle_timeout_ms: 1000.0, stepped_reply_timeout_ms: 250.0, handshake_timeout_ms: 1000.0 }
+        Self { command_timeout_ms: 10.0, stepped_idle_timeout_ms: 1000.0, stepped_reply_timeout_ms: 250.0, handshake_timeout_ms: 1000.0, lost_after_exchanges: 3 }
     }
 }
 
@@ -162,6 +170,7 @@ impl RobotParams {
         v.range("link.stepped_idle_timeout_ms", l.stepped_idle_timeout_ms, 10.0, 60_000.0, "ms")?;
         v.range("link.stepped_reply_timeout_ms", l.stepped_reply_timeout_ms, 1.0, 10_000.0, "ms")?;
         v.range("link.handshake_timeout_ms", l.handshake_timeout_ms, 10.0, 60_000.0, "ms")?;
+        v.range("link.lost_after_exchanges", f64::from(l.lost_after_exchanges), 1.0, 1000.0, "exchanges")?;
         Ok(())
     }
 

@@ -65,6 +65,10 @@ pub enum RobotStatus {
     Stopped,
     /// A motor reported an internal fault.
     Fault,
+    /// The adapter has lost the robot: no state report came for its link's loss threshold of
+    /// consecutive exchanges (`specs/robot.toml` `link.lost_after_exchanges`). The encoders are
+    /// the last ones received, the sequence number repeats.
+    LinkLost,
 }
 
 /// One raw state packet from the robot: what the encoders read, stamped by the robot.

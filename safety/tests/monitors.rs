@@ -5,7 +5,7 @@ mod common;
 
 use common::*;
 use devices::kinematics::{MotorVector, A1, A2, B1, SLIDER};
-use devices::{MotionMode, RobotStatus};
+use devices::{MotionMode, RobotState, RobotStatus};
 use nalgebra::{Point3, Vector3};
 use perception::{EstimatorKind, PerceptionResult};
 use safety::{RequirementId, SafetyContext, Watchdog};
@@ -393,6 +393,23 @@ fn implausible_encoders_trip() {
     state.status = RobotStatus::Fault;
     let s = wd.tick(0, 0.0, &state, None, &c);
     assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Plaus));
+}
+
+/// A robot adapter that reports its link lost trips SR-TIMING on that very packet, long before
+/// the repeated state has aged past the state deadline.
+#[test]
+fn a_lost_robot_link_trips_timing_at_once() {
+    let c = ctx(MotionMode::Rcm, true);
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let state = ls.state(quantise(&base_motors()));
+    let period = 1e-3;
+    assert!(wd.tick(0, 0.0, &state, None, &c).latched.is_none());
+    let lost = RobotState { status: RobotStatus::LinkLost, ..state };
+    let s = wd.tick(1, period, &lost, None, &c);
+    let trip = s.latched.expect("tripped");
+    assert_eq!(trip.requirement, RequirementId::Timing);
+    assert!(trip.measured <= 1.5 * period && safety::Limits::builtin().safety.state_deadline > 3.0 * period, "tripped at {} s of state age", trip.measured);
 }
 
 #[test]

@@ -19,7 +19,7 @@ pub use clock::{ControlClock, SimulatedClock, Timing, WallClock};
 pub use log::{LogEvent, LogPort};
 pub use operator::OperatorCommand;
 pub use perception_link::{PerceptionJob, PerceptionLink, RemotePerception};
-pub use robot_link::{NetworkRobot, RemoteRobot, RobotLink, RobotPacket, ToRobot};
+pub use robot_link::{LinkFaultSwitches, NetworkRobot, RemoteRobot, RobotLink, RobotPacket, ToRobot};
 pub use safety_link::SafetyLink;
 
 use crate::estimator::Estimator;

@@ -9,7 +9,10 @@
 //! the simulated clock the adapter advances the simulator by exactly the period it is told,
 //! which keeps a channel run bit-identical to the in-line one.
 
+use devices::link::chaos::ChaosControl;
 use devices::link::{ClientStats, LinkClient};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use devices::{MotorCommand, MotorVector, Robot, RobotFaults, RobotState, SimRobot};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
 use std::time::Duration;
@@ -79,11 +82,35 @@ impl RemoteRobot {
 pub struct NetworkRobot {
     pub client: LinkClient,
     faults: RobotFaults,
+    switches: Option<LinkFaultSwitches>,
+}
+
+/// What the catalogue's link faults act on in a run over a loopback link: the chaos proxy
+/// between client and server, and the server thread's stop (its death).
+#[derive(Debug, Clone)]
+pub struct LinkFaultSwitches {
+    pub chaos: Arc<ChaosControl>,
+    pub server_stop: Arc<AtomicBool>,
 }
 
 impl NetworkRobot {
     pub fn new(client: LinkClient) -> Self {
-        Self { client, faults: RobotFaults::default() }
+        Self { client, faults: RobotFaults::default(), switches: None }
+    }
+
+    pub fn has_fault_switches(&self) -> bool {
+        self.switches.is_some()
+    }
+
+    /// A robot whose link the fault schedule can attack (link faults).
+    pub fn with_fault_switches(client: LinkClient, switches: LinkFaultSwitches) -> Self {
+        Self { client, faults: RobotFaults::default(), switches: Some(switches) }
+    }
+}
+
+impl From<LinkClient> for NetworkRobot {
+    fn from(client: LinkClient) -> Self {
+        NetworkRobot::new(client)
     }
 }
 
@@ -234,6 +261,14 @@ impl RobotLink {
             RobotLink::Inline(_) => 0,
             RobotLink::Remote(remote) => remote.lost_messages,
             RobotLink::Network(network) => network.client.stats().replies_lost,
+        }
+    }
+
+    /// The switches of the link faults, in a run over a link that has them.
+    pub fn link_fault_switches(&self) -> Option<&LinkFaultSwitches> {
+        match self {
+            RobotLink::Network(network) => network.switches.as_ref(),
+            _ => None,
         }
     }
 

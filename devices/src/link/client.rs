@@ -13,7 +13,7 @@
 use super::key::{LinkKey, SessionKey};
 use super::protocol::{encode, Frame, Hello, Kind, Message, Op, SeqVerdict, SeqWindow, SessionMode, Step, MAX_DATAGRAM, NONCE_LEN};
 use crate::kinematics::MotorVector;
-use crate::robot::{DeviceError, MotorCommand, Robot, RobotState};
+use crate::robot::{DeviceError, MotorCommand, Robot, RobotState, RobotStatus};
 use crate::sim_robot::RobotFaults;
 use serde::Serialize;
 use std::net::{SocketAddr, UdpSocket};
@@ -27,8 +27,11 @@ pub struct ClientOptions {
     pub reset_simulator: Option<u64>,
     /// How long an exchange waits for its state report before it counts as lost.
     pub reply_timeout: Duration,
-    /// The wait once an exchange was lost (so a dead server costs each later cycle this little);
-    /// the first report that arrives in time restores `reply_timeout`.
+    /// After this many exchanges in a row without a report the robot counts as lost: the state
+    /// the adapter repeats says [`RobotStatus::LinkLost`] (the watchdog trips on it) and each
+    /// later exchange waits only `degraded_timeout`, so a dead server costs each cycle little.
+    /// The first report that arrives in time restores both.
+    pub lost_after_exchanges: u32,
     pub degraded_timeout: Duration,
     pub handshake_timeout: Duration,
 }
@@ -79,7 +82,10 @@ pub struct LinkClient {
     pending: Step,
     last_state: Option<RobotState>,
     truth: Option<MotorVector>,
-    degraded: bool,
+    /// Exchanges in a row that got no report.
+    lost_in_a_row: u32,
+    /// The session's robot time as the client reckons it: the sum of its advances.
+    advanced: f64,
     started: Instant,
     stats: ClientStats,
     buf: [u8; MAX_DATAGRAM],
@@ -137,7 +143,8 @@ impl LinkClient {
                     pending: Step::default(),
                     last_state: None,
                     truth: welcome.truth,
-                    degraded: false,
+                    lost_in_a_row: 0,
+                    advanced: 0.0,
                     started,
                     stats: ClientStats { session: frame.header.session, bytes_sent: n as u64, ..ClientStats::default() },
                     buf,
@@ -156,8 +163,9 @@ impl LinkClient {
 
     /// Let `dt` seconds of robot time pass.
     pub fn queue_advance(&mut self, dt: f64) {
+        self.advanced += dt;
         // A long run of advances without an exchange merges rather than overflows.
-        if self.pending.push_advance(dt).is_err() {
+        if self.pending.push_advance(dt, self.advanced).is_err() {
             self.stats.ops_dropped += 1;
         }
     }
@@ -185,7 +193,7 @@ impl LinkClient {
     pub fn exchange(&mut self) -> Result<RobotState, DeviceError> {
         self.stats.exchanges += 1;
         let seq = self.send_pending(true);
-        let timeout = if self.degraded { self.options.degraded_timeout } else { self.options.reply_timeout };
+        let timeout = if self.link_lost() { self.options.degraded_timeout } else { self.options.reply_timeout };
         let deadline = Instant::now() + timeout;
         loop {
             let Some(left) = deadline.checked_duration_since(Instant::now()).filter(|d| !d.is_zero()) else { break };
@@ -198,12 +206,12 @@ impl LinkClient {
             }
             self.stats.bytes_received += n as u64;
             if let Some(state) = self.accept(n, seq) {
-                self.degraded = false;
+                self.lost_in_a_row = 0;
                 return Ok(state);
             }
         }
         self.stats.replies_lost += 1;
-        self.degraded = true;
+        self.lost_in_a_row = self.lost_in_a_row.saturating_add(1);
         Err(DeviceError::LinkLost(format!("no state report within {:.1} ms", timeout.as_secs_f64() * 1e3)))
     }
 
@@ -247,9 +255,16 @@ impl LinkClient {
         Some(report.state)
     }
 
-    /// The last state report received.
+    /// The last state report received; its status says [`RobotStatus::LinkLost`] once
+    /// `lost_after_exchanges` exchanges in a row went unanswered.
     pub fn last_state(&self) -> Option<RobotState> {
-        self.last_state
+        let lost = self.link_lost();
+        self.last_state.map(|state| if lost { RobotState { status: RobotStatus::LinkLost, ..state } } else { state })
+    }
+
+    /// Whether the last `lost_after_exchanges` exchanges all went unanswered.
+    pub fn link_lost(&self) -> bool {
+        self.lost_in_a_row >= self.options.lost_after_exchanges
     }
 
     /// Simulator only: the true motor positions as of the last report (for the recording and

@@ -7,6 +7,7 @@
 //! file (HKDF-SHA256 over both sides' nonces). Receivers drop and count what is corrupt, forged,
 //! duplicated, out of order or stale; nothing unauthenticated or replayed is ever executed.
 
+pub mod chaos;
 pub mod client;
 pub mod key;
 pub mod protocol;

@@ -24,7 +24,7 @@ use crate::robot::{MotionMode, MotorCommand, RobotState, RobotStatus};
 use crate::sim_robot::RobotFaults;
 
 pub const MAGIC: [u8; 2] = *b"SR";
-pub const VERSION: u8 = 1;
+pub const VERSION: u8 = 2;
 pub const HEADER_LEN: usize = 30;
 pub const CRC_LEN: usize = 4;
 pub const TAG_LEN: usize = 32;
@@ -209,8 +209,9 @@ impl<'a> Frame<'a> {
                     Op::Command(MotorCommand { seq, time, setpoint, mode })
                 }
                 2 => {
-                    r.need(8).ok_or(bad)?;
-                    Op::Advance(r.f64())
+                    r.need(16).ok_or(bad)?;
+                    let (dt, until) = (r.f64(), r.f64());
+                    Op::Advance { dt, until }
                 }
                 3 => Op::Stop,
                 4 => {
@@ -239,6 +240,7 @@ impl<'a> Frame<'a> {
             0 => RobotStatus::Ok,
             1 => RobotStatus::Stopped,
             2 => RobotStatus::Fault,
+            3 => RobotStatus::LinkLost,
             _ => return Err(bad),
         };
         let flags = r.u8();
@@ -295,8 +297,11 @@ pub struct Welcome {
 pub enum Op {
     /// New motor setpoints.
     Command(MotorCommand),
-    /// Let this much robot time pass (s; stepped sessions).
-    Advance(f64),
+    /// Let `dt` of robot time pass (s; stepped sessions). `until` is the session's robot time
+    /// the client reckons after it (the sum of its advances): a server that missed earlier
+    /// advances in lost steps first catches up, so robot time never falls behind the control
+    /// clock for good; with nothing lost it advances by exactly `dt` (bit-identical runs).
+    Advance { dt: f64, until: f64 },
     /// Cut the motor drive.
     Stop,
     /// Simulator only: the simulated hardware's fault switches (fault injection). A real
@@ -328,14 +333,16 @@ impl Step {
         Ok(())
     }
 
-    /// Append an advance; when the step is full, merge it into the last operation if that is
-    /// an advance too (the same robot time passes, in one call of the simulator instead of two).
-    pub fn push_advance(&mut self, dt: f64) -> Result<(), Op> {
-        match self.push(Op::Advance(dt)) {
+    /// Append an advance of `dt` reaching the session's robot time `until`; when the step is
+    /// full, merge it into the last operation if that is an advance too (the same robot time
+    /// passes, in one call of the simulator instead of two).
+    pub fn push_advance(&mut self, dt: f64, until: f64) -> Result<(), Op> {
+        match self.push(Op::Advance { dt, until }) {
             Ok(()) => Ok(()),
             Err(op) => match self.ops[MAX_OPS - 1].as_mut() {
-                Some(Op::Advance(last)) => {
+                Some(Op::Advance { dt: last, until: last_until }) => {
                     *last += dt;
+                    *last_until = until;
                     Ok(())
                 }
                 _ => Err(op),
@@ -419,9 +426,10 @@ pub fn encode(message: Message<'_>, session: u64, seq: u64, send_time_ns: u64, k
                         w.vector(&c.setpoint);
                         w.u8(c.mode.code());
                     }
-                    Op::Advance(dt) => {
+                    Op::Advance { dt, until } => {
                         w.u8(2);
                         w.f64(*dt);
+                        w.f64(*until);
                     }
                     Op::Stop => w.u8(3),
                     Op::SimFaults(f) => {
@@ -441,6 +449,7 @@ pub fn encode(message: Message<'_>, session: u64, seq: u64, send_time_ns: u64, k
                 RobotStatus::Ok => 0,
                 RobotStatus::Stopped => 1,
                 RobotStatus::Fault => 2,
+                RobotStatus::LinkLost => 3,
             });
             w.u8(s.held as u8 | if s.truth.is_some() { 2 } else { 0 });
             w.u64(s.commands_executed);
@@ -683,7 +692,7 @@ mod tests {
         let setpoint = MotorVector::new(0.001, -0.002, 0.003, 0.0, 0.01);
         step.push(Op::SimFaults(RobotFaults { encoder_noise: 1e-7, motor_stall: [false, true, false, false, false], ..Default::default() })).unwrap();
         step.push(Op::Command(MotorCommand { seq: 9, time: 0.125, setpoint, mode: MotionMode::Rcm })).unwrap();
-        step.push(Op::Advance(1e-3)).unwrap();
+        step.push(Op::Advance { dt: 1e-3, until: 2e-3 }).unwrap();
         step.push(Op::Stop).unwrap();
         step
     }

@@ -75,6 +75,8 @@ pub struct ServerStats {
     pub replies_sent: u64,
     pub send_errors: u64,
     pub holds: Vec<HoldEvent>,
+    /// Robot time advanced to catch up with advances lost in transit (s).
+    pub robot_time_caught_up_s: f64,
     /// Whether the server loop ran real-time (SCHED_FIFO), set by the process that runs it.
     pub sched_fifo: bool,
 }
@@ -102,6 +104,8 @@ struct Session {
     last_command_robot: Option<f64>,
     held: bool,
     commands_executed: u64,
+    /// The session's robot time as the client reckons it (the `until` of its last advance).
+    advanced: f64,
 }
 
 /// The robot server.
@@ -150,6 +154,8 @@ impl RobotServer {
     pub fn run(&mut self, stop: &AtomicBool, deadline: Option<Instant>) -> std::io::Result<()> {
         while !stop.load(Ordering::Relaxed) && deadline.map_or(true, |d| Instant::now() < d) {
             match self.socket.recv_from(&mut self.buf) {
+                // A stop that came while waiting drops what arrived: a stopped server answers nothing.
+                Ok(_) if stop.load(Ordering::Relaxed) => break,
                 Ok((n, from)) => self.handle(n, from),
                 Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut | std::io::ErrorKind::Interrupted) => {}
                 Err(e) => return Err(e),
@@ -253,6 +259,7 @@ impl RobotServer {
             last_command_robot: None,
             held: false,
             commands_executed: 0,
+            advanced: 0.0,
         };
         let welcome = Welcome { client_nonce: hello.client_nonce, server_nonce, truth: self.options.send_truth.then(|| self.robot.true_positions()) };
         let n = encode(Message::Welcome(&welcome), id, session.send_seq, self.now_ns(), &session.key, &mut self.out);
@@ -294,10 +301,18 @@ impl RobotServer {
                     session.last_command_robot = Some(self.robot.time());
                     self.log_command(session.id, step_seq, command);
                 }
-                Op::Advance(dt) => {
-                    // Bounded: a step never moves the simulator by more than a second.
-                    if dt.is_finite() && *dt > 0.0 {
+                Op::Advance { dt, until } => {
+                    // Bounded: an advance never moves the simulator by more than a second.
+                    if dt.is_finite() && *dt > 0.0 && until.is_finite() {
+                        // Advances of steps that were lost on the way: caught up first, so the
+                        // robot's clock keeps up with the client's.
+                        let missed = until - (session.advanced + dt);
+                        if missed > 0.5 * dt {
+                            self.robot.advance(missed.min(1.0));
+                            self.stats.robot_time_caught_up_s += missed.min(1.0);
+                        }
                         self.robot.advance(dt.min(1.0));
+                        session.advanced = until.max(session.advanced);
                     }
                     if let (SessionMode::Stepped, false, Some(last)) = (session.mode, session.held, session.last_command_robot) {
                         let silence = self.robot.time() - last;

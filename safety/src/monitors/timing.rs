@@ -1,9 +1,10 @@
 //! SR-TIMING: robot state updates, the control loop, perception results and the watchdog's own
-//! cycle within their deadlines. A late value is a wrong value for a moving robot.
+//! cycle within their deadlines. A late value is a wrong value for a moving robot. A robot
+//! adapter that reports its link lost trips it at once.
 
 use crate::limits::Limits;
 use crate::requirement::Verdict;
-use devices::{MotorCommand, RobotState};
+use devices::{MotorCommand, RobotState, RobotStatus};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct TimingMonitor {
@@ -50,7 +51,15 @@ impl TimingMonitor {
     pub fn check(&mut self, time: f64, state: &RobotState, new_packet: bool, command: Option<&MotorCommand>, perception_required: bool) -> TimingOutcome {
         let state_age = time - state.time;
         let mut verdict = Verdict::Nominal;
-        if !(state_age <= self.state_deadline) {
+        if state.status == RobotStatus::LinkLost {
+            // The adapter has given the robot up (its link's loss threshold): no need to wait for
+            // the state to age past the deadline.
+            verdict = Verdict::violation(
+                state_age,
+                self.state_deadline,
+                format!("robot link lost: no state report since packet {} ({:.2} ms ago)", state.seq, state_age * 1e3),
+            );
+        } else if !(state_age <= self.state_deadline) {
             verdict = Verdict::violation(
                 state_age,
                 self.state_deadline,
