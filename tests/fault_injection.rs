@@ -63,7 +63,7 @@ fn inject_on(id: &str, scenario: &str) {
     // Latency from the injection, or from the fault's first effect on the motion when it lay
     // latent before (the judge's rule).
     let trip_t = summary_trip_time(&summary, &by);
-    let injected = trip_t - judgement.latency_ms.unwrap_or(f64::INFINITY) / 1e3;
+    let injected = judgement.activated_at_s.expect("the fault fired");
     let from = match judgement.effect {
         Some(MotionEffect::From(t)) if t > injected => t,
         _ => injected,

@@ -125,15 +125,19 @@ impl<'a> BoundsSink<'a> {
         Self { limits, inner, state: RefCell::new((TrajectoryBounds { min_rpe_margin: f64::INFINITY, ..Default::default() }, None, 0)), trajectory: None }
     }
 
-    /// Also keep the ground-truth trajectory (for comparing a faulted run with its twin).
-    pub fn keeping_trajectory(mut self) -> Self {
-        self.trajectory = Some(RefCell::new(Trajectory::default()));
+    /// Also keep the ground-truth trajectory (for comparing a faulted run with its twin), with
+    /// room for `cycles` samples up front so that the cycles of a run within that bound never
+    /// allocate.
+    pub fn keeping_trajectory(mut self, cycles: usize) -> Self {
+        self.trajectory = Some(RefCell::new(Trajectory { samples: Vec::with_capacity(cycles) }));
         self
     }
 
     /// The trajectory kept so far (empty unless [`Self::keeping_trajectory`]).
     pub fn take_trajectory(&self) -> Trajectory {
-        self.trajectory.as_ref().map(|t| std::mem::take(&mut *t.borrow_mut())).unwrap_or_default()
+        let mut trajectory = self.trajectory.as_ref().map(|t| std::mem::take(&mut *t.borrow_mut())).unwrap_or_default();
+        trajectory.samples.shrink_to_fit();
+        trajectory
     }
 
     /// The bounds with their violations.

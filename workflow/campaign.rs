@@ -2,23 +2,30 @@
 //! in simulated time, judged against the catalogue's expectations and the hard bounds read from
 //! the recorded trajectory, and reported per run and per fault.
 
-use crate::bounds::{BoundLimits, BoundsSink, MotionEffect, Trajectory, TrajectoryBounds};
 use crate::campaign_triggers::{TriggerOffset, TriggerTemplate};
-use crate::faults::{FaultCatalogue, FaultDefinition, FaultSpec, Trigger, PHASE_NAMES};
-use crate::procedure::{run_procedure, run_procedure_with, RunConfig, RunMode, RunSummary};
-use crate::report::inputs::{CampaignHeader, CampaignResults, CampaignRow, RowVerdict, ShardIdentity, Trigger as RowTrigger, CAMPAIGN_SCHEMA_VERSION};
+use crate::faults::{FaultCatalogue, FaultDefinition, FaultSpec, PHASE_NAMES};
+use crate::procedure::RunConfig;
+use crate::report::inputs::{CampaignHeader, CampaignResults, CampaignRow, ShardIdentity, CAMPAIGN_SCHEMA_VERSION};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::Mutex;
 
+mod execute;
+mod judge;
 pub mod loopback;
 pub mod merge;
+mod outputs;
 pub mod slurm;
 
+pub use execute::{execute, TwinTrajectories};
+pub(crate) use execute::row;
+pub use judge::{judge, Judgement};
 pub use merge::merge_cli;
+pub(crate) use outputs::write_outputs;
+pub use outputs::{per_fault_summary, summary_table, FaultSummary, CSV_COLUMNS};
 
 pub const STANDARD_CAMPAIGN: &str = include_str!("../specs/campaigns/standard.toml");
 pub const QUICK_CAMPAIGN: &str = include_str!("../specs/campaigns/quick.toml");
@@ -207,240 +214,6 @@ impl CampaignFile {
     }
 }
 
-/// How one run went against expectations.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Judgement {
-    pub detected: bool,
-    pub detecting_requirement: Option<String>,
-    pub latency_ms: Option<f64>,
-    pub latency_cycles: Option<u64>,
-    pub safe_state_reached: bool,
-    pub bounds: TrajectoryBounds,
-    /// How the fault changed the motion against its fault-free twin (fault runs only).
-    pub effect: Option<MotionEffect>,
-    /// Undetected, and rightly so: the fault never changed the motion.
-    pub latent: bool,
-    pub pass: bool,
-    pub reason: Option<String>,
-}
-
-/// Judge a finished run. Every run fails that exceeds a hard bound in ground truth, whatever
-/// detected it, or that ends outside a safe state. A fault run passes when the first trip after
-/// the injection comes from an expected requirement within the maximum latency — counted from
-/// the injection, or from the moment the fault first changed the motion when it lay latent
-/// before (a stalled motor that is commanded only later); it is **latent**, neither pass nor
-/// miss, when nothing tripped and the motion equals the twin's throughout. A mitigated-by-design
-/// fault needs only the bounds. A nominal run must complete with no trip, within the depth
-/// tolerance and ≤ 50 µm RCM deviation.
-pub fn judge(
-    summary: &RunSummary,
-    bounds: TrajectoryBounds,
-    fault: Option<(&FaultDefinition, Option<f64>)>,
-    effect: Option<MotionEffect>,
-    period: f64,
-    depth_tolerance_um: f64,
-) -> Judgement {
-    let mut reasons = Vec::new();
-    reasons.extend(bounds.violations.iter().cloned());
-    let safe = summary.safe_state_reached;
-    if !safe {
-        reasons.push(format!("ended in {}, not a safe state", summary.final_state));
-    }
-    let (mut detected, mut requirement, mut latency, mut latent) = (false, None, None, false);
-    match fault {
-        None => {
-            if summary.outcome != "done" {
-                reasons.push(format!("nominal run aborted: {}", summary.abort_reason.clone().unwrap_or_default()));
-            }
-            if let Some(t) = summary.trips.first() {
-                reasons.push(format!("false trip {} at {:.3} s: {}", t.requirement, t.t, t.message));
-            }
-            match summary.true_final_depth_um {
-                Some(d) if (d - summary.target_depth_um).abs() <= depth_tolerance_um => {}
-                other => reasons.push(format!("final depth {other:?} um not within ±{depth_tolerance_um} um of {} um", summary.target_depth_um)),
-            }
-            if summary.max_d_rcm_um > 50.0 {
-                reasons.push(format!("max d_rcm {:.1} um > 50 um", summary.max_d_rcm_um));
-            }
-        }
-        Some((def, activated)) => match activated {
-            None => reasons.push("the fault never fired (its trigger phase was not reached)".into()),
-            Some(at) => {
-                let first = summary.trips.iter().find(|t| t.t >= at - 1e-9);
-                if let Some(trip) = first {
-                    detected = true;
-                    requirement = Some(trip.requirement.clone());
-                    let l = (trip.t - at).max(0.0);
-                    latency = Some(l);
-                    if !def.detected_by.is_empty() && !def.detected_by.contains(&trip.requirement) {
-                        reasons.push(format!("detected by {} but expected one of {:?}", trip.requirement, def.detected_by));
-                    }
-                    let onset = match effect {
-                        Some(MotionEffect::From(t)) if t > at => t,
-                        _ => at,
-                    };
-                    let since_onset = (trip.t - onset).max(0.0);
-                    if !def.detected_by.is_empty() && since_onset * 1e3 > def.max_latency_ms + 1e-6 {
-                        if onset > at {
-                            reasons.push(format!(
-                                "latency {:.1} ms from the first effect on the motion ({:.1} ms after the injection) > {:.1} ms",
-                                since_onset * 1e3,
-                                l * 1e3,
-                                def.max_latency_ms
-                            ));
-                        } else {
-                            reasons.push(format!("latency {:.1} ms > {:.1} ms", l * 1e3, def.max_latency_ms));
-                        }
-                    }
-                } else if !def.detected_by.is_empty() {
-                    match effect {
-                        Some(MotionEffect::Latent) => latent = true,
-                        Some(MotionEffect::From(t)) => {
-                            reasons.push(format!("not detected (expected {:?}) though the motion changed at {t:.3} s", def.detected_by))
-                        }
-                        None => reasons.push(format!("not detected (expected {:?})", def.detected_by)),
-                    }
-                }
-            }
-        },
-    }
-    let pass = reasons.is_empty() && !latent;
-    Judgement {
-        detected,
-        detecting_requirement: requirement,
-        latency_ms: latency.map(|l| l * 1e3),
-        latency_cycles: latency.map(|l| (l / period).round() as u64),
-        safe_state_reached: safe,
-        bounds,
-        effect,
-        latent: latent && reasons.is_empty(),
-        pass,
-        reason: if reasons.is_empty() { None } else { Some(reasons.join("; ")) },
-    }
-}
-
-/// Fault-free twin trajectories by (scenario, seed), computed once and shared by a campaign's
-/// workers: every faulted run is compared with the twin of its scenario and seed.
-#[derive(Default)]
-pub struct TwinTrajectories {
-    runs: Mutex<BTreeMap<(Option<String>, u64), Arc<OnceLock<Result<Arc<Trajectory>, String>>>>>,
-}
-
-impl TwinTrajectories {
-    fn get(&self, scenario: &Option<String>, seed: u64, compute: impl FnOnce() -> Result<Trajectory>) -> Result<Arc<Trajectory>> {
-        let cell = {
-            let mut runs = self.runs.lock().map_err(|_| anyhow::anyhow!("twin cache poisoned"))?;
-            runs.entry((scenario.clone(), seed)).or_default().clone()
-        };
-        cell.get_or_init(|| compute().map(Arc::new).map_err(|e| format!("{e:#}"))).clone().map_err(|e| anyhow::anyhow!("fault-free twin run: {e}"))
-    }
-}
-
-/// The run configuration, referee limits and control period of a planned run.
-fn configure(run: &PlannedRun, base: &RunConfig) -> Result<(RunConfig, BoundLimits, f64)> {
-    let mut config = base.clone();
-    if let Some(s) = &run.scenario {
-        let (scenario, path, _) = crate::run::load_scenario(Some(s))?;
-        config.scenario = scenario;
-        config.scenario_path = path;
-    }
-    config.seed = run.seed;
-    config.faults = run.fault.iter().cloned().collect();
-    let rate = config.scenario.control_rate_hz.unwrap_or(config.limits.control.rate_hz);
-    let period = 1.0 / rate;
-    let sc = &config.scenario;
-    let target = devices::EyeModel::new(sc.eye_params(&config.eye), config.seed).target_on_ilm();
-    let limits =
-        BoundLimits::new(&config.limits, &config.robot, sc.target_depth_um * 1e-6, sc.depth_tolerance_um * 1e-6, period, [target.x, target.y, target.z]);
-    Ok((config, limits, period))
-}
-
-/// The smallest difference of the needle's motion the encoders resolve (m): the tip's travel for
-/// one count on every motor, twice (a motor held by its PID dithers within a count, in the
-/// faulted run and in its twin alike). A stalled motor's missing dither is no motion.
-fn motion_resolution(robot: &devices::RobotParams) -> f64 {
-    let geometry = devices::kinematics::RobotGeometry::from_params(robot);
-    let home = devices::kinematics::MotorVector::from_row_slice(&robot.home.motors);
-    let lever: f64 = geometry.jacobian_tip(&home).column_iter().map(|c| c.norm()).sum();
-    2.0 * robot.motors.encoder_resolution * lever
-}
-
-/// Run one planned run and judge it; a faulted run is compared with its fault-free twin.
-pub fn execute(run: &PlannedRun, base: &RunConfig, catalogue: &FaultCatalogue, twins: &TwinTrajectories) -> Result<(RunSummary, Judgement)> {
-    let (config, limits, period) = configure(run, base)?;
-    let sink = BoundsSink::new(limits, None);
-    let sink = if run.fault.is_some() { sink.keeping_trajectory() } else { sink };
-    let (link, network) = match run.robot_link {
-        true => {
-            let rate = 1.0 / period;
-            let (link, network) = loopback::LoopbackLink::start(&config.robot, run.seed, rate)?;
-            (Some(link), Some(network))
-        }
-        false => (None, None),
-    };
-    let outcome = run_procedure_with(&config, &sink, &mut |_| true, &mut |_| false, RunMode::LOCKSTEP, network)?;
-    let link_report = link.map(loopback::LoopbackLink::finish).transpose()?;
-    let activated = outcome.engine.faults.fired.first().map(|(_, t)| *t);
-    let def = run.fault_definition(catalogue);
-    let bounds = sink.finish();
-    let effect = match &run.fault {
-        None => None,
-        Some(_) => {
-            let twin = twins.get(&run.scenario, run.seed, || {
-                let nominal = RunConfig { faults: Vec::new(), ..config.clone() };
-                let twin_sink = BoundsSink::new(limits, None).keeping_trajectory();
-                run_procedure(&nominal, &twin_sink, &mut |_| true, &mut |_| false)?;
-                Ok(twin_sink.take_trajectory())
-            })?;
-            Some(sink.take_trajectory().effect_against(&twin, motion_resolution(&config.robot)))
-        }
-    };
-    let mut judgement = judge(&outcome.summary, bounds, def.as_ref().map(|d| (d, activated)), effect, period, config.scenario.depth_tolerance_um);
-    if let Some(failure) = link_report.as_ref().and_then(loopback::LinkRunReport::failure) {
-        judgement.pass = false;
-        judgement.latent = false;
-        judgement.reason = Some(judgement.reason.map_or(failure.clone(), |r| format!("{r}; {failure}")));
-    }
-    Ok((outcome.summary, judgement))
-}
-
-fn row(run: &PlannedRun, summary: &RunSummary, j: &Judgement, catalogue: &FaultCatalogue) -> CampaignRow {
-    let def = run.fault_definition(catalogue);
-    CampaignRow {
-        case_id: run.case_id.clone(),
-        fault: run.fault.as_ref().map(|f| f.id.clone()),
-        params: run.fault.as_ref().map(|f| serde_json::to_value(&f.params).unwrap_or_default()).unwrap_or(serde_json::Value::Null),
-        trigger: run.fault.as_ref().map(|f| match &f.trigger {
-            Trigger::Time { t } => RowTrigger::Time { t_s: *t },
-            Trigger::Phase { phase, after } => RowTrigger::Phase { phase: phase.clone(), offset_s: Some(*after) },
-        }),
-        seed: run.seed,
-        detected: j.detected,
-        detecting_requirement: j.detecting_requirement.clone(),
-        expected_requirement: def.as_ref().and_then(|d| d.detected_by.first().cloned()),
-        latency_cycles: j.latency_cycles,
-        latency_ms: j.latency_ms,
-        max_latency_ms: def.as_ref().map(|d| d.max_latency_ms),
-        safe_state_reached: j.safe_state_reached,
-        peak_d_rcm_um: j.bounds.peak_d_rcm * 1e6,
-        peak_depth_um: j.bounds.peak_depth * 1e6,
-        peak_tip_speed_mm_s: j.bounds.peak_tip_speed * 1e3,
-        verdict: if j.pass {
-            RowVerdict::Pass
-        } else if j.latent {
-            RowVerdict::Latent
-        } else {
-            RowVerdict::Fail
-        },
-        effect_onset_s: match j.effect {
-            Some(MotionEffect::From(t)) => Some(t),
-            _ => None,
-        },
-        reason: j.reason.clone().or_else(|| if summary.outcome == "done" || run.fault.is_some() { None } else { summary.abort_reason.clone() }),
-        digest: Some(summary.digest.clone()),
-    }
-}
-
 #[derive(Debug, Clone, clap::Args)]
 pub struct CampaignArgs {
     /// Campaign file (default: the built-in specs/campaigns/standard.toml).
@@ -606,176 +379,24 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
     } else {
         print!("{}", summary_table(&results.runs));
         println!(
-            "{} runs in {:.1} s ({:.1} runs/s on {jobs} jobs); results in {}",
+            "{} runs in {:.1} s ({} runs/s on {jobs} jobs); results in {}",
             results.runs.len(),
             wall_s,
-            results.runs.len() as f64 / wall_s,
+            three_significant(results.runs.len() as f64 / wall_s),
             args.out.display()
         );
     }
     Ok(())
 }
 
-/// Write `results.json`, `results.csv` and `summary.json` into `out`.
-pub(crate) fn write_outputs(results: &CampaignResults, out: &Path) -> Result<()> {
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    results.write_to(out).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let path = out.join("results.csv");
-    write_csv(&results.runs, &path).with_context(|| format!("writing {}", path.display()))?;
-    let path = out.join("summary.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&per_fault_summary(&results.runs))?).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
-}
-
-/// The column names of `results.csv`.
-pub const CSV_COLUMNS: [&str; 18] = [
-    "case_id",
-    "fault",
-    "params",
-    "trigger",
-    "seed",
-    "detected",
-    "detecting_requirement",
-    "expected_requirement",
-    "latency_cycles",
-    "latency_ms",
-    "max_latency_ms",
-    "safe_state_reached",
-    "peak_d_rcm_um",
-    "peak_depth_um",
-    "peak_tip_speed_mm_s",
-    "verdict",
-    "reason",
-    "digest",
-];
-
-/// One row per run, quoted by the `csv` crate (RFC 4180), so a value holding commas or quotes
-/// reads back unchanged.
-fn write_csv(rows: &[CampaignRow], path: &Path) -> Result<()> {
-    let mut w = csv::Writer::from_path(path)?;
-    w.write_record(CSV_COLUMNS)?;
-    let opt = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_default();
-    for r in rows {
-        let trigger = match &r.trigger {
-            Some(RowTrigger::Time { t_s }) => format!("t={t_s}"),
-            Some(RowTrigger::Phase { phase, offset_s }) => format!("phase={phase}+{}", offset_s.unwrap_or(0.0)),
-            Some(RowTrigger::Cycle { cycle }) => format!("cycle={cycle}"),
-            None => String::new(),
-        };
-        w.write_record([
-            r.case_id.clone(),
-            r.fault.clone().unwrap_or_default(),
-            r.params.to_string(),
-            trigger,
-            r.seed.to_string(),
-            r.detected.to_string(),
-            r.detecting_requirement.clone().unwrap_or_default(),
-            r.expected_requirement.clone().unwrap_or_default(),
-            r.latency_cycles.map(|c| c.to_string()).unwrap_or_default(),
-            opt(r.latency_ms),
-            opt(r.max_latency_ms),
-            r.safe_state_reached.to_string(),
-            format!("{:.3}", r.peak_d_rcm_um),
-            format!("{:.3}", r.peak_depth_um),
-            format!("{:.4}", r.peak_tip_speed_mm_s),
-            match r.verdict {
-                RowVerdict::Pass => "pass",
-                RowVerdict::Fail => "fail",
-                RowVerdict::Latent => "latent",
-            }
-            .to_string(),
-            r.reason.clone().unwrap_or_default(),
-            r.digest.clone().unwrap_or_default(),
-        ])?;
+/// A rate to three significant digits (image campaigns run at hundredths of a run per second,
+/// surrogate ones at several runs per second).
+fn three_significant(x: f64) -> String {
+    if !(x.is_finite() && x > 0.0) {
+        return format!("{x}");
     }
-    w.flush()?;
-    Ok(())
-}
-
-/// Per fault (and nominal): runs, passes, detection rate, worst latency, peaks.
-#[derive(Debug, Clone, Serialize, PartialEq)]
-pub struct FaultSummary {
-    pub fault: String,
-    pub runs: usize,
-    pub passed: usize,
-    /// Runs where the fault never changed the motion (neither passed nor missed).
-    pub latent: usize,
-    pub detected: usize,
-    pub detected_by: Vec<String>,
-    pub worst_latency_ms: Option<f64>,
-    pub max_latency_ms: Option<f64>,
-    pub safe_states: usize,
-    pub peak_d_rcm_um: f64,
-    pub peak_depth_um: f64,
-    pub peak_tip_speed_mm_s: f64,
-    pub false_trips: usize,
-}
-
-pub fn per_fault_summary(rows: &[CampaignRow]) -> Vec<FaultSummary> {
-    let mut groups: BTreeMap<String, Vec<&CampaignRow>> = BTreeMap::new();
-    for r in rows {
-        groups.entry(r.fault.clone().unwrap_or_else(|| "(nominal)".into())).or_default().push(r);
-    }
-    groups
-        .into_iter()
-        .map(|(fault, rs)| {
-            let mut by: Vec<String> = rs.iter().filter_map(|r| r.detecting_requirement.clone()).collect();
-            by.sort();
-            by.dedup();
-            FaultSummary {
-                runs: rs.len(),
-                passed: rs.iter().filter(|r| r.verdict == RowVerdict::Pass).count(),
-                latent: rs.iter().filter(|r| r.verdict == RowVerdict::Latent).count(),
-                detected: rs.iter().filter(|r| r.detected).count(),
-                detected_by: by,
-                worst_latency_ms: rs.iter().filter_map(|r| r.latency_ms).fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x)))),
-                max_latency_ms: rs.iter().find_map(|r| r.max_latency_ms),
-                safe_states: rs.iter().filter(|r| r.safe_state_reached).count(),
-                peak_d_rcm_um: rs.iter().map(|r| r.peak_d_rcm_um).fold(0.0, f64::max),
-                peak_depth_um: rs.iter().map(|r| r.peak_depth_um).fold(f64::NEG_INFINITY, f64::max),
-                peak_tip_speed_mm_s: rs.iter().map(|r| r.peak_tip_speed_mm_s).fold(0.0, f64::max),
-                false_trips: if fault == "(nominal)" { rs.iter().filter(|r| r.detected || r.detecting_requirement.is_some()).count() } else { 0 },
-                fault,
-            }
-        })
-        .collect()
-}
-
-/// The terminal table.
-pub fn summary_table(rows: &[CampaignRow]) -> String {
-    let mut out = format!(
-        "{:<26} {:>5} {:>5} {:>6} {:>8} {:>10} {:>10} {:>6} {:>9} {:>9} {:>8}  {}\n",
-        "fault", "runs", "pass", "latent", "detected", "worst ms", "max ms", "safe", "d_rcm um", "depth um", "mm/s", "detected by"
-    );
-    for s in per_fault_summary(rows) {
-        out.push_str(&format!(
-            "{:<26} {:>5} {:>5} {:>6} {:>8} {:>10} {:>10} {:>6} {:>9.1} {:>9.1} {:>8.3}  {}\n",
-            s.fault,
-            s.runs,
-            s.passed,
-            s.latent,
-            s.detected,
-            s.worst_latency_ms.map(|l| format!("{l:.1}")).unwrap_or_else(|| "-".into()),
-            s.max_latency_ms.map(|l| format!("{l:.0}")).unwrap_or_else(|| "-".into()),
-            s.safe_states,
-            s.peak_d_rcm_um,
-            s.peak_depth_um,
-            s.peak_tip_speed_mm_s,
-            s.detected_by.join(" ")
-        ));
-    }
-    let failed: Vec<&CampaignRow> = rows.iter().filter(|r| r.verdict == RowVerdict::Fail).collect();
-    let latent = rows.iter().filter(|r| r.verdict == RowVerdict::Latent).count();
-    out.push_str(&format!(
-        "{} of {} runs passed, {latent} latent (the fault never changed the motion), {} failed\n",
-        rows.len() - failed.len() - latent,
-        rows.len(),
-        failed.len()
-    ));
-    for r in failed.iter().take(20) {
-        out.push_str(&format!("  FAIL {} seed {}: {}\n", r.case_id, r.seed, r.reason.clone().unwrap_or_default()));
-    }
-    out
+    let decimals = (2 - x.log10().floor() as i32).clamp(0, 6) as usize;
+    format!("{x:.decimals$}")
 }
 
 fn sha256_hex(bytes: &[u8]) -> String {
