@@ -323,7 +323,7 @@ fn server_killed_mid_insertion_client_trips_and_aborts_cleanly() {
 }
 
 /// `kill -9` of a wall-clock client: the server's own watchdog holds the motors within its
-/// command timeout (specs/robot.toml) plus its 1 ms poll, and reports the hold.
+/// command timeout (specs/robot.toml) plus its 1 ms wait, and reports the hold.
 #[test]
 fn client_killed_server_holds_within_its_timeout() {
     let _serial = one_at_a_time();
@@ -360,9 +360,9 @@ fn client_killed_server_holds_within_its_timeout() {
     assert_eq!(holds[0]["reason"], "command_timeout");
     let timeout = RobotParams::builtin().link.command_timeout_ms;
     let silence = holds[0]["silence_ms"].as_f64().expect("silence");
-    // The server's loop polls every 1 ms; the rest is scheduling: on the 2-vCPU development
-    // machine at load 16 the hold came 3.6 ms (SCHED_FIFO) to 6.5 ms (without) after the timeout,
-    // so the allowance is one more timeout.
+    // The server waits for datagrams with a 1 ms ppoll and checks its watchdog after each wait:
+    // on the quiet 2-vCPU development machine the hold comes 0.3-0.4 ms after the timeout; the
+    // allowance of one more timeout is for a loaded one.
     assert!(silence > timeout && silence <= 2.0 * timeout, "held after {silence:.2} ms of silence (timeout {timeout} ms)");
 }
 

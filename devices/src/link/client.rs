@@ -6,8 +6,8 @@
 //! executes them in that order before it samples the encoders, a stepped session reproduces the
 //! in-process simulator bit for bit. A stop is sent at once (with whatever was queued before it).
 //!
-//! The socket is a blocking `std` UDP socket with a read timeout, so the `Robot` futures are
-//! always ready ([`crate::robot::poll_ready`]); encoding writes into fixed buffers and nothing is
+//! The socket is a non-blocking `std` UDP socket waited on with `ppoll(2)` (microsecond
+//! deadlines), so the `Robot` futures are always ready ([`crate::robot::poll_ready`]); encoding writes into fixed buffers and nothing is
 //! allocated per exchange, so the client may run on the control thread.
 
 use super::key::{LinkKey, SessionKey};
@@ -132,6 +132,8 @@ impl LinkClient {
                 }
                 let mut window = SeqWindow::default();
                 window.check(frame.header.seq);
+                // From here on waits go through `super::wait_for_datagram` (microsecond timeouts).
+                socket.set_nonblocking(true).map_err(io)?;
                 return Ok(Self {
                     socket,
                     server,
@@ -197,8 +199,8 @@ impl LinkClient {
         let deadline = Instant::now() + timeout;
         loop {
             let Some(left) = deadline.checked_duration_since(Instant::now()).filter(|d| !d.is_zero()) else { break };
-            if self.socket.set_read_timeout(Some(left)).is_err() {
-                break;
+            if !super::wait_for_datagram(&self.socket, left) {
+                continue;
             }
             let Ok((n, from)) = self.socket.recv_from(&mut self.buf) else { continue };
             if from != self.server {

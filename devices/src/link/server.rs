@@ -26,6 +26,65 @@ use std::time::{Duration, Instant};
 const POLL: Duration = Duration::from_millis(1);
 /// How often the executed-command log is flushed at the latest.
 const LOG_FLUSH: Duration = Duration::from_millis(10);
+/// Executed commands the log's queue holds before the server counts them dropped (about a minute
+/// at 1 kHz, should the disk stall).
+const LOG_QUEUE: usize = 1 << 16;
+
+/// One executed command on its way to the log writer.
+struct LoggedCommand {
+    session: u64,
+    step_seq: u64,
+    command: MotorCommand,
+}
+
+/// The executed-command log: the server loop only queues each executed command (no formatting,
+/// no I/O, no allocation there, so a slow disk never delays the watchdog); a writer thread
+/// formats, writes and flushes every [`LOG_FLUSH`].
+struct CommandLog {
+    queue: Option<std::sync::mpsc::SyncSender<LoggedCommand>>,
+    writer: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for CommandLog {
+    fn drop(&mut self) {
+        self.close();
+    }
+}
+
+impl CommandLog {
+    fn start(mut out: Box<dyn Write + Send>) -> std::io::Result<Self> {
+        let (queue, inbox) = std::sync::mpsc::sync_channel::<LoggedCommand>(LOG_QUEUE);
+        let writer = std::thread::Builder::new().name("command-log".into()).spawn(move || loop {
+            match inbox.recv_timeout(LOG_FLUSH) {
+                Ok(LoggedCommand { session, step_seq, command: c }) => {
+                    let s = &c.setpoint;
+                    let _ = writeln!(out, "{session:016x} {step_seq} {} {:.6} {} {:e} {:e} {:e} {:e} {:e}", c.seq, c.time, c.mode.name(), s[0], s[1], s[2], s[3], s[4]);
+                }
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                    let _ = out.flush();
+                }
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    let _ = out.flush();
+                    return;
+                }
+            }
+        })?;
+        Ok(CommandLog { queue: Some(queue), writer: Some(writer) })
+    }
+
+    /// Queue one command; false when the queue is full (or the log already closed).
+    fn log(&self, entry: LoggedCommand) -> bool {
+        self.queue.as_ref().is_some_and(|q| q.try_send(entry).is_ok())
+    }
+
+    /// Write out everything queued and close the log (also on drop).
+    fn close(&mut self) {
+        self.queue = None;
+        if let Some(writer) = self.writer.take() {
+            let _ = writer.join();
+        }
+    }
+}
 
 /// Why the server's watchdog held the motors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -77,6 +136,8 @@ pub struct ServerStats {
     pub holds: Vec<HoldEvent>,
     /// Robot time advanced to catch up with advances lost in transit (s).
     pub robot_time_caught_up_s: f64,
+    /// Executed commands missing from the command log (its queue was full).
+    pub command_log_dropped: u64,
     /// Whether the server loop ran real-time (SCHED_FIFO), set by the process that runs it.
     pub sched_fifo: bool,
 }
@@ -118,17 +179,18 @@ pub struct RobotServer {
     session: Option<Session>,
     pub stats: ServerStats,
     started: Instant,
-    command_log: Option<Box<dyn Write + Send>>,
-    last_flush: Instant,
+    command_log: Option<CommandLog>,
     buf: [u8; MAX_DATAGRAM],
     out: [u8; MAX_DATAGRAM],
 }
 
 impl RobotServer {
-    /// Bind `listen`; `command_log` receives one line per executed command.
+    /// Bind `listen`; `command_log` receives one line per executed command (written by a thread
+    /// of its own, complete once [`RobotServer::run`] has returned).
     pub fn bind(listen: SocketAddr, key: LinkKey, options: ServerOptions, command_log: Option<Box<dyn Write + Send>>) -> std::io::Result<Self> {
         let socket = UdpSocket::bind(listen)?;
-        socket.set_read_timeout(Some(POLL))?;
+        // Waits go through `super::wait_for_datagram`; the socket itself never blocks.
+        socket.set_nonblocking(true)?;
         let robot = SimRobot::new(options.params.clone(), 0);
         Ok(Self {
             socket,
@@ -139,8 +201,7 @@ impl RobotServer {
             session: None,
             stats: ServerStats::default(),
             started: Instant::now(),
-            command_log,
-            last_flush: Instant::now(),
+            command_log: command_log.map(CommandLog::start).transpose()?,
             buf: [0; MAX_DATAGRAM],
             out: [0; MAX_DATAGRAM],
         })
@@ -153,6 +214,10 @@ impl RobotServer {
     /// Serve until `stop` is set (SIGTERM) or `deadline` passes.
     pub fn run(&mut self, stop: &AtomicBool, deadline: Option<Instant>) -> std::io::Result<()> {
         while !stop.load(Ordering::Relaxed) && deadline.map_or(true, |d| Instant::now() < d) {
+            if !super::wait_for_datagram(&self.socket, POLL) {
+                self.watch_wall_clock();
+                continue;
+            }
             match self.socket.recv_from(&mut self.buf) {
                 // A stop that came while waiting drops what arrived: a stopped server answers nothing.
                 Ok(_) if stop.load(Ordering::Relaxed) => break,
@@ -161,19 +226,11 @@ impl RobotServer {
                 Err(e) => return Err(e),
             }
             self.watch_wall_clock();
-            if self.last_flush.elapsed() >= LOG_FLUSH {
-                self.flush_log();
-            }
         }
-        self.flush_log();
-        Ok(())
-    }
-
-    fn flush_log(&mut self) {
         if let Some(log) = self.command_log.as_mut() {
-            let _ = log.flush();
+            log.close();
         }
-        self.last_flush = Instant::now();
+        Ok(())
     }
 
     fn handle(&mut self, n: usize, from: SocketAddr) {
@@ -387,9 +444,10 @@ impl RobotServer {
     }
 
     fn log_command(&mut self, session: u64, step_seq: u64, c: &MotorCommand) {
-        if let Some(log) = self.command_log.as_mut() {
-            let s = &c.setpoint;
-            let _ = writeln!(log, "{session:016x} {step_seq} {} {:.6} {} {:e} {:e} {:e} {:e} {:e}", c.seq, c.time, c.mode.name(), s[0], s[1], s[2], s[3], s[4]);
+        if let Some(log) = &self.command_log {
+            if !log.log(LoggedCommand { session, step_seq, command: *c }) {
+                self.stats.command_log_dropped += 1;
+            }
         }
     }
 
