@@ -113,3 +113,19 @@ fn image_perception_at_quarter_resolution_names_file_key_and_range() {
     let half = text.replace("a_scans = 128", "a_scans = 256").replace("b_scans = 32", "b_scans = 64").replace("depth_px = 256", "depth_px = 512");
     subretinal::scenario::Scenario::from_toml_str(Path::new("my_image.toml"), &half).unwrap();
 }
+
+/// Flags whose value would make a command run forever or allocate without bound are refused up
+/// front with the flag and its range, and a non-zero exit.
+#[test]
+fn unbounded_flag_values_are_refused_with_their_range() {
+    let bin = env!("CARGO_BIN_EXE_subretinal");
+    let refused = |args: &[&str]| {
+        let out = std::process::Command::new(bin).args(args).output().expect("subretinal runs");
+        assert!(!out.status.success(), "{args:?} was accepted");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let jobs = refused(&["campaign", "--quick", "--jobs", "0", "--out", "/tmp/subretinal-jobs0-refused"]);
+    assert!(jobs.contains("--jobs 0: must be in [1, 1024]"), "{jobs}");
+    let speed = refused(&["pivot", "--speed", "1e-9"]);
+    assert!(speed.contains("speed = 0.000000001 deg/s: must be in [0.2034, 30]"), "{speed}");
+}

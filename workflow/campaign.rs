@@ -27,6 +27,9 @@ pub use merge::merge_cli;
 pub(crate) use outputs::write_outputs;
 pub use outputs::{per_fault_summary, summary_table, FaultSummary, CSV_COLUMNS};
 
+/// The most parallel runs `--jobs` accepts (each is a thread with its own simulator).
+pub const MAX_JOBS: usize = 1024;
+
 pub const STANDARD_CAMPAIGN: &str = include_str!("../specs/campaigns/standard.toml");
 pub const QUICK_CAMPAIGN: &str = include_str!("../specs/campaigns/quick.toml");
 
@@ -306,7 +309,10 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
     let (scenario, scenario_path, _) = crate::run::load_scenario(None)?;
     let base =
         RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
-    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2)).max(1);
+    if let Some(jobs) = args.jobs.filter(|j| !(1..=MAX_JOBS).contains(j)) {
+        bail!("--jobs {jobs}: must be in [1, {MAX_JOBS}]");
+    }
+    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2));
     let started_at = now_iso();
     let bar = indicatif::ProgressBar::new(runs.len() as u64);
     bar.set_style(

@@ -53,8 +53,8 @@ pub enum PivotError {
     Lambda(f64),
     #[error("angle = {0} deg: must be in (0, 40]")]
     Angle(f64),
-    #[error("speed = {0} deg/s: must be in (0, 30]")]
-    Speed(f64),
+    #[error("speed = {speed} deg/s: must be in [{min:.4}, 30] (the pivot of {angle} deg must end within {MAX_PIVOT_S} s of simulated time)")]
+    Speed { speed: f64, min: f64, angle: f64 },
     #[error("rate = {0} Hz: must be in [50, 2000]")]
     Rate(f64),
     #[error("the pivot start pose is unreachable: {0}")]
@@ -62,6 +62,9 @@ pub enum PivotError {
     #[error("the pivot stalled at {angle_deg:.2} deg (target {target_deg:.2} deg): motor travel or RCM step rejected")]
     Stalled { angle_deg: f64, target_deg: f64 },
 }
+
+/// The longest pivot experiment accepted (simulated s).
+pub const MAX_PIVOT_S: f64 = 600.0;
 
 /// Needle angle about R.y relative to straight down (deg), from the needle axis.
 fn pivot_angle_deg(axis: &nalgebra::Vector3<f64>) -> f64 {
@@ -76,8 +79,11 @@ pub fn run_pivot(settings: &PivotSettings, robot_params: &RobotParams, limits: &
     if !(settings.angle_deg > 0.0 && settings.angle_deg <= 40.0) {
         return Err(PivotError::Angle(settings.angle_deg));
     }
-    if !(settings.speed_deg_s > 0.0 && settings.speed_deg_s <= 30.0) {
-        return Err(PivotError::Speed(settings.speed_deg_s));
+    // The sample buffer holds 4 × angle / speed + 10 s at one sample per millisecond (the three
+    // legs sweep 2 × angle, with ramps); bounded so that it stays finite.
+    let min_speed = 4.0 * settings.angle_deg / (MAX_PIVOT_S - 10.0);
+    if !(settings.speed_deg_s >= min_speed && settings.speed_deg_s <= 30.0) {
+        return Err(PivotError::Speed { speed: settings.speed_deg_s, min: min_speed, angle: settings.angle_deg });
     }
     if !(50.0..=2000.0).contains(&settings.rate_hz) {
         return Err(PivotError::Rate(settings.rate_hz));
