@@ -262,8 +262,20 @@ pub fn read_cirrus_img(path: &Path, dims: [usize; 3], scan_range: [f64; 3]) -> R
     if dims.contains(&0) || !scan_range.iter().all(|r| r.is_finite() && *r > 0.0) {
         return Err(VolumeIoError::Invalid { file: path.to_path_buf(), what: format!("dimensions {dims:?} and scan range {scan_range:?} must be positive") });
     }
+    let Some(n) = nx.checked_mul(ny).and_then(|p| p.checked_mul(nz)) else {
+        return Err(VolumeIoError::Invalid { file: path.to_path_buf(), what: format!("dimensions {nx}×{ny}×{nz} overflow a voxel count") });
+    };
+    // The file's size is checked before it is read: a wrong `dims` never costs a large read.
+    let size = std::fs::metadata(path).map_err(|source| VolumeIoError::Io { file: path.to_path_buf(), source })?.len();
+    if size != n as u64 {
+        let actual = usize::try_from(size).unwrap_or(usize::MAX);
+        return Err(if actual < n {
+            VolumeIoError::Truncated { file: path.to_path_buf(), expected: n, actual }
+        } else {
+            VolumeIoError::Mismatch { file: path.to_path_buf(), what: format!("{size} bytes but {nx}×{ny}×{nz} = {n} expected: wrong dimensions?") }
+        });
+    }
     let bytes = std::fs::read(path).map_err(|source| VolumeIoError::Io { file: path.to_path_buf(), source })?;
-    let n = nx * ny * nz;
     if bytes.len() != n {
         return Err(if bytes.len() < n {
             VolumeIoError::Truncated { file: path.to_path_buf(), expected: n, actual: bytes.len() }
@@ -415,5 +427,10 @@ mod tests {
         assert!(e.contains("vol.img") && e.contains("wrong dimensions"), "{e}");
         let e = read_cirrus_img(&p, [0, 4, 128], v.meta.scan_range).unwrap_err().to_string();
         assert!(e.contains("vol.img") && e.contains("positive"), "{e}");
+        let huge = 1usize << 32;
+        let e = read_cirrus_img(&p, [huge, huge, 1], v.meta.scan_range).unwrap_err().to_string();
+        assert!(e.contains("vol.img") && e.contains("overflow"), "{e}");
+        let e = read_cirrus_img(&p, [1 << 20, 1 << 20, 1], v.meta.scan_range).unwrap_err().to_string();
+        assert!(e.contains("vol.img") && e.contains("truncated"), "no read of a terabyte for {e}");
     }
 }
