@@ -236,7 +236,8 @@ fn stepped_run_over_the_link_gives_the_lockstep_digest() {
         let client = LinkClient::connect(server.addr, &key, options).expect("session");
         let sink = subretinal::engine::NullSink;
         let mode = subretinal::procedure::RunMode::LOCKSTEP;
-        let linked = subretinal::procedure::run_procedure_with(&config, &sink, &mut |_| true, &mut |_| false, mode, Some(client.into())).expect("linked run").summary;
+        let linked =
+            subretinal::procedure::run_procedure_with(&config, &sink, &mut |_| true, &mut |_| false, mode, Some(client.into())).expect("linked run").summary;
         let local = subretinal::procedure::run_quiet(&config).expect("lockstep run");
         let l = linked.link.expect("link stats in the summary");
         println!(

@@ -20,8 +20,8 @@ pub mod merge;
 mod outputs;
 pub mod slurm;
 
-pub use execute::{execute, TwinTrajectories};
 pub(crate) use execute::row;
+pub use execute::{execute, TwinTrajectories};
 pub use judge::{judge, Judgement};
 pub use merge::merge_cli;
 pub(crate) use outputs::write_outputs;
@@ -210,7 +210,14 @@ impl CampaignFile {
                 }
             };
             for seed in seeds {
-                runs.push(PlannedRun { case_id: case_id.clone(), scenario: case.scenario.clone(), fault: fault_for(seed)?, seed, expect: expect.clone(), robot_link });
+                runs.push(PlannedRun {
+                    case_id: case_id.clone(),
+                    scenario: case.scenario.clone(),
+                    fault: fault_for(seed)?,
+                    seed,
+                    expect: expect.clone(),
+                    robot_link,
+                });
             }
         }
         Ok(runs)

@@ -120,7 +120,9 @@ pub enum RunError {
     Watchdog(#[from] safety::WatchdogError),
     #[error(transparent)]
     Orchestra(#[from] crate::orchestra::OrchestraError),
-    #[error("fault `{0}` acts on the robot link's datagrams or its server: it runs only in a campaign case over the loopback link (see specs/campaigns/link.toml)")]
+    #[error(
+        "fault `{0}` acts on the robot link's datagrams or its server: it runs only in a campaign case over the loopback link (see specs/campaigns/link.toml)"
+    )]
     LinkFaultWithoutLink(String),
 }
 

@@ -103,7 +103,13 @@ pub struct LinkParams {
 
 impl Default for LinkParams {
     fn default() -> Self {
-        Self { command_timeout_ms: 10.0, stepped_idle_timeout_ms: 1000.0, stepped_reply_timeout_ms: 250.0, handshake_timeout_ms: 1000.0, lost_after_exchanges: 3 }
+        Self {
+            command_timeout_ms: 10.0,
+            stepped_idle_timeout_ms: 1000.0,
+            stepped_reply_timeout_ms: 250.0,
+            handshake_timeout_ms: 1000.0,
+            lost_after_exchanges: 3,
+        }
     }
 }
 

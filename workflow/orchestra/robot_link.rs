@@ -11,10 +11,10 @@
 
 use devices::link::chaos::ChaosControl;
 use devices::link::{ClientStats, LinkClient};
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
 use devices::{MotorCommand, MotorVector, Robot, RobotFaults, RobotState, SimRobot};
+use std::sync::atomic::AtomicBool;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
 

@@ -58,7 +58,18 @@ impl CommandLog {
             match inbox.recv_timeout(LOG_FLUSH) {
                 Ok(LoggedCommand { session, step_seq, command: c }) => {
                     let s = &c.setpoint;
-                    let _ = writeln!(out, "{session:016x} {step_seq} {} {:.6} {} {:e} {:e} {:e} {:e} {:e}", c.seq, c.time, c.mode.name(), s[0], s[1], s[2], s[3], s[4]);
+                    let _ = writeln!(
+                        out,
+                        "{session:016x} {step_seq} {} {:.6} {} {:e} {:e} {:e} {:e} {:e}",
+                        c.seq,
+                        c.time,
+                        c.mode.name(),
+                        s[0],
+                        s[1],
+                        s[2],
+                        s[3],
+                        s[4]
+                    );
                 }
                 Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
                     let _ = out.flush();
