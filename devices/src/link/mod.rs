@@ -12,6 +12,7 @@ pub mod client;
 pub mod key;
 pub mod protocol;
 pub mod server;
+pub mod window;
 
 pub use client::{ClientOptions, ClientStats, ConnectError, LinkClient};
 pub use key::{KeyError, LinkKey, SessionKey};
