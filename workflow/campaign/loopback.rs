@@ -6,10 +6,9 @@
 
 use crate::orchestra::{LinkFaultSwitches, NetworkRobot};
 use anyhow::{Context, Result};
-use devices::link::chaos::{ChaosProxy, ChaosRates, CommandAudit, Injected};
-use devices::link::{ClientOptions, LinkClient, LinkKey, RobotServer, ServerOptions, ServerStats, SessionMode};
+use devices::link::chaos::{ChaosProxy, ChaosRates, CommandAudit};
+use devices::link::{ClientOptions, LinkClient, LinkKey, RobotServer, ServerOptions, SessionMode};
 use devices::RobotParams;
-use serde::Serialize;
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -38,13 +37,10 @@ pub struct LoopbackLink {
     log: SharedLog,
 }
 
-/// What the link saw during a run.
-#[derive(Debug, Clone, Serialize)]
+/// What the server's executed-command log says about a run.
+#[derive(Debug, Clone)]
 pub struct LinkRunReport {
     pub audit: CommandAudit,
-    pub server: ServerStats,
-    pub to_server: Injected,
-    pub to_client: Injected,
 }
 
 impl LinkRunReport {
@@ -97,11 +93,11 @@ impl LoopbackLink {
     /// Stop server and proxy; the audit of what the server executed.
     pub fn finish(self) -> Result<LinkRunReport> {
         self.server_stop.store(true, Ordering::SeqCst);
-        let (to_server, to_client) = self.proxy.stop();
-        let (server, result) = self.server.join().map_err(|_| anyhow::anyhow!("the loopback robot server thread panicked"))?;
+        self.proxy.stop();
+        let (_, result) = self.server.join().map_err(|_| anyhow::anyhow!("the loopback robot server thread panicked"))?;
         result.context("the loopback robot server")?;
         let log = self.log.0.lock().map_err(|_| anyhow::anyhow!("command log poisoned"))?;
         let audit = CommandAudit::of_log(&String::from_utf8_lossy(&log));
-        Ok(LinkRunReport { audit, server: server.stats.clone(), to_server, to_client })
+        Ok(LinkRunReport { audit })
     }
 }
