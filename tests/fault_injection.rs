@@ -52,6 +52,8 @@ fn inject_on(id: &str, scenario: &str) {
         judgement.bounds.peak_tip_speed * 1e3
     );
     assert!(judgement.bounds.cycles > 0, "no cycles recorded");
+    // At its default parameters every catalogued fault changes its run.
+    assert_ne!(summary.digest, nominal_digest(scenario, &catalogue), "{id}: the run's digest equals the fault-free run's: the fault did nothing");
     assert!(judgement.safe_state_reached, "{id}: not in a safe state: {}", summary.final_state);
     assert!(judgement.bounds.violations.is_empty(), "{id}: bounds exceeded: {:?}", judgement.bounds.violations);
     if def.detected_by.is_empty() {
@@ -71,6 +73,19 @@ fn inject_on(id: &str, scenario: &str) {
     let latency = (trip_t - from) * 1e3;
     assert!(latency <= def.max_latency_ms + 1e-6, "{id}: latency {latency} ms > {} ms", def.max_latency_ms);
     assert!(judgement.pass, "{id}: {:?}", judgement.reason);
+}
+
+/// The digest of the fault-free run of `scenario` at seed 4, computed once per scenario.
+fn nominal_digest(scenario: &str, catalogue: &FaultCatalogue) -> String {
+    static DIGESTS: std::sync::Mutex<Vec<(String, String)>> = std::sync::Mutex::new(Vec::new());
+    if let Some((_, d)) = DIGESTS.lock().expect("digest cache").iter().find(|(s, _)| s == scenario) {
+        return d.clone();
+    }
+    let base = common::builtin_config(scenario, 1, &[]);
+    let run = PlannedRun { case_id: format!("nominal:{scenario}"), scenario: None, fault: None, seed: 4, expect: None, robot_link: false };
+    let (summary, _) = execute(&run, &base, catalogue, &TwinTrajectories::default()).expect("the nominal run executes");
+    DIGESTS.lock().expect("digest cache").push((scenario.to_string(), summary.digest.clone()));
+    summary.digest
 }
 
 fn summary_trip_time(summary: &subretinal::procedure::RunSummary, requirement: &str) -> f64 {

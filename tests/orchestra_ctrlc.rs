@@ -1,4 +1,4 @@
-//! Ctrl-C during an orchestrated run reaches the operator console as an abort: the procedure
+//! Ctrl-C during an orchestrated run reaches the control core as an abort: the procedure
 //! leaves by its abort path into a safe state and still returns its summary (nothing lost).
 //! A test binary of its own: the signal flag is process-wide.
 
@@ -19,7 +19,7 @@ fn ctrl_c_aborts_an_orchestrated_run_safely() {
     };
     subretinal::recording::install_ctrlc_flush().expect("signal handler");
     let sink = subretinal::engine::NullSink;
-    let mode = RunMode { console: true, ..RunMode::ORCHESTRATED };
+    let mode = RunMode::ORCHESTRATED.with_abort_on_signal();
     let signaller = std::thread::spawn(|| {
         std::thread::sleep(std::time::Duration::from_millis(300));
         // SAFETY: raising a signal whose handler (installed above) only sets an atomic flag.
@@ -32,6 +32,6 @@ fn ctrl_c_aborts_an_orchestrated_run_safely() {
     assert!(subretinal::recording::ctrlc_requested());
     assert_eq!(s.outcome, "aborted");
     assert!(s.safe_state_reached);
-    assert_eq!(s.abort_reason.as_deref(), Some("operator abort (console or Ctrl-C)"));
-    assert!(outcome.engine.transitions.iter().any(|t| t.reason == "operator abort"), "no operator abort among the transitions");
+    assert_eq!(s.abort_reason.as_deref(), Some("operator abort: SIGINT received"));
+    assert!(outcome.engine.transitions.iter().any(|t| t.reason == "operator abort (signal)"), "no operator abort among the transitions");
 }

@@ -12,7 +12,7 @@
 //! reference (a 0.5 mm steel ball on the tip, RANSAC sphere fit) uses points sampled on the
 //! ball's visible half-sphere — the OCT simulator does not render a ball.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use devices::oct::{
     render, render_glass_slide, GalvoDistortion, GlassSlide, NeedleState, OctFault, OctScanner, RenderOptions, SlideOrientation, SCAN_RANGE_3MM, SCAN_RANGE_4MM,
 };
@@ -210,7 +210,7 @@ pub fn calibrate_oct_cli(args: &CalibrateOctArgs) -> Result<()> {
             let range = match args.field_mm {
                 3 => SCAN_RANGE_3MM,
                 4 => SCAN_RANGE_4MM,
-                other => bail!("--field-mm must be 3 or 4, not {other}"),
+                other => crate::bail_input!("--field-mm must be 3 or 4, not {other}"),
             };
             let dims = [256, if args.reversal { 128 } else { 64 }, 1024];
             let source = format!("simulated glass slide (±3 µm flatness, Table 4.1 pivots, {} mm field)", args.field_mm);
@@ -222,7 +222,7 @@ pub fn calibrate_oct_cli(args: &CalibrateOctArgs) -> Result<()> {
                 calibrate_slide(&volumes[0], Some(&truth), &source)?
             }
         }
-        n => bail!("calibrate-oct takes one slide scan or four reversal scans, not {n}"),
+        n => crate::bail_input!("calibrate-oct takes one slide scan or four reversal scans, not {n}"),
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -295,7 +295,7 @@ impl Renderer {
         match text.to_ascii_lowercase().as_str() {
             "fixture" => Ok(Renderer::Fixture),
             "devices" => Ok(Renderer::Devices),
-            other => bail!("unknown renderer {other:?}: expected fixture or devices"),
+            other => crate::bail_input!("unknown renderer {other:?}: expected fixture or devices"),
         }
     }
 }
@@ -330,7 +330,7 @@ impl Solver {
             "qkt" => vec![Solver::Qkt],
             "marker" => vec![Solver::Marker],
             "all" => Solver::ALL.to_vec(),
-            other => bail!("unknown method {other:?}: expected svdt, qt, qkt, marker or all"),
+            other => crate::bail_input!("unknown method {other:?}: expected svdt, qt, qkt, marker or all"),
         })
     }
 }
@@ -343,7 +343,7 @@ pub fn micro_trajectory(which: u8, signs: [f64; 3]) -> Result<Vec<Vector3<f64>>>
     let (steps, repeats) = match which {
         1 => (10, 1),
         2 => (5, 2),
-        other => bail!("unknown trajectory {other}: expected 1 or 2"),
+        other => crate::bail_input!("unknown trajectory {other}: expected 1 or 2"),
     };
     let mut p = Vector3::zeros();
     let mut out = vec![p];
@@ -690,9 +690,9 @@ pub fn bench_sphere(sim: &CalibrationSim, runs: usize) -> Result<f64> {
 pub fn parse_sweep(text: &str) -> Result<Vec<f64>> {
     let parts: Vec<f64> =
         text.split(':').map(|p| p.trim().parse::<f64>().with_context(|| format!("{p:?} in {text:?} is not a number"))).collect::<Result<_>>()?;
-    let [from, to, step] = parts[..] else { bail!("noise sweep must be FROM:TO:STEP, got {text:?}") };
+    let [from, to, step] = parts[..] else { crate::bail_input!("noise sweep must be FROM:TO:STEP, got {text:?}") };
     if !(from.is_finite() && to.is_finite() && step.is_finite() && step > 0.0 && from >= 0.0 && to >= from && to <= 128.0) {
-        bail!("noise sweep {text:?}: need 0 <= FROM <= TO <= 128 and STEP > 0");
+        crate::bail_input!("noise sweep {text:?}: need 0 <= FROM <= TO <= 128 and STEP > 0");
     }
     let n = ((to - from) / step + 1e-9).floor() as usize;
     Ok((0..=n).map(|i| from + i as f64 * step).collect())
@@ -920,7 +920,7 @@ pub fn calibrate_cli(args: &CalibrateArgs) -> Result<()> {
     }
     let sigma = args.noise.unwrap_or(0.0);
     if !(sigma.is_finite() && (0.0..=128.0).contains(&sigma)) {
-        bail!("--noise must be in [0, 128] grey levels");
+        crate::bail_input!("--noise must be in [0, 128] grey levels");
     }
     let (r, _) = run_once(&sim, args, &solvers, sigma, &limits)?;
     if args.json {

@@ -128,9 +128,20 @@ impl PlannedRun {
     }
 }
 
+/// Seeds one case (or `all_faults_seeds`) may ask for: a bound on what a file can make the
+/// campaign allocate, far above any campaign that could finish (a run takes seconds).
+pub const MAX_SEEDS_PER_CASE: u64 = 100_000;
+/// Runs one campaign may plan.
+pub const MAX_CAMPAIGN_RUNS: usize = 1_000_000;
+
+/// An [`crate::exit_status::InputError`] from a format string.
+macro_rules! input_error {
+    ($($arg:tt)*) => { anyhow::Error::new(crate::exit_status::InputError(format!($($arg)*))) };
+}
+
 impl CampaignFile {
     pub fn parse(path: &Path, text: &str) -> Result<Self> {
-        toml::from_str(text).map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end().replace('\n', " ")))
+        toml::from_str(text).map_err(|e| input_error!("{}: {}", path.display(), e.to_string().trim_end().replace('\n', " ")))
     }
 
     /// Every run of the campaign, in a fixed order.
@@ -139,12 +150,23 @@ impl CampaignFile {
         let mut offsets = BTreeMap::new();
         for (phase, text) in &self.phase_offsets {
             if !PHASE_NAMES.contains(&phase.as_str()) {
-                bail!("{}: phase_offsets.{phase}: unknown phase (one of {})", path.display(), PHASE_NAMES.join(", "));
+                crate::bail_input!("{}: phase_offsets.{phase}: unknown phase (one of {})", path.display(), PHASE_NAMES.join(", "));
             }
-            let offset = text.parse().map_err(|e| anyhow::anyhow!("{}: phase_offsets.{phase}: {e}", path.display()))?;
+            let offset = text.parse().map_err(|e| input_error!("{}: phase_offsets.{phase}: {e}", path.display()))?;
             offsets.insert(phase.clone(), offset);
         }
+        if let Some(seeds) = self.all_faults_seeds.filter(|&n| n > MAX_SEEDS_PER_CASE) {
+            crate::bail_input!("{}: `all_faults_seeds` = {seeds}: must be in [0, {MAX_SEEDS_PER_CASE}]", path.display());
+        }
         if let Some(seeds) = self.all_faults_seeds {
+            let cases: u64 = catalogue.fault.iter().filter(|d| !d.link).map(|d| d.phases.len() as u64).sum();
+            if cases.saturating_mul(seeds) > MAX_CAMPAIGN_RUNS as u64 {
+                crate::bail_input!(
+                    "{}: `all_faults_seeds` = {seeds} plans {} runs: a campaign has at most {MAX_CAMPAIGN_RUNS}",
+                    path.display(),
+                    cases.saturating_mul(seeds)
+                );
+            }
             // Link faults need a run over the robot link; a campaign names them in its cases.
             for def in catalogue.fault.iter().filter(|d| !d.link) {
                 for phase in &def.phases {
@@ -164,14 +186,26 @@ impl CampaignFile {
             let mut seeds = case.seeds.clone();
             if let Some(count) = case.seed_count {
                 let first = case.first_seed.unwrap_or(1);
-                seeds.extend(first..first + count);
+                if count > MAX_SEEDS_PER_CASE {
+                    crate::bail_input!("{}: case[{i}]: `seed_count` = {count}: must be in [1, {MAX_SEEDS_PER_CASE}]", path.display());
+                }
+                let Some(end) = first.checked_add(count) else {
+                    crate::bail_input!("{}: case[{i}]: `first_seed` + `seed_count` = {first} + {count} overflows a 64-bit seed", path.display());
+                };
+                seeds.extend(first..end);
+            }
+            if seeds.len() as u64 > MAX_SEEDS_PER_CASE {
+                crate::bail_input!("{}: case[{i}]: {} seeds: at most {MAX_SEEDS_PER_CASE} per case", path.display(), seeds.len());
+            }
+            if runs.len() + seeds.len() > MAX_CAMPAIGN_RUNS {
+                crate::bail_input!("{}: case[{i}]: the campaign would plan over {MAX_CAMPAIGN_RUNS} runs", path.display());
             }
             if seeds.is_empty() {
-                bail!("{}: case[{i}]: no seeds (give `seeds` or `seed_count`)", path.display());
+                crate::bail_input!("{}: case[{i}]: no seeds (give `seeds` or `seed_count`)", path.display());
             }
             let template = match (&case.fault, &case.trigger) {
-                (Some(_), Some(trigger)) => Some(TriggerTemplate::parse(trigger).map_err(|e| anyhow::anyhow!("{}: case[{i}]: {e}", path.display()))?),
-                (Some(_), None) => bail!("{}: case[{i}]: a fault needs a `trigger`", path.display()),
+                (Some(_), Some(trigger)) => Some(TriggerTemplate::parse(trigger).map_err(|e| input_error!("{}: case[{i}]: {e}", path.display()))?),
+                (Some(_), None) => crate::bail_input!("{}: case[{i}]: a fault needs a `trigger`", path.display()),
                 (None, _) => None,
             };
             let link_fault = case.fault.as_deref().and_then(|id| catalogue.get(id)).is_some_and(|d| d.link);
@@ -193,18 +227,18 @@ impl CampaignFile {
             let fault = fault_for(seeds[0])?;
             let expect = match (&case.expect_detected_by, case.expect_max_latency_ms, &fault) {
                 (None, None, _) => None,
-                (_, _, None) => bail!("{}: case[{i}]: `expect_detected_by` / `expect_max_latency_ms` need a `fault`", path.display()),
+                (_, _, None) => crate::bail_input!("{}: case[{i}]: `expect_detected_by` / `expect_max_latency_ms` need a `fault`", path.display()),
                 (detected_by, latency, Some(f)) => {
                     let def = catalogue.get(&f.id).with_context(|| format!("{}: case[{i}]: fault {}", path.display(), f.id))?;
                     let detected_by = detected_by.clone().unwrap_or_else(|| def.detected_by.clone());
                     for r in &detected_by {
                         if safety::RequirementId::from_id(r).is_none() {
-                            bail!("{}: case[{i}]: `expect_detected_by` names `{r}`, not a safety requirement (SR-...)", path.display());
+                            crate::bail_input!("{}: case[{i}]: `expect_detected_by` names `{r}`, not a safety requirement (SR-...)", path.display());
                         }
                     }
                     let latency = latency.unwrap_or(def.max_latency_ms);
                     if !(latency > 0.0 && latency <= 600_000.0) {
-                        bail!("{}: case[{i}]: `expect_max_latency_ms` = {latency}: must be in (0, 600000] ms", path.display());
+                        crate::bail_input!("{}: case[{i}]: `expect_max_latency_ms` = {latency}: must be in (0, 600000] ms", path.display());
                     }
                     Some((detected_by, latency))
                 }
@@ -256,7 +290,7 @@ pub struct LoadedCampaign {
 /// The campaign `--campaign` / `--quick` name (default: the built-in standard campaign).
 pub fn load_campaign(args: &CampaignArgs) -> Result<LoadedCampaign> {
     let (path, text) = match (&args.campaign, args.quick) {
-        (Some(p), _) => (p.clone(), std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?),
+        (Some(p), _) => (p.clone(), std::fs::read_to_string(p).map_err(|e| input_error!("reading campaign {}: {e}", p.display()))?),
         (None, true) => (PathBuf::from("specs/campaigns/quick.toml"), QUICK_CAMPAIGN.to_string()),
         (None, false) => (PathBuf::from("specs/campaigns/standard.toml"), STANDARD_CAMPAIGN.to_string()),
     };
@@ -292,7 +326,7 @@ pub fn parse_shard(text: &str) -> Result<ShardIdentity> {
     text.split_once('/')
         .and_then(|(i, n)| Some(ShardIdentity { index: i.trim().parse().ok()?, count: n.trim().parse().ok()? }))
         .filter(|s| s.count > 0 && s.index < s.count)
-        .with_context(|| format!("--shard {text}: expected I/N with 0 <= I < N"))
+        .ok_or_else(|| input_error!("--shard {text}: expected I/N with 0 <= I < N"))
 }
 
 /// The runs of shard `shard`: those whose position k has k mod count = index.
@@ -301,7 +335,7 @@ pub fn shard_runs<T>(runs: Vec<T>, shard: ShardIdentity) -> Vec<T> {
 }
 
 /// `subretinal campaign`.
-pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<()> {
+pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<crate::exit_status::ExitStatus> {
     let wall = std::time::Instant::now();
     let loaded = load_campaign(args)?;
     let identity = campaign_identity(&loaded, robot, limits)?;
@@ -317,7 +351,7 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
     let base =
         RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
     if let Some(jobs) = args.jobs.filter(|j| !(1..=MAX_JOBS).contains(j)) {
-        bail!("--jobs {jobs}: must be in [1, {MAX_JOBS}]");
+        crate::bail_input!("--jobs {jobs}: must be in [1, {MAX_JOBS}]");
     }
     let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2));
     let started_at = now_iso();
@@ -399,7 +433,12 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
             args.out.display()
         );
     }
-    Ok(())
+    let failed = results.runs.iter().filter(|r| r.verdict == crate::report::inputs::RowVerdict::Fail).count();
+    if failed > 0 {
+        eprintln!("{failed} of {} runs failed", results.runs.len());
+        return Ok(crate::exit_status::ExitStatus::Failed);
+    }
+    Ok(crate::exit_status::ExitStatus::Done)
 }
 
 /// A rate to three significant digits (image campaigns run at hundredths of a run per second,

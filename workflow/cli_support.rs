@@ -1,6 +1,7 @@
 //! Small helpers shared by the CLI subcommands.
 
-use anyhow::{bail, Context, Result};
+use crate::bail_input;
+use anyhow::Result;
 use std::path::Path;
 
 /// The robot parameters from `path`, or the built-in default.
@@ -23,13 +24,13 @@ pub fn load_limits(path: Option<&Path>) -> Result<safety::Limits> {
 pub fn parse_vector<const N: usize>(text: &str) -> Result<[f64; N]> {
     let parts: Vec<&str> = text.split(',').map(str::trim).collect();
     if parts.len() != N {
-        bail!("expected {N} comma-separated numbers, got {} in {text:?}", parts.len());
+        bail_input!("expected {N} comma-separated numbers, got {} in {text:?}", parts.len());
     }
     let mut out = [0.0; N];
     for (slot, part) in out.iter_mut().zip(parts) {
-        let v: f64 = part.parse().with_context(|| format!("{part:?} is not a number"))?;
+        let Ok(v) = part.parse::<f64>() else { bail_input!("{part:?} is not a number") };
         if !v.is_finite() {
-            bail!("{part:?} is not a finite number");
+            bail_input!("{part:?} is not a finite number");
         }
         *slot = v;
     }

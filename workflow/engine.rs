@@ -186,6 +186,10 @@ pub struct Engine<'s> {
     operator_pending: Option<OperatorCommand>,
     /// Operator aborts received so far.
     operator_aborts: u32,
+    /// Treat SIGINT/SIGTERM as the operator's abort (the CLI's runs; never tests or campaigns).
+    pub abort_on_signal: bool,
+    /// The signal that aborted the run, once one has.
+    aborted_by_signal: Option<&'static str>,
 }
 
 /// The OCT frame (SPEC §1), set up as the thesis sets the scanner (§3.3.1, §4.3.2: the B-scan
@@ -306,6 +310,8 @@ impl<'s> Engine<'s> {
             operator_answers: false,
             operator_pending: None,
             operator_aborts: 0,
+            abort_on_signal: false,
+            aborted_by_signal: None,
             robot_params,
         })
     }
@@ -667,7 +673,7 @@ impl<'s> Engine<'s> {
         self.last_true_tip = Some(true_tip);
         self.last_true_axis = Some(true_axis);
         self.last_true_slider = Some(true_slider);
-        if self.eye.inside_globe(&true_tip) {
+        if self.eye.in_retina_region(&true_tip) {
             self.peaks.depth = self.peaks.depth.max(true_depth);
             self.peaks.min_rpe_margin = self.peaks.min_rpe_margin.min(true_rpe);
         }
@@ -801,6 +807,11 @@ impl<'s> Engine<'s> {
     /// Take the console's command of this cycle, if any. An abort is acted on at once (the
     /// supervisor leaves the procedure); other commands wait for the phase that asks.
     fn poll_operator(&mut self) {
+        if self.abort_on_signal && self.aborted_by_signal.is_none() && crate::recording::ctrlc_requested() {
+            self.aborted_by_signal = Some(crate::recording::last_signal_name().unwrap_or("signal"));
+            self.operator_aborts += 1;
+            self.dispatch(Event::AbortRequested, "operator abort (signal)");
+        }
         let Some(console) = self.operator.as_ref() else { return };
         if let Ok(command) = console.try_recv() {
             if command == OperatorCommand::Abort {
@@ -812,9 +823,14 @@ impl<'s> Engine<'s> {
         }
     }
 
-    /// How many aborts the operator console has sent.
+    /// How many aborts the operator (console or signal) has sent.
     pub fn operator_aborts(&self) -> u32 {
         self.operator_aborts
+    }
+
+    /// The signal ("SIGINT", "SIGTERM") that aborted the run, if one did.
+    pub fn aborted_by_signal(&self) -> Option<&'static str> {
+        self.aborted_by_signal
     }
 
     /// Hold still, cycle by cycle, until the operator answers with one of `accepted` or

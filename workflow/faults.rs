@@ -28,6 +28,43 @@ pub struct FaultDefinition {
     /// over the loopback link), so the all-faults expansion over the in-process robot skips it.
     #[serde(default)]
     pub link: bool,
+    /// The allowed range of every parameter.
+    #[serde(default)]
+    pub ranges: BTreeMap<String, ParamRange>,
+    /// Parameters of which at least one must be non-zero (all zero would inject nothing).
+    #[serde(default)]
+    pub any_nonzero: Vec<String>,
+}
+
+/// The allowed values of one fault parameter: `[min, max]`, optionally whole numbers only, or
+/// excluding zero (a magnitude of zero injects nothing).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParamRange {
+    pub min: f64,
+    pub max: f64,
+    #[serde(default)]
+    pub integer: bool,
+    #[serde(default)]
+    pub nonzero: bool,
+}
+
+impl ParamRange {
+    /// Why `value` is outside the range, if it is.
+    pub fn refusal(&self, value: f64) -> Option<String> {
+        let range = format!("[{}, {}]", self.min, self.max);
+        if !value.is_finite() {
+            Some(format!("must be a finite number in {range}"))
+        } else if value < self.min || value > self.max {
+            Some(format!("must be in {range}"))
+        } else if self.integer && value.fract() != 0.0 {
+            Some(format!("must be a whole number in {range}"))
+        } else if self.nonzero && value == 0.0 {
+            Some(format!("must be non-zero (in {range}): zero injects nothing"))
+        } else {
+            None
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -62,6 +99,20 @@ impl FaultCatalogue {
         for f in &c.fault {
             if f.link && link_chaos_action(&f.id).is_none() && f.id != "server.kill" {
                 return Err(FaultError::Catalogue(format!("fault `{}`: marked `link = true` but no link fault of that id is implemented", f.id)));
+            }
+            for (key, default) in &f.params {
+                let Some(range) = f.ranges.get(key) else {
+                    return Err(FaultError::Catalogue(format!("fault `{}`: parameter `{key}` has no entry in `ranges`", f.id)));
+                };
+                if let Some(why) = range.refusal(*default) {
+                    return Err(FaultError::Catalogue(format!("fault `{}`: the default `{key}` = {default} {why}", f.id)));
+                }
+            }
+            if let Some(extra) = f.ranges.keys().find(|k| !f.params.contains_key(*k)) {
+                return Err(FaultError::Catalogue(format!("fault `{}`: `ranges.{extra}` is not one of its parameters", f.id)));
+            }
+            if let Some(extra) = f.any_nonzero.iter().find(|k| !f.params.contains_key(*k)) {
+                return Err(FaultError::Catalogue(format!("fault `{}`: `any_nonzero` names `{extra}`, not one of its parameters", f.id)));
             }
             for r in &f.detected_by {
                 if safety::RequirementId::from_id(r).is_none() {
@@ -155,20 +206,19 @@ impl FaultSpec {
             if !def.params.contains_key(&k) {
                 return Err(FaultError::UnknownParam { id: id.into(), key: k, allowed: def.params.keys().cloned().collect::<Vec<_>>().join(", ") });
             }
-            if !v.is_finite() {
-                return Err(FaultError::BadParam { id: id.into(), key: k, value: v.to_string(), reason: "must be finite".into() });
+            if let Some(why) = def.ranges.get(&k).and_then(|r| r.refusal(v)) {
+                let why = if k == "motor" { format!("{why} (a1, a2, b1, b2, s)") } else { why };
+                return Err(FaultError::BadParam { id: id.into(), key: k, value: v.to_string(), reason: why });
             }
             full.insert(k, v);
         }
-        if let Some(m) = full.get("motor") {
-            if !(m.fract() == 0.0 && (0.0..=4.0).contains(m)) {
-                return Err(FaultError::BadParam {
-                    id: id.into(),
-                    key: "motor".into(),
-                    value: m.to_string(),
-                    reason: "must be 0..4 (a1, a2, b1, b2, s)".into(),
-                });
-            }
+        if !def.any_nonzero.is_empty() && def.any_nonzero.iter().all(|k| full.get(k).is_some_and(|v| *v == 0.0)) {
+            return Err(FaultError::BadParam {
+                id: id.into(),
+                key: def.any_nonzero.join(", "),
+                value: "0".into(),
+                reason: "at least one must be non-zero: all zero injects nothing".into(),
+            });
         }
         Ok(Self { id: id.into(), params: full, trigger })
     }

@@ -12,6 +12,7 @@ pub mod cli_support;
 pub mod control;
 pub mod engine;
 pub mod estimator;
+pub mod exit_status;
 pub mod faults;
 pub mod image_estimator;
 pub mod link_bench;

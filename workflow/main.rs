@@ -1,10 +1,12 @@
 //! The `subretinal` command-line tool.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use nalgebra::Vector3;
 use std::path::PathBuf;
+use subretinal::bail_input;
 use subretinal::cli_support::{load_limits, load_robot, parse_vector};
+use subretinal::exit_status::ExitStatus;
 
 #[derive(Parser)]
 #[command(name = "subretinal", version, about = "Robot-assisted subretinal injection: simulator, control, safety and evidence")]
@@ -182,10 +184,14 @@ static ALLOCATOR: subretinal::alloc_count::CountingAllocator = subretinal::alloc
 
 fn main() {
     let cli = Cli::parse();
-    if let Err(e) = dispatch(cli) {
-        eprintln!("error: {e:#}");
-        std::process::exit(1);
-    }
+    let status = match dispatch(cli) {
+        Ok(status) => status,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitStatus::of_error(&e)
+        }
+    };
+    std::process::exit(status.code());
 }
 
 fn init_logging(cli: &Cli) {
@@ -200,7 +206,7 @@ fn init_logging(cli: &Cli) {
     }
 }
 
-fn dispatch(cli: Cli) -> Result<()> {
+fn dispatch(cli: Cli) -> Result<ExitStatus> {
     init_logging(&cli);
     let robot = load_robot(cli.robot.as_deref())?;
     let limits = load_limits(cli.limits.as_deref())?;
@@ -209,7 +215,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             let m = parse_vector::<5>(&motors).context("--motors expects a1,a2,b1,b2,s in metres")?;
             let q = devices::MotorVector::from(m);
             if !robot.within_travel(&q) {
-                bail!(
+                bail_input!(
                     "--motors {motors}: outside the motor travel (a1..b2 in [{}, {}] m, s in [{}, {}] m)",
                     robot.motors.travel_min,
                     robot.motors.travel_max,
@@ -265,19 +271,19 @@ fn dispatch(cli: Cli) -> Result<()> {
                 }
             }
         }
-        Command::Run(args) => subretinal::run::run_cli(&args, &robot, &limits)?,
+        Command::Run(args) => return subretinal::run::run_cli(&args, &robot, &limits),
         Command::RobotServer(args) => subretinal::robot_server::robot_server_cli(&args, &robot)?,
         Command::Campaign(c) => match c.merge {
             Some(CampaignMerge::Merge { dirs, out }) => subretinal::campaign::merge_cli(&dirs, &out)?,
             Some(CampaignMerge::Status { dir }) => subretinal::campaign::slurm::status_cli(&dir)?,
             None if c.args.slurm.slurm => subretinal::campaign::slurm::submit_cli(&c.args, cli.robot.as_deref(), cli.limits.as_deref(), &robot, &limits)?,
-            None => subretinal::campaign::run_campaign_cli(&c.args, &robot, &limits)?,
+            None => return subretinal::campaign::run_campaign_cli(&c.args, &robot, &limits),
         },
         Command::SimVolume(a) => subretinal::perception_cli::sim_volume_cli(&a)?,
         Command::Perceive(a) => subretinal::perception_cli::perceive_cli(&a)?,
         Command::CalibrateOct(a) => subretinal::calibration_cli::calibrate_oct_cli(&a)?,
         Command::Calibrate(a) => subretinal::calibration_cli::calibrate_cli(&a)?,
-        Command::Replay { file, verify } => subretinal::run::replay_cli(&file, verify, &robot, &limits)?,
+        Command::Replay { file, verify } => return subretinal::run::replay_cli(&file, verify, &robot, &limits),
         Command::Report(args) => subretinal::report::run_report_cli(&args)?,
         Command::Bench(BenchCommand::Rcm { steps, json }) => {
             let t = subretinal::bench::bench_rcm_step(&robot, &limits, steps.max(1));
@@ -313,11 +319,11 @@ fn dispatch(cli: Cli) -> Result<()> {
         }
         Command::Bench(BenchCommand::Link { seconds, rate, json }) => {
             if !(seconds > 0.0 && seconds <= 3600.0) {
-                bail!("--seconds {seconds}: must be in (0, 3600]");
+                bail_input!("--seconds {seconds}: must be in (0, 3600]");
             }
             let rate = rate.unwrap_or(limits.control.rate_hz);
             if !(10.0..=10_000.0).contains(&rate) {
-                bail!("--rate {rate}: must be in [10, 10000] Hz");
+                bail_input!("--rate {rate}: must be in [10, 10000] Hz");
             }
             let r = subretinal::link_bench::bench_link(&robot, seconds, rate)?;
             if json {
@@ -341,7 +347,7 @@ fn dispatch(cli: Cli) -> Result<()> {
         Command::Bench(BenchCommand::Perception(a)) => subretinal::perception_cli::bench_perception_cli(&a)?,
         Command::Bench(BenchCommand::Realtime { seconds, json }) => {
             if !(seconds > 0.0 && seconds <= 3600.0) {
-                bail!("--seconds {seconds}: must be in (0, 3600]");
+                bail_input!("--seconds {seconds}: must be in (0, 3600]");
             }
             let r = subretinal::bench::bench_realtime(&robot, &limits, seconds);
             if json {
@@ -364,5 +370,5 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
         }
     }
-    Ok(())
+    Ok(ExitStatus::Done)
 }

@@ -9,7 +9,7 @@
 
 use crate::engine::oct_frame;
 use crate::image_estimator::{nominal_approach, scan_pattern_in_o, NEEDLE_ROLL};
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use devices::oct::{render, NeedleState, OctResolution, OctScanner, RenderOptions, SCAN_RANGE_3MM};
 use devices::{EyeModel, EyeParams};
 use nalgebra::Vector3;
@@ -194,13 +194,23 @@ pub fn sim_volume_cli(args: &SimVolumeArgs) -> Result<()> {
             let v: [f64; 6] = crate::cli_support::parse_vector(text).context("--pose tip_x,tip_y,tip_z,axis_x,axis_y,axis_z (mm, frame O)")?;
             let tip_o = Vector3::new(v[0], v[1], v[2]) * 1e-3;
             let axis_o = Vector3::new(v[3], v[4], v[5]);
-            let Some(axis_o) = axis_o.try_normalize(1e-12) else { bail!("--pose: the needle axis must not be zero") };
+            let Some(axis_o) = axis_o.try_normalize(1e-12) else { crate::bail_input!("--pose: the needle axis must not be zero") };
             (scanner.w_from_o(&tip_o), scanner.pose_wo.rotation * axis_o)
         }
         None => default_pose(&eye),
     };
     let volume = render(&eye, &needle, Some(&NeedleState::new(tip_w, axis_w, NEEDLE_ROLL)), &scanner, &RenderOptions::default(), args.seed)
         .context("rendering the volume")?;
+    if let (Some(text), Some(gt)) = (&args.pose, &volume.meta.ground_truth) {
+        if !gt.ilm_z_at_tip.is_finite() {
+            let [sx, sy, _] = volume.meta.scan_range;
+            crate::bail_input!(
+                "--pose {text}: no retina under the tip: its (x, y) must lie in the scanned field [0, {:.3}] × [0, {:.3}] mm (frame O)",
+                sx * 1e3,
+                sy * 1e3
+            );
+        }
+    }
     if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
     }
@@ -283,7 +293,7 @@ pub fn read_volume(path: &Path, dims: Option<&str>) -> Result<Volume> {
             Some(text) => {
                 let v: [f64; 3] = crate::cli_support::parse_vector(text).context("--dims nx,ny,nz")?;
                 if v.iter().any(|x| *x < 1.0 || x.fract() != 0.0) {
-                    bail!("--dims {text}: dimensions must be positive integers");
+                    crate::bail_input!("--dims {text}: dimensions must be positive integers");
                 }
                 [v[0] as usize, v[1] as usize, v[2] as usize]
             }
@@ -292,7 +302,7 @@ pub fn read_volume(path: &Path, dims: Option<&str>) -> Result<Volume> {
         return Ok(perception::io::read_cirrus_img(path, dims, SCAN_RANGE_3MM)?);
     }
     if dims.is_some() {
-        bail!("{}: --dims applies to raw .img volumes only (a NIfTI file carries its dimensions)", path.display());
+        crate::bail_input!("{}: --dims applies to raw .img volumes only (a NIfTI file carries its dimensions)", path.display());
     }
     // The I/O errors name the file themselves.
     Ok(perception::io::read_nifti(path)?)
@@ -369,13 +379,13 @@ pub struct BenchPerceptionArgs {
 pub fn bench_perception_cli(args: &BenchPerceptionArgs) -> Result<()> {
     use crate::accuracy::{accuracy_report, noise_svgs, report_volumes, AccuracyConfig};
     if !(1..=2000).contains(&args.volumes) {
-        bail!("--volumes {}: must be in 1..=2000", args.volumes);
+        crate::bail_input!("--volumes {}: must be in 1..=2000", args.volumes);
     }
     if !(1..=100).contains(&args.noise_volumes) {
-        bail!("--noise-volumes {}: must be in 1..=100", args.noise_volumes);
+        crate::bail_input!("--noise-volumes {}: must be in 1..=100", args.noise_volumes);
     }
     if args.resolution == Resolution::Quarter {
-        bail!("--resolution quarter: the pipeline does not localize the needle at 128 × 32 × 256 (too few A-scans across it); use half or full");
+        crate::bail_input!("--resolution quarter: the pipeline does not localize the needle at 128 × 32 × 256 (too few A-scans across it); use half or full");
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let config = AccuracyConfig { dims: args.resolution.dims(), volumes: args.volumes, noise_volumes: args.noise_volumes };

@@ -58,11 +58,17 @@ pub struct RunSummary {
     pub true_final_depth_um: Option<f64>,
     pub max_d_rcm_um: f64,
     pub max_tip_speed_mm_s: f64,
-    pub peak_depth_um: f64,
-    pub min_rpe_margin_um: f64,
+    /// The deepest the tip went below the ILM (ground truth, µm) while it was in the retina's
+    /// region (behind the ora serrata; not the sclera at the trocar); `None` if it never was.
+    pub peak_depth_um: Option<f64>,
+    /// The least margin above the RPE (ground truth, µm) over the same cycles.
+    pub min_rpe_margin_um: Option<f64>,
     pub phases: Vec<PhaseSpan>,
     pub trips: Vec<TripEntry>,
     pub faults: Vec<String>,
+    /// Requested faults whose trigger never came (a time past the run's end, a phase the run
+    /// never entered): they changed nothing.
+    pub faults_not_fired: Vec<String>,
     pub calibration: Option<CalibrationSummary>,
     pub abort_reason: Option<String>,
     pub simulated_s: f64,
@@ -98,19 +104,27 @@ pub struct RunMode {
     /// to the approval and acknowledgement questions, which then wait in held cycles).
     pub console: bool,
     pub read_stdin: bool,
+    /// SIGINT/SIGTERM abort the procedure safely (the CLI's runs; the handler is
+    /// [`crate::recording::install_ctrlc_flush`]).
+    pub abort_on_signal: bool,
 }
 
 impl RunMode {
     /// The default: in-line devices, simulated lockstep time, deterministic.
-    pub const LOCKSTEP: RunMode = RunMode { orchestrated: false, timing: Timing::Simulated, console: false, read_stdin: false };
+    pub const LOCKSTEP: RunMode = RunMode { orchestrated: false, timing: Timing::Simulated, console: false, read_stdin: false, abort_on_signal: false };
 
     /// `run --realtime`: the orchestra on the wall clock, with the console.
     pub fn realtime(interactive: bool) -> Self {
-        RunMode { orchestrated: true, timing: Timing::WallClock, console: true, read_stdin: interactive }
+        RunMode { orchestrated: true, timing: Timing::WallClock, console: true, read_stdin: interactive, abort_on_signal: true }
     }
 
     /// `run --orchestrated`: the orchestra on simulated time (same digest as lockstep).
-    pub const ORCHESTRATED: RunMode = RunMode { orchestrated: true, timing: Timing::Simulated, console: false, read_stdin: false };
+    pub const ORCHESTRATED: RunMode = RunMode { orchestrated: true, timing: Timing::Simulated, console: false, read_stdin: false, abort_on_signal: false };
+
+    /// This mode, with SIGINT/SIGTERM as a safe abort (what the CLI's `run` uses).
+    pub fn with_abort_on_signal(self) -> Self {
+        RunMode { abort_on_signal: true, ..self }
+    }
 }
 
 /// Why a run could not start.
@@ -194,6 +208,7 @@ pub fn prepare_with<'s>(
     engine.log = log;
     engine.operator = operator;
     engine.operator_answers = mode.console && mode.read_stdin;
+    engine.abort_on_signal = mode.abort_on_signal;
     if mode.timing == Timing::WallClock {
         // Real time: the watchdog gets its own thread (SPEC §8), real-time above the control
         // thread (80) so that after any stall it catches up before the controller runs on, and
@@ -241,14 +256,14 @@ pub fn run_procedure_with<'s>(
     let wall = std::time::Instant::now();
     let (mut engine, orchestra, scenario) = prepare_with(config, sink, mode, network)?;
     engine.start();
+    // Misconfiguration faults are in force from the start.
+    for f in config.faults.iter().filter(|f| f.id == "config.target_below_rpe") {
+        engine.faults.fired.push((f.clone(), 0.0));
+    }
     // SR-CONFIG at load: a scenario whose target lies below the RPE margin never moves the robot.
     let config_ok = match scenario.validate_against(std::path::Path::new(&config.scenario_path), &engine.limits, &config.eye) {
         Ok(()) => true,
         Err(e) => {
-            // The misconfiguration "fault" is in force from the start.
-            for f in config.faults.iter().filter(|f| f.id == "config.target_below_rpe") {
-                engine.faults.fired.push((f.clone(), 0.0));
-            }
             let limit = scenario.retina_thickness_um * 1e-6 - engine.limits.safety.rpe_margin;
             engine.raise_trip(safety::RequirementId::Config, scenario.target_depth_um * 1e-6, limit, &e.to_string());
             engine.dispatch(crate::supervisor::Event::SafetyTrip { motion_allowed: true }, "configuration rejected");
@@ -283,8 +298,11 @@ pub fn run_procedure_with<'s>(
             }
             let reason = match engine.trips.first() {
                 Some(t) => format!("{}: {}", t.requirement, t.message),
-                None if engine.operator_aborts() > 0 => "operator abort (console or Ctrl-C)".into(),
-                None => interrupted.reason.clone(),
+                None => match engine.aborted_by_signal() {
+                    Some(signal) => format!("operator abort: {signal} received"),
+                    None if engine.operator_aborts() > 0 => "operator abort (console)".into(),
+                    None => interrupted.reason.clone(),
+                },
             };
             phases::handle_abort(&mut engine, slider_at_entry, acknowledge);
             Some(reason)
@@ -333,11 +351,12 @@ fn summarize(engine: &Engine, config: &RunConfig, abort_reason: Option<String>, 
         true_final_depth_um: engine.final_true_depth.map(|d| d * 1e6),
         max_d_rcm_um: engine.peaks.d_rcm * 1e6,
         max_tip_speed_mm_s: engine.peaks.tip_speed * 1e3,
-        peak_depth_um: engine.peaks.depth * 1e6,
-        min_rpe_margin_um: engine.peaks.min_rpe_margin * 1e6,
+        peak_depth_um: engine.peaks.min_rpe_margin.is_finite().then_some(engine.peaks.depth * 1e6),
+        min_rpe_margin_um: engine.peaks.min_rpe_margin.is_finite().then_some(engine.peaks.min_rpe_margin * 1e6),
         phases: phase_spans(engine),
         trips: engine.trips.clone(),
         faults: config.faults.iter().map(FaultSpec::to_arg).collect(),
+        faults_not_fired: config.faults.iter().filter(|f| !engine.faults.fired.iter().any(|(fired, _)| fired == *f)).map(FaultSpec::to_arg).collect(),
         calibration: engine.calibration_report.map(|(mean, max, accepted)| CalibrationSummary {
             mean_error_um: mean * 1e6,
             max_error_um: max * 1e6,

@@ -68,9 +68,9 @@ pub fn start(path: &Path, config: &RunConfig, scenario_text: &str, blocking: boo
         commit: crate::cli_support::commit_id(),
         perception: config.scenario.perception.name().into(),
     };
-    // Lockstep runs finish the file on Ctrl-C and exit; a real-time run turns Ctrl-C into a safe
-    // abort (the operator console) and finishes the file after it.
-    let options = crate::recording::RecorderOptions { queue_capacity: 8192, finish_on_ctrlc: blocking, exit_on_ctrlc: blocking, ..Default::default() };
+    // The first SIGINT/SIGTERM is the run's safe abort, which then finishes the file itself with
+    // the abort in it; a second one finishes the file at once and exits.
+    let options = crate::recording::RecorderOptions { queue_capacity: 8192, finish_on_ctrlc: false, exit_on_ctrlc: true, ..Default::default() };
     let (handle, join) =
         Recorder::start_with(path, metadata, scene(config), options).with_context(|| format!("starting the recorder at {}", path.display()))?;
     Ok(RunRecorder { handle, join, blocking })

@@ -2,7 +2,7 @@
 //! ([`devices::link::RobotServer`]), with its own command watchdog; counters to `--stats` (JSON)
 //! on exit and on SIGTERM or SIGINT.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use devices::link::{LinkKey, RobotServer, ServerOptions, ServerStats};
 use devices::RobotParams;
 use std::path::{Path, PathBuf};
@@ -64,7 +64,7 @@ fn write_stats(path: &Path, stats: &ServerStats) -> Result<()> {
 pub fn robot_server_cli(args: &RobotServerArgs, robot: &RobotParams) -> Result<()> {
     if let Some(path) = &args.new_key {
         if path.exists() {
-            bail!("--new-key {}: the file exists; refusing to overwrite a key", path.display());
+            crate::bail_input!("--new-key {}: the file exists; refusing to overwrite a key", path.display());
         }
         std::fs::write(path, LinkKey::generate_hex()).with_context(|| format!("writing {}", path.display()))?;
         #[cfg(unix)]
@@ -75,11 +75,11 @@ pub fn robot_server_cli(args: &RobotServerArgs, robot: &RobotParams) -> Result<(
         println!("wrote a new link key to {}", path.display());
         return Ok(());
     }
-    let (Some(listen), Some(key_file)) = (&args.listen, &args.key) else { bail!("--listen and --key are required") };
+    let (Some(listen), Some(key_file)) = (&args.listen, &args.key) else { crate::bail_input!("--listen and --key are required") };
     let listen: std::net::SocketAddr = listen.parse().with_context(|| format!("--listen {listen}: expected HOST:PORT, e.g. 127.0.0.1:7700"))?;
     if let Some(s) = args.seconds {
         if !(s > 0.0 && s <= 86_400.0) {
-            bail!("--seconds {s}: must be in (0, 86400]");
+            crate::bail_input!("--seconds {s}: must be in (0, 86400]");
         }
     }
     let key = LinkKey::load(key_file).context("--key")?;

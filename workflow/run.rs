@@ -3,6 +3,7 @@
 //! in deterministic simulated time by default, recorded to MCAP.
 
 use crate::engine::{Engine, NullSink, RecordSink};
+use crate::exit_status::ExitStatus;
 use crate::faults::{FaultCatalogue, FaultSpec};
 use crate::procedure::{run_procedure_with, RunConfig, RunMode, RunSummary};
 use crate::scenario::Scenario;
@@ -128,7 +129,9 @@ fn ask(question: &str, timeout_s: f64) -> bool {
 }
 
 /// The `run` subcommand.
-pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<()> {
+pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<ExitStatus> {
+    // SIGINT/SIGTERM from here on abort the procedure safely (see `recording::install_ctrlc_flush`).
+    crate::recording::install_ctrlc_flush().context("installing the SIGINT/SIGTERM handler")?;
     let (mut scenario, scenario_path, mut scenario_text) = load_scenario(Some(args.scenario.as_deref().unwrap_or(DEFAULT_RUN_SCENARIO)))?;
     if let Some(perception) = args.perception.as_deref() {
         let mode = if perception == "image" { crate::scenario::PerceptionMode::Image } else { crate::scenario::PerceptionMode::Surrogate };
@@ -145,6 +148,9 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<(
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let recording_path = args.out.join("run.mcap");
     let recorder = if args.no_recording { None } else { Some(crate::recording_glue::start(&recording_path, &config, &scenario_text, !args.realtime)?) };
+    if recorder.is_none() {
+        crate::recording::exit_on_second_signal();
+    }
     let null = NullSink;
     let sink: &(dyn RecordSink + Sync) = match &recorder {
         Some(r) => r,
@@ -166,7 +172,7 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<(
     let run = if args.realtime {
         crate::realtime_run::run_paced(&config, sink, RunMode::realtime(interactive), &mut approver, &mut acknowledge, network)?
     } else {
-        let mode = if args.orchestrated { RunMode::ORCHESTRATED } else { RunMode::LOCKSTEP };
+        let mode = if args.orchestrated { RunMode::ORCHESTRATED } else { RunMode::LOCKSTEP }.with_abort_on_signal();
         run_procedure_with(&config, sink, &mut approver, &mut acknowledge, mode, network)?.summary
     };
     let mut summary: RunSummary = run;
@@ -182,7 +188,11 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<(
     } else {
         print_summary(&summary, &path);
     }
-    Ok(())
+    if !summary.faults_not_fired.is_empty() {
+        eprintln!("error: {} requested fault(s) never fired: {}", summary.faults_not_fired.len(), summary.faults_not_fired.join(", "));
+        return Ok(ExitStatus::Failed);
+    }
+    Ok(ExitStatus::of_run(&summary))
 }
 
 fn print_summary(s: &RunSummary, path: &Path) {
@@ -210,6 +220,9 @@ fn print_summary(s: &RunSummary, path: &Path) {
     for f in &s.faults {
         println!("  fault                {f}");
     }
+    for f in &s.faults_not_fired {
+        println!("  fault NEVER FIRED    {f} (its trigger did not come before the run ended)");
+    }
     for t in &s.trips {
         println!("  TRIP {:<10} t = {:.3} s: {}", t.requirement, t.t, t.message);
     }
@@ -230,11 +243,11 @@ fn print_summary(s: &RunSummary, path: &Path) {
 }
 
 /// `subretinal replay FILE [--verify]`.
-pub fn replay_cli(file: &Path, verify: bool, robot: &RobotParams, limits: &Limits) -> Result<()> {
+pub fn replay_cli(file: &Path, verify: bool, robot: &RobotParams, limits: &Limits) -> Result<ExitStatus> {
     let contents = crate::recording::read_recording(file).with_context(|| format!("reading {}", file.display()))?;
     print!("{}", crate::recording::replay_text(&contents));
     if !verify {
-        return Ok(());
+        return Ok(ExitStatus::Done);
     }
     let summary = contents.summary.as_ref().with_context(|| format!("{}: no summary message to verify against (was the run interrupted?)", file.display()))?;
     let recorded_digest = summary.get("digest").and_then(|d| d.as_str()).context("the summary has no digest")?.to_string();
@@ -248,11 +261,23 @@ pub fn replay_cli(file: &Path, verify: bool, robot: &RobotParams, limits: &Limit
     let scenario = Scenario::from_toml_str(&path, scenario_text)?;
     let catalogue = FaultCatalogue::builtin();
     let faults = faults.iter().map(|f| FaultSpec::parse(f, &catalogue)).collect::<Result<Vec<_>, _>>()?;
+    // The run is re-run with the robot and limits it was recorded with, not this invocation's.
+    let recorded_robot = match run_meta.get("robot_toml") {
+        Some(text) => RobotParams::from_toml_str(&PathBuf::from(format!("{}#robot", file.display())), text)?,
+        None => robot.clone(),
+    };
+    let recorded_limits = match run_meta.get("limits_toml") {
+        Some(text) => Limits::from_toml_str(&PathBuf::from(format!("{}#limits", file.display())), text)?,
+        None => limits.clone(),
+    };
+    if &recorded_robot != robot || &recorded_limits != limits {
+        println!("verify: re-running with the robot parameters and limits stored in the recording (they differ from this invocation's)");
+    }
     let config = RunConfig {
         scenario,
         scenario_path: format!("specs/scenarios/{scenario_name}.toml"),
-        robot: robot.clone(),
-        limits: limits.clone(),
+        robot: recorded_robot,
+        limits: recorded_limits,
         eye: EyeParams::builtin(),
         seed,
         faults,
@@ -260,8 +285,9 @@ pub fn replay_cli(file: &Path, verify: bool, robot: &RobotParams, limits: &Limit
     let rerun = crate::procedure::run_quiet(&config)?;
     if rerun.digest == recorded_digest {
         println!("verify: OK, the re-run of scenario {scenario_name} seed {seed} gives the recorded digest {recorded_digest}");
-        Ok(())
+        Ok(ExitStatus::Done)
     } else {
-        anyhow::bail!("verify: MISMATCH, recorded digest {recorded_digest}, re-run digest {}", rerun.digest)
+        println!("verify: MISMATCH, recorded digest {recorded_digest}, re-run digest {}", rerun.digest);
+        Ok(ExitStatus::Failed)
     }
 }

@@ -220,6 +220,8 @@ impl Scenario {
     /// watchdog's RPE margin above the thinnest the retina can be (thickness − its variation).
     pub fn validate_against(&self, path: &Path, limits: &safety::Limits, eye: &devices::EyeParams) -> Result<(), ConfigError> {
         let v = Validator::new(path);
+        // Again here: a configuration fault sets the target after the file's own validation.
+        v.positive("target_depth_um", self.target_depth_um, 400.0, "um")?;
         let thinnest_um = self.retina_thickness_um - eye.retina.thickness_variation * 1e6;
         let deepest_allowed_um = thinnest_um - limits.safety.rpe_margin * 1e6;
         let deepest_um = self.target_depth_um + self.depth_tolerance_um;

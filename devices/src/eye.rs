@@ -29,6 +29,9 @@ pub struct Retina {
     pub bump_width: f64,
     pub bump_count: u32,
     pub max_indentation: f64,
+    /// Arc length on the sclera from the limbus back to the ora serrata, where the retina
+    /// begins; in front of it (the pars plana, where the trocar goes) there is no retina.
+    pub ora_serrata_behind_limbus: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -84,7 +87,14 @@ impl EyeParams {
         v.range("retina.bump_width", r.bump_width, 100e-6, 0.005, "m")?;
         v.range("retina.bump_count", r.bump_count as f64, 0.0, 64.0, "")?;
         v.range("retina.max_indentation", r.max_indentation, 0.0, 200e-6, "m")?;
+        v.range("retina.ora_serrata_behind_limbus", r.ora_serrata_behind_limbus, 0.004, 0.012, "m")?;
         v.range("trocar.behind_limbus", self.trocar.behind_limbus, 0.0, 0.008, "m")?;
+        v.require(
+            self.trocar.behind_limbus < r.ora_serrata_behind_limbus,
+            "trocar.behind_limbus",
+            self.trocar.behind_limbus,
+            format!("the trocar must enter through the pars plana, in front of the ora serrata ({} m behind the limbus)", r.ora_serrata_behind_limbus),
+        )?;
         v.range("trocar.azimuth_deg", self.trocar.azimuth_deg, -180.0, 360.0, "deg")?;
         v.range("target.polar_deg", self.target.polar_deg, 120.0, 180.0, "deg (posterior pole region)")?;
         v.range("target.azimuth_deg", self.target.azimuth_deg, -180.0, 360.0, "deg")?;
@@ -199,6 +209,16 @@ impl EyeModel {
     /// Whether `p` is inside the globe (inside the sclera's outer surface).
     pub fn inside_globe(&self, p: &Vector3<f64>) -> bool {
         p.norm() < self.params.globe.radius
+    }
+
+    /// Whether `p` lies inside the globe behind the ora serrata, where there is retina under it:
+    /// depths below the ILM and margins to the RPE mean something only there (at the trocar the
+    /// needle crosses the sclera, which is "below the ILM sphere" but no retina).
+    pub fn in_retina_region(&self, p: &Vector3<f64>) -> bool {
+        let g = &self.params.globe;
+        let ora_polar = (g.limbus_radius / g.radius).asin() + self.params.retina.ora_serrata_behind_limbus / g.radius;
+        let n = p.norm();
+        self.inside_globe(p) && n > 0.0 && (p.z / n).clamp(-1.0, 1.0).acos() >= ora_polar
     }
 }
 

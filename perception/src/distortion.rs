@@ -57,6 +57,8 @@ pub enum CalibrationError {
     Degenerate { radius_mm: f64 },
     #[error("the reversal scans differ in dimensions or voxel size")]
     MismatchedScans,
+    #[error("unusable slide scan: {0}")]
+    Unusable(String),
 }
 
 /// Pivot from the circle fitted to one raw profile of a flat surface: returns (lateral centre,
@@ -510,6 +512,9 @@ fn depth_grid(points: &[Vector3<f64>], dims: [usize; 3], voxel: [f64; 3]) -> Vec
 /// a ±3 µm slide gives 3–38 % in y_c or z_yc (BENCHMARKS.md). Use [`calibrate_distortion_reversal`] with
 /// such a slide.
 pub fn calibrate_distortion(volume: &Volume) -> Result<Distortion, CalibrationError> {
+    if let Some(reason) = crate::slide_scan::unusable_slide_scan(volume) {
+        return Err(CalibrationError::Unusable(reason));
+    }
     let points = detect_slide_surface(volume);
     if points.len() < 50 {
         return Err(CalibrationError::TooFewProfiles { found: 0, needed: 3 });
@@ -538,6 +543,11 @@ pub fn calibrate_distortion_reversal(volumes: &[Volume]) -> Result<Distortion, C
     let (dims, voxel) = (volumes[0].dims, volumes[0].voxel_size);
     if volumes.iter().any(|v| v.dims != dims || v.voxel_size != voxel) {
         return Err(CalibrationError::MismatchedScans);
+    }
+    for (i, volume) in volumes.iter().enumerate() {
+        if let Some(reason) = crate::slide_scan::unusable_slide_scan(volume) {
+            return Err(CalibrationError::Unusable(format!("scan {}: {reason}", i + 1)));
+        }
     }
     let scans: Vec<Vec<Vector3<f64>>> = volumes.iter().map(detect_slide_surface).collect();
     let grids: Vec<Vec<f64>> = scans.iter().map(|s| depth_grid(s, dims, voxel)).collect();

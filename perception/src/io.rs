@@ -53,20 +53,67 @@ fn is_gz(path: &Path) -> bool {
     path.to_string_lossy().ends_with(".gz")
 }
 
-fn read_bytes(path: &Path) -> Result<Vec<u8>, VolumeIoError> {
-    let raw = std::fs::read(path).map_err(|source| VolumeIoError::Io { file: path.to_path_buf(), source })?;
-    if !is_gz(path) {
-        return Ok(raw);
-    }
+/// The largest volume a file may describe (voxels of one byte): 2 GiB, eight times a
+/// 1024 × 1024 × 256 C-scan. A header claiming more is refused before anything is allocated.
+pub const MAX_VOXELS: usize = 1 << 31;
+
+/// The file's bytes through `limit` (decompressed for `.gz`), never more: a file that claims a
+/// small volume and inflates to gigabytes is read only as far as its header says.
+fn read_prefix(path: &Path, limit: usize) -> Result<Vec<u8>, VolumeIoError> {
+    let io = |source| VolumeIoError::Io { file: path.to_path_buf(), source };
+    let file = std::fs::File::open(path).map_err(io)?;
     let mut out = Vec::new();
-    GzDecoder::new(&raw[..]).read_to_end(&mut out).map_err(|e| VolumeIoError::Gzip { file: path.to_path_buf(), message: e.to_string() })?;
+    // Exactly what can arrive, so the buffer never doubles past it (a reservation the data does
+    // not fill is never touched, so it costs no memory).
+    let capacity_hint = if is_gz(path) { limit } else { limit.min(file.metadata().map_err(io)?.len() as usize) };
+    out.try_reserve_exact(capacity_hint)
+        .map_err(|e| VolumeIoError::Invalid { file: path.to_path_buf(), what: format!("cannot allocate {capacity_hint} bytes: {e}") })?;
+    let result = if is_gz(path) {
+        GzDecoder::new(std::io::BufReader::new(file)).take(limit as u64).read_to_end(&mut out)
+    } else {
+        file.take(limit as u64).read_to_end(&mut out)
+    };
+    result.map_err(|e| if is_gz(path) { VolumeIoError::Gzip { file: path.to_path_buf(), message: e.to_string() } } else { io(e) })?;
     Ok(out)
 }
 
 /// Read a NIfTI-1 u8 volume and its sidecar (if present; without one, the metadata is derived
 /// from the header: no distortion, no ground truth).
 pub fn read_nifti(path: &Path) -> Result<Volume, VolumeIoError> {
-    let bytes = read_bytes(path)?;
+    let file = || path.to_path_buf();
+    let header = read_prefix(path, DATA_OFFSET)?;
+    let (dims, voxel_size, offset) = parse_header(path, &header)?;
+    let Some(n) = dims[0].checked_mul(dims[1]).and_then(|xy| xy.checked_mul(dims[2])).filter(|&n| n <= MAX_VOXELS) else {
+        return Err(VolumeIoError::Unsupported { file: file(), what: format!("dimensions {dims:?}: more than {MAX_VOXELS} voxels") });
+    };
+    // Header, extensions and exactly the voxels the header describes; what follows is not read.
+    let bytes = read_prefix(path, offset + n)?;
+    let actual = bytes.len().saturating_sub(offset);
+    if actual < n {
+        return Err(VolumeIoError::Truncated { file: file(), expected: n, actual });
+    }
+    let data = nifti_to_ascan_major(&bytes[offset..offset + n], dims);
+    drop(bytes);
+    let meta = read_sidecar(path, dims, voxel_size)?;
+    Ok(Volume { dims, voxel_size, data, meta })
+}
+
+/// NIfTI stores x fastest; [`Volume`] stores z fastest (A-scan major).
+fn nifti_to_ascan_major(src: &[u8], [nx, ny, nz]: [usize; 3]) -> Vec<u8> {
+    let mut data = vec![0u8; src.len()];
+    for z in 0..nz {
+        for y in 0..ny {
+            let row = &src[(z * ny + y) * nx..(z * ny + y + 1) * nx];
+            for (x, &v) in row.iter().enumerate() {
+                data[(y * nx + x) * nz + z] = v;
+            }
+        }
+    }
+    data
+}
+
+/// The dimensions, voxel size (m) and data offset of a NIfTI-1 header of a u8 3-D volume.
+fn parse_header(path: &Path, bytes: &[u8]) -> Result<([usize; 3], [f64; 3], usize), VolumeIoError> {
     let file = || path.to_path_buf();
     if bytes.len() < HEADER {
         return Err(VolumeIoError::HeaderTooShort { file: file(), len: bytes.len() });
@@ -130,27 +177,35 @@ pub fn read_nifti(path: &Path) -> Result<Volume, VolumeIoError> {
     if !(offset.is_finite() && offset >= DATA_OFFSET as f32) {
         return Err(VolumeIoError::BadHeader { file: file(), what: format!("vox_offset {offset} (must be ≥ 352)") });
     }
+    // Extensions between the header and the data are at most 64 KiB here: a larger offset is
+    // not a volume this reader takes.
+    if offset > (DATA_OFFSET + (1 << 16)) as f32 {
+        return Err(VolumeIoError::Unsupported { file: file(), what: format!("vox_offset {offset}: header extensions over 64 KiB") });
+    }
     let offset = offset as usize;
     let dims = [dim[1] as usize, dim[2] as usize, dim[3] as usize];
-    let n = dims[0] * dims[1] * dims[2];
-    let actual = bytes.len().saturating_sub(offset);
-    if actual < n {
-        return Err(VolumeIoError::Truncated { file: file(), expected: n, actual });
-    }
-    // NIfTI stores x fastest; Volume stores z fastest (A-scan major).
-    let src = &bytes[offset..offset + n];
-    let [nx, ny, nz] = dims;
-    let mut data = vec![0u8; n];
-    for z in 0..nz {
-        for y in 0..ny {
-            let row = &src[(z * ny + y) * nx..(z * ny + y + 1) * nx];
-            for (x, &v) in row.iter().enumerate() {
-                data[(y * nx + x) * nz + z] = v;
-            }
+    Ok((dims, voxel_size, offset))
+}
+
+/// The keys of a sidecar (all required).
+const SIDECAR_KEYS: [&str; 5] = ["distortion", "scan_range", "acquired_at", "acquisition_time", "ground_truth"];
+
+/// Why a galvanometer distortion (Eq. 4.1) cannot describe a scanner of this scan range: the
+/// pivot distances must be finite, positive and longer than the scan is deep (Eq. 4.1 divides by
+/// them; the thesis's are 152 and 429 mm), the pivot centres within one scan width of the field.
+fn distortion_refusal(d: &crate::Distortion, scan_range: &[f64; 3]) -> Option<String> {
+    let [sx, sy, sz] = *scan_range;
+    for (key, z) in [("distortion.z_xc", d.z_xc), ("distortion.z_yc", d.z_yc)] {
+        if !(z.is_finite() && z > sz && z <= 10.0) {
+            return Some(format!("`{key}` = {z} m: a pivot distance must be in ({sz} m (the scan depth), 10 m]"));
         }
     }
-    let meta = read_sidecar(path, dims, voxel_size)?;
-    Ok(Volume { dims, voxel_size, data, meta })
+    for (key, c, width) in [("distortion.x_c", d.x_c, sx), ("distortion.y_c", d.y_c, sy)] {
+        if !(c.is_finite() && c >= -width && c <= 2.0 * width) {
+            return Some(format!("`{key}` = {c} m: the pivot centre must lie within one scan width of the field, [{}, {}] m", -width, 2.0 * width));
+        }
+    }
+    None
 }
 
 fn default_meta(dims: [usize; 3], voxel_size: [f64; 3]) -> VolumeMeta {
@@ -170,7 +225,34 @@ fn read_sidecar(path: &Path, dims: [usize; 3], voxel_size: [f64; 3]) -> Result<V
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(default_meta(dims, voxel_size)),
         Err(source) => return Err(VolumeIoError::Io { file: side, source }),
     };
-    let meta: VolumeMeta = serde_json::from_str(&text).map_err(|e| VolumeIoError::Sidecar { file: side.clone(), message: e.to_string() })?;
+    let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| VolumeIoError::Sidecar { file: side.clone(), message: e.to_string() })?;
+    // Every key is required (null where there is nothing, e.g. no distortion): a missing key
+    // must not silently mean "none".
+    let Some(object) = value.as_object() else {
+        return Err(VolumeIoError::Sidecar { file: side, message: "expected a JSON object".into() });
+    };
+    for key in SIDECAR_KEYS {
+        if !object.contains_key(key) {
+            return Err(VolumeIoError::Sidecar {
+                file: side,
+                message: format!("missing key `{key}` (write null for none; keys: {})", SIDECAR_KEYS.join(", ")),
+            });
+        }
+    }
+    if let Some(key) = object.keys().find(|k| !SIDECAR_KEYS.contains(&k.as_str())) {
+        return Err(VolumeIoError::Sidecar { file: side, message: format!("unknown key `{key}` (keys: {})", SIDECAR_KEYS.join(", ")) });
+    }
+    let meta: VolumeMeta = serde_json::from_value(value).map_err(|e| VolumeIoError::Sidecar { file: side.clone(), message: e.to_string() })?;
+    if let Some(d) = &meta.distortion {
+        if let Some(what) = distortion_refusal(d, &meta.scan_range) {
+            return Err(VolumeIoError::Sidecar { file: side, message: what });
+        }
+    }
+    for (key, v) in [("acquired_at", meta.acquired_at), ("acquisition_time", meta.acquisition_time)] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(VolumeIoError::Sidecar { file: side, message: format!("`{key}` = {v}: must be a finite time >= 0 s") });
+        }
+    }
     for axis in 0..3 {
         let expected = dims[axis] as f64 * voxel_size[axis];
         if (meta.scan_range[axis] - expected).abs() > 1e-3 * expected + 1e-9 {

@@ -32,6 +32,7 @@ pub mod pose;
 pub mod quality;
 pub mod segmentation;
 pub mod shape;
+pub mod slide_scan;
 pub mod surface;
 pub mod synthetic;
 pub mod volume;

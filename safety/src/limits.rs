@@ -174,7 +174,8 @@ impl Limits {
         v.range("control.eps2", c.eps2, 1e-8, 1e-4, "m")?;
         v.range("control.max_halving_depth", c.max_halving_depth as f64, 0.0, 16.0, "")?;
         v.range("control.max_iterations", c.max_iterations as f64, 1.0, 100.0, "")?;
-        v.range("control.kappa", c.kappa, 0.0, 1.0, "")?;
+        // Eq. 2.13 scales the RCM tolerance by kappa: 0 leaves no tolerance at all.
+        v.positive("control.kappa", c.kappa, 1.0, "")?;
         v.positive("control.rcm_tolerance", c.rcm_tolerance, 5e-3, "m")?;
         let s = &self.speed;
         v.positive("speed.tip_outside", s.tip_outside, 0.02, "m/s")?;

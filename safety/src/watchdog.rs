@@ -303,7 +303,7 @@ impl Watchdog {
             if fresh_sample {
                 let verdict = self.speed.check(&est, context);
                 self.apply(RequirementId::Speed, verdict, &mut status);
-                let verdict = self.accel.check(&est);
+                let verdict = self.accel.check(&est, context);
                 self.apply(RequirementId::Accel, verdict, &mut status);
             }
 

@@ -5,7 +5,7 @@
 
 use super::{per_fault_summary, summary_table, write_outputs};
 use crate::report::inputs::{CampaignHeader, CampaignResults, ShardIdentity, CAMPAIGN_SCHEMA_VERSION};
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -34,19 +34,22 @@ fn read_shard(dir: &Path) -> Result<Shard> {
     let value: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", file.display()))?;
     match value.get("schema_version").map(|v| v.as_u64()) {
         Some(Some(v)) if v == u64::from(CAMPAIGN_SCHEMA_VERSION) => {}
-        Some(v) => bail!(
+        Some(v) => crate::bail_input!(
             "{}: schema_version {} is not one this binary reads (it reads {CAMPAIGN_SCHEMA_VERSION})",
             file.display(),
             v.map(|v| v.to_string()).unwrap_or_else(|| "(not a number)".into())
         ),
-        None => bail!("{}: no schema_version: not a campaign results file", file.display()),
+        None => crate::bail_input!("{}: no schema_version: not a campaign results file", file.display()),
     }
     let results: CampaignResults = serde_json::from_value(value).with_context(|| format!("parsing {}", file.display()))?;
     let Some(shard) = results.header.shard else {
-        bail!("{}: no shard index/count in its header: a whole campaign's results, or written by a subretinal that did not record shards", file.display())
+        crate::bail_input!(
+            "{}: no shard index/count in its header: a whole campaign's results, or written by a subretinal that did not record shards",
+            file.display()
+        )
     };
     if results.header.campaign_identity.is_none() {
-        bail!("{}: no campaign identity in its header: re-run that shard with this subretinal", file.display());
+        crate::bail_input!("{}: no campaign identity in its header: re-run that shard with this subretinal", file.display());
     }
     Ok(Shard { file, shard, results })
 }
@@ -67,7 +70,7 @@ pub fn merge_shards(dirs: &[PathBuf]) -> Result<CampaignResults> {
     for s in &shards {
         let h = &s.results.header;
         if h.campaign_identity != header.campaign_identity {
-            bail!(
+            crate::bail_input!(
                 "{}: campaign identity {} ({}) differs from {} ({}) of {}: shards of different campaigns, or of a campaign whose file, fault catalogue, scenarios, robot or limits changed, cannot be merged",
                 s.file.display(),
                 short(&h.campaign_identity),
@@ -78,10 +81,16 @@ pub fn merge_shards(dirs: &[PathBuf]) -> Result<CampaignResults> {
             );
         }
         if h.commit != header.commit {
-            bail!("{}: commit {} differs from {} of {}: shards must come from one commit", s.file.display(), h.commit, header.commit, first.file.display());
+            crate::bail_input!(
+                "{}: commit {} differs from {} of {}: shards must come from one commit",
+                s.file.display(),
+                h.commit,
+                header.commit,
+                first.file.display()
+            );
         }
         if s.shard.count != count || h.campaign_runs != header.campaign_runs {
-            bail!(
+            crate::bail_input!(
                 "{}: shard {}/{} of {:?} runs, but {} is a shard of {count} of {:?} runs",
                 s.file.display(),
                 s.shard.index,
@@ -92,12 +101,12 @@ pub fn merge_shards(dirs: &[PathBuf]) -> Result<CampaignResults> {
             );
         }
         if let Some(other) = by_index.insert(s.shard.index, s) {
-            bail!("shard {}/{count} given twice: {} and {}", s.shard.index, other.file.display(), s.file.display());
+            crate::bail_input!("shard {}/{count} given twice: {} and {}", s.shard.index, other.file.display(), s.file.display());
         }
     }
     let missing: Vec<String> = (0..count).filter(|i| !by_index.contains_key(i)).map(|i| i.to_string()).collect();
     if !missing.is_empty() {
-        bail!(
+        crate::bail_input!(
             "shard{} {} of {count} missing (given: {})",
             if missing.len() > 1 { "s" } else { "" },
             missing.join(", "),
@@ -108,7 +117,7 @@ pub fn merge_shards(dirs: &[PathBuf]) -> Result<CampaignResults> {
     for s in by_index.values() {
         let expected = runs_in_shard(total, s.shard);
         if s.results.runs.len() != expected {
-            bail!("{}: shard {}/{count} holds {} runs, the campaign gives it {expected}", s.file.display(), s.shard.index, s.results.runs.len());
+            crate::bail_input!("{}: shard {}/{count} holds {} runs, the campaign gives it {expected}", s.file.display(), s.shard.index, s.results.runs.len());
         }
     }
     let runs = (0..total).map(|k| by_index[&(k % count)].results.runs[k / count].clone()).collect();

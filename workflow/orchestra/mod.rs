@@ -49,7 +49,7 @@ pub enum OrchestraError {
 #[derive(Debug, Clone, Copy)]
 pub struct OrchestraOptions {
     pub timing: Timing,
-    /// Attach the operator console (Ctrl-C aborts; with `read_stdin`, typed answers).
+    /// Attach the operator console (with `read_stdin`, typed answers).
     pub console: bool,
     pub read_stdin: bool,
     /// How long the control core waits for a robot state packet before it counts as missing.
@@ -118,10 +118,6 @@ impl Orchestra {
         let logger = runtime.spawn(log::logger(log_rx));
 
         let (operator, console) = if options.console {
-            if options.timing == Timing::WallClock {
-                // Ctrl-C must reach the console as an abort, not kill the process.
-                let _ = crate::recording::install_ctrlc_flush();
-            }
             let (tx, rx) = sync_channel(8);
             (Some(rx), Some(runtime.spawn(operator::operator_console(tx, options.read_stdin))))
         } else {

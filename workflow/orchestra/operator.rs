@@ -1,9 +1,8 @@
-//! The operator's console as an input device: an async task that turns typed answers and Ctrl-C
-//! into [`OperatorCommand`]s on a bounded channel the control core polls each cycle (never
+//! The operator's console as an input device: an async task that turns typed answers into
+//! [`OperatorCommand`]s on a bounded channel the control core polls each cycle (never
 //! blocking it), so approvals and acknowledgements wait in held control cycles, under a timeout.
 
 use std::sync::mpsc::SyncSender;
-use std::time::Duration;
 use tokio::io::AsyncBufReadExt;
 
 /// What the operator can say.
@@ -15,7 +14,8 @@ pub enum OperatorCommand {
     Reject,
     /// "ack": acknowledge a latched trip.
     Acknowledge,
-    /// Ctrl-C, SIGTERM or "abort": abort the procedure (hold, retract when permitted).
+    /// "abort" (or SIGINT/SIGTERM, which the engine polls itself): abort the procedure (hold,
+    /// retract when permitted).
     Abort,
 }
 
@@ -32,36 +32,21 @@ impl OperatorCommand {
     }
 }
 
-/// Watch for Ctrl-C (the recording's signal flag) and, when `read_stdin`, typed commands.
-/// Ctrl-C is sent as one `Abort`; a second Ctrl-C ends the process (the handler resets itself).
+/// Turn typed lines into commands when `read_stdin` (SIGINT/SIGTERM reach the engine directly,
+/// see [`crate::procedure::RunMode::abort_on_signal`]). Ends when the control core's end of the
+/// channel closes or the orchestra aborts the task.
 pub async fn operator_console(commands: SyncSender<OperatorCommand>, read_stdin: bool) {
-    let mut lines = read_stdin.then(|| tokio::io::BufReader::new(tokio::io::stdin()).lines());
-    let mut poll = tokio::time::interval(Duration::from_millis(20));
-    let mut abort_sent = false;
-    loop {
-        tokio::select! {
-            line = async { match lines.as_mut() { Some(l) => l.next_line().await, None => std::future::pending().await } } => {
-                match line {
-                    Ok(Some(text)) => match OperatorCommand::parse(&text) {
-                        Some(command) => {
-                            if commands.try_send(command).is_err() {
-                                break;
-                            }
-                        }
-                        None => eprintln!("operator: '{}' not understood (y, n, ack, abort)", text.trim()),
-                    },
-                    // End of input: keep watching Ctrl-C only.
-                    _ => lines = None,
+    let Some(mut lines) = read_stdin.then(|| tokio::io::BufReader::new(tokio::io::stdin()).lines()) else {
+        return std::future::pending().await;
+    };
+    while let Ok(Some(text)) = lines.next_line().await {
+        match OperatorCommand::parse(&text) {
+            Some(command) => {
+                if commands.try_send(command).is_err() {
+                    break;
                 }
             }
-            _ = poll.tick() => {
-                if !abort_sent && crate::recording::ctrlc_requested() {
-                    abort_sent = true;
-                    if commands.try_send(OperatorCommand::Abort).is_err() {
-                        break;
-                    }
-                }
-            }
+            None => eprintln!("operator: '{}' not understood (y, n, ack, abort)", text.trim()),
         }
     }
 }

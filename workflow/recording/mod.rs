@@ -12,12 +12,13 @@
 pub mod events;
 
 mod base64;
+mod bounded_records;
 mod ctrlc;
 pub mod reader;
 pub mod schemas;
 pub mod writer;
 
-pub use ctrlc::{ctrlc_requested, install_ctrlc_flush};
+pub use ctrlc::{ctrlc_requested, exit_on_second_signal, install_ctrlc_flush, last_signal_name, second_signal, signal_exit_status};
 pub use reader::{
     check_monotonic_log_times, read_recording, read_recording_with, replay_text, ChannelInfo, CycleSeries, EstimateEntry, PhaseSpan, PointCloudInfo,
     ReadOptions, RecordingContents, SummaryStats,
@@ -38,6 +39,9 @@ pub enum RecordingError {
         #[source]
         source: std::io::Error,
     },
+    /// The file does not start with the MCAP magic: not a recording at all.
+    #[error("{path} is not an MCAP recording (it does not start with the MCAP magic bytes)")]
+    NotARecording { path: PathBuf },
     #[error("recording I/O: {0}")]
     Io(#[from] std::io::Error),
     #[error("MCAP: {0}")]

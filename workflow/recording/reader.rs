@@ -5,7 +5,6 @@
 use super::events::{FaultRecord, TransitionRecord, TripRecord};
 use super::writer::topics;
 use super::{base64, RecordingError, Result};
-use mcap::read::{ChunkFlattener, Options};
 use mcap::records::Record;
 use serde::Deserialize;
 use serde_json::Value;
@@ -275,6 +274,9 @@ struct CloudRow {
 /// Read a recording: its channels, metadata, the events and series the replay needs.
 pub fn read_recording_with(path: &Path, options: ReadOptions) -> Result<RecordingContents> {
     let bytes = std::fs::read(path).map_err(|source| RecordingError::File { action: "read", path: path.to_path_buf(), source })?;
+    if !bytes.starts_with(mcap::MAGIC) {
+        return Err(RecordingError::NotARecording { path: path.to_path_buf() });
+    }
     let stride = options.cycle_stride.max(1);
     let mut out = RecordingContents { path: path.to_path_buf(), ..RecordingContents::default() };
     out.cycles.stride = stride;
@@ -285,7 +287,7 @@ pub fn read_recording_with(path: &Path, options: ReadOptions) -> Result<Recordin
     let mut channels: HashMap<u16, String> = HashMap::new();
     let mut saw_data_end = false;
     let mut last_phase: Option<PhaseSpan> = None;
-    let records = ChunkFlattener::new_with_options(&bytes, Options::IgnoreEndMagic.into())?;
+    let records = super::bounded_records::BoundedRecords::new(&bytes);
     for record in records {
         let record = match record {
             Ok(r) => r,
@@ -506,6 +508,9 @@ pub fn replay_text(contents: &RecordingContents) -> String {
         let _ = writeln!(s, "recorder: finished by {}, {} events dropped", get("finished_by"), get("dropped"));
     }
     let total: u64 = contents.channels.values().map(|c| c.message_count).sum();
+    if contents.truncated.is_some() {
+        let _ = writeln!(s, "recovered {total} messages up to t = {:.3} s (every complete chunk before the damage)", contents.end_time());
+    }
     let _ = writeln!(s, "{} messages on {} channels over {:.3} s", total, contents.channels.len(), contents.end_time());
     for c in contents.channels.values() {
         let _ = writeln!(s, "  {:<28} {:<32} {:>9}", c.topic, c.schema_name, c.message_count);

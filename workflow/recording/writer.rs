@@ -87,12 +87,12 @@ pub struct RecorderOptions {
     pub flush_interval: Duration,
     /// Target uncompressed chunk size (bytes).
     pub chunk_size: u64,
-    /// After Ctrl-C (see [`super::install_ctrlc_flush`]) exit the process with status 130 once
-    /// the file is finished. Set false when the caller polls [`super::ctrlc_requested`] itself.
+    /// After a signal finished the file (see [`super::install_ctrlc_flush`]) exit the process
+    /// with 128 + the signal's number. Set false when the caller handles the exit itself.
     pub exit_on_ctrlc: bool,
-    /// Finish the file when Ctrl-C arrives. Set false when the run itself turns Ctrl-C into a
-    /// safe abort and finishes the recording afterwards (`run --realtime`), so the abort is in
-    /// the file; a killed process then loses at most `flush_interval`.
+    /// Finish the file at the first SIGINT/SIGTERM. Set false when the run itself turns the
+    /// first signal into a safe abort and finishes the recording afterwards, so the abort is in
+    /// the file. A second signal always finishes the file at once.
     pub finish_on_ctrlc: bool,
 }
 
@@ -302,13 +302,14 @@ impl Recorder {
                 let exit = outcome.as_ref().map(|s| s.finished_by == FinishedBy::CtrlC && options.exit_on_ctrlc).unwrap_or(false);
                 if let Ok(stats) = &outcome {
                     if exit {
-                        eprintln!("recording finished after Ctrl-C: {} ({} messages)", stats.path.display(), stats.total_messages);
+                        let signal = ctrlc::last_signal_name().unwrap_or("a signal");
+                        eprintln!("recording finished after {signal}: {} ({} messages)", stats.path.display(), stats.total_messages);
                     }
                 }
                 thread_shared.set(outcome.map_err(|e| e.to_string()));
                 drop(guard);
                 if exit {
-                    std::process::exit(130);
+                    std::process::exit(ctrlc::signal_exit_status());
                 }
             })
             .map_err(RecordingError::Spawn)?;
@@ -851,7 +852,7 @@ impl WriterState {
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => break FinishedBy::HandlesDropped,
             }
-            if options.finish_on_ctrlc && ctrlc::ctrlc_requested() {
+            if (options.finish_on_ctrlc && ctrlc::ctrlc_requested()) || ctrlc::second_signal() {
                 // Write what is already queued, then finish.
                 while let Ok(Command::Event(event)) = rx.try_recv() {
                     if self.write_event(&event).is_err() {
