@@ -241,7 +241,6 @@ proptest! {
     /// A mutated or truncated recording: contents (complete or recovered up to the damage) or a
     /// typed error; the replay text of whatever was read.
     #[test]
-    #[ignore = "aborts the test binary: a byte edit inside a zstd chunk makes mcap's ChunkFlattener (through read_recording) reserve a record length read from the edited data, unbounded (`memory allocation of 2482646867820886571 bytes failed`); un-ignore once the reader bounds record and chunk sizes by the file's"]
     fn mutated_recording_reads_or_errs(m in mutation(any::<u8>())) {
         let path = scratch("mutated.mcap");
         std::fs::write(&path, mutate(valid_recording(), &m)).expect("write");
@@ -384,7 +383,6 @@ proptest! {
     /// Any seed count, first seed and all-faults count: the runs or an error naming the field,
     /// never an allocation abort or a `capacity overflow` panic (which end the whole test binary).
     #[test]
-    #[ignore = "CampaignFile::expand allocates `seed_count` / `all_faults_seeds` runs without a bound (abort on allocation, or `first_seed + seed_count` overflow); un-ignore once expand bounds them"]
     fn any_seed_count_expands_or_errs(count in any::<u64>(), first in any::<u64>(), all in prop::option::of(any::<u64>())) {
         let all = all.map(|n| format!("all_faults_seeds = {}\n", n as i64)).unwrap_or_default();
         let text = format!(
