@@ -20,10 +20,8 @@ fn scratch(name: &str) -> PathBuf {
 /// Start `run` (surrogate perception: a whole procedure in a few seconds) and wait until its
 /// procedure is under way: the recording has begun (the handler is installed before it).
 fn start_run(out: &Path, extra: &[&str]) -> Child {
-    // Without a recording the surrogate run takes about a second: render volumes to be slower.
-    let perception = if extra.contains(&"--no-recording") { "image" } else { "surrogate" };
     let mut child = Command::new(BIN)
-        .args(["run", "--perception", perception, "--seed", "3", "--out"])
+        .args(["run", "--perception", "surrogate", "--seed", "3", "--out"])
         .arg(out)
         .args(extra)
         .stdout(Stdio::piped())
@@ -97,13 +95,14 @@ fn sigterm_aborts_an_orchestrated_run_safely_and_keeps_everything() {
     assert_safe_abort(&out, status, &log, "SIGTERM");
 }
 
+/// The second signal must come while the abort of the first is still under way: on the wall
+/// clock (`--realtime`) the abort's hold alone lasts half a second, so 50 ms later it is.
 #[test]
 fn a_second_signal_exits_at_once_and_still_finishes_the_recording() {
     let out = scratch("second");
-    let child = start_run(&out, &[]);
+    let child = start_run(&out, &["--realtime"]);
     signal(&child, libc::SIGTERM);
-    // Standard signals do not queue: let the first be delivered before the second.
-    std::thread::sleep(Duration::from_millis(5));
+    std::thread::sleep(Duration::from_millis(50));
     signal(&child, libc::SIGTERM);
     let (status, log) = wait(child);
     assert_eq!(status.code(), Some(128 + libc::SIGTERM), "exit status after a second SIGTERM; log:\n{log}");
@@ -115,9 +114,9 @@ fn a_second_signal_exits_at_once_and_still_finishes_the_recording() {
 #[test]
 fn a_second_signal_exits_a_run_without_a_recording() {
     let out = scratch("second-norec");
-    let child = start_run(&out, &["--no-recording"]);
+    let child = start_run(&out, &["--no-recording", "--realtime"]);
     signal(&child, libc::SIGINT);
-    std::thread::sleep(Duration::from_millis(5));
+    std::thread::sleep(Duration::from_millis(50));
     signal(&child, libc::SIGINT);
     let (status, log) = wait(child);
     assert_eq!(status.code(), Some(128 + libc::SIGINT), "log:\n{log}");

@@ -119,11 +119,21 @@ fn ask(question: &str, timeout_s: f64) -> bool {
             let _ = tx.send(line);
         }
     });
-    match rx.recv_timeout(std::time::Duration::from_secs_f64(timeout_s.max(0.0))) {
-        Ok(line) => matches!(line.trim(), "y" | "Y" | "yes"),
-        Err(_) => {
-            println!("no answer within {timeout_s:.0} s: taken as no");
-            false
+    // Polled in slices so that SIGINT/SIGTERM (the operator's abort) is a no at once.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(timeout_s.max(0.0));
+    loop {
+        let slice = deadline.saturating_duration_since(std::time::Instant::now()).min(std::time::Duration::from_millis(50));
+        match rx.recv_timeout(slice) {
+            Ok(line) => return matches!(line.trim(), "y" | "Y" | "yes"),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) if crate::recording::ctrlc_requested() => {
+                println!("{}: taken as no", crate::recording::last_signal_name().unwrap_or("signal"));
+                return false;
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) if std::time::Instant::now() < deadline => {}
+            Err(_) => {
+                println!("no answer within {timeout_s:.0} s: taken as no");
+                return false;
+            }
         }
     }
 }
