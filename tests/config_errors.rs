@@ -86,7 +86,7 @@ fn control_rate_out_of_range_names_the_range() {
 #[test]
 fn kappa_above_one_is_rejected() {
     let e = limits_error("kappa", "kappa = 1.5");
-    assert!(e.contains("control.kappa") && e.contains("[0, 1]"), "{e}");
+    assert!(e.contains("control.kappa") && e.contains("(0, 1]"), "{e}");
 }
 
 #[test]
