@@ -298,8 +298,10 @@ fn server_killed_mid_insertion_client_trips_and_aborts_cleanly() {
         assert!(Instant::now() < deadline, "the client did not finish after the server died");
         std::thread::sleep(Duration::from_millis(20));
     };
-    assert!(status.success(), "client exit {status}");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary.json")).expect("JSON");
+    // The documented exit status of the ending: 3 aborted safely, 4 e-stop (README).
+    let expected = if summary["final_state"] == "estop" { 4 } else { 3 };
+    assert_eq!(status.code(), Some(expected), "client exit {status}, final state {}", summary["final_state"]);
     println!("{}", serde_json::to_string_pretty(&summary["trips"]).unwrap_or_default());
     assert_eq!(summary["outcome"], "aborted");
     assert_eq!(summary["safe_state_reached"], true);

@@ -100,7 +100,9 @@ impl ArrayPlan {
         sub.push(format!("--shard \"${{SLURM_ARRAY_TASK_ID}}/{}\"", self.tasks));
         sub.push(format!("--jobs \"${{SLURM_CPUS_PER_TASK:-{}}}\"", self.cpus_per_task));
         sub.push(format!("--out {}/shard-\"${{SLURM_ARRAY_TASK_ID}}\"", quote_path(&self.out)));
-        s.push_str(&format!("exec {}\n", self.command(&sub)));
+        // Exit status 1 means some runs failed and the shard's results are written: the merge
+        // job judges them, so the task succeeds for its `afterok` dependency.
+        s.push_str(&format!("status=0\n{} || status=$?\nif [ \"$status\" -eq 1 ]; then exit 0; fi\nexit \"$status\"\n", self.command(&sub)));
         s
     }
 

@@ -1,8 +1,9 @@
 //! The records of an MCAP file, chunks decompressed, with every length bounded: no record, chunk
 //! or decompressed chunk may claim more than [`record_limit`] of the file, so damaged or hostile
 //! bytes give an error instead of a huge allocation, an overflow or a decompressor that never
-//! ends. Built on mcap's sans-io `LinearReader` with its record-length limit and chunk CRCs
-//! checked before a chunk's records are read.
+//! ends. mcap's sans-io `LinearReader` (with its record-length limit) splits the file into
+//! records and hands over chunks whole; a chunk is decompressed here in one bounded call into its
+//! declared size, checked against its CRC, and its records read the same way.
 
 use mcap::records::Record;
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
@@ -19,14 +20,17 @@ pub struct BoundedRecords<'a> {
     bytes: &'a [u8],
     fed: usize,
     reader: LinearReader,
+    limit: usize,
+    /// The records of the chunk being read.
+    pending: std::vec::IntoIter<Record<'static>>,
     failed: bool,
 }
 
 impl<'a> BoundedRecords<'a> {
     pub fn new(bytes: &'a [u8]) -> Self {
-        let options =
-            LinearReaderOptions::default().with_skip_end_magic(true).with_prevalidate_chunk_crcs(true).with_record_length_limit(record_limit(bytes.len()));
-        Self { bytes, fed: 0, reader: LinearReader::new_with_options(options), failed: false }
+        let limit = record_limit(bytes.len());
+        let options = LinearReaderOptions::default().with_skip_end_magic(true).with_emit_chunks(true).with_record_length_limit(limit);
+        Self { bytes, fed: 0, reader: LinearReader::new_with_options(options), limit, pending: Vec::new().into_iter(), failed: false }
     }
 }
 
@@ -34,40 +38,97 @@ impl Iterator for BoundedRecords<'_> {
     type Item = mcap::McapResult<Record<'static>>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        if self.failed {
-            return None;
-        }
         loop {
-            let event = match self.reader.next_event()? {
-                Ok(event) => event,
+            if let Some(record) = self.pending.next() {
+                return Some(Ok(record));
+            }
+            if self.failed {
+                return None;
+            }
+            let limit = self.limit;
+            let result = next_record(&mut self.reader, self.bytes, &mut self.fed, |opcode, data| {
+                if opcode == op::CHUNK {
+                    open_chunk(data, limit).map(Some)
+                } else {
+                    parse_used(opcode, data).map(|r| r.map(|r| vec![r]))
+                }
+            });
+            match result? {
+                Ok(records) => self.pending = records.into_iter(),
                 Err(e) => {
                     self.failed = true;
                     return Some(Err(e));
                 }
-            };
-            match event {
-                LinearReadEvent::ReadRequest(wanted) => {
-                    let remaining = &self.bytes[self.fed..];
-                    let n = wanted.min(remaining.len());
-                    self.reader.insert(n).copy_from_slice(&remaining[..n]);
-                    self.reader.notify_read(n);
-                    self.fed += n;
-                }
-                LinearReadEvent::Record { data, opcode } => {
-                    if !READ_OPCODES.contains(&opcode) {
-                        continue;
-                    }
-                    if !lengths_fit(opcode, data) {
-                        self.failed = true;
-                        return Some(Err(mcap::McapError::RecordTooShort { opcode, len: data.len() as u64, expected: data.len() as u64 + 1 }));
-                    }
-                    let parsed = mcap::parse_record(opcode, data).map(Record::into_owned);
-                    self.failed = parsed.is_err();
-                    return Some(parsed);
-                }
             }
         }
     }
+}
+
+/// Feed `reader` from `bytes` until `handle` accepts a record (returns `Some`); `None` at the end.
+fn next_record(
+    reader: &mut LinearReader,
+    bytes: &[u8],
+    fed: &mut usize,
+    mut handle: impl FnMut(u8, &[u8]) -> mcap::McapResult<Option<Vec<Record<'static>>>>,
+) -> Option<mcap::McapResult<Vec<Record<'static>>>> {
+    loop {
+        match reader.next_event()? {
+            Err(e) => return Some(Err(e)),
+            Ok(LinearReadEvent::ReadRequest(wanted)) => {
+                let remaining = &bytes[*fed..];
+                let n = wanted.min(remaining.len());
+                reader.insert(n).copy_from_slice(&remaining[..n]);
+                reader.notify_read(n);
+                *fed += n;
+            }
+            Ok(LinearReadEvent::Record { data, opcode }) => match handle(opcode, data) {
+                Ok(Some(records)) => return Some(Ok(records)),
+                Ok(None) => {}
+                Err(e) => return Some(Err(e)),
+            },
+        }
+    }
+}
+
+/// A record the reader uses, parsed once its length prefixes are known to fit; `None` for the
+/// others.
+fn parse_used(opcode: u8, data: &[u8]) -> mcap::McapResult<Option<Record<'static>>> {
+    if !READ_OPCODES.contains(&opcode) {
+        return Ok(None);
+    }
+    if !lengths_fit(opcode, data) {
+        return Err(mcap::McapError::RecordTooShort { opcode, len: data.len() as u64, expected: data.len() as u64 + 1 });
+    }
+    mcap::parse_record(opcode, data).map(|r| Some(r.into_owned()))
+}
+
+/// A chunk's records: its data decompressed in one call into at most `uncompressed_size` bytes
+/// (itself at most `limit`), checked against the chunk's CRC, then read record by record.
+fn open_chunk(data: &[u8], limit: usize) -> mcap::McapResult<Vec<Record<'static>>> {
+    let Record::Chunk { header, data } = mcap::parse_record(op::CHUNK, data)? else {
+        return Err(mcap::McapError::UnexpectedEoc);
+    };
+    let size = usize::try_from(header.uncompressed_size).ok().filter(|&n| n <= limit).ok_or(mcap::McapError::ChunkTooLarge(header.uncompressed_size))?;
+    let decompressed = match header.compression.as_str() {
+        "" => data.into_owned(),
+        "zstd" => zstd::bulk::decompress(&data, size).map_err(mcap::McapError::Io)?,
+        other => return Err(mcap::McapError::UnsupportedCompression(other.to_string())),
+    };
+    if decompressed.len() != size {
+        return Err(mcap::McapError::UnexpectedEoc);
+    }
+    let calculated = crc32fast::hash(&decompressed);
+    if header.uncompressed_crc != 0 && calculated != header.uncompressed_crc {
+        return Err(mcap::McapError::BadChunkCrc { saved: header.uncompressed_crc, calculated });
+    }
+    let options = LinearReaderOptions::default().with_skip_start_magic(true).with_skip_end_magic(true).with_record_length_limit(size.max(1));
+    let mut reader = LinearReader::new_with_options(options);
+    let mut fed = 0;
+    let mut out = Vec::new();
+    while let Some(records) = next_record(&mut reader, &decompressed, &mut fed, |opcode, data| parse_used(opcode, data).map(|r| r.map(|r| vec![r]))) {
+        out.extend(records?);
+    }
+    Ok(out)
 }
 
 /// The records a recording's reader uses; the others (indexes, statistics, attachments) are
