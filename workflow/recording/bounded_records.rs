@@ -105,6 +105,9 @@ fn parse_used(opcode: u8, data: &[u8]) -> mcap::McapResult<Option<Record<'static
 /// A chunk's records: its data decompressed in one call into at most `uncompressed_size` bytes
 /// (itself at most `limit`), checked against the chunk's CRC, then read record by record.
 fn open_chunk(data: &[u8], limit: usize) -> mcap::McapResult<Vec<Record<'static>>> {
+    if !lengths_fit(op::CHUNK, data) {
+        return Err(mcap::McapError::RecordTooShort { opcode: op::CHUNK, len: data.len() as u64, expected: data.len() as u64 + 1 });
+    }
     let Record::Chunk { header, data } = mcap::parse_record(op::CHUNK, data)? else {
         return Err(mcap::McapError::UnexpectedEoc);
     };
@@ -136,8 +139,8 @@ fn open_chunk(data: &[u8], limit: usize) -> mcap::McapResult<Vec<Record<'static>
 const READ_OPCODES: [u8; 5] = [op::SCHEMA, op::CHANNEL, op::MESSAGE, op::METADATA, op::DATA_END];
 use mcap::records::op;
 
-/// Whether every length prefix inside a Schema, Channel or Metadata record (strings, the schema's
-/// data, string maps) fits in the record: mcap's parser reserves a claimed length before reading
+/// Whether every length prefix inside a Schema, Channel, Metadata or Chunk record (strings, the
+/// schema's data, string maps, the compression's name) fits in the record: mcap's parser reserves a claimed length before reading
 /// it, so a damaged 4 GiB length must be refused here.
 fn lengths_fit(opcode: u8, body: &[u8]) -> bool {
     let mut at = 0;
@@ -145,6 +148,8 @@ fn lengths_fit(opcode: u8, body: &[u8]) -> bool {
         op::SCHEMA => skip(body, &mut at, 2) && string(body, &mut at) && string(body, &mut at) && string(body, &mut at),
         op::CHANNEL => skip(body, &mut at, 4) && string(body, &mut at) && string(body, &mut at) && string_map(body, &mut at),
         op::METADATA => string(body, &mut at) && string_map(body, &mut at),
+        // Start and end times, uncompressed size and CRC, then the compression's name.
+        op::CHUNK => skip(body, &mut at, 28) && string(body, &mut at),
         _ => true,
     }
 }
