@@ -10,11 +10,10 @@ use subretinal::recording::read_recording;
 
 const BIN: &str = env!("CARGO_BIN_EXE_subretinal");
 
+mod common;
+
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("subretinal-signals-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("scratch dir");
-    dir
+    common::scratch("signals", name)
 }
 
 /// Start `run` (surrogate perception: a whole procedure in a few seconds) and wait until its

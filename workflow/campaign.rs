@@ -134,14 +134,9 @@ pub const MAX_SEEDS_PER_CASE: u64 = 100_000;
 /// Runs one campaign may plan.
 pub const MAX_CAMPAIGN_RUNS: usize = 1_000_000;
 
-/// An [`crate::exit_status::InputError`] from a format string.
-macro_rules! input_error {
-    ($($arg:tt)*) => { anyhow::Error::new(crate::exit_status::InputError(format!($($arg)*))) };
-}
-
 impl CampaignFile {
     pub fn parse(path: &Path, text: &str) -> Result<Self> {
-        toml::from_str(text).map_err(|e| input_error!("{}: {}", path.display(), e.to_string().trim_end().replace('\n', " ")))
+        toml::from_str(text).map_err(|e| crate::input_error!("{}: {}", path.display(), e.to_string().trim_end().replace('\n', " ")))
     }
 
     /// Every run of the campaign, in a fixed order.
@@ -152,7 +147,7 @@ impl CampaignFile {
             if !PHASE_NAMES.contains(&phase.as_str()) {
                 crate::bail_input!("{}: phase_offsets.{phase}: unknown phase (one of {})", path.display(), PHASE_NAMES.join(", "));
             }
-            let offset = text.parse().map_err(|e| input_error!("{}: phase_offsets.{phase}: {e}", path.display()))?;
+            let offset = text.parse().map_err(|e| crate::input_error!("{}: phase_offsets.{phase}: {e}", path.display()))?;
             offsets.insert(phase.clone(), offset);
         }
         if let Some(seeds) = self.all_faults_seeds.filter(|&n| n > MAX_SEEDS_PER_CASE) {
@@ -204,7 +199,7 @@ impl CampaignFile {
                 crate::bail_input!("{}: case[{i}]: no seeds (give `seeds` or `seed_count`)", path.display());
             }
             let template = match (&case.fault, &case.trigger) {
-                (Some(_), Some(trigger)) => Some(TriggerTemplate::parse(trigger).map_err(|e| input_error!("{}: case[{i}]: {e}", path.display()))?),
+                (Some(_), Some(trigger)) => Some(TriggerTemplate::parse(trigger).map_err(|e| crate::input_error!("{}: case[{i}]: {e}", path.display()))?),
                 (Some(_), None) => crate::bail_input!("{}: case[{i}]: a fault needs a `trigger`", path.display()),
                 (None, _) => None,
             };
@@ -290,7 +285,7 @@ pub struct LoadedCampaign {
 /// The campaign `--campaign` / `--quick` name (default: the built-in standard campaign).
 pub fn load_campaign(args: &CampaignArgs) -> Result<LoadedCampaign> {
     let (path, text) = match (&args.campaign, args.quick) {
-        (Some(p), _) => (p.clone(), std::fs::read_to_string(p).map_err(|e| input_error!("reading campaign {}: {e}", p.display()))?),
+        (Some(p), _) => (p.clone(), std::fs::read_to_string(p).map_err(|e| crate::input_error!("reading campaign {}: {e}", p.display()))?),
         (None, true) => (PathBuf::from("specs/campaigns/quick.toml"), QUICK_CAMPAIGN.to_string()),
         (None, false) => (PathBuf::from("specs/campaigns/standard.toml"), STANDARD_CAMPAIGN.to_string()),
     };
@@ -326,7 +321,7 @@ pub fn parse_shard(text: &str) -> Result<ShardIdentity> {
     text.split_once('/')
         .and_then(|(i, n)| Some(ShardIdentity { index: i.trim().parse().ok()?, count: n.trim().parse().ok()? }))
         .filter(|s| s.count > 0 && s.index < s.count)
-        .ok_or_else(|| input_error!("--shard {text}: expected I/N with 0 <= I < N"))
+        .ok_or_else(|| crate::input_error!("--shard {text}: expected I/N with 0 <= I < N"))
 }
 
 /// The runs of shard `shard`: those whose position k has k mod count = index.

@@ -77,10 +77,18 @@ impl ExitStatus {
 #[error("{0}")]
 pub struct InputError(pub String);
 
+/// An `anyhow::Error` holding an [`InputError`] from a format string.
+#[macro_export]
+macro_rules! input_error {
+    ($($arg:tt)*) => {
+        anyhow::Error::new($crate::exit_status::InputError(format!($($arg)*)))
+    };
+}
+
 /// `bail!` with an [`InputError`], so the command exits with [`ExitStatus::BadInput`].
 #[macro_export]
 macro_rules! bail_input {
     ($($arg:tt)*) => {
-        return Err(anyhow::Error::new($crate::exit_status::InputError(format!($($arg)*))))
+        return Err($crate::input_error!($($arg)*))
     };
 }

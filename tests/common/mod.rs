@@ -6,6 +6,7 @@ use subretinal::procedure::RunConfig;
 use subretinal::scenario::Scenario;
 
 /// The run of built-in `scenario` with `seed` and the faults given in `--fault` syntax.
+#[allow(dead_code)]
 pub fn builtin_config(scenario: &str, seed: u64, faults: &[&str]) -> RunConfig {
     let (scenario, _) = Scenario::builtin(scenario).expect("built-in scenario");
     let catalogue = FaultCatalogue::builtin();
@@ -18,4 +19,13 @@ pub fn builtin_config(scenario: &str, seed: u64, faults: &[&str]) -> RunConfig {
         seed,
         faults: faults.iter().map(|f| FaultSpec::parse(f, &catalogue).expect("fault spec")).collect(),
     }
+}
+
+/// An empty scratch directory for one test of this process: `TMP/subretinal-{prefix}-{name}-{pid}`.
+#[allow(dead_code)]
+pub fn scratch(prefix: &str, name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("subretinal-{prefix}-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    dir
 }
