@@ -49,6 +49,7 @@
 // Motor loops index several parallel 5-vectors (encoders, setpoints, names) by motor number.
 #![allow(clippy::needless_range_loop)]
 
+pub mod budget;
 pub mod context;
 pub mod gate;
 pub mod limits;

@@ -139,6 +139,37 @@ fn default_frozen_travel() -> f64 {
     5.0e-6
 }
 
+/// Unsupervised displacement each phase allows while the watchdog acts on stale information
+/// (m): what the timing deadlines are derived from ([`crate::budget`]).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MotionBudget {
+    pub free: f64,
+    pub rcm: f64,
+    pub insertion: f64,
+    pub hold: f64,
+    pub retract: f64,
+}
+
+impl Default for MotionBudget {
+    fn default() -> Self {
+        Self { free: 50e-6, rcm: 10e-6, insertion: 2e-6, hold: 2e-6, retract: 5e-6 }
+    }
+}
+
+impl MotionBudget {
+    pub fn get(&self, mode: devices::MotionMode) -> f64 {
+        use devices::MotionMode::*;
+        match mode {
+            Free => self.free,
+            Rcm => self.rcm,
+            Insertion => self.insertion,
+            Hold => self.hold,
+            Retract => self.retract,
+        }
+    }
+}
+
 /// Everything `specs/limits.toml` holds.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -147,6 +178,8 @@ pub struct Limits {
     pub speed: SpeedLimits,
     pub accel: AccelLimits,
     pub safety: SafetyLimits,
+    #[serde(default)]
+    pub motion_budget: MotionBudget,
 }
 
 impl Limits {
@@ -230,6 +263,39 @@ impl Limits {
         )?;
         v.positive("safety.trocar_motion_tolerance", f.trocar_motion_tolerance, 1e-3, "m")?;
         v.range("safety.retina_radius", f.retina_radius, 8e-3, 15e-3, "m")?;
+        let b = &self.motion_budget;
+        for (key, value) in [
+            ("motion_budget.free", b.free),
+            ("motion_budget.rcm", b.rcm),
+            ("motion_budget.insertion", b.insertion),
+            ("motion_budget.hold", b.hold),
+            ("motion_budget.retract", b.retract),
+        ] {
+            v.positive(key, value, 1e-3, "m")?;
+        }
+        if let Some(broken) = crate::budget::first_broken(self) {
+            let stale = crate::budget::stale_interval(self);
+            let key = if stale == f.heartbeat_timeout {
+                "safety.heartbeat_timeout"
+            } else if stale == f.state_deadline {
+                "safety.state_deadline"
+            } else {
+                "safety.loop_deadline"
+            };
+            v.require(
+                false,
+                key,
+                stale,
+                format!(
+                    "moves the robot {:.2} um unsupervised in {:?} (budget {:.2} um at {:.3} mm/s): at most {:.2} ms",
+                    broken.uncontrolled_motion * 1e6,
+                    broken.mode,
+                    broken.budget * 1e6,
+                    broken.tolerated_speed * 1e3,
+                    broken.allowed_stale * 1e3
+                ),
+            )?;
+        }
         Ok(())
     }
 

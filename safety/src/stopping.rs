@@ -4,9 +4,10 @@
 //!
 //! After the bound is reached in the world, the robot keeps moving for
 //! - the **reaction** time: the watchdog may be judging a robot state up to `state_deadline` old
-//!   (an older one trips SR-TIMING), the trip holds the gate in the cycle it is seen, and the
-//!   robot still reaches the setpoint it was last given (one command interval) — so
-//!   `state_deadline + 2 / rate_hz`;
+//!   (an older one trips SR-TIMING), or the gate may pass commands for `heartbeat_timeout` on a
+//!   stalled watchdog — the longest of these is [`crate::budget::stale_interval`] —, the trip
+//!   holds the gate in the cycle it is seen, and the robot still reaches the setpoint it was last
+//!   given (one command interval) — so `stale_interval + 2 / rate_hz`;
 //! - the **braking** time: the held setpoint stops every motor from at most its speed limit at
 //!   its acceleration limit (`specs/robot.toml`: `max_speed / max_accel`).
 //!
@@ -39,7 +40,7 @@ impl StoppingModel {
         let s = &limits.safety;
         let allowance = 1.0 + s.speed_tolerance;
         Self {
-            reaction: s.state_deadline + 2.0 / limits.control.rate_hz,
+            reaction: crate::budget::stale_interval(limits) + 2.0 / limits.control.rate_hz,
             braking: robot.motors.max_speed / robot.motors.max_accel,
             speed_allowance: allowance,
             tip_inside: limits.speed.tip_inside * allowance,
@@ -79,7 +80,7 @@ mod tests {
         let limits = Limits::builtin();
         let robot = RobotParams::builtin();
         let m = StoppingModel::new(&limits, &robot);
-        let expected_reaction = limits.safety.state_deadline + 2.0 / limits.control.rate_hz;
+        let expected_reaction = crate::budget::stale_interval(&limits) + 2.0 / limits.control.rate_hz;
         assert!((m.reaction - expected_reaction).abs() < 1e-12);
         assert!((m.braking - robot.motors.max_speed / robot.motors.max_accel).abs() < 1e-12);
         // The slider at 0.1 mm/s (+10 %) stops within a few micrometres.

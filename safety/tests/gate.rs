@@ -263,14 +263,16 @@ fn stalled_watchdog_latches_the_gate_until_acknowledged() {
     let mut ls = Lockstep::new();
     let m = base_motors();
     let mut held = 0;
-    for cycle in 0..30u64 {
-        // The watchdog misses cycles 10..15 (a stall), then resumes.
-        if !(10..15).contains(&cycle) {
+    // The watchdog misses three cycles more than its heartbeat timeout (a stall), then resumes.
+    let timeout_cycles = (limits().safety.heartbeat_timeout / limits().period()).round() as u64;
+    let stall = 10..10 + timeout_cycles + 3;
+    for cycle in 0..stall.end + 15 {
+        if !stall.contains(&cycle) {
             let state = ls.state(quantise(&m));
             wd.tick(ls.cycle, ls.time, &state, None, &c);
         }
         let d = gate.filter(ls.command(m, MotionMode::Hold), ls.time, &m);
-        if cycle >= 13 {
+        if cycle > stall.start + timeout_cycles {
             assert!(!d.passed(), "cycle {cycle}: latched after the stall");
             held += 1;
         }
@@ -324,4 +326,58 @@ fn after_an_acknowledged_trip_the_gate_restarts_from_the_measured_position() {
     // A command at the measured position passes: the reference is where the robot is.
     let d = gate.filter(ls.command(drifted, MotionMode::Rcm), ls.time, &drifted);
     assert!(d.passed(), "{d:?}");
+}
+
+/// The motion budget of `specs/limits.toml` on the simulated robot: commands at each phase's
+/// tolerated speed (its limit plus `speed_tolerance`), then the watchdog stops beating; the
+/// gate holds on the stale heartbeat and the slider's true travel past the last setpoint the
+/// live watchdog saw, over the next 1.2 s, stays within the phase's budget.
+#[test]
+fn a_stalled_watchdog_leaves_every_phase_inside_its_motion_budget() {
+    let limits = limits();
+    let period = limits.period();
+    for mode in [MotionMode::Free, MotionMode::Rcm, MotionMode::Insertion, MotionMode::Retract] {
+        let speed = safety::budget::tolerated_speed(&limits, mode);
+        let budget = limits.motion_budget.get(mode);
+        let direction = if mode == MotionMode::Retract { -1.0 } else { 1.0 };
+        let start = base_motors();
+        let mut sim = devices::SimRobot::at(robot(), start, 1);
+        let (mut gate, handle) = safety_gate(&limits, &robot());
+        handle.grant(mode, mode != MotionMode::Free);
+        let mut setpoint = start;
+        let mut seen_by_watchdog = start[SLIDER];
+        let mut held = None;
+        let mut travel: f64 = 0.0;
+        let stall_cycle = 300u64;
+        for cycle in 0..1500u64 {
+            let time = cycle as f64 * period;
+            let state = sim.sample_state();
+            if cycle < stall_cycle {
+                handle.heartbeat(time);
+                seen_by_watchdog = sim.setpoint()[SLIDER];
+            }
+            setpoint[SLIDER] += direction * speed * period;
+            let decision = gate.filter(command(cycle, time, setpoint, mode), time, &state.encoders);
+            if !decision.passed() && held.is_none() {
+                held = Some((time, decision.hold_reason()));
+            }
+            setpoint = decision.command().setpoint;
+            sim.apply_command(decision.command()).expect("finite command");
+            sim.advance(period);
+            if cycle >= stall_cycle {
+                travel = travel.max((sim.true_positions()[SLIDER] - seen_by_watchdog).abs());
+            }
+        }
+        let (held_at, reason) = held.expect("the gate holds");
+        assert!(matches!(reason, Some(HoldReason::HeartbeatStale { .. })), "{mode:?}: {reason:?}");
+        println!(
+            "{mode:?}: {:.2} um unsupervised (budget {:.2} um), held {:.1} ms after the last beat",
+            travel * 1e6,
+            budget * 1e6,
+            (held_at - (stall_cycle - 1) as f64 * period) * 1e3
+        );
+        assert!(travel <= budget, "{mode:?}: {:.2} um unsupervised > budget {:.2} um", travel * 1e6, budget * 1e6);
+        // Not vacuous: most of the budget is used at the tolerated speed.
+        assert!(travel > 0.5 * speed * limits.safety.heartbeat_timeout, "{mode:?}: {:.2} um", travel * 1e6);
+    }
 }

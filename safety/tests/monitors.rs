@@ -101,7 +101,7 @@ fn rcm_bound_trips_the_stopping_distance_before_epsilon_and_warns_first() {
     let r = robot();
     let allowance = 1.0 + l.safety.speed_tolerance;
     let speed = l.speed.tip_inside * allowance + l.rotation_speed() * allowance * lever;
-    let stop = l.safety.state_deadline + 2.0 / l.control.rate_hz + r.motors.max_speed / r.motors.max_accel;
+    let stop = safety::budget::stale_interval(&l) + 2.0 / l.control.rate_hz + r.motors.max_speed / r.motors.max_accel;
     let level = l.control.rcm_tolerance - speed * stop;
     assert_eq!(trip.requirement, RequirementId::Rcm, "{trip}");
     assert!((trip.limit - level).abs() < 1e-6, "trip level {} um, expected {} um", trip.limit * 1e6, level * 1e6);
@@ -238,6 +238,7 @@ fn depth_trips_when_predicted_depth_passes_target_plus_tolerance() {
 fn depth_trips_before_the_rpe_margin_is_used_up() {
     let mut limits = limits();
     limits.safety.blind_advance = 150e-6;
+    let overshoot = safety::StoppingModel::new(&limits, &robot()).insertion_overshoot();
     let mut wd = watchdog_with(limits);
     let mut ls = Lockstep::new();
     let c = insertion_ctx(200e-6);
@@ -248,7 +249,7 @@ fn depth_trips_before_the_rpe_margin_is_used_up() {
     let trip = wd_trip(&mut wd, &mut ls, 2000, MotionMode::Insertion, &c, |t| with_slider(base_motors(), s0 + 0.08e-3 * t));
     assert_eq!(trip.requirement, RequirementId::Depth, "{trip}");
     assert!(trip.message.contains("RPE"), "{}", trip.message);
-    let keep = 25e-6 + 0.11e-3 * 0.017;
+    let keep = 25e-6 + overshoot;
     assert!(trip.measured < keep && trip.measured > keep - 1e-6, "{trip}");
 }
 
@@ -455,7 +456,7 @@ fn late_robot_state_trips_timing() {
     let state = ls.state(quantise(&base_motors()));
     // The same packet keeps being read while time moves on: the robot stream stopped.
     let mut tripped_at = None;
-    for cycle in 0..20u64 {
+    for cycle in 0..100u64 {
         let time = cycle as f64 * DT;
         let s = wd.tick(cycle, time, &state, None, &c);
         if s.tripped {
@@ -465,7 +466,8 @@ fn late_robot_state_trips_timing() {
     }
     let (cycle, requirement) = tripped_at.expect("stale state trips");
     assert_eq!(requirement, Some(RequirementId::Timing));
-    assert_eq!(cycle, 6, "first cycle with age > 5 ms");
+    let deadline = limits().safety.state_deadline;
+    assert_eq!(cycle, (deadline / DT).round() as u64 + 1, "first cycle with age > {} ms", deadline * 1e3);
 }
 
 #[test]
