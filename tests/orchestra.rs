@@ -87,3 +87,37 @@ fn realtime_orchestra_is_paced_by_the_wall_clock() {
     assert!(summary.simulated_s > 0.5);
     assert!(summary.wall_s >= 0.95 * summary.simulated_s, "{:.3} s wall for {:.3} s of real time", summary.wall_s, summary.simulated_s);
 }
+
+/// A real stall of the control thread longer than the motion budget's deadlines (the fault hook
+/// `control.stall` really stops the thread on the wall clock: 50 ms against 16 ms) trips
+/// SR-TIMING on the first cycle after it, cuts the drive, and the run still ends in a safe
+/// state with a complete recording that holds the trip and the run's real-time statistics.
+#[test]
+fn a_real_50_ms_stall_of_the_control_thread_trips_and_ends_safely_recorded() {
+    let dir = std::env::temp_dir().join(format!("subretinal-rt-stall-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let path = dir.join("run.mcap");
+    let c = config("nominal", 1, &["control.stall:duration_s=0.05@t=1"]);
+    let recorder = subretinal::recording_glue::start(&path, &c, "name = \"nominal\"", false).expect("recorder");
+    let outcome = run_procedure_in(&c, &recorder, &mut |_| true, &mut |_| false, RunMode::realtime(false)).expect("run");
+    let summary = outcome.summary.clone();
+    drop(outcome);
+    let (file, dropped) = subretinal::recording_glue::finish(recorder, &summary).expect("finish");
+    assert_eq!(summary.clock, "wall");
+    assert_eq!(summary.outcome, "aborted");
+    assert!(summary.safe_state_reached, "{}", summary.final_state);
+    let timing = summary.trips.first().expect("a trip");
+    assert_eq!(timing.requirement, "SR-TIMING", "{timing:?}");
+    assert!((1.0..1.0 + 0.05 + 0.02).contains(&timing.t), "tripped at {} s", timing.t);
+    assert!(timing.measured >= 0.05 && timing.measured > timing.limit, "{timing:?}");
+    let rt = summary.realtime.as_ref().expect("real-time statistics");
+    assert!(rt.lost_periods >= 49, "the stall's periods are counted: {}", rt.lost_periods);
+    assert!(rt.wake_up.samples > 1000 && rt.state_age.samples > 1000);
+    let contents = subretinal::recording::read_recording(std::path::Path::new(&file)).expect("recording readable");
+    assert_eq!(dropped, 0);
+    assert!(contents.is_complete(), "{:?}", contents.truncated);
+    assert!(contents.trips.iter().any(|t| t.requirement == "SR-TIMING"));
+    let recorded = contents.summary.as_ref().expect("summary message");
+    assert!(recorded["realtime"]["lost_periods"].as_u64().is_some_and(|n| n >= 49), "{}", recorded["realtime"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}

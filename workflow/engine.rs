@@ -174,6 +174,8 @@ pub struct Engine<'s> {
     link_chaos_until: Option<f64>,
     /// Simulated lockstep time, or the wall clock of `run --realtime`.
     pub clock: Box<dyn ControlClock + 's>,
+    /// Heartbeat and state ages per cycle of a real-time run (`None` in lockstep).
+    pub meter: Option<Box<crate::realtime::RunMeter>>,
     /// Where transitions, trips and faults are logged (queued off the control thread when the
     /// orchestra runs).
     pub log: LogPort,
@@ -301,6 +303,7 @@ impl<'s> Engine<'s> {
             master_spike_until: f64::NEG_INFINITY,
             link_chaos_until: None,
             clock: Box::new(SimulatedClock),
+            meter: None,
             log: LogPort::Inline,
             operator: None,
             operator_answers: false,
@@ -559,7 +562,17 @@ impl<'s> Engine<'s> {
 
     /// One control cycle with the planner's `input`.
     pub fn step(&mut self, input: &ControlInput) -> ControlTelemetry {
-        self.clock.wait_for_cycle();
+        let periods = self.clock.wait_for_cycle();
+        if periods > 1 {
+            // The wall clock ran on through lost cycles (this thread stalled): the robot and the
+            // eye moved on meanwhile, and the watchdog must see the gap (SR-TIMING).
+            let lost = (periods - 1) as f64 * self.period;
+            self.robot.advance(lost);
+            self.time += lost;
+            if let Some(meter) = self.meter.as_mut() {
+                meter.lost(periods - 1);
+            }
+        }
         self.poll_operator();
         self.apply_faults();
         let state = self.robot.sample_state();
@@ -573,6 +586,10 @@ impl<'s> Engine<'s> {
             }
         }
         self.progress_perception();
+        if let Some(meter) = self.meter.as_mut() {
+            let heartbeat_age = self.gate_handle.heartbeat_time().map_or(f64::NAN, |beat| self.time - beat);
+            meter.record(heartbeat_age, self.time - state.time);
+        }
 
         // An injected control-loop stall: the controller does not run, the last command stays.
         let stalled = self.time < self.stall_until;
@@ -734,7 +751,12 @@ impl<'s> Engine<'s> {
                 self.calibration_outliers_left = self.active_faults.calibration_outliers;
             }
             if let Some(stall) = effect.control_stall {
-                self.stall_until = self.time + stall;
+                match self.clock.timing() {
+                    Timing::Simulated => self.stall_until = self.time + stall,
+                    // On the wall clock the control thread really stops (a fault hook: the one
+                    // place the cycle may block), and the clock finds the lost periods.
+                    Timing::WallClock => std::thread::sleep(std::time::Duration::from_secs_f64(stall)),
+                }
             }
             if let Some((translation, rotation, duration)) = effect.eye_motion {
                 self.eye_ramp = Some((translation / duration, rotation / duration, duration));

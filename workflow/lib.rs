@@ -22,6 +22,7 @@ pub mod pivot;
 pub mod planner;
 pub mod procedure;
 pub mod realtime;
+pub mod realtime_layout;
 pub mod realtime_run;
 pub mod recording;
 pub mod recording_glue;

@@ -78,6 +78,10 @@ pub struct RunSummary {
     /// The network link's counters when the robot ran behind a robot server (`--robot-link`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub link: Option<devices::link::ClientStats>,
+    /// Wake-up latency, heartbeat age and state age over the whole run, and what the OS granted
+    /// (`--realtime` only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub realtime: Option<crate::realtime::RealtimeRunStats>,
     pub commit: String,
     pub wall_s: f64,
 }
@@ -196,11 +200,18 @@ pub fn prepare_with<'s>(
     engine.operator_answers = mode.console && mode.read_stdin;
     if mode.timing == Timing::WallClock {
         // Real time: the watchdog gets its own thread (SPEC §8), real-time above the control
-        // thread (80) so that after any stall it catches up before the controller runs on, and
-        // above the device adapters (70).
-        engine.watchdog.spawn_thread(85).map_err(crate::orchestra::OrchestraError::from)?;
-        let fifo = crate::realtime::try_sched_fifo(80);
-        engine.clock = Box::new(WallClock::new(engine.period, fifo));
+        // thread on its core, so that after any stall it catches up before the controller runs
+        // on, and above the device adapters.
+        // The layout (crate::realtime_layout): this thread locks memory and takes the real-time
+        // core at SCHED_FIFO; what the OS refuses is reported now, with what it means.
+        let layout = crate::realtime_layout::enter_control();
+        eprintln!("{}", layout.describe());
+        for warning in &layout.warnings {
+            eprintln!("real time: {warning}");
+        }
+        engine.watchdog.spawn_thread(true).map_err(crate::orchestra::OrchestraError::from)?;
+        engine.clock = Box::new(WallClock::new(engine.period, layout.control_fifo));
+        engine.meter = Some(Box::new(crate::realtime::RunMeter::new(layout)));
     } else {
         engine.clock = Box::new(SimulatedClock);
     }
@@ -354,6 +365,10 @@ fn summarize(engine: &Engine, config: &RunConfig, abort_reason: Option<String>, 
         clock: "simulated".into(),
         orchestra: None,
         link: None,
+        realtime: match (&engine.meter, engine.clock.stats()) {
+            (Some(meter), Some(clock)) => Some(meter.stats(&clock, &engine.limits)),
+            _ => None,
+        },
         commit: crate::cli_support::commit_id(),
         wall_s,
     }

@@ -13,8 +13,10 @@ pub enum Timing {
 
 /// A source of control-cycle starts.
 pub trait ControlClock: Send {
-    /// Block until the next cycle may begin. Must not allocate (it runs in the control loop).
-    fn wait_for_cycle(&mut self);
+    /// Block until the next cycle may begin; returns the control periods since the previous
+    /// cycle began (1 on time; more after a stall — the robot and the eye did not wait). Must not
+    /// allocate (it runs in the control loop).
+    fn wait_for_cycle(&mut self) -> u64;
     fn timing(&self) -> Timing;
     /// Wake-up statistics, for clocks that have any.
     fn stats(&self) -> Option<LoopStats> {
@@ -27,7 +29,9 @@ pub trait ControlClock: Send {
 pub struct SimulatedClock;
 
 impl ControlClock for SimulatedClock {
-    fn wait_for_cycle(&mut self) {}
+    fn wait_for_cycle(&mut self) -> u64 {
+        1
+    }
 
     fn timing(&self) -> Timing {
         Timing::Simulated
@@ -38,17 +42,24 @@ impl ControlClock for SimulatedClock {
 pub struct WallClock {
     clock: PeriodicClock,
     sched_fifo: bool,
+    started: bool,
 }
 
 impl WallClock {
     pub fn new(period_s: f64, sched_fifo: bool) -> Self {
-        Self { clock: PeriodicClock::new(std::time::Duration::from_secs_f64(period_s)), sched_fifo }
+        Self { clock: PeriodicClock::new(std::time::Duration::from_secs_f64(period_s)), sched_fifo, started: false }
     }
 }
 
 impl ControlClock for WallClock {
-    fn wait_for_cycle(&mut self) {
+    fn wait_for_cycle(&mut self) -> u64 {
+        if !self.started {
+            // The run's set-up since the clock was made is not a stall.
+            self.started = true;
+            self.clock.restart();
+        }
         self.clock.wait();
+        1 + self.clock.skipped_periods()
     }
 
     fn timing(&self) -> Timing {

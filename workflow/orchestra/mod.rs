@@ -93,11 +93,10 @@ impl Orchestra {
         builder.worker_threads(2).thread_name("subretinal-io").enable_all();
         if options.timing == Timing::WallClock {
             // The device adapters answer the control thread within a period: they run real-time
-            // too, one priority below it (where permitted). The perception worker drops back to
-            // normal scheduling itself (its work is long and must not starve anything).
-            builder.on_thread_start(|| {
-                let _ = crate::realtime::try_sched_fifo(70);
-            });
+            // too, on its core one priority below it (where permitted). The perception worker
+            // moves itself to the background core(s) at SCHED_BATCH (its work is long and must
+            // not starve anything).
+            builder.on_thread_start(crate::realtime_layout::enter_io);
         }
         let runtime = builder.build()?;
         let kind = estimator.kind();
@@ -111,7 +110,8 @@ impl Orchestra {
         let (results_tx, results) = sync_channel(perception_link::FRAME_QUEUE * 2);
         let dropped = Arc::new(AtomicU64::new(0));
         let oct_task = runtime.spawn(perception_link::oct_adapter(scan_inbox, to_worker, dropped.clone()));
-        let worker = runtime.spawn_blocking(move || perception_link::perception_worker(estimator, worker_inbox, results_tx));
+        let background = options.timing == Timing::WallClock;
+        let worker = runtime.spawn_blocking(move || perception_link::perception_worker(estimator, worker_inbox, results_tx, background));
 
         let (log_tx, log_rx) = mpsc::channel(LOG_QUEUE);
         let log_dropped = Arc::new(AtomicU64::new(0));

@@ -112,13 +112,20 @@ pub async fn oct_adapter(mut scans: mpsc::Receiver<PerceptionJob>, worker: mpsc:
 }
 
 /// The perception worker (a blocking-pool thread): one estimate per job, a span per job, the
-/// result back to the control thread. Returns the estimator when the queue closes.
+/// result back to the control thread. Returns the estimator when the queue closes. With
+/// `background` (the wall clock) it moves to the background core(s) at SCHED_BATCH
+/// ([`crate::realtime_layout`]); otherwise it runs at normal scheduling.
 pub fn perception_worker(
     mut estimator: Box<dyn Estimator>,
     mut jobs: mpsc::Receiver<PerceptionJob>,
     results: SyncSender<PerceptionDone>,
+    background: bool,
 ) -> Box<dyn Estimator> {
-    crate::realtime::set_normal_scheduling();
+    if background {
+        crate::realtime_layout::enter_background();
+    } else {
+        crate::realtime::set_normal_scheduling();
+    }
     while let Some(job) = jobs.blocking_recv() {
         let _span = tracing::debug_span!("perception", volume_seq = job.volume_seq, estimator = ?estimator.kind()).entered();
         let started = std::time::Instant::now();

@@ -143,11 +143,12 @@ impl SafetyLink {
         }
     }
 
-    /// Move the watchdog onto its own thread, SCHED_FIFO at `priority` where permitted (0: normal).
-    pub fn spawn_thread(&mut self, priority: i32) -> Result<(), WatchdogThreadError> {
+    /// Move the watchdog onto its own thread; with `realtime`, pinned to the real-time core at
+    /// SCHED_FIFO above the control loop where permitted ([`crate::realtime_layout`]).
+    pub fn spawn_thread(&mut self, realtime: bool) -> Result<(), WatchdogThreadError> {
         let on_start = move || {
-            if priority > 0 {
-                let _ = crate::realtime::try_sched_fifo(priority);
+            if realtime {
+                crate::realtime_layout::enter_watchdog();
             }
         };
         match std::mem::replace(self, SafetyLink::Moving) {
