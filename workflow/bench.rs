@@ -2,11 +2,12 @@
 //!
 //! - `rcm`: the distribution of one Algorithm 1 step's run time along a pivot.
 //! - `realtime`: the 1 kHz control thread against the wall clock for N seconds: wake-up latency,
-//!   missed deadlines and heap allocations inside the loop.
+//!   missed deadlines and heap allocations inside the loop; with `--with-load`, OCT volumes
+//!   rendered and localized beside it in the real-time layout's background.
 
 use crate::alloc_count::thread_allocations;
 use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig, RcmSolver, RcmTolerances, TipMotion};
-use crate::realtime::{try_sched_fifo, LoopStats, PeriodicClock};
+use crate::realtime::{LoopStats, PeriodicClock};
 use devices::{MotionMode, MotorVector, RobotGeometry, RobotParams, SimRobot};
 use hdrhistogram::Histogram;
 use safety::Limits;
@@ -72,12 +73,35 @@ pub struct RealtimeReport {
     pub records_received: u64,
     pub records_dropped: u64,
     pub max_d_rcm_um: f64,
+    /// OCT volumes rendered and localized beside the loop (`--with-load`).
+    pub load_volumes: Option<u64>,
+    /// What the OS granted the control thread (the `run --realtime` layout).
+    pub layout: crate::realtime_layout::LayoutReport,
+}
+
+/// OCT rendering and perception beside the loop, at the background's priority and CPUs, until
+/// `stop`: renders the accuracy cases' volumes (256 × 64 × 512, the image scenarios' size) and
+/// localizes each. Returns the volumes done.
+fn perception_load(stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> u64 {
+    crate::realtime_layout::enter_background();
+    let cases = crate::accuracy::above_cases(8);
+    let mut done = 0u64;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        let case = &cases[done as usize % cases.len()];
+        let (Ok((volume, _)), Ok(model)) = (crate::accuracy::render_case(case, [256, 64, 512]), crate::accuracy::model_of(case.needle)) else {
+            break;
+        };
+        let options = crate::accuracy::options(perception::pose::PoseMethod::SrIcpLm, true);
+        std::hint::black_box(perception::localize(&volume, &model, None, &options));
+        done += 1;
+    }
+    done
 }
 
 /// Run the controller and the simulated robot on a dedicated thread at the control rate for
 /// `seconds` of wall time, pivoting ±10° about λ = 0.8, with a recorder thread draining a bounded
 /// channel.
-pub fn bench_realtime(robot_params: &RobotParams, limits: &Limits, seconds: f64) -> RealtimeReport {
+pub fn bench_realtime(robot_params: &RobotParams, limits: &Limits, seconds: f64, with_load: bool) -> RealtimeReport {
     let geometry = RobotGeometry::from_params(robot_params);
     let config = ControllerConfig { bound_pivot_tip_speed: false, ..ControllerConfig::from_limits(limits) };
     let period = Duration::from_secs_f64(config.period);
@@ -97,7 +121,8 @@ pub fn bench_realtime(robot_params: &RobotParams, limits: &Limits, seconds: f64)
     let control = std::thread::Builder::new()
         .name("control".into())
         .spawn(move || {
-            let fifo = try_sched_fifo(80);
+            let layout = crate::realtime_layout::enter_control();
+            let fifo = layout.control_fifo;
             let mut robot = SimRobot::at(params, start, 1);
             let mut controller = Controller::new(geometry, config, start);
             controller.register_rcm_at_fraction(0.8);
@@ -121,12 +146,19 @@ pub fn bench_realtime(robot_params: &RobotParams, limits: &Limits, seconds: f64)
                 }
             }
             let allocations = thread_allocations() - before;
-            (clock.stats(fifo, allocations), dropped)
+            (clock.stats(fifo, allocations), dropped, layout)
         })
         .expect("spawn the control thread");
-    let (stats, dropped) = control.join().expect("control thread");
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let load = with_load.then(|| {
+        let stop = stop.clone();
+        std::thread::Builder::new().name("perception-load".into()).spawn(move || perception_load(stop)).expect("spawn the load thread")
+    });
+    let (stats, dropped, layout) = control.join().expect("control thread");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let load_volumes = load.map(|l| l.join().unwrap_or(0));
     let (received, max_d_rcm) = recorder.join().expect("recorder thread");
-    RealtimeReport { seconds, stats, records_received: received, records_dropped: dropped, max_d_rcm_um: max_d_rcm * 1e6 }
+    RealtimeReport { seconds, stats, records_received: received, records_dropped: dropped, max_d_rcm_um: max_d_rcm * 1e6, load_volumes, layout }
 }
 
 /// Time `ticks` watchdog ticks (all twelve monitors) on the encoder stream of a 10°/s pivot about

@@ -126,6 +126,10 @@ enum BenchCommand {
     Realtime {
         #[arg(long, default_value_t = 60.0)]
         seconds: f64,
+        /// Render and localize OCT volumes beside the loop (perception at its real-time-layout
+        /// priority and CPUs), as in `run --realtime`.
+        #[arg(long)]
+        with_load: bool,
         #[arg(long)]
         json: bool,
     },
@@ -339,11 +343,11 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
         }
         Command::Bench(BenchCommand::Perception(a)) => subretinal::perception_cli::bench_perception_cli(&a)?,
-        Command::Bench(BenchCommand::Realtime { seconds, json }) => {
+        Command::Bench(BenchCommand::Realtime { seconds, with_load, json }) => {
             if !(seconds > 0.0 && seconds <= 3600.0) {
                 bail!("--seconds {seconds}: must be in (0, 3600]");
             }
-            let r = subretinal::bench::bench_realtime(&robot, &limits, seconds);
+            let r = subretinal::bench::bench_realtime(&robot, &limits, seconds, with_load);
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
@@ -361,6 +365,10 @@ fn dispatch(cli: Cli) -> Result<()> {
                     s.missed_deadlines, s.allocations_in_loop, r.records_received, r.records_dropped
                 );
                 println!("  max d_rcm {:.2} um", r.max_d_rcm_um);
+                if let Some(volumes) = r.load_volumes {
+                    println!("  beside it: {volumes} OCT volumes rendered and localized (SCHED_BATCH on CPUs {:?})", r.layout.background_cpus);
+                }
+                println!("  {}", r.layout.describe());
             }
         }
     }

@@ -207,6 +207,12 @@ fn print_summary(s: &RunSummary, path: &Path) {
     if let Some(c) = &s.calibration {
         println!("  hand-eye residual    mean {:.2} um, max {:.2} um ({})", c.mean_error_um, c.max_error_um, if c.accepted { "accepted" } else { "rejected" });
     }
+    if let Some(rt) = &s.realtime {
+        let pair = |p: &crate::realtime::Percentiles| format!("p99.9 {:.1} us, max {:.1} us", p.p999_us, p.max_us);
+        println!("  wake-up latency      {} ({} missed deadlines, {} lost periods)", pair(&rt.wake_up), rt.missed_deadlines, rt.lost_periods);
+        println!("  heartbeat age        {} (timeout {:.0} us)", pair(&rt.heartbeat_age), rt.heartbeat_timeout_us);
+        println!("  robot state age      {} (deadline {:.0} us)", pair(&rt.state_age), rt.state_deadline_us);
+    }
     for f in &s.faults {
         println!("  fault                {f}");
     }
