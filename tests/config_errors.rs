@@ -129,3 +129,30 @@ fn unbounded_flag_values_are_refused_with_their_range() {
     let speed = refused(&["pivot", "--speed", "1e-9"]);
     assert!(speed.contains("speed = 0.000000001 deg/s: must be in [0.2034, 30]"), "{speed}");
 }
+
+/// A scenario's control rate never loosens the watchdog: the deadlines stay the limits' (seconds
+/// from the motion budget), a period longer than a deadline is refused, and a rate whose two
+/// command intervals break the budget is refused unless the scenario states its own budget.
+#[test]
+fn a_scenario_control_rate_keeps_the_deadlines_and_its_motion_budget() {
+    use subretinal::scenario::Scenario;
+    let limits = Limits::builtin();
+    let robot = RobotParams::builtin();
+    let (thesis_loop, _) = Scenario::builtin("loop_15ms").expect("built-in scenario");
+    let run_limits = thesis_loop.limits_for(limits.clone(), &robot).expect("loop_15ms states the budget it runs under");
+    assert_eq!(run_limits.safety.loop_deadline, limits.safety.loop_deadline);
+    assert_eq!(run_limits.safety.state_deadline, limits.safety.state_deadline);
+    assert_eq!(run_limits.safety.heartbeat_timeout, limits.safety.heartbeat_timeout);
+    assert!((run_limits.period() - 0.015).abs() < 1e-6);
+    assert!(safety::budget::first_broken(&run_limits).is_none());
+
+    let mut no_budget = thesis_loop.clone();
+    no_budget.motion_budget = None;
+    let e = no_budget.limits_for(limits.clone(), &robot).unwrap_err().to_string();
+    assert!(e.contains("scenario loop_15ms") && e.contains("motion_budget") && e.contains("over the budget"), "{e}");
+
+    let mut too_slow = thesis_loop.clone();
+    too_slow.control_rate_hz = Some(50.0);
+    let e = too_slow.limits_for(limits, &robot).unwrap_err().to_string();
+    assert!(e.contains("control_rate_hz") && e.contains("20.00 ms is longer than safety.loop_deadline"), "{e}");
+}

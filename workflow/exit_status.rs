@@ -54,6 +54,7 @@ impl ExitStatus {
         let input = error.chain().any(|cause| {
             cause.is::<InputError>()
                 || cause.is::<devices::config::ConfigError>()
+                || cause.is::<safety::WatchdogError>()
                 || cause.is::<crate::faults::FaultError>()
                 || cause.is::<perception::io::VolumeIoError>()
                 || cause.is::<perception::calibration::CalibrationFileError>()

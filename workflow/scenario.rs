@@ -127,9 +127,15 @@ pub struct Scenario {
     pub depth_tolerance_um: f64,
     pub retina_thickness_um: f64,
     pub perception: PerceptionMode,
-    /// Overrides `control.rate_hz` of the limits file.
+    /// Overrides `control.rate_hz` of the limits file. The timing deadlines stay as the limits
+    /// set them; the motion budget must still hold at this rate (two command intervals of motion
+    /// count against it), else the run is refused.
     #[serde(default)]
     pub control_rate_hz: Option<f64>,
+    /// Replaces the limits file's `[motion_budget]` (m) for this scenario: a slower loop moves the
+    /// robot further between commands, and says so here rather than loosening anything quietly.
+    #[serde(default)]
+    pub motion_budget: Option<safety::limits::MotionBudget>,
     /// Error of the simulated robot mount against the nominal `T_WR` (m), which the controller
     /// does not know.
     #[serde(default)]
@@ -162,6 +168,56 @@ impl Scenario {
             let path = PathBuf::from(format!("specs/scenarios/{n}.toml"));
             (Self::from_toml_str(&path, text).expect("embedded scenarios are valid (checked by tests)"), *text)
         })
+    }
+
+    /// The limits a scenario runs under: its control rate and motion budget, if it sets them. The
+    /// timing deadlines are seconds from the budget, so a slower loop does not stretch them; a loop
+    /// period longer than a deadline, or a budget the rate breaks, is refused (naming the scenario).
+    /// The per-packet plausible encoder step scales with the period: it is the motors' physical
+    /// speed times the packet interval.
+    pub fn limits_for(&self, mut limits: safety::Limits, robot: &devices::RobotParams) -> Result<safety::Limits, safety::WatchdogError> {
+        let origin = std::path::PathBuf::from(format!("scenario {}", self.name));
+        let v = devices::config::Validator::new(&origin);
+        if let Some(budget) = self.motion_budget {
+            limits.motion_budget = budget;
+        }
+        if let Some(rate) = self.control_rate_hz {
+            let period = 1.0 / rate;
+            let s = &limits.safety;
+            for (key, deadline) in
+                [("safety.loop_deadline", s.loop_deadline), ("safety.state_deadline", s.state_deadline), ("safety.heartbeat_timeout", s.heartbeat_timeout)]
+            {
+                v.require(
+                    period <= deadline,
+                    "control_rate_hz",
+                    rate,
+                    format!(
+                        "its period {:.2} ms is longer than {key} ({:.2} ms in the limits): every cycle would trip SR-TIMING",
+                        period * 1e3,
+                        deadline * 1e3
+                    ),
+                )?;
+            }
+            limits.safety.plausible_step = limits.safety.plausible_step.max(1.5 * robot.motors.max_speed * period);
+            limits.control.rate_hz = rate;
+        }
+        if let Some(broken) = safety::budget::first_broken(&limits) {
+            v.require(
+                false,
+                "motion_budget",
+                broken.budget,
+                format!(
+                    "at {:.1} Hz the robot moves {:.2} um unsupervised in {:?} (stale interval {:.1} ms plus two command intervals at {:.3} mm/s), over the budget of {:.2} um: state a larger [motion_budget] in the scenario or a faster control_rate_hz",
+                    limits.control.rate_hz,
+                    broken.uncontrolled_motion * 1e6,
+                    broken.mode,
+                    safety::budget::stale_interval(&limits) * 1e3,
+                    broken.tolerated_speed * 1e3,
+                    broken.budget * 1e6
+                ),
+            )?;
+        }
+        Ok(limits)
     }
 
     /// Structural checks that need no other file. The depth-against-RPE check needs the

@@ -44,6 +44,10 @@ pub struct PidGains {
     /// Spread each new setpoint over the interval since the previous command.
     #[serde(default = "default_true")]
     pub interpolate_setpoints: bool,
+    /// With interpolation, how long a setpoint ramp goes on at its speed when the next command is
+    /// late (s), before the target holds: the speed part of a position-and-speed command.
+    #[serde(default)]
+    pub setpoint_extrapolation_s: f64,
 }
 
 fn default_true() -> bool {

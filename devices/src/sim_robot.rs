@@ -68,7 +68,9 @@ pub struct SimRobot {
     stopped: bool,
     /// Setpoint interpolation (`pid.interpolate_setpoints`): the low-level loop moves its target
     /// from the previous setpoint to the new one over the interval between commands, as a
-    /// position-and-speed command does on the thesis's controller.
+    /// position-and-speed command does on the thesis's controller. A late command does not stop
+    /// the target at the old setpoint: it goes on at the ramp's speed for up to
+    /// `pid.setpoint_extrapolation_s`, and the late setpoint is then reached at the usual pace.
     ramp_from: MotorVector,
     ramp_start: f64,
     ramp_duration: f64,
@@ -160,14 +162,25 @@ impl SimRobot {
         self.time += dt;
     }
 
+    /// The low-level loop's target at time `t`: on the ramp to the setpoint, past its end along
+    /// the ramp's speed for at most `pid.setpoint_extrapolation_s`, then the setpoint.
+    fn goal_at(&self, t: f64) -> MotorVector {
+        let fraction = if self.ramp_duration > 0.0 { (t - self.ramp_start) / self.ramp_duration } else { 1.0 };
+        // Within a part per million of the ramp's end counts as on time (substep rounding).
+        if fraction <= 1.0 + 1e-6 {
+            return self.ramp_from + (self.setpoint - self.ramp_from) * fraction.clamp(0.0, 1.0);
+        }
+        let late = (t - self.ramp_start - self.ramp_duration).min(self.params.pid.setpoint_extrapolation_s).max(0.0);
+        self.setpoint + (self.setpoint - self.ramp_from) * (late / self.ramp_duration)
+    }
+
     fn pid_substep(&mut self, h: f64) {
         let (kp, ki, kd) = (self.params.pid.kp, self.params.pid.ki, self.params.pid.kd);
         let (vmax, amax) = (self.params.motors.max_speed, self.params.motors.max_accel);
         let step = self.params.pid.stick_slip_step;
-        let ramp = if self.ramp_duration > 0.0 { ((self.clock - self.ramp_start) / self.ramp_duration).clamp(0.0, 1.0) } else { 1.0 };
+        let goal = self.goal_at(self.clock);
         for i in 0..5 {
-            let goal = self.ramp_from[i] + (self.setpoint[i] - self.ramp_from[i]) * ramp;
-            let target = goal.clamp(self.min[i], self.max[i]);
+            let target = goal[i].clamp(self.min[i], self.max[i]);
             // The low-level loop closes on the encoder, as on hardware: encoder faults move the
             // real carriage (a bias shifts it, a frozen reading makes the PID drive on).
             let sensed = self.sense(i);
@@ -263,11 +276,13 @@ impl SimRobot {
         }
         if self.params.pid.interpolate_setpoints {
             let interval = self.last_command_time.map(|t| self.time - t).unwrap_or(0.0).clamp(0.0, 0.1);
-            let ramp = if self.ramp_duration > 0.0 { ((self.time - self.ramp_start) / self.ramp_duration).clamp(0.0, 1.0) } else { 1.0 };
-            // Start the new ramp from where the old one had got to.
-            self.ramp_from = self.ramp_from + (self.setpoint - self.ramp_from) * ramp;
+            // Start the new ramp from where the old one (or its extrapolation) had got to.
+            self.ramp_from = self.goal_at(self.time);
+            // A late command is reached at the usual pace: the target went on meanwhile.
+            if !(self.ramp_duration > 0.0 && self.params.pid.setpoint_extrapolation_s > 0.0 && interval > 1.5 * self.ramp_duration) {
+                self.ramp_duration = interval;
+            }
             self.ramp_start = self.time;
-            self.ramp_duration = interval;
         }
         self.last_command_time = Some(self.time);
         self.setpoint = command.setpoint;
@@ -339,6 +354,61 @@ mod tests {
         // Integral action pulls the steady lag below the proportional-only lag v/kp.
         let final_lag = (target + MotorVector::repeat(5e-3 * 0.5) - robot.true_positions()).amax();
         assert!(final_lag < 5e-3 / robot.params().pid.kp, "final lag {final_lag}");
+    }
+
+    /// Peak |acceleration| (1 ms finite differences of the true velocity) of a 2 mm/s ramp
+    /// commanded every millisecond, with the commands from `late_from` to `late_to` (ms) missing
+    /// (a stalled sender).
+    fn ramp_with_missing_commands(extrapolation_s: f64, late_from: usize, late_to: usize) -> f64 {
+        let mut params = RobotParams::builtin();
+        params.pid.setpoint_extrapolation_s = extrapolation_s;
+        let mut robot = SimRobot::new(params, 5);
+        let home = robot.params().home_motors();
+        let speed = 2e-3;
+        let (mut peak, mut last_v) = (0.0_f64, 0.0_f64);
+        for k in 1..=400 {
+            if !(late_from..late_to).contains(&k) {
+                robot.apply_command(&command(home + MotorVector::repeat(speed * k as f64 * 1e-3))).unwrap();
+            }
+            robot.advance(1e-3);
+            let v = robot.true_velocities()[0];
+            if k > 150 {
+                peak = peak.max((v - last_v).abs() / 1e-3);
+            }
+            last_v = v;
+        }
+        peak
+    }
+
+    /// A command a few milliseconds late does not make the target stop at the old setpoint
+    /// (the motors would brake and then jump): it goes on at the ramp's speed, and the late
+    /// setpoint is met without a jolt. Past the extrapolation time the target holds.
+    #[test]
+    fn a_late_command_is_bridged_at_the_ramp_speed_then_the_target_holds() {
+        let steady = ramp_with_missing_commands(0.016, 0, 0);
+        let bridged = ramp_with_missing_commands(0.016, 200, 210);
+        let braked = ramp_with_missing_commands(0.0, 200, 210);
+        assert!(braked > 10.0 * steady.max(1e-3), "no braking without extrapolation? {braked} vs {steady}");
+        assert!(bridged < 0.2 * braked, "extrapolation should bridge a 10 ms gap: {bridged} vs {braked} m/s^2");
+        // A silence of 200 ms: the target stops 16 ms of ramp past the last setpoint.
+        let mut params = RobotParams::builtin();
+        params.pid.setpoint_extrapolation_s = 0.016;
+        let mut robot = SimRobot::new(params, 6);
+        let home = robot.params().home_motors();
+        let mut last = home;
+        for k in 1..=200 {
+            last = home + MotorVector::repeat(2e-3 * k as f64 * 1e-3);
+            robot.apply_command(&command(last)).unwrap();
+            robot.advance(1e-3);
+        }
+        for _ in 0..200 {
+            robot.advance(1e-3);
+        }
+        let target_past = robot.goal_at(robot.time())[0] - last[0];
+        assert!((target_past - 2e-3 * 0.016).abs() < 1e-9, "target {target_past} m past the last setpoint, expected 32 um");
+        // The motors follow it (the PI loop's slow pole, ~0.2 s, is still settling).
+        let past = robot.true_positions()[0] - last[0];
+        assert!((past - target_past).abs() < 3e-6, "motors {past} m past the last setpoint");
     }
 
     #[test]

@@ -224,6 +224,12 @@ pub struct SafetyGate {
     heartbeat_timeout: f64,
     /// Per motor: max_speed · Δt, the largest setpoint change one cycle may make.
     max_step: f64,
+    /// The control period, and the most periods one late command's step may span (the loop
+    /// deadline): after a stall of the loop the step may cover the time that really passed.
+    period: f64,
+    max_late_periods: f64,
+    /// When the previous command (passed or held) was filtered.
+    last_filtered: Option<f64>,
     mode_tolerance: f64,
     motor_min: MotorVector,
     motor_max: MotorVector,
@@ -258,6 +264,9 @@ pub fn safety_gate(limits: &Limits, robot: &RobotParams) -> (SafetyGate, GateHan
         shared: shared.clone(),
         heartbeat_timeout: limits.safety.heartbeat_timeout,
         max_step,
+        period: limits.period(),
+        max_late_periods: (limits.safety.loop_deadline / limits.period()).floor().max(1.0),
+        last_filtered: None,
         mode_tolerance: limits.safety.mode_tolerance,
         motor_min: robot.motor_min(),
         motor_max: robot.motor_max(),
@@ -299,7 +308,9 @@ impl SafetyGate {
         let reference = self.last_passed.unwrap_or(*measured);
         let granted = mode_from_code(self.shared.granted_mode.load(Ordering::Acquire));
         let previous_granted = self.previous_granted.replace(granted);
-        match self.check(&command, now, &reference, granted) {
+        let max_step = self.step_limit(now);
+        self.last_filtered = Some(now).filter(|t| t.is_finite());
+        match self.check(&command, now, &reference, granted, max_step) {
             Ok(()) => {
                 self.last_passed = Some(command.setpoint);
                 self.publish_hold_setpoint(&command.setpoint);
@@ -332,7 +343,18 @@ impl SafetyGate {
         }
     }
 
-    fn check(&self, command: &MotorCommand, now: f64, reference: &MotorVector, granted: MotionMode) -> Result<(), HoldReason> {
+    /// The step clamp for a command at `now`: `max_step` per control period since the previous
+    /// command, at least one period and at most the loop deadline's worth.
+    fn step_limit(&self, now: f64) -> f64 {
+        let periods = self.last_filtered.map_or(1.0, |last| ((now - last) / self.period).round());
+        if periods > 1.0 {
+            self.max_step * periods.min(self.max_late_periods)
+        } else {
+            self.max_step
+        }
+    }
+
+    fn check(&self, command: &MotorCommand, now: f64, reference: &MotorVector, granted: MotionMode, max_step: f64) -> Result<(), HoldReason> {
         let abort_retract =
             command.mode == MotionMode::Retract && granted == MotionMode::Retract && self.shared.abort_retract_permitted.load(Ordering::Acquire);
         if self.shared.tripped.load(Ordering::Acquire) && !abort_retract {
@@ -359,8 +381,8 @@ impl SafetyGate {
         check_mode_change(command.mode, in_eye, reference, &command.setpoint, self.mode_tolerance).map_err(HoldReason::ModeViolation)?;
         for motor in 0..5 {
             let step = (command.setpoint[motor] - reference[motor]).abs();
-            if !(step <= self.max_step) {
-                return Err(HoldReason::StepTooLarge { motor, step, limit: self.max_step });
+            if !(step <= max_step) {
+                return Err(HoldReason::StepTooLarge { motor, step, limit: max_step });
             }
             let value = command.setpoint[motor];
             if !(value >= self.motor_min[motor] && value <= self.motor_max[motor]) {

@@ -49,6 +49,7 @@
 // Motor loops index several parallel 5-vectors (encoders, setpoints, names) by motor number.
 #![allow(clippy::needless_range_loop)]
 
+pub mod budget;
 pub mod context;
 pub mod gate;
 pub mod limits;
@@ -65,5 +66,5 @@ pub use limits::Limits;
 pub use monitors::{check_calibration, check_mode_change, validate_against_robot, validate_scenario, ConfigViolation, ModeRuleViolation, ScenarioSafety};
 pub use requirement::{RequirementId, RequirementSet, Trip, TripSummary, Verdict, Violation};
 pub use stopping::StoppingModel;
-pub use thread::{run_watchdog_thread, run_watchdog_thread_with, CycleInput, WatchdogEvent, WatchdogInput, WatchdogThread, WatchdogThreadError};
+pub use thread::{run_watchdog_thread, run_watchdog_thread_with, CycleInput, Silence, WatchdogEvent, WatchdogInput, WatchdogThread, WatchdogThreadError};
 pub use watchdog::{AcknowledgeError, Acknowledgement, Watchdog, WatchdogError, WatchdogStatus};

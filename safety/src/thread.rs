@@ -7,8 +7,9 @@ use crate::requirement::Trip;
 use crate::watchdog::{AcknowledgeError, Acknowledgement, Watchdog, WatchdogStatus};
 use devices::{MotorCommand, RobotState};
 use perception::PerceptionResult;
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 /// One cycle's inputs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -90,7 +91,18 @@ impl WatchdogThread {
 /// Spawn the watchdog on its own thread. `input_capacity` bounds the input queue,
 /// `event_capacity` the event queue.
 pub fn run_watchdog_thread(watchdog: Watchdog, input_capacity: usize, event_capacity: usize) -> Result<WatchdogThread, WatchdogThreadError> {
-    run_watchdog_thread_with(watchdog, input_capacity, event_capacity, || {})
+    run_watchdog_thread_with(watchdog, input_capacity, event_capacity, || {}, Silence::Unwatched)
+}
+
+/// Whether the watchdog thread itself notices a control loop that stopped feeding it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Silence {
+    /// Only the cycles' own time stamps are judged (simulated time: a cycle may take any wall
+    /// time).
+    Unwatched,
+    /// On the wall clock: no cycle for `safety.loop_deadline` of wall time trips SR-TIMING here
+    /// and latches the gate, even if the control thread never runs again.
+    WallClock,
 }
 
 /// [`run_watchdog_thread`], running `on_start` on the new thread first (a real-time caller sets
@@ -100,18 +112,62 @@ pub fn run_watchdog_thread_with(
     input_capacity: usize,
     event_capacity: usize,
     on_start: impl FnOnce() + Send + 'static,
+    silence: Silence,
 ) -> Result<WatchdogThread, WatchdogThreadError> {
     let (inputs, input_rx) = sync_channel::<WatchdogInput>(input_capacity.max(1));
     let (event_tx, events) = sync_channel::<WatchdogEvent>(event_capacity.max(1));
     let join = std::thread::Builder::new().name("safety-watchdog".into()).spawn(move || {
         on_start();
-        watchdog_loop(watchdog, input_rx, event_tx)
+        watchdog_loop(watchdog, input_rx, event_tx, silence)
     })?;
     Ok(WatchdogThread { inputs, events, join })
 }
 
-fn watchdog_loop(mut watchdog: Watchdog, inputs: Receiver<WatchdogInput>, events: SyncSender<WatchdogEvent>) -> Watchdog {
-    while let Ok(input) = inputs.recv() {
+/// The next input; with [`Silence::WallClock`], after the first cycle, a silence of the loop
+/// deadline raises SR-TIMING (once per silence) and the wait goes on.
+fn next_input(
+    watchdog: &mut Watchdog,
+    inputs: &Receiver<WatchdogInput>,
+    events: &SyncSender<WatchdogEvent>,
+    silence: Silence,
+    last_cycle: Option<(Instant, f64, u64)>,
+) -> Option<WatchdogInput> {
+    let Some((at, time, cycle)) = last_cycle.filter(|_| silence == Silence::WallClock) else {
+        return inputs.recv().ok();
+    };
+    let deadline = Duration::from_secs_f64(watchdog.limits().safety.loop_deadline);
+    match inputs.recv_timeout(deadline.saturating_sub(at.elapsed())) {
+        Ok(input) => Some(input),
+        Err(RecvTimeoutError::Disconnected) => None,
+        Err(RecvTimeoutError::Timeout) => {
+            let silent = at.elapsed().as_secs_f64();
+            if !watchdog.is_tripped() {
+                let trip = Trip {
+                    requirement: crate::RequirementId::Timing,
+                    cycle,
+                    time: time + silent,
+                    measured: silent,
+                    limit: deadline.as_secs_f64(),
+                    message: format!(
+                        "no control cycle for {:.2} ms of wall time (loop deadline {:.2} ms): the gate holds",
+                        silent * 1e3,
+                        deadline.as_secs_f64() * 1e3
+                    ),
+                };
+                watchdog.raise(trip.clone());
+                let _ = events.try_send(WatchdogEvent::Trip(trip));
+            }
+            inputs.recv().ok()
+        }
+    }
+}
+
+fn watchdog_loop(mut watchdog: Watchdog, inputs: Receiver<WatchdogInput>, events: SyncSender<WatchdogEvent>, silence: Silence) -> Watchdog {
+    let mut last_cycle = None;
+    while let Some(input) = next_input(&mut watchdog, &inputs, &events, silence, last_cycle) {
+        if let WatchdogInput::Cycle(c) = &input {
+            last_cycle = Some((Instant::now(), c.time, c.cycle));
+        }
         match input {
             WatchdogInput::Cycle(c) => {
                 let before = watchdog.trips().len();

@@ -24,13 +24,26 @@ use std::path::Path;
 /// Perception results queued between two ticks before the oldest is dropped.
 pub const PERCEPTION_QUEUE: usize = 16;
 
-/// Why a watchdog could not be built.
+/// Why a watchdog could not be built: always the limits (bad input). The message holds the
+/// cause's, so the cause is not also its `source` (an error chain would print it twice).
 #[derive(Debug, thiserror::Error)]
 pub enum WatchdogError {
     #[error("watchdog limits invalid: {0}")]
-    Limits(#[from] ConfigError),
+    Limits(ConfigError),
     #[error("watchdog limits inconsistent with the robot (SR-CONFIG): {0}")]
-    Inconsistent(#[from] ConfigViolation),
+    Inconsistent(ConfigViolation),
+}
+
+impl From<ConfigError> for WatchdogError {
+    fn from(error: ConfigError) -> Self {
+        WatchdogError::Limits(error)
+    }
+}
+
+impl From<ConfigViolation> for WatchdogError {
+    fn from(error: ConfigViolation) -> Self {
+        WatchdogError::Inconsistent(error)
+    }
 }
 
 /// Why an acknowledgement was refused.

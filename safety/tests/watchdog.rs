@@ -199,3 +199,33 @@ fn trips_round_trip_through_json_even_with_nan_measurements() {
     let status = serde_json::to_string(wd.last_status()).expect("status serialises");
     assert!(status.contains("SR-PLAUS") || status.contains("latched"), "{status}");
 }
+
+/// On the wall clock the watchdog thread notices a control loop that stops feeding it, even one
+/// that never runs again: SR-TIMING after the loop deadline, the gate latched. On simulated time
+/// a cycle may take any wall time and nothing trips.
+#[test]
+fn a_silent_control_loop_trips_on_the_watchdog_thread_on_the_wall_clock() {
+    for silence in [safety::Silence::WallClock, safety::Silence::Unwatched] {
+        let (gate, handle) = safety::safety_gate(&limits(), &robot());
+        drop(gate);
+        let mut wd = watchdog();
+        wd.attach_gate(handle.clone());
+        let deadline = limits().safety.loop_deadline;
+        let thread = safety::run_watchdog_thread_with(wd, 8, 256, || {}, silence).expect("spawned");
+        let c = ctx(MotionMode::Hold, true);
+        let mut ls = Lockstep::new();
+        let state = ls.state(quantise(&base_motors()));
+        thread.send(WatchdogInput::Cycle(CycleInput { cycle: 0, time: 0.0, state, command: None, context: c })).expect("sent");
+        std::thread::sleep(std::time::Duration::from_secs_f64(4.0 * deadline));
+        let wd = thread.stop().expect("joined");
+        match silence {
+            safety::Silence::WallClock => {
+                let trip = wd.latched_trip().expect("a silent loop trips");
+                assert_eq!(trip.requirement, RequirementId::Timing);
+                assert!(trip.message.contains("no control cycle") && trip.measured >= deadline, "{trip:?}");
+                assert!(handle.is_tripped(), "the gate holds");
+            }
+            safety::Silence::Unwatched => assert!(wd.trips().is_empty() && !handle.is_tripped(), "{:?}", wd.trips()),
+        }
+    }
+}

@@ -169,7 +169,14 @@ impl Controller {
 
     /// One control cycle at `time`.
     pub fn cycle(&mut self, time: f64, state: &RobotState, input: &ControlInput) -> (MotorCommand, ControlTelemetry) {
-        let dt = self.config.period;
+        self.cycle_after(time, 1, state, input)
+    }
+
+    /// One control cycle at `time`, `periods` control periods after the previous one (more than
+    /// one after a stall of the wall clock): the reference moves over the time that really
+    /// passed, as the robot's own interpolation went on meanwhile.
+    pub fn cycle_after(&mut self, time: f64, periods: u64, state: &RobotState, input: &ControlInput) -> (MotorCommand, ControlTelemetry) {
+        let dt = if periods > 1 { periods as f64 * self.config.period } else { self.config.period };
         let g = self.solver.geometry;
         let mut telemetry = ControlTelemetry::default();
         let measured = g.forward(&state.encoders);

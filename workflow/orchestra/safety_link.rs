@@ -143,15 +143,18 @@ impl SafetyLink {
         }
     }
 
-    /// Move the watchdog onto its own thread, SCHED_FIFO at `priority` where permitted (0: normal).
-    pub fn spawn_thread(&mut self, priority: i32) -> Result<(), WatchdogThreadError> {
+    /// Move the watchdog onto its own thread; with `realtime`, pinned to the real-time core at
+    /// SCHED_FIFO above the control loop where permitted ([`crate::realtime_layout`]), and
+    /// tripping SR-TIMING itself when the loop goes silent on the wall clock.
+    pub fn spawn_thread(&mut self, realtime: bool) -> Result<(), WatchdogThreadError> {
+        let silence = if realtime { safety::Silence::WallClock } else { safety::Silence::Unwatched };
         let on_start = move || {
-            if priority > 0 {
-                let _ = crate::realtime::try_sched_fifo(priority);
+            if realtime {
+                crate::realtime_layout::enter_watchdog();
             }
         };
         match std::mem::replace(self, SafetyLink::Moving) {
-            SafetyLink::Inline(watchdog) => match safety::run_watchdog_thread_with(*watchdog, INPUT_QUEUE, EVENT_QUEUE, on_start) {
+            SafetyLink::Inline(watchdog) => match safety::run_watchdog_thread_with(*watchdog, INPUT_QUEUE, EVENT_QUEUE, on_start, silence) {
                 Ok(thread) => {
                     *self = SafetyLink::Thread(Box::new(WatchdogOnThread { thread, trips: Vec::new(), last_status: None, inputs_lost: 0 }));
                     Ok(())

@@ -17,6 +17,8 @@ use devices::{MotorCommand, RobotParams, RobotState, RobotStatus};
 pub struct PlausMonitor {
     /// Largest encoder change per packet (m).
     pub plausible_step: f64,
+    /// The robot's packet (control) period (s).
+    pub packet_period: f64,
     pub max_lost_packets: u32,
     pub motor_min: MotorVector,
     pub motor_max: MotorVector,
@@ -42,6 +44,7 @@ impl PlausMonitor {
     pub fn new(limits: &Limits, robot: &RobotParams) -> Self {
         Self {
             plausible_step: limits.safety.plausible_step,
+            packet_period: limits.period(),
             max_lost_packets: limits.safety.max_lost_packets,
             motor_min: robot.motor_min(),
             motor_max: robot.motor_max(),
@@ -112,7 +115,11 @@ impl PlausMonitor {
                 if !(state.time > previous.time) && !out.verdict.is_violation() {
                     out.verdict = Verdict::violation(state.time, previous.time, format!("robot time stamp did not increase at packet {}", state.seq));
                 }
-                let allowed = self.plausible_step * gap.min(u32::MAX as u64) as f64;
+                // One plausible step per packet interval that went by: by sequence number, or by
+                // time stamp when a stalled reader got one packet for several periods.
+                let periods_by_time = ((state.time - previous.time) / self.packet_period).round();
+                let intervals = (gap.min(u32::MAX as u64) as f64).max(if periods_by_time.is_finite() { periods_by_time.min(u32::MAX as f64) } else { 0.0 });
+                let allowed = self.plausible_step * intervals;
                 for i in 0..5 {
                     let step = (state.encoders[i] - previous.encoders[i]).abs();
                     if step > allowed && !out.verdict.is_violation() {
