@@ -4,10 +4,11 @@
 #   SEEDS: a list like "1 2 3" or a range "1-10" (default 1-10); OUT_DIR default out/realtime-runs.
 #   SUBRETINAL: the binary (default target/release/subretinal, built if missing).
 # Each run is `subretinal run --realtime --scenario nominal_image --seed N --out OUT_DIR/seed-N`
-# (about 185 s of wall time); the line ends with the steal time the hypervisor took from the VM during the run. A run passes when it ends `done` with the true final depth within
+# (about 205 s of wall time). A run passes when it ends `done` with the true final depth within
 # safety.depth_tolerance (10 um) of the target. The line gives the 1-minute load average at the
-# start of the run, the outcome, the true depth error, and p99.9 / max of the control thread's
-# wake-up latency, the watchdog heartbeat age and the robot-state age (us) from summary.json.
+# start of the run, the outcome, the true depth error, p99.9 / max of the control thread's
+# wake-up latency, the watchdog heartbeat age and the robot-state age (us) from summary.json, and
+# the steal time: how long the hypervisor ran something else on the VM's vCPUs during the run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seeds="${1:-1-10}"
