@@ -118,13 +118,15 @@ fn print_sweep(rows: &[(f64, usize, Vec<MethodReport>)]) {
     }
 }
 
+/// The ends of the asserted range: no noise and σ 24 (the whole curve, σ 0…40 by 4, is the
+/// ignored `noise_sweep_full_0_to_40`).
 #[test]
 fn noise_sweep_error_within_10um_up_to_sigma_24() {
-    let rows = sweep(&[0.0, 8.0, 16.0, 24.0]);
+    let rows = sweep(&[0.0, 24.0]);
     print_sweep(&rows);
     for (sg, rejected, reports) in &rows {
         assert_eq!(reports.len(), Solver::ALL.len(), "σ {sg}: a method could not calibrate");
-        // Measured: 0 rejected up to σ = 16, 4 of 31 at σ = 24.
+        // Measured: 0 rejected up to σ = 16 (the full sweep), 4 of 31 at σ = 24.
         assert!(*rejected <= 8, "σ {sg}: {rejected} volumes rejected");
         for r in reports {
             assert!(r.mean_error_um <= 10.0, "σ {sg} {}: mean e {:.2} µm", r.method.name(), r.mean_error_um);

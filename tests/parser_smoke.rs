@@ -398,7 +398,8 @@ proptest! {
 
 /// The recording reader's fuzz findings (a chunk record length read from damaged zstd data, a
 /// record length of 2^64 − 1, a 4 GiB string length, a decompressor that never ended) read as
-/// damaged recordings: an error or a truncated read, at once and without a huge allocation.
+/// damaged recordings: an error, a truncated read or a lost summary section, at once and without a
+/// huge allocation.
 #[test]
 fn the_recording_readers_fuzz_findings_read_as_damaged() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions/recording_read");
@@ -408,7 +409,8 @@ fn the_recording_readers_fuzz_findings_read_as_damaged() {
     for file in files {
         let started = std::time::Instant::now();
         match subretinal::recording::read_recording(&file) {
-            Ok(contents) => assert!(contents.truncated.is_some(), "{}: read as undamaged", file.display()),
+            // A damaged summary section leaves the data readable and the file not complete.
+            Ok(contents) => assert!(!contents.is_complete(), "{}: read as undamaged", file.display()),
             Err(e) => println!("{}: {e}", file.display()),
         }
         assert!(started.elapsed() < std::time::Duration::from_secs(5), "{}: took {:?}", file.display(), started.elapsed());

@@ -31,13 +31,13 @@ fn out_dir() -> std::path::PathBuf {
     d
 }
 
-/// Tip above the retina (Table 3.1) over 60 full-resolution volumes (the thesis's and SPEC §3's
-/// 512 × 128 × 1024), with the SPEC §12 goals asserted for the needles the pipeline localizes
-/// above the retina. (At the runs' half resolution the 30G/41G means are 3.2/4.2 µm: printed by
+/// Tip above the retina (Table 3.1) over 32 full-resolution volumes, 8 per needle (the thesis's
+/// and SPEC §3's 512 × 128 × 1024), with the SPEC §12 goals asserted for the needles the pipeline
+/// localizes above the retina. The 60-volume table is `subretinal bench perception`'s. (At the runs' half resolution the 30G/41G means are 3.2/4.2 µm: printed by
 /// `subretinal bench perception --resolution half`.)
 #[test]
 fn table_3_1_tip_above_the_retina() {
-    let t = table_3_1(&above_cases(60), subretinal::accuracy::FULL, &mut || {}).unwrap();
+    let t = table_3_1(&above_cases(32), subretinal::accuracy::FULL, &mut || {}).unwrap();
     println!("{}", table_3_1_markdown(&t));
     for n in &t.notes {
         println!("  {n}");
@@ -47,7 +47,7 @@ fn table_3_1_tip_above_the_retina() {
     for name in ["30g", "41g"] {
         let e = t.needle(name).unwrap();
         let (tt, d, r) = (summary(&e.tip), summary(&e.depth), summary(&e.roll_deg));
-        assert!(tt.n >= 15, "{name}: {} volumes", tt.n);
+        assert!(tt.n >= 8, "{name}: {} volumes", tt.n);
         assert!(e.goal_met(), "{name}: rejected {}, tip mean {:.2} max {:.2}, depth mean {:.2} max {:.2} µm", e.rejected, tt.ae, tt.me, d.ae, d.me);
         assert_eq!(r.n, tt.n, "{name}: every estimate carries a roll");
         assert!(r.me <= 10.0, "{name}: max roll error {:.2}°", r.me);

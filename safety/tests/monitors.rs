@@ -808,3 +808,27 @@ fn a_late_packet_may_carry_the_motion_of_the_periods_it_spans() {
         assert_eq!(plaus, trips, "{late_periods} periods late, {:.1} um: {:?}", jump * 1e6, s.latched);
     }
 }
+
+/// Robot packets exactly the state deadline apart (in control time, a sum of periods) meet it;
+/// one period more trips SR-TIMING.
+#[test]
+fn packets_exactly_the_state_deadline_apart_meet_it() {
+    let c = ctx(MotionMode::Hold, true);
+    let deadline_periods = (limits().safety.state_deadline / DT).round() as u64;
+    for (gap, trips) in [(deadline_periods, false), (deadline_periods + 1, true)] {
+        let mut wd = watchdog();
+        let mut ls = Lockstep::new();
+        ls.tick(&mut wd, base_motors(), MotionMode::Hold, &c);
+        // Accumulate the time as the engine does: one period at a time.
+        let mut time = ls.time;
+        for _ in 1..gap {
+            time += DT;
+        }
+        ls.cycle += gap - 1;
+        ls.time = time;
+        let state = ls.state(quantise(&base_motors()));
+        let s = wd.tick(ls.cycle, ls.time, &state, None, &c);
+        let timing = s.latched.as_ref().map(|t| t.requirement) == Some(RequirementId::Timing);
+        assert_eq!(timing, trips, "packets {gap} periods apart: {:?}", s.latched);
+    }
+}

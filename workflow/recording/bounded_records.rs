@@ -134,13 +134,13 @@ fn open_chunk(data: &[u8], limit: usize) -> mcap::McapResult<Vec<Record<'static>
     Ok(out)
 }
 
-/// The records a recording's reader uses; the others (indexes, statistics, attachments) are
-/// skipped unparsed.
-const READ_OPCODES: [u8; 5] = [op::SCHEMA, op::CHANNEL, op::MESSAGE, op::METADATA, op::DATA_END];
+/// The records a recording's reader uses; the others (indexes, attachments) are skipped
+/// unparsed.
+const READ_OPCODES: [u8; 6] = [op::SCHEMA, op::CHANNEL, op::MESSAGE, op::METADATA, op::DATA_END, op::STATISTICS];
 use mcap::records::op;
 
-/// Whether every length prefix inside a Schema, Channel, Metadata or Chunk record (strings, the
-/// schema's data, string maps, the compression's name) fits in the record: mcap's parser reserves a claimed length before reading
+/// Whether every length prefix inside a Schema, Channel, Metadata, Chunk or Statistics record
+/// (strings, the schema's data, maps, the compression's name) fits in the record: mcap's parser reserves a claimed length before reading
 /// it, so a damaged 4 GiB length must be refused here.
 fn lengths_fit(opcode: u8, body: &[u8]) -> bool {
     let mut at = 0;
@@ -150,6 +150,8 @@ fn lengths_fit(opcode: u8, body: &[u8]) -> bool {
         op::METADATA => string(body, &mut at) && string_map(body, &mut at),
         // Start and end times, uncompressed size and CRC, then the compression's name.
         op::CHUNK => skip(body, &mut at, 28) && string(body, &mut at),
+        // The counts and times (42 bytes), then a map of (u16 channel, u64 count) entries.
+        op::STATISTICS => skip(body, &mut at, 42) && fixed_map(body, &mut at, 10),
         _ => true,
     }
 }
@@ -163,6 +165,12 @@ fn skip(body: &[u8], at: &mut usize, n: usize) -> bool {
 fn string(body: &[u8], at: &mut usize) -> bool {
     let Some(len) = body.get(*at..at.saturating_add(4)).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize) else { return false };
     skip(body, at, 4) && skip(body, at, len)
+}
+
+/// A u32 byte length and entries of `entry` bytes filling exactly that many bytes.
+fn fixed_map(body: &[u8], at: &mut usize, entry: usize) -> bool {
+    let Some(len) = body.get(*at..at.saturating_add(4)).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize) else { return false };
+    len % entry == 0 && skip(body, at, 4) && skip(body, at, len)
 }
 
 /// A u32 byte length and string key/value pairs filling exactly that many bytes.

@@ -281,14 +281,12 @@ pub fn read_recording_with(path: &Path, options: ReadOptions) -> Result<Recordin
     let mut out = RecordingContents { path: path.to_path_buf(), ..RecordingContents::default() };
     out.cycles.stride = stride;
 
-    let summary = mcap::Summary::read(&bytes).ok().flatten();
-
     let mut schemas: HashMap<u16, (String, String)> = HashMap::new();
     let mut channels: HashMap<u16, String> = HashMap::new();
     let mut saw_data_end = false;
     let mut last_phase: Option<PhaseSpan> = None;
-    let records = super::bounded_records::BoundedRecords::new(&bytes);
-    for record in records {
+    let mut records = super::bounded_records::BoundedRecords::new(&bytes);
+    for record in records.by_ref() {
         let record = match record {
             Ok(r) => r,
             Err(e) => {
@@ -347,22 +345,34 @@ pub fn read_recording_with(path: &Path, options: ReadOptions) -> Result<Recordin
     if out.truncated.is_none() && !saw_data_end {
         out.truncated = Some("the file ends before its data-end record (recording did not finish)".into());
     }
-    if let Some(summary) = summary.filter(|_| saw_data_end) {
-        if let Some(stats) = summary.stats {
-            let names: HashMap<u16, String> = summary.channels.iter().map(|(id, ch)| (*id, ch.topic.clone())).collect();
-            out.summary_stats = Some(SummaryStats {
-                message_count: stats.message_count,
-                channel_message_counts: stats
-                    .channel_message_counts
-                    .iter()
-                    .map(|(id, n)| (names.get(id).cloned().unwrap_or_else(|| format!("#{id}")), *n))
-                    .collect(),
-                message_start_time: stats.message_start_time,
-                message_end_time: stats.message_end_time,
-                chunk_count: stats.chunk_count,
-                metadata_count: stats.metadata_count,
-            });
+    // The summary section's statistics, read on through the same bounded records to the end
+    // magic; a damaged or cut summary section only loses them (the file is then not complete).
+    let mut statistics = None;
+    if saw_data_end && bytes.len() >= 2 * mcap::MAGIC.len() && bytes.ends_with(mcap::MAGIC) {
+        for record in records {
+            match record {
+                Ok(Record::Statistics(stats)) => statistics = Some(stats),
+                Ok(_) => {}
+                Err(_) => {
+                    statistics = None;
+                    break;
+                }
+            }
         }
+    }
+    if let Some(stats) = statistics {
+        out.summary_stats = Some(SummaryStats {
+            message_count: stats.message_count,
+            channel_message_counts: stats
+                .channel_message_counts
+                .iter()
+                .map(|(id, n)| (channels.get(id).cloned().unwrap_or_else(|| format!("#{id}")), *n))
+                .collect(),
+            message_start_time: stats.message_start_time,
+            message_end_time: stats.message_end_time,
+            chunk_count: stats.chunk_count,
+            metadata_count: stats.metadata_count,
+        });
     }
     Ok(out)
 }

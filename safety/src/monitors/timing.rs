@@ -6,6 +6,10 @@ use crate::limits::Limits;
 use crate::requirement::Verdict;
 use devices::{MotorCommand, RobotState, RobotStatus};
 
+/// Control time is a sum of periods: a gap of exactly a deadline (16 periods) can come out a few
+/// picoseconds longer. Gaps within a microsecond of the deadline count as meeting it.
+const TIME_ROUNDING: f64 = 1e-6;
+
 #[derive(Debug, Clone, PartialEq)]
 pub struct TimingMonitor {
     pub state_deadline: f64,
@@ -59,7 +63,7 @@ impl TimingMonitor {
                 self.state_deadline,
                 format!("robot link lost: no state report since packet {} ({:.2} ms ago)", state.seq, state_age * 1e3),
             );
-        } else if !(state_age <= self.state_deadline) {
+        } else if !(state_age <= self.state_deadline + TIME_ROUNDING) {
             verdict = Verdict::violation(
                 state_age,
                 self.state_deadline,
@@ -69,7 +73,7 @@ impl TimingMonitor {
         if new_packet {
             if let Some(previous) = self.last_packet_time {
                 let period = state.time - previous;
-                if period > self.state_deadline && !verdict.is_violation() {
+                if period > self.state_deadline + TIME_ROUNDING && !verdict.is_violation() {
                     verdict = Verdict::violation(
                         period,
                         self.state_deadline,
@@ -81,7 +85,7 @@ impl TimingMonitor {
         }
         if let Some(previous_tick) = self.last_tick {
             let period = time - previous_tick;
-            if period > self.loop_deadline && !verdict.is_violation() {
+            if period > self.loop_deadline + TIME_ROUNDING && !verdict.is_violation() {
                 verdict = Verdict::violation(
                     period,
                     self.loop_deadline,
@@ -94,7 +98,7 @@ impl TimingMonitor {
             if let Some((seq, previous_time)) = self.last_command {
                 if command.seq != seq {
                     let period = command.time - previous_time;
-                    if period > self.loop_deadline && !verdict.is_violation() {
+                    if period > self.loop_deadline + TIME_ROUNDING && !verdict.is_violation() {
                         verdict = Verdict::violation(
                             period,
                             self.loop_deadline,
@@ -104,7 +108,7 @@ impl TimingMonitor {
                 }
             }
             let command_age = time - command.time;
-            if command_age > self.loop_deadline && !verdict.is_violation() {
+            if command_age > self.loop_deadline + TIME_ROUNDING && !verdict.is_violation() {
                 verdict = Verdict::violation(
                     command_age,
                     self.loop_deadline,
