@@ -161,21 +161,26 @@ fn skip(body: &[u8], at: &mut usize, n: usize) -> bool {
     *at <= body.len()
 }
 
+/// The u32 length prefix at `at`, if the record holds one there.
+fn length_at(body: &[u8], at: usize) -> Option<usize> {
+    body.get(at..at.saturating_add(4)).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+}
+
 /// A u32 length and that many bytes (an MCAP string or byte array).
 fn string(body: &[u8], at: &mut usize) -> bool {
-    let Some(len) = body.get(*at..at.saturating_add(4)).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize) else { return false };
+    let Some(len) = length_at(body, *at) else { return false };
     skip(body, at, 4) && skip(body, at, len)
 }
 
 /// A u32 byte length and entries of `entry` bytes filling exactly that many bytes.
 fn fixed_map(body: &[u8], at: &mut usize, entry: usize) -> bool {
-    let Some(len) = body.get(*at..at.saturating_add(4)).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize) else { return false };
+    let Some(len) = length_at(body, *at) else { return false };
     len % entry == 0 && skip(body, at, 4) && skip(body, at, len)
 }
 
 /// A u32 byte length and string key/value pairs filling exactly that many bytes.
 fn string_map(body: &[u8], at: &mut usize) -> bool {
-    let Some(len) = body.get(*at..at.saturating_add(4)).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize) else { return false };
+    let Some(len) = length_at(body, *at) else { return false };
     if !skip(body, at, 4) {
         return false;
     }
