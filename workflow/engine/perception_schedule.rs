@@ -1,0 +1,191 @@
+//! The engine's perception schedule (SPEC §5, §8): OCT acquisitions requested at the control
+//! clock, the ground truth snapshot each one carries for the referee (never for the estimator),
+//! and estimates released to the watchdog, the recording and the supervisor when they are due.
+
+use super::*;
+
+impl Engine<'_> {
+    /// Start an OCT acquisition now. The volume is complete after `a_scans × b_scans / 27 000`
+    /// s; its estimate is due after the processing latency.
+    pub fn request_volume(&mut self) -> u64 {
+        self.volume_seq += 1;
+        self.last_volume_request = self.time;
+        if self.active_faults.oct_dropout {
+            // The volume never arrives.
+            return self.volume_seq;
+        }
+        let o = &self.scenario.oct;
+        let acquisition = (o.a_scans * o.b_scans) as f64 / 27_000.0;
+        let latency = o.processing_latency_s + self.active_faults.oct_late;
+        self.pending.push_back(PendingResult::Acquiring { volume_seq: self.volume_seq, acquired_at: self.time + acquisition, latency });
+        self.volume_seq
+    }
+
+    /// Whether a requested volume's result is still outstanding.
+    pub fn perception_pending(&self) -> bool {
+        !self.pending.is_empty()
+    }
+
+    /// The simulator's truth at the end of an acquisition.
+    pub(super) fn snapshot(&self, volume_seq: u64, acquired_at: f64) -> AcquisitionTruth {
+        let f = &self.active_faults;
+        let corruption = if f.oct_blank {
+            VolumeCorruption::Blank
+        } else if f.oct_saturate {
+            VolumeCorruption::Saturated
+        } else if f.oct_noise > 0.0 {
+            VolumeCorruption::Noise(f.oct_noise)
+        } else {
+            VolumeCorruption::None
+        };
+        let (tip_eye, _, axis_eye) = self.true_pose_in_eye();
+        // The OCT is fixed to the microscope (the room), the eye may have moved in it.
+        let (tip_room, axis_room) = self.true_pose_in_room();
+        AcquisitionTruth {
+            volume_seq,
+            acquired_at,
+            tip_w: tip_room,
+            axis_w: axis_room,
+            depth: self.eye.depth_below_ilm(&tip_eye),
+            rpe_margin: self.eye.margin_to_rpe(&tip_eye),
+            t_wo: self.t_wo,
+            corruption,
+            depth_bias: f.depth_bias,
+            wrong_needle: f.wrong_needle,
+            axis_eye,
+            tip_eye,
+            oct_in_eye: self.eye_motion.inverse() * self.t_wo,
+            predicted_tip_o: self.predicted_tip_o(),
+            encoder: self.encoder_track(),
+        }
+    }
+
+    /// Where the controller has the tip along its axis, and that axis in O, while the needle
+    /// moves only along its axis (`axial_track`).
+    pub(super) fn encoder_track(&self) -> Option<EncoderTrack> {
+        let pose = self.reference_pose();
+        self.axial_track.then(|| EncoderTrack { along: pose.tip.dot(&pose.axis), axis_o: self.believed_axis_o() })
+    }
+
+    /// The needle axis the controller believes (its reference pose in R), in O through the
+    /// hand-eye `T_RO` once it is calibrated, else through the nominal mount and `T_WO`.
+    pub(super) fn believed_axis_o(&self) -> Vector3<f64> {
+        let axis_r = self.reference_pose().axis;
+        match self.context.hand_eye.as_ref() {
+            Some(hand_eye) => hand_eye.t_ro.inverse_transform_vector(&axis_r),
+            None => self.t_wo.inverse_transform_vector(&self.nominal_mount.transform_vector(&axis_r)),
+        }
+    }
+
+    /// The encoder prediction of the tip in O (SPEC §5.6): the last usable estimate's tip
+    /// advanced by the slider travel since that estimate along the needle axis the controller
+    /// believes (its reference pose in R), mapped into O through the hand-eye `T_RO` once it is
+    /// calibrated, else through the nominal mount and `T_WO` — never through the simulator's truth.
+    pub(super) fn predicted_tip_o(&self) -> Option<Vector3<f64>> {
+        let tip = self.last_estimate.as_ref()?.tip?;
+        let advance = self.commanded_slider() - self.slider_at_last_estimate;
+        Some(tip + self.believed_axis_o() * advance)
+    }
+
+    /// The true needle tip and axis in the room frame (W at the start of the run).
+    pub fn true_pose_in_room(&self) -> (Vector3<f64>, Vector3<f64>) {
+        let pose = self.geometry.forward(&self.robot.true_positions());
+        (self.true_mount.transform_point(&Point3::from(pose.tip)).coords, self.true_mount.transform_vector(&pose.axis))
+    }
+
+    pub(super) fn progress_perception(&mut self) {
+        // Acquisitions that completed become processing jobs.
+        for index in 0..self.pending.len() {
+            if let PendingResult::Acquiring { volume_seq, acquired_at, latency } = self.pending[index] {
+                if acquired_at <= self.time + 1e-12 {
+                    let truth = self.snapshot(volume_seq, acquired_at);
+                    let due = acquired_at + latency;
+                    self.pending[index] = match &mut self.perception {
+                        PerceptionLink::Inline(estimator) => {
+                            let _span = tracing::debug_span!("perception", volume_seq, estimator = ?estimator.kind()).entered();
+                            let mut result = estimator.estimate(&truth, due);
+                            if let (Some(outliers), Some(tip)) = (self.calibration_outliers_left.as_mut(), result.tip.as_mut()) {
+                                if outliers.1 > 0 && volume_seq % 3 == 0 {
+                                    tip.x += outliers.0;
+                                    outliers.1 -= 1;
+                                }
+                            }
+                            PendingResult::Processing { due, result }
+                        }
+                        PerceptionLink::Remote(remote) => {
+                            // A full scan queue loses the volume, as a dropout would.
+                            if remote.scans.try_send(PerceptionJob { volume_seq, truth, due }).is_err() {
+                                remote.dropped.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                            }
+                            PendingResult::InFlight { volume_seq, due }
+                        }
+                    };
+                }
+            }
+        }
+        while let Some(due) = self.pending.front().and_then(PendingResult::due) {
+            if due > self.time + 1e-12 {
+                break;
+            }
+            let result = match self.pending.front() {
+                Some(PendingResult::InFlight { volume_seq, .. }) => {
+                    let volume_seq = *volume_seq;
+                    let PerceptionLink::Remote(remote) = &mut self.perception else { break };
+                    let arrived = match self.clock.timing() {
+                        // Modelled perception time: wait for the worker (a lost job gives up
+                        // after a minute and counts as a dropout).
+                        Timing::Simulated => Some(remote.wait_for(volume_seq, std::time::Duration::from_secs(60))),
+                        // Real perception time: take it when it is there.
+                        Timing::WallClock => remote.take(volume_seq).map(Some),
+                    };
+                    match arrived {
+                        None => break,
+                        Some(None) => {
+                            self.pending.pop_front();
+                            continue;
+                        }
+                        Some(Some(mut result)) => {
+                            if let (Some(outliers), Some(tip)) = (self.calibration_outliers_left.as_mut(), result.tip.as_mut()) {
+                                if outliers.1 > 0 && volume_seq % 3 == 0 {
+                                    tip.x += outliers.0;
+                                    outliers.1 -= 1;
+                                }
+                            }
+                            self.pending.pop_front();
+                            result
+                        }
+                    }
+                }
+                _ => {
+                    let Some(PendingResult::Processing { result, .. }) = self.pending.pop_front() else { break };
+                    result
+                }
+            };
+            self.release_estimate(result);
+        }
+        if self.stream_volumes_every > 0.0 && self.pending.is_empty() && self.time - self.last_volume_request >= self.stream_volumes_every {
+            self.request_volume();
+        }
+    }
+
+    /// A finished estimate reaches the watchdog, the recording and the supervisor.
+    pub(super) fn release_estimate(&mut self, result: PerceptionResult) {
+        if self.watchdog_alive {
+            self.watchdog.on_perception(&result);
+        }
+        let usable = result.rejected.is_none();
+        if usable {
+            self.slider_at_last_estimate = self.commanded_slider();
+        }
+        let tip_w = result.tip.map(|t| {
+            let w = self.t_wo.transform_point(&Point3::from(t)).coords;
+            [w.x, w.y, w.z]
+        });
+        self.sink.record(RecordEvent::Perception { t: self.time, result: result.clone(), tip_w });
+        self.dispatch(Event::PerceptionResult { usable }, "perception result");
+        if usable {
+            self.last_estimate = Some(result.clone());
+        }
+        self.estimates.push(result);
+    }
+}
