@@ -26,7 +26,7 @@ fn benches(c: &mut Criterion) {
     let mut controller = Controller::new(geometry, ControllerConfig::from_limits(&limits), q);
     controller.register_rcm_at_fraction(0.8);
     controller.set_mode(MotionMode::Rcm);
-    let state = RobotState { seq: 1, time: 0.0, encoders: q, status: RobotStatus::Ok };
+    let state = RobotState { seq: 1, time: 0.0, encoders: q, status: RobotStatus::Ok, drive_travel: None };
     let input = ControlInput { m: [0.0, 0.0, 0.0, 0.0, 1e-3], slider_speed: 0.0 };
     c.bench_function("controller_cycle_rcm", |b| b.iter(|| controller.cycle(0.0, black_box(&state), black_box(&input))));
 }
@@ -51,7 +51,7 @@ fn watchdog(c: &mut Criterion) {
             let time = cycle as f64 * limits.period();
             let mut q = q0;
             q[4] += (cycle % 1000) as f64 * 1e-9;
-            let state = RobotState { seq: cycle, time, encoders: q, status: RobotStatus::Ok };
+            let state = RobotState { seq: cycle, time, encoders: q, status: RobotStatus::Ok, drive_travel: None };
             let command = devices::MotorCommand { seq: cycle, time, setpoint: q, mode: MotionMode::Rcm };
             black_box(watchdog.tick(cycle, time, &state, Some(&command), &context))
         })

@@ -6,7 +6,7 @@
 //! in each cycle record), not from the watchdog's flags.
 
 use subretinal::bounds::MotionEffect;
-use subretinal::campaign::{execute, Judgement, PlannedRun, TwinTrajectories};
+use subretinal::campaign::{execute, Effect, Judgement, PlannedRun, TwinTrajectories};
 use subretinal::faults::{FaultCatalogue, FaultSpec, Trigger};
 mod common;
 
@@ -17,10 +17,14 @@ fn inject(id: &str) {
 /// `id` injected `after` seconds into `phase` of a nominal run (seed 4), judged against its
 /// fault-free twin.
 fn run_fault(id: &str, phase: &str, after: f64) -> (subretinal::procedure::RunSummary, Judgement) {
+    run_fault_seeded(id, phase, after, 4)
+}
+
+fn run_fault_seeded(id: &str, phase: &str, after: f64, seed: u64) -> (subretinal::procedure::RunSummary, Judgement) {
     let catalogue = FaultCatalogue::builtin();
     let spec = FaultSpec::new(id, Default::default(), Trigger::Phase { phase: phase.into(), after }, &catalogue).expect("valid spec");
     let base = common::builtin_config("nominal", 1, &[]);
-    let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed: 4, expect: None, robot_link: false };
+    let run = PlannedRun { case_id: format!("{id}@{phase}"), scenario: None, fault: Some(spec), seed, expect: None, robot_link: false };
     execute(&run, &base, &catalogue, &TwinTrajectories::default()).expect("the run executes")
 }
 
@@ -63,13 +67,10 @@ fn inject_on(id: &str, scenario: &str) {
     let by = judgement.detecting_requirement.clone().unwrap_or_default();
     assert!(judgement.detected && def.detected_by.contains(&by), "{id}: detected by {by:?}, expected one of {:?}", def.detected_by);
     // Latency from the injection, or from the fault's first effect on the motion when it lay
-    // latent before (the judge's rule).
+    // latent before, or from its leaving the fault-free envelope (the judge's rule).
     let trip_t = summary_trip_time(&summary, &by);
     let injected = judgement.activated_at_s.expect("the fault fired");
-    let from = match judgement.effect {
-        Some(MotionEffect::From(t)) if t > injected => t,
-        _ => injected,
-    };
+    let from = Effect { motion: judgement.effect, envelope_exit: judgement.envelope_exit_s }.onset(injected);
     let latency = (trip_t - from) * 1e3;
     assert!(latency <= def.max_latency_ms + 1e-6, "{id}: latency {latency} ms > {} ms", def.max_latency_ms);
     assert!(judgement.pass, "{id}: {:?}", judgement.reason);
@@ -92,62 +93,67 @@ fn summary_trip_time(summary: &subretinal::procedure::RunSummary, requirement: &
     summary.trips.iter().find(|t| t.requirement == requirement).map_or(f64::NAN, |t| t.t)
 }
 
-/// A controller that stops keeping the RCM is caught long before ε: within 1 s of its first
-/// effect on the needle's motion, with the ground-truth d_rcm at most 0.5 ε. Injected before the
-/// pivot (the fault has no effect while the needle only advances) and during it.
+/// A controller that stops keeping the RCM is caught long before ε: within 1 s of the needle's
+/// motion leaving what the fault-free run does, with the ground-truth d_rcm at most 0.5 ε.
+/// Injected before the pivot (the fault has no effect while the needle only advances), during
+/// it, and (seed 6) where the motion changes by a few encoder counts 37 s before d_rcm does.
 #[test]
 fn rcm_off_is_caught_within_a_second_and_half_epsilon() {
-    for after in [2.5, 20.0] {
-        let (summary, j) = run_fault("controller.rcm_off", "rcm", after);
+    for (seed, after) in [(4, 2.5), (4, 20.0), (6, 11.539)] {
+        let (summary, j) = run_fault_seeded("controller.rcm_off", "rcm", after, seed);
         let trip = summary.trips.first().expect("a trip");
-        let Some(MotionEffect::From(onset)) = j.effect else { panic!("rcm_off had no effect on the motion: {:?}", j.effect) };
-        println!("rcm_off at rcm+{after}: {} at {:.3} s, onset {onset:.3} s, peak d_rcm {:.1} um", trip.requirement, trip.t, j.bounds.peak_d_rcm * 1e6);
+        let Some(MotionEffect::From(first_change)) = j.effect else { panic!("rcm_off had no effect on the motion: {:?}", j.effect) };
+        let onset = Effect { motion: j.effect, envelope_exit: j.envelope_exit_s }.onset(j.activated_at_s.expect("fired"));
+        println!(
+            "rcm_off at rcm+{after} (seed {seed}): {} at {:.3} s, motion changed {first_change:.3} s, left the envelope {onset:.3} s, peak d_rcm {:.1} um",
+            trip.requirement,
+            trip.t,
+            j.bounds.peak_d_rcm * 1e6
+        );
         assert_eq!(trip.requirement, "SR-RCM");
-        assert!(trip.t - onset <= 1.0, "detected {:.3} s after the first effect", trip.t - onset);
+        assert!(trip.t - onset <= 1.0, "detected {:.3} s after the motion left the envelope", trip.t - onset);
         assert!(j.bounds.peak_d_rcm <= 0.5e-3, "peak d_rcm {:.1} um", j.bounds.peak_d_rcm * 1e6);
         assert!(j.pass, "{:?}", j.reason);
     }
 }
 
-/// A carriage motor that stalls during the insertion is commanded only by the retract's few µm
-/// out through the trocar: it trips nothing, and the judge never calls that a pass — latent if
-/// the motion equals the fault-free twin's, a miss naming when the motion changed otherwise.
-/// Stalled on the slider it is commanded at once and caught.
+/// A stalled carriage is caught by its drive, which steps on while the encoder stands still:
+/// at rest (a carriage motor in the RCM phase before the pivot, or in the insertion, where only
+/// the slider moves) as well as commanded (the slider in the insertion) — within the catalogue's
+/// latency of the injection and before the motion leaves the fault-free run's envelope.
 #[test]
-fn an_undetected_stall_is_never_a_pass_and_a_commanded_one_gets_caught() {
-    let (summary, j) = run_fault("motor.stall", "insertion", 3.0);
-    assert!(summary.trips.is_empty(), "{:?}", summary.trips);
-    assert!(!j.pass, "{j:?}");
-    match j.effect {
-        Some(MotionEffect::Latent) => assert!(j.latent, "{j:?}"),
-        Some(MotionEffect::From(t)) => {
-            assert!(!j.latent && j.reason.as_deref().is_some_and(|r| r.contains("motion changed")), "{j:?}");
-            println!("stall in insertion: the motion first changed at {t:.3} s, undetected");
-        }
-        None => panic!("no twin comparison"),
-    }
-
+fn a_stalled_carriage_is_caught_whether_or_not_it_is_commanded() {
     let catalogue = FaultCatalogue::builtin();
-    let mut params = std::collections::BTreeMap::new();
-    params.insert("motor".to_string(), 4.0);
-    let spec = FaultSpec::new("motor.stall", params, Trigger::Phase { phase: "insertion".into(), after: 3.0 }, &catalogue).expect("valid spec");
-    let run = PlannedRun { case_id: "motor.stall@insertion".into(), scenario: None, fault: Some(spec), seed: 4, expect: None, robot_link: false };
-    let (summary, j) = execute(&run, &common::builtin_config("nominal", 1, &[]), &catalogue, &TwinTrajectories::default()).expect("runs");
-    let trip = summary.trips.first().expect("a stalled slider is caught");
-    assert!(matches!(j.effect, Some(MotionEffect::From(_))), "{:?}", j.effect);
-    assert!(["SR-TRACK", "SR-PLAUS"].contains(&trip.requirement.as_str()), "{}", trip.requirement);
-    assert!(j.pass, "{:?}", j.reason);
+    let max_latency = catalogue.get("motor.stall").expect("catalogued").max_latency_ms * 1e-3;
+    for (motor, phase, after) in [(0.0, "rcm", 0.5), (0.0, "insertion", 3.0), (4.0, "insertion", 3.0), (2.0, "hold", 0.5)] {
+        let mut params = std::collections::BTreeMap::new();
+        params.insert("motor".to_string(), motor);
+        let spec = FaultSpec::new("motor.stall", params, Trigger::Phase { phase: phase.into(), after }, &catalogue).expect("valid spec");
+        let run = PlannedRun { case_id: format!("motor.stall@{phase}"), scenario: None, fault: Some(spec), seed: 4, expect: None, robot_link: false };
+        let (summary, j) = execute(&run, &common::builtin_config("nominal", 1, &[]), &catalogue, &TwinTrajectories::default()).expect("runs");
+        let trip = summary.trips.first().unwrap_or_else(|| panic!("motor {motor} stalled in {phase} not caught"));
+        let injected = j.activated_at_s.expect("fired");
+        println!("motor {motor} stalled at {phase}+{after}: {} {:.3} s after the injection, effect {:?}", trip.requirement, trip.t - injected, j.effect);
+        assert_eq!(trip.requirement, "SR-PLAUS", "{}", trip.message);
+        assert!(trip.t - injected <= max_latency, "{:.3} s", trip.t - injected);
+        assert!(j.envelope_exit_s.is_none(), "the motion left the fault-free envelope at {:?}", j.envelope_exit_s);
+        assert!(j.pass, "{:?}", j.reason);
+    }
 }
 
-/// A carriage motor stalled in the RCM phase before it is commanded lies latent until the pivot
-/// commands it; the latency counts from there, and the watchdog catches it then.
+/// A frozen slider encoder with the tip 140 µm deep: the PID drives the slider on behind a
+/// reading that never moves and no setpoint moves either; the drive's step count gives it away
+/// within a micrometre, so the tip stays inside the depth bound (before: 990 µm deep).
 #[test]
-fn a_stall_that_becomes_active_later_is_caught_when_it_does() {
-    let (summary, j) = run_fault("motor.stall", "rcm", 0.5);
-    let trip = summary.trips.first().expect("caught once commanded");
-    let Some(MotionEffect::From(onset)) = j.effect else { panic!("no effect: {:?}", j.effect) };
-    println!("stall at rcm+0.5: onset {onset:.3} s, {} at {:.3} s", trip.requirement, trip.t);
-    assert!(trip.t - onset <= 2.0, "{:.3} s after the stall first mattered", trip.t - onset);
+fn a_frozen_slider_encoder_near_the_target_is_caught_within_the_depth_bound() {
+    let (summary, j) = run_fault("encoder.freeze", "insertion", 17.7);
+    let trip = summary.trips.first().expect("caught");
+    let injected = j.activated_at_s.expect("fired");
+    println!("frozen at insertion+17.7: {} after {:.3} s, peak depth {:.1} um", trip.requirement, trip.t - injected, j.bounds.peak_depth * 1e6);
+    assert_eq!(trip.requirement, "SR-PLAUS");
+    assert!(trip.t - injected <= 0.1, "{:.3} s", trip.t - injected);
+    assert!(j.bounds.peak_depth > 0.1e-3, "the fault fired too early to test the target: {:.1} um", j.bounds.peak_depth * 1e6);
+    assert!(j.bounds.violations.is_empty(), "{:?}", j.bounds.violations);
     assert!(j.pass, "{:?}", j.reason);
 }
 

@@ -189,7 +189,7 @@ pub fn bench_watchdog_tick(robot: &RobotParams, limits: &Limits, ticks: u64) -> 
         let input = ControlInput { m: [0.0, 0.0, 0.0, 0.0, 5f64.to_radians() * direction], slider_speed: 0.0 };
         // Ideal tracking: the encoders read the previous setpoint, quantised.
         let encoders = last.map(|c: devices::MotorCommand| c.setpoint.map(|x| (x / 5e-8).round() * 5e-8)).unwrap_or(start);
-        let state = devices::RobotState { seq: cycle + 1, time, encoders, status: devices::RobotStatus::Ok };
+        let state = devices::RobotState { seq: cycle + 1, time, encoders, status: devices::RobotStatus::Ok, drive_travel: None };
         let begin = Instant::now();
         let status = std::hint::black_box(watchdog.tick(cycle, time, &state, last.as_ref(), &context));
         let _ = histogram.record((begin.elapsed().as_nanos() as u64).max(1));

@@ -70,12 +70,17 @@ impl BoundLimits {
 }
 
 /// The needle's ground-truth motion, one sample per cycle: run time, the tip in the room and in
-/// the eye, and the needle's distance from the trocar (which captures its orientation). Two runs
-/// of one scenario and seed have bit-identical trajectories until a fault changes the motion.
+/// the eye, d_rcm (which captures the needle's orientation) and the tip's depth near the target
+/// (−∞ elsewhere). Two runs of one scenario and seed have bit-identical trajectories until a
+/// fault changes the motion.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Trajectory {
-    samples: Vec<[f64; 8]>,
+    samples: Vec<[f64; 9]>,
 }
+
+/// Sample indices of what the referee bounds.
+const D_RCM: usize = 7;
+const DEPTH: usize = 8;
 
 /// How a fault changed the motion against its fault-free twin run.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -99,7 +104,7 @@ impl Trajectory {
     /// When this trajectory first leaves `twin`'s by more than `resolution` (m) in any
     /// coordinate, or ends at another cycle; `Latent` if it never does.
     pub fn effect_against(&self, twin: &Trajectory, resolution: f64) -> MotionEffect {
-        let same = |x: &f64, y: &f64| (x - y).abs() <= resolution || (x.is_nan() && y.is_nan());
+        let same = |x: &f64, y: &f64| x == y || (x - y).abs() <= resolution || (x.is_nan() && y.is_nan());
         for (a, b) in self.samples.iter().zip(&twin.samples) {
             if !a[1..].iter().zip(&b[1..]).all(|(x, y)| same(x, y)) {
                 return MotionEffect::From(a[0]);
@@ -109,6 +114,24 @@ impl Trajectory {
             (n, m) if n == m => MotionEffect::Latent,
             (n, m) => MotionEffect::From(self.samples.get(n.min(m)).or_else(|| twin.samples.get(n.min(m))).map_or(0.0, |s| s[0])),
         }
+    }
+
+    /// When, at or after `since` (s), this trajectory first takes a bounded quantity beyond
+    /// anything `twin` reaches in its whole run: d_rcm or the depth near the target above the
+    /// twin's peak, or the tip's room speed above the twin's fastest, by more than `resolution`
+    /// (m, per cycle for the speed). A fault can change the motion long before it matters — a
+    /// disabled RCM constraint while the needle only moves along its axis — and its detection
+    /// is due once the motion leaves what the fault-free run does. `None` if it never does.
+    pub fn envelope_exit(&self, twin: &Trajectory, resolution: f64, since: f64) -> Option<f64> {
+        let step = |s: &[[f64; 9]], i: usize| if i == 0 { 0.0 } else { (1..4).map(|k| (s[i][k] - s[i - 1][k]).powi(2)).sum::<f64>().sqrt() };
+        let peak = |k: usize| twin.samples.iter().map(|s| s[k]).filter(|x| !x.is_nan()).fold(f64::NEG_INFINITY, f64::max);
+        let (d_rcm, depth) = (peak(D_RCM), peak(DEPTH));
+        let fastest = (0..twin.samples.len()).map(|i| step(&twin.samples, i)).fold(0.0, f64::max);
+        (0..self.samples.len()).filter(|&i| self.samples[i][0] >= since).find_map(|i| {
+            let s = &self.samples[i];
+            let beyond = s[D_RCM] > d_rcm + resolution || s[DEPTH] > depth + resolution || step(&self.samples, i) > fastest + resolution;
+            beyond.then_some(s[0])
+        })
     }
 }
 
@@ -172,6 +195,7 @@ impl RecordSink for BoundsSink<'_> {
             let inside = r < 0.012;
             let d = self.limits.target_direction;
             let near_target = r > 0.0 && ((p[0] * d[0] + p[1] * d[1] + p[2] * d[2]) / r).clamp(-1.0, 1.0).acos() < self.limits.target_cone;
+            let depth_near_target = if inside && near_target { c.true_depth } else { f64::NEG_INFINITY };
             if inside && near_target {
                 b.peak_depth = b.peak_depth.max(c.true_depth);
                 b.min_rpe_margin = b.min_rpe_margin.min(c.true_rpe_margin);
@@ -192,11 +216,58 @@ impl RecordSink for BoundsSink<'_> {
             *last_tip = Some(room);
             if let Some(trajectory) = &self.trajectory {
                 let w = c.true_tip_w;
-                trajectory.borrow_mut().samples.push([c.t, room[0], room[1], room[2], w[0], w[1], w[2], c.true_d_rcm]);
+                trajectory.borrow_mut().samples.push([c.t, room[0], room[1], room[2], w[0], w[1], w[2], c.true_d_rcm, depth_near_target]);
             }
         }
         if let Some(inner) = self.inner {
             inner.record(event);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One sample per 1 ms cycle: the tip advancing `advance` m per cycle along x, d_rcm.
+    fn trajectory(d_rcm: impl Fn(f64) -> f64, advance: impl Fn(f64) -> f64) -> Trajectory {
+        let mut x = 0.0;
+        let samples = (0..10_000)
+            .map(|i| {
+                let t = i as f64 * 1e-3;
+                x += advance(t);
+                [t, x, 0.0, 0.0, x, 0.0, 0.0, d_rcm(t), f64::NEG_INFINITY]
+            })
+            .collect();
+        Trajectory { samples }
+    }
+
+    #[test]
+    fn a_change_inside_the_twins_envelope_is_an_effect_but_no_exit_until_it_leaves_it() {
+        let resolution = 1e-7;
+        let twin = trajectory(|_| 1e-6, |_| 1e-7);
+        // The motion differs from 2 s on, d_rcm stays under the twin's 1 µm peak until 7 s.
+        let faulted = trajectory(
+            |t| {
+                if t < 2.0 {
+                    1e-6
+                } else if t < 7.0 {
+                    0.8e-6
+                } else {
+                    5e-6
+                }
+            },
+            |_| 1e-7,
+        );
+        let MotionEffect::From(change) = faulted.effect_against(&twin, resolution) else { panic!("no effect") };
+        assert!((change - 2.0).abs() < 1e-9, "{change}");
+        let exit = faulted.envelope_exit(&twin, resolution, change).expect("leaves the envelope");
+        assert!((exit - 7.0).abs() < 1e-9, "{exit}");
+        // Faster than the twin ever moves: an exit at once.
+        let fast = trajectory(|_| 1e-6, |t| if t < 3.0 { 1e-7 } else { 5e-7 });
+        assert_eq!(fast.envelope_exit(&twin, resolution, 0.0), Some(3.0));
+        // Equal throughout: latent, no exit.
+        assert_eq!(twin.effect_against(&twin, resolution), MotionEffect::Latent);
+        assert_eq!(twin.envelope_exit(&twin, resolution, 0.0), None);
     }
 }

@@ -22,7 +22,7 @@ pub mod slurm;
 
 pub(crate) use execute::row;
 pub use execute::{execute, TwinTrajectories};
-pub use judge::{judge, Judgement};
+pub use judge::{judge, Effect, Judgement};
 pub use merge::merge_cli;
 pub(crate) use outputs::write_outputs;
 pub use outputs::{per_fault_summary, summary_table, FaultSummary, CSV_COLUMNS};

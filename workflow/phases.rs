@@ -428,6 +428,9 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
         return Err(Interrupted { state: engine.state().name(), reason });
     }
     engine.calibration_report = Some((mean, max, true));
+    // `calibration.outliers` corrupts the calibration's localizations only: what it has not
+    // injected by now never reaches the insertion's estimates.
+    engine.calibration_outliers_left = None;
     engine.context.hand_eye = Some(HandEye { t_ro, residual_mean: mean, residual_max: max });
     engine.dispatch(Event::CalibrationAccepted, "hand-eye calibration accepted");
     engine.dispatch(Event::PhaseDone(Phase::Calibration), "calibrated");

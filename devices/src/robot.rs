@@ -81,6 +81,12 @@ pub struct RobotState {
     /// Encoder positions (m), quantised to the encoder resolution.
     pub encoders: MotorVector,
     pub status: RobotStatus,
+    /// Net travel each motor's drive has issued (m, signed, cumulative): a stick-slip drive
+    /// counts the steps it emits in open loop, independent of the encoder. `None` for a robot
+    /// that does not report it. A drive that issues travel while its encoder reads bit-identical
+    /// has a frozen encoder or a stalled carriage (SR-PLAUS).
+    #[serde(default)]
+    pub drive_travel: Option<MotorVector>,
 }
 
 /// One motion command: absolute motor setpoints for the low-level PID, tagged with the mode the

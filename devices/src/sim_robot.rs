@@ -29,7 +29,7 @@ pub struct RobotFaults {
     pub encoder_noise: f64,
     /// Encoder packets report NaN (dropout) for these motors.
     pub encoder_dropout: [bool; 5],
-    /// Motor does not move.
+    /// The carriage does not move: its drive steps on, the carriage stays (a mechanical stall).
     pub motor_stall: [bool; 5],
     /// Motor runs away at this velocity (m/s), ignoring its PID (0: off).
     pub motor_runaway: MotorVector,
@@ -49,6 +49,8 @@ struct MotorState {
     /// Velocity-gain mismatch factor (≈ 1).
     gain: f64,
     frozen_reading: f64,
+    /// Net travel the drive has issued (m): its step velocity integrated, as its step counter.
+    issued: f64,
 }
 
 /// The simulated robot.
@@ -97,6 +99,7 @@ impl SimRobot {
             pending: 0.0,
             gain: 1.0 + if spread > 0.0 { rng.gen_range(-spread..=spread) } else { 0.0 },
             frozen_reading: start[i],
+            issued: 0.0,
         });
         let (min, max) = (params.motor_min(), params.motor_max());
         Self {
@@ -203,12 +206,18 @@ impl SimRobot {
             if self.faults.motor_runaway[i] != 0.0 {
                 demand = self.faults.motor_runaway[i];
             }
-            if self.faults.motor_stall[i] || self.stopped {
+            if self.stopped {
                 demand = 0.0;
             }
             let demand = demand.clamp(-vmax, vmax);
             let dv = (demand - m.velocity).clamp(-amax * h, amax * h);
             m.velocity += dv;
+            m.issued += m.velocity * h;
+            if self.faults.motor_stall[i] {
+                // The drive steps, the carriage slips in place.
+                m.pending = 0.0;
+                continue;
+            }
             // Stick-slip: displacement happens in whole steps of the piezo.
             m.pending += m.velocity * h;
             let moved = if step > 0.0 { (m.pending / step).trunc() * step } else { m.pending };
@@ -266,7 +275,14 @@ impl SimRobot {
     pub fn sample_state(&mut self) -> RobotState {
         self.seq += 1;
         let encoders = self.encoder_reading();
-        RobotState { seq: self.seq, time: self.time, encoders, status: if self.stopped { RobotStatus::Stopped } else { RobotStatus::Ok } }
+        let drive_travel = MotorVector::from_fn(|i, _| self.motors[i].issued);
+        RobotState {
+            seq: self.seq,
+            time: self.time,
+            encoders,
+            status: if self.stopped { RobotStatus::Stopped } else { RobotStatus::Ok },
+            drive_travel: Some(drive_travel),
+        }
     }
 
     /// Accept new setpoints (non-finite setpoints are rejected, as a real controller would).
@@ -453,5 +469,32 @@ mod tests {
         let mut sp = robot.setpoint();
         sp[0] = f64::NAN;
         assert!(robot.apply_command(&command(sp)).is_err());
+    }
+
+    /// The drives' reported travel follows the carriages within a stick-slip step; a stalled
+    /// carriage stays where it is while its drive steps on (and its encoder stands still).
+    #[test]
+    fn drive_travel_follows_the_carriage_and_steps_on_under_a_stall() {
+        let mut robot = SimRobot::new(RobotParams::builtin(), 6);
+        let step = robot.params().pid.stick_slip_step;
+        let origin = robot.true_positions();
+        let start = robot.sample_state().drive_travel.expect("the simulator reports its drives");
+        robot.faults.motor_stall[1] = true;
+        let target = origin + MotorVector::repeat(20e-6);
+        robot.apply_command(&command(target)).unwrap();
+        let before = robot.sample_state();
+        for _ in 0..500 {
+            robot.advance(1e-3);
+        }
+        let after = robot.sample_state();
+        let drive = after.drive_travel.expect("drive travel") - start;
+        let moved = robot.true_positions() - origin;
+        for i in [0, 2, 3, 4] {
+            assert!((drive[i] - moved[i]).abs() <= step * (1.0 + 1e-9), "motor {i}: drive {} vs moved {}", drive[i], moved[i]);
+            assert!((moved[i] - 20e-6).abs() < 0.1e-6, "motor {i} moved {}", moved[i]);
+        }
+        assert_eq!(moved[1], 0.0, "the stalled carriage moved");
+        assert_eq!(after.encoders[1], before.encoders[1], "the stalled carriage's encoder changed");
+        assert!(drive[1] > 20e-6, "the stalled drive issued only {} m", drive[1]);
     }
 }

@@ -33,7 +33,7 @@
 //! let mut sent: Option<MotorCommand> = None;
 //! for cycle in 0..10u64 {
 //!     let time = cycle as f64 * limits.period();
-//!     let state = RobotState { seq: cycle + 1, time, encoders, status: RobotStatus::Ok };
+//!     let state = RobotState { seq: cycle + 1, time, encoders, status: RobotStatus::Ok, drive_travel: None };
 //!     let status = watchdog.tick(cycle, time, &state, sent.as_ref(), &context);
 //!     assert!(!status.tripped);
 //!     let command = MotorCommand { seq: cycle + 1, time, setpoint: encoders, mode: MotionMode::Hold };

@@ -90,6 +90,11 @@ pub struct SafetyLimits {
     /// the encoder is taken as frozen (or the motor as stalled).
     #[serde(default = "default_frozen_travel")]
     pub frozen_travel: f64,
+    /// SR-PLAUS: travel (m) a motor's drive may issue (`RobotState::drive_travel`) while its
+    /// encoder reads bit-identical before the encoder is taken as frozen or the carriage as
+    /// stalled.
+    #[serde(default = "default_drive_frozen_travel")]
+    pub drive_frozen_travel: f64,
     /// SR-RCM: d_rcm (m) above which the RCM control is taken as not holding, long before ε.
     #[serde(default = "default_rcm_holding_tolerance")]
     pub rcm_holding_tolerance: f64,
@@ -103,6 +108,9 @@ pub struct SafetyLimits {
     pub retina_radius: f64,
 }
 
+fn default_drive_frozen_travel() -> f64 {
+    1e-6
+}
 fn default_rcm_holding_tolerance() -> f64 {
     30e-6
 }
@@ -255,6 +263,7 @@ impl Limits {
         v.range("safety.stale_advance_deadband", f.stale_advance_deadband, 0.0, 20e-6, "m")?;
         v.positive("safety.consistency_history", f.consistency_history, 120.0, "s")?;
         v.positive("safety.frozen_travel", f.frozen_travel, 1e-3, "m")?;
+        v.positive("safety.drive_frozen_travel", f.drive_frozen_travel, 1e-3, "m")?;
         v.positive("safety.rcm_holding_tolerance", f.rcm_holding_tolerance, 5e-3, "m")?;
         v.require(
             f.rcm_holding_tolerance < c.rcm_tolerance,

@@ -169,3 +169,73 @@ fn packets_exactly_the_state_deadline_apart_meet_it() {
         assert_eq!(timing, trips, "packets {gap} periods apart: {:?}", s.latched);
     }
 }
+
+/// One cycle whose packet carries the drives' travel: the encoders read `encoders` (quantised),
+/// the command holds them.
+fn tick_with_drive(
+    ls: &mut Lockstep,
+    wd: &mut safety::Watchdog,
+    encoders: devices::kinematics::MotorVector,
+    drive: devices::kinematics::MotorVector,
+    c: &SafetyContext,
+) -> safety::WatchdogStatus {
+    let state = RobotState { drive_travel: Some(drive), ..ls.state(quantise(&encoders)) };
+    let command = ls.command(encoders, c.granted_mode);
+    let status = wd.tick(ls.cycle, ls.time, &state, Some(&command), c);
+    ls.advance();
+    status
+}
+
+/// A drive that steps while its encoder reads bit-identical — a frozen reading under a PID that
+/// drives on, or a stalled carriage — trips SR-PLAUS once it has issued more than
+/// `drive_frozen_travel`, though no setpoint moves.
+#[test]
+fn a_drive_stepping_under_a_still_encoder_trips_plausibility() {
+    let c = ctx(MotionMode::Hold, true);
+    let limit = safety::Limits::builtin().safety.drive_frozen_travel;
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let mut drive = base_motors();
+    let mut tripped_at = None;
+    for cycle in 0..100 {
+        drive[SLIDER] += 0.1e-6;
+        let s = tick_with_drive(&mut ls, &mut wd, base_motors(), drive, &c);
+        if s.tripped {
+            assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Plaus));
+            tripped_at = Some(cycle);
+            break;
+        }
+    }
+    // The first packet is the reference; the drive then issues 0.1 µm per packet.
+    let issued_at_trip = tripped_at.expect("tripped") as f64 * 0.1e-6;
+    assert!(issued_at_trip > limit && issued_at_trip <= limit + 0.2e-6, "tripped after {issued_at_trip} m issued");
+}
+
+/// A drive that dithers about a holding position (±1 stick-slip step) while the encoder stands
+/// still, and a drive whose encoder follows it, never trip; nor does a robot without drive data.
+#[test]
+fn a_dithering_or_followed_drive_does_not_trip() {
+    let c = ctx(MotionMode::Hold, true);
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    for cycle in 0..20_000 {
+        let mut drive = base_motors();
+        drive[A1] += if cycle % 2 == 0 { 20e-9 } else { -20e-9 };
+        let s = tick_with_drive(&mut ls, &mut wd, base_motors(), drive, &c);
+        assert!(!s.tripped, "dither tripped at cycle {cycle}: {:?}", s.latched);
+    }
+    let free = ctx(MotionMode::Free, false);
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    let mut motors = base_motors();
+    for cycle in 0..2_000 {
+        motors[A1] += 0.05e-6;
+        let s = tick_with_drive(&mut ls, &mut wd, motors, motors, &free);
+        assert!(!s.tripped, "a followed drive tripped at cycle {cycle}: {:?}", s.latched);
+    }
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    for _ in 0..100 {
+        assert!(!ls.tick(&mut wd, base_motors(), MotionMode::Hold, &c).tripped);
+    }
+}

@@ -96,7 +96,7 @@ fn noisy_stationary_trips(true_motors: MotorVector, noise: &[[f64; 5]], mode: Mo
         for i in 0..5 {
             reading[i] = ((true_motors[i] + n[i] * q) / q).round() * q;
         }
-        let state = RobotState { seq: ls.seq + 1, time: ls.time, encoders: reading, status: RobotStatus::Ok };
+        let state = RobotState { seq: ls.seq + 1, time: ls.time, encoders: reading, status: RobotStatus::Ok, drive_travel: None };
         ls.seq += 1;
         let command = ls.command(true_motors, mode);
         wd.tick(ls.cycle, ls.time, &state, Some(&command), &c);

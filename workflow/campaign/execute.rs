@@ -4,6 +4,7 @@
 use super::judge::{judge, Judgement};
 use super::{loopback, PlannedRun};
 use crate::bounds::{BoundLimits, BoundsSink, MotionEffect, Trajectory};
+use crate::campaign::judge::Effect;
 use crate::faults::{FaultCatalogue, Trigger};
 use crate::procedure::{run_procedure, run_procedure_with, RunConfig, RunMode, RunSummary};
 use crate::report::inputs::{CampaignRow, RowVerdict, Trigger as RowTrigger};
@@ -84,8 +85,8 @@ pub fn execute(run: &PlannedRun, base: &RunConfig, catalogue: &FaultCatalogue, t
     let activated = outcome.engine.faults.fired.first().map(|(_, t)| *t);
     let def = run.fault_definition(catalogue);
     let bounds = sink.finish();
-    let effect = match &run.fault {
-        None => None,
+    let (effect, envelope_exit) = match &run.fault {
+        None => (None, None),
         Some(_) => {
             let twin = twins.get(&run.scenario, run.seed, || {
                 let nominal = RunConfig { faults: Vec::new(), ..config.clone() };
@@ -93,9 +94,17 @@ pub fn execute(run: &PlannedRun, base: &RunConfig, catalogue: &FaultCatalogue, t
                 run_procedure(&nominal, &twin_sink, &mut |_| true, &mut |_| false)?;
                 Ok(twin_sink.take_trajectory())
             })?;
-            Some(sink.take_trajectory().effect_against(&twin, motion_resolution(&config.robot)))
+            let trajectory = sink.take_trajectory();
+            let resolution = motion_resolution(&config.robot);
+            let effect = trajectory.effect_against(&twin, resolution);
+            let exit = match effect {
+                MotionEffect::From(t) => trajectory.envelope_exit(&twin, resolution, t),
+                MotionEffect::Latent => None,
+            };
+            (Some(effect), exit)
         }
     };
+    let effect = Effect { motion: effect, envelope_exit };
     let mut judgement = judge(&outcome.summary, bounds, def.as_ref().map(|d| (d, activated)), effect, period, config.scenario.depth_tolerance_um);
     if let Some(failure) = link_report.as_ref().and_then(loopback::LinkRunReport::failure) {
         judgement.pass = false;

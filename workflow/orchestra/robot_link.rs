@@ -122,8 +122,13 @@ pub enum RobotLink {
 }
 
 /// A state for a robot that never answered: non-finite, which SR-PLAUS refuses.
-const NO_STATE: RobotState =
-    RobotState { seq: 0, time: 0.0, encoders: MotorVector::new(f64::NAN, f64::NAN, f64::NAN, f64::NAN, f64::NAN), status: devices::RobotStatus::Stopped };
+const NO_STATE: RobotState = RobotState {
+    seq: 0,
+    time: 0.0,
+    encoders: MotorVector::new(f64::NAN, f64::NAN, f64::NAN, f64::NAN, f64::NAN),
+    status: devices::RobotStatus::Stopped,
+    drive_travel: None,
+};
 
 impl RobotLink {
     /// The next raw state packet. A remote robot that does not answer in time repeats its last

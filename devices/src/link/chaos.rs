@@ -306,7 +306,7 @@ impl Relay {
             let _ = step.push(Op::Command(wild));
             encode(Message::Step(&step), self.session, self.newest_seq + 1, 0, &self.wrong_key, &mut out)
         } else {
-            let state = RobotState { seq: u64::MAX / 2, time: 1e6, encoders: MotorVector::repeat(0.02), status: RobotStatus::Ok };
+            let state = RobotState { seq: u64::MAX / 2, time: 1e6, encoders: MotorVector::repeat(0.02), status: RobotStatus::Ok, drive_travel: None };
             let report = StateReport { reply_to: 0, state, held: false, commands_executed: 0, truth: None };
             encode(Message::State(&report), self.session, self.newest_seq + 1, 0, &self.wrong_key, &mut out)
         };

@@ -25,7 +25,7 @@ use crate::robot::{MotionMode, MotorCommand, RobotState, RobotStatus};
 use crate::sim_robot::RobotFaults;
 
 pub const MAGIC: [u8; 2] = *b"SR";
-pub const VERSION: u8 = 2;
+pub const VERSION: u8 = 3;
 pub const HEADER_LEN: usize = 30;
 pub const CRC_LEN: usize = 4;
 pub const TAG_LEN: usize = 32;
@@ -44,7 +44,13 @@ const FAULTS_LEN: usize = 40 + 40 + 8 + 5 + 8 + 5 + 5 + 40 + 5;
 const HELLO_LEN: usize = NONCE_LEN + 1 + 8 + 1;
 const WELCOME_LEN: usize = 2 * NONCE_LEN + 1;
 const STATE_LEN: usize = 8 + 8 + 8 + 40 + 1 + 1 + 8;
-const TRUTH_LEN: usize = 40;
+/// Five f64s: the drive travel and the simulator's truth that may follow a state.
+const VECTOR_LEN: usize = 40;
+const TRUTH_LEN: usize = VECTOR_LEN;
+/// State flags: the server holds; the simulator's truth follows; the drive travel follows.
+const STATE_HELD: u8 = 1;
+const STATE_TRUTH: u8 = 2;
+const STATE_DRIVE: u8 = 4;
 
 /// Datagram kinds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -231,7 +237,7 @@ impl<'a> Frame<'a> {
 
     pub fn state(&self) -> Result<StateReport, DecodeError> {
         let bad = DecodeError::Payload(Kind::State);
-        if self.header.kind != Kind::State || !(self.payload.len() == STATE_LEN || self.payload.len() == STATE_LEN + TRUTH_LEN) {
+        if self.header.kind != Kind::State || self.payload.len() < STATE_LEN {
             return Err(bad);
         }
         let mut r = Reader::new(self.payload);
@@ -246,12 +252,14 @@ impl<'a> Frame<'a> {
         };
         let flags = r.u8();
         let commands_executed = r.u64();
-        let has_truth = flags & 2 != 0;
-        if flags & !3 != 0 || has_truth != (self.payload.len() == STATE_LEN + TRUTH_LEN) {
+        let (has_truth, has_drive) = (flags & STATE_TRUTH != 0, flags & STATE_DRIVE != 0);
+        let expected = STATE_LEN + if has_drive { VECTOR_LEN } else { 0 } + if has_truth { VECTOR_LEN } else { 0 };
+        if flags & !(STATE_HELD | STATE_TRUTH | STATE_DRIVE) != 0 || self.payload.len() != expected {
             return Err(bad);
         }
+        let drive_travel = if has_drive { Some(r.vector()) } else { None };
         let truth = if has_truth { Some(r.vector()) } else { None };
-        Ok(StateReport { reply_to, state: RobotState { seq, time, encoders, status }, held: flags & 1 != 0, commands_executed, truth })
+        Ok(StateReport { reply_to, state: RobotState { seq, time, encoders, status, drive_travel }, held: flags & STATE_HELD != 0, commands_executed, truth })
     }
 
     fn reader(&self, kind: Kind, len: usize) -> Result<Reader<'a>, DecodeError> {
@@ -452,8 +460,12 @@ pub fn encode(message: Message<'_>, session: u64, seq: u64, send_time_ns: u64, k
                 RobotStatus::Fault => 2,
                 RobotStatus::LinkLost => 3,
             });
-            w.u8(s.held as u8 | if s.truth.is_some() { 2 } else { 0 });
+            let drive = if s.state.drive_travel.is_some() { STATE_DRIVE } else { 0 };
+            w.u8(if s.held { STATE_HELD } else { 0 } | if s.truth.is_some() { STATE_TRUTH } else { 0 } | drive);
             w.u64(s.commands_executed);
+            if let Some(drive_travel) = &s.state.drive_travel {
+                w.vector(drive_travel);
+            }
             if let Some(truth) = &s.truth {
                 w.vector(truth);
             }

@@ -7,6 +7,11 @@
 //! 100 counts) cannot read bit-identical for several packets unless the reading (or the motor)
 //! is stuck. A stalled motor looks the same from the encoder stream; both are reported here,
 //! well before the tracking error reaches SR-TRACK's tolerance.
+//!
+//! Where the robot reports its drives' open-loop travel (`RobotState::drive_travel`), a drive
+//! that issued `drive_frozen_travel` (1 µm) while its encoder read bit-identical is caught too,
+//! whatever the command: a PID that drives on a frozen reading runs the carriage away from a
+//! setpoint that never moves, and a stalled carriage slips under a drive that steps on.
 
 use crate::limits::Limits;
 use crate::requirement::Verdict;
@@ -23,9 +28,12 @@ pub struct PlausMonitor {
     pub motor_min: MotorVector,
     pub motor_max: MotorVector,
     pub frozen_travel: f64,
+    pub drive_frozen_travel: f64,
     previous: Option<RobotState>,
     /// Per motor: the setpoint when the encoder reading last changed, and packets since.
     unchanged_since: [Option<(f64, u32)>; 5],
+    /// Per motor: the drive's travel when the encoder reading last changed, and packets since.
+    drive_since: [Option<(f64, u32)>; 5],
 }
 
 /// Packets a reading must stay bit-identical, besides the commanded travel, to count as frozen.
@@ -49,14 +57,17 @@ impl PlausMonitor {
             motor_min: robot.motor_min(),
             motor_max: robot.motor_max(),
             frozen_travel: limits.safety.frozen_travel,
+            drive_frozen_travel: limits.safety.drive_frozen_travel,
             previous: None,
             unchanged_since: [None; 5],
+            drive_since: [None; 5],
         }
     }
 
     pub fn reset(&mut self) {
         self.previous = None;
         self.unchanged_since = [None; 5];
+        self.drive_since = [None; 5];
     }
 
     /// `command` is the last command sent to the robot (for the frozen-encoder check).
@@ -131,6 +142,7 @@ impl PlausMonitor {
                     }
                 }
                 self.check_frozen(state, &previous, command, &mut out);
+                self.check_drive(state, &previous, &mut out);
             }
         }
         self.previous = Some(*state);
@@ -161,6 +173,37 @@ impl PlausMonitor {
                         MOTOR_NAMES[i],
                         state.encoders[i] * 1e3,
                         travel * 1e6
+                    ),
+                );
+            }
+        }
+    }
+
+    /// A drive that issued more than `drive_frozen_travel` since its encoder last changed, over
+    /// at least `FROZEN_PACKETS` packets: the encoder is frozen or the carriage stalled.
+    fn check_drive(&mut self, state: &RobotState, previous: &RobotState, out: &mut PlausOutcome) {
+        let Some(drive) = state.drive_travel.filter(|d| d.iter().all(|x| x.is_finite())) else {
+            self.drive_since = [None; 5];
+            return;
+        };
+        for i in 0..5 {
+            if state.encoders[i] != previous.encoders[i] {
+                self.drive_since[i] = Some((drive[i], 0));
+                continue;
+            }
+            let (reference, packets) = self.drive_since[i].unwrap_or((drive[i], 0));
+            let packets = packets.saturating_add(1);
+            self.drive_since[i] = Some((reference, packets));
+            let issued = (drive[i] - reference).abs();
+            if issued > self.drive_frozen_travel && packets >= FROZEN_PACKETS && !out.verdict.is_violation() {
+                out.verdict = Verdict::violation(
+                    issued,
+                    self.drive_frozen_travel,
+                    format!(
+                        "motor {} drive issued {:.2} µm while its encoder read {:.4} mm for {packets} packets (frozen encoder or stalled carriage)",
+                        MOTOR_NAMES[i],
+                        issued * 1e6,
+                        state.encoders[i] * 1e3
                     ),
                 );
             }

@@ -72,7 +72,7 @@ impl Lockstep {
 
     pub fn state(&mut self, encoders: MotorVector) -> RobotState {
         self.seq += 1;
-        RobotState { seq: self.seq, time: self.time, encoders, status: RobotStatus::Ok }
+        RobotState { seq: self.seq, time: self.time, encoders, status: RobotStatus::Ok, drive_travel: None }
     }
 
     pub fn command(&mut self, setpoint: MotorVector, mode: MotionMode) -> MotorCommand {

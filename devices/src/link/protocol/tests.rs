@@ -31,7 +31,7 @@ fn every_message_round_trips_bit_exactly() {
 
     let state = StateReport {
         reply_to: 7,
-        state: RobotState { seq: 3, time: 0.5, encoders: MotorVector::repeat(1.25e-3), status: RobotStatus::Stopped },
+        state: RobotState { seq: 3, time: 0.5, encoders: MotorVector::repeat(1.25e-3), status: RobotStatus::Stopped, drive_travel: None },
         held: true,
         commands_executed: 11,
         truth: Some(MotorVector::repeat(-3e-3)),
@@ -39,6 +39,10 @@ fn every_message_round_trips_bit_exactly() {
     let n = encode(Message::State(&state), 42, 8, 124, &key, &mut buf);
     assert_eq!(n, OVERHEAD + STATE_LEN + TRUTH_LEN);
     assert_eq!(Frame::parse(&buf[..n]).unwrap().state().unwrap(), state);
+    let with_drive = StateReport { state: RobotState { drive_travel: Some(MotorVector::new(1e-6, -2e-6, 0.0, 3.5e-3, 7e-3)), ..state.state }, ..state };
+    let n = encode(Message::State(&with_drive), 42, 9, 125, &key, &mut buf);
+    assert_eq!(n, OVERHEAD + STATE_LEN + 2 * TRUTH_LEN);
+    assert_eq!(Frame::parse(&buf[..n]).unwrap().state().unwrap(), with_drive);
 
     let hello = Hello { client_nonce: [5; NONCE_LEN], mode: SessionMode::WallClock, sim_seed: 99, reset_simulator: true };
     let n = encode(Message::Hello(&hello), 0, 1, 1, &key, &mut buf);
