@@ -1,6 +1,7 @@
-//! No false alarms: every nominal run of the standard campaign (200 runs across all scenarios)
-//! completes with zero trips, within the depth tolerance and the RCM bound, judged by the same
-//! referee as the campaign (hard bounds from the recorded ground truth).
+//! No false alarms: nominal runs of the standard campaign complete with zero trips, within the
+//! depth tolerance and the RCM bound, judged by the same referee as the campaign (hard bounds
+//! from the recorded ground truth). The suite runs every fourth of its 200 nominal runs (50, each
+//! scenario's seeds among them); `subretinal campaign` runs all of them (BENCHMARKS.md).
 
 use std::path::Path;
 use subretinal::campaign::{execute, CampaignFile, TwinTrajectories, STANDARD_CAMPAIGN};
@@ -13,6 +14,10 @@ fn nominal_part_of_the_standard_campaign_never_trips() {
     let campaign = CampaignFile::parse(Path::new("specs/campaigns/standard.toml"), STANDARD_CAMPAIGN).unwrap();
     let runs: Vec<_> = campaign.expand(Path::new("specs/campaigns/standard.toml"), &catalogue).unwrap().into_iter().filter(|r| r.fault.is_none()).collect();
     assert!(runs.len() >= 200, "the standard campaign has {} nominal runs", runs.len());
+    let scenarios: std::collections::BTreeSet<_> = runs.iter().map(|r| r.case_id.clone()).collect();
+    let runs: Vec<_> = runs.into_iter().step_by(4).collect();
+    let sampled: std::collections::BTreeSet<_> = runs.iter().map(|r| r.case_id.clone()).collect();
+    assert_eq!(sampled, scenarios, "every nominal case is sampled");
     let base = common::builtin_config("nominal", 1, &[]);
     let twins = TwinTrajectories::default();
     let jobs = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2).max(1);
