@@ -31,4 +31,5 @@ pub mod report;
 pub mod robot_server;
 pub mod run;
 pub mod scenario;
+pub mod summary_plot;
 pub mod supervisor;

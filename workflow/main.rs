@@ -56,6 +56,10 @@ enum Command {
         file: PathBuf,
         #[arg(long)]
         verify: bool,
+        /// Also draw the run's summary plot (depth and d_rcm against time, phases shaded) into
+        /// this SVG file, as `run` writes summary.svg.
+        #[arg(long, value_name = "FILE")]
+        svg: Option<PathBuf>,
     },
     /// The safety-case evidence report for this commit (HTML, Markdown, JSON, GSN YAML).
     Report(subretinal::report::ReportArgs),
@@ -287,7 +291,7 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
         Command::Perceive(a) => subretinal::perception_cli::perceive_cli(&a)?,
         Command::CalibrateOct(a) => subretinal::calibration_cli::calibrate_oct_cli(&a)?,
         Command::Calibrate(a) => subretinal::calibration_cli::calibrate_cli(&a)?,
-        Command::Replay { file, verify } => return subretinal::run::replay_cli(&file, verify, &robot, &limits),
+        Command::Replay { file, verify, svg } => return subretinal::run::replay_cli(&file, verify, svg.as_deref(), &robot, &limits),
         Command::Report(args) => subretinal::report::run_report_cli(&args)?,
         Command::Bench(BenchCommand::Rcm { steps, json }) => {
             let t = subretinal::bench::bench_rcm_step(&robot, &limits, steps.max(1));

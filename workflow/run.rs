@@ -193,6 +193,16 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
     }
     let path = args.out.join("summary.json");
     std::fs::write(&path, serde_json::to_string_pretty(&summary)?).with_context(|| format!("writing {}", path.display()))?;
+    if let Some(recording) = &summary.recording {
+        // The picture is drawn from the recording just written, as `replay --svg` would.
+        let svg = args.out.join("summary.svg");
+        let drawn = crate::recording::read_recording(Path::new(recording))
+            .with_context(|| format!("reading {recording} back"))
+            .and_then(|contents| write_summary_svg(&contents, &svg));
+        if let Err(e) = drawn {
+            eprintln!("warning: no summary plot: {e:#}");
+        }
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
@@ -259,9 +269,13 @@ fn print_summary(s: &RunSummary, path: &Path) {
 }
 
 /// `subretinal replay FILE [--verify]`.
-pub fn replay_cli(file: &Path, verify: bool, robot: &RobotParams, limits: &Limits) -> Result<ExitStatus> {
+pub fn replay_cli(file: &Path, verify: bool, svg: Option<&Path>, robot: &RobotParams, limits: &Limits) -> Result<ExitStatus> {
     let contents = crate::recording::read_recording(file).with_context(|| format!("reading {}", file.display()))?;
     print!("{}", crate::recording::replay_text(&contents));
+    if let Some(svg) = svg {
+        write_summary_svg(&contents, svg)?;
+        println!("summary plot: {}", svg.display());
+    }
     if !verify {
         return Ok(ExitStatus::Done);
     }
@@ -306,4 +320,10 @@ pub fn replay_cli(file: &Path, verify: bool, robot: &RobotParams, limits: &Limit
         println!("verify: MISMATCH, recorded digest {recorded_digest}, re-run digest {}", rerun.digest);
         Ok(ExitStatus::Failed)
     }
+}
+
+/// Draw `contents` as the summary plot into `path`.
+fn write_summary_svg(contents: &crate::recording::RecordingContents, path: &Path) -> Result<()> {
+    let svg = crate::summary_plot::summary_svg(contents)?;
+    std::fs::write(path, svg).with_context(|| format!("writing {}", path.display()))
 }

@@ -63,6 +63,9 @@ pub struct CycleSeries {
     pub d_rcm: Vec<f64>,
     pub true_depth: Vec<f64>,
     pub predicted_depth: Vec<f64>,
+    /// Ground truth: the tip's distance above the RPE, and d_rcm (m; the simulator's).
+    pub true_rpe_margin: Vec<f64>,
+    pub true_d_rcm: Vec<f64>,
     pub tip_speed: Vec<f64>,
     /// Cycles with the safety gate holding, and with a trip latched (all cycles counted).
     pub gate_held_cycles: u64,
@@ -214,6 +217,10 @@ struct SafetyRow {
     tip_speed: Option<f64>,
     predicted_depth: Option<f64>,
     true_depth: Option<f64>,
+    #[serde(default)]
+    true_rpe_margin: Option<f64>,
+    #[serde(default)]
+    true_d_rcm: Option<f64>,
     gate_held: bool,
     tripped: bool,
 }
@@ -405,6 +412,8 @@ fn interpret(out: &mut RecordingContents, topic: &str, data: &[u8], last_phase: 
                 c.d_rcm.push(d_rcm);
                 c.true_depth.push(finite(row.true_depth));
                 c.predicted_depth.push(finite(row.predicted_depth));
+                c.true_rpe_margin.push(finite(row.true_rpe_margin));
+                c.true_d_rcm.push(finite(row.true_d_rcm));
                 c.tip_speed.push(speed);
             }
             true

@@ -140,7 +140,7 @@ fn log_ticks(lo: f64, hi: f64) -> Vec<(f64, String)> {
         .collect()
 }
 
-fn empty_plot(id: &str, title: &str, note: &str) -> String {
+pub fn empty_plot(id: &str, title: &str, note: &str) -> String {
     format!(
         r##"<svg id="{id}" class="plot" xmlns="http://www.w3.org/2000/svg" width="720" height="120" viewBox="0 0 720 120" role="img" aria-label="{t}"><title>{t}</title><rect x="0.5" y="0.5" width="719" height="119" fill="#fafafa" stroke="#bbb"/><text x="360" y="30" text-anchor="middle" font-size="15" font-weight="bold">{t}</text><text x="360" y="70" text-anchor="middle" font-size="13" fill="#a00">{n}</text></svg>"##,
         t = esc(title),
@@ -148,10 +148,36 @@ fn empty_plot(id: &str, title: &str, note: &str) -> String {
     )
 }
 
+/// A labelled span of the x axis shaded behind the lines (a workflow phase).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Band {
+    pub label: String,
+    pub from: f64,
+    pub to: f64,
+}
+
 /// A line chart as an `<svg>` element. `invert_y` draws larger values lower (depth).
 pub fn line_chart(id: &str, title: &str, x_label: &str, y_label: &str, series: &[Series], refs: &[RefLine], invert_y: bool) -> String {
     if series.iter().all(|s| s.points.is_empty()) {
         return empty_plot(id, title, "no time series in the given runs: pass --runs DIR with timeseries.csv");
+    }
+    line_chart_with_bands(id, title, x_label, y_label, series, refs, &[], invert_y)
+}
+
+/// [`line_chart`] with `bands` shaded behind the lines, alternately, each labelled at its top.
+#[allow(clippy::too_many_arguments)]
+pub fn line_chart_with_bands(
+    id: &str,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series],
+    refs: &[RefLine],
+    bands: &[Band],
+    invert_y: bool,
+) -> String {
+    if series.iter().all(|s| s.points.is_empty()) {
+        return empty_plot(id, title, "no data to plot");
     }
     let (w, h, l, r, t, b) = (720.0, 360.0, 70.0, 170.0, 36.0, 46.0);
     let xs = series.iter().flat_map(|s| s.points.iter().map(|p| p.0));
@@ -195,6 +221,23 @@ pub fn line_chart(id: &str, title: &str, x_label: &str, y_label: &str, series: &
             xr = w - r,
             tx = l - 6.0,
             yy = y + 4.0
+        );
+    }
+    for (i, band) in bands.iter().enumerate() {
+        let (a, z) = (px(band.from.max(x0)), px(band.to.min(x1)));
+        if !(z > a) {
+            continue;
+        }
+        let fill = if i % 2 == 0 { "#eef3fb" } else { "#f7f7f7" };
+        let _ = write!(
+            s,
+            r##"<rect class="band" x="{a:.1}" y="{t}" width="{bw:.1}" height="{ph}" fill="{fill}" fill-opacity="0.8"><title>{lab}</title></rect><text x="{cx:.1}" y="{ty}" text-anchor="middle" font-size="9" fill="#678">{short}</text>"##,
+            bw = z - a,
+            ph = h - t - b,
+            lab = esc(&band.label),
+            cx = (a + z) / 2.0,
+            ty = t + 10.0 + (i % 2) as f64 * 10.0,
+            short = if z - a > 6.0 * band.label.len() as f64 { esc(&band.label) } else { String::new() }
         );
     }
     let _ = write!(s, r##"<rect x="{l}" y="{t}" width="{pw}" height="{ph}" fill="none" stroke="#444"/>"##, pw = w - l - r, ph = h - t - b);
