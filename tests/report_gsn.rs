@@ -4,7 +4,7 @@
 //! types (V04), unique (V05), not to self (V06), exactly one top-level element which is a goal
 //! (C01, C02), every reference defined (C03), no supportedBy cycles (C04), all reachable (C08).
 
-use serde_yaml::{Mapping, Value};
+use serde_norway::{Mapping, Value};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use subretinal::report::{build_report, ReportInputs};
@@ -48,7 +48,7 @@ fn refs(m: &Mapping, key: &str) -> Vec<String> {
 
 /// All gsn2x rule violations of a YAML document.
 fn check(yaml: &str) -> Vec<String> {
-    let doc: Mapping = serde_yaml::from_str(yaml).expect("argument.gsn.yaml is a YAML mapping");
+    let doc: Mapping = serde_norway::from_str(yaml).expect("argument.gsn.yaml is a YAML mapping");
     let mut errs = Vec::new();
     let mut els: BTreeMap<String, (Kind, Mapping)> = BTreeMap::new();
     for (k, v) in &doc {

@@ -404,7 +404,7 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
         header: CampaignHeader {
             commit: crate::cli_support::commit_id(),
             campaign_file: path.display().to_string(),
-            campaign_sha256: Some(sha256_hex(text.as_bytes())),
+            campaign_sha256: Some(crate::provenance::sha256_hex(text.as_bytes())),
             command: std::env::args().collect::<Vec<_>>().join(" "),
             started_at,
             finished_at: Some(now_iso()),
@@ -444,11 +444,6 @@ fn three_significant(x: f64) -> String {
     }
     let decimals = (2 - x.log10().floor() as i32).clamp(0, 6) as usize;
     format!("{x:.decimals$}")
-}
-
-fn sha256_hex(bytes: &[u8]) -> String {
-    use sha2::{Digest, Sha256};
-    format!("{:x}", Sha256::digest(bytes))
 }
 
 pub(crate) fn now_iso() -> String {

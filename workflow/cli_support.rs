@@ -37,26 +37,9 @@ pub fn parse_vector<const N: usize>(text: &str) -> Result<[f64; N]> {
     Ok(out)
 }
 
-/// The commit this binary's tree is at (`git rev-parse HEAD`, "-dirty" if modified), or
+/// The commit of the tree in the working directory ([`crate::provenance::commit_of`]), or
 /// "unknown" outside a git checkout. Cached: it is asked once per process.
 pub fn commit_id() -> String {
     static COMMIT: std::sync::OnceLock<String> = std::sync::OnceLock::new();
-    COMMIT
-        .get_or_init(|| {
-            let head = std::process::Command::new("git")
-                .args(["rev-parse", "HEAD"])
-                .output()
-                .ok()
-                .filter(|o| o.status.success())
-                .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
-            let Some(head) = head else { return "unknown".to_string() };
-            let dirty =
-                std::process::Command::new("git").args(["status", "--porcelain", "--untracked-files=no"]).output().ok().is_some_and(|o| !o.stdout.is_empty());
-            if dirty {
-                format!("{head}-dirty")
-            } else {
-                head
-            }
-        })
-        .clone()
+    COMMIT.get_or_init(|| crate::provenance::commit_of(Path::new(".")).unwrap_or_else(|_| "unknown".to_string())).clone()
 }

@@ -22,6 +22,7 @@ pub mod phases;
 pub mod pivot;
 pub mod planner;
 pub mod procedure;
+pub mod provenance;
 pub mod realtime;
 pub mod realtime_layout;
 pub mod realtime_run;

@@ -41,23 +41,9 @@ pub struct ReportArgs {
     pub strict: bool,
 }
 
-/// `git rev-parse HEAD` in `repo`, with `-dirty` appended when `git status --porcelain` shows
-/// changes (results of a dirty tree are not results of the commit).
+/// The commit of `repo` as the run summaries name theirs ([`crate::provenance::commit_of`]).
 pub fn current_commit(repo: &Path) -> Result<String, ReportError> {
-    let git = |args: &[&str]| -> Result<String, ReportError> {
-        let out = Command::new("git")
-            .args(args)
-            .current_dir(repo)
-            .output()
-            .map_err(|e| ReportError::Io { path: repo.to_owned(), reason: format!("cannot run git: {e}") })?;
-        if !out.status.success() {
-            return Err(ReportError::Io { path: repo.to_owned(), reason: format!("git {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()) });
-        }
-        Ok(String::from_utf8_lossy(&out.stdout).into_owned())
-    };
-    let head = git(&["rev-parse", "HEAD"])?.trim().to_owned();
-    let dirty = !git(&["status", "--porcelain"])?.trim().is_empty();
-    Ok(if dirty { format!("{head}-dirty") } else { head })
+    crate::provenance::commit_of(repo).map_err(|e| ReportError::Io { path: repo.to_owned(), reason: e.to_string() })
 }
 
 /// Current UTC time as RFC 3339 (seconds), without a date-time dependency.

@@ -7,7 +7,6 @@
 
 use super::ReportError;
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 
 /// Version of the `results.json` schema written by `subretinal campaign`.
@@ -297,11 +296,7 @@ pub fn sha256_file(path: &Path) -> Result<String, ReportError> {
     Ok(sha256_hex(&bytes))
 }
 
-/// SHA-256 of bytes, lower-case hex.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    let d = Sha256::digest(bytes);
-    d.iter().map(|b| format!("{b:02x}")).collect()
-}
+pub use crate::provenance::sha256_hex;
 
 fn io_err(path: &Path, e: std::io::Error) -> ReportError {
     ReportError::Io { path: path.to_owned(), reason: e.to_string() }
