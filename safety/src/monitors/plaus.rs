@@ -155,15 +155,7 @@ impl PlausMonitor {
             return;
         };
         for i in 0..5 {
-            let setpoint = command.setpoint[i];
-            if state.encoders[i] != previous.encoders[i] {
-                self.unchanged_since[i] = Some((setpoint, 0));
-                continue;
-            }
-            let (reference, packets) = self.unchanged_since[i].unwrap_or((setpoint, 0));
-            let packets = packets.saturating_add(1);
-            self.unchanged_since[i] = Some((reference, packets));
-            let travel = (setpoint - reference).abs();
+            let (travel, packets) = change_while_unchanged(&mut self.unchanged_since[i], state.encoders[i] != previous.encoders[i], command.setpoint[i]);
             if travel > self.frozen_travel && packets >= FROZEN_PACKETS && !out.verdict.is_violation() {
                 out.verdict = Verdict::violation(
                     travel,
@@ -187,14 +179,7 @@ impl PlausMonitor {
             return;
         };
         for i in 0..5 {
-            if state.encoders[i] != previous.encoders[i] {
-                self.drive_since[i] = Some((drive[i], 0));
-                continue;
-            }
-            let (reference, packets) = self.drive_since[i].unwrap_or((drive[i], 0));
-            let packets = packets.saturating_add(1);
-            self.drive_since[i] = Some((reference, packets));
-            let issued = (drive[i] - reference).abs();
+            let (issued, packets) = change_while_unchanged(&mut self.drive_since[i], state.encoders[i] != previous.encoders[i], drive[i]);
             if issued > self.drive_frozen_travel && packets >= FROZEN_PACKETS && !out.verdict.is_violation() {
                 out.verdict = Verdict::violation(
                     issued,
@@ -209,4 +194,17 @@ impl PlausMonitor {
             }
         }
     }
+}
+
+/// How far `value` has moved since an encoder last changed, and over how many packets: `since`
+/// holds the value at that change and the packets counted since (restarted when `changed`).
+fn change_while_unchanged(since: &mut Option<(f64, u32)>, changed: bool, value: f64) -> (f64, u32) {
+    if changed {
+        *since = Some((value, 0));
+        return (0.0, 0);
+    }
+    let (reference, packets) = since.unwrap_or((value, 0));
+    let packets = packets.saturating_add(1);
+    *since = Some((reference, packets));
+    ((value - reference).abs(), packets)
 }
