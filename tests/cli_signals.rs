@@ -124,7 +124,8 @@ fn a_second_signal_exits_a_run_without_a_recording() {
 #[test]
 fn after_kill_9_replay_recovers_the_complete_chunks() {
     let out = scratch("kill9");
-    let mut child = start_run(&out, &[]);
+    // On the wall clock: a lockstep run can finish its whole recording within the wait.
+    let mut child = start_run(&out, &["--realtime"]);
     // Past the recorder's first flush (1 s), so at least one chunk is on disk.
     std::thread::sleep(Duration::from_millis(1500));
     child.kill().expect("kill -9");
