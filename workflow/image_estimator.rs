@@ -36,6 +36,8 @@
 //! motion still shows in it (SR-CONSIST) while the dimple does not.
 
 use crate::estimator::{AcquisitionTruth, EncoderTrack, Estimator, VolumeCorruption};
+use crate::image_retina::{true_translation, RetinaTracker};
+use perception::retina_motion::RegistrationOptions;
 use devices::oct::{needle_contact, render, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
 use devices::EyeModel;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -222,6 +224,11 @@ pub struct ImageEstimator {
     reference_ilm: Option<Arc<SurfaceGrid>>,
     /// The confident tips above the retina of the current axial track (frame O).
     track: TipTrack,
+    /// The retina's motion: each ILM registered against a reference ILM (`image_retina`).
+    retina: RetinaTracker,
+    /// Diagnostics only (the debug trace's true retinal motion): `oct_in_eye` at the retina's
+    /// reference volume. No estimate uses it.
+    retina_truth_reference: Option<Isometry3<f64>>,
 }
 
 impl ImageEstimator {
@@ -249,6 +256,9 @@ impl ImageEstimator {
             calibration: None,
             reference_ilm: None,
             track: TipTrack::default(),
+            // The ILM is detected to whole voxels: its heights' quantum is the axial voxel size.
+            retina: RetinaTracker::new(RegistrationOptions { height_resolution: SCAN_RANGE_3MM[2] / dims[2].max(1) as f64, ..RegistrationOptions::default() }),
+            retina_truth_reference: None,
         })
     }
 
@@ -442,6 +452,13 @@ impl Estimator for ImageEstimator {
             }
             _ => {}
         }
+        // The retina's motion (SR-CONSIST), from this volume's ILM with the needle left out.
+        let predicted_s = truth.predicted_tip_o.map(|p| pattern.inverse_transform_point(&Point3::from(p)).coords);
+        let footprints = RetinaTracker::footprints(&localization, &result, predicted_s.as_ref());
+        result.retina_motion = self.retina.measure(truth.volume_seq, &localization, &footprints, &pattern);
+        if self.retina.reference_seq() == Some(truth.volume_seq) {
+            self.retina_truth_reference = Some(truth.oct_in_eye);
+        }
         self.finish(result, truth, &pattern, &localization, innovation)
     }
 }
@@ -498,6 +515,22 @@ impl ImageEstimator {
         result.tip = result.tip.map(|t| to_o(&t));
         result.axis = result.axis.map(|a| pattern.rotation * a);
         // Each volume against the simulator's truth, for diagnosing runs (`--log-level debug`).
+        let motion = result.retina_motion.as_ref();
+        let true_shift = motion.zip(self.retina_truth_reference.as_ref()).map(|(m, r)| true_translation(r, &truth.oct_in_eye, &m.centre));
+        let fix = self.retina.last_fix.as_ref();
+        tracing::debug!(
+            volume_seq = truth.volume_seq,
+            retina_um = ?motion.map(|m| [m.translation.x * 1e6, m.translation.y * 1e6, m.translation.z * 1e6]),
+            true_retina_um = ?true_shift.map(|t| [t.x * 1e6, t.y * 1e6, t.z * 1e6]),
+            retina_sigma_um = ?motion.map(|m| m.uncertainty * 1e6),
+            retina_ms = ?fix.and_then(|f| f.as_ref().ok()).map(|f| f.milliseconds),
+            retina_cells = ?fix.and_then(|f| f.as_ref().ok()).map(|f| f.registration.cells),
+            retina_iterations = ?fix.and_then(|f| f.as_ref().ok()).map(|f| f.registration.iterations),
+            retina_inflation = ?fix.and_then(|f| f.as_ref().ok()).map(|f| f.registration.correlation_inflation),
+            retina_residual_um = ?fix.and_then(|f| f.as_ref().ok()).map(|f| f.registration.residual_sigma * 1e6),
+            retina_refused = ?fix.and_then(|f| f.as_ref().err()),
+            "retina motion"
+        );
         tracing::debug!(
             volume_seq = truth.volume_seq,
             true_depth_um = truth.depth * 1e6,

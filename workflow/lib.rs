@@ -15,6 +15,7 @@ pub mod estimator;
 pub mod exit_status;
 pub mod faults;
 pub mod image_estimator;
+pub mod image_retina;
 pub mod link_bench;
 pub mod orchestra;
 pub mod perception_cli;

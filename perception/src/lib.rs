@@ -30,6 +30,7 @@ pub mod localize;
 pub mod needle;
 pub mod pose;
 pub mod quality;
+pub mod retina_motion;
 pub mod segmentation;
 pub mod shape;
 pub mod slide_scan;
