@@ -12,21 +12,24 @@
 //! reference's, shifted, compares that pattern with a shifted copy of itself and prefers no
 //! motion (measured on rendered volumes: 0.5° read as 3–40 µm instead of 94 µm).
 //!
-//! Model (differential): the current heights are the reference's at the same cells plus the change
-//! of the relief that slides, plus a plane,
+//! Model: the current surface's relief is the reference's relief slid, plus a plane,
 //!
-//!   h(x) − h₀(x) = ρ(u) − ρ(x) + a + b·(x − c)_x + e·(x − c)_y,   u = R_z(−φ)·(x − c − d) + c,
+//!   S[h − q](x) = ρ(u) + a + b·(x − c)_x + e·(x − c)_y,   u = R_z(−φ)·(x − c − d) + c,
 //!
-//! with h₀ the reference heights, ρ the reference's relief (its heights minus their least-squares
-//! quadric, smoothed), d the lateral displacement of the relief at the centre c of the reference's
+//! with q the reference's static part (below), S the smoothing, ρ = S[h₀ − q] the reference's
+//! relief (its heights minus their least-squares
+//! sphere and a quadric of the rest, smoothed: the sphere's own higher orders are static under a
+//! rotation and must not be read as relief), d the lateral displacement of the relief at the centre c of the reference's
 //! usable cells, φ the twist about the viewing axis and the plane (a, b, e) the axial shift and the
 //! tilts. The quadric's own shift is a plane (a paraboloid shifted is the same paraboloid plus a
 //! plane), so an eye translation fits the same model as a rotation: either way d is measured by
-//! the relief, the only part of the surface that a rotation moves. At no motion the difference is
-//! exactly zero cell by cell, quantisation and all. The six parameters minimise Σ ρ_Huber(r) by
+//! the relief, the only part of the surface that a rotation moves. At no motion both sides are the
+//! same numbers cell by cell, quantisation and all (where the needle's footprints agree). Both
+//! reliefs are smoothed alike, so the smoothing does not bias the slide, and neither surface's
+//! noise enters both sides of a residual (which would pull the fit toward no motion). The six parameters minimise Σ ρ_Huber(r) by
 //! Levenberg–Marquardt (iteratively reweighted), with ρ and its gradient interpolated bilinearly.
 //! The reported z is the retinal point's own axial motion, a + ∇q(c)·d (it slides along the
-//! quadric q).
+//! static part q, sphere and quadric).
 //!
 //! Robustness: cells under and near the needle (its tip's dimple on the ILM before puncture and its
 //! shadow behind the tip, [`NeedleFootprint`]) are excluded in both surfaces, outliers are
@@ -36,7 +39,8 @@
 //!
 //! Uncertainty: σ̂²·(JᵀWJ)⁻¹ with σ̂ the weighted residual scale (at least the heights'
 //! quantisation σ), inflated by the residuals' measured spatial correlation between neighbouring
-//! cells (an AR(1) effective-sample-size factor per grid axis): it comes from the data alone, and
+//! cells (the smoothing's and any other: an effective-sample-size factor from a Gaussian-shaped
+//! correlation fitted to the lag-one correlations): it comes from the data alone, and
 //! the lateral part of JᵀWJ is the relief's slope — a flat, bump-free patch gives a large lateral
 //! uncertainty or an ill-conditioned fit (refused), never a confident guess.
 
@@ -96,8 +100,8 @@ pub struct RegistrationOptions {
     pub search_step: f64,
     /// The coarse search uses every n-th cell along each grid axis.
     pub search_stride: usize,
-    /// Gaussian σ of the smoothing of the reference's relief: well below the relief's own scale
-    /// (bumps are ≥ 0.5 mm wide), enough to average the heights' quantisation out of its gradient.
+    /// Gaussian σ of the smoothing of both reliefs: well below the relief's own scale (bumps are
+    /// ≥ 0.5 mm wide), enough to average the heights' quantisation out of the relief's gradient.
     pub smoothing: f64,
     /// Huber threshold and the cut-off beyond which a residual gets no weight (both × scale).
     pub huber: f64,
@@ -112,6 +116,15 @@ pub struct RegistrationOptions {
     /// voxels gives the same heights in volumes of a retina at rest, so the residuals' scale can
     /// come out zero; it is taken as at least the quantisation's σ, quantum/√12.
     pub height_resolution: f64,
+    /// Largest ratio of the residuals' correlation inflation to the one the smoothing alone gives:
+    /// beyond it the residuals are structure the model does not explain (the surface changed
+    /// otherwise, e.g. a segmentation that merged something into the ILM), not noise, and the
+    /// fit is refused.
+    pub max_residual_structure: f64,
+    /// Least ratio of the reference relief's slope power to the power its noise alone would give
+    /// it: below it the relief's gradient — the fit's only information about a slide — is mostly
+    /// noise, and a slide would be underestimated by the factor snr/(1 + snr) or missed.
+    pub min_relief_snr: f64,
 }
 
 impl Default for RegistrationOptions {
@@ -128,6 +141,8 @@ impl Default for RegistrationOptions {
             tolerance: 1e-8,
             max_condition: 1e10,
             height_resolution: 0.0,
+            max_residual_structure: 4.0,
+            min_relief_snr: 4.0,
         }
     }
 }
@@ -141,8 +156,12 @@ pub enum RegistrationError {
     TooFewCells { found: usize, needed: usize },
     #[error("the fit is ill-conditioned (condition number {0:.2e})")]
     IllConditioned(f64),
+    #[error("the reference's relief is too flat to measure a slide (its slope's power is {0:.1}× its noise's)")]
+    FlatRelief(f64),
     #[error("the fit did not converge in {0} iterations")]
     NotConverged(usize),
+    #[error("the residuals are structured ({0:.1}× the correlation the smoothing explains): the surface changed in a way a slide does not explain")]
+    StructuredResiduals(f64),
 }
 
 /// The fitted parameters: the relief's lateral displacement `shift` at the reference's centre, the
@@ -194,23 +213,33 @@ impl SurfaceRegistration {
     pub fn twist(&self) -> f64 {
         self.motion.twist
     }
+
+    /// One standard deviation of the twist (rad).
+    pub fn twist_sigma(&self) -> f64 {
+        self.covariance[(2, 2)].max(0.0).sqrt()
+    }
 }
 
 /// A reference ILM prepared for registration: its heights at the usable cells (the measured ones
 /// off the needle's footprint, and the interpolated ones between them), its relief (heights minus
-/// their quadric, smoothed) with the relief's gradient, the quadric and the cells' centre.
+/// their sphere and a quadric of the rest, smoothed) with the relief's gradient, the static
+/// part's slope at the centre and the cells' centre.
 #[derive(Debug, Clone)]
 pub struct ReferenceSurface {
     cell: f64,
     nx: usize,
     ny: usize,
-    /// Heights; relief and its gradient per cell; NaN where unusable.
-    z: Vec<f64>,
+    /// The static part (sphere and quadric) the relief is measured from.
+    sphere: Option<Sphere>,
+    quadric: Quadric,
+    /// Relief and its gradient per cell; NaN where unusable.
     relief: Vec<f64>,
     gx: Vec<f64>,
     gy: Vec<f64>,
     centre: Vector3<f64>,
-    /// The quadric's gradient at the centre.
+    /// The relief's slope power against its noise's (see `RegistrationOptions::min_relief_snr`).
+    snr: f64,
+    /// The static part's gradient at the centre.
     slope: Vector2<f64>,
     usable: usize,
 }
@@ -229,14 +258,22 @@ impl ReferenceSurface {
         }
         let n = cells.len() as f64;
         let mean = cells.iter().fold(Vector3::zeros(), |acc, c| acc + Vector3::new(c[0], c[1], c[2])) / n;
-        let quadric = fit_quadric(&cells, &Vector2::new(mean.x, mean.y)).ok_or(RegistrationError::IllConditioned(f64::INFINITY))?;
-        let detrended: Vec<[f64; 3]> = cells.iter().map(|c| [c[0], c[1], c[2] - quadric.at(c[0], c[1])]).collect();
+        // The static part: the sphere through the cells (the retina about the eye centre), then a
+        // quadric of what is left; the relief is the rest.
+        let sphere = Sphere::fit(&cells, &mean);
+        let base = |x: f64, y: f64| sphere.as_ref().map_or(0.0, |s| s.height(x, y));
+        let off_sphere: Vec<[f64; 3]> = cells.iter().map(|c| [c[0], c[1], c[2] - base(c[0], c[1])]).collect();
+        let quadric = fit_quadric(&off_sphere, &Vector2::new(mean.x, mean.y)).ok_or(RegistrationError::IllConditioned(f64::INFINITY))?;
+        let detrended: Vec<[f64; 3]> = off_sphere.iter().map(|c| [c[0], c[1], c[2] - quadric.at(c[0], c[1])]).collect();
         let relief = smooth(nx, ny, cell, &detrended, options.smoothing);
         let (gx, gy) = gradient(&relief, nx, ny, cell);
-        let z = near_measured(grid, &cells, footprints);
         let usable = relief.iter().filter(|v| v.is_finite()).count();
-        let centre = Vector3::new(mean.x, mean.y, quadric.at(mean.x, mean.y));
-        Ok(Self { cell, nx, ny, z, relief, gx, gy, centre, slope: quadric.gradient_at_origin(), usable })
+        let centre = Vector3::new(mean.x, mean.y, base(mean.x, mean.y) + quadric.at(mean.x, mean.y));
+        let h = 1e-6;
+        let sphere_slope = Vector2::new(base(mean.x + h, mean.y) - base(mean.x - h, mean.y), base(mean.x, mean.y + h) - base(mean.x, mean.y - h)) / (2.0 * h);
+        let slope = sphere_slope + quadric.gradient_at_origin();
+        let snr = relief_snr(&detrended, &relief, &gx, &gy, nx, cell, options.smoothing);
+        Ok(Self { cell, nx, ny, sphere, quadric, relief, gx, gy, centre, snr, slope, usable })
     }
 
     /// The point the registrations' motions are measured at (grid frame, m).
@@ -244,9 +281,30 @@ impl ReferenceSurface {
         self.centre
     }
 
+    /// The relief's slope power against its noise's.
+    pub fn relief_snr(&self) -> f64 {
+        self.snr
+    }
+
     /// Cells with a usable relief.
     pub fn usable_cells(&self) -> usize {
         self.usable
+    }
+
+    /// The static part's height at (x, y).
+    fn static_height(&self, x: f64, y: f64) -> f64 {
+        self.sphere.as_ref().map_or(0.0, |s| s.height(x, y)) + self.quadric.at(x, y)
+    }
+
+    /// A surface's relief against this reference's static part, smoothed as the reference's own:
+    /// (x, y, relief, grid index) of every cell where it is defined.
+    fn relief_of(&self, grid: &SurfaceGrid, footprints: &[NeedleFootprint], sigma: f64) -> Vec<CellChange> {
+        let detrended: Vec<[f64; 3]> = usable_cells(grid, footprints).into_iter().map(|c| [c[0], c[1], c[2] - self.static_height(c[0], c[1])]).collect();
+        let smoothed = smooth(self.nx, self.ny, self.cell, &detrended, sigma);
+        (0..self.nx * self.ny)
+            .filter(|&i| smoothed[i].is_finite())
+            .map(|i| CellChange { x: ((i % self.nx) as f64 + 0.5) * self.cell, y: ((i / self.nx) as f64 + 0.5) * self.cell, value: smoothed[i], index: i })
+            .collect()
     }
 
     /// Relief and its gradient (∂/∂x, ∂/∂y) at (x, y), bilinear between the four cell centres
@@ -275,7 +333,46 @@ impl ReferenceSurface {
     }
 }
 
+/// A sphere seen from its inside (the retina from the vitreous): the height z of its far cap over
+/// (x, y).
+#[derive(Debug, Clone)]
+struct Sphere {
+    centre: Vector3<f64>,
+    radius: f64,
+    /// +1 when the cells lie on the cap of larger z, −1 otherwise.
+    side: f64,
+}
+
+impl Sphere {
+    /// Algebraic least-squares sphere |p|² = a·x + b·y + c·z + d (mm about `origin`); `None` when
+    /// degenerate or when some cell's column misses it.
+    fn fit(cells: &[[f64; 3]], origin: &Vector3<f64>) -> Option<Self> {
+        let (mut m, mut v) = (nalgebra::Matrix4::<f64>::zeros(), nalgebra::Vector4::<f64>::zeros());
+        for c in cells {
+            let p = (Vector3::new(c[0], c[1], c[2]) - origin) * 1e3;
+            let row = nalgebra::Vector4::new(p.x, p.y, p.z, 1.0);
+            m += row * row.transpose();
+            v += row * p.norm_squared();
+        }
+        let q = m.cholesky()?.solve(&v);
+        let centre_mm = Vector3::new(q[0], q[1], q[2]) / 2.0;
+        let radius_mm = (q[3] + centre_mm.norm_squared()).sqrt();
+        if !radius_mm.is_finite() {
+            return None;
+        }
+        let side = if origin.z >= origin.z + centre_mm.z * 1e-3 { 1.0 } else { -1.0 };
+        let sphere = Self { centre: origin + centre_mm * 1e-3, radius: radius_mm * 1e-3, side };
+        cells.iter().all(|c| sphere.height(c[0], c[1]).is_finite()).then_some(sphere)
+    }
+
+    fn height(&self, x: f64, y: f64) -> f64 {
+        let r2 = self.radius * self.radius - (x - self.centre.x).powi(2) - (y - self.centre.y).powi(2);
+        self.centre.z + self.side * r2.sqrt()
+    }
+}
+
 /// A quadric z = q·(1, x, y, x², xy, y²) in coordinates about `origin`.
+#[derive(Debug, Clone)]
 struct Quadric {
     origin: Vector2<f64>,
     q: Vector6<f64>,
@@ -314,32 +411,9 @@ pub fn usable_cells(grid: &SurfaceGrid, footprints: &[NeedleFootprint]) -> Vec<[
         .collect()
 }
 
-/// The grid's heights at the usable cells (`cells`) and at the unmeasured (interpolated) cells
-/// next to one (3 × 3) and off the footprints; NaN elsewhere.
-fn near_measured(grid: &SurfaceGrid, cells: &[[f64; 3]], footprints: &[NeedleFootprint]) -> Vec<f64> {
-    let (nx, ny, cell) = (grid.nx, grid.ny, grid.cell);
-    let mut usable = vec![false; nx * ny];
-    for c in cells {
-        usable[(c[1] / cell) as usize * nx + (c[0] / cell) as usize] = true;
-    }
-    let mut out = vec![f64::NAN; nx * ny];
-    for iy in 0..ny {
-        for ix in 0..nx {
-            let i = iy * nx + ix;
-            let (x, y) = ((ix as f64 + 0.5) * cell, (iy as f64 + 0.5) * cell);
-            let near = || (iy.saturating_sub(1)..(iy + 2).min(ny)).any(|y| (ix.saturating_sub(1)..(ix + 2).min(nx)).any(|x| usable[y * nx + x]));
-            let filled = !grid.measured[i] && !footprints.iter().any(|f| f.covers(x, y)) && near();
-            if (usable[i] || filled) && grid.z[i].is_finite() {
-                out[i] = grid.z[i];
-            }
-        }
-    }
-    out
-}
-
 /// Normalised Gaussian smoothing of the cells' values over a 2σ window; a cell gets a value where
-/// the cells around it carry at least a quarter of the window's weight (so the gaps between
-/// B-scans fill, the needle's footprint and large holes do not).
+/// the cells around it carry at least half of the window's weight (so the gaps between B-scans
+/// fill, the needle's footprint and large holes do not).
 fn smooth(nx: usize, ny: usize, cell: f64, cells: &[[f64; 3]], sigma: f64) -> Vec<f64> {
     let mut raw = vec![f64::NAN; nx * ny];
     for c in cells {
@@ -372,7 +446,32 @@ fn smooth(nx: usize, ny: usize, cell: f64, cells: &[[f64; 3]], sigma: f64) -> Ve
     let (vx, wx) = pass(&values, &weights, true);
     let (vy, wy) = pass(&vx, &wx, false);
     let full: f64 = taps.iter().skip(1).fold(taps[0], |acc, t| acc + 2.0 * t).powi(2);
-    vy.iter().zip(&wy).map(|(v, w)| if *w >= 0.25 * full { v / w } else { f64::NAN }).collect()
+    vy.iter().zip(&wy).map(|(v, w)| if *w >= 0.5 * full { v / w } else { f64::NAN }).collect()
+}
+
+/// The relief's mean squared slope over the power that smoothing the cells' own noise alone gives
+/// it: the noise σ_n per cell from the robust spread of the cells about the smoothed relief, and
+/// a Gaussian smoothing of s cells gives white noise a slope variance σ_n²/(8π·s⁴·cell²) per axis.
+fn relief_snr(cells: &[[f64; 3]], relief: &[f64], gx: &[f64], gy: &[f64], nx: usize, cell: f64, sigma: f64) -> f64 {
+    let mut spread: Vec<f64> = cells
+        .iter()
+        .filter_map(|c| relief.get((c[1] / cell) as usize * nx + (c[0] / cell) as usize).map(|r| (c[2] - r).abs()))
+        .filter(|d| d.is_finite())
+        .collect();
+    let slopes: Vec<f64> = gx.iter().zip(gy).map(|(x, y)| x * x + y * y).filter(|p| p.is_finite()).collect();
+    if spread.is_empty() || slopes.is_empty() {
+        return 0.0;
+    }
+    let mid = spread.len() / 2;
+    let noise = 1.4826 * *spread.select_nth_unstable_by(mid, f64::total_cmp).1;
+    let s = (sigma / cell).max(0.5);
+    let noise_power = 2.0 * noise * noise / (8.0 * std::f64::consts::PI * s.powi(4) * cell * cell);
+    let power = slopes.iter().sum::<f64>() / slopes.len() as f64;
+    if noise_power > 0.0 {
+        power / noise_power
+    } else {
+        f64::INFINITY
+    }
 }
 
 /// Central differences of `z` (one-sided at a missing neighbour; NaN with neither).
@@ -408,13 +507,12 @@ fn gradient(z: &[f64], nx: usize, ny: usize, cell: f64) -> (Vec<f64>, Vec<f64>) 
     (gx, gy)
 }
 
-/// One current cell prepared for the fit: its centre, its height change since the reference and
-/// the reference's relief there, and its grid index.
+/// One current cell prepared for the fit: its centre, the current surface's relief there
+/// (against the reference's static part, smoothed as the reference's relief) and its grid index.
 pub(crate) struct CellChange {
     pub x: f64,
     pub y: f64,
-    pub dh: f64,
-    pub relief: f64,
+    pub value: f64,
     pub index: usize,
 }
 
@@ -430,14 +528,10 @@ pub fn register(
     if current.nx != reference.nx || current.ny != reference.ny || (current.cell - reference.cell).abs() > 1e-12 {
         return Err(RegistrationError::GridMismatch);
     }
-    let cells: Vec<CellChange> = usable_cells(current, footprints)
-        .into_iter()
-        .filter_map(|c| {
-            let index = (c[1] / reference.cell) as usize * reference.nx + (c[0] / reference.cell) as usize;
-            let (z0, relief) = (*reference.z.get(index)?, *reference.relief.get(index)?);
-            (z0.is_finite() && relief.is_finite()).then_some(CellChange { x: c[0], y: c[1], dh: c[2] - z0, relief, index })
-        })
-        .collect();
+    if !(reference.snr >= options.min_relief_snr) {
+        return Err(RegistrationError::FlatRelief(reference.snr));
+    }
+    let cells = reference.relief_of(current, footprints, options.smoothing);
     let needed = options.min_cells.max(7);
     if cells.len() < needed {
         return Err(RegistrationError::TooFewCells { found: cells.len(), needed });

@@ -4,8 +4,8 @@
 use super::{condition_number, solve3, solve6, CellChange, ReferenceSurface, RegistrationError, RegistrationOptions, ReliefMotion, SurfaceRegistration};
 use nalgebra::{Matrix3, Matrix6, Vector2, Vector3, Vector6};
 
-/// The lateral shift, on a square of shifts around `start`'s, whose residuals — the height change
-/// minus the relief's change under the shift, their least-squares plane removed — have the least
+/// The lateral shift, on a square of shifts around `start`'s, whose residuals — the current relief
+/// minus the reference's shifted, their least-squares plane removed — have the least
 /// variance; the plane is the returned start's. `start` itself when no shift has enough cells.
 pub(super) fn coarse_search(cells: &[CellChange], reference: &ReferenceSurface, start: &ReliefMotion, options: &RegistrationOptions) -> ReliefMotion {
     let stride = options.search_stride.max(1);
@@ -24,7 +24,7 @@ pub(super) fn coarse_search(cells: &[CellChange], reference: &ReferenceSurface, 
                 let Some((relief, _, _)) = reference.relief_at(c.x - d.x, c.y - d.y) else {
                     continue;
                 };
-                let r = c.dh - (relief - c.relief);
+                let r = c.value - relief;
                 let phi = Vector3::new(1.0, c.x - centre.x, c.y - centre.y);
                 a += phi * phi.transpose();
                 b += phi * r;
@@ -58,7 +58,7 @@ struct Term {
 }
 
 /// Residuals of every cell whose shifted place has a relief (module docs of the parent):
-/// u = R_z(−φ)(x − c − d) + c, r = Δh − (ρ(u) − ρ(x)) − a − b·(x − c)_x − e·(x − c)_y.
+/// u = R_z(−φ)(x − c − d) + c, r = S[h − q](x) − ρ(u) − a − b·(x − c)_x − e·(x − c)_y.
 fn evaluate(cells: &[CellChange], reference: &ReferenceSurface, m: &ReliefMotion) -> Vec<Term> {
     let c = reference.centre();
     let (sin, cos) = m.twist.sin_cos();
@@ -69,7 +69,7 @@ fn evaluate(cells: &[CellChange], reference: &ReferenceSurface, m: &ReliefMotion
             let (wx, wy) = (px - m.shift.x, py - m.shift.y);
             let (ux, uy) = (cos * wx + sin * wy + c.x, -sin * wx + cos * wy + c.y);
             let (relief, gx, gy) = reference.relief_at(ux, uy)?;
-            let r = q.dh - (relief - q.relief) - m.plane.x - m.plane.y * px - m.plane.z * py;
+            let r = q.value - relief - m.plane.x - m.plane.y * px - m.plane.z * py;
             // ∂r/∂d = ∇ρᵀ·R_z(−φ); ∂r/∂φ = −∇ρ·∂u/∂φ, ∂u/∂φ = (−sin·w_x + cos·w_y, −cos·w_x − sin·w_y).
             let jd = (gx * cos - gy * sin, gx * sin + gy * cos);
             let jphi = -(gx * (-sin * wx + cos * wy) + gy * (-cos * wx - sin * wy));
@@ -80,14 +80,22 @@ fn evaluate(cells: &[CellChange], reference: &ReferenceSurface, m: &ReliefMotion
 
 /// 1.4826 × the median absolute residual, at least the heights' quantisation σ and a nanometre
 /// (noise-free data).
-fn robust_scale(terms: &[Term], options: &RegistrationOptions) -> f64 {
+fn robust_scale(terms: &[Term], cell: f64, options: &RegistrationOptions) -> f64 {
+    let floor = quantisation_sigma(cell, options);
     let mut a: Vec<f64> = terms.iter().map(|t| t.r.abs()).collect();
     if a.is_empty() {
         return f64::NAN;
     }
     let mid = a.len() / 2;
     a.select_nth_unstable_by(mid, f64::total_cmp);
-    (1.4826 * a[mid]).max(options.height_resolution / 12f64.sqrt()).max(1e-9)
+    (1.4826 * a[mid]).max(floor).max(1e-9)
+}
+
+/// The heights' quantisation σ, quantum/√12, after the smoothing (which averages it over about
+/// 4π·s² cells, s the smoothing's σ in cells of size `cell`).
+fn quantisation_sigma(cell: f64, options: &RegistrationOptions) -> f64 {
+    let cells = (options.smoothing / cell).max(0.0);
+    options.height_resolution / 12f64.sqrt() / (4.0 * std::f64::consts::PI * cells * cells).max(1.0).sqrt()
 }
 
 /// Huber weight of a residual at `scale`, none beyond the cut-off.
@@ -142,7 +150,7 @@ pub(super) fn refine(cells: &[CellChange], reference: &ReferenceSurface, start: 
         if terms.len() < needed {
             return Err(RegistrationError::TooFewCells { found: terms.len(), needed });
         }
-        let scale = robust_scale(&terms, options);
+        let scale = robust_scale(&terms, reference.cell(), options);
         let (h, g) = normal_equations(&terms, scale, options);
         let current = cost(&terms, scale, options);
         let mut step = None;
@@ -186,7 +194,7 @@ fn covariance(
     iterations: usize,
     options: &RegistrationOptions,
 ) -> Result<SurfaceRegistration, RegistrationError> {
-    let scale = robust_scale(terms, options);
+    let scale = robust_scale(terms, reference.cell(), options);
     let (h, _) = normal_equations(terms, scale, options);
     let (mut sw, mut swrr, mut fitted) = (0.0, 0.0, 0usize);
     for t in terms {
@@ -206,8 +214,11 @@ fn covariance(
     let Some(inverse) = h.try_inverse() else {
         return Err(RegistrationError::IllConditioned(f64::INFINITY));
     };
-    let sigma2 = (swrr / (sw - 6.0)).max(options.height_resolution.powi(2) / 12.0);
-    let inflation = correlation_inflation(terms, reference, scale, options);
+    let sigma2 = (swrr / (sw - 6.0)).max(quantisation_sigma(reference.cell(), options).powi(2));
+    let (inflation, structure) = correlation_inflation(terms, reference, scale, options);
+    if !(structure <= options.max_residual_structure) {
+        return Err(RegistrationError::StructuredResiduals(structure));
+    }
     Ok(SurfaceRegistration {
         motion,
         centre: reference.centre(),
@@ -220,10 +231,14 @@ fn covariance(
     })
 }
 
-/// The variance inflation of a mean over a field whose neighbouring cells' residuals correlate
-/// with ρ_x, ρ_y (lag one along each grid axis): Π (1 + ρ)/(1 − ρ), ρ from the weighted residuals
-/// clipped at the Huber threshold (ψ), taken as ≥ 0 and ≤ 0.95.
-fn correlation_inflation(terms: &[Term], reference: &ReferenceSurface, scale: f64, options: &RegistrationOptions) -> f64 {
+/// The variance inflation of the fit over a field whose neighbouring cells' residuals correlate
+/// with ρ_x, ρ_y (lag one along each grid axis, from the residuals clipped at the Huber threshold):
+/// for a Gaussian-shaped correlation exp(−δ²/(4s²)) — what smoothing white noise with a Gaussian of
+/// σ = s cells gives — the fit's variance is 4π·s_x·s_y times that of independent cells, with
+/// s² = −1/(4 ln ρ); at least 1. Returns the factor and its ratio to the factor the smoothing
+/// alone explains (`smoothing_cells`: the smoothing's σ in cells), the residuals' structure.
+fn correlation_inflation(terms: &[Term], reference: &ReferenceSurface, scale: f64, options: &RegistrationOptions) -> (f64, f64) {
+    let smoothing_cells = options.smoothing / reference.cell();
     let (nx, ny) = reference.dims();
     let mut field = vec![f64::NAN; nx * ny];
     let clip = options.huber * scale;
@@ -247,11 +262,14 @@ fn correlation_inflation(terms: &[Term], reference: &ReferenceSurface, scale: f6
             }
         }
         if saa > 0.0 && sbb > 0.0 {
-            (sab / (saa * sbb).sqrt()).clamp(0.0, 0.95)
+            (sab / (saa * sbb).sqrt()).clamp(1e-6, 0.9999)
         } else {
             0.0
         }
     };
     let (rx, ry) = (lag(1, 0), lag(0, 1));
-    (1.0 + rx) / (1.0 - rx) * (1.0 + ry) / (1.0 - ry)
+    let length2 = |rho: f64| -1.0 / (4.0 * rho.ln());
+    let factor = (4.0 * std::f64::consts::PI * (length2(rx) * length2(ry)).sqrt()).max(1.0);
+    let explained = (4.0 * std::f64::consts::PI * smoothing_cells * smoothing_cells).max(1.0);
+    (factor, factor / explained)
 }
