@@ -19,8 +19,12 @@ use subretinal::image_retina::{true_translation, RetinaTracker};
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let seeds: u64 = args.first().map(|s| s.parse()).transpose().context("SEEDS")?.unwrap_or(4);
-    let angles: Vec<f64> =
-        args.get(1).map(|s| s.split(',').map(|a| a.parse::<f64>()).collect::<Result<_, _>>()).transpose().context("ANGLES")?.unwrap_or(vec![0.0, 0.2, 0.5, 1.0, 2.0, -2.0]);
+    let angles: Vec<f64> = args
+        .get(1)
+        .map(|s| s.split(',').map(|a| a.parse::<f64>()).collect::<Result<_, _>>())
+        .transpose()
+        .context("ANGLES")?
+        .unwrap_or(vec![0.0, 0.2, 0.5, 1.0, 2.0, -2.0]);
     let dims = if args.get(2).is_some_and(|a| a == "full") { [512, 128, 1024] } else { [256, 64, 512] };
     let distortion = !args.iter().any(|a| a == "nodistortion");
     let model = NeedleModel::builtin("30g").context("30g")?;
@@ -100,7 +104,11 @@ fn surface_truth(eye: &EyeModel, t_wo: &Isometry3<f64>, ilm: &perception::surfac
         let (mut lo, mut hi) = (-2e-3, 4e-3);
         for _ in 0..50 {
             let mid = 0.5 * (lo + hi);
-            if above(mid) { lo = mid } else { hi = mid }
+            if above(mid) {
+                lo = mid
+            } else {
+                hi = mid
+            }
         }
         0.5 * (lo + hi)
     };
@@ -142,5 +150,11 @@ fn surface_truth(eye: &EyeModel, t_wo: &Isometry3<f64>, ilm: &perception::surfac
     let mean_err = errs.iter().sum::<f64>() / n as f64;
     let rms_err = (errs.iter().map(|e| (e - mean_err).powi(2)).sum::<f64>() / n as f64).sqrt();
     let rms_relief = (relief.iter().map(|r| r * r).sum::<f64>() / n as f64).sqrt();
-    println!("  ILM vs model: {n} cells, mean err {:.2} um, rms err {:.2} um; relief rms {:.2} um (max {:.2})", mean_err * 1e6, rms_err * 1e6, rms_relief * 1e6, relief.amax() * 1e6);
+    println!(
+        "  ILM vs model: {n} cells, mean err {:.2} um, rms err {:.2} um; relief rms {:.2} um (max {:.2})",
+        mean_err * 1e6,
+        rms_err * 1e6,
+        rms_relief * 1e6,
+        relief.amax() * 1e6
+    );
 }

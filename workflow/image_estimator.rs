@@ -37,10 +37,10 @@
 
 use crate::estimator::{AcquisitionTruth, EncoderTrack, Estimator, VolumeCorruption};
 use crate::image_retina::{true_translation, RetinaTracker};
-use perception::retina_motion::RegistrationOptions;
 use devices::oct::{needle_contact, render, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
 use devices::EyeModel;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use perception::retina_motion::RegistrationOptions;
 use perception::surface::SurfaceGrid;
 use perception::{localize, EstimatorKind, Localization, LocalizeOptions, NeedleCalibration, NeedleKind, NeedleModel, PerceptionResult, Rejection, Volume};
 use std::sync::Arc;

@@ -18,19 +18,17 @@
 //! its own volume's needle footprint (the reference's when it is made, the current one's when it
 //! is registered).
 //!
-//! A registration that jumps from the last reported motion by more than [`CONFIRM_SIGMAS`] of
-//! their combined uncertainty is reported only once the next volume confirms it (agrees with it
-//! within as many σ): one volume whose surface misleads the fit (measured on nominal runs: two
-//! volumes in 24 runs, ~400 µm jumps with strongly correlated residuals) must not trip the
-//! watchdog's latched SR-CONSIST, and a real eye motion persists. It costs one volume of latency.
+//! The twist is reported only where it is resolved (beyond [`TWIST_SIGMAS`] of its σ): the
+//! watchdog takes `RetinaMotion::twist` as exact (the motion carries the lateral σ alone), and the
+//! relief determines a twist only to σ ≈ 0.2° (measured), which at the trocar's ~8 mm from the
+//! viewing axis is ~30 µm per σ — a twist within its noise would read as a trocar displacement.
 
 use nalgebra::{Isometry3, Point3, Vector3};
 use perception::retina_motion::{register, NeedleFootprint, ReferenceSurface, RegistrationOptions, ReliefMotion, SurfaceRegistration};
 use perception::{Localization, PerceptionResult, RetinaMotion};
 
-/// A jump from the last reported lateral motion beyond this many combined σ waits for the next
-/// volume's confirmation.
-pub const CONFIRM_SIGMAS: f64 = 3.0;
+/// A twist smaller than this many of its σ is reported as none (module docs).
+pub const TWIST_SIGMAS: f64 = 3.0;
 
 /// Fewest measured cells (fraction of the grid) for an ILM to become the reference.
 pub const REFERENCE_COVERAGE: f64 = 0.6;
@@ -56,10 +54,6 @@ pub struct RetinaTracker {
     reference: Option<Reference>,
     /// The last volume's registration (or why there was none), for diagnostics.
     pub last_fix: Option<Result<RetinaFix, String>>,
-    /// The last reported lateral motion (frame S) and its σ, and a jump from it awaiting
-    /// confirmation.
-    reported: Option<(nalgebra::Vector2<f64>, f64)>,
-    pending: Option<(nalgebra::Vector2<f64>, f64)>,
 }
 
 impl Default for RetinaTracker {
@@ -70,7 +64,7 @@ impl Default for RetinaTracker {
 
 impl RetinaTracker {
     pub fn new(options: RegistrationOptions) -> Self {
-        Self { options, reference: None, last_fix: None, reported: None, pending: None }
+        Self { options, reference: None, last_fix: None }
     }
 
     /// The reference volume's sequence number, once there is one.
@@ -92,7 +86,6 @@ impl RetinaTracker {
     /// footprint, a failed or refused registration). `pattern`: S in O.
     pub fn measure(&mut self, volume_seq: u64, localization: &Localization, footprints: &[NeedleFootprint], pattern: &Isometry3<f64>) -> Option<RetinaMotion> {
         let fix = self.register(volume_seq, localization, footprints);
-        let fix = fix.and_then(|f| if self.confirmed(&f.registration) { Ok(f) } else { Err(format!("a jump of {:.0} um awaits confirmation", f.registration.motion.shift.norm() * 1e6)) });
         let motion = fix.as_ref().ok().and_then(|fix| {
             let reference = self.reference.as_ref()?;
             let r = &fix.registration;
@@ -101,28 +94,13 @@ impl RetinaTracker {
             Some(RetinaMotion {
                 reference_seq: reference.seq,
                 translation: pattern.rotation * r.translation,
-                twist: r.twist(),
+                twist: if r.twist().abs() > TWIST_SIGMAS * r.twist_sigma() { r.twist() } else { 0.0 },
                 centre: pattern.transform_point(&Point3::from(r.centre)).coords,
                 uncertainty: r.lateral_sigma(),
             })
         });
         self.last_fix = Some(fix);
         motion
-    }
-
-    /// Whether a registration may be reported (module docs: a jump needs the next volume's
-    /// agreement).
-    fn confirmed(&mut self, r: &SurfaceRegistration) -> bool {
-        let (d, sigma) = (r.motion.shift, r.lateral_sigma());
-        let agrees = |other: &(nalgebra::Vector2<f64>, f64)| (d - other.0).norm() <= CONFIRM_SIGMAS * sigma.hypot(other.1);
-        let ok = self.reported.as_ref().is_none_or(agrees) || self.pending.as_ref().is_some_and(agrees);
-        if ok {
-            self.reported = Some((d, sigma));
-            self.pending = None;
-        } else {
-            self.pending = Some((d, sigma));
-        }
-        ok
     }
 
     fn register(&mut self, volume_seq: u64, localization: &Localization, footprints: &[NeedleFootprint]) -> Result<RetinaFix, String> {

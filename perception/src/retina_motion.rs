@@ -413,7 +413,8 @@ pub fn usable_cells(grid: &SurfaceGrid, footprints: &[NeedleFootprint]) -> Vec<[
 
 /// Normalised Gaussian smoothing of the cells' values over a 2σ window; a cell gets a value where
 /// the cells around it carry at least half of the window's weight (so the gaps between B-scans
-/// fill, the needle's footprint and large holes do not).
+/// fill, the needle's footprint and large holes do not). (A stricter threshold, against the
+/// one-sided windows at edges, lost a third of the cells and measured worse on rendered volumes.)
 fn smooth(nx: usize, ny: usize, cell: f64, cells: &[[f64; 3]], sigma: f64) -> Vec<f64> {
     let mut raw = vec![f64::NAN; nx * ny];
     for c in cells {

@@ -136,7 +136,12 @@ fn apply(m: &ReliefMotion, delta: &Vector6<f64>) -> ReliefMotion {
 }
 
 /// Robust Levenberg–Marquardt from `start`, then the covariance (module docs).
-pub(super) fn refine(cells: &[CellChange], reference: &ReferenceSurface, start: ReliefMotion, options: &RegistrationOptions) -> Result<SurfaceRegistration, RegistrationError> {
+pub(super) fn refine(
+    cells: &[CellChange],
+    reference: &ReferenceSurface,
+    start: ReliefMotion,
+    options: &RegistrationOptions,
+) -> Result<SurfaceRegistration, RegistrationError> {
     let centre = reference.centre();
     let needed = options.min_cells;
     let spread = cells.iter().map(|q| (q.x - centre.x).powi(2) + (q.y - centre.y).powi(2)).sum::<f64>() / cells.len().max(1) as f64;
