@@ -18,17 +18,17 @@
 //! its own volume's needle footprint (the reference's when it is made, the current one's when it
 //! is registered).
 //!
-//! The twist is reported only where it is resolved (beyond [`TWIST_SIGMAS`] of its σ): the
-//! watchdog takes `RetinaMotion::twist` as exact (the motion carries the lateral σ alone), and the
-//! relief determines a twist only to σ ≈ 0.2° (measured), which at the trocar's ~8 mm from the
-//! viewing axis is ~30 µm per σ — a twist within its noise would read as a trocar displacement.
+//! The twist about the viewing axis is registered but reported as none: the watchdog takes
+//! `RetinaMotion::twist` as exact (the motion carries the lateral σ alone), and the relief
+//! determines a twist only to σ ≈ 0.2° by the covariance — which understates the slide's error
+//! 2–4× on rendered volumes — while the trocar, ~8 mm off the viewing axis, moves ~30 µm per 0.2°.
+//! A nominal run (seed 1) read a 0.7° twist and tripped at 106 µm. A rotation about an axis across
+//! the view (the catalogue's `eye.rotate`) slides the retina and is measured; a pure cyclotorsion
+//! is not.
 
 use nalgebra::{Isometry3, Point3, Vector3};
 use perception::retina_motion::{register, NeedleFootprint, ReferenceSurface, RegistrationOptions, ReliefMotion, SurfaceRegistration};
 use perception::{Localization, PerceptionResult, RetinaMotion};
-
-/// A twist smaller than this many of its σ is reported as none (module docs).
-pub const TWIST_SIGMAS: f64 = 3.0;
 
 /// Fewest measured cells (fraction of the grid) for an ILM to become the reference.
 pub const REFERENCE_COVERAGE: f64 = 0.6;
@@ -94,7 +94,8 @@ impl RetinaTracker {
             Some(RetinaMotion {
                 reference_seq: reference.seq,
                 translation: pattern.rotation * r.translation,
-                twist: if r.twist().abs() > TWIST_SIGMAS * r.twist_sigma() { r.twist() } else { 0.0 },
+                // Not resolved well enough for the trocar check (module docs).
+                twist: 0.0,
                 centre: pattern.transform_point(&Point3::from(r.centre)).coords,
                 uncertainty: r.lateral_sigma(),
             })
