@@ -138,7 +138,7 @@ impl Default for RegistrationOptions {
             huber: 1.345,
             reject_beyond: 6.0,
             max_iterations: 40,
-            tolerance: 1e-8,
+            tolerance: 1e-7,
             max_condition: 1e10,
             height_resolution: 0.0,
             max_residual_structure: 4.0,
