@@ -10,26 +10,25 @@
 //! to whole voxels, so the heights carry a quantisation pattern fixed to the OCT's voxel grid: it
 //! stays where it is while the relief slides. A rigid fit of the current heights to the
 //! reference's, shifted, compares that pattern with a shifted copy of itself and prefers no
-//! motion (measured on rendered volumes: 0.5° read as 3–40 µm instead of 94 µm).
+//! motion (measured on rendered volumes: 0.5° read as 4–48 µm instead of 94 µm).
 //!
 //! Model: the current surface's relief is the reference's relief slid, plus a plane,
 //!
 //!   S[h − q](x) = ρ(u) + a + b·(x − c)_x + e·(x − c)_y,   u = R_z(−φ)·(x − c − d) + c,
 //!
-//! with q the reference's static part (below), S the smoothing, ρ = S[h₀ − q] the reference's
-//! relief (its heights minus their least-squares
-//! sphere and a quadric of the rest, smoothed: the sphere's own higher orders are static under a
-//! rotation and must not be read as relief), d the lateral displacement of the relief at the centre c of the reference's
-//! usable cells, φ the twist about the viewing axis and the plane (a, b, e) the axial shift and the
-//! tilts. The quadric's own shift is a plane (a paraboloid shifted is the same paraboloid plus a
-//! plane), so an eye translation fits the same model as a rotation: either way d is measured by
-//! the relief, the only part of the surface that a rotation moves. At no motion both sides are the
+//! with q the reference's static part — its least-squares sphere, then a quadric of the rest (the
+//! sphere's own higher orders are static under a rotation and must not be read as relief) —, S a
+//! Gaussian smoothing, ρ = S[h₀ − q] the reference's relief, d the lateral displacement of the
+//! relief at the centre c of the reference's usable cells, φ the twist about the viewing axis and
+//! the plane (a, b, e) the axial shift and the tilts. A quadric shifted is the same quadric plus a
+//! plane, so an eye translation fits the same model as a rotation: either way d is measured by the
+//! relief, the only part of the surface that a rotation moves. At no motion both sides are the
 //! same numbers cell by cell, quantisation and all (where the needle's footprints agree). Both
 //! reliefs are smoothed alike, so the smoothing does not bias the slide, and neither surface's
-//! noise enters both sides of a residual (which would pull the fit toward no motion). The six parameters minimise Σ ρ_Huber(r) by
-//! Levenberg–Marquardt (iteratively reweighted), with ρ and its gradient interpolated bilinearly.
-//! The reported z is the retinal point's own axial motion, a + ∇q(c)·d (it slides along the
-//! static part q, sphere and quadric).
+//! noise enters both sides of a residual (which would pull the fit toward no motion). The six
+//! parameters minimise Σ ρ_Huber(r) by Levenberg–Marquardt (iteratively reweighted), with ρ and its
+//! gradient interpolated bilinearly. The reported z is the retinal point's own axial motion,
+//! a + ∇q(c)·d (it slides along the static part).
 //!
 //! Robustness: cells under and near the needle (its tip's dimple on the ILM before puncture and its
 //! shadow behind the tip, [`NeedleFootprint`]) are excluded in both surfaces, outliers are
@@ -40,9 +39,13 @@
 //! Uncertainty: σ̂²·(JᵀWJ)⁻¹ with σ̂ the weighted residual scale (at least the heights'
 //! quantisation σ), inflated by the residuals' measured spatial correlation between neighbouring
 //! cells (the smoothing's and any other: an effective-sample-size factor from a Gaussian-shaped
-//! correlation fitted to the lag-one correlations): it comes from the data alone, and
-//! the lateral part of JᵀWJ is the relief's slope — a flat, bump-free patch gives a large lateral
-//! uncertainty or an ill-conditioned fit (refused), never a confident guess.
+//! correlation fitted to the lag-one correlations). It comes from the data alone; the lateral part
+//! of JᵀWJ is the relief's slope. Refused ([`RegistrationError`]): too few cells, a relief whose
+//! slope is mostly its own noise (it would read every slide short), residuals with more structure
+//! than the smoothing explains, an ill-conditioned normal matrix. The covariance treats the errors
+//! left as independent; on rendered volumes (BENCHMARKS.md) it understated the error 2–5×, most
+//! for slides under 0.5° of eye rotation, which it reads short: the ILM's voxel quantisation
+//! changes little while its weak relief slides a little.
 
 use crate::surface::SurfaceGrid;
 use nalgebra::{Matrix2, Matrix3, Matrix6, Vector2, Vector3, Vector6};
@@ -165,7 +168,8 @@ pub enum RegistrationError {
 }
 
 /// The fitted parameters: the relief's lateral displacement `shift` at the reference's centre, the
-/// `twist` about z, and the plane (offset at the centre, slopes along x and y) of the height change.
+/// `twist` about z, and the plane (offset at the centre, slopes along x and y) the current relief
+/// stands above the slid reference's.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ReliefMotion {
     pub shift: Vector2<f64>,
