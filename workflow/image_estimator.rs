@@ -34,6 +34,11 @@
 //! the ILM under the predicted tip from the last volume above the retina, moved by the retina's
 //! offset since then as measured away from the tip and its shadow ([`retina_offset`]), so eye
 //! motion still shows in it (SR-CONSIST) while the dimple does not.
+//!
+//! Every volume's ILM is also registered against a reference ILM (`crate::image_retina`,
+//! `perception::retina_motion`) for `PerceptionResult::retina_motion`, SR-CONSIST's eye-rotation
+//! check: from the volume's surface alone, with the needle's footprint (the tips the volume and
+//! the encoders give) left out; the simulator's `oct_in_eye` only feeds the debug trace's truth.
 
 use crate::estimator::{AcquisitionTruth, EncoderTrack, Estimator, VolumeCorruption};
 use crate::image_retina::{true_translation, RetinaTracker};
