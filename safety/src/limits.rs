@@ -102,6 +102,10 @@ pub struct SafetyLimits {
     /// at which eye rotation trips.
     #[serde(default = "default_trocar_motion_tolerance")]
     pub trocar_motion_tolerance: f64,
+    /// SR-CONSIST: a trocar displacement beyond the tolerance by this many of its standard
+    /// deviations trips even when the registration is too coarse to resolve half the tolerance.
+    #[serde(default = "default_trocar_motion_sigmas")]
+    pub trocar_motion_sigmas: f64,
     /// SR-CONSIST: the retina's radius of curvature assumed to turn its motion in the OCT into a
     /// rotation of the globe (m).
     #[serde(default = "default_retina_radius")]
@@ -116,6 +120,9 @@ fn default_rcm_holding_tolerance() -> f64 {
 }
 fn default_trocar_motion_tolerance() -> f64 {
     100e-6
+}
+fn default_trocar_motion_sigmas() -> f64 {
+    3.0
 }
 fn default_retina_radius() -> f64 {
     11e-3
@@ -272,6 +279,7 @@ impl Limits {
             "must be < control.rcm_tolerance (the RCM must be seen not holding before ε)",
         )?;
         v.positive("safety.trocar_motion_tolerance", f.trocar_motion_tolerance, 1e-3, "m")?;
+        v.range("safety.trocar_motion_sigmas", f.trocar_motion_sigmas, 1.0, 10.0, "standard deviations")?;
         v.range("safety.retina_radius", f.retina_radius, 8e-3, 15e-3, "m")?;
         let b = &self.motion_budget;
         for (key, value) in [

@@ -664,9 +664,15 @@ fn eye_rotation_moves_the_trocar_and_trips_consistency() {
         assert!((estimate - truth).abs() <= 0.05 * truth, "{degrees}°: trocar {:.1} um estimated, {:.1} um true", estimate * 1e6, truth * 1e6);
         assert_eq!(verdict.is_violation(), trips, "{degrees}° ({:.0} um at the trocar)", truth * 1e6);
     }
-    // A registration whose error at the trocar could reach half the tolerance is not acted on.
-    let mut monitor = safety::monitors::ConsistMonitor::new(&l);
-    monitor.check_eye_rotation(&retina_motion_of(Vector3::zeros(), centre, point, 60e-6), &c);
-    let (estimate, verdict) = monitor.check_eye_rotation(&retina_motion_of(side * 2f64.to_radians(), centre, point, 60e-6), &c);
-    assert!(estimate.is_none() && !verdict.is_violation());
+    // A registration whose error at the trocar could reach half the tolerance is not acted on
+    // for a displacement within `trocar_motion_sigmas` of its resolutions of the tolerance (0.6°:
+    // about 125 µm, resolution about 65 µm), and is for one far beyond it (2°: about 420 µm).
+    for (degrees, acted_on) in [(0.6f64, false), (2.0, true)] {
+        let mut monitor = safety::monitors::ConsistMonitor::new(&l);
+        monitor.check_eye_rotation(&retina_motion_of(Vector3::zeros(), centre, point, 60e-6), &c);
+        let tilt = u.cross(&side) * degrees.to_radians();
+        let (estimate, verdict) = monitor.check_eye_rotation(&retina_motion_of(tilt, centre, point, 60e-6), &c);
+        assert_eq!(estimate.is_some(), acted_on, "{degrees}°: {estimate:?}");
+        assert_eq!(verdict.is_violation(), acted_on, "{degrees}°");
+    }
 }

@@ -19,6 +19,8 @@ pub struct ConsistMonitor {
     ilm_reference: Option<(Vector3<f64>, f64)>,
     /// Trocar displacement (m) at which eye rotation trips.
     pub trocar_tolerance: f64,
+    /// Standard deviations beyond the tolerance at which a coarse registration still trips.
+    pub trocar_sigmas: f64,
     /// Assumed radius of curvature of the retina (m): the lever from the eye's centre.
     pub retina_radius: f64,
     /// The retina's motion reported by the first volume after the RCM was registered: the eye's
@@ -33,6 +35,7 @@ impl ConsistMonitor {
             max_extrapolation: limits.safety.state_deadline,
             ilm_reference: None,
             trocar_tolerance: limits.safety.trocar_motion_tolerance,
+            trocar_sigmas: limits.safety.trocar_motion_sigmas,
             retina_radius: limits.safety.retina_radius,
             rotation_reference: None,
         }
@@ -44,7 +47,8 @@ impl ConsistMonitor {
     /// of s (mapped into R through T_RO) and the twist about the viewing axis,
     /// θ = û × s / r + φ·û (û from c through p, r the retina's radius), and the trocar moves by
     /// θ × (x_rcm − c). The motion counts from the first volume after the RCM registration.
-    /// A registration too uncertain to resolve the tolerance is not acted on.
+    /// A registration too uncertain to resolve half the tolerance is not acted on, unless the
+    /// displacement exceeds the tolerance by `trocar_sigmas` of its resolutions.
     /// Returns the trocar's estimated displacement (m) and the verdict.
     pub fn check_eye_rotation(&mut self, motion: &RetinaMotion, context: &SafetyContext) -> (Option<f64>, Verdict) {
         let Some(x_rcm) = context.rcm_point else {
@@ -72,7 +76,8 @@ impl ConsistMonitor {
         let lever = (x_rcm - centre).norm();
         let displacement = theta.cross(&(x_rcm - centre)).norm();
         let resolution = motion.uncertainty * lever / r;
-        if !(resolution <= 0.5 * self.trocar_tolerance) {
+        let significant = displacement - self.trocar_sigmas * resolution > self.trocar_tolerance;
+        if !(resolution <= 0.5 * self.trocar_tolerance) && !significant {
             return (None, Verdict::Nominal);
         }
         let verdict = if !(displacement <= self.trocar_tolerance) {
