@@ -1,5 +1,6 @@
 //! report.html opens in headless Chromium: the page renders without errors, shows every hazard
-//! and requirement id, and the three SVG plots are present in the rendered DOM.
+//! and requirement id, and the three SVG plots are present in the rendered DOM; screenshots of
+//! the plots show their curves and bars.
 //!
 //! Chromium is not installed by this test. Without it the test fails with a clear message when
 //! `CI` is set (`.ci/run` installs Debian's `chromium`) and is skipped with a note otherwise.
@@ -88,4 +89,63 @@ fn report_html_renders_in_headless_chromium() {
         assert!(!log.contains(bad), "browser reported `{bad}`: {log}");
     }
     let _ = std::fs::remove_dir_all(&profile);
+}
+
+/// The report's plots render with their data: each inline `<svg>` of report.html is cut out into
+/// a page of its own, screenshot in headless Chromium, and the series' colours counted.
+#[test]
+fn report_plots_render_with_their_curves_in_a_screenshot() {
+    let Some(browser) = chromium() else {
+        if std::env::var_os("CI").is_some() {
+            panic!("chromium is not installed: .ci/run must `apt-get install -y chromium` for the report rendering test");
+        }
+        eprintln!("note: chromium not installed; skipping the headless screenshot test (apt-get install -y chromium)");
+        return;
+    };
+    let fx = root().join("tests/fixtures/report");
+    let mut i = ReportInputs::new(&root(), "fixture-commit-0001");
+    i.campaign_results = vec![fx.join("fail/results.json")];
+    i.runs = vec![fx.join("pass/runs")];
+    let report = build_report(&i).expect("report builds");
+    let dir = root().join("target/report-tests").join(format!("shots-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    write_report(&report, &dir.join("out")).expect("written");
+    let html = std::fs::read_to_string(dir.join("out/report.html")).expect("report.html");
+    // The line charts' first two series colours (blue, orange: the fixture's runs overlap), and
+    // any saturated colour for the latency bars.
+    let near = |p: [u8; 3], rgb: [i32; 3]| (0..3).all(|c| (i32::from(p[c]) - rgb[c]).abs() <= 24);
+    let series = |p: [u8; 3]| near(p, [0x1f, 0x77, 0xb4]) || near(p, [0xff, 0x7f, 0x0e]);
+    let coloured = |p: [u8; 3]| {
+        let (max, min) = (p.iter().max().copied().unwrap_or(0), p.iter().min().copied().unwrap_or(0));
+        max - min > 60
+    };
+    for (plot, matches, least) in [("plot-depth", &series as &dyn Fn([u8; 3]) -> bool, 200), ("plot-drcm", &series, 200), ("plot-latency", &coloured, 500)] {
+        let start = html.find(&format!("<svg id=\"{plot}\"")).unwrap_or_else(|| panic!("{plot} missing"));
+        let end = start + html[start..].find("</svg>").expect("svg closed") + "</svg>".len();
+        let page = dir.join(format!("{plot}.svg"));
+        std::fs::write(&page, &html[start..end]).expect("plot page");
+        let png = dir.join(format!("{plot}.png"));
+        let out = Command::new("timeout")
+            .arg("120")
+            .arg(&browser)
+            .args(["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-dev-shm-usage", "--hide-scrollbars", "--window-size=720,400"])
+            .arg(format!("--user-data-dir={}", dir.join("profile").display()))
+            .arg(format!("--screenshot={}", png.display()))
+            .arg(format!("file://{}", page.canonicalize().expect("page path").display()))
+            .output()
+            .expect("chromium starts");
+        assert!(out.status.success(), "chromium failed: {}", String::from_utf8_lossy(&out.stderr));
+        let mut reader = png::Decoder::new(std::fs::File::open(&png).expect("screenshot")).read_info().expect("a PNG");
+        let mut buf = vec![0; reader.output_buffer_size()];
+        let info = reader.next_frame(&mut buf).expect("a frame");
+        let channels = match info.color_type {
+            png::ColorType::Rgba => 4,
+            png::ColorType::Rgb => 3,
+            other => panic!("unexpected screenshot colour type {other:?}"),
+        };
+        let count = buf[..info.buffer_size()].chunks_exact(channels).filter(|p| matches([p[0], p[1], p[2]])).count();
+        println!("{plot}: {count} data pixels");
+        assert!(count >= least, "{plot}: {count} data pixels in the screenshot (expected ≥ {least})");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }
