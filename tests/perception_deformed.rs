@@ -12,7 +12,7 @@ use devices::{EyeModel, EyeParams};
 use nalgebra::Vector3;
 use perception::deformed::{detect_deformed, iou, DeformedOptions, PixelBox, RoiClass};
 use perception::geometry::SplitMix64;
-use perception::NeedleModel;
+use perception::{stats, NeedleModel};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -200,9 +200,9 @@ fn deformed_41g_needles_curve_and_roi_detection() {
     }
     let classes = [RoiClass::Nn, RoiClass::Nar, RoiClass::Nur];
     println!("{VOLUMES} volumes {DIMS:?}, {} ROIs, {} volumes without a curve; render {:.2} s/volume", tally.rois, tally.failures, render_s / VOLUMES as f64);
-    let mut ms = tally.detect_ms.clone();
-    ms.sort_by(f64::total_cmp);
-    println!("detect_deformed: median {:.1} ms, max {:.1} ms per volume", ms[ms.len() / 2], ms[ms.len() - 1]);
+    let ms = &tally.detect_ms;
+    let (median_ms, max_ms) = (stats::median(ms).unwrap_or(f64::NAN), stats::quantile(ms, 1.0).unwrap_or(f64::NAN));
+    println!("detect_deformed: median {median_ms:.1} ms, max {max_ms:.1} ms per volume");
     println!("confusion (rows: truth NN/NAR/NUR, columns: detected NN/NAR/NUR):");
     for g in classes {
         println!("  {:?}: {:?}", g, classes.map(|d| tally.confusion.get(&(g, d)).copied().unwrap_or(0)));
@@ -229,12 +229,12 @@ fn deformed_41g_needles_curve_and_roi_detection() {
         let mean = e.iter().sum::<f64>() / e.len() as f64;
         println!(
             "  curve error vs true centreline, {c:?} B-scans: mean {mean:.1} µm, median {:.1}, p90 {:.1}, max {:.1} ({} B-scans)",
-            e[e.len() / 2],
-            e[e.len() * 9 / 10],
+            stats::quantile_sorted(&e, 0.5).unwrap_or(f64::NAN),
+            stats::quantile_sorted(&e, 0.9).unwrap_or(f64::NAN),
             e[e.len() - 1],
             e.len()
         );
-        curve_median.insert(c, e[e.len() / 2]);
+        curve_median.insert(c, stats::quantile_sorted(&e, 0.5).unwrap_or(f64::NAN));
     }
     let nur_class_recall = tally.confusion.get(&(RoiClass::Nur, RoiClass::Nur)).copied().unwrap_or(0) as f64 / tally.positives[&RoiClass::Nur] as f64;
     println!("  NUR classified as NUR (any IoU): {nur_class_recall:.3}");

@@ -250,9 +250,7 @@ pub fn summary(v: &[f64]) -> Summary {
     let me = v.iter().copied().fold(0.0, f64::max);
     let rmse = (v.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
     let sd = if n > 1 { (v.iter().map(|e| (e - ae).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt() } else { 0.0 };
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let p95 = s[((0.95 * n as f64).ceil() as usize).clamp(1, n) - 1];
+    let p95 = perception::stats::quantile(v, 0.95).unwrap_or(f64::NAN);
     Summary { n, ae, me, rmse, ci95: 1.96 * sd / (n as f64).sqrt(), p95 }
 }
 

@@ -667,8 +667,7 @@ pub fn bench_solver(cap: &Capture, solver: Solver, runs: usize) -> Result<f64> {
         std::hint::black_box(&s);
         times.push(t0.elapsed().as_secs_f64() * 1e6);
     }
-    times.sort_by(f64::total_cmp);
-    Ok(times[times.len() / 2])
+    Ok(perception::stats::median(&times).unwrap_or(f64::NAN))
 }
 
 /// Median time (µs) of one RANSAC sphere fit of the marker reference.
@@ -682,8 +681,7 @@ pub fn bench_sphere(sim: &CalibrationSim, runs: usize) -> Result<f64> {
         std::hint::black_box(&s);
         times.push(t0.elapsed().as_secs_f64() * 1e6);
     }
-    times.sort_by(f64::total_cmp);
-    Ok(times[times.len() / 2])
+    Ok(perception::stats::median(&times).unwrap_or(f64::NAN))
 }
 
 /// Parse FROM:TO:STEP.

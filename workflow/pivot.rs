@@ -174,7 +174,7 @@ pub fn run_pivot(settings: &PivotSettings, robot_params: &RobotParams, limits: &
     let n = d.len().max(1);
     let max = d.last().copied().unwrap_or(0.0);
     let mean = d.iter().sum::<f64>() / n as f64;
-    let p95 = d[((0.95 * (n - 1) as f64).round() as usize).min(n - 1)];
+    let p95 = perception::stats::quantile_sorted(&d, 0.95).unwrap_or(0.0);
     Ok(PivotReport {
         lambda: settings.lambda,
         angle_deg: settings.angle_deg,

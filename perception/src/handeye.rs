@@ -81,11 +81,7 @@ impl ErrorStats {
         let mut v = errors.to_vec();
         v.sort_by(f64::total_cmp);
         let n = v.len();
-        let quantile = |q: f64| {
-            let pos = q * (n - 1) as f64;
-            let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-            v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
-        };
+        let quantile = |q: f64| crate::stats::quantile_sorted(&v, q).unwrap_or(f64::NAN);
         Self {
             mean: v.iter().sum::<f64>() / n as f64,
             max: v[n - 1],

@@ -34,6 +34,7 @@ pub mod retina_motion;
 pub mod segmentation;
 pub mod shape;
 pub mod slide_scan;
+pub mod stats;
 pub mod surface;
 pub mod synthetic;
 pub mod volume;

@@ -112,11 +112,7 @@ impl StageTimings {
     /// The per-stage median over repeated runs (each stage on its own, so the stages need not
     /// add up to the total); zeros for none.
     pub fn median_of(runs: &[StageTimings]) -> StageTimings {
-        let median = |f: fn(&StageTimings) -> f64| {
-            let mut v: Vec<f64> = runs.iter().map(f).collect();
-            v.sort_by(f64::total_cmp);
-            v.get(v.len() / 2).copied().unwrap_or(0.0)
-        };
+        let median = |f: fn(&StageTimings) -> f64| crate::stats::median(&runs.iter().map(f).collect::<Vec<_>>()).unwrap_or(0.0);
         StageTimings {
             quality_ms: median(|t| t.quality_ms),
             segmentation_ms: median(|t| t.segmentation_ms),

@@ -100,7 +100,7 @@ impl PlotData {
                 runs: rows.len(),
                 detected: rows.iter().filter(|r| r.detected).count(),
                 max_ms: lat.last().copied(),
-                median_ms: (!lat.is_empty()).then(|| lat[lat.len() / 2]),
+                median_ms: perception::stats::quantile_sorted(&lat, 0.5),
                 limit_ms: rows.iter().filter_map(|r| r.max_latency_ms).reduce(f64::max),
             });
         }
