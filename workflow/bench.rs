@@ -238,7 +238,7 @@ pub fn bench_engine_cycles(cycles: u64) -> Result<Vec<EngineCycleTiming>, crate:
     for (name, mode) in [("lockstep", RunMode::LOCKSTEP), ("orchestrated", RunMode::ORCHESTRATED)] {
         let (mut engine, orchestra, _) = prepare(&config, &sink, mode)?;
         engine.start();
-        engine.set_mode(MotionMode::Hold);
+        engine.hold();
         let hold = ControlInput::default();
         for _ in 0..2000 {
             engine.step(&hold);

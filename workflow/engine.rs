@@ -92,6 +92,14 @@ pub struct TripEntry {
     pub message: String,
 }
 
+/// A motion mode the supervisor's state does not permit (the robot is held instead).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("motion mode {mode:?} refused: the supervisor's state {state} does not permit it")]
+pub struct ModeRefused {
+    pub mode: MotionMode,
+    pub state: &'static str,
+}
+
 /// The engine. Its fields are the world (simulator), the control side and the safety side.
 pub struct Engine<'s> {
     pub scenario: Scenario,
@@ -325,6 +333,7 @@ impl<'s> Engine<'s> {
         self.supervisor.handle(&event);
         let state = *self.supervisor.state();
         if state != self.last_state {
+            self.context.phase = state.name();
             let record = TransitionRecord { t: self.time, from: self.last_state.name().into(), to: state.name().into(), reason: reason.into() };
             self.log.log(LogEvent::Transition { t: self.time, from: self.last_state.name(), to: state.name(), reason: reason.into() });
             self.sink.record(RecordEvent::Transition(record.clone()));
@@ -333,12 +342,28 @@ impl<'s> Engine<'s> {
         }
     }
 
-    /// Grant `mode` to the controller and the gate together (SR-MODE).
-    pub fn set_mode(&mut self, mode: MotionMode) {
-        debug_assert!(self.state().permitted_modes().contains(&mode), "{mode:?} in {:?}", self.state());
-        self.controller.set_mode(mode);
-        self.context.granted_mode = mode;
-        self.gate_handle.grant(mode, self.context.in_eye);
+    /// Hold the robot: the one mode every supervisor state permits.
+    pub fn hold(&mut self) {
+        self.controller.set_mode(MotionMode::Hold);
+        self.context.granted_mode = MotionMode::Hold;
+        self.gate_handle.grant(MotionMode::Hold, self.context.in_eye);
+    }
+
+    /// Grant `mode` to the controller and the gate together (SR-MODE), if the supervisor's state
+    /// permits it. A mode it does not permit is refused in every build: the robot is held
+    /// instead, SR-MODE trips, and the refusal is returned.
+    pub fn set_mode(&mut self, mode: MotionMode) -> Result<(), ModeRefused> {
+        let state = self.state();
+        let granted = if state.permitted_modes().contains(&mode) { mode } else { MotionMode::Hold };
+        self.controller.set_mode(granted);
+        self.context.granted_mode = granted;
+        self.gate_handle.grant(granted, self.context.in_eye);
+        if granted == mode {
+            return Ok(());
+        }
+        let refused = ModeRefused { mode, state: state.name() };
+        self.raise_trip(RequirementId::Mode, 1.0, 0.0, &refused.to_string());
+        Err(refused)
     }
 
     /// The controller's belief of the needle pose (frame R) from its reference.

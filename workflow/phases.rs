@@ -32,6 +32,12 @@ pub struct Interrupted {
 
 pub type PhaseResult<T> = Result<T, Interrupted>;
 
+/// Grant `mode` for a phase; a mode the supervisor's state does not permit interrupts it (the
+/// engine holds the robot and trips SR-MODE).
+fn grant(engine: &mut Engine, mode: MotionMode) -> PhaseResult<()> {
+    engine.set_mode(mode).map_err(|refused| Interrupted { state: engine.state().name(), reason: refused.to_string() })
+}
+
 /// Proof: the tip is at the trocar entrance with the needle along the trocar axis.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrocarAlignment {
@@ -208,7 +214,7 @@ pub fn approach(engine: &mut Engine) -> PhaseResult<TrocarAlignment> {
     let _phase = engine.enter_phase("approach");
     let start = engine.time;
     let timeout = engine.scenario.timeouts.approach_s;
-    engine.set_mode(MotionMode::Free);
+    grant(engine, MotionMode::Free)?;
     let goal = PoseGoal { tip: engine.world_to_robot(&engine.eye.trocar()), axis: engine.world_vector_to_robot(&engine.eye.trocar_axis()) };
     let pre_entry = PoseGoal { tip: goal.tip - goal.axis * 2e-3, axis: goal.axis };
     let limits = engine.free_limits();
@@ -232,7 +238,7 @@ pub fn approach(engine: &mut Engine) -> PhaseResult<TrocarAlignment> {
 /// Trocar registration: x_rcm := the tip at the entrance (λ = 1).
 pub fn register_trocar(engine: &mut Engine, alignment: TrocarAlignment) -> PhaseResult<RcmRegistration> {
     let _phase = engine.enter_phase("trocar_registration");
-    engine.set_mode(MotionMode::Hold);
+    engine.hold();
     let start = engine.time;
     let end = start + 0.05;
     engine.drive(State::TrocarRegistration {}, start, engine.scenario.timeouts.trocar_registration_s, |e| {
@@ -261,7 +267,7 @@ pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> Pha
     let start = engine.time;
     let timeout = engine.scenario.timeouts.rcm_s;
     let state = State::Rcm {};
-    engine.set_mode(MotionMode::Rcm);
+    grant(engine, MotionMode::Rcm)?;
     let limits = engine.inside_limits();
     engine.advance_along_needle(state, start, timeout, 4e-3, limits)?;
     let aim = engine.world_to_robot(&engine.eye.target_on_ilm());
@@ -318,7 +324,7 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     let start = engine.time;
     let timeout = engine.scenario.timeouts.calibration_s;
     let state = State::Calibration {};
-    engine.set_mode(MotionMode::Rcm);
+    grant(engine, MotionMode::Rcm)?;
     let streaming = engine.stream_volumes_every;
     engine.stream_volumes_every = 0.0;
     let limits = PlannerLimits { translation_speed: 0.2e-3, ..engine.inside_limits() };
@@ -461,7 +467,7 @@ pub fn approve_insertion(
 ) -> PhaseResult<InsertionApproval> {
     let _phase = engine.enter_phase("awaiting_approval");
     let _ = (registration, calibration);
-    engine.set_mode(MotionMode::Hold);
+    engine.hold();
     engine.settle(State::AwaitingApproval {}, 0.05)?;
     let heartbeat_fresh = engine.gate_handle.heartbeat_time().is_some_and(|t| engine.time - t <= engine.limits.safety.heartbeat_timeout + engine.period);
     if engine.watchdog_alive && heartbeat_fresh {
@@ -507,7 +513,7 @@ pub fn insert(
     // Slider-only from here to the retraction: the estimates average and fuse along the track.
     engine.axial_track = true;
     engine.stream_volumes_every = 0.0;
-    engine.set_mode(MotionMode::Insertion);
+    grant(engine, MotionMode::Insertion)?;
     let slider_at_entry = engine.controller.reference()[SLIDER];
     let cos = engine.cos_incidence();
     let speed = engine.limits.speed.slider_insertion;
@@ -547,7 +553,7 @@ pub fn insert(
 /// Hold at the target for the injection dwell.
 pub fn hold(engine: &mut Engine, reached: TargetReached) -> PhaseResult<InjectionComplete> {
     let _phase = engine.enter_phase("hold");
-    engine.set_mode(MotionMode::Hold);
+    engine.hold();
     // Keep watching the tip while it dwells (SR-CONSIST, SR-DEPTH, SR-TIMING).
     engine.stream_volumes_every = 0.5;
     let start = engine.time;
@@ -564,7 +570,7 @@ pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: In
     let start = engine.time;
     let timeout = engine.scenario.timeouts.retract_s;
     let state = State::Retract {};
-    engine.set_mode(MotionMode::Retract);
+    grant(engine, MotionMode::Retract)?;
     engine.context.insertion_armed = false;
     engine.axial_track = false;
     engine.context.target_depth = None;
@@ -582,7 +588,7 @@ pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: In
     engine.dispatch(Event::NeedleInTissue(false), "tip above the ILM");
     engine.stream_volumes_every = 0.0;
     engine.context.perception_required = false;
-    engine.set_mode(MotionMode::Rcm);
+    grant(engine, MotionMode::Rcm)?;
     let limits = engine.inside_limits();
     let inside = (engine.reference_pose().tip - registration.point_r).norm();
     engine.advance_along_needle(state, start, timeout, -(inside - 20e-6), limits)?;
@@ -592,7 +598,7 @@ pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: In
     engine.registered_rcm_eye = None;
     engine.context.in_eye = false;
     engine.gate_handle.grant(MotionMode::Rcm, false);
-    engine.set_mode(MotionMode::Hold);
+    engine.hold();
     engine.settle(state, 0.05)?;
     engine.dispatch(Event::PhaseDone(Phase::Retract), "needle out of the eye");
     Ok(Retracted)
@@ -603,7 +609,7 @@ pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: In
 /// `acknowledge` is asked once in e-stop (interactive runs); the simulator does not acknowledge.
 pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowledge: &mut dyn FnMut(&Engine) -> bool) {
     let _phase = engine.enter_phase("abort");
-    engine.set_mode(MotionMode::Hold);
+    engine.hold();
     let hold_until = engine.time + 0.5;
     while engine.time < hold_until {
         engine.step(&ControlInput::default());
@@ -612,20 +618,21 @@ pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowled
     for _ in 0..2 {
         if engine.state() == (State::AbortRetract {}) {
             engine.gate_handle.permit_abort_retract(true);
-            engine.set_mode(MotionMode::Retract);
+            // A refused retract leaves the robot held (and SR-MODE tripped): no retraction.
+            let retract_granted = engine.set_mode(MotionMode::Retract).is_ok();
             let goal = slider_at_entry.unwrap_or(engine.controller.reference()[SLIDER]) - 50e-6;
             let goal = goal.max(engine.geometry.motor_min[SLIDER]);
             let speed = engine.limits.speed.retract;
             let accel = engine.limits.accel.translation;
             let deadline = engine.time + engine.scenario.timeouts.retract_s;
-            while engine.state() == (State::AbortRetract {}) && engine.time < deadline {
+            while retract_granted && engine.state() == (State::AbortRetract {}) && engine.time < deadline {
                 let remaining = goal - engine.controller.reference()[SLIDER];
                 if remaining > -0.05e-6 {
                     break;
                 }
                 engine.step(&ControlInput { m: [0.0; 5], slider_speed: approach_speed(remaining, speed, accel, 20.0) });
             }
-            engine.set_mode(MotionMode::Hold);
+            engine.hold();
             engine.gate_handle.permit_abort_retract(false);
             for _ in 0..50 {
                 engine.step(&ControlInput::default());
@@ -647,7 +654,7 @@ pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowled
         break;
     }
     // Leave the robot held for a moment so the recording shows the safe state.
-    engine.set_mode(MotionMode::Hold);
+    engine.hold();
     for _ in 0..100 {
         engine.step(&ControlInput::default());
     }
