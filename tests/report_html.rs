@@ -7,18 +7,14 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+#[path = "common/browser.rs"]
+mod browser;
+use browser::chromium;
 use subretinal::report::{build_report, write_report, ReportInputs};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn chromium() -> Option<PathBuf> {
-    ["chromium", "chromium-browser", "google-chrome"].iter().find_map(|b| {
-        let out = Command::new("sh").arg("-c").arg(format!("command -v {b}")).output().ok()?;
-        let p = String::from_utf8_lossy(&out.stdout).trim().to_owned();
-        (out.status.success() && !p.is_empty()).then(|| PathBuf::from(p))
-    })
 }
 
 fn dump_dom(browser: &Path, page: &Path, profile: &Path) -> (String, String) {
@@ -113,37 +109,16 @@ fn report_plots_render_with_their_curves_in_a_screenshot() {
     let html = std::fs::read_to_string(dir.join("out/report.html")).expect("report.html");
     // The line charts' first two series colours (blue, orange: the fixture's runs overlap), and
     // any saturated colour for the latency bars.
-    let near = |p: [u8; 3], rgb: [i32; 3]| (0..3).all(|c| (i32::from(p[c]) - rgb[c]).abs() <= 24);
-    let series = |p: [u8; 3]| near(p, [0x1f, 0x77, 0xb4]) || near(p, [0xff, 0x7f, 0x0e]);
-    let coloured = |p: [u8; 3]| {
-        let (max, min) = (p.iter().max().copied().unwrap_or(0), p.iter().min().copied().unwrap_or(0));
-        max - min > 60
-    };
+    let (blue, orange) = (browser::near([0x1f, 0x77, 0xb4]), browser::near([0xff, 0x7f, 0x0e]));
+    let series = |p: [u8; 3]| blue(p) || orange(p);
+    let coloured = |p: [u8; 3]| p.iter().max().copied().unwrap_or(0) - p.iter().min().copied().unwrap_or(0) > 60;
     for (plot, matches, least) in [("plot-depth", &series as &dyn Fn([u8; 3]) -> bool, 200), ("plot-drcm", &series, 200), ("plot-latency", &coloured, 500)] {
         let start = html.find(&format!("<svg id=\"{plot}\"")).unwrap_or_else(|| panic!("{plot} missing"));
         let end = start + html[start..].find("</svg>").expect("svg closed") + "</svg>".len();
         let page = dir.join(format!("{plot}.svg"));
         std::fs::write(&page, &html[start..end]).expect("plot page");
-        let png = dir.join(format!("{plot}.png"));
-        let out = Command::new("timeout")
-            .arg("120")
-            .arg(&browser)
-            .args(["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-dev-shm-usage", "--hide-scrollbars", "--window-size=720,400"])
-            .arg(format!("--user-data-dir={}", dir.join("profile").display()))
-            .arg(format!("--screenshot={}", png.display()))
-            .arg(format!("file://{}", page.canonicalize().expect("page path").display()))
-            .output()
-            .expect("chromium starts");
-        assert!(out.status.success(), "chromium failed: {}", String::from_utf8_lossy(&out.stderr));
-        let mut reader = png::Decoder::new(std::fs::File::open(&png).expect("screenshot")).read_info().expect("a PNG");
-        let mut buf = vec![0; reader.output_buffer_size()];
-        let info = reader.next_frame(&mut buf).expect("a frame");
-        let channels = match info.color_type {
-            png::ColorType::Rgba => 4,
-            png::ColorType::Rgb => 3,
-            other => panic!("unexpected screenshot colour type {other:?}"),
-        };
-        let count = buf[..info.buffer_size()].chunks_exact(channels).filter(|p| matches([p[0], p[1], p[2]])).count();
+        let image = browser::screenshot(&browser, &page, (720, 400), &dir.join("profile"), &dir.join(format!("{plot}.png")));
+        let count = image.count(0..image.height, matches);
         println!("{plot}: {count} data pixels");
         assert!(count >= least, "{plot}: {count} data pixels in the screenshot (expected ≥ {least})");
     }

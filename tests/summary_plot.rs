@@ -5,8 +5,11 @@
 //! Chromium is not installed by this test; `scripts/test.sh` (CI) installs it. Without it the
 //! test fails when `CI` is set and is skipped with a note otherwise.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
+
+#[path = "common/browser.rs"]
+mod browser;
 
 fn bin() -> &'static str {
     env!("CARGO_BIN_EXE_subretinal")
@@ -17,14 +20,6 @@ fn scratch(name: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("scratch dir");
     dir
-}
-
-fn chromium() -> Option<PathBuf> {
-    ["chromium", "chromium-browser", "google-chrome"].iter().find_map(|b| {
-        let out = Command::new("sh").arg("-c").arg(format!("command -v {b}")).output().ok()?;
-        let p = String::from_utf8_lossy(&out.stdout).trim().to_owned();
-        (out.status.success() && !p.is_empty()).then(|| PathBuf::from(p))
-    })
 }
 
 /// Points of the `<polyline>` titled `name` inside the chart `id`.
@@ -38,46 +33,6 @@ fn polyline_points(svg: &str, id: &str, name: &str) -> usize {
         .and_then(|p| p.split("points=\"").nth(1))
         .and_then(|p| p.split('"').next())
         .map_or(0, |points| points.split_whitespace().count())
-}
-
-/// Width, height, bytes per pixel and the pixels of a screenshot.
-type Image = (u32, u32, usize, Vec<u8>);
-
-fn screenshot(browser: &Path, page: &Path, dir: &Path) -> Image {
-    let png = dir.join("summary.png");
-    let out = Command::new("timeout")
-        .arg("120")
-        .arg(browser)
-        .args(["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-dev-shm-usage", "--hide-scrollbars", "--window-size=720,730"])
-        .arg(format!("--user-data-dir={}", dir.join("profile").display()))
-        .arg(format!("--screenshot={}", png.display()))
-        .arg(format!("file://{}", page.display()))
-        .output()
-        .expect("chromium starts");
-    assert!(out.status.success(), "chromium failed: {}", String::from_utf8_lossy(&out.stderr));
-    let decoder = png::Decoder::new(std::fs::File::open(&png).expect("screenshot written"));
-    let mut reader = decoder.read_info().expect("a PNG");
-    let mut buf = vec![0; reader.output_buffer_size()];
-    let info = reader.next_frame(&mut buf).expect("a frame");
-    let channels = match info.color_type {
-        png::ColorType::Rgba => 4,
-        png::ColorType::Rgb => 3,
-        other => panic!("unexpected screenshot colour type {other:?}"),
-    };
-    assert_eq!(info.bit_depth, png::BitDepth::Eight);
-    buf.truncate(info.buffer_size());
-    (info.width, info.height, channels, buf)
-}
-
-/// Pixels in rows `rows` whose colour satisfies `matches`.
-fn count_pixels(image: &Image, rows: std::ops::Range<u32>, matches: impl Fn([u8; 3]) -> bool) -> usize {
-    let (w, _, channels, pixels) = image;
-    rows.flat_map(|y| (0..*w).map(move |x| (y * w + x) as usize * channels)).filter(|&i| matches([pixels[i], pixels[i + 1], pixels[i + 2]])).count()
-}
-
-/// Within a few levels of `rgb`.
-fn near(rgb: [u8; 3]) -> impl Fn([u8; 3]) -> bool {
-    move |p| (0..3).all(|c| (i32::from(p[c]) - i32::from(rgb[c])).abs() <= 24)
 }
 
 #[test]
@@ -104,25 +59,24 @@ fn a_run_draws_its_summary_and_replay_draws_the_same() {
     assert!(replay.status.success(), "replay failed: {}", String::from_utf8_lossy(&replay.stderr));
     assert_eq!(std::fs::read_to_string(&replayed).expect("replay.svg"), svg, "replay --svg draws the run's picture");
 
-    let Some(browser) = chromium() else {
+    let Some(browser) = browser::chromium() else {
         if std::env::var_os("CI").is_some() {
             panic!("chromium is not installed: scripts/test.sh must install it for the rendering check");
         }
         eprintln!("note: chromium not installed; skipping the headless rendering check");
         return;
     };
-    let page = out.join("summary.svg").canonicalize().expect("page path");
-    let image = screenshot(&browser, &page, &dir);
-    assert_eq!((image.0, image.1), (720, 730));
+    let image = browser::screenshot(&browser, &out.join("summary.svg"), (720, 730), &dir.join("profile"), &dir.join("summary.png"));
+    assert_eq!((image.width, image.height), (720, 730));
     // The series' colours (blue, orange: true and the watchdog's, which overlap where they agree)
     // inside the plot areas of the top (depth) and bottom (d_rcm) chart.
-    let (blue, orange) = (near([0x1f, 0x77, 0xb4]), near([0xff, 0x7f, 0x0e]));
-    let curves = |rows: std::ops::Range<u32>| count_pixels(&image, rows, |p| blue(p) || orange(p));
+    let (blue, orange) = (browser::near([0x1f, 0x77, 0xb4]), browser::near([0xff, 0x7f, 0x0e]));
+    let curves = |rows: std::ops::Range<u32>| image.count(rows, |p| blue(p) || orange(p));
     let (top, bottom) = (curves(36..314), curves(406..684));
     println!("curve pixels: depth chart {top}, d_rcm chart {bottom}");
     assert!(top > 200 && bottom > 200, "curves not rendered: {top} and {bottom} pixels");
     // And the target's dashed red line in the depth chart.
-    let red = count_pixels(&image, 36..314, |[r, g, b]| r > 150 && g < 110 && b < 110);
+    let red = image.count(36..314, |[r, g, b]| r > 150 && g < 110 && b < 110);
     assert!(red > 100, "target lines not rendered: {red} red pixels");
     let _ = std::fs::remove_dir_all(&dir);
 }
