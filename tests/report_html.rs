@@ -41,24 +41,37 @@ fn dump_dom(browser: &Path, page: &Path, profile: &Path) -> (String, String) {
     (String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
-#[test]
-fn report_html_renders_in_headless_chromium() {
-    let Some(browser) = chromium() else {
+/// The browser; without one a failure under `CI` (scripts/test.sh installs it), else a note.
+fn browser_or_skip() -> Option<PathBuf> {
+    let browser = chromium();
+    if browser.is_none() {
         if std::env::var_os("CI").is_some() {
-            panic!("chromium is not installed: .ci/run must `apt-get install -y chromium` for the report rendering test");
+            panic!("chromium is not installed: .ci/run must `apt-get install -y chromium` for the report rendering tests");
         }
         eprintln!("note: chromium not installed; skipping the headless rendering test (apt-get install -y chromium)");
-        return;
-    };
+    }
+    browser
+}
+
+/// The report of the fixtures (a failing campaign, passing tests and runs), written into a fresh
+/// `target/report-tests/NAME-PID/out`; returns it and that folder.
+fn fixture_report(name: &str) -> (subretinal::report::Report, PathBuf) {
     let fx = root().join("tests/fixtures/report");
     let mut i = ReportInputs::new(&root(), "fixture-commit-0001");
     i.campaign_results = vec![fx.join("fail/results.json")];
     i.test_results = vec![fx.join("pass/junit.xml")];
     i.runs = vec![fx.join("pass/runs")];
     let report = build_report(&i).expect("report builds");
-    let dir = root().join("target/report-tests").join(format!("html-{}", std::process::id()));
+    let dir = root().join("target/report-tests").join(format!("{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     write_report(&report, &dir.join("out")).expect("written");
+    (report, dir)
+}
+
+#[test]
+fn report_html_renders_in_headless_chromium() {
+    let Some(browser) = browser_or_skip() else { return };
+    let (report, dir) = fixture_report("html");
     let profile = dir.join("profile");
     std::fs::create_dir_all(&profile).expect("profile dir");
     let page = dir.join("out/report.html").canonicalize().expect("page path");
@@ -91,21 +104,8 @@ fn report_html_renders_in_headless_chromium() {
 /// a page of its own, screenshot in headless Chromium, and the series' colours counted.
 #[test]
 fn report_plots_render_with_their_curves_in_a_screenshot() {
-    let Some(browser) = chromium() else {
-        if std::env::var_os("CI").is_some() {
-            panic!("chromium is not installed: .ci/run must `apt-get install -y chromium` for the report rendering test");
-        }
-        eprintln!("note: chromium not installed; skipping the headless screenshot test (apt-get install -y chromium)");
-        return;
-    };
-    let fx = root().join("tests/fixtures/report");
-    let mut i = ReportInputs::new(&root(), "fixture-commit-0001");
-    i.campaign_results = vec![fx.join("fail/results.json")];
-    i.runs = vec![fx.join("pass/runs")];
-    let report = build_report(&i).expect("report builds");
-    let dir = root().join("target/report-tests").join(format!("shots-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    write_report(&report, &dir.join("out")).expect("written");
+    let Some(browser) = browser_or_skip() else { return };
+    let (_, dir) = fixture_report("shots");
     let html = std::fs::read_to_string(dir.join("out/report.html")).expect("report.html");
     // The line charts' first two series colours (blue, orange: the fixture's runs overlap), and
     // any saturated colour for the latency bars.
