@@ -26,8 +26,6 @@ fn events() -> Vec<Event> {
         Event::NeedleInTissue(false),
         Event::AbortHoldElapsed,
         Event::AbortRetractDone,
-        Event::PerceptionResult { usable: true },
-        Event::PerceptionResult { usable: false },
     ];
     for p in [Phase::Approach, Phase::TrocarRegistration, Phase::Rcm, Phase::Calibration, Phase::Insertion, Phase::Hold, Phase::Retract] {
         e.push(Event::PhaseDone(p));

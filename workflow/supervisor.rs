@@ -50,10 +50,6 @@ pub enum Event {
     AbortHoldElapsed,
     /// The abort retraction has finished.
     AbortRetractDone,
-    /// A perception estimate arrived (`usable`: not rejected).
-    PerceptionResult {
-        usable: bool,
-    },
 }
 
 /// Facts the supervisor has established (its shared storage).
@@ -67,7 +63,6 @@ pub struct Supervisor {
     pub needle_in_tissue: bool,
     /// The abort may retract (no fault that forbids motion).
     pub abort_motion_allowed: bool,
-    pub approved: bool,
 }
 
 #[state_machine(initial = "State::idle()", state(derive(Debug, Clone, Copy, PartialEq, Eq, Hash)), superstate(derive(Debug)))]
@@ -160,10 +155,7 @@ impl Supervisor {
     #[state(superstate = "procedure")]
     fn awaiting_approval(&mut self, event: &Event) -> Outcome<State> {
         match event {
-            Event::OperatorApprove if self.rcm_registered && self.calibration_valid && self.watchdog_armed && !self.trip_latched => {
-                self.approved = true;
-                Transition(State::insertion())
-            }
+            Event::OperatorApprove if self.rcm_registered && self.calibration_valid && self.watchdog_armed && !self.trip_latched => Transition(State::insertion()),
             // A refused insertion ends the procedure by the abort path: hold, then out of the
             // eye's way (the needle is still above the ILM, so no retraction is needed).
             Event::OperatorReject => {

@@ -182,7 +182,6 @@ impl Engine<'_> {
             [w.x, w.y, w.z]
         });
         self.sink.record(RecordEvent::Perception { t: self.time, result: result.clone(), tip_w });
-        self.dispatch(Event::PerceptionResult { usable }, "perception result");
         if usable {
             self.last_estimate = Some(result.clone());
         }
