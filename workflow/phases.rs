@@ -39,13 +39,13 @@ fn grant(engine: &mut Engine, mode: MotionMode) -> PhaseResult<()> {
 }
 
 /// Proof: the tip is at the trocar entrance with the needle along the trocar axis.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct TrocarAlignment {
     tip_r: Vector3<f64>,
 }
 
 /// Proof: the RCM point is registered (frame R), λ = 1.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct RcmRegistration {
     point_r: Vector3<f64>,
 }
@@ -57,13 +57,13 @@ impl RcmRegistration {
 }
 
 /// Proof: the tip is above the target, inside the OCT field, at least the stand-off above the ILM.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct AboveTarget {
     height: f64,
 }
 
 /// Proof: a hand-eye calibration `T_RO` whose residual is within the SR-CAL limits.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct HandEyeCalibration {
     t_ro: Isometry3<f64>,
     residual_mean: f64,
@@ -83,26 +83,26 @@ impl HandEyeCalibration {
 }
 
 /// Proof: the insertion was approved (operator or simulation auto-approval) with the watchdog armed.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct InsertionApproval {
     approved_at: f64,
 }
 
 /// Proof: the tip reached the target depth within tolerance (by the last estimate).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct TargetReached {
     pub depth: f64,
     slider_at_entry: f64,
 }
 
 /// Proof: the injection dwell is complete.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct InjectionComplete {
     slider_at_entry: f64,
 }
 
 /// Proof: the needle is out of the eye.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct Retracted;
 
 /// What a planner returns each cycle.
