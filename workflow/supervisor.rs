@@ -155,7 +155,9 @@ impl Supervisor {
     #[state(superstate = "procedure")]
     fn awaiting_approval(&mut self, event: &Event) -> Outcome<State> {
         match event {
-            Event::OperatorApprove if self.rcm_registered && self.calibration_valid && self.watchdog_armed && !self.trip_latched => Transition(State::insertion()),
+            Event::OperatorApprove if self.rcm_registered && self.calibration_valid && self.watchdog_armed && !self.trip_latched => {
+                Transition(State::insertion())
+            }
             // A refused insertion ends the procedure by the abort path: hold, then out of the
             // eye's way (the needle is still above the ILM, so no retraction is needed).
             Event::OperatorReject => {
