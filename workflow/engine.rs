@@ -344,9 +344,14 @@ impl<'s> Engine<'s> {
 
     /// Hold the robot: the one mode every supervisor state permits.
     pub fn hold(&mut self) {
-        self.controller.set_mode(MotionMode::Hold);
-        self.context.granted_mode = MotionMode::Hold;
-        self.gate_handle.grant(MotionMode::Hold, self.context.in_eye);
+        self.grant_unchecked(MotionMode::Hold);
+    }
+
+    /// The controller and the gate both take `mode` (SR-MODE); callers check it first.
+    fn grant_unchecked(&mut self, mode: MotionMode) {
+        self.controller.set_mode(mode);
+        self.context.granted_mode = mode;
+        self.gate_handle.grant(mode, self.context.in_eye);
     }
 
     /// Grant `mode` to the controller and the gate together (SR-MODE), if the supervisor's state
@@ -355,9 +360,7 @@ impl<'s> Engine<'s> {
     pub fn set_mode(&mut self, mode: MotionMode) -> Result<(), ModeRefused> {
         let state = self.state();
         let granted = if state.permitted_modes().contains(&mode) { mode } else { MotionMode::Hold };
-        self.controller.set_mode(granted);
-        self.context.granted_mode = granted;
-        self.gate_handle.grant(granted, self.context.in_eye);
+        self.grant_unchecked(granted);
         if granted == mode {
             return Ok(());
         }

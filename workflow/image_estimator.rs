@@ -523,16 +523,17 @@ impl ImageEstimator {
         let motion = result.retina_motion.as_ref();
         let true_shift = motion.zip(self.retina_truth_reference.as_ref()).map(|(m, r)| true_translation(r, &truth.oct_in_eye, &m.centre));
         let fix = self.retina.last_fix.as_ref();
+        let registered = fix.and_then(|f| f.as_ref().ok()).map(|f| (f.milliseconds, &f.registration));
         tracing::debug!(
             volume_seq = truth.volume_seq,
             retina_um = ?motion.map(|m| [m.translation.x * 1e6, m.translation.y * 1e6, m.translation.z * 1e6]),
             true_retina_um = ?true_shift.map(|t| [t.x * 1e6, t.y * 1e6, t.z * 1e6]),
             retina_sigma_um = ?motion.map(|m| m.uncertainty * 1e6),
-            retina_ms = ?fix.and_then(|f| f.as_ref().ok()).map(|f| f.milliseconds),
-            retina_cells = ?fix.and_then(|f| f.as_ref().ok()).map(|f| f.registration.cells),
-            retina_iterations = ?fix.and_then(|f| f.as_ref().ok()).map(|f| f.registration.iterations),
-            retina_inflation = ?fix.and_then(|f| f.as_ref().ok()).map(|f| f.registration.correlation_inflation),
-            retina_residual_um = ?fix.and_then(|f| f.as_ref().ok()).map(|f| f.registration.residual_sigma * 1e6),
+            retina_ms = ?registered.map(|(ms, _)| ms),
+            retina_cells = ?registered.map(|(_, r)| r.cells),
+            retina_iterations = ?registered.map(|(_, r)| r.iterations),
+            retina_inflation = ?registered.map(|(_, r)| r.correlation_inflation),
+            retina_residual_um = ?registered.map(|(_, r)| r.residual_sigma * 1e6),
             retina_refused = ?fix.and_then(|f| f.as_ref().err()),
             "retina motion"
         );

@@ -285,21 +285,13 @@ pub fn replay_cli(file: &Path, verify: bool, svg: Option<&Path>, robot: &RobotPa
     let faults: Vec<String> =
         summary.get("faults").and_then(|f| f.as_array()).map(|a| a.iter().filter_map(|x| x.as_str().map(String::from)).collect()).unwrap_or_default();
     let run_meta = contents.metadata.get("run").context("the recording has no run metadata")?;
-    let scenario_text = run_meta.get("scenario_toml").context("the run metadata has no scenario")?;
+    let scenario = crate::recording_glue::recorded_scenario(&contents)?.context("the run metadata has no scenario")?;
     let scenario_name = run_meta.get("scenario_name").cloned().unwrap_or_else(|| "recorded".into());
-    let path = PathBuf::from(format!("{}#scenario", file.display()));
-    let scenario = Scenario::from_toml_str(&path, scenario_text)?;
     let catalogue = FaultCatalogue::builtin();
     let faults = faults.iter().map(|f| FaultSpec::parse(f, &catalogue)).collect::<Result<Vec<_>, _>>()?;
     // The run is re-run with the robot and limits it was recorded with, not this invocation's.
-    let recorded_robot = match run_meta.get("robot_toml") {
-        Some(text) => RobotParams::from_toml_str(&PathBuf::from(format!("{}#robot", file.display())), text)?,
-        None => robot.clone(),
-    };
-    let recorded_limits = match run_meta.get("limits_toml") {
-        Some(text) => Limits::from_toml_str(&PathBuf::from(format!("{}#limits", file.display())), text)?,
-        None => limits.clone(),
-    };
+    let recorded_robot = crate::recording_glue::recorded_robot(&contents)?.unwrap_or_else(|| robot.clone());
+    let recorded_limits = crate::recording_glue::recorded_limits(&contents)?.unwrap_or_else(|| limits.clone());
     if &recorded_robot != robot || &recorded_limits != limits {
         println!("verify: re-running with the robot parameters and limits stored in the recording (they differ from this invocation's)");
     }

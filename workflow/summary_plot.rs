@@ -6,8 +6,8 @@
 //! a run and its replay give the same picture.
 
 use crate::recording::RecordingContents;
+use crate::recording_glue::{recorded_limits, recorded_scenario};
 use crate::report::plots::{empty_plot, line_chart_with_bands, Band, RefLine, Series, MAX_POINTS};
-use crate::scenario::Scenario;
 use safety::Limits;
 use std::fmt::Write;
 use std::path::PathBuf;
@@ -34,24 +34,9 @@ struct Bounds {
 }
 
 fn bounds_of(contents: &RecordingContents) -> Result<Bounds, SummaryPlotError> {
-    let path = &contents.path;
-    let meta = contents.metadata.get("run");
-    let limits = match meta.and_then(|m| m.get("limits_toml")) {
-        Some(text) => Limits::from_toml_str(&PathBuf::from(format!("{}#limits", path.display())), text).map_err(|e| SummaryPlotError::Metadata {
-            path: path.clone(),
-            what: "limits",
-            message: e.to_string(),
-        })?,
-        None => Limits::builtin(),
-    };
-    let scenario = match meta.and_then(|m| m.get("scenario_toml")) {
-        Some(text) => Some(Scenario::from_toml_str(&PathBuf::from(format!("{}#scenario", path.display())), text).map_err(|e| SummaryPlotError::Metadata {
-            path: path.clone(),
-            what: "scenario",
-            message: e.to_string(),
-        })?),
-        None => None,
-    };
+    let metadata_error = |what, e: devices::config::ConfigError| SummaryPlotError::Metadata { path: contents.path.clone(), what, message: e.to_string() };
+    let limits = recorded_limits(contents).map_err(|e| metadata_error("limits", e))?.unwrap_or_else(Limits::builtin);
+    let scenario = recorded_scenario(contents).map_err(|e| metadata_error("scenario", e))?;
     let summary_target = contents.summary.as_ref().and_then(|s| s.get("target_depth_um")).and_then(|v| v.as_f64());
     Ok(Bounds {
         target_um: scenario.as_ref().map(|s| s.target_depth_um).or(summary_target).unwrap_or(f64::NAN),

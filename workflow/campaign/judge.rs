@@ -42,8 +42,10 @@ impl Effect {
     /// moment it left it.
     pub fn onset(&self, injected: f64) -> f64 {
         match self.motion {
-            Some(MotionEffect::From(t)) if t > injected => self.envelope_exit.filter(|&e| e > t).unwrap_or(t),
-            Some(MotionEffect::From(_)) => self.envelope_exit.filter(|&e| e > injected).unwrap_or(injected),
+            Some(MotionEffect::From(t)) => {
+                let change = t.max(injected);
+                self.envelope_exit.filter(|&e| e > change).unwrap_or(change)
+            }
             _ => injected,
         }
     }
