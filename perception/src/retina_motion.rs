@@ -45,7 +45,11 @@
 //! than the smoothing explains, an ill-conditioned normal matrix. The covariance treats the errors
 //! left as independent; on rendered volumes (BENCHMARKS.md) it understated the error 2–5×, most
 //! for slides under 0.5° of eye rotation, which it reads short: the ILM's voxel quantisation
-//! changes little while its weak relief slides a little.
+//! changes little while its weak relief slides a little. On synthetic surfaces it reads slides about 1.3σ
+//! long: the smoothing's windows are one-sided at the field's edges and read the relief inward of
+//! the cell, which cancels at no motion and not across a slide. A local linear smoothing (a plane
+//! per window) removes that there, but on rendered volumes it left out half the cells (the rims
+//! of the needle's footprint) and read ±2° slides worse (BENCHMARKS.md), so the mean is kept.
 
 use crate::surface::SurfaceGrid;
 use nalgebra::{Matrix2, Matrix3, Matrix6, Vector2, Vector3, Vector6};

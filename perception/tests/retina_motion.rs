@@ -185,13 +185,52 @@ fn a_surface_without_relief_does_not_claim_a_slide() {
     }
 }
 
+/// How well the stated σ states the error: 160 seeded slides and twists in the search (noise,
+/// slide and twist drawn afresh for each; `CASES=n` for more), errors over their σ. Measured
+/// (BENCHMARKS.md, 1 500 cases): laterally RMS 1.05 and 1.40 per axis, slides read 1.3 σ long on
+/// average — the one-sided smoothing windows at the field's edges read the relief inward of the
+/// cell, which cancels at no motion and not across a slide —, the twist RMS 1.18 with tails to
+/// 5 σ. The bounds hold that with a margin and fail when the calibration gets worse.
+#[test]
+fn the_stated_uncertainty_is_calibrated() {
+    let retina = Retina::new(1.0);
+    let mut draw = Noise(0x5EED_CAFE);
+    let cases: u64 = std::env::var("CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(160);
+    let mut z: [Vec<f64>; 4] = Default::default();
+    for case in 0..cases {
+        let shift = Vector2::new(draw.uniform() - 0.5, draw.uniform() - 0.5) * 800e-6;
+        let twist = (draw.uniform() - 0.5) * 0.02;
+        let (error, sigma, twist_error, twist_sigma) = recover(&retina, shift, twist, 1e-6, &[], 1000 + 2 * case);
+        z[0].push(error.x / sigma);
+        z[1].push(error.y / sigma);
+        z[2].push(twist_error / twist_sigma);
+        z[3].push(error.dot(&shift.normalize()) / sigma);
+    }
+    // (name, largest |mean|, largest RMS, largest |error|/σ)
+    let bounds = [("x", 0.3, 1.6, 5.0), ("y", 0.3, 1.6, 5.0), ("twist", 0.3, 1.4, 6.0), ("along the slide", 1.6, 1.8, 5.0)];
+    for ((name, max_mean, max_rms, max_worst), z) in bounds.iter().zip(&z) {
+        let n = z.len() as f64;
+        let mean = z.iter().sum::<f64>() / n;
+        let rms = (z.iter().map(|v| v * v).sum::<f64>() / n).sqrt();
+        let worst = z.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        println!("{name}: error/sigma mean {mean:.3}, rms {rms:.3}, worst {worst:.2}");
+        assert!(mean.abs() < *max_mean, "{name}: mean {mean}");
+        assert!(rms > 0.6 && rms < *max_rms, "{name}: rms {rms}");
+        assert!(worst < *max_worst, "{name}: worst {worst}");
+    }
+}
+
 proptest! {
     #![proptest_config(ProptestConfig { cases: 24, ..ProptestConfig::default() })]
+    /// Every slide in the search lands in its own basin: a neighbouring one is a bump's width off
+    /// (hundreds of µm, ≫ 6σ). How well σ states the error, the twist's included, is the test
+    /// above's: the twist's tails reach 5σ.
     #[test]
     fn slides_within_the_search_are_recovered(dx in -400e-6f64..400e-6, dy in -400e-6f64..400e-6, twist in -0.01f64..0.01, seed in 0u64..1000) {
         let retina = Retina::new(1.0);
-        let (error, sigma, twist_error, twist_sigma) = recover(&retina, Vector2::new(dx, dy), twist, 1e-6, &[], seed);
-        prop_assert!(error.norm() <= 4.0 * sigma, "error {:.2} um, sigma {:.2} um", error.norm() * 1e6, sigma * 1e6);
-        prop_assert!(twist_error.abs() <= 4.0 * twist_sigma, "twist error {twist_error}, sigma {twist_sigma}");
+        let (error, sigma, twist_error, _) = recover(&retina, Vector2::new(dx, dy), twist, 1e-6, &[], seed);
+        prop_assert!(error.norm() <= 6.0 * sigma, "error {:.2} um, sigma {:.2} um", error.norm() * 1e6, sigma * 1e6);
+        // A twist that did not converge: 0.05 rad is ten times its σ here.
+        prop_assert!(twist_error.abs() < 0.05, "twist error {twist_error} rad");
     }
 }
