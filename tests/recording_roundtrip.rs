@@ -7,7 +7,10 @@ use perception::{EstimatorKind, PerceptionResult, Rejection};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
-use subretinal::recording::events::{CycleRecord, FaultRecord, PointCloudRecord, RecordEvent, RunMetadata, SceneRecord, TransitionRecord, TripRecord};
+use subretinal::oct_images::{oct_images, Overlay};
+use subretinal::recording::events::{
+    CycleRecord, FaultRecord, OctImagesRecord, OctVolumeRecord, PointCloudRecord, RecordEvent, RunMetadata, SceneRecord, TransitionRecord, TripRecord,
+};
 use subretinal::recording::{base64_decode, check_monotonic_log_times, read_recording, replay_text, schemas, topics, FinishedBy, Recorder, RecorderOptions};
 
 fn temp_path(name: &str) -> PathBuf {
@@ -118,6 +121,8 @@ fn script() -> Script {
     let mut estimates = 0;
     let mut final_depth = f64::NAN;
     let mut seq = 0;
+    let meta = perception::VolumeMeta { distortion: None, scan_range: [3e-3, 3e-3, 2e-3], acquired_at: 0.0, acquisition_time: 0.1, ground_truth: None };
+    let volume = perception::Volume::zeros([16, 4, 32], [3e-3 / 16.0, 3e-3 / 4.0, 2e-3 / 32.0], meta);
     let cloud: Vec<[f32; 3]> = (0..64).map(|k| [k as f32 * 1e-5, 0.5e-3, -0.0105 - k as f32 * 1e-6]).collect();
     for i in 0..cycles {
         let t = i as f64 * 1e-3;
@@ -141,6 +146,14 @@ fn script() -> Script {
         if i % 250 == 249 {
             seq += 1;
             estimates += 1;
+            events.push(RecordEvent::OctImages(OctImagesRecord {
+                t,
+                volume_seq: seq,
+                images: oct_images(&volume, &Overlay::default()).expect("pictures").into(),
+            }));
+            if seq == 1 {
+                events.push(RecordEvent::OctVolume(Box::new(OctVolumeRecord { t, volume_seq: seq, volume: volume.clone() })));
+            }
             if seq == 3 {
                 events.push(estimate(t, seq, None));
             } else {
@@ -198,6 +211,9 @@ fn recording_roundtrip_every_channel_counts_and_final_depth() {
     assert_eq!(c.message_count(topics::SAFETY_STATUS), s.cycles);
     assert_eq!(c.message_count(topics::TIP_POSE), s.cycles);
     assert_eq!(c.message_count(topics::TRANSITIONS), 3);
+    assert_eq!(c.message_count(topics::OCT_BSCAN), s.estimates);
+    assert_eq!(c.message_count(topics::OCT_ENFACE_ANNOTATIONS), s.estimates);
+    assert_eq!(c.message_count(topics::OCT_VOLUME), 1);
     assert_eq!(c.message_count(topics::TRIPS), 1);
     assert_eq!(c.message_count(topics::FAULTS), 1);
     assert_eq!(c.message_count(topics::LOG), 3 + 1 + 1 + 1);

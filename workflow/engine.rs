@@ -8,7 +8,7 @@
 //! Nothing flows from the controller into the watchdog.
 
 use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
-use crate::estimator::{AcquisitionTruth, EncoderTrack, VolumeCorruption};
+use crate::estimator::{AcquisitionPictures, AcquisitionTruth, EncoderTrack, PictureRequest, VolumeCorruption};
 use crate::faults::{ActiveFaults, FaultSchedule};
 use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionJob, PerceptionLink, RobotLink, SafetyLink, SimulatedClock, Timing};
 use crate::recording::events::{CycleRecord, FaultRecord, RecordEvent, TransitionRecord, TripRecord};
@@ -28,6 +28,11 @@ mod perception_schedule;
 /// block (the MCAP recorder's handle uses a bounded queue and counts drops).
 pub trait RecordSink {
     fn record(&self, event: RecordEvent);
+    /// What of each acquisition to record beside its estimate (the target depth is the
+    /// engine's to fill in): nothing by default.
+    fn pictures(&self) -> PictureRequest {
+        PictureRequest::default()
+    }
 }
 
 /// Discards everything (campaign runs that need no file).
@@ -41,7 +46,7 @@ impl RecordSink for NullSink {
 /// result is already computed; remote: it is with the perception worker).
 enum PendingResult {
     Acquiring { volume_seq: u64, acquired_at: f64, latency: f64 },
-    Processing { due: f64, result: PerceptionResult },
+    Processing { due: f64, result: PerceptionResult, pictures: Option<Box<AcquisitionPictures>> },
     InFlight { volume_seq: u64, due: f64 },
 }
 

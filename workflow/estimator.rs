@@ -72,6 +72,36 @@ pub trait Estimator: Send {
     fn kind(&self) -> EstimatorKind;
     /// Estimate from one acquisition; `produced_at` is when the result is delivered.
     fn estimate(&mut self, truth: &AcquisitionTruth, produced_at: f64) -> PerceptionResult;
+    /// What the last acquisition `estimate` saw, as `request` asks, for the recording; `None`
+    /// from an estimator without images (the surrogate) or before any acquisition.
+    fn pictures(&mut self, _request: &PictureRequest) -> Option<AcquisitionPictures> {
+        None
+    }
+}
+
+/// What the recording keeps of an acquisition beside its estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PictureRequest {
+    /// The B-scan through the tip and the en-face view, with the estimate drawn on them.
+    pub images: bool,
+    /// The whole volume (`run --record-volumes`).
+    pub volume: bool,
+    /// The depth below the ILM the insertion aims for (m), drawn on the B-scan.
+    pub target_depth: Option<f64>,
+}
+
+impl PictureRequest {
+    pub fn any(&self) -> bool {
+        self.images || self.volume
+    }
+}
+
+/// What an imaging estimator kept of one acquisition (see [`PictureRequest`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct AcquisitionPictures {
+    pub volume_seq: u64,
+    pub images: Vec<crate::oct_images::OctImage>,
+    pub volume: Option<perception::Volume>,
 }
 
 /// Ground truth plus seeded Gaussian errors. It honours the same rejections the image pipeline

@@ -40,8 +40,9 @@
 //! check: from the volume's surface alone, with the needle's footprint (the tips the volume and
 //! the encoders give) left out; the simulator's `oct_in_eye` only feeds the debug trace's truth.
 
-use crate::estimator::{AcquisitionTruth, EncoderTrack, Estimator, VolumeCorruption};
+use crate::estimator::{AcquisitionPictures, AcquisitionTruth, EncoderTrack, Estimator, PictureRequest, VolumeCorruption};
 use crate::image_retina::{true_translation, RetinaTracker};
+use crate::oct_images::{oct_images, Overlay};
 use devices::oct::{needle_contact, render, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
 use devices::EyeModel;
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -234,6 +235,19 @@ pub struct ImageEstimator {
     /// Diagnostics only (the debug trace's true retinal motion): `oct_in_eye` at the retina's
     /// reference volume. No estimate uses it.
     retina_truth_reference: Option<Isometry3<f64>>,
+    /// The last volume and what was found in it, for the recording's pictures.
+    last_seen: Option<SeenVolume>,
+}
+
+/// One acquisition as perception saw it (frame S): the volume, the result's tip and depth, and
+/// the surfaces the segmentation found.
+struct SeenVolume {
+    volume_seq: u64,
+    volume: Volume,
+    tip: Option<Vector3<f64>>,
+    depth: Option<f64>,
+    ilm: Option<Arc<SurfaceGrid>>,
+    rpe: Option<Arc<SurfaceGrid>>,
 }
 
 impl ImageEstimator {
@@ -264,6 +278,7 @@ impl ImageEstimator {
             // The ILM is detected to whole voxels: its heights' quantum is the axial voxel size.
             retina: RetinaTracker::new(RegistrationOptions { height_resolution: SCAN_RANGE_3MM[2] / dims[2].max(1) as f64, ..RegistrationOptions::default() }),
             retina_truth_reference: None,
+            last_seen: None,
         })
     }
 
@@ -342,6 +357,23 @@ impl ImageEstimator {
 impl Estimator for ImageEstimator {
     fn kind(&self) -> EstimatorKind {
         EstimatorKind::Image
+    }
+
+    fn pictures(&mut self, request: &PictureRequest) -> Option<AcquisitionPictures> {
+        let seen = self.last_seen.take()?;
+        let images = if request.images {
+            let overlay = Overlay { tip: seen.tip, ilm: seen.ilm.as_deref(), rpe: seen.rpe.as_deref(), target_depth: request.target_depth, depth: seen.depth };
+            match oct_images(&seen.volume, &overlay) {
+                Ok(images) => images.into(),
+                Err(e) => {
+                    tracing::warn!(volume_seq = seen.volume_seq, "no pictures of the volume: {e}");
+                    Vec::new()
+                }
+            }
+        } else {
+            Vec::new()
+        };
+        Some(AcquisitionPictures { volume_seq: seen.volume_seq, images, volume: request.volume.then_some(seen.volume) })
     }
 
     fn estimate(&mut self, truth: &AcquisitionTruth, produced_at: f64) -> PerceptionResult {
@@ -436,7 +468,7 @@ impl Estimator for ImageEstimator {
                         self.reference_ilm = ilm;
                     }
                     if model.kind == NeedleKind::Microcannula && self.calibration.is_none() && !truth.wrong_needle {
-                        self.calibration_volumes.push(volume);
+                        self.calibration_volumes.push(volume.clone());
                         if self.calibration_volumes.len() >= CALIBRATION_VOLUMES {
                             self.calibration = perception::calibrate_needle(&self.calibration_volumes, &model, &options).ok();
                             self.calibration_volumes.clear();
@@ -464,6 +496,14 @@ impl Estimator for ImageEstimator {
         if self.retina.reference_seq() == Some(truth.volume_seq) {
             self.retina_truth_reference = Some(truth.oct_in_eye);
         }
+        self.last_seen = Some(SeenVolume {
+            volume_seq: truth.volume_seq,
+            volume,
+            tip: result.tip,
+            depth: result.depth,
+            ilm: localization.ilm.clone(),
+            rpe: localization.rpe.clone(),
+        });
         self.finish(result, truth, &pattern, &localization, innovation)
     }
 }

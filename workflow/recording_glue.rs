@@ -2,6 +2,7 @@
 //! engine records into.
 
 use crate::engine::RecordSink;
+use crate::estimator::PictureRequest;
 use crate::procedure::{RunConfig, RunSummary};
 use crate::recording::events::{RecordEvent, RunMetadata, SceneRecord};
 use crate::recording::{Recorder, RecorderHandle, RecorderJoin};
@@ -16,6 +17,16 @@ pub struct RunRecorder {
     handle: RecorderHandle,
     join: RecorderJoin,
     blocking: bool,
+    /// Every acquisition's pictures; its volume only when asked ([`RunRecorder::with_volumes`]).
+    pictures: PictureRequest,
+}
+
+impl RunRecorder {
+    /// Record every acquisition's whole volume too (`run --record-volumes`).
+    pub fn with_volumes(mut self, volumes: bool) -> Self {
+        self.pictures.volume = volumes;
+        self
+    }
 }
 
 impl RecordSink for RunRecorder {
@@ -25,6 +36,10 @@ impl RecordSink for RunRecorder {
         } else {
             self.handle.record(event);
         }
+    }
+
+    fn pictures(&self) -> PictureRequest {
+        self.pictures
     }
 }
 
@@ -73,7 +88,7 @@ pub fn start(path: &Path, config: &RunConfig, scenario_text: &str, blocking: boo
     let options = crate::recording::RecorderOptions { queue_capacity: 8192, finish_on_ctrlc: false, exit_on_ctrlc: true, ..Default::default() };
     let (handle, join) =
         Recorder::start_with(path, metadata, scene(config), options).with_context(|| format!("starting the recorder at {}", path.display()))?;
-    Ok(RunRecorder { handle, join, blocking })
+    Ok(RunRecorder { handle, join, blocking, pictures: PictureRequest { images: true, ..PictureRequest::default() } })
 }
 
 /// Write the summary as the last message, finish the file; returns its path and the drop count.

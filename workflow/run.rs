@@ -44,6 +44,10 @@ pub struct RunArgs {
     /// Do not write run.mcap.
     #[arg(long)]
     pub no_recording: bool,
+    /// Record every OCT volume whole (zstd-compressed) beside its pictures, so that nothing
+    /// perception saw is lost.
+    #[arg(long, conflicts_with = "no_recording")]
+    pub record_volumes: bool,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -157,7 +161,11 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
     let config = RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: EyeParams::builtin(), seed: args.seed, faults };
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let recording_path = args.out.join("run.mcap");
-    let recorder = if args.no_recording { None } else { Some(crate::recording_glue::start(&recording_path, &config, &scenario_text, !args.realtime)?) };
+    let recorder = if args.no_recording {
+        None
+    } else {
+        Some(crate::recording_glue::start(&recording_path, &config, &scenario_text, !args.realtime)?.with_volumes(args.record_volumes))
+    };
     if recorder.is_none() {
         crate::recording::exit_on_second_signal();
     }

@@ -3,6 +3,9 @@
 //! and estimates released to the watchdog, the recording and the supervisor when they are due.
 
 use super::*;
+use crate::estimator::{AcquisitionPictures, PictureRequest};
+use crate::orchestra::PerceptionDone;
+use crate::recording::events::{OctImagesRecord, OctVolumeRecord};
 
 impl Engine<'_> {
     /// Start an OCT acquisition now. The volume is complete after `a_scans × b_scans / 27 000`
@@ -93,7 +96,13 @@ impl Engine<'_> {
         (self.true_mount.transform_point(&Point3::from(pose.tip)).coords, self.true_mount.transform_vector(&pose.axis))
     }
 
+    /// What the recording keeps of each acquisition, with the scenario's target depth.
+    fn picture_request(&self) -> PictureRequest {
+        PictureRequest { target_depth: Some(self.scenario.target_depth_um * 1e-6), ..self.sink.pictures() }
+    }
+
     pub(super) fn progress_perception(&mut self) {
+        let request = self.picture_request();
         // Acquisitions that completed become processing jobs.
         for index in 0..self.pending.len() {
             if let PendingResult::Acquiring { volume_seq, acquired_at, latency } = self.pending[index] {
@@ -110,11 +119,12 @@ impl Engine<'_> {
                                     outliers.1 -= 1;
                                 }
                             }
-                            PendingResult::Processing { due, result }
+                            let pictures = request.any().then(|| estimator.pictures(&request)).flatten().map(Box::new);
+                            PendingResult::Processing { due, result, pictures }
                         }
                         PerceptionLink::Remote(remote) => {
                             // A full scan queue loses the volume, as a dropout would.
-                            if remote.scans.try_send(PerceptionJob { volume_seq, truth, due }).is_err() {
+                            if remote.scans.try_send(PerceptionJob { volume_seq, truth, due, pictures: request }).is_err() {
                                 remote.dropped.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                             }
                             PendingResult::InFlight { volume_seq, due }
@@ -127,7 +137,7 @@ impl Engine<'_> {
             if due > self.time + 1e-12 {
                 break;
             }
-            let result = match self.pending.front() {
+            let (result, pictures) = match self.pending.front() {
                 Some(PendingResult::InFlight { volume_seq, .. }) => {
                     let volume_seq = *volume_seq;
                     let PerceptionLink::Remote(remote) = &mut self.perception else { break };
@@ -144,7 +154,7 @@ impl Engine<'_> {
                             self.pending.pop_front();
                             continue;
                         }
-                        Some(Some(mut result)) => {
+                        Some(Some(PerceptionDone { mut result, pictures, .. })) => {
                             if let (Some(outliers), Some(tip)) = (self.calibration_outliers_left.as_mut(), result.tip.as_mut()) {
                                 if outliers.1 > 0 && volume_seq % 3 == 0 {
                                     tip.x += outliers.0;
@@ -152,24 +162,25 @@ impl Engine<'_> {
                                 }
                             }
                             self.pending.pop_front();
-                            result
+                            (result, pictures)
                         }
                     }
                 }
                 _ => {
-                    let Some(PendingResult::Processing { result, .. }) = self.pending.pop_front() else { break };
-                    result
+                    let Some(PendingResult::Processing { result, pictures, .. }) = self.pending.pop_front() else { break };
+                    (result, pictures)
                 }
             };
-            self.release_estimate(result);
+            self.release_estimate(result, pictures);
         }
         if self.stream_volumes_every > 0.0 && self.pending.is_empty() && self.time - self.last_volume_request >= self.stream_volumes_every {
             self.request_volume();
         }
     }
 
-    /// A finished estimate reaches the watchdog, the recording and the supervisor.
-    pub(super) fn release_estimate(&mut self, result: PerceptionResult) {
+    /// A finished estimate reaches the watchdog, the recording and the supervisor; its
+    /// acquisition's pictures reach the recording.
+    pub(super) fn release_estimate(&mut self, result: PerceptionResult, pictures: Option<Box<AcquisitionPictures>>) {
         if self.watchdog_alive {
             self.watchdog.on_perception(&result);
         }
@@ -182,6 +193,15 @@ impl Engine<'_> {
             [w.x, w.y, w.z]
         });
         self.sink.record(RecordEvent::Perception { t: self.time, result: result.clone(), tip_w });
+        if let Some(pictures) = pictures {
+            let AcquisitionPictures { volume_seq, images, volume } = *pictures;
+            if !images.is_empty() {
+                self.sink.record(RecordEvent::OctImages(OctImagesRecord { t: self.time, volume_seq, images }));
+            }
+            if let Some(volume) = volume {
+                self.sink.record(RecordEvent::OctVolume(Box::new(OctVolumeRecord { t: self.time, volume_seq, volume })));
+            }
+        }
         if usable {
             self.last_estimate = Some(result.clone());
         }

@@ -18,7 +18,7 @@ pub mod safety_link;
 pub use clock::{ControlClock, SimulatedClock, Timing, WallClock};
 pub use log::{LogEvent, LogPort};
 pub use operator::OperatorCommand;
-pub use perception_link::{PerceptionJob, PerceptionLink, RemotePerception};
+pub use perception_link::{PerceptionDone, PerceptionJob, PerceptionLink, RemotePerception};
 pub use robot_link::{LinkFaultSwitches, NetworkRobot, RemoteRobot, RobotLink, RobotPacket, ToRobot};
 pub use safety_link::SafetyLink;
 

@@ -8,7 +8,7 @@
 //! rest, as a frame grabber does; the worker estimates and sends the result back on a bounded
 //! channel.
 
-use crate::estimator::{AcquisitionTruth, Estimator};
+use crate::estimator::{AcquisitionPictures, AcquisitionTruth, Estimator, PictureRequest};
 use perception::EstimatorKind;
 use perception::PerceptionResult;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -26,6 +26,8 @@ pub struct PerceptionJob {
     pub truth: AcquisitionTruth,
     /// When the result is due in control time (end of scan + modelled processing latency).
     pub due: f64,
+    /// What the recording keeps of the acquisition.
+    pub pictures: PictureRequest,
 }
 
 /// A finished estimate.
@@ -33,6 +35,7 @@ pub struct PerceptionJob {
 pub struct PerceptionDone {
     pub volume_seq: u64,
     pub result: PerceptionResult,
+    pub pictures: Option<Box<AcquisitionPictures>>,
 }
 
 /// The control-side end of the perception pipeline's channels.
@@ -48,17 +51,17 @@ pub struct RemotePerception {
 
 impl RemotePerception {
     /// Take the result of `volume_seq` if it has arrived; results of other volumes stay queued.
-    pub fn take(&mut self, volume_seq: u64) -> Option<PerceptionResult> {
+    pub fn take(&mut self, volume_seq: u64) -> Option<PerceptionDone> {
         while let Ok(done) = self.results.try_recv() {
             self.arrived.push_back(done);
         }
         let index = self.arrived.iter().position(|d| d.volume_seq == volume_seq)?;
-        self.arrived.remove(index).map(|d| d.result)
+        self.arrived.remove(index)
     }
 
     /// Wait up to `timeout` for the result of `volume_seq` (simulated clock: perception time is
     /// modelled, so the control core waits for the worker rather than run ahead of it).
-    pub fn wait_for(&mut self, volume_seq: u64, timeout: std::time::Duration) -> Option<PerceptionResult> {
+    pub fn wait_for(&mut self, volume_seq: u64, timeout: std::time::Duration) -> Option<PerceptionDone> {
         let deadline = std::time::Instant::now() + timeout;
         loop {
             if let Some(result) = self.take(volume_seq) {
@@ -131,7 +134,8 @@ pub fn perception_worker(
         let started = std::time::Instant::now();
         let result = estimator.estimate(&job.truth, job.due);
         tracing::debug!(target: "subretinal::perception", volume_seq = job.volume_seq, wall_ms = started.elapsed().as_secs_f64() * 1e3, rejected = ?result.rejected, "estimate");
-        if results.send(PerceptionDone { volume_seq: job.volume_seq, result }).is_err() {
+        let pictures = job.pictures.any().then(|| estimator.pictures(&job.pictures)).flatten().map(Box::new);
+        if results.send(PerceptionDone { volume_seq: job.volume_seq, result, pictures }).is_err() {
             break;
         }
     }

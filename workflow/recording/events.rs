@@ -78,6 +78,22 @@ pub struct PointCloudRecord {
     pub points: Vec<[f32; 3]>,
 }
 
+/// The pictures of one acquisition (see `crate::oct_images`), recorded when its estimate is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OctImagesRecord {
+    pub t: f64,
+    pub volume_seq: u64,
+    pub images: Vec<crate::oct_images::OctImage>,
+}
+
+/// One whole volume as perception received it (frame S), recorded when its estimate is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OctVolumeRecord {
+    pub t: f64,
+    pub volume_seq: u64,
+    pub volume: perception::Volume,
+}
+
 /// The static scene, sent once at the start (frame W, metres).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SceneRecord {
@@ -117,6 +133,8 @@ pub enum RecordEvent {
         tip_w: Option<[f64; 3]>,
     },
     PointCloud(PointCloudRecord),
+    OctImages(OctImagesRecord),
+    OctVolume(Box<OctVolumeRecord>),
     /// The RCM point was registered (frame W).
     RcmRegistered {
         t: f64,

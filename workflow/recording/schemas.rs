@@ -402,6 +402,98 @@ pub const PERCEPTION_ESTIMATE: &str = r#"{
   }
 }"#;
 
+fn point2() -> Value {
+    json!({
+        "title": "foxglove.Point2",
+        "type": "object",
+        "properties": { "x": number("x (pixels)"), "y": number("y (pixels)") }
+    })
+}
+
+/// `foxglove.CompressedImage` (this project writes PNG).
+pub fn compressed_image() -> Value {
+    object(
+        "foxglove.CompressedImage",
+        "A compressed image",
+        json!({
+            "timestamp": time("Timestamp of the image"),
+            "frame_id": { "type": "string", "description": "Frame of the image" },
+            "data": { "type": "string", "contentEncoding": "base64", "description": "Compressed image data" },
+            "format": { "type": "string", "description": "Image format: png" }
+        }),
+    )
+}
+
+/// `foxglove.ImageAnnotations`: circles, polylines and texts in pixel coordinates.
+pub fn image_annotations() -> Value {
+    let circle = object(
+        "foxglove.CircleAnnotation",
+        "A circle",
+        json!({
+            "timestamp": time("Timestamp of the circle"),
+            "position": point2(),
+            "diameter": number("Diameter (pixels)"),
+            "thickness": number("Line thickness (pixels)"),
+            "fill_color": color("Fill colour"),
+            "outline_color": color("Outline colour")
+        }),
+    );
+    let points = object(
+        "foxglove.PointsAnnotation",
+        "Points or a polyline",
+        json!({
+            "timestamp": time("Timestamp of the points"),
+            "type": enumeration("foxglove.PointsAnnotationType", "How the points are drawn", &[("UNKNOWN", 0), ("POINTS", 1), ("LINE_LOOP", 2), ("LINE_STRIP", 3), ("LINE_LIST", 4)]),
+            "points": array(point2(), "Points (pixels)"),
+            "outline_color": color("Outline colour"),
+            "outline_colors": array(color("Colour of one point"), "Per-point colours"),
+            "fill_color": color("Fill colour"),
+            "thickness": number("Line thickness (pixels)")
+        }),
+    );
+    let text = object(
+        "foxglove.TextAnnotation",
+        "A text label",
+        json!({
+            "timestamp": time("Timestamp of the text"),
+            "position": point2(),
+            "text": { "type": "string" },
+            "font_size": number("Font size (pixels)"),
+            "text_color": color("Text colour"),
+            "background_color": color("Background colour")
+        }),
+    );
+    object(
+        "foxglove.ImageAnnotations",
+        "Annotations on an image",
+        json!({
+            "circles": array(circle, "Circles"),
+            "points": array(points, "Points and polylines"),
+            "texts": array(text, "Texts")
+        }),
+    )
+}
+
+/// `/oct/volume`: one whole OCT volume, as perception received it.
+pub const OCT_VOLUME: &str = r#"{
+  "title": "subretinal.OctVolume",
+  "description": "One OCT volume (frame S of the scan pattern): u8 intensities, data[(y * nx + x) * nz + z], zstd-compressed then base64",
+  "type": "object",
+  "properties": {
+    "timestamp": { "type": "object", "properties": { "sec": { "type": "integer" }, "nsec": { "type": "integer" } } },
+    "frame_id": { "type": "string" },
+    "volume_seq": { "type": "integer", "minimum": 0 },
+    "acquired_at": { "type": "number", "description": "Acquisition start (s, run clock)" },
+    "acquisition_time": { "type": "number", "description": "Acquisition duration (s)" },
+    "dims": { "type": "array", "items": { "type": "integer" }, "description": "nx, ny, nz" },
+    "voxel_size": { "type": "array", "items": { "type": "number" }, "description": "Voxel size x, y, z (m)" },
+    "scan_range": { "type": "array", "items": { "type": "number" }, "description": "Scan range x, y, z (m)" },
+    "distortion": { "type": ["object", "null"], "description": "Galvanometer distortion present in the data (Eq. 4.1), or null" },
+    "encoding": { "type": "string", "description": "zstd" },
+    "data": { "type": "string", "contentEncoding": "base64" }
+  }
+}"#;
+
 /// `/summary`: the run's summary JSON, written last.
 pub const RUN_SUMMARY: &str = r#"{
   "title": "subretinal.RunSummary",
@@ -421,11 +513,14 @@ pub fn all() -> Vec<SchemaDef> {
         fixed("subretinal.Fault", FAULT),
         fixed("subretinal.PerceptionEstimate", PERCEPTION_ESTIMATE),
         fixed("subretinal.RunSummary", RUN_SUMMARY),
+        fixed("subretinal.OctVolume", OCT_VOLUME),
         owned("foxglove.PoseInFrame", pose_in_frame()),
         owned("foxglove.FrameTransform", frame_transform()),
         owned("foxglove.Log", log()),
         owned("foxglove.PointCloud", point_cloud()),
         owned("foxglove.SceneUpdate", scene_update()),
+        owned("foxglove.CompressedImage", compressed_image()),
+        owned("foxglove.ImageAnnotations", image_annotations()),
     ]
 }
 

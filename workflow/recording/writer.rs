@@ -8,6 +8,8 @@
 use super::events::{CycleRecord, FaultRecord, PointCloudRecord, RecordEvent, RunMetadata, SceneRecord, TransitionRecord, TripRecord};
 use super::schemas::{self, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use super::{base64, ctrlc, RecordingError, Result};
+
+mod oct;
 use mcap::records::{MessageHeader, Metadata};
 use serde::Serialize;
 use serde_json::{json, Value};
@@ -36,10 +38,15 @@ pub mod topics {
     pub const RETINA_POINTS: &str = "/perception/retina_points";
     pub const SCENE: &str = "/scene";
     pub const SUMMARY: &str = "/summary";
+    pub const OCT_BSCAN: &str = "/oct/bscan";
+    pub const OCT_BSCAN_ANNOTATIONS: &str = "/oct/bscan/annotations";
+    pub const OCT_ENFACE: &str = "/oct/enface";
+    pub const OCT_ENFACE_ANNOTATIONS: &str = "/oct/enface/annotations";
+    pub const OCT_VOLUME: &str = "/oct/volume";
 
     /// Every fixed channel with its schema name; all are registered when recording starts, so a
     /// channel with no messages is still listed in the file.
-    pub const ALL: [(&str, &str); 13] = [
+    pub const ALL: [(&str, &str); 18] = [
         (ROBOT_STATE, "subretinal.CycleRecord"),
         (SAFETY_STATUS, "subretinal.SafetyStatus"),
         (TIP_POSE, "foxglove.PoseInFrame"),
@@ -53,6 +60,11 @@ pub mod topics {
         (RETINA_POINTS, "foxglove.PointCloud"),
         (SCENE, "foxglove.SceneUpdate"),
         (SUMMARY, "subretinal.RunSummary"),
+        (OCT_BSCAN, "foxglove.CompressedImage"),
+        (OCT_BSCAN_ANNOTATIONS, "foxglove.ImageAnnotations"),
+        (OCT_ENFACE, "foxglove.CompressedImage"),
+        (OCT_ENFACE_ANNOTATIONS, "foxglove.ImageAnnotations"),
+        (OCT_VOLUME, "subretinal.OctVolume"),
     ];
 
     /// The channel of a point cloud by its record name: names mentioning the needle go to
@@ -777,6 +789,8 @@ impl WriterState {
                 Ok(())
             }
             RecordEvent::PointCloud(pc) => self.write_point_cloud(pc),
+            RecordEvent::OctImages(images) => self.write_oct_images(images),
+            RecordEvent::OctVolume(volume) => self.write_oct_volume(volume),
             RecordEvent::RcmRegistered { t, point_w } => {
                 let scene_time = self.log_time_for(topics::SCENE, *t);
                 let rcm = entity(scene_time, "rcm", json!({ "spheres": [sphere(*point_w, 2.0e-4, color(0.2, 0.4, 1.0, 0.9))] }));
