@@ -46,11 +46,66 @@ pub struct AcquisitionTruth {
     pub encoder: Option<EncoderTrack>,
 }
 
+/// What of an acquisition an estimator takes besides the volume: everything the workflow knows
+/// (the frame, the encoder track and prediction, the injected perception faults), no ground
+/// truth. A recording keeps it with each volume so the pipeline can run on the volume again.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct AcquisitionInputs {
+    pub volume_seq: u64,
+    pub acquired_at: f64,
+    /// When the result was due (s, run clock).
+    pub produced_at: f64,
+    pub t_wo: Isometry3<f64>,
+    pub predicted_tip_o: Option<Vector3<f64>>,
+    pub encoder: Option<EncoderTrack>,
+    pub depth_bias: f64,
+    pub wrong_needle: bool,
+}
+
+impl AcquisitionTruth {
+    /// This acquisition's estimator inputs.
+    pub fn inputs(&self, produced_at: f64) -> AcquisitionInputs {
+        AcquisitionInputs {
+            volume_seq: self.volume_seq,
+            acquired_at: self.acquired_at,
+            produced_at,
+            t_wo: self.t_wo,
+            predicted_tip_o: self.predicted_tip_o,
+            encoder: self.encoder,
+            depth_bias: self.depth_bias,
+            wrong_needle: self.wrong_needle,
+        }
+    }
+
+    /// An acquisition known only by its inputs (a recorded volume): the simulator's truth is
+    /// unknown, NaN, and the eye at rest in the OCT.
+    pub fn from_inputs(inputs: &AcquisitionInputs) -> Self {
+        let unknown = Vector3::repeat(f64::NAN);
+        AcquisitionTruth {
+            volume_seq: inputs.volume_seq,
+            acquired_at: inputs.acquired_at,
+            tip_w: unknown,
+            axis_w: unknown,
+            depth: f64::NAN,
+            rpe_margin: f64::NAN,
+            t_wo: inputs.t_wo,
+            corruption: VolumeCorruption::None,
+            depth_bias: inputs.depth_bias,
+            wrong_needle: inputs.wrong_needle,
+            axis_eye: unknown,
+            tip_eye: unknown,
+            oct_in_eye: inputs.t_wo,
+            predicted_tip_o: inputs.predicted_tip_o,
+            encoder: inputs.encoder,
+        }
+    }
+}
+
 /// One point of an axial track (SPEC §5.6): the controller's tip position along its axis (m,
 /// from its reference kinematics, so the slider or an RCM advance along the needle) and that axis
 /// (unit, base → tip) in frame O, mapped as `predicted_tip_o` is. A tip seen at `along_i` lies at
 /// `tip_i + axis_o · (along − along_i)` at `along`.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EncoderTrack {
     pub along: f64,
     pub axis_o: Vector3<f64>,
@@ -100,6 +155,7 @@ impl PictureRequest {
 #[derive(Debug, Clone, PartialEq)]
 pub struct AcquisitionPictures {
     pub volume_seq: u64,
+    pub inputs: AcquisitionInputs,
     pub images: Vec<crate::oct_images::OctImage>,
     pub volume: Option<perception::Volume>,
 }

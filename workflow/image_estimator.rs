@@ -40,7 +40,7 @@
 //! check: from the volume's surface alone, with the needle's footprint (the tips the volume and
 //! the encoders give) left out; the simulator's `oct_in_eye` only feeds the debug trace's truth.
 
-use crate::estimator::{AcquisitionPictures, AcquisitionTruth, EncoderTrack, Estimator, PictureRequest, VolumeCorruption};
+use crate::estimator::{AcquisitionInputs, AcquisitionPictures, AcquisitionTruth, EncoderTrack, Estimator, PictureRequest, VolumeCorruption};
 use crate::image_retina::{true_translation, RetinaTracker};
 use crate::oct_images::{oct_images, Overlay};
 use devices::oct::{needle_contact, render, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
@@ -237,12 +237,15 @@ pub struct ImageEstimator {
     retina_truth_reference: Option<Isometry3<f64>>,
     /// The last volume and what was found in it, for the recording's pictures.
     last_seen: Option<SeenVolume>,
+    /// A recorded volume to take instead of rendering one ([`ImageEstimator::estimate_recorded`]).
+    recorded: Option<Volume>,
 }
 
 /// One acquisition as perception saw it (frame S): the volume, the result's tip and depth, and
 /// the surfaces the segmentation found.
 struct SeenVolume {
     volume_seq: u64,
+    inputs: AcquisitionInputs,
     volume: Volume,
     tip: Option<Vector3<f64>>,
     depth: Option<f64>,
@@ -279,6 +282,7 @@ impl ImageEstimator {
             retina: RetinaTracker::new(RegistrationOptions { height_resolution: SCAN_RANGE_3MM[2] / dims[2].max(1) as f64, ..RegistrationOptions::default() }),
             retina_truth_reference: None,
             last_seen: None,
+            recorded: None,
         })
     }
 
@@ -298,6 +302,9 @@ impl ImageEstimator {
 
     /// Render the acquisition in the scan pattern frame S.
     fn acquire(&mut self, truth: &AcquisitionTruth, pattern: &Isometry3<f64>) -> Result<Volume, devices::oct::OctError> {
+        if let Some(volume) = self.recorded.take() {
+            return Ok(volume);
+        }
         let scanner = OctScanner::new(self.dims, self.scan_range, truth.oct_in_eye * pattern)?;
         let mut state = NeedleState::new(truth.tip_eye, truth.axis_eye, NEEDLE_ROLL);
         if self.punctured {
@@ -306,6 +313,15 @@ impl ImageEstimator {
         self.punctured |= needle_contact(&self.eye, &state)?.punctured;
         let options = RenderOptions { fault: Self::fault(truth.corruption), acquired_at: truth.acquired_at, ..self.render_options.clone() };
         render(&self.eye, &self.needle, Some(&state), &scanner, &options, self.seed ^ truth.volume_seq.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+    }
+
+    /// The estimate of a recorded volume (frame S of this estimator's scan pattern) with the
+    /// inputs recorded beside it: the pipeline as on the live volume, without the simulator.
+    pub fn estimate_recorded(&mut self, volume: Volume, inputs: &AcquisitionInputs) -> PerceptionResult {
+        self.recorded = Some(volume);
+        let result = self.estimate(&AcquisitionTruth::from_inputs(inputs), inputs.produced_at);
+        self.recorded = None;
+        result
     }
 
     /// SPEC §5.6 fusion for a tip the volume cannot determine: the encoder-predicted tip
@@ -373,7 +389,7 @@ impl Estimator for ImageEstimator {
         } else {
             Vec::new()
         };
-        Some(AcquisitionPictures { volume_seq: seen.volume_seq, images, volume: request.volume.then_some(seen.volume) })
+        Some(AcquisitionPictures { volume_seq: seen.volume_seq, inputs: seen.inputs, images, volume: request.volume.then_some(seen.volume) })
     }
 
     fn estimate(&mut self, truth: &AcquisitionTruth, produced_at: f64) -> PerceptionResult {
@@ -498,6 +514,7 @@ impl Estimator for ImageEstimator {
         }
         self.last_seen = Some(SeenVolume {
             volume_seq: truth.volume_seq,
+            inputs: truth.inputs(produced_at),
             volume,
             tip: result.tip,
             depth: result.depth,

@@ -30,6 +30,7 @@ pub mod realtime_layout;
 pub mod realtime_run;
 pub mod recording;
 pub mod recording_glue;
+pub mod reperceive;
 pub mod report;
 pub mod robot_server;
 pub mod run;

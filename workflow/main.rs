@@ -61,6 +61,18 @@ enum Command {
         #[arg(long, value_name = "FILE")]
         svg: Option<PathBuf>,
     },
+    /// Run the perception pipeline again on a recording's OCT volumes (`run --record-volumes`)
+    /// and compare with the estimates it recorded: identical on the same commit; otherwise a
+    /// per-volume table of the changes (tip, depth, rejections) and, with --out, a plot.
+    Reperceive {
+        file: PathBuf,
+        /// Write reperceive.md (every volume) and reperceive.svg (depth against time) here.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Perceive with this needle model instead of the run's (30g, 41g, microcannula).
+        #[arg(long)]
+        needle: Option<String>,
+    },
     /// The safety-case evidence report for this commit (HTML, Markdown, JSON, GSN YAML).
     Report(subretinal::report::ReportArgs),
     /// Benchmarks (see BENCHMARKS.md).
@@ -292,6 +304,7 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
         Command::CalibrateOct(a) => subretinal::calibration_cli::calibrate_oct_cli(&a)?,
         Command::Calibrate(a) => subretinal::calibration_cli::calibrate_cli(&a)?,
         Command::Replay { file, verify, svg } => return subretinal::run::replay_cli(&file, verify, svg.as_deref(), &robot, &limits),
+        Command::Reperceive { file, out, needle } => subretinal::reperceive::reperceive_cli(&file, out.as_deref(), needle.as_deref())?,
         Command::Report(args) => subretinal::report::run_report_cli(&args)?,
         Command::Bench(BenchCommand::Rcm { steps, json }) => {
             let t = subretinal::bench::bench_rcm_step(&robot, &limits, steps.max(1));

@@ -45,7 +45,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub no_recording: bool,
     /// Record every OCT volume whole (zstd-compressed) beside its pictures, so that nothing
-    /// perception saw is lost.
+    /// perception saw is lost (`reperceive` runs the pipeline on them again).
     #[arg(long, conflicts_with = "no_recording")]
     pub record_volumes: bool,
     /// Print the summary as JSON.

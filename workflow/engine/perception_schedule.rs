@@ -194,12 +194,12 @@ impl Engine<'_> {
         });
         self.sink.record(RecordEvent::Perception { t: self.time, result: result.clone(), tip_w });
         if let Some(pictures) = pictures {
-            let AcquisitionPictures { volume_seq, images, volume } = *pictures;
+            let AcquisitionPictures { volume_seq, inputs, images, volume } = *pictures;
             if !images.is_empty() {
                 self.sink.record(RecordEvent::OctImages(OctImagesRecord { t: self.time, volume_seq, images }));
             }
             if let Some(volume) = volume {
-                self.sink.record(RecordEvent::OctVolume(Box::new(OctVolumeRecord { t: self.time, volume_seq, volume })));
+                self.sink.record(RecordEvent::OctVolume(Box::new(OctVolumeRecord { t: self.time, volume_seq, inputs, volume })));
             }
         }
         if usable {

@@ -91,6 +91,8 @@ pub struct OctImagesRecord {
 pub struct OctVolumeRecord {
     pub t: f64,
     pub volume_seq: u64,
+    /// What the estimator took besides the volume.
+    pub inputs: crate::estimator::AcquisitionInputs,
     pub volume: perception::Volume,
 }
 

@@ -10,6 +10,7 @@
 //! [`replay_text`] summarises it for `subretinal replay`.
 
 pub mod events;
+pub mod messages;
 
 mod base64;
 mod bounded_records;
@@ -59,6 +60,9 @@ pub enum RecordingError {
     Signal(std::io::Error),
     #[error("invalid recorder options: {0}")]
     Options(String),
+    /// The file is damaged or ends early (where, and what was wrong).
+    #[error("{0}")]
+    Damaged(String),
 }
 
 pub type Result<T, E = RecordingError> = std::result::Result<T, E>;

@@ -489,6 +489,7 @@ pub const OCT_VOLUME: &str = r#"{
     "voxel_size": { "type": "array", "items": { "type": "number" }, "description": "Voxel size x, y, z (m)" },
     "scan_range": { "type": "array", "items": { "type": "number" }, "description": "Scan range x, y, z (m)" },
     "distortion": { "type": ["object", "null"], "description": "Galvanometer distortion present in the data (Eq. 4.1), or null" },
+    "inputs": { "type": "object", "description": "What the estimator took besides the volume: T_WO, the encoder track and prediction, the perception faults" },
     "encoding": { "type": "string", "description": "zstd" },
     "data": { "type": "string", "contentEncoding": "base64" }
   }

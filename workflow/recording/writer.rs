@@ -172,13 +172,43 @@ enum Command {
     Finish,
 }
 
-/// Where the writer thread leaves its outcome for `finish` and `join`.
+/// Whole volumes queued for the writer at most: each is megabytes, and the writer compresses them
+/// more slowly than a simulated run renders them.
+pub const MAX_QUEUED_VOLUMES: usize = 4;
+
+/// Where the writer thread leaves its outcome for `finish` and `join`, and the volumes queued.
 struct Shared {
     outcome: Mutex<Option<std::result::Result<RecordingStats, String>>>,
     done: Condvar,
+    volumes_queued: std::sync::atomic::AtomicUsize,
 }
 
 impl Shared {
+    fn finished(&self) -> bool {
+        self.outcome.lock().unwrap_or_else(|p| p.into_inner()).is_some()
+    }
+
+    /// Take a volume's place in the queue; with `wait`, until there is one or the writer stopped.
+    fn reserve_volume(&self, wait: bool) -> bool {
+        loop {
+            let queued = self.volumes_queued.load(Ordering::Acquire);
+            if queued < MAX_QUEUED_VOLUMES {
+                if self.volumes_queued.compare_exchange(queued, queued + 1, Ordering::AcqRel, Ordering::Acquire).is_ok() {
+                    return true;
+                }
+                continue;
+            }
+            if !wait || self.finished() {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    fn release_volume(&self) {
+        self.volumes_queued.fetch_sub(1, Ordering::AcqRel);
+    }
+
     fn set(&self, outcome: std::result::Result<RecordingStats, String>) {
         let mut slot = self.outcome.lock().unwrap_or_else(|p| p.into_inner());
         if slot.is_none() {
@@ -228,9 +258,17 @@ impl std::fmt::Debug for RecorderHandle {
 
 impl RecorderHandle {
     /// Queue an event; never blocks. A full queue (or a writer that already stopped) drops the
-    /// event and counts it.
+    /// event and counts it; so does a whole volume beyond [`MAX_QUEUED_VOLUMES`].
     pub fn record(&self, event: RecordEvent) {
+        let volume = matches!(event, RecordEvent::OctVolume(_));
+        if volume && !self.shared.reserve_volume(false) {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
         if self.tx.try_send(Command::Event(event)).is_err() {
+            if volume {
+                self.shared.release_volume();
+            }
             self.dropped.fetch_add(1, Ordering::Relaxed);
         }
     }
@@ -240,7 +278,15 @@ impl RecorderHandle {
     /// latency; never call it from a real-time control thread. Counts a drop only when the
     /// writer has already stopped.
     pub fn record_blocking(&self, event: RecordEvent) {
+        let volume = matches!(event, RecordEvent::OctVolume(_));
+        if volume && !self.shared.reserve_volume(true) {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
         if self.tx.send(Command::Event(event)).is_err() {
+            if volume {
+                self.shared.release_volume();
+            }
             self.dropped.fetch_add(1, Ordering::Relaxed);
         }
     }
@@ -303,14 +349,14 @@ impl Recorder {
         let mut state = WriterState::create(path, &metadata, scene, &options)?;
         let (tx, rx) = std::sync::mpsc::sync_channel(options.queue_capacity);
         let dropped = Arc::new(AtomicU64::new(0));
-        let shared = Arc::new(Shared { outcome: Mutex::new(None), done: Condvar::new() });
+        let shared = Arc::new(Shared { outcome: Mutex::new(None), done: Condvar::new(), volumes_queued: Default::default() });
         let thread_shared = Arc::clone(&shared);
         let thread_dropped = Arc::clone(&dropped);
         let thread = std::thread::Builder::new()
             .name("recorder".into())
             .spawn(move || {
                 let guard = OutcomeGuard(Arc::clone(&thread_shared));
-                let outcome = state.run(rx, &thread_dropped, &options);
+                let outcome = state.run(rx, &thread_dropped, &thread_shared, &options);
                 let exit = outcome.as_ref().map(|s| s.finished_by == FinishedBy::CtrlC && options.exit_on_ctrlc).unwrap_or(false);
                 if let Ok(stats) = &outcome {
                     if exit {
@@ -850,13 +896,17 @@ impl WriterState {
         })
     }
 
-    fn run(&mut self, rx: Receiver<Command>, dropped: &AtomicU64, options: &RecorderOptions) -> Result<RecordingStats> {
+    fn run(&mut self, rx: Receiver<Command>, dropped: &AtomicU64, shared: &Shared, options: &RecorderOptions) -> Result<RecordingStats> {
         let poll = Duration::from_millis(50).min(options.flush_interval.max(Duration::from_millis(1)));
         let mut last_flush = Instant::now();
         let finished_by = loop {
             match rx.recv_timeout(poll) {
                 Ok(Command::Event(event)) => {
-                    if let Err(e) = self.write_event(&event) {
+                    let written = self.write_event(&event);
+                    if matches!(event, RecordEvent::OctVolume(_)) {
+                        shared.release_volume();
+                    }
+                    if let Err(e) = written {
                         // Keep what is written: finish the file, then report the error.
                         let _ = self.finish(dropped.load(Ordering::Relaxed), FinishedBy::Error);
                         return Err(e);

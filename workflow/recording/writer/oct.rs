@@ -78,6 +78,7 @@ impl WriterState {
             "voxel_size": volume.voxel_size,
             "scan_range": volume.meta.scan_range,
             "distortion": volume.meta.distortion,
+            "inputs": record.inputs,
             "encoding": "zstd",
             "data": base64::encode(&compressed),
         });

@@ -1,0 +1,227 @@
+//! `subretinal reperceive RUN.mcap [--out DIR] [--needle NAME]`: the perception pipeline run
+//! again on the volumes a run recorded (`run --record-volumes`), compared with the estimates
+//! the run made.
+//!
+//! The recorded volumes play the OCT's part (a file-replay acquisition: the image estimator takes
+//! each volume instead of rendering one, [`ImageEstimator::estimate_recorded`]), with the inputs
+//! recorded beside each — the OCT frame, the encoder track and prediction, the injected
+//! perception faults — and no ground truth. The estimator is set up as the run's was (its
+//! scenario and seed from the recording's metadata, the built-in eye), so on the same commit every
+//! estimate comes out identical; on another commit, or with another `--needle`, the table shows
+//! per volume how the tip, the depth and the rejections changed. An engine-side fault that edits
+//! estimates after perception (`calibration.outliers`) shows as a difference too.
+
+use crate::estimator::AcquisitionInputs;
+use crate::image_estimator::ImageEstimator;
+use crate::recording::messages::visit_messages;
+use crate::recording::{base64_decode, topics, RecordingError};
+use crate::report::plots::{line_chart, RefLine, Series};
+use crate::scenario::PerceptionMode;
+use anyhow::{bail, Context, Result};
+use devices::{EyeModel, EyeParams};
+use perception::{PerceptionResult, Volume, VolumeMeta};
+use serde::Deserialize;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// One recorded volume's estimate, as recorded and as re-perceived.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VolumeRow {
+    pub volume_seq: u64,
+    /// When the estimate was due (s, run clock).
+    pub t: f64,
+    /// `None` when the recording has no estimate of this volume.
+    pub recorded: Option<PerceptionResult>,
+    pub replayed: PerceptionResult,
+}
+
+impl VolumeRow {
+    pub fn identical(&self) -> bool {
+        self.recorded.as_ref() == Some(&self.replayed)
+    }
+
+    /// Re-perceived minus recorded depth (m); `None` unless both have one.
+    pub fn depth_change(&self) -> Option<f64> {
+        Some(self.replayed.depth? - self.recorded.as_ref()?.depth?)
+    }
+
+    /// Distance between the two tips (m); `None` unless both have one.
+    pub fn tip_change(&self) -> Option<f64> {
+        Some((self.replayed.tip? - self.recorded.as_ref()?.tip?).norm())
+    }
+}
+
+/// A re-perception of one recording.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reperception {
+    pub rows: Vec<VolumeRow>,
+    /// The commit the recording was made on, and this one.
+    pub recorded_commit: String,
+    pub commit: String,
+    pub needle: String,
+    /// The run's target depth below the ILM (m).
+    pub target_depth: f64,
+}
+
+impl Reperception {
+    pub fn identical(&self) -> usize {
+        self.rows.iter().filter(|r| r.identical()).count()
+    }
+}
+
+/// The `/oct/volume` message (see `recording::writer::oct`).
+#[derive(Deserialize)]
+struct VolumeMessage {
+    volume_seq: u64,
+    acquired_at: f64,
+    acquisition_time: f64,
+    dims: [usize; 3],
+    voxel_size: [f64; 3],
+    scan_range: [f64; 3],
+    distortion: Option<perception::Distortion>,
+    encoding: String,
+    data: String,
+    inputs: AcquisitionInputs,
+}
+
+/// The recorded volume of one `/oct/volume` message and the estimator's inputs beside it.
+fn decode_volume(body: &[u8]) -> Result<(Volume, AcquisitionInputs), String> {
+    let m: VolumeMessage = serde_json::from_slice(body).map_err(|e| format!("not a volume message: {e}"))?;
+    if m.encoding != "zstd" {
+        return Err(format!("volume {}: encoding {:?}, expected \"zstd\"", m.volume_seq, m.encoding));
+    }
+    let expected = m
+        .dims
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .filter(|&n| n > 0 && n <= 1 << 31)
+        .ok_or(format!("volume {}: dimensions {:?}", m.volume_seq, m.dims))?;
+    let compressed = base64_decode(&m.data).ok_or(format!("volume {}: data is not base64", m.volume_seq))?;
+    let data = zstd::bulk::decompress(&compressed, expected).map_err(|e| format!("volume {}: {e}", m.volume_seq))?;
+    if data.len() != expected {
+        return Err(format!("volume {}: {} bytes for dimensions {:?}", m.volume_seq, data.len(), m.dims));
+    }
+    let meta =
+        VolumeMeta { distortion: m.distortion, scan_range: m.scan_range, acquired_at: m.acquired_at, acquisition_time: m.acquisition_time, ground_truth: None };
+    Ok((Volume { dims: m.dims, voxel_size: m.voxel_size, data, meta }, m.inputs))
+}
+
+/// Run the pipeline again on `path`'s recorded volumes (with `needle` instead of the run's when
+/// given) and pair each result with the recorded estimate of its volume.
+pub fn reperceive(path: &Path, needle: Option<&str>) -> Result<Reperception> {
+    let contents = crate::recording::read_recording(path).with_context(|| format!("reading {}", path.display()))?;
+    let volumes = contents.message_count(topics::OCT_VOLUME);
+    if volumes == 0 {
+        bail!("{} holds no OCT volumes: record the run with `subretinal run --record-volumes`", path.display());
+    }
+    let scenario = crate::recording_glue::recorded_scenario(&contents)?.with_context(|| format!("{}: the run metadata has no scenario", path.display()))?;
+    if scenario.perception != PerceptionMode::Image {
+        bail!("{}: the run used the surrogate estimator, which sees no volumes", path.display());
+    }
+    let run = contents.metadata.get("run").with_context(|| format!("{}: no run metadata", path.display()))?;
+    let seed: u64 = run.get("seed").and_then(|s| s.parse().ok()).with_context(|| format!("{}: the run metadata has no seed", path.display()))?;
+    let needle = needle.unwrap_or(&scenario.needle).to_string();
+    let eye = EyeModel::new(scenario.eye_params(&EyeParams::builtin()), seed);
+    let o = &scenario.oct;
+    let mut estimator = ImageEstimator::new(eye, &needle, [o.a_scans, o.b_scans, o.depth_px], seed).with_context(|| format!("--needle {needle}"))?;
+
+    let mut recorded: BTreeMap<u64, PerceptionResult> = BTreeMap::new();
+    let mut rows = Vec::new();
+    let progress = indicatif::ProgressBar::new(volumes).with_message("re-perceiving");
+    progress.set_style(
+        indicatif::ProgressStyle::with_template("{msg} {bar:30} {pos}/{len} volumes, {eta} left").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    visit_messages(path, &[topics::OCT_VOLUME, topics::ESTIMATES], |topic, _, body| {
+        if topic == topics::ESTIMATES {
+            let result: PerceptionResult = serde_json::from_slice(body)?;
+            recorded.insert(result.volume_seq, result);
+            return Ok(());
+        }
+        let (volume, inputs) = decode_volume(body).map_err(|e| RecordingError::Damaged(format!("{}: {e}", path.display())))?;
+        rows.push(VolumeRow { volume_seq: inputs.volume_seq, t: inputs.produced_at, recorded: None, replayed: estimator.estimate_recorded(volume, &inputs) });
+        progress.inc(1);
+        Ok(())
+    })?;
+    progress.finish_and_clear();
+    for row in &mut rows {
+        row.recorded = recorded.remove(&row.volume_seq);
+    }
+    let recorded_commit = run.get("commit").cloned().unwrap_or_default();
+    Ok(Reperception { rows, recorded_commit, commit: crate::cli_support::commit_id(), needle, target_depth: scenario.target_depth_um * 1e-6 })
+}
+
+fn um(v: Option<f64>) -> String {
+    v.map_or_else(|| "–".into(), |v| format!("{:.1}", v * 1e6))
+}
+
+fn rejection(r: Option<&PerceptionResult>) -> String {
+    match r {
+        None => "(no estimate)".into(),
+        Some(r) => r.rejected.as_ref().map_or_else(|| "–".into(), |x| x.to_string()),
+    }
+}
+
+/// The per-volume table (Markdown) of the volumes whose estimate changed, or all with `all`.
+pub fn difference_table(reperception: &Reperception, all: bool) -> String {
+    let mut out = String::from("| volume | t (s) | depth recorded (µm) | depth now (µm) | Δ depth (µm) | Δ tip (µm) | rejected, recorded | rejected, now |\n|---:|---:|---:|---:|---:|---:|---|---|\n");
+    for row in reperception.rows.iter().filter(|r| all || !r.identical()) {
+        let _ = writeln!(
+            out,
+            "| {} | {:.3} | {} | {} | {} | {} | {} | {} |",
+            row.volume_seq,
+            row.t,
+            um(row.recorded.as_ref().and_then(|r| r.depth)),
+            um(row.replayed.depth),
+            um(row.depth_change()),
+            um(row.tip_change()),
+            rejection(row.recorded.as_ref()),
+            rejection(Some(&row.replayed)),
+        );
+    }
+    out
+}
+
+/// Depth against time, as recorded and as re-perceived, with the target (SVG).
+pub fn depth_plot(reperception: &Reperception) -> String {
+    let series = |name: &str, pick: &dyn Fn(&VolumeRow) -> Option<f64>| Series {
+        name: name.into(),
+        points: reperception.rows.iter().filter_map(|r| Some((r.t, pick(r)? * 1e6))).collect(),
+    };
+    let recorded = series("recorded", &|r| r.recorded.as_ref()?.depth);
+    let replayed = series(&format!("re-perceived ({})", reperception.needle), &|r| r.replayed.depth);
+    let refs = [RefLine { label: "target".into(), y: reperception.target_depth * 1e6 }];
+    line_chart("reperceive-depth", "Tip depth below the ILM, recorded and re-perceived", "run time (s)", "depth (µm)", &[recorded, replayed], &refs, true)
+}
+
+/// The `reperceive` subcommand: prints the comparison, writes `DIR/reperceive.md` (every
+/// volume) and `DIR/reperceive.svg` with `--out`.
+pub fn reperceive_cli(recording: &Path, out: Option<&Path>, needle: Option<&str>) -> Result<()> {
+    let r = reperceive(recording, needle)?;
+    let same_commit = r.recorded_commit == r.commit;
+    println!(
+        "{}: {} volumes re-perceived with the {} needle on commit {} (recorded on {}): {} identical, {} changed",
+        recording.display(),
+        r.rows.len(),
+        r.needle,
+        r.commit,
+        r.recorded_commit,
+        r.identical(),
+        r.rows.len() - r.identical()
+    );
+    if r.identical() < r.rows.len() {
+        print!("{}", difference_table(&r, false));
+        if same_commit && needle.is_none() {
+            println!("note: the same commit changed estimates; a dirty tree or an engine-side fault (calibration.outliers) does that");
+        }
+    }
+    if let Some(dir) = out {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let table = dir.join("reperceive.md");
+        std::fs::write(&table, difference_table(&r, true)).with_context(|| format!("writing {}", table.display()))?;
+        let plot = dir.join("reperceive.svg");
+        std::fs::write(&plot, depth_plot(&r)).with_context(|| format!("writing {}", plot.display()))?;
+        println!("table: {}\nplot: {}", table.display(), plot.display());
+    }
+    Ok(())
+}
