@@ -70,7 +70,7 @@ fn a_recording_holds_every_acquisitions_pictures_and_volume() {
     assert!(sizes("bscan_sizes").iter().all(|s| s == "[256,512]"), "{:?}", sizes("bscan_sizes"));
     assert!(sizes("enface_sizes").iter().all(|s| s == "[256,64]"), "{:?}", sizes("enface_sizes"));
     let volumes = report["volumes"].as_array().expect("volumes");
-    assert!(volumes.iter().all(|v| v["complete"].as_bool() == Some(true) && v["dims"].to_string() == "[256,64,512]"), "{volumes:?}");
+    assert!(volumes.iter().all(|v| v["complete"].as_bool() == Some(true) && v["dims"] == serde_json::json!([256, 64, 512])), "{volumes:?}");
 
     // The ILM line sits on the dark-to-bright edge: the retina under it is brighter than the
     // vitreous over it on every B-scan that shows the ILM.

@@ -17,6 +17,7 @@ pub mod faults;
 pub mod image_estimator;
 pub mod image_retina;
 pub mod link_bench;
+pub mod live;
 pub mod oct_images;
 pub mod orchestra;
 pub mod perception_cli;

@@ -74,6 +74,11 @@ pub fn scene(config: &RunConfig) -> SceneRecord {
 
 /// Start recording to `path`.
 pub fn start(path: &Path, config: &RunConfig, scenario_text: &str, blocking: bool) -> Result<RunRecorder> {
+    start_live(path, config, scenario_text, blocking, None)
+}
+
+/// [`start`], offering every message to a live view too.
+pub fn start_live(path: &Path, config: &RunConfig, scenario_text: &str, blocking: bool, live: Option<crate::live::LiveTap>) -> Result<RunRecorder> {
     let metadata = RunMetadata {
         scenario_name: config.scenario.name.clone(),
         scenario_toml: scenario_text.to_string(),
@@ -85,7 +90,7 @@ pub fn start(path: &Path, config: &RunConfig, scenario_text: &str, blocking: boo
     };
     // The first SIGINT/SIGTERM is the run's safe abort, which then finishes the file itself with
     // the abort in it; a second one finishes the file at once and exits.
-    let options = crate::recording::RecorderOptions { queue_capacity: 8192, finish_on_ctrlc: false, exit_on_ctrlc: true, ..Default::default() };
+    let options = crate::recording::RecorderOptions { queue_capacity: 8192, finish_on_ctrlc: false, exit_on_ctrlc: true, live, ..Default::default() };
     let (handle, join) =
         Recorder::start_with(path, metadata, scene(config), options).with_context(|| format!("starting the recorder at {}", path.display()))?;
     Ok(RunRecorder { handle, join, blocking, pictures: PictureRequest { images: true, ..PictureRequest::default() } })

@@ -51,6 +51,14 @@ pub struct RunArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Serve the recording's channels live over the Foxglove WebSocket protocol while the run
+    /// goes on (Foxglove: Open connection → Foxglove WebSocket → ws://HOST:PORT; the layout
+    /// specs/foxglove-layout.json). A viewer that cannot keep up loses messages, never the run.
+    #[arg(long, value_name = "HOST:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765", conflicts_with = "no_recording")]
+    pub live: Option<String>,
+    /// With --live: start the procedure only once a viewer has connected.
+    #[arg(long, requires = "live")]
+    pub live_wait: bool,
     /// Where the depth and needle estimates come from, overriding the scenario's `perception`:
     /// `image` renders OCT volumes and runs the perception pipeline; `surrogate` takes the
     /// simulator's truth plus a seeded error model (fast, for large campaigns).
@@ -161,10 +169,27 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
     let config = RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: EyeParams::builtin(), seed: args.seed, faults };
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let recording_path = args.out.join("run.mcap");
+    let live = match &args.live {
+        Some(address) => {
+            let (view, tap) = crate::live::LiveView::start(address, args.realtime)?;
+            println!("live view: {} (Foxglove: Open connection → Foxglove WebSocket; layout specs/foxglove-layout.json)", view.url());
+            if args.live_wait {
+                println!("waiting for a viewer to connect …");
+                while !view.wait_for_client(std::time::Duration::from_millis(200)) {
+                    if crate::recording::ctrlc_requested() {
+                        anyhow::bail!("interrupted while waiting for a viewer");
+                    }
+                }
+            }
+            Some((view, tap))
+        }
+        None => None,
+    };
+    let (live, tap) = live.map_or((None, None), |(view, tap)| (Some(view), Some(tap)));
     let recorder = if args.no_recording {
         None
     } else {
-        Some(crate::recording_glue::start(&recording_path, &config, &scenario_text, !args.realtime)?.with_volumes(args.record_volumes))
+        Some(crate::recording_glue::start_live(&recording_path, &config, &scenario_text, !args.realtime, tap)?.with_volumes(args.record_volumes))
     };
     if recorder.is_none() {
         crate::recording::exit_on_second_signal();
@@ -198,6 +223,10 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
         let (path, dropped) = crate::recording_glue::finish(recorder, &summary)?;
         summary.recording = Some(path);
         summary.recording_dropped = dropped;
+    }
+    if let Some(view) = live {
+        let stats = view.stop();
+        println!("live view: {} messages served, {} dropped", stats.served, stats.dropped);
     }
     let path = args.out.join("summary.json");
     std::fs::write(&path, serde_json::to_string_pretty(&summary)?).with_context(|| format!("writing {}", path.display()))?;

@@ -97,7 +97,8 @@ fn parse_used(opcode: u8, data: &[u8]) -> mcap::McapResult<Option<Record<'static
         return Ok(None);
     }
     if !lengths_fit(opcode, data) {
-        return Err(mcap::McapError::RecordTooShort { opcode, len: data.len() as u64, expected: data.len() as u64 + 1 });
+        // A length prefix reaching past the record: the record ends before what it claims.
+        return Err(mcap::McapError::UnexpectedEof);
     }
     mcap::parse_record(opcode, data).map(|r| Some(r.into_owned()))
 }
@@ -106,7 +107,7 @@ fn parse_used(opcode: u8, data: &[u8]) -> mcap::McapResult<Option<Record<'static
 /// (itself at most `limit`), checked against the chunk's CRC, then read record by record.
 fn open_chunk(data: &[u8], limit: usize) -> mcap::McapResult<Vec<Record<'static>>> {
     if !lengths_fit(op::CHUNK, data) {
-        return Err(mcap::McapError::RecordTooShort { opcode: op::CHUNK, len: data.len() as u64, expected: data.len() as u64 + 1 });
+        return Err(mcap::McapError::UnexpectedEof);
     }
     let Record::Chunk { header, data } = mcap::parse_record(op::CHUNK, data)? else {
         return Err(mcap::McapError::UnexpectedEoc);

@@ -106,6 +106,8 @@ pub struct RecorderOptions {
     /// first signal into a safe abort and finishes the recording afterwards, so the abort is in
     /// the file. A second signal always finishes the file at once.
     pub finish_on_ctrlc: bool,
+    /// Offer every message written to a live view too (`run --live`).
+    pub live: Option<crate::live::LiveTap>,
 }
 
 impl Default for RecorderOptions {
@@ -117,6 +119,7 @@ impl Default for RecorderOptions {
             chunk_size: 768 * 1024,
             exit_on_ctrlc: true,
             finish_on_ctrlc: true,
+            live: None,
         }
     }
 }
@@ -377,12 +380,15 @@ impl Recorder {
 
 struct ChannelSlot {
     topic: String,
+    schema: &'static str,
     sequence: u32,
     last_log_time: u64,
     count: u64,
 }
 
 struct WriterState {
+    /// Where every written message is offered too (the live view).
+    live: Option<crate::live::LiveTap>,
     path: PathBuf,
     mcap: Option<mcap::Writer<BufWriter<File>>>,
     slots: HashMap<u16, ChannelSlot>,
@@ -589,7 +595,7 @@ impl WriterState {
         for (topic, schema) in topics::ALL {
             let schema_id = *schema_ids.get(schema).ok_or_else(|| RecordingError::Options(format!("no schema {schema}")))?;
             let id = mcap.add_channel(schema_id, topic, MESSAGE_ENCODING, &BTreeMap::new())?;
-            slots.insert(id, ChannelSlot { topic: topic.to_string(), sequence: 0, last_log_time: 0, count: 0 });
+            slots.insert(id, ChannelSlot { topic: topic.to_string(), schema, sequence: 0, last_log_time: 0, count: 0 });
             by_topic.insert(topic.to_string(), id);
         }
         let point_cloud_schema = *schema_ids.get("foxglove.PointCloud").ok_or_else(|| RecordingError::Options("no PointCloud schema".into()))?;
@@ -616,6 +622,7 @@ impl WriterState {
             clamped: 0,
             events: 0,
             buf: Vec::with_capacity(4096),
+            live: options.live.clone(),
         };
         state.write_static_scene()?;
         // Make the header, metadata and scene durable before the run starts.
@@ -647,6 +654,9 @@ impl WriterState {
         self.max_log_time = self.max_log_time.max(log_time);
         let mcap = self.mcap.as_mut().ok_or_else(|| RecordingError::Writer("recording already finished".into()))?;
         mcap.write_to_known_channel(&header, &self.buf)?;
+        if let Some(live) = &self.live {
+            live.offer(&slot.topic, slot.schema, log_time, &self.buf);
+        }
         Ok(log_time)
     }
 
@@ -797,7 +807,7 @@ impl WriterState {
         if !self.by_topic.contains_key(&topic) {
             let schema = self.point_cloud_schema;
             let id = self.writer()?.add_channel(schema, &topic, MESSAGE_ENCODING, &BTreeMap::new())?;
-            self.slots.insert(id, ChannelSlot { topic: topic.clone(), sequence: 0, last_log_time: 0, count: 0 });
+            self.slots.insert(id, ChannelSlot { topic: topic.clone(), schema: "foxglove.PointCloud", sequence: 0, last_log_time: 0, count: 0 });
             self.by_topic.insert(topic.clone(), id);
         }
         let mut data = Vec::with_capacity(pc.points.len() * 12);
