@@ -40,7 +40,7 @@
 //! check: from the volume's surface alone, with the needle's footprint (the tips the volume and
 //! the encoders give) left out; the simulator's `oct_in_eye` only feeds the debug trace's truth.
 
-use crate::estimator::{AcquisitionInputs, AcquisitionPictures, AcquisitionTruth, EncoderTrack, Estimator, PictureRequest, VolumeCorruption};
+use crate::estimator::{AcquisitionInputs, AcquisitionPictures, AcquisitionTruth, Estimator, PictureRequest, VolumeCorruption};
 use crate::image_retina::{true_translation, RetinaTracker};
 use crate::oct_images::{oct_images, Overlay};
 use devices::oct::{needle_contact, render, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
@@ -50,6 +50,10 @@ use perception::retina_motion::RegistrationOptions;
 use perception::surface::SurfaceGrid;
 use perception::{localize, EstimatorKind, Localization, LocalizeOptions, NeedleCalibration, NeedleKind, NeedleModel, PerceptionResult, Rejection, Volume};
 use std::sync::Arc;
+
+mod tip_track;
+
+pub use tip_track::{TipTrack, TRACK_GATE};
 
 /// The needle's roll about its axis (rad, `NeedleState::roll`): the bevel faces away from the
 /// microscope, so the OCT sees the shaft's round top (the half ellipse per B-scan that the
@@ -102,56 +106,6 @@ pub fn retina_offset(current: &SurfaceGrid, reference: &SurfaceGrid, tip: &Vecto
 /// Confidence factor of an encoder-predicted tip against an imaged one: the depth is measured,
 /// the tip position along the axis is not.
 const FUSED_CONFIDENCE: f64 = 0.5;
-
-/// Confident tips above the retina averaged along one axial track (the latest this many).
-/// Along the axis a single volume at half resolution places a steep needle's tip only to about a
-/// lateral column's worth of its tip-end sections (11.7 µm columns: errors up to ≈ 25 µm for the
-/// 41G, ≈ 10 µm for the 30G, depending on where the columns fall on the sections); the slider
-/// steps move the needle by 20 µm between volumes, so these errors differ from volume to volume
-/// and their mean is better than the last one alone — and the last one alone is what an encoder
-/// prediction would otherwise start from, for the whole depth under the ILM.
-const TRACK_VOLUMES: usize = 8;
-/// Largest distance (m) between a confident image tip and the track of the earlier volumes
-/// (twice the largest single-volume error above): farther, the image and the encoders disagree.
-pub const TRACK_GATE: f64 = 50e-6;
-
-/// The tips seen along one axial track, each with the track position it was seen at.
-#[derive(Debug, Clone, Default)]
-pub struct TipTrack {
-    seen: Vec<(Vector3<f64>, f64)>,
-}
-
-impl TipTrack {
-    pub fn len(&self) -> usize {
-        self.seen.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.seen.is_empty()
-    }
-
-    pub fn clear(&mut self) {
-        self.seen.clear();
-    }
-
-    /// Add a tip (frame O) seen at `along` on the track, keeping the latest `TRACK_VOLUMES`.
-    pub fn push(&mut self, tip: Vector3<f64>, along: f64) {
-        if self.seen.len() == TRACK_VOLUMES {
-            self.seen.remove(0);
-        }
-        self.seen.push((tip, along));
-    }
-
-    /// The tip at `encoder`: the mean of the seen tips, each moved along the axis by the travel
-    /// since it was seen (SPEC §5.6). `None` when empty.
-    pub fn predict(&self, encoder: &EncoderTrack) -> Option<Vector3<f64>> {
-        if self.seen.is_empty() {
-            return None;
-        }
-        let sum = self.seen.iter().fold(Vector3::zeros(), |acc, (tip, s)| acc + tip + encoder.axis_o * (encoder.along - s));
-        Some(sum / self.seen.len() as f64)
-    }
-}
 
 /// Why an image estimator could not be set up.
 #[derive(Debug, thiserror::Error)]

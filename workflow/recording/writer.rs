@@ -4,13 +4,24 @@
 //! disk, a compressor or an allocator. [`RecorderHandle::record`] uses `try_send`; when the
 //! queue is full the event is dropped and counted, and the count ends up in the file's
 //! "recorder" metadata and in [`RecordingStats`].
+//!
+//! Here: the options, the stats and the writer's state (events → messages → file); `handle` the
+//! queue and the thread, `messages` the messages' JSON shapes, `oct` the OCT channels, `topics`
+//! the channel names.
 
 use super::events::{CycleRecord, FaultRecord, PointCloudRecord, RecordEvent, RunMetadata, SceneRecord, TransitionRecord, TripRecord};
 use super::schemas::{self, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use super::{base64, ctrlc, RecordingError, Result};
 
+mod handle;
+mod messages;
 mod oct;
+pub mod topics;
+
+use handle::{Command, Shared};
+pub use handle::{Recorder, RecorderHandle, RecorderJoin, MAX_QUEUED_VOLUMES};
 use mcap::records::{MessageHeader, Metadata};
+use messages::*;
 use serde::Serialize;
 use serde_json::{json, Value};
 use std::collections::{BTreeMap, HashMap};
@@ -18,69 +29,8 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
-use std::sync::{Arc, Condvar, Mutex};
-use std::thread::JoinHandle;
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::time::{Duration, Instant};
-
-/// Channel (topic) names of a recording.
-pub mod topics {
-    pub const ROBOT_STATE: &str = "/robot/state";
-    pub const SAFETY_STATUS: &str = "/safety/status";
-    pub const TIP_POSE: &str = "/tip/pose";
-    pub const TF: &str = "/tf";
-    pub const TRANSITIONS: &str = "/workflow/transitions";
-    pub const LOG: &str = "/log";
-    pub const TRIPS: &str = "/safety/trips";
-    pub const FAULTS: &str = "/faults";
-    pub const ESTIMATES: &str = "/perception/estimates";
-    pub const NEEDLE_POINTS: &str = "/perception/needle_points";
-    pub const RETINA_POINTS: &str = "/perception/retina_points";
-    pub const SCENE: &str = "/scene";
-    pub const SUMMARY: &str = "/summary";
-    pub const OCT_BSCAN: &str = "/oct/bscan";
-    pub const OCT_BSCAN_ANNOTATIONS: &str = "/oct/bscan/annotations";
-    pub const OCT_ENFACE: &str = "/oct/enface";
-    pub const OCT_ENFACE_ANNOTATIONS: &str = "/oct/enface/annotations";
-    pub const OCT_VOLUME: &str = "/oct/volume";
-
-    /// Every fixed channel with its schema name; all are registered when recording starts, so a
-    /// channel with no messages is still listed in the file.
-    pub const ALL: [(&str, &str); 18] = [
-        (ROBOT_STATE, "subretinal.CycleRecord"),
-        (SAFETY_STATUS, "subretinal.SafetyStatus"),
-        (TIP_POSE, "foxglove.PoseInFrame"),
-        (TF, "foxglove.FrameTransform"),
-        (TRANSITIONS, "subretinal.Transition"),
-        (LOG, "foxglove.Log"),
-        (TRIPS, "subretinal.Trip"),
-        (FAULTS, "subretinal.Fault"),
-        (ESTIMATES, "subretinal.PerceptionEstimate"),
-        (NEEDLE_POINTS, "foxglove.PointCloud"),
-        (RETINA_POINTS, "foxglove.PointCloud"),
-        (SCENE, "foxglove.SceneUpdate"),
-        (SUMMARY, "subretinal.RunSummary"),
-        (OCT_BSCAN, "foxglove.CompressedImage"),
-        (OCT_BSCAN_ANNOTATIONS, "foxglove.ImageAnnotations"),
-        (OCT_ENFACE, "foxglove.CompressedImage"),
-        (OCT_ENFACE_ANNOTATIONS, "foxglove.ImageAnnotations"),
-        (OCT_VOLUME, "subretinal.OctVolume"),
-    ];
-
-    /// The channel of a point cloud by its record name: names mentioning the needle go to
-    /// [`NEEDLE_POINTS`], the retina/ILM to [`RETINA_POINTS`], anything else to its own channel.
-    pub fn point_cloud(name: &str) -> String {
-        let lower = name.to_ascii_lowercase();
-        if lower.contains("needle") {
-            NEEDLE_POINTS.to_string()
-        } else if lower.contains("retina") || lower.contains("ilm") {
-            RETINA_POINTS.to_string()
-        } else {
-            let clean: String = lower.chars().map(|c| if c.is_ascii_alphanumeric() || c == '_' { c } else { '_' }).collect();
-            format!("/perception/{clean}_points")
-        }
-    }
-}
 
 /// The frame every recorded pose is in: W, the eye frame (SPEC §1).
 pub const FRAME: &str = "eye";
@@ -168,216 +118,6 @@ pub struct RecordingStats {
     pub bytes: u64,
 }
 
-/// Unboxed: the bounded channel preallocates its slots, so `record` never allocates.
-#[allow(clippy::large_enum_variant)]
-enum Command {
-    Event(RecordEvent),
-    Finish,
-}
-
-/// Whole volumes queued for the writer at most: each is megabytes, and the writer compresses them
-/// more slowly than a simulated run renders them.
-pub const MAX_QUEUED_VOLUMES: usize = 4;
-
-/// Where the writer thread leaves its outcome for `finish` and `join`, and the volumes queued.
-struct Shared {
-    outcome: Mutex<Option<std::result::Result<RecordingStats, String>>>,
-    done: Condvar,
-    volumes_queued: std::sync::atomic::AtomicUsize,
-}
-
-impl Shared {
-    fn finished(&self) -> bool {
-        self.outcome.lock().unwrap_or_else(|p| p.into_inner()).is_some()
-    }
-
-    /// Take a volume's place in the queue; with `wait`, until there is one or the writer stopped.
-    fn reserve_volume(&self, wait: bool) -> bool {
-        loop {
-            let queued = self.volumes_queued.load(Ordering::Acquire);
-            if queued < MAX_QUEUED_VOLUMES {
-                if self.volumes_queued.compare_exchange(queued, queued + 1, Ordering::AcqRel, Ordering::Acquire).is_ok() {
-                    return true;
-                }
-                continue;
-            }
-            if !wait || self.finished() {
-                return false;
-            }
-            std::thread::sleep(Duration::from_millis(1));
-        }
-    }
-
-    fn release_volume(&self) {
-        self.volumes_queued.fetch_sub(1, Ordering::AcqRel);
-    }
-
-    fn set(&self, outcome: std::result::Result<RecordingStats, String>) {
-        let mut slot = self.outcome.lock().unwrap_or_else(|p| p.into_inner());
-        if slot.is_none() {
-            *slot = Some(outcome);
-        }
-        self.done.notify_all();
-    }
-
-    fn wait(&self) -> Result<RecordingStats> {
-        let mut slot = self.outcome.lock().unwrap_or_else(|p| p.into_inner());
-        while slot.is_none() {
-            slot = self.done.wait(slot).unwrap_or_else(|p| p.into_inner());
-        }
-        match slot.as_ref() {
-            Some(Ok(stats)) => Ok(stats.clone()),
-            Some(Err(message)) if message == PANICKED => Err(RecordingError::Panicked),
-            Some(Err(message)) => Err(RecordingError::Writer(message.clone())),
-            None => Err(RecordingError::Panicked),
-        }
-    }
-}
-
-const PANICKED: &str = "writer thread panicked";
-
-/// Sets the outcome even if the writer thread unwinds, so `finish` never waits forever.
-struct OutcomeGuard(Arc<Shared>);
-
-impl Drop for OutcomeGuard {
-    fn drop(&mut self) {
-        self.0.set(Err(PANICKED.to_string()));
-    }
-}
-
-/// The sending side of a recorder. Clone it for every thread that records.
-#[derive(Clone)]
-pub struct RecorderHandle {
-    tx: SyncSender<Command>,
-    dropped: Arc<AtomicU64>,
-    shared: Arc<Shared>,
-}
-
-impl std::fmt::Debug for RecorderHandle {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RecorderHandle").field("dropped", &self.dropped()).finish()
-    }
-}
-
-impl RecorderHandle {
-    /// Queue an event; never blocks. A full queue (or a writer that already stopped) drops the
-    /// event and counts it; so does a whole volume beyond [`MAX_QUEUED_VOLUMES`].
-    pub fn record(&self, event: RecordEvent) {
-        let volume = matches!(event, RecordEvent::OctVolume(_));
-        if volume && !self.shared.reserve_volume(false) {
-            self.dropped.fetch_add(1, Ordering::Relaxed);
-            return;
-        }
-        if self.tx.try_send(Command::Event(event)).is_err() {
-            if volume {
-                self.shared.release_volume();
-            }
-            self.dropped.fetch_add(1, Ordering::Relaxed);
-        }
-    }
-
-    /// Queue an event, waiting for room when the queue is full. For lockstep simulation, where
-    /// the run clock is not wall time and a complete, deterministic recording matters more than
-    /// latency; never call it from a real-time control thread. Counts a drop only when the
-    /// writer has already stopped.
-    pub fn record_blocking(&self, event: RecordEvent) {
-        let volume = matches!(event, RecordEvent::OctVolume(_));
-        if volume && !self.shared.reserve_volume(true) {
-            self.dropped.fetch_add(1, Ordering::Relaxed);
-            return;
-        }
-        if self.tx.send(Command::Event(event)).is_err() {
-            if volume {
-                self.shared.release_volume();
-            }
-            self.dropped.fetch_add(1, Ordering::Relaxed);
-        }
-    }
-
-    /// Events dropped so far.
-    pub fn dropped(&self) -> u64 {
-        self.dropped.load(Ordering::Relaxed)
-    }
-
-    /// Ask the writer to finish after everything queued before this call, wait for it and
-    /// return what it wrote. Blocks (call it from the supervisor, not the control thread).
-    /// Other clones still alive see their later events dropped.
-    pub fn finish(self) -> Result<RecordingStats> {
-        // A writer that already stopped has set its outcome; a failed send is fine.
-        let _ = self.tx.send(Command::Finish);
-        drop(self.tx);
-        self.shared.wait()
-    }
-}
-
-/// The writer thread; `join` waits for it (after `finish`, or after every handle dropped).
-pub struct RecorderJoin {
-    thread: JoinHandle<()>,
-    shared: Arc<Shared>,
-}
-
-impl RecorderJoin {
-    /// Wait for the writer thread to finish the file and return what it wrote.
-    pub fn join(self) -> Result<RecordingStats> {
-        if self.thread.join().is_err() {
-            return Err(RecordingError::Panicked);
-        }
-        self.shared.wait()
-    }
-
-    pub fn is_finished(&self) -> bool {
-        self.thread.is_finished()
-    }
-}
-
-/// Starts recorders (SPEC §10).
-pub struct Recorder;
-
-impl Recorder {
-    /// Create `path`, write the run metadata and the static scene, and start the writer thread
-    /// with a queue of `queue_capacity` events and default options.
-    pub fn start(path: &Path, metadata: RunMetadata, scene: SceneRecord, queue_capacity: usize) -> Result<(RecorderHandle, RecorderJoin)> {
-        Self::start_with(path, metadata, scene, RecorderOptions { queue_capacity, ..RecorderOptions::default() })
-    }
-
-    /// As [`Recorder::start`], with all options.
-    pub fn start_with(path: &Path, metadata: RunMetadata, scene: SceneRecord, options: RecorderOptions) -> Result<(RecorderHandle, RecorderJoin)> {
-        if options.queue_capacity == 0 {
-            return Err(RecordingError::Options("queue_capacity must be at least 1".into()));
-        }
-        if !(options.scene_rate_hz.is_finite() && options.scene_rate_hz > 0.0) {
-            return Err(RecordingError::Options(format!("scene_rate_hz must be positive, got {}", options.scene_rate_hz)));
-        }
-        // Open and write the header on the caller's thread so errors surface here.
-        let mut state = WriterState::create(path, &metadata, scene, &options)?;
-        let (tx, rx) = std::sync::mpsc::sync_channel(options.queue_capacity);
-        let dropped = Arc::new(AtomicU64::new(0));
-        let shared = Arc::new(Shared { outcome: Mutex::new(None), done: Condvar::new(), volumes_queued: Default::default() });
-        let thread_shared = Arc::clone(&shared);
-        let thread_dropped = Arc::clone(&dropped);
-        let thread = std::thread::Builder::new()
-            .name("recorder".into())
-            .spawn(move || {
-                let guard = OutcomeGuard(Arc::clone(&thread_shared));
-                let outcome = state.run(rx, &thread_dropped, &thread_shared, &options);
-                let exit = outcome.as_ref().map(|s| s.finished_by == FinishedBy::CtrlC && options.exit_on_ctrlc).unwrap_or(false);
-                if let Ok(stats) = &outcome {
-                    if exit {
-                        let signal = ctrlc::last_signal_name().unwrap_or("a signal");
-                        eprintln!("recording finished after {signal}: {} ({} messages)", stats.path.display(), stats.total_messages);
-                    }
-                }
-                thread_shared.set(outcome.map_err(|e| e.to_string()));
-                drop(guard);
-                if exit {
-                    std::process::exit(ctrlc::signal_exit_status());
-                }
-            })
-            .map_err(RecordingError::Spawn)?;
-        Ok((RecorderHandle { tx, dropped, shared: Arc::clone(&shared) }, RecorderJoin { thread, shared }))
-    }
-}
-
 struct ChannelSlot {
     topic: String,
     schema: &'static str,
@@ -402,175 +142,6 @@ struct WriterState {
     events: u64,
     buf: Vec<u8>,
 }
-
-fn nanos(t: f64) -> Option<u64> {
-    if (0.0..1.8e10).contains(&t) {
-        Some((t * 1e9).round() as u64)
-    } else {
-        None
-    }
-}
-
-fn stamp(log_time: u64) -> Stamp {
-    Stamp { sec: log_time / 1_000_000_000, nsec: (log_time % 1_000_000_000) as u32 }
-}
-
-#[derive(Serialize, Clone, Copy)]
-struct Stamp {
-    sec: u64,
-    nsec: u32,
-}
-
-#[derive(Serialize, Clone, Copy)]
-struct Vec3 {
-    x: f64,
-    y: f64,
-    z: f64,
-}
-
-impl From<[f64; 3]> for Vec3 {
-    fn from(v: [f64; 3]) -> Self {
-        Vec3 { x: v[0], y: v[1], z: v[2] }
-    }
-}
-
-#[derive(Serialize, Clone, Copy)]
-struct Quat {
-    x: f64,
-    y: f64,
-    z: f64,
-    w: f64,
-}
-
-const IDENTITY: Quat = Quat { x: 0.0, y: 0.0, z: 0.0, w: 1.0 };
-
-#[derive(Serialize, Clone, Copy)]
-struct Pose {
-    position: Vec3,
-    orientation: Quat,
-}
-
-fn unit(v: [f64; 3]) -> Option<[f64; 3]> {
-    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-    (n.is_finite() && n > 1e-12).then(|| [v[0] / n, v[1] / n, v[2] / n])
-}
-
-/// The shortest rotation taking the unit vector `from` (+x or +z) onto `to`.
-fn rotation_onto(from: [f64; 3], to: [f64; 3]) -> Quat {
-    let Some(a) = unit(to) else { return IDENTITY };
-    let dot = from[0] * a[0] + from[1] * a[1] + from[2] * a[2];
-    let cross = [from[1] * a[2] - from[2] * a[1], from[2] * a[0] - from[0] * a[2], from[0] * a[1] - from[1] * a[0]];
-    if dot < -1.0 + 1e-9 {
-        // Opposite: half a turn about any axis perpendicular to `from`.
-        let perp = if from[0].abs() < 0.5 { [1.0, 0.0, 0.0] } else { [0.0, 0.0, 1.0] };
-        return Quat { x: perp[0], y: perp[1], z: perp[2], w: 0.0 };
-    }
-    let (x, y, z, w) = (cross[0], cross[1], cross[2], 1.0 + dot);
-    let n = (x * x + y * y + z * z + w * w).sqrt();
-    Quat { x: x / n, y: y / n, z: z / n, w: w / n }
-}
-
-fn color(r: f64, g: f64, b: f64, a: f64) -> Value {
-    json!({ "r": r, "g": g, "b": b, "a": a })
-}
-
-fn pose_value(position: [f64; 3], orientation: Quat) -> Value {
-    json!({
-        "position": { "x": position[0], "y": position[1], "z": position[2] },
-        "orientation": { "x": orientation.x, "y": orientation.y, "z": orientation.z, "w": orientation.w }
-    })
-}
-
-fn sphere(center: [f64; 3], diameter: f64, rgba: Value) -> Value {
-    json!({ "pose": pose_value(center, IDENTITY), "size": { "x": diameter, "y": diameter, "z": diameter }, "color": rgba })
-}
-
-fn entity(log_time: u64, id: &str, extra: Value) -> Value {
-    let mut e = json!({
-        "timestamp": stamp(log_time),
-        "frame_id": FRAME,
-        "id": id,
-        "lifetime": { "sec": 0, "nsec": 0 },
-        "frame_locked": false,
-        "metadata": [],
-        "arrows": [], "cubes": [], "spheres": [], "cylinders": [], "lines": [], "triangles": [], "texts": []
-    });
-    if let (Some(target), Value::Object(fields)) = (e.as_object_mut(), extra) {
-        for (k, v) in fields {
-            target.insert(k, v);
-        }
-    }
-    e
-}
-
-#[derive(Serialize)]
-struct RobotStateMsg<'a> {
-    cycle: u64,
-    t: f64,
-    phase: &'a str,
-    mode: &'a str,
-    encoders: [f64; 5],
-    setpoint: [f64; 5],
-    tip_w: [f64; 3],
-    base_w: [f64; 3],
-    axis_w: [f64; 3],
-}
-
-#[derive(Serialize)]
-struct SafetyStatusMsg {
-    cycle: u64,
-    t: f64,
-    d_rcm: f64,
-    lambda: f64,
-    tip_speed: f64,
-    angular_speed: f64,
-    slider_speed: f64,
-    predicted_depth: f64,
-    depth_margin: f64,
-    true_depth: f64,
-    true_rpe_margin: f64,
-    true_d_rcm: f64,
-    gate_held: bool,
-    tripped: bool,
-}
-
-#[derive(Serialize)]
-struct PoseInFrameMsg {
-    timestamp: Stamp,
-    frame_id: &'static str,
-    pose: Pose,
-}
-
-#[derive(Serialize)]
-struct FrameTransformMsg {
-    timestamp: Stamp,
-    parent_frame_id: &'static str,
-    child_frame_id: &'static str,
-    translation: Vec3,
-    rotation: Quat,
-}
-
-#[derive(Serialize)]
-struct LogMsg<'a> {
-    timestamp: Stamp,
-    level: u8,
-    message: &'a str,
-    name: &'a str,
-    file: &'a str,
-    line: u32,
-}
-
-#[derive(Serialize)]
-struct EstimateMsg<'a> {
-    t: f64,
-    tip_w: Option<[f64; 3]>,
-    #[serde(flatten)]
-    result: &'a perception::PerceptionResult,
-}
-
-const LOG_INFO: u8 = 2;
-const LOG_WARNING: u8 = 3;
-const LOG_ERROR: u8 = 4;
 
 impl WriterState {
     fn create(path: &Path, metadata: &RunMetadata, scene: SceneRecord, options: &RecorderOptions) -> Result<Self> {
@@ -978,7 +549,6 @@ fn retina_patch_entity(points: &[[f32; 3]]) -> Option<Value> {
         points.iter().step_by(stride).map(|p| sphere([f64::from(p[0]), f64::from(p[1]), f64::from(p[2])], 2.0e-5, pink.clone())).collect();
     Some(entity(0, "retina_patch", json!({ "spheres": spheres })))
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;
