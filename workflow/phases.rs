@@ -363,11 +363,18 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     // own shape cancels out).
     let excursion = path.last().copied().unwrap_or_default() - path[0];
     let first_ilm = ilm_heights.first().copied();
+    // Perception stays required while the needle moves (SR-TIMING): a volume after each step,
+    // not part of the calibration.
+    let keep_seeing = |engine: &mut Engine| -> PhaseResult<()> {
+        engine.request_volume();
+        engine.wait_for_estimate(state, start, timeout).map(|_| ())
+    };
     for component in [1usize, 2, 0] {
         if excursion[component].abs() < 0.5e-6 {
             continue;
         }
         engine.step_tip_along(state, start, timeout, component, -excursion[component], &limits)?;
+        keep_seeing(engine)?;
     }
     let before_return = ilm_heights.len();
     capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
@@ -378,6 +385,7 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     for component in [0usize, 2, 1] {
         if excursion[component].abs() >= 0.5e-6 {
             engine.step_tip_along(state, start, timeout, component, excursion[component], &limits)?;
+            keep_seeing(engine)?;
         }
     }
     engine.stream_volumes_every = streaming;
