@@ -105,17 +105,7 @@ impl RecorderHandle {
     /// Queue an event; never blocks. A full queue (or a writer that already stopped) drops the
     /// event and counts it; so does a whole volume beyond [`MAX_QUEUED_VOLUMES`].
     pub fn record(&self, event: RecordEvent) {
-        let volume = matches!(event, RecordEvent::OctVolume(_));
-        if volume && !self.shared.reserve_volume(false) {
-            self.dropped.fetch_add(1, Ordering::Relaxed);
-            return;
-        }
-        if self.tx.try_send(Command::Event(event)).is_err() {
-            if volume {
-                self.shared.release_volume();
-            }
-            self.dropped.fetch_add(1, Ordering::Relaxed);
-        }
+        self.queue(event, false);
     }
 
     /// Queue an event, waiting for room when the queue is full. For lockstep simulation, where
@@ -123,12 +113,18 @@ impl RecorderHandle {
     /// latency; never call it from a real-time control thread. Counts a drop only when the
     /// writer has already stopped.
     pub fn record_blocking(&self, event: RecordEvent) {
+        self.queue(event, true);
+    }
+
+    fn queue(&self, event: RecordEvent, wait: bool) {
         let volume = matches!(event, RecordEvent::OctVolume(_));
-        if volume && !self.shared.reserve_volume(true) {
+        if volume && !self.shared.reserve_volume(wait) {
             self.dropped.fetch_add(1, Ordering::Relaxed);
             return;
         }
-        if self.tx.send(Command::Event(event)).is_err() {
+        let command = Command::Event(event);
+        let queued = if wait { self.tx.send(command).is_ok() } else { self.tx.try_send(command).is_ok() };
+        if !queued {
             if volume {
                 self.shared.release_volume();
             }
