@@ -150,7 +150,16 @@ fn the_saved_layout_shows_channels_that_exist() {
             check(topic);
         }
     }
-    for wanted in ["/oct/bscan", "/oct/bscan/annotations", "/safety/status.d_rcm", "/safety/status.true_depth", "/robot/state.phase", "/scene"] {
+    for wanted in [
+        "/oct/bscan",
+        "/oct/bscan/annotations",
+        "/safety/status.d_rcm",
+        "/safety/status.rcm_tolerance",
+        "/safety/status.true_depth",
+        "/safety/status.target_depth",
+        "/robot/state.phase",
+        "/scene",
+    ] {
         assert!(seen.iter().any(|s| s == wanted), "the layout does not show {wanted}");
     }
 }

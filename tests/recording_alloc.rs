@@ -32,6 +32,8 @@ fn cycle(i: u64) -> CycleRecord {
         true_tip_w: [0.0, 0.0, -0.011],
         true_tip_room: [0.0, 0.0, -0.011],
         true_d_rcm: 1e-6,
+        rcm_tolerance: 1e-3,
+        target_depth: 200e-6,
         gate_held: false,
         tripped: false,
     }

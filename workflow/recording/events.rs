@@ -38,6 +38,10 @@ pub struct CycleRecord {
     /// The true tip in the room (the eye's frame before any eye motion): what the robot moved.
     pub true_tip_room: [f64; 3],
     pub true_d_rcm: f64,
+    /// The bounds the run holds them to: ε of Eq. 2.13 for d_rcm (m) and the target depth below
+    /// the ILM (m), so a plot can draw each value against its bound.
+    pub rcm_tolerance: f64,
+    pub target_depth: f64,
     pub gate_held: bool,
     pub tripped: bool,
 }

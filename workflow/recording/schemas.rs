@@ -334,6 +334,8 @@ pub const SAFETY_STATUS: &str = r#"{
     "true_depth": { "type": ["number", "null"], "description": "Simulator ground-truth depth below the ILM (m)" },
     "true_rpe_margin": { "type": ["number", "null"], "description": "Simulator ground-truth margin to the RPE (m)" },
     "true_d_rcm": { "type": ["number", "null"], "description": "Simulator ground-truth distance of the needle from the trocar (m)" },
+    "rcm_tolerance": { "type": "number", "description": "The RCM bound d_rcm is held to: epsilon of Eq. 2.13 (m)" },
+    "target_depth": { "type": "number", "description": "The depth below the ILM the insertion aims for (m)" },
     "gate_held": { "type": "boolean", "description": "The safety gate held the command this cycle" },
     "tripped": { "type": "boolean", "description": "A trip is latched" }
   }

@@ -294,6 +294,8 @@ impl WriterState {
             true_depth: c.true_depth,
             true_rpe_margin: c.true_rpe_margin,
             true_d_rcm: c.true_d_rcm,
+            rcm_tolerance: c.rcm_tolerance,
+            target_depth: c.target_depth,
             gate_held: c.gate_held,
             tripped: c.tripped,
         };

@@ -133,6 +133,8 @@ pub(super) struct SafetyStatusMsg {
     pub(super) true_depth: f64,
     pub(super) true_rpe_margin: f64,
     pub(super) true_d_rcm: f64,
+    pub(super) rcm_tolerance: f64,
+    pub(super) target_depth: f64,
     pub(super) gate_held: bool,
     pub(super) tripped: bool,
 }
