@@ -32,8 +32,6 @@ fn cycle(i: u64) -> CycleRecord {
         true_tip_w: [0.0, 0.0, -0.011],
         true_tip_room: [0.0, 0.0, -0.011],
         true_d_rcm: 1e-6,
-        rcm_tolerance: 1e-3,
-        target_depth: 200e-6,
         gate_held: false,
         tripped: false,
     }
@@ -61,6 +59,8 @@ fn recording_record_does_not_allocate() {
         retina_patch: Vec::new(),
         needle_diameter: 3e-4,
         needle_length: 0.03,
+        rcm_tolerance: 1e-3,
+        target_depth: 200e-6,
     };
     for capacity in [100_000, 4] {
         let (handle, _join) = Recorder::start(&path, metadata.clone(), scene.clone(), capacity).expect("start");

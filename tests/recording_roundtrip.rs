@@ -7,10 +7,9 @@ use perception::{EstimatorKind, PerceptionResult, Rejection};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
+use subretinal::estimator::AcquisitionPictures;
 use subretinal::oct_images::{oct_images, Overlay};
-use subretinal::recording::events::{
-    CycleRecord, FaultRecord, OctImagesRecord, OctVolumeRecord, PointCloudRecord, RecordEvent, RunMetadata, SceneRecord, TransitionRecord, TripRecord,
-};
+use subretinal::recording::events::{CycleRecord, FaultRecord, PointCloudRecord, RecordEvent, RunMetadata, SceneRecord, TransitionRecord, TripRecord};
 use subretinal::recording::{base64_decode, check_monotonic_log_times, read_recording, replay_text, schemas, topics, FinishedBy, Recorder, RecorderOptions};
 
 fn temp_path(name: &str) -> PathBuf {
@@ -46,6 +45,8 @@ fn scene() -> SceneRecord {
         retina_patch: patch,
         needle_diameter: 0.31e-3,
         needle_length: 0.03,
+        rcm_tolerance: 1e-3,
+        target_depth: 200e-6,
     }
 }
 
@@ -78,8 +79,6 @@ fn cycle(i: u64) -> CycleRecord {
         true_tip_w: [0.0, 0.0, -0.011],
         true_tip_room: [0.0, 0.0, -0.011],
         true_d_rcm: 1e-6,
-        rcm_tolerance: 1e-3,
-        target_depth: 200e-6,
         gate_held: i.is_multiple_of(100),
         tripped: i >= 2500,
     }
@@ -158,14 +157,13 @@ fn script() -> Script {
         if i % 250 == 249 {
             seq += 1;
             estimates += 1;
-            events.push(RecordEvent::OctImages(OctImagesRecord {
-                t,
+            let pictures = AcquisitionPictures {
                 volume_seq: seq,
+                inputs,
                 images: oct_images(&volume, &Overlay::default()).expect("pictures").into(),
-            }));
-            if seq == 1 {
-                events.push(RecordEvent::OctVolume(Box::new(OctVolumeRecord { t, volume_seq: seq, inputs, volume: volume.clone() })));
-            }
+                volume: (seq == 1).then(|| volume.clone()),
+            };
+            events.push(RecordEvent::Oct { t, pictures: Box::new(pictures) });
             if seq == 3 {
                 events.push(estimate(t, seq, None));
             } else {

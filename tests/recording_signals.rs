@@ -35,8 +35,6 @@ fn cycle(i: u64) -> CycleRecord {
         true_tip_w: [0.0, 0.0, -0.011],
         true_tip_room: [0.0, 0.0, -0.011],
         true_d_rcm: 1e-6,
-        rcm_tolerance: 1e-3,
-        target_depth: 200e-6,
         gate_held: false,
         tripped: false,
     }
@@ -60,6 +58,8 @@ fn start(path: &std::path::Path) -> subretinal::recording::RecorderHandle {
         retina_patch: vec![[0.0, 0.0, -0.011]; 7],
         needle_diameter: 3e-4,
         needle_length: 0.03,
+        rcm_tolerance: 1e-3,
+        target_depth: 200e-6,
     };
     let options = RecorderOptions { queue_capacity: 10_000, flush_interval: Duration::from_millis(20), ..RecorderOptions::default() };
     let (handle, join) = Recorder::start_with(path, metadata, scene, options).expect("start recorder");

@@ -573,8 +573,6 @@ impl<'s> Engine<'s> {
                 [room.x, room.y, room.z]
             },
             true_d_rcm,
-            rcm_tolerance: self.limits.control.rcm_tolerance,
-            target_depth: self.scenario.target_depth_um * 1e-6,
             gate_held: self.last_sent.is_some_and(|c| c.mode == MotionMode::Hold) && self.controller.mode() != MotionMode::Hold,
             tripped: status.is_some_and(|s| s.tripped),
         }));

@@ -13,7 +13,7 @@ use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema, Web
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -68,7 +68,7 @@ impl LiveTap {
     /// Offer a message; never blocks (a full queue drops and counts it).
     pub fn offer(&self, topic: &str, schema: &'static str, log_time: u64, body: &[u8]) {
         let message = LiveMessage { topic: topic.to_string(), schema, log_time, body: body.to_vec() };
-        if let Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) = self.tx.try_send(message) {
+        if self.tx.try_send(message).is_err() {
             self.dropped.fetch_add(1, Ordering::Relaxed);
         }
     }
@@ -109,6 +109,7 @@ impl LiveView {
     /// view and the tap for the recorder.
     pub fn start(address: &str, background: bool) -> Result<(Self, LiveTap), LiveError> {
         let (host, port) = parse_address(address)?;
+        let ip = host.parse().unwrap_or(std::net::IpAddr::V4(std::net::Ipv4Addr::LOCALHOST));
         let mut builder = tokio::runtime::Builder::new_multi_thread();
         builder.worker_threads(1).thread_name("live-view").enable_all();
         if background {
@@ -127,7 +128,7 @@ impl LiveView {
                     .start(),
             )
             .map_err(|source| LiveError::Server { addr: address.to_string(), source })?;
-        let address = SocketAddr::new(server_ip(address), server.port());
+        let address = SocketAddr::new(ip, server.port());
         let schema_texts: HashMap<&'static str, String> = schemas::all().into_iter().map(|s| (s.name, s.text)).collect();
         let mut channels = HashMap::new();
         for (topic, schema) in topics::ALL {
@@ -177,10 +178,6 @@ impl LiveView {
         self.runtime.block_on(self.server.stop().wait());
         LiveStats { served, dropped: self.dropped.load(Ordering::Relaxed) }
     }
-}
-
-fn server_ip(address: &str) -> std::net::IpAddr {
-    parse_address(address).ok().and_then(|(host, _)| host.parse().ok()).unwrap_or(std::net::IpAddr::V4(std::net::Ipv4Addr::LOCALHOST))
 }
 
 fn raw_channel(context: &Arc<Context>, topic: &str, schema: &str, texts: &HashMap<&'static str, String>) -> Option<Arc<RawChannel>> {

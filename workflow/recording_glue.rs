@@ -69,6 +69,8 @@ pub fn scene(config: &RunConfig) -> SceneRecord {
         retina_patch: patch,
         needle_diameter: needle.map(|n| n.diameter).unwrap_or(0.31e-3),
         needle_length: config.robot.geometry.needle_length,
+        rcm_tolerance: config.limits.control.rcm_tolerance,
+        target_depth: config.scenario.target_depth(),
     }
 }
 

@@ -148,7 +148,7 @@ pub fn reperceive(path: &Path, needle: Option<&str>) -> Result<Reperception> {
         row.recorded = recorded.remove(&row.volume_seq);
     }
     let recorded_commit = run.get("commit").cloned().unwrap_or_default();
-    Ok(Reperception { rows, recorded_commit, commit: crate::cli_support::commit_id(), needle, target_depth: scenario.target_depth_um * 1e-6 })
+    Ok(Reperception { rows, recorded_commit, commit: crate::cli_support::commit_id(), needle, target_depth: scenario.target_depth() })
 }
 
 fn um(v: Option<f64>) -> String {

@@ -169,7 +169,7 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
     let config = RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: EyeParams::builtin(), seed: args.seed, faults };
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let recording_path = args.out.join("run.mcap");
-    let live = match &args.live {
+    let (live, tap) = match &args.live {
         Some(address) => {
             let (view, tap) = crate::live::LiveView::start(address, args.realtime)?;
             println!("live view: {} (Foxglove: Open connection → Foxglove WebSocket; layout specs/foxglove-layout.json)", view.url());
@@ -181,11 +181,10 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
                     }
                 }
             }
-            Some((view, tap))
+            (Some(view), Some(tap))
         }
-        None => None,
+        None => (None, None),
     };
-    let (live, tap) = live.map_or((None, None), |(view, tap)| (Some(view), Some(tap)));
     let recorder = if args.no_recording {
         None
     } else {

@@ -170,6 +170,11 @@ impl Scenario {
         })
     }
 
+    /// The target depth below the ILM (m).
+    pub fn target_depth(&self) -> f64 {
+        self.target_depth_um * 1e-6
+    }
+
     /// The limits a scenario runs under: its control rate and motion budget, if it sets them. The
     /// timing deadlines are seconds from the budget, so a slower loop does not stretch them; a loop
     /// period longer than a deadline, or a budget the rate breaks, is refused (naming the scenario).

@@ -5,7 +5,6 @@
 use super::*;
 use crate::estimator::{AcquisitionPictures, PictureRequest};
 use crate::orchestra::PerceptionDone;
-use crate::recording::events::{OctImagesRecord, OctVolumeRecord};
 
 impl Engine<'_> {
     /// Start an OCT acquisition now. The volume is complete after `a_scans × b_scans / 27 000`
@@ -98,16 +97,16 @@ impl Engine<'_> {
 
     /// What the recording keeps of each acquisition, with the scenario's target depth.
     fn picture_request(&self) -> PictureRequest {
-        PictureRequest { target_depth: Some(self.scenario.target_depth_um * 1e-6), ..self.sink.pictures() }
+        PictureRequest { target_depth: Some(self.scenario.target_depth()), ..self.sink.pictures() }
     }
 
     pub(super) fn progress_perception(&mut self) {
-        let request = self.picture_request();
         // Acquisitions that completed become processing jobs.
         for index in 0..self.pending.len() {
             if let PendingResult::Acquiring { volume_seq, acquired_at, latency } = self.pending[index] {
                 if acquired_at <= self.time + 1e-12 {
                     let truth = self.snapshot(volume_seq, acquired_at);
+                    let request = self.picture_request();
                     let due = acquired_at + latency;
                     self.pending[index] = match &mut self.perception {
                         PerceptionLink::Inline(estimator) => {
@@ -194,13 +193,7 @@ impl Engine<'_> {
         });
         self.sink.record(RecordEvent::Perception { t: self.time, result: result.clone(), tip_w });
         if let Some(pictures) = pictures {
-            let AcquisitionPictures { volume_seq, inputs, images, volume } = *pictures;
-            if !images.is_empty() {
-                self.sink.record(RecordEvent::OctImages(OctImagesRecord { t: self.time, volume_seq, images }));
-            }
-            if let Some(volume) = volume {
-                self.sink.record(RecordEvent::OctVolume(Box::new(OctVolumeRecord { t: self.time, volume_seq, inputs, volume })));
-            }
+            self.sink.record(RecordEvent::Oct { t: self.time, pictures });
         }
         if usable {
             self.last_estimate = Some(result.clone());

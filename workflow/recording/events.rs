@@ -38,10 +38,6 @@ pub struct CycleRecord {
     /// The true tip in the room (the eye's frame before any eye motion): what the robot moved.
     pub true_tip_room: [f64; 3],
     pub true_d_rcm: f64,
-    /// The bounds the run holds them to: ε of Eq. 2.13 for d_rcm (m) and the target depth below
-    /// the ILM (m), so a plot can draw each value against its bound.
-    pub rcm_tolerance: f64,
-    pub target_depth: f64,
     pub gate_held: bool,
     pub tripped: bool,
 }
@@ -82,25 +78,14 @@ pub struct PointCloudRecord {
     pub points: Vec<[f32; 3]>,
 }
 
-/// The pictures of one acquisition (see `crate::oct_images`), recorded when its estimate is.
-#[derive(Debug, Clone, PartialEq)]
-pub struct OctImagesRecord {
-    pub t: f64,
-    pub volume_seq: u64,
-    pub images: Vec<crate::oct_images::OctImage>,
+impl RecordEvent {
+    /// Whether the event holds a whole volume (megabytes: the recorder bounds how many queue).
+    pub fn carries_volume(&self) -> bool {
+        matches!(self, RecordEvent::Oct { pictures, .. } if pictures.volume.is_some())
+    }
 }
 
-/// One whole volume as perception received it (frame S), recorded when its estimate is.
-#[derive(Debug, Clone, PartialEq)]
-pub struct OctVolumeRecord {
-    pub t: f64,
-    pub volume_seq: u64,
-    /// What the estimator took besides the volume.
-    pub inputs: crate::estimator::AcquisitionInputs,
-    pub volume: perception::Volume,
-}
-
-/// The static scene, sent once at the start (frame W, metres).
+/// The static scene and the run's bounds, sent once at the start (frame W, metres).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SceneRecord {
     pub globe_radius: f64,
@@ -111,6 +96,10 @@ pub struct SceneRecord {
     pub retina_patch: Vec<[f32; 3]>,
     pub needle_diameter: f64,
     pub needle_length: f64,
+    /// The bounds every `/safety/status` message carries so a plot can draw each value against
+    /// its bound: ε of Eq. 2.13 for d_rcm, and the target depth below the ILM.
+    pub rcm_tolerance: f64,
+    pub target_depth: f64,
 }
 
 /// Run metadata (written as MCAP metadata records).
@@ -139,8 +128,12 @@ pub enum RecordEvent {
         tip_w: Option<[f64; 3]>,
     },
     PointCloud(PointCloudRecord),
-    OctImages(OctImagesRecord),
-    OctVolume(Box<OctVolumeRecord>),
+    /// What perception saw of one acquisition (its pictures and, when asked, the volume),
+    /// recorded when its estimate is. Boxed where it was made, so the control thread only moves it.
+    Oct {
+        t: f64,
+        pictures: Box<crate::estimator::AcquisitionPictures>,
+    },
     /// The RCM point was registered (frame W).
     RcmRegistered {
         t: f64,

@@ -294,8 +294,8 @@ impl WriterState {
             true_depth: c.true_depth,
             true_rpe_margin: c.true_rpe_margin,
             true_d_rcm: c.true_d_rcm,
-            rcm_tolerance: c.rcm_tolerance,
-            target_depth: c.target_depth,
+            rcm_tolerance: self.scene.rcm_tolerance,
+            target_depth: self.scene.target_depth,
             gate_held: c.gate_held,
             tripped: c.tripped,
         };
@@ -418,8 +418,7 @@ impl WriterState {
                 Ok(())
             }
             RecordEvent::PointCloud(pc) => self.write_point_cloud(pc),
-            RecordEvent::OctImages(images) => self.write_oct_images(images),
-            RecordEvent::OctVolume(volume) => self.write_oct_volume(volume),
+            RecordEvent::Oct { t, pictures } => self.write_oct(*t, pictures),
             RecordEvent::RcmRegistered { t, point_w } => {
                 let scene_time = self.log_time_for(topics::SCENE, *t);
                 let rcm = entity(scene_time, "rcm", json!({ "spheres": [sphere(*point_w, 2.0e-4, color(0.2, 0.4, 1.0, 0.9))] }));
@@ -486,7 +485,7 @@ impl WriterState {
             match rx.recv_timeout(poll) {
                 Ok(Command::Event(event)) => {
                     let written = self.write_event(&event);
-                    if matches!(event, RecordEvent::OctVolume(_)) {
+                    if event.carries_volume() {
                         shared.release_volume();
                     }
                     if let Err(e) = written {

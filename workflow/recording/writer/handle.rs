@@ -117,7 +117,7 @@ impl RecorderHandle {
     }
 
     fn queue(&self, event: RecordEvent, wait: bool) {
-        let volume = matches!(event, RecordEvent::OctVolume(_));
+        let volume = event.carries_volume();
         if volume && !self.shared.reserve_volume(wait) {
             self.dropped.fetch_add(1, Ordering::Relaxed);
             return;

@@ -4,9 +4,9 @@
 //! the whole volume (`subretinal.OctVolume`, zstd-compressed).
 
 use super::{stamp, topics, WriterState};
+use crate::estimator::AcquisitionPictures;
 use crate::oct_images::{Annotation, OctImage, OctView};
 use crate::recording::base64;
-use crate::recording::events::{OctImagesRecord, OctVolumeRecord};
 use crate::recording::Result;
 use serde_json::{json, Value};
 
@@ -47,38 +47,41 @@ fn annotations(image: &OctImage, stamp: &Value) -> Value {
 }
 
 impl WriterState {
-    pub(super) fn write_oct_images(&mut self, record: &OctImagesRecord) -> Result<()> {
-        for image in &record.images {
+    /// An acquisition's pictures with their annotations, then its volume if it carries one.
+    pub(super) fn write_oct(&mut self, t: f64, pictures: &AcquisitionPictures) -> Result<()> {
+        for image in &pictures.images {
             let (topic, annotation_topic) = match image.view {
                 OctView::BScan => (topics::OCT_BSCAN, topics::OCT_BSCAN_ANNOTATIONS),
                 OctView::EnFace => (topics::OCT_ENFACE, topics::OCT_ENFACE_ANNOTATIONS),
             };
             // One log time for the picture and its annotations.
-            let log_time = self.log_time_for(topic, record.t).max(self.log_time_for(annotation_topic, record.t));
+            let log_time = self.log_time_for(topic, t).max(self.log_time_for(annotation_topic, t));
             let stamp = serde_json::to_value(stamp(log_time))?;
             let message = json!({ "timestamp": stamp, "frame_id": OCT_FRAME, "data": base64::encode(&image.png), "format": "png" });
             self.emit_json(topic, Some(log_time), &message)?;
             self.emit_json(annotation_topic, Some(log_time), &annotations(image, &stamp))?;
         }
-        Ok(())
+        match &pictures.volume {
+            Some(volume) => self.write_oct_volume(t, pictures, volume),
+            None => Ok(()),
+        }
     }
 
-    pub(super) fn write_oct_volume(&mut self, record: &OctVolumeRecord) -> Result<()> {
-        let volume = &record.volume;
+    fn write_oct_volume(&mut self, t: f64, pictures: &AcquisitionPictures, volume: &perception::Volume) -> Result<()> {
         let compressed = zstd::bulk::compress(&volume.data, VOLUME_ZSTD_LEVEL)
-            .map_err(|e| crate::recording::RecordingError::Writer(format!("compressing volume {}: {e}", record.volume_seq)))?;
-        let log_time = self.log_time_for(topics::OCT_VOLUME, record.t);
+            .map_err(|e| crate::recording::RecordingError::Writer(format!("compressing volume {}: {e}", pictures.volume_seq)))?;
+        let log_time = self.log_time_for(topics::OCT_VOLUME, t);
         let message = json!({
             "timestamp": stamp(log_time),
             "frame_id": OCT_FRAME,
-            "volume_seq": record.volume_seq,
+            "volume_seq": pictures.volume_seq,
             "acquired_at": volume.meta.acquired_at,
             "acquisition_time": volume.meta.acquisition_time,
             "dims": volume.dims,
             "voxel_size": volume.voxel_size,
             "scan_range": volume.meta.scan_range,
             "distortion": volume.meta.distortion,
-            "inputs": record.inputs,
+            "inputs": pictures.inputs,
             "encoding": "zstd",
             "data": base64::encode(&compressed),
         });
