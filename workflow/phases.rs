@@ -22,6 +22,10 @@ use devices::MotionMode;
 use nalgebra::{Isometry3, Point3, Vector3};
 use safety::HandEye;
 
+mod calibration;
+
+pub use calibration::calibrate;
+
 /// Why a phase stopped early.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Interrupted {
@@ -313,142 +317,6 @@ pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> Pha
     engine.stream_volumes_every = 0.5;
     engine.dispatch(Event::PhaseDone(Phase::Rcm), "above the target");
     Ok(AboveTarget { height })
-}
-
-/// Hand-eye calibration (SPEC §6, trajectory #1): 10 micro-steps of 20 µm across the needle
-/// (X), back along it (Z, away from the retina) and across it (Y), under RCM, a volume after
-/// each; `T_RO` by SVD (SVDT, Eq. 4.3) from the OCT tip estimates and the kinematic tips.
-pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &AboveTarget) -> PhaseResult<HandEyeCalibration> {
-    let _phase = engine.enter_phase("calibration");
-    let _ = (registration, above);
-    let start = engine.time;
-    let timeout = engine.scenario.timeouts.calibration_s;
-    let state = State::Calibration {};
-    grant(engine, MotionMode::Rcm)?;
-    let streaming = engine.stream_volumes_every;
-    engine.stream_volumes_every = 0.0;
-    let limits = PlannerLimits { translation_speed: 0.2e-3, ..engine.inside_limits() };
-    let mut oct_points = Vec::new();
-    let mut robot_points = Vec::new();
-    let wall = std::time::Instant::now();
-    // The ILM height under the tip at each capture: the retina must not move while the robot
-    // is calibrated against the OCT (a moving eye means a moving patient).
-    let mut ilm_heights: Vec<f64> = Vec::new();
-    let capture = |engine: &mut Engine, oct: &mut Vec<Vector3<f64>>, robot: &mut Vec<Vector3<f64>>, ilm: &mut Vec<f64>| -> PhaseResult<()> {
-        engine.settle(state, 0.05)?;
-        engine.request_volume();
-        let tip_r = engine.commanded_pose().tip;
-        if let Some(estimate) = engine.wait_for_estimate(state, start, timeout)? {
-            if let (Some(tip_o), None) = (estimate.tip, &estimate.rejected) {
-                oct.push(tip_o);
-                robot.push(tip_r);
-                ilm.extend(estimate.ilm_z_at_tip);
-            }
-        }
-        Ok(())
-    };
-    capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
-    // The micro-trajectory's steps in the needle frame: X forward, Z back along the needle
-    // (away from the retina), Y across it.
-    let settings = engine.scenario.calibration;
-    let path = micro_trajectory(settings.trajectory, [1.0, 1.0, -1.0]).map_err(|e| interrupted(engine, &e.to_string()))?;
-    for step in path.windows(2) {
-        let delta = step[1] - step[0];
-        let Some(component) = (0..3).max_by(|&i, &j| delta[i].abs().total_cmp(&delta[j].abs())) else { continue };
-        engine.step_tip_along(state, start, timeout, component, delta[component], &limits)?;
-        capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
-    }
-    // Back to the start, axis by axis, and one more volume there: at the same tip position the
-    // ILM height must be what it was at the first capture unless the eye moved (the retina's
-    // own shape cancels out).
-    let excursion = path.last().copied().unwrap_or_default() - path[0];
-    let first_ilm = ilm_heights.first().copied();
-    // Perception stays required while the needle moves (SR-TIMING): a volume after each step,
-    // not part of the calibration.
-    let keep_seeing = |engine: &mut Engine| -> PhaseResult<()> {
-        engine.request_volume();
-        engine.wait_for_estimate(state, start, timeout).map(|_| ())
-    };
-    for component in [1usize, 2, 0] {
-        if excursion[component].abs() < 0.5e-6 {
-            continue;
-        }
-        engine.step_tip_along(state, start, timeout, component, -excursion[component], &limits)?;
-        keep_seeing(engine)?;
-    }
-    let before_return = ilm_heights.len();
-    capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
-    let returned_ilm = (ilm_heights.len() > before_return).then(|| ilm_heights[ilm_heights.len() - 1]);
-    // And out to the trajectory's end again: the insertion starts from there, farther back along
-    // the needle, so the image pipeline sees the needle above the retina in more volumes before
-    // the puncture (from the stand-off itself half the seeds lost the tip after the puncture).
-    for component in [0usize, 2, 1] {
-        if excursion[component].abs() >= 0.5e-6 {
-            engine.step_tip_along(state, start, timeout, component, excursion[component], &limits)?;
-            keep_seeing(engine)?;
-        }
-    }
-    engine.stream_volumes_every = streaming;
-    let solution = match perception::handeye::solve(settings.method, &oct_points, &robot_points) {
-        Ok(solution) => solution,
-        Err(e) => {
-            let reason = format!("hand-eye calibration ({}) from {} tip localizations failed: {e}", settings.method.name(), oct_points.len());
-            engine.dispatch(Event::CalibrationRejected, &reason);
-            return Err(interrupted(engine, &reason));
-        }
-    };
-    let (t_ro, mean, max) = (solution.transform, solution.stats.mean, solution.stats.max);
-    engine.calibration_record = Some(CalibrationRecord {
-        method: settings.method,
-        trajectory: settings.trajectory,
-        volumes: path.len() + 1,
-        localized: oct_points.len(),
-        simulated_s: engine.time - start,
-        wall_s: wall.elapsed().as_secs_f64(),
-        retina_drift_um: 0.0,
-    });
-    let limits = engine.limits.safety.clone();
-    // Without both ILM heights the eye-motion check cannot be made: refused, never assumed still.
-    let retina_drift = match (first_ilm, returned_ilm) {
-        (Some(first), Some(back)) => (back - first).abs(),
-        _ => f64::INFINITY,
-    };
-    if let Some(record) = engine.calibration_record.as_mut() {
-        record.retina_drift_um = retina_drift * 1e6;
-    }
-    if retina_drift > limits.calibration_max_eye_motion {
-        let reason = format!(
-            "the retina under the needle moved {:.1} um during the hand-eye calibration (limit {:.1} um): the eye moved, calibration refused",
-            retina_drift * 1e6,
-            limits.calibration_max_eye_motion * 1e6
-        );
-        engine.calibration_report = Some((mean, max, false));
-        engine.raise_trip(safety::RequirementId::Cal, retina_drift, limits.calibration_max_eye_motion, &reason);
-        engine.dispatch(Event::CalibrationRejected, &reason);
-        return Err(Interrupted { state: engine.state().name(), reason });
-    }
-    if let Err(violation) = safety::check_calibration(&engine.limits, mean, max) {
-        let reason = format!(
-            "hand-eye residual mean {:.1} um, max {:.1} um over the SR-CAL limits ({:.1} / {:.1} um): {}",
-            mean * 1e6,
-            max * 1e6,
-            limits.calibration_max_mean * 1e6,
-            limits.calibration_max_max * 1e6,
-            violation.message
-        );
-        engine.calibration_report = Some((mean, max, false));
-        engine.raise_trip(safety::RequirementId::Cal, mean, limits.calibration_max_mean, &reason);
-        engine.dispatch(Event::CalibrationRejected, &reason);
-        return Err(Interrupted { state: engine.state().name(), reason });
-    }
-    engine.calibration_report = Some((mean, max, true));
-    // `calibration.outliers` corrupts the calibration's localizations only: what it has not
-    // injected by now never reaches the insertion's estimates.
-    engine.calibration_outliers_left = None;
-    engine.context.hand_eye = Some(HandEye { t_ro, residual_mean: mean, residual_max: max });
-    engine.dispatch(Event::CalibrationAccepted, "hand-eye calibration accepted");
-    engine.dispatch(Event::PhaseDone(Phase::Calibration), "calibrated");
-    Ok(HandEyeCalibration { t_ro, residual_mean: mean, residual_max: max })
 }
 
 /// The question the operator answers before the insertion.
