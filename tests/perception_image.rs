@@ -5,13 +5,17 @@
 
 mod common;
 
+use devices::oct::OctFault;
+use devices::oct_device::{scene_feed, SceneFeed, SimulatedScene};
+use devices::{PerceptionFaults, ScanPattern, ScanRequest, SimulatedOct};
 use nalgebra::Vector3;
 use perception::{EstimatorKind, Rejection};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use subretinal::estimator::{AcquisitionTruth, EncoderTrack, Estimator, VolumeCorruption};
-use subretinal::image_estimator::{nominal_approach, ImageEstimator};
+use subretinal::estimator::{EncoderTrack, Estimator, ScanOrder, WorkflowKnowledge};
+use subretinal::image_estimator::{ImageEstimator, ImagePipeline};
 use subretinal::perception_cli::PerceiveReport;
+use subretinal::scan_plan::{nominal_approach, planned_scan};
 
 fn bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_subretinal"))
@@ -117,26 +121,58 @@ fn sim_volume_perceive_round_trip_tip_error() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-fn nominal_truth(eye: &devices::EyeModel, corruption: VolumeCorruption) -> AcquisitionTruth {
-    let t_wo = subretinal::engine::oct_frame(eye, devices::oct::SCAN_RANGE_3MM);
-    let axis = nominal_approach(eye);
-    let tip = eye.target_on_ilm() - axis * 200e-6;
-    AcquisitionTruth {
-        volume_seq: 1,
-        acquired_at: 1.0,
-        tip_w: tip,
-        axis_w: axis,
-        depth: eye.depth_below_ilm(&tip),
-        rpe_margin: eye.margin_to_rpe(&tip),
-        t_wo,
-        corruption,
-        depth_bias: 0.0,
-        wrong_needle: false,
-        axis_eye: axis,
-        tip_eye: tip,
-        oct_in_eye: t_wo,
-        predicted_tip_o: None,
-        encoder: None,
+/// The image pipeline on the simulated OCT of `eye` with the 30G, as a run sets it up: the
+/// scenes go in through `feed`, the orders carry only what the workflow knows.
+struct SimulatedScans {
+    eye: devices::EyeModel,
+    feed: SceneFeed,
+    pipeline: ImagePipeline,
+    t_wo: nalgebra::Isometry3<f64>,
+    pattern: ScanPattern,
+}
+
+impl SimulatedScans {
+    fn new(eye: &devices::EyeModel, dims: [usize; 3], seed: u64) -> Self {
+        let (feed, scenes) = scene_feed(4);
+        let needle = perception::NeedleModel::builtin("30g").expect("30G");
+        let oct = SimulatedOct::new(eye.clone(), needle, seed, scenes);
+        let pipeline = ImagePipeline::new(Box::new(oct), ImageEstimator::new("30g", dims).expect("estimator"));
+        let t_wo = subretinal::engine::oct_frame(eye, devices::oct::SCAN_RANGE_3MM);
+        Self { eye: eye.clone(), feed, pipeline, t_wo, pattern: planned_scan(eye, &t_wo, dims) }
+    }
+
+    /// Scan `seq` of the 30G with its tip at `tip` (W = eye frame, the eye at rest) on the
+    /// nominal approach, under `fault`, with what the workflow knows (`encoder`).
+    fn scan(&mut self, seq: u64, tip: Vector3<f64>, fault: OctFault, encoder: Option<EncoderTrack>) -> perception::PerceptionResult {
+        let axis = nominal_approach(&self.eye);
+        let scene = SimulatedScene {
+            sequence: seq,
+            acquired_at: 1.0,
+            tip_eye: tip,
+            axis_eye: axis,
+            oct_in_eye: self.t_wo,
+            tip_w: tip,
+            axis_w: axis,
+            t_wo: self.t_wo,
+            depth: self.eye.depth_below_ilm(&tip),
+            rpe_margin: self.eye.margin_to_rpe(&tip),
+            fault,
+        };
+        assert!(self.feed.publish(scene));
+        let order = ScanOrder {
+            request: ScanRequest { sequence: seq, pattern: self.pattern, started_at: 0.9, ended_at: 1.0 },
+            knowledge: WorkflowKnowledge { t_wo: self.t_wo, predicted_tip_o: None, encoder },
+            faults: PerceptionFaults::default(),
+            due: 1.25,
+        };
+        self.pipeline.estimate(&order)
+    }
+
+    /// The 30G's tip 200 µm behind the target on the ILM along the nominal approach, moved
+    /// `along` (m) down it.
+    fn tip(&self, along: f64) -> Vector3<f64> {
+        let axis = nominal_approach(&self.eye);
+        self.eye.target_on_ilm() - axis * 200e-6 + axis * along
     }
 }
 
@@ -144,16 +180,23 @@ fn nominal_truth(eye: &devices::EyeModel, corruption: VolumeCorruption) -> Acqui
 #[test]
 fn image_estimator_rejects_corrupted_volumes() {
     let eye = devices::EyeModel::new(devices::EyeParams::builtin(), 1);
-    let mut estimator = ImageEstimator::new(eye.clone(), "30g", [128, 32, 256], 1).expect("estimator");
-    assert_eq!(estimator.kind(), EstimatorKind::Image);
-    for (corruption, expected) in
-        [(VolumeCorruption::Blank, Rejection::Blank), (VolumeCorruption::Saturated, Rejection::Saturated), (VolumeCorruption::Noise(60.0), Rejection::TooNoisy)]
+    let mut scans = SimulatedScans::new(&eye, [128, 32, 256], 1);
+    assert_eq!(scans.pipeline.kind(), EstimatorKind::Image);
+    let tip = scans.tip(0.0);
+    // Without a fault the volume passes the quality gates (at this coarse resolution the needle
+    // itself may go unfound): each rejection below is its fault's.
+    let clean = scans.scan(1, tip, OctFault::None, None);
+    assert!(!matches!(clean.rejected, Some(Rejection::Blank | Rejection::Saturated | Rejection::TooNoisy)), "{clean:?}");
+    for (seq, (fault, expected)) in
+        [(OctFault::Blank, Rejection::Blank), (OctFault::Saturated, Rejection::Saturated), (OctFault::noise_burst(60.0), Rejection::TooNoisy)]
+            .into_iter()
+            .enumerate()
     {
-        let r = estimator.estimate(&nominal_truth(&eye, corruption), 1.25);
-        assert_eq!(r.rejected, Some(expected), "{corruption:?}");
+        let r = scans.scan(seq as u64 + 2, tip, fault, None);
+        assert_eq!(r.rejected, Some(expected), "{fault:?}");
         assert_eq!((r.source, r.produced_at, r.depth, r.confidence), (EstimatorKind::Image, 1.25, None, 0.0));
     }
-    assert!(ImageEstimator::new(eye, "no-such-needle", [128, 32, 256], 1).is_err());
+    assert!(ImageEstimator::new("no-such-needle", [128, 32, 256]).is_err());
 }
 
 /// Runs built-in `scenario` on `seed` and asserts a closed-loop success on the image pipeline:
@@ -202,20 +245,6 @@ fn microcannula_image_run_reaches_target() {
     assert_image_run_reaches_target("microcannula_image", 1);
 }
 
-/// The truth of an acquisition with the 30G `along` (m) down the nominal approach from 200 µm
-/// behind the target on the ILM, on an axial track whose encoders say `encoder_along`.
-fn track_truth(eye: &devices::EyeModel, seq: u64, along: f64, encoder_along: f64) -> AcquisitionTruth {
-    let mut truth = nominal_truth(eye, VolumeCorruption::None);
-    let tip = truth.tip_w + truth.axis_w * along;
-    truth.volume_seq = seq;
-    truth.tip_w = tip;
-    truth.tip_eye = tip;
-    truth.depth = eye.depth_below_ilm(&tip);
-    truth.rpe_margin = eye.margin_to_rpe(&tip);
-    truth.encoder = Some(EncoderTrack { along: encoder_along, axis_o: truth.t_wo.inverse_transform_vector(&truth.axis_w) });
-    truth
-}
-
 /// Goal 3 of the flex issue (a confident wrong depth that nothing caught): along an axial track
 /// the image estimator reports the track's mean tip, and a volume whose confident tip disagrees
 /// with the encoders by more than the gate is rejected with the reason, not reported. Here the
@@ -224,23 +253,24 @@ fn track_truth(eye: &devices::EyeModel, seq: u64, along: f64, encoder_along: f64
 #[test]
 fn image_estimator_rejects_a_tip_off_the_encoder_track() {
     let eye = devices::EyeModel::new(devices::EyeParams::builtin(), 3);
-    let mut estimator = ImageEstimator::new(eye.clone(), "30g", [256, 64, 512], 3).expect("estimator");
+    let mut scans = SimulatedScans::new(&eye, [256, 64, 512], 3);
+    let axis_o = scans.t_wo.inverse_transform_vector(&nominal_approach(&eye));
+    let track = |along: f64| Some(EncoderTrack { along, axis_o });
     for (i, along) in [-100e-6, -80e-6, -60e-6, -40e-6].into_iter().enumerate() {
-        let truth = track_truth(&eye, i as u64 + 1, along, along);
-        let r = estimator.estimate(&truth, 1.0);
+        let tip = scans.tip(along);
+        let r = scans.scan(i as u64 + 1, tip, OctFault::None, track(along));
         assert_eq!(r.rejected, None, "volume {i}");
-        let error = (r.depth.expect("depth") - truth.depth).abs();
-        println!("track volume {i}: true depth {:.1} um, estimate {:.1} um", truth.depth * 1e6, r.depth.unwrap_or(f64::NAN) * 1e6);
+        let true_depth = eye.depth_below_ilm(&tip);
+        let error = (r.depth.expect("depth") - true_depth).abs();
+        println!("track volume {i}: true depth {:.1} um, estimate {:.1} um", true_depth * 1e6, r.depth.unwrap_or(f64::NAN) * 1e6);
         assert!(error < 12e-6, "volume {i}: depth error {:.1} um", error * 1e6);
     }
-    let truth = track_truth(&eye, 5, -20e-6, 100e-6);
-    let r = estimator.estimate(&truth, 1.0);
+    let r = scans.scan(5, scans.tip(-20e-6), OctFault::None, track(100e-6));
     println!("off the track: {:?}", r.rejected);
     assert!(r.depth.is_none() && r.confidence == 0.0, "{r:?}");
     assert!(matches!(&r.rejected, Some(Rejection::Other(m)) if m.contains("encoder track")), "{:?}", r.rejected);
     // Back on the track (the encoders agree again), the volume is accepted.
-    let truth = track_truth(&eye, 6, -20e-6, -20e-6);
-    assert_eq!(estimator.estimate(&truth, 1.0).rejected, None);
+    assert_eq!(scans.scan(6, scans.tip(-20e-6), OctFault::None, track(-20e-6)).rejected, None);
 }
 
 /// `perceive --deformed` on a simulated 41G volume with the needle above the retina: the curve
@@ -263,5 +293,38 @@ fn perceive_deformed_reports_the_41g_needle_above_the_retina() {
     let s = gt.tip.y * 1e3;
     let x_mm = a[0] * s * s + a[1] * s + a[2];
     assert!((x_mm - gt.tip.x * 1e3).abs() < 0.05, "curve x {x_mm:.3} mm at the tip's s, truth {:.3} mm", gt.tip.x * 1e3);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `reperceive FOLDER` feeds a folder of NIfTI scans through the OCT replay into the image
+/// pipeline in file-name order: every scan is localized, its tip within 10 µm of the ground
+/// truth in its sidecar (which the replay keeps from the pipeline), and an empty folder is an
+/// error naming it.
+#[test]
+fn reperceive_runs_the_pipeline_on_a_folder_of_scans() {
+    let dir = temp_dir("folder");
+    let scans = dir.join("scans");
+    std::fs::create_dir_all(&scans).expect("scans dir");
+    for seed in ["1", "2"] {
+        sim_volume(&scans.join(format!("scan_{seed}.nii.gz")), &["--resolution", "half", "--seed", seed]);
+    }
+    let out = Command::new(bin()).arg("reperceive").arg(&scans).output().expect("run reperceive");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(out.status.success(), "reperceive failed: {}", String::from_utf8_lossy(&out.stderr));
+    println!("{stdout}");
+    assert!(stdout.contains("2 scans, 2 localized"), "{stdout}");
+    for (row, seed) in [(1, "1"), (2, "2")] {
+        let line = stdout.lines().find(|l| l.starts_with(&format!("| {row} |"))).unwrap_or_else(|| panic!("row {row} in {stdout}"));
+        let tip_mm: Vec<f64> = line.split('|').nth(3).expect("tip column").split(',').map(|v| v.trim().parse().expect("mm")).collect();
+        let gt = perception::io::read_nifti(&scans.join(format!("scan_{seed}.nii.gz"))).expect("read").meta.ground_truth.expect("truth");
+        let error_um = (Vector3::new(tip_mm[0], tip_mm[1], tip_mm[2]) * 1e-3 - gt.tip).norm() * 1e6;
+        println!("scan {row}: tip error {error_um:.1} um");
+        assert!(error_um < 10.0, "scan {row}: tip error {error_um:.1} um");
+    }
+    let empty = dir.join("empty");
+    std::fs::create_dir_all(&empty).expect("empty dir");
+    let out = Command::new(bin()).arg("reperceive").arg(&empty).output().expect("run reperceive");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("empty"), "{}", String::from_utf8_lossy(&out.stderr));
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -124,14 +124,17 @@ fn script() -> Script {
     let mut seq = 0;
     let meta = perception::VolumeMeta { distortion: None, scan_range: [3e-3, 3e-3, 2e-3], acquired_at: 0.0, acquisition_time: 0.1, ground_truth: None };
     let inputs = subretinal::estimator::AcquisitionInputs {
-        volume_seq: 1,
-        acquired_at: 0.2,
+        scan: devices::ScanMetadata {
+            sequence: 1,
+            started_at: 0.1,
+            ended_at: 0.2,
+            scan_range: [3e-3, 3e-3, 2e-3],
+            pattern_in_o: nalgebra::Isometry3::identity(),
+            distortion: None,
+        },
+        knowledge: subretinal::estimator::WorkflowKnowledge { t_wo: nalgebra::Isometry3::identity(), predicted_tip_o: None, encoder: None },
+        faults: devices::PerceptionFaults::default(),
         produced_at: 0.249,
-        t_wo: nalgebra::Isometry3::identity(),
-        predicted_tip_o: None,
-        encoder: None,
-        depth_bias: 0.0,
-        wrong_needle: false,
     };
     let volume = perception::Volume::zeros([16, 4, 32], [3e-3 / 16.0, 3e-3 / 4.0, 2e-3 / 32.0], meta);
     let cloud: Vec<[f32; 3]> = (0..64).map(|k| [k as f32 * 1e-5, 0.5e-3, -0.0105 - k as f32 * 1e-6]).collect();

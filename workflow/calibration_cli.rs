@@ -459,8 +459,8 @@ impl CalibrationSim {
             // (B-scans across the nominal approach), so the CLI calibrates what a run calibrates.
             Renderer::Devices => {
                 let t_wo = crate::engine::oct_frame(&eye, SCAN_RANGE_3MM);
-                let approach_o = t_wo.inverse_transform_vector(&crate::image_estimator::nominal_approach(&eye));
-                let pattern = crate::image_estimator::scan_pattern_in_o(&-approach_o, SCAN_RANGE_3MM);
+                let approach_o = t_wo.inverse_transform_vector(&crate::scan_plan::nominal_approach(&eye));
+                let pattern = crate::scan_plan::scan_pattern_in_o(&-approach_o, SCAN_RANGE_3MM);
                 OctScanner::new(dims, SCAN_RANGE_3MM, t_wo * pattern)?
             }
             Renderer::Fixture => OctScanner::centred_on_looking(&target, &view, &hint, dims, SCAN_RANGE_3MM)?,
@@ -564,7 +564,7 @@ impl CalibrationSim {
                 Renderer::Devices => render(
                     &self.eye,
                     &self.needle,
-                    Some(&NeedleState::new(tip_w, axis_w, crate::image_estimator::NEEDLE_ROLL)),
+                    Some(&NeedleState::new(tip_w, axis_w, devices::oct_device::MOUNTED_NEEDLE_ROLL)),
                     &self.scanner,
                     &options,
                     volume_seed,

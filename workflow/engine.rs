@@ -8,9 +8,9 @@
 //! Nothing flows from the controller into the watchdog.
 
 use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
-use crate::estimator::{AcquisitionPictures, AcquisitionTruth, EncoderTrack, PictureRequest, VolumeCorruption};
+use crate::estimator::{AcquisitionPictures, EncoderTrack, PictureRequest};
 use crate::faults::{ActiveFaults, FaultSchedule};
-use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionJob, PerceptionLink, RobotLink, SafetyLink, SimulatedClock, Timing};
+use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionLink, RobotLink, SafetyLink, SimulatedClock, Timing};
 use crate::recording::events::{CycleRecord, FaultRecord, RecordEvent, TransitionRecord, TripRecord};
 use crate::scenario::Scenario;
 use crate::supervisor::{Event, State, Supervisor};
@@ -45,7 +45,7 @@ impl RecordSink for NullSink {
 /// A perception job: acquiring until `acquired_at`, then processing until `due` (in-line: the
 /// result is already computed; remote: it is with the perception worker).
 enum PendingResult {
-    Acquiring { volume_seq: u64, acquired_at: f64, latency: f64 },
+    Acquiring { volume_seq: u64, started_at: f64, acquired_at: f64, latency: f64 },
     Processing { due: f64, result: PerceptionResult, pictures: Option<Box<AcquisitionPictures>> },
     InFlight { volume_seq: u64, due: f64 },
 }
@@ -119,8 +119,14 @@ pub struct Engine<'s> {
     true_mount: Isometry3<f64>,
     /// The eye's displacement (fault `eye.translate` / `eye.rotate`), applied to W-points.
     eye_motion: Isometry3<f64>,
-    /// The OCT volume frame in W.
+    /// The OCT volume frame in W: where the workflow placed the scan.
     pub t_wo: Isometry3<f64>,
+    /// The scan pattern every acquisition asks for (`crate::scan_plan`).
+    pub scan_pattern: devices::ScanPattern,
+    /// Where the simulated world publishes each scan's scene for the simulated OCT or the
+    /// surrogate (ground truth: never read by the image estimator); `None` with a device that
+    /// images the world itself.
+    pub scene_feed: Option<devices::oct_device::SceneFeed>,
     // — the control side —
     pub controller: Controller,
     pub nominal_mount: Isometry3<f64>,
@@ -257,6 +263,8 @@ impl<'s> Engine<'s> {
         let supervisor = Supervisor::default().state_machine();
         let last_state = *supervisor.state();
         let t_wo = oct_frame(&eye, [3e-3, 3e-3, 2e-3]);
+        let o = &scenario.oct;
+        let scan_pattern = crate::scan_plan::planned_scan(&eye, &t_wo, [o.a_scans, o.b_scans, o.depth_px]);
         Ok(Self {
             period: config.period,
             robot,
@@ -268,6 +276,8 @@ impl<'s> Engine<'s> {
             true_mount,
             eye_motion: Isometry3::identity(),
             t_wo,
+            scan_pattern,
+            scene_feed: None,
             nominal_mount,
             watchdog: SafetyLink::Inline(Box::new(watchdog)),
             gate,

@@ -1,15 +1,17 @@
-//! The image estimator (SPEC §5, issue 5): every acquisition is rendered by the OCT simulator
-//! (`devices::oct::render`) from the simulator's truth and goes through the perception pipeline
-//! (`perception::localize`) — the same code a real volume would meet.
+//! The image pipeline (SPEC §5): an OCT device (`devices::OctDevice`: the simulator, a replay of
+//! recorded scans, or real hardware) delivers each acquisition, the perception fault stage
+//! wraps the estimator, and the image estimator localizes the needle in the volume
+//! (`perception::localize`) with what the workflow knows ([`WorkflowKnowledge`]). Nothing that
+//! reaches the estimator carries ground truth.
 //!
 //! Why not only `localize`: a straight needle in the tissue has no visible feature at a known
 //! distance from its tip, so one volume cannot determine the tip (`TipUndetermined`, SPEC §5.6).
 //! The workflow then knows more than the volume: the tip it last saw above the retina and the
-//! slider travel since (encoders). That encoder prediction (`AcquisitionTruth::predicted_tip_o`,
+//! slider travel since (encoders). That encoder prediction (`WorkflowKnowledge::predicted_tip_o`,
 //! computed by the engine from the controller's kinematics) is cross-checked against the
 //! needle axis the volume does show, and its depth is measured in the volume: the ILM z under the
 //! predicted tip from the reconstructed retinal surface (§5.4.3, Eq. 5.8, 5.9). Such results carry
-//! a lower confidence; they are made only along an axial track (`AcquisitionTruth::encoder`: the
+//! a lower confidence; they are made only along an axial track (`WorkflowKnowledge::encoder`: the
 //! needle moving along its own axis only, in the RCM phase's closing in on the stand-off and in
 //! the insertion), never where the tip also pivots. Along such a track the confident tips above
 //! the retina are also averaged ([`TipTrack`]): one half-resolution volume places a steep
@@ -21,13 +23,9 @@
 //! estimator makes itself from its first confident volumes above the retina (Ch. 5, averaged over
 //! 5 volumes). Whatever the pipeline cannot support is returned as its rejection — never a guess.
 //!
-//! Scan pattern: the thesis turns the B-scans so that the needle runs along the B-scan index
-//! (§3.3.1, §4.3.2: "the B-scan direction can be adjusted … to match with the needle insertion
-//! direction", so the tip lies in the first B-scan of the needle). The estimator does the same: it
-//! scans in a pattern frame S, frame O turned about its depth axis through the field centre so
-//! that S's slow axis runs from the tip back toward the trocar along the nominal approach
-//! direction, and reports every result in frame O. Depth (z) is the same in S and O. (The
-//! engine's `oct_frame` already puts O.y toward the trocar, so S is O up to rounding there.)
+//! Scan pattern: each acquisition's voxels lie in its scan-pattern frame S
+//! (`ScanMetadata::pattern_in_o`, planned by `crate::scan_plan`); the estimator works in S and
+//! reports every result in frame O. Depth (z) is the same in S and O.
 //!
 //! Depth is measured from the undeformed ILM, as the target is: while the needle presses on the
 //! ILM before puncture, the dimple under it is not the retina's position. A fused estimate takes
@@ -38,14 +36,14 @@
 //! Every volume's ILM is also registered against a reference ILM (`crate::image_retina`,
 //! `perception::retina_motion`) for `PerceptionResult::retina_motion`, SR-CONSIST's eye-rotation
 //! check: from the volume's surface alone, with the needle's footprint (the tips the volume and
-//! the encoders give) left out; the simulator's `oct_in_eye` only feeds the debug trace's truth.
+//! the encoders give) left out.
 
-use crate::estimator::{AcquisitionInputs, AcquisitionPictures, AcquisitionTruth, Estimator, PictureRequest, VolumeCorruption};
-use crate::image_retina::{true_translation, RetinaTracker};
+use crate::estimator::{AcquisitionInputs, AcquisitionPictures, Estimator, PictureRequest, ScanOrder, WorkflowKnowledge};
+use crate::image_retina::RetinaTracker;
 use crate::oct_images::{oct_images, Overlay};
-use devices::oct::{needle_contact, render, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
-use devices::EyeModel;
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use devices::oct::{OctScanner, SCAN_RANGE_3MM};
+use devices::oct_device::{Acquisition, OctDevice, PerceptionFaults};
+use nalgebra::{Isometry3, Point3, Vector3};
 use perception::retina_motion::RegistrationOptions;
 use perception::surface::SurfaceGrid;
 use perception::{localize, EstimatorKind, Localization, LocalizeOptions, NeedleCalibration, NeedleKind, NeedleModel, PerceptionResult, Rejection, Volume};
@@ -54,12 +52,6 @@ use std::sync::Arc;
 mod tip_track;
 
 pub use tip_track::{TipTrack, TRACK_GATE};
-
-/// The needle's roll about its axis (rad, `NeedleState::roll`): the bevel faces away from the
-/// microscope, so the OCT sees the shaft's round top (the half ellipse per B-scan that the
-/// segmentation fits, thesis Fig. 3.2, 4.4) rather than the flat bevel face, which on a 15° bevel
-/// covers the front d/tan 15° ≈ 1.2 mm of a 30G needle and shows as a straight line.
-pub const NEEDLE_ROLL: f64 = std::f64::consts::PI;
 
 /// Volumes averaged into the microcannula calibration (thesis Ch. 5: 5).
 const CALIBRATION_VOLUMES: usize = 5;
@@ -116,27 +108,6 @@ pub enum ImageEstimatorError {
     Scanner(#[from] devices::oct::OctError),
 }
 
-/// The scan-pattern frame S in O: O turned about its z axis through the centre of the field so
-/// that S.y runs along the horizontal part of `tip_to_base_o` (the needle's direction from its tip
-/// back toward the trocar, frame O). Identity when that direction is vertical.
-pub fn scan_pattern_in_o(tip_to_base_o: &Vector3<f64>, scan_range: [f64; 3]) -> Isometry3<f64> {
-    let h = Vector3::new(tip_to_base_o.x, tip_to_base_o.y, 0.0);
-    if h.norm() < 1e-9 {
-        return Isometry3::identity();
-    }
-    // Rz(θ)·ŷ = (−sin θ, cos θ, 0) = ĥ.
-    let theta = (-h.x).atan2(h.y);
-    let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), theta);
-    let centre = Vector3::new(scan_range[0] / 2.0, scan_range[1] / 2.0, 0.0);
-    Isometry3::from_parts(Translation3::from(centre - rotation * centre), rotation)
-}
-
-/// The nominal approach direction (W, unit, base → tip): from the trocar to the target on the
-/// ILM, as the RCM phase aims the needle.
-pub fn nominal_approach(eye: &EyeModel) -> Vector3<f64> {
-    (eye.target_on_ilm() - eye.trocar()).normalize()
-}
-
 /// Stands in for an image estimator that could not be set up: every volume is rejected with the
 /// reason, so the run holds and aborts safely instead of moving on estimates it does not have.
 pub struct RejectingEstimator {
@@ -154,26 +125,77 @@ impl Estimator for RejectingEstimator {
         EstimatorKind::Image
     }
 
-    fn estimate(&mut self, truth: &AcquisitionTruth, produced_at: f64) -> PerceptionResult {
-        PerceptionResult::rejected(truth.volume_seq, truth.acquired_at, produced_at, Rejection::Other(self.reason.clone()), EstimatorKind::Image)
+    fn estimate(&mut self, order: &ScanOrder) -> PerceptionResult {
+        let request = &order.request;
+        PerceptionResult::rejected(request.sequence, request.ended_at, order.due, Rejection::Other(self.reason.clone()), EstimatorKind::Image)
     }
 }
 
-/// Renders each acquisition and localizes the needle in it (see the module docs).
+/// Which needle model the estimator fits: the mounted one, or (the `perception.wrong_needle`
+/// fault) another.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FittedModel {
+    Mounted,
+    Wrong,
+}
+
+/// The image pipeline: the OCT device's acquisition of each scan, through the perception fault
+/// stage into the image estimator.
+pub struct ImagePipeline {
+    oct: Box<dyn OctDevice>,
+    estimator: ImageEstimator,
+    /// The injected faults of the last scan, recorded with its pictures.
+    last_faults: PerceptionFaults,
+}
+
+impl ImagePipeline {
+    pub fn new(oct: Box<dyn OctDevice>, estimator: ImageEstimator) -> Self {
+        Self { oct, estimator, last_faults: PerceptionFaults::default() }
+    }
+
+    pub fn estimator(&self) -> &ImageEstimator {
+        &self.estimator
+    }
+}
+
+impl Estimator for ImagePipeline {
+    fn kind(&self) -> EstimatorKind {
+        EstimatorKind::Image
+    }
+
+    fn estimate(&mut self, order: &ScanOrder) -> PerceptionResult {
+        let request = &order.request;
+        self.last_faults = order.faults;
+        let acquisition = match self.oct.acquire(request) {
+            Ok(acquisition) => acquisition,
+            Err(e) => {
+                return PerceptionResult::rejected(request.sequence, request.ended_at, order.due, Rejection::NoAcquisition(e.to_string()), EstimatorKind::Image)
+            }
+        };
+        // The fault stage: the wrong model fitted, the depth reported too shallow.
+        let fitted = if order.faults.wrong_needle { FittedModel::Wrong } else { FittedModel::Mounted };
+        let mut result = self.estimator.estimate(acquisition, &order.knowledge, fitted, order.due);
+        if result.rejected.is_none() {
+            if let Some(depth) = result.depth.as_mut() {
+                *depth -= order.faults.depth_bias;
+            }
+        }
+        result
+    }
+
+    fn pictures(&mut self, request: &PictureRequest) -> Option<AcquisitionPictures> {
+        let mut pictures = self.estimator.pictures(request)?;
+        pictures.inputs.faults = self.last_faults;
+        Some(pictures)
+    }
+}
+
+/// Localizes the needle in each acquisition (see the module docs).
 pub struct ImageEstimator {
-    eye: EyeModel,
     needle: NeedleModel,
     /// A different model for the `perception.wrong_needle` fault.
     wrong_needle: NeedleModel,
-    dims: [usize; 3],
-    scan_range: [f64; 3],
-    render_options: RenderOptions,
     options: LocalizeOptions,
-    seed: u64,
-    /// The scan pattern S in O (fixed at construction from the nominal approach and `T_WO`).
-    pattern: Option<Isometry3<f64>>,
-    /// Once punctured, the ILM stays open around the needle (membrane hysteresis).
-    punctured: bool,
     /// The last confident tip estimate above the retina (frame O): the anchor of the encoder
     /// prediction. No prediction is fused before there is one.
     anchor: Option<Vector3<f64>>,
@@ -186,13 +208,8 @@ pub struct ImageEstimator {
     track: TipTrack,
     /// The retina's motion: each ILM registered against a reference ILM (`image_retina`).
     retina: RetinaTracker,
-    /// Diagnostics only (the debug trace's true retinal motion): `oct_in_eye` at the retina's
-    /// reference volume. No estimate uses it.
-    retina_truth_reference: Option<Isometry3<f64>>,
     /// The last volume and what was found in it, for the recording's pictures.
     last_seen: Option<SeenVolume>,
-    /// A recorded volume to take instead of rendering one ([`ImageEstimator::estimate_recorded`]).
-    recorded: Option<Volume>,
 }
 
 /// One acquisition as perception saw it (frame S): the volume, the result's tip and depth, and
@@ -210,23 +227,16 @@ struct SeenVolume {
 impl ImageEstimator {
     /// `needle`: the scenario's needle name; `dims`: the scenario's `[oct]` a_scans × b_scans ×
     /// depth_px over the 3 × 3 × 2 mm field of `T_WO`.
-    pub fn new(eye: EyeModel, needle: &str, dims: [usize; 3], seed: u64) -> Result<Self, ImageEstimatorError> {
+    pub fn new(needle: &str, dims: [usize; 3]) -> Result<Self, ImageEstimatorError> {
         let model = NeedleModel::builtin(needle).ok_or_else(|| ImageEstimatorError::UnknownNeedle(needle.to_string()))?;
         let wrong = if model.kind == NeedleKind::Microcannula { "30g" } else { "microcannula" };
         let wrong_needle = NeedleModel::builtin(wrong).ok_or_else(|| ImageEstimatorError::UnknownNeedle(wrong.to_string()))?;
         // Validate the dimensions once, so a bad scenario fails at construction, not per volume.
         OctScanner::new(dims, SCAN_RANGE_3MM, Isometry3::identity())?;
         Ok(Self {
-            eye,
             needle: model,
             wrong_needle,
-            dims,
-            scan_range: SCAN_RANGE_3MM,
-            render_options: RenderOptions::default(),
             options: LocalizeOptions::default(),
-            seed,
-            pattern: None,
-            punctured: false,
             anchor: None,
             calibration_volumes: Vec::new(),
             calibration: None,
@@ -234,48 +244,13 @@ impl ImageEstimator {
             track: TipTrack::default(),
             // The ILM is detected to whole voxels: its heights' quantum is the axial voxel size.
             retina: RetinaTracker::new(RegistrationOptions { height_resolution: SCAN_RANGE_3MM[2] / dims[2].max(1) as f64, ..RegistrationOptions::default() }),
-            retina_truth_reference: None,
             last_seen: None,
-            recorded: None,
         })
     }
 
     /// The microcannula calibration made so far (Ch. 5).
     pub fn calibration(&self) -> Option<&NeedleCalibration> {
         self.calibration.as_ref()
-    }
-
-    fn fault(corruption: VolumeCorruption) -> OctFault {
-        match corruption {
-            VolumeCorruption::None => OctFault::None,
-            VolumeCorruption::Blank => OctFault::Blank,
-            VolumeCorruption::Saturated => OctFault::Saturated,
-            VolumeCorruption::Noise(sigma) => OctFault::noise_burst(sigma.clamp(0.0, 128.0)),
-        }
-    }
-
-    /// Render the acquisition in the scan pattern frame S.
-    fn acquire(&mut self, truth: &AcquisitionTruth, pattern: &Isometry3<f64>) -> Result<Volume, devices::oct::OctError> {
-        if let Some(volume) = self.recorded.take() {
-            return Ok(volume);
-        }
-        let scanner = OctScanner::new(self.dims, self.scan_range, truth.oct_in_eye * pattern)?;
-        let mut state = NeedleState::new(truth.tip_eye, truth.axis_eye, NEEDLE_ROLL);
-        if self.punctured {
-            state.punctured = Some(true);
-        }
-        self.punctured |= needle_contact(&self.eye, &state)?.punctured;
-        let options = RenderOptions { fault: Self::fault(truth.corruption), acquired_at: truth.acquired_at, ..self.render_options.clone() };
-        render(&self.eye, &self.needle, Some(&state), &scanner, &options, self.seed ^ truth.volume_seq.wrapping_mul(0x9E37_79B9_7F4A_7C15))
-    }
-
-    /// The estimate of a recorded volume (frame S of this estimator's scan pattern) with the
-    /// inputs recorded beside it: the pipeline as on the live volume, without the simulator.
-    pub fn estimate_recorded(&mut self, volume: Volume, inputs: &AcquisitionInputs) -> PerceptionResult {
-        self.recorded = Some(volume);
-        let result = self.estimate(&AcquisitionTruth::from_inputs(inputs), inputs.produced_at);
-        self.recorded = None;
-        result
     }
 
     /// SPEC §5.6 fusion for a tip the volume cannot determine: the encoder-predicted tip
@@ -324,12 +299,10 @@ impl ImageEstimator {
     }
 }
 
-impl Estimator for ImageEstimator {
-    fn kind(&self) -> EstimatorKind {
-        EstimatorKind::Image
-    }
-
-    fn pictures(&mut self, request: &PictureRequest) -> Option<AcquisitionPictures> {
+impl ImageEstimator {
+    /// What the last acquisition showed, as `request` asks (the inputs' faults left default:
+    /// the pipeline's fault stage knows them).
+    pub fn pictures(&mut self, request: &PictureRequest) -> Option<AcquisitionPictures> {
         let seen = self.last_seen.take()?;
         let images = if request.images {
             let overlay = Overlay { tip: seen.tip, ilm: seen.ilm.as_deref(), rpe: seen.rpe.as_deref(), target_depth: request.target_depth, depth: seen.depth };
@@ -346,44 +319,44 @@ impl Estimator for ImageEstimator {
         Some(AcquisitionPictures { volume_seq: seen.volume_seq, inputs: seen.inputs, images, volume: request.volume.then_some(seen.volume) })
     }
 
-    fn estimate(&mut self, truth: &AcquisitionTruth, produced_at: f64) -> PerceptionResult {
-        let reject = |reason| PerceptionResult::rejected(truth.volume_seq, truth.acquired_at, produced_at, reason, EstimatorKind::Image);
-        // S in O, from what the workflow knows: the nominal approach direction and T_WO.
-        let pattern = *self.pattern.get_or_insert_with(|| {
-            let approach_o = truth.t_wo.inverse_transform_vector(&nominal_approach(&self.eye));
-            scan_pattern_in_o(&-approach_o, SCAN_RANGE_3MM)
-        });
-        let volume = match self.acquire(truth, &pattern) {
-            Ok(v) => v,
-            Err(e) => return reject(Rejection::Other(format!("OCT simulator: {e}"))),
+    /// The estimate of one acquisition (frame O), with what the workflow knows at its scan,
+    /// fitting the `fitted` needle model; delivered at `produced_at`.
+    pub fn estimate(&mut self, acquisition: Acquisition, knowledge: &WorkflowKnowledge, fitted: FittedModel, produced_at: f64) -> PerceptionResult {
+        let scan = acquisition.scan;
+        let stamp = ScanStamp { volume_seq: scan.sequence, acquired_at: scan.ended_at, produced_at };
+        let reject = |reason| PerceptionResult::rejected(stamp.volume_seq, stamp.acquired_at, produced_at, reason, EstimatorKind::Image);
+        let pattern = scan.pattern_in_o;
+        let volume = acquisition.into_volume();
+        let model = match fitted {
+            FittedModel::Mounted => self.needle.clone(),
+            FittedModel::Wrong => self.wrong_needle.clone(),
         };
-        let model = if truth.wrong_needle { self.wrong_needle.clone() } else { self.needle.clone() };
-        let options = LocalizeOptions { volume_seq: truth.volume_seq, ..self.options.clone() };
+        let options = LocalizeOptions { volume_seq: stamp.volume_seq, ..self.options.clone() };
         let localization = localize(&volume, &model, self.calibration.as_ref(), &options);
-        // A debugging aid: `SUBRETINAL_DUMP_VOLUMES=DIR` writes every rejected volume (frame S,
-        // with its ground truth) as DIR/volume_SEQ.nii for `perception_debug`.
+        // A debugging aid: `SUBRETINAL_DUMP_VOLUMES=DIR` writes every rejected volume (frame S)
+        // as DIR/volume_SEQ.nii for `perception_debug`.
         if let (Some(_), Ok(dir)) = (&localization.result.rejected, std::env::var("SUBRETINAL_DUMP_VOLUMES")) {
-            let path = std::path::Path::new(&dir).join(format!("volume_{:04}.nii", truth.volume_seq));
+            let path = std::path::Path::new(&dir).join(format!("volume_{:04}.nii", stamp.volume_seq));
             if let Err(e) = perception::io::write_nifti(&path, &volume) {
                 tracing::warn!(path = %path.display(), "could not dump the volume: {e}");
             }
         }
         let mut result = localization.result.clone();
-        result.acquired_at = truth.acquired_at;
+        result.acquired_at = stamp.acquired_at;
         result.produced_at = produced_at;
         result.source = EstimatorKind::Image;
         let to_o = |p: &Vector3<f64>| pattern.transform_point(&Point3::from(*p)).coords;
 
         // Only an axial track lets the encoders predict the tip: elsewhere
         // the tip also pivots, and a tip the volume cannot determine stays rejected.
-        if truth.encoder.is_none() {
+        if knowledge.encoder.is_none() {
             self.track.clear();
         }
         let mut innovation = None;
         match &result.rejected {
             None if !localization.in_tissue => {
                 let seen_o = result.tip.map(|t| to_o(&t));
-                let predicted = truth.encoder.and_then(|e| self.track.predict(&e));
+                let predicted = knowledge.encoder.and_then(|e| self.track.predict(&e));
                 innovation = seen_o.zip(predicted).map(|(seen, p)| (seen - p).norm());
                 let ilm = localization.ilm.clone();
                 if innovation.is_some_and(|d| d > TRACK_GATE) {
@@ -397,7 +370,7 @@ impl Estimator for ImageEstimator {
                     let fused = predicted_s.ok_or(Rejection::TipUndetermined).and_then(|p| self.fuse(&volume, &localization, &model, &p, line));
                     let contact_zone = -(TRACK_GATE + self.options.tissue_contact_margin);
                     result = match fused {
-                        Ok(f) if f.0.z - f.1 > contact_zone => self.fused_result(truth, produced_at, &localization, f),
+                        Ok(f) if f.0.z - f.1 > contact_zone => self.fused_result(&stamp, &localization, f),
                         _ => reject(Rejection::Other(format!(
                             "image tip {:.0} um from the encoder track of {} volumes (gate {:.0} um)",
                             innovation.unwrap_or(f64::NAN) * 1e6,
@@ -407,7 +380,7 @@ impl Estimator for ImageEstimator {
                     };
                 } else {
                     let track_start = self.track.is_empty();
-                    if let (Some(encoder), Some(seen)) = (truth.encoder, seen_o) {
+                    if let (Some(encoder), Some(seen)) = (knowledge.encoder, seen_o) {
                         // Consistent: the result's tip is the track's mean (see `TRACK_VOLUMES`),
                         // its depth under the undeformed ILM as a fused one's (Eq. 5.8, 5.9): a
                         // needle tens of µm above the ILM already disturbs this volume's surface
@@ -434,10 +407,10 @@ impl Estimator for ImageEstimator {
                     // its first volume (at the stand-off, farthest from the retina) stays the
                     // reference of the undeformed ILM.
                     self.anchor = result.tip.map(|t| to_o(&t));
-                    if truth.encoder.is_none() || track_start {
+                    if knowledge.encoder.is_none() || track_start {
                         self.reference_ilm = ilm;
                     }
-                    if model.kind == NeedleKind::Microcannula && self.calibration.is_none() && !truth.wrong_needle {
+                    if model.kind == NeedleKind::Microcannula && self.calibration.is_none() && fitted == FittedModel::Mounted {
                         self.calibration_volumes.push(volume.clone());
                         if self.calibration_volumes.len() >= CALIBRATION_VOLUMES {
                             self.calibration = perception::calibrate_needle(&self.calibration_volumes, &model, &options).ok();
@@ -447,12 +420,12 @@ impl Estimator for ImageEstimator {
                 }
             }
             Some(Rejection::TipUndetermined) => {
-                let predicted_o = truth.encoder.and_then(|e| self.track.predict(&e).or(truth.predicted_tip_o.filter(|_| self.anchor.is_some())));
+                let predicted_o = knowledge.encoder.and_then(|e| self.track.predict(&e).or(knowledge.predicted_tip_o.filter(|_| self.anchor.is_some())));
                 if let Some(predicted_o) = predicted_o {
                     let predicted_s = pattern.inverse_transform_point(&Point3::from(predicted_o)).coords;
                     let line = localization.axis.as_ref().map(|a| &a.line);
                     result = match self.fuse(&volume, &localization, &model, &predicted_s, line) {
-                        Ok(f) => self.fused_result(truth, produced_at, &localization, f),
+                        Ok(f) => self.fused_result(&stamp, &localization, f),
                         Err(reason) => reject(reason),
                     };
                 }
@@ -460,22 +433,19 @@ impl Estimator for ImageEstimator {
             _ => {}
         }
         // The retina's motion (SR-CONSIST), from this volume's ILM with the needle left out.
-        let predicted_s = truth.predicted_tip_o.map(|p| pattern.inverse_transform_point(&Point3::from(p)).coords);
+        let predicted_s = knowledge.predicted_tip_o.map(|p| pattern.inverse_transform_point(&Point3::from(p)).coords);
         let footprints = RetinaTracker::footprints(&localization, &result, predicted_s.as_ref());
-        result.retina_motion = self.retina.measure(truth.volume_seq, &localization, &footprints, &pattern);
-        if self.retina.reference_seq() == Some(truth.volume_seq) {
-            self.retina_truth_reference = Some(truth.oct_in_eye);
-        }
+        result.retina_motion = self.retina.measure(stamp.volume_seq, &localization, &footprints, &pattern);
         self.last_seen = Some(SeenVolume {
-            volume_seq: truth.volume_seq,
-            inputs: truth.inputs(produced_at),
+            volume_seq: stamp.volume_seq,
+            inputs: AcquisitionInputs { scan, knowledge: *knowledge, faults: PerceptionFaults::default(), produced_at },
             volume,
             tip: result.tip,
             depth: result.depth,
             ilm: localization.ilm.clone(),
             rpe: localization.rpe.clone(),
         });
-        self.finish(result, truth, &pattern, &localization, innovation)
+        self.finish(result, stamp.volume_seq, &pattern, &localization, innovation)
     }
 }
 
@@ -495,15 +465,14 @@ impl ImageEstimator {
     /// A fused result (frame S) from `fuse`'s tip, ILM z, RPE margin and confidence.
     fn fused_result(
         &self,
-        truth: &AcquisitionTruth,
-        produced_at: f64,
+        stamp: &ScanStamp,
         localization: &perception::Localization,
         (tip_s, ilm_z, rpe_margin, confidence): (Vector3<f64>, f64, Option<f64>, f64),
     ) -> PerceptionResult {
         PerceptionResult {
-            volume_seq: truth.volume_seq,
-            acquired_at: truth.acquired_at,
-            produced_at,
+            volume_seq: stamp.volume_seq,
+            acquired_at: stamp.acquired_at,
+            produced_at: stamp.produced_at,
             tip: Some(tip_s),
             axis: localization.axis.as_ref().map(|a| a.line.direction),
             roll: None,
@@ -517,11 +486,11 @@ impl ImageEstimator {
         }
     }
 
-    /// Frame S → O, the depth-bias fault, the debug trace.
+    /// Frame S → O, the debug trace.
     fn finish(
         &self,
         mut result: PerceptionResult,
-        truth: &AcquisitionTruth,
+        volume_seq: u64,
         pattern: &Isometry3<f64>,
         localization: &perception::Localization,
         innovation: Option<f64>,
@@ -530,15 +499,14 @@ impl ImageEstimator {
         // Frame S → frame O (z, and so depth and the ILM height, are shared).
         result.tip = result.tip.map(|t| to_o(&t));
         result.axis = result.axis.map(|a| pattern.rotation * a);
-        // Each volume against the simulator's truth, for diagnosing runs (`--log-level debug`).
+        // Each volume's estimate, for diagnosing runs (`--log-level debug`; the recording holds
+        // the truth to compare with).
         let motion = result.retina_motion.as_ref();
-        let true_shift = motion.zip(self.retina_truth_reference.as_ref()).map(|(m, r)| true_translation(r, &truth.oct_in_eye, &m.centre));
         let fix = self.retina.last_fix.as_ref();
         let registered = fix.and_then(|f| f.as_ref().ok()).map(|f| (f.milliseconds, &f.registration));
         tracing::debug!(
-            volume_seq = truth.volume_seq,
+            volume_seq,
             retina_um = ?motion.map(|m| [m.translation.x * 1e6, m.translation.y * 1e6, m.translation.z * 1e6]),
-            true_retina_um = ?true_shift.map(|t| [t.x * 1e6, t.y * 1e6, t.z * 1e6]),
             retina_sigma_um = ?motion.map(|m| m.uncertainty * 1e6),
             retina_ms = ?registered.map(|(ms, _)| ms),
             retina_cells = ?registered.map(|(_, r)| r.cells),
@@ -549,8 +517,7 @@ impl ImageEstimator {
             "retina motion"
         );
         tracing::debug!(
-            volume_seq = truth.volume_seq,
-            true_depth_um = truth.depth * 1e6,
+            volume_seq,
             depth_um = ?result.depth.map(|d| d * 1e6),
             in_tissue = localization.in_tissue,
             confidence = result.confidence,
@@ -559,12 +526,14 @@ impl ImageEstimator {
             rejected = ?result.rejected,
             "image estimate"
         );
-        if result.rejected.is_none() {
-            if let Some(depth) = result.depth.as_mut() {
-                // The `perception.depth_bias` fault: the depth reported too shallow.
-                *depth -= truth.depth_bias;
-            }
-        }
         result
     }
+}
+
+/// Which scan a result is of, and when it is due.
+#[derive(Debug, Clone, Copy)]
+struct ScanStamp {
+    volume_seq: u64,
+    acquired_at: f64,
+    produced_at: f64,
 }

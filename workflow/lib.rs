@@ -35,6 +35,7 @@ pub mod reperceive;
 pub mod report;
 pub mod robot_server;
 pub mod run;
+pub mod scan_plan;
 pub mod scenario;
 pub mod summary_plot;
 pub mod supervisor;

@@ -63,8 +63,11 @@ enum Command {
     },
     /// Run the perception pipeline again on a recording's OCT volumes (`run --record-volumes`)
     /// and compare with the estimates it recorded: identical on the same commit; otherwise a
-    /// per-volume table of the changes (tip, depth, rejections) and, with --out, a plot.
+    /// per-volume table of the changes (tip, depth, rejections) and, with --out, a plot. Given a
+    /// folder of NIfTI scans (with their sidecars, and optional NAME.scan.json scan metadata),
+    /// runs the pipeline on them in file-name order through the OCT replay and prints a table.
     Reperceive {
+        /// A recording (run.mcap), or a folder of *.nii / *.nii.gz scans.
         file: PathBuf,
         /// Write reperceive.md (every volume) and reperceive.svg (depth against time) here.
         #[arg(long, value_name = "DIR")]

@@ -8,9 +8,10 @@
 //! lengths are mm (tip, axis point, ILM height) or µm where the key says so.
 
 use crate::engine::oct_frame;
-use crate::image_estimator::{nominal_approach, scan_pattern_in_o, NEEDLE_ROLL};
+use crate::scan_plan::{nominal_approach, scan_pattern_in_o};
 use anyhow::{Context, Result};
 use devices::oct::{render, NeedleState, OctResolution, OctScanner, RenderOptions, SCAN_RANGE_3MM};
+use devices::oct_device::MOUNTED_NEEDLE_ROLL as NEEDLE_ROLL;
 use devices::{EyeModel, EyeParams};
 use nalgebra::Vector3;
 use perception::{localize, LocalizeOptions, NeedleCalibration, NeedleModel, PerceptionResult, StageTimings, Volume};

@@ -2,9 +2,9 @@
 //! handling, and the run summary (SPEC §7). Used by `run`, the tests and the campaigns.
 
 use crate::engine::{Engine, NullSink, RecordSink, TripEntry};
-use crate::estimator::{Estimator, SurrogateEstimator};
+use crate::estimator::{Estimator, SimulatedSurrogate};
 use crate::faults::{FaultSchedule, FaultSpec};
-use crate::image_estimator::{ImageEstimator, RejectingEstimator};
+use crate::image_estimator::{ImageEstimator, ImagePipeline, RejectingEstimator};
 use crate::orchestra::{Orchestra, OrchestraOptions, OrchestraStats, PerceptionLink, RobotLink, SimulatedClock, Timing, WallClock};
 use crate::phases::{self, Interrupted};
 use crate::scenario::{PerceptionMode, Scenario};
@@ -12,6 +12,37 @@ use crate::supervisor::State;
 use devices::{EyeModel, EyeParams, RobotParams, SimRobot};
 use safety::Limits;
 use serde::Serialize;
+
+/// Scenes the simulated world can publish ahead of the simulated OCT (or the surrogate) taking
+/// them: more than the frames the orchestra's queues hold.
+const SCENE_QUEUE: usize = 32;
+
+/// Perception on the simulator: the scenario's estimator, with the simulated OCT (image
+/// pipeline) or the surrogate reading the simulated world's scenes from the returned feed.
+fn simulated_perception(config: &RunConfig, eye: &EyeModel) -> (devices::oct_device::SceneFeed, Box<dyn Estimator>) {
+    let (feed, scenes) = devices::oct_device::scene_feed(SCENE_QUEUE);
+    let s = &config.scenario.surrogate;
+    let estimator: Box<dyn Estimator> = match config.scenario.perception {
+        PerceptionMode::Surrogate => {
+            Box::new(SimulatedSurrogate::new(devices::SurrogateEstimator::new(config.seed, s.depth_sigma_um * 1e-6, s.tip_sigma_um * 1e-6), scenes))
+        }
+        PerceptionMode::Image => {
+            let o = &config.scenario.oct;
+            let needle = &config.scenario.needle;
+            // A validated scenario always sets up; if one does not, every volume is rejected with
+            // the reason and the run aborts safely rather than running on no perception.
+            match (ImageEstimator::new(needle, [o.a_scans, o.b_scans, o.depth_px]), perception::NeedleModel::builtin(needle)) {
+                (Ok(estimator), Some(mounted)) => {
+                    let oct = devices::SimulatedOct::new(eye.clone(), mounted, config.seed, scenes);
+                    Box::new(ImagePipeline::new(Box::new(oct), estimator))
+                }
+                (Err(e), _) => Box::new(RejectingEstimator::new(format!("image estimator: {e}"))),
+                (Ok(_), None) => Box::new(RejectingEstimator::new(format!("simulated OCT: needle `{needle}` is not a built-in model"))),
+            }
+        }
+    };
+    (feed, estimator)
+}
 
 /// Everything one run needs.
 #[derive(Debug, Clone)]
@@ -165,19 +196,7 @@ pub fn prepare_with<'s>(
         }
     }
     let eye = EyeModel::new(config.scenario.eye_params(&config.eye), config.seed);
-    let s = &config.scenario.surrogate;
-    let estimator: Box<dyn Estimator> = match config.scenario.perception {
-        PerceptionMode::Surrogate => Box::new(SurrogateEstimator::new(config.seed, s.depth_sigma_um * 1e-6, s.tip_sigma_um * 1e-6)),
-        PerceptionMode::Image => {
-            let o = &config.scenario.oct;
-            // A validated scenario always sets up; if one does not, every volume is rejected with
-            // the reason and the run aborts safely rather than running on no perception.
-            match ImageEstimator::new(eye.clone(), &config.scenario.needle, [o.a_scans, o.b_scans, o.depth_px], config.seed) {
-                Ok(e) => Box::new(e),
-                Err(e) => Box::new(RejectingEstimator::new(format!("image estimator: {e}"))),
-            }
-        }
-    };
+    let (scene_feed, estimator) = simulated_perception(config, &eye);
     let mut scenario = config.scenario.clone();
     // Misconfiguration faults act on the configuration itself.
     for f in &config.faults {
@@ -209,6 +228,7 @@ pub fn prepare_with<'s>(
     };
     let mut engine =
         Engine::new(scenario.clone(), config.limits.clone(), config.robot.clone(), eye, robot, perception, FaultSchedule::new(config.faults.clone()), sink)?;
+    engine.scene_feed = Some(scene_feed);
     engine.log = log;
     engine.operator = operator;
     engine.operator_answers = mode.console && mode.read_stdin;

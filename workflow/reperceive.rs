@@ -2,23 +2,23 @@
 //! again on the volumes a run recorded (`run --record-volumes`), compared with the estimates
 //! the run made.
 //!
-//! The recorded volumes play the OCT's part (a file-replay acquisition: the image estimator takes
-//! each volume instead of rendering one, [`ImageEstimator::estimate_recorded`]), with the inputs
-//! recorded beside each — the OCT frame, the encoder track and prediction, the injected
-//! perception faults — and no ground truth. The estimator is set up as the run's was (its
-//! scenario and seed from the recording's metadata, the built-in eye), so on the same commit every
-//! estimate comes out identical; on another commit, or with another `--needle`, the table shows
+//! The recorded volumes reach the image pipeline through the OCT replay device
+//! (`devices::ReplayOct`, fed one volume at a time as the recording is read), each with the
+//! inputs recorded beside it — the scan's metadata, the workflow's knowledge (the OCT frame, the
+//! encoder track and prediction), the injected perception faults — and no ground truth. The
+//! estimator is set up as the run's was (its scenario from the recording's metadata), so on the
+//! same commit every estimate comes out identical; on another commit, or with another `--needle`, the table shows
 //! per volume how the tip, the depth and the rejections changed. An engine-side fault that edits
 //! estimates after perception (`calibration.outliers`) shows as a difference too.
 
-use crate::estimator::AcquisitionInputs;
-use crate::image_estimator::ImageEstimator;
+use crate::estimator::{AcquisitionInputs, Estimator, ScanOrder};
+use crate::image_estimator::{ImageEstimator, ImagePipeline};
 use crate::recording::messages::visit_messages;
 use crate::recording::{base64_decode, topics, RecordingError};
 use crate::report::plots::{line_chart, RefLine, Series};
 use crate::scenario::PerceptionMode;
 use anyhow::{bail, Context, Result};
-use devices::{EyeModel, EyeParams};
+use devices::{Acquisition, ReplayOct, ScanPattern, ScanRequest};
 use perception::{PerceptionResult, Volume, VolumeMeta};
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -85,8 +85,8 @@ struct VolumeMessage {
     inputs: AcquisitionInputs,
 }
 
-/// The recorded volume of one `/oct/volume` message and the estimator's inputs beside it.
-fn decode_volume(body: &[u8]) -> Result<(Volume, AcquisitionInputs), String> {
+/// The recorded acquisition of one `/oct/volume` message and the pipeline's inputs beside it.
+fn decode_volume(body: &[u8]) -> Result<(Acquisition, AcquisitionInputs), String> {
     let m: VolumeMessage = serde_json::from_slice(body).map_err(|e| format!("not a volume message: {e}"))?;
     if m.encoding != "zstd" {
         return Err(format!("volume {}: encoding {:?}, expected \"zstd\"", m.volume_seq, m.encoding));
@@ -104,7 +104,20 @@ fn decode_volume(body: &[u8]) -> Result<(Volume, AcquisitionInputs), String> {
     }
     let meta =
         VolumeMeta { distortion: m.distortion, scan_range: m.scan_range, acquired_at: m.acquired_at, acquisition_time: m.acquisition_time, ground_truth: None };
-    Ok((Volume { dims: m.dims, voxel_size: m.voxel_size, data, meta }, m.inputs))
+    let volume = Volume { dims: m.dims, voxel_size: m.voxel_size, data, meta };
+    Ok((Acquisition::new(volume, m.inputs.scan).0, m.inputs))
+}
+
+/// The scan order that made a recorded acquisition, from the inputs recorded with it.
+fn recorded_order(acquisition: &Acquisition, inputs: &AcquisitionInputs) -> ScanOrder {
+    let scan = &inputs.scan;
+    let pattern = ScanPattern { dims: acquisition.volume().dims, scan_range: scan.scan_range, pattern_in_o: scan.pattern_in_o };
+    ScanOrder {
+        request: ScanRequest { sequence: scan.sequence, pattern, started_at: scan.started_at, ended_at: scan.ended_at },
+        knowledge: inputs.knowledge,
+        faults: inputs.faults,
+        due: inputs.produced_at,
+    }
 }
 
 /// Run the pipeline again on `path`'s recorded volumes (with `needle` instead of the run's when
@@ -120,11 +133,11 @@ pub fn reperceive(path: &Path, needle: Option<&str>) -> Result<Reperception> {
         bail!("{}: the run used the surrogate estimator, which sees no volumes", path.display());
     }
     let run = contents.metadata.get("run").with_context(|| format!("{}: no run metadata", path.display()))?;
-    let seed: u64 = run.get("seed").and_then(|s| s.parse().ok()).with_context(|| format!("{}: the run metadata has no seed", path.display()))?;
     let needle = needle.unwrap_or(&scenario.needle).to_string();
-    let eye = EyeModel::new(scenario.eye_params(&EyeParams::builtin()), seed);
     let o = &scenario.oct;
-    let mut estimator = ImageEstimator::new(eye, &needle, [o.a_scans, o.b_scans, o.depth_px], seed).with_context(|| format!("--needle {needle}"))?;
+    let estimator = ImageEstimator::new(&needle, [o.a_scans, o.b_scans, o.depth_px]).with_context(|| format!("--needle {needle}"))?;
+    let (replay_feed, replay) = ReplayOct::fed(1);
+    let mut pipeline = ImagePipeline::new(Box::new(replay), estimator);
 
     let mut recorded: BTreeMap<u64, PerceptionResult> = BTreeMap::new();
     let mut rows = Vec::new();
@@ -138,8 +151,10 @@ pub fn reperceive(path: &Path, needle: Option<&str>) -> Result<Reperception> {
             recorded.insert(result.volume_seq, result);
             return Ok(());
         }
-        let (volume, inputs) = decode_volume(body).map_err(|e| RecordingError::Damaged(format!("{}: {e}", path.display())))?;
-        rows.push(VolumeRow { volume_seq: inputs.volume_seq, t: inputs.produced_at, recorded: None, replayed: estimator.estimate_recorded(volume, &inputs) });
+        let (acquisition, inputs) = decode_volume(body).map_err(|e| RecordingError::Damaged(format!("{}: {e}", path.display())))?;
+        let order = recorded_order(&acquisition, &inputs);
+        replay_feed.send(acquisition).map_err(|_| RecordingError::Damaged("the OCT replay closed".into()))?;
+        rows.push(VolumeRow { volume_seq: inputs.scan.sequence, t: inputs.produced_at, recorded: None, replayed: pipeline.estimate(&order) });
         progress.inc(1);
         Ok(())
     })?;
@@ -194,9 +209,67 @@ pub fn depth_plot(reperception: &Reperception) -> String {
     line_chart("reperceive-depth", "Tip depth below the ILM, recorded and re-perceived", "run time (s)", "depth (µm)", &[recorded, replayed], &refs, true)
 }
 
+/// The image pipeline on a folder of NIfTI scans (`devices::ReplayOct::from_folder`: in file-name
+/// order, each with its sidecars) with the `needle` model (default 30G). A folder holds no
+/// workflow knowledge: no encoder track or prediction, `T_WO` the identity; the pipeline's state
+/// (the retina's reference, a microcannula's calibration) carries from scan to scan.
+pub fn perceive_folder(folder: &Path, needle: Option<&str>) -> Result<Vec<PerceptionResult>> {
+    let replay = ReplayOct::from_folder(folder)?;
+    let scans = replay.scans_left().unwrap_or(0);
+    let first = std::fs::read_dir(folder)
+        .with_context(|| format!("reading {}", folder.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| devices::oct_device::is_nifti(p))
+        .min()
+        .with_context(|| format!("{}: no volumes", folder.display()))?;
+    let dims = perception::io::read_nifti(&first).with_context(|| format!("reading {}", first.display()))?.dims;
+    let needle = needle.unwrap_or("30g");
+    let estimator = ImageEstimator::new(needle, dims).with_context(|| format!("--needle {needle}"))?;
+    let mut pipeline = ImagePipeline::new(Box::new(replay), estimator);
+    let knowledge = crate::estimator::WorkflowKnowledge { t_wo: nalgebra::Isometry3::identity(), predicted_tip_o: None, encoder: None };
+    let mut results = Vec::with_capacity(scans);
+    for k in 0..scans {
+        // The replay reports each scan's own metadata; the request only asks for the next.
+        let pattern = ScanPattern { dims, scan_range: devices::oct::SCAN_RANGE_3MM, pattern_in_o: nalgebra::Isometry3::identity() };
+        let request = ScanRequest { sequence: k as u64 + 1, pattern, started_at: 0.0, ended_at: 0.0 };
+        let order = ScanOrder { request, knowledge, faults: devices::PerceptionFaults::default(), due: 0.0 };
+        let result = pipeline.estimate(&order);
+        if let Some(perception::Rejection::NoAcquisition(reason)) = &result.rejected {
+            bail!("{}: scan {}: {reason}", folder.display(), k + 1);
+        }
+        results.push(result);
+    }
+    Ok(results)
+}
+
+/// The `reperceive FOLDER` table: one row per scan.
+pub fn folder_table(results: &[PerceptionResult]) -> String {
+    let mut out = String::from("| scan | acquired at (s) | tip x, y, z (mm, frame O) | depth (µm) | confidence | rejected |\n|---:|---:|---|---:|---:|---|\n");
+    for r in results {
+        let tip = r.tip.map_or_else(|| "–".into(), |t| format!("{:.3}, {:.3}, {:.3}", t.x * 1e3, t.y * 1e3, t.z * 1e3));
+        let rejected = r.rejected.as_ref().map_or_else(|| "–".into(), |x| x.to_string());
+        let _ = writeln!(out, "| {} | {:.3} | {} | {} | {:.2} | {} |", r.volume_seq, r.acquired_at, tip, um(r.depth), r.confidence, rejected);
+    }
+    out
+}
+
 /// The `reperceive` subcommand: prints the comparison, writes `DIR/reperceive.md` (every
 /// volume) and `DIR/reperceive.svg` with `--out`.
 pub fn reperceive_cli(recording: &Path, out: Option<&Path>, needle: Option<&str>) -> Result<()> {
+    if recording.is_dir() {
+        let results = perceive_folder(recording, needle)?;
+        let table = folder_table(&results);
+        print!("{table}");
+        let located = results.iter().filter(|r| r.rejected.is_none()).count();
+        println!("{}: {} scans, {} localized", recording.display(), results.len(), located);
+        if let Some(dir) = out {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            let path = dir.join("reperceive.md");
+            std::fs::write(&path, &table).with_context(|| format!("writing {}", path.display()))?;
+            println!("table: {}", path.display());
+        }
+        return Ok(());
+    }
     let r = reperceive(recording, needle)?;
     let same_commit = r.recorded_commit == r.commit;
     println!(

@@ -14,6 +14,8 @@ pub enum Rejection {
     NeedleAbsent,
     /// The tip cannot be determined from this volume alone and no calibration is available.
     TipUndetermined,
+    /// The OCT device delivered no volume for the scan (the reason as the device gave it).
+    NoAcquisition(String),
     Other(String),
 }
 
@@ -25,6 +27,7 @@ impl std::fmt::Display for Rejection {
             Rejection::TooNoisy => write!(f, "noise too high for a reliable estimate"),
             Rejection::NeedleAbsent => write!(f, "no needle in the field"),
             Rejection::TipUndetermined => write!(f, "tip not determinable without a needle calibration"),
+            Rejection::NoAcquisition(s) => write!(f, "no acquisition: {s}"),
             Rejection::Other(s) => write!(f, "{s}"),
         }
     }

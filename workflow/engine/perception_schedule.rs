@@ -1,10 +1,14 @@
 //! The engine's perception schedule (SPEC §5, §8): OCT acquisitions requested at the control
-//! clock, the ground truth snapshot each one carries for the referee (never for the estimator),
-//! and estimates released to the watchdog, the recording and the supervisor when they are due.
+//! clock, the scene of each published to the simulated world's feed at the end of its scan (for
+//! the simulated OCT or the surrogate, never for the estimator), the scan order with what the
+//! workflow knows, and estimates released to the watchdog, the recording and the supervisor when
+//! they are due.
 
 use super::*;
-use crate::estimator::{AcquisitionPictures, PictureRequest};
-use crate::orchestra::PerceptionDone;
+use crate::estimator::{AcquisitionPictures, PictureRequest, ScanOrder, WorkflowKnowledge};
+use crate::orchestra::{PerceptionDone, PerceptionJob};
+use devices::oct::OctFault;
+use devices::oct_device::{PerceptionFaults, ScanRequest, SimulatedScene};
 
 impl Engine<'_> {
     /// Start an OCT acquisition now. The volume is complete after `a_scans × b_scans / 27 000`
@@ -19,7 +23,7 @@ impl Engine<'_> {
         let o = &self.scenario.oct;
         let acquisition = (o.a_scans * o.b_scans) as f64 / 27_000.0;
         let latency = o.processing_latency_s + self.active_faults.oct_late;
-        self.pending.push_back(PendingResult::Acquiring { volume_seq: self.volume_seq, acquired_at: self.time + acquisition, latency });
+        self.pending.push_back(PendingResult::Acquiring { volume_seq: self.volume_seq, started_at: self.time, acquired_at: self.time + acquisition, latency });
         self.volume_seq
     }
 
@@ -28,38 +32,45 @@ impl Engine<'_> {
         !self.pending.is_empty()
     }
 
-    /// The simulator's truth at the end of an acquisition.
-    pub(super) fn snapshot(&self, volume_seq: u64, acquired_at: f64) -> AcquisitionTruth {
+    /// The simulated world at the end of a scan (ground truth, for the simulated devices).
+    pub(super) fn scene(&self, sequence: u64, acquired_at: f64) -> SimulatedScene {
         let f = &self.active_faults;
-        let corruption = if f.oct_blank {
-            VolumeCorruption::Blank
+        let fault = if f.oct_blank {
+            OctFault::Blank
         } else if f.oct_saturate {
-            VolumeCorruption::Saturated
+            OctFault::Saturated
         } else if f.oct_noise > 0.0 {
-            VolumeCorruption::Noise(f.oct_noise)
+            OctFault::noise_burst(f.oct_noise.clamp(0.0, 128.0))
         } else {
-            VolumeCorruption::None
+            OctFault::None
         };
         let (tip_eye, _, axis_eye) = self.true_pose_in_eye();
         // The OCT is fixed to the microscope (the room), the eye may have moved in it.
-        let (tip_room, axis_room) = self.true_pose_in_room();
-        AcquisitionTruth {
-            volume_seq,
+        let (tip_w, axis_w) = self.true_pose_in_room();
+        SimulatedScene {
+            sequence,
             acquired_at,
-            tip_w: tip_room,
-            axis_w: axis_room,
+            tip_eye,
+            axis_eye,
+            oct_in_eye: self.eye_motion.inverse() * self.t_wo,
+            tip_w,
+            axis_w,
+            t_wo: self.t_wo,
             depth: self.eye.depth_below_ilm(&tip_eye),
             rpe_margin: self.eye.margin_to_rpe(&tip_eye),
-            t_wo: self.t_wo,
-            corruption,
-            depth_bias: f.depth_bias,
-            wrong_needle: f.wrong_needle,
-            axis_eye,
-            tip_eye,
-            oct_in_eye: self.eye_motion.inverse() * self.t_wo,
-            predicted_tip_o: self.predicted_tip_o(),
-            encoder: self.encoder_track(),
+            fault,
         }
+    }
+
+    /// What the workflow knows at the end of a scan: the scan's placement, the encoder
+    /// prediction and the axial track. Never the simulator's truth.
+    pub(super) fn knowledge(&self) -> WorkflowKnowledge {
+        WorkflowKnowledge { t_wo: self.t_wo, predicted_tip_o: self.predicted_tip_o(), encoder: self.encoder_track() }
+    }
+
+    /// The fault stage's perception faults active now.
+    fn perception_faults(&self) -> PerceptionFaults {
+        PerceptionFaults { depth_bias: self.active_faults.depth_bias, wrong_needle: self.active_faults.wrong_needle }
     }
 
     /// Where the controller has the tip along its axis, and that axis in O, while the needle
@@ -103,15 +114,24 @@ impl Engine<'_> {
     pub(super) fn progress_perception(&mut self) {
         // Acquisitions that completed become processing jobs.
         for index in 0..self.pending.len() {
-            if let PendingResult::Acquiring { volume_seq, acquired_at, latency } = self.pending[index] {
+            if let PendingResult::Acquiring { volume_seq, started_at, acquired_at, latency } = self.pending[index] {
                 if acquired_at <= self.time + 1e-12 {
-                    let truth = self.snapshot(volume_seq, acquired_at);
+                    if let Some(feed) = &self.scene_feed {
+                        // A full feed leaves the scan without a scene: its device refuses it.
+                        feed.publish(self.scene(volume_seq, acquired_at));
+                    }
                     let request = self.picture_request();
                     let due = acquired_at + latency;
+                    let order = ScanOrder {
+                        request: ScanRequest { sequence: volume_seq, pattern: self.scan_pattern, started_at, ended_at: acquired_at },
+                        knowledge: self.knowledge(),
+                        faults: self.perception_faults(),
+                        due,
+                    };
                     self.pending[index] = match &mut self.perception {
                         PerceptionLink::Inline(estimator) => {
                             let _span = tracing::debug_span!("perception", volume_seq, estimator = ?estimator.kind()).entered();
-                            let mut result = estimator.estimate(&truth, due);
+                            let mut result = estimator.estimate(&order);
                             if let (Some(outliers), Some(tip)) = (self.calibration_outliers_left.as_mut(), result.tip.as_mut()) {
                                 if outliers.1 > 0 && volume_seq % 3 == 0 {
                                     tip.x += outliers.0;
@@ -123,7 +143,7 @@ impl Engine<'_> {
                         }
                         PerceptionLink::Remote(remote) => {
                             // A full scan queue loses the volume, as a dropout would.
-                            if remote.scans.try_send(PerceptionJob { volume_seq, truth, due, pictures: request }).is_err() {
+                            if remote.scans.try_send(PerceptionJob { order, pictures: request }).is_err() {
                                 remote.dropped.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                             }
                             PendingResult::InFlight { volume_seq, due }

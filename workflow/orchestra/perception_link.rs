@@ -3,12 +3,13 @@
 //! and a perception worker on tokio's blocking pool, off the runtime's core threads.
 //!
 //! The engine keeps the scan schedule (a volume is complete `a_scans × b_scans / 27 000` s
-//! after its request) and hands the scene at the end of the scan to the OCT adapter. The
-//! adapter buffers at most [`FRAME_QUEUE`] volumes for the worker and drops (and counts) the
-//! rest, as a frame grabber does; the worker estimates and sends the result back on a bounded
-//! channel.
+//! after its request) and sends a scan order (the request and what the workflow knows, no
+//! ground truth) at the end of each scan. The OCT adapter task buffers at most [`FRAME_QUEUE`]
+//! orders for the worker and drops (and counts) the rest, as a frame grabber does; the worker
+//! has the pipeline take the acquisition from its OCT device (`devices::OctDevice`), estimates
+//! and sends the result back on a bounded channel.
 
-use crate::estimator::{AcquisitionPictures, AcquisitionTruth, Estimator, PictureRequest};
+use crate::estimator::{AcquisitionPictures, Estimator, PictureRequest, ScanOrder};
 use perception::EstimatorKind;
 use perception::PerceptionResult;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -20,14 +21,17 @@ use tokio::sync::mpsc;
 pub const FRAME_QUEUE: usize = 4;
 
 /// One completed scan for perception.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Copy)]
 pub struct PerceptionJob {
-    pub volume_seq: u64,
-    pub truth: AcquisitionTruth,
-    /// When the result is due in control time (end of scan + modelled processing latency).
-    pub due: f64,
+    pub order: ScanOrder,
     /// What the recording keeps of the acquisition.
     pub pictures: PictureRequest,
+}
+
+impl PerceptionJob {
+    pub fn volume_seq(&self) -> u64 {
+        self.order.request.sequence
+    }
 }
 
 /// A finished estimate.
@@ -107,7 +111,7 @@ pub async fn oct_adapter(mut scans: mpsc::Receiver<PerceptionJob>, worker: mpsc:
             Ok(()) => {}
             Err(mpsc::error::TrySendError::Full(job)) => {
                 dropped.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(target: "subretinal::oct", volume_seq = job.volume_seq, "perception behind: OCT frame dropped");
+                tracing::warn!(target: "subretinal::oct", volume_seq = job.volume_seq(), "perception behind: OCT frame dropped");
             }
             Err(mpsc::error::TrySendError::Closed(_)) => break,
         }
@@ -130,12 +134,13 @@ pub fn perception_worker(
         crate::realtime::set_normal_scheduling();
     }
     while let Some(job) = jobs.blocking_recv() {
-        let _span = tracing::debug_span!("perception", volume_seq = job.volume_seq, estimator = ?estimator.kind()).entered();
+        let volume_seq = job.volume_seq();
+        let _span = tracing::debug_span!("perception", volume_seq, estimator = ?estimator.kind()).entered();
         let started = std::time::Instant::now();
-        let result = estimator.estimate(&job.truth, job.due);
-        tracing::debug!(target: "subretinal::perception", volume_seq = job.volume_seq, wall_ms = started.elapsed().as_secs_f64() * 1e3, rejected = ?result.rejected, "estimate");
+        let result = estimator.estimate(&job.order);
+        tracing::debug!(target: "subretinal::perception", volume_seq, wall_ms = started.elapsed().as_secs_f64() * 1e3, rejected = ?result.rejected, "estimate");
         let pictures = job.pictures.any().then(|| estimator.pictures(&job.pictures)).flatten().map(Box::new);
-        if results.send(PerceptionDone { volume_seq: job.volume_seq, result, pictures }).is_err() {
+        if results.send(PerceptionDone { volume_seq, result, pictures }).is_err() {
             break;
         }
     }
