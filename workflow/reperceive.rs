@@ -18,7 +18,7 @@ use crate::recording::{base64_decode, topics, RecordingError};
 use crate::report::plots::{line_chart, RefLine, Series};
 use crate::scenario::PerceptionMode;
 use anyhow::{bail, Context, Result};
-use devices::{Acquisition, ReplayOct, ScanPattern, ScanRequest};
+use devices::{Acquisition, EyeModel, EyeParams, ReplayOct, ScanPattern, ScanRequest};
 use perception::{PerceptionResult, Volume, VolumeMeta};
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -82,12 +82,68 @@ struct VolumeMessage {
     distortion: Option<perception::Distortion>,
     encoding: String,
     data: String,
-    inputs: AcquisitionInputs,
+    inputs: RecordedInputs,
 }
 
-/// The recorded acquisition of one `/oct/volume` message and the pipeline's inputs beside it.
-fn decode_volume(body: &[u8]) -> Result<(Acquisition, AcquisitionInputs), String> {
+/// The inputs beside a recorded volume: as this version records them, or as recordings made
+/// before the scan metadata was recorded (`reperceive` compares across commits).
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum RecordedInputs {
+    Current(AcquisitionInputs),
+    /// Without the scan's metadata: the scan pattern is the planned one of the run's eye.
+    Flat(FlatInputs),
+}
+
+/// The inputs of a recording that kept them as one flat record.
+#[derive(Deserialize)]
+struct FlatInputs {
+    volume_seq: u64,
+    acquired_at: f64,
+    produced_at: f64,
+    t_wo: nalgebra::Isometry3<f64>,
+    predicted_tip_o: Option<nalgebra::Vector3<f64>>,
+    encoder: Option<crate::estimator::EncoderTrack>,
+    depth_bias: f64,
+    wrong_needle: bool,
+}
+
+impl FlatInputs {
+    /// These inputs with the scan's metadata filled in from the volume message's and the run's
+    /// `plan`.
+    fn complete(
+        self,
+        dims: [usize; 3],
+        acquisition_time: f64,
+        scan_range: [f64; 3],
+        distortion: Option<perception::Distortion>,
+        plan: &EyeModel,
+    ) -> AcquisitionInputs {
+        let pattern = crate::scan_plan::planned_scan(plan, &self.t_wo, dims);
+        AcquisitionInputs {
+            scan: devices::ScanMetadata {
+                sequence: self.volume_seq,
+                started_at: self.acquired_at - acquisition_time,
+                ended_at: self.acquired_at,
+                scan_range,
+                pattern_in_o: pattern.pattern_in_o,
+                distortion,
+            },
+            knowledge: crate::estimator::WorkflowKnowledge { t_wo: self.t_wo, predicted_tip_o: self.predicted_tip_o, encoder: self.encoder },
+            faults: devices::PerceptionFaults { depth_bias: self.depth_bias, wrong_needle: self.wrong_needle },
+            produced_at: self.produced_at,
+        }
+    }
+}
+
+/// The recorded acquisition of one `/oct/volume` message and the pipeline's inputs beside it;
+/// `plan` is the run's eye, for a recording without the scan pattern.
+fn decode_volume(body: &[u8], plan: &EyeModel) -> Result<(Acquisition, AcquisitionInputs), String> {
     let m: VolumeMessage = serde_json::from_slice(body).map_err(|e| format!("not a volume message: {e}"))?;
+    let inputs = match m.inputs {
+        RecordedInputs::Current(inputs) => inputs,
+        RecordedInputs::Flat(flat) => flat.complete(m.dims, m.acquisition_time, m.scan_range, m.distortion, plan),
+    };
     if m.encoding != "zstd" {
         return Err(format!("volume {}: encoding {:?}, expected \"zstd\"", m.volume_seq, m.encoding));
     }
@@ -105,7 +161,7 @@ fn decode_volume(body: &[u8]) -> Result<(Acquisition, AcquisitionInputs), String
     let meta =
         VolumeMeta { distortion: m.distortion, scan_range: m.scan_range, acquired_at: m.acquired_at, acquisition_time: m.acquisition_time, ground_truth: None };
     let volume = Volume { dims: m.dims, voxel_size: m.voxel_size, data, meta };
-    Ok((Acquisition::new(volume, m.inputs.scan).0, m.inputs))
+    Ok((Acquisition::new(volume, inputs.scan).0, inputs))
 }
 
 /// The scan order that made a recorded acquisition, from the inputs recorded with it.
@@ -133,6 +189,9 @@ pub fn reperceive(path: &Path, needle: Option<&str>) -> Result<Reperception> {
         bail!("{}: the run used the surrogate estimator, which sees no volumes", path.display());
     }
     let run = contents.metadata.get("run").with_context(|| format!("{}: no run metadata", path.display()))?;
+    let seed: u64 = run.get("seed").and_then(|s| s.parse().ok()).with_context(|| format!("{}: the run metadata has no seed", path.display()))?;
+    // The run's eye, for the scan pattern of a recording that did not keep it.
+    let plan = EyeModel::new(scenario.eye_params(&EyeParams::builtin()), seed);
     let needle = needle.unwrap_or(&scenario.needle).to_string();
     let o = &scenario.oct;
     let estimator = ImageEstimator::new(&needle, [o.a_scans, o.b_scans, o.depth_px]).with_context(|| format!("--needle {needle}"))?;
@@ -151,7 +210,7 @@ pub fn reperceive(path: &Path, needle: Option<&str>) -> Result<Reperception> {
             recorded.insert(result.volume_seq, result);
             return Ok(());
         }
-        let (acquisition, inputs) = decode_volume(body).map_err(|e| RecordingError::Damaged(format!("{}: {e}", path.display())))?;
+        let (acquisition, inputs) = decode_volume(body, &plan).map_err(|e| RecordingError::Damaged(format!("{}: {e}", path.display())))?;
         let order = recorded_order(&acquisition, &inputs);
         replay_feed.send(acquisition).map_err(|_| RecordingError::Damaged("the OCT replay closed".into()))?;
         rows.push(VolumeRow { volume_seq: inputs.scan.sequence, t: inputs.produced_at, recorded: None, replayed: pipeline.estimate(&order) });
@@ -297,4 +356,48 @@ pub fn reperceive_cli(recording: &Path, out: Option<&Path>, needle: Option<&str>
         println!("table: {}\nplot: {}", table.display(), plot.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A volume message as recordings made before the scan metadata kept it (one flat record of
+    /// inputs) decodes with the scan's metadata filled in: the times from the message, the
+    /// pattern the planned one of the run's eye.
+    #[test]
+    fn a_flat_inputs_record_decodes_with_the_planned_scan() {
+        let dims = [8usize, 4, 16];
+        let plan = EyeModel::new(EyeParams::builtin(), 3);
+        let t_wo = crate::engine::oct_frame(&plan, devices::oct::SCAN_RANGE_3MM);
+        let data = zstd::bulk::compress(&vec![7u8; 8 * 4 * 16], 3).expect("compress");
+        let body = serde_json::json!({
+            "timestamp": { "sec": 1, "nsec": 0 },
+            "frame_id": "oct",
+            "volume_seq": 12,
+            "acquired_at": 2.5,
+            "acquisition_time": 0.04,
+            "dims": dims,
+            "voxel_size": [3e-3 / 8.0, 3e-3 / 4.0, 2e-3 / 16.0],
+            "scan_range": [3e-3, 3e-3, 2e-3],
+            "distortion": null,
+            "inputs": {
+                "volume_seq": 12, "acquired_at": 2.5, "produced_at": 2.55, "t_wo": t_wo,
+                "predicted_tip_o": [1e-3, 1.5e-3, 1.2e-3], "encoder": null, "depth_bias": 2e-5, "wrong_needle": true
+            },
+            "encoding": "zstd",
+            "data": crate::recording::base64_encode(&data),
+        });
+        let (acquisition, inputs) = decode_volume(body.to_string().as_bytes(), &plan).expect("decodes");
+        assert_eq!(acquisition.volume().data, vec![7u8; 8 * 4 * 16]);
+        assert_eq!((inputs.scan.sequence, inputs.scan.ended_at, inputs.produced_at), (12, 2.5, 2.55));
+        assert!((inputs.scan.started_at - 2.46).abs() < 1e-12);
+        assert_eq!(inputs.scan.pattern_in_o, crate::scan_plan::planned_scan(&plan, &t_wo, dims).pattern_in_o);
+        assert_eq!(inputs.knowledge.t_wo, t_wo);
+        assert_eq!(inputs.faults, devices::PerceptionFaults { depth_bias: 2e-5, wrong_needle: true });
+        // A message with neither form of inputs is refused, not guessed.
+        let mut broken = body.clone();
+        broken["inputs"] = serde_json::json!({ "volume_seq": 12 });
+        assert!(decode_volume(broken.to_string().as_bytes(), &plan).is_err());
+    }
 }
