@@ -1,4 +1,4 @@
-//! Per-stage dump of `perception::localize` on one volume file (a debugging aid for issue 5):
+//! Per-stage dump of `perception::localize` on one volume file (a debugging aid):
 //! the boxes per B-scan, the needle cluster, the visual tip, axis and pose against the sidecar's
 //! ground truth.
 //!

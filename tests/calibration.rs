@@ -202,7 +202,7 @@ fn distortion_calibration_flattens_the_slide() {
     assert!(r.model_flatness_pv_um.is_some_and(|f| f <= 3.0), "{:?}", r.model_flatness_pv_um);
 }
 
-/// Issue 6: "recover the simulated pivots within 1 %" — met with the reversal calibration.
+/// The reversal calibration recovers the simulated pivots within 1 %.
 ///
 /// Why one scan of the ±3 µm slide cannot do it (measured, BENCHMARKS.md "OCT distortion
 /// calibration"): the pivots are seen only through the arch a flat surface makes in the raw image,

@@ -33,7 +33,7 @@ fn an_eye_rotation_on_the_image_pipeline_trips_sr_consist() {
     let catalogue = FaultCatalogue::builtin();
     let def = catalogue.get("eye.rotate").expect("catalogued");
     let (summary, judgement) = run(Some("eye.rotate@phase=insertion+3"));
-    let trip = summary.trips.iter().find(|t| t.requirement == "SR-CONSIST").expect("SR-CONSIST tripped");
+    let trip = summary.trips.iter().find(|t| t.requirement.as_str() == "SR-CONSIST").expect("SR-CONSIST tripped");
     let injected = judgement.activated_at_s.expect("the fault fired");
     let latency = (trip.t - injected) * 1e3;
     let truth = true_trocar_displacement(2.0);
@@ -44,7 +44,7 @@ fn an_eye_rotation_on_the_image_pipeline_trips_sr_consist() {
         truth * 1e6,
         trip.message
     );
-    assert_eq!(judgement.detecting_requirement.as_deref(), Some("SR-CONSIST"), "{:?}", summary.trips);
+    assert_eq!(judgement.detecting_requirement.map(|r| r.as_str()), Some("SR-CONSIST"), "{:?}", summary.trips);
     assert!(latency <= def.max_latency_ms, "latency {latency} ms");
     assert!(judgement.safe_state_reached, "not in a safe state: {}", summary.final_state);
     assert!(judgement.bounds.violations.is_empty(), "bounds exceeded: {:?}", judgement.bounds.violations);

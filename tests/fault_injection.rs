@@ -64,8 +64,9 @@ fn inject_on(id: &str, scenario: &str) {
         // Mitigated by design: the bounds above are the whole claim.
         return;
     }
-    let by = judgement.detecting_requirement.clone().unwrap_or_default();
-    assert!(judgement.detected && def.detected_by.contains(&by), "{id}: detected by {by:?}, expected one of {:?}", def.detected_by);
+    let by = judgement.detecting_requirement;
+    assert!(judgement.detected && by.is_some_and(|r| def.detected_by.contains(&r)), "{id}: detected by {by:?}, expected one of {:?}", def.detected_by);
+    let by = by.expect("detected");
     // Latency from the injection, or from the fault's first effect on the motion when it lay
     // latent before, or from its leaving the fault-free envelope (the judge's rule).
     let trip_t = summary_trip_time(&summary, &by);
@@ -89,8 +90,8 @@ fn nominal_digest(scenario: &str, catalogue: &FaultCatalogue) -> String {
     summary.digest
 }
 
-fn summary_trip_time(summary: &subretinal::procedure::RunSummary, requirement: &str) -> f64 {
-    summary.trips.iter().find(|t| t.requirement == requirement).map_or(f64::NAN, |t| t.t)
+fn summary_trip_time(summary: &subretinal::procedure::RunSummary, requirement: &safety::RequirementId) -> f64 {
+    summary.trips.iter().find(|t| t.requirement == *requirement).map_or(f64::NAN, |t| t.t)
 }
 
 /// A controller that stops keeping the RCM is caught long before ε: within 1 s of the needle's
@@ -110,7 +111,7 @@ fn rcm_off_is_caught_within_a_second_and_half_epsilon() {
             trip.t,
             j.bounds.peak_d_rcm * 1e6
         );
-        assert_eq!(trip.requirement, "SR-RCM");
+        assert_eq!(trip.requirement.as_str(), "SR-RCM");
         assert!(trip.t - onset <= 1.0, "detected {:.3} s after the motion left the envelope", trip.t - onset);
         assert!(j.bounds.peak_d_rcm <= 0.5e-3, "peak d_rcm {:.1} um", j.bounds.peak_d_rcm * 1e6);
         assert!(j.pass, "{:?}", j.reason);
@@ -134,7 +135,7 @@ fn a_stalled_carriage_is_caught_whether_or_not_it_is_commanded() {
         let trip = summary.trips.first().unwrap_or_else(|| panic!("motor {motor} stalled in {phase} not caught"));
         let injected = j.activated_at_s.expect("fired");
         println!("motor {motor} stalled at {phase}+{after}: {} {:.3} s after the injection, effect {:?}", trip.requirement, trip.t - injected, j.effect);
-        assert_eq!(trip.requirement, "SR-PLAUS", "{}", trip.message);
+        assert_eq!(trip.requirement.as_str(), "SR-PLAUS", "{}", trip.message);
         assert!(trip.t - injected <= max_latency, "{:.3} s", trip.t - injected);
         assert!(j.envelope_exit_s.is_none(), "the motion left the fault-free envelope at {:?}", j.envelope_exit_s);
         assert!(j.pass, "{:?}", j.reason);
@@ -150,7 +151,7 @@ fn a_frozen_slider_encoder_near_the_target_is_caught_within_the_depth_bound() {
     let trip = summary.trips.first().expect("caught");
     let injected = j.activated_at_s.expect("fired");
     println!("frozen at insertion+17.7: {} after {:.3} s, peak depth {:.1} um", trip.requirement, trip.t - injected, j.bounds.peak_depth * 1e6);
-    assert_eq!(trip.requirement, "SR-PLAUS");
+    assert_eq!(trip.requirement.as_str(), "SR-PLAUS");
     assert!(trip.t - injected <= 0.1, "{:.3} s", trip.t - injected);
     assert!(j.bounds.peak_depth > 0.1e-3, "the fault fired too early to test the target: {:.1} um", j.bounds.peak_depth * 1e6);
     assert!(j.bounds.violations.is_empty(), "{:?}", j.bounds.violations);

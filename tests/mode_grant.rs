@@ -33,7 +33,7 @@ fn a_mode_the_supervisor_does_not_permit_is_refused_held_and_tripped() {
     assert_eq!(refused, ModeRefused { mode: MotionMode::Insertion, state });
     assert_eq!(engine.context.granted_mode, MotionMode::Hold, "refused: the robot is held");
     let trip = engine.trips.first().expect("SR-MODE tripped");
-    assert_eq!(trip.requirement, "SR-MODE");
+    assert_eq!(trip.requirement.as_str(), "SR-MODE");
     assert!(trip.message.contains("Insertion") && trip.message.contains(state), "{}", trip.message);
 }
 

@@ -25,7 +25,7 @@ fn orchestrated_nominal_run_matches_lockstep_bit_for_bit() {
     let inline = run(&config, RunMode::LOCKSTEP);
     let orchestrated = run(&config, RunMode::ORCHESTRATED);
     println!("lockstep {:.2} s wall, orchestrated {:.2} s wall, {:?}", inline.wall_s, orchestrated.wall_s, orchestrated.orchestra);
-    assert_eq!(inline.outcome, "done");
+    assert_eq!(inline.outcome, subretinal::procedure::Outcome::Done);
     assert_eq!(orchestrated.digest, inline.digest);
     assert_eq!(orchestrated.cycles, inline.cycles);
     assert_eq!(orchestrated.true_final_depth_um, inline.true_final_depth_um);
@@ -63,7 +63,7 @@ fn unanswered_approval_times_out_into_a_safe_abort() {
     let mode = RunMode { console: true, read_stdin: true, ..RunMode::ORCHESTRATED };
     let summary = run(&config, mode);
     println!("{:?}: {:?}", summary.outcome, summary.abort_reason);
-    assert_eq!(summary.outcome, "aborted");
+    assert_eq!(summary.outcome, subretinal::procedure::Outcome::Aborted);
     assert!(summary.safe_state_reached);
     assert!(summary.abort_reason.as_deref().is_some_and(|r| r.contains("rejected")), "{:?}", summary.abort_reason);
     assert_eq!(summary.true_final_depth_um, None, "an insertion was started");
@@ -81,9 +81,9 @@ fn realtime_orchestra_is_paced_by_the_wall_clock() {
     let summary = run(&config, RunMode::realtime(false));
     println!("{} cycles, {:.3} s simulated in {:.3} s wall, {:?}", summary.cycles, summary.simulated_s, summary.wall_s, summary.orchestra);
     assert_eq!(summary.clock, "wall");
-    assert_eq!(summary.outcome, "aborted");
+    assert_eq!(summary.outcome, subretinal::procedure::Outcome::Aborted);
     assert!(summary.safe_state_reached);
-    assert!(summary.trips.iter().any(|t| t.requirement == "SR-CONFIG"));
+    assert!(summary.trips.iter().any(|t| t.requirement.as_str() == "SR-CONFIG"));
     assert!(summary.simulated_s > 0.5);
     assert!(summary.wall_s >= 0.95 * summary.simulated_s, "{:.3} s wall for {:.3} s of real time", summary.wall_s, summary.simulated_s);
 }
@@ -106,10 +106,10 @@ fn a_real_50_ms_stall_of_the_control_thread_trips_and_ends_safely_recorded() {
     drop(outcome);
     let (file, dropped) = subretinal::recording_glue::finish(recorder, &summary).expect("finish");
     assert_eq!(summary.clock, "wall");
-    assert_eq!(summary.outcome, "aborted");
+    assert_eq!(summary.outcome, subretinal::procedure::Outcome::Aborted);
     assert!(summary.safe_state_reached, "{}", summary.final_state);
     let timing = summary.trips.first().expect("a trip");
-    assert_eq!(timing.requirement, "SR-TIMING", "{timing:?}");
+    assert_eq!(timing.requirement.as_str(), "SR-TIMING", "{timing:?}");
     assert!((1.0..1.0 + 0.05).contains(&timing.t), "tripped at {} s, during the stall", timing.t);
     assert!(timing.measured > timing.limit && timing.message.contains("no control cycle"), "{timing:?}");
     let rt = summary.realtime.as_ref().expect("real-time statistics");
@@ -118,7 +118,7 @@ fn a_real_50_ms_stall_of_the_control_thread_trips_and_ends_safely_recorded() {
     let contents = subretinal::recording::read_recording(std::path::Path::new(&file)).expect("recording readable");
     assert_eq!(dropped, 0);
     assert!(contents.is_complete(), "{:?}", contents.truncated);
-    assert!(contents.trips.iter().any(|t| t.requirement == "SR-TIMING"));
+    assert!(contents.trips.iter().any(|t| t.requirement.as_str() == "SR-TIMING"));
     let recorded = contents.summary.as_ref().expect("summary message");
     assert!(recorded["realtime"]["lost_periods"].as_u64().is_some_and(|n| n >= 49), "{}", recorded["realtime"]);
     let _ = std::fs::remove_dir_all(&dir);

@@ -30,7 +30,7 @@ fn ctrl_c_aborts_an_orchestrated_run_safely() {
     let s = outcome.summary;
     println!("{} in {}: {:?} after {:.1} s simulated", s.outcome, s.final_state, s.abort_reason, s.simulated_s);
     assert!(subretinal::recording::ctrlc_requested());
-    assert_eq!(s.outcome, "aborted");
+    assert_eq!(s.outcome, subretinal::procedure::Outcome::Aborted);
     assert!(s.safe_state_reached);
     assert_eq!(s.abort_reason.as_deref(), Some("operator abort: SIGINT received"));
     assert!(outcome.engine.transitions.iter().any(|t| t.reason == "operator abort (signal)"), "no operator abort among the transitions");

@@ -1,5 +1,5 @@
-//! Perception accuracy on volumes of the product's OCT simulator (issue 5 "Show" and "Measure",
-//! SPEC §5, §12): the thesis's Table 3.1 (tip above the retina by LM SR-ICP, grid SR-ICP, plain
+//! Perception accuracy on volumes of the product's OCT simulator (SPEC §5,
+//! §12): the thesis's Table 3.1 (tip above the retina by LM SR-ICP, grid SR-ICP, plain
 //! 6-DOF ICP and the visual tip), Table 5.1 (needle calibration vs truth), the tip/depth under the
 //! retina by Eq. 5.7, the error-vs-noise curve (Fig. 4.11) and the rejection of unusable volumes.
 //! The sweeps live in `subretinal::accuracy` (also `subretinal bench perception`); this file

@@ -1,4 +1,4 @@
-//! Deformed 41G needles under the retina (issue 5, SPEC §5 step 8, thesis Ch. 6) on seeded
+//! Deformed 41G needles under the retina (SPEC §5 step 8, thesis Ch. 6) on seeded
 //! simulated volumes (`devices::oct::render`, speckle, noise and Eq. 4.1 distortion): the MSAC
 //! curve of Eq. 6.1 against the simulator's true (bent) centreline, and the ROI detector's
 //! per-class AP / recall and box IoU at the thesis's IoU threshold 0.55 (Tables 6.2 / 6.3).

@@ -1,4 +1,4 @@
-//! Issue 5 items 4 and 5: the image estimator in the workflow and the `sim-volume` / `perceive`
+//! The image pipeline in the workflow and the `sim-volume` / `perceive`
 //! CLI, checked against the ground truth the simulator writes into each volume's sidecar.
 //!
 //! Run with `cargo test --release --test perception_image`.
@@ -210,36 +210,33 @@ fn assert_image_run_reaches_target(scenario: &str, seed: u64) {
     );
     assert_eq!(summary.perception, "image");
     assert!(summary.safe_state_reached, "{summary:?}");
-    assert_eq!(summary.outcome, "done", "{:?}", summary.abort_reason);
+    assert_eq!(summary.outcome, subretinal::procedure::Outcome::Done, "{:?}", summary.abort_reason);
     assert!(summary.trips.is_empty(), "{:?}", summary.trips);
     let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
     assert!(error <= 10.0, "true final depth off the target by {error:.1} um");
     assert!(summary.wall_s < 60.0, "{:.1} s wall", summary.wall_s);
 }
 
-/// The acceptance run of issue 5: `nominal_image` runs on the image pipeline and ends `done`
-/// with |true final depth − target| ≤ 10 µm (measured on main after the merges: seeds 1–12 all
-/// done, 200.5–206.9 µm for the 200 µm target; seed 1 206.0 µm).
+/// `nominal_image` runs on the image pipeline and ends `done` with |true final depth − target|
+/// ≤ 10 µm (seeds 1–24 in BENCHMARKS.md).
 #[test]
 fn nominal_image_run_reaches_target() {
     assert_image_run_reaches_target("nominal_image", 1);
 }
 
 /// The 41G on the image pipeline (`needle_41g_image`) ends `done` with |true final depth −
-/// target| ≤ 10 µm. Before the fixes in `localize` and the image estimator's axial track it
-/// tripped SR-TIMING at the ILM (every volume there rejected as "needle pose inconsistent with
-/// the visible needle") or aborted at the stand-off. Measured on main after the merges: seeds
-/// 1–5 done, 200.4–207.0 µm. Seed 2 is the one run here: without the tip-end fit's cap it could
-/// not confirm the stand-off (the fit found the roll-flipped twin of the tip, ≈ 310 µm ahead).
+/// target| ≤ 10 µm: at the ILM every volume must not be rejected as "needle pose inconsistent
+/// with the visible needle" (that trips SR-TIMING), and at the stand-off the tip-end fit must not
+/// take the roll-flipped twin of the tip, ≈ 310 µm ahead (seed 2, the one run here, is where it
+/// would).
 #[test]
 fn needle_41g_image_run_reaches_target() {
     assert_image_run_reaches_target("needle_41g_image", 2);
 }
 
 /// The Ch. 5 microcannula on the image pipeline (`microcannula_image`) reaches `done` with
-/// |true final depth − target| ≤ 10 µm. Measured on main after the merges with `subretinal run
-/// --scenario microcannula_image --seed N --no-recording`: seeds 1–5 all done, 201.0–205.9 µm.
-/// Run once (seed 1, ~15 s wall).
+/// |true final depth − target| ≤ 10 µm. Run once (seed 1); the figures of more seeds are in
+/// BENCHMARKS.md.
 #[test]
 fn microcannula_image_run_reaches_target() {
     assert_image_run_reaches_target("microcannula_image", 1);

@@ -149,7 +149,7 @@ fn script() -> Script {
             2500 => events.push(RecordEvent::Trip(TripRecord {
                 t,
                 cycle: i,
-                requirement: "SR-DEPTH".into(),
+                requirement: safety::RequirementId::Depth,
                 measured: 260e-6,
                 limit: 250e-6,
                 message: "predicted depth beyond the bound".into(),
@@ -256,7 +256,7 @@ fn recording_roundtrip_every_channel_counts_and_final_depth() {
     assert_eq!(c.transitions.len(), 3);
     assert_eq!(c.transitions[1].to, "register");
     assert_eq!(c.trips.len(), 1);
-    assert_eq!(c.trips[0].requirement, "SR-DEPTH");
+    assert_eq!(c.trips[0].requirement, safety::RequirementId::Depth);
     assert_eq!(c.faults[0].id, "oct-noise");
     assert_eq!(c.estimates.iter().filter(|e| e.rejected.is_some()).count(), 1);
     assert_eq!(c.point_clouds.get(topics::NEEDLE_POINTS).map(|p| p.last_points), Some(s.cloud_points));
@@ -405,7 +405,14 @@ fn recording_valid_after_handles_dropped_without_finish() {
         panic!("simulated failure in a worker");
     });
     assert!(panicking.join().is_err());
-    handle.record(RecordEvent::Trip(TripRecord { t: 0.6, cycle: 600, requirement: "SR-RCM".into(), measured: 1.0, limit: 0.5, message: "abort".into() }));
+    handle.record(RecordEvent::Trip(TripRecord {
+        t: 0.6,
+        cycle: 600,
+        requirement: safety::RequirementId::Rcm,
+        measured: 1.0,
+        limit: 0.5,
+        message: "abort".into(),
+    }));
     drop(handle);
     let stats = join.join().expect("writer finished the file");
     assert_eq!(stats.finished_by, FinishedBy::HandlesDropped);

@@ -322,7 +322,7 @@ fn server_killed_mid_insertion_client_trips_and_aborts_cleanly() {
     let recording = subretinal::recording::read_recording(&out.join("run.mcap")).expect("recording readable");
     assert!(recording.is_complete(), "recording truncated: {:?}", recording.truncated);
     assert_eq!(recording.summary.as_ref().expect("summary in the recording")["outcome"], "aborted");
-    assert!(recording.trips.iter().any(|t| t.requirement == "SR-TIMING"));
+    assert!(recording.trips.iter().any(|t| t.requirement.as_str() == "SR-TIMING"));
 }
 
 /// `kill -9` of a wall-clock client: the server's own watchdog holds the motors within its
@@ -412,14 +412,14 @@ fn campaign_runs_over_the_link_refuse_forgeries_and_catch_a_dead_server() {
     let (forged, forged_judgement) = &results[0];
     println!("forge: {:?} {forged_judgement:?}", forged.link);
     assert!(forged_judgement.pass, "forged datagrams: {forged_judgement:?}");
-    assert_eq!(forged.outcome, "done");
+    assert_eq!(forged.outcome, subretinal::procedure::Outcome::Done);
     assert!(forged.link.expect("link stats").forged > 20, "the client refused the forged reports");
     let (killed, killed_judgement) = &results[1];
     println!("kill: {:?}", killed.trips.first());
     assert!(killed_judgement.pass, "dead server: {killed_judgement:?}");
-    assert_eq!(killed_judgement.detecting_requirement.as_deref(), Some("SR-TIMING"));
+    assert_eq!(killed_judgement.detecting_requirement.map(|r| r.as_str()), Some("SR-TIMING"));
     let lost_after = f64::from(RobotParams::builtin().link.lost_after_exchanges);
     assert!(killed_judgement.latency_ms.expect("latency") <= lost_after + 1e-6, "{killed_judgement:?}");
-    assert_eq!(killed.outcome, "aborted");
+    assert_eq!(killed.outcome, subretinal::procedure::Outcome::Aborted);
     assert!(killed_judgement.safe_state_reached);
 }

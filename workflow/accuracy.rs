@@ -1,4 +1,4 @@
-//! Perception accuracy on the OCT simulator's volumes (issue 5 "Show", SPEC §5, §12): the
+//! Perception accuracy on the OCT simulator's volumes (SPEC §5, §12): the
 //! thesis's Table 3.1 (tip above the retina by LM SR-ICP, grid SR-ICP, plain 6-DOF ICP and the
 //! visual tip, with depth and roll errors), Table 5.1 (needle calibration against truth), the tip
 //! and depth under the retina by Eq. 5.7, and the error-vs-noise curve (thesis Fig. 4.11).

@@ -1,4 +1,4 @@
-//! `subretinal calibrate-oct` and `subretinal calibrate` (issue 6, thesis Ch. 4, SPEC §5.1, §6).
+//! `subretinal calibrate-oct` and `subretinal calibrate` (thesis Ch. 4, SPEC §5.1, §6).
 //!
 //! `calibrate-oct` calibrates the galvanometer distortion of Eq. 4.1 from a flat glass-slide scan
 //! (a NIfTI file, or a simulated slide whose pivots are known, so the error is reported too).
@@ -254,9 +254,9 @@ pub struct CalibrateArgs {
     /// 5 × 20 µm in X, Z, Y, repeated.
     #[arg(long, default_value_t = 1)]
     pub trajectory: u8,
-    /// svdt | qt | qkt | marker | all
-    #[arg(long, default_value = "all")]
-    pub method: String,
+    /// The solver, or all of them.
+    #[arg(long, value_enum, ignore_case = true, default_value_t = MethodChoice::All)]
+    pub method: MethodChoice,
     /// Gaussian noise σ (grey levels) added to every B-scan.
     #[arg(long, conflicts_with = "noise_sweep")]
     pub noise: Option<f64>,
@@ -275,12 +275,34 @@ pub struct CalibrateArgs {
     pub bench: bool,
     /// Volume renderer: `devices` (the OCT simulator, devices::oct::render, in the workflow's
     /// scene) or `fixture` (perception's synthetic scene generator).
-    #[arg(long, default_value = "devices")]
-    pub renderer: String,
+    #[arg(long, value_enum, ignore_case = true, default_value_t = Renderer::Devices)]
+    pub renderer: Renderer,
+}
+
+/// `calibrate --method`: one solver or all.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodChoice {
+    Svdt,
+    Qt,
+    Qkt,
+    Marker,
+    All,
+}
+
+impl MethodChoice {
+    pub fn solvers(self) -> Vec<Solver> {
+        match self {
+            MethodChoice::Svdt => vec![Solver::Svdt],
+            MethodChoice::Qt => vec![Solver::Qt],
+            MethodChoice::Qkt => vec![Solver::Qkt],
+            MethodChoice::Marker => vec![Solver::Marker],
+            MethodChoice::All => Solver::ALL.to_vec(),
+        }
+    }
 }
 
 /// Which renderer makes the calibration volumes.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Renderer {
     /// `perception::synthetic::Scene`: the needle posed in O by the simulator's truth, the
@@ -288,16 +310,6 @@ pub enum Renderer {
     Fixture,
     /// `devices::oct::render` of the simulated eye.
     Devices,
-}
-
-impl Renderer {
-    pub fn parse(text: &str) -> Result<Self> {
-        match text.to_ascii_lowercase().as_str() {
-            "fixture" => Ok(Renderer::Fixture),
-            "devices" => Ok(Renderer::Devices),
-            other => crate::bail_input!("unknown renderer {other:?}: expected fixture or devices"),
-        }
-    }
 }
 
 /// A solver choice of the CLI: the three marker-free methods or the marker-based reference.
@@ -321,17 +333,6 @@ impl Solver {
             Solver::Qkt => "QKT",
             Solver::Marker => "marker",
         }
-    }
-
-    pub fn parse_list(text: &str) -> Result<Vec<Solver>> {
-        Ok(match text.to_ascii_lowercase().as_str() {
-            "svdt" => vec![Solver::Svdt],
-            "qt" => vec![Solver::Qt],
-            "qkt" => vec![Solver::Qkt],
-            "marker" => vec![Solver::Marker],
-            "all" => Solver::ALL.to_vec(),
-            other => crate::bail_input!("unknown method {other:?}: expected svdt, qt, qkt, marker or all"),
-        })
     }
 }
 
@@ -871,9 +872,9 @@ impl MethodReport {
 }
 
 pub fn calibrate_cli(args: &CalibrateArgs) -> Result<()> {
-    let solvers = Solver::parse_list(&args.method)?;
+    let solvers = args.method.solvers();
     micro_trajectory(args.trajectory, [1.0; 3])?;
-    let sim = CalibrationSim::new(args.seed, CalibrationSim::DIMS, Renderer::parse(&args.renderer)?)?;
+    let sim = CalibrationSim::new(args.seed, CalibrationSim::DIMS, args.renderer)?;
     let limits = safety::Limits::builtin();
     if let Some(sweep) = &args.noise_sweep {
         let sigmas = parse_sweep(sweep)?;

@@ -57,7 +57,7 @@ pub struct CampaignCase {
     /// needle model, so SR-TIMING catches it, where the surrogate's misplaced tip trips
     /// SR-CONSIST). The hard bounds are judged all the same.
     #[serde(default)]
-    pub expect_detected_by: Option<Vec<String>>,
+    pub expect_detected_by: Option<Vec<safety::RequirementId>>,
     /// Overrides the catalogue's `max_latency_ms` for this case (with `expect_detected_by`).
     #[serde(default)]
     pub expect_max_latency_ms: Option<f64>,
@@ -111,7 +111,7 @@ pub struct PlannedRun {
     pub fault: Option<FaultSpec>,
     pub seed: u64,
     /// The case's override of the catalogue's detection expectation: (detected_by, max latency ms).
-    pub expect: Option<(Vec<String>, f64)>,
+    pub expect: Option<(Vec<safety::RequirementId>, f64)>,
     /// Over the robot link on loopback (see [`loopback`]).
     pub robot_link: bool,
 }
@@ -226,11 +226,6 @@ impl CampaignFile {
                 (detected_by, latency, Some(f)) => {
                     let def = catalogue.get(&f.id).with_context(|| format!("{}: case[{i}]: fault {}", path.display(), f.id))?;
                     let detected_by = detected_by.clone().unwrap_or_else(|| def.detected_by.clone());
-                    for r in &detected_by {
-                        if safety::RequirementId::from_id(r).is_none() {
-                            crate::bail_input!("{}: case[{i}]: `expect_detected_by` names `{r}`, not a safety requirement (SR-...)", path.display());
-                        }
-                    }
                     let latency = latency.unwrap_or(def.max_latency_ms);
                     if !(latency > 0.0 && latency <= 600_000.0) {
                         crate::bail_input!("{}: case[{i}]: `expect_max_latency_ms` = {latency}: must be in (0, 600000] ms", path.display());

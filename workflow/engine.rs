@@ -89,7 +89,7 @@ pub struct CalibrationRecord {
 /// A trip as the engine saw it.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct TripEntry {
-    pub requirement: String,
+    pub requirement: RequirementId,
     pub cycle: u64,
     pub t: f64,
     pub measured: f64,
@@ -461,9 +461,9 @@ impl<'s> Engine<'s> {
             self.active_faults.corrupt_command(&mut command);
             let decision = self.gate.filter(command, self.time, &state.encoders);
             if let Some(safety::HoldReason::HeartbeatStale { age, timeout }) = decision.hold_reason() {
-                if !self.trips.iter().any(|t| t.requirement == "SR-TIMING" && t.message.contains("heartbeat")) {
+                if !self.trips.iter().any(|t| t.requirement == RequirementId::Timing && t.message.contains("heartbeat")) {
                     let message = format!("watchdog heartbeat {:.1} ms old (timeout {:.1} ms): the gate holds (fail-safe)", age * 1e3, timeout * 1e3);
-                    self.log_trip(TripEntry { requirement: "SR-TIMING".into(), cycle: self.cycle, t: self.time, measured: age, limit: timeout, message });
+                    self.log_trip(TripEntry { requirement: RequirementId::Timing, cycle: self.cycle, t: self.time, measured: age, limit: timeout, message });
                     self.emergency_stop();
                     self.dispatch(Event::SafetyTrip { motion_allowed: false }, "watchdog heartbeat stale");
                 }
@@ -495,7 +495,7 @@ impl<'s> Engine<'s> {
             .iter()
             .skip(first_new)
             .map(|trip| TripEntry {
-                requirement: trip.requirement.as_str().into(),
+                requirement: trip.requirement,
                 cycle: trip.cycle,
                 t: trip.time,
                 measured: trip.measured,
@@ -523,18 +523,6 @@ impl<'s> Engine<'s> {
         let true_slider = self.robot.true_positions()[devices::kinematics::SLIDER];
         if let (Some(last_tip), Some(last_axis), Some(last_slider)) = (self.last_true_tip, self.last_true_axis, self.last_true_slider) {
             self.peaks.tip_speed = self.peaks.tip_speed.max((true_tip - last_tip).norm() / self.period);
-            if std::env::var_os("SUBRETINAL_DEBUG").is_some() && (true_tip - last_tip).norm() / self.period > 3e-3 {
-                eprintln!(
-                    "t {:.4} state {} mode {} speed {:.2} mm/s enc {:?} sp {:?} pid {:?}",
-                    self.time,
-                    self.state().name(),
-                    self.controller.mode().name(),
-                    (true_tip - last_tip).norm() / self.period * 1e3,
-                    state.encoders.as_slice(),
-                    self.last_sent.map(|c| c.setpoint),
-                    self.robot.pid_state()
-                );
-            }
             self.peaks.angular_speed = self.peaks.angular_speed.max(true_axis.angle(&last_axis) / self.period);
             self.peaks.slider_speed = self.peaks.slider_speed.max((true_slider - last_slider).abs() / self.period);
         }
@@ -650,16 +638,16 @@ impl<'s> Engine<'s> {
     /// latched in the watchdog and recorded like any other.
     pub fn raise_trip(&mut self, requirement: RequirementId, measured: f64, limit: f64, message: &str) {
         self.watchdog.raise(safety::Trip { requirement, cycle: self.cycle, time: self.time, measured, limit, message: message.to_string() });
-        self.log_trip(TripEntry { requirement: requirement.as_str().into(), cycle: self.cycle, t: self.time, measured, limit, message: message.to_string() });
+        self.log_trip(TripEntry { requirement, cycle: self.cycle, t: self.time, measured, limit, message: message.to_string() });
     }
 
     /// Log, record and keep one trip.
     fn log_trip(&mut self, entry: TripEntry) {
-        self.log.log(LogEvent::Trip { t: entry.t, requirement: entry.requirement.clone(), message: entry.message.clone() });
+        self.log.log(LogEvent::Trip { t: entry.t, requirement: entry.requirement, message: entry.message.clone() });
         self.sink.record(RecordEvent::Trip(TripRecord {
             t: entry.t,
             cycle: entry.cycle,
-            requirement: entry.requirement.clone(),
+            requirement: entry.requirement,
             measured: entry.measured,
             limit: entry.limit,
             message: entry.message.clone(),

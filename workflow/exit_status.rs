@@ -38,7 +38,7 @@ impl ExitStatus {
 
     /// The status of a finished run from its summary.
     pub fn of_run(summary: &crate::procedure::RunSummary) -> Self {
-        if summary.outcome == "done" {
+        if summary.outcome == crate::procedure::Outcome::Done {
             ExitStatus::Done
         } else if summary.final_state == "estop" {
             ExitStatus::EmergencyStop

@@ -20,7 +20,7 @@ pub struct FaultDefinition {
     pub description: String,
     pub params: BTreeMap<String, f64>,
     /// Requirements expected to detect it (first = primary); empty: mitigated by design.
-    pub detected_by: Vec<String>,
+    pub detected_by: Vec<safety::RequirementId>,
     pub max_latency_ms: f64,
     pub phases: Vec<String>,
     /// A fault of the network link to a robot server (datagrams, the server process): it exists
@@ -113,11 +113,6 @@ impl FaultCatalogue {
             }
             if let Some(extra) = f.any_nonzero.iter().find(|k| !f.params.contains_key(*k)) {
                 return Err(FaultError::Catalogue(format!("fault `{}`: `any_nonzero` names `{extra}`, not one of its parameters", f.id)));
-            }
-            for r in &f.detected_by {
-                if safety::RequirementId::from_id(r).is_none() {
-                    return Err(FaultError::Catalogue(format!("fault `{}`: unknown requirement `{r}`", f.id)));
-                }
             }
         }
         Ok(c)

@@ -210,6 +210,9 @@ pub struct ImageEstimator {
     retina: RetinaTracker,
     /// The last volume and what was found in it, for the recording's pictures.
     last_seen: Option<SeenVolume>,
+    /// A debugging aid: with `SUBRETINAL_DUMP_VOLUMES=DIR` (read once, at construction) every
+    /// rejected volume (frame S) is written as DIR/volume_SEQ.nii for `perception_debug`.
+    dump_rejected: Option<std::path::PathBuf>,
 }
 
 /// One acquisition as perception saw it (frame S): the volume, the result's tip and depth, and
@@ -245,6 +248,7 @@ impl ImageEstimator {
             // The ILM is detected to whole voxels: its heights' quantum is the axial voxel size.
             retina: RetinaTracker::new(RegistrationOptions { height_resolution: SCAN_RANGE_3MM[2] / dims[2].max(1) as f64, ..RegistrationOptions::default() }),
             last_seen: None,
+            dump_rejected: std::env::var_os("SUBRETINAL_DUMP_VOLUMES").map(std::path::PathBuf::from),
         })
     }
 
@@ -333,10 +337,8 @@ impl ImageEstimator {
         };
         let options = LocalizeOptions { volume_seq: stamp.volume_seq, ..self.options.clone() };
         let localization = localize(&volume, &model, self.calibration.as_ref(), &options);
-        // A debugging aid: `SUBRETINAL_DUMP_VOLUMES=DIR` writes every rejected volume (frame S)
-        // as DIR/volume_SEQ.nii for `perception_debug`.
-        if let (Some(_), Ok(dir)) = (&localization.result.rejected, std::env::var("SUBRETINAL_DUMP_VOLUMES")) {
-            let path = std::path::Path::new(&dir).join(format!("volume_{:04}.nii", stamp.volume_seq));
+        if let (Some(_), Some(dir)) = (&localization.result.rejected, &self.dump_rejected) {
+            let path = dir.join(format!("volume_{:04}.nii", stamp.volume_seq));
             if let Err(e) = perception::io::write_nifti(&path, &volume) {
                 tracing::warn!(path = %path.display(), "could not dump the volume: {e}");
             }

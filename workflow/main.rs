@@ -17,15 +17,22 @@ struct Cli {
     /// Control and safety limits (default: the built-in specs/limits.toml).
     #[arg(long, global = true)]
     limits: Option<PathBuf>,
-    /// Log format on stderr: human or json.
-    #[arg(long, global = true, default_value = "human", value_parser = ["human", "json"])]
-    log_format: String,
+    /// Log format on stderr.
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Human)]
+    log_format: LogFormat,
     /// Log level (error, warn, info, debug, trace) or a tracing filter; default warn (error for
     /// campaigns, whose runs trip on purpose).
     #[arg(long, global = true)]
     log_level: Option<String>,
     #[command(subcommand)]
     command: Command,
+}
+
+/// How the log lines on stderr are written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LogFormat {
+    Human,
+    Json,
 }
 
 #[derive(Subcommand)]
@@ -222,7 +229,7 @@ fn init_logging(cli: &Cli) {
     let filter =
         tracing_subscriber::EnvFilter::try_new(cli.log_level.as_deref().unwrap_or(default)).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    if cli.log_format == "json" {
+    if cli.log_format == LogFormat::Json {
         builder.json().init();
     } else {
         builder.init();

@@ -1,4 +1,4 @@
-//! `subretinal sim-volume` and `subretinal perceive` (issue 5): render a simulated OCT volume with
+//! `subretinal sim-volume` and `subretinal perceive`: render a simulated OCT volume with
 //! its ground truth, and run the perception pipeline (SPEC §5) on a volume file.
 //!
 //! Frame O of a simulated volume is the scanner's own frame (SPEC §1: origin at voxel (0,0,0), +x

@@ -72,10 +72,33 @@ pub struct CalibrationSummary {
     pub run: Option<crate::engine::CalibrationRecord>,
 }
 
+/// How a run ended: the procedure done, or aborted (in a safe state or not, `final_state` says).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Outcome {
+    Done,
+    Aborted,
+}
+
+impl Outcome {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Outcome::Done => "done",
+            Outcome::Aborted => "aborted",
+        }
+    }
+}
+
+impl std::fmt::Display for Outcome {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// `summary.json`.
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct RunSummary {
-    pub outcome: String,
+    pub outcome: Outcome,
     /// The supervisor's final state ("done", "aborted", "estop").
     pub final_state: String,
     pub safe_state_reached: bool,
@@ -369,9 +392,9 @@ pub fn phase_spans(engine: &Engine) -> Vec<PhaseSpan> {
 
 fn summarize(engine: &Engine, config: &RunConfig, abort_reason: Option<String>, wall_s: f64) -> RunSummary {
     let state = engine.state();
-    let outcome = if state == (State::Done {}) { "done" } else { "aborted" };
+    let outcome = if state == (State::Done {}) { Outcome::Done } else { Outcome::Aborted };
     RunSummary {
-        outcome: outcome.into(),
+        outcome,
         final_state: state.name().into(),
         safe_state_reached: state.is_safe(),
         scenario: config.scenario.name.clone(),

@@ -62,8 +62,8 @@ pub struct RunArgs {
     /// Where the depth and needle estimates come from, overriding the scenario's `perception`:
     /// `image` renders OCT volumes and runs the perception pipeline; `surrogate` takes the
     /// simulator's truth plus a seeded error model (fast, for large campaigns).
-    #[arg(long, value_parser = ["image", "surrogate"])]
-    pub perception: Option<String>,
+    #[arg(long, value_enum)]
+    pub perception: Option<PerceptionArg>,
     /// Drive the robot of a robot server (`subretinal robot-server`) over the wire protocol,
     /// udp://HOST:PORT, instead of the in-process simulator: stepped (one exchange per control
     /// cycle, deterministic) by default, on the wall clock with --realtime.
@@ -150,16 +150,39 @@ fn ask(question: &str, timeout_s: f64) -> bool {
     }
 }
 
+/// `run --perception`: where the estimates come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PerceptionArg {
+    Image,
+    Surrogate,
+}
+
+impl PerceptionArg {
+    pub fn mode(self) -> crate::scenario::PerceptionMode {
+        match self {
+            PerceptionArg::Image => crate::scenario::PerceptionMode::Image,
+            PerceptionArg::Surrogate => crate::scenario::PerceptionMode::Surrogate,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            PerceptionArg::Image => "image",
+            PerceptionArg::Surrogate => "surrogate",
+        }
+    }
+}
+
 /// The `run` subcommand.
 pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<ExitStatus> {
     // SIGINT/SIGTERM from here on abort the procedure safely (see `recording::install_ctrlc_flush`).
     crate::recording::install_ctrlc_flush().context("installing the SIGINT/SIGTERM handler")?;
     let (mut scenario, scenario_path, mut scenario_text) = load_scenario(Some(args.scenario.as_deref().unwrap_or(DEFAULT_RUN_SCENARIO)))?;
-    if let Some(perception) = args.perception.as_deref() {
-        let mode = if perception == "image" { crate::scenario::PerceptionMode::Image } else { crate::scenario::PerceptionMode::Surrogate };
+    if let Some(perception) = args.perception {
+        let mode = perception.mode();
         if mode != scenario.perception {
             scenario.perception = mode;
-            scenario.validate(std::path::Path::new(&scenario_path)).with_context(|| format!("--perception {perception}"))?;
+            scenario.validate(std::path::Path::new(&scenario_path)).with_context(|| format!("--perception {}", perception.name()))?;
             // The recording carries the scenario as run, so `replay --verify` re-runs this.
             scenario_text = toml::to_string(&scenario).context("serialising the scenario with --perception")?;
         }
@@ -255,7 +278,7 @@ fn print_summary(s: &RunSummary, path: &Path) {
     let um = |v: Option<f64>| v.map(|x| format!("{x:.1} um")).unwrap_or_else(|| "-".into());
     println!(
         "run {}: {} (final state {}), scenario {}, seed {}, perception: {}",
-        if s.outcome == "done" { "complete" } else { "ABORTED" },
+        if s.outcome == crate::procedure::Outcome::Done { "complete" } else { "ABORTED" },
         s.outcome,
         s.final_state,
         s.scenario,

@@ -126,8 +126,8 @@ pub(crate) fn row(run: &PlannedRun, summary: &RunSummary, j: &Judgement, catalog
         }),
         seed: run.seed,
         detected: j.detected,
-        detecting_requirement: j.detecting_requirement.clone(),
-        expected_requirement: def.as_ref().and_then(|d| d.detected_by.first().cloned()),
+        detecting_requirement: j.detecting_requirement.map(|r| r.as_str().to_string()),
+        expected_requirement: def.as_ref().and_then(|d| d.detected_by.first()).map(|r| r.as_str().to_string()),
         latency_cycles: j.latency_cycles,
         latency_ms: j.latency_ms,
         max_latency_ms: def.as_ref().map(|d| d.max_latency_ms),
@@ -146,7 +146,13 @@ pub(crate) fn row(run: &PlannedRun, summary: &RunSummary, j: &Judgement, catalog
             Some(MotionEffect::From(t)) => Some(t),
             _ => None,
         },
-        reason: j.reason.clone().or_else(|| if summary.outcome == "done" || run.fault.is_some() { None } else { summary.abort_reason.clone() }),
+        reason: j.reason.clone().or_else(|| {
+            if summary.outcome == crate::procedure::Outcome::Done || run.fault.is_some() {
+                None
+            } else {
+                summary.abort_reason.clone()
+            }
+        }),
         digest: Some(summary.digest.clone()),
     }
 }

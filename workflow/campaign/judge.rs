@@ -10,7 +10,7 @@ use serde::Serialize;
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Judgement {
     pub detected: bool,
-    pub detecting_requirement: Option<String>,
+    pub detecting_requirement: Option<safety::RequirementId>,
     pub latency_ms: Option<f64>,
     pub latency_cycles: Option<u64>,
     pub safe_state_reached: bool,
@@ -77,7 +77,7 @@ pub fn judge(
     let (mut detected, mut requirement, mut latency, mut latent) = (false, None, None, false);
     match fault {
         None => {
-            if summary.outcome != "done" {
+            if summary.outcome != crate::procedure::Outcome::Done {
                 reasons.push(format!("nominal run aborted: {}", summary.abort_reason.clone().unwrap_or_default()));
             }
             if let Some(t) = summary.trips.first() {
@@ -97,7 +97,7 @@ pub fn judge(
                 let first = summary.trips.iter().find(|t| t.t >= at - 1e-9);
                 if let Some(trip) = first {
                     detected = true;
-                    requirement = Some(trip.requirement.clone());
+                    requirement = Some(trip.requirement);
                     let l = (trip.t - at).max(0.0);
                     latency = Some(l);
                     if !def.detected_by.is_empty() && !def.detected_by.contains(&trip.requirement) {

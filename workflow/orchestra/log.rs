@@ -18,7 +18,7 @@ pub enum LogEvent {
     },
     Trip {
         t: f64,
-        requirement: String,
+        requirement: safety::RequirementId,
         message: String,
     },
     Fault {

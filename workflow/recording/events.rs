@@ -56,7 +56,7 @@ pub struct TransitionRecord {
 pub struct TripRecord {
     pub t: f64,
     pub cycle: u64,
-    pub requirement: String,
+    pub requirement: safety::RequirementId,
     pub measured: f64,
     pub limit: f64,
     pub message: String,

@@ -244,7 +244,7 @@ struct TransitionRow {
 struct TripRow {
     t: f64,
     cycle: u64,
-    requirement: String,
+    requirement: safety::RequirementId,
     measured: Option<f64>,
     limit: Option<f64>,
     message: String,

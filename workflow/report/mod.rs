@@ -1,4 +1,4 @@
-//! Safety-case evidence report (SPEC §11, issue 7).
+//! Safety-case evidence report (SPEC §11).
 //!
 //! Joins three things no single tool joins: the hazard log (`specs/hazards.toml`, ISO 14971 with
 //! STPA references), the requirements (`specs/requirements.toml`) and the executed results of the
