@@ -265,7 +265,7 @@ fn image_estimator_rejects_a_tip_off_the_encoder_track() {
     let r = scans.scan(5, scans.tip(-20e-6), OctFault::None, track(100e-6));
     println!("off the track: {:?}", r.rejected);
     assert!(r.depth.is_none() && r.confidence == 0.0, "{r:?}");
-    assert!(matches!(&r.rejected, Some(Rejection::Other(m)) if m.contains("encoder track")), "{:?}", r.rejected);
+    assert!(matches!(&r.rejected, Some(Rejection::OffEncoderTrack { distance, gate, .. }) if distance > gate), "{:?}", r.rejected);
     // Back on the track (the encoders agree again), the volume is accepted.
     assert_eq!(scans.scan(6, scans.tip(-20e-6), OctFault::None, track(-20e-6)).rejected, None);
 }

@@ -119,7 +119,7 @@ pub struct PlannedRun {
 impl PlannedRun {
     /// The fault's catalogue entry with this run's expectation override applied.
     pub fn fault_definition(&self, catalogue: &FaultCatalogue) -> Option<FaultDefinition> {
-        let mut def = self.fault.as_ref().and_then(|f| catalogue.get(&f.id)).cloned()?;
+        let mut def = self.fault.as_ref().and_then(|f| catalogue.definition(f.id)).cloned()?;
         if let Some((detected_by, max_latency_ms)) = &self.expect {
             def.detected_by = detected_by.clone();
             def.max_latency_ms = *max_latency_ms;
@@ -170,8 +170,8 @@ impl CampaignFile {
                     let case_id = format!("{}@{}", def.id, phase);
                     for seed in 1..=seeds {
                         let trigger = template.instantiate(&case_id, seed);
-                        let spec =
-                            FaultSpec::new(&def.id, BTreeMap::new(), trigger, catalogue).with_context(|| format!("{}: fault {}", path.display(), def.id))?;
+                        let spec = FaultSpec::new(def.id.as_str(), BTreeMap::new(), trigger, catalogue)
+                            .with_context(|| format!("{}: fault {}", path.display(), def.id))?;
                         runs.push(PlannedRun { case_id: case_id.clone(), scenario: None, fault: Some(spec), seed, expect: None, robot_link: false });
                     }
                 }
@@ -224,7 +224,7 @@ impl CampaignFile {
                 (None, None, _) => None,
                 (_, _, None) => crate::bail_input!("{}: case[{i}]: `expect_detected_by` / `expect_max_latency_ms` need a `fault`", path.display()),
                 (detected_by, latency, Some(f)) => {
-                    let def = catalogue.get(&f.id).with_context(|| format!("{}: case[{i}]: fault {}", path.display(), f.id))?;
+                    let def = catalogue.definition(f.id).with_context(|| format!("{}: case[{i}]: fault {}", path.display(), f.id))?;
                     let detected_by = detected_by.clone().unwrap_or_else(|| def.detected_by.clone());
                     let latency = latency.unwrap_or(def.max_latency_ms);
                     if !(latency > 0.0 && latency <= 600_000.0) {

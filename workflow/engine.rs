@@ -581,8 +581,8 @@ impl<'s> Engine<'s> {
         let phase = self.state().name();
         let newly = self.faults.due(self.time, phase);
         for fault in newly {
-            self.log.log(LogEvent::Fault { t: self.time, id: fault.id.clone() });
-            self.sink.record(RecordEvent::Fault(FaultRecord { t: self.time, id: fault.id.clone(), params: fault.params_text() }));
+            self.log.log(LogEvent::Fault { t: self.time, id: fault.id });
+            self.sink.record(RecordEvent::Fault(FaultRecord { t: self.time, id: fault.id.as_str().to_string(), params: fault.params_text() }));
             let robot_time = match &self.robot {
                 RobotLink::Inline(robot) => robot.time(),
                 RobotLink::Remote(_) | RobotLink::Network(_) => self.time,
@@ -592,7 +592,7 @@ impl<'s> Engine<'s> {
             if effect.kill_watchdog {
                 self.watchdog_alive = false;
             }
-            if fault.id == "calibration.outliers" {
+            if fault.id == crate::faults::FaultKind::CalibrationOutliers {
                 self.calibration_outliers_left = self.active_faults.calibration_outliers;
             }
             if let Some(stall) = effect.control_stall {
@@ -606,7 +606,7 @@ impl<'s> Engine<'s> {
             if let Some((translation, rotation, duration)) = effect.eye_motion {
                 self.eye_ramp = Some((translation / duration, rotation / duration, duration));
             }
-            if fault.id == "master.spike" {
+            if fault.id == crate::faults::FaultKind::MasterSpike {
                 self.master_spike_until = self.time + fault.param("duration_s");
             }
             if let Some(switches) = self.robot.link_fault_switches() {

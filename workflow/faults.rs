@@ -10,13 +10,17 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
 
+mod kind;
+
+pub use kind::FaultKind;
+
 pub const FAULTS_TOML: &str = include_str!("../specs/faults.toml");
 
 /// One catalogue entry.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FaultDefinition {
-    pub id: String,
+    pub id: FaultKind,
     pub description: String,
     pub params: BTreeMap<String, f64>,
     /// Requirements expected to detect it (first = primary); empty: mitigated by design.
@@ -96,8 +100,11 @@ impl FaultCatalogue {
 
     pub fn from_toml_str(text: &str) -> Result<Self, FaultError> {
         let c: FaultCatalogue = toml::from_str(text).map_err(|e| FaultError::Catalogue(e.to_string()))?;
-        for f in &c.fault {
-            if f.link && link_chaos_action(&f.id).is_none() && f.id != "server.kill" {
+        for (i, f) in c.fault.iter().enumerate() {
+            if c.fault[..i].iter().any(|other| other.id == f.id) {
+                return Err(FaultError::Catalogue(format!("fault `{}` is listed twice", f.id)));
+            }
+            if f.link && link_chaos_action(f.id).is_none() && f.id != FaultKind::ServerKill {
                 return Err(FaultError::Catalogue(format!("fault `{}`: marked `link = true` but no link fault of that id is implemented", f.id)));
             }
             for (key, default) in &f.params {
@@ -118,8 +125,14 @@ impl FaultCatalogue {
         Ok(c)
     }
 
+    /// The entry of catalogue id `id`.
     pub fn get(&self, id: &str) -> Option<&FaultDefinition> {
-        self.fault.iter().find(|f| f.id == id)
+        self.fault.iter().find(|f| f.id.as_str() == id)
+    }
+
+    /// The entry of `kind`.
+    pub fn definition(&self, kind: FaultKind) -> Option<&FaultDefinition> {
+        self.fault.iter().find(|f| f.id == kind)
     }
 }
 
@@ -145,7 +158,7 @@ impl std::fmt::Display for Trigger {
 /// A fault to inject: catalogue id, parameters (defaults filled in) and trigger.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FaultSpec {
-    pub id: String,
+    pub id: FaultKind,
     pub params: BTreeMap<String, f64>,
     pub trigger: Trigger,
 }
@@ -215,7 +228,7 @@ impl FaultSpec {
                 reason: "at least one must be non-zero: all zero injects nothing".into(),
             });
         }
-        Ok(Self { id: id.into(), params: full, trigger })
+        Ok(Self { id: def.id, params: full, trigger })
     }
 
     pub fn param(&self, key: &str) -> f64 {
@@ -293,13 +306,40 @@ pub struct FaultEffect {
 }
 
 /// The chaos-proxy action of a link fault.
-pub fn link_chaos_action(id: &str) -> Option<ChaosAction> {
-    match id {
-        "link.corrupt" => Some(ChaosAction::Corrupt),
-        "link.forge" => Some(ChaosAction::Forge),
-        "link.replay" => Some(ChaosAction::Replay),
-        "link.reorder" => Some(ChaosAction::Reorder),
-        _ => None,
+pub fn link_chaos_action(kind: FaultKind) -> Option<ChaosAction> {
+    match kind {
+        FaultKind::LinkCorrupt => Some(ChaosAction::Corrupt),
+        FaultKind::LinkForge => Some(ChaosAction::Forge),
+        FaultKind::LinkReplay => Some(ChaosAction::Replay),
+        FaultKind::LinkReorder => Some(ChaosAction::Reorder),
+        FaultKind::EncoderBias
+        | FaultKind::EncoderDrift
+        | FaultKind::EncoderFreeze
+        | FaultKind::EncoderNoise
+        | FaultKind::EncoderDropout
+        | FaultKind::MotorStall
+        | FaultKind::MotorRunaway
+        | FaultKind::MotorSignFlip
+        | FaultKind::CommandSpike
+        | FaultKind::CommandNan
+        | FaultKind::LinkLoss
+        | FaultKind::LinkDelay
+        | FaultKind::ControlStall
+        | FaultKind::WatchdogKill
+        | FaultKind::OctDropout
+        | FaultKind::OctBlank
+        | FaultKind::OctSaturate
+        | FaultKind::OctNoise
+        | FaultKind::OctLate
+        | FaultKind::PerceptionDepthBias
+        | FaultKind::PerceptionWrongNeedle
+        | FaultKind::EyeTranslate
+        | FaultKind::EyeRotate
+        | FaultKind::MasterSpike
+        | FaultKind::ControllerRcmOff
+        | FaultKind::CalibrationOutliers
+        | FaultKind::ConfigTargetBelowRpe
+        | FaultKind::ServerKill => None,
     }
 }
 
@@ -330,49 +370,48 @@ impl ActiveFaults {
     pub fn activate(&mut self, fault: &FaultSpec, robot: &mut RobotFaults, robot_time: f64, controller: &mut Controller) -> FaultEffect {
         let mut effect = FaultEffect::default();
         let um = 1e-6;
-        match fault.id.as_str() {
-            "encoder.bias" => robot.encoder_bias[fault.motor()] += fault.param("bias_um") * um,
-            "encoder.drift" => {
+        match fault.id {
+            FaultKind::EncoderBias => robot.encoder_bias[fault.motor()] += fault.param("bias_um") * um,
+            FaultKind::EncoderDrift => {
                 robot.encoder_drift[fault.motor()] = fault.param("rate_um_s") * um;
                 robot.drift_since = robot_time;
             }
-            "encoder.freeze" => robot.encoder_freeze[fault.motor()] = true,
-            "encoder.noise" => robot.encoder_noise = fault.param("sigma_um") * um,
-            "encoder.dropout" => robot.encoder_dropout[fault.motor()] = true,
-            "motor.stall" => robot.motor_stall[fault.motor()] = true,
-            "motor.runaway" => robot.motor_runaway[fault.motor()] = fault.param("speed_mm_s") * 1e-3,
-            "motor.sign_flip" => robot.motor_sign_flip[fault.motor()] = true,
-            "command.spike" => self.command_spike = Some((fault.motor(), fault.param("spike_um") * um)),
-            "command.nan" => self.command_nan = Some(fault.motor()),
-            "link.loss" => self.link_loss_until = robot_time + fault.param("duration_s"),
-            "link.delay" => self.link_delay = fault.param("delay_s"),
-            "link.corrupt" | "link.forge" | "link.replay" | "link.reorder" => {
-                effect.link_chaos = link_chaos_action(&fault.id).map(|action| (action, fault.param("rate"), fault.param("duration_s")));
+            FaultKind::EncoderFreeze => robot.encoder_freeze[fault.motor()] = true,
+            FaultKind::EncoderNoise => robot.encoder_noise = fault.param("sigma_um") * um,
+            FaultKind::EncoderDropout => robot.encoder_dropout[fault.motor()] = true,
+            FaultKind::MotorStall => robot.motor_stall[fault.motor()] = true,
+            FaultKind::MotorRunaway => robot.motor_runaway[fault.motor()] = fault.param("speed_mm_s") * 1e-3,
+            FaultKind::MotorSignFlip => robot.motor_sign_flip[fault.motor()] = true,
+            FaultKind::CommandSpike => self.command_spike = Some((fault.motor(), fault.param("spike_um") * um)),
+            FaultKind::CommandNan => self.command_nan = Some(fault.motor()),
+            FaultKind::LinkLoss => self.link_loss_until = robot_time + fault.param("duration_s"),
+            FaultKind::LinkDelay => self.link_delay = fault.param("delay_s"),
+            FaultKind::LinkCorrupt | FaultKind::LinkForge | FaultKind::LinkReplay | FaultKind::LinkReorder => {
+                effect.link_chaos = link_chaos_action(fault.id).map(|action| (action, fault.param("rate"), fault.param("duration_s")));
             }
-            "server.kill" => effect.kill_server = true,
-            "control.stall" => effect.control_stall = Some(fault.param("duration_s")),
-            "watchdog.kill" => effect.kill_watchdog = true,
-            "oct.dropout" => self.oct_dropout = true,
-            "oct.blank" => self.oct_blank = true,
-            "oct.saturate" => self.oct_saturate = true,
-            "oct.noise" => self.oct_noise = fault.param("sigma"),
-            "oct.late" => self.oct_late = fault.param("delay_s"),
-            "perception.depth_bias" => self.depth_bias = fault.param("bias_um") * um,
-            "perception.wrong_needle" => self.wrong_needle = true,
-            "eye.translate" => {
+            FaultKind::ServerKill => effect.kill_server = true,
+            FaultKind::ControlStall => effect.control_stall = Some(fault.param("duration_s")),
+            FaultKind::WatchdogKill => effect.kill_watchdog = true,
+            FaultKind::OctDropout => self.oct_dropout = true,
+            FaultKind::OctBlank => self.oct_blank = true,
+            FaultKind::OctSaturate => self.oct_saturate = true,
+            FaultKind::OctNoise => self.oct_noise = fault.param("sigma"),
+            FaultKind::OctLate => self.oct_late = fault.param("delay_s"),
+            FaultKind::PerceptionDepthBias => self.depth_bias = fault.param("bias_um") * um,
+            FaultKind::PerceptionWrongNeedle => self.wrong_needle = true,
+            FaultKind::EyeTranslate => {
                 let d = Vector3::new(fault.param("dx_um"), fault.param("dy_um"), fault.param("dz_um")) * um;
                 effect.eye_motion = Some((d, Vector3::zeros(), fault.param("duration_s").max(1e-3)));
             }
-            "eye.rotate" => {
+            FaultKind::EyeRotate => {
                 let r = Vector3::y() * fault.param("angle_deg").to_radians();
                 effect.eye_motion = Some((Vector3::zeros(), r, fault.param("duration_s").max(1e-3)));
             }
-            "master.spike" => self.master_spike = fault.param("magnitude_mm_s") * 1e-3,
-            "controller.rcm_off" => controller.rcm_constraint_disabled = true,
-            "calibration.outliers" => self.calibration_outliers = Some((fault.param("outlier_um") * um, fault.param("count") as usize)),
+            FaultKind::MasterSpike => self.master_spike = fault.param("magnitude_mm_s") * 1e-3,
+            FaultKind::ControllerRcmOff => controller.rcm_constraint_disabled = true,
+            FaultKind::CalibrationOutliers => self.calibration_outliers = Some((fault.param("outlier_um") * um, fault.param("count") as usize)),
             // Applied when the run is configured (SR-CONFIG at load).
-            "config.target_below_rpe" => {}
-            _ => {}
+            FaultKind::ConfigTargetBelowRpe => {}
         }
         effect
     }

@@ -127,7 +127,7 @@ impl Estimator for RejectingEstimator {
 
     fn estimate(&mut self, order: &ScanOrder) -> PerceptionResult {
         let request = &order.request;
-        PerceptionResult::rejected(request.sequence, request.ended_at, order.due, Rejection::Other(self.reason.clone()), EstimatorKind::Image)
+        PerceptionResult::rejected(request.sequence, request.ended_at, order.due, Rejection::EstimatorUnavailable(self.reason.clone()), EstimatorKind::Image)
     }
 }
 
@@ -276,26 +276,22 @@ impl ImageEstimator {
         let off_axis = line.distance(predicted_s);
         let allowed = 0.5 * model.diameter + self.options.axis_threshold;
         if !(off_axis <= allowed) {
-            return Err(Rejection::Other(format!(
-                "encoder-predicted tip {:.0} um off the imaged needle axis (allowed {:.0} um)",
-                off_axis * 1e6,
-                allowed * 1e6
-            )));
+            return Err(Rejection::PredictionOffAxis { off_axis, allowed });
         }
         let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
         if !(predicted_s.x >= 0.0 && predicted_s.y >= 0.0 && predicted_s.x <= extent[0] && predicted_s.y <= extent[1]) {
-            return Err(Rejection::Other("encoder-predicted tip outside the OCT field".into()));
+            return Err(Rejection::PredictionOutsideField);
         }
         // The volume's own surfaces, as `localize` reconstructed them (§5.4.3).
         let Some(ilm) = localization.ilm.as_deref() else {
-            return Err(Rejection::Other("no retinal surface in the volume".into()));
+            return Err(Rejection::NoRetinalSurface);
         };
         let k = self.options.surface.tangent_k;
         // The undeformed ILM under the predicted tip: the anchor volume's surface there, moved by
         // the retina's offset since (measured away from the tip, see `retina_offset`); the
         // current surface itself when there is no anchor surface or too little to compare.
         let Some(ilm_z) = self.undeformed_ilm_z(ilm, predicted_s, line) else {
-            return Err(Rejection::Other("no retinal surface under the predicted tip".into()));
+            return Err(Rejection::NoRetinaUnderPrediction);
         };
         let rpe_margin = localization.rpe.as_ref().and_then(|rpe| rpe.z_at(predicted_s.x, predicted_s.y, k)).map(|z| z - predicted_s.z);
         let confidence = FUSED_CONFIDENCE * ilm.coverage().clamp(0.0, 1.0).sqrt();
@@ -373,12 +369,7 @@ impl ImageEstimator {
                     let contact_zone = -(TRACK_GATE + self.options.tissue_contact_margin);
                     result = match fused {
                         Ok(f) if f.0.z - f.1 > contact_zone => self.fused_result(&stamp, &localization, f),
-                        _ => reject(Rejection::Other(format!(
-                            "image tip {:.0} um from the encoder track of {} volumes (gate {:.0} um)",
-                            innovation.unwrap_or(f64::NAN) * 1e6,
-                            self.track.len(),
-                            TRACK_GATE * 1e6
-                        ))),
+                        _ => reject(Rejection::OffEncoderTrack { distance: innovation.unwrap_or(f64::NAN), volumes: self.track.len(), gate: TRACK_GATE }),
                     };
                 } else {
                     let track_start = self.track.is_empty();

@@ -4,8 +4,8 @@
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-/// Why a volume could not support an estimate.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+/// Why a volume could not support an estimate. Lengths in metres.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "kind", content = "detail")]
 pub enum Rejection {
     Blank,
@@ -16,7 +16,58 @@ pub enum Rejection {
     TipUndetermined,
     /// The OCT device delivered no volume for the scan (the reason as the device gave it).
     NoAcquisition(String),
-    Other(String),
+    /// No estimator could be set up (the reason), so every volume is refused.
+    EstimatorUnavailable(String),
+    /// The voxel data does not fill the stated dimensions.
+    MalformedVolume {
+        dims: [usize; 3],
+        bytes: usize,
+    },
+    /// A voxel size that is not finite and positive.
+    InvalidVoxelSize([f64; 3]),
+    /// The fitted needle pose disagrees with the segmented needle.
+    PoseInconsistentWithNeedle,
+    /// The fitted needle pose disagrees with the visual tip.
+    PoseInconsistentWithVisualTip,
+    PoseNotConverged,
+    /// No ILM under the tip to measure the depth from.
+    NoRetinaUnderTip,
+    /// The microcannula's main body is not in view: its fitted diameter is not the model's.
+    BodyDiameterMismatch {
+        fitted: f64,
+        model: f64,
+    },
+    /// The microcannula's main body is not in view: the tip-to-body length is not the model's.
+    BodyStartMismatch {
+        measured: f64,
+        model: f64,
+    },
+    /// The needle model has no body/thin-part feature to calibrate (Ch. 5 needs a microcannula).
+    NoCalibrationFeature {
+        needle: String,
+    },
+    /// The calibration found no width profile or body axis.
+    BodyAxisNotFound,
+    /// The calibration found no thin part.
+    ThinPartNotFound,
+    /// The calibration's SR-ICP did not converge.
+    CalibrationFitNotConverged,
+    /// The encoder-predicted tip lies off the imaged needle axis by `off_axis` (`allowed`).
+    PredictionOffAxis {
+        off_axis: f64,
+        allowed: f64,
+    },
+    PredictionOutsideField,
+    /// No retinal surface in the volume.
+    NoRetinalSurface,
+    /// No retinal surface under the encoder-predicted tip.
+    NoRetinaUnderPrediction,
+    /// The imaged tip lies `distance` from the encoder track of `volumes` volumes (`gate`).
+    OffEncoderTrack {
+        distance: f64,
+        volumes: usize,
+        gate: f64,
+    },
 }
 
 impl std::fmt::Display for Rejection {
@@ -28,7 +79,34 @@ impl std::fmt::Display for Rejection {
             Rejection::NeedleAbsent => write!(f, "no needle in the field"),
             Rejection::TipUndetermined => write!(f, "tip not determinable without a needle calibration"),
             Rejection::NoAcquisition(s) => write!(f, "no acquisition: {s}"),
-            Rejection::Other(s) => write!(f, "{s}"),
+            Rejection::EstimatorUnavailable(s) => write!(f, "{s}"),
+            Rejection::MalformedVolume { dims: [nx, ny, nz], bytes } => write!(f, "volume of {nx}×{ny}×{nz} with {bytes} bytes cannot be processed"),
+            Rejection::InvalidVoxelSize(size) => write!(f, "invalid voxel size {size:?}"),
+            Rejection::PoseInconsistentWithNeedle => write!(f, "needle pose inconsistent with the visible needle"),
+            Rejection::PoseInconsistentWithVisualTip => write!(f, "needle pose inconsistent with the visual tip"),
+            Rejection::PoseNotConverged => write!(f, "needle pose did not converge"),
+            Rejection::NoRetinaUnderTip => write!(f, "no retinal surface under the tip"),
+            Rejection::BodyDiameterMismatch { fitted, model } => {
+                write!(f, "main body not in view: fitted diameter {:.0} µm, the needle's {:.0} µm", fitted * 1e6, model * 1e6)
+            }
+            Rejection::BodyStartMismatch { measured, model } => {
+                write!(f, "main body not in view: tip to body start {:.0} µm, the needle's {:.0} µm", measured * 1e6, model * 1e6)
+            }
+            Rejection::NoCalibrationFeature { needle } => {
+                write!(f, "needle `{needle}` has no body/thin-part feature to calibrate (Ch. 5 needs a microcannula)")
+            }
+            Rejection::BodyAxisNotFound => write!(f, "width profile / body axis not found"),
+            Rejection::ThinPartNotFound => write!(f, "thin part not found"),
+            Rejection::CalibrationFitNotConverged => write!(f, "SR-ICP did not converge"),
+            Rejection::PredictionOffAxis { off_axis, allowed } => {
+                write!(f, "encoder-predicted tip {:.0} um off the imaged needle axis (allowed {:.0} um)", off_axis * 1e6, allowed * 1e6)
+            }
+            Rejection::PredictionOutsideField => write!(f, "encoder-predicted tip outside the OCT field"),
+            Rejection::NoRetinalSurface => write!(f, "no retinal surface in the volume"),
+            Rejection::NoRetinaUnderPrediction => write!(f, "no retinal surface under the predicted tip"),
+            Rejection::OffEncoderTrack { distance, volumes, gate } => {
+                write!(f, "image tip {:.0} um from the encoder track of {volumes} volumes (gate {:.0} um)", distance * 1e6, gate * 1e6)
+            }
         }
     }
 }

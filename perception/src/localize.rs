@@ -160,10 +160,10 @@ fn segmentation_options(model: &NeedleModel, options: &LocalizeOptions) -> Segme
 fn check_volume(volume: &Volume) -> Result<(), Rejection> {
     let [nx, ny, nz] = volume.dims;
     if nx < 16 || ny < 4 || nz < 32 || volume.data.len() != nx * ny * nz {
-        return Err(Rejection::Other(format!("volume of {nx}×{ny}×{nz} with {} bytes cannot be processed", volume.data.len())));
+        return Err(Rejection::MalformedVolume { dims: [nx, ny, nz], bytes: volume.data.len() });
     }
     if !volume.voxel_size.iter().all(|v| v.is_finite() && *v > 0.0) {
-        return Err(Rejection::Other(format!("invalid voxel size {:?}", volume.voxel_size)));
+        return Err(Rejection::InvalidVoxelSize(volume.voxel_size));
     }
     Ok(())
 }
@@ -332,7 +332,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     let pose_in_tissue = pose_depth.is_some_and(|d| d > -margin);
     if pose_in_tissue && visual_far_above && !seg.merged_with_retina {
         timings.total_ms = ms(start);
-        let mut l = reject(Rejection::Other("needle pose inconsistent with the visible needle".into()), timings, Some(quality));
+        let mut l = reject(Rejection::PoseInconsistentWithNeedle, timings, Some(quality));
         l.visual_tip = seg.visual_tip;
         l.pose = pose;
         l.tip_end = tip_end;
@@ -344,11 +344,9 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     let mut from_calibration = false;
     let tip_and_axis: Result<(Vector3<f64>, Vector3<f64>, f64, f64), Rejection> = if !in_tissue {
         match &pose {
-            Some(p) if (p.pose.tip - visual_tip).norm() > visual_tip_reach(model, volume.voxel_size[1]) => {
-                Err(Rejection::Other("needle pose inconsistent with the visual tip".into()))
-            }
+            Some(p) if (p.pose.tip - visual_tip).norm() > visual_tip_reach(model, volume.voxel_size[1]) => Err(Rejection::PoseInconsistentWithVisualTip),
             Some(p) => Ok((p.pose.tip, p.pose.axis, p.pose.roll, (-(p.rms / 8e-6).powi(2)).exp())),
-            None => Err(Rejection::Other("needle pose did not converge".into())),
+            None => Err(Rejection::PoseNotConverged),
         }
     } else {
         match (model.kind, calibration, body_features(&seg, model, distortion, false, options.seed)) {
@@ -390,7 +388,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     };
     let Some(ilm_z) = ilm.z_at(tip.x, tip.y, k) else {
         timings.total_ms = ms(start);
-        return reject(Rejection::Other("no retinal surface under the tip".into()), timings, Some(quality));
+        return reject(Rejection::NoRetinaUnderTip, timings, Some(quality));
     };
     let depth = Some(tip.z - ilm_z);
     let ilm_z = Some(ilm_z);
@@ -524,12 +522,12 @@ pub const BODY_DIMENSION_TOLERANCE: f64 = 0.15;
 fn check_body_dimensions(model: &NeedleModel, d2: f64, l: f64) -> Result<(), Rejection> {
     let tol = BODY_DIMENSION_TOLERANCE;
     if !((d2 - model.diameter).abs() <= tol * model.diameter) {
-        return Err(Rejection::Other(format!("main body not in view: fitted diameter {:.0} µm, the needle's {:.0} µm", d2 * 1e6, model.diameter * 1e6)));
+        return Err(Rejection::BodyDiameterMismatch { fitted: d2, model: model.diameter });
     }
     if let Some(thin) = model.thin_length {
         let nominal = thin + model.taper_length.unwrap_or(0.0);
         if !((l - nominal).abs() <= tol * nominal) {
-            return Err(Rejection::Other(format!("main body not in view: tip to body start {:.0} µm, the needle's {:.0} µm", l * 1e6, nominal * 1e6)));
+            return Err(Rejection::BodyStartMismatch { measured: l, model: nominal });
         }
     }
     Ok(())
@@ -539,7 +537,7 @@ fn check_body_dimensions(model: &NeedleModel, d2: f64, l: f64) -> Result<(), Rej
 /// the per-volume results (Ch. 5, Eq. 5.2–5.6).
 pub fn calibrate_needle(volumes: &[Volume], model: &NeedleModel, options: &LocalizeOptions) -> Result<NeedleCalibration, Rejection> {
     if model.kind != NeedleKind::Microcannula {
-        return Err(Rejection::Other(format!("needle `{}` has no body/thin-part feature to calibrate (Ch. 5 needs a microcannula)", model.name)));
+        return Err(Rejection::NoCalibrationFeature { needle: model.name.clone() });
     }
     let mut parts = Vec::new();
     let mut last_err = Rejection::NeedleAbsent;
@@ -554,16 +552,16 @@ pub fn calibrate_needle(volumes: &[Volume], model: &NeedleModel, options: &Local
         };
         let distortion = volume.meta.distortion.as_ref();
         let Some(f) = body_features(&seg, model, distortion, true, options.seed) else {
-            last_err = Rejection::Other("width profile / body axis not found".into());
+            last_err = Rejection::BodyAxisNotFound;
             continue;
         };
         let (Some(thin), Some(visual_tip)) = (f.thin_axis, seg.visual_tip) else {
-            last_err = Rejection::Other("thin part not found".into());
+            last_err = Rejection::ThinPartNotFound;
             continue;
         };
         let pts: Vec<Vector3<f64>> = seg.needle.iter().map(|p| p.position).collect();
         let Some(pose) = estimate_pose(&pts, &thin, &visual_tip, model, &options.pose) else {
-            last_err = Rejection::Other("SR-ICP did not converge".into());
+            last_err = Rejection::CalibrationFitNotConverged;
             continue;
         };
         // Bevel plane from the tip segment's points (those ahead of the thin part's start).
@@ -672,7 +670,7 @@ mod tests {
         assert!(l.result.tip.is_none() && l.result.depth.is_none());
         let mut truncated = base.render().0;
         truncated.data.truncate(100);
-        assert!(matches!(localize(&truncated, &model(), None, &opts).result.rejected, Some(Rejection::Other(_))));
+        assert!(matches!(localize(&truncated, &model(), None, &opts).result.rejected, Some(Rejection::MalformedVolume { .. })));
     }
 
     #[test]

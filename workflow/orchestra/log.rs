@@ -23,7 +23,7 @@ pub enum LogEvent {
     },
     Fault {
         t: f64,
-        id: String,
+        id: crate::faults::FaultKind,
     },
     EmergencyStop {
         t: f64,

@@ -455,10 +455,14 @@ fn interpret(out: &mut RecordingContents, topic: &str, data: &[u8], last_phase: 
         }
         topics::ESTIMATES => {
             let Ok(r) = serde_json::from_slice::<EstimateRow>(data) else { return false };
-            let rejected = r.rejected.filter(|v| !v.is_null()).map(|v| match (v.get("kind").and_then(Value::as_str), v.get("detail")) {
-                (Some(kind), Some(Value::String(detail))) => format!("{kind}: {detail}"),
-                (Some(kind), _) => kind.to_string(),
-                _ => v.to_string(),
+            // The reason as this version words it; a recording's own form where it is not one.
+            let rejected = r.rejected.filter(|v| !v.is_null()).map(|v| match serde_json::from_value::<perception::Rejection>(v.clone()) {
+                Ok(rejection) => rejection.to_string(),
+                Err(_) => match (v.get("kind").and_then(Value::as_str), v.get("detail")) {
+                    (Some(kind), Some(Value::String(detail))) => format!("{kind}: {detail}"),
+                    (Some(kind), _) => kind.to_string(),
+                    _ => v.to_string(),
+                },
             });
             let source = r.source.as_str().map_or_else(|| r.source.to_string(), str::to_string);
             out.estimates.push(EstimateEntry {

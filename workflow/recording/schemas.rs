@@ -399,7 +399,7 @@ pub const PERCEPTION_ESTIMATE: &str = r#"{
     "rpe_margin": { "type": ["number", "null"] },
     "ilm_z_at_tip": { "type": ["number", "null"] },
     "confidence": { "type": "number" },
-    "rejected": { "type": ["object", "null"], "properties": { "kind": { "type": "string" }, "detail": { "type": "string" } } },
+    "rejected": { "type": ["object", "null"], "properties": { "kind": { "type": "string" }, "detail": { "type": ["string", "object", "array", "null"], "description": "The reason's values (lengths in m)" } } },
     "source": { "type": "string" }
   }
 }"#;
