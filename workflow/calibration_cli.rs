@@ -21,6 +21,7 @@ use nalgebra::{Isometry3, Point3, SMatrix, SVector, Vector3};
 use perception::distortion::{calibrate_distortion, calibrate_distortion_reversal, correct, detect_slide_surface};
 use perception::geometry::SplitMix64;
 use perception::handeye::{self, fit_sphere_ransac, transform_error, ErrorStats, HandEyeSolution, Method};
+use perception::micro_trajectory::micro_trajectory;
 use perception::shape::NeedlePose as ShapePose;
 use perception::synthetic::{Background, Scene};
 use perception::{localize, Distortion, LocalizeOptions, NeedleModel, Volume};
@@ -336,29 +337,6 @@ impl Solver {
     }
 }
 
-/// Tip displacements (frame R, m) of micro-trajectory `which` (SPEC §6), starting at zero; the
-/// steps along R.x, R.y, R.z go along `signs[i]`·R.i (the simulator picks the signs that move
-/// the tip away from the retina).
-pub fn micro_trajectory(which: u8, signs: [f64; 3]) -> Result<Vec<Vector3<f64>>> {
-    let step = 20e-6;
-    let (steps, repeats) = match which {
-        1 => (10, 1),
-        2 => (5, 2),
-        other => crate::bail_input!("unknown trajectory {other}: expected 1 or 2"),
-    };
-    let mut p = Vector3::zeros();
-    let mut out = vec![p];
-    for _ in 0..repeats {
-        for axis in [0usize, 2, 1] {
-            for _ in 0..steps {
-                p[axis] += signs[axis] * step;
-                out.push(p);
-            }
-        }
-    }
-    Ok(out)
-}
-
 /// The simulated scene of the calibration: eye, scanner, needle, robot and the truth `T_RO`.
 #[derive(Debug, Clone)]
 pub struct CalibrationSim {
@@ -535,7 +513,7 @@ impl CalibrationSim {
     /// Move along micro-trajectory `which`, render a volume after each step with B-scan noise
     /// `sigma` (0: the default speckle and noise only), and localize the tip.
     pub fn capture(&self, which: u8, sigma: f64, seed: u64) -> Result<Capture> {
-        let path = micro_trajectory(which, self.signs)?;
+        let path = micro_trajectory(which, self.signs).map_err(|e| crate::input_error!("{e}"))?;
         let mut cap = Capture::default();
         let mut options = RenderOptions::default();
         if sigma > 0.0 {
@@ -873,7 +851,7 @@ impl MethodReport {
 
 pub fn calibrate_cli(args: &CalibrateArgs) -> Result<()> {
     let solvers = args.method.solvers();
-    micro_trajectory(args.trajectory, [1.0; 3])?;
+    micro_trajectory(args.trajectory, [1.0; 3]).map_err(|e| crate::input_error!("{e}"))?;
     let sim = CalibrationSim::new(args.seed, CalibrationSim::DIMS, args.renderer)?;
     let limits = safety::Limits::builtin();
     if let Some(sweep) = &args.noise_sweep {

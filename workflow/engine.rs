@@ -139,7 +139,7 @@ pub struct Engine<'s> {
     last_sent: Option<MotorCommand>,
     pub watchdog_alive: bool,
     // — supervision —
-    pub supervisor: StateMachine<Supervisor>,
+    supervisor: StateMachine<Supervisor>,
     last_state: State,
     // — perception —
     pub perception: PerceptionLink<'s>,
@@ -148,7 +148,12 @@ pub struct Engine<'s> {
     pub last_estimate: Option<PerceptionResult>,
     /// Slider position when the last usable estimate's volume was acquired.
     pub slider_at_last_estimate: f64,
-    pub estimates: Vec<PerceptionResult>,
+    /// Estimates released so far.
+    pub estimates_released: u64,
+    /// While a phase waits for the next estimate: that estimate, once released
+    /// (`capture_next_estimate`).
+    captured_estimate: Option<PerceptionResult>,
+    capture_next_estimate: bool,
     // — clock and bookkeeping —
     pub time: f64,
     pub cycle: u64,
@@ -292,7 +297,9 @@ impl<'s> Engine<'s> {
             volume_seq: 0,
             last_estimate: None,
             slider_at_last_estimate: home[devices::kinematics::SLIDER],
-            estimates: Vec::new(),
+            estimates_released: 0,
+            captured_estimate: None,
+            capture_next_estimate: false,
             time: 0.0,
             cycle: 0,
             sink,

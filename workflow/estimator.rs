@@ -55,15 +55,8 @@ pub struct AcquisitionInputs {
     pub produced_at: f64,
 }
 
-/// One point of an axial track (SPEC §5.6): the controller's tip position along its axis (m,
-/// from its reference kinematics, so the slider or an RCM advance along the needle) and that axis
-/// (unit, base → tip) in frame O, mapped as `predicted_tip_o` is. A tip seen at `along_i` lies at
-/// `tip_i + axis_o · (along − along_i)` at `along`.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct EncoderTrack {
-    pub along: f64,
-    pub axis_o: Vector3<f64>,
-}
+/// One point of an axial track (SPEC §5.6).
+pub use perception::tip_track::EncoderTrack;
 
 /// A perception estimator.
 pub trait Estimator: Send {

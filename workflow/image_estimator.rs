@@ -49,9 +49,7 @@ use perception::surface::SurfaceGrid;
 use perception::{localize, EstimatorKind, Localization, LocalizeOptions, NeedleCalibration, NeedleKind, NeedleModel, PerceptionResult, Rejection, Volume};
 use std::sync::Arc;
 
-mod tip_track;
-
-pub use tip_track::{TipTrack, TRACK_GATE};
+pub use perception::tip_track::{TipTrack, TRACK_GATE};
 
 /// Volumes averaged into the microcannula calibration (thesis Ch. 5: 5).
 const CALIBRATION_VOLUMES: usize = 5;

@@ -10,7 +10,6 @@
 //! At run time the statig supervisor owns the transitions: every phase reports to it and stops as
 //! soon as the supervisor leaves the phase (safety trip, timeout, operator abort).
 
-use crate::calibration_cli::micro_trajectory;
 use crate::control::ControlInput;
 use crate::engine::CalibrationRecord;
 use crate::engine::Engine;
@@ -20,6 +19,7 @@ use crate::supervisor::{Event, Phase, State};
 use devices::kinematics::SLIDER;
 use devices::MotionMode;
 use nalgebra::{Isometry3, Point3, Vector3};
+use perception::micro_trajectory::micro_trajectory;
 use safety::HandEye;
 
 mod calibration;
@@ -107,7 +107,7 @@ pub struct InjectionComplete {
 
 /// Proof: the needle is out of the eye.
 #[derive(Debug, PartialEq)]
-pub struct Retracted;
+pub struct Retracted(());
 
 /// What a planner returns each cycle.
 pub enum Plan {
@@ -171,9 +171,12 @@ impl Engine<'_> {
 
     /// Wait (holding still) for the outstanding volume's estimate.
     fn wait_for_estimate(&mut self, expect: State, start: f64, timeout: f64) -> PhaseResult<Option<perception::PerceptionResult>> {
-        let before = self.estimates.len();
-        self.drive(expect, start, timeout, |e| if e.estimates.len() > before || !e.perception_pending() { Plan::Done } else { input([0.0; 5]) })?;
-        Ok(self.estimates.get(before).cloned())
+        let before = self.estimates_released;
+        self.capture_next_estimate();
+        let waited =
+            self.drive(expect, start, timeout, |e| if e.estimates_released > before || !e.perception_pending() { Plan::Done } else { input([0.0; 5]) });
+        let estimate = self.take_captured_estimate();
+        waited.map(|()| estimate)
     }
 
     fn free_limits(&self) -> PlannerLimits {
@@ -477,7 +480,7 @@ pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: In
     engine.hold();
     engine.settle(state, 0.05)?;
     engine.dispatch(Event::PhaseDone(Phase::Retract), "needle out of the eye");
-    Ok(Retracted)
+    Ok(Retracted(()))
 }
 
 /// Abort handling (SPEC §7): hold first; retract the slider when the needle is in tissue and the

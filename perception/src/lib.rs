@@ -27,6 +27,7 @@ pub mod geometry;
 pub mod handeye;
 pub mod io;
 pub mod localize;
+pub mod micro_trajectory;
 pub mod needle;
 pub mod pose;
 pub mod quality;
@@ -37,6 +38,7 @@ pub mod slide_scan;
 pub mod stats;
 pub mod surface;
 pub mod synthetic;
+pub mod tip_track;
 pub mod volume;
 
 pub use calibration::NeedleCalibration;

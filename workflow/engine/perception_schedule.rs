@@ -218,6 +218,22 @@ impl Engine<'_> {
         if usable {
             self.last_estimate = Some(result.clone());
         }
-        self.estimates.push(result);
+        self.estimates_released += 1;
+        if self.capture_next_estimate {
+            self.captured_estimate = Some(result);
+            self.capture_next_estimate = false;
+        }
+    }
+
+    /// Keep the next estimate released (and only that one) for [`Engine::take_captured_estimate`].
+    pub(crate) fn capture_next_estimate(&mut self) {
+        self.captured_estimate = None;
+        self.capture_next_estimate = true;
+    }
+
+    /// The estimate kept since `capture_next_estimate`, if one was released.
+    pub(crate) fn take_captured_estimate(&mut self) -> Option<PerceptionResult> {
+        self.capture_next_estimate = false;
+        self.captured_estimate.take()
     }
 }

@@ -1,8 +1,18 @@
-//! The axial track of the image estimator (SPEC §5.6): the confident tips seen along one axial
-//! motion of the needle, averaged into the tip the encoders predict.
+//! The axial track (SPEC §5.6): the confident tips seen along one axial motion of the needle,
+//! averaged into the tip the encoders predict.
 
-use crate::estimator::EncoderTrack;
 use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+/// One point of an axial track: the controller's tip position along its axis (m, from its
+/// reference kinematics, so the slider or an RCM advance along the needle) and that axis (unit,
+/// base → tip) in frame O. A tip seen at `along_i` lies at `tip_i + axis_o · (along − along_i)`
+/// at `along`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EncoderTrack {
+    pub along: f64,
+    pub axis_o: Vector3<f64>,
+}
 
 /// Confident tips above the retina averaged along one axial track (the latest this many).
 /// Along the axis a single volume at half resolution places a steep needle's tip only to about a
@@ -51,5 +61,29 @@ impl TipTrack {
         }
         let sum = self.seen.iter().fold(Vector3::zeros(), |acc, (tip, s)| acc + tip + encoder.axis_o * (encoder.along - s));
         Some(sum / self.seen.len() as f64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_track_predicts_the_mean_of_its_tips_moved_by_the_travel_and_keeps_the_latest() {
+        let axis = Vector3::new(0.0, -0.6, 0.8);
+        let mut track = TipTrack::default();
+        assert!(track.predict(&EncoderTrack { along: 0.0, axis_o: axis }).is_none());
+        // Tips exactly on the track, with ±3 µm lateral errors that cancel.
+        for k in 0..TRACK_VOLUMES + 2 {
+            let along = k as f64 * 20e-6;
+            let error = Vector3::new(if k % 2 == 0 { 3e-6 } else { -3e-6 }, 0.0, 0.0);
+            track.push(Vector3::new(1e-3, 1.5e-3, 1e-3) + axis * along + error, along);
+        }
+        assert_eq!(track.len(), TRACK_VOLUMES);
+        let at = 300e-6;
+        let predicted = track.predict(&EncoderTrack { along: at, axis_o: axis }).expect("a prediction");
+        assert!((predicted - (Vector3::new(1e-3, 1.5e-3, 1e-3) + axis * at)).norm() < 1e-12, "{predicted:?}");
+        track.clear();
+        assert!(track.is_empty());
     }
 }
