@@ -354,6 +354,9 @@ pub struct CalibrationSim {
     pub signs: [f64; 3],
     pub seed: u64,
     pub renderer: Renderer,
+    /// The robot's encoder resolution (m, `specs/robot.toml` `motors.encoder_resolution`): the
+    /// motors are quantized to it.
+    pub encoder_resolution: f64,
 }
 
 /// One captured micro-trajectory.
@@ -392,8 +395,6 @@ impl Capture {
 /// Largest vitreous noise σ (grey levels) at which a calibration volume is still localized.
 pub const CALIBRATION_MAX_NOISE_SIGMA: f64 = 48.0;
 
-/// Encoder resolution (SPEC §2).
-const ENCODER: f64 = 0.05e-6;
 /// Marker ball radius (0.5 mm diameter, thesis §4.4).
 pub const BALL_RADIUS: f64 = 0.25e-3;
 
@@ -455,7 +456,8 @@ impl CalibrationSim {
         let start_r = t_wr.inverse_transform_point(&Point3::from(start_w)).coords;
         let signs = [Vector3::x(), Vector3::y(), Vector3::z()].map(|e| if (t_wr.rotation * e).dot(&up_w) >= -1e-3 { 1.0 } else { -1.0 });
         let needle = NeedleModel::builtin("30g").context("built-in 30G needle model missing")?;
-        Ok(Self { eye, scanner, needle, geometry, t_wr, rcm_w, start_r, signs, seed, renderer })
+        let encoder_resolution = params.motors.encoder_resolution;
+        Ok(Self { eye, scanner, needle, geometry, t_wr, rcm_w, start_r, signs, seed, renderer, encoder_resolution })
     }
 
     /// The truth `T_RO = T_RW·T_WO`.
@@ -469,7 +471,8 @@ impl CalibrationSim {
         let rcm_r = self.t_wr.inverse_transform_point(&Point3::from(self.rcm_w)).coords;
         let axis = (tip_r - rcm_r).normalize();
         let m = self.geometry.inverse(tip_r, &axis)?;
-        Ok(m.map(|v| (v / ENCODER).round() * ENCODER))
+        let step = self.encoder_resolution;
+        Ok(m.map(|v| (v / step).round() * step))
     }
 
     /// Points on the visible (microscope-side) half of the marker ball centred at `centre_o`,

@@ -11,8 +11,9 @@ use devices::oct::OctFault;
 use devices::oct_device::{PerceptionFaults, ScanRequest, SimulatedScene};
 
 impl Engine<'_> {
-    /// Start an OCT acquisition now. The volume is complete after `a_scans × b_scans / 27 000`
-    /// s; its estimate is due after the processing latency.
+    /// Start an OCT acquisition now. The volume is complete after `a_scans × b_scans` A-scans
+    /// at the OCT's A-scan rate (`devices::oct::A_SCAN_RATE_HZ`); its estimate is due after the
+    /// processing latency.
     pub fn request_volume(&mut self) -> u64 {
         self.volume_seq += 1;
         self.last_volume_request = self.time;
@@ -21,7 +22,7 @@ impl Engine<'_> {
             return self.volume_seq;
         }
         let o = &self.scenario.oct;
-        let acquisition = (o.a_scans * o.b_scans) as f64 / 27_000.0;
+        let acquisition = (o.a_scans * o.b_scans) as f64 / devices::oct::A_SCAN_RATE_HZ;
         let latency = o.processing_latency_s + self.active_faults.oct_late;
         self.pending.push_back(PendingResult::Acquiring { volume_seq: self.volume_seq, started_at: self.time, acquired_at: self.time + acquisition, latency });
         self.volume_seq

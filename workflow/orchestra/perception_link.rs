@@ -2,8 +2,8 @@
 //! end of the simulated acquisition, the deterministic default) or through the OCT adapter task
 //! and a perception worker on tokio's blocking pool, off the runtime's core threads.
 //!
-//! The engine keeps the scan schedule (a volume is complete `a_scans × b_scans / 27 000` s
-//! after its request) and sends a scan order (the request and what the workflow knows, no
+//! The engine keeps the scan schedule (a volume is complete `a_scans × b_scans` A-scans at the
+//! OCT's A-scan rate after its request) and sends a scan order (the request and what the workflow knows, no
 //! ground truth) at the end of each scan. The OCT adapter task buffers at most [`FRAME_QUEUE`]
 //! orders for the worker and drops (and counts) the rest, as a frame grabber does; the worker
 //! has the pipeline take the acquisition from its OCT device (`devices::OctDevice`), estimates
