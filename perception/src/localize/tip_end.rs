@@ -1,0 +1,103 @@
+//! The tip end's sections, which the tip-end fit of [`localize`](super::localize) matches
+//! (`pose::fit_tip_end`).
+
+use crate::geometry::Line3;
+use crate::needle::NeedleModel;
+use crate::pose::SectionObservation;
+use crate::segmentation::{topmost_columns, Segmentation};
+use crate::surface::SurfaceGrid;
+use crate::volume::{Distortion, Volume};
+use nalgebra::Vector3;
+
+/// Where a section's lateral edge lies past the centre of its outermost needle column, in
+/// A-scans (`tip_end_observations`). Half a column would be right for a column counted when its
+/// centre lies inside the section; the topmost-above-threshold test also counts the column just
+/// outside a blurred edge, and with half a column the tip-end fit matched these too-wide
+/// sections by placing the tip ahead of the truth along the axis: +4.8…+5.0 µm at full
+/// resolution (3 `subretinal sim-volume` seeds at the workflow pose) and +9.3…+10.7 µm at half
+/// (6 seeds); −5.2…−5.3 and −5.2…−7.6 µm with no pad. A quarter column leaves −0.4…−0.5 µm at
+/// full and +1.1…+2.8 µm at half — the same fraction of a column at both, so a property of the
+/// edge test, not of one resolution.
+const SECTION_EDGE_PAD: f64 = 0.25;
+
+/// B-scans cut at the tip end of the needle: from 3 ahead of the visual tip's B-scan to 8 behind
+/// it, the lateral extent of the needle's top surface seen in each (the topmost contour's
+/// columns that lie on the fitted cylinder of `line`, on its microscope side and above the ILM),
+/// in true frame O. Also the half-width that the needle's full cross-section shows (its
+/// flanks are too oblique to be seen), measured farther back (150–400 µm behind the visual tip
+/// along y), or the tip radius if nothing is seen there.
+pub fn tip_end_observations(
+    volume: &Volume,
+    seg: &Segmentation,
+    line: &Line3,
+    model: &NeedleModel,
+    ilm: &SurfaceGrid,
+    k: usize,
+    distortion: Option<&Distortion>,
+) -> (Vec<SectionObservation>, f64) {
+    let [nx, ny, nz] = volume.dims;
+    let [sx, sy, sz] = volume.voxel_size;
+    let r = model.tip_diameter() / 2.0;
+    let Some(tb) = seg.tip_bscan else { return (Vec::new(), r) };
+    let n = line.direction;
+    if n.y.abs() < 0.05 {
+        return (Vec::new(), r);
+    }
+    let correct = |p: Vector3<f64>| distortion.map_or(p, |d| crate::distortion::correct(d, &p));
+    let tol = 10e-6 + 2.0 * sz;
+    let ahead: isize = if seg.tip_at_low_y { -1 } else { 1 };
+    let mut top = Vec::with_capacity(nx);
+    let mut observe = |j: usize| -> Option<SectionObservation> {
+        let y_raw = j as f64 * sy;
+        let t = (line.point.y - y_raw) / n.y;
+        let centre = line.point - n * t;
+        let c_true = correct(centre);
+        let ilm_z = ilm.z_at(c_true.x, c_true.y, k)?;
+        let threshold = seg.stats.get(j)?.threshold;
+        let x0 = ((centre.x - r - 4.0 * sx) / sx).floor().max(0.0) as usize;
+        let x1 = (((centre.x + r + 4.0 * sx) / sx).ceil().max(0.0) as usize).min(nx - 1);
+        topmost_columns(volume.bscan(j), nx, nz, threshold, x0, x1, &mut top);
+        let on_needle = |x: usize| -> Option<Vector3<f64>> {
+            let z = top[x]? as f64 * sz;
+            let p = correct(Vector3::new(x as f64 * sx, y_raw, z));
+            let foot = line.project(&p);
+            (line.distance(&p) <= r + tol && p.z - foot.z <= tol && p.z < ilm_z - 20e-6).then_some(p)
+        };
+        // The run of needle columns nearest the section's centre.
+        let mut best: Option<(usize, usize, f64)> = None;
+        let mut x = x0;
+        while x <= x1 {
+            if on_needle(x).is_none() {
+                x += 1;
+                continue;
+            }
+            let start = x;
+            while x < x1 && on_needle(x + 1).is_some() {
+                x += 1;
+            }
+            let mid = 0.5 * (start + x) as f64 * sx;
+            let d = (mid - centre.x).abs();
+            if best.is_none_or(|b| d < b.2) {
+                best = Some((start, x, d));
+            }
+            x += 1;
+        }
+        let extent = best.and_then(|(a, b, _)| {
+            let (pa, pb) = (on_needle(a)?, on_needle(b)?);
+            Some((pa.x - SECTION_EDGE_PAD * sx, pb.x + SECTION_EDGE_PAD * sx))
+        });
+        Some(SectionObservation { y: c_true.y, extent })
+    };
+    let at = |offset: isize| -> Option<usize> {
+        let j = tb as isize + offset;
+        (j >= 0 && (j as usize) < ny).then_some(j as usize)
+    };
+    let observations: Vec<SectionObservation> = (-8..=3).filter_map(|o| at(o * ahead)).filter_map(&mut observe).collect();
+    let first_far = (150e-6 / sy).ceil() as isize;
+    let last_far = ((400e-6 / sy).floor() as isize).max(first_far);
+    let mut widths: Vec<f64> =
+        (first_far..=last_far).filter_map(|o| at(-o * ahead)).filter_map(&mut observe).filter_map(|o| o.extent.map(|(a, b)| 0.5 * (b - a))).collect();
+    widths.sort_by(f64::total_cmp);
+    let half_width = widths.get(widths.len() / 2).copied().unwrap_or(r).min(r);
+    (observations, half_width)
+}
