@@ -1,0 +1,136 @@
+//! The topmost contour of a B-scan (thesis §3.3.1): per column the first voxel of the filtered
+//! binary image, found without materialising the image (see the parent module).
+
+/// The filtered binary (3×3 median of the binary image, then 3×3 Gaussian 1-2-1 ≥ ½) for
+/// column x at rows c−1 … c+3, from one read of the 5 × 9 binary neighbourhood. Returns the
+/// first of those rows that is set.
+#[inline]
+fn first_filtered_near(bscan: &[u8], nx: usize, nz: usize, x: usize, c: usize, t: u8) -> Option<usize> {
+    // Binary window: columns x−2..=x+2, rows c−3..=c+5 (clamped at the borders).
+    let mut bin = [[0u8; 9]; 5];
+    for (i, row) in bin.iter_mut().enumerate() {
+        let xx = (x as isize + i as isize - 2).clamp(0, nx as isize - 1) as usize;
+        let col = &bscan[xx * nz..(xx + 1) * nz];
+        for (j, b) in row.iter_mut().enumerate() {
+            let zz = (c as isize + j as isize - 3).clamp(0, nz as isize - 1) as usize;
+            *b = (col[zz] >= t) as u8;
+        }
+    }
+    // Median (majority of 9) at columns x−1..=x+1 (i = 1..=3), rows c−2..=c+4 (j = 1..=7).
+    let mut med = [[0u8; 9]; 5];
+    for i in 1..=3 {
+        for j in 1..=7 {
+            let mut count = 0;
+            for di in 0..3 {
+                for dj in 0..3 {
+                    count += bin[i + di - 1][j + dj - 1];
+                }
+            }
+            med[i][j] = (count >= 5) as u8;
+        }
+    }
+    const W: [u32; 3] = [1, 2, 1];
+    for j in 2..=6 {
+        let mut acc = 0;
+        for di in 0..3 {
+            for dj in 0..3 {
+                acc += W[di] * W[dj] * med[1 + di][j + dj - 1] as u32;
+            }
+        }
+        let z = c as isize + j as isize - 3;
+        if acc >= 8 && z >= 0 && (z as usize) < nz {
+            return Some(z as usize);
+        }
+    }
+    None
+}
+
+/// Whether any byte of `word` is ≥ t (SWAR: eight bytes per test, no carries between bytes).
+/// For t ≤ 128 a byte b < 128 gets bit 7 from b + (128 − t) iff b ≥ t, and bytes ≥ 128 are
+/// caught by their own bit 7; for t > 128 the byte needs bit 7 and its low 7 bits ≥ t − 128.
+#[inline]
+pub(super) fn any_byte_at_least(word: u64, t: u8) -> bool {
+    const L: u64 = 0x0101_0101_0101_0101;
+    const H: u64 = 0x8080_8080_8080_8080;
+    if t == 0 {
+        return true;
+    }
+    if t <= 128 {
+        ((word & !H).wrapping_add(L * (128 - t as u64)) | word) & H != 0
+    } else {
+        ((word & !H).wrapping_add(L * (256 - t as u64)) & word & H) != 0
+    }
+}
+
+/// First index ≥ `from` with value ≥ t, testing 32 bytes at a time as four 64-bit words.
+#[inline]
+pub(super) fn first_at_least(col: &[u8], from: usize, t: u8) -> Option<usize> {
+    let tail = col.get(from..)?;
+    let mut chunks = tail.chunks_exact(32);
+    let mut base = from;
+    for chunk in &mut chunks {
+        let hit = chunk.chunks_exact(8).any(|w| {
+            let mut bytes = [0u8; 8];
+            bytes.copy_from_slice(w);
+            any_byte_at_least(u64::from_le_bytes(bytes), t)
+        });
+        if hit {
+            return chunk.iter().position(|&v| v >= t).map(|k| base + k);
+        }
+        base += 32;
+    }
+    chunks.remainder().iter().position(|&v| v >= t).map(|k| base + k)
+}
+
+/// Topmost filtered-contour depth (voxels) of column x, searching from depth `from`.
+#[inline]
+fn topmost_in_column(bscan: &[u8], nx: usize, nz: usize, x: usize, mut from: usize, t: u8) -> Option<u32> {
+    let col = &bscan[x * nz..(x + 1) * nz];
+    while let Some(c) = first_at_least(col, from, t) {
+        if let Some(z) = first_filtered_near(bscan, nx, nz, x, c, t) {
+            return Some(z as u32);
+        }
+        from = c + 1;
+    }
+    None
+}
+
+/// Topmost filtered-contour depth (voxels) of every column of one B-scan, coarse to fine: every
+/// `COARSE`-th column is scanned from the top; a column between two coarse ones starts
+/// `margin` voxels above the shallower of their surfaces. Any contour group wide enough to be
+/// fitted (≥ `COARSE` columns) contains a coarse column, and inside a group neighbouring columns
+/// differ by at most the group step, so with `margin` ≥ `COARSE` × step nothing fittable is
+/// missed — while the vitreous above the surface (most of the voxels) is read for a quarter of
+/// the columns only.
+pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, margin: usize, out: &mut Vec<Option<u32>>) {
+    const COARSE: usize = 4;
+    out.clear();
+    out.resize(nx, None);
+    let last = nx.saturating_sub(1);
+    for x in (0..nx).step_by(COARSE).chain(std::iter::once(last)) {
+        out[x] = topmost_in_column(bscan, nx, nz, x, 0, t);
+    }
+    for x in 0..nx {
+        if x % COARSE == 0 || x == last {
+            continue;
+        }
+        let left = x - x % COARSE;
+        let right = (left + COARSE).min(last);
+        let start = match (out[left], out[right]) {
+            (Some(a), Some(b)) => (a.min(b) as usize).saturating_sub(margin),
+            (Some(a), None) | (None, Some(a)) => (a as usize).saturating_sub(margin),
+            (None, None) => 0,
+        };
+        out[x] = topmost_in_column(bscan, nx, nz, x, start, t);
+    }
+}
+
+/// Topmost filtered-contour depth (voxels) of the columns `x0..=x1` of one B-scan only, each
+/// scanned from the top (for a few columns where the full coarse-to-fine pass would be waste).
+pub fn topmost_columns(bscan: &[u8], nx: usize, nz: usize, t: u8, x0: usize, x1: usize, out: &mut Vec<Option<u32>>) {
+    out.clear();
+    out.resize(nx, None);
+    for (x, o) in out.iter_mut().enumerate().take(x1.min(nx.saturating_sub(1)) + 1).skip(x0) {
+        *o = topmost_in_column(bscan, nx, nz, x, 0, t);
+    }
+}

@@ -1,0 +1,117 @@
+//! The segmentation's stages on synthetic volumes and its building blocks.
+
+use super::contour::{any_byte_at_least, first_at_least};
+use super::*;
+use crate::synthetic::Scene;
+
+fn stats_of(volume: &Volume, opts: &SegmentationOptions) -> Vec<BscanStats> {
+    (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), volume.dims[2], opts)).collect()
+}
+
+#[test]
+fn swar_byte_test_matches_scalar() {
+    let mut rng = crate::geometry::SplitMix64::new(3);
+    for _ in 0..20_000 {
+        let word = rng.next_u64();
+        let t = (rng.next_u64() & 0xFF) as u8;
+        let scalar = word.to_le_bytes().iter().any(|&b| b >= t);
+        assert_eq!(any_byte_at_least(word, t), scalar, "{word:x} {t}");
+    }
+    let col: Vec<u8> = (0..100).map(|i| if i == 77 { 200 } else { 10 }).collect();
+    assert_eq!(first_at_least(&col, 0, 150), Some(77));
+    assert_eq!(first_at_least(&col, 78, 150), None);
+}
+
+#[test]
+fn voxel_grid_origin_is_fixed() {
+    let p = |x: f64| SurfacePoint { position: Vector3::new(x, 0.0, 0.0), vote: false, bscan: 0 };
+    let (v, of) = voxel_grid(&[p(1e-6), p(19e-6), p(21e-6), p(-1e-6)], 20e-6);
+    assert_eq!(v.len(), 3);
+    assert_eq!(of[0], of[1]);
+    assert_ne!(of[1], of[2]);
+    assert_ne!(of[0], of[3]);
+}
+
+#[test]
+fn segments_needle_and_visual_tip_near_truth() {
+    let scene = Scene::needle_above_retina([512, 96, 512], 5);
+    let (volume, truth) = scene.render();
+    let truth = truth.unwrap();
+    let model = &scene.needle.as_ref().unwrap().0;
+    let opts = SegmentationOptions::for_needle(model.diameter, model.tip_diameter());
+    let seg = segment(&volume, &stats_of(&volume, &opts), &opts);
+    assert!(seg.needle_votes > 50, "{}", seg.needle_votes);
+    assert!(seg.tip_at_low_y);
+    assert!(seg.retina.len() > 5 * seg.needle.len(), "{} {}", seg.retina.len(), seg.needle.len());
+    // No retina point in the needle cluster: every needle point is above the ILM by > 50 µm.
+    for p in &seg.needle {
+        let ilm = scene.ilm_z(p.position.x, p.position.y).unwrap();
+        assert!(p.position.z < ilm - 50e-6, "{:?}", p.position);
+    }
+    let tv = seg.visual_tip.unwrap();
+    let err = (tv - truth.tip).norm();
+    assert!(err < 250e-6, "visual tip {tv} vs {} ({} µm)", truth.tip, err * 1e6);
+}
+
+/// A volume of 4 identical B-scans showing one needle-like arc (half ellipse, semi-axes
+/// 150 µm) whose top is `top` (m) below the top of the imaging range.
+fn arc_volume(top: f64) -> Volume {
+    let dims = [256, 4, 256];
+    let voxel = [5.86e-6, 23e-6, 1.95e-6];
+    let meta = crate::volume::VolumeMeta {
+        distortion: None,
+        scan_range: [256.0 * voxel[0], 4.0 * voxel[1], 256.0 * voxel[2]],
+        acquired_at: 0.0,
+        acquisition_time: 0.0,
+        ground_truth: None,
+    };
+    let mut v = Volume::zeros(dims, voxel, meta);
+    v.data.iter_mut().for_each(|x| *x = 20);
+    let (xc, a, b) = (128.0 * voxel[0], 150e-6, 150e-6);
+    for y in 0..4 {
+        for x in 0..256 {
+            let u = (x as f64 * voxel[0] - xc) / a;
+            if u.abs() < 0.9 {
+                let z = top + b - b * (1.0 - u * u).sqrt();
+                let k0 = (z / voxel[2]).round() as usize;
+                for k in k0..(k0 + 8).min(256) {
+                    let i = v.index(x, y, k);
+                    v.data[i] = 230;
+                }
+            }
+        }
+    }
+    v
+}
+
+/// Eq. 3.1: the arc of a needle reaching the top of the imaging range (where the mirror
+/// artefact appears) is not voted; the same arc lower down is. The minor-axis filter
+/// m_e < m_t drops arcs wider than the needle.
+#[test]
+fn reflection_and_minor_axis_filters() {
+    let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
+    let mut no_filter = opts.clone();
+    no_filter.reflection_margin = -1.0;
+    let at_top = arc_volume(0.0);
+    assert_eq!(segment(&at_top, &stats_of(&at_top, &opts), &opts).voted_boxes, 0);
+    assert_eq!(segment(&at_top, &stats_of(&at_top, &no_filter), &no_filter).voted_boxes, 4);
+    let lower = arc_volume(100e-6);
+    let seg = segment(&lower, &stats_of(&lower, &opts), &opts);
+    assert_eq!(seg.voted_boxes, 4);
+    let m_e = 2.0 * seg.boxes[0].ellipse.semi_minor;
+    assert!((m_e - 0.3e-3).abs() < 20e-6, "m_e {m_e}");
+    let mut narrow = opts.clone();
+    narrow.minor_axis_max = 0.2e-3;
+    assert_eq!(segment(&lower, &stats_of(&lower, &narrow), &narrow).voted_boxes, 0);
+}
+
+#[test]
+fn retina_alone_gives_no_votes() {
+    let scene = Scene { needle: None, ..Scene::needle_above_retina([512, 32, 512], 9) };
+    let (volume, _) = scene.render();
+    let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
+    let seg = segment(&volume, &stats_of(&volume, &opts), &opts);
+    assert_eq!(seg.needle_votes, 0);
+    assert!(seg.visual_tip.is_none());
+    assert!(seg.retina.len() > 1000);
+}
