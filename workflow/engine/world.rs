@@ -1,0 +1,128 @@
+//! The engine's simulated world and its referee, cycle by cycle: the recorded cycle with the
+//! ground truth beside it (peaks, the true d_rcm, depth and RPE margin), and the faults put into
+//! force when their trigger comes.
+
+use super::*;
+
+impl Engine<'_> {
+    pub(super) fn record_cycle(&mut self, state: &RobotState, telemetry: &ControlTelemetry) {
+        let measured = self.geometry.forward(&state.encoders);
+        let to_w = |p: &Vector3<f64>| self.nominal_mount.transform_point(&Point3::from(*p)).coords;
+        let (true_tip, true_base, true_axis) = self.true_pose_in_eye();
+        let true_depth = self.eye.depth_below_ilm(&true_tip);
+        let true_rpe = self.eye.margin_to_rpe(&true_tip);
+        // Peaks from ground truth (what really happened to the eye).
+        let true_slider = self.robot.true_positions()[devices::kinematics::SLIDER];
+        if let (Some(last_tip), Some(last_axis), Some(last_slider)) = (self.last_true_tip, self.last_true_axis, self.last_true_slider) {
+            self.peaks.tip_speed = self.peaks.tip_speed.max((true_tip - last_tip).norm() / self.period);
+            self.peaks.angular_speed = self.peaks.angular_speed.max(true_axis.angle(&last_axis) / self.period);
+            self.peaks.slider_speed = self.peaks.slider_speed.max((true_slider - last_slider).abs() / self.period);
+        }
+        self.last_true_tip = Some(true_tip);
+        self.last_true_axis = Some(true_axis);
+        self.last_true_slider = Some(true_slider);
+        if self.eye.in_retina_region(&true_tip) {
+            self.peaks.depth = self.peaks.depth.max(true_depth);
+            self.peaks.min_rpe_margin = self.peaks.min_rpe_margin.min(true_rpe);
+        }
+        // The needle's true distance from the registered RCM point (the trocar moves with the
+        // eye): the true pose and the trocar both in the eye frame.
+        let true_d_rcm = match self.registered_rcm_eye {
+            Some(rcm) => crate::control::rcm_deviation(&true_tip, &true_base, &rcm),
+            None => 0.0,
+        };
+        self.peaks.d_rcm = self.peaks.d_rcm.max(true_d_rcm);
+        let status = self.last_status;
+        let nan = f64::NAN;
+        let tip = to_w(&measured.tip);
+        let base = to_w(&measured.base);
+        let axis = self.nominal_mount.transform_vector(&measured.axis);
+        let setpoint = self.last_sent.map(|c| c.setpoint).unwrap_or(MotorVector::zeros());
+        self.sink.record(RecordEvent::Cycle(CycleRecord {
+            cycle: self.cycle,
+            t: self.time,
+            phase: self.state().name(),
+            mode: self.controller.mode().name(),
+            encoders: [state.encoders[0], state.encoders[1], state.encoders[2], state.encoders[3], state.encoders[4]],
+            setpoint: [setpoint[0], setpoint[1], setpoint[2], setpoint[3], setpoint[4]],
+            tip_w: [tip.x, tip.y, tip.z],
+            base_w: [base.x, base.y, base.z],
+            axis_w: [axis.x, axis.y, axis.z],
+            d_rcm: status.and_then(|s| s.d_rcm).unwrap_or(telemetry.d_rcm),
+            lambda: telemetry.lambda,
+            tip_speed: status.map(|s| s.tip_speed).unwrap_or(nan),
+            angular_speed: status.map(|s| s.angular_speed).unwrap_or(nan),
+            slider_speed: status.map(|s| s.slider_speed).unwrap_or(nan),
+            predicted_depth: status.and_then(|s| s.predicted_depth).unwrap_or(nan),
+            depth_margin: status.and_then(|s| s.depth_margin).unwrap_or(nan),
+            true_depth,
+            true_rpe_margin: true_rpe,
+            true_tip_w: [true_tip.x, true_tip.y, true_tip.z],
+            true_tip_room: {
+                let (room, _) = self.true_pose_in_room();
+                [room.x, room.y, room.z]
+            },
+            true_d_rcm,
+            gate_held: self.last_sent.is_some_and(|c| c.mode == MotionMode::Hold) && self.controller.mode() != MotionMode::Hold,
+            tripped: status.is_some_and(|s| s.tripped),
+        }));
+    }
+
+    /// Activate faults whose trigger has come (time or phase).
+    pub(super) fn apply_faults(&mut self) {
+        let phase = self.state().name();
+        let newly = self.faults.due(self.time, phase);
+        for fault in newly {
+            self.log.log(LogEvent::Fault { t: self.time, id: fault.id });
+            self.sink.record(RecordEvent::Fault(FaultRecord { t: self.time, id: fault.id.as_str().to_string(), params: fault.params_text() }));
+            let robot_time = match &self.robot {
+                RobotLink::Inline(robot) => robot.time(),
+                RobotLink::Remote(_) | RobotLink::Network(_) => self.time,
+            };
+            let effect = self.active_faults.activate(&fault, self.robot.faults_mut(), robot_time, &mut self.controller);
+            self.robot.commit_faults();
+            if effect.kill_watchdog {
+                self.watchdog_alive = false;
+            }
+            if fault.id == crate::faults::FaultKind::CalibrationOutliers {
+                self.calibration_outliers_left = self.active_faults.calibration_outliers;
+            }
+            if let Some(stall) = effect.control_stall {
+                match self.clock.timing() {
+                    Timing::Simulated => self.stall_until = self.time + stall,
+                    // On the wall clock the control thread really stops (a fault hook: the one
+                    // place the cycle may block), and the clock finds the lost periods.
+                    Timing::WallClock => std::thread::sleep(std::time::Duration::from_secs_f64(stall)),
+                }
+            }
+            if let Some((translation, rotation, duration)) = effect.eye_motion {
+                self.eye_ramp = Some((translation / duration, rotation / duration, duration));
+            }
+            if fault.id == crate::faults::FaultKind::MasterSpike {
+                self.master_spike_until = self.time + fault.param("duration_s");
+            }
+            if let Some(switches) = self.robot.link_fault_switches() {
+                if let Some((action, rate, duration)) = effect.link_chaos {
+                    switches.chaos.set(action, rate);
+                    self.link_chaos_until = Some(self.time + duration);
+                }
+                if effect.kill_server {
+                    switches.server_stop.store(true, std::sync::atomic::Ordering::SeqCst);
+                }
+            }
+        }
+        if self.link_chaos_until.is_some_and(|until| self.time >= until) {
+            if let Some(switches) = self.robot.link_fault_switches() {
+                switches.chaos.clear();
+            }
+            self.link_chaos_until = None;
+        }
+        // Eye motion is a movement over time, not a jump: apply this cycle's share.
+        if let Some((velocity, angular, left)) = self.eye_ramp {
+            let dt = self.period.min(left);
+            let step = Isometry3::from_parts(Translation3::from(velocity * dt), UnitQuaternion::from_scaled_axis(angular * dt));
+            self.eye_motion = step * self.eye_motion;
+            self.eye_ramp = if left - dt > 1e-12 { Some((velocity, angular, left - dt)) } else { None };
+        }
+    }
+}
