@@ -1,7 +1,8 @@
 //! The protocol's round trips, rejections and the decoder's property test.
 
 use super::*;
-use crate::link::key::LinkKey;
+use crate::link::key::{LinkKey, SessionKey};
+use crate::robot::{MotionMode, RobotStatus};
 use proptest::prelude::*;
 
 fn key() -> SessionKey {
