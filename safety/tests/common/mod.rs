@@ -7,7 +7,7 @@ use devices::kinematics::{MotorVector, RobotGeometry};
 use devices::{MotionMode, MotorCommand, RobotParams, RobotState, RobotStatus};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use perception::{EstimatorKind, PerceptionResult};
-use safety::{HandEye, Limits, SafetyContext, Watchdog, WatchdogStatus};
+use safety::{HandEye, Limits, RequirementId, SafetyContext, Watchdog, WatchdogStatus};
 
 pub const DT: f64 = 0.001;
 
@@ -93,6 +93,28 @@ impl Lockstep {
         self.cycle += 1;
         self.time = self.cycle as f64 * DT;
     }
+}
+
+/// Run `cycles` cycles of `motors(t)` and return the first trip's requirement and cycle.
+pub fn run(
+    wd: &mut Watchdog,
+    ls: &mut Lockstep,
+    cycles: u64,
+    mode: MotionMode,
+    ctx: &SafetyContext,
+    motors: impl Fn(f64) -> MotorVector,
+) -> Option<(RequirementId, u64)> {
+    for _ in 0..cycles {
+        let t = ls.time;
+        ls.tick(wd, motors(t), mode, ctx);
+    }
+    wd.latched_trip().map(|t| (t.requirement, t.cycle))
+}
+
+/// Run `cycles` cycles of `motors(t)` and return the latched trip; panics when none tripped.
+pub fn wd_trip(wd: &mut Watchdog, ls: &mut Lockstep, cycles: u64, mode: MotionMode, c: &SafetyContext, motors: impl Fn(f64) -> MotorVector) -> safety::Trip {
+    run(wd, ls, cycles, mode, c, motors);
+    wd.latched_trip().cloned().expect("tripped")
 }
 
 pub fn watchdog() -> Watchdog {
