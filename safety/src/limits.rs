@@ -214,8 +214,18 @@ impl Limits {
         Ok(l)
     }
 
+    /// Check every value against its range and the relations between values, table by table;
+    /// the first failure is returned, naming its key.
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
         let v = Validator::new(path);
+        self.validate_control(&v)?;
+        self.validate_speed_and_accel(&v)?;
+        self.validate_safety(&v)?;
+        self.validate_motion_budget(&v)
+    }
+
+    /// `[control]`: the controller's rate, solver tolerances and RCM tolerance.
+    fn validate_control(&self, v: &Validator<'_>) -> Result<(), ConfigError> {
         let c = &self.control;
         v.range("control.rate_hz", c.rate_hz, 50.0, 2000.0, "Hz")?;
         v.range("control.eps1", c.eps1, 1e-8, 1e-4, "m")?;
@@ -225,6 +235,11 @@ impl Limits {
         // Eq. 2.13 scales the RCM tolerance by kappa: 0 leaves no tolerance at all.
         v.positive("control.kappa", c.kappa, 1.0, "")?;
         v.positive("control.rcm_tolerance", c.rcm_tolerance, 5e-3, "m")?;
+        Ok(())
+    }
+
+    /// `[speed]` and `[accel]`: the motion limits.
+    fn validate_speed_and_accel(&self, v: &Validator<'_>) -> Result<(), ConfigError> {
         let s = &self.speed;
         v.positive("speed.tip_outside", s.tip_outside, 0.02, "m/s")?;
         v.positive("speed.tip_inside", s.tip_inside, 0.005, "m/s")?;
@@ -235,6 +250,11 @@ impl Limits {
         let a = &self.accel;
         v.positive("accel.translation", a.translation, 1.0, "m/s^2")?;
         v.positive("accel.rotation_deg_s2", a.rotation_deg_s2, 3600.0, "deg/s^2")?;
+        Ok(())
+    }
+
+    /// `[safety]`: the watchdog's thresholds, deadlines and tolerances.
+    fn validate_safety(&self, v: &Validator<'_>) -> Result<(), ConfigError> {
         let f = &self.safety;
         v.range("safety.rcm_warning_fraction", f.rcm_warning_fraction, 0.0, 1.0, "")?;
         v.range("safety.speed_tolerance", f.speed_tolerance, 0.0, 1.0, "(fraction)")?;
@@ -273,7 +293,7 @@ impl Limits {
         v.positive("safety.drive_frozen_travel", f.drive_frozen_travel, 1e-3, "m")?;
         v.positive("safety.rcm_holding_tolerance", f.rcm_holding_tolerance, 5e-3, "m")?;
         v.require(
-            f.rcm_holding_tolerance < c.rcm_tolerance,
+            f.rcm_holding_tolerance < self.control.rcm_tolerance,
             "safety.rcm_holding_tolerance",
             f.rcm_holding_tolerance,
             "must be < control.rcm_tolerance (the RCM must be seen not holding before ε)",
@@ -281,7 +301,14 @@ impl Limits {
         v.positive("safety.trocar_motion_tolerance", f.trocar_motion_tolerance, 1e-3, "m")?;
         v.range("safety.trocar_motion_sigmas", f.trocar_motion_sigmas, 1.0, 10.0, "standard deviations")?;
         v.range("safety.retina_radius", f.retina_radius, 8e-3, 15e-3, "m")?;
+        Ok(())
+    }
+
+    /// `[motion_budget]`: each mode's budget, and that the longest interval the watchdog may act on
+    /// stale information keeps the uncontrolled motion within every budget.
+    fn validate_motion_budget(&self, v: &Validator<'_>) -> Result<(), ConfigError> {
         let b = &self.motion_budget;
+        let f = &self.safety;
         for (key, value) in [
             ("motion_budget.free", b.free),
             ("motion_budget.rcm", b.rcm),
