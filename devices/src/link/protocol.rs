@@ -1,4 +1,5 @@
-//! The robot link's wire protocol, version 1: one fixed little-endian layout (docs/protocol.md).
+//! The robot link's wire protocol, version 3 (`VERSION`): one fixed little-endian layout
+//! (docs/protocol.md).
 //!
 //! ```text
 //! offset  size  field
