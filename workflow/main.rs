@@ -241,7 +241,32 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
     let robot = load_robot(cli.robot.as_deref())?;
     let limits = load_limits(cli.limits.as_deref())?;
     match cli.command {
-        Command::Kin(KinCommand::Fk { motors, json }) => {
+        Command::Kin(command) => kin_cli(command, &robot)?,
+        Command::Pivot(args) => pivot_cli(&args, &robot, &limits)?,
+        Command::Run(args) => return subretinal::run::run_cli(&args, &robot, &limits),
+        Command::RobotServer(args) => subretinal::robot_server::robot_server_cli(&args, &robot)?,
+        Command::Campaign(c) => match c.merge {
+            Some(CampaignMerge::Merge { dirs, out }) => subretinal::campaign::merge_cli(&dirs, &out)?,
+            Some(CampaignMerge::Status { dir }) => subretinal::campaign::slurm::status_cli(&dir)?,
+            None if c.args.slurm.slurm => subretinal::campaign::slurm::submit_cli(&c.args, cli.robot.as_deref(), cli.limits.as_deref(), &robot, &limits)?,
+            None => return subretinal::campaign::run_campaign_cli(&c.args, &robot, &limits),
+        },
+        Command::SimVolume(a) => subretinal::perception_cli::sim_volume_cli(&a)?,
+        Command::Perceive(a) => subretinal::perception_cli::perceive_cli(&a)?,
+        Command::CalibrateOct(a) => subretinal::calibration_cli::calibrate_oct_cli(&a)?,
+        Command::Calibrate(a) => subretinal::calibration_cli::calibrate_cli(&a)?,
+        Command::Replay { file, verify, svg } => return subretinal::run::replay_cli(&file, verify, svg.as_deref(), &robot, &limits),
+        Command::Reperceive { file, out, needle } => subretinal::reperceive::reperceive_cli(&file, out.as_deref(), needle.as_deref())?,
+        Command::Report(args) => subretinal::report::run_report_cli(&args)?,
+        Command::Bench(command) => bench_cli(command, &robot, &limits)?,
+    }
+    Ok(ExitStatus::Done)
+}
+
+/// `subretinal kin fk|ik`.
+fn kin_cli(command: KinCommand, robot: &devices::RobotParams) -> Result<()> {
+    match command {
+        KinCommand::Fk { motors, json } => {
             let m = parse_vector::<5>(&motors).context("--motors expects a1,a2,b1,b2,s in metres")?;
             let q = devices::MotorVector::from(m);
             if !robot.within_travel(&q) {
@@ -264,7 +289,7 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
                 println!("axis  ({:.6}, {:.6}, {:.6})", pose.axis.x, pose.axis.y, pose.axis.z);
             }
         }
-        Command::Kin(KinCommand::Ik { tip, axis, json }) => {
+        KinCommand::Ik { tip, axis, json } => {
             let t = Vector3::from(parse_vector::<3>(&tip).context("--tip expects x,y,z in metres")?);
             let a = Vector3::from(parse_vector::<3>(&axis).context("--axis expects ux,uy,uz")?);
             let q = devices::RobotGeometry::from_params(&robot).inverse(&t, &a).context("no inverse-kinematics solution")?;
@@ -276,47 +301,42 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
                 }
             }
         }
-        Command::Pivot(args) => {
-            let settings = subretinal::pivot::PivotSettings {
-                lambda: args.lambda,
-                angle_deg: args.angle,
-                speed_deg_s: args.speed,
-                rate_hz: args.rate.unwrap_or(limits.control.rate_hz),
-                seed: args.seed,
-            };
-            let report = subretinal::pivot::run_pivot(&settings, &robot, &limits)?;
-            if let Some(path) = &args.csv {
-                subretinal::pivot::write_csv(&report, path).with_context(|| format!("writing {}", path.display()))?;
-            }
-            if args.json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                println!(
-                    "pivot {:.1} deg at {:.1} deg/s about the RCM at lambda {:.2}, control loop {:.1} Hz, {:.2} s simulated",
-                    report.angle_deg, report.speed_deg_s, report.lambda, report.rate_hz, report.duration_s
-                );
-                println!("d_rcm: max {:.2} um, mean {:.2} um, p95 {:.2} um", report.max_d_rcm_um, report.mean_d_rcm_um, report.p95_d_rcm_um);
-                if let Some(path) = &args.csv {
-                    println!("time series: {}", path.display());
-                }
-            }
+    }
+    Ok(())
+}
+
+/// `subretinal pivot`.
+fn pivot_cli(args: &PivotArgs, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<()> {
+    let settings = subretinal::pivot::PivotSettings {
+        lambda: args.lambda,
+        angle_deg: args.angle,
+        speed_deg_s: args.speed,
+        rate_hz: args.rate.unwrap_or(limits.control.rate_hz),
+        seed: args.seed,
+    };
+    let report = subretinal::pivot::run_pivot(&settings, &robot, &limits)?;
+    if let Some(path) = &args.csv {
+        subretinal::pivot::write_csv(&report, path).with_context(|| format!("writing {}", path.display()))?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "pivot {:.1} deg at {:.1} deg/s about the RCM at lambda {:.2}, control loop {:.1} Hz, {:.2} s simulated",
+            report.angle_deg, report.speed_deg_s, report.lambda, report.rate_hz, report.duration_s
+        );
+        println!("d_rcm: max {:.2} um, mean {:.2} um, p95 {:.2} um", report.max_d_rcm_um, report.mean_d_rcm_um, report.p95_d_rcm_um);
+        if let Some(path) = &args.csv {
+            println!("time series: {}", path.display());
         }
-        Command::Run(args) => return subretinal::run::run_cli(&args, &robot, &limits),
-        Command::RobotServer(args) => subretinal::robot_server::robot_server_cli(&args, &robot)?,
-        Command::Campaign(c) => match c.merge {
-            Some(CampaignMerge::Merge { dirs, out }) => subretinal::campaign::merge_cli(&dirs, &out)?,
-            Some(CampaignMerge::Status { dir }) => subretinal::campaign::slurm::status_cli(&dir)?,
-            None if c.args.slurm.slurm => subretinal::campaign::slurm::submit_cli(&c.args, cli.robot.as_deref(), cli.limits.as_deref(), &robot, &limits)?,
-            None => return subretinal::campaign::run_campaign_cli(&c.args, &robot, &limits),
-        },
-        Command::SimVolume(a) => subretinal::perception_cli::sim_volume_cli(&a)?,
-        Command::Perceive(a) => subretinal::perception_cli::perceive_cli(&a)?,
-        Command::CalibrateOct(a) => subretinal::calibration_cli::calibrate_oct_cli(&a)?,
-        Command::Calibrate(a) => subretinal::calibration_cli::calibrate_cli(&a)?,
-        Command::Replay { file, verify, svg } => return subretinal::run::replay_cli(&file, verify, svg.as_deref(), &robot, &limits),
-        Command::Reperceive { file, out, needle } => subretinal::reperceive::reperceive_cli(&file, out.as_deref(), needle.as_deref())?,
-        Command::Report(args) => subretinal::report::run_report_cli(&args)?,
-        Command::Bench(BenchCommand::Rcm { steps, json }) => {
+    }
+    Ok(())
+}
+
+/// `subretinal bench …`.
+fn bench_cli(command: BenchCommand, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<()> {
+    match command {
+        BenchCommand::Rcm { steps, json } => {
             let t = subretinal::bench::bench_rcm_step(&robot, &limits, steps.max(1));
             if json {
                 println!("{}", serde_json::to_string_pretty(&t)?);
@@ -327,7 +347,7 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
                 );
             }
         }
-        Command::Bench(BenchCommand::Watchdog { ticks, json }) => {
+        BenchCommand::Watchdog { ticks, json } => {
             let t = subretinal::bench::bench_watchdog_tick(&robot, &limits, ticks.max(1));
             if json {
                 println!("{}", serde_json::to_string_pretty(&t)?);
@@ -335,7 +355,7 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
                 println!("watchdog tick over {} ticks: median {:.2} us, p99 {:.2} us, max {:.2} us", t.steps, t.median_us, t.p99_us, t.max_us);
             }
         }
-        Command::Bench(BenchCommand::Engine { cycles, json }) => {
+        BenchCommand::Engine { cycles, json } => {
             let rows = subretinal::bench::bench_engine_cycles(cycles.max(1)).context("bench engine")?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&rows)?);
@@ -348,7 +368,7 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
                 }
             }
         }
-        Command::Bench(BenchCommand::Link { seconds, rate, json }) => {
+        BenchCommand::Link { seconds, rate, json } => {
             if !(seconds > 0.0 && seconds <= 3600.0) {
                 bail_input!("--seconds {seconds}: must be in (0, 3600]");
             }
@@ -375,8 +395,8 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
                 );
             }
         }
-        Command::Bench(BenchCommand::Perception(a)) => subretinal::perception_cli::bench_perception_cli(&a)?,
-        Command::Bench(BenchCommand::Realtime { seconds, with_load, json }) => {
+        BenchCommand::Perception(a) => subretinal::perception_cli::bench_perception_cli(&a)?,
+        BenchCommand::Realtime { seconds, with_load, json } => {
             if !(seconds > 0.0 && seconds <= 3600.0) {
                 bail_input!("--seconds {seconds}: must be in (0, 3600]");
             }
@@ -405,5 +425,5 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
             }
         }
     }
-    Ok(ExitStatus::Done)
+    Ok(())
 }
