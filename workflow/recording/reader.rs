@@ -356,36 +356,36 @@ pub fn read_recording_with(path: &Path, options: ReadOptions) -> Result<Recordin
     if out.truncated.is_none() && !saw_data_end {
         out.truncated = Some("the file ends before its data-end record (recording did not finish)".into());
     }
-    // The summary section's statistics, read on through the same bounded records to the end
-    // magic; a damaged or cut summary section only loses them (the file is then not complete).
-    let mut statistics = None;
     if saw_data_end && bytes.len() >= 2 * mcap::MAGIC.len() && bytes.ends_with(mcap::MAGIC) {
-        for record in records {
-            match record {
-                Ok(Record::Statistics(stats)) => statistics = Some(stats),
-                Ok(_) => {}
-                Err(_) => {
-                    statistics = None;
-                    break;
-                }
-            }
-        }
-    }
-    if let Some(stats) = statistics {
-        out.summary_stats = Some(SummaryStats {
-            message_count: stats.message_count,
-            channel_message_counts: stats
-                .channel_message_counts
-                .iter()
-                .map(|(id, n)| (channels.get(id).cloned().unwrap_or_else(|| format!("#{id}")), *n))
-                .collect(),
-            message_start_time: stats.message_start_time,
-            message_end_time: stats.message_end_time,
-            chunk_count: stats.chunk_count,
-            metadata_count: stats.metadata_count,
-        });
+        out.summary_stats = summary_statistics(records, &channels);
     }
     Ok(out)
+}
+
+/// The summary section's statistics, read on through the same bounded records to the end magic;
+/// a damaged or cut summary section only loses them (the file is then not complete).
+fn summary_statistics(records: super::bounded_records::BoundedRecords<'_>, channels: &HashMap<u16, String>) -> Option<SummaryStats> {
+    let mut statistics = None;
+    for record in records {
+        match record {
+            Ok(Record::Statistics(stats)) => statistics = Some(stats),
+            Ok(_) => {}
+            Err(_) => return None,
+        }
+    }
+    let stats = statistics?;
+    Some(SummaryStats {
+        message_count: stats.message_count,
+        channel_message_counts: stats
+            .channel_message_counts
+            .iter()
+            .map(|(id, n)| (channels.get(id).cloned().unwrap_or_else(|| format!("#{id}")), *n))
+            .collect(),
+        message_start_time: stats.message_start_time,
+        message_end_time: stats.message_end_time,
+        chunk_count: stats.chunk_count,
+        metadata_count: stats.metadata_count,
+    })
 }
 
 fn finite(v: Option<f64>) -> f64 {

@@ -235,6 +235,35 @@ pub fn scene_update() -> Value {
             "color": color("Colour")
         }),
     );
+    let (line, triangles, text) = scene_line_triangle_text();
+    let entity = object(
+        "foxglove.SceneEntity",
+        "A visual element made of primitives sharing one frame",
+        json!({
+            "timestamp": time("Timestamp of the entity"),
+            "frame_id": { "type": "string", "description": "Frame of reference" },
+            "id": { "type": "string", "description": "Replaces the prior entity with this id on the topic" },
+            "lifetime": duration("Zero keeps the entity until replaced or deleted"),
+            "frame_locked": { "type": "boolean", "description": "Follow frame_id as it moves" },
+            "metadata": array(key_value, "User metadata"),
+            "arrows": array(arrow, "Arrows"),
+            "cubes": array(cube, "Boxes"),
+            "spheres": array(sphere, "Spheres"),
+            "cylinders": array(cylinder, "Cylinders"),
+            "lines": array(line, "Lines"),
+            "triangles": array(triangles, "Triangle lists"),
+            "texts": array(text, "Texts")
+        }),
+    );
+    object(
+        "foxglove.SceneUpdate",
+        "An update to the entities of a 3-D scene",
+        json!({ "deletions": array(deletion, "Entities to delete"), "entities": array(entity, "Entities to add or replace") }),
+    )
+}
+
+/// The line, triangle-list and text primitives of `foxglove.SceneUpdate`.
+fn scene_line_triangle_text() -> (Value, Value, Value) {
     let line = object(
         "foxglove.LinePrimitive",
         "Points joined by lines",
@@ -272,30 +301,7 @@ pub fn scene_update() -> Value {
             "text": { "type": "string", "description": "Text" }
         }),
     );
-    let entity = object(
-        "foxglove.SceneEntity",
-        "A visual element made of primitives sharing one frame",
-        json!({
-            "timestamp": time("Timestamp of the entity"),
-            "frame_id": { "type": "string", "description": "Frame of reference" },
-            "id": { "type": "string", "description": "Replaces the prior entity with this id on the topic" },
-            "lifetime": duration("Zero keeps the entity until replaced or deleted"),
-            "frame_locked": { "type": "boolean", "description": "Follow frame_id as it moves" },
-            "metadata": array(key_value, "User metadata"),
-            "arrows": array(arrow, "Arrows"),
-            "cubes": array(cube, "Boxes"),
-            "spheres": array(sphere, "Spheres"),
-            "cylinders": array(cylinder, "Cylinders"),
-            "lines": array(line, "Lines"),
-            "triangles": array(triangles, "Triangle lists"),
-            "texts": array(text, "Texts")
-        }),
-    );
-    object(
-        "foxglove.SceneUpdate",
-        "An update to the entities of a 3-D scene",
-        json!({ "deletions": array(deletion, "Entities to delete"), "entities": array(entity, "Entities to add or replace") }),
-    )
+    (line, triangles, text)
 }
 
 /// `/robot/state`: robot state and command of one control cycle.
