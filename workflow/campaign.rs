@@ -139,8 +139,9 @@ impl CampaignFile {
         toml::from_str(text).map_err(|e| crate::input_error!("{}: {}", path.display(), e.to_string().trim_end().replace('\n', " ")))
     }
 
-    /// Every run of the campaign, in a fixed order.
-    pub fn expand(&self, path: &Path, catalogue: &FaultCatalogue) -> Result<Vec<PlannedRun>> {
+    /// The `all_faults_seeds` part of the expansion: every non-link fault in each of its phases,
+    /// for seeds 1..=N, at the phase's offset (`phase_offsets`, checked here either way).
+    fn all_faults_runs(&self, path: &Path, catalogue: &FaultCatalogue) -> Result<Vec<PlannedRun>> {
         let mut runs = Vec::new();
         let mut offsets = BTreeMap::new();
         for (phase, text) in &self.phase_offsets {
@@ -177,6 +178,12 @@ impl CampaignFile {
                 }
             }
         }
+        Ok(runs)
+    }
+
+    /// Every run of the campaign, in a fixed order.
+    pub fn expand(&self, path: &Path, catalogue: &FaultCatalogue) -> Result<Vec<PlannedRun>> {
+        let mut runs = self.all_faults_runs(path, catalogue)?;
         for (i, case) in self.case.iter().enumerate() {
             let mut seeds = case.seeds.clone();
             if let Some(count) = case.seed_count {
@@ -345,55 +352,7 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
     }
     let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2));
     let started_at = now_iso();
-    let bar = indicatif::ProgressBar::new(runs.len() as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs {elapsed_precise} (eta {eta}) {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    let twins = TwinTrajectories::default();
-    // Without a terminal (a batch job's log) the bar is hidden: progress lines every 5 %.
-    let log_every = (!std::io::IsTerminal::is_terminal(&std::io::stderr())).then(|| (runs.len() / 20).max(1));
-    let finished = AtomicUsize::new(0);
-    let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<CampaignRow>>> = Mutex::new(vec![None; runs.len()]);
-    let failures = AtomicUsize::new(0);
-    let errors: Mutex<Vec<String>> = Mutex::new(Vec::new());
-    std::thread::scope(|scope| {
-        for _ in 0..jobs {
-            scope.spawn(|| loop {
-                let k = next.fetch_add(1, Ordering::Relaxed);
-                let Some(run) = runs.get(k) else { break };
-                match execute(run, &base, &catalogue, &twins) {
-                    Ok((summary, j)) => {
-                        if !j.pass {
-                            failures.fetch_add(1, Ordering::Relaxed);
-                        }
-                        let r = row(run, &summary, &j, &catalogue);
-                        if let Ok(mut all) = results.lock() {
-                            all[k] = Some(r);
-                        }
-                    }
-                    Err(e) => {
-                        if let Ok(mut errs) = errors.lock() {
-                            errs.push(format!("{} seed {}: {e:#}", run.case_id, run.seed));
-                        }
-                    }
-                }
-                bar.set_message(format!("{} failed", failures.load(Ordering::Relaxed)));
-                bar.inc(1);
-                let done = finished.fetch_add(1, Ordering::Relaxed) + 1;
-                if log_every.is_some_and(|every| done % every == 0 || done == runs.len()) {
-                    eprintln!("{done}/{} runs, {} failed, {:.0} s", runs.len(), failures.load(Ordering::Relaxed), wall.elapsed().as_secs_f64());
-                }
-            });
-        }
-    });
-    bar.finish();
-    let errors = errors.into_inner().unwrap_or_default();
-    if !errors.is_empty() {
-        bail!("{} runs could not be executed:\n{}", errors.len(), errors.join("\n"));
-    }
-    let rows: Vec<CampaignRow> = results.into_inner().unwrap_or_default().into_iter().flatten().collect();
+    let rows = execute_runs(&runs, &base, &catalogue, jobs, wall)?;
     let results = CampaignResults {
         schema_version: CAMPAIGN_SCHEMA_VERSION,
         header: CampaignHeader {
@@ -429,6 +388,61 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
         return Ok(crate::exit_status::ExitStatus::Failed);
     }
     Ok(crate::exit_status::ExitStatus::Done)
+}
+
+/// Execute `runs` on `jobs` threads, each taking the next run not yet taken, with a progress bar
+/// (progress lines every 5 % without a terminal); the rows in the runs' order.
+fn execute_runs(runs: &[PlannedRun], base: &RunConfig, catalogue: &FaultCatalogue, jobs: usize, wall: std::time::Instant) -> Result<Vec<CampaignRow>> {
+    let bar = indicatif::ProgressBar::new(runs.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} runs {elapsed_precise} (eta {eta}) {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let twins = TwinTrajectories::default();
+    // Without a terminal (a batch job's log) the bar is hidden: progress lines every 5 %.
+    let log_every = (!std::io::IsTerminal::is_terminal(&std::io::stderr())).then(|| (runs.len() / 20).max(1));
+    let finished = AtomicUsize::new(0);
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<CampaignRow>>> = Mutex::new(vec![None; runs.len()]);
+    let failures = AtomicUsize::new(0);
+    let errors: Mutex<Vec<String>> = Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for _ in 0..jobs {
+            scope.spawn(|| loop {
+                let k = next.fetch_add(1, Ordering::Relaxed);
+                let Some(run) = runs.get(k) else { break };
+                match execute(run, base, catalogue, &twins) {
+                    Ok((summary, j)) => {
+                        if !j.pass {
+                            failures.fetch_add(1, Ordering::Relaxed);
+                        }
+                        let r = row(run, &summary, &j, catalogue);
+                        if let Ok(mut all) = results.lock() {
+                            all[k] = Some(r);
+                        }
+                    }
+                    Err(e) => {
+                        if let Ok(mut errs) = errors.lock() {
+                            errs.push(format!("{} seed {}: {e:#}", run.case_id, run.seed));
+                        }
+                    }
+                }
+                bar.set_message(format!("{} failed", failures.load(Ordering::Relaxed)));
+                bar.inc(1);
+                let done = finished.fetch_add(1, Ordering::Relaxed) + 1;
+                if log_every.is_some_and(|every| done % every == 0 || done == runs.len()) {
+                    eprintln!("{done}/{} runs, {} failed, {:.0} s", runs.len(), failures.load(Ordering::Relaxed), wall.elapsed().as_secs_f64());
+                }
+            });
+        }
+    });
+    bar.finish();
+    let errors = errors.into_inner().unwrap_or_default();
+    if !errors.is_empty() {
+        bail!("{} runs could not be executed:\n{}", errors.len(), errors.join("\n"));
+    }
+    let rows: Vec<CampaignRow> = results.into_inner().unwrap_or_default().into_iter().flatten().collect();
+    Ok(rows)
 }
 
 /// A rate to three significant digits (image campaigns run at hundredths of a run per second,
