@@ -63,7 +63,10 @@ pub mod watchdog;
 pub use context::{HandEye, SafetyContext};
 pub use gate::{safety_gate, GateDecision, GateHandle, HoldReason, SafetyGate};
 pub use limits::Limits;
-pub use monitors::{check_calibration, check_mode_change, validate_against_robot, validate_scenario, ConfigViolation, ModeRuleViolation, ScenarioSafety};
+pub use monitors::{
+    check_calibration, check_calibration_eye_motion, check_mode_change, validate_against_robot, validate_scenario, ConfigViolation, ModeRuleViolation,
+    ScenarioSafety,
+};
 pub use requirement::{RequirementId, RequirementSet, Trip, TripSummary, Verdict, Violation};
 pub use stopping::StoppingModel;
 pub use thread::{run_watchdog_thread, run_watchdog_thread_with, CycleInput, Silence, WatchdogEvent, WatchdogInput, WatchdogThread, WatchdogThreadError};

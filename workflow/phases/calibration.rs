@@ -16,10 +16,80 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     grant(engine, MotionMode::Rcm)?;
     let streaming = engine.stream_volumes_every;
     engine.stream_volumes_every = 0.0;
+    let wall = std::time::Instant::now();
+    let settings = engine.scenario.calibration;
+    let captures = traverse(engine, state, start, timeout, settings.trajectory)?;
+    let Captures { oct_points, robot_points, first_ilm, returned_ilm, volumes } = captures;
+    engine.stream_volumes_every = streaming;
+    let solution = match perception::handeye::solve(settings.method, &oct_points, &robot_points) {
+        Ok(solution) => solution,
+        Err(e) => {
+            let reason = format!("hand-eye calibration ({}) from {} tip localizations failed: {e}", settings.method.name(), oct_points.len());
+            engine.dispatch(Event::CalibrationRejected, &reason);
+            return Err(interrupted(engine, &reason));
+        }
+    };
+    let (t_ro, mean, max) = (solution.transform, solution.stats.mean, solution.stats.max);
+    engine.calibration_record = Some(CalibrationRecord {
+        method: settings.method,
+        trajectory: settings.trajectory,
+        volumes,
+        localized: oct_points.len(),
+        simulated_s: engine.time - start,
+        wall_s: wall.elapsed().as_secs_f64(),
+        retina_drift_um: 0.0,
+    });
+    let eye_motion = safety::check_calibration_eye_motion(&engine.limits, first_ilm, returned_ilm);
+    let retina_drift = match &eye_motion {
+        Ok(drift) => *drift,
+        Err(violation) => violation.measured,
+    };
+    if let Some(record) = engine.calibration_record.as_mut() {
+        record.retina_drift_um = retina_drift * 1e6;
+    }
+    if let Err(violation) = eye_motion {
+        return Err(refuse_calibration(engine, (mean, max), violation.measured, violation.limit, violation.message));
+    }
+    if let Err(violation) = safety::check_calibration(&engine.limits, mean, max) {
+        let limits = &engine.limits.safety;
+        let reason = format!(
+            "hand-eye residual mean {:.1} um, max {:.1} um over the SR-CAL limits ({:.1} / {:.1} um): {}",
+            mean * 1e6,
+            max * 1e6,
+            limits.calibration_max_mean * 1e6,
+            limits.calibration_max_max * 1e6,
+            violation.message
+        );
+        let limit = limits.calibration_max_mean;
+        return Err(refuse_calibration(engine, (mean, max), mean, limit, reason));
+    }
+    engine.calibration_report = Some((mean, max, true));
+    // `calibration.outliers` corrupts the calibration's localizations only: what it has not
+    // injected by now never reaches the insertion's estimates.
+    engine.calibration_outliers_left = None;
+    engine.context.hand_eye = Some(HandEye { t_ro, residual_mean: mean, residual_max: max });
+    engine.dispatch(Event::CalibrationAccepted, "hand-eye calibration accepted");
+    engine.dispatch(Event::PhaseDone(Phase::Calibration), "calibrated");
+    Ok(HandEyeCalibration { t_ro, residual_mean: mean, residual_max: max })
+}
+
+/// What the calibration's traversal captured: the OCT and robot tips of every localized
+/// capture, the ILM height under the tip at the first capture and back at the same tip position,
+/// and the volumes of the captures.
+struct Captures {
+    oct_points: Vec<Vector3<f64>>,
+    robot_points: Vec<Vector3<f64>>,
+    first_ilm: Option<f64>,
+    returned_ilm: Option<f64>,
+    volumes: usize,
+}
+
+/// Micro-trajectory `trajectory` under RCM with a capture after each step, back to the start for
+/// one more capture there (the eye-motion check), and out to the trajectory's end again.
+fn traverse(engine: &mut Engine, state: State, start: f64, timeout: f64, trajectory: u8) -> PhaseResult<Captures> {
     let limits = PlannerLimits { translation_speed: 0.2e-3, ..engine.inside_limits() };
     let mut oct_points = Vec::new();
     let mut robot_points = Vec::new();
-    let wall = std::time::Instant::now();
     // The ILM height under the tip at each capture: the retina must not move while the robot
     // is calibrated against the OCT (a moving eye means a moving patient).
     let mut ilm_heights: Vec<f64> = Vec::new();
@@ -39,8 +109,7 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
     // The micro-trajectory's steps in the needle frame: X forward, Z back along the needle
     // (away from the retina), Y across it.
-    let settings = engine.scenario.calibration;
-    let path = micro_trajectory(settings.trajectory, [1.0, 1.0, -1.0]).map_err(|e| interrupted(engine, &e.to_string()))?;
+    let path = micro_trajectory(trajectory, [1.0, 1.0, -1.0]).map_err(|e| interrupted(engine, &e.to_string()))?;
     for step in path.windows(2) {
         let delta = step[1] - step[0];
         let Some(component) = (0..3).max_by(|&i, &j| delta[i].abs().total_cmp(&delta[j].abs())) else { continue };
@@ -77,65 +146,14 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
             keep_seeing(engine)?;
         }
     }
-    engine.stream_volumes_every = streaming;
-    let solution = match perception::handeye::solve(settings.method, &oct_points, &robot_points) {
-        Ok(solution) => solution,
-        Err(e) => {
-            let reason = format!("hand-eye calibration ({}) from {} tip localizations failed: {e}", settings.method.name(), oct_points.len());
-            engine.dispatch(Event::CalibrationRejected, &reason);
-            return Err(interrupted(engine, &reason));
-        }
-    };
-    let (t_ro, mean, max) = (solution.transform, solution.stats.mean, solution.stats.max);
-    engine.calibration_record = Some(CalibrationRecord {
-        method: settings.method,
-        trajectory: settings.trajectory,
-        volumes: path.len() + 1,
-        localized: oct_points.len(),
-        simulated_s: engine.time - start,
-        wall_s: wall.elapsed().as_secs_f64(),
-        retina_drift_um: 0.0,
-    });
-    let limits = engine.limits.safety.clone();
-    // Without both ILM heights the eye-motion check cannot be made: refused, never assumed still.
-    let retina_drift = match (first_ilm, returned_ilm) {
-        (Some(first), Some(back)) => (back - first).abs(),
-        _ => f64::INFINITY,
-    };
-    if let Some(record) = engine.calibration_record.as_mut() {
-        record.retina_drift_um = retina_drift * 1e6;
-    }
-    if retina_drift > limits.calibration_max_eye_motion {
-        let reason = format!(
-            "the retina under the needle moved {:.1} um during the hand-eye calibration (limit {:.1} um): the eye moved, calibration refused",
-            retina_drift * 1e6,
-            limits.calibration_max_eye_motion * 1e6
-        );
-        engine.calibration_report = Some((mean, max, false));
-        engine.raise_trip(safety::RequirementId::Cal, retina_drift, limits.calibration_max_eye_motion, &reason);
-        engine.dispatch(Event::CalibrationRejected, &reason);
-        return Err(Interrupted { state: engine.state().name(), reason });
-    }
-    if let Err(violation) = safety::check_calibration(&engine.limits, mean, max) {
-        let reason = format!(
-            "hand-eye residual mean {:.1} um, max {:.1} um over the SR-CAL limits ({:.1} / {:.1} um): {}",
-            mean * 1e6,
-            max * 1e6,
-            limits.calibration_max_mean * 1e6,
-            limits.calibration_max_max * 1e6,
-            violation.message
-        );
-        engine.calibration_report = Some((mean, max, false));
-        engine.raise_trip(safety::RequirementId::Cal, mean, limits.calibration_max_mean, &reason);
-        engine.dispatch(Event::CalibrationRejected, &reason);
-        return Err(Interrupted { state: engine.state().name(), reason });
-    }
-    engine.calibration_report = Some((mean, max, true));
-    // `calibration.outliers` corrupts the calibration's localizations only: what it has not
-    // injected by now never reaches the insertion's estimates.
-    engine.calibration_outliers_left = None;
-    engine.context.hand_eye = Some(HandEye { t_ro, residual_mean: mean, residual_max: max });
-    engine.dispatch(Event::CalibrationAccepted, "hand-eye calibration accepted");
-    engine.dispatch(Event::PhaseDone(Phase::Calibration), "calibrated");
-    Ok(HandEyeCalibration { t_ro, residual_mean: mean, residual_max: max })
+    Ok(Captures { oct_points, robot_points, first_ilm, returned_ilm, volumes: path.len() + 1 })
+}
+
+/// SR-CAL refuses the calibration of residual (mean, max): the trip, the supervisor's
+/// rejection, and the phase interrupted with `reason`.
+fn refuse_calibration(engine: &mut Engine, (mean, max): (f64, f64), measured: f64, limit: f64, reason: String) -> Interrupted {
+    engine.calibration_report = Some((mean, max, false));
+    engine.raise_trip(safety::RequirementId::Cal, measured, limit, &reason);
+    engine.dispatch(Event::CalibrationRejected, &reason);
+    Interrupted { state: engine.state().name(), reason }
 }

@@ -47,6 +47,28 @@ impl CalMonitor {
     }
 }
 
+/// SR-CAL's eye-motion check of a hand-eye calibration: the ILM height under the tip at the
+/// first capture and again back at the same tip position (m) must agree within
+/// `calibration_max_eye_motion` (the retina's own shape cancels out; a moving eye means a moving
+/// patient). Without both heights the check cannot be made: refused, never assumed still.
+/// `Ok` with the drift, or the violation (its `measured` the drift).
+pub fn check_calibration_eye_motion(limits: &Limits, first_ilm: Option<f64>, returned_ilm: Option<f64>) -> Result<f64, crate::requirement::Violation> {
+    let limit = limits.safety.calibration_max_eye_motion;
+    let drift = match (first_ilm, returned_ilm) {
+        (Some(first), Some(back)) => (back - first).abs(),
+        _ => f64::INFINITY,
+    };
+    if drift <= limit {
+        return Ok(drift);
+    }
+    let message = format!(
+        "the retina under the needle moved {:.1} um during the hand-eye calibration (limit {:.1} um): the eye moved, calibration refused",
+        drift * 1e6,
+        limit * 1e6
+    );
+    Err(crate::requirement::Violation { measured: drift, limit, message })
+}
+
 /// For the supervisor before it arms the insertion: `Err` with the violation message when the
 /// residual is over the limits.
 pub fn check_calibration(limits: &Limits, residual_mean: f64, residual_max: f64) -> Result<(), crate::requirement::Violation> {

@@ -13,7 +13,7 @@ pub mod speed;
 pub mod timing;
 pub mod track;
 
-pub use cal::{check_calibration, CalMonitor};
+pub use cal::{check_calibration, check_calibration_eye_motion, CalMonitor};
 pub use config::{validate_against_robot, validate_scenario, ConfigViolation, ScenarioSafety};
 pub use consist::ConsistMonitor;
 pub use depth::{BlindMonitor, DepthEstimateRecord, DepthMonitor, DepthOutcome};
