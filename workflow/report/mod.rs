@@ -233,8 +233,19 @@ fn claim(goal: String, records: &[&EvidenceRecord], empty_reason: &str) -> Claim
     }
 }
 
-/// Build the report: load and validate the specs, load every result file, join them.
-pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
+/// Every result file loaded, with the digest of every file read.
+struct Loaded {
+    specs: Specs,
+    tests: Vec<inputs::TestRecord>,
+    campaigns: Vec<inputs::CampaignRecord>,
+    runs: Vec<inputs::RunRecord>,
+    hazards_sha: String,
+    /// Every file read, in the order the report lists them.
+    artifacts: Vec<Artifact>,
+}
+
+/// Load and validate the specs, then load every result file and digest everything read.
+fn load_inputs(inputs: &ReportInputs) -> Result<Loaded, ReportError> {
     let specs = specs::load_specs(&inputs.hazards, &inputs.requirements)?;
     let tests = inputs.test_results.iter().map(|p| inputs::load_tests(p)).collect::<Result<Vec<_>, _>>()?;
     let campaigns = inputs.campaign_results.iter().map(|p| inputs::load_campaign(p)).collect::<Result<Vec<_>, _>>()?;
@@ -242,23 +253,24 @@ pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
     for p in &inputs.runs {
         runs.extend(inputs::load_runs(p)?);
     }
-    let commit = inputs.commit.as_str();
     let hazards_sha = inputs::sha256_file(&inputs.hazards)?;
-    let mut all_inputs = vec![
+    let mut artifacts = vec![
         Artifact { path: inputs.hazards.clone(), sha256: hazards_sha.clone() },
         Artifact { path: inputs.requirements.clone(), sha256: inputs::sha256_file(&inputs.requirements)? },
     ];
-    all_inputs.extend(tests.iter().map(|t| t.artifact.clone()));
-    all_inputs.extend(campaigns.iter().map(|c| c.artifact.clone()));
+    artifacts.extend(tests.iter().map(|t| t.artifact.clone()));
+    artifacts.extend(campaigns.iter().map(|c| c.artifact.clone()));
     for r in &runs {
-        all_inputs.push(r.summary_artifact.clone());
-        all_inputs.extend(r.timeseries_artifact.clone());
+        artifacts.push(r.summary_artifact.clone());
+        artifacts.extend(r.timeseries_artifact.clone());
     }
+    Ok(Loaded { specs, tests, campaigns, runs, hazards_sha, artifacts })
+}
 
-    let (mut records, unmapped) = evidence::collect(&specs, &tests, &campaigns, &runs, commit);
-
-    // Residual-risk analysis records: one per hazard, from the risk policy.
+/// Residual-risk analysis records: one per hazard, from the risk policy (ids assigned later).
+fn residual_records(specs: &Specs, hazards_path: &Path, hazards_sha: &str, commit: &str) -> Vec<EvidenceRecord> {
     let policy = &specs.hazards.risk_policy;
+    let mut records = Vec::new();
     for h in &specs.hazards.hazards {
         let class = policy.classify(h.severity, h.probability_after);
         let score = h.severity.score() * h.probability_after.score();
@@ -280,75 +292,77 @@ pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
             counts: Counts { passed: usize::from(status == EvidenceStatus::Pass), failed: usize::from(status != EvidenceStatus::Pass), skipped: 0 },
             commit: Some(commit.to_owned()),
             seeds: Vec::new(),
-            artifacts: vec![Artifact { path: inputs.hazards.clone(), sha256: hazards_sha.clone() }],
+            artifacts: vec![Artifact { path: hazards_path.to_owned(), sha256: hazards_sha.to_owned() }],
             command: "subretinal report".into(),
             items: Vec::new(),
             worst_value: Some(f64::from(score)),
         });
     }
-    for (i, r) in records.iter_mut().enumerate() {
-        r.id = format!("E-{:03}", i + 1);
-    }
+    records
+}
 
-    let by_req =
-        |req: &str, kinds: &[EvidenceKind]| -> Vec<&EvidenceRecord> { records.iter().filter(|e| e.requirement == req && kinds.contains(&e.kind)).collect() };
+/// The records of `kinds` that verify requirement `req`.
+fn by_req<'a>(records: &'a [EvidenceRecord], req: &str, kinds: &[EvidenceKind]) -> Vec<&'a EvidenceRecord> {
+    records.iter().filter(|e| e.requirement == req && kinds.contains(&e.kind)).collect()
+}
 
-    let mut hazards = Vec::new();
-    let mut trace = Vec::new();
-    for h in &specs.hazards.hazards {
-        let mut reqs: Vec<String> = Vec::new();
-        for c in &h.controls {
-            for r in &c.requirements {
-                if !reqs.contains(r) {
-                    reqs.push(r.clone());
-                }
-                let ev = by_req(r, &[EvidenceKind::Test, EvidenceKind::Campaign, EvidenceKind::Run]);
-                trace.push(TraceRow {
-                    hazard: h.id.clone(),
-                    control: c.id.clone(),
-                    control_type: c.control_type,
-                    requirement: r.clone(),
-                    evidence: ev.iter().map(|e| (e.id.clone(), e.status)).collect(),
-                    status: worst(ev.iter().copied()).unwrap_or(EvidenceStatus::Missing),
-                });
+/// Assess one hazard's three claims, appending its trace rows (one per control and requirement).
+fn assess_hazard(h: &specs::Hazard, policy: &specs::RiskPolicy, records: &[EvidenceRecord], trace: &mut Vec<TraceRow>) -> HazardAssessment {
+    let mut reqs: Vec<String> = Vec::new();
+    for c in &h.controls {
+        for r in &c.requirements {
+            if !reqs.contains(r) {
+                reqs.push(r.clone());
             }
+            let ev = by_req(records, r, &[EvidenceKind::Test, EvidenceKind::Campaign, EvidenceKind::Run]);
+            trace.push(TraceRow {
+                hazard: h.id.clone(),
+                control: c.id.clone(),
+                control_type: c.control_type,
+                requirement: r.clone(),
+                evidence: ev.iter().map(|e| (e.id.clone(), e.status)).collect(),
+                status: worst(ev.iter().copied()).unwrap_or(EvidenceStatus::Missing),
+            });
         }
-        let impl_ev: Vec<&EvidenceRecord> = reqs.iter().flat_map(|r| by_req(r, &[EvidenceKind::Test])).collect();
-        let eff_ev: Vec<&EvidenceRecord> = reqs.iter().flat_map(|r| by_req(r, &[EvidenceKind::Campaign, EvidenceKind::Run])).collect();
-        let implemented = claim(gsn::goal_id(&h.id, "impl"), &impl_ev, "no test evidence is linked to the requirements of these controls");
-        let effective = claim(gsn::goal_id(&h.id, "eff"), &eff_ev, "no fault-injection or run evidence is linked to the requirements of these controls");
-        let res_ev: Vec<&EvidenceRecord> = records.iter().filter(|e| e.kind == EvidenceKind::Analysis && e.hazard.as_deref() == Some(&h.id)).collect();
-        let mut residual = claim(gsn::goal_id(&h.id, "res"), &res_ev, "no risk evaluation");
-        if residual.supported && !(implemented.supported && effective.supported) {
-            // The residual probability assumes working controls: without that, the claim is open.
-            residual.supported = false;
-            residual.status = implemented.status.max(effective.status);
-            residual.gaps.push("probability after control assumes the controls are implemented and effective, which is not shown".into());
-        }
-        let covered = implemented.supported && effective.supported && residual.supported;
-        let status = implemented.status.max(effective.status).max(residual.status);
-        hazards.push(HazardAssessment {
-            id: h.id.clone(),
-            title: h.title.clone(),
-            score_before: h.severity.score() * h.probability_before.score(),
-            risk_before: policy.classify(h.severity, h.probability_before),
-            score_after: h.severity.score() * h.probability_after.score(),
-            risk_after: policy.classify(h.severity, h.probability_after),
-            requirements: reqs,
-            implemented,
-            effective,
-            residual,
-            covered,
-            status,
-        });
     }
+    let impl_ev: Vec<&EvidenceRecord> = reqs.iter().flat_map(|r| by_req(records, r, &[EvidenceKind::Test])).collect();
+    let eff_ev: Vec<&EvidenceRecord> = reqs.iter().flat_map(|r| by_req(records, r, &[EvidenceKind::Campaign, EvidenceKind::Run])).collect();
+    let implemented = claim(gsn::goal_id(&h.id, "impl"), &impl_ev, "no test evidence is linked to the requirements of these controls");
+    let effective = claim(gsn::goal_id(&h.id, "eff"), &eff_ev, "no fault-injection or run evidence is linked to the requirements of these controls");
+    let res_ev: Vec<&EvidenceRecord> = records.iter().filter(|e| e.kind == EvidenceKind::Analysis && e.hazard.as_deref() == Some(&h.id)).collect();
+    let mut residual = claim(gsn::goal_id(&h.id, "res"), &res_ev, "no risk evaluation");
+    if residual.supported && !(implemented.supported && effective.supported) {
+        // The residual probability assumes working controls: without that, the claim is open.
+        residual.supported = false;
+        residual.status = implemented.status.max(effective.status);
+        residual.gaps.push("probability after control assumes the controls are implemented and effective, which is not shown".into());
+    }
+    let covered = implemented.supported && effective.supported && residual.supported;
+    let status = implemented.status.max(effective.status).max(residual.status);
+    HazardAssessment {
+        id: h.id.clone(),
+        title: h.title.clone(),
+        score_before: h.severity.score() * h.probability_before.score(),
+        risk_before: policy.classify(h.severity, h.probability_before),
+        score_after: h.severity.score() * h.probability_after.score(),
+        risk_after: policy.classify(h.severity, h.probability_after),
+        requirements: reqs,
+        implemented,
+        effective,
+        residual,
+        covered,
+        status,
+    }
+}
 
-    let requirements: Vec<RequirementStatus> = specs
+/// Status of every requirement over its test, campaign and run evidence.
+fn requirement_statuses(specs: &Specs, records: &[EvidenceRecord]) -> Vec<RequirementStatus> {
+    specs
         .requirements
         .requirements
         .iter()
         .map(|r| {
-            let ev = by_req(&r.id, &[EvidenceKind::Test, EvidenceKind::Campaign, EvidenceKind::Run]);
+            let ev = by_req(records, &r.id, &[EvidenceKind::Test, EvidenceKind::Campaign, EvidenceKind::Run]);
             RequirementStatus {
                 id: r.id.clone(),
                 status: worst(ev.iter().copied()).unwrap_or(EvidenceStatus::Missing),
@@ -356,11 +370,14 @@ pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
                 hazards: specs.hazards.hazards.iter().filter(|h| h.controls.iter().any(|c| c.requirements.contains(&r.id))).map(|h| h.id.clone()).collect(),
             }
         })
-        .collect();
+        .collect()
+}
 
+/// Coverage at each level of the trace, hazards down to evidence records.
+fn coverage(specs: &Specs, hazards: &[HazardAssessment], requirements: &[RequirementStatus], records: &[EvidenceRecord]) -> Vec<Coverage> {
     let controls: Vec<&specs::Control> = specs.hazards.hazards.iter().flat_map(|h| &h.controls).collect();
     let req_ok = |id: &str| requirements.iter().any(|r| r.id == id && r.status == EvidenceStatus::Pass);
-    let coverage = vec![
+    vec![
         Coverage {
             level: "hazards → controls".into(),
             total: hazards.len(),
@@ -385,8 +402,11 @@ pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
             linked: records.iter().filter(|e| e.status != EvidenceStatus::Missing).count(),
             verified: records.iter().filter(|e| e.status == EvidenceStatus::Pass).count(),
         },
-    ];
+    ]
+}
 
+/// The verdict with its reasons: red on any failure, amber on any gap, green otherwise.
+fn verdict(records: &[EvidenceRecord], unmapped: &Unmapped, hazards: &[HazardAssessment], commit: &str) -> (Verdict, Vec<String>) {
     let mut reasons = Vec::new();
     let count = |s: EvidenceStatus| records.iter().filter(|e| e.status == s).count();
     let (n_fail, n_missing, n_stale) = (count(EvidenceStatus::Fail), count(EvidenceStatus::Missing), count(EvidenceStatus::Stale));
@@ -418,9 +438,13 @@ pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
         reasons.push(format!("all {} hazards supported by passing evidence of commit {commit}", hazards.len()));
         Verdict::Green
     };
+    (verdict, reasons)
+}
 
+/// Spec warnings plus campaign rows naming unknown requirements, each distinct line once.
+fn warnings(specs: &Specs, campaigns: &[inputs::CampaignRecord]) -> Vec<String> {
     let mut warnings: Vec<String> = specs.warnings.iter().map(|w| w.to_string()).collect();
-    for c in &campaigns {
+    for c in campaigns {
         for row in &c.results.runs {
             if let Some(r) = &row.detecting_requirement {
                 if specs.requirement(r).is_none() {
@@ -432,6 +456,25 @@ pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
     // One line per distinct problem, in first-seen order (rows repeat per seed).
     let mut seen = std::collections::BTreeSet::new();
     warnings.retain(|w| seen.insert(w.clone()));
+    warnings
+}
+
+/// Build the report: load and validate the specs, load every result file, join them.
+pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
+    let Loaded { specs, tests, campaigns, runs, hazards_sha, artifacts } = load_inputs(inputs)?;
+    let commit = inputs.commit.as_str();
+    let (mut records, unmapped) = evidence::collect(&specs, &tests, &campaigns, &runs, commit);
+    records.extend(residual_records(&specs, &inputs.hazards, &hazards_sha, commit));
+    for (i, r) in records.iter_mut().enumerate() {
+        r.id = format!("E-{:03}", i + 1);
+    }
+
+    let mut trace = Vec::new();
+    let hazards: Vec<HazardAssessment> = specs.hazards.hazards.iter().map(|h| assess_hazard(h, &specs.hazards.risk_policy, &records, &mut trace)).collect();
+    let requirements = requirement_statuses(&specs, &records);
+    let coverage = coverage(&specs, &hazards, &requirements, &records);
+    let (verdict, reasons) = verdict(&records, &unmapped, &hazards, commit);
+    let warnings = warnings(&specs, &campaigns);
 
     let gsn = gsn::build(&specs, &hazards, &records, commit, &inputs.generated_at, &hazards_sha);
     let plots = plots::PlotData::from_inputs(&specs, &campaigns, &runs);
@@ -449,7 +492,7 @@ pub fn build_report(inputs: &ReportInputs) -> Result<Report, ReportError> {
         unmapped,
         gsn,
         plots,
-        inputs: all_inputs,
+        inputs: artifacts,
         warnings,
     })
 }

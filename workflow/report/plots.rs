@@ -179,24 +179,8 @@ pub fn line_chart_with_bands(
     if series.iter().all(|s| s.points.is_empty()) {
         return empty_plot(id, title, "no data to plot");
     }
-    let (w, h, l, r, t, b) = (720.0, 360.0, 70.0, 170.0, 36.0, 46.0);
-    let xs = series.iter().flat_map(|s| s.points.iter().map(|p| p.0));
-    let ys = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).chain(refs.iter().map(|r| r.y));
-    let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
-    let (mut y0, mut y1) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
-    let pad = ((y1 - y0) * 0.05).max(1.0);
-    y0 -= pad;
-    y1 += pad;
-    let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
-    let px = |x: f64| l + (x - x0) / (x1 - x0) * (w - l - r);
-    let py = |y: f64| {
-        let f = (y - y0) / (y1 - y0);
-        if invert_y {
-            t + f * (h - t - b)
-        } else {
-            h - b - f * (h - t - b)
-        }
-    };
+    let f = Frame::fit(series, refs, invert_y);
+    let (w, h, l, r) = (f.w, f.h, f.l, f.r);
     let mut s = String::new();
     let _ = write!(
         s,
@@ -204,8 +188,66 @@ pub fn line_chart_with_bands(
         tt = esc(title),
         cx = (l + w - r) / 2.0
     );
-    for (tx, tx_label) in nice_ticks(x0, x1, 8) {
-        let x = px(tx);
+    write_grid(&mut s, &f);
+    write_bands(&mut s, &f, bands);
+    write_axes(&mut s, &f, x_label, y_label);
+    write_lines(&mut s, &f, series, refs);
+    s.push_str("</svg>");
+    s
+}
+
+/// Geometry of a line chart (size and margins, in px) and the data range it shows.
+struct Frame {
+    w: f64,
+    h: f64,
+    l: f64,
+    r: f64,
+    t: f64,
+    b: f64,
+    x0: f64,
+    x1: f64,
+    y0: f64,
+    y1: f64,
+    invert_y: bool,
+}
+
+impl Frame {
+    /// The fixed chart size, with axes spanning every point and reference line (y padded by 5 % of
+    /// its span, at least 1).
+    fn fit(series: &[Series], refs: &[RefLine], invert_y: bool) -> Self {
+        let (w, h, l, r, t, b) = (720.0, 360.0, 70.0, 170.0, 36.0, 46.0);
+        let xs = series.iter().flat_map(|s| s.points.iter().map(|p| p.0));
+        let ys = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).chain(refs.iter().map(|r| r.y));
+        let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+        let (mut y0, mut y1) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+        let pad = ((y1 - y0) * 0.05).max(1.0);
+        y0 -= pad;
+        y1 += pad;
+        let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
+        Self { w, h, l, r, t, b, x0, x1, y0, y1, invert_y }
+    }
+
+    /// SVG x of data x.
+    fn px(&self, x: f64) -> f64 {
+        self.l + (x - self.x0) / (self.x1 - self.x0) * (self.w - self.l - self.r)
+    }
+
+    /// SVG y of data y (larger values lower when `invert_y`).
+    fn py(&self, y: f64) -> f64 {
+        let f = (y - self.y0) / (self.y1 - self.y0);
+        if self.invert_y {
+            self.t + f * (self.h - self.t - self.b)
+        } else {
+            self.h - self.b - f * (self.h - self.t - self.b)
+        }
+    }
+}
+
+/// Grid lines with their tick labels on both axes.
+fn write_grid(s: &mut String, f: &Frame) {
+    let (w, h, l, r, t, b) = (f.w, f.h, f.l, f.r, f.t, f.b);
+    for (tx, tx_label) in nice_ticks(f.x0, f.x1, 8) {
+        let x = f.px(tx);
         let _ = write!(
             s,
             r##"<line x1="{x:.1}" y1="{t}" x2="{x:.1}" y2="{yb}" stroke="#eee"/><text x="{x:.1}" y="{ty}" text-anchor="middle" font-size="11">{tx_label}</text>"##,
@@ -213,8 +255,8 @@ pub fn line_chart_with_bands(
             ty = h - b + 15.0
         );
     }
-    for (ty, ty_label) in nice_ticks(y0, y1, 6) {
-        let y = py(ty);
+    for (ty, ty_label) in nice_ticks(f.y0, f.y1, 6) {
+        let y = f.py(ty);
         let _ = write!(
             s,
             r##"<line x1="{l}" y1="{y:.1}" x2="{xr}" y2="{y:.1}" stroke="#eee"/><text x="{tx}" y="{yy:.1}" text-anchor="end" font-size="11">{ty_label}</text>"##,
@@ -223,8 +265,13 @@ pub fn line_chart_with_bands(
             yy = y + 4.0
         );
     }
+}
+
+/// Shaded x spans, clipped to the plot; a label is shown only where it fits.
+fn write_bands(s: &mut String, f: &Frame, bands: &[Band]) {
+    let (h, t, b) = (f.h, f.t, f.b);
     for (i, band) in bands.iter().enumerate() {
-        let (a, z) = (px(band.from.max(x0)), px(band.to.min(x1)));
+        let (a, z) = (f.px(band.from.max(f.x0)), f.px(band.to.min(f.x1)));
         if !(z > a) {
             continue;
         }
@@ -240,6 +287,11 @@ pub fn line_chart_with_bands(
             short = if z - a > 6.0 * band.label.len() as f64 { esc(&band.label) } else { String::new() }
         );
     }
+}
+
+/// The plot-area border and both axis labels.
+fn write_axes(s: &mut String, f: &Frame, x_label: &str, y_label: &str) {
+    let (w, h, l, r, t, b) = (f.w, f.h, f.l, f.r, f.t, f.b);
     let _ = write!(s, r##"<rect x="{l}" y="{t}" width="{pw}" height="{ph}" fill="none" stroke="#444"/>"##, pw = w - l - r, ph = h - t - b);
     let _ = write!(s, r##"<text x="{cx}" y="{yy}" text-anchor="middle" font-size="12">{xl}</text>"##, cx = (l + w - r) / 2.0, yy = h - 8.0, xl = esc(x_label));
     let _ = write!(
@@ -248,16 +300,21 @@ pub fn line_chart_with_bands(
         cy = (t + h - b) / 2.0,
         yl = esc(y_label)
     );
-    let mut legend_y = t + 10.0;
+}
+
+/// Dashed reference lines, then the series, each with its legend entry at the right.
+fn write_lines(s: &mut String, f: &Frame, series: &[Series], refs: &[RefLine]) {
+    let (w, l, r) = (f.w, f.l, f.r);
+    let mut legend_y = f.t + 10.0;
     for rl in refs {
-        let y = py(rl.y);
+        let y = f.py(rl.y);
         let _ = write!(s, r##"<line x1="{l}" y1="{y:.1}" x2="{xr}" y2="{y:.1}" stroke="#c00" stroke-dasharray="6 4"/>"##, xr = w - r);
         let _ = write!(s, r##"<text x="{lx}" y="{legend_y:.1}" font-size="11" fill="#c00">– – {lab}</text>"##, lx = w - r + 8.0, lab = esc(&rl.label));
         legend_y += 16.0;
     }
     for (i, se) in series.iter().enumerate() {
         let c = COLORS[i % COLORS.len()];
-        let pts: String = se.points.iter().map(|(x, y)| format!("{:.1},{:.1}", px(*x), py(*y))).collect::<Vec<_>>().join(" ");
+        let pts: String = se.points.iter().map(|(x, y)| format!("{:.1},{:.1}", f.px(*x), f.py(*y))).collect::<Vec<_>>().join(" ");
         let _ = write!(
             s,
             r##"<polyline class="series" fill="none" stroke="{c}" stroke-width="1.5" points="{pts}"><title>{n}</title></polyline>"##,
@@ -266,8 +323,6 @@ pub fn line_chart_with_bands(
         let _ = write!(s, r##"<text x="{lx}" y="{legend_y:.1}" font-size="11" fill="{c}">— {n}</text>"##, lx = w - r + 8.0, n = esc(&se.name));
         legend_y += 16.0;
     }
-    s.push_str("</svg>");
-    s
 }
 
 /// Horizontal bar chart of detection latency per fault, with the allowed latency as a tick.

@@ -96,6 +96,24 @@ fn gsn_tree(report: &Report, id: &str, out: &mut String, seen: &mut BTreeSet<Str
 /// The self-contained HTML page.
 pub fn html(report: &Report) -> String {
     let mut s = String::new();
+    html_header(report, &mut s);
+    // Coverage first: the numbers a reviewer looks for.
+    html_coverage(report, &mut s);
+    html_argument(report, &mut s);
+    html_hazards(report, &mut s);
+    html_ucas(report, &mut s);
+    html_trace(report, &mut s);
+    html_requirements(report, &mut s);
+    html_register(report, &mut s);
+    html_unmapped(report, &mut s);
+    html_plots(report, &mut s);
+    html_warnings(report, &mut s);
+    html_inputs(report, &mut s);
+    s
+}
+
+/// Document head, title line, verdict with its reasons, how to reproduce, section links.
+fn html_header(report: &Report, s: &mut String) {
     let v = report.verdict;
     let _ = write!(
         s,
@@ -121,8 +139,10 @@ pub fn html(report: &Report) -> String {
     );
     s.push_str(r#"<p class="small">Only passing evidence recorded on this commit supports a goal. Failed, missing or stale (other-commit) evidence leaves its goal <b>undeveloped</b>.</p>"#);
     s.push_str(r##"<p class="small">Sections: <a href="#argument">GSN argument</a> · <a href="#hazards">hazards</a> · <a href="#trace">trace matrix</a> · <a href="#coverage">coverage</a> · <a href="#requirements">requirements</a> · <a href="#register">evidence register</a> · <a href="#plots">plots</a> · <a href="#inputs">inputs</a></p>"##);
+}
 
-    // Coverage first: the numbers a reviewer looks for.
+/// Coverage table, one row per trace level.
+fn html_coverage(report: &Report, s: &mut String) {
     s.push_str(r#"<h2 id="coverage">Coverage per level</h2><table><tr><th>level</th><th>total</th><th>linked</th><th>verified (pass, this commit)</th></tr>"#);
     for c in &report.coverage {
         let _ = write!(
@@ -137,14 +157,20 @@ pub fn html(report: &Report) -> String {
         );
     }
     s.push_str("</table>");
+}
 
+/// The GSN argument as a nested list from the top goal.
+fn html_argument(report: &Report, s: &mut String) {
     s.push_str(r#"<h2 id="argument">GSN argument</h2><p class="small">Also written as <code>argument.gsn.yaml</code> for gsn2x.</p><div class="gsn"><ul>"#);
     let mut seen = BTreeSet::new();
     if let Some(top) = report.gsn.elements.first() {
-        gsn_tree(report, &top.id, &mut s, &mut seen);
+        gsn_tree(report, &top.id, s, &mut seen);
     }
     s.push_str("</ul></div>");
+}
 
+/// Hazards table: the ISO 14971 chain, risk before and after, controls and claim statuses.
+fn html_hazards(report: &Report, s: &mut String) {
     s.push_str(r#"<h2 id="hazards">Hazards (ISO 14971 chain, STPA references)</h2><table><tr><th>id</th><th>hazard</th><th>sequence of events</th><th>hazardous situation</th><th>harm</th><th>severity</th><th>P before → after</th><th>risk before → after</th><th>controls</th><th>UCAs</th><th>implemented</th><th>effective</th><th>residual</th></tr>"#);
     for (h, a) in report.specs.hazards.hazards.iter().zip(&report.hazards) {
         let seq: String = h.sequence_of_events.iter().map(|e| format!("<li>{}</li>", esc(e))).collect();
@@ -176,6 +202,10 @@ pub fn html(report: &Report) -> String {
         );
     }
     s.push_str("</table>");
+}
+
+/// STPA unsafe-control-action table, when the hazard log defines any.
+fn html_ucas(report: &Report, s: &mut String) {
     if !report.specs.hazards.uca.is_empty() {
         s.push_str("<h3>STPA unsafe control actions</h3><table><tr><th>id</th><th>controller</th><th>control action</th><th>type</th><th>context</th></tr>");
         for u in &report.specs.hazards.uca {
@@ -191,7 +221,10 @@ pub fn html(report: &Report) -> String {
         }
         s.push_str("</table>");
     }
+}
 
+/// Trace matrix, one row per hazard, control and requirement, linked to the evidence.
+fn html_trace(report: &Report, s: &mut String) {
     s.push_str(r#"<h2 id="trace">Trace matrix: hazard → control → requirement → evidence</h2><table><tr><th>hazard</th><th>control</th><th>type</th><th>requirement</th><th>evidence</th><th>status</th></tr>"#);
     for t in &report.trace {
         let ev: String = t.evidence.iter().map(|(id, st)| format!(r##"<a href="#{id}">{id}</a> {}"##, badge(*st))).collect::<Vec<_>>().join(" ");
@@ -206,7 +239,10 @@ pub fn html(report: &Report) -> String {
         );
     }
     s.push_str("</table>");
+}
 
+/// Requirements table with acceptance criteria, evidence links and status.
+fn html_requirements(report: &Report, s: &mut String) {
     s.push_str(r#"<h2 id="requirements">Requirements</h2><table><tr><th>id</th><th>kind</th><th>title / text</th><th>rationale</th><th>derived from</th><th>verification</th><th>acceptance</th><th>evidence</th><th>status</th></tr>"#);
     for (r, st) in report.specs.requirements.requirements.iter().zip(&report.requirements) {
         let ev: String = st.evidence.iter().map(|id| format!(r##"<a href="#{id}">{id}</a>"##)).collect::<Vec<_>>().join(", ");
@@ -232,7 +268,10 @@ pub fn html(report: &Report) -> String {
         );
     }
     s.push_str("</table>");
+}
 
+/// Evidence register, one row per record with its provenance and reproduce command.
+fn html_register(report: &Report, s: &mut String) {
     s.push_str(r#"<h2 id="register">Evidence register</h2><table><tr><th>id</th><th>kind</th><th>for</th><th>selector</th><th>status</th><th>counts (pass/fail/skip)</th><th>commit</th><th>seeds</th><th>artifacts (SHA-256)</th><th>reproduce</th><th>detail</th></tr>"#);
     for e in &report.evidence {
         let arts: String = e
@@ -265,6 +304,10 @@ pub fn html(report: &Report) -> String {
         );
     }
     s.push_str("</table>");
+}
+
+/// Counts of the test and campaign results no requirement links to.
+fn html_unmapped(report: &Report, s: &mut String) {
     let u = &report.unmapped;
     let _ = write!(
         s,
@@ -276,13 +319,19 @@ pub fn html(report: &Report) -> String {
         u.campaign_failed.len(),
         list_or_empty(&u.campaign_failed)
     );
+}
 
+/// Inline SVG plots: tip depth, RCM deviation and detection latency.
+fn html_plots(report: &Report, s: &mut String) {
     s.push_str(r#"<h2 id="plots">Plots</h2>"#);
     let p = &report.plots;
     s.push_str(&plots::line_chart("plot-depth", "Tip depth below the ILM vs time", "time (s)", "tip depth (µm, down = deeper)", &p.depth, &p.depth_refs, true));
     s.push_str(&plots::line_chart("plot-drcm", "RCM deviation d_rcm vs time", "time (s)", "d_rcm (µm)", &p.d_rcm, &p.d_rcm_refs, false));
     s.push_str(&plots::latency_chart("plot-latency", &p.latency));
+}
 
+/// Warnings list, when there are any.
+fn html_warnings(report: &Report, s: &mut String) {
     if !report.warnings.is_empty() {
         s.push_str("<h2 id=\"warnings\">Warnings</h2><ul>");
         for w in &report.warnings {
@@ -290,12 +339,15 @@ pub fn html(report: &Report) -> String {
         }
         s.push_str("</ul>");
     }
+}
+
+/// Table of every file read with its digest, and the end of the document.
+fn html_inputs(report: &Report, s: &mut String) {
     s.push_str(r#"<h2 id="inputs">Inputs</h2><table><tr><th>file</th><th>SHA-256</th></tr>"#);
     for a in &report.inputs {
         let _ = write!(s, "<tr><td><code>{}</code></td><td><code>{}</code></td></tr>", esc(&a.path.display().to_string()), a.sha256);
     }
     s.push_str("</table></body></html>\n");
-    s
 }
 
 fn list_or_empty(v: &[String]) -> String {
@@ -327,6 +379,22 @@ fn md_gsn(report: &Report, e: &GsnElement, depth: usize, out: &mut String, seen:
 /// The Markdown version of the report.
 pub fn markdown(report: &Report) -> String {
     let mut s = String::new();
+    md_header(report, &mut s);
+    md_coverage(report, &mut s);
+    md_argument(report, &mut s);
+    md_hazards(report, &mut s);
+    md_trace(report, &mut s);
+    md_requirements(report, &mut s);
+    md_register(report, &mut s);
+    md_unmapped(report, &mut s);
+    md_latency(report, &mut s);
+    md_warnings(report, &mut s);
+    md_inputs(report, &mut s);
+    s
+}
+
+/// Title line, verdict, how to reproduce and the verdict's reasons.
+fn md_header(report: &Report, s: &mut String) {
     let _ =
         writeln!(s, "# Safety-case evidence report\n\n{} — commit `{}` — generated {}\n", report.specs.hazards.meta.system, report.commit, report.generated_at);
     let mark = match report.verdict {
@@ -339,14 +407,26 @@ pub fn markdown(report: &Report) -> String {
     for r in &report.verdict_reasons {
         let _ = writeln!(s, "- {}", md_cell(r));
     }
+}
+
+/// Coverage table, one row per trace level.
+fn md_coverage(report: &Report, s: &mut String) {
     s.push_str("\n## Coverage per level\n\n| level | total | linked | verified |\n|---|---|---|---|\n");
     for c in &report.coverage {
         let _ = writeln!(s, "| {} | {} | {} ({}) | {} ({}) |", c.level, c.total, c.linked, pct(c.linked, c.total), c.verified, pct(c.verified, c.total));
     }
+}
+
+/// The GSN argument as a nested list from the top goal.
+fn md_argument(report: &Report, s: &mut String) {
     s.push_str("\n## GSN argument\n\n");
     if let Some(top) = report.gsn.elements.first() {
-        md_gsn(report, top, 0, &mut s, &mut BTreeSet::new());
+        md_gsn(report, top, 0, s, &mut BTreeSet::new());
     }
+}
+
+/// Hazards table with risk after control, controls and claim statuses.
+fn md_hazards(report: &Report, s: &mut String) {
     s.push_str("\n## Hazards\n\n| id | title | hazardous situation | harm | severity | P before → after | risk after | controls | UCAs | implemented | effective | residual |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for (h, a) in report.specs.hazards.hazards.iter().zip(&report.hazards) {
         let ctl: Vec<String> = h.controls.iter().map(|c| format!("{} ({}) → {}", c.id, c.control_type, c.requirements.join(", "))).collect();
@@ -369,15 +449,27 @@ pub fn markdown(report: &Report) -> String {
             a.residual.status
         );
     }
+}
+
+/// Trace matrix, one row per hazard, control and requirement.
+fn md_trace(report: &Report, s: &mut String) {
     s.push_str("\n## Trace matrix\n\n| hazard | control | type | requirement | evidence | status |\n|---|---|---|---|---|---|\n");
     for t in &report.trace {
         let ev: Vec<String> = t.evidence.iter().map(|(id, st)| format!("{id} {st}")).collect();
         let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} |", t.hazard, t.control, t.control_type, t.requirement, ev.join(", "), t.status);
     }
+}
+
+/// Requirements table with acceptance criterion, evidence and status.
+fn md_requirements(report: &Report, s: &mut String) {
     s.push_str("\n## Requirements\n\n| id | title | acceptance | evidence | status |\n|---|---|---|---|---|\n");
     for (r, st) in report.specs.requirements.requirements.iter().zip(&report.requirements) {
         let _ = writeln!(s, "| {} | {} | {} | {} | {} |", r.id, md_cell(&r.title), md_cell(&r.acceptance.criterion), st.evidence.join(", "), st.status);
     }
+}
+
+/// Evidence register, one row per record with its provenance and reproduce command.
+fn md_register(report: &Report, s: &mut String) {
     s.push_str("\n## Evidence register\n\n| id | kind | for | selector | status | pass/fail/skip | commit | seeds | artifacts (SHA-256) | reproduce | detail |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
     for e in &report.evidence {
         let arts: Vec<String> = e.artifacts.iter().map(|a| format!("`{}` `{}`", a.path.display(), a.sha256)).collect();
@@ -401,6 +493,10 @@ pub fn markdown(report: &Report) -> String {
             md_cell(&e.reason)
         );
     }
+}
+
+/// Counts of the test and campaign results no requirement links to.
+fn md_unmapped(report: &Report, s: &mut String) {
     let u = &report.unmapped;
     let _ = writeln!(
         s,
@@ -410,20 +506,31 @@ pub fn markdown(report: &Report) -> String {
         u.campaign_passed,
         u.campaign_failed.len()
     );
+}
+
+/// Detection latency per fault (the HTML shows it as a chart).
+fn md_latency(report: &Report, s: &mut String) {
     s.push_str("\n## Detection latency per fault\n\n| fault | runs | detected | max ms | median ms | allowed ms |\n|---|---|---|---|---|---|\n");
     for b in &report.plots.latency {
         let f = |v: Option<f64>| v.map(|v| format!("{v:.2}")).unwrap_or_else(|| "–".into());
         let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} |", b.fault, b.runs, b.detected, f(b.max_ms), f(b.median_ms), f(b.limit_ms));
     }
+}
+
+/// Warnings list, when there are any.
+fn md_warnings(report: &Report, s: &mut String) {
     if !report.warnings.is_empty() {
         s.push_str("\n## Warnings\n\n");
         for w in &report.warnings {
             let _ = writeln!(s, "- {}", md_cell(w));
         }
     }
+}
+
+/// Table of every file read with its digest.
+fn md_inputs(report: &Report, s: &mut String) {
     s.push_str("\n## Inputs\n\n| file | SHA-256 |\n|---|---|\n");
     for a in &report.inputs {
         let _ = writeln!(s, "| `{}` | `{}` |", a.path.display(), a.sha256);
     }
-    s
 }

@@ -329,126 +329,24 @@ pub fn validate(hazards_path: &Path, hazards: HazardsFile, requirements_path: &P
     let rp = requirements_path.to_owned();
     let mut errors = Vec::new();
     let mut warnings = Vec::new();
-    let issue = |file: &PathBuf, id: &str, reason: String| SpecIssue { file: file.clone(), id: id.to_owned(), reason };
 
-    if hazards.schema_version != 1 {
-        errors.push(issue(&hp, "schema_version", format!("unsupported schema_version {} (expected 1)", hazards.schema_version)));
-    }
-    if requirements.schema_version != 1 {
-        errors.push(issue(&rp, "schema_version", format!("unsupported schema_version {} (expected 1)", requirements.schema_version)));
-    }
-    if hazards.risk_policy.acceptable_max > hazards.risk_policy.alarp_max || hazards.risk_policy.alarp_max > 25 {
-        errors.push(issue(&hp, "risk_policy", "need acceptable_max <= alarp_max <= 25".into()));
-    }
-
-    let mut uca_ids = BTreeSet::new();
-    for u in &hazards.uca {
-        if !uca_ids.insert(u.id.as_str()) {
-            errors.push(issue(&hp, &u.id, "duplicate unsafe-control-action id".into()));
-        }
-        if !["not_provided", "provided", "wrong_timing", "wrong_duration"].contains(&u.uca_type.as_str()) {
-            errors.push(issue(&hp, &u.id, format!("type `{}` is not an STPA UCA type (not_provided, provided, wrong_timing, wrong_duration)", u.uca_type)));
-        }
-    }
+    check_headers(&hp, &hazards, &rp, &requirements, &mut errors);
+    let uca_ids = check_ucas(&hp, &hazards, &mut errors);
     let req_ids: BTreeMap<&str, &Requirement> = requirements.requirements.iter().map(|r| (r.id.as_str(), r)).collect();
-    let mut seen_req = BTreeSet::new();
-    for r in &requirements.requirements {
-        if !seen_req.insert(r.id.as_str()) {
-            errors.push(issue(&rp, &r.id, "duplicate requirement id".into()));
-        }
-    }
+    check_requirement_ids(&rp, &requirements, &mut errors);
     let hazard_ids: BTreeSet<&str> = hazards.hazards.iter().map(|h| h.id.as_str()).collect();
     if hazards.hazards.is_empty() {
         errors.push(issue(&hp, "hazard", "no hazards defined".into()));
     }
-
-    let mut seen_h = BTreeSet::new();
-    let mut seen_ctl = BTreeSet::new();
-    let mut used_reqs = BTreeSet::new();
-    let mut used_ucas = BTreeSet::new();
-    for h in &hazards.hazards {
-        if !seen_h.insert(h.id.as_str()) {
-            errors.push(issue(&hp, &h.id, "duplicate hazard id".into()));
-        }
-        if h.sequence_of_events.is_empty() || h.hazardous_situation.trim().is_empty() || h.harm.trim().is_empty() {
-            errors.push(issue(&hp, &h.id, "ISO 14971 chain incomplete: sequence_of_events, hazardous_situation and harm are required".into()));
-        }
-        if h.probability_after > h.probability_before {
-            errors.push(issue(&hp, &h.id, "probability_after is higher than probability_before".into()));
-        }
-        if h.controls.is_empty() {
-            errors.push(issue(&hp, &h.id, "hazard has no control".into()));
-        }
-        if h.uca.is_empty() {
-            errors.push(issue(&hp, &h.id, "hazard references no STPA unsafe control action".into()));
-        }
-        for u in &h.uca {
-            if !uca_ids.contains(u.as_str()) {
-                errors.push(issue(&hp, &h.id, format!("unknown unsafe control action `{u}`")));
-            }
-            used_ucas.insert(u.as_str());
-        }
-        for c in &h.controls {
-            if !seen_ctl.insert(c.id.as_str()) {
-                errors.push(issue(&hp, &c.id, "duplicate control id".into()));
-            }
-            if c.requirements.is_empty() {
-                errors.push(issue(&hp, &c.id, format!("control of {} has no requirement", h.id)));
-            }
-            for r in &c.requirements {
-                if !req_ids.contains_key(r.as_str()) {
-                    errors.push(issue(&hp, &c.id, format!("requirement `{r}` is not defined in {}", rp.display())));
-                }
-                used_reqs.insert(r.as_str());
-            }
-        }
-    }
+    let used = check_hazards(&hp, &hazards, &rp, &uca_ids, &req_ids, &mut errors);
     for u in &hazards.uca {
-        if !used_ucas.contains(u.id.as_str()) {
+        if !used.ucas.contains(u.id.as_str()) {
             warnings.push(issue(&hp, &u.id, "unsafe control action not linked to any hazard".into()));
         }
     }
     for r in &requirements.requirements {
-        if r.text.trim().is_empty() || r.rationale.trim().is_empty() {
-            errors.push(issue(&rp, &r.id, "text and rationale are required".into()));
-        }
-        if r.derived_from.is_empty() {
-            errors.push(issue(&rp, &r.id, "derived_from is empty".into()));
-        }
-        for d in &r.derived_from {
-            if looks_like_hazard_id(d) && !hazard_ids.contains(d.as_str()) {
-                errors.push(issue(&rp, &r.id, format!("derived_from hazard `{d}` is not defined in {}", hp.display())));
-            }
-        }
-        if r.verification.is_empty() {
-            errors.push(issue(&rp, &r.id, "no verification method".into()));
-        }
-        if !r.acceptance.limit.is_finite() || r.acceptance.criterion.trim().is_empty() || r.acceptance.unit.trim().is_empty() {
-            errors.push(issue(&rp, &r.id, "acceptance needs a criterion, a finite limit and a unit".into()));
-        }
-        match (&r.acceptance.metric, r.acceptance.source) {
-            (Some(m), Some(MetricSource::Campaign)) if !CAMPAIGN_METRICS.contains(&m.as_str()) => {
-                errors.push(issue(&rp, &r.id, format!("acceptance.metric `{m}` is not a campaign metric ({})", CAMPAIGN_METRICS.join(", "))))
-            }
-            (Some(m), Some(MetricSource::Runs)) if !RUN_METRICS.contains(&m.as_str()) => {
-                errors.push(issue(&rp, &r.id, format!("acceptance.metric `{m}` is not a run metric ({})", RUN_METRICS.join(", "))))
-            }
-            (Some(_), None) => errors.push(issue(&rp, &r.id, "acceptance.metric given without acceptance.source".into())),
-            (None, Some(_)) => errors.push(issue(&rp, &r.id, "acceptance.source given without acceptance.metric".into())),
-            _ => {}
-        }
-        if r.acceptance.source == Some(MetricSource::Campaign) && r.verified_by.campaign.is_empty() {
-            errors.push(issue(&rp, &r.id, "acceptance reads campaign rows but verified_by.campaign is empty".into()));
-        }
-        if r.verified_by.tests.is_empty() && r.verified_by.campaign.is_empty() && !r.uses_runs() {
-            errors.push(issue(&rp, &r.id, "requirement has no evidence link (verified_by.tests, verified_by.campaign or a runs metric)".into()));
-        }
-        for p in r.verified_by.tests.iter().chain(&r.verified_by.campaign) {
-            if p.trim().is_empty() {
-                errors.push(issue(&rp, &r.id, "empty verified_by pattern".into()));
-            }
-        }
-        if !used_reqs.contains(r.id.as_str()) {
+        check_requirement(&rp, r, &hp, &hazard_ids, &mut errors);
+        if !used.reqs.contains(r.id.as_str()) {
             warnings.push(issue(&rp, &r.id, "requirement is not used by any hazard control".into()));
         }
     }
@@ -457,6 +355,154 @@ pub fn validate(hazards_path: &Path, hazards: HazardsFile, requirements_path: &P
         Ok(Specs { hazards_path: hp, requirements_path: rp, hazards, requirements, warnings })
     } else {
         Err(ReportError::Validation(errors))
+    }
+}
+
+/// A problem found in `file` at `id`.
+fn issue(file: &Path, id: &str, reason: String) -> SpecIssue {
+    SpecIssue { file: file.to_owned(), id: id.to_owned(), reason }
+}
+
+/// Schema versions of both files and the bounds of the risk policy.
+fn check_headers(hp: &Path, hazards: &HazardsFile, rp: &Path, requirements: &RequirementsFile, errors: &mut Vec<SpecIssue>) {
+    if hazards.schema_version != 1 {
+        errors.push(issue(hp, "schema_version", format!("unsupported schema_version {} (expected 1)", hazards.schema_version)));
+    }
+    if requirements.schema_version != 1 {
+        errors.push(issue(rp, "schema_version", format!("unsupported schema_version {} (expected 1)", requirements.schema_version)));
+    }
+    if hazards.risk_policy.acceptable_max > hazards.risk_policy.alarp_max || hazards.risk_policy.alarp_max > 25 {
+        errors.push(issue(hp, "risk_policy", "need acceptable_max <= alarp_max <= 25".into()));
+    }
+}
+
+/// Unsafe control actions: unique ids and STPA types. Returns the ids defined.
+fn check_ucas<'a>(hp: &Path, hazards: &'a HazardsFile, errors: &mut Vec<SpecIssue>) -> BTreeSet<&'a str> {
+    let mut uca_ids = BTreeSet::new();
+    for u in &hazards.uca {
+        if !uca_ids.insert(u.id.as_str()) {
+            errors.push(issue(hp, &u.id, "duplicate unsafe-control-action id".into()));
+        }
+        if !["not_provided", "provided", "wrong_timing", "wrong_duration"].contains(&u.uca_type.as_str()) {
+            errors.push(issue(hp, &u.id, format!("type `{}` is not an STPA UCA type (not_provided, provided, wrong_timing, wrong_duration)", u.uca_type)));
+        }
+    }
+    uca_ids
+}
+
+/// Requirement ids are unique.
+fn check_requirement_ids(rp: &Path, requirements: &RequirementsFile, errors: &mut Vec<SpecIssue>) {
+    let mut seen_req = BTreeSet::new();
+    for r in &requirements.requirements {
+        if !seen_req.insert(r.id.as_str()) {
+            errors.push(issue(rp, &r.id, "duplicate requirement id".into()));
+        }
+    }
+}
+
+/// The UCA and requirement ids that hazards and their controls reference.
+struct Used<'a> {
+    ucas: BTreeSet<&'a str>,
+    reqs: BTreeSet<&'a str>,
+}
+
+/// Hazards and their controls: unique ids, a complete ISO 14971 chain, and links that resolve.
+fn check_hazards<'a>(
+    hp: &Path,
+    hazards: &'a HazardsFile,
+    rp: &Path,
+    uca_ids: &BTreeSet<&str>,
+    req_ids: &BTreeMap<&str, &Requirement>,
+    errors: &mut Vec<SpecIssue>,
+) -> Used<'a> {
+    let mut seen_h = BTreeSet::new();
+    let mut seen_ctl = BTreeSet::new();
+    let mut used = Used { ucas: BTreeSet::new(), reqs: BTreeSet::new() };
+    for h in &hazards.hazards {
+        if !seen_h.insert(h.id.as_str()) {
+            errors.push(issue(hp, &h.id, "duplicate hazard id".into()));
+        }
+        if h.sequence_of_events.is_empty() || h.hazardous_situation.trim().is_empty() || h.harm.trim().is_empty() {
+            errors.push(issue(hp, &h.id, "ISO 14971 chain incomplete: sequence_of_events, hazardous_situation and harm are required".into()));
+        }
+        if h.probability_after > h.probability_before {
+            errors.push(issue(hp, &h.id, "probability_after is higher than probability_before".into()));
+        }
+        if h.controls.is_empty() {
+            errors.push(issue(hp, &h.id, "hazard has no control".into()));
+        }
+        if h.uca.is_empty() {
+            errors.push(issue(hp, &h.id, "hazard references no STPA unsafe control action".into()));
+        }
+        for u in &h.uca {
+            if !uca_ids.contains(u.as_str()) {
+                errors.push(issue(hp, &h.id, format!("unknown unsafe control action `{u}`")));
+            }
+            used.ucas.insert(u.as_str());
+        }
+        for c in &h.controls {
+            if !seen_ctl.insert(c.id.as_str()) {
+                errors.push(issue(hp, &c.id, "duplicate control id".into()));
+            }
+            if c.requirements.is_empty() {
+                errors.push(issue(hp, &c.id, format!("control of {} has no requirement", h.id)));
+            }
+            for r in &c.requirements {
+                if !req_ids.contains_key(r.as_str()) {
+                    errors.push(issue(hp, &c.id, format!("requirement `{r}` is not defined in {}", rp.display())));
+                }
+                used.reqs.insert(r.as_str());
+            }
+        }
+    }
+    used
+}
+
+/// One requirement: text, derivation, verification, a quantitative acceptance and an evidence link.
+fn check_requirement(rp: &Path, r: &Requirement, hp: &Path, hazard_ids: &BTreeSet<&str>, errors: &mut Vec<SpecIssue>) {
+    if r.text.trim().is_empty() || r.rationale.trim().is_empty() {
+        errors.push(issue(rp, &r.id, "text and rationale are required".into()));
+    }
+    if r.derived_from.is_empty() {
+        errors.push(issue(rp, &r.id, "derived_from is empty".into()));
+    }
+    for d in &r.derived_from {
+        if looks_like_hazard_id(d) && !hazard_ids.contains(d.as_str()) {
+            errors.push(issue(rp, &r.id, format!("derived_from hazard `{d}` is not defined in {}", hp.display())));
+        }
+    }
+    if r.verification.is_empty() {
+        errors.push(issue(rp, &r.id, "no verification method".into()));
+    }
+    check_acceptance(rp, r, errors);
+    if r.verified_by.tests.is_empty() && r.verified_by.campaign.is_empty() && !r.uses_runs() {
+        errors.push(issue(rp, &r.id, "requirement has no evidence link (verified_by.tests, verified_by.campaign or a runs metric)".into()));
+    }
+    for p in r.verified_by.tests.iter().chain(&r.verified_by.campaign) {
+        if p.trim().is_empty() {
+            errors.push(issue(rp, &r.id, "empty verified_by pattern".into()));
+        }
+    }
+}
+
+/// The acceptance criterion is quantitative, and a metric names its source and exists there.
+fn check_acceptance(rp: &Path, r: &Requirement, errors: &mut Vec<SpecIssue>) {
+    if !r.acceptance.limit.is_finite() || r.acceptance.criterion.trim().is_empty() || r.acceptance.unit.trim().is_empty() {
+        errors.push(issue(rp, &r.id, "acceptance needs a criterion, a finite limit and a unit".into()));
+    }
+    match (&r.acceptance.metric, r.acceptance.source) {
+        (Some(m), Some(MetricSource::Campaign)) if !CAMPAIGN_METRICS.contains(&m.as_str()) => {
+            errors.push(issue(rp, &r.id, format!("acceptance.metric `{m}` is not a campaign metric ({})", CAMPAIGN_METRICS.join(", "))))
+        }
+        (Some(m), Some(MetricSource::Runs)) if !RUN_METRICS.contains(&m.as_str()) => {
+            errors.push(issue(rp, &r.id, format!("acceptance.metric `{m}` is not a run metric ({})", RUN_METRICS.join(", "))))
+        }
+        (Some(_), None) => errors.push(issue(rp, &r.id, "acceptance.metric given without acceptance.source".into())),
+        (None, Some(_)) => errors.push(issue(rp, &r.id, "acceptance.source given without acceptance.metric".into())),
+        _ => {}
+    }
+    if r.acceptance.source == Some(MetricSource::Campaign) && r.verified_by.campaign.is_empty() {
+        errors.push(issue(rp, &r.id, "acceptance reads campaign rows but verified_by.campaign is empty".into()));
     }
 }
 
