@@ -325,18 +325,7 @@ impl ImageEstimator {
         let reject = |reason| PerceptionResult::rejected(stamp.volume_seq, stamp.acquired_at, produced_at, reason, EstimatorKind::Image);
         let pattern = scan.pattern_in_o;
         let volume = acquisition.into_volume();
-        let model = match fitted {
-            FittedModel::Mounted => self.needle.clone(),
-            FittedModel::Wrong => self.wrong_needle.clone(),
-        };
-        let options = LocalizeOptions { volume_seq: stamp.volume_seq, ..self.options.clone() };
-        let localization = localize(&volume, &model, self.calibration.as_ref(), &options);
-        if let (Some(_), Some(dir)) = (&localization.result.rejected, &self.dump_rejected) {
-            let path = dir.join(format!("volume_{:04}.nii", stamp.volume_seq));
-            if let Err(e) = perception::io::write_nifti(&path, &volume) {
-                tracing::warn!(path = %path.display(), "could not dump the volume: {e}");
-            }
-        }
+        let (model, options, localization) = self.localize_volume(&volume, fitted, &stamp);
         let mut result = localization.result.clone();
         result.acquired_at = stamp.acquired_at;
         result.produced_at = produced_at;
@@ -411,32 +400,73 @@ impl ImageEstimator {
                 }
             }
             Some(Rejection::TipUndetermined) => {
-                let predicted_o = knowledge.encoder.and_then(|e| self.track.predict(&e).or(knowledge.predicted_tip_o.filter(|_| self.anchor.is_some())));
-                if let Some(predicted_o) = predicted_o {
-                    let predicted_s = pattern.inverse_transform_point(&Point3::from(predicted_o)).coords;
-                    let line = localization.axis.as_ref().map(|a| &a.line);
-                    result = match self.fuse(&volume, &localization, &model, &predicted_s, line) {
-                        Ok(f) => self.fused_result(&stamp, &localization, f),
-                        Err(reason) => reject(reason),
-                    };
+                if let Some(fused) = self.fuse_undetermined(&volume, &localization, &model, knowledge, &pattern, &stamp) {
+                    result = fused;
                 }
             }
             _ => {}
         }
-        // The retina's motion (SR-CONSIST), from this volume's ILM with the needle left out.
-        let predicted_s = knowledge.predicted_tip_o.map(|p| pattern.inverse_transform_point(&Point3::from(p)).coords);
-        let footprints = RetinaTracker::footprints(&localization, &result, predicted_s.as_ref());
-        result.retina_motion = self.retina.measure(stamp.volume_seq, &localization, &footprints, &pattern);
-        self.last_seen = Some(SeenVolume {
-            volume_seq: stamp.volume_seq,
-            inputs: AcquisitionInputs { scan, knowledge: *knowledge, faults: PerceptionFaults::default(), produced_at },
-            volume,
-            tip: result.tip,
-            depth: result.depth,
-            ilm: localization.ilm.clone(),
-            rpe: localization.rpe.clone(),
-        });
-        self.finish(result, stamp.volume_seq, &pattern, &localization, innovation)
+        let inputs = AcquisitionInputs { scan, knowledge: *knowledge, faults: PerceptionFaults::default(), produced_at };
+        self.conclude(result, volume, &localization, inputs, innovation)
+    }
+
+    /// The retina's motion (SR-CONSIST) from this volume's ILM with the needle left out, the
+    /// volume kept for the recording's pictures, and the result in frame O.
+    fn conclude(
+        &mut self,
+        mut result: PerceptionResult,
+        volume: Volume,
+        localization: &Localization,
+        inputs: AcquisitionInputs,
+        innovation: Option<f64>,
+    ) -> PerceptionResult {
+        let (pattern, volume_seq) = (inputs.scan.pattern_in_o, inputs.scan.sequence);
+        let predicted_s = inputs.knowledge.predicted_tip_o.map(|p| pattern.inverse_transform_point(&Point3::from(p)).coords);
+        let footprints = RetinaTracker::footprints(localization, &result, predicted_s.as_ref());
+        result.retina_motion = self.retina.measure(volume_seq, localization, &footprints, &pattern);
+        self.last_seen =
+            Some(SeenVolume { volume_seq, inputs, volume, tip: result.tip, depth: result.depth, ilm: localization.ilm.clone(), rpe: localization.rpe.clone() });
+        self.finish(result, volume_seq, &pattern, localization, innovation)
+    }
+}
+
+impl ImageEstimator {
+    /// Localize the needle model `fitted` names in `volume` (dumping a rejected volume where
+    /// `SUBRETINAL_DUMP_VOLUMES` asks), with the options used.
+    fn localize_volume(&self, volume: &Volume, fitted: FittedModel, stamp: &ScanStamp) -> (NeedleModel, LocalizeOptions, Localization) {
+        let model = match fitted {
+            FittedModel::Mounted => self.needle.clone(),
+            FittedModel::Wrong => self.wrong_needle.clone(),
+        };
+        let options = LocalizeOptions { volume_seq: stamp.volume_seq, ..self.options.clone() };
+        let localization = localize(volume, &model, self.calibration.as_ref(), &options);
+        if let (Some(_), Some(dir)) = (&localization.result.rejected, &self.dump_rejected) {
+            let path = dir.join(format!("volume_{:04}.nii", stamp.volume_seq));
+            if let Err(e) = perception::io::write_nifti(&path, volume) {
+                tracing::warn!(path = %path.display(), "could not dump the volume: {e}");
+            }
+        }
+        (model, options, localization)
+    }
+
+    /// A tip the volume cannot determine (SPEC §5.6): the track's or the encoders' prediction
+    /// fused with the volume (`fuse`), or its rejection; `None` without a prediction.
+    fn fuse_undetermined(
+        &self,
+        volume: &Volume,
+        localization: &Localization,
+        model: &NeedleModel,
+        knowledge: &WorkflowKnowledge,
+        pattern: &Isometry3<f64>,
+        stamp: &ScanStamp,
+    ) -> Option<PerceptionResult> {
+        let predicted_o = knowledge.encoder.and_then(|e| self.track.predict(&e).or(knowledge.predicted_tip_o.filter(|_| self.anchor.is_some())))?;
+        let predicted_s = pattern.inverse_transform_point(&Point3::from(predicted_o)).coords;
+        let line = localization.axis.as_ref().map(|a| &a.line);
+        Some(match self.fuse(volume, localization, model, &predicted_s, line) {
+            Ok(f) => self.fused_result(stamp, localization, f),
+            Err(reason) => PerceptionResult::rejected(stamp.volume_seq, stamp.acquired_at, stamp.produced_at, reason, EstimatorKind::Image),
+        })
     }
 }
 

@@ -209,53 +209,7 @@ impl Controller {
                     }
                 }
             }
-            MotionMode::Rcm => {
-                let Some(rcm) = self.rcm else {
-                    // RCM mode without a registered point cannot move.
-                    telemetry.unreachable = true;
-                    return (self.command(time), telemetry);
-                };
-                let mut limits = self.config.rcm_limits;
-                if self.config.bound_pivot_tip_speed {
-                    let r = (reference.tip - rcm).norm().max(1e-6);
-                    // 80 %: room for the motors' transient tracking error under the watchdog's limit.
-                    let omega = (0.8 * self.config.tip_inside_speed / r).min(limits.v_max[3]);
-                    limits.v_max[3] = omega;
-                    limits.v_max[4] = omega;
-                }
-                let v = self.limiter.apply(&input.m, dt, &limits, speed_reduced);
-                telemetry.applied = v;
-                let motion = if v[3] != 0.0 || v[4] != 0.0 {
-                    let w = Vector3::new(v[3], v[4], 0.0);
-                    let angle = w.norm() * dt;
-                    TipMotion::Pivot { axis: Unit::new_normalize(w), angle }
-                } else {
-                    TipMotion::Translate(needle_frame_displacement(&reference.axis, &v) * dt)
-                };
-                if self.rcm_constraint_disabled {
-                    // Injected controller bug: treat the motion as free motion about the tip.
-                    if let TipMotion::Translate(d) = motion {
-                        if let Ok(q) = g.inverse(&(reference.tip + d), &reference.axis) {
-                            self.q_ref = q;
-                        }
-                    } else if let TipMotion::Pivot { axis, angle } = motion {
-                        let r = Rotation3::from_axis_angle(&axis, angle);
-                        if let Ok(q) = g.inverse(&reference.tip, &(r * reference.axis)) {
-                            self.q_ref = q;
-                        }
-                    }
-                } else {
-                    let step = self.solver.step(&self.q_ref, motion, &rcm);
-                    telemetry.halvings = step.halvings;
-                    telemetry.iterations = step.iterations;
-                    if step.status == RcmStepStatus::Accepted {
-                        self.q_ref += step.dq;
-                    } else if motion_is_nonzero(&motion) {
-                        telemetry.unreachable = true;
-                        self.limiter.reset();
-                    }
-                }
-            }
+            MotionMode::Rcm => self.rcm_cycle(&reference, input, dt, speed_reduced, &mut telemetry),
             MotionMode::Insertion | MotionMode::Retract => {
                 let (lo, hi) = if self.mode == MotionMode::Insertion {
                     (-self.config.slider_insertion_speed, self.config.slider_insertion_speed)
@@ -276,6 +230,57 @@ impl Controller {
             }
         }
         (self.command(time), telemetry)
+    }
+
+    /// The RCM mode's cycle (Algorithm 1): the rate-limited input as a pivot about the RCM point
+    /// or a translation along the needle, solved by the RCM step (Eq. 2.3–2.9).
+    fn rcm_cycle(&mut self, reference: &devices::NeedlePose, input: &ControlInput, dt: f64, speed_reduced: bool, telemetry: &mut ControlTelemetry) {
+        let Some(rcm) = self.rcm else {
+            // RCM mode without a registered point cannot move.
+            telemetry.unreachable = true;
+            return;
+        };
+        let g = self.solver.geometry;
+        let mut limits = self.config.rcm_limits;
+        if self.config.bound_pivot_tip_speed {
+            let r = (reference.tip - rcm).norm().max(1e-6);
+            // 80 %: room for the motors' transient tracking error under the watchdog's limit.
+            let omega = (0.8 * self.config.tip_inside_speed / r).min(limits.v_max[3]);
+            limits.v_max[3] = omega;
+            limits.v_max[4] = omega;
+        }
+        let v = self.limiter.apply(&input.m, dt, &limits, speed_reduced);
+        telemetry.applied = v;
+        let motion = if v[3] != 0.0 || v[4] != 0.0 {
+            let w = Vector3::new(v[3], v[4], 0.0);
+            let angle = w.norm() * dt;
+            TipMotion::Pivot { axis: Unit::new_normalize(w), angle }
+        } else {
+            TipMotion::Translate(needle_frame_displacement(&reference.axis, &v) * dt)
+        };
+        if self.rcm_constraint_disabled {
+            // Injected controller bug: treat the motion as free motion about the tip.
+            if let TipMotion::Translate(d) = motion {
+                if let Ok(q) = g.inverse(&(reference.tip + d), &reference.axis) {
+                    self.q_ref = q;
+                }
+            } else if let TipMotion::Pivot { axis, angle } = motion {
+                let r = Rotation3::from_axis_angle(&axis, angle);
+                if let Ok(q) = g.inverse(&reference.tip, &(r * reference.axis)) {
+                    self.q_ref = q;
+                }
+            }
+        } else {
+            let step = self.solver.step(&self.q_ref, motion, &rcm);
+            telemetry.halvings = step.halvings;
+            telemetry.iterations = step.iterations;
+            if step.status == RcmStepStatus::Accepted {
+                self.q_ref += step.dq;
+            } else if motion_is_nonzero(&motion) {
+                telemetry.unreachable = true;
+                self.limiter.reset();
+            }
+        }
     }
 
     fn command(&mut self, time: f64) -> MotorCommand {
