@@ -71,8 +71,9 @@ fn pivot_angle_deg(axis: &nalgebra::Vector3<f64>) -> f64 {
     (-axis.x).atan2(-axis.z).to_degrees()
 }
 
-/// Run the experiment.
-pub fn run_pivot(settings: &PivotSettings, robot_params: &RobotParams, limits: &Limits) -> Result<PivotReport, PivotError> {
+/// The settings' ranges: λ in [0.3, 1], the angle in (0, 40]°, the speed from what the sample
+/// buffer's bound allows to 30°/s, the control rate in [50, 2000] Hz.
+fn validate(settings: &PivotSettings) -> Result<(), PivotError> {
     if !(0.3..=1.0).contains(&settings.lambda) {
         return Err(PivotError::Lambda(settings.lambda));
     }
@@ -88,6 +89,23 @@ pub fn run_pivot(settings: &PivotSettings, robot_params: &RobotParams, limits: &
     if !(50.0..=2000.0).contains(&settings.rate_hz) {
         return Err(PivotError::Rate(settings.rate_hz));
     }
+    Ok(())
+}
+
+/// One sample of the measured pose at `encoders` against the RCM point `rcm`.
+fn sample(geometry: &RobotGeometry, encoders: &MotorVector, rcm: &nalgebra::Vector3<f64>, time: f64) -> PivotSample {
+    let pose = geometry.forward(encoders);
+    PivotSample {
+        t_s: time,
+        angle_deg: pivot_angle_deg(&pose.axis),
+        d_rcm_um: crate::control::rcm_deviation(&pose.tip, &pose.base, rcm) * 1e6,
+        lambda: crate::control::rcm_fraction(&pose.base, rcm, geometry.needle_length),
+    }
+}
+
+/// Run the experiment.
+pub fn run_pivot(settings: &PivotSettings, robot_params: &RobotParams, limits: &Limits) -> Result<PivotReport, PivotError> {
+    validate(settings)?;
     let geometry = RobotGeometry::from_params(robot_params);
     let mut limits = limits.clone();
     limits.control.rate_hz = settings.rate_hz;
@@ -137,14 +155,7 @@ pub fn run_pivot(settings: &PivotSettings, robot_params: &RobotParams, limits: &
         for _ in 0..substeps {
             robot.advance(sub_dt);
             time += sub_dt;
-            let encoders = robot.encoder_reading();
-            let pose = geometry.forward(&encoders);
-            samples.push(PivotSample {
-                t_s: time,
-                angle_deg: pivot_angle_deg(&pose.axis),
-                d_rcm_um: crate::control::rcm_deviation(&pose.tip, &pose.base, &rcm) * 1e6,
-                lambda: crate::control::rcm_fraction(&pose.base, &rcm, geometry.needle_length),
-            });
+            samples.push(sample(&geometry, &robot.encoder_reading(), &rcm, time));
         }
         reached[0] = reached[0].max(angle);
         reached[1] = reached[1].min(angle);
@@ -160,13 +171,7 @@ pub fn run_pivot(settings: &PivotSettings, robot_params: &RobotParams, limits: &
         for _ in 0..substeps {
             robot.advance(sub_dt);
             time += sub_dt;
-            let pose = geometry.forward(&robot.encoder_reading());
-            samples.push(PivotSample {
-                t_s: time,
-                angle_deg: pivot_angle_deg(&pose.axis),
-                d_rcm_um: crate::control::rcm_deviation(&pose.tip, &pose.base, &rcm) * 1e6,
-                lambda: crate::control::rcm_fraction(&pose.base, &rcm, geometry.needle_length),
-            });
+            samples.push(sample(&geometry, &robot.encoder_reading(), &rcm, time));
         }
     }
     let mut d: Vec<f64> = samples.iter().map(|s| s.d_rcm_um).collect();

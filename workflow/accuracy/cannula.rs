@@ -126,41 +126,10 @@ pub fn cannula_under_retina(model: &NeedleModel, label: &str, bench: &BenchSetup
         l: (l_truth, l_est),
         tip_error: (cal.tip - truth.tip).norm() * 1e6,
     });
-    let _ = writeln!(
-        s,
-        "Table 5.1 ({label}; 5 volumes above the retina, {:.0} × {:.0} × {:.0} mm at 512 × 128 × 1024, tilt {:.0}°):\n",
-        f[0] * 1e3,
-        f[1] * 1e3,
-        f[2] * 1e3,
-        bench.tilt_deg
-    );
-    let _ = writeln!(s, "| quantity | truth | calibrated | error |\n|---|---|---|---|");
-    let _ = writeln!(s, "| d1 thin Ø µm | {d1:.1} | {:.1} | {:+.1} |", cal.thin_diameter * 1e6, cal.thin_diameter * 1e6 - d1);
-    let _ = writeln!(s, "| d2 body Ø µm | {d2:.1} | {:.1} | {:+.1} |", cal.body_diameter * 1e6, cal.body_diameter * 1e6 - d2);
-    let _ = writeln!(s, "| l tip→C2 µm | {l_truth:.1} | {l_est:.1} | {:+.1} |", l_est - l_truth);
-    let _ = writeln!(s, "| tip T µm | — | spread {:.1} | {:.1} |", cal.tip_spread * 1e6, (cal.tip - truth.tip).norm() * 1e6);
-    let _ = writeln!(s, "| thin axis n1 ° | — | — | {:.3} |", cal.thin_axis.angle(&truth.axis).to_degrees());
-    let _ = writeln!(s, "| body axis n2 ° | — | — | {:.3} |", cal.body_axis.angle(&truth.axis).to_degrees());
-    let _ = writeln!(s, "| bevel angle ° | {:.1} | {} | |\n", model.bevel_deg, cal.bevel_angle.map(|a| format!("{:.1}", a.to_degrees())).unwrap_or("—".into()));
+    write_table_5_1(s, label, bench, model, &cal, &truth);
     let axis = Scene::axis_o(&case);
     for (k, target_depth) in [80e-6, 100e-6, 120e-6, 150e-6, 180e-6, 200e-6].into_iter().enumerate() {
-        // Advance along the axis until the tip is `target_depth` under the (undeformed) ILM, by
-        // bisection (the depth grows monotonically with the advance; a Newton step on axis.z
-        // alone diverges at a shallow tilt where the ILM's own slope matters).
-        let depth_at = |a: f64| {
-            let t = above + axis * a;
-            t.z - scene.ilm_z(t.x, t.y)
-        };
-        let (mut lo, mut hi) = (0.0, 6e-3);
-        for _ in 0..60 {
-            let mid = 0.5 * (lo + hi);
-            if depth_at(mid) < target_depth {
-                lo = mid;
-            } else {
-                hi = mid;
-            }
-        }
-        let tip = above + axis * (0.5 * (lo + hi));
+        let tip = advance_to_depth(&scene, &above, &axis, target_depth);
         let v = render_model(&scene, &case, model, &tip, 900 + k as u64)?;
         let gt = truth_of(&v, &|| format!("{label} at {target_depth}"))?;
         let l = localize(&v, model, Some(&cal), &opts);
@@ -197,3 +166,49 @@ pub fn cannula_under_retina(model: &NeedleModel, label: &str, bench: &BenchSetup
 
 /// One point of the noise curve: (σ, mean tip error µm, max µm, accepted, total).
 pub type NoisePoint = (f64, f64, f64, usize, usize);
+
+/// The Table 5.1 rows of calibration `cal` of `model` against the truth, as Markdown.
+fn write_table_5_1(s: &mut String, label: &str, bench: &BenchSetup, model: &NeedleModel, cal: &perception::NeedleCalibration, truth: &GroundTruth) {
+    let f = bench.field;
+    let d1 = model.tip_diameter() * 1e6;
+    let d2 = model.diameter * 1e6;
+    // l: tip to the main body's start C2 (truth: thin part + joint along the axis).
+    let l_truth = (model.thin_length.unwrap_or(0.0) + model.taper_length.unwrap_or(0.0)) * 1e6;
+    let l_est = (cal.tip - cal.body_start).norm() * 1e6;
+    let _ = writeln!(
+        s,
+        "Table 5.1 ({label}; 5 volumes above the retina, {:.0} × {:.0} × {:.0} mm at 512 × 128 × 1024, tilt {:.0}°):\n",
+        f[0] * 1e3,
+        f[1] * 1e3,
+        f[2] * 1e3,
+        bench.tilt_deg
+    );
+    let _ = writeln!(s, "| quantity | truth | calibrated | error |\n|---|---|---|---|");
+    let _ = writeln!(s, "| d1 thin Ø µm | {d1:.1} | {:.1} | {:+.1} |", cal.thin_diameter * 1e6, cal.thin_diameter * 1e6 - d1);
+    let _ = writeln!(s, "| d2 body Ø µm | {d2:.1} | {:.1} | {:+.1} |", cal.body_diameter * 1e6, cal.body_diameter * 1e6 - d2);
+    let _ = writeln!(s, "| l tip→C2 µm | {l_truth:.1} | {l_est:.1} | {:+.1} |", l_est - l_truth);
+    let _ = writeln!(s, "| tip T µm | — | spread {:.1} | {:.1} |", cal.tip_spread * 1e6, (cal.tip - truth.tip).norm() * 1e6);
+    let _ = writeln!(s, "| thin axis n1 ° | — | — | {:.3} |", cal.thin_axis.angle(&truth.axis).to_degrees());
+    let _ = writeln!(s, "| body axis n2 ° | — | — | {:.3} |", cal.body_axis.angle(&truth.axis).to_degrees());
+    let _ = writeln!(s, "| bevel angle ° | {:.1} | {} | |\n", model.bevel_deg, cal.bevel_angle.map(|a| format!("{:.1}", a.to_degrees())).unwrap_or("—".into()));
+}
+
+/// The tip advanced along `axis` from `above` until it is `target_depth` under the
+/// (undeformed) ILM, by bisection: the depth grows monotonically with the advance, while a
+/// Newton step on axis.z alone diverges at a shallow tilt where the ILM's own slope matters.
+fn advance_to_depth(scene: &Scene, above: &Vector3<f64>, axis: &Vector3<f64>, target_depth: f64) -> Vector3<f64> {
+    let depth_at = |a: f64| {
+        let t = above + axis * a;
+        t.z - scene.ilm_z(t.x, t.y)
+    };
+    let (mut lo, mut hi) = (0.0, 6e-3);
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if depth_at(mid) < target_depth {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    above + axis * (0.5 * (lo + hi))
+}
