@@ -515,7 +515,7 @@ impl<'s> Engine<'s> {
         for entry in new {
             self.log_trip(entry);
         }
-        let motion_allowed = self.watchdog.trips().iter().all(|t| retract_permitted(t.requirement));
+        let motion_allowed = self.watchdog.trips().iter().all(|t| t.requirement.permits_retract());
         if !motion_allowed {
             self.emergency_stop();
         }
@@ -594,14 +594,4 @@ impl<'s> Engine<'s> {
         }
         ok
     }
-}
-
-/// Whether the abort may retract after a trip of `requirement`: the robot's own sensing and
-/// actuation are trustworthy. Encoder, tracking, mode and watchdog-timing faults keep the robot
-/// held (e-stop) until an operator acknowledges.
-pub fn retract_permitted(requirement: RequirementId) -> bool {
-    !matches!(
-        requirement,
-        RequirementId::Plaus | RequirementId::Track | RequirementId::Timing | RequirementId::Mode | RequirementId::Accel | RequirementId::Speed
-    )
 }

@@ -34,6 +34,14 @@ pub enum RequirementId {
 }
 
 impl RequirementId {
+    /// Whether the abort may retract the needle after a trip of this requirement: only while the
+    /// robot's own sensing and actuation are trustworthy. Encoder, tracking, mode, speed,
+    /// acceleration and watchdog-timing trips keep the robot held (e-stop) until an operator
+    /// acknowledges.
+    pub fn permits_retract(self) -> bool {
+        !matches!(self, RequirementId::Plaus | RequirementId::Track | RequirementId::Timing | RequirementId::Mode | RequirementId::Accel | RequirementId::Speed)
+    }
+
     pub const ALL: [RequirementId; 12] = [
         RequirementId::Rcm,
         RequirementId::Speed,
@@ -235,6 +243,17 @@ pub struct Violation {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_trips_of_the_physical_bounds_permit_the_retract() {
+        let permitting: Vec<RequirementId> = RequirementId::ALL.into_iter().filter(|r| r.permits_retract()).collect();
+        for r in [RequirementId::Rcm, RequirementId::Depth, RequirementId::Blind, RequirementId::Consist, RequirementId::Cal] {
+            assert!(permitting.contains(&r), "{r}");
+        }
+        for r in [RequirementId::Plaus, RequirementId::Track, RequirementId::Timing, RequirementId::Mode, RequirementId::Accel, RequirementId::Speed] {
+            assert!(!permitting.contains(&r), "{r}");
+        }
+    }
 
     #[test]
     fn requirement_ids_serialise_as_spec_strings() {
