@@ -276,3 +276,30 @@ fn bench_solve_time_per_method() {
     println!("RANSAC sphere fit (440 points, 400 iterations): {:.1} µs", bench_sphere(sim(), 200).expect("fit"));
     println!("trajectory #1: simulated {:.1} s, wall render {:.1} s + localize {:.2} s", cap.sim_time_s, cap.render_s, cap.localize_s);
 }
+
+/// `calibrate` judges SR-CAL by the limits it is given (`--limits`): the same calibration is
+/// accepted under the built-in residual limit and refused under a limit below its residual.
+#[test]
+fn calibrate_judges_by_the_limits_it_is_given() {
+    let run = |extra: &[&str]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_subretinal"))
+            .args(["calibrate", "--trajectory", "1", "--method", "svdt"])
+            .args(extra)
+            .output()
+            .expect("run calibrate");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).lines().find(|l| l.starts_with("SVDT ")).map(str::to_string).expect("the SVDT row")
+    };
+    assert!(run(&[]).contains("accepted"));
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/specs/limits.toml")).expect("limits");
+    let tight: String = text
+        .lines()
+        .map(|l| if l.starts_with("calibration_max_mean") { "calibration_max_mean = 1.0e-6".to_string() } else { l.to_string() })
+        .collect::<Vec<_>>()
+        .join("\n");
+    let path = std::env::temp_dir().join(format!("subretinal-tight-limits-{}.toml", std::process::id()));
+    std::fs::write(&path, tight).expect("write limits");
+    let refused = run(&["--limits", path.to_str().expect("utf-8 path")]);
+    let _ = std::fs::remove_file(&path);
+    assert!(refused.contains("REFUSED"), "{refused}");
+}

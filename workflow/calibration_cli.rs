@@ -408,16 +408,16 @@ impl MethodReport {
     }
 }
 
-pub fn calibrate_cli(args: &CalibrateArgs) -> Result<()> {
+/// `subretinal calibrate`, judged against the SR-CAL limits of `limits` (`--limits`).
+pub fn calibrate_cli(args: &CalibrateArgs, limits: &safety::Limits) -> Result<()> {
     let solvers = args.method.solvers();
     micro_trajectory(args.trajectory, [1.0; 3]).map_err(|e| crate::input_error!("{e}"))?;
     let sim = CalibrationSim::new(args.seed, CalibrationSim::DIMS, args.renderer)?;
-    let limits = safety::Limits::builtin();
     if let Some(sweep) = &args.noise_sweep {
         let sigmas = parse_sweep(sweep)?;
         let mut runs = Vec::new();
         for &sg in &sigmas {
-            let (r, _) = run_once(&sim, args, &solvers, sg, &limits)?;
+            let (r, _) = run_once(&sim, args, &solvers, sg, limits)?;
             if !args.json {
                 eprintln!("σ {sg}: done in {:.1} s", r.wall_s);
             }
@@ -458,7 +458,7 @@ pub fn calibrate_cli(args: &CalibrateArgs) -> Result<()> {
     if !(sigma.is_finite() && (0.0..=128.0).contains(&sigma)) {
         crate::bail_input!("--noise must be in [0, 128] grey levels");
     }
-    let (r, _) = run_once(&sim, args, &solvers, sigma, &limits)?;
+    let (r, _) = run_once(&sim, args, &solvers, sigma, limits)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&r)?);
     } else {

@@ -254,7 +254,7 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
         Command::SimVolume(a) => subretinal::perception_cli::sim_volume_cli(&a)?,
         Command::Perceive(a) => subretinal::perception_cli::perceive_cli(&a)?,
         Command::CalibrateOct(a) => subretinal::calibration_cli::calibrate_oct_cli(&a)?,
-        Command::Calibrate(a) => subretinal::calibration_cli::calibrate_cli(&a)?,
+        Command::Calibrate(a) => subretinal::calibration_cli::calibrate_cli(&a, &limits)?,
         Command::Replay { file, verify, svg } => return subretinal::run::replay_cli(&file, verify, svg.as_deref(), &robot, &limits),
         Command::Reperceive { file, out, needle } => subretinal::reperceive::reperceive_cli(&file, out.as_deref(), needle.as_deref())?,
         Command::Report(args) => subretinal::report::run_report_cli(&args)?,
