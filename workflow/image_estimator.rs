@@ -150,10 +150,6 @@ impl ImagePipeline {
     pub fn new(oct: Box<dyn OctDevice>, estimator: ImageEstimator) -> Self {
         Self { oct, estimator, last_faults: PerceptionFaults::default() }
     }
-
-    pub fn estimator(&self) -> &ImageEstimator {
-        &self.estimator
-    }
 }
 
 impl Estimator for ImagePipeline {

@@ -275,13 +275,9 @@ pub fn depth_plot(reperception: &Reperception) -> String {
 pub fn perceive_folder(folder: &Path, needle: Option<&str>) -> Result<Vec<PerceptionResult>> {
     let replay = ReplayOct::from_folder(folder)?;
     let scans = replay.scans_left().unwrap_or(0);
-    let first = std::fs::read_dir(folder)
-        .with_context(|| format!("reading {}", folder.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| devices::oct_device::is_nifti(p))
-        .min()
-        .with_context(|| format!("{}: no volumes", folder.display()))?;
-    let dims = perception::io::read_nifti(&first).with_context(|| format!("reading {}", first.display()))?.dims;
+    // The estimator is sized by the first scan, read once more here for its header.
+    let first = replay.next_file().with_context(|| format!("{}: no volumes", folder.display()))?;
+    let dims = perception::io::read_nifti(first).with_context(|| format!("reading {}", first.display()))?.dims;
     let needle = needle.unwrap_or("30g");
     let estimator = ImageEstimator::new(needle, dims).with_context(|| format!("--needle {needle}"))?;
     let mut pipeline = ImagePipeline::new(Box::new(replay), estimator);

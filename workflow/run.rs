@@ -164,13 +164,6 @@ impl PerceptionArg {
             PerceptionArg::Surrogate => crate::scenario::PerceptionMode::Surrogate,
         }
     }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            PerceptionArg::Image => "image",
-            PerceptionArg::Surrogate => "surrogate",
-        }
-    }
 }
 
 /// The `run` subcommand.
@@ -182,7 +175,7 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
         let mode = perception.mode();
         if mode != scenario.perception {
             scenario.perception = mode;
-            scenario.validate(std::path::Path::new(&scenario_path)).with_context(|| format!("--perception {}", perception.name()))?;
+            scenario.validate(std::path::Path::new(&scenario_path)).with_context(|| format!("--perception {}", mode.name()))?;
             // The recording carries the scenario as run, so `replay --verify` re-runs this.
             scenario_text = toml::to_string(&scenario).context("serialising the scenario with --perception")?;
         }

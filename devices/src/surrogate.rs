@@ -31,7 +31,7 @@ pub struct SurrogateEstimator {
 impl SurrogateEstimator {
     /// Errors of `depth_sigma` and `tip_sigma` (m, per axis; a negative σ counts as 0).
     pub fn new(seed: u64, depth_sigma: f64, tip_sigma: f64) -> Self {
-        let normal = |sigma: f64| Normal::new(0.0, if sigma.is_finite() { sigma.max(0.0) } else { 0.0 }).unwrap_or(Normal::new(0.0, 0.0).expect("σ = 0"));
+        let normal = |sigma: f64| Normal::new(0.0, if sigma.is_finite() { sigma.max(0.0) } else { 0.0 }).expect("a finite σ ≥ 0 makes a normal distribution");
         Self {
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5355_5252_4f47_4154),
             depth_noise: normal(depth_sigma),

@@ -1,5 +1,5 @@
-//! Scans made before, played back in order: a folder of NIfTI volumes, or acquisitions decoded
-//! from a recording. A replay ignores what a request asks for (the pattern was chosen when the
+//! Scans made before, played back in order: a folder of NIfTI volumes, or acquisitions handed in
+//! one at a time as a recording is decoded. A replay ignores what a request asks for (the pattern was chosen when the
 //! scan was made) and reports each scan's own metadata.
 
 use super::{Acquisition, OctDevice, OctDeviceError, ScanMetadata, ScanRequest};
@@ -10,8 +10,6 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 
 /// Where the played scans come from.
 enum Source {
-    /// Decoded already.
-    Acquisitions(VecDeque<Acquisition>),
     /// Handed in one by one as a reader decodes them (a recording's volumes), so that only the
     /// scan being played is held.
     Feed(Receiver<Acquisition>),
@@ -45,11 +43,6 @@ fn nifti_stem(name: &str) -> Option<&str> {
 }
 
 impl ReplayOct {
-    /// Play `acquisitions` in the order given.
-    pub fn from_acquisitions(acquisitions: impl IntoIterator<Item = Acquisition>) -> Self {
-        Self { source: Source::Acquisitions(acquisitions.into_iter().collect()), played: 0 }
-    }
-
     /// A replay played as its feed hands it scans (at most `capacity` waiting); a request with
     /// nothing fed is refused as exhausted.
     pub fn fed(capacity: usize) -> (SyncSender<Acquisition>, Self) {
@@ -57,8 +50,8 @@ impl ReplayOct {
         (feed, Self { source: Source::Feed(scans), played: 0 })
     }
 
-    /// Play the `*.nii` and `*.nii.gz` volumes of `folder` in file-name order, each with its volume sidecar
-    /// (`perception::io`) and its optional scan sidecar ([`scan_sidecar_path`]).
+    /// Play the `*.nii` and `*.nii.gz` volumes of `folder` in file-name order, each with its
+    /// volume sidecar (`perception::io`) and its optional scan sidecar ([`scan_sidecar_path`]).
     pub fn from_folder(folder: &Path) -> Result<Self, OctDeviceError> {
         let refuse = |message: String| OctDeviceError::Replay { file: folder.to_path_buf(), message };
         let entries = std::fs::read_dir(folder).map_err(|e| refuse(e.to_string()))?;
@@ -79,8 +72,15 @@ impl ReplayOct {
     /// Scans still to play, where known ahead (not for a fed replay).
     pub fn scans_left(&self) -> Option<usize> {
         match &self.source {
-            Source::Acquisitions(queue) => Some(queue.len()),
             Source::Files(queue) => Some(queue.len()),
+            Source::Feed(_) => None,
+        }
+    }
+
+    /// The file the next request plays (a folder replay only).
+    pub fn next_file(&self) -> Option<&Path> {
+        match &self.source {
+            Source::Files(queue) => queue.front().map(PathBuf::as_path),
             Source::Feed(_) => None,
         }
     }
@@ -109,7 +109,6 @@ fn read_scan_file(path: &Path, played: usize) -> Result<Acquisition, OctDeviceEr
 impl OctDevice for ReplayOct {
     fn acquire(&mut self, _request: &ScanRequest) -> Result<Acquisition, OctDeviceError> {
         let acquisition = match &mut self.source {
-            Source::Acquisitions(queue) => queue.pop_front(),
             Source::Feed(scans) => scans.try_recv().ok(),
             Source::Files(queue) => match queue.pop_front() {
                 Some(path) => Some(read_scan_file(&path, self.played)?),
