@@ -277,7 +277,7 @@ fn glob_patterns_match_test_paths() {
 #[test]
 fn cli_writes_the_report_from_given_results() {
     let out = scratch("cli");
-    let args = report::ReportArgs {
+    let args = subretinal::cli::report::ReportArgs {
         campaign_results: vec![fx("pass/campaign")],
         test_results: vec![fx("pass/junit.xml")],
         runs: vec![fx("pass/runs")],
@@ -288,14 +288,14 @@ fn cli_writes_the_report_from_given_results() {
         strict: false,
     };
     // The fixtures are of another commit than the checkout: the CLI must call them stale.
-    report::run_report_cli(&args).expect("cli runs");
+    subretinal::cli::report::run_report_cli(&args).expect("cli runs");
     for f in report::REPORT_FILES {
         assert!(out.join(f).is_file(), "{f}");
     }
     let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("evidence.json")).expect("json")).expect("json");
     assert_ne!(json["verdict"], "green", "fixtures of another commit cannot make this commit green");
-    let strict = report::ReportArgs { strict: true, ..args };
-    assert!(report::run_report_cli(&strict).is_err());
+    let strict = subretinal::cli::report::ReportArgs { strict: true, ..args };
+    assert!(subretinal::cli::report::run_report_cli(&strict).is_err());
 }
 
 #[test]

@@ -84,7 +84,7 @@ enum Command {
         needle: Option<String>,
     },
     /// The safety-case evidence report for this commit (HTML, Markdown, JSON, GSN YAML).
-    Report(subretinal::report::ReportArgs),
+    Report(subretinal::cli::report::ReportArgs),
     /// Benchmarks (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -257,7 +257,7 @@ fn dispatch(cli: Cli) -> Result<ExitStatus> {
         Command::Calibrate(a) => subretinal::calibration_cli::calibrate_cli(&a, &limits)?,
         Command::Replay { file, verify, svg } => return subretinal::run::replay_cli(&file, verify, svg.as_deref(), &robot, &limits),
         Command::Reperceive { file, out, needle } => subretinal::reperceive::reperceive_cli(&file, out.as_deref(), needle.as_deref())?,
-        Command::Report(args) => subretinal::report::run_report_cli(&args)?,
+        Command::Report(args) => subretinal::cli::report::run_report_cli(&args)?,
         Command::Bench(command) => bench_cli(command, &robot, &limits)?,
     }
     Ok(ExitStatus::Done)

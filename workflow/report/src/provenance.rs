@@ -5,6 +5,7 @@
 use sha2::{Digest, Sha256};
 use std::path::Path;
 use std::process::Command;
+use std::time::{SystemTime, UNIX_EPOCH};
 
 /// Why the commit could not be told.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -38,9 +39,39 @@ pub fn commit_of(repo: &Path) -> Result<String, GitError> {
     Ok(if dirty { format!("{head}-dirty") } else { head })
 }
 
+/// The commit of `repo` as the run summaries name theirs ([`commit_of`]), as a report error.
+pub fn current_commit(repo: &Path) -> Result<String, crate::ReportError> {
+    commit_of(repo).map_err(|e| crate::ReportError::Io { path: repo.to_owned(), reason: e.to_string() })
+}
+
+/// Current UTC time as RFC 3339 (seconds), without a date-time dependency.
+pub fn now_rfc3339() -> String {
+    let secs = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let (days, rem) = (secs / 86_400, secs % 86_400);
+    // Civil-from-days (H. Hinnant), valid for the Unix era.
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn timestamp_is_rfc3339_utc() {
+        let t = now_rfc3339();
+        assert_eq!(t.len(), 20, "{t}");
+        assert!(t.ends_with('Z') && &t[4..5] == "-" && &t[10..11] == "T", "{t}");
+        assert!(t.as_str() >= "2024-01-01T00:00:00Z");
+    }
 
     #[test]
     fn sha256_of_a_known_input() {

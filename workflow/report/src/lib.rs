@@ -8,8 +8,9 @@
 //! sight, so the report can never show a pass it does not have.
 //!
 //! Pipeline: [`build_report`] (pure: files in, [`Report`] out) → [`write_report`] (report.html,
-//! report.md, evidence.json, argument.gsn.yaml). [`cli::run_report_cli`] adds provenance (the
-//! git commit) and, with no inputs given, runs the test suite and the campaign itself.
+//! report.md, evidence.json, argument.gsn.yaml). [`provenance`] names the commit and hashes the
+//! inputs; the `subretinal report` command (the root package's `cli::report`) adds that
+//! provenance and, with no inputs given, runs the test suite and the campaign itself.
 //!
 //! Usage (from the repository root):
 //! - `subretinal report` — runs `cargo nextest run --profile ci --workspace`, `subretinal campaign`
@@ -22,17 +23,17 @@
 //!   `-dirty` appended for a dirty tree); without it they count as stale.
 //! - `--strict` exits non-zero unless the verdict is green.
 
-pub mod cli;
 pub mod evidence;
 pub mod gsn;
 pub mod inputs;
 pub mod plots;
+pub mod provenance;
 pub mod render;
 pub mod specs;
 
-pub use cli::{current_commit, run_report_cli, ReportArgs};
 pub use evidence::{EvidenceKind, EvidenceRecord, EvidenceStatus};
 pub use inputs::{CampaignHeader, CampaignResults, CampaignRow, RowVerdict, RunSummary, ShardIdentity, Trigger};
+pub use provenance::{current_commit, now_rfc3339};
 
 use evidence::{Counts, Unmapped};
 use inputs::Artifact;
@@ -86,7 +87,7 @@ impl ReportInputs {
             test_results: Vec::new(),
             runs: Vec::new(),
             commit: commit.into(),
-            generated_at: cli::now_rfc3339(),
+            generated_at: now_rfc3339(),
         }
     }
 }

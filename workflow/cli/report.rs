@@ -1,11 +1,11 @@
 //! `subretinal report`: provenance (the git commit), and — when no results are given — running
 //! the test suite and the standard campaign itself so the report is always of *this* commit.
 
-use super::{build_report, write_report, ReportError, ReportInputs, Verdict};
 use anyhow::{bail, Context};
+use report::{build_report, current_commit, now_rfc3339, write_report, ReportInputs, Verdict};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 /// Arguments of `subretinal report`. With none of `--campaign-results`, `--test-results`,
 /// `--runs`, the command produces the evidence itself: `cargo nextest run --profile ci`
@@ -39,28 +39,6 @@ pub struct ReportArgs {
     /// Exit with an error unless the verdict is green (for CI gates).
     #[arg(long)]
     pub strict: bool,
-}
-
-/// The commit of `repo` as the run summaries name theirs ([`crate::provenance::commit_of`]).
-pub fn current_commit(repo: &Path) -> Result<String, ReportError> {
-    crate::provenance::commit_of(repo).map_err(|e| ReportError::Io { path: repo.to_owned(), reason: e.to_string() })
-}
-
-/// Current UTC time as RFC 3339 (seconds), without a date-time dependency.
-pub fn now_rfc3339() -> String {
-    let secs = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    let (days, rem) = (secs / 86_400, secs % 86_400);
-    // Civil-from-days (H. Hinnant), valid for the Unix era.
-    let z = days as i64 + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
 }
 
 fn secs(d: Duration) -> String {
@@ -157,7 +135,7 @@ pub fn run_report_cli(args: &ReportArgs) -> anyhow::Result<()> {
     let mut timings = Vec::new();
     if inputs.campaign_results.is_empty() && inputs.test_results.is_empty() && inputs.runs.is_empty() {
         // Fail early on bad specs before spending minutes producing evidence.
-        super::specs::load_specs(&inputs.hazards, &inputs.requirements)?;
+        report::specs::load_specs(&inputs.hazards, &inputs.requirements)?;
         preflight()?;
         let dir = args.out.join("evidence");
         std::fs::create_dir_all(&dir).with_context(|| format!("create {}", dir.display()))?;
@@ -211,17 +189,4 @@ pub fn run_report_cli(args: &ReportArgs) -> anyhow::Result<()> {
         bail!("verdict is {} (--strict)", report.verdict);
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn timestamp_is_rfc3339_utc() {
-        let t = now_rfc3339();
-        assert_eq!(t.len(), 20, "{t}");
-        assert!(t.ends_with('Z') && &t[4..5] == "-" && &t[10..11] == "T", "{t}");
-        assert!(t.as_str() >= "2024-01-01T00:00:00Z");
-    }
 }
