@@ -8,29 +8,10 @@
 //! No type here carries ground truth: what reaches the image estimator is the acquisition
 //! (`devices::Acquisition`, truth taken out when it is made) and the [`WorkflowKnowledge`].
 
-use devices::oct_device::{PerceptionFaults, ScanMetadata, ScanRequest, SceneReceiver};
+pub use devices::oct_device::{AcquisitionInputs, WorkflowKnowledge};
+use devices::oct_device::{PerceptionFaults, ScanRequest, SceneReceiver};
 use devices::SurrogateEstimator;
-use nalgebra::{Isometry3, Vector3};
 use perception::{EstimatorKind, PerceptionResult};
-
-/// What the workflow knows at a scan, besides the volume: the scan's placement, the encoder
-/// prediction of the tip and the axial track. A recording keeps it with each volume so the
-/// pipeline can run on the volume again.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct WorkflowKnowledge {
-    /// Frame O in W (`T_WO`): where the workflow placed the scan (`crate::engine::oct_frame`).
-    pub t_wo: Isometry3<f64>,
-    /// What the workflow believes the tip to be now, in O: the last usable estimate's tip plus
-    /// the slider advance since then along the needle axis of the controller's kinematics
-    /// (SPEC §5.6: the encoder prediction fused with the image). `None` before any estimate.
-    pub predicted_tip_o: Option<Vector3<f64>>,
-    /// Where the controller has the tip along the needle axis at the acquisition, while the
-    /// needle moves only along that axis (the RCM phase's closing in on the stand-off, the
-    /// insertion and its hold: `None` in every other phase, where the tip also pivots). The image
-    /// estimator averages its tips over the volumes of one such track and fuses only within one
-    /// (SPEC §5.6).
-    pub encoder: Option<EncoderTrack>,
-}
 
 /// One scan for perception.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -41,18 +22,6 @@ pub struct ScanOrder {
     pub faults: PerceptionFaults,
     /// When the result is due (s, run clock: end of scan + the modelled processing latency).
     pub due: f64,
-}
-
-/// What of an acquisition the pipeline took besides the volume, as a recording keeps it beside
-/// each volume: the scan's metadata, the workflow's knowledge, the injected perception faults,
-/// and when the result was due. No ground truth.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct AcquisitionInputs {
-    pub scan: ScanMetadata,
-    pub knowledge: WorkflowKnowledge,
-    pub faults: PerceptionFaults,
-    /// When the result was due (s, run clock).
-    pub produced_at: f64,
 }
 
 /// One point of an axial track (SPEC §5.6).
@@ -88,13 +57,7 @@ impl PictureRequest {
 }
 
 /// What an imaging estimator kept of one acquisition (see [`PictureRequest`]).
-#[derive(Debug, Clone, PartialEq)]
-pub struct AcquisitionPictures {
-    pub volume_seq: u64,
-    pub inputs: AcquisitionInputs,
-    pub images: Vec<crate::oct_images::OctImage>,
-    pub volume: Option<perception::Volume>,
-}
+pub use recording::AcquisitionPictures;
 
 /// The simulator's surrogate as an estimator: each scan's scene from the simulated world's feed,
 /// the injected perception faults from the order.

@@ -18,8 +18,6 @@ pub mod faults;
 pub mod image_estimator;
 pub mod image_retina;
 pub mod link_bench;
-pub mod live;
-pub mod oct_images;
 pub mod orchestra;
 pub mod perception_cli;
 pub mod phases;
@@ -29,7 +27,6 @@ pub mod procedure;
 pub mod realtime;
 pub mod realtime_layout;
 pub mod realtime_run;
-pub mod recording;
 pub mod recording_glue;
 pub mod reperceive;
 pub mod robot_server;
@@ -42,3 +39,7 @@ pub mod supervisor;
 /// The evidence report and the provenance of results, a crate of their own.
 pub use report;
 pub use report::provenance;
+
+/// The recording, its OCT pictures and the live view, a crate of their own.
+pub use recording;
+pub use recording::{live, oct_images};

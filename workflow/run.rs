@@ -187,7 +187,7 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
     let recording_path = args.out.join("run.mcap");
     let (live, tap) = match &args.live {
         Some(address) => {
-            let (view, tap) = crate::live::LiveView::start(address, args.realtime)?;
+            let (view, tap) = crate::live::LiveView::start(address, args.realtime.then_some(crate::realtime_layout::enter_background as fn()))?;
             println!("live view: {} (Foxglove: Open connection → Foxglove WebSocket; layout specs/foxglove-layout.json)", view.url());
             if args.live_wait {
                 println!("waiting for a viewer to connect …");

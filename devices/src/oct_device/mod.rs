@@ -21,7 +21,8 @@ mod simulated;
 pub use replay::{is_nifti, scan_sidecar_path, ReplayOct};
 pub use simulated::{scene_feed, SceneFeed, SceneReceiver, SimulatedOct, SimulatedScene, MOUNTED_NEEDLE_ROLL};
 
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Vector3};
+use perception::tip_track::EncoderTrack;
 use perception::{Distortion, GroundTruth, Volume};
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
@@ -114,4 +115,35 @@ pub struct PerceptionFaults {
     pub depth_bias: f64,
     /// Fit a needle model other than the one mounted.
     pub wrong_needle: bool,
+}
+
+/// What the workflow knows at a scan, besides the volume: the scan's placement, the encoder
+/// prediction of the tip and the axial track. A recording keeps it with each volume so the
+/// pipeline can run on the volume again.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct WorkflowKnowledge {
+    /// Frame O in W (`T_WO`): where the workflow placed the scan (the workflow's scan plan).
+    pub t_wo: Isometry3<f64>,
+    /// What the workflow believes the tip to be now, in O: the last usable estimate's tip plus
+    /// the slider advance since then along the needle axis of the controller's kinematics
+    /// (SPEC §5.6: the encoder prediction fused with the image). `None` before any estimate.
+    pub predicted_tip_o: Option<Vector3<f64>>,
+    /// Where the controller has the tip along the needle axis at the acquisition, while the
+    /// needle moves only along that axis (the RCM phase's closing in on the stand-off, the
+    /// insertion and its hold: `None` in every other phase, where the tip also pivots). The image
+    /// estimator averages its tips over the volumes of one such track and fuses only within one
+    /// (SPEC §5.6).
+    pub encoder: Option<EncoderTrack>,
+}
+
+/// What of an acquisition the pipeline took besides the volume, as a recording keeps it beside
+/// each volume: the scan's metadata, the workflow's knowledge, the injected perception faults,
+/// and when the result was due. No ground truth.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct AcquisitionInputs {
+    pub scan: ScanMetadata,
+    pub knowledge: WorkflowKnowledge,
+    pub faults: PerceptionFaults,
+    /// When the result was due (s, run clock).
+    pub produced_at: f64,
 }

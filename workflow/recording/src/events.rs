@@ -132,7 +132,7 @@ pub enum RecordEvent {
     /// recorded when its estimate is. Boxed where it was made, so the control thread only moves it.
     Oct {
         t: f64,
-        pictures: Box<crate::estimator::AcquisitionPictures>,
+        pictures: Box<crate::AcquisitionPictures>,
     },
     /// The RCM point was registered (frame W).
     RcmRegistered {

@@ -8,7 +8,7 @@
 //! schema, so a viewer sees what the file gets. The server runs on a one-worker tokio runtime of
 //! its own; on the wall clock its threads go to the background core(s) as perception does.
 
-use crate::recording::{schemas, topics};
+use crate::{schemas, topics};
 use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema, WebSocketServer, WebSocketServerHandle};
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -105,15 +105,15 @@ pub fn parse_address(arg: &str) -> Result<(String, u16), LiveError> {
 
 impl LiveView {
     /// Start the server on `address` (HOST:PORT) with every fixed recording channel advertised;
-    /// `background`: on the wall clock, move its threads to the background core(s). Returns the
-    /// view and the tap for the recorder.
-    pub fn start(address: &str, background: bool) -> Result<(Self, LiveTap), LiveError> {
+    /// `thread_setup` runs first on each of its threads (on the wall clock: moving them to the
+    /// background core(s)). Returns the view and the tap for the recorder.
+    pub fn start(address: &str, thread_setup: Option<fn()>) -> Result<(Self, LiveTap), LiveError> {
         let (host, port) = parse_address(address)?;
         let ip = host.parse().unwrap_or(std::net::IpAddr::V4(std::net::Ipv4Addr::LOCALHOST));
         let mut builder = tokio::runtime::Builder::new_multi_thread();
         builder.worker_threads(1).thread_name("live-view").enable_all();
-        if background {
-            builder.on_thread_start(crate::realtime_layout::enter_background);
+        if let Some(setup) = thread_setup {
+            builder.on_thread_start(setup);
         }
         let runtime = builder.build().map_err(LiveError::Runtime)?;
         let context = Context::new();
@@ -141,8 +141,8 @@ impl LiveView {
         let thread = std::thread::Builder::new()
             .name("live-view".into())
             .spawn(move || {
-                if background {
-                    crate::realtime_layout::enter_background();
+                if let Some(setup) = thread_setup {
+                    setup();
                 }
                 serve(rx, &context, channels, &schema_texts)
             })

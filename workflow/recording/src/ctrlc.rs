@@ -1,7 +1,7 @@
 //! SIGINT and SIGTERM: a safe abort of the run, then a finished recording — never half a file.
 //!
 //! The handler only counts signals in atomics (all a signal handler may safely do). The first
-//! signal is the operator's abort: a run started with [`crate::procedure::RunMode::abort_on_signal`]
+//! signal is the operator's abort: a run started with the workflow's `RunMode::abort_on_signal`
 //! sees [`ctrlc_requested`] in its next control cycle and aborts (hold, retract when permitted),
 //! then writes its summary and finishes the recording as usual. A second signal means "stop now":
 //! the recorder's writer thread writes what is queued, finishes the MCAP file (summary section,

@@ -4,10 +4,10 @@
 //! the whole volume (`subretinal.OctVolume`, zstd-compressed).
 
 use super::{stamp, topics, WriterState};
-use crate::estimator::AcquisitionPictures;
+use crate::base64;
 use crate::oct_images::{Annotation, OctImage, OctView};
-use crate::recording::base64;
-use crate::recording::Result;
+use crate::AcquisitionPictures;
+use crate::Result;
 use serde_json::{json, Value};
 
 /// The frame of the OCT's volumes and pictures (the scan pattern S).
@@ -69,7 +69,7 @@ impl WriterState {
 
     fn write_oct_volume(&mut self, t: f64, pictures: &AcquisitionPictures, volume: &perception::Volume) -> Result<()> {
         let compressed = zstd::bulk::compress(&volume.data, VOLUME_ZSTD_LEVEL)
-            .map_err(|e| crate::recording::RecordingError::Writer(format!("compressing volume {}: {e}", pictures.volume_seq)))?;
+            .map_err(|e| crate::RecordingError::Writer(format!("compressing volume {}: {e}", pictures.volume_seq)))?;
         let log_time = self.log_time_for(topics::OCT_VOLUME, t);
         let message = json!({
             "timestamp": stamp(log_time),

@@ -10,7 +10,9 @@
 //! [`replay_text`] summarises it for `subretinal replay`.
 
 pub mod events;
+pub mod live;
 pub mod messages;
+pub mod oct_images;
 
 mod base64;
 mod bounded_records;
@@ -29,6 +31,17 @@ pub use writer::{topics, FinishedBy, Recorder, RecorderHandle, RecorderJoin, Rec
 pub use base64::{decode as base64_decode, encode as base64_encode};
 
 use std::path::PathBuf;
+
+/// What an imaging estimator kept of one acquisition for the recording: its pictures with the
+/// estimate drawn on them, the whole volume when asked for (`run --record-volumes`), and the
+/// inputs that went into the estimate beside the volume, so the pipeline can run on it again.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AcquisitionPictures {
+    pub volume_seq: u64,
+    pub inputs: devices::oct_device::AcquisitionInputs,
+    pub images: Vec<oct_images::OctImage>,
+    pub volume: Option<perception::Volume>,
+}
 
 /// Everything that can go wrong while recording or reading a recording.
 #[derive(Debug, thiserror::Error)]
