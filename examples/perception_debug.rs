@@ -15,7 +15,7 @@ use perception::{localize, LocalizeOptions, NeedleModel};
 /// `calib OUT [ROLL_DEG]`: the devices-renderer volume of the hand-eye calibration scene
 /// (`calibration_cli::CalibrationSim`, `Renderer::Devices`) at its start pose.
 fn write_calibration_volume(out: &str, roll_deg: f64) -> Result<()> {
-    use subretinal::calibration_cli::{CalibrationSim, Renderer};
+    use subretinal::cli::calibration::{CalibrationSim, Renderer};
     let sim = CalibrationSim::new(1, CalibrationSim::DIMS, Renderer::Devices)?;
     let up = sim.scanner.up_w();
     let tip = sim.eye.target_on_ilm() + up * 200e-6 - sim.scanner.pose_wo.rotation * nalgebra::Vector3::new(100e-6, -100e-6, 0.0);

@@ -10,7 +10,7 @@ use nalgebra::{Isometry3, Vector3};
 use perception::distortion::calibrate_distortion;
 use perception::Distortion;
 use std::sync::OnceLock;
-use subretinal::calibration_cli::{
+use subretinal::cli::calibration::{
     bench_solver, bench_sphere, calibrate_slide, calibrate_slide_reversal, simulated_slide, simulated_slides, solve_capture, CalibrationSim, Capture,
     MethodReport, Renderer, Solver,
 };

@@ -4,7 +4,7 @@
 //! scenario's seeds among them); `subretinal campaign` runs all of them (BENCHMARKS.md).
 
 use std::path::Path;
-use subretinal::campaign::{execute, CampaignFile, TwinTrajectories, STANDARD_CAMPAIGN};
+use subretinal::cli::campaign::{execute, CampaignFile, TwinTrajectories, STANDARD_CAMPAIGN};
 use subretinal::faults::FaultCatalogue;
 mod common;
 

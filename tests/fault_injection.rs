@@ -6,7 +6,7 @@
 //! in each cycle record), not from the watchdog's flags.
 
 use subretinal::bounds::MotionEffect;
-use subretinal::campaign::{execute, Effect, Judgement, PlannedRun, TwinTrajectories};
+use subretinal::cli::campaign::{execute, Effect, Judgement, PlannedRun, TwinTrajectories};
 use subretinal::faults::{FaultCatalogue, FaultSpec, Trigger};
 mod common;
 

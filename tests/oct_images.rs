@@ -84,7 +84,7 @@ fn a_recording_holds_every_acquisitions_pictures_and_volume() {
 #[test]
 fn reperceiving_the_recorded_volumes_gives_the_recorded_estimates() {
     let recording = recording();
-    let same = subretinal::reperceive::reperceive(recording, None).expect("reperceive");
+    let same = subretinal::cli::reperceive::reperceive(recording, None).expect("reperceive");
     let contents = subretinal::recording::reader::read_recording(recording).expect("read the recording");
     assert_eq!(same.rows.len(), contents.estimates.len(), "one row per recorded volume and estimate");
     assert!(same.rows.iter().all(|r| r.recorded.is_some()), "every volume has its recorded estimate");
@@ -93,12 +93,12 @@ fn reperceiving_the_recorded_volumes_gives_the_recorded_estimates() {
     assert!(same.rows.iter().filter(|r| r.replayed.depth.is_some()).count() * 2 > same.rows.len(), "most volumes have a depth");
 
     // Another needle model changes what the pipeline finds; the table lists exactly those rows.
-    let other = subretinal::reperceive::reperceive(recording, Some("41g")).expect("reperceive with 41g");
+    let other = subretinal::cli::reperceive::reperceive(recording, Some("41g")).expect("reperceive with 41g");
     let changed = other.rows.iter().filter(|r| !r.identical()).count();
     assert!(changed > 0, "a 41G model found the same 30G needle in every volume");
-    let table = subretinal::reperceive::difference_table(&other, false);
+    let table = subretinal::cli::reperceive::difference_table(&other, false);
     assert_eq!(table.lines().count(), 2 + changed, "{table}");
-    let plot = subretinal::reperceive::depth_plot(&same);
+    let plot = subretinal::cli::reperceive::depth_plot(&same);
     assert_eq!(plot.matches("<polyline").count(), 2, "recorded and re-perceived depth");
 
     // The CLI on a recording without volumes says how to make one.

@@ -100,11 +100,11 @@ fn a_real_50_ms_stall_of_the_control_thread_trips_and_ends_safely_recorded() {
     std::fs::create_dir_all(&dir).expect("temp dir");
     let path = dir.join("run.mcap");
     let c = config("nominal", 1, &["control.stall:duration_s=0.05@t=1"]);
-    let recorder = subretinal::recording_glue::start(&path, &c, "name = \"nominal\"", false).expect("recorder");
+    let recorder = subretinal::cli::recording_glue::start(&path, &c, "name = \"nominal\"", false).expect("recorder");
     let outcome = run_procedure_in(&c, &recorder, &mut |_| true, &mut |_| false, RunMode::realtime(false)).expect("run");
     let summary = outcome.summary.clone();
     drop(outcome);
-    let (file, dropped) = subretinal::recording_glue::finish(recorder, &summary).expect("finish");
+    let (file, dropped) = subretinal::cli::recording_glue::finish(recorder, &summary).expect("finish");
     assert_eq!(summary.clock, "wall");
     assert_eq!(summary.outcome, subretinal::procedure::Outcome::Aborted);
     assert!(summary.safe_state_reached, "{}", summary.final_state);

@@ -15,7 +15,7 @@ use proptest::sample::Index;
 use proptest::test_runner::{Config, RngSeed};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
-use subretinal::campaign::CampaignFile;
+use subretinal::cli::campaign::CampaignFile;
 use subretinal::faults::{FaultCatalogue, FaultSpec, PHASE_NAMES};
 use subretinal::scenario::Scenario;
 
@@ -202,11 +202,11 @@ fn valid_recording() -> &'static Vec<u8> {
     BYTES.get_or_init(|| {
         let path = scratch("valid.mcap");
         let config = common::builtin_config("nominal", 1, &["command.nan@t=0.05"]);
-        let recorder = subretinal::recording_glue::start(&path, &config, "name = \"nominal\"", true).expect("start the recorder");
+        let recorder = subretinal::cli::recording_glue::start(&path, &config, "name = \"nominal\"", true).expect("start the recorder");
         let outcome = subretinal::procedure::run_procedure(&config, &recorder, &mut |_| true, &mut |_| false).expect("run");
         let summary = outcome.summary.clone();
         drop(outcome);
-        let (file, _) = subretinal::recording_glue::finish(recorder, &summary).expect("finish the recording");
+        let (file, _) = subretinal::cli::recording_glue::finish(recorder, &summary).expect("finish the recording");
         std::fs::read(file).expect("read the recording")
     })
 }

@@ -12,9 +12,9 @@ use nalgebra::Vector3;
 use perception::{EstimatorKind, Rejection};
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use subretinal::cli::perception::PerceiveReport;
 use subretinal::estimator::{EncoderTrack, Estimator, ScanOrder, WorkflowKnowledge};
 use subretinal::image_estimator::{ImageEstimator, ImagePipeline};
-use subretinal::perception_cli::PerceiveReport;
 use subretinal::scan_plan::{nominal_approach, planned_scan};
 
 fn bin() -> PathBuf {

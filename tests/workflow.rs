@@ -161,11 +161,11 @@ fn recording_reads_back_with_every_channel() {
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("run.mcap");
     let c = config("nominal", 7);
-    let recorder = subretinal::recording_glue::start(&path, &c, "name = \"nominal\"", true).unwrap();
+    let recorder = subretinal::cli::recording_glue::start(&path, &c, "name = \"nominal\"", true).unwrap();
     let outcome = subretinal::procedure::run_procedure(&c, &recorder, &mut |_| true, &mut |_| false).unwrap();
     let summary = outcome.summary.clone();
     drop(outcome);
-    let (file, dropped) = subretinal::recording_glue::finish(recorder, &summary).unwrap();
+    let (file, dropped) = subretinal::cli::recording_glue::finish(recorder, &summary).unwrap();
     assert_eq!(dropped, 0);
     let contents = subretinal::recording::read_recording(std::path::Path::new(&file)).unwrap();
     for topic in ["/robot/state", "/safety/status", "/tip/pose", "/tf", "/workflow/transitions", "/perception/estimates", "/scene", "/summary"] {

@@ -431,7 +431,7 @@ fn summarize(engine: &Engine, config: &RunConfig, abort_reason: Option<String>, 
             (Some(meter), Some(clock)) => Some(meter.stats(&clock, &engine.limits)),
             _ => None,
         },
-        commit: crate::cli_support::commit_id(),
+        commit: crate::provenance::commit_id(),
         wall_s,
     }
 }

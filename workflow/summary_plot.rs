@@ -5,8 +5,8 @@
 //! phases are shaded behind both and the trips named in the titles. Drawn from the recording, so
 //! a run and its replay give the same picture.
 
+use crate::recorded_config::{recorded_limits, recorded_scenario};
 use crate::recording::RecordingContents;
-use crate::recording_glue::{recorded_limits, recorded_scenario};
 use crate::report::plots::{empty_plot, line_chart_with_bands, Band, RefLine, Series, MAX_POINTS};
 use safety::Limits;
 use std::fmt::Write;

@@ -61,6 +61,13 @@ pub fn now_rfc3339() -> String {
     format!("{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
 }
 
+/// The commit of the tree in the working directory ([`commit_of`]), or "unknown" outside a git
+/// checkout. Cached: it is asked once per process.
+pub fn commit_id() -> String {
+    static COMMIT: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    COMMIT.get_or_init(|| commit_of(Path::new(".")).unwrap_or_else(|_| "unknown".to_string())).clone()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -30,8 +30,8 @@ pub use outputs::{per_fault_summary, summary_table, FaultSummary, CSV_COLUMNS};
 /// The most parallel runs `--jobs` accepts (each is a thread with its own simulator).
 pub const MAX_JOBS: usize = 1024;
 
-pub const STANDARD_CAMPAIGN: &str = include_str!("../specs/campaigns/standard.toml");
-pub const QUICK_CAMPAIGN: &str = include_str!("../specs/campaigns/quick.toml");
+pub const STANDARD_CAMPAIGN: &str = include_str!("../../specs/campaigns/standard.toml");
+pub const QUICK_CAMPAIGN: &str = include_str!("../../specs/campaigns/quick.toml");
 
 /// One `[[case]]` of a campaign file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -307,7 +307,7 @@ pub fn campaign_identity(campaign: &LoadedCampaign, robot: &devices::RobotParams
     scenarios.insert("nominal");
     let mut parts = vec![campaign.text.clone(), crate::faults::FAULTS_TOML.to_string(), robot, limits];
     for name in scenarios {
-        let (_, _, text) = crate::run::load_scenario(Some(name)).with_context(|| format!("{}: scenario {name}", campaign.path.display()))?;
+        let (_, _, text) = crate::cli::run::load_scenario(Some(name)).with_context(|| format!("{}: scenario {name}", campaign.path.display()))?;
         parts.extend([name.to_string(), text]);
     }
     let mut hasher = Sha256::new();
@@ -332,7 +332,7 @@ pub fn shard_runs<T>(runs: Vec<T>, shard: ShardIdentity) -> Vec<T> {
 }
 
 /// `subretinal campaign`.
-pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<crate::exit_status::ExitStatus> {
+pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<crate::cli::exit_status::ExitStatus> {
     let wall = std::time::Instant::now();
     let loaded = load_campaign(args)?;
     let identity = campaign_identity(&loaded, robot, limits)?;
@@ -344,7 +344,7 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
     if let Some(shard) = shard {
         runs = shard_runs(runs, shard);
     }
-    let (scenario, scenario_path, _) = crate::run::load_scenario(None)?;
+    let (scenario, scenario_path, _) = crate::cli::run::load_scenario(None)?;
     let base =
         RunConfig { scenario, scenario_path, robot: robot.clone(), limits: limits.clone(), eye: devices::EyeParams::builtin(), seed: 1, faults: Vec::new() };
     if let Some(jobs) = args.jobs.filter(|j| !(1..=MAX_JOBS).contains(j)) {
@@ -356,7 +356,7 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
     let results = CampaignResults {
         schema_version: CAMPAIGN_SCHEMA_VERSION,
         header: CampaignHeader {
-            commit: crate::cli_support::commit_id(),
+            commit: crate::provenance::commit_id(),
             campaign_file: path.display().to_string(),
             campaign_sha256: Some(crate::provenance::sha256_hex(text.as_bytes())),
             command: std::env::args().collect::<Vec<_>>().join(" "),
@@ -385,9 +385,9 @@ pub fn run_campaign_cli(args: &CampaignArgs, robot: &devices::RobotParams, limit
     let failed = results.runs.iter().filter(|r| r.verdict == crate::report::inputs::RowVerdict::Fail).count();
     if failed > 0 {
         eprintln!("{failed} of {} runs failed", results.runs.len());
-        return Ok(crate::exit_status::ExitStatus::Failed);
+        return Ok(crate::cli::exit_status::ExitStatus::Failed);
     }
-    Ok(crate::exit_status::ExitStatus::Done)
+    Ok(crate::cli::exit_status::ExitStatus::Done)
 }
 
 /// Execute `runs` on `jobs` threads, each taking the next run not yet taken, with a progress bar

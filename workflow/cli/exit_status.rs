@@ -82,7 +82,7 @@ pub struct InputError(pub String);
 #[macro_export]
 macro_rules! input_error {
     ($($arg:tt)*) => {
-        anyhow::Error::new($crate::exit_status::InputError(format!($($arg)*)))
+        anyhow::Error::new($crate::cli::exit_status::InputError(format!($($arg)*)))
     };
 }
 

@@ -185,14 +185,14 @@ pub fn default_pose(eye: &EyeModel) -> (Vector3<f64>, Vector3<f64>) {
 }
 
 pub fn sim_volume_cli(args: &SimVolumeArgs) -> Result<()> {
-    let (scenario, _, _) = crate::run::load_scenario(args.scenario.as_deref())?;
+    let (scenario, _, _) = crate::cli::run::load_scenario(args.scenario.as_deref())?;
     let eye = EyeModel::new(scenario.eye_params(&EyeParams::builtin()), args.seed);
     let needle = load_needle(args.needle.as_deref().unwrap_or(&scenario.needle))?;
     let dims = args.resolution.map(Resolution::dims).unwrap_or([scenario.oct.a_scans, scenario.oct.b_scans, scenario.oct.depth_px]);
     let scanner = sim_scanner(&eye, dims)?;
     let (tip_w, axis_w) = match &args.pose {
         Some(text) => {
-            let v: [f64; 6] = crate::cli_support::parse_vector(text).context("--pose tip_x,tip_y,tip_z,axis_x,axis_y,axis_z (mm, frame O)")?;
+            let v: [f64; 6] = crate::cli::support::parse_vector(text).context("--pose tip_x,tip_y,tip_z,axis_x,axis_y,axis_z (mm, frame O)")?;
             let tip_o = Vector3::new(v[0], v[1], v[2]) * 1e-3;
             let axis_o = Vector3::new(v[3], v[4], v[5]);
             let Some(axis_o) = axis_o.try_normalize(1e-12) else { crate::bail_input!("--pose: the needle axis must not be zero") };
@@ -292,7 +292,7 @@ pub fn read_volume(path: &Path, dims: Option<&str>) -> Result<Volume> {
     if name.ends_with(".img") {
         let dims: [usize; 3] = match dims {
             Some(text) => {
-                let v: [f64; 3] = crate::cli_support::parse_vector(text).context("--dims nx,ny,nz")?;
+                let v: [f64; 3] = crate::cli::support::parse_vector(text).context("--dims nx,ny,nz")?;
                 if v.iter().any(|x| *x < 1.0 || x.fract() != 0.0) {
                     crate::bail_input!("--dims {text}: dimensions must be positive integers");
                 }

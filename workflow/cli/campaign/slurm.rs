@@ -263,7 +263,7 @@ pub fn submit_cli(
         campaign: loaded.file.name.clone(),
         campaign_file: loaded.path.display().to_string(),
         campaign_identity: identity,
-        commit: crate::cli_support::commit_id(),
+        commit: crate::provenance::commit_id(),
         runs,
         tasks: plan.tasks,
         array_job: array_job.clone(),

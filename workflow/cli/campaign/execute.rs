@@ -4,7 +4,7 @@
 use super::judge::{judge, Judgement};
 use super::{loopback, PlannedRun};
 use crate::bounds::{BoundLimits, BoundsSink, MotionEffect, Trajectory};
-use crate::campaign::judge::Effect;
+use crate::cli::campaign::judge::Effect;
 use crate::faults::{FaultCatalogue, Trigger};
 use crate::procedure::{run_procedure, run_procedure_with, RunConfig, RunMode, RunSummary};
 use crate::report::inputs::{CampaignRow, RowVerdict, Trigger as RowTrigger};
@@ -33,7 +33,7 @@ impl TwinTrajectories {
 fn configure(run: &PlannedRun, base: &RunConfig) -> Result<(RunConfig, BoundLimits, f64)> {
     let mut config = base.clone();
     if let Some(s) = &run.scenario {
-        let (scenario, path, _) = crate::run::load_scenario(Some(s))?;
+        let (scenario, path, _) = crate::cli::run::load_scenario(Some(s))?;
         config.scenario = scenario;
         config.scenario_path = path;
     }

@@ -36,10 +36,3 @@ pub fn parse_vector<const N: usize>(text: &str) -> Result<[f64; N]> {
     }
     Ok(out)
 }
-
-/// The commit of the tree in the working directory ([`crate::provenance::commit_of`]), or
-/// "unknown" outside a git checkout. Cached: it is asked once per process.
-pub fn commit_id() -> String {
-    static COMMIT: std::sync::OnceLock<String> = std::sync::OnceLock::new();
-    COMMIT.get_or_init(|| crate::provenance::commit_of(Path::new(".")).unwrap_or_else(|_| "unknown".to_string())).clone()
-}

@@ -184,7 +184,7 @@ pub fn reperceive(path: &Path, needle: Option<&str>) -> Result<Reperception> {
     if volumes == 0 {
         bail!("{} holds no OCT volumes: record the run with `subretinal run --record-volumes`", path.display());
     }
-    let scenario = crate::recording_glue::recorded_scenario(&contents)?.with_context(|| format!("{}: the run metadata has no scenario", path.display()))?;
+    let scenario = crate::recorded_config::recorded_scenario(&contents)?.with_context(|| format!("{}: the run metadata has no scenario", path.display()))?;
     if scenario.perception != PerceptionMode::Image {
         bail!("{}: the run used the surrogate estimator, which sees no volumes", path.display());
     }
@@ -222,7 +222,7 @@ pub fn reperceive(path: &Path, needle: Option<&str>) -> Result<Reperception> {
         row.recorded = recorded.remove(&row.volume_seq);
     }
     let recorded_commit = run.get("commit").cloned().unwrap_or_default();
-    Ok(Reperception { rows, recorded_commit, commit: crate::cli_support::commit_id(), needle, target_depth: scenario.target_depth() })
+    Ok(Reperception { rows, recorded_commit, commit: crate::provenance::commit_id(), needle, target_depth: scenario.target_depth() })
 }
 
 fn um(v: Option<f64>) -> String {

@@ -2,8 +2,8 @@
 //! trocar registration, RCM, calibration, approved insertion to the target depth, hold, retract —
 //! in deterministic simulated time by default, recorded to MCAP.
 
+use crate::cli::exit_status::ExitStatus;
 use crate::engine::{Engine, NullSink, RecordSink};
-use crate::exit_status::ExitStatus;
 use crate::faults::{FaultCatalogue, FaultSpec};
 use crate::procedure::{run_procedure_with, RunConfig, RunMode, RunSummary};
 use crate::scenario::Scenario;
@@ -204,7 +204,7 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
     let recorder = if args.no_recording {
         None
     } else {
-        Some(crate::recording_glue::start_live(&recording_path, &config, &scenario_text, !args.realtime, tap)?.with_volumes(args.record_volumes))
+        Some(crate::cli::recording_glue::start_live(&recording_path, &config, &scenario_text, !args.realtime, tap)?.with_volumes(args.record_volumes))
     };
     if recorder.is_none() {
         crate::recording::exit_on_second_signal();
@@ -228,14 +228,14 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
         _ => None,
     };
     let run = if args.realtime {
-        crate::realtime_run::run_paced(&config, sink, RunMode::realtime(interactive), &mut approver, &mut acknowledge, network)?
+        crate::cli::realtime_run::run_paced(&config, sink, RunMode::realtime(interactive), &mut approver, &mut acknowledge, network)?
     } else {
         let mode = if args.orchestrated { RunMode::ORCHESTRATED } else { RunMode::LOCKSTEP }.with_abort_on_signal();
         run_procedure_with(&config, sink, &mut approver, &mut acknowledge, mode, network)?.summary
     };
     let mut summary: RunSummary = run;
     if let Some(recorder) = recorder {
-        let (path, dropped) = crate::recording_glue::finish(recorder, &summary)?;
+        let (path, dropped) = crate::cli::recording_glue::finish(recorder, &summary)?;
         summary.recording = Some(path);
         summary.recording_dropped = dropped;
     }
@@ -337,13 +337,13 @@ pub fn replay_cli(file: &Path, verify: bool, svg: Option<&Path>, robot: &RobotPa
     let faults: Vec<String> =
         summary.get("faults").and_then(|f| f.as_array()).map(|a| a.iter().filter_map(|x| x.as_str().map(String::from)).collect()).unwrap_or_default();
     let run_meta = contents.metadata.get("run").context("the recording has no run metadata")?;
-    let scenario = crate::recording_glue::recorded_scenario(&contents)?.context("the run metadata has no scenario")?;
+    let scenario = crate::recorded_config::recorded_scenario(&contents)?.context("the run metadata has no scenario")?;
     let scenario_name = run_meta.get("scenario_name").cloned().unwrap_or_else(|| "recorded".into());
     let catalogue = FaultCatalogue::builtin();
     let faults = faults.iter().map(|f| FaultSpec::parse(f, &catalogue)).collect::<Result<Vec<_>, _>>()?;
     // The run is re-run with the robot and limits it was recorded with, not this invocation's.
-    let recorded_robot = crate::recording_glue::recorded_robot(&contents)?.unwrap_or_else(|| robot.clone());
-    let recorded_limits = crate::recording_glue::recorded_limits(&contents)?.unwrap_or_else(|| limits.clone());
+    let recorded_robot = crate::recorded_config::recorded_robot(&contents)?.unwrap_or_else(|| robot.clone());
+    let recorded_limits = crate::recorded_config::recorded_limits(&contents)?.unwrap_or_else(|| limits.clone());
     if &recorded_robot != robot || &recorded_limits != limits {
         println!("verify: re-running with the robot parameters and limits stored in the recording (they differ from this invocation's)");
     }
