@@ -30,7 +30,8 @@
 //! Depth is measured from the undeformed ILM, as the target is: while the needle presses on the
 //! ILM before puncture, the dimple under it is not the retina's position. A fused estimate takes
 //! the ILM under the predicted tip from the last volume above the retina, moved by the retina's
-//! offset since then as measured away from the tip and its shadow ([`retina_offset`]), so eye
+//! offset since then as measured away from the tip and its shadow
+//! (`perception::fusion::retina_offset`), so eye
 //! motion still shows in it (SR-CONSIST) while the dimple does not.
 //!
 //! Every volume's ILM is also registered against a reference ILM (`crate::image_retina`,
@@ -44,6 +45,7 @@ use crate::oct_images::{oct_images, Overlay};
 use devices::oct::{OctScanner, SCAN_RANGE_3MM};
 use devices::oct_device::{Acquisition, OctDevice, PerceptionFaults};
 use nalgebra::{Isometry3, Point3, Vector3};
+use perception::fusion::{self, FusedTip};
 use perception::retina_motion::RegistrationOptions;
 use perception::surface::SurfaceGrid;
 use perception::{localize, EstimatorKind, Localization, LocalizeOptions, NeedleCalibration, NeedleKind, NeedleModel, PerceptionResult, Rejection, Volume};
@@ -53,49 +55,6 @@ pub use perception::tip_track::{TipTrack, TRACK_GATE};
 
 /// Volumes averaged into the microcannula calibration (thesis Ch. 5: 5).
 const CALIBRATION_VOLUMES: usize = 5;
-
-/// The ILM dimple under a needle that presses on it before puncture (SPEC §3: up to
-/// `max_indentation`, spread over a few hundred µm) is a local deformation, not the retina's
-/// position: depth is measured from the undeformed ILM. Cells of the retinal surface farther than
-/// this from the predicted tip (and off the needle's shadow) compare the current volume with the
-/// last one taken above the retina.
-const DIMPLE_EXCLUSION: f64 = 0.9e-3;
-/// Half-width of the needle's shadow band on the retina excluded from that comparison.
-const SHADOW_EXCLUSION: f64 = 0.45e-3;
-/// Fewest compared cells for the offset.
-const MIN_COMPARED_CELLS: usize = 50;
-
-/// Median z offset (m) of the retinal surface `current` against `reference` over the cells both
-/// measured, away from the tip at `tip` and from the needle's shadow along the xy projection of
-/// `line` behind the tip; `None` with too few such cells. Eye motion moves the whole retina and
-/// shows here; a dimple under the tip does not.
-pub fn retina_offset(current: &SurfaceGrid, reference: &SurfaceGrid, tip: &Vector3<f64>, line: &perception::geometry::Line3) -> Option<f64> {
-    if current.nx != reference.nx || current.ny != reference.ny || current.cell != reference.cell {
-        return None;
-    }
-    let back = nalgebra::Vector2::new(-line.direction.x, -line.direction.y);
-    let back = back.try_normalize(1e-9);
-    let mut diffs: Vec<f64> = (0..current.nx * current.ny)
-        .filter(|&i| current.measured[i] && reference.measured[i] && current.z[i].is_finite() && reference.z[i].is_finite())
-        .filter(|&i| {
-            let c = nalgebra::Vector2::new(((i % current.nx) as f64 + 0.5) * current.cell, ((i / current.nx) as f64 + 0.5) * current.cell);
-            let d = c - nalgebra::Vector2::new(tip.x, tip.y);
-            let in_shadow = back.is_some_and(|b| d.dot(&b) > 0.0 && (d.x * b.y - d.y * b.x).abs() < SHADOW_EXCLUSION);
-            d.norm() > DIMPLE_EXCLUSION && !in_shadow
-        })
-        .map(|i| current.z[i] - reference.z[i])
-        .collect();
-    if diffs.len() < MIN_COMPARED_CELLS {
-        return None;
-    }
-    let mid = diffs.len() / 2;
-    diffs.select_nth_unstable_by(mid, f64::total_cmp);
-    Some(diffs[mid])
-}
-
-/// Confidence factor of an encoder-predicted tip against an imaged one: the depth is measured,
-/// the tip position along the axis is not.
-const FUSED_CONFIDENCE: f64 = 0.5;
 
 /// Why an image estimator could not be set up.
 #[derive(Debug, thiserror::Error)]
@@ -250,47 +209,6 @@ impl ImageEstimator {
     pub fn calibration(&self) -> Option<&NeedleCalibration> {
         self.calibration.as_ref()
     }
-
-    /// SPEC §5.6 fusion for a tip the volume cannot determine: the encoder-predicted tip
-    /// (frame S here), cross-checked against the imaged needle axis, its depth under the ILM
-    /// reconstructed from this volume (Eq. 5.8, 5.9) and its margin to the RPE.
-    fn fuse(
-        &self,
-        volume: &Volume,
-        localization: &Localization,
-        model: &NeedleModel,
-        predicted_s: &Vector3<f64>,
-        axis_line: Option<&perception::geometry::Line3>,
-    ) -> Result<(Vector3<f64>, f64, Option<f64>, f64), Rejection> {
-        let Some(line) = axis_line else {
-            return Err(Rejection::TipUndetermined);
-        };
-        // The prediction must lie on the needle the volume shows (within its radius plus the
-        // RANSAC threshold of §5.3), else the encoders and the image disagree.
-        let off_axis = line.distance(predicted_s);
-        let allowed = 0.5 * model.diameter + self.options.axis_threshold;
-        if !(off_axis <= allowed) {
-            return Err(Rejection::PredictionOffAxis { off_axis, allowed });
-        }
-        let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
-        if !(predicted_s.x >= 0.0 && predicted_s.y >= 0.0 && predicted_s.x <= extent[0] && predicted_s.y <= extent[1]) {
-            return Err(Rejection::PredictionOutsideField);
-        }
-        // The volume's own surfaces, as `localize` reconstructed them (§5.4.3).
-        let Some(ilm) = localization.ilm.as_deref() else {
-            return Err(Rejection::NoRetinalSurface);
-        };
-        let k = self.options.surface.tangent_k;
-        // The undeformed ILM under the predicted tip: the anchor volume's surface there, moved by
-        // the retina's offset since (measured away from the tip, see `retina_offset`); the
-        // current surface itself when there is no anchor surface or too little to compare.
-        let Some(ilm_z) = self.undeformed_ilm_z(ilm, predicted_s, line) else {
-            return Err(Rejection::NoRetinaUnderPrediction);
-        };
-        let rpe_margin = localization.rpe.as_ref().and_then(|rpe| rpe.z_at(predicted_s.x, predicted_s.y, k)).map(|z| z - predicted_s.z);
-        let confidence = FUSED_CONFIDENCE * ilm.coverage().clamp(0.0, 1.0).sqrt();
-        Ok((*predicted_s, ilm_z, rpe_margin, confidence))
-    }
 }
 
 impl ImageEstimator {
@@ -351,7 +269,7 @@ impl ImageEstimator {
                     let fused = predicted_s.ok_or(Rejection::TipUndetermined).and_then(|p| self.fuse(&volume, &localization, &model, &p, line));
                     let contact_zone = -(TRACK_GATE + self.options.tissue_contact_margin);
                     result = match fused {
-                        Ok(f) if f.0.z - f.1 > contact_zone => self.fused_result(&stamp, &localization, f),
+                        Ok(f) if f.depth() > contact_zone => self.fused_result(&stamp, &localization, f),
                         _ => reject(Rejection::OffEncoderTrack { distance: innovation.unwrap_or(f64::NAN), volumes: self.track.len(), gate: TRACK_GATE }),
                     };
                 } else {
@@ -467,40 +385,28 @@ impl ImageEstimator {
 }
 
 impl ImageEstimator {
-    /// The undeformed ILM's z under `tip` (frame S): the reference volume's surface there,
-    /// moved by the retina's offset since (measured away from the tip, see `retina_offset`); the
-    /// current surface `ilm` itself when there is no reference or too little to compare.
+    /// The undeformed ILM's z under `tip` (frame S), against the anchor volume's surface
+    /// ([`perception::fusion::undeformed_ilm_z`]).
     fn undeformed_ilm_z(&self, ilm: &SurfaceGrid, tip: &Vector3<f64>, line: &perception::geometry::Line3) -> Option<f64> {
-        let k = self.options.surface.tangent_k;
-        let anchored = self.reference_ilm.as_ref().and_then(|reference| {
-            let offset = retina_offset(ilm, reference, tip, line)?;
-            Some(reference.z_at(tip.x, tip.y, k)? + offset)
-        });
-        anchored.or_else(|| ilm.z_at(tip.x, tip.y, k))
+        fusion::undeformed_ilm_z(ilm, self.reference_ilm.as_deref(), tip, line, self.options.surface.tangent_k)
     }
 
-    /// A fused result (frame S) from `fuse`'s tip, ILM z, RPE margin and confidence.
-    fn fused_result(
+    /// SPEC §5.6 fusion of the encoder-predicted tip `predicted_s` with this volume
+    /// ([`perception::fusion::fuse_prediction`]).
+    fn fuse(
         &self,
-        stamp: &ScanStamp,
-        localization: &perception::Localization,
-        (tip_s, ilm_z, rpe_margin, confidence): (Vector3<f64>, f64, Option<f64>, f64),
-    ) -> PerceptionResult {
-        PerceptionResult {
-            volume_seq: stamp.volume_seq,
-            acquired_at: stamp.acquired_at,
-            produced_at: stamp.produced_at,
-            tip: Some(tip_s),
-            axis: localization.axis.as_ref().map(|a| a.line.direction),
-            roll: None,
-            depth: Some(tip_s.z - ilm_z),
-            rpe_margin,
-            ilm_z_at_tip: Some(ilm_z),
-            confidence,
-            rejected: None,
-            source: EstimatorKind::Image,
-            retina_motion: None,
-        }
+        volume: &Volume,
+        localization: &Localization,
+        model: &NeedleModel,
+        predicted_s: &Vector3<f64>,
+        axis_line: Option<&perception::geometry::Line3>,
+    ) -> Result<FusedTip, Rejection> {
+        fusion::fuse_prediction(volume, localization, model, predicted_s, axis_line, self.reference_ilm.as_deref(), &self.options)
+    }
+
+    /// A fused result (frame S) of the scan `stamp` names.
+    fn fused_result(&self, stamp: &ScanStamp, localization: &Localization, fused: FusedTip) -> PerceptionResult {
+        fused.result(stamp.volume_seq, stamp.acquired_at, stamp.produced_at, localization.axis.as_ref().map(|a| a.line.direction))
     }
 
     /// Frame S → O, the debug trace.

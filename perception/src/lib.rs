@@ -23,6 +23,7 @@ pub mod calibration;
 pub mod deformed;
 pub mod distortion;
 pub mod estimate;
+pub mod fusion;
 pub mod geometry;
 pub mod handeye;
 pub mod io;
