@@ -68,9 +68,7 @@ pub fn needle_axis(
     // Tighten: refit on the centres within 3 × the robust spread (boxes cut by the bevel sit
     // slightly off the cylinder's line but within the RANSAC threshold).
     let mut d: Vec<f64> = centres.iter().map(|c| line.distance(c)).collect();
-    let mut sorted = d.clone();
-    sorted.sort_by(f64::total_cmp);
-    let median = sorted[sorted.len() / 2];
+    let median = crate::stats::upper_median_in_place(&mut d.clone()).unwrap_or(0.0);
     let tight = (3.0 * 1.4826 * median).max(5e-6).min(threshold);
     let inner: Vec<Vector3<f64>> = centres.iter().zip(&d).filter(|(_, &e)| e <= tight).map(|(c, _)| *c).collect();
     if inner.len() >= 3 {

@@ -204,9 +204,7 @@ fn analyse_bscan(volume: &Volume, iy: usize, opts: &DeformedOptions, needle_px: 
             if w.is_empty() {
                 return f64::NAN;
             }
-            let mid = w.len() / 2;
-            w.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-            w[mid]
+            crate::stats::upper_median_in_place(&mut w).unwrap_or(f64::NAN)
         })
         .collect();
     let margin_px = opts.above_margin / sz;
@@ -402,10 +400,7 @@ fn classify_roi(volume: &Volume, roi: &Roi, analysis: &Bscan, predicted: (f64, f
     let reference: Vec<f64> =
         columns.iter().filter(|&&ix| (ix as f64 - predicted.0).abs() > 3.0 * rx).filter_map(|&ix| band_mean(ix, depth_under(ix), 3.0 * rz)).collect();
     if reference.len() >= 4 {
-        let mut r = reference.clone();
-        let mid = r.len() / 2;
-        r.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-        let ref_level = r[mid];
+        let ref_level = crate::stats::upper_median_in_place(&mut reference.clone()).unwrap_or(f64::NAN);
         // Shadowed A-scans within ±2r of the prediction: smoothed over 3 A-scans.
         let near: Vec<usize> = columns.iter().copied().filter(|&ix| (ix as f64 - predicted.0).abs() <= 2.0 * rx).collect();
         let drops: Vec<(usize, f64)> = near.iter().filter_map(|&ix| band_mean(ix, depth_under(ix), 3.0 * rz).map(|m| (ix, ref_level - m))).collect();

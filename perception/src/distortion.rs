@@ -79,13 +79,3 @@ pub fn plane_raw_depth(d: &Distortion, c: f64, x: f64, y: f64) -> f64 {
     let phi = (y - d.y_c) / d.z_yc;
     ((c + d.z_yc) / phi.cos() - d.z_yc + d.z_xc) / theta.cos() - d.z_xc
 }
-
-/// The middle element of `v` in sorted order (the upper median; NaN for none); reorders `v`.
-fn median(v: &mut [f64]) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let mid = v.len() / 2;
-    v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-    v[mid]
-}

@@ -44,9 +44,7 @@ pub fn retina_offset(current: &SurfaceGrid, reference: &SurfaceGrid, tip: &Vecto
     if diffs.len() < MIN_COMPARED_CELLS {
         return None;
     }
-    let mid = diffs.len() / 2;
-    diffs.select_nth_unstable_by(mid, f64::total_cmp);
-    Some(diffs[mid])
+    crate::stats::upper_median_in_place(&mut diffs)
 }
 
 /// Confidence factor of an encoder-predicted tip against an imaged one: the depth is measured,

@@ -471,8 +471,7 @@ fn relief_snr(cells: &[[f64; 3]], relief: &[f64], gx: &[f64], gy: &[f64], nx: us
     if spread.is_empty() || slopes.is_empty() {
         return 0.0;
     }
-    let mid = spread.len() / 2;
-    let noise = 1.4826 * *spread.select_nth_unstable_by(mid, f64::total_cmp).1;
+    let noise = 1.4826 * crate::stats::upper_median_in_place(&mut spread).unwrap_or(0.0);
     let s = (sigma / cell).max(0.5);
     let noise_power = 2.0 * noise * noise / (8.0 * std::f64::consts::PI * s.powi(4) * cell * cell);
     let power = slopes.iter().sum::<f64>() / slopes.len() as f64;

@@ -31,6 +31,17 @@ pub fn median(values: &[f64]) -> Option<f64> {
     quantile(values, 0.5)
 }
 
+/// The pipeline's robust order statistic: the element of rank `len / 2` (the upper median of an
+/// even count), selected in place in O(n) without allocating; reorders `values`. `None` when
+/// empty. NaNs rank last (`f64::total_cmp`).
+pub fn upper_median_in_place(values: &mut [f64]) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    let mid = values.len() / 2;
+    Some(*values.select_nth_unstable_by(mid, f64::total_cmp).1)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -46,6 +57,9 @@ mod tests {
         assert_eq!(quantile(&twenty, 1.0), Some(20.0));
         assert_eq!(median(&[]), None);
         assert_eq!(quantile(&[1.0], 1.5), None);
+        assert_eq!(upper_median_in_place(&mut [4.0, 1.0, 3.0, 2.0]), Some(3.0));
+        assert_eq!(upper_median_in_place(&mut [3.0, 1.0, 2.0]), Some(2.0));
+        assert_eq!(upper_median_in_place(&mut []), None);
     }
 
     proptest! {

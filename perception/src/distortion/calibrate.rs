@@ -2,7 +2,8 @@
 //! orientations (§4.3.1, Eq. 4.1).
 
 use super::pivots::{circle_pivots, fit_multi};
-use super::{detect_slide_surface, fit_pivots, fit_pivots_multi, median, plane_raw_depth, CalibrationError};
+use super::{detect_slide_surface, fit_pivots, fit_pivots_multi, plane_raw_depth, CalibrationError};
+use crate::stats::upper_median_in_place;
 use crate::volume::{Distortion, Volume};
 use nalgebra::Vector3;
 
@@ -78,9 +79,9 @@ pub fn calibrate_distortion_reversal(volumes: &[Volume]) -> Result<Distortion, C
     let mut good = vec![0u8; nx * ny];
     for scan in &scans {
         let mut r: Vec<f64> = scan.iter().map(|q| q.z - plane_raw_depth(&first, 0.0, q.x, q.y)).collect();
-        let centre = median(&mut r.clone());
+        let centre = upper_median_in_place(&mut r.clone()).unwrap_or(f64::NAN);
         let mut abs: Vec<f64> = r.iter().map(|v| (v - centre).abs()).collect();
-        let limit = 4.0 * 1.4826 * median(&mut abs);
+        let limit = 4.0 * 1.4826 * upper_median_in_place(&mut abs).unwrap_or(f64::NAN);
         for (q, v) in scan.iter().zip(r.iter_mut()) {
             let (ix, iy) = ((q.x / voxel[0]).round() as usize, (q.y / voxel[1]).round() as usize);
             if ix < nx && iy < ny && (*v - centre).abs() <= limit {

@@ -1,8 +1,9 @@
 //! The pivots of Eq. 4.1 from a flat slide's raw surface: the thesis's per-B-scan circle fits,
 //! and the joint least-squares fit to every A-scan that they initialise.
 
-use super::{median, plane_raw_depth, CalibrationError};
+use super::{plane_raw_depth, CalibrationError};
 use crate::geometry::fit_shallow_arc;
+use crate::stats::upper_median_in_place;
 use crate::volume::Distortion;
 use nalgebra::Vector3;
 
@@ -54,7 +55,7 @@ pub(super) fn fit_multi(scans: &[&[Vector3<f64>]], init: &Distortion, trim_round
     let mut p = vec![init.x_c * 1e3, init.z_xc * 1e3, init.y_c * 1e3, init.z_yc * 1e3];
     for scan in scans {
         let mut r: Vec<f64> = scan.iter().map(|q| q.z - plane_raw_depth(init, 0.0, q.x, q.y)).collect();
-        p.push(median(&mut r) * 1e3);
+        p.push(upper_median_in_place(&mut r).unwrap_or(f64::NAN) * 1e3);
     }
     let mut active: Vec<(usize, &Vector3<f64>)> = scans.iter().enumerate().flat_map(|(k, s)| s.iter().map(move |q| (k, q))).collect();
     // Residual in µm.
@@ -114,7 +115,7 @@ pub(super) fn fit_multi(scans: &[&[Vector3<f64>]], init: &Distortion, trim_round
             break;
         }
         let mut abs: Vec<f64> = active.iter().map(|&(k, q)| residual(&p, k, q).abs()).collect();
-        let limit = 4.0 * 1.4826 * median(&mut abs).max(1e-6);
+        let limit = 4.0 * 1.4826 * upper_median_in_place(&mut abs).unwrap_or(f64::NAN).max(1e-6);
         let kept: Vec<(usize, &Vector3<f64>)> = active.iter().copied().filter(|&(k, q)| residual(&p, k, q).abs() <= limit).collect();
         if kept.len() < NEEDED || kept.len() == active.len() {
             break;

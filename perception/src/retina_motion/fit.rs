@@ -86,9 +86,8 @@ fn robust_scale(terms: &[Term], cell: f64, options: &RegistrationOptions) -> f64
     if a.is_empty() {
         return f64::NAN;
     }
-    let mid = a.len() / 2;
-    a.select_nth_unstable_by(mid, f64::total_cmp);
-    (1.4826 * a[mid]).max(floor).max(1e-9)
+    let median = crate::stats::upper_median_in_place(&mut a).unwrap_or(f64::NAN);
+    (1.4826 * median).max(floor).max(1e-9)
 }
 
 /// The heights' quantisation σ, quantum/√12, after the smoothing (which averages it over about
