@@ -4,7 +4,8 @@
 //! scenario's seeds among them); `subretinal campaign` runs all of them (BENCHMARKS.md).
 
 use std::path::Path;
-use subretinal::cli::campaign::{execute, CampaignFile, TwinTrajectories, STANDARD_CAMPAIGN};
+use subretinal::campaign::plan::{CampaignFile, STANDARD_CAMPAIGN};
+use subretinal::cli::campaign::{execute, TwinTrajectories};
 use subretinal::faults::FaultCatalogue;
 mod common;
 

@@ -6,13 +6,14 @@
 //! nominal image run must not trip it.
 
 use nalgebra::{UnitQuaternion, Vector3};
-use subretinal::cli::campaign::{execute, PlannedRun, TwinTrajectories};
+use subretinal::campaign::plan::PlannedRun;
+use subretinal::cli::campaign::{execute, TwinTrajectories};
 use subretinal::faults::{FaultCatalogue, FaultSpec};
 mod common;
 
 const SEED: u64 = 4;
 
-fn run(fault: Option<&str>) -> (subretinal::procedure::RunSummary, subretinal::cli::campaign::Judgement) {
+fn run(fault: Option<&str>) -> (subretinal::procedure::RunSummary, subretinal::campaign::judge::Judgement) {
     let catalogue = FaultCatalogue::builtin();
     let base = common::builtin_config("nominal_image", SEED, &[]);
     let fault = fault.map(|f| FaultSpec::parse(f, &catalogue).expect("fault spec"));

@@ -5,8 +5,10 @@
 //! for the detection transient — read from the recorded trajectory (the simulator's ground truth
 //! in each cycle record), not from the watchdog's flags.
 
-use subretinal::bounds::MotionEffect;
-use subretinal::cli::campaign::{execute, Effect, Judgement, PlannedRun, TwinTrajectories};
+use subretinal::campaign::bounds::MotionEffect;
+use subretinal::campaign::judge::{Effect, Judgement};
+use subretinal::campaign::plan::PlannedRun;
+use subretinal::cli::campaign::{execute, TwinTrajectories};
 use subretinal::faults::{FaultCatalogue, FaultSpec, Trigger};
 mod common;
 

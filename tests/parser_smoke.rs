@@ -15,7 +15,7 @@ use proptest::sample::Index;
 use proptest::test_runner::{Config, RngSeed};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
-use subretinal::cli::campaign::CampaignFile;
+use subretinal::campaign::plan::CampaignFile;
 use subretinal::faults::{FaultCatalogue, FaultSpec, PHASE_NAMES};
 use subretinal::scenario::Scenario;
 

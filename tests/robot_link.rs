@@ -377,7 +377,7 @@ fn the_link_campaign_covers_every_link_fault_over_the_link() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("specs/campaigns/link.toml");
     let text = std::fs::read_to_string(&path).expect("link.toml");
     let catalogue = subretinal::faults::FaultCatalogue::builtin();
-    let runs = subretinal::cli::campaign::CampaignFile::parse(&path, &text).expect("parses").expand(&path, &catalogue).expect("expands");
+    let runs = subretinal::campaign::plan::CampaignFile::parse(&path, &text).expect("parses").expand(&path, &catalogue).expect("expands");
     assert!(runs.iter().all(|r| r.robot_link), "every run over the link");
     for def in catalogue.fault.iter().filter(|d| d.link) {
         assert!(runs.iter().any(|r| r.fault.as_ref().is_some_and(|f| f.id == def.id)), "{} is in the link campaign", def.id);
@@ -396,7 +396,7 @@ fn campaign_runs_over_the_link_refuse_forgeries_and_catch_a_dead_server() {
     let catalogue = subretinal::faults::FaultCatalogue::builtin();
     let base = common::builtin_config("nominal", 4, &[]);
     let twins = subretinal::cli::campaign::TwinTrajectories::default();
-    let planned = |spec: &str| subretinal::cli::campaign::PlannedRun {
+    let planned = |spec: &str| subretinal::campaign::plan::PlannedRun {
         case_id: spec.into(),
         scenario: None,
         fault: Some(subretinal::faults::FaultSpec::parse(spec, &catalogue).expect("fault spec")),

@@ -4,8 +4,7 @@
 pub mod accuracy;
 pub mod alloc_count;
 pub mod bench;
-pub mod bounds;
-pub mod campaign_triggers;
+pub mod campaign;
 pub mod cli;
 pub mod control;
 pub mod engine;

@@ -11,7 +11,7 @@
 use libfuzzer_sys::fuzz_target;
 use std::path::Path;
 use std::sync::OnceLock;
-use subretinal::cli::campaign::CampaignFile;
+use subretinal::campaign::plan::CampaignFile;
 use subretinal::faults::FaultCatalogue;
 
 /// The runs `campaign` asks for: every case's seeds, and one run per seed of every catalogued

@@ -1,10 +1,10 @@
 //! One planned run: configured from the campaign's base, run in simulated time (over the
 //! loopback robot link when it asks for one), judged, and turned into its results row.
 
-use super::judge::{judge, Judgement};
 use super::{loopback, PlannedRun};
-use crate::bounds::{BoundLimits, BoundsSink, MotionEffect, Trajectory};
-use crate::cli::campaign::judge::Effect;
+use crate::campaign::bounds::{BoundLimits, BoundsSink, MotionEffect, Trajectory};
+use crate::campaign::judge::Effect;
+use crate::campaign::judge::{judge, Judgement};
 use crate::faults::{FaultCatalogue, Trigger};
 use crate::procedure::{run_procedure, run_procedure_with, RunConfig, RunMode, RunSummary};
 use crate::report::inputs::{CampaignRow, RowVerdict, Trigger as RowTrigger};

@@ -1,7 +1,7 @@
 //! The verdict on one campaign run: the hard bounds in ground truth, the safe state, and the
 //! detection of its fault against the catalogue's expectation.
 
-use crate::bounds::{MotionEffect, TrajectoryBounds};
+use crate::campaign::bounds::{MotionEffect, TrajectoryBounds};
 use crate::faults::FaultDefinition;
 use crate::procedure::RunSummary;
 use serde::Serialize;
