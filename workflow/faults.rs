@@ -8,132 +8,31 @@ use devices::{MotorCommand, RobotFaults, RobotState};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::path::Path;
 
+mod catalogue;
 mod kind;
+pub mod params;
+#[cfg(test)]
+mod tests;
 
+pub use catalogue::{load_catalogue, CatalogueError, FaultCatalogue, FaultDefinition, FAULTS_TOML};
 pub use kind::FaultKind;
-
-pub const FAULTS_TOML: &str = include_str!("../specs/faults.toml");
-
-/// One catalogue entry.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FaultDefinition {
-    pub id: FaultKind,
-    pub description: String,
-    pub params: BTreeMap<String, f64>,
-    /// Requirements expected to detect it (first = primary); empty: mitigated by design.
-    pub detected_by: Vec<safety::RequirementId>,
-    pub max_latency_ms: f64,
-    pub phases: Vec<String>,
-    /// A fault of the network link to a robot server (datagrams, the server process): it exists
-    /// only in a run over the link with a chaos proxy in front of the server (a campaign case
-    /// over the loopback link), so the all-faults expansion over the in-process robot skips it.
-    #[serde(default)]
-    pub link: bool,
-    /// The allowed range of every parameter.
-    #[serde(default)]
-    pub ranges: BTreeMap<String, ParamRange>,
-    /// Parameters of which at least one must be non-zero (all zero would inject nothing).
-    #[serde(default)]
-    pub any_nonzero: Vec<String>,
-}
-
-/// The allowed values of one fault parameter: `[min, max]`, optionally whole numbers only, or
-/// excluding zero (a magnitude of zero injects nothing).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ParamRange {
-    pub min: f64,
-    pub max: f64,
-    #[serde(default)]
-    pub integer: bool,
-    #[serde(default)]
-    pub nonzero: bool,
-}
-
-impl ParamRange {
-    /// Why `value` is outside the range, if it is.
-    pub fn refusal(&self, value: f64) -> Option<String> {
-        let range = format!("[{}, {}]", self.min, self.max);
-        if !value.is_finite() {
-            Some(format!("must be a finite number in {range}"))
-        } else if value < self.min || value > self.max {
-            Some(format!("must be in {range}"))
-        } else if self.integer && value.fract() != 0.0 {
-            Some(format!("must be a whole number in {range}"))
-        } else if self.nonzero && value == 0.0 {
-            Some(format!("must be non-zero (in {range}): zero injects nothing"))
-        } else {
-            None
-        }
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FaultCatalogue {
-    pub fault: Vec<FaultDefinition>,
-}
+pub use params::{FaultParams, ParamError, ParamRange};
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum FaultError {
     #[error("unknown fault id `{0}` (see specs/faults.toml)")]
     UnknownId(String),
-    #[error("fault `{id}`: unknown parameter `{key}` (allowed: {allowed})")]
-    UnknownParam { id: String, key: String, allowed: String },
-    #[error("fault `{id}`: parameter `{key}` = {value}: {reason}")]
-    BadParam { id: String, key: String, value: String, reason: String },
+    #[error("fault `{id}`: {problem}")]
+    Param { id: String, problem: ParamError },
+    #[error("fault `{id}`: parameter `{field}` = {value}: not a number")]
+    NotANumber { id: String, field: String, value: String },
     #[error("fault spec `{0}`: expected ID[:key=value,...]@t=SECONDS or @phase=NAME+SECONDS")]
     Syntax(String),
     #[error("fault spec `{spec}`: unknown phase `{phase}`")]
     UnknownPhase { spec: String, phase: String },
-    #[error("specs/faults.toml: {0}")]
-    Catalogue(String),
-}
-
-impl FaultCatalogue {
-    pub fn builtin() -> Self {
-        Self::from_toml_str(FAULTS_TOML).expect("the embedded specs/faults.toml is valid (checked by tests)")
-    }
-
-    pub fn from_toml_str(text: &str) -> Result<Self, FaultError> {
-        let c: FaultCatalogue = toml::from_str(text).map_err(|e| FaultError::Catalogue(e.to_string()))?;
-        for (i, f) in c.fault.iter().enumerate() {
-            if c.fault[..i].iter().any(|other| other.id == f.id) {
-                return Err(FaultError::Catalogue(format!("fault `{}` is listed twice", f.id)));
-            }
-            if f.link && link_chaos_action(f.id).is_none() && f.id != FaultKind::ServerKill {
-                return Err(FaultError::Catalogue(format!("fault `{}`: marked `link = true` but no link fault of that id is implemented", f.id)));
-            }
-            for (key, default) in &f.params {
-                let Some(range) = f.ranges.get(key) else {
-                    return Err(FaultError::Catalogue(format!("fault `{}`: parameter `{key}` has no entry in `ranges`", f.id)));
-                };
-                if let Some(why) = range.refusal(*default) {
-                    return Err(FaultError::Catalogue(format!("fault `{}`: the default `{key}` = {default} {why}", f.id)));
-                }
-            }
-            if let Some(extra) = f.ranges.keys().find(|k| !f.params.contains_key(*k)) {
-                return Err(FaultError::Catalogue(format!("fault `{}`: `ranges.{extra}` is not one of its parameters", f.id)));
-            }
-            if let Some(extra) = f.any_nonzero.iter().find(|k| !f.params.contains_key(*k)) {
-                return Err(FaultError::Catalogue(format!("fault `{}`: `any_nonzero` names `{extra}`, not one of its parameters", f.id)));
-            }
-        }
-        Ok(c)
-    }
-
-    /// The entry of catalogue id `id`.
-    pub fn get(&self, id: &str) -> Option<&FaultDefinition> {
-        self.fault.iter().find(|f| f.id.as_str() == id)
-    }
-
-    /// The entry of `kind`.
-    pub fn definition(&self, kind: FaultKind) -> Option<&FaultDefinition> {
-        self.fault.iter().find(|f| f.id == kind)
-    }
+    #[error("{file}: {problem}")]
+    Catalogue { file: String, problem: CatalogueError },
 }
 
 /// When a fault fires.
@@ -155,11 +54,12 @@ impl std::fmt::Display for Trigger {
     }
 }
 
-/// A fault to inject: catalogue id, parameters (defaults filled in) and trigger.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// A fault to inject: catalogue id, parameters (defaults filled in, checked against their
+/// ranges) and trigger.
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FaultSpec {
     pub id: FaultKind,
-    pub params: BTreeMap<String, f64>,
+    pub params: FaultParams,
     pub trigger: Trigger,
 }
 
@@ -177,8 +77,7 @@ impl FaultSpec {
         if let Some(p) = params_text {
             for kv in p.split(',').filter(|s| !s.is_empty()) {
                 let (k, v) = kv.split_once('=').ok_or_else(|| FaultError::Syntax(spec.into()))?;
-                let value: f64 =
-                    v.trim().parse().map_err(|_| FaultError::BadParam { id: id.into(), key: k.into(), value: v.into(), reason: "not a number".into() })?;
+                let value: f64 = v.trim().parse().map_err(|_| FaultError::NotANumber { id: id.into(), field: k.into(), value: v.into() })?;
                 params.insert(k.trim().to_string(), value);
             }
         }
@@ -206,41 +105,19 @@ impl FaultSpec {
         Self::new(id, params, trigger, catalogue)
     }
 
-    /// Validate `params` against the catalogue and fill in defaults.
-    pub fn new(id: &str, params: BTreeMap<String, f64>, trigger: Trigger, catalogue: &FaultCatalogue) -> Result<Self, FaultError> {
+    /// `id`'s parameters: the catalogue's defaults with `overrides` by name, checked against the
+    /// catalogue's ranges.
+    pub fn new(id: &str, overrides: BTreeMap<String, f64>, trigger: Trigger, catalogue: &FaultCatalogue) -> Result<Self, FaultError> {
         let def = catalogue.get(id).ok_or_else(|| FaultError::UnknownId(id.into()))?;
-        let mut full = def.params.clone();
-        for (k, v) in params {
-            if !def.params.contains_key(&k) {
-                return Err(FaultError::UnknownParam { id: id.into(), key: k, allowed: def.params.keys().cloned().collect::<Vec<_>>().join(", ") });
-            }
-            if let Some(why) = def.ranges.get(&k).and_then(|r| r.refusal(v)) {
-                let why = if k == "motor" { format!("{why} (a1, a2, b1, b2, s)") } else { why };
-                return Err(FaultError::BadParam { id: id.into(), key: k, value: v.to_string(), reason: why });
-            }
-            full.insert(k, v);
-        }
-        if !def.any_nonzero.is_empty() && def.any_nonzero.iter().all(|k| full.get(k).is_some_and(|v| *v == 0.0)) {
-            return Err(FaultError::BadParam {
-                id: id.into(),
-                key: def.any_nonzero.join(", "),
-                value: "0".into(),
-                reason: "at least one must be non-zero: all zero injects nothing".into(),
-            });
-        }
-        Ok(Self { id: def.id, params: full, trigger })
+        let mut values = def.params.clone();
+        values.extend(overrides);
+        let params = FaultParams::build(def.id, &values, &def.rules()).map_err(|problem| FaultError::Param { id: id.into(), problem })?;
+        Ok(Self { id: def.id, params, trigger })
     }
 
-    pub fn param(&self, key: &str) -> f64 {
-        self.params.get(key).copied().unwrap_or(0.0)
-    }
-
-    fn motor(&self) -> usize {
-        self.param("motor") as usize
-    }
-
+    /// The parameters as `key=value,...` in name order (`--fault` text, recordings).
     pub fn params_text(&self) -> String {
-        self.params.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(",")
+        self.params.values().iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(",")
     }
 
     /// The spec in `--fault` syntax.
@@ -370,48 +247,48 @@ impl ActiveFaults {
     pub fn activate(&mut self, fault: &FaultSpec, robot: &mut RobotFaults, robot_time: f64, controller: &mut Controller) -> FaultEffect {
         let mut effect = FaultEffect::default();
         let um = 1e-6;
-        match fault.id {
-            FaultKind::EncoderBias => robot.encoder_bias[fault.motor()] += fault.param("bias_um") * um,
-            FaultKind::EncoderDrift => {
-                robot.encoder_drift[fault.motor()] = fault.param("rate_um_s") * um;
+        match fault.params {
+            FaultParams::EncoderBias(p) => robot.encoder_bias[p.motor] += p.bias_um * um,
+            FaultParams::EncoderDrift(p) => {
+                robot.encoder_drift[p.motor] = p.rate_um_s * um;
                 robot.drift_since = robot_time;
             }
-            FaultKind::EncoderFreeze => robot.encoder_freeze[fault.motor()] = true,
-            FaultKind::EncoderNoise => robot.encoder_noise = fault.param("sigma_um") * um,
-            FaultKind::EncoderDropout => robot.encoder_dropout[fault.motor()] = true,
-            FaultKind::MotorStall => robot.motor_stall[fault.motor()] = true,
-            FaultKind::MotorRunaway => robot.motor_runaway[fault.motor()] = fault.param("speed_mm_s") * 1e-3,
-            FaultKind::MotorSignFlip => robot.motor_sign_flip[fault.motor()] = true,
-            FaultKind::CommandSpike => self.command_spike = Some((fault.motor(), fault.param("spike_um") * um)),
-            FaultKind::CommandNan => self.command_nan = Some(fault.motor()),
-            FaultKind::LinkLoss => self.link_loss_until = robot_time + fault.param("duration_s"),
-            FaultKind::LinkDelay => self.link_delay = fault.param("delay_s"),
-            FaultKind::LinkCorrupt | FaultKind::LinkForge | FaultKind::LinkReplay | FaultKind::LinkReorder => {
-                effect.link_chaos = link_chaos_action(fault.id).map(|action| (action, fault.param("rate"), fault.param("duration_s")));
+            FaultParams::EncoderFreeze(p) => robot.encoder_freeze[p.motor] = true,
+            FaultParams::EncoderNoise(p) => robot.encoder_noise = p.sigma_um * um,
+            FaultParams::EncoderDropout(p) => robot.encoder_dropout[p.motor] = true,
+            FaultParams::MotorStall(p) => robot.motor_stall[p.motor] = true,
+            FaultParams::MotorRunaway(p) => robot.motor_runaway[p.motor] = p.speed_mm_s * 1e-3,
+            FaultParams::MotorSignFlip(p) => robot.motor_sign_flip[p.motor] = true,
+            FaultParams::CommandSpike(p) => self.command_spike = Some((p.motor, p.spike_um * um)),
+            FaultParams::CommandNan(p) => self.command_nan = Some(p.motor),
+            FaultParams::LinkLoss(p) => self.link_loss_until = robot_time + p.duration_s,
+            FaultParams::LinkDelay(p) => self.link_delay = p.delay_s,
+            FaultParams::LinkCorrupt(p) | FaultParams::LinkForge(p) | FaultParams::LinkReplay(p) | FaultParams::LinkReorder(p) => {
+                effect.link_chaos = link_chaos_action(fault.id).map(|action| (action, p.rate, p.duration_s));
             }
-            FaultKind::ServerKill => effect.kill_server = true,
-            FaultKind::ControlStall => effect.control_stall = Some(fault.param("duration_s")),
-            FaultKind::WatchdogKill => effect.kill_watchdog = true,
-            FaultKind::OctDropout => self.oct_dropout = true,
-            FaultKind::OctBlank => self.oct_blank = true,
-            FaultKind::OctSaturate => self.oct_saturate = true,
-            FaultKind::OctNoise => self.oct_noise = fault.param("sigma"),
-            FaultKind::OctLate => self.oct_late = fault.param("delay_s"),
-            FaultKind::PerceptionDepthBias => self.depth_bias = fault.param("bias_um") * um,
-            FaultKind::PerceptionWrongNeedle => self.wrong_needle = true,
-            FaultKind::EyeTranslate => {
-                let d = Vector3::new(fault.param("dx_um"), fault.param("dy_um"), fault.param("dz_um")) * um;
-                effect.eye_motion = Some((d, Vector3::zeros(), fault.param("duration_s").max(1e-3)));
+            FaultParams::ServerKill => effect.kill_server = true,
+            FaultParams::ControlStall(p) => effect.control_stall = Some(p.duration_s),
+            FaultParams::WatchdogKill => effect.kill_watchdog = true,
+            FaultParams::OctDropout => self.oct_dropout = true,
+            FaultParams::OctBlank => self.oct_blank = true,
+            FaultParams::OctSaturate => self.oct_saturate = true,
+            FaultParams::OctNoise(p) => self.oct_noise = p.sigma_grey,
+            FaultParams::OctLate(p) => self.oct_late = p.delay_s,
+            FaultParams::PerceptionDepthBias(p) => self.depth_bias = p.bias_um * um,
+            FaultParams::PerceptionWrongNeedle => self.wrong_needle = true,
+            FaultParams::EyeTranslate(p) => {
+                let d = Vector3::new(p.dx_um, p.dy_um, p.dz_um) * um;
+                effect.eye_motion = Some((d, Vector3::zeros(), p.duration_s.max(1e-3)));
             }
-            FaultKind::EyeRotate => {
-                let r = Vector3::y() * fault.param("angle_deg").to_radians();
-                effect.eye_motion = Some((Vector3::zeros(), r, fault.param("duration_s").max(1e-3)));
+            FaultParams::EyeRotate(p) => {
+                let r = Vector3::y() * p.angle_deg.to_radians();
+                effect.eye_motion = Some((Vector3::zeros(), r, p.duration_s.max(1e-3)));
             }
-            FaultKind::MasterSpike => self.master_spike = fault.param("magnitude_mm_s") * 1e-3,
-            FaultKind::ControllerRcmOff => controller.rcm_constraint_disabled = true,
-            FaultKind::CalibrationOutliers => self.calibration_outliers = Some((fault.param("outlier_um") * um, fault.param("count") as usize)),
+            FaultParams::MasterSpike(p) => self.master_spike = p.magnitude_mm_s * 1e-3,
+            FaultParams::ControllerRcmOff => controller.rcm_constraint_disabled = true,
+            FaultParams::CalibrationOutliers(p) => self.calibration_outliers = Some((p.outlier_um * um, p.count)),
             // Applied when the run is configured (SR-CONFIG at load).
-            FaultKind::ConfigTargetBelowRpe => {}
+            FaultParams::ConfigTargetBelowRpe(_) => {}
         }
         effect
     }
@@ -443,10 +320,4 @@ impl ActiveFaults {
             command.setpoint[motor] = f64::NAN;
         }
     }
-}
-
-/// Load an external catalogue (same schema), with the file in errors.
-pub fn load_catalogue(path: &Path) -> Result<FaultCatalogue, FaultError> {
-    let text = std::fs::read_to_string(path).map_err(|e| FaultError::Catalogue(format!("{}: {e}", path.display())))?;
-    FaultCatalogue::from_toml_str(&text)
 }

@@ -223,8 +223,8 @@ pub fn prepare_with<'s>(
     let mut scenario = config.scenario.clone();
     // Misconfiguration faults act on the configuration itself.
     for f in &config.faults {
-        if f.id == crate::faults::FaultKind::ConfigTargetBelowRpe {
-            scenario.target_depth_um = f.param("target_depth_um");
+        if let crate::faults::FaultParams::ConfigTargetBelowRpe(misconfigured) = f.params {
+            scenario.target_depth_um = misconfigured.target_depth_um;
         }
     }
     let robot = SimRobot::new(config.robot.clone(), config.seed);

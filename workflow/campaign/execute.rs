@@ -119,7 +119,7 @@ pub(crate) fn row(run: &PlannedRun, summary: &RunSummary, j: &Judgement, catalog
     CampaignRow {
         case_id: run.case_id.clone(),
         fault: run.fault.as_ref().map(|f| f.id.as_str().to_string()),
-        params: run.fault.as_ref().map(|f| serde_json::to_value(&f.params).unwrap_or_default()).unwrap_or(serde_json::Value::Null),
+        params: run.fault.as_ref().map(|f| serde_json::to_value(f.params).unwrap_or_default()).unwrap_or(serde_json::Value::Null),
         trigger: run.fault.as_ref().map(|f| match &f.trigger {
             Trigger::Time { t } => RowTrigger::Time { t_s: *t },
             Trigger::Phase { phase, after } => RowTrigger::Phase { phase: phase.clone(), offset_s: Some(*after) },

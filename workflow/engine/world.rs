@@ -98,8 +98,8 @@ impl Engine<'_> {
             if let Some((translation, rotation, duration)) = effect.eye_motion {
                 self.eye_ramp = Some((translation / duration, rotation / duration, duration));
             }
-            if fault.id == crate::faults::FaultKind::MasterSpike {
-                self.master_spike_until = self.time + fault.param("duration_s");
+            if let crate::faults::FaultParams::MasterSpike(spike) = fault.params {
+                self.master_spike_until = self.time + spike.duration_s;
             }
             if let Some(switches) = self.robot.link_fault_switches() {
                 if let Some((action, rate, duration)) = effect.link_chaos {
