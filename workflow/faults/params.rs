@@ -96,27 +96,30 @@ fn motor_names(field: &str) -> String {
     }
 }
 
-/// The checks of one fault's parameters: the names it has and the catalogue entry's ranges and
+/// The rules a fault's parameter values must pass: its catalogue entry's ranges and
 /// `any_nonzero` list.
 pub struct ParamRules<'a> {
     pub ranges: &'a BTreeMap<String, ParamRange>,
     pub any_nonzero: &'a [String],
 }
 
-/// One field of a parameter struct: its catalogue name and whether it holds a whole number.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct FieldSpec {
-    pub name: &'static str,
-    pub whole_number: bool,
+/// A fault's values by catalogue name with the rules they must pass: each field of the struct
+/// being built reads its own value through it.
+struct ParamSource<'a> {
+    values: &'a BTreeMap<String, f64>,
+    rules: &'a ParamRules<'a>,
 }
 
-/// The values of a fault's parameters after every check: read by the struct being built.
-pub struct CheckedValues<'a>(&'a BTreeMap<String, f64>);
-
-impl CheckedValues<'_> {
-    fn value(&self, name: &str) -> f64 {
-        // The checks found a value for every field name.
-        self.0.get(name).copied().unwrap_or(f64::NAN)
+impl ParamSource<'_> {
+    /// The value of `field`: given, with a range, in that range.
+    fn read<T: ParamValue>(&self, field: &'static str) -> Result<T, ParamError> {
+        let value = *self.values.get(field).ok_or(ParamError::Missing { field })?;
+        let range = self.rules.ranges.get(field).ok_or(ParamError::NoRange { field })?;
+        if T::WHOLE_NUMBER && !(range.integer && range.min >= 0.0) {
+            return Err(ParamError::NotAWholeNumberRange { field });
+        }
+        range.check(value).map_err(|violation| ParamError::OutOfRange { field, value, violation })?;
+        Ok(T::from_checked(value))
     }
 }
 
@@ -150,8 +153,9 @@ impl ParamValue for usize {
 
 /// A parameter struct: its fields by catalogue name, built from checked values.
 trait ParamSet: Sized {
-    const FIELDS: &'static [FieldSpec];
-    fn read(values: &CheckedValues) -> Self;
+    /// The catalogue names of the fields.
+    const NAMES: &'static [&'static str];
+    fn read(source: &ParamSource) -> Result<Self, ParamError>;
     fn values(&self) -> Vec<(&'static str, f64)>;
 }
 
@@ -165,9 +169,9 @@ macro_rules! param_struct {
         }
 
         impl ParamSet for $name {
-            const FIELDS: &'static [FieldSpec] = &[$(FieldSpec { name: $key, whole_number: <$ty as ParamValue>::WHOLE_NUMBER }),+];
-            fn read(values: &CheckedValues) -> Self {
-                Self { $($field: <$ty as ParamValue>::from_checked(values.value($key))),+ }
+            const NAMES: &'static [&'static str] = &[$($key),+];
+            fn read(source: &ParamSource) -> Result<Self, ParamError> {
+                Ok(Self { $($field: source.read::<$ty>($key)?),+ })
             }
             fn values(&self) -> Vec<(&'static str, f64)> {
                 vec![$(($key, ParamValue::to_f64(self.$field))),+]
@@ -303,25 +307,25 @@ pub enum FaultParams {
     ServerKill,
 }
 
-/// The fields of `kind`'s parameter struct.
-pub fn fields(kind: FaultKind) -> &'static [FieldSpec] {
+/// The catalogue names of the fields of `kind`'s parameter struct.
+pub fn names(kind: FaultKind) -> &'static [&'static str] {
     match kind {
-        FaultKind::EncoderBias => EncoderBias::FIELDS,
-        FaultKind::EncoderDrift => EncoderDrift::FIELDS,
-        FaultKind::EncoderNoise => EncoderNoise::FIELDS,
-        FaultKind::EncoderFreeze | FaultKind::EncoderDropout | FaultKind::MotorStall | FaultKind::MotorSignFlip | FaultKind::CommandNan => OneMotor::FIELDS,
-        FaultKind::MotorRunaway => MotorRunaway::FIELDS,
-        FaultKind::CommandSpike => CommandSpike::FIELDS,
-        FaultKind::LinkLoss | FaultKind::ControlStall => Lasting::FIELDS,
-        FaultKind::LinkDelay | FaultKind::OctLate => Late::FIELDS,
-        FaultKind::OctNoise => OctNoise::FIELDS,
-        FaultKind::PerceptionDepthBias => DepthBias::FIELDS,
-        FaultKind::EyeTranslate => EyeTranslate::FIELDS,
-        FaultKind::EyeRotate => EyeRotate::FIELDS,
-        FaultKind::MasterSpike => MasterSpike::FIELDS,
-        FaultKind::CalibrationOutliers => CalibrationOutliers::FIELDS,
-        FaultKind::ConfigTargetBelowRpe => TargetDepth::FIELDS,
-        FaultKind::LinkCorrupt | FaultKind::LinkForge | FaultKind::LinkReplay | FaultKind::LinkReorder => LinkChaos::FIELDS,
+        FaultKind::EncoderBias => EncoderBias::NAMES,
+        FaultKind::EncoderDrift => EncoderDrift::NAMES,
+        FaultKind::EncoderNoise => EncoderNoise::NAMES,
+        FaultKind::EncoderFreeze | FaultKind::EncoderDropout | FaultKind::MotorStall | FaultKind::MotorSignFlip | FaultKind::CommandNan => OneMotor::NAMES,
+        FaultKind::MotorRunaway => MotorRunaway::NAMES,
+        FaultKind::CommandSpike => CommandSpike::NAMES,
+        FaultKind::LinkLoss | FaultKind::ControlStall => Lasting::NAMES,
+        FaultKind::LinkDelay | FaultKind::OctLate => Late::NAMES,
+        FaultKind::OctNoise => OctNoise::NAMES,
+        FaultKind::PerceptionDepthBias => DepthBias::NAMES,
+        FaultKind::EyeTranslate => EyeTranslate::NAMES,
+        FaultKind::EyeRotate => EyeRotate::NAMES,
+        FaultKind::MasterSpike => MasterSpike::NAMES,
+        FaultKind::CalibrationOutliers => CalibrationOutliers::NAMES,
+        FaultKind::ConfigTargetBelowRpe => TargetDepth::NAMES,
+        FaultKind::LinkCorrupt | FaultKind::LinkForge | FaultKind::LinkReplay | FaultKind::LinkReorder => LinkChaos::NAMES,
         FaultKind::WatchdogKill
         | FaultKind::OctDropout
         | FaultKind::OctBlank
@@ -336,45 +340,55 @@ impl FaultParams {
     /// `kind`'s parameters from `values` by catalogue name: every field given, no other name,
     /// each value in its range, and one of `any_nonzero` non-zero.
     pub fn build(kind: FaultKind, values: &BTreeMap<String, f64>, rules: &ParamRules) -> Result<Self, ParamError> {
-        check(fields(kind), values, rules)?;
-        Ok(Self::read(kind, &CheckedValues(values)))
+        let names = names(kind);
+        if let Some(unknown) = values.keys().find(|name| !names.contains(&name.as_str())) {
+            let mut allowed = names.to_vec();
+            allowed.sort_unstable();
+            return Err(ParamError::Unknown { field: unknown.clone(), allowed: allowed.join(", ") });
+        }
+        let params = Self::read(kind, &ParamSource { values, rules })?;
+        let all_zero = rules.any_nonzero.iter().all(|name| values.get(name).is_some_and(|v| *v == 0.0));
+        if !rules.any_nonzero.is_empty() && all_zero {
+            return Err(ParamError::AllZero { fields: rules.any_nonzero.join(", ") });
+        }
+        Ok(params)
     }
 
-    fn read(kind: FaultKind, v: &CheckedValues) -> Self {
-        match kind {
-            FaultKind::EncoderBias => Self::EncoderBias(EncoderBias::read(v)),
-            FaultKind::EncoderDrift => Self::EncoderDrift(EncoderDrift::read(v)),
-            FaultKind::EncoderFreeze => Self::EncoderFreeze(OneMotor::read(v)),
-            FaultKind::EncoderNoise => Self::EncoderNoise(EncoderNoise::read(v)),
-            FaultKind::EncoderDropout => Self::EncoderDropout(OneMotor::read(v)),
-            FaultKind::MotorStall => Self::MotorStall(OneMotor::read(v)),
-            FaultKind::MotorRunaway => Self::MotorRunaway(MotorRunaway::read(v)),
-            FaultKind::MotorSignFlip => Self::MotorSignFlip(OneMotor::read(v)),
-            FaultKind::CommandSpike => Self::CommandSpike(CommandSpike::read(v)),
-            FaultKind::CommandNan => Self::CommandNan(OneMotor::read(v)),
-            FaultKind::LinkLoss => Self::LinkLoss(Lasting::read(v)),
-            FaultKind::LinkDelay => Self::LinkDelay(Late::read(v)),
-            FaultKind::ControlStall => Self::ControlStall(Lasting::read(v)),
+    fn read(kind: FaultKind, v: &ParamSource) -> Result<Self, ParamError> {
+        Ok(match kind {
+            FaultKind::EncoderBias => Self::EncoderBias(EncoderBias::read(v)?),
+            FaultKind::EncoderDrift => Self::EncoderDrift(EncoderDrift::read(v)?),
+            FaultKind::EncoderFreeze => Self::EncoderFreeze(OneMotor::read(v)?),
+            FaultKind::EncoderNoise => Self::EncoderNoise(EncoderNoise::read(v)?),
+            FaultKind::EncoderDropout => Self::EncoderDropout(OneMotor::read(v)?),
+            FaultKind::MotorStall => Self::MotorStall(OneMotor::read(v)?),
+            FaultKind::MotorRunaway => Self::MotorRunaway(MotorRunaway::read(v)?),
+            FaultKind::MotorSignFlip => Self::MotorSignFlip(OneMotor::read(v)?),
+            FaultKind::CommandSpike => Self::CommandSpike(CommandSpike::read(v)?),
+            FaultKind::CommandNan => Self::CommandNan(OneMotor::read(v)?),
+            FaultKind::LinkLoss => Self::LinkLoss(Lasting::read(v)?),
+            FaultKind::LinkDelay => Self::LinkDelay(Late::read(v)?),
+            FaultKind::ControlStall => Self::ControlStall(Lasting::read(v)?),
             FaultKind::WatchdogKill => Self::WatchdogKill,
             FaultKind::OctDropout => Self::OctDropout,
             FaultKind::OctBlank => Self::OctBlank,
             FaultKind::OctSaturate => Self::OctSaturate,
-            FaultKind::OctNoise => Self::OctNoise(OctNoise::read(v)),
-            FaultKind::OctLate => Self::OctLate(Late::read(v)),
-            FaultKind::PerceptionDepthBias => Self::PerceptionDepthBias(DepthBias::read(v)),
+            FaultKind::OctNoise => Self::OctNoise(OctNoise::read(v)?),
+            FaultKind::OctLate => Self::OctLate(Late::read(v)?),
+            FaultKind::PerceptionDepthBias => Self::PerceptionDepthBias(DepthBias::read(v)?),
             FaultKind::PerceptionWrongNeedle => Self::PerceptionWrongNeedle,
-            FaultKind::EyeTranslate => Self::EyeTranslate(EyeTranslate::read(v)),
-            FaultKind::EyeRotate => Self::EyeRotate(EyeRotate::read(v)),
-            FaultKind::MasterSpike => Self::MasterSpike(MasterSpike::read(v)),
+            FaultKind::EyeTranslate => Self::EyeTranslate(EyeTranslate::read(v)?),
+            FaultKind::EyeRotate => Self::EyeRotate(EyeRotate::read(v)?),
+            FaultKind::MasterSpike => Self::MasterSpike(MasterSpike::read(v)?),
             FaultKind::ControllerRcmOff => Self::ControllerRcmOff,
-            FaultKind::CalibrationOutliers => Self::CalibrationOutliers(CalibrationOutliers::read(v)),
-            FaultKind::ConfigTargetBelowRpe => Self::ConfigTargetBelowRpe(TargetDepth::read(v)),
-            FaultKind::LinkCorrupt => Self::LinkCorrupt(LinkChaos::read(v)),
-            FaultKind::LinkForge => Self::LinkForge(LinkChaos::read(v)),
-            FaultKind::LinkReplay => Self::LinkReplay(LinkChaos::read(v)),
-            FaultKind::LinkReorder => Self::LinkReorder(LinkChaos::read(v)),
+            FaultKind::CalibrationOutliers => Self::CalibrationOutliers(CalibrationOutliers::read(v)?),
+            FaultKind::ConfigTargetBelowRpe => Self::ConfigTargetBelowRpe(TargetDepth::read(v)?),
+            FaultKind::LinkCorrupt => Self::LinkCorrupt(LinkChaos::read(v)?),
+            FaultKind::LinkForge => Self::LinkForge(LinkChaos::read(v)?),
+            FaultKind::LinkReplay => Self::LinkReplay(LinkChaos::read(v)?),
+            FaultKind::LinkReorder => Self::LinkReorder(LinkChaos::read(v)?),
             FaultKind::ServerKill => Self::ServerKill,
-        }
+        })
     }
 
     /// Every value by catalogue name, in name order (the order of `--fault` text and records).
@@ -413,30 +427,4 @@ impl Serialize for FaultParams {
     fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
         self.values().serialize(serializer)
     }
-}
-
-/// `values` against `fields` and `rules`: the first problem found.
-fn check(fields: &[FieldSpec], values: &BTreeMap<String, f64>, rules: &ParamRules) -> Result<(), ParamError> {
-    if let Some(unknown) = values.keys().find(|name| !fields.iter().any(|f| f.name == name.as_str())) {
-        let mut allowed = fields.iter().map(|f| f.name).collect::<Vec<_>>();
-        allowed.sort_unstable();
-        return Err(ParamError::Unknown { field: unknown.clone(), allowed: allowed.join(", ") });
-    }
-    for field in fields {
-        let Some(value) = values.get(field.name) else {
-            return Err(ParamError::Missing { field: field.name });
-        };
-        let Some(range) = rules.ranges.get(field.name) else {
-            return Err(ParamError::NoRange { field: field.name });
-        };
-        if field.whole_number && !(range.integer && range.min >= 0.0) {
-            return Err(ParamError::NotAWholeNumberRange { field: field.name });
-        }
-        range.check(*value).map_err(|violation| ParamError::OutOfRange { field: field.name, value: *value, violation })?;
-    }
-    let all_zero = rules.any_nonzero.iter().all(|name| values.get(name).is_some_and(|v| *v == 0.0));
-    if !rules.any_nonzero.is_empty() && all_zero {
-        return Err(ParamError::AllZero { fields: rules.any_nonzero.join(", ") });
-    }
-    Ok(())
 }

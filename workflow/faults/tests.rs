@@ -28,7 +28,7 @@ fn every_catalogue_entry_builds_its_typed_defaults() {
         assert_eq!(spec.params_text(), map_text(&def.params), "{}: the text of the typed values", def.id);
         let json = serde_json::to_value(&spec.params).expect("serialises");
         assert_eq!(json, serde_json::to_value(&def.params).expect("serialises"), "{}: the JSON of the typed values", def.id);
-        let mut names: Vec<&str> = params::fields(def.id).iter().map(|f| f.name).collect();
+        let mut names = params::names(def.id).to_vec();
         names.sort_unstable();
         assert_eq!(def.params.keys().map(String::as_str).collect::<Vec<_>>(), names, "{}", def.id);
     }
@@ -124,7 +124,7 @@ fn a_default_out_of_range_is_refused_naming_the_file() {
 fn field_and_value() -> impl Strategy<Value = (FaultKind, &'static str, f64, bool)> {
     let catalogue = FaultCatalogue::builtin();
     let fields: Vec<(FaultKind, &'static str, ParamRange)> =
-        catalogue.fault.iter().flat_map(|def| params::fields(def.id).iter().map(move |f| (def.id, f.name, def.ranges[f.name]))).collect();
+        catalogue.fault.iter().flat_map(|def| params::names(def.id).iter().map(move |name| (def.id, *name, def.ranges[*name]))).collect();
     (prop::sample::select(fields), 0.0..1.0f64, any::<bool>()).prop_map(|((kind, name, range), fraction, inside)| {
         let span = range.max - range.min;
         let value = if inside { range.min + fraction * span } else { range.max + 1.0 + fraction * span };
