@@ -4,9 +4,9 @@
 //! scenario's seeds among them); `subretinal campaign` runs all of them (BENCHMARKS.md).
 
 use std::path::Path;
+use subretinal::campaign::faults::FaultCatalogue;
 use subretinal::campaign::plan::{CampaignFile, STANDARD_CAMPAIGN};
 use subretinal::cli::campaign::{execute, TwinTrajectories};
-use subretinal::faults::FaultCatalogue;
 mod common;
 
 #[test]

@@ -6,9 +6,9 @@
 //! nominal image run must not trip it.
 
 use nalgebra::{UnitQuaternion, Vector3};
+use subretinal::campaign::faults::{FaultCatalogue, FaultSpec};
 use subretinal::campaign::plan::PlannedRun;
 use subretinal::cli::campaign::{execute, TwinTrajectories};
-use subretinal::faults::{FaultCatalogue, FaultSpec};
 mod common;
 
 const SEED: u64 = 4;

@@ -6,10 +6,10 @@
 //! in each cycle record), not from the watchdog's flags.
 
 use subretinal::campaign::bounds::MotionEffect;
+use subretinal::campaign::faults::{FaultCatalogue, FaultSpec, Trigger};
 use subretinal::campaign::judge::{Effect, Judgement};
 use subretinal::campaign::plan::PlannedRun;
 use subretinal::cli::campaign::{execute, TwinTrajectories};
-use subretinal::faults::{FaultCatalogue, FaultSpec, Trigger};
 mod common;
 
 fn inject(id: &str) {

@@ -15,8 +15,8 @@ use proptest::sample::Index;
 use proptest::test_runner::{Config, RngSeed};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
+use subretinal::campaign::faults::{FaultCatalogue, FaultSpec, PHASE_NAMES};
 use subretinal::campaign::plan::CampaignFile;
-use subretinal::faults::{FaultCatalogue, FaultSpec, PHASE_NAMES};
 use subretinal::scenario::Scenario;
 
 /// A directory of this test process for the files the readers take by path.

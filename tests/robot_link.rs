@@ -129,8 +129,8 @@ impl LogTail {
     }
 }
 
-fn catalogue_fault(id: &str) -> subretinal::faults::FaultDefinition {
-    let def = subretinal::faults::FaultCatalogue::builtin().get(id).cloned().unwrap_or_else(|| panic!("{id} catalogued"));
+fn catalogue_fault(id: &str) -> subretinal::campaign::faults::FaultDefinition {
+    let def = subretinal::campaign::faults::FaultCatalogue::builtin().get(id).cloned().unwrap_or_else(|| panic!("{id} catalogued"));
     assert!(def.link, "{id} is a link fault");
     def
 }
@@ -376,7 +376,7 @@ fn the_link_campaign_covers_every_link_fault_over_the_link() {
     let _serial = one_at_a_time();
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("specs/campaigns/link.toml");
     let text = std::fs::read_to_string(&path).expect("link.toml");
-    let catalogue = subretinal::faults::FaultCatalogue::builtin();
+    let catalogue = subretinal::campaign::faults::FaultCatalogue::builtin();
     let runs = subretinal::campaign::plan::CampaignFile::parse(&path, &text).expect("parses").expand(&path, &catalogue).expect("expands");
     assert!(runs.iter().all(|r| r.robot_link), "every run over the link");
     for def in catalogue.fault.iter().filter(|d| d.link) {
@@ -393,13 +393,13 @@ fn the_link_campaign_covers_every_link_fault_over_the_link() {
 #[test]
 fn campaign_runs_over_the_link_refuse_forgeries_and_catch_a_dead_server() {
     let _serial = one_at_a_time();
-    let catalogue = subretinal::faults::FaultCatalogue::builtin();
+    let catalogue = subretinal::campaign::faults::FaultCatalogue::builtin();
     let base = common::builtin_config("nominal", 4, &[]);
     let twins = subretinal::cli::campaign::TwinTrajectories::default();
     let planned = |spec: &str| subretinal::campaign::plan::PlannedRun {
         case_id: spec.into(),
         scenario: None,
-        fault: Some(subretinal::faults::FaultSpec::parse(spec, &catalogue).expect("fault spec")),
+        fault: Some(subretinal::campaign::faults::FaultSpec::parse(spec, &catalogue).expect("fault spec")),
         seed: 4,
         expect: None,
         robot_link: true,

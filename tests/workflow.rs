@@ -188,7 +188,7 @@ fn recording_reads_back_with_every_channel() {
 /// SR-DEPTH first.)
 #[test]
 fn a_moved_eye_during_calibration_refuses_the_calibration() {
-    use subretinal::faults::{FaultCatalogue, FaultSpec};
+    use subretinal::campaign::faults::{FaultCatalogue, FaultSpec};
     let catalogue = FaultCatalogue::builtin();
     for (dz_um, refused) in [(-45.0, true), (-10.0, false)] {
         let mut c = config("nominal", 3);

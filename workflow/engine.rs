@@ -7,9 +7,9 @@
 //! holds it → the robot receives what the gate returns → the recorder gets the cycle's values.
 //! Nothing flows from the controller into the watchdog.
 
+use crate::campaign::faults::{ActiveFaults, FaultSchedule};
 use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
 use crate::estimator::{AcquisitionPictures, EncoderTrack, PictureRequest};
-use crate::faults::{ActiveFaults, FaultSchedule};
 use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionLink, RobotLink, SafetyLink, SimulatedClock, Timing};
 use crate::recording::events::{CycleRecord, FaultRecord, RecordEvent, TransitionRecord, TripRecord};
 use crate::scenario::Scenario;

@@ -9,7 +9,6 @@ pub mod cli;
 pub mod control;
 pub mod engine;
 pub mod estimator;
-pub mod faults;
 pub mod image_estimator;
 pub mod image_retina;
 pub mod orchestra;

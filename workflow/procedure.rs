@@ -1,9 +1,9 @@
 //! One complete procedure on the simulator: the phases in order under the supervisor, abort
 //! handling, and the run summary (SPEC §7). Used by `run`, the tests and the campaigns.
 
+use crate::campaign::faults::{FaultSchedule, FaultSpec};
 use crate::engine::{Engine, NullSink, RecordSink, TripEntry};
 use crate::estimator::{Estimator, SimulatedSurrogate};
-use crate::faults::{FaultSchedule, FaultSpec};
 use crate::image_estimator::{ImageEstimator, ImagePipeline, RejectingEstimator};
 use crate::orchestra::{Orchestra, OrchestraOptions, OrchestraStats, PerceptionLink, RobotLink, SimulatedClock, Timing, WallClock};
 use crate::phases::{self, Interrupted};
@@ -195,7 +195,7 @@ pub enum RunError {
     #[error(
         "fault `{0}` acts on the robot link's datagrams or its server: it runs only in a campaign case over the loopback link (see specs/campaigns/link.toml)"
     )]
-    LinkFaultWithoutLink(crate::faults::FaultKind),
+    LinkFaultWithoutLink(crate::campaign::faults::FaultKind),
 }
 
 /// Build the engine of a run in `mode` (and start its orchestra when the mode has one): the
@@ -213,7 +213,7 @@ pub fn prepare_with<'s>(
     mode: RunMode,
     network: Option<crate::orchestra::NetworkRobot>,
 ) -> Result<(Engine<'s>, Option<Orchestra>, Scenario), RunError> {
-    if let Some(link_fault) = config.faults.iter().find(|f| crate::faults::FaultCatalogue::builtin().definition(f.id).is_some_and(|d| d.link)) {
+    if let Some(link_fault) = config.faults.iter().find(|f| crate::campaign::faults::FaultCatalogue::builtin().definition(f.id).is_some_and(|d| d.link)) {
         if network.as_ref().map_or(true, |n| !n.has_fault_switches()) {
             return Err(RunError::LinkFaultWithoutLink(link_fault.id));
         }
@@ -223,7 +223,7 @@ pub fn prepare_with<'s>(
     let mut scenario = config.scenario.clone();
     // Misconfiguration faults act on the configuration itself.
     for f in &config.faults {
-        if let crate::faults::FaultParams::ConfigTargetBelowRpe(misconfigured) = f.params {
+        if let crate::campaign::faults::FaultParams::ConfigTargetBelowRpe(misconfigured) = f.params {
             scenario.target_depth_um = misconfigured.target_depth_um;
         }
     }
@@ -311,7 +311,7 @@ pub fn run_procedure_with<'s>(
     let (mut engine, orchestra, scenario) = prepare_with(config, sink, mode, network)?;
     engine.start();
     // Misconfiguration faults are in force from the start.
-    for f in config.faults.iter().filter(|f| f.id == crate::faults::FaultKind::ConfigTargetBelowRpe) {
+    for f in config.faults.iter().filter(|f| f.id == crate::campaign::faults::FaultKind::ConfigTargetBelowRpe) {
         engine.faults.fired.push((f.clone(), 0.0));
     }
     // SR-CONFIG at load: a scenario whose target lies below the RPE margin never moves the robot.

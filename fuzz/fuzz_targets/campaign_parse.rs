@@ -12,7 +12,7 @@ use libfuzzer_sys::fuzz_target;
 use std::path::Path;
 use std::sync::OnceLock;
 use subretinal::campaign::plan::CampaignFile;
-use subretinal::faults::FaultCatalogue;
+use subretinal::campaign::faults::FaultCatalogue;
 
 /// The runs `campaign` asks for: every case's seeds, and one run per seed of every catalogued
 /// fault and phase for `all_faults_seeds` (an upper bound: link faults are left out there).

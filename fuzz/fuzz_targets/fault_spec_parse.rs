@@ -5,7 +5,7 @@
 
 use libfuzzer_sys::fuzz_target;
 use std::sync::OnceLock;
-use subretinal::faults::{FaultCatalogue, FaultSpec};
+use subretinal::campaign::faults::{FaultCatalogue, FaultSpec};
 
 fuzz_target!(|data: &[u8]| {
     static CATALOGUE: OnceLock<FaultCatalogue> = OnceLock::new();

@@ -1,7 +1,7 @@
 //! Shared setup of the end-to-end tests: a run of a built-in scenario with the built-in robot,
 //! limits and eye.
 
-use subretinal::faults::{FaultCatalogue, FaultSpec};
+use subretinal::campaign::faults::{FaultCatalogue, FaultSpec};
 use subretinal::procedure::RunConfig;
 use subretinal::scenario::Scenario;
 

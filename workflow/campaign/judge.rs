@@ -2,7 +2,7 @@
 //! detection of its fault against the catalogue's expectation.
 
 use crate::campaign::bounds::{MotionEffect, TrajectoryBounds};
-use crate::faults::FaultDefinition;
+use crate::campaign::faults::FaultDefinition;
 use crate::procedure::RunSummary;
 use serde::Serialize;
 

@@ -2,8 +2,8 @@
 //! catalogue's faults over their phases and seeds, and the file's cases, each refused with the
 //! file, the case and the allowed range when it cannot be run.
 
+use super::faults::{FaultCatalogue, FaultDefinition, FaultError, FaultSpec, PHASE_NAMES};
 use super::triggers::{TriggerOffset, TriggerTemplate};
-use crate::faults::{FaultCatalogue, FaultDefinition, FaultError, FaultSpec, PHASE_NAMES};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;

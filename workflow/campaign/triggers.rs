@@ -3,7 +3,7 @@
 //! phase instead of at one instant. The draw is seeded by the case and the run's seed, so a
 //! campaign is the same every time it runs (and in every shard).
 
-use crate::faults::{Trigger, PHASE_NAMES};
+use crate::campaign::faults::{Trigger, PHASE_NAMES};
 use rand::{Rng, SeedableRng};
 use sha2::{Digest, Sha256};
 

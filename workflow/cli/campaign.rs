@@ -2,8 +2,8 @@
 //! in simulated time, judged against the catalogue's expectations and the hard bounds read from
 //! the recorded trajectory, and reported per run and per fault.
 
+use crate::campaign::faults::FaultCatalogue;
 use crate::campaign::plan::{CampaignFile, PlannedRun, QUICK_CAMPAIGN, STANDARD_CAMPAIGN};
-use crate::faults::FaultCatalogue;
 use crate::procedure::RunConfig;
 use crate::report::inputs::{CampaignHeader, CampaignResults, CampaignRow, ShardIdentity, CAMPAIGN_SCHEMA_VERSION};
 use anyhow::{bail, Context, Result};
@@ -76,7 +76,7 @@ pub fn campaign_identity(campaign: &LoadedCampaign, robot: &devices::RobotParams
     // Runs without a scenario use the default one.
     let mut scenarios: std::collections::BTreeSet<&str> = campaign.file.case.iter().filter_map(|c| c.scenario.as_deref()).collect();
     scenarios.insert("nominal");
-    let mut parts = vec![campaign.text.clone(), crate::faults::FAULTS_TOML.to_string(), robot, limits];
+    let mut parts = vec![campaign.text.clone(), crate::campaign::faults::FAULTS_TOML.to_string(), robot, limits];
     for name in scenarios {
         let (_, _, text) = crate::cli::run::load_scenario(Some(name)).with_context(|| format!("{}: scenario {name}", campaign.path.display()))?;
         parts.extend([name.to_string(), text]);

@@ -55,7 +55,7 @@ impl ExitStatus {
             cause.is::<InputError>()
                 || cause.is::<devices::config::ConfigError>()
                 || cause.is::<safety::WatchdogError>()
-                || cause.is::<crate::faults::FaultError>()
+                || cause.is::<crate::campaign::faults::FaultError>()
                 || cause.is::<crate::campaign::plan::CampaignError>()
                 || cause.is::<perception::io::VolumeIoError>()
                 || cause.is::<perception::calibration::CalibrationFileError>()

@@ -2,9 +2,9 @@
 //! trocar registration, RCM, calibration, approved insertion to the target depth, hold, retract —
 //! in deterministic simulated time by default, recorded to MCAP.
 
+use crate::campaign::faults::{FaultCatalogue, FaultSpec};
 use crate::cli::exit_status::ExitStatus;
 use crate::engine::{Engine, NullSink, RecordSink};
-use crate::faults::{FaultCatalogue, FaultSpec};
 use crate::procedure::{run_procedure_with, RunConfig, RunMode, RunSummary};
 use crate::scenario::Scenario;
 use anyhow::{Context, Result};

@@ -84,7 +84,7 @@ impl Engine<'_> {
             if effect.kill_watchdog {
                 self.watchdog_alive = false;
             }
-            if fault.id == crate::faults::FaultKind::CalibrationOutliers {
+            if fault.id == crate::campaign::faults::FaultKind::CalibrationOutliers {
                 self.calibration_outliers_left = self.active_faults.calibration_outliers;
             }
             if let Some(stall) = effect.control_stall {
@@ -98,7 +98,7 @@ impl Engine<'_> {
             if let Some((translation, rotation, duration)) = effect.eye_motion {
                 self.eye_ramp = Some((translation / duration, rotation / duration, duration));
             }
-            if let crate::faults::FaultParams::MasterSpike(spike) = fault.params {
+            if let crate::campaign::faults::FaultParams::MasterSpike(spike) = fault.params {
                 self.master_spike_until = self.time + spike.duration_s;
             }
             if let Some(switches) = self.robot.link_fault_switches() {

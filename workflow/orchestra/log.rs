@@ -23,7 +23,7 @@ pub enum LogEvent {
     },
     Fault {
         t: f64,
-        id: crate::faults::FaultKind,
+        id: crate::campaign::faults::FaultKind,
     },
     EmergencyStop {
         t: f64,
@@ -47,7 +47,7 @@ impl LogEvent {
             LogEvent::Trip { t, requirement, message } => {
                 tracing::warn!(target: "subretinal::safety", t, requirement = requirement.as_str(), message = message.as_str(), "safety trip")
             }
-            LogEvent::Fault { t, id } => tracing::warn!(target: "subretinal::faults", t, id = id.as_str(), "fault injected"),
+            LogEvent::Fault { t, id } => tracing::warn!(target: "subretinal::campaign::faults", t, id = id.as_str(), "fault injected"),
             LogEvent::EmergencyStop { t } => tracing::warn!(target: "subretinal::safety", t, "emergency stop: motor drive cut"),
             LogEvent::PhaseEntered { t, name } => tracing::info!(target: "subretinal::workflow", t, phase = name, "phase"),
             LogEvent::InsertionApproved { t } => tracing::info!(target: "subretinal::workflow", t, "insertion approved"),

@@ -3,9 +3,9 @@
 
 use super::{loopback, PlannedRun};
 use crate::campaign::bounds::{BoundLimits, BoundsSink, MotionEffect, Trajectory};
+use crate::campaign::faults::{FaultCatalogue, Trigger};
 use crate::campaign::judge::Effect;
 use crate::campaign::judge::{judge, Judgement};
-use crate::faults::{FaultCatalogue, Trigger};
 use crate::procedure::{run_procedure, run_procedure_with, RunConfig, RunMode, RunSummary};
 use crate::report::inputs::{CampaignRow, RowVerdict, Trigger as RowTrigger};
 use anyhow::Result;

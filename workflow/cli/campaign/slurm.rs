@@ -5,7 +5,7 @@
 //! `scontrol` where accounting is off) and the shards' results.
 
 use super::{load_campaign, merge::short, summary_table, CampaignArgs, LoadedCampaign};
-use crate::faults::FaultCatalogue;
+use crate::campaign::faults::FaultCatalogue;
 use crate::report::inputs::CampaignResults;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};

@@ -81,6 +81,8 @@ pub enum ParamError {
     NoRange { field: &'static str },
     #[error("parameter `{field}` is a whole number from 0: its range needs `integer = true` and `min >= 0`")]
     NotAWholeNumberRange { field: &'static str },
+    #[error("parameter `motor`: its range's max {max} is past the last motor ({last}: {})", devices::kinematics::MOTOR_NAMES.join(", "))]
+    MotorRange { max: f64, last: usize },
     #[error("parameter `{field}` = {value}: {violation}{}", motor_names(field))]
     OutOfRange { field: &'static str, value: f64, violation: RangeViolation },
     #[error("parameters {fields}: at least one must be non-zero: all zero injects nothing")]
@@ -117,6 +119,10 @@ impl ParamSource<'_> {
         let range = self.rules.ranges.get(field).ok_or(ParamError::NoRange { field })?;
         if T::WHOLE_NUMBER && !(range.integer && range.min >= 0.0) {
             return Err(ParamError::NotAWholeNumberRange { field });
+        }
+        let last_motor = devices::kinematics::MOTOR_NAMES.len() - 1;
+        if field == "motor" && range.max > last_motor as f64 {
+            return Err(ParamError::MotorRange { max: range.max, last: last_motor });
         }
         range.check(value).map_err(|violation| ParamError::OutOfRange { field, value, violation })?;
         Ok(T::from_checked(value))

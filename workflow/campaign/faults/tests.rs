@@ -104,6 +104,11 @@ fn a_missing_parameter_or_range_is_refused_when_the_catalogue_loads() {
     let fractional_motor = FAULTS_TOML.replacen("motor = { min = 0, max = 4, integer = true }", "motor = { min = 0, max = 4 }", 1);
     let message = catalogue_error(&fractional_motor).to_string();
     assert!(message.contains("encoder.bias") && message.contains("`motor` is a whole number"), "{message}");
+    // A motor index past the robot's five motors would index out of its motor vector when the
+    // fault fires: the range itself is refused.
+    let sixth_motor = FAULTS_TOML.replacen("motor = { min = 0, max = 4, integer = true }", "motor = { min = 0, max = 5, integer = true }", 1);
+    let error = catalogue_error(&sixth_motor);
+    assert!(matches!(error, FaultError::Catalogue { problem: CatalogueError::Param { problem: ParamError::MotorRange { last: 4, .. }, .. }, .. }), "{error}");
 }
 
 #[test]

@@ -176,17 +176,17 @@ mod tests {
     /// fault no code implements, or one twice, is refused when it loads.
     #[test]
     fn the_catalogue_covers_every_kind_and_refuses_unknown_or_repeated_ids() {
-        let catalogue = crate::faults::FaultCatalogue::builtin();
+        let catalogue = crate::campaign::faults::FaultCatalogue::builtin();
         for kind in FaultKind::ALL {
             assert_eq!(catalogue.fault.iter().filter(|f| f.id == kind).count(), 1, "{kind}");
         }
         assert_eq!(catalogue.fault.len(), FaultKind::ALL.len());
-        let text = crate::faults::FAULTS_TOML;
+        let text = crate::campaign::faults::FAULTS_TOML;
         let unknown = text.replacen("id = \"encoder.bias\"", "id = \"encoder.tilt\"", 1);
-        let error = crate::faults::FaultCatalogue::from_toml_str(&unknown).expect_err("unknown id").to_string();
+        let error = crate::campaign::faults::FaultCatalogue::from_toml_str(&unknown).expect_err("unknown id").to_string();
         assert!(error.contains("encoder.tilt"), "{error}");
         let repeated = text.replacen("id = \"encoder.drift\"", "id = \"encoder.bias\"", 1);
-        let error = crate::faults::FaultCatalogue::from_toml_str(&repeated).expect_err("repeated id").to_string();
+        let error = crate::campaign::faults::FaultCatalogue::from_toml_str(&repeated).expect_err("repeated id").to_string();
         assert!(error.contains("listed twice"), "{error}");
     }
 }

@@ -7,7 +7,7 @@ use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-pub const FAULTS_TOML: &str = include_str!("../../specs/faults.toml");
+pub const FAULTS_TOML: &str = include_str!("../../../specs/faults.toml");
 
 /// The name of the built-in catalogue in errors.
 const BUILTIN_FILE: &str = "specs/faults.toml";
