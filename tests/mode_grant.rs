@@ -26,12 +26,12 @@ fn a_mode_the_supervisor_does_not_permit_is_refused_held_and_tripped() {
     let (mut engine, _, _) = prepare(&config(), &sink, RunMode::LOCKSTEP).expect("prepares");
     engine.start();
     let state = engine.state().name();
-    assert_eq!(engine.context.phase, state, "the safety context names the supervisor's state");
+    assert_eq!(engine.safety_context().phase, state, "the safety context names the supervisor's state");
     assert!(engine.set_mode(MotionMode::Free).is_ok(), "free motion is permitted in {state}");
-    assert_eq!(engine.context.granted_mode, MotionMode::Free);
+    assert_eq!(engine.safety_context().granted_mode, MotionMode::Free);
     let refused = engine.set_mode(MotionMode::Insertion).expect_err("insertion is not permitted before the approval");
     assert_eq!(refused, ModeRefused { mode: MotionMode::Insertion, state });
-    assert_eq!(engine.context.granted_mode, MotionMode::Hold, "refused: the robot is held");
+    assert_eq!(engine.safety_context().granted_mode, MotionMode::Hold, "refused: the robot is held");
     let trip = engine.trips.first().expect("SR-MODE tripped");
     assert_eq!(trip.requirement.as_str(), "SR-MODE");
     assert!(trip.message.contains("Insertion") && trip.message.contains(state), "{}", trip.message);
@@ -42,16 +42,16 @@ fn the_safety_context_follows_every_transition() {
     let sink = NullSink;
     let (mut engine, _, _) = prepare(&config(), &sink, RunMode::LOCKSTEP).expect("prepares");
     engine.start();
-    let mut seen = vec![engine.context.phase];
-    assert_eq!(engine.context.phase, engine.state().name());
+    let mut seen = vec![engine.safety_context().phase];
+    assert_eq!(engine.safety_context().phase, engine.state().name());
     engine.dispatch(Event::PhaseDone(Phase::Approach), "test");
     engine.dispatch(Event::RcmRegistered, "test");
     for event in [Event::PhaseDone(Phase::TrocarRegistration), Event::AbortRequested] {
         let before = engine.state();
         engine.dispatch(event, "test");
         assert_ne!(engine.state(), before, "{event:?} changed nothing");
-        assert_eq!(engine.context.phase, engine.state().name(), "after {event:?}");
-        seen.push(engine.context.phase);
+        assert_eq!(engine.safety_context().phase, engine.state().name(), "after {event:?}");
+        seen.push(engine.safety_context().phase);
     }
     println!("phases: {seen:?}");
 }

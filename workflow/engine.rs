@@ -24,6 +24,7 @@ use std::collections::VecDeque;
 
 mod operator_io;
 mod perception_schedule;
+mod proofs;
 mod world;
 
 /// Where recorded values go. The control loop calls it every cycle: implementations must not
@@ -137,7 +138,8 @@ pub struct Engine<'s> {
     pub watchdog: SafetyLink,
     gate: SafetyGate,
     pub gate_handle: GateHandle,
-    pub context: SafetyContext,
+    /// Set from the phases' proofs only (`proofs`); read through [`Engine::safety_context`].
+    context: SafetyContext,
     last_sent: Option<MotorCommand>,
     pub watchdog_alive: bool,
     // — supervision —

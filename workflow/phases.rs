@@ -1,10 +1,47 @@
 //! The phases of SPEC §7 as typestate. Each phase returns a proof value that only it can
-//! construct (private fields), and the next phase takes that proof, so an out-of-order procedure
-//! does not compile — an insertion needs an [`RcmRegistration`] and a [`HandEyeCalibration`]:
+//! construct (private fields, no `Clone`), and the next phase consumes that proof by value, so an
+//! out-of-order or repeated procedure does not compile. The proofs carry what later phases need
+//! (the registration travels from the trocar to the retraction), and what they prove reaches
+//! the watchdog's context only through the engine methods that take them
+//! ([`Engine::enter_eye`], [`Engine::adopt_hand_eye`], [`Engine::arm_insertion`]):
+//!
+//! ```no_run
+//! use subretinal::engine::Engine;
+//! use subretinal::phases::{self, PhaseResult, Retracted};
+//!
+//! fn procedure(engine: &mut Engine) -> PhaseResult<Retracted> {
+//!     let alignment = phases::approach(engine)?;
+//!     let registration = phases::register_trocar(engine, alignment)?;
+//!     let above = phases::rcm_to_target(engine, registration)?;
+//!     let calibration = phases::calibrate(engine, above)?;
+//!     let approval = phases::approve_insertion(engine, calibration, &mut |_: &Engine| true)?;
+//!     let reached = phases::insert(engine, approval)?;
+//!     let complete = phases::hold(engine, reached)?;
+//!     phases::retract(engine, complete)
+//! }
+//! ```
+//!
+//! There is no way to make a calibration proof without running the calibration phase:
 //!
 //! ```compile_fail
-//! // There is no way to make a calibration proof without running the calibration phase:
 //! let calibration = subretinal::phases::HandEyeCalibration { residual_mean: 0.0, residual_max: 0.0, t_ro: Default::default() };
+//! ```
+//!
+//! A proof is spent by the phase that takes it: the same stand-off cannot be calibrated twice.
+//!
+//! ```compile_fail
+//! fn twice(engine: &mut subretinal::engine::Engine, above: subretinal::phases::AboveTarget) {
+//!     let first = subretinal::phases::calibrate(engine, above);
+//!     let second = subretinal::phases::calibrate(engine, above);
+//! }
+//! ```
+//!
+//! The retraction takes the completed injection, not a registration alone:
+//!
+//! ```compile_fail
+//! fn retract_early(engine: &mut subretinal::engine::Engine, above: subretinal::phases::AboveTarget) {
+//!     let retracted = subretinal::phases::retract(engine, above);
+//! }
 //! ```
 //!
 //! At run time the statig supervisor owns the transitions: every phase reports to it and stops as
@@ -18,13 +55,16 @@ use crate::planner::{approach_speed, plan_advance, plan_pivot_towards, plan_pose
 use crate::supervisor::{Event, Phase, State};
 use devices::kinematics::SLIDER;
 use devices::MotionMode;
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::Vector3;
 use perception::micro_trajectory::micro_trajectory;
-use safety::HandEye;
 
+mod abort;
 mod calibration;
+mod proofs;
 
+pub use abort::{acknowledge_question, handle_abort};
 pub use calibration::calibrate;
+pub use proofs::{AboveTarget, HandEyeCalibration, InjectionComplete, InsertionApproval, RcmRegistration, Retracted, TargetReached, TrocarAlignment};
 
 /// Why a phase stopped early.
 #[derive(Debug, Clone, PartialEq)]
@@ -41,73 +81,6 @@ pub type PhaseResult<T> = Result<T, Interrupted>;
 fn grant(engine: &mut Engine, mode: MotionMode) -> PhaseResult<()> {
     engine.set_mode(mode).map_err(|refused| Interrupted { state: engine.state().name(), reason: refused.to_string() })
 }
-
-/// Proof: the tip is at the trocar entrance with the needle along the trocar axis.
-#[derive(Debug, PartialEq)]
-pub struct TrocarAlignment {
-    tip_r: Vector3<f64>,
-}
-
-/// Proof: the RCM point is registered (frame R), λ = 1.
-#[derive(Debug, PartialEq)]
-pub struct RcmRegistration {
-    point_r: Vector3<f64>,
-}
-
-impl RcmRegistration {
-    pub fn point(&self) -> Vector3<f64> {
-        self.point_r
-    }
-}
-
-/// Proof: the tip is above the target, inside the OCT field, at least the stand-off above the ILM.
-#[derive(Debug, PartialEq)]
-pub struct AboveTarget {
-    height: f64,
-}
-
-/// Proof: a hand-eye calibration `T_RO` whose residual is within the SR-CAL limits.
-#[derive(Debug, PartialEq)]
-pub struct HandEyeCalibration {
-    t_ro: Isometry3<f64>,
-    residual_mean: f64,
-    residual_max: f64,
-}
-
-impl HandEyeCalibration {
-    pub fn transform(&self) -> Isometry3<f64> {
-        self.t_ro
-    }
-    pub fn residual_mean(&self) -> f64 {
-        self.residual_mean
-    }
-    pub fn residual_max(&self) -> f64 {
-        self.residual_max
-    }
-}
-
-/// Proof: the insertion was approved (operator or simulation auto-approval) with the watchdog armed.
-#[derive(Debug, PartialEq)]
-pub struct InsertionApproval {
-    approved_at: f64,
-}
-
-/// Proof: the tip reached the target depth within tolerance (by the last estimate).
-#[derive(Debug, PartialEq)]
-pub struct TargetReached {
-    pub depth: f64,
-    slider_at_entry: f64,
-}
-
-/// Proof: the injection dwell is complete.
-#[derive(Debug, PartialEq)]
-pub struct InjectionComplete {
-    slider_at_entry: f64,
-}
-
-/// Proof: the needle is out of the eye.
-#[derive(Debug, PartialEq)]
-pub struct Retracted(());
 
 /// What a planner returns each cycle.
 pub enum Plan {
@@ -206,11 +179,6 @@ impl Engine<'_> {
         })
     }
 
-    /// Inward retina normal at the target in frame R (belief: nominal mount).
-    fn retina_normal_r(&self) -> Vector3<f64> {
-        self.world_vector_to_robot(&self.eye.target_on_ilm().normalize())
-    }
-
     fn cos_incidence(&self) -> f64 {
         self.reference_pose().axis.dot(&self.retina_normal_r()).abs().max(0.2)
     }
@@ -257,19 +225,16 @@ pub fn register_trocar(engine: &mut Engine, alignment: TrocarAlignment) -> Phase
     })?;
     let point_r = engine.controller.register_rcm_at_tip();
     debug_assert!((point_r - alignment.tip_r).norm() < 1e-9);
-    engine.context.rcm_point = Some(point_r);
-    engine.context.in_eye = true;
-    engine.context.retina_normal = Some(-engine.retina_normal_r());
-    let w = engine.nominal_mount.transform_point(&Point3::from(point_r)).coords;
-    engine.record_rcm(w);
+    let registration = RcmRegistration { point_r };
+    engine.enter_eye(&registration);
     engine.dispatch(Event::RcmRegistered, "RCM registered");
     engine.dispatch(Event::PhaseDone(Phase::TrocarRegistration), "registered");
-    Ok(RcmRegistration { point_r })
+    Ok(registration)
 }
 
 /// RCM: advance through the trocar, pivot to aim at the target, advance to the stand-off above
 /// the ILM, confirmed by an OCT estimate.
-pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> PhaseResult<AboveTarget> {
+pub fn rcm_to_target(engine: &mut Engine, registration: RcmRegistration) -> PhaseResult<AboveTarget> {
     let _phase = engine.enter_phase("rcm");
     let start = engine.time;
     let timeout = engine.scenario.timeouts.rcm_s;
@@ -294,7 +259,7 @@ pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> Pha
     engine.advance_along_needle(state, start, timeout, nominal_remaining, limits)?;
     // The tip is in the OCT field now: perception is required from here on (SR-TIMING,
     // SR-CONSIST), and its estimates confirm the height above the ILM.
-    engine.context.perception_required = true;
+    engine.require_perception(true);
     // Close in on the stand-off with estimates: never closer than the stand-off by the estimate.
     let mut height = f64::NAN;
     // Moving along the needle only: the estimates average along the track (SPEC §5.6).
@@ -319,7 +284,7 @@ pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> Pha
     }
     engine.stream_volumes_every = 0.5;
     engine.dispatch(Event::PhaseDone(Phase::Rcm), "above the target");
-    Ok(AboveTarget { height })
+    Ok(AboveTarget { registration, height })
 }
 
 /// The question the operator answers before the insertion.
@@ -332,20 +297,9 @@ pub fn approval_question(engine: &Engine) -> String {
     )
 }
 
-/// The question the operator answers to release a latched trip.
-pub fn acknowledge_question(engine: &Engine) -> String {
-    format!("Safety trip latched ({}). Acknowledge and retract?", engine.trips.first().map(|t| t.message.as_str()).unwrap_or("?"))
-}
-
 /// The approval gate of conditional autonomy: auto-approve in simulation or ask `approver`.
-pub fn approve_insertion(
-    engine: &mut Engine,
-    registration: &RcmRegistration,
-    calibration: &HandEyeCalibration,
-    approver: &mut dyn FnMut(&Engine) -> bool,
-) -> PhaseResult<InsertionApproval> {
+pub fn approve_insertion(engine: &mut Engine, calibration: HandEyeCalibration, approver: &mut dyn FnMut(&Engine) -> bool) -> PhaseResult<InsertionApproval> {
     let _phase = engine.enter_phase("awaiting_approval");
-    let _ = (registration, calibration);
     engine.hold();
     engine.settle(State::AwaitingApproval {}, 0.05)?;
     let heartbeat_fresh = engine.gate_handle.heartbeat_time().is_some_and(|t| engine.time - t <= engine.limits.safety.heartbeat_timeout + engine.period);
@@ -369,26 +323,20 @@ pub fn approve_insertion(
     if engine.state() != (State::Insertion {}) {
         return Err(interrupted(engine, "insertion not permitted (registration, calibration or watchdog missing)"));
     }
-    Ok(InsertionApproval { approved_at: engine.time })
+    Ok(InsertionApproval { calibration, approved_at: engine.time })
 }
 
 /// Insertion: slider-only steps of at most `step_um`, an OCT depth estimate after each, until
 /// the target depth ± tolerance.
-pub fn insert(
-    engine: &mut Engine,
-    registration: &RcmRegistration,
-    calibration: &HandEyeCalibration,
-    approval: InsertionApproval,
-) -> PhaseResult<TargetReached> {
+pub fn insert(engine: &mut Engine, approval: InsertionApproval) -> PhaseResult<TargetReached> {
     let _phase = engine.enter_phase("insertion");
-    let _ = (registration, calibration, approval.approved_at);
     let start = engine.time;
     let timeout = engine.scenario.timeouts.insertion_s;
     let state = State::Insertion {};
     let target = engine.scenario.target_depth_um * 1e-6;
     let step_max = engine.scenario.insertion.step_um * 1e-6;
-    engine.context.target_depth = Some(target);
-    engine.context.insertion_armed = true;
+    engine.arm_insertion(&approval, target);
+    let registration = approval.calibration.registration;
     // Slider-only from here to the retraction: the estimates average and fuse along the track.
     engine.axial_track = true;
     engine.stream_volumes_every = 0.0;
@@ -413,7 +361,7 @@ pub fn insert(
         let error = target - depth;
         if error.abs() <= 2.0e-6 || (error.abs() <= engine.scenario.depth_tolerance_um * 0.5e-6 && error.abs() / cos < 1e-6) {
             engine.dispatch(Event::PhaseDone(Phase::Insertion), "target depth reached");
-            return Ok(TargetReached { depth, slider_at_entry });
+            return Ok(TargetReached { registration, depth, slider_at_entry });
         }
         let advance = (error / cos).clamp(-step_max, step_max);
         let origin = engine.controller.reference()[SLIDER];
@@ -439,23 +387,22 @@ pub fn hold(engine: &mut Engine, reached: TargetReached) -> PhaseResult<Injectio
     let end = start + engine.scenario.insertion.dwell_s;
     engine.drive(State::Hold {}, start, engine.scenario.timeouts.hold_s, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })?;
     engine.dispatch(Event::PhaseDone(Phase::Hold), "injection dwell complete");
-    Ok(InjectionComplete { slider_at_entry: reached.slider_at_entry })
+    Ok(InjectionComplete { registration: reached.registration, slider_at_entry: reached.slider_at_entry })
 }
 
 /// Retract: slider outward to where the insertion started, then out through the trocar under
 /// RCM, then clear of the eye.
-pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: InjectionComplete) -> PhaseResult<Retracted> {
+pub fn retract(engine: &mut Engine, complete: InjectionComplete) -> PhaseResult<Retracted> {
     let _phase = engine.enter_phase("retract");
     let start = engine.time;
     let timeout = engine.scenario.timeouts.retract_s;
     let state = State::Retract {};
     grant(engine, MotionMode::Retract)?;
-    engine.context.insertion_armed = false;
+    engine.disarm_insertion();
     engine.axial_track = false;
-    engine.context.target_depth = None;
     let speed = engine.limits.speed.retract;
     let accel = engine.limits.accel.translation;
-    let goal = complete.slider_at_entry;
+    let InjectionComplete { registration, slider_at_entry: goal } = complete;
     engine.drive(state, start, timeout, move |e| {
         let remaining = goal - e.controller.reference()[SLIDER];
         if remaining > -0.05e-6 {
@@ -466,75 +413,15 @@ pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: In
     })?;
     engine.dispatch(Event::NeedleInTissue(false), "tip above the ILM");
     engine.stream_volumes_every = 0.0;
-    engine.context.perception_required = false;
+    engine.require_perception(false);
     grant(engine, MotionMode::Rcm)?;
     let limits = engine.inside_limits();
-    let inside = (engine.reference_pose().tip - registration.point_r).norm();
+    let inside = (engine.reference_pose().tip - registration.point()).norm();
     engine.advance_along_needle(state, start, timeout, -(inside - 20e-6), limits)?;
     // Out of the trocar: the RCM is released and free motion takes the needle clear.
-    engine.controller.clear_rcm();
-    engine.context.rcm_point = None;
-    engine.registered_rcm_eye = None;
-    engine.context.in_eye = false;
-    engine.gate_handle.grant(MotionMode::Rcm, false);
+    engine.leave_eye(registration);
     engine.hold();
     engine.settle(state, 0.05)?;
     engine.dispatch(Event::PhaseDone(Phase::Retract), "needle out of the eye");
     Ok(Retracted(()))
-}
-
-/// Abort handling (SPEC §7): hold first; retract the slider when the needle is in tissue and the
-/// fault permits motion; otherwise stay in hold (e-stop) until an operator acknowledges.
-/// `acknowledge` is asked once in e-stop (interactive runs); the simulator does not acknowledge.
-pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowledge: &mut dyn FnMut(&Engine) -> bool) {
-    let _phase = engine.enter_phase("abort");
-    engine.hold();
-    let hold_until = engine.time + 0.5;
-    while engine.time < hold_until {
-        engine.step(&ControlInput::default());
-    }
-    engine.dispatch(Event::AbortHoldElapsed, "abort hold elapsed");
-    for _ in 0..2 {
-        if engine.state() == (State::AbortRetract {}) {
-            engine.gate_handle.permit_abort_retract(true);
-            // A refused retract leaves the robot held (and SR-MODE tripped): no retraction.
-            let retract_granted = engine.set_mode(MotionMode::Retract).is_ok();
-            let goal = slider_at_entry.unwrap_or(engine.controller.reference()[SLIDER]) - 50e-6;
-            let goal = goal.max(engine.geometry.motor_min[SLIDER]);
-            let speed = engine.limits.speed.retract;
-            let accel = engine.limits.accel.translation;
-            let deadline = engine.time + engine.scenario.timeouts.retract_s;
-            while retract_granted && engine.state() == (State::AbortRetract {}) && engine.time < deadline {
-                let remaining = goal - engine.controller.reference()[SLIDER];
-                if remaining > -0.05e-6 {
-                    break;
-                }
-                engine.step(&ControlInput { m: [0.0; 5], slider_speed: approach_speed(remaining, speed, accel, 20.0) });
-            }
-            engine.hold();
-            engine.gate_handle.permit_abort_retract(false);
-            for _ in 0..50 {
-                engine.step(&ControlInput::default());
-            }
-            engine.dispatch(Event::AbortRetractDone, "abort retraction done");
-        }
-        let acknowledged = engine.state() == (State::Estop {})
-            && if engine.operator_answers {
-                let timeout = engine.scenario.timeouts.approval_s;
-                let question = format!("{} [ack within {timeout:.0} s]", acknowledge_question(engine));
-                engine.wait_for_operator(&[OperatorCommand::Acknowledge], timeout, question).is_some()
-            } else {
-                acknowledge(engine)
-            };
-        if acknowledged {
-            engine.acknowledge("operator");
-            continue;
-        }
-        break;
-    }
-    // Leave the robot held for a moment so the recording shows the safe state.
-    engine.hold();
-    for _ in 0..100 {
-        engine.step(&ControlInput::default());
-    }
 }

@@ -332,15 +332,15 @@ pub fn run_procedure_with<'s>(
         }
         let alignment = phases::approach(&mut engine)?;
         let registration = phases::register_trocar(&mut engine, alignment)?;
-        let above = phases::rcm_to_target(&mut engine, &registration)?;
-        let calibration = phases::calibrate(&mut engine, &registration, &above)?;
-        let approval = phases::approve_insertion(&mut engine, &registration, &calibration, approver)?;
+        let above = phases::rcm_to_target(&mut engine, registration)?;
+        let calibration = phases::calibrate(&mut engine, above)?;
+        let approval = phases::approve_insertion(&mut engine, calibration, approver)?;
         slider_at_entry = Some(engine.controller.reference()[devices::kinematics::SLIDER]);
-        let reached = phases::insert(&mut engine, &registration, &calibration, approval)?;
+        let reached = phases::insert(&mut engine, approval)?;
         engine.final_true_depth = Some(engine.true_depth());
-        engine.final_estimated_depth = Some(reached.depth);
+        engine.final_estimated_depth = Some(reached.depth());
         let complete = phases::hold(&mut engine, reached)?;
-        phases::retract(&mut engine, &registration, complete)?;
+        phases::retract(&mut engine, complete)?;
         Ok(())
     })();
     let abort_reason = match &result {

@@ -7,9 +7,8 @@ use super::*;
 /// Hand-eye calibration (SPEC §6, trajectory #1): 10 micro-steps of 20 µm across the needle
 /// (X), back along it (Z, away from the retina) and across it (Y), under RCM, a volume after
 /// each; `T_RO` by SVD (SVDT, Eq. 4.3) from the OCT tip estimates and the kinematic tips.
-pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &AboveTarget) -> PhaseResult<HandEyeCalibration> {
+pub fn calibrate(engine: &mut Engine, above: AboveTarget) -> PhaseResult<HandEyeCalibration> {
     let _phase = engine.enter_phase("calibration");
-    let _ = (registration, above);
     let start = engine.time;
     let timeout = engine.scenario.timeouts.calibration_s;
     let state = State::Calibration {};
@@ -67,10 +66,11 @@ pub fn calibrate(engine: &mut Engine, registration: &RcmRegistration, above: &Ab
     // `calibration.outliers` corrupts the calibration's localizations only: what it has not
     // injected by now never reaches the insertion's estimates.
     engine.calibration_outliers_left = None;
-    engine.context.hand_eye = Some(HandEye { t_ro, residual_mean: mean, residual_max: max });
+    let calibration = HandEyeCalibration { registration: above.registration, t_ro, residual_mean: mean, residual_max: max };
+    engine.adopt_hand_eye(&calibration);
     engine.dispatch(Event::CalibrationAccepted, "hand-eye calibration accepted");
     engine.dispatch(Event::PhaseDone(Phase::Calibration), "calibrated");
-    Ok(HandEyeCalibration { t_ro, residual_mean: mean, residual_max: max })
+    Ok(calibration)
 }
 
 /// What the calibration's traversal captured: the OCT and robot tips of every localized
