@@ -14,6 +14,7 @@ use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, Percept
 use crate::recording::events::{CycleRecord, FaultRecord, RecordEvent, TransitionRecord, TripRecord};
 use crate::scenario::Scenario;
 use crate::supervisor::{Event, State, Supervisor};
+use crate::tuning::WorkflowTuning;
 use devices::{EyeModel, MotionMode, MotorCommand, MotorVector, NeedlePose, RobotGeometry, RobotParams, RobotState};
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use perception::PerceptionResult;
@@ -24,7 +25,7 @@ use std::collections::VecDeque;
 
 mod operator_io;
 mod perception_schedule;
-mod proofs;
+mod phase_context;
 mod world;
 
 /// Where recorded values go. The control loop calls it every cycle: implementations must not
@@ -112,6 +113,8 @@ pub struct ModeRefused {
 pub struct Engine<'s> {
     pub scenario: Scenario,
     pub limits: Limits,
+    /// The phases' tuning (`specs/workflow.toml`), read once.
+    tuning: WorkflowTuning,
     pub robot_params: RobotParams,
     pub geometry: RobotGeometry,
     // — the simulated world —
@@ -138,7 +141,7 @@ pub struct Engine<'s> {
     pub watchdog: SafetyLink,
     gate: SafetyGate,
     pub gate_handle: GateHandle,
-    /// Set from the phases' proofs only (`proofs`); read through [`Engine::safety_context`].
+    /// Set from the phases' proofs only (`phase_context`); read through [`Engine::safety_context`].
     context: SafetyContext,
     last_sent: Option<MotorCommand>,
     pub watchdog_alive: bool,
@@ -280,6 +283,7 @@ impl<'s> Engine<'s> {
             controller: Controller::new(geometry, config, home),
             scenario,
             limits,
+            tuning: *WorkflowTuning::builtin(),
             geometry,
             eye,
             true_mount,
@@ -580,12 +584,6 @@ impl<'s> Engine<'s> {
     pub fn true_depth(&self) -> f64 {
         let (tip, _, _) = self.true_pose_in_eye();
         self.eye.depth_below_ilm(&tip)
-    }
-
-    /// Record the registered RCM point (frame W) and remember where it truly is in the eye.
-    pub fn record_rcm(&mut self, point_w: Vector3<f64>) {
-        self.registered_rcm_eye = Some(self.true_pose_in_eye().0);
-        self.sink.record(RecordEvent::RcmRegistered { t: self.time, point_w: [point_w.x, point_w.y, point_w.z] });
     }
 
     /// Operator acknowledgement of a latched trip.

@@ -39,3 +39,4 @@ pub mod scan_plan;
 pub mod scenario;
 pub mod summary_plot;
 pub mod supervisor;
+pub mod tuning;

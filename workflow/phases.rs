@@ -51,7 +51,7 @@ use crate::control::ControlInput;
 use crate::engine::CalibrationRecord;
 use crate::engine::Engine;
 use crate::orchestra::OperatorCommand;
-use crate::planner::{approach_speed, plan_advance, plan_pivot_towards, plan_pose, Arrival, PlannerLimits, PoseGoal};
+use crate::planner::{plan_advance, plan_pivot_towards, plan_pose, Arrival, PlannerLimits, PoseGoal};
 use crate::supervisor::{Event, Phase, State};
 use devices::kinematics::SLIDER;
 use devices::MotionMode;
@@ -117,29 +117,31 @@ impl Engine<'_> {
         }
     }
 
-    /// Hold still for `seconds`.
     /// Move the tip by `distance` (signed, m) along axis `component` of the needle frame at the
     /// start of the move (0: X, 1: Y, 2: Z along the needle), under the current mode.
     fn step_tip_along(&mut self, expect: State, start: f64, timeout: f64, component: usize, distance: f64, limits: &PlannerLimits) -> PhaseResult<()> {
         let (sign, length) = (distance.signum(), distance.abs());
         let origin = self.reference_pose();
         let direction = crate::control::needle_frame(&origin.axis)[component] * sign;
+        let arrival = self.tuning().planner.tip_step_arrival;
         self.drive(expect, start, timeout, |e| {
             let remaining = length - (e.reference_pose().tip - origin.tip).dot(&direction);
-            if remaining.abs() < 0.2e-6 {
+            if remaining.abs() < arrival {
                 Plan::Done
             } else {
                 let mut m = [0.0; 5];
-                m[component] = sign * approach_speed(remaining, limits.translation_speed, limits.translation_accel, 20.0);
+                m[component] = sign * limits.translation_speed_towards(remaining);
                 input(m)
             }
         })
     }
 
+    /// Hold still for `seconds`.
     pub fn settle(&mut self, expect: State, seconds: f64) -> PhaseResult<()> {
         let end = self.time + seconds;
         let start = self.time;
-        self.drive(expect, start, seconds + 1.0, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })
+        let timeout = seconds + self.tuning().drive.settle_timeout_margin;
+        self.drive(expect, start, timeout, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })
     }
 
     /// Wait (holding still) for the outstanding volume's estimate.
@@ -152,26 +154,38 @@ impl Engine<'_> {
         waited.map(|()| estimate)
     }
 
+    /// The planner's bounds outside the eye (specs/limits.toml) and its gains.
     fn free_limits(&self) -> PlannerLimits {
+        let tuning = &self.tuning().planner;
         PlannerLimits {
             translation_speed: self.limits.speed.tip_outside,
             translation_accel: self.limits.accel.translation,
             rotation_speed: self.limits.rotation_speed(),
             rotation_accel: self.limits.rotation_accel(),
+            position_gain: tuning.position_gain,
+            angle_gain: tuning.angle_gain,
+            brake_margin: tuning.brake_margin,
         }
     }
 
+    /// The planner's bounds inside the eye.
     fn inside_limits(&self) -> PlannerLimits {
         PlannerLimits { translation_speed: self.limits.speed.tip_inside, ..self.free_limits() }
+    }
+
+    /// The planner's bounds for a slider move at `speed` (m/s).
+    fn slider_limits(&self, speed: f64) -> PlannerLimits {
+        PlannerLimits { translation_speed: speed, ..self.free_limits() }
     }
 
     /// Move along the needle by `distance` (RCM or free mode, whichever is granted).
     fn advance_along_needle(&mut self, expect: State, start: f64, timeout: f64, distance: f64, limits: PlannerLimits) -> PhaseResult<()> {
         let origin = self.reference_pose().tip;
+        let arrival = self.tuning().planner.needle_advance_arrival;
         self.drive(expect, start, timeout, move |e| {
             let pose = e.reference_pose();
             let remaining = distance - (pose.tip - origin).dot(&pose.axis);
-            if remaining.abs() < 0.3e-6 {
+            if remaining.abs() < arrival {
                 Plan::Done
             } else {
                 input(plan_advance(remaining, &limits))
@@ -180,7 +194,7 @@ impl Engine<'_> {
     }
 
     fn cos_incidence(&self) -> f64 {
-        self.reference_pose().axis.dot(&self.retina_normal_r()).abs().max(0.2)
+        self.reference_pose().axis.dot(&self.retina_normal_r()).abs().max(self.tuning().planner.min_cos_incidence)
     }
 }
 
@@ -190,10 +204,11 @@ pub fn approach(engine: &mut Engine) -> PhaseResult<TrocarAlignment> {
     let start = engine.time;
     let timeout = engine.scenario.timeouts.approach_s;
     grant(engine, MotionMode::Free)?;
+    let tuning = engine.tuning().approach;
     let goal = PoseGoal { tip: engine.world_to_robot(&engine.eye.trocar()), axis: engine.world_vector_to_robot(&engine.eye.trocar_axis()) };
-    let pre_entry = PoseGoal { tip: goal.tip - goal.axis * 2e-3, axis: goal.axis };
+    let pre_entry = PoseGoal { tip: goal.tip - goal.axis * tuning.pre_entry_distance, axis: goal.axis };
     let limits = engine.free_limits();
-    let arrival = Arrival { position: 0.3e-6, angle: 1e-5 };
+    let arrival = Arrival { position: tuning.arrival_position, angle: tuning.arrival_angle };
     for g in [pre_entry, goal] {
         engine.drive(State::Approach {}, start, timeout, |e| {
             let (m, done) = plan_pose(&e.reference_pose(), &g, &limits, &arrival);
@@ -204,7 +219,7 @@ pub fn approach(engine: &mut Engine) -> PhaseResult<TrocarAlignment> {
             }
         })?;
     }
-    engine.settle(State::Approach {}, 0.2)?;
+    engine.settle(State::Approach {}, tuning.settle)?;
     let tip_r = engine.reference_pose().tip;
     engine.dispatch(Event::PhaseDone(Phase::Approach), "at the trocar entrance");
     Ok(TrocarAlignment { tip_r })
@@ -215,7 +230,7 @@ pub fn register_trocar(engine: &mut Engine, alignment: TrocarAlignment) -> Phase
     let _phase = engine.enter_phase("trocar_registration");
     engine.hold();
     let start = engine.time;
-    let end = start + 0.05;
+    let end = start + engine.tuning().trocar_registration.hold;
     engine.drive(State::TrocarRegistration {}, start, engine.scenario.timeouts.trocar_registration_s, |e| {
         if e.time >= end {
             Plan::Done
@@ -240,22 +255,23 @@ pub fn rcm_to_target(engine: &mut Engine, registration: RcmRegistration) -> Phas
     let timeout = engine.scenario.timeouts.rcm_s;
     let state = State::Rcm {};
     grant(engine, MotionMode::Rcm)?;
+    let tuning = engine.tuning().rcm;
     let limits = engine.inside_limits();
-    engine.advance_along_needle(state, start, timeout, 4e-3, limits)?;
+    engine.advance_along_needle(state, start, timeout, tuning.trocar_passage, limits)?;
     let aim = engine.world_to_robot(&engine.eye.target_on_ilm());
     let rcm = registration.point_r;
     engine.drive(state, start, timeout, |e| {
         let (m, remaining) = plan_pivot_towards(&e.reference_pose(), &rcm, &aim, &limits);
-        if remaining < 1e-5 {
+        if remaining < tuning.pivot_arrival_angle {
             Plan::Done
         } else {
             input(m)
         }
     })?;
-    engine.settle(state, 0.1)?;
+    engine.settle(state, tuning.pivot_settle)?;
     let standoff = engine.scenario.insertion.standoff_um * 1e-6;
     let pose = engine.reference_pose();
-    let nominal_remaining = (aim - pose.tip).dot(&pose.axis) - standoff / engine.cos_incidence() - 200e-6;
+    let nominal_remaining = (aim - pose.tip).dot(&pose.axis) - standoff / engine.cos_incidence() - tuning.short_of_standoff;
     engine.advance_along_needle(state, start, timeout, nominal_remaining, limits)?;
     // The tip is in the OCT field now: perception is required from here on (SR-TIMING,
     // SR-CONSIST), and its estimates confirm the height above the ILM.
@@ -264,25 +280,26 @@ pub fn rcm_to_target(engine: &mut Engine, registration: RcmRegistration) -> Phas
     let mut height = f64::NAN;
     // Moving along the needle only: the estimates average along the track (SPEC §5.6).
     engine.axial_track = true;
-    for _ in 0..6 {
-        engine.settle(state, 0.05)?;
+    for _ in 0..tuning.close_in_attempts {
+        engine.settle(state, tuning.close_in_settle)?;
         engine.request_volume();
         let Some(estimate) = engine.wait_for_estimate(state, start, timeout)? else { continue };
         let Some(depth) = estimate.depth.filter(|_| estimate.rejected.is_none()) else { continue };
         height = -depth;
         let error = height - standoff;
-        if error.abs() < 5e-6 {
+        if error.abs() < tuning.standoff_tolerance {
             break;
         }
-        let along = (error / engine.cos_incidence()).clamp(-200e-6, 200e-6);
+        let along = (error / engine.cos_incidence()).clamp(-tuning.close_in_step_max, tuning.close_in_step_max);
         engine.advance_along_needle(state, start, timeout, along, limits)?;
     }
     engine.axial_track = false;
-    if !(height >= standoff - 10e-6) {
+    // No estimate leaves the height NaN: that is no confirmation either.
+    if height.is_nan() || height < standoff - tuning.standoff_shortfall {
         engine.dispatch(Event::AbortRequested, "no confirmed stand-off above the ILM");
         return Err(interrupted(engine, "no confirmed stand-off above the ILM"));
     }
-    engine.stream_volumes_every = 0.5;
+    engine.stream_volumes_every = engine.tuning().monitoring.volume_period;
     engine.dispatch(Event::PhaseDone(Phase::Rcm), "above the target");
     Ok(AboveTarget { registration, height })
 }
@@ -301,7 +318,7 @@ pub fn approval_question(engine: &Engine) -> String {
 pub fn approve_insertion(engine: &mut Engine, calibration: HandEyeCalibration, approver: &mut dyn FnMut(&Engine) -> bool) -> PhaseResult<InsertionApproval> {
     let _phase = engine.enter_phase("awaiting_approval");
     engine.hold();
-    engine.settle(State::AwaitingApproval {}, 0.05)?;
+    engine.settle(State::AwaitingApproval {}, engine.tuning().approval.settle)?;
     let heartbeat_fresh = engine.gate_handle.heartbeat_time().is_some_and(|t| engine.time - t <= engine.limits.safety.heartbeat_timeout + engine.period);
     if engine.watchdog_alive && heartbeat_fresh {
         engine.dispatch(Event::WatchdogArmed, "watchdog armed");
@@ -343,15 +360,16 @@ pub fn insert(engine: &mut Engine, approval: InsertionApproval) -> PhaseResult<T
     grant(engine, MotionMode::Insertion)?;
     let slider_at_entry = engine.controller.reference()[SLIDER];
     let cos = engine.cos_incidence();
-    let speed = engine.limits.speed.slider_insertion;
-    let accel = engine.limits.accel.translation;
+    let slider = engine.slider_limits(engine.limits.speed.slider_insertion);
+    let (tuning, arrival) = (engine.tuning().insertion, engine.tuning().planner.slider_arrival);
+    let fine_tolerance = engine.scenario.depth_tolerance_um * 1e-6 * tuning.fine_tolerance_fraction;
     let mut in_tissue = false;
     loop {
         engine.request_volume();
         let estimate = engine.wait_for_estimate(state, start, timeout)?;
         let Some(depth) = estimate.as_ref().and_then(|e| e.depth.filter(|_| e.rejected.is_none())) else {
             // No usable estimate: never advance blind; hold and ask again (SR-BLIND, SR-TIMING).
-            engine.settle(state, 0.2)?;
+            engine.settle(state, tuning.no_estimate_settle)?;
             continue;
         };
         if depth > 0.0 && !in_tissue {
@@ -359,7 +377,7 @@ pub fn insert(engine: &mut Engine, approval: InsertionApproval) -> PhaseResult<T
             engine.dispatch(Event::NeedleInTissue(true), "tip below the ILM");
         }
         let error = target - depth;
-        if error.abs() <= 2.0e-6 || (error.abs() <= engine.scenario.depth_tolerance_um * 0.5e-6 && error.abs() / cos < 1e-6) {
+        if error.abs() <= tuning.target_tolerance || (error.abs() <= fine_tolerance && error.abs() / cos < tuning.min_slider_step) {
             engine.dispatch(Event::PhaseDone(Phase::Insertion), "target depth reached");
             return Ok(TargetReached { registration, depth, slider_at_entry });
         }
@@ -367,13 +385,13 @@ pub fn insert(engine: &mut Engine, approval: InsertionApproval) -> PhaseResult<T
         let origin = engine.controller.reference()[SLIDER];
         engine.drive(state, start, timeout, move |e| {
             let remaining = advance - (e.controller.reference()[SLIDER] - origin);
-            if remaining.abs() < 0.05e-6 {
+            if remaining.abs() < arrival {
                 Plan::Done
             } else {
-                Plan::Input(ControlInput { m: [0.0; 5], slider_speed: approach_speed(remaining, speed, accel, 20.0) })
+                Plan::Input(ControlInput { m: [0.0; 5], slider_speed: slider.translation_speed_towards(remaining) })
             }
         })?;
-        engine.settle(state, 0.05)?;
+        engine.settle(state, tuning.step_settle)?;
     }
 }
 
@@ -382,7 +400,7 @@ pub fn hold(engine: &mut Engine, reached: TargetReached) -> PhaseResult<Injectio
     let _phase = engine.enter_phase("hold");
     engine.hold();
     // Keep watching the tip while it dwells (SR-CONSIST, SR-DEPTH, SR-TIMING).
-    engine.stream_volumes_every = 0.5;
+    engine.stream_volumes_every = engine.tuning().monitoring.volume_period;
     let start = engine.time;
     let end = start + engine.scenario.insertion.dwell_s;
     engine.drive(State::Hold {}, start, engine.scenario.timeouts.hold_s, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })?;
@@ -400,15 +418,16 @@ pub fn retract(engine: &mut Engine, complete: InjectionComplete) -> PhaseResult<
     grant(engine, MotionMode::Retract)?;
     engine.disarm_insertion();
     engine.axial_track = false;
-    let speed = engine.limits.speed.retract;
-    let accel = engine.limits.accel.translation;
+    let tuning = engine.tuning().retract;
+    let slider = engine.slider_limits(engine.limits.speed.retract);
+    let arrival = engine.tuning().planner.slider_arrival;
     let InjectionComplete { registration, slider_at_entry: goal } = complete;
     engine.drive(state, start, timeout, move |e| {
         let remaining = goal - e.controller.reference()[SLIDER];
-        if remaining > -0.05e-6 {
+        if remaining > -arrival {
             Plan::Done
         } else {
-            Plan::Input(ControlInput { m: [0.0; 5], slider_speed: approach_speed(remaining, speed, accel, 20.0) })
+            Plan::Input(ControlInput { m: [0.0; 5], slider_speed: slider.translation_speed_towards(remaining) })
         }
     })?;
     engine.dispatch(Event::NeedleInTissue(false), "tip above the ILM");
@@ -417,11 +436,11 @@ pub fn retract(engine: &mut Engine, complete: InjectionComplete) -> PhaseResult<
     grant(engine, MotionMode::Rcm)?;
     let limits = engine.inside_limits();
     let inside = (engine.reference_pose().tip - registration.point()).norm();
-    engine.advance_along_needle(state, start, timeout, -(inside - 20e-6), limits)?;
+    engine.advance_along_needle(state, start, timeout, -(inside - tuning.rcm_exit_short), limits)?;
     // Out of the trocar: the RCM is released and free motion takes the needle clear.
     engine.leave_eye(registration);
     engine.hold();
-    engine.settle(state, 0.05)?;
+    engine.settle(state, tuning.exit_settle)?;
     engine.dispatch(Event::PhaseDone(Phase::Retract), "needle out of the eye");
     Ok(Retracted(()))
 }

@@ -7,10 +7,10 @@ use devices::NeedlePose;
 use nalgebra::Vector3;
 
 /// Speed toward a goal `error` away that a rate-limited axis can still stop from:
-/// min(v_max, √(2·a·|e|)·margin, gain·|e|), with the sign of the error.
-pub fn approach_speed(error: f64, v_max: f64, a_max: f64, gain: f64) -> f64 {
+/// min(v_max, √(2·a·|e|)·brake_margin, gain·|e|), with the sign of the error.
+pub fn approach_speed(error: f64, v_max: f64, a_max: f64, gain: f64, brake_margin: f64) -> f64 {
     let e = error.abs();
-    let brake = (2.0 * a_max * e).sqrt() * 0.7;
+    let brake = (2.0 * a_max * e).sqrt() * brake_margin;
     (v_max.min(brake).min(gain * e)).copysign(error)
 }
 
@@ -29,17 +29,33 @@ pub struct PoseGoal {
     pub axis: Vector3<f64>,
 }
 
-/// Speed bounds the planner plans with (it never asks for more than the limiter allows).
+/// Speed bounds the planner plans with (it never asks for more than the limiter allows), and
+/// its gains (`specs/workflow.toml` `[planner]`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlannerLimits {
     pub translation_speed: f64,
     pub translation_accel: f64,
     pub rotation_speed: f64,
     pub rotation_accel: f64,
+    /// 1/s: translation speed per metre of remaining error.
+    pub position_gain: f64,
+    /// 1/s: angular speed per radian of remaining error.
+    pub angle_gain: f64,
+    /// Fraction of the braking speed planned with.
+    pub brake_margin: f64,
 }
 
-const POSITION_GAIN: f64 = 20.0;
-const ANGLE_GAIN: f64 = 20.0;
+impl PlannerLimits {
+    /// [`approach_speed`] of a translation `error` (m) away.
+    pub fn translation_speed_towards(&self, error: f64) -> f64 {
+        approach_speed(error, self.translation_speed, self.translation_accel, self.position_gain, self.brake_margin)
+    }
+
+    /// [`approach_speed`] of a rotation `error` (rad) away.
+    pub fn rotation_speed_towards(&self, error: f64) -> f64 {
+        approach_speed(error, self.rotation_speed, self.rotation_accel, self.angle_gain, self.brake_margin)
+    }
+}
 
 /// One cycle of the pose planner; returns the input and whether the goal is reached.
 pub fn plan_pose(pose: &NeedlePose, goal: &PoseGoal, limits: &PlannerLimits, arrival: &Arrival) -> ([f64; 5], bool) {
@@ -49,8 +65,8 @@ pub fn plan_pose(pose: &NeedlePose, goal: &PoseGoal, limits: &PlannerLimits, arr
     let angle = w.norm().asin();
     if angle > arrival.angle {
         let w = w.normalize() * angle;
-        m[3] = approach_speed(w.x, limits.rotation_speed, limits.rotation_accel, ANGLE_GAIN);
-        m[4] = approach_speed(w.y, limits.rotation_speed, limits.rotation_accel, ANGLE_GAIN);
+        m[3] = limits.rotation_speed_towards(w.x);
+        m[4] = limits.rotation_speed_towards(w.y);
         return (m, false);
     }
     let [e1, e2, e3] = needle_frame(&pose.axis);
@@ -58,12 +74,12 @@ pub fn plan_pose(pose: &NeedlePose, goal: &PoseGoal, limits: &PlannerLimits, arr
     let (x, y, z) = (d.dot(&e1), d.dot(&e2), d.dot(&e3));
     let lateral = (x * x + y * y).sqrt();
     if lateral > arrival.position {
-        m[0] = approach_speed(x, limits.translation_speed, limits.translation_accel, POSITION_GAIN);
-        m[1] = approach_speed(y, limits.translation_speed, limits.translation_accel, POSITION_GAIN);
+        m[0] = limits.translation_speed_towards(x);
+        m[1] = limits.translation_speed_towards(y);
         return (m, false);
     }
     if z.abs() > arrival.position {
-        m[2] = approach_speed(z, limits.translation_speed, limits.translation_accel, POSITION_GAIN);
+        m[2] = limits.translation_speed_towards(z);
         return (m, false);
     }
     (m, true)
@@ -78,13 +94,13 @@ pub fn plan_pivot_towards(pose: &NeedlePose, rcm: &Vector3<f64>, aim: &Vector3<f
     let mut m = [0.0; 5];
     if angle > 0.0 {
         let w = w.normalize() * angle;
-        m[3] = approach_speed(w.x, limits.rotation_speed, limits.rotation_accel, ANGLE_GAIN);
-        m[4] = approach_speed(w.y, limits.rotation_speed, limits.rotation_accel, ANGLE_GAIN);
+        m[3] = limits.rotation_speed_towards(w.x);
+        m[4] = limits.rotation_speed_towards(w.y);
     }
     (m, angle)
 }
 
 /// RCM planner: advance (positive) or withdraw along the needle by `remaining` metres.
 pub fn plan_advance(remaining: f64, limits: &PlannerLimits) -> [f64; 5] {
-    [0.0, 0.0, approach_speed(remaining, limits.translation_speed, limits.translation_accel, POSITION_GAIN), 0.0, 0.0]
+    [0.0, 0.0, limits.translation_speed_towards(remaining), 0.0, 0.0]
 }

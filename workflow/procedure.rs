@@ -9,18 +9,15 @@ use crate::orchestra::{Orchestra, OrchestraOptions, OrchestraStats, PerceptionLi
 use crate::phases::{self, Interrupted};
 use crate::scenario::{PerceptionMode, Scenario};
 use crate::supervisor::State;
+use crate::tuning::WorkflowTuning;
 use devices::{EyeModel, EyeParams, RobotParams, SimRobot};
 use safety::Limits;
 use serde::Serialize;
 
-/// Scenes the simulated world can publish ahead of the simulated OCT (or the surrogate) taking
-/// them: more than the frames the orchestra's queues hold.
-const SCENE_QUEUE: usize = 32;
-
 /// Perception on the simulator: the scenario's estimator, with the simulated OCT (image
 /// pipeline) or the surrogate reading the simulated world's scenes from the returned feed.
-fn simulated_perception(config: &RunConfig, eye: &EyeModel) -> (devices::oct_device::SceneFeed, Box<dyn Estimator>) {
-    let (feed, scenes) = devices::oct_device::scene_feed(SCENE_QUEUE);
+fn simulated_perception(config: &RunConfig, eye: &EyeModel, scene_queue: usize) -> (devices::oct_device::SceneFeed, Box<dyn Estimator>) {
+    let (feed, scenes) = devices::oct_device::scene_feed(scene_queue);
     let s = &config.scenario.surrogate;
     let estimator: Box<dyn Estimator> = match config.scenario.perception {
         PerceptionMode::Surrogate => {
@@ -214,12 +211,13 @@ pub fn prepare_with<'s>(
     network: Option<crate::orchestra::NetworkRobot>,
 ) -> Result<(Engine<'s>, Option<Orchestra>, Scenario), RunError> {
     if let Some(link_fault) = config.faults.iter().find(|f| crate::faults::FaultCatalogue::builtin().definition(f.id).is_some_and(|d| d.link)) {
-        if network.as_ref().map_or(true, |n| !n.has_fault_switches()) {
+        if network.as_ref().is_none_or(|n| !n.has_fault_switches()) {
             return Err(RunError::LinkFaultWithoutLink(link_fault.id));
         }
     }
     let eye = EyeModel::new(config.scenario.eye_params(&config.eye), config.seed);
-    let (scene_feed, estimator) = simulated_perception(config, &eye);
+    let tuning = WorkflowTuning::builtin().procedure;
+    let (scene_feed, estimator) = simulated_perception(config, &eye, tuning.scene_queue);
     let mut scenario = config.scenario.clone();
     // Misconfiguration faults act on the configuration itself.
     for f in &config.faults {
@@ -235,8 +233,10 @@ pub fn prepare_with<'s>(
             read_stdin: mode.read_stdin,
             // Lockstep waits as long as the adapter needs; real time counts a late packet as lost.
             robot_reply_timeout: match mode.timing {
-                Timing::Simulated => std::time::Duration::from_secs(10),
-                Timing::WallClock => std::time::Duration::from_secs_f64(0.9 / scenario.control_rate_hz.unwrap_or(config.limits.control.rate_hz)),
+                Timing::Simulated => std::time::Duration::from_secs_f64(tuning.lockstep_reply_timeout),
+                Timing::WallClock => {
+                    std::time::Duration::from_secs_f64(tuning.realtime_reply_fraction / scenario.control_rate_hz.unwrap_or(config.limits.control.rate_hz))
+                }
             },
         };
         let (orchestra, ports) = Orchestra::start(robot, estimator, options)?;

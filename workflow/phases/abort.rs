@@ -13,8 +13,9 @@ pub fn acknowledge_question(engine: &Engine) -> String {
 /// `acknowledge` is asked once in e-stop (interactive runs); the simulator does not acknowledge.
 pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowledge: &mut dyn FnMut(&Engine) -> bool) {
     let _phase = engine.enter_phase("abort");
+    let tuning = engine.tuning().abort;
     engine.hold();
-    let hold_until = engine.time + 0.5;
+    let hold_until = engine.time + tuning.hold;
     while engine.time < hold_until {
         engine.step(&ControlInput::default());
     }
@@ -24,21 +25,21 @@ pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowled
             engine.gate_handle.permit_abort_retract(true);
             // A refused retract leaves the robot held (and SR-MODE tripped): no retraction.
             let retract_granted = engine.set_mode(MotionMode::Retract).is_ok();
-            let goal = slider_at_entry.unwrap_or(engine.controller.reference()[SLIDER]) - 50e-6;
+            let goal = slider_at_entry.unwrap_or(engine.controller.reference()[SLIDER]) - tuning.retract_beyond_entry;
             let goal = goal.max(engine.geometry.motor_min[SLIDER]);
-            let speed = engine.limits.speed.retract;
-            let accel = engine.limits.accel.translation;
+            let slider = engine.slider_limits(engine.limits.speed.retract);
+            let arrival = engine.tuning().planner.slider_arrival;
             let deadline = engine.time + engine.scenario.timeouts.retract_s;
             while retract_granted && engine.state() == (State::AbortRetract {}) && engine.time < deadline {
                 let remaining = goal - engine.controller.reference()[SLIDER];
-                if remaining > -0.05e-6 {
+                if remaining > -arrival {
                     break;
                 }
-                engine.step(&ControlInput { m: [0.0; 5], slider_speed: approach_speed(remaining, speed, accel, 20.0) });
+                engine.step(&ControlInput { m: [0.0; 5], slider_speed: slider.translation_speed_towards(remaining) });
             }
             engine.hold();
             engine.gate_handle.permit_abort_retract(false);
-            for _ in 0..50 {
+            for _ in 0..tuning.settle_cycles {
                 engine.step(&ControlInput::default());
             }
             engine.dispatch(Event::AbortRetractDone, "abort retraction done");
@@ -59,7 +60,7 @@ pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowled
     }
     // Leave the robot held for a moment so the recording shows the safe state.
     engine.hold();
-    for _ in 0..100 {
+    for _ in 0..tuning.final_hold_cycles {
         engine.step(&ControlInput::default());
     }
 }

@@ -87,14 +87,15 @@ struct Captures {
 /// Micro-trajectory `trajectory` under RCM with a capture after each step, back to the start for
 /// one more capture there (the eye-motion check), and out to the trajectory's end again.
 fn traverse(engine: &mut Engine, state: State, start: f64, timeout: f64, trajectory: u8) -> PhaseResult<Captures> {
-    let limits = PlannerLimits { translation_speed: 0.2e-3, ..engine.inside_limits() };
+    let tuning = engine.tuning().calibration;
+    let limits = PlannerLimits { translation_speed: tuning.translation_speed, ..engine.inside_limits() };
     let mut oct_points = Vec::new();
     let mut robot_points = Vec::new();
     // The ILM height under the tip at each capture: the retina must not move while the robot
     // is calibrated against the OCT (a moving eye means a moving patient).
     let mut ilm_heights: Vec<f64> = Vec::new();
     let capture = |engine: &mut Engine, oct: &mut Vec<Vector3<f64>>, robot: &mut Vec<Vector3<f64>>, ilm: &mut Vec<f64>| -> PhaseResult<()> {
-        engine.settle(state, 0.05)?;
+        engine.settle(state, tuning.capture_settle)?;
         engine.request_volume();
         let tip_r = engine.commanded_pose().tip;
         if let Some(estimate) = engine.wait_for_estimate(state, start, timeout)? {
@@ -128,7 +129,7 @@ fn traverse(engine: &mut Engine, state: State, start: f64, timeout: f64, traject
         engine.wait_for_estimate(state, start, timeout).map(|_| ())
     };
     for component in [1usize, 2, 0] {
-        if excursion[component].abs() < 0.5e-6 {
+        if excursion[component].abs() < tuning.min_excursion {
             continue;
         }
         engine.step_tip_along(state, start, timeout, component, -excursion[component], &limits)?;
@@ -141,7 +142,7 @@ fn traverse(engine: &mut Engine, state: State, start: f64, timeout: f64, traject
     // the needle, so the image pipeline sees the needle above the retina in more volumes before
     // the puncture (from the stand-off itself half the seeds lost the tip after the puncture).
     for component in [0usize, 2, 1] {
-        if excursion[component].abs() >= 0.5e-6 {
+        if excursion[component].abs() >= tuning.min_excursion {
             engine.step_tip_along(state, start, timeout, component, excursion[component], &limits)?;
             keep_seeing(engine)?;
         }

@@ -1,13 +1,18 @@
-//! The safety context from the phases' proofs. What a proof proves (the RCM point in R, the
-//! calibrated `T_RO`, the approved insertion) reaches the watchdog's [`SafetyContext`] only
-//! through these methods, each taking the proof, so the context never holds a registration or a
-//! calibration that no phase produced.
+//! The engine's side of the phases: their tuning, and the safety context from their proofs.
+//! What a proof proves (the RCM point in R, the calibrated `T_RO`, the approved insertion)
+//! reaches the watchdog's [`SafetyContext`] only through these methods, each taking the proof,
+//! so the context never holds a registration or a calibration that no phase produced.
 
 use super::*;
 use crate::phases::{HandEyeCalibration, InsertionApproval, RcmRegistration};
 use safety::HandEye;
 
 impl Engine<'_> {
+    /// The phases' tuning (`specs/workflow.toml`), read once per process.
+    pub fn tuning(&self) -> &WorkflowTuning {
+        &self.tuning
+    }
+
     /// What the watchdog checks each cycle against (read-only outside the engine).
     pub fn safety_context(&self) -> &SafetyContext {
         &self.context
@@ -20,8 +25,10 @@ impl Engine<'_> {
         self.context.rcm_point = Some(point_r);
         self.context.in_eye = true;
         self.context.retina_normal = Some(-self.retina_normal_r());
+        // Recorded in frame W, with where the RCM point truly is in the eye (the referee's d_rcm).
         let point_w = self.nominal_mount.transform_point(&Point3::from(point_r)).coords;
-        self.record_rcm(point_w);
+        self.registered_rcm_eye = Some(self.true_pose_in_eye().0);
+        self.sink.record(RecordEvent::RcmRegistered { t: self.time, point_w: [point_w.x, point_w.y, point_w.z] });
     }
 
     /// The needle left the eye through the trocar: the registration ends with it (the RCM is
