@@ -29,16 +29,16 @@
 //!
 //! A proof is spent by the phase that takes it: the same stand-off cannot be calibrated twice.
 //!
-//! ```compile_fail
+//! ```compile_fail,E0382
 //! fn twice(engine: &mut subretinal::engine::Engine, above: subretinal::phases::AboveTarget) {
 //!     let first = subretinal::phases::calibrate(engine, above);
 //!     let second = subretinal::phases::calibrate(engine, above);
 //! }
 //! ```
 //!
-//! The retraction takes the completed injection, not a registration alone:
+//! The retraction takes the completed injection, not an earlier proof:
 //!
-//! ```compile_fail
+//! ```compile_fail,E0308
 //! fn retract_early(engine: &mut subretinal::engine::Engine, above: subretinal::phases::AboveTarget) {
 //!     let retracted = subretinal::phases::retract(engine, above);
 //! }
