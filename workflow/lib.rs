@@ -23,6 +23,7 @@ pub mod scan_plan;
 pub mod scenario;
 pub mod summary_plot;
 pub mod supervisor;
+pub mod tuning;
 
 /// The evidence report and the provenance of results, a crate of their own.
 pub use report;

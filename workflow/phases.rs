@@ -1,10 +1,47 @@
 //! The phases of SPEC §7 as typestate. Each phase returns a proof value that only it can
-//! construct (private fields), and the next phase takes that proof, so an out-of-order procedure
-//! does not compile — an insertion needs an [`RcmRegistration`] and a [`HandEyeCalibration`]:
+//! construct (private fields, no `Clone`), and the next phase consumes that proof by value, so an
+//! out-of-order or repeated procedure does not compile. The proofs carry what later phases need
+//! (the registration travels from the trocar to the retraction), and what they prove reaches
+//! the watchdog's context only through the engine methods that take them
+//! ([`Engine::enter_eye`], [`Engine::adopt_hand_eye`], [`Engine::arm_insertion`]):
+//!
+//! ```no_run
+//! use subretinal::engine::Engine;
+//! use subretinal::phases::{self, PhaseResult, Retracted};
+//!
+//! fn procedure(engine: &mut Engine) -> PhaseResult<Retracted> {
+//!     let alignment = phases::approach(engine)?;
+//!     let registration = phases::register_trocar(engine, alignment)?;
+//!     let above = phases::rcm_to_target(engine, registration)?;
+//!     let calibration = phases::calibrate(engine, above)?;
+//!     let approval = phases::approve_insertion(engine, calibration, &mut |_: &Engine| true)?;
+//!     let reached = phases::insert(engine, approval)?;
+//!     let complete = phases::hold(engine, reached)?;
+//!     phases::retract(engine, complete)
+//! }
+//! ```
+//!
+//! There is no way to make a calibration proof without running the calibration phase:
 //!
 //! ```compile_fail
-//! // There is no way to make a calibration proof without running the calibration phase:
 //! let calibration = subretinal::phases::HandEyeCalibration { residual_mean: 0.0, residual_max: 0.0, t_ro: Default::default() };
+//! ```
+//!
+//! A proof is spent by the phase that takes it: the same stand-off cannot be calibrated twice.
+//!
+//! ```compile_fail,E0382
+//! fn twice(engine: &mut subretinal::engine::Engine, above: subretinal::phases::AboveTarget) {
+//!     let first = subretinal::phases::calibrate(engine, above);
+//!     let second = subretinal::phases::calibrate(engine, above);
+//! }
+//! ```
+//!
+//! The retraction takes the completed injection, not an earlier proof:
+//!
+//! ```compile_fail,E0308
+//! fn retract_early(engine: &mut subretinal::engine::Engine, above: subretinal::phases::AboveTarget) {
+//!     let retracted = subretinal::phases::retract(engine, above);
+//! }
 //! ```
 //!
 //! At run time the statig supervisor owns the transitions: every phase reports to it and stops as
@@ -14,17 +51,20 @@ use crate::control::ControlInput;
 use crate::engine::CalibrationRecord;
 use crate::engine::Engine;
 use crate::orchestra::OperatorCommand;
-use crate::planner::{approach_speed, plan_advance, plan_pivot_towards, plan_pose, Arrival, PlannerLimits, PoseGoal};
+use crate::planner::{plan_advance, plan_pivot_towards, plan_pose, Arrival, PlannerLimits, PoseGoal};
 use crate::supervisor::{Event, Phase, State};
 use devices::kinematics::SLIDER;
 use devices::MotionMode;
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::Vector3;
 use perception::micro_trajectory::micro_trajectory;
-use safety::HandEye;
 
+mod abort;
 mod calibration;
+mod proofs;
 
+pub use abort::{acknowledge_question, handle_abort};
 pub use calibration::calibrate;
+pub use proofs::{AboveTarget, HandEyeCalibration, InjectionComplete, InsertionApproval, RcmRegistration, Retracted, TargetReached, TrocarAlignment};
 
 /// Why a phase stopped early.
 #[derive(Debug, Clone, PartialEq)]
@@ -41,73 +81,6 @@ pub type PhaseResult<T> = Result<T, Interrupted>;
 fn grant(engine: &mut Engine, mode: MotionMode) -> PhaseResult<()> {
     engine.set_mode(mode).map_err(|refused| Interrupted { state: engine.state().name(), reason: refused.to_string() })
 }
-
-/// Proof: the tip is at the trocar entrance with the needle along the trocar axis.
-#[derive(Debug, PartialEq)]
-pub struct TrocarAlignment {
-    tip_r: Vector3<f64>,
-}
-
-/// Proof: the RCM point is registered (frame R), λ = 1.
-#[derive(Debug, PartialEq)]
-pub struct RcmRegistration {
-    point_r: Vector3<f64>,
-}
-
-impl RcmRegistration {
-    pub fn point(&self) -> Vector3<f64> {
-        self.point_r
-    }
-}
-
-/// Proof: the tip is above the target, inside the OCT field, at least the stand-off above the ILM.
-#[derive(Debug, PartialEq)]
-pub struct AboveTarget {
-    height: f64,
-}
-
-/// Proof: a hand-eye calibration `T_RO` whose residual is within the SR-CAL limits.
-#[derive(Debug, PartialEq)]
-pub struct HandEyeCalibration {
-    t_ro: Isometry3<f64>,
-    residual_mean: f64,
-    residual_max: f64,
-}
-
-impl HandEyeCalibration {
-    pub fn transform(&self) -> Isometry3<f64> {
-        self.t_ro
-    }
-    pub fn residual_mean(&self) -> f64 {
-        self.residual_mean
-    }
-    pub fn residual_max(&self) -> f64 {
-        self.residual_max
-    }
-}
-
-/// Proof: the insertion was approved (operator or simulation auto-approval) with the watchdog armed.
-#[derive(Debug, PartialEq)]
-pub struct InsertionApproval {
-    approved_at: f64,
-}
-
-/// Proof: the tip reached the target depth within tolerance (by the last estimate).
-#[derive(Debug, PartialEq)]
-pub struct TargetReached {
-    pub depth: f64,
-    slider_at_entry: f64,
-}
-
-/// Proof: the injection dwell is complete.
-#[derive(Debug, PartialEq)]
-pub struct InjectionComplete {
-    slider_at_entry: f64,
-}
-
-/// Proof: the needle is out of the eye.
-#[derive(Debug, PartialEq)]
-pub struct Retracted(());
 
 /// What a planner returns each cycle.
 pub enum Plan {
@@ -144,29 +117,31 @@ impl Engine<'_> {
         }
     }
 
-    /// Hold still for `seconds`.
     /// Move the tip by `distance` (signed, m) along axis `component` of the needle frame at the
     /// start of the move (0: X, 1: Y, 2: Z along the needle), under the current mode.
     fn step_tip_along(&mut self, expect: State, start: f64, timeout: f64, component: usize, distance: f64, limits: &PlannerLimits) -> PhaseResult<()> {
         let (sign, length) = (distance.signum(), distance.abs());
         let origin = self.reference_pose();
         let direction = crate::control::needle_frame(&origin.axis)[component] * sign;
+        let arrival = self.tuning().planner.tip_step_arrival;
         self.drive(expect, start, timeout, |e| {
             let remaining = length - (e.reference_pose().tip - origin.tip).dot(&direction);
-            if remaining.abs() < 0.2e-6 {
+            if remaining.abs() < arrival {
                 Plan::Done
             } else {
                 let mut m = [0.0; 5];
-                m[component] = sign * approach_speed(remaining, limits.translation_speed, limits.translation_accel, 20.0);
+                m[component] = sign * limits.translation_speed_towards(remaining);
                 input(m)
             }
         })
     }
 
+    /// Hold still for `seconds`.
     pub fn settle(&mut self, expect: State, seconds: f64) -> PhaseResult<()> {
         let end = self.time + seconds;
         let start = self.time;
-        self.drive(expect, start, seconds + 1.0, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })
+        let timeout = seconds + self.tuning().drive.settle_timeout_margin;
+        self.drive(expect, start, timeout, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })
     }
 
     /// Wait (holding still) for the outstanding volume's estimate.
@@ -179,26 +154,38 @@ impl Engine<'_> {
         waited.map(|()| estimate)
     }
 
+    /// The planner's bounds outside the eye (specs/limits.toml) and its gains.
     fn free_limits(&self) -> PlannerLimits {
+        let tuning = &self.tuning().planner;
         PlannerLimits {
             translation_speed: self.limits.speed.tip_outside,
             translation_accel: self.limits.accel.translation,
             rotation_speed: self.limits.rotation_speed(),
             rotation_accel: self.limits.rotation_accel(),
+            position_gain: tuning.position_gain,
+            angle_gain: tuning.angle_gain,
+            brake_margin: tuning.brake_margin,
         }
     }
 
+    /// The planner's bounds inside the eye.
     fn inside_limits(&self) -> PlannerLimits {
         PlannerLimits { translation_speed: self.limits.speed.tip_inside, ..self.free_limits() }
+    }
+
+    /// The planner's bounds for a slider move at `speed` (m/s).
+    fn slider_limits(&self, speed: f64) -> PlannerLimits {
+        PlannerLimits { translation_speed: speed, ..self.free_limits() }
     }
 
     /// Move along the needle by `distance` (RCM or free mode, whichever is granted).
     fn advance_along_needle(&mut self, expect: State, start: f64, timeout: f64, distance: f64, limits: PlannerLimits) -> PhaseResult<()> {
         let origin = self.reference_pose().tip;
+        let arrival = self.tuning().planner.needle_advance_arrival;
         self.drive(expect, start, timeout, move |e| {
             let pose = e.reference_pose();
             let remaining = distance - (pose.tip - origin).dot(&pose.axis);
-            if remaining.abs() < 0.3e-6 {
+            if remaining.abs() < arrival {
                 Plan::Done
             } else {
                 input(plan_advance(remaining, &limits))
@@ -206,13 +193,8 @@ impl Engine<'_> {
         })
     }
 
-    /// Inward retina normal at the target in frame R (belief: nominal mount).
-    fn retina_normal_r(&self) -> Vector3<f64> {
-        self.world_vector_to_robot(&self.eye.target_on_ilm().normalize())
-    }
-
     fn cos_incidence(&self) -> f64 {
-        self.reference_pose().axis.dot(&self.retina_normal_r()).abs().max(0.2)
+        self.reference_pose().axis.dot(&self.retina_normal_r()).abs().max(self.tuning().planner.min_cos_incidence)
     }
 }
 
@@ -222,10 +204,11 @@ pub fn approach(engine: &mut Engine) -> PhaseResult<TrocarAlignment> {
     let start = engine.time;
     let timeout = engine.scenario.timeouts.approach_s;
     grant(engine, MotionMode::Free)?;
+    let tuning = engine.tuning().approach;
     let goal = PoseGoal { tip: engine.world_to_robot(&engine.eye.trocar()), axis: engine.world_vector_to_robot(&engine.eye.trocar_axis()) };
-    let pre_entry = PoseGoal { tip: goal.tip - goal.axis * 2e-3, axis: goal.axis };
+    let pre_entry = PoseGoal { tip: goal.tip - goal.axis * tuning.pre_entry_distance, axis: goal.axis };
     let limits = engine.free_limits();
-    let arrival = Arrival { position: 0.3e-6, angle: 1e-5 };
+    let arrival = Arrival { position: tuning.arrival_position, angle: tuning.arrival_angle };
     for g in [pre_entry, goal] {
         engine.drive(State::Approach {}, start, timeout, |e| {
             let (m, done) = plan_pose(&e.reference_pose(), &g, &limits, &arrival);
@@ -236,7 +219,7 @@ pub fn approach(engine: &mut Engine) -> PhaseResult<TrocarAlignment> {
             }
         })?;
     }
-    engine.settle(State::Approach {}, 0.2)?;
+    engine.settle(State::Approach {}, tuning.settle)?;
     let tip_r = engine.reference_pose().tip;
     engine.dispatch(Event::PhaseDone(Phase::Approach), "at the trocar entrance");
     Ok(TrocarAlignment { tip_r })
@@ -247,7 +230,7 @@ pub fn register_trocar(engine: &mut Engine, alignment: TrocarAlignment) -> Phase
     let _phase = engine.enter_phase("trocar_registration");
     engine.hold();
     let start = engine.time;
-    let end = start + 0.05;
+    let end = start + engine.tuning().trocar_registration.hold;
     engine.drive(State::TrocarRegistration {}, start, engine.scenario.timeouts.trocar_registration_s, |e| {
         if e.time >= end {
             Plan::Done
@@ -257,69 +240,68 @@ pub fn register_trocar(engine: &mut Engine, alignment: TrocarAlignment) -> Phase
     })?;
     let point_r = engine.controller.register_rcm_at_tip();
     debug_assert!((point_r - alignment.tip_r).norm() < 1e-9);
-    engine.context.rcm_point = Some(point_r);
-    engine.context.in_eye = true;
-    engine.context.retina_normal = Some(-engine.retina_normal_r());
-    let w = engine.nominal_mount.transform_point(&Point3::from(point_r)).coords;
-    engine.record_rcm(w);
+    let registration = RcmRegistration { point_r };
+    engine.enter_eye(&registration);
     engine.dispatch(Event::RcmRegistered, "RCM registered");
     engine.dispatch(Event::PhaseDone(Phase::TrocarRegistration), "registered");
-    Ok(RcmRegistration { point_r })
+    Ok(registration)
 }
 
 /// RCM: advance through the trocar, pivot to aim at the target, advance to the stand-off above
 /// the ILM, confirmed by an OCT estimate.
-pub fn rcm_to_target(engine: &mut Engine, registration: &RcmRegistration) -> PhaseResult<AboveTarget> {
+pub fn rcm_to_target(engine: &mut Engine, registration: RcmRegistration) -> PhaseResult<AboveTarget> {
     let _phase = engine.enter_phase("rcm");
     let start = engine.time;
     let timeout = engine.scenario.timeouts.rcm_s;
     let state = State::Rcm {};
     grant(engine, MotionMode::Rcm)?;
+    let tuning = engine.tuning().rcm;
     let limits = engine.inside_limits();
-    engine.advance_along_needle(state, start, timeout, 4e-3, limits)?;
+    engine.advance_along_needle(state, start, timeout, tuning.trocar_passage, limits)?;
     let aim = engine.world_to_robot(&engine.eye.target_on_ilm());
     let rcm = registration.point_r;
     engine.drive(state, start, timeout, |e| {
         let (m, remaining) = plan_pivot_towards(&e.reference_pose(), &rcm, &aim, &limits);
-        if remaining < 1e-5 {
+        if remaining < tuning.pivot_arrival_angle {
             Plan::Done
         } else {
             input(m)
         }
     })?;
-    engine.settle(state, 0.1)?;
+    engine.settle(state, tuning.pivot_settle)?;
     let standoff = engine.scenario.insertion.standoff_um * 1e-6;
     let pose = engine.reference_pose();
-    let nominal_remaining = (aim - pose.tip).dot(&pose.axis) - standoff / engine.cos_incidence() - 200e-6;
+    let nominal_remaining = (aim - pose.tip).dot(&pose.axis) - standoff / engine.cos_incidence() - tuning.short_of_standoff;
     engine.advance_along_needle(state, start, timeout, nominal_remaining, limits)?;
     // The tip is in the OCT field now: perception is required from here on (SR-TIMING,
     // SR-CONSIST), and its estimates confirm the height above the ILM.
-    engine.context.perception_required = true;
+    engine.require_perception(true);
     // Close in on the stand-off with estimates: never closer than the stand-off by the estimate.
     let mut height = f64::NAN;
     // Moving along the needle only: the estimates average along the track (SPEC §5.6).
     engine.axial_track = true;
-    for _ in 0..6 {
-        engine.settle(state, 0.05)?;
+    for _ in 0..tuning.close_in_attempts {
+        engine.settle(state, tuning.close_in_settle)?;
         engine.request_volume();
         let Some(estimate) = engine.wait_for_estimate(state, start, timeout)? else { continue };
         let Some(depth) = estimate.depth.filter(|_| estimate.rejected.is_none()) else { continue };
         height = -depth;
         let error = height - standoff;
-        if error.abs() < 5e-6 {
+        if error.abs() < tuning.standoff_tolerance {
             break;
         }
-        let along = (error / engine.cos_incidence()).clamp(-200e-6, 200e-6);
+        let along = (error / engine.cos_incidence()).clamp(-tuning.close_in_step_max, tuning.close_in_step_max);
         engine.advance_along_needle(state, start, timeout, along, limits)?;
     }
     engine.axial_track = false;
-    if !(height >= standoff - 10e-6) {
+    // No estimate leaves the height NaN: that is no confirmation either.
+    if height.is_nan() || height < standoff - tuning.standoff_shortfall {
         engine.dispatch(Event::AbortRequested, "no confirmed stand-off above the ILM");
         return Err(interrupted(engine, "no confirmed stand-off above the ILM"));
     }
-    engine.stream_volumes_every = 0.5;
+    engine.stream_volumes_every = engine.tuning().monitoring.volume_period;
     engine.dispatch(Event::PhaseDone(Phase::Rcm), "above the target");
-    Ok(AboveTarget { height })
+    Ok(AboveTarget { registration, height })
 }
 
 /// The question the operator answers before the insertion.
@@ -332,22 +314,11 @@ pub fn approval_question(engine: &Engine) -> String {
     )
 }
 
-/// The question the operator answers to release a latched trip.
-pub fn acknowledge_question(engine: &Engine) -> String {
-    format!("Safety trip latched ({}). Acknowledge and retract?", engine.trips.first().map(|t| t.message.as_str()).unwrap_or("?"))
-}
-
 /// The approval gate of conditional autonomy: auto-approve in simulation or ask `approver`.
-pub fn approve_insertion(
-    engine: &mut Engine,
-    registration: &RcmRegistration,
-    calibration: &HandEyeCalibration,
-    approver: &mut dyn FnMut(&Engine) -> bool,
-) -> PhaseResult<InsertionApproval> {
+pub fn approve_insertion(engine: &mut Engine, calibration: HandEyeCalibration, approver: &mut dyn FnMut(&Engine) -> bool) -> PhaseResult<InsertionApproval> {
     let _phase = engine.enter_phase("awaiting_approval");
-    let _ = (registration, calibration);
     engine.hold();
-    engine.settle(State::AwaitingApproval {}, 0.05)?;
+    engine.settle(State::AwaitingApproval {}, engine.tuning().approval.settle)?;
     let heartbeat_fresh = engine.gate_handle.heartbeat_time().is_some_and(|t| engine.time - t <= engine.limits.safety.heartbeat_timeout + engine.period);
     if engine.watchdog_alive && heartbeat_fresh {
         engine.dispatch(Event::WatchdogArmed, "watchdog armed");
@@ -369,41 +340,36 @@ pub fn approve_insertion(
     if engine.state() != (State::Insertion {}) {
         return Err(interrupted(engine, "insertion not permitted (registration, calibration or watchdog missing)"));
     }
-    Ok(InsertionApproval { approved_at: engine.time })
+    Ok(InsertionApproval { calibration, approved_at: engine.time })
 }
 
 /// Insertion: slider-only steps of at most `step_um`, an OCT depth estimate after each, until
 /// the target depth ± tolerance.
-pub fn insert(
-    engine: &mut Engine,
-    registration: &RcmRegistration,
-    calibration: &HandEyeCalibration,
-    approval: InsertionApproval,
-) -> PhaseResult<TargetReached> {
+pub fn insert(engine: &mut Engine, approval: InsertionApproval) -> PhaseResult<TargetReached> {
     let _phase = engine.enter_phase("insertion");
-    let _ = (registration, calibration, approval.approved_at);
     let start = engine.time;
     let timeout = engine.scenario.timeouts.insertion_s;
     let state = State::Insertion {};
     let target = engine.scenario.target_depth_um * 1e-6;
     let step_max = engine.scenario.insertion.step_um * 1e-6;
-    engine.context.target_depth = Some(target);
-    engine.context.insertion_armed = true;
+    engine.arm_insertion(&approval, target);
+    let registration = approval.calibration.registration;
     // Slider-only from here to the retraction: the estimates average and fuse along the track.
     engine.axial_track = true;
     engine.stream_volumes_every = 0.0;
     grant(engine, MotionMode::Insertion)?;
     let slider_at_entry = engine.controller.reference()[SLIDER];
     let cos = engine.cos_incidence();
-    let speed = engine.limits.speed.slider_insertion;
-    let accel = engine.limits.accel.translation;
+    let slider = engine.slider_limits(engine.limits.speed.slider_insertion);
+    let (tuning, arrival) = (engine.tuning().insertion, engine.tuning().planner.slider_arrival);
+    let fine_tolerance = engine.scenario.depth_tolerance_um * 1e-6 * tuning.fine_tolerance_fraction;
     let mut in_tissue = false;
     loop {
         engine.request_volume();
         let estimate = engine.wait_for_estimate(state, start, timeout)?;
         let Some(depth) = estimate.as_ref().and_then(|e| e.depth.filter(|_| e.rejected.is_none())) else {
             // No usable estimate: never advance blind; hold and ask again (SR-BLIND, SR-TIMING).
-            engine.settle(state, 0.2)?;
+            engine.settle(state, tuning.no_estimate_settle)?;
             continue;
         };
         if depth > 0.0 && !in_tissue {
@@ -411,21 +377,21 @@ pub fn insert(
             engine.dispatch(Event::NeedleInTissue(true), "tip below the ILM");
         }
         let error = target - depth;
-        if error.abs() <= 2.0e-6 || (error.abs() <= engine.scenario.depth_tolerance_um * 0.5e-6 && error.abs() / cos < 1e-6) {
+        if error.abs() <= tuning.target_tolerance || (error.abs() <= fine_tolerance && error.abs() / cos < tuning.min_slider_step) {
             engine.dispatch(Event::PhaseDone(Phase::Insertion), "target depth reached");
-            return Ok(TargetReached { depth, slider_at_entry });
+            return Ok(TargetReached { registration, depth, slider_at_entry });
         }
         let advance = (error / cos).clamp(-step_max, step_max);
         let origin = engine.controller.reference()[SLIDER];
         engine.drive(state, start, timeout, move |e| {
             let remaining = advance - (e.controller.reference()[SLIDER] - origin);
-            if remaining.abs() < 0.05e-6 {
+            if remaining.abs() < arrival {
                 Plan::Done
             } else {
-                Plan::Input(ControlInput { m: [0.0; 5], slider_speed: approach_speed(remaining, speed, accel, 20.0) })
+                Plan::Input(ControlInput { m: [0.0; 5], slider_speed: slider.translation_speed_towards(remaining) })
             }
         })?;
-        engine.settle(state, 0.05)?;
+        engine.settle(state, tuning.step_settle)?;
     }
 }
 
@@ -434,107 +400,47 @@ pub fn hold(engine: &mut Engine, reached: TargetReached) -> PhaseResult<Injectio
     let _phase = engine.enter_phase("hold");
     engine.hold();
     // Keep watching the tip while it dwells (SR-CONSIST, SR-DEPTH, SR-TIMING).
-    engine.stream_volumes_every = 0.5;
+    engine.stream_volumes_every = engine.tuning().monitoring.volume_period;
     let start = engine.time;
     let end = start + engine.scenario.insertion.dwell_s;
     engine.drive(State::Hold {}, start, engine.scenario.timeouts.hold_s, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })?;
     engine.dispatch(Event::PhaseDone(Phase::Hold), "injection dwell complete");
-    Ok(InjectionComplete { slider_at_entry: reached.slider_at_entry })
+    Ok(InjectionComplete { registration: reached.registration, slider_at_entry: reached.slider_at_entry })
 }
 
 /// Retract: slider outward to where the insertion started, then out through the trocar under
 /// RCM, then clear of the eye.
-pub fn retract(engine: &mut Engine, registration: &RcmRegistration, complete: InjectionComplete) -> PhaseResult<Retracted> {
+pub fn retract(engine: &mut Engine, complete: InjectionComplete) -> PhaseResult<Retracted> {
     let _phase = engine.enter_phase("retract");
     let start = engine.time;
     let timeout = engine.scenario.timeouts.retract_s;
     let state = State::Retract {};
     grant(engine, MotionMode::Retract)?;
-    engine.context.insertion_armed = false;
+    engine.disarm_insertion();
     engine.axial_track = false;
-    engine.context.target_depth = None;
-    let speed = engine.limits.speed.retract;
-    let accel = engine.limits.accel.translation;
-    let goal = complete.slider_at_entry;
+    let tuning = engine.tuning().retract;
+    let slider = engine.slider_limits(engine.limits.speed.retract);
+    let arrival = engine.tuning().planner.slider_arrival;
+    let InjectionComplete { registration, slider_at_entry: goal } = complete;
     engine.drive(state, start, timeout, move |e| {
         let remaining = goal - e.controller.reference()[SLIDER];
-        if remaining > -0.05e-6 {
+        if remaining > -arrival {
             Plan::Done
         } else {
-            Plan::Input(ControlInput { m: [0.0; 5], slider_speed: approach_speed(remaining, speed, accel, 20.0) })
+            Plan::Input(ControlInput { m: [0.0; 5], slider_speed: slider.translation_speed_towards(remaining) })
         }
     })?;
     engine.dispatch(Event::NeedleInTissue(false), "tip above the ILM");
     engine.stream_volumes_every = 0.0;
-    engine.context.perception_required = false;
+    engine.require_perception(false);
     grant(engine, MotionMode::Rcm)?;
     let limits = engine.inside_limits();
-    let inside = (engine.reference_pose().tip - registration.point_r).norm();
-    engine.advance_along_needle(state, start, timeout, -(inside - 20e-6), limits)?;
+    let inside = (engine.reference_pose().tip - registration.point()).norm();
+    engine.advance_along_needle(state, start, timeout, -(inside - tuning.rcm_exit_short), limits)?;
     // Out of the trocar: the RCM is released and free motion takes the needle clear.
-    engine.controller.clear_rcm();
-    engine.context.rcm_point = None;
-    engine.registered_rcm_eye = None;
-    engine.context.in_eye = false;
-    engine.gate_handle.grant(MotionMode::Rcm, false);
+    engine.leave_eye(registration);
     engine.hold();
-    engine.settle(state, 0.05)?;
+    engine.settle(state, tuning.exit_settle)?;
     engine.dispatch(Event::PhaseDone(Phase::Retract), "needle out of the eye");
     Ok(Retracted(()))
-}
-
-/// Abort handling (SPEC §7): hold first; retract the slider when the needle is in tissue and the
-/// fault permits motion; otherwise stay in hold (e-stop) until an operator acknowledges.
-/// `acknowledge` is asked once in e-stop (interactive runs); the simulator does not acknowledge.
-pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowledge: &mut dyn FnMut(&Engine) -> bool) {
-    let _phase = engine.enter_phase("abort");
-    engine.hold();
-    let hold_until = engine.time + 0.5;
-    while engine.time < hold_until {
-        engine.step(&ControlInput::default());
-    }
-    engine.dispatch(Event::AbortHoldElapsed, "abort hold elapsed");
-    for _ in 0..2 {
-        if engine.state() == (State::AbortRetract {}) {
-            engine.gate_handle.permit_abort_retract(true);
-            // A refused retract leaves the robot held (and SR-MODE tripped): no retraction.
-            let retract_granted = engine.set_mode(MotionMode::Retract).is_ok();
-            let goal = slider_at_entry.unwrap_or(engine.controller.reference()[SLIDER]) - 50e-6;
-            let goal = goal.max(engine.geometry.motor_min[SLIDER]);
-            let speed = engine.limits.speed.retract;
-            let accel = engine.limits.accel.translation;
-            let deadline = engine.time + engine.scenario.timeouts.retract_s;
-            while retract_granted && engine.state() == (State::AbortRetract {}) && engine.time < deadline {
-                let remaining = goal - engine.controller.reference()[SLIDER];
-                if remaining > -0.05e-6 {
-                    break;
-                }
-                engine.step(&ControlInput { m: [0.0; 5], slider_speed: approach_speed(remaining, speed, accel, 20.0) });
-            }
-            engine.hold();
-            engine.gate_handle.permit_abort_retract(false);
-            for _ in 0..50 {
-                engine.step(&ControlInput::default());
-            }
-            engine.dispatch(Event::AbortRetractDone, "abort retraction done");
-        }
-        let acknowledged = engine.state() == (State::Estop {})
-            && if engine.operator_answers {
-                let timeout = engine.scenario.timeouts.approval_s;
-                let question = format!("{} [ack within {timeout:.0} s]", acknowledge_question(engine));
-                engine.wait_for_operator(&[OperatorCommand::Acknowledge], timeout, question).is_some()
-            } else {
-                acknowledge(engine)
-            };
-        if acknowledged {
-            engine.acknowledge("operator");
-            continue;
-        }
-        break;
-    }
-    // Leave the robot held for a moment so the recording shows the safe state.
-    engine.hold();
-    for _ in 0..100 {
-        engine.step(&ControlInput::default());
-    }
 }
