@@ -232,20 +232,21 @@ pub struct Engine<'s> {
 /// −W.z); +y the horizontal direction from the target toward the trocar, so that the needle
 /// (base → tip) runs toward −O.y, each B-scan (a plane y = const) cuts its cross-section and the
 /// visual tip is the needle's first B-scan at the low-y end; +x = y × z. The origin puts the
-/// target at the centre of the field, the ILM there at 0.6 of the depth range:
+/// target at the centre of the field, the ILM there at `[scan] ilm_depth_fraction` of the depth
+/// range (specs/workflow.toml, 0.6):
 /// deep enough that the steep needle (≈ 62° below horizontal from the trocar to the posterior
 /// pole) shows over about 1 mm of depth above the ILM, so that several B-scans cut it, shallow
 /// enough that the RPE (≈ 250–400 µm under the ILM) and the insertion target stay in the range.
 /// Falls back to +y = −W.y when the trocar is straight above the target.
 pub fn oct_frame(eye: &EyeModel, scan_range: [f64; 3]) -> Isometry3<f64> {
-    const ILM_DEPTH_FRACTION: f64 = 0.6;
+    let ilm_depth_fraction = crate::tuning::WorkflowTuning::builtin().scan.ilm_depth_fraction;
     let target = eye.target_on_ilm();
     let z = -Vector3::z();
     let toward_trocar = eye.trocar() - target;
     let y = (toward_trocar - z * z.dot(&toward_trocar)).try_normalize(1e-9).unwrap_or(-Vector3::y());
     let x = y.cross(&z);
     let rotation = Rotation3::from_basis_unchecked(&[x, y, z]);
-    let origin = target - x * (scan_range[0] / 2.0) - y * (scan_range[1] / 2.0) - z * (scan_range[2] * ILM_DEPTH_FRACTION);
+    let origin = target - x * (scan_range[0] / 2.0) - y * (scan_range[1] / 2.0) - z * (scan_range[2] * ilm_depth_fraction);
     Isometry3::from_parts(Translation3::from(origin), UnitQuaternion::from_rotation_matrix(&rotation))
 }
 
@@ -274,7 +275,7 @@ impl<'s> Engine<'s> {
         gate_handle.grant(MotionMode::Hold, false);
         let supervisor = Supervisor::default().state_machine();
         let last_state = *supervisor.state();
-        let t_wo = oct_frame(&eye, [3e-3, 3e-3, 2e-3]);
+        let t_wo = oct_frame(&eye, devices::oct::SCAN_RANGE_3MM);
         let o = &scenario.oct;
         let scan_pattern = crate::scan_plan::planned_scan(&eye, &t_wo, [o.a_scans, o.b_scans, o.depth_px]);
         Ok(Self {

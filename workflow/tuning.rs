@@ -37,6 +37,16 @@ pub struct PlannerTuning {
     pub min_cos_incidence: f64,
 }
 
+/// `[scan]`: where the OCT's field is placed on the target.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScanTuning {
+    /// Fraction of the OCT's depth range above the ILM at the target where the scan places it
+    /// (`engine::oct_frame`): deep enough that the steep needle shows over about 1 mm above
+    /// the ILM, shallow enough that the RPE and the insertion target stay in the range.
+    pub ilm_depth_fraction: f64,
+}
+
 /// `[drive]`: the phases' cycle loop.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -181,6 +191,7 @@ pub struct ProcedureTuning {
 pub struct WorkflowTuning {
     pub planner: PlannerTuning,
     pub drive: DriveTuning,
+    pub scan: ScanTuning,
     pub approach: ApproachTuning,
     pub trocar_registration: TrocarRegistrationTuning,
     pub rcm: RcmTuning,
@@ -233,6 +244,7 @@ impl WorkflowTuning {
         v.positive("planner.slider_arrival", p.slider_arrival, 10e-6, "m")?;
         v.positive("planner.min_cos_incidence", p.min_cos_incidence, 1.0, "")?;
         v.positive("drive.settle_timeout_margin", self.drive.settle_timeout_margin, 60.0, "s")?;
+        v.range("scan.ilm_depth_fraction", self.scan.ilm_depth_fraction, 0.05, 0.95, "")?;
         let a = &self.approach;
         v.positive("approach.pre_entry_distance", a.pre_entry_distance, 20e-3, "m")?;
         v.positive("approach.arrival_position", a.arrival_position, 10e-6, "m")?;
