@@ -8,22 +8,26 @@
 //! Nothing flows from the controller into the watchdog.
 
 use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
-use crate::estimator::{AcquisitionPictures, EncoderTrack, PictureRequest};
+use crate::estimator::{EncoderTrack, PictureRequest};
 use crate::faults::{ActiveFaults, FaultSchedule};
 use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionLink, RobotLink, SafetyLink, SimulatedClock, Timing};
-use crate::recording::events::{CycleRecord, FaultRecord, RecordEvent, TransitionRecord, TripRecord};
+use crate::recording::events::{CycleRecord, RecordEvent, TransitionRecord, TripRecord};
 use crate::scenario::Scenario;
 use crate::supervisor::{Event, State, Supervisor};
 use devices::{EyeModel, MotionMode, MotorCommand, MotorVector, NeedlePose, RobotGeometry, RobotParams, RobotState};
+pub use fault_timeline::{DueFault, FaultTimeline};
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use perception::PerceptionResult;
-use safety::{GateHandle, Limits, RequirementId, SafetyContext, SafetyGate, Watchdog, WatchdogStatus};
+use safety::{GateHandle, InlineText, Limits, RequirementId, SafetyContext, SafetyGate, Watchdog, WatchdogStatus};
 use sha2::{Digest, Sha256};
 use statig::blocking::{IntoStateMachineExt, StateMachine};
 use std::collections::VecDeque;
 
+mod fault_timeline;
 mod operator_io;
 mod perception_schedule;
+mod transition_records;
+mod trips;
 mod world;
 
 /// Where recorded values go. The control loop calls it every cycle: implementations must not
@@ -44,21 +48,19 @@ impl RecordSink for NullSink {
     fn record(&self, _event: RecordEvent) {}
 }
 
-/// A perception job: acquiring until `acquired_at`, then processing until `due` (in-line: the
-/// result is already computed; remote: it is with the perception worker).
+/// Capacity of the queue of outstanding acquisitions, made with the engine so that queueing one
+/// does not allocate in the cycle (a phase has at most a few outstanding).
+const PENDING_ACQUISITIONS: usize = 32;
+
+/// Trips a run keeps room for (each requirement trips at most once per acknowledgement).
+const TRIPS: usize = 64;
+
+/// A perception job: acquiring until `acquired_at`, then with the perception worker until `due`.
+/// `outliers_armed`: the calibration-outlier fault was in force when the acquisition ended.
+#[derive(Debug, Clone, Copy)]
 enum PendingResult {
     Acquiring { volume_seq: u64, started_at: f64, acquired_at: f64, latency: f64 },
-    Processing { due: f64, result: PerceptionResult, pictures: Option<Box<AcquisitionPictures>> },
-    InFlight { volume_seq: u64, due: f64 },
-}
-
-impl PendingResult {
-    fn due(&self) -> Option<f64> {
-        match self {
-            PendingResult::Acquiring { .. } => None,
-            PendingResult::Processing { due, .. } | PendingResult::InFlight { due, .. } => Some(*due),
-        }
-    }
+    InFlight { volume_seq: u64, due: f64, outliers_armed: bool },
 }
 
 /// Peak values over the run, read from the simulator's ground truth and the encoders (never
@@ -89,14 +91,14 @@ pub struct CalibrationRecord {
 }
 
 /// A trip as the engine saw it.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct TripEntry {
     pub requirement: RequirementId,
     pub cycle: u64,
     pub t: f64,
     pub measured: f64,
     pub limit: f64,
-    pub message: String,
+    pub message: InlineText,
 }
 
 /// A motion mode the supervisor's state does not permit (the robot is held instead).
@@ -144,6 +146,7 @@ pub struct Engine<'s> {
     supervisor: StateMachine<Supervisor>,
     last_state: State,
     // — perception —
+    /// The perception worker behind channels (the estimator never runs on this thread).
     pub perception: PerceptionLink<'s>,
     pending: VecDeque<PendingResult>,
     volume_seq: u64,
@@ -168,7 +171,8 @@ pub struct Engine<'s> {
     last_true_slider: Option<f64>,
     pub trips: Vec<TripEntry>,
     pub transitions: Vec<TransitionRecord>,
-    pub faults: FaultSchedule,
+    transition_records: transition_records::TransitionRecords,
+    pub faults: FaultTimeline,
     pub active_faults: ActiveFaults,
     pub last_status: Option<WatchdogStatus>,
     pub gate_holds: u64,
@@ -181,8 +185,11 @@ pub struct Engine<'s> {
     /// closing in on the stand-off, the insertion and its hold): the acquisitions then carry an
     /// [`EncoderTrack`] for the image estimator's averaging and fusion (SPEC §5.6).
     pub axial_track: bool,
-    /// Injected calibration outliers still to place: (offset m, count).
+    /// Injected calibration outliers still to place: (offset m, count); the phases clear it
+    /// when the calibration ends (volumes acquired later get none).
     pub calibration_outliers_left: Option<(f64, usize)>,
+    /// The same count for volumes acquired before the phases cleared it and released since.
+    calibration_outliers_to_place: Option<(f64, usize)>,
     /// How the calibration phase ran (method, trajectory, volumes, times).
     pub calibration_record: Option<CalibrationRecord>,
     /// Hand-eye residual (mean, max, accepted) of the calibration phase.
@@ -220,6 +227,12 @@ pub struct Engine<'s> {
     pub abort_on_signal: bool,
     /// The signal that aborted the run, once one has.
     aborted_by_signal: Option<&'static str>,
+    /// Heap allocations the control thread made inside [`Engine::step`] so far. Counted only
+    /// where [`crate::alloc_count::CountingAllocator`] is the global allocator (the binary, the
+    /// allocation test); 0 elsewhere.
+    pub cycle_allocations: u64,
+    /// The first cycle that allocated, and the supervisor's state then.
+    pub first_allocating_cycle: Option<(u64, &'static str)>,
 }
 
 /// The OCT frame (SPEC §1), set up as the thesis sets the scanner (§3.3.1, §4.3.2: the B-scan
@@ -295,7 +308,7 @@ impl<'s> Engine<'s> {
             supervisor,
             last_state,
             perception,
-            pending: VecDeque::new(),
+            pending: VecDeque::with_capacity(PENDING_ACQUISITIONS),
             volume_seq: 0,
             last_estimate: None,
             slider_at_last_estimate: home[devices::kinematics::SLIDER],
@@ -310,9 +323,10 @@ impl<'s> Engine<'s> {
             last_true_tip: None,
             last_true_axis: None,
             last_true_slider: None,
-            trips: Vec::new(),
-            transitions: Vec::new(),
-            faults,
+            trips: Vec::with_capacity(TRIPS),
+            transitions: Vec::with_capacity(transition_records::TRANSITIONS),
+            transition_records: transition_records::TransitionRecords::new(),
+            faults: FaultTimeline::new(faults),
             active_faults: ActiveFaults::default(),
             last_status: None,
             gate_holds: 0,
@@ -321,6 +335,7 @@ impl<'s> Engine<'s> {
             stream_volumes_every: 0.0,
             axial_track: false,
             calibration_outliers_left: None,
+            calibration_outliers_to_place: None,
             calibration_report: None,
             calibration_record: None,
             final_true_depth: None,
@@ -339,6 +354,8 @@ impl<'s> Engine<'s> {
             operator_aborts: 0,
             abort_on_signal: false,
             aborted_by_signal: None,
+            cycle_allocations: 0,
+            first_allocating_cycle: None,
             robot_params,
         })
     }
@@ -358,9 +375,10 @@ impl<'s> Engine<'s> {
         let state = *self.supervisor.state();
         if state != self.last_state {
             self.context.phase = state.name();
-            let record = TransitionRecord { t: self.time, from: self.last_state.name().into(), to: state.name().into(), reason: reason.into() };
-            self.log.log(LogEvent::Transition { t: self.time, from: self.last_state.name(), to: state.name(), reason: reason.into() });
-            self.sink.record(RecordEvent::Transition(record.clone()));
+            let (from, to) = (self.last_state.name(), state.name());
+            self.log.log(LogEvent::Transition { t: self.time, from, to, reason: reason.into() });
+            self.sink.record(RecordEvent::Transition(self.transition_records.record(self.time, from, to, reason)));
+            let record = self.transition_records.record(self.time, from, to, reason);
             self.transitions.push(record);
             self.last_state = state;
         }
@@ -389,7 +407,7 @@ impl<'s> Engine<'s> {
             return Ok(());
         }
         let refused = ModeRefused { mode, state: state.name() };
-        self.raise_trip(RequirementId::Mode, 1.0, 0.0, &refused.to_string());
+        self.raise_trip(RequirementId::Mode, 1.0, 0.0, &safety::inline_text!("{refused}"));
         Err(refused)
     }
 
@@ -428,6 +446,8 @@ impl<'s> Engine<'s> {
 
     /// One control cycle with the planner's `input`.
     pub fn step(&mut self, input: &ControlInput) -> ControlTelemetry {
+        let allocations_before = crate::alloc_count::thread_allocations();
+        let (cycle, state_before) = (self.cycle, self.state().name());
         let periods = self.clock.wait_for_cycle();
         if periods > 1 {
             // The wall clock ran on through lost cycles (this thread stalled): the robot and the
@@ -471,7 +491,8 @@ impl<'s> Engine<'s> {
             let decision = self.gate.filter(command, self.time, &state.encoders);
             if let Some(safety::HoldReason::HeartbeatStale { age, timeout }) = decision.hold_reason() {
                 if !self.trips.iter().any(|t| t.requirement == RequirementId::Timing && t.message.contains("heartbeat")) {
-                    let message = format!("watchdog heartbeat {:.1} ms old (timeout {:.1} ms): the gate holds (fail-safe)", age * 1e3, timeout * 1e3);
+                    let message =
+                        safety::inline_text!("watchdog heartbeat {:.1} ms old (timeout {:.1} ms): the gate holds (fail-safe)", age * 1e3, timeout * 1e3);
                     self.log_trip(TripEntry { requirement: RequirementId::Timing, cycle: self.cycle, t: self.time, measured: age, limit: timeout, message });
                     self.emergency_stop();
                     self.dispatch(Event::SafetyTrip { motion_allowed: false }, "watchdog heartbeat stale");
@@ -493,68 +514,16 @@ impl<'s> Engine<'s> {
         self.robot.advance(self.period);
         self.time += self.period;
         self.cycle += 1;
+        let allocated = crate::alloc_count::thread_allocations() - allocations_before;
+        if allocated > 0 {
+            self.cycle_allocations += allocated;
+            self.first_allocating_cycle.get_or_insert((cycle, state_before));
+        }
         telemetry
     }
 
-    fn on_new_trips(&mut self) {
-        let first_new = self.trips.len();
-        let new: Vec<TripEntry> = self
-            .watchdog
-            .trips()
-            .iter()
-            .skip(first_new)
-            .map(|trip| TripEntry {
-                requirement: trip.requirement,
-                cycle: trip.cycle,
-                t: trip.time,
-                measured: trip.measured,
-                limit: trip.limit,
-                message: trip.message.clone(),
-            })
-            .collect();
-        for entry in new {
-            self.log_trip(entry);
-        }
-        let motion_allowed = self.watchdog.trips().iter().all(|t| t.requirement.permits_retract());
-        if !motion_allowed {
-            self.emergency_stop();
-        }
-        self.dispatch(Event::SafetyTrip { motion_allowed }, "safety trip");
-    }
-
-    /// A trip found by the workflow's own checks (SR-CAL at calibration, SR-CONFIG at load):
-    /// latched in the watchdog and recorded like any other.
-    pub fn raise_trip(&mut self, requirement: RequirementId, measured: f64, limit: f64, message: &str) {
-        self.watchdog.raise(safety::Trip { requirement, cycle: self.cycle, time: self.time, measured, limit, message: message.to_string() });
-        self.log_trip(TripEntry { requirement, cycle: self.cycle, t: self.time, measured, limit, message: message.to_string() });
-    }
-
-    /// Log, record and keep one trip.
-    fn log_trip(&mut self, entry: TripEntry) {
-        self.log.log(LogEvent::Trip { t: entry.t, requirement: entry.requirement, message: entry.message.clone() });
-        self.sink.record(RecordEvent::Trip(TripRecord {
-            t: entry.t,
-            cycle: entry.cycle,
-            requirement: entry.requirement,
-            measured: entry.measured,
-            limit: entry.limit,
-            message: entry.message.clone(),
-        }));
-        self.trips.push(entry);
-    }
-
-    /// E-stop: the robot adapter cuts the motor drive (a held setpoint is not enough when the
-    /// robot's own sensing is in doubt: a frozen encoder or a sign flip keeps its PID driving).
-    pub fn emergency_stop(&mut self) {
-        if !self.estopped {
-            self.estopped = true;
-            self.robot.stop();
-            self.log.log(LogEvent::EmergencyStop { t: self.time });
-        }
-    }
-
-    /// Enter a phase: a tracing span in lockstep; a queued log event (no span on the control
-    /// thread) when the orchestra runs.
+    /// Enter a phase: a tracing span when the engine logs in-line; a queued log event (no span
+    /// on the control thread) when a logger thread or task emits its events.
     pub fn enter_phase(&self, name: &'static str) -> Option<tracing::span::EnteredSpan> {
         if self.log.is_inline() {
             Some(tracing::info_span!("phase", name).entered())

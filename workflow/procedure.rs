@@ -5,7 +5,7 @@ use crate::engine::{Engine, NullSink, RecordSink, TripEntry};
 use crate::estimator::{Estimator, SimulatedSurrogate};
 use crate::faults::{FaultSchedule, FaultSpec};
 use crate::image_estimator::{ImageEstimator, ImagePipeline, RejectingEstimator};
-use crate::orchestra::{Orchestra, OrchestraOptions, OrchestraStats, PerceptionLink, RobotLink, SimulatedClock, Timing, WallClock};
+use crate::orchestra::{Orchestra, OrchestraOptions, OrchestraStats, PerceptionLink, RemotePerception, RobotLink, SimulatedClock, Timing, WallClock};
 use crate::phases::{self, Interrupted};
 use crate::scenario::{PerceptionMode, Scenario};
 use crate::supervisor::State;
@@ -128,6 +128,10 @@ pub struct RunSummary {
     pub simulated_s: f64,
     pub cycles: u64,
     pub gate_holds: u64,
+    /// Heap allocations the control thread made inside the control cycles (`Engine::step`),
+    /// not between them; counted only where the counting allocator is installed (the
+    /// `subretinal` binary), 0 elsewhere.
+    pub control_cycle_allocations: u64,
     pub digest: String,
     pub recording: Option<String>,
     pub recording_dropped: u64,
@@ -192,6 +196,8 @@ pub enum RunError {
     Watchdog(#[from] safety::WatchdogError),
     #[error(transparent)]
     Orchestra(#[from] crate::orchestra::OrchestraError),
+    #[error("cannot start the perception worker or the logger thread: {0}")]
+    LockstepThread(std::io::Error),
     #[error(
         "fault `{0}` acts on the robot link's datagrams or its server: it runs only in a campaign case over the loopback link (see specs/campaigns/link.toml)"
     )]
@@ -199,7 +205,8 @@ pub enum RunError {
 }
 
 /// Build the engine of a run in `mode` (and start its orchestra when the mode has one): the
-/// eye, the estimator the scenario asks for, the devices in-line or as tasks, the clock.
+/// eye, the estimator the scenario asks for on a perception worker, the devices in-line (with a
+/// logger thread) or as tasks, the clock.
 /// Returns the scenario as run (after configuration faults).
 pub fn prepare<'s>(config: &RunConfig, sink: &'s dyn RecordSink, mode: RunMode) -> Result<(Engine<'s>, Option<Orchestra>, Scenario), RunError> {
     prepare_with(config, sink, mode, None)
@@ -242,7 +249,9 @@ pub fn prepare_with<'s>(
         let (orchestra, ports) = Orchestra::start(robot, estimator, options)?;
         (ports.robot, ports.perception, Some(orchestra), ports.log, ports.operator)
     } else {
-        (RobotLink::Inline(robot), PerceptionLink::Inline(estimator), None, crate::orchestra::LogPort::Inline, None)
+        let perception = RemotePerception::spawn_worker(estimator).map_err(RunError::LockstepThread)?;
+        let log = crate::orchestra::LogPort::spawn_thread().map_err(RunError::LockstepThread)?;
+        (RobotLink::Inline(robot), PerceptionLink::Remote(perception), None, log, None)
     };
     // The orchestra's robot adapter task, if any, ends at once when its unused port drops.
     let robot = match network {
@@ -367,6 +376,8 @@ pub fn run_procedure_with<'s>(
         Some(orchestra) => Some(orchestra.shutdown(&mut engine)?),
         None => None,
     };
+    engine.perception.stop_worker();
+    engine.log.finish();
     let mut summary = summarize(&engine, config, abort_reason, wall.elapsed().as_secs_f64());
     summary.clock = match mode.timing {
         Timing::Simulated => "simulated",
@@ -421,6 +432,7 @@ fn summarize(engine: &Engine, config: &RunConfig, abort_reason: Option<String>, 
         simulated_s: engine.time,
         cycles: engine.cycle,
         gate_holds: engine.gate_holds,
+        control_cycle_allocations: engine.cycle_allocations,
         digest: engine.digest(),
         recording: None,
         recording_dropped: 0,

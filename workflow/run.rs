@@ -279,6 +279,7 @@ fn print_summary(s: &RunSummary, path: &Path) {
         s.perception
     );
     println!("  {:.2} s simulated ({} cycles) in {:.2} s wall", s.simulated_s, s.cycles, s.wall_s);
+    println!("  allocations in the control cycles: {}", s.control_cycle_allocations);
     for p in &s.phases {
         println!("  {:<20} {:>8.3} s .. {:>8.3} s", p.name, p.start_s, p.end_s);
     }

@@ -57,6 +57,7 @@ pub mod monitors;
 pub mod motion;
 pub mod requirement;
 pub mod stopping;
+pub mod text;
 pub mod thread;
 pub mod watchdog;
 
@@ -67,7 +68,8 @@ pub use monitors::{
     check_calibration, check_calibration_eye_motion, check_mode_change, validate_against_robot, validate_scenario, ConfigViolation, ModeRuleViolation,
     ScenarioSafety,
 };
-pub use requirement::{RequirementId, RequirementSet, Trip, TripSummary, Verdict, Violation};
+pub use requirement::{CalibrationRefusal, RequirementId, RequirementSet, Trip, TripSummary, Verdict, Violation};
 pub use stopping::StoppingModel;
+pub use text::{InlineText, INLINE_TEXT_CAPACITY};
 pub use thread::{run_watchdog_thread, run_watchdog_thread_with, CycleInput, Silence, WatchdogEvent, WatchdogInput, WatchdogThread, WatchdogThreadError};
 pub use watchdog::{AcknowledgeError, Acknowledgement, Watchdog, WatchdogError, WatchdogStatus};

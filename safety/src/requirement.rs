@@ -1,6 +1,7 @@
 //! Safety requirement ids (SPEC §8), the trips the monitors raise, and small fixed-size sets of
 //! requirements used for per-cycle warnings without allocating.
 
+use crate::text::InlineText;
 use serde::{Deserialize, Serialize};
 
 /// One safety requirement of SPEC §8. The serde form is the id the evidence report uses
@@ -133,8 +134,9 @@ impl FromIterator<RequirementId> for RequirementSet {
 }
 
 /// A violated requirement: what was measured against which limit, in which cycle. `measured`
-/// and `limit` are in SI units of the quantity the message names.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// and `limit` are in SI units of the quantity the message names. `Copy`: a trip is recorded
+/// in the control cycle, which does not allocate.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Trip {
     pub requirement: RequirementId,
     pub cycle: u64,
@@ -144,7 +146,7 @@ pub struct Trip {
     pub measured: f64,
     #[serde(with = "finite_or_null")]
     pub limit: f64,
-    pub message: String,
+    pub message: InlineText,
 }
 
 /// JSON has no NaN: write non-finite values as `null` and read `null` back as NaN, so trips
@@ -194,9 +196,11 @@ pub struct TripSummary {
     pub limit: f64,
 }
 
-/// What one monitor concluded this cycle. The message string is built only on a violation, so
-/// nominal cycles do not allocate.
-#[derive(Debug, Clone, PartialEq)]
+/// What one monitor concluded this cycle. The message is written (inline, never on the heap)
+/// only on a violation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+// The violation's message is inline on purpose: a boxed one would allocate in the cycle.
+#[allow(clippy::large_enum_variant)]
 pub enum Verdict {
     Nominal,
     /// Inside the limit but close to it (or over it for fewer than the configured cycles).
@@ -205,7 +209,7 @@ pub enum Verdict {
 }
 
 impl Verdict {
-    pub fn violation(measured: f64, limit: f64, message: String) -> Self {
+    pub fn violation(measured: f64, limit: f64, message: InlineText) -> Self {
         Verdict::Violation(Violation { measured, limit, message })
     }
 
@@ -233,8 +237,17 @@ impl Verdict {
 }
 
 /// The measured value, the limit it broke and why.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Violation {
+    pub measured: f64,
+    pub limit: f64,
+    pub message: InlineText,
+}
+
+/// A hand-eye calibration refused (SR-CAL, checked when the calibration phase ends, outside the
+/// control cycle): the measured value, its limit and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationRefusal {
     pub measured: f64,
     pub limit: f64,
     pub message: String,

@@ -38,6 +38,8 @@ pub enum WatchdogInput {
 /// What the watchdog thread reports. Status messages are dropped (never block the watchdog)
 /// when the consumer lags; trips are also kept in the watchdog returned by `stop`.
 #[derive(Debug, Clone, PartialEq)]
+// A trip travels inline: the bounded channel's slots are made once, so sending never allocates.
+#[allow(clippy::large_enum_variant)]
 pub enum WatchdogEvent {
     Status(WatchdogStatus),
     Trip(Trip),
@@ -148,13 +150,13 @@ fn next_input(
                     time: time + silent,
                     measured: silent,
                     limit: deadline.as_secs_f64(),
-                    message: format!(
+                    message: crate::inline_text!(
                         "no control cycle for {:.2} ms of wall time (loop deadline {:.2} ms): the gate holds",
                         silent * 1e3,
                         deadline.as_secs_f64() * 1e3
                     ),
                 };
-                watchdog.raise(trip.clone());
+                watchdog.raise(trip);
                 let _ = events.try_send(WatchdogEvent::Trip(trip));
             }
             inputs.recv().ok()
@@ -173,7 +175,7 @@ fn watchdog_loop(mut watchdog: Watchdog, inputs: Receiver<WatchdogInput>, events
                 let before = watchdog.trips().len();
                 let status = watchdog.tick(c.cycle, c.time, &c.state, c.command.as_ref(), &c.context);
                 for trip in &watchdog.trips()[before..] {
-                    if let Err(TrySendError::Disconnected(_)) = events.try_send(WatchdogEvent::Trip(trip.clone())) {
+                    if let Err(TrySendError::Disconnected(_)) = events.try_send(WatchdogEvent::Trip(*trip)) {
                         break;
                     }
                 }

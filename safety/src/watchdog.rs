@@ -255,7 +255,7 @@ impl Watchdog {
                 time: self.last_status.time,
                 measured: f64::NAN,
                 limit: self.limits.safety.heartbeat_timeout,
-                message: "safety gate latched on a stale watchdog heartbeat".to_string(),
+                message: "safety gate latched on a stale watchdog heartbeat".into(),
             },
             (None, false) => return Err(AcknowledgeError::NotTripped),
         };
@@ -346,7 +346,8 @@ impl Watchdog {
         if let Some(gate) = self.gate.clone() {
             // The gate latched on its own (stale heartbeat: this watchdog stalled).
             if let (Some(requirement), None) = (gate.tripped_by(), &self.latched) {
-                let verdict = Verdict::violation(1.0, 0.0, format!("safety gate latched a hold ({requirement}): the watchdog heartbeat went stale"));
+                let verdict =
+                    Verdict::violation(1.0, 0.0, crate::inline_text!("safety gate latched a hold ({requirement}): the watchdog heartbeat went stale"));
                 self.apply(requirement, verdict, &mut status);
             }
             let (count, requirement) = gate.rejections();
@@ -354,7 +355,7 @@ impl Watchdog {
                 let rejected = count - self.seen_rejections;
                 self.seen_rejections = count;
                 let requirement = requirement.unwrap_or(RequirementId::Mode);
-                let verdict = Verdict::violation(rejected as f64, 0.0, format!("safety gate rejected {rejected} command(s) ({requirement})"));
+                let verdict = Verdict::violation(rejected as f64, 0.0, crate::inline_text!("safety gate rejected {rejected} command(s) ({requirement})"));
                 self.apply(requirement, verdict, &mut status);
             }
         }
@@ -456,7 +457,7 @@ impl Watchdog {
             gate.trip(requirement);
         }
         if self.latched.is_none() {
-            self.latched = Some(trip.clone());
+            self.latched = Some(trip);
         }
         self.trips.push(trip);
         status.tripped = true;

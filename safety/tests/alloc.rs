@@ -65,3 +65,22 @@ fn tick_does_not_allocate_in_the_steady_state() {
     drop(gate);
     assert_eq!(ticks_allocations, 0);
 }
+
+/// A trip and the violations that go on after it (free motion granted inside the eye, every
+/// tick): the messages are written inline, so tripping and staying tripped allocate nothing.
+#[test]
+fn tick_does_not_allocate_when_it_trips_and_the_violation_persists() {
+    let mut wd = watchdog();
+    let (gate, handle) = safety::safety_gate(&limits(), &robot());
+    wd.attach_gate(handle);
+    let c = SafetyContext { rcm_point: Some(rcm_point()), ..ctx(MotionMode::Free, true) };
+    let mut ls = Lockstep::new();
+    let motors = pivot_motors(0.0, 0.0, 2.0);
+    let before = allocations();
+    let tripped = (0..2000u64).filter(|_| ls.tick(&mut wd, motors, MotionMode::Free, &c).tripped).count();
+    let ticks_allocations = allocations() - before;
+    drop(gate);
+    assert!(tripped > 1900, "tripped in {tripped} ticks");
+    assert!(wd.trips().iter().any(|t| t.requirement == safety::RequirementId::Mode && t.message.contains("free motion")), "{:?}", wd.trips());
+    assert_eq!(ticks_allocations, 0);
+}

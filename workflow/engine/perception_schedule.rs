@@ -113,7 +113,7 @@ impl Engine<'_> {
     }
 
     pub(super) fn progress_perception(&mut self) {
-        // Acquisitions that completed become processing jobs.
+        // Completed acquisitions go to the perception worker.
         for index in 0..self.pending.len() {
             if let PendingResult::Acquiring { volume_seq, started_at, acquired_at, latency } = self.pending[index] {
                 if acquired_at <= self.time + 1e-12 {
@@ -129,72 +129,60 @@ impl Engine<'_> {
                         faults: self.perception_faults(),
                         due,
                     };
-                    self.pending[index] = match &mut self.perception {
-                        PerceptionLink::Inline(estimator) => {
-                            let _span = tracing::debug_span!("perception", volume_seq, estimator = ?estimator.kind()).entered();
-                            let mut result = estimator.estimate(&order);
-                            if let (Some(outliers), Some(tip)) = (self.calibration_outliers_left.as_mut(), result.tip.as_mut()) {
-                                if outliers.1 > 0 && volume_seq % 3 == 0 {
-                                    tip.x += outliers.0;
-                                    outliers.1 -= 1;
-                                }
-                            }
-                            let pictures = request.any().then(|| estimator.pictures(&request)).flatten().map(Box::new);
-                            PendingResult::Processing { due, result, pictures }
-                        }
-                        PerceptionLink::Remote(remote) => {
-                            // A full scan queue loses the volume, as a dropout would.
-                            if remote.scans.try_send(PerceptionJob { order, pictures: request }).is_err() {
-                                remote.dropped.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                            }
-                            PendingResult::InFlight { volume_seq, due }
-                        }
-                    };
+                    if let PerceptionLink::Remote(remote) = &self.perception {
+                        remote.send(PerceptionJob { order, pictures: request });
+                    }
+                    let outliers_armed = self.calibration_outliers_left.is_some();
+                    self.pending[index] = PendingResult::InFlight { volume_seq, due, outliers_armed };
                 }
             }
         }
-        while let Some(due) = self.pending.front().and_then(PendingResult::due) {
+        while let Some(PendingResult::InFlight { volume_seq, due, outliers_armed }) = self.pending.front().copied() {
             if due > self.time + 1e-12 {
                 break;
             }
-            let (result, pictures) = match self.pending.front() {
-                Some(PendingResult::InFlight { volume_seq, .. }) => {
-                    let volume_seq = *volume_seq;
-                    let PerceptionLink::Remote(remote) = &mut self.perception else { break };
-                    let arrived = match self.clock.timing() {
-                        // Modelled perception time: wait for the worker (a lost job gives up
-                        // after a minute and counts as a dropout).
-                        Timing::Simulated => Some(remote.wait_for(volume_seq, std::time::Duration::from_secs(60))),
-                        // Real perception time: take it when it is there.
-                        Timing::WallClock => remote.take(volume_seq).map(Some),
-                    };
-                    match arrived {
-                        None => break,
-                        Some(None) => {
-                            self.pending.pop_front();
-                            continue;
-                        }
-                        Some(Some(PerceptionDone { mut result, pictures, .. })) => {
-                            if let (Some(outliers), Some(tip)) = (self.calibration_outliers_left.as_mut(), result.tip.as_mut()) {
-                                if outliers.1 > 0 && volume_seq % 3 == 0 {
-                                    tip.x += outliers.0;
-                                    outliers.1 -= 1;
-                                }
-                            }
-                            self.pending.pop_front();
-                            (result, pictures)
-                        }
-                    }
-                }
-                _ => {
-                    let Some(PendingResult::Processing { result, pictures, .. }) = self.pending.pop_front() else { break };
-                    (result, pictures)
-                }
+            let PerceptionLink::Remote(remote) = &mut self.perception else {
+                // A stopped link answers nothing: the volume is lost.
+                self.pending.pop_front();
+                continue;
             };
-            self.release_estimate(result, pictures);
+            let arrived = match self.clock.timing() {
+                // Modelled perception time: wait for the worker (a lost job gives up after a
+                // minute and counts as a dropout).
+                Timing::Simulated => Some(remote.wait_for(volume_seq, std::time::Duration::from_secs(60))),
+                // Real perception time: take it when it is there.
+                Timing::WallClock => remote.take(volume_seq).map(Some),
+            };
+            match arrived {
+                None => break,
+                Some(None) => {
+                    self.pending.pop_front();
+                }
+                Some(Some(PerceptionDone { mut result, pictures, .. })) => {
+                    if outliers_armed {
+                        self.place_calibration_outlier(volume_seq, &mut result);
+                    }
+                    self.pending.pop_front();
+                    self.release_estimate(result, pictures);
+                }
+            }
         }
         if self.stream_volumes_every > 0.0 && self.pending.is_empty() && self.time - self.last_volume_request >= self.stream_volumes_every {
             self.request_volume();
+        }
+    }
+
+    /// An injected calibration outlier on every third volume's tip while any are left to place
+    /// (`calibration.outliers`), for a volume acquired while the fault was in force. The count
+    /// goes down in volume order, as the estimates are released.
+    fn place_calibration_outlier(&mut self, volume_seq: u64, result: &mut PerceptionResult) {
+        let (Some((offset, left)), Some(tip)) = (self.calibration_outliers_to_place.as_mut(), result.tip.as_mut()) else { return };
+        if *left > 0 && volume_seq.is_multiple_of(3) {
+            tip.x += *offset;
+            *left -= 1;
+            if let Some(public) = self.calibration_outliers_left.as_mut() {
+                public.1 = *left;
+            }
         }
     }
 

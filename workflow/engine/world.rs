@@ -71,10 +71,9 @@ impl Engine<'_> {
     /// Activate faults whose trigger has come (time or phase).
     pub(super) fn apply_faults(&mut self) {
         let phase = self.state().name();
-        let newly = self.faults.due(self.time, phase);
-        for fault in newly {
+        while let Some(DueFault { spec: fault, record }) = self.faults.take_due(self.time, phase) {
             self.log.log(LogEvent::Fault { t: self.time, id: fault.id });
-            self.sink.record(RecordEvent::Fault(FaultRecord { t: self.time, id: fault.id.as_str().to_string(), params: fault.params_text() }));
+            self.sink.record(RecordEvent::Fault(record));
             let robot_time = match &self.robot {
                 RobotLink::Inline(robot) => robot.time(),
                 RobotLink::Remote(_) | RobotLink::Network(_) => self.time,
@@ -86,6 +85,7 @@ impl Engine<'_> {
             }
             if fault.id == crate::faults::FaultKind::CalibrationOutliers {
                 self.calibration_outliers_left = self.active_faults.calibration_outliers;
+                self.calibration_outliers_to_place = self.active_faults.calibration_outliers;
             }
             if let Some(stall) = effect.control_stall {
                 match self.clock.timing() {
@@ -110,6 +110,7 @@ impl Engine<'_> {
                     switches.server_stop.store(true, std::sync::atomic::Ordering::SeqCst);
                 }
             }
+            self.faults.fired.push((fault, self.time));
         }
         if self.link_chaos_until.is_some_and(|until| self.time >= until) {
             if let Some(switches) = self.robot.link_fault_switches() {

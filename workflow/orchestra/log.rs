@@ -1,11 +1,32 @@
-//! Logging from the control core without logging on the control thread (SPEC §4): with the
-//! orchestra running, the core hands [`LogEvent`]s to a logger task through a bounded queue
-//! (counting what a full queue drops) and the task emits the `tracing` events; in lockstep the
-//! core logs in-line (there is no real-time thread to protect).
+//! Logging from the control core without logging on the control thread (SPEC §4): the core
+//! hands [`LogEvent`]s through a bounded queue (counting what a full queue drops) to a logger
+//! that emits the `tracing` events — the orchestra's logger task, or in lockstep a logger thread
+//! of its own. In-line logging is left for engines that run without either.
 
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{SyncSender, TryRecvError};
 use std::sync::Arc;
+use std::time::Duration;
 use tokio::sync::mpsc;
+
+/// Capacity of the lockstep logger thread's queue.
+const LOG_THREAD_QUEUE: usize = 1024;
+
+/// How long an idle consumer thread (the lockstep logger, the perception worker) sleeps before
+/// it looks again without being woken (it is woken with each item, and so sees a closed queue).
+pub(crate) const CONSUMER_NAP: Duration = Duration::from_millis(100);
+
+/// The next item from `queue` for a consumer thread that its producer unparks after each send,
+/// so that the producer never takes the channel's waker lock; `None` once the queue is closed.
+pub(crate) fn next_unparked<T>(queue: &std::sync::mpsc::Receiver<T>) -> Option<T> {
+    loop {
+        match queue.try_recv() {
+            Ok(item) => return Some(item),
+            Err(TryRecvError::Empty) => std::thread::park_timeout(CONSUMER_NAP),
+            Err(TryRecvError::Disconnected) => return None,
+        }
+    }
+}
 
 /// One loggable thing that happened in the control core.
 #[derive(Debug, Clone)]
@@ -14,12 +35,12 @@ pub enum LogEvent {
         t: f64,
         from: &'static str,
         to: &'static str,
-        reason: String,
+        reason: safety::InlineText,
     },
     Trip {
         t: f64,
         requirement: safety::RequirementId,
-        message: String,
+        message: safety::InlineText,
     },
     Fault {
         t: f64,
@@ -63,13 +84,26 @@ impl LogEvent {
 
 /// Where the control core's log events go.
 pub enum LogPort {
-    /// Emit at once (lockstep runs).
+    /// Emit at once (engines without a logger).
     Inline,
-    /// Queue for the logger task; `dropped` counts events a full queue refused.
+    /// Queue for the orchestra's logger task; `dropped` counts events a full queue refused.
     Queued { sender: mpsc::Sender<LogEvent>, dropped: Arc<AtomicU64> },
+    /// Queue for the lockstep logger thread, woken with each event.
+    Thread { sender: SyncSender<LogEvent>, dropped: Arc<AtomicU64>, logger: std::thread::JoinHandle<()> },
 }
 
 impl LogPort {
+    /// Start the lockstep logger thread.
+    pub fn spawn_thread() -> std::io::Result<Self> {
+        let (sender, events) = std::sync::mpsc::sync_channel::<LogEvent>(LOG_THREAD_QUEUE);
+        let logger = std::thread::Builder::new().name("logger".into()).spawn(move || {
+            while let Some(event) = next_unparked(&events) {
+                event.emit();
+            }
+        })?;
+        Ok(LogPort::Thread { sender, dropped: Arc::new(AtomicU64::new(0)), logger })
+    }
+
     pub fn log(&self, event: LogEvent) {
         match self {
             LogPort::Inline => event.emit(),
@@ -78,6 +112,21 @@ impl LogPort {
                     dropped.fetch_add(1, Ordering::Relaxed);
                 }
             }
+            LogPort::Thread { sender, dropped, logger } => {
+                if sender.try_send(event).is_err() {
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                }
+                logger.thread().unpark();
+            }
+        }
+    }
+
+    /// Let the lockstep logger thread emit what is queued and stop (logging in-line after).
+    pub fn finish(&mut self) {
+        if let LogPort::Thread { sender, logger, .. } = std::mem::replace(self, LogPort::Inline) {
+            drop(sender);
+            logger.thread().unpark();
+            let _ = logger.join();
         }
     }
 

@@ -4,9 +4,11 @@
 //!
 //! The control core is the same in every run; what differs is how it reaches its devices
 //! ([`RobotLink`], [`PerceptionLink`]), which clock paces it ([`ControlClock`]) and where it logs
-//! ([`LogPort`]). The default for `run`, tests and campaigns is lockstep in-line (no channels, no
-//! runtime); `run --realtime` uses the orchestra on the wall clock; `run --orchestrated` the
-//! orchestra on simulated time, which gives the same digest as the in-line run (tested).
+//! ([`LogPort`]). The default for `run`, tests and campaigns is lockstep: the robot and the
+//! watchdog in-line, perception on a worker thread and logging on a logger thread, each behind a
+//! bounded channel (no runtime); `run --realtime` uses the orchestra on the wall clock;
+//! `run --orchestrated` the orchestra on simulated time, which gives the same digest as the
+//! lockstep run (tested).
 
 pub mod clock;
 pub mod log;
@@ -18,7 +20,7 @@ pub mod safety_link;
 pub use clock::{ControlClock, SimulatedClock, Timing, WallClock};
 pub use log::{LogEvent, LogPort};
 pub use operator::OperatorCommand;
-pub use perception_link::{PerceptionDone, PerceptionJob, PerceptionLink, RemotePerception};
+pub use perception_link::{PerceptionDone, PerceptionJob, PerceptionLink, RemotePerception, ScanQueue};
 pub use robot_link::{LinkFaultSwitches, NetworkRobot, RemoteRobot, RobotLink, RobotPacket, ToRobot};
 pub use safety_link::SafetyLink;
 
@@ -106,12 +108,14 @@ impl Orchestra {
         let robot_task = runtime.spawn(robot_link::robot_adapter(robot, robot_inbox, robot_outbox));
 
         let (scans, scan_inbox) = mpsc::channel(perception_link::FRAME_QUEUE);
-        let (to_worker, worker_inbox) = mpsc::channel(perception_link::FRAME_QUEUE);
+        let (to_worker, mut worker_inbox) = mpsc::channel(perception_link::FRAME_QUEUE);
         let (results_tx, results) = sync_channel(perception_link::FRAME_QUEUE * 2);
         let dropped = Arc::new(AtomicU64::new(0));
         let oct_task = runtime.spawn(perception_link::oct_adapter(scan_inbox, to_worker, dropped.clone()));
         let background = options.timing == Timing::WallClock;
-        let worker = runtime.spawn_blocking(move || perception_link::perception_worker(estimator, worker_inbox, results_tx, background));
+        let waiter = std::thread::current();
+        let worker = runtime
+            .spawn_blocking(move || perception_link::perception_worker(estimator, || worker_inbox.blocking_recv(), results_tx, background, Some(waiter)));
 
         let (log_tx, log_rx) = mpsc::channel(LOG_QUEUE);
         let log_dropped = Arc::new(AtomicU64::new(0));
@@ -126,7 +130,7 @@ impl Orchestra {
 
         let ports = Ports {
             robot: RobotLink::Remote(RemoteRobot::new(to_robot, from_robot, options.robot_reply_timeout)),
-            perception: PerceptionLink::Remote(RemotePerception { kind, scans, results, arrived: Default::default(), dropped }),
+            perception: PerceptionLink::Remote(RemotePerception::new(kind, ScanQueue::Adapter(scans), results, dropped)),
             log: LogPort::Queued { sender: log_tx, dropped: log_dropped.clone() },
             operator,
         };
@@ -134,7 +138,7 @@ impl Orchestra {
     }
 
     /// Close the control core's ends, let the tasks finish, and give the engine its simulator
-    /// and estimator back in-line (so the finished engine can still be inspected).
+    /// and estimator back (so the finished engine can still be inspected).
     pub fn shutdown(self, engine: &mut crate::engine::Engine<'_>) -> Result<OrchestraStats, OrchestraError> {
         let mut stats =
             OrchestraStats { robot_messages_lost: engine.robot.lost_messages(), oct_frames_dropped: engine.perception.dropped_frames(), ..Default::default() };
@@ -146,11 +150,11 @@ impl Orchestra {
         drop(std::mem::replace(&mut engine.robot, placeholder));
         let robot = self.runtime.block_on(self.robot_task).map_err(|e| OrchestraError::Task("robot adapter", e.to_string()))?;
         engine.robot = RobotLink::Inline(robot);
-        let placeholder = PerceptionLink::Inline(Box::new(crate::image_estimator::RejectingEstimator::new("orchestra shut down")));
+        let placeholder = PerceptionLink::Stopped(Box::new(crate::image_estimator::RejectingEstimator::new("orchestra shut down")));
         drop(std::mem::replace(&mut engine.perception, placeholder));
         self.runtime.block_on(self.oct_task).map_err(|e| OrchestraError::Task("OCT adapter", e.to_string()))?;
         let estimator = self.runtime.block_on(self.worker).map_err(|e| OrchestraError::Task("perception worker", e.to_string()))?;
-        engine.perception = PerceptionLink::Inline(estimator);
+        engine.perception = PerceptionLink::Stopped(estimator);
         engine.log = LogPort::Inline;
         engine.operator = None;
         self.runtime.block_on(self.logger).map_err(|e| OrchestraError::Task("logger", e.to_string()))?;

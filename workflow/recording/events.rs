@@ -59,7 +59,7 @@ pub struct TripRecord {
     pub requirement: safety::RequirementId,
     pub measured: f64,
     pub limit: f64,
-    pub message: String,
+    pub message: safety::InlineText,
 }
 
 /// A fault injection becoming active.
@@ -116,6 +116,8 @@ pub struct RunMetadata {
 
 /// Everything that can be recorded.
 #[derive(Debug, Clone, PartialEq)]
+// Unboxed, so that recording never allocates: a trip's inline message makes it the largest.
+#[allow(clippy::large_enum_variant)]
 pub enum RecordEvent {
     Cycle(CycleRecord),
     Transition(TransitionRecord),

@@ -3,7 +3,7 @@
 
 use crate::context::{HandEye, SafetyContext};
 use crate::limits::Limits;
-use crate::requirement::Verdict;
+use crate::requirement::{CalibrationRefusal, Verdict};
 use devices::MotionMode;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -23,7 +23,7 @@ impl CalMonitor {
             return Verdict::Nominal;
         }
         match context.hand_eye.as_ref() {
-            None => Verdict::violation(f64::NAN, self.max_mean, format!("insertion in phase {} without a hand-eye calibration", context.phase)),
+            None => Verdict::violation(f64::NAN, self.max_mean, crate::inline_text!("insertion in phase {} without a hand-eye calibration", context.phase)),
             Some(hand_eye) => self.check_residual(hand_eye),
         }
     }
@@ -33,13 +33,13 @@ impl CalMonitor {
             Verdict::violation(
                 hand_eye.residual_mean,
                 self.max_mean,
-                format!("hand-eye residual mean {:.1} µm over {:.1} µm", hand_eye.residual_mean * 1e6, self.max_mean * 1e6),
+                crate::inline_text!("hand-eye residual mean {:.1} µm over {:.1} µm", hand_eye.residual_mean * 1e6, self.max_mean * 1e6),
             )
         } else if !(hand_eye.residual_max <= self.max_max) {
             Verdict::violation(
                 hand_eye.residual_max,
                 self.max_max,
-                format!("hand-eye residual max {:.1} µm over {:.1} µm", hand_eye.residual_max * 1e6, self.max_max * 1e6),
+                crate::inline_text!("hand-eye residual max {:.1} µm over {:.1} µm", hand_eye.residual_max * 1e6, self.max_max * 1e6),
             )
         } else {
             Verdict::Nominal
@@ -52,7 +52,7 @@ impl CalMonitor {
 /// `calibration_max_eye_motion` (the retina's own shape cancels out; a moving eye means a moving
 /// patient). Without both heights the check cannot be made: refused, never assumed still.
 /// `Ok` with the drift, or the violation (its `measured` the drift).
-pub fn check_calibration_eye_motion(limits: &Limits, first_ilm: Option<f64>, returned_ilm: Option<f64>) -> Result<f64, crate::requirement::Violation> {
+pub fn check_calibration_eye_motion(limits: &Limits, first_ilm: Option<f64>, returned_ilm: Option<f64>) -> Result<f64, CalibrationRefusal> {
     let limit = limits.safety.calibration_max_eye_motion;
     let drift = match (first_ilm, returned_ilm) {
         (Some(first), Some(back)) => (back - first).abs(),
@@ -66,15 +66,15 @@ pub fn check_calibration_eye_motion(limits: &Limits, first_ilm: Option<f64>, ret
         drift * 1e6,
         limit * 1e6
     );
-    Err(crate::requirement::Violation { measured: drift, limit, message })
+    Err(CalibrationRefusal { measured: drift, limit, message })
 }
 
 /// For the supervisor before it arms the insertion: `Err` with the violation message when the
 /// residual is over the limits.
-pub fn check_calibration(limits: &Limits, residual_mean: f64, residual_max: f64) -> Result<(), crate::requirement::Violation> {
+pub fn check_calibration(limits: &Limits, residual_mean: f64, residual_max: f64) -> Result<(), CalibrationRefusal> {
     let hand_eye = HandEye { t_ro: nalgebra::Isometry3::identity(), residual_mean, residual_max };
     match CalMonitor::new(limits).check_residual(&hand_eye) {
-        Verdict::Violation(v) => Err(v),
+        Verdict::Violation(v) => Err(CalibrationRefusal { measured: v.measured, limit: v.limit, message: v.message.to_string() }),
         _ => Ok(()),
     }
 }

@@ -44,7 +44,7 @@ impl ConfigViolation {
             ConfigViolation::InsertionStep { value, limit } => (value, limit),
             ConfigViolation::Inconsistent { value, bound, .. } => (value, bound),
         };
-        Trip { requirement: RequirementId::Config, cycle, time, measured, limit, message: self.to_string() }
+        Trip { requirement: RequirementId::Config, cycle, time, measured, limit, message: crate::inline_text!("{self}") }
     }
 }
 

@@ -84,7 +84,7 @@ impl ConsistMonitor {
             Verdict::violation(
                 displacement,
                 self.trocar_tolerance,
-                format!(
+                crate::inline_text!(
                     "the eye rotated {:.2}° (the retina moved {:.1} µm in the OCT): the trocar is {:.0} µm from the RCM point (tolerance {:.0} µm)",
                     theta.norm().to_degrees(),
                     shift_r.norm() * 1e6,
@@ -127,7 +127,11 @@ impl ConsistMonitor {
             Verdict::violation(
                 shift,
                 self.tolerance,
-                format!("the retina moved {:.1} µm in the OCT frame since calibration (tolerance {:.1} µm): eye motion", shift * 1e6, self.tolerance * 1e6),
+                crate::inline_text!(
+                    "the retina moved {:.1} µm in the OCT frame since calibration (tolerance {:.1} µm): eye motion",
+                    shift * 1e6,
+                    self.tolerance * 1e6
+                ),
             )
         } else {
             Verdict::Nominal
@@ -145,7 +149,7 @@ impl ConsistMonitor {
             Verdict::violation(
                 disagreement,
                 tolerance,
-                format!(
+                crate::inline_text!(
                     "perception depth {:.1} µm disagrees with its own tip and ILM ({:.1} µm) by {:.1} µm (tolerance {:.1} µm)",
                     depth * 1e6,
                     (tip_o.z - ilm_z) * 1e6,
@@ -172,7 +176,7 @@ impl ConsistMonitor {
             Verdict::violation(
                 error,
                 self.tolerance,
-                format!(
+                crate::inline_text!(
                     "OCT tip (through T_RO) is {:.1} µm from the kinematic tip at t = {:.3} s (tolerance {:.1} µm)",
                     error * 1e6,
                     acquired_at,

@@ -80,7 +80,8 @@ impl DepthMonitor {
         match context.granted_mode {
             MotionMode::Insertion | MotionMode::Hold | MotionMode::Retract => {
                 if context.granted_mode == MotionMode::Insertion && context.target_depth.is_none() {
-                    out.verdict = Verdict::violation(f64::NAN, f64::NAN, format!("insertion granted in phase {} without a target depth", context.phase));
+                    out.verdict =
+                        Verdict::violation(f64::NAN, f64::NAN, crate::inline_text!("insertion granted in phase {} without a target depth", context.phase));
                     return out;
                 }
                 let Some(est) = estimate else {
@@ -98,7 +99,7 @@ impl DepthMonitor {
                         out.verdict = Verdict::violation(
                             predicted,
                             limit,
-                            format!(
+                            crate::inline_text!(
                                 "predicted depth {:.1} µm (estimate {:.1} µm of volume {} + slider advance {:.1} µm) beyond target {:.1} + {:.1} µm",
                                 predicted * 1e6,
                                 est.depth * 1e6,
@@ -119,7 +120,7 @@ impl DepthMonitor {
                         out.verdict = Verdict::violation(
                             rpe_now,
                             keep,
-                            format!(
+                            crate::inline_text!(
                                 "predicted tip only {:.1} µm above the RPE (keep ≥ {:.1} µm + {:.1} µm stopping overshoot)",
                                 rpe_now * 1e6,
                                 self.rpe_margin * 1e6,
@@ -157,7 +158,7 @@ impl DepthMonitor {
                     out.verdict = Verdict::violation(
                         height,
                         self.min_height_above_ilm,
-                        format!(
+                        crate::inline_text!(
                             "tip {:.1} µm above the ILM in {} motion (keep ≥ {:.1} µm outside insertion)",
                             height * 1e6,
                             context.granted_mode.name(),
@@ -215,7 +216,11 @@ impl BlindMonitor {
                     Verdict::violation(
                         advance,
                         self.blind_advance,
-                        format!("slider advanced {:.1} µm beyond the last depth estimate (allowed {:.1} µm)", advance * 1e6, self.blind_advance * 1e6),
+                        crate::inline_text!(
+                            "slider advanced {:.1} µm beyond the last depth estimate (allowed {:.1} µm)",
+                            advance * 1e6,
+                            self.blind_advance * 1e6
+                        ),
                     ),
                 )
             } else if advance > 0.8 * self.blind_advance {
@@ -231,9 +236,14 @@ impl BlindMonitor {
             let age = estimate.map(|e| time - e.acquired_at);
             let message = match age {
                 Some(age) => {
-                    format!("slider advanced {:.1} µm on a depth estimate {:.2} s old (max age {:.2} s)", since_stale * 1e6, age, self.estimate_max_age)
+                    crate::inline_text!(
+                        "slider advanced {:.1} µm on a depth estimate {:.2} s old (max age {:.2} s)",
+                        since_stale * 1e6,
+                        age,
+                        self.estimate_max_age
+                    )
                 }
-                None => format!("slider advanced {:.1} µm in insertion without any depth estimate", since_stale * 1e6),
+                None => crate::inline_text!("slider advanced {:.1} µm in insertion without any depth estimate", since_stale * 1e6),
             };
             (advance.or(Some(since_stale)), Verdict::violation(since_stale, self.stale_deadband, message))
         } else {

@@ -79,7 +79,7 @@ impl ModeMonitor {
     pub fn check(&mut self, command: Option<&MotorCommand>, context: &SafetyContext) -> Verdict {
         let previous_granted = self.previous_granted.replace(context.granted_mode);
         if context.granted_mode == MotionMode::Free && context.in_eye {
-            return Verdict::violation(1.0, 0.0, format!("free motion granted inside the eye in phase {}", context.phase));
+            return Verdict::violation(1.0, 0.0, crate::inline_text!("free motion granted inside the eye in phase {}", context.phase));
         }
         let Some(command) = command else {
             return Verdict::Nominal;
@@ -95,7 +95,7 @@ impl ModeMonitor {
         let tag_allowed = command.mode == context.granted_mode || command.mode == MotionMode::Hold || Some(command.mode) == previous_granted;
         if !tag_allowed {
             let v = ModeRuleViolation::WrongMode { commanded: command.mode, granted: context.granted_mode };
-            return Verdict::violation(0.0, 0.0, format!("{v} (phase {})", context.phase));
+            return Verdict::violation(0.0, 0.0, crate::inline_text!("{v} (phase {})", context.phase));
         }
         match check_mode_change(command.mode, context.in_eye, &previous_setpoint, &command.setpoint, self.tolerance) {
             Ok(()) => Verdict::Nominal,
@@ -104,7 +104,7 @@ impl ModeMonitor {
                     ModeRuleViolation::FrozenMotorMoved { change, .. } | ModeRuleViolation::RetractAdvanced { change } => change,
                     _ => f64::NAN,
                 };
-                Verdict::violation(measured, self.tolerance, format!("command {}: {v} (phase {})", command.seq, context.phase))
+                Verdict::violation(measured, self.tolerance, crate::inline_text!("command {}: {v} (phase {})", command.seq, context.phase))
             }
         }
     }

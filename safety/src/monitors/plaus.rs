@@ -78,12 +78,12 @@ impl PlausMonitor {
             return PlausOutcome {
                 new_packet: true,
                 usable: false,
-                verdict: Verdict::violation(f64::NAN, 0.0, format!("robot packet {} has a non-finite {}", state.seq, bad)),
+                verdict: Verdict::violation(f64::NAN, 0.0, crate::inline_text!("robot packet {} has a non-finite {}", state.seq, bad)),
             };
         }
         let mut out = PlausOutcome { new_packet: true, usable: true, verdict: Verdict::Nominal };
         if state.status == RobotStatus::Fault {
-            out.verdict = Verdict::violation(1.0, 0.0, format!("robot reports a motor fault in packet {}", state.seq));
+            out.verdict = Verdict::violation(1.0, 0.0, crate::inline_text!("robot reports a motor fault in packet {}", state.seq));
         } else if state.status == RobotStatus::Stopped {
             out.verdict = Verdict::Warning;
         }
@@ -94,7 +94,7 @@ impl PlausMonitor {
                 out.verdict = Verdict::violation(
                     value,
                     if value < self.motor_min[i] { self.motor_min[i] } else { self.motor_max[i] },
-                    format!("motor {} reads {:.4} mm, outside its travel", MOTOR_NAMES[i], value * 1e3),
+                    crate::inline_text!("motor {} reads {:.4} mm, outside its travel", MOTOR_NAMES[i], value * 1e3),
                 );
             }
         }
@@ -102,7 +102,7 @@ impl PlausMonitor {
             if state.seq == previous.seq {
                 out.new_packet = false;
                 if state.encoders != previous.encoders && !out.verdict.is_violation() {
-                    out.verdict = Verdict::violation(0.0, 0.0, format!("robot packet {} repeated with different encoders", state.seq));
+                    out.verdict = Verdict::violation(0.0, 0.0, crate::inline_text!("robot packet {} repeated with different encoders", state.seq));
                 }
                 return out;
             }
@@ -111,20 +111,24 @@ impl PlausMonitor {
                     out.verdict = Verdict::violation(
                         state.seq as f64,
                         previous.seq as f64,
-                        format!("robot packet sequence went back from {} to {}", previous.seq, state.seq),
+                        crate::inline_text!("robot packet sequence went back from {} to {}", previous.seq, state.seq),
                     );
                 }
             } else {
                 let gap = state.seq - previous.seq;
                 let lost = gap - 1;
                 if lost > self.max_lost_packets as u64 && !out.verdict.is_violation() {
-                    out.verdict =
-                        Verdict::violation(lost as f64, self.max_lost_packets as f64, format!("{lost} robot packets lost before packet {}", state.seq));
+                    out.verdict = Verdict::violation(
+                        lost as f64,
+                        self.max_lost_packets as f64,
+                        crate::inline_text!("{lost} robot packets lost before packet {}", state.seq),
+                    );
                 } else if lost > 0 && !out.verdict.is_violation() {
                     out.verdict = out.verdict.worst(Verdict::Warning);
                 }
                 if !(state.time > previous.time) && !out.verdict.is_violation() {
-                    out.verdict = Verdict::violation(state.time, previous.time, format!("robot time stamp did not increase at packet {}", state.seq));
+                    out.verdict =
+                        Verdict::violation(state.time, previous.time, crate::inline_text!("robot time stamp did not increase at packet {}", state.seq));
                 }
                 // One plausible step per packet interval that went by: by sequence number, or by
                 // time stamp when a stalled reader got one packet for several periods.
@@ -137,7 +141,7 @@ impl PlausMonitor {
                         out.verdict = Verdict::violation(
                             step,
                             allowed,
-                            format!("motor {} jumped {:.2} µm in one packet (physically ≤ {:.2} µm)", MOTOR_NAMES[i], step * 1e6, allowed * 1e6),
+                            crate::inline_text!("motor {} jumped {:.2} µm in one packet (physically ≤ {:.2} µm)", MOTOR_NAMES[i], step * 1e6, allowed * 1e6),
                         );
                     }
                 }
@@ -160,7 +164,7 @@ impl PlausMonitor {
                 out.verdict = Verdict::violation(
                     travel,
                     self.frozen_travel,
-                    format!(
+                    crate::inline_text!(
                         "motor {} encoder frozen at {:.4} mm for {packets} packets while commanded {:.1} µm away (frozen encoder or stalled motor)",
                         MOTOR_NAMES[i],
                         state.encoders[i] * 1e3,
@@ -184,7 +188,7 @@ impl PlausMonitor {
                 out.verdict = Verdict::violation(
                     issued,
                     self.drive_frozen_travel,
-                    format!(
+                    crate::inline_text!(
                         "motor {} drive issued {:.2} µm while its encoder read {:.4} mm for {packets} packets (frozen encoder or stalled carriage)",
                         MOTOR_NAMES[i],
                         issued * 1e6,

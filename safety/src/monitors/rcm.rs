@@ -50,7 +50,7 @@ impl RcmMonitor {
             Verdict::violation(
                 d_rcm,
                 level,
-                format!(
+                crate::inline_text!(
                     "RCM deviation d_rcm = {:.1} µm reaches ε = {:.1} µm less the {:.1} µm the needle can still move before it stops (Eq. 2.12)",
                     d_rcm * 1e6,
                     self.tolerance * 1e6,
@@ -58,7 +58,11 @@ impl RcmMonitor {
                 ),
             )
         } else if d_rcm > self.holding {
-            Verdict::violation(d_rcm, self.holding, format!("RCM not held: d_rcm = {:.1} µm over {:.1} µm (Eq. 2.12)", d_rcm * 1e6, self.holding * 1e6))
+            Verdict::violation(
+                d_rcm,
+                self.holding,
+                crate::inline_text!("RCM not held: d_rcm = {:.1} µm over {:.1} µm (Eq. 2.12)", d_rcm * 1e6, self.holding * 1e6),
+            )
         } else if d_rcm >= self.warning {
             Verdict::Warning
         } else {

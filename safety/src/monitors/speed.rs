@@ -117,7 +117,7 @@ impl SpeedMonitor {
 
         let tip_limit = self.tip_limit(context);
         verdict = verdict.worst(persist_check(&mut self.tip, est.tip_speed_bound, tip_limit, k, || {
-            format!(
+            crate::inline_text!(
                 "tip speed {:.3} mm/s (raw {:.3}) over the {} limit {:.3} mm/s (+{:.0}%)",
                 est.tip_speed_bound * 1e3,
                 est.tip_speed * 1e3,
@@ -128,12 +128,12 @@ impl SpeedMonitor {
         }));
         let angular = self.angular;
         verdict = verdict.worst(persist_check(&mut self.angular_count, est.angular_speed_bound, angular, k, || {
-            format!("needle angular speed {:.2}°/s over the limit {:.2}°/s", est.angular_speed_bound.to_degrees(), angular.to_degrees())
+            crate::inline_text!("needle angular speed {:.2}°/s over the limit {:.2}°/s", est.angular_speed_bound.to_degrees(), angular.to_degrees())
         }));
         if let Some(slider_limit) = slider_limit {
             let mode = context.granted_mode.name();
             verdict = verdict.worst(persist_check(&mut self.slider, est.slider_speed_bound, slider_limit, k, || {
-                format!("slider speed {:.3} mm/s over the {mode} limit {:.3} mm/s", est.slider_speed * 1e3, slider_limit * 1e3)
+                crate::inline_text!("slider speed {:.3} mm/s over the {mode} limit {:.3} mm/s", est.slider_speed * 1e3, slider_limit * 1e3)
             }));
         } else {
             self.slider.reset();
@@ -141,7 +141,7 @@ impl SpeedMonitor {
         let motor = self.motor;
         verdict = verdict.worst(persist_check(&mut self.motors, est.max_motor_speed, motor, k, || {
             let i = argmax(&est.motor_speed_bound);
-            format!(
+            crate::inline_text!(
                 "motor {} speed {:.3} mm/s over the motor limit {:.3} mm/s",
                 devices::kinematics::MOTOR_NAMES[i],
                 est.motor_speed_bound[i] * 1e3,
@@ -231,15 +231,24 @@ impl AccelMonitor {
             self.angular_count.reset();
         } else {
             verdict = persist_check(&mut self.tip_count, est.tip_accel_bound, tip, k, || {
-                format!("tip acceleration {:.2} mm/s² (raw {:.2}) over the limit {:.2} mm/s²", est.tip_accel_bound * 1e3, est.tip_accel * 1e3, tip * 1e3)
+                crate::inline_text!(
+                    "tip acceleration {:.2} mm/s² (raw {:.2}) over the limit {:.2} mm/s²",
+                    est.tip_accel_bound * 1e3,
+                    est.tip_accel * 1e3,
+                    tip * 1e3
+                )
             });
             verdict = verdict.worst(persist_check(&mut self.angular_count, est.angular_accel_bound, angular, k, || {
-                format!("needle angular acceleration {:.1}°/s² over the limit {:.1}°/s²", est.angular_accel_bound.to_degrees(), angular.to_degrees())
+                crate::inline_text!(
+                    "needle angular acceleration {:.1}°/s² over the limit {:.1}°/s²",
+                    est.angular_accel_bound.to_degrees(),
+                    angular.to_degrees()
+                )
             }));
         }
         verdict = verdict.worst(persist_check(&mut self.motor_count, est.max_motor_accel, motor, k, || {
             let i = argmax(&est.motor_accel_bound);
-            format!(
+            crate::inline_text!(
                 "motor {} acceleration {:.1} mm/s² over the motor limit {:.1} mm/s²",
                 devices::kinematics::MOTOR_NAMES[i],
                 est.motor_accel_bound[i] * 1e3,
@@ -251,7 +260,7 @@ impl AccelMonitor {
 }
 
 /// Over `limit·k` for the persistence count → violation; over `limit` at all → warning.
-fn persist_check(count: &mut Persistence, value: f64, limit: f64, k: f64, message: impl FnOnce() -> String) -> Verdict {
+fn persist_check(count: &mut Persistence, value: f64, limit: f64, k: f64, message: impl FnOnce() -> crate::InlineText) -> Verdict {
     let threshold = limit * k;
     let over = value > threshold || value.is_nan();
     if count.update(over) {

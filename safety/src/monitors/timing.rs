@@ -61,13 +61,13 @@ impl TimingMonitor {
             verdict = Verdict::violation(
                 state_age,
                 self.state_deadline,
-                format!("robot link lost: no state report since packet {} ({:.2} ms ago)", state.seq, state_age * 1e3),
+                crate::inline_text!("robot link lost: no state report since packet {} ({:.2} ms ago)", state.seq, state_age * 1e3),
             );
         } else if !(state_age <= self.state_deadline + TIME_ROUNDING) {
             verdict = Verdict::violation(
                 state_age,
                 self.state_deadline,
-                format!("robot state {:.2} ms old (deadline {:.2} ms)", state_age * 1e3, self.state_deadline * 1e3),
+                crate::inline_text!("robot state {:.2} ms old (deadline {:.2} ms)", state_age * 1e3, self.state_deadline * 1e3),
             );
         }
         if new_packet {
@@ -77,7 +77,7 @@ impl TimingMonitor {
                     verdict = Verdict::violation(
                         period,
                         self.state_deadline,
-                        format!("robot packets {:.2} ms apart (deadline {:.2} ms)", period * 1e3, self.state_deadline * 1e3),
+                        crate::inline_text!("robot packets {:.2} ms apart (deadline {:.2} ms)", period * 1e3, self.state_deadline * 1e3),
                     );
                 }
             }
@@ -89,7 +89,7 @@ impl TimingMonitor {
                 verdict = Verdict::violation(
                     period,
                     self.loop_deadline,
-                    format!("watchdog cycle took {:.2} ms (deadline {:.2} ms)", period * 1e3, self.loop_deadline * 1e3),
+                    crate::inline_text!("watchdog cycle took {:.2} ms (deadline {:.2} ms)", period * 1e3, self.loop_deadline * 1e3),
                 );
             }
         }
@@ -102,7 +102,7 @@ impl TimingMonitor {
                         verdict = Verdict::violation(
                             period,
                             self.loop_deadline,
-                            format!("control loop period {:.2} ms (deadline {:.2} ms)", period * 1e3, self.loop_deadline * 1e3),
+                            crate::inline_text!("control loop period {:.2} ms (deadline {:.2} ms)", period * 1e3, self.loop_deadline * 1e3),
                         );
                     }
                 }
@@ -112,7 +112,11 @@ impl TimingMonitor {
                 verdict = Verdict::violation(
                     command_age,
                     self.loop_deadline,
-                    format!("no motion command for {:.2} ms: control loop stalled (deadline {:.2} ms)", command_age * 1e3, self.loop_deadline * 1e3),
+                    crate::inline_text!(
+                        "no motion command for {:.2} ms: control loop stalled (deadline {:.2} ms)",
+                        command_age * 1e3,
+                        self.loop_deadline * 1e3
+                    ),
                 );
             }
             self.last_command = Some((command.seq, command.time));
@@ -124,7 +128,7 @@ impl TimingMonitor {
                 verdict = Verdict::violation(
                     silence,
                     self.perception_deadline,
-                    format!("no perception result for {:.2} s (deadline {:.2} s)", silence, self.perception_deadline),
+                    crate::inline_text!("no perception result for {:.2} s (deadline {:.2} s)", silence, self.perception_deadline),
                 );
             }
         } else {
@@ -141,7 +145,11 @@ impl TimingMonitor {
         }
         let latency = produced_at - acquired_at;
         if !(latency <= self.perception_deadline) {
-            Verdict::violation(latency, self.perception_deadline, format!("perception latency {:.2} s (deadline {:.2} s)", latency, self.perception_deadline))
+            Verdict::violation(
+                latency,
+                self.perception_deadline,
+                crate::inline_text!("perception latency {:.2} s (deadline {:.2} s)", latency, self.perception_deadline),
+            )
         } else {
             Verdict::Nominal
         }

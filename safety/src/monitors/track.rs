@@ -59,7 +59,7 @@ impl TrackMonitor {
                 return Verdict::violation(
                     moved,
                     self.hold_tolerance,
-                    format!(
+                    crate::inline_text!(
                         "motor {} moved {:.1} µm while commanded to stand still (tolerance {:.1} µm)",
                         MOTOR_NAMES[i],
                         moved * 1e6,
@@ -88,7 +88,7 @@ impl TrackMonitor {
                     verdict = Verdict::violation(
                         error,
                         self.tolerance,
-                        format!(
+                        crate::inline_text!(
                             "motor {} off its setpoint by {:.1} µm for {} cycles (tolerance {:.1} µm)",
                             MOTOR_NAMES[i],
                             error * 1e6,

@@ -20,7 +20,7 @@ pub(super) fn interpret(out: &mut RecordingContents, topic: &str, data: &[u8], l
                 requirement: r.requirement,
                 measured: finite(r.measured),
                 limit: finite(r.limit),
-                message: r.message,
+                message: r.message.as_str().into(),
             });
             true
         }

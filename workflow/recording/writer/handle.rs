@@ -5,10 +5,13 @@
 use super::{ctrlc, FinishedBy, RecordEvent, RecorderOptions, RecordingError, RecordingStats, Result, RunMetadata, SceneRecord, WriterState};
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::SyncSender;
+use std::sync::mpsc::{SyncSender, TrySendError};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
+
+/// How long a lockstep record waits before it looks again for room in the full queue.
+const QUEUE_FULL_NAP: Duration = Duration::from_micros(100);
 
 /// Unboxed: the bounded channel preallocates its slots, so `record` never allocates.
 #[allow(clippy::large_enum_variant)]
@@ -123,12 +126,28 @@ impl RecorderHandle {
             return;
         }
         let command = Command::Event(event);
-        let queued = if wait { self.tx.send(command).is_ok() } else { self.tx.try_send(command).is_ok() };
+        let queued = if wait { self.send_waiting(command) } else { self.tx.try_send(command).is_ok() };
         if !queued {
             if volume {
                 self.shared.release_volume();
             }
             self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Queue `command`, waiting for room in short sleeps rather than in the channel's blocking
+    /// send, whose first wait allocates the thread's waker context (the lockstep control cycle
+    /// calls this and must not allocate). False once the writer has stopped.
+    fn send_waiting(&self, mut command: Command) -> bool {
+        loop {
+            match self.tx.try_send(command) {
+                Ok(()) => return true,
+                Err(TrySendError::Full(back)) => {
+                    command = back;
+                    std::thread::sleep(QUEUE_FULL_NAP);
+                }
+                Err(TrySendError::Disconnected(_)) => return false,
+            }
         }
     }
 
