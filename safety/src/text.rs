@@ -5,8 +5,9 @@
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use std::fmt::{self, Write};
 
-/// Bytes an [`InlineText`] holds: room for the longest configuration error a trip quotes.
-pub const INLINE_TEXT_CAPACITY: usize = 510;
+/// Bytes an [`InlineText`] holds: room for the longest configuration error a trip quotes, while a
+/// trip still fits the recorder's 512-byte event slots.
+pub const INLINE_TEXT_CAPACITY: usize = 440;
 
 /// A UTF-8 text of at most [`INLINE_TEXT_CAPACITY`] bytes, stored inline (`Copy`).
 #[derive(Clone, Copy)]

@@ -85,7 +85,7 @@ pub struct RemotePerception {
     /// Results that arrived before the engine asked for them (room for [`RESULT_QUEUE`], made
     /// when the link is, so that keeping one does not allocate in the cycle).
     pub arrived: std::collections::VecDeque<PerceptionDone>,
-    /// Frames the OCT adapter dropped because the worker was behind.
+    /// Scan orders dropped on a full queue (the OCT adapter's or the lockstep worker's).
     pub dropped: Arc<AtomicU64>,
     /// The lockstep worker thread, which returns the estimator when its queue closes.
     worker: Option<std::thread::JoinHandle<Box<dyn Estimator>>>,
