@@ -76,9 +76,17 @@ fn tick_does_not_allocate_when_it_trips_and_the_violation_persists() {
     let c = SafetyContext { rcm_point: Some(rcm_point()), ..ctx(MotionMode::Free, true) };
     let mut ls = Lockstep::new();
     let motors = pivot_motors(0.0, 0.0, 2.0);
-    let before = allocations();
-    let tripped = (0..2000u64).filter(|_| ls.tick(&mut wd, motors, MotionMode::Free, &c).tripped).count();
-    let ticks_allocations = allocations() - before;
+    let encoders = quantise(&motors);
+    let (mut tripped, mut ticks_allocations) = (0, 0);
+    for _ in 0..2000u64 {
+        let state = ls.state(encoders);
+        let command = ls.command(motors, MotionMode::Free);
+        let before = allocations();
+        let status = wd.tick(ls.cycle, ls.time, &state, Some(&command), &c);
+        ticks_allocations += allocations() - before;
+        tripped += usize::from(status.tripped);
+        ls.advance();
+    }
     drop(gate);
     assert!(tripped > 1900, "tripped in {tripped} ticks");
     assert!(wd.trips().iter().any(|t| t.requirement == safety::RequirementId::Mode && t.message.contains("free motion")), "{:?}", wd.trips());
