@@ -7,8 +7,8 @@
 //! holds it → the robot receives what the gate returns → the recorder gets the cycle's values.
 //! Nothing flows from the controller into the watchdog.
 
+use crate::campaign::faults::{ActiveFaults, FaultTimeline};
 use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
-use crate::campaign::faults::{ActiveFaults, FaultSchedule};
 use crate::estimator::{EncoderTrack, PictureRequest};
 use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionLink, RobotLink, SafetyLink, SimulatedClock, Timing};
 use crate::recording::events::{CycleRecord, RecordEvent, TransitionRecord, TripRecord};
@@ -16,7 +16,6 @@ use crate::scenario::Scenario;
 use crate::supervisor::{Event, State, Supervisor};
 use crate::tuning::WorkflowTuning;
 use devices::{EyeModel, MotionMode, MotorCommand, MotorVector, NeedlePose, RobotGeometry, RobotParams, RobotState};
-pub use fault_timeline::{DueFault, FaultTimeline};
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use perception::PerceptionResult;
 use safety::{GateHandle, InlineText, Limits, RequirementId, SafetyContext, SafetyGate, Watchdog, WatchdogStatus};
@@ -24,7 +23,6 @@ use sha2::{Digest, Sha256};
 use statig::blocking::{IntoStateMachineExt, StateMachine};
 use std::collections::VecDeque;
 
-mod fault_timeline;
 mod operator_io;
 mod perception_schedule;
 mod phase_context;
@@ -272,7 +270,7 @@ impl<'s> Engine<'s> {
         eye: EyeModel,
         robot: RobotLink,
         perception: PerceptionLink<'s>,
-        faults: FaultSchedule,
+        faults: FaultTimeline,
         sink: &'s dyn RecordSink,
     ) -> Result<Self, safety::WatchdogError> {
         let limits = scenario.limits_for(limits, &robot_params)?;
@@ -333,7 +331,7 @@ impl<'s> Engine<'s> {
             trips: Vec::with_capacity(TRIPS),
             transitions: Vec::with_capacity(transition_records::TRANSITIONS),
             transition_records: transition_records::TransitionRecords::new(),
-            faults: FaultTimeline::new(faults),
+            faults,
             active_faults: ActiveFaults::default(),
             last_status: None,
             gate_holds: 0,

@@ -1,7 +1,7 @@
 //! One complete procedure on the simulator: the phases in order under the supervisor, abort
 //! handling, and the run summary (SPEC §7). Used by `run`, the tests and the campaigns.
 
-use crate::campaign::faults::{FaultSchedule, FaultSpec};
+use crate::campaign::faults::{FaultSpec, FaultTimeline};
 use crate::engine::{Engine, NullSink, RecordSink, TripEntry};
 use crate::estimator::{Estimator, SimulatedSurrogate};
 use crate::image_estimator::{ImageEstimator, ImagePipeline, RejectingEstimator};
@@ -259,7 +259,7 @@ pub fn prepare_with<'s>(
         None => robot,
     };
     let mut engine =
-        Engine::new(scenario.clone(), config.limits.clone(), config.robot.clone(), eye, robot, perception, FaultSchedule::new(config.faults.clone()), sink)?;
+        Engine::new(scenario.clone(), config.limits.clone(), config.robot.clone(), eye, robot, perception, FaultTimeline::new(config.faults.clone()), sink)?;
     engine.scene_feed = Some(scene_feed);
     engine.log = log;
     engine.operator = operator;

@@ -14,10 +14,12 @@ mod kind;
 pub mod params;
 #[cfg(test)]
 mod tests;
+mod timeline;
 
 pub use catalogue::{load_catalogue, CatalogueError, FaultCatalogue, FaultDefinition, FAULTS_TOML};
 pub use kind::FaultKind;
 pub use params::{FaultParams, ParamError, ParamRange};
+pub use timeline::{DueFault, FaultTimeline};
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum FaultError {
@@ -128,43 +130,6 @@ impl FaultSpec {
         } else {
             format!("{}:{}@{}", self.id, p, self.trigger)
         }
-    }
-}
-
-/// Faults waiting for their trigger and those that fired.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct FaultSchedule {
-    waiting: Vec<FaultSpec>,
-    /// (fault, activation time)
-    pub fired: Vec<(FaultSpec, f64)>,
-    phase_entered: BTreeMap<String, f64>,
-}
-
-impl FaultSchedule {
-    pub fn new(faults: Vec<FaultSpec>) -> Self {
-        Self { waiting: faults, fired: Vec::new(), phase_entered: BTreeMap::new() }
-    }
-
-    /// Faults whose trigger has come at `time` in `phase`.
-    pub fn due(&mut self, time: f64, phase: &str) -> Vec<FaultSpec> {
-        if self.waiting.is_empty() {
-            return Vec::new();
-        }
-        self.phase_entered.entry(phase.to_string()).or_insert(time);
-        let entered = &self.phase_entered;
-        let (due, waiting): (Vec<FaultSpec>, Vec<FaultSpec>) = std::mem::take(&mut self.waiting).into_iter().partition(|f| match &f.trigger {
-            Trigger::Time { t } => time >= *t,
-            Trigger::Phase { phase: p, after } => entered.get(p).is_some_and(|start| time >= start + after),
-        });
-        self.waiting = waiting;
-        for f in &due {
-            self.fired.push((f.clone(), time));
-        }
-        due
-    }
-
-    pub fn pending(&self) -> &[FaultSpec] {
-        &self.waiting
     }
 }
 

@@ -3,6 +3,7 @@
 //! force when their trigger comes.
 
 use super::*;
+use crate::campaign::faults::DueFault;
 
 impl Engine<'_> {
     pub(super) fn record_cycle(&mut self, state: &RobotState, telemetry: &ControlTelemetry) {

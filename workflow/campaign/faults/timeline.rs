@@ -1,8 +1,8 @@
-//! The run's injected faults as the control cycle consults them: `crate::campaign::faults::FaultSchedule`'s
-//! triggers (a run time, or seconds after the supervisor first enters a phase) decided without
-//! allocating, with what each activation records prepared when the run is set up.
+//! A run's injected faults as the control cycle consults them: each waits for its trigger (a run
+//! time, or seconds after the supervisor first enters a phase), decided without allocating, with
+//! what its activation records prepared when the run is set up.
 
-use crate::campaign::faults::{FaultSchedule, FaultSpec, Trigger};
+use super::{FaultSpec, Trigger};
 use crate::recording::events::FaultRecord;
 
 /// The supervisor states a run can enter (the phase-entry table's capacity).
@@ -31,16 +31,14 @@ pub struct FaultTimeline {
 }
 
 impl FaultTimeline {
-    /// Take over `schedule`'s waiting and fired faults.
-    pub fn new(schedule: FaultSchedule) -> Self {
-        let waiting: Vec<Option<WaitingFault>> = schedule
-            .pending()
+    /// The run's `faults`, all waiting, in the order given.
+    pub fn new(faults: Vec<FaultSpec>) -> Self {
+        let waiting: Vec<Option<WaitingFault>> = faults
             .iter()
             .map(|spec| Some(WaitingFault { spec: spec.clone(), record_id: spec.id.as_str().to_string(), record_params: spec.params_text() }))
             .collect();
-        let mut fired = schedule.fired;
         // Each fault fires once; the run may file the configuration's faults once more itself.
-        fired.reserve(2 * waiting.len());
+        let fired = Vec::with_capacity(2 * waiting.len());
         Self { waiting_count: waiting.len(), waiting, phase_entered: Vec::with_capacity(PHASES), fired }
     }
 
