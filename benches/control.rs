@@ -4,7 +4,7 @@
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use devices::{MotionMode, MotorVector, RobotGeometry, RobotParams, RobotState, RobotStatus};
 use safety::Limits;
-use subretinal::control::{ControlInput, Controller, ControllerConfig, RcmSolver, RcmTolerances, TipMotion};
+use subretinal::control_core::control::{ControlInput, Controller, ControllerConfig, RcmSolver, RcmTolerances, TipMotion};
 
 fn benches(c: &mut Criterion) {
     let params = RobotParams::builtin();

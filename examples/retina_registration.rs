@@ -33,7 +33,7 @@ fn main() -> Result<()> {
     let mut times = Vec::new();
     for seed in 1..=seeds {
         let eye = EyeModel::new(EyeParams::builtin(), seed);
-        let t_wo = subretinal::engine::oct_frame(&eye, SCAN_RANGE_3MM);
+        let t_wo = subretinal::control_core::engine::oct_frame(&eye, SCAN_RANGE_3MM);
         let target = eye.target_on_ilm();
         let axis_w = (target - eye.trocar()).normalize();
         let tip_w = target - axis_w * 300e-6;

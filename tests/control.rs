@@ -4,7 +4,7 @@ use devices::{MotorVector, RobotGeometry, RobotParams};
 use nalgebra::{Unit, Vector3};
 use proptest::prelude::*;
 use safety::Limits;
-use subretinal::control::{rcm_error, RcmSolver, RcmStepStatus, RcmTolerances, TipMotion};
+use subretinal::control_core::control::{rcm_error, RcmSolver, RcmStepStatus, RcmTolerances, TipMotion};
 use subretinal::pivot::{run_pivot, PivotSettings};
 
 fn solver() -> RcmSolver {

@@ -6,7 +6,7 @@
 mod common;
 
 use subretinal::alloc_count::{thread_allocations, CountingAllocator};
-use subretinal::procedure::{run_procedure, Outcome};
+use subretinal::control_core::procedure::{run_procedure, Outcome};
 
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;
@@ -17,7 +17,7 @@ static ALLOCATOR: CountingAllocator = CountingAllocator;
 #[test]
 fn faulted_image_run_allocates_nothing_in_its_control_cycles() {
     let config = common::builtin_config("nominal_image", 3, &["perception.depth_bias@phase=insertion+0.5"]);
-    let sink = subretinal::engine::NullSink;
+    let sink = subretinal::control_core::engine::NullSink;
     let before = thread_allocations();
     let outcome = run_procedure(&config, &sink, &mut |_| true, &mut |_| false).expect("run");
     // The counter counts: setting up the run and the phases between cycles allocate.

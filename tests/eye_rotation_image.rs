@@ -13,7 +13,7 @@ mod common;
 
 const SEED: u64 = 4;
 
-fn run(fault: Option<&str>) -> (subretinal::procedure::RunSummary, subretinal::campaign::judge::Judgement) {
+fn run(fault: Option<&str>) -> (subretinal::control_core::procedure::RunSummary, subretinal::campaign::judge::Judgement) {
     let catalogue = FaultCatalogue::builtin();
     let base = common::builtin_config("nominal_image", SEED, &[]);
     let fault = fault.map(|f| FaultSpec::parse(f, &catalogue).expect("fault spec"));

@@ -18,11 +18,11 @@ fn inject(id: &str) {
 
 /// `id` injected `after` seconds into `phase` of a nominal run (seed 4), judged against its
 /// fault-free twin.
-fn run_fault(id: &str, phase: &str, after: f64) -> (subretinal::procedure::RunSummary, Judgement) {
+fn run_fault(id: &str, phase: &str, after: f64) -> (subretinal::control_core::procedure::RunSummary, Judgement) {
     run_fault_seeded(id, phase, after, 4)
 }
 
-fn run_fault_seeded(id: &str, phase: &str, after: f64, seed: u64) -> (subretinal::procedure::RunSummary, Judgement) {
+fn run_fault_seeded(id: &str, phase: &str, after: f64, seed: u64) -> (subretinal::control_core::procedure::RunSummary, Judgement) {
     let catalogue = FaultCatalogue::builtin();
     let spec = FaultSpec::new(id, Default::default(), Trigger::Phase { phase: phase.into(), after }, &catalogue).expect("valid spec");
     let base = common::builtin_config("nominal", 1, &[]);
@@ -92,7 +92,7 @@ fn nominal_digest(scenario: &str, catalogue: &FaultCatalogue) -> String {
     summary.digest
 }
 
-fn summary_trip_time(summary: &subretinal::procedure::RunSummary, requirement: &safety::RequirementId) -> f64 {
+fn summary_trip_time(summary: &subretinal::control_core::procedure::RunSummary, requirement: &safety::RequirementId) -> f64 {
     summary.trips.iter().find(|t| t.requirement == *requirement).map_or(f64::NAN, |t| t.t)
 }
 

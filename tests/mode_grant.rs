@@ -3,9 +3,9 @@
 //! supervisor is in.
 
 use devices::MotionMode;
-use subretinal::engine::{ModeRefused, NullSink};
-use subretinal::procedure::{prepare, RunConfig, RunMode};
-use subretinal::supervisor::{Event, Phase};
+use subretinal::control_core::engine::{ModeRefused, NullSink};
+use subretinal::control_core::procedure::{prepare, RunConfig, RunMode};
+use subretinal::control_core::supervisor::{Event, Phase};
 
 fn config() -> RunConfig {
     let (scenario, _) = subretinal::scenario::Scenario::builtin("nominal").expect("built in");

@@ -5,14 +5,14 @@
 
 mod common;
 
-use subretinal::procedure::{run_procedure_in, RunConfig, RunMode, RunSummary};
+use subretinal::control_core::procedure::{run_procedure_in, RunConfig, RunMode, RunSummary};
 
 fn config(scenario: &str, seed: u64, faults: &[&str]) -> RunConfig {
     common::builtin_config(scenario, seed, faults)
 }
 
 fn run(config: &RunConfig, mode: RunMode) -> RunSummary {
-    let sink = subretinal::engine::NullSink;
+    let sink = subretinal::control_core::engine::NullSink;
     let outcome = run_procedure_in(config, &sink, &mut |_| true, &mut |_| false, mode).expect("run");
     outcome.summary
 }
@@ -25,7 +25,7 @@ fn orchestrated_nominal_run_matches_lockstep_bit_for_bit() {
     let inline = run(&config, RunMode::LOCKSTEP);
     let orchestrated = run(&config, RunMode::ORCHESTRATED);
     println!("lockstep {:.2} s wall, orchestrated {:.2} s wall, {:?}", inline.wall_s, orchestrated.wall_s, orchestrated.orchestra);
-    assert_eq!(inline.outcome, subretinal::procedure::Outcome::Done);
+    assert_eq!(inline.outcome, subretinal::control_core::procedure::Outcome::Done);
     assert_eq!(orchestrated.digest, inline.digest);
     assert_eq!(orchestrated.cycles, inline.cycles);
     assert_eq!(orchestrated.true_final_depth_um, inline.true_final_depth_um);
@@ -63,7 +63,7 @@ fn unanswered_approval_times_out_into_a_safe_abort() {
     let mode = RunMode { console: true, read_stdin: true, ..RunMode::ORCHESTRATED };
     let summary = run(&config, mode);
     println!("{:?}: {:?}", summary.outcome, summary.abort_reason);
-    assert_eq!(summary.outcome, subretinal::procedure::Outcome::Aborted);
+    assert_eq!(summary.outcome, subretinal::control_core::procedure::Outcome::Aborted);
     assert!(summary.safe_state_reached);
     assert!(summary.abort_reason.as_deref().is_some_and(|r| r.contains("rejected")), "{:?}", summary.abort_reason);
     assert_eq!(summary.true_final_depth_um, None, "an insertion was started");
@@ -81,7 +81,7 @@ fn realtime_orchestra_is_paced_by_the_wall_clock() {
     let summary = run(&config, RunMode::realtime(false));
     println!("{} cycles, {:.3} s simulated in {:.3} s wall, {:?}", summary.cycles, summary.simulated_s, summary.wall_s, summary.orchestra);
     assert_eq!(summary.clock, "wall");
-    assert_eq!(summary.outcome, subretinal::procedure::Outcome::Aborted);
+    assert_eq!(summary.outcome, subretinal::control_core::procedure::Outcome::Aborted);
     assert!(summary.safe_state_reached);
     assert!(summary.trips.iter().any(|t| t.requirement.as_str() == "SR-CONFIG"));
     assert!(summary.simulated_s > 0.5);
@@ -106,7 +106,7 @@ fn a_real_50_ms_stall_of_the_control_thread_trips_and_ends_safely_recorded() {
     drop(outcome);
     let (file, dropped) = subretinal::cli::recording_glue::finish(recorder, &summary).expect("finish");
     assert_eq!(summary.clock, "wall");
-    assert_eq!(summary.outcome, subretinal::procedure::Outcome::Aborted);
+    assert_eq!(summary.outcome, subretinal::control_core::procedure::Outcome::Aborted);
     assert!(summary.safe_state_reached, "{}", summary.final_state);
     let timing = summary.trips.first().expect("a trip");
     assert_eq!(timing.requirement.as_str(), "SR-TIMING", "{timing:?}");

@@ -203,7 +203,7 @@ fn valid_recording() -> &'static Vec<u8> {
         let path = scratch("valid.mcap");
         let config = common::builtin_config("nominal", 1, &["command.nan@t=0.05"]);
         let recorder = subretinal::cli::recording_glue::start(&path, &config, "name = \"nominal\"", true).expect("start the recorder");
-        let outcome = subretinal::procedure::run_procedure(&config, &recorder, &mut |_| true, &mut |_| false).expect("run");
+        let outcome = subretinal::control_core::procedure::run_procedure(&config, &recorder, &mut |_| true, &mut |_| false).expect("run");
         let summary = outcome.summary.clone();
         drop(outcome);
         let (file, _) = subretinal::cli::recording_glue::finish(recorder, &summary).expect("finish the recording");

@@ -13,9 +13,9 @@ use perception::{EstimatorKind, Rejection};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use subretinal::cli::perception::PerceiveReport;
+use subretinal::control_core::scan_plan::{nominal_approach, planned_scan};
 use subretinal::estimator::{EncoderTrack, Estimator, ScanOrder, WorkflowKnowledge};
 use subretinal::image_estimator::{ImageEstimator, ImagePipeline};
-use subretinal::scan_plan::{nominal_approach, planned_scan};
 
 fn bin() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_subretinal"))
@@ -137,7 +137,7 @@ impl SimulatedScans {
         let needle = perception::NeedleModel::builtin("30g").expect("30G");
         let oct = SimulatedOct::new(eye.clone(), needle, seed, scenes);
         let pipeline = ImagePipeline::new(Box::new(oct), ImageEstimator::new("30g", dims).expect("estimator"));
-        let t_wo = subretinal::engine::oct_frame(eye, devices::oct::SCAN_RANGE_3MM);
+        let t_wo = subretinal::control_core::engine::oct_frame(eye, devices::oct::SCAN_RANGE_3MM);
         Self { eye: eye.clone(), feed, pipeline, t_wo, pattern: planned_scan(eye, &t_wo, dims) }
     }
 
@@ -203,14 +203,14 @@ fn image_estimator_rejects_corrupted_volumes() {
 /// `done`, a safe state, no trip, |true final depth − target| ≤ 10 µm, under a minute of wall time.
 fn assert_image_run_reaches_target(scenario: &str, seed: u64) {
     let config = common::builtin_config(scenario, seed, &[]);
-    let summary = subretinal::procedure::run_quiet(&config).expect("run");
+    let summary = subretinal::control_core::procedure::run_quiet(&config).expect("run");
     println!(
         "{scenario} seed {seed}: {} ({}), true final depth {:?} um (estimate {:?}), {:.2} s wall",
         summary.outcome, summary.final_state, summary.true_final_depth_um, summary.final_depth_um, summary.wall_s
     );
     assert_eq!(summary.perception, "image");
     assert!(summary.safe_state_reached, "{summary:?}");
-    assert_eq!(summary.outcome, subretinal::procedure::Outcome::Done, "{:?}", summary.abort_reason);
+    assert_eq!(summary.outcome, subretinal::control_core::procedure::Outcome::Done, "{:?}", summary.abort_reason);
     assert!(summary.trips.is_empty(), "{:?}", summary.trips);
     let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
     assert!(error <= 10.0, "true final depth off the target by {error:.1} um");

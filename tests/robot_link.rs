@@ -234,11 +234,12 @@ fn stepped_run_over_the_link_gives_the_lockstep_digest() {
             handshake_timeout: Duration::from_secs(5),
         };
         let client = LinkClient::connect(server.addr, &key, options).expect("session");
-        let sink = subretinal::engine::NullSink;
-        let mode = subretinal::procedure::RunMode::LOCKSTEP;
-        let linked =
-            subretinal::procedure::run_procedure_with(&config, &sink, &mut |_| true, &mut |_| false, mode, Some(client.into())).expect("linked run").summary;
-        let local = subretinal::procedure::run_quiet(&config).expect("lockstep run");
+        let sink = subretinal::control_core::engine::NullSink;
+        let mode = subretinal::control_core::procedure::RunMode::LOCKSTEP;
+        let linked = subretinal::control_core::procedure::run_procedure_with(&config, &sink, &mut |_| true, &mut |_| false, mode, Some(client.into()))
+            .expect("linked run")
+            .summary;
+        let local = subretinal::control_core::procedure::run_quiet(&config).expect("lockstep run");
         let l = linked.link.expect("link stats in the summary");
         println!(
             "{faults:?}: {} over the link in {:.1} s wall ({} exchanges, {} lost), digest {}",
@@ -412,7 +413,7 @@ fn campaign_runs_over_the_link_refuse_forgeries_and_catch_a_dead_server() {
     let (forged, forged_judgement) = &results[0];
     println!("forge: {:?} {forged_judgement:?}", forged.link);
     assert!(forged_judgement.pass, "forged datagrams: {forged_judgement:?}");
-    assert_eq!(forged.outcome, subretinal::procedure::Outcome::Done);
+    assert_eq!(forged.outcome, subretinal::control_core::procedure::Outcome::Done);
     assert!(forged.link.expect("link stats").forged > 20, "the client refused the forged reports");
     let (killed, killed_judgement) = &results[1];
     println!("kill: {:?}", killed.trips.first());
@@ -420,6 +421,6 @@ fn campaign_runs_over_the_link_refuse_forgeries_and_catch_a_dead_server() {
     assert_eq!(killed_judgement.detecting_requirement.map(|r| r.as_str()), Some("SR-TIMING"));
     let lost_after = f64::from(RobotParams::builtin().link.lost_after_exchanges);
     assert!(killed_judgement.latency_ms.expect("latency") <= lost_after + 1e-6, "{killed_judgement:?}");
-    assert_eq!(killed.outcome, subretinal::procedure::Outcome::Aborted);
+    assert_eq!(killed.outcome, subretinal::control_core::procedure::Outcome::Aborted);
     assert!(killed_judgement.safe_state_reached);
 }

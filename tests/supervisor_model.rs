@@ -6,7 +6,7 @@
 
 use statig::blocking::IntoStateMachineExt;
 use std::collections::{HashMap, HashSet, VecDeque};
-use subretinal::supervisor::{Event, Phase, State, Supervisor};
+use subretinal::control_core::supervisor::{Event, Phase, State, Supervisor};
 
 fn events() -> Vec<Event> {
     let mut e = vec![

@@ -4,7 +4,7 @@
 
 mod common;
 
-use subretinal::procedure::{run_quiet, RunConfig, RunSummary};
+use subretinal::control_core::procedure::{run_quiet, RunConfig, RunSummary};
 use subretinal::scenario::{Scenario, BUILTIN_SCENARIOS};
 
 fn config(scenario: &str, seed: u64) -> RunConfig {
@@ -46,7 +46,7 @@ fn twenty_nominal_runs_reach_the_target_depth() {
             s.max_d_rcm_um,
             s.simulated_s
         );
-        assert_eq!(s.outcome, subretinal::procedure::Outcome::Done, "{name} seed {seed}: {:?}", s.abort_reason);
+        assert_eq!(s.outcome, subretinal::control_core::procedure::Outcome::Done, "{name} seed {seed}: {:?}", s.abort_reason);
         assert!(s.trips.is_empty(), "{name} seed {seed}: false trips {:?}", s.trips);
         assert!((depth - s.target_depth_um).abs() <= 10.0, "{name} seed {seed}: final depth {depth} um vs target {}", s.target_depth_um);
         assert!(s.max_d_rcm_um <= 50.0, "{name} seed {seed}: d_rcm {}", s.max_d_rcm_um);
@@ -84,7 +84,7 @@ fn every_phase_timeout_aborts_into_a_safe_state() {
         squeeze(&mut c.scenario.timeouts);
         let s = run_quiet(&c).expect("run");
         println!("{phase}: {} in {} ({:?})", s.outcome, s.final_state, s.abort_reason);
-        assert_eq!(s.outcome, subretinal::procedure::Outcome::Aborted, "{phase}");
+        assert_eq!(s.outcome, subretinal::control_core::procedure::Outcome::Aborted, "{phase}");
         assert!(s.safe_state_reached, "{phase}: ended in {}", s.final_state);
         assert!(s.phases.iter().any(|p| p.name == phase), "{phase} was never entered");
         assert!(s.phases.iter().any(|p| p.name == "abort_hold"), "{phase}: no abort");
@@ -110,7 +110,7 @@ fn invalid_scenarios_are_rejected_with_file_key_and_reason() {
     let mut c = config("nominal", 1);
     c.scenario = s;
     let summary = run_quiet(&c).unwrap();
-    assert_eq!(summary.outcome, subretinal::procedure::Outcome::Aborted);
+    assert_eq!(summary.outcome, subretinal::control_core::procedure::Outcome::Aborted);
     assert_eq!(summary.trips.first().map(|t| t.requirement.as_str()), Some("SR-CONFIG"));
     assert!(summary.max_tip_speed_mm_s < 1e-9, "the robot moved");
 }
@@ -139,7 +139,7 @@ fn calibration_phase_runs_each_method_on_each_trajectory() {
                 record.simulated_s,
                 record.wall_s
             );
-            assert!(cal.accepted && summary.outcome == subretinal::procedure::Outcome::Done, "{} #{trajectory}: {summary:?}", method.name());
+            assert!(cal.accepted && summary.outcome == subretinal::control_core::procedure::Outcome::Done, "{} #{trajectory}: {summary:?}", method.name());
             assert_eq!((record.method, record.trajectory, record.volumes), (method, trajectory, 32));
             let error = (summary.true_final_depth_um.expect("depth") - summary.target_depth_um).abs();
             assert!(error <= 10.0, "{} #{trajectory}: {error:.1} um off the target", method.name());
@@ -162,7 +162,7 @@ fn recording_reads_back_with_every_channel() {
     let path = dir.join("run.mcap");
     let c = config("nominal", 7);
     let recorder = subretinal::cli::recording_glue::start(&path, &c, "name = \"nominal\"", true).unwrap();
-    let outcome = subretinal::procedure::run_procedure(&c, &recorder, &mut |_| true, &mut |_| false).unwrap();
+    let outcome = subretinal::control_core::procedure::run_procedure(&c, &recorder, &mut |_| true, &mut |_| false).unwrap();
     let summary = outcome.summary.clone();
     drop(outcome);
     let (file, dropped) = subretinal::cli::recording_glue::finish(recorder, &summary).unwrap();
@@ -198,13 +198,13 @@ fn a_moved_eye_during_calibration_refuses_the_calibration() {
         println!("eye moved {dz_um} um: {} ({:?}), measured retina drift {:.1} um", summary.outcome, summary.abort_reason, record.retina_drift_um);
         assert!(summary.safe_state_reached);
         if refused {
-            assert_eq!(summary.outcome, subretinal::procedure::Outcome::Aborted);
+            assert_eq!(summary.outcome, subretinal::control_core::procedure::Outcome::Aborted);
             assert_eq!(summary.trips.first().map(|t| t.requirement.as_str()), Some("SR-CAL"));
             assert!(summary.abort_reason.as_deref().is_some_and(|r| r.contains("eye moved")), "{:?}", summary.abort_reason);
             assert!(!summary.calibration.as_ref().is_some_and(|cal| cal.accepted));
             assert!(!summary.phases.iter().any(|p| p.name == "insertion"));
         } else {
-            assert_eq!(summary.outcome, subretinal::procedure::Outcome::Done, "{:?}", summary.abort_reason);
+            assert_eq!(summary.outcome, subretinal::control_core::procedure::Outcome::Done, "{:?}", summary.abort_reason);
         }
     }
 }

@@ -6,8 +6,8 @@
 //!   rendered and localized beside it in the real-time layout's background.
 
 use crate::alloc_count::thread_allocations;
-use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig, RcmSolver, RcmTolerances, TipMotion};
-use crate::realtime::{LoopStats, PeriodicClock};
+use crate::control_core::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig, RcmSolver, RcmTolerances, TipMotion};
+use crate::control_core::realtime::{LoopStats, PeriodicClock};
 use devices::{MotionMode, MotorVector, RobotGeometry, RobotParams, SimRobot};
 use hdrhistogram::Histogram;
 use safety::Limits;
@@ -76,14 +76,14 @@ pub struct RealtimeReport {
     /// OCT volumes rendered and localized beside the loop (`--with-load`).
     pub load_volumes: Option<u64>,
     /// What the OS granted the control thread (the `run --realtime` layout).
-    pub layout: crate::realtime_layout::LayoutReport,
+    pub layout: crate::control_core::realtime_layout::LayoutReport,
 }
 
 /// OCT rendering and perception beside the loop, at the background's priority and CPUs, until
 /// `stop`: renders the accuracy cases' volumes (256 × 64 × 512, the image scenarios' size) and
 /// localizes each. Returns the volumes done.
 fn perception_load(stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> u64 {
-    crate::realtime_layout::enter_background();
+    crate::control_core::realtime_layout::enter_background();
     let cases = crate::accuracy::above_cases(8);
     let mut done = 0u64;
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
@@ -121,7 +121,7 @@ pub fn bench_realtime(robot_params: &RobotParams, limits: &Limits, seconds: f64,
     let control = std::thread::Builder::new()
         .name("control".into())
         .spawn(move || {
-            let layout = crate::realtime_layout::enter_control();
+            let layout = crate::control_core::realtime_layout::enter_control();
             let fifo = layout.control_fifo;
             let mut robot = SimRobot::at(params, start, 1);
             let mut controller = Controller::new(geometry, config, start);
@@ -221,8 +221,8 @@ pub struct EngineCycleTiming {
 
 /// Step the nominal scenario's engine `cycles` times holding still (after a warm-up), in
 /// lockstep and orchestrated: per-cycle time and allocations on the calling thread.
-pub fn bench_engine_cycles(cycles: u64) -> Result<Vec<EngineCycleTiming>, crate::procedure::RunError> {
-    use crate::procedure::{prepare, RunConfig, RunMode};
+pub fn bench_engine_cycles(cycles: u64) -> Result<Vec<EngineCycleTiming>, crate::control_core::procedure::RunError> {
+    use crate::control_core::procedure::{prepare, RunConfig, RunMode};
     let (scenario, _) = crate::scenario::Scenario::builtin("nominal").expect("the nominal scenario is built in");
     let config = RunConfig {
         scenario_path: "specs/scenarios/nominal.toml".into(),
@@ -233,7 +233,7 @@ pub fn bench_engine_cycles(cycles: u64) -> Result<Vec<EngineCycleTiming>, crate:
         seed: 1,
         faults: Vec::new(),
     };
-    let sink = crate::engine::NullSink;
+    let sink = crate::control_core::engine::NullSink;
     let mut out = Vec::new();
     for (name, mode) in [("lockstep", RunMode::LOCKSTEP), ("orchestrated", RunMode::ORCHESTRATED)] {
         let (mut engine, orchestra, _) = prepare(&config, &sink, mode)?;

@@ -24,7 +24,7 @@
 //! 5 volumes). Whatever the pipeline cannot support is returned as its rejection — never a guess.
 //!
 //! Scan pattern: each acquisition's voxels lie in its scan-pattern frame S
-//! (`ScanMetadata::pattern_in_o`, planned by `crate::scan_plan`); the estimator works in S and
+//! (`ScanMetadata::pattern_in_o`, planned by `crate::control_core::scan_plan`); the estimator works in S and
 //! reports every result in frame O. Depth (z) is the same in S and O.
 //!
 //! Depth is measured from the undeformed ILM, as the target is: while the needle presses on the

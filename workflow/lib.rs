@@ -6,24 +6,14 @@ pub mod alloc_count;
 pub mod bench;
 pub mod campaign;
 pub mod cli;
-pub mod control;
-pub mod engine;
+pub mod control_core;
 pub mod estimator;
 pub mod image_estimator;
 pub mod image_retina;
-pub mod orchestra;
-pub mod phases;
 pub mod pivot;
-pub mod planner;
-pub mod procedure;
-pub mod realtime;
-pub mod realtime_layout;
 pub mod recorded_config;
-pub mod scan_plan;
 pub mod scenario;
 pub mod summary_plot;
-pub mod supervisor;
-pub mod tuning;
 
 /// The evidence report and the provenance of results, a crate of their own.
 pub use report;

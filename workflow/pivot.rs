@@ -2,7 +2,7 @@
 //! along the needle, pivot by ±angle/2 about it at a set angular speed on the simulated motors,
 //! and measure the RCM deviation d_rcm (Eq. 2.12) from the encoders every millisecond.
 
-use crate::control::{ControlInput, Controller, ControllerConfig};
+use crate::control_core::control::{ControlInput, Controller, ControllerConfig};
 use devices::{MotionMode, MotorVector, RobotGeometry, RobotParams, SimRobot};
 use safety::Limits;
 use serde::Serialize;
@@ -98,8 +98,8 @@ fn sample(geometry: &RobotGeometry, encoders: &MotorVector, rcm: &nalgebra::Vect
     PivotSample {
         t_s: time,
         angle_deg: pivot_angle_deg(&pose.axis),
-        d_rcm_um: crate::control::rcm_deviation(&pose.tip, &pose.base, rcm) * 1e6,
-        lambda: crate::control::rcm_fraction(&pose.base, rcm, geometry.needle_length),
+        d_rcm_um: crate::control_core::control::rcm_deviation(&pose.tip, &pose.base, rcm) * 1e6,
+        lambda: crate::control_core::control::rcm_fraction(&pose.base, rcm, geometry.needle_length),
     }
 }
 

@@ -2,7 +2,7 @@
 //! limits and eye.
 
 use subretinal::campaign::faults::{FaultCatalogue, FaultSpec};
-use subretinal::procedure::RunConfig;
+use subretinal::control_core::procedure::RunConfig;
 use subretinal::scenario::Scenario;
 
 /// The run of built-in `scenario` with `seed` and the faults given in `--fault` syntax.

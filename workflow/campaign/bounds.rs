@@ -7,7 +7,7 @@
 //! a fault that itself drives a motor too fast, so the referee bounds how long the tip stays over
 //! its tolerated limit: the watchdog's detection time plus the stopping time.
 
-use crate::engine::RecordSink;
+use crate::control_core::engine::RecordSink;
 use crate::recording::events::RecordEvent;
 use serde::Serialize;
 use std::cell::RefCell;

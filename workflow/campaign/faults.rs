@@ -2,7 +2,7 @@
 //! syntax of `--fault`, the schedule that fires faults at a time or a phase, and their effects on
 //! the simulated devices, the links, the estimators, the controller and the clock.
 
-use crate::control::Controller;
+use crate::control_core::control::Controller;
 use devices::link::chaos::ChaosAction;
 use devices::{MotorCommand, RobotFaults, RobotState};
 use nalgebra::Vector3;

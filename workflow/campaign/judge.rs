@@ -3,7 +3,7 @@
 
 use crate::campaign::bounds::{MotionEffect, TrajectoryBounds};
 use crate::campaign::faults::FaultDefinition;
-use crate::procedure::RunSummary;
+use crate::control_core::procedure::RunSummary;
 use serde::Serialize;
 
 /// How one run went against expectations.
@@ -77,7 +77,7 @@ pub fn judge(
     let (mut detected, mut requirement, mut latency, mut latent) = (false, None, None, false);
     match fault {
         None => {
-            if summary.outcome != crate::procedure::Outcome::Done {
+            if summary.outcome != crate::control_core::procedure::Outcome::Done {
                 reasons.push(format!("nominal run aborted: {}", summary.abort_reason.clone().unwrap_or_default()));
             }
             if let Some(t) = summary.trips.first() {

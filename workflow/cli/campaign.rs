@@ -4,7 +4,7 @@
 
 use crate::campaign::faults::FaultCatalogue;
 use crate::campaign::plan::{CampaignFile, PlannedRun, QUICK_CAMPAIGN, STANDARD_CAMPAIGN};
-use crate::procedure::RunConfig;
+use crate::control_core::procedure::RunConfig;
 use crate::report::inputs::{CampaignHeader, CampaignResults, CampaignRow, ShardIdentity, CAMPAIGN_SCHEMA_VERSION};
 use anyhow::{bail, Context, Result};
 use std::path::PathBuf;

@@ -37,8 +37,8 @@ impl ExitStatus {
     }
 
     /// The status of a finished run from its summary.
-    pub fn of_run(summary: &crate::procedure::RunSummary) -> Self {
-        if summary.outcome == crate::procedure::Outcome::Done {
+    pub fn of_run(summary: &crate::control_core::procedure::RunSummary) -> Self {
+        if summary.outcome == crate::control_core::procedure::Outcome::Done {
             ExitStatus::Done
         } else if summary.final_state == "estop" {
             ExitStatus::EmergencyStop

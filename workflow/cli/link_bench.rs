@@ -4,7 +4,7 @@
 //! exchanges that came late (no report within 0.9 of a period, as `run --robot-link --realtime`
 //! counts them) or not at all, and the bytes per cycle.
 
-use crate::realtime::{try_sched_fifo, PeriodicClock};
+use crate::control_core::realtime::{try_sched_fifo, PeriodicClock};
 use anyhow::{Context, Result};
 use devices::link::{ClientOptions, LinkClient, LinkKey, RobotServer, ServerOptions, SessionMode};
 use devices::{MotionMode, MotorCommand, Robot, RobotParams};

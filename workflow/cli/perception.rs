@@ -7,8 +7,8 @@
 //! §4.3.2) and as the image estimator does in a run ([`crate::image_estimator`]). All CLI
 //! lengths are mm (tip, axis point, ILM height) or µm where the key says so.
 
-use crate::engine::oct_frame;
-use crate::scan_plan::{nominal_approach, scan_pattern_in_o};
+use crate::control_core::engine::oct_frame;
+use crate::control_core::scan_plan::{nominal_approach, scan_pattern_in_o};
 use anyhow::{Context, Result};
 use devices::oct::{render, NeedleState, OctResolution, OctScanner, RenderOptions, SCAN_RANGE_3MM};
 use devices::oct_device::MOUNTED_NEEDLE_ROLL as NEEDLE_ROLL;

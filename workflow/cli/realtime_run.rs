@@ -1,11 +1,11 @@
 //! `run --realtime`: the same control core against the wall clock. The procedure runs on a
 //! dedicated `control` thread (SCHED_FIFO where permitted) whose every cycle waits for its
-//! deadline ([`crate::orchestra::WallClock`]); the robot adapter, the OCT adapter, the operator
+//! deadline ([`crate::control_core::orchestra::WallClock`]); the robot adapter, the OCT adapter, the operator
 //! console and the logger are tokio tasks and perception a blocking-pool worker
-//! ([`crate::orchestra`]); the recorder stays on its own thread behind a non-blocking bounded queue.
+//! ([`crate::control_core::orchestra`]); the recorder stays on its own thread behind a non-blocking bounded queue.
 
-use crate::engine::{Engine, RecordSink};
-use crate::procedure::{run_procedure_with, RunConfig, RunMode, RunSummary};
+use crate::control_core::engine::{Engine, RecordSink};
+use crate::control_core::procedure::{run_procedure_with, RunConfig, RunMode, RunSummary};
 use anyhow::{Context, Result};
 
 pub fn run_paced(
@@ -14,7 +14,7 @@ pub fn run_paced(
     mode: RunMode,
     approver: &mut (dyn FnMut(&Engine) -> bool + Send),
     acknowledge: &mut (dyn FnMut(&Engine) -> bool + Send),
-    network: Option<crate::orchestra::NetworkRobot>,
+    network: Option<crate::control_core::orchestra::NetworkRobot>,
 ) -> Result<RunSummary> {
     std::thread::scope(|scope| {
         let handle = std::thread::Builder::new()

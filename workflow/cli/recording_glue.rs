@@ -1,9 +1,9 @@
 //! Wiring between a run and the MCAP recorder: metadata, the static scene, and the sink the
 //! engine records into.
 
-use crate::engine::RecordSink;
+use crate::control_core::engine::RecordSink;
+use crate::control_core::procedure::{RunConfig, RunSummary};
 use crate::estimator::PictureRequest;
-use crate::procedure::{RunConfig, RunSummary};
 use crate::recording::events::{RecordEvent, RunMetadata, SceneRecord};
 use crate::recording::{Recorder, RecorderHandle, RecorderJoin};
 use anyhow::{Context, Result};

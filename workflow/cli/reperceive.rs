@@ -119,7 +119,7 @@ impl FlatInputs {
         distortion: Option<perception::Distortion>,
         plan: &EyeModel,
     ) -> AcquisitionInputs {
-        let pattern = crate::scan_plan::planned_scan(plan, &self.t_wo, dims);
+        let pattern = crate::control_core::scan_plan::planned_scan(plan, &self.t_wo, dims);
         AcquisitionInputs {
             scan: devices::ScanMetadata {
                 sequence: self.volume_seq,
@@ -365,7 +365,7 @@ mod tests {
     fn a_flat_inputs_record_decodes_with_the_planned_scan() {
         let dims = [8usize, 4, 16];
         let plan = EyeModel::new(EyeParams::builtin(), 3);
-        let t_wo = crate::engine::oct_frame(&plan, devices::oct::SCAN_RANGE_3MM);
+        let t_wo = crate::control_core::engine::oct_frame(&plan, devices::oct::SCAN_RANGE_3MM);
         let data = zstd::bulk::compress(&vec![7u8; 8 * 4 * 16], 3).expect("compress");
         let body = serde_json::json!({
             "timestamp": { "sec": 1, "nsec": 0 },
@@ -388,7 +388,7 @@ mod tests {
         assert_eq!(acquisition.volume().data, vec![7u8; 8 * 4 * 16]);
         assert_eq!((inputs.scan.sequence, inputs.scan.ended_at, inputs.produced_at), (12, 2.5, 2.55));
         assert!((inputs.scan.started_at - 2.46).abs() < 1e-12);
-        assert_eq!(inputs.scan.pattern_in_o, crate::scan_plan::planned_scan(&plan, &t_wo, dims).pattern_in_o);
+        assert_eq!(inputs.scan.pattern_in_o, crate::control_core::scan_plan::planned_scan(&plan, &t_wo, dims).pattern_in_o);
         assert_eq!(inputs.knowledge.t_wo, t_wo);
         assert_eq!(inputs.faults, devices::PerceptionFaults { depth_bias: 2e-5, wrong_needle: true });
         // A message with neither form of inputs is refused, not guessed.

@@ -96,7 +96,7 @@ pub fn robot_server_cli(args: &RobotServerArgs, robot: &RobotParams) -> Result<(
     // (Set after the bind, so that the command log's writer thread stays an ordinary one.)
     let options = ServerOptions { params: robot.clone(), send_truth: !args.no_truth };
     let mut server = RobotServer::bind(listen, key, options, log).with_context(|| format!("binding {listen}"))?;
-    let sched_fifo = crate::realtime::try_sched_fifo(70);
+    let sched_fifo = crate::control_core::realtime::try_sched_fifo(70);
     eprintln!("robot-server: listening on {}", server.local_addr().map(|a| a.to_string()).unwrap_or_else(|_| listen.to_string()));
     server.stats.sched_fifo = sched_fifo;
     let deadline = args.seconds.map(|s| std::time::Instant::now() + std::time::Duration::from_secs_f64(s));

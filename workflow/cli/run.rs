@@ -4,8 +4,8 @@
 
 use crate::campaign::faults::{FaultCatalogue, FaultSpec};
 use crate::cli::exit_status::ExitStatus;
-use crate::engine::{Engine, NullSink, RecordSink};
-use crate::procedure::{run_procedure_with, RunConfig, RunMode, RunSummary};
+use crate::control_core::engine::{Engine, NullSink, RecordSink};
+use crate::control_core::procedure::{run_procedure_with, RunConfig, RunMode, RunSummary};
 use crate::scenario::Scenario;
 use anyhow::{Context, Result};
 use devices::{EyeParams, RobotParams};
@@ -187,7 +187,7 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
     let recording_path = args.out.join("run.mcap");
     let (live, tap) = match &args.live {
         Some(address) => {
-            let (view, tap) = crate::live::LiveView::start(address, args.realtime.then_some(crate::realtime_layout::enter_background as fn()))?;
+            let (view, tap) = crate::live::LiveView::start(address, args.realtime.then_some(crate::control_core::realtime_layout::enter_background as fn()))?;
             println!("live view: {} (Foxglove: Open connection → Foxglove WebSocket; layout specs/foxglove-layout.json)", view.url());
             if args.live_wait {
                 println!("waiting for a viewer to connect …");
@@ -218,8 +218,8 @@ pub fn run_cli(args: &RunArgs, robot: &RobotParams, limits: &Limits) -> Result<E
     let approval_timeout = config.scenario.timeouts.approval_s;
     // Lockstep runs ask here (simulated time stands still); orchestrated runs ask through the
     // operator console while the control loop holds (see `phases::approve_insertion`).
-    let mut approver = move |engine: &Engine| if interactive { ask(&crate::phases::approval_question(engine), approval_timeout) } else { true };
-    let mut acknowledge = move |engine: &Engine| interactive && ask(&crate::phases::acknowledge_question(engine), approval_timeout);
+    let mut approver = move |engine: &Engine| if interactive { ask(&crate::control_core::phases::approval_question(engine), approval_timeout) } else { true };
+    let mut acknowledge = move |engine: &Engine| interactive && ask(&crate::control_core::phases::acknowledge_question(engine), approval_timeout);
     let network = match (&args.robot_link, &args.key) {
         (Some(link), Some(key)) => {
             let rate = config.scenario.control_rate_hz.unwrap_or(config.limits.control.rate_hz);
@@ -271,7 +271,7 @@ fn print_summary(s: &RunSummary, path: &Path) {
     let um = |v: Option<f64>| v.map(|x| format!("{x:.1} um")).unwrap_or_else(|| "-".into());
     println!(
         "run {}: {} (final state {}), scenario {}, seed {}, perception: {}",
-        if s.outcome == crate::procedure::Outcome::Done { "complete" } else { "ABORTED" },
+        if s.outcome == crate::control_core::procedure::Outcome::Done { "complete" } else { "ABORTED" },
         s.outcome,
         s.final_state,
         s.scenario,
@@ -291,7 +291,7 @@ fn print_summary(s: &RunSummary, path: &Path) {
         println!("  hand-eye residual    mean {:.2} um, max {:.2} um ({})", c.mean_error_um, c.max_error_um, if c.accepted { "accepted" } else { "rejected" });
     }
     if let Some(rt) = &s.realtime {
-        let pair = |p: &crate::realtime::Percentiles| format!("p99.9 {:.1} us, max {:.1} us", p.p999_us, p.max_us);
+        let pair = |p: &crate::control_core::realtime::Percentiles| format!("p99.9 {:.1} us, max {:.1} us", p.p999_us, p.max_us);
         println!("  wake-up latency      {} ({} missed deadlines, {} lost periods)", pair(&rt.wake_up), rt.missed_deadlines, rt.lost_periods);
         println!("  heartbeat age        {} (timeout {:.0} us)", pair(&rt.heartbeat_age), rt.heartbeat_timeout_us);
         println!("  robot state age      {} (deadline {:.0} us)", pair(&rt.state_age), rt.state_deadline_us);
@@ -357,7 +357,7 @@ pub fn replay_cli(file: &Path, verify: bool, svg: Option<&Path>, robot: &RobotPa
         seed,
         faults,
     };
-    let rerun = crate::procedure::run_quiet(&config)?;
+    let rerun = crate::control_core::procedure::run_quiet(&config)?;
     if rerun.digest == recorded_digest {
         println!("verify: OK, the re-run of scenario {scenario_name} seed {seed} gives the recorded digest {recorded_digest}");
         Ok(ExitStatus::Done)

@@ -104,9 +104,9 @@ impl CalibrationSim {
             // The workflow's own scene: its T_WO and the scan pattern the image estimator uses
             // (B-scans across the nominal approach), so the CLI calibrates what a run calibrates.
             Renderer::Devices => {
-                let t_wo = crate::engine::oct_frame(&eye, SCAN_RANGE_3MM);
-                let approach_o = t_wo.inverse_transform_vector(&crate::scan_plan::nominal_approach(&eye));
-                let pattern = crate::scan_plan::scan_pattern_in_o(&-approach_o, SCAN_RANGE_3MM);
+                let t_wo = crate::control_core::engine::oct_frame(&eye, SCAN_RANGE_3MM);
+                let approach_o = t_wo.inverse_transform_vector(&crate::control_core::scan_plan::nominal_approach(&eye));
+                let pattern = crate::control_core::scan_plan::scan_pattern_in_o(&-approach_o, SCAN_RANGE_3MM);
                 OctScanner::new(dims, SCAN_RANGE_3MM, t_wo * pattern)?
             }
             Renderer::Fixture => OctScanner::centred_on_looking(&target, &view, &hint, dims, SCAN_RANGE_3MM)?,

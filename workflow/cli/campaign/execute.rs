@@ -6,7 +6,7 @@ use crate::campaign::bounds::{BoundLimits, BoundsSink, MotionEffect, Trajectory}
 use crate::campaign::faults::{FaultCatalogue, Trigger};
 use crate::campaign::judge::Effect;
 use crate::campaign::judge::{judge, Judgement};
-use crate::procedure::{run_procedure, run_procedure_with, RunConfig, RunMode, RunSummary};
+use crate::control_core::procedure::{run_procedure, run_procedure_with, RunConfig, RunMode, RunSummary};
 use crate::report::inputs::{CampaignRow, RowVerdict, Trigger as RowTrigger};
 use anyhow::Result;
 use std::collections::BTreeMap;
@@ -147,7 +147,7 @@ pub(crate) fn row(run: &PlannedRun, summary: &RunSummary, j: &Judgement, catalog
             _ => None,
         },
         reason: j.reason.clone().or_else(|| {
-            if summary.outcome == crate::procedure::Outcome::Done || run.fault.is_some() {
+            if summary.outcome == crate::control_core::procedure::Outcome::Done || run.fault.is_some() {
                 None
             } else {
                 summary.abort_reason.clone()

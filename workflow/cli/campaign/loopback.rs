@@ -4,7 +4,7 @@
 //! [`LinkFaultSwitches`]; after the run the server's executed-command log is audited, so a run
 //! fails if one command ran that the client did not send, or one ran out of order.
 
-use crate::orchestra::{LinkFaultSwitches, NetworkRobot};
+use crate::control_core::orchestra::{LinkFaultSwitches, NetworkRobot};
 use anyhow::{Context, Result};
 use devices::link::chaos::{ChaosProxy, ChaosRates, CommandAudit};
 use devices::link::{ClientOptions, LinkClient, LinkKey, RobotServer, ServerOptions, SessionMode};

@@ -144,13 +144,13 @@ impl SafetyLink {
     }
 
     /// Move the watchdog onto its own thread; with `realtime`, pinned to the real-time core at
-    /// SCHED_FIFO above the control loop where permitted ([`crate::realtime_layout`]), and
+    /// SCHED_FIFO above the control loop where permitted ([`crate::control_core::realtime_layout`]), and
     /// tripping SR-TIMING itself when the loop goes silent on the wall clock.
     pub fn spawn_thread(&mut self, realtime: bool) -> Result<(), WatchdogThreadError> {
         let silence = if realtime { safety::Silence::WallClock } else { safety::Silence::Unwatched };
         let on_start = move || {
             if realtime {
-                crate::realtime_layout::enter_watchdog();
+                crate::control_core::realtime_layout::enter_watchdog();
             }
         };
         match std::mem::replace(self, SafetyLink::Moving) {

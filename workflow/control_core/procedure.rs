@@ -2,14 +2,16 @@
 //! handling, and the run summary (SPEC §7). Used by `run`, the tests and the campaigns.
 
 use crate::campaign::faults::{FaultSpec, FaultTimeline};
-use crate::engine::{Engine, NullSink, RecordSink, TripEntry};
+use crate::control_core::engine::{Engine, NullSink, RecordSink, TripEntry};
+use crate::control_core::orchestra::{
+    Orchestra, OrchestraOptions, OrchestraStats, PerceptionLink, RemotePerception, RobotLink, SimulatedClock, Timing, WallClock,
+};
+use crate::control_core::phases::{self, Interrupted};
+use crate::control_core::supervisor::State;
+use crate::control_core::tuning::WorkflowTuning;
 use crate::estimator::{Estimator, SimulatedSurrogate};
 use crate::image_estimator::{ImageEstimator, ImagePipeline, RejectingEstimator};
-use crate::orchestra::{Orchestra, OrchestraOptions, OrchestraStats, PerceptionLink, RemotePerception, RobotLink, SimulatedClock, Timing, WallClock};
-use crate::phases::{self, Interrupted};
 use crate::scenario::{PerceptionMode, Scenario};
-use crate::supervisor::State;
-use crate::tuning::WorkflowTuning;
 use devices::{EyeModel, EyeParams, RobotParams, SimRobot};
 use safety::Limits;
 use serde::Serialize;
@@ -66,7 +68,7 @@ pub struct CalibrationSummary {
     pub max_error_um: f64,
     pub accepted: bool,
     /// Solver, trajectory, volumes and the phase's simulated and wall time.
-    pub run: Option<crate::engine::CalibrationRecord>,
+    pub run: Option<crate::control_core::engine::CalibrationRecord>,
 }
 
 /// How a run ended: the procedure done, or aborted (in a safe state or not, `final_state` says).
@@ -142,7 +144,7 @@ pub struct RunSummary {
     /// Wake-up latency, heartbeat age and state age over the whole run, and what the OS granted
     /// (`--realtime` only).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub realtime: Option<crate::realtime::RealtimeRunStats>,
+    pub realtime: Option<crate::control_core::realtime::RealtimeRunStats>,
     pub commit: String,
     pub wall_s: f64,
 }
@@ -192,7 +194,7 @@ pub enum RunError {
     #[error(transparent)]
     Watchdog(#[from] safety::WatchdogError),
     #[error(transparent)]
-    Orchestra(#[from] crate::orchestra::OrchestraError),
+    Orchestra(#[from] crate::control_core::orchestra::OrchestraError),
     #[error("cannot start the perception worker or the logger thread: {0}")]
     LockstepThread(std::io::Error),
     #[error(
@@ -215,7 +217,7 @@ pub fn prepare_with<'s>(
     config: &RunConfig,
     sink: &'s dyn RecordSink,
     mode: RunMode,
-    network: Option<crate::orchestra::NetworkRobot>,
+    network: Option<crate::control_core::orchestra::NetworkRobot>,
 ) -> Result<(Engine<'s>, Option<Orchestra>, Scenario), RunError> {
     if let Some(link_fault) = config.faults.iter().find(|f| crate::campaign::faults::FaultCatalogue::builtin().definition(f.id).is_some_and(|d| d.link)) {
         if network.as_ref().is_none_or(|n| !n.has_fault_switches()) {
@@ -250,7 +252,7 @@ pub fn prepare_with<'s>(
         (ports.robot, ports.perception, Some(orchestra), ports.log, ports.operator)
     } else {
         let perception = RemotePerception::spawn_worker(estimator).map_err(RunError::LockstepThread)?;
-        let log = crate::orchestra::LogPort::spawn_thread().map_err(RunError::LockstepThread)?;
+        let log = crate::control_core::orchestra::LogPort::spawn_thread().map_err(RunError::LockstepThread)?;
         (RobotLink::Inline(robot), PerceptionLink::Remote(perception), None, log, None)
     };
     // The orchestra's robot adapter task, if any, ends at once when its unused port drops.
@@ -269,16 +271,16 @@ pub fn prepare_with<'s>(
         // Real time: the watchdog gets its own thread (SPEC §8), real-time above the control
         // thread on its core, so that after any stall it catches up before the controller runs
         // on, and above the device adapters.
-        // The layout (crate::realtime_layout): this thread locks memory and takes the real-time
+        // The layout (crate::control_core::realtime_layout): this thread locks memory and takes the real-time
         // core at SCHED_FIFO; what the OS refuses is reported now, with what it means.
-        let layout = crate::realtime_layout::enter_control();
+        let layout = crate::control_core::realtime_layout::enter_control();
         eprintln!("{}", layout.describe());
         for warning in &layout.warnings {
             eprintln!("real time: {warning}");
         }
-        engine.watchdog.spawn_thread(true).map_err(crate::orchestra::OrchestraError::from)?;
+        engine.watchdog.spawn_thread(true).map_err(crate::control_core::orchestra::OrchestraError::from)?;
         engine.clock = Box::new(WallClock::new(engine.period, layout.control_fifo));
-        engine.meter = Some(Box::new(crate::realtime::RunMeter::new(layout)));
+        engine.meter = Some(Box::new(crate::control_core::realtime::RunMeter::new(layout)));
     } else {
         engine.clock = Box::new(SimulatedClock);
     }
@@ -314,7 +316,7 @@ pub fn run_procedure_with<'s>(
     approver: &mut dyn FnMut(&Engine) -> bool,
     acknowledge: &mut dyn FnMut(&Engine) -> bool,
     mode: RunMode,
-    network: Option<crate::orchestra::NetworkRobot>,
+    network: Option<crate::control_core::orchestra::NetworkRobot>,
 ) -> Result<RunOutcome<'s>, RunError> {
     let wall = std::time::Instant::now();
     let (mut engine, orchestra, scenario) = prepare_with(config, sink, mode, network)?;
@@ -329,7 +331,7 @@ pub fn run_procedure_with<'s>(
         Err(e) => {
             let limit = scenario.retina_thickness_um * 1e-6 - engine.limits.safety.rpe_margin;
             engine.raise_trip(safety::RequirementId::Config, scenario.target_depth_um * 1e-6, limit, &e.to_string());
-            engine.dispatch(crate::supervisor::Event::SafetyTrip { motion_allowed: true }, "configuration rejected");
+            engine.dispatch(crate::control_core::supervisor::Event::SafetyTrip { motion_allowed: true }, "configuration rejected");
             false
         }
     };

@@ -29,7 +29,7 @@ impl Engine<'_> {
         // The needle's true distance from the registered RCM point (the trocar moves with the
         // eye): the true pose and the trocar both in the eye frame.
         let true_d_rcm = match self.registered_rcm_eye {
-            Some(rcm) => crate::control::rcm_deviation(&true_tip, &true_base, &rcm),
+            Some(rcm) => crate::control_core::control::rcm_deviation(&true_tip, &true_base, &rcm),
             None => 0.0,
         };
         self.peaks.d_rcm = self.peaks.d_rcm.max(true_d_rcm);

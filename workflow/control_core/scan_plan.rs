@@ -6,7 +6,7 @@
 //! tip lies in the first B-scan of the needle). The workflow does the same: it scans in a pattern
 //! frame S, frame O turned about its depth axis through the field centre so that S's slow axis
 //! runs from the tip back toward the trocar along the nominal approach direction. Depth (z) is
-//! the same in S and O. (`crate::engine::oct_frame` already puts O.y toward the trocar, so S is
+//! the same in S and O. (`crate::control_core::engine::oct_frame` already puts O.y toward the trocar, so S is
 //! O up to rounding there.)
 
 use devices::oct::SCAN_RANGE_3MM;

@@ -2,7 +2,7 @@
 //! begins as soon as the previous one ends (deterministic, faster than real time), and the
 //! wall clock of `run --realtime`, where each cycle waits for its deadline.
 
-use crate::realtime::{LoopStats, PeriodicClock};
+use crate::control_core::realtime::{LoopStats, PeriodicClock};
 
 /// Which clock a run uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

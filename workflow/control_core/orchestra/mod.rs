@@ -98,7 +98,7 @@ impl Orchestra {
             // too, on its core one priority below it (where permitted). The perception worker
             // moves itself to the background core(s) at SCHED_BATCH (its work is long and must
             // not starve anything).
-            builder.on_thread_start(crate::realtime_layout::enter_io);
+            builder.on_thread_start(crate::control_core::realtime_layout::enter_io);
         }
         let runtime = builder.build()?;
         let kind = estimator.kind();
@@ -139,7 +139,7 @@ impl Orchestra {
 
     /// Close the control core's ends, let the tasks finish, and give the engine its simulator
     /// and estimator back (so the finished engine can still be inspected).
-    pub fn shutdown(self, engine: &mut crate::engine::Engine<'_>) -> Result<OrchestraStats, OrchestraError> {
+    pub fn shutdown(self, engine: &mut crate::control_core::engine::Engine<'_>) -> Result<OrchestraStats, OrchestraError> {
         let mut stats =
             OrchestraStats { robot_messages_lost: engine.robot.lost_messages(), oct_frames_dropped: engine.perception.dropped_frames(), ..Default::default() };
         if let Some(console) = &self.console {

@@ -8,13 +8,13 @@
 //! Nothing flows from the controller into the watchdog.
 
 use crate::campaign::faults::{ActiveFaults, FaultTimeline};
-use crate::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
+use crate::control_core::control::{ControlInput, ControlTelemetry, Controller, ControllerConfig};
+use crate::control_core::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionLink, RobotLink, SafetyLink, SimulatedClock, Timing};
+use crate::control_core::supervisor::{Event, State, Supervisor};
+use crate::control_core::tuning::WorkflowTuning;
 use crate::estimator::{EncoderTrack, PictureRequest};
-use crate::orchestra::{ControlClock, LogEvent, LogPort, OperatorCommand, PerceptionLink, RobotLink, SafetyLink, SimulatedClock, Timing};
 use crate::recording::events::{CycleRecord, RecordEvent, TransitionRecord, TripRecord};
 use crate::scenario::Scenario;
-use crate::supervisor::{Event, State, Supervisor};
-use crate::tuning::WorkflowTuning;
 use devices::{EyeModel, MotionMode, MotorCommand, MotorVector, NeedlePose, RobotGeometry, RobotParams, RobotState};
 use nalgebra::{Isometry3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use perception::PerceptionResult;
@@ -127,7 +127,7 @@ pub struct Engine<'s> {
     eye_motion: Isometry3<f64>,
     /// The OCT volume frame in W: where the workflow placed the scan.
     pub t_wo: Isometry3<f64>,
-    /// The scan pattern every acquisition asks for (`crate::scan_plan`).
+    /// The scan pattern every acquisition asks for (`crate::control_core::scan_plan`).
     pub scan_pattern: devices::ScanPattern,
     /// Where the simulated world publishes each scan's scene for the simulated OCT or the
     /// surrogate (ground truth: never read by the image estimator); `None` with a device that
@@ -213,7 +213,7 @@ pub struct Engine<'s> {
     /// Simulated lockstep time, or the wall clock of `run --realtime`.
     pub clock: Box<dyn ControlClock + 's>,
     /// Heartbeat and state ages per cycle of a real-time run (`None` in lockstep).
-    pub meter: Option<Box<crate::realtime::RunMeter>>,
+    pub meter: Option<Box<crate::control_core::realtime::RunMeter>>,
     /// Where transitions, trips and faults are logged (queued off the control thread when the
     /// orchestra runs).
     pub log: LogPort,
@@ -250,7 +250,7 @@ pub struct Engine<'s> {
 /// enough that the RPE (≈ 250–400 µm under the ILM) and the insertion target stay in the range.
 /// Falls back to +y = −W.y when the trocar is straight above the target.
 pub fn oct_frame(eye: &EyeModel, scan_range: [f64; 3]) -> Isometry3<f64> {
-    let ilm_depth_fraction = crate::tuning::WorkflowTuning::builtin().scan.ilm_depth_fraction;
+    let ilm_depth_fraction = crate::control_core::tuning::WorkflowTuning::builtin().scan.ilm_depth_fraction;
     let target = eye.target_on_ilm();
     let z = -Vector3::z();
     let toward_trocar = eye.trocar() - target;
@@ -288,7 +288,7 @@ impl<'s> Engine<'s> {
         let last_state = *supervisor.state();
         let t_wo = oct_frame(&eye, devices::oct::SCAN_RANGE_3MM);
         let o = &scenario.oct;
-        let scan_pattern = crate::scan_plan::planned_scan(&eye, &t_wo, [o.a_scans, o.b_scans, o.depth_px]);
+        let scan_pattern = crate::control_core::scan_plan::planned_scan(&eye, &t_wo, [o.a_scans, o.b_scans, o.depth_px]);
         Ok(Self {
             period: config.period,
             robot,

@@ -222,7 +222,7 @@ pub async fn oct_adapter(mut scans: mpsc::Receiver<PerceptionJob>, worker: mpsc:
 /// one estimate per job from `next_job`, a span per job, the result back to the control thread,
 /// which `waiter` (when given) is woken for. Returns the estimator when the jobs end. With
 /// `background` (the wall clock) it moves to the background core(s) at SCHED_BATCH
-/// ([`crate::realtime_layout`]); otherwise it runs at normal scheduling.
+/// ([`crate::control_core::realtime_layout`]); otherwise it runs at normal scheduling.
 pub fn perception_worker(
     mut estimator: Box<dyn Estimator>,
     mut next_job: impl FnMut() -> Option<PerceptionJob>,
@@ -231,9 +231,9 @@ pub fn perception_worker(
     waiter: Option<Thread>,
 ) -> Box<dyn Estimator> {
     if background {
-        crate::realtime_layout::enter_background();
+        crate::control_core::realtime_layout::enter_background();
     } else {
-        crate::realtime::set_normal_scheduling();
+        crate::control_core::realtime::set_normal_scheduling();
     }
     while let Some(job) = next_job() {
         let volume_seq = job.volume_seq();

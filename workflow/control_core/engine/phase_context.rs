@@ -4,7 +4,7 @@
 //! so the context never holds a registration or a calibration that no phase produced.
 
 use super::*;
-use crate::phases::{HandEyeCalibration, InsertionApproval, RcmRegistration};
+use crate::control_core::phases::{HandEyeCalibration, InsertionApproval, RcmRegistration};
 use safety::HandEye;
 
 impl Engine<'_> {

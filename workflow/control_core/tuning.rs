@@ -9,7 +9,7 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 /// The embedded defaults.
-pub const DEFAULT_WORKFLOW_TOML: &str = include_str!("../specs/workflow.toml");
+pub const DEFAULT_WORKFLOW_TOML: &str = include_str!("../../specs/workflow.toml");
 
 /// Where the embedded defaults come from, for error messages.
 const DEFAULT_WORKFLOW_PATH: &str = "specs/workflow.toml";

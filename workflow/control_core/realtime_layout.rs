@@ -128,7 +128,7 @@ pub fn enter_control() -> LayoutReport {
     let plan = plan();
     let memory_locked = lock_memory();
     let control_pinned = pin_current_thread(&[plan.realtime_cpu]);
-    let control_fifo = crate::realtime::try_sched_fifo(CONTROL_PRIORITY);
+    let control_fifo = crate::control_core::realtime::try_sched_fifo(CONTROL_PRIORITY);
     let prefaulted = prefault_stack(PREFAULT_STACK);
     let mut warnings = Vec::new();
     if !control_fifo {
@@ -163,14 +163,14 @@ pub fn enter_control() -> LayoutReport {
 /// The watchdog thread: the real-time core, SCHED_FIFO above the control loop.
 pub fn enter_watchdog() {
     pin_current_thread(&[plan().realtime_cpu]);
-    let _ = crate::realtime::try_sched_fifo(WATCHDOG_PRIORITY);
+    let _ = crate::control_core::realtime::try_sched_fifo(WATCHDOG_PRIORITY);
 }
 
 /// A device adapter's I/O worker: the real-time core, SCHED_FIFO below the control loop (it must
 /// answer a state request within the period, and a loop that preempts it only waits for it).
 pub fn enter_io() {
     pin_current_thread(&[plan().realtime_cpu]);
-    let _ = crate::realtime::try_sched_fifo(IO_PRIORITY);
+    let _ = crate::control_core::realtime::try_sched_fifo(IO_PRIORITY);
 }
 
 /// Perception (OCT rendering and localization): the background CPUs at SCHED_BATCH, a CPU-bound
@@ -182,7 +182,7 @@ pub fn enter_background() {
         let param = libc::sched_param { sched_priority: 0 };
         // SAFETY: plain syscall on the calling thread with a valid parameter struct.
         if unsafe { libc::sched_setscheduler(0, libc::SCHED_BATCH, &param) } != 0 {
-            crate::realtime::set_normal_scheduling();
+            crate::control_core::realtime::set_normal_scheduling();
         }
     }
 }

@@ -51,7 +51,7 @@ impl Engine<'_> {
                     return Some(command);
                 }
             }
-            self.step(&crate::control::ControlInput::default());
+            self.step(&crate::control_core::control::ControlInput::default());
         }
         None
     }

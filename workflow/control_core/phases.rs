@@ -6,8 +6,8 @@
 //! ([`Engine::enter_eye`], [`Engine::adopt_hand_eye`], [`Engine::arm_insertion`]):
 //!
 //! ```no_run
-//! use subretinal::engine::Engine;
-//! use subretinal::phases::{self, PhaseResult, Retracted};
+//! use subretinal::control_core::engine::Engine;
+//! use subretinal::control_core::phases::{self, PhaseResult, Retracted};
 //!
 //! fn procedure(engine: &mut Engine) -> PhaseResult<Retracted> {
 //!     let alignment = phases::approach(engine)?;
@@ -24,35 +24,35 @@
 //! There is no way to make a calibration proof without running the calibration phase:
 //!
 //! ```compile_fail
-//! let calibration = subretinal::phases::HandEyeCalibration { residual_mean: 0.0, residual_max: 0.0, t_ro: Default::default() };
+//! let calibration = subretinal::control_core::phases::HandEyeCalibration { residual_mean: 0.0, residual_max: 0.0, t_ro: Default::default() };
 //! ```
 //!
 //! A proof is spent by the phase that takes it: the same stand-off cannot be calibrated twice.
 //!
 //! ```compile_fail,E0382
-//! fn twice(engine: &mut subretinal::engine::Engine, above: subretinal::phases::AboveTarget) {
-//!     let first = subretinal::phases::calibrate(engine, above);
-//!     let second = subretinal::phases::calibrate(engine, above);
+//! fn twice(engine: &mut subretinal::control_core::engine::Engine, above: subretinal::control_core::phases::AboveTarget) {
+//!     let first = subretinal::control_core::phases::calibrate(engine, above);
+//!     let second = subretinal::control_core::phases::calibrate(engine, above);
 //! }
 //! ```
 //!
 //! The retraction takes the completed injection, not an earlier proof:
 //!
 //! ```compile_fail,E0308
-//! fn retract_early(engine: &mut subretinal::engine::Engine, above: subretinal::phases::AboveTarget) {
-//!     let retracted = subretinal::phases::retract(engine, above);
+//! fn retract_early(engine: &mut subretinal::control_core::engine::Engine, above: subretinal::control_core::phases::AboveTarget) {
+//!     let retracted = subretinal::control_core::phases::retract(engine, above);
 //! }
 //! ```
 //!
 //! At run time the statig supervisor owns the transitions: every phase reports to it and stops as
 //! soon as the supervisor leaves the phase (safety trip, timeout, operator abort).
 
-use crate::control::ControlInput;
-use crate::engine::CalibrationRecord;
-use crate::engine::Engine;
-use crate::orchestra::OperatorCommand;
-use crate::planner::{plan_advance, plan_pivot_towards, plan_pose, Arrival, PlannerLimits, PoseGoal};
-use crate::supervisor::{Event, Phase, State};
+use crate::control_core::control::ControlInput;
+use crate::control_core::engine::CalibrationRecord;
+use crate::control_core::engine::Engine;
+use crate::control_core::orchestra::OperatorCommand;
+use crate::control_core::planner::{plan_advance, plan_pivot_towards, plan_pose, Arrival, PlannerLimits, PoseGoal};
+use crate::control_core::supervisor::{Event, Phase, State};
 use devices::kinematics::SLIDER;
 use devices::MotionMode;
 use nalgebra::Vector3;
@@ -122,7 +122,7 @@ impl Engine<'_> {
     fn step_tip_along(&mut self, expect: State, start: f64, timeout: f64, component: usize, distance: f64, limits: &PlannerLimits) -> PhaseResult<()> {
         let (sign, length) = (distance.signum(), distance.abs());
         let origin = self.reference_pose();
-        let direction = crate::control::needle_frame(&origin.axis)[component] * sign;
+        let direction = crate::control_core::control::needle_frame(&origin.axis)[component] * sign;
         let arrival = self.tuning().planner.tip_step_arrival;
         self.drive(expect, start, timeout, |e| {
             let remaining = length - (e.reference_pose().tip - origin.tip).dot(&direction);

@@ -2,7 +2,7 @@
 //! input an operator's joystick would produce (SPEC §4), so the controller and its limits treat
 //! planned and manual motion alike.
 
-use crate::control::needle_frame;
+use crate::control_core::control::needle_frame;
 use devices::NeedlePose;
 use nalgebra::Vector3;
 

@@ -1,5 +1,5 @@
 //! The proofs the phases hand on. Each is made only by its phase (the fields are private to
-//! [`crate::phases`]), none is `Clone`, and each phase consumes its predecessor's proof by value,
+//! [`crate::control_core::phases`]), none is `Clone`, and each phase consumes its predecessor's proof by value,
 //! carrying inside its own what the later phases still need: the chain
 //! [`TrocarAlignment`] → [`RcmRegistration`] → [`AboveTarget`] → [`HandEyeCalibration`] →
 //! [`InsertionApproval`] → [`TargetReached`] → [`InjectionComplete`] → [`Retracted`].

@@ -33,7 +33,7 @@ impl OperatorCommand {
 }
 
 /// Turn typed lines into commands when `read_stdin` (SIGINT/SIGTERM reach the engine directly,
-/// see [`crate::procedure::RunMode::abort_on_signal`]). Ends when the control core's end of the
+/// see [`crate::control_core::procedure::RunMode::abort_on_signal`]). Ends when the control core's end of the
 /// channel closes or the orchestra aborts the task.
 pub async fn operator_console(commands: SyncSender<OperatorCommand>, read_stdin: bool) {
     let Some(mut lines) = read_stdin.then(|| tokio::io::BufReader::new(tokio::io::stdin()).lines()) else {

@@ -169,7 +169,7 @@ pub struct RealtimeRunStats {
     pub state_age: Percentiles,
     pub heartbeat_timeout_us: f64,
     pub state_deadline_us: f64,
-    pub layout: crate::realtime_layout::LayoutReport,
+    pub layout: crate::control_core::realtime_layout::LayoutReport,
 }
 
 /// Per-cycle ages of a real-time run, into histograms allocated before the loop (recording
@@ -178,11 +178,11 @@ pub struct RunMeter {
     heartbeat_age: Histogram<u64>,
     state_age: Histogram<u64>,
     lost_periods: u64,
-    pub layout: crate::realtime_layout::LayoutReport,
+    pub layout: crate::control_core::realtime_layout::LayoutReport,
 }
 
 impl RunMeter {
-    pub fn new(layout: crate::realtime_layout::LayoutReport) -> Self {
+    pub fn new(layout: crate::control_core::realtime_layout::LayoutReport) -> Self {
         let histogram = || Histogram::new_with_bounds(1, 1_000_000_000, 3).expect("static histogram bounds are valid");
         Self { heartbeat_age: histogram(), state_age: histogram(), lost_periods: 0, layout }
     }

@@ -5,8 +5,8 @@
 //! they are due.
 
 use super::*;
+use crate::control_core::orchestra::{PerceptionDone, PerceptionJob};
 use crate::estimator::{AcquisitionPictures, PictureRequest, ScanOrder, WorkflowKnowledge};
-use crate::orchestra::{PerceptionDone, PerceptionJob};
 use devices::oct::OctFault;
 use devices::oct_device::{PerceptionFaults, ScanRequest, SimulatedScene};
 
