@@ -238,6 +238,14 @@ pub struct Engine<'s> {
     pub first_allocating_cycle: Option<(u64, &'static str)>,
 }
 
+/// The robot's mount in the room as the controller believes it (the robot file's) and as it is
+/// (off by the scenario's `mount_error_m`).
+fn mounts(scenario: &Scenario, robot_params: &RobotParams) -> (Isometry3<f64>, Isometry3<f64>) {
+    let nominal = robot_params.mount_pose();
+    let error = scenario.mount_error_m.unwrap_or([0.0; 3]);
+    (nominal, Isometry3::from_parts(Translation3::from(Vector3::from(error)), UnitQuaternion::identity()) * nominal)
+}
+
 /// The OCT frame (SPEC §1), set up as the thesis sets the scanner (§3.3.1, §4.3.2: the B-scan
 /// direction matched to the insertion direction): +z along depth (away from the microscope,
 /// −W.z); +y the horizontal direction from the target toward the trocar, so that the needle
@@ -275,9 +283,7 @@ impl<'s> Engine<'s> {
     ) -> Result<Self, safety::WatchdogError> {
         let limits = scenario.limits_for(limits, &robot_params)?;
         let geometry = RobotGeometry::from_params(&robot_params);
-        let nominal_mount = robot_params.mount_pose();
-        let mount_error = scenario.mount_error_m.unwrap_or([0.0; 3]);
-        let true_mount = Isometry3::from_parts(Translation3::from(Vector3::from(mount_error)), UnitQuaternion::identity()) * nominal_mount;
+        let (nominal_mount, true_mount) = mounts(&scenario, &robot_params);
         let config = ControllerConfig::from_limits(&limits);
         let home = robot_params.home_motors();
         let mut watchdog = Watchdog::new(limits.clone(), &robot_params)?;

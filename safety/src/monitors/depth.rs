@@ -136,41 +136,45 @@ impl DepthMonitor {
                     }
                 }
             }
-            MotionMode::Free | MotionMode::Rcm => {
-                let Some(est) = estimate else {
-                    return out;
-                };
-                let moved = sample.tip - est.tip_at_acquisition;
-                let height = match (context.hand_eye, est.ilm_z_at_tip) {
-                    // The ILM is taken as locally flat at z = ilm_z in O (+z = deeper): the
-                    // kinematic tip mapped into O gives the height now.
-                    (Some(hand_eye), Some(ilm_z)) => ilm_z - hand_eye.t_ro.inverse_transform_point(&sample.tip.into()).z,
-                    // O's depth axis as the retina normal: motion along +z_O lowers the tip.
-                    (Some(hand_eye), None) => -est.depth - hand_eye.t_ro.inverse_transform_vector(&moved).z,
-                    (None, _) => match context.retina_normal {
-                        Some(n) => -est.depth + moved.dot(&n),
-                        // Without a normal assume every metre moved went toward the retina.
-                        None => -est.depth - moved.norm(),
-                    },
-                };
-                out.height_above_ilm = Some(height);
-                if height < self.min_height_above_ilm || !height.is_finite() {
-                    out.verdict = Verdict::violation(
-                        height,
-                        self.min_height_above_ilm,
-                        crate::inline_text!(
-                            "tip {:.1} µm above the ILM in {} motion (keep ≥ {:.1} µm outside insertion)",
-                            height * 1e6,
-                            context.granted_mode.name(),
-                            self.min_height_above_ilm * 1e6
-                        ),
-                    );
-                } else if height < 1.5 * self.min_height_above_ilm {
-                    out.verdict = Verdict::Warning;
-                }
-            }
+            MotionMode::Free | MotionMode::Rcm => self.check_height(sample, estimate, context, &mut out),
         }
         out
+    }
+
+    /// Outside insertion (free and RCM motion): the tip's height above the ILM now, from the
+    /// last estimate and the kinematic motion since, kept above `min_height_above_ilm`.
+    fn check_height(&self, sample: &KinematicSample, estimate: Option<&DepthEstimateRecord>, context: &SafetyContext, out: &mut DepthOutcome) {
+        let Some(est) = estimate else {
+            return;
+        };
+        let moved = sample.tip - est.tip_at_acquisition;
+        let height = match (context.hand_eye, est.ilm_z_at_tip) {
+            // The ILM is taken as locally flat at z = ilm_z in O (+z = deeper): the
+            // kinematic tip mapped into O gives the height now.
+            (Some(hand_eye), Some(ilm_z)) => ilm_z - hand_eye.t_ro.inverse_transform_point(&sample.tip.into()).z,
+            // O's depth axis as the retina normal: motion along +z_O lowers the tip.
+            (Some(hand_eye), None) => -est.depth - hand_eye.t_ro.inverse_transform_vector(&moved).z,
+            (None, _) => match context.retina_normal {
+                Some(n) => -est.depth + moved.dot(&n),
+                // Without a normal assume every metre moved went toward the retina.
+                None => -est.depth - moved.norm(),
+            },
+        };
+        out.height_above_ilm = Some(height);
+        if height < self.min_height_above_ilm || !height.is_finite() {
+            out.verdict = Verdict::violation(
+                height,
+                self.min_height_above_ilm,
+                crate::inline_text!(
+                    "tip {:.1} µm above the ILM in {} motion (keep ≥ {:.1} µm outside insertion)",
+                    height * 1e6,
+                    context.granted_mode.name(),
+                    self.min_height_above_ilm * 1e6
+                ),
+            );
+        } else if height < 1.5 * self.min_height_above_ilm {
+            out.verdict = Verdict::Warning;
+        }
     }
 }
 
