@@ -13,7 +13,7 @@ use perception::segmentation::{bscan_stats, segment, SegmentationOptions};
 use perception::{localize, LocalizeOptions, NeedleModel};
 
 /// `calib OUT [ROLL_DEG]`: the devices-renderer volume of the hand-eye calibration scene
-/// (`calibration_cli::CalibrationSim`, `Renderer::Devices`) at its start pose.
+/// (`cli::calibration::CalibrationSim`, `Renderer::Devices`) at its start pose.
 fn write_calibration_volume(out: &str, roll_deg: f64) -> Result<()> {
     use subretinal::cli::calibration::{CalibrationSim, Renderer};
     let sim = CalibrationSim::new(1, CalibrationSim::DIMS, Renderer::Devices)?;

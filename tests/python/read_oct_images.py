@@ -32,7 +32,7 @@ def ilm_contrast(image, annotations):
     above, below = [], []
     for line in annotations.get("points", []):
         colour = line["outline_color"]
-        # The ILM is drawn green (see workflow/oct_images.rs).
+        # The ILM is drawn green (see workflow/recording/src/oct_images.rs).
         if not (colour["g"] > 0.8 and colour["r"] < 0.5 and colour["b"] < 0.5):
             continue
         for p in line["points"]:
