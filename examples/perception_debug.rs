@@ -60,22 +60,8 @@ fn time_localize(file: &str, runs: usize) -> Result<()> {
     Ok(())
 }
 
-fn main() -> Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.first().map(String::as_str) == Some("time") {
-        return time_localize(args.get(1).context("time FILE [RUNS]")?, args.get(2).map(|r| r.parse()).transpose()?.unwrap_or(40));
-    }
-    if args.first().map(String::as_str) == Some("calib") {
-        return write_calibration_volume(args.get(1).context("calib OUT")?, args.get(2).map(|r| r.parse()).transpose()?.unwrap_or(0.0));
-    }
-    let path = args.first().context("usage: perception_debug FILE [needle]")?;
-    let model = NeedleModel::builtin(args.get(1).map(String::as_str).unwrap_or("30g")).context("needle")?;
-    let volume = read_nifti(std::path::Path::new(path))?;
-    let gt = volume.meta.ground_truth.clone();
-    println!("dims {:?}, voxel {:?} um", volume.dims, volume.voxel_size.map(|v| v * 1e6));
-    if let Some(gt) = &gt {
-        println!("truth: tip {:.1?} um, axis {:.4?}, depth {:.1} um", (gt.tip * 1e6).as_slice(), gt.axis.as_slice(), gt.depth * 1e6);
-    }
+/// The segmentation's boxes, the top contour near the true tip and the visual tip.
+fn print_segmentation(volume: &perception::Volume, model: &NeedleModel, gt: Option<&perception::GroundTruth>) -> perception::segmentation::Segmentation {
     let opts = SegmentationOptions::for_needle(model.diameter, model.tip_diameter());
     let nz = volume.dims[2];
     let stats: Vec<_> = (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), nz, &opts)).collect();
@@ -106,7 +92,7 @@ fn main() -> Result<()> {
             b.ellipse.center[1] * 1e6
         );
     }
-    if let Some(gt) = &gt {
+    if let Some(gt) = gt {
         let tb = seg.tip_bscan.unwrap_or(((gt.tip.y / volume.voxel_size[1]) as usize).max(1));
         let [nx, _, nz] = volume.dims;
         let [sx, sy, sz] = volume.voxel_size;
@@ -123,7 +109,12 @@ fn main() -> Result<()> {
     if let Some(t) = seg.visual_tip {
         println!("visual tip {:.1?} um", (t * 1e6).as_slice());
     }
-    let l = localize(&volume, &model, None, &LocalizeOptions::default());
+    seg
+}
+
+/// The localization's result, axis, pose and tip-end fit.
+fn print_localization(volume: &perception::Volume, model: &NeedleModel, gt: Option<&perception::GroundTruth>) -> perception::Localization {
+    let l = localize(volume, model, None, &LocalizeOptions::default());
     println!("result: rejected {:?}, in_tissue {}, tip {:?}", l.result.rejected, l.in_tissue, l.result.tip.map(|t| t * 1e6));
     if let Some(a) = &l.axis {
         println!(
@@ -152,49 +143,82 @@ fn main() -> Result<()> {
             f.rms * 1e6,
             f.sections
         );
-        if let Some(gt) = &gt {
+        if let Some(gt) = gt {
             println!("tip-end error {:.1} um (along axis {:.1} um)", (f.pose.tip - gt.tip).norm() * 1e6, (f.pose.tip - gt.tip).dot(&gt.axis) * 1e6);
         }
     }
+    l
+}
+
+/// The tip-end fit in detail: its observations, timings and silhouette cost at the truth.
+fn print_tip_end_detail(
+    volume: &perception::Volume,
+    model: &NeedleModel,
+    seg: &perception::segmentation::Segmentation,
+    l: &perception::Localization,
+    gt: &perception::GroundTruth,
+    p: &perception::pose::PoseEstimate,
+) {
+    use perception::shape::{tip_direction, NeedlePose, PosedNeedle};
+    let r = model.tip_diameter() / 2.0;
+    let line = perception::geometry::Line3 { point: p.pose.tip - tip_direction(&p.pose.axis, p.pose.roll) * r, direction: p.pose.axis };
+    let retina: Vec<_> = seg.retina.iter().map(|p| p.position).collect();
+    let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
+    let so = perception::surface::SurfaceOptions::default();
+    let ilm = perception::surface::SurfaceGrid::reconstruct(&retina, extent, &so);
+    let t0 = std::time::Instant::now();
+    let (obs, hw) = perception::localize::tip_end_observations(&volume, &seg, &line, &model, &ilm, so.tangent_k, volume.meta.distortion.as_ref());
+    let t1 = std::time::Instant::now();
+    let vt = seg.visual_tip.unwrap_or_default();
+    let per = volume.voxel_size[1] / line.direction.y.abs();
+    let range = (per + model.tip_diameter() / 2.0, 2.0 * per + model.tip_diameter());
+    let _ = perception::pose::fit_tip_end(&obs, &line, &vt, &model, p.pose.roll, range, 3.5 * volume.voxel_size[0], hw);
+    let t2 = std::time::Instant::now();
+    let pts: Vec<_> = seg.needle.iter().map(|p| p.position).collect();
+    let _ = perception::pose::estimate_pose(&pts, &line, &vt, &model, &perception::pose::PoseOptions::default());
+    println!(
+        "observations {:.2} ms, fit {:.2} ms, sr-icp {:.2} ms",
+        (t1 - t0).as_secs_f64() * 1e3,
+        (t2 - t1).as_secs_f64() * 1e3,
+        t2.elapsed().as_secs_f64() * 1e3
+    );
+    let truth = PosedNeedle::new(&model, NeedlePose { tip: gt.tip, axis: gt.axis, roll: gt.roll });
+    let fit = l.tip_end.as_ref().map(|f| PosedNeedle::new(&model, f.pose));
+    let mw = 3.5 * volume.voxel_size[0];
+    println!(
+        "visible half width {:.1} um; cost at truth {:.1}, at fit {:?}",
+        hw * 1e6,
+        perception::pose::silhouette_cost(&obs, &truth, mw, hw) * 1e12,
+        fit.as_ref().map(|f| perception::pose::silhouette_cost(&obs, f, mw, hw) * 1e12)
+    );
+    for o in &obs {
+        let t = perception::pose::section_extent(&truth, o.y);
+        let f = fit.as_ref().and_then(|f| perception::pose::section_extent(f, o.y));
+        let fmt = |e: Option<(f64, f64)>| e.map(|(a, b)| format!("[{:.1}, {:.1}]", a * 1e6, b * 1e6)).unwrap_or("-".into());
+        println!("  y {:7.1}: obs {:20} truth {:20} fit {:20}", o.y * 1e6, fmt(o.extent), fmt(t.map(|t| (t.0, t.1))), fmt(f.map(|t| (t.0, t.1))));
+    }
+}
+
+fn main() -> Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.first().map(String::as_str) == Some("time") {
+        return time_localize(args.get(1).context("time FILE [RUNS]")?, args.get(2).map(|r| r.parse()).transpose()?.unwrap_or(40));
+    }
+    if args.first().map(String::as_str) == Some("calib") {
+        return write_calibration_volume(args.get(1).context("calib OUT")?, args.get(2).map(|r| r.parse()).transpose()?.unwrap_or(0.0));
+    }
+    let path = args.first().context("usage: perception_debug FILE [needle]")?;
+    let model = NeedleModel::builtin(args.get(1).map(String::as_str).unwrap_or("30g")).context("needle")?;
+    let volume = read_nifti(std::path::Path::new(path))?;
+    let gt = volume.meta.ground_truth.clone();
+    println!("dims {:?}, voxel {:?} um", volume.dims, volume.voxel_size.map(|v| v * 1e6));
+    if let Some(gt) = &gt {
+        println!("truth: tip {:.1?} um, axis {:.4?}, depth {:.1} um", (gt.tip * 1e6).as_slice(), gt.axis.as_slice(), gt.depth * 1e6);
+    }
+    let seg = print_segmentation(&volume, &model, gt.as_ref());
+    let l = print_localization(&volume, &model, gt.as_ref());
     if let (Some(gt), Some(p)) = (&gt, &l.pose) {
-        use perception::shape::{tip_direction, NeedlePose, PosedNeedle};
-        let r = model.tip_diameter() / 2.0;
-        let line = perception::geometry::Line3 { point: p.pose.tip - tip_direction(&p.pose.axis, p.pose.roll) * r, direction: p.pose.axis };
-        let retina: Vec<_> = seg.retina.iter().map(|p| p.position).collect();
-        let extent = [volume.dims[0] as f64 * volume.voxel_size[0], volume.dims[1] as f64 * volume.voxel_size[1]];
-        let so = perception::surface::SurfaceOptions::default();
-        let ilm = perception::surface::SurfaceGrid::reconstruct(&retina, extent, &so);
-        let t0 = std::time::Instant::now();
-        let (obs, hw) = perception::localize::tip_end_observations(&volume, &seg, &line, &model, &ilm, so.tangent_k, volume.meta.distortion.as_ref());
-        let t1 = std::time::Instant::now();
-        let vt = seg.visual_tip.unwrap_or_default();
-        let per = volume.voxel_size[1] / line.direction.y.abs();
-        let range = (per + model.tip_diameter() / 2.0, 2.0 * per + model.tip_diameter());
-        let _ = perception::pose::fit_tip_end(&obs, &line, &vt, &model, p.pose.roll, range, 3.5 * volume.voxel_size[0], hw);
-        let t2 = std::time::Instant::now();
-        let pts: Vec<_> = seg.needle.iter().map(|p| p.position).collect();
-        let _ = perception::pose::estimate_pose(&pts, &line, &vt, &model, &perception::pose::PoseOptions::default());
-        println!(
-            "observations {:.2} ms, fit {:.2} ms, sr-icp {:.2} ms",
-            (t1 - t0).as_secs_f64() * 1e3,
-            (t2 - t1).as_secs_f64() * 1e3,
-            t2.elapsed().as_secs_f64() * 1e3
-        );
-        let truth = PosedNeedle::new(&model, NeedlePose { tip: gt.tip, axis: gt.axis, roll: gt.roll });
-        let fit = l.tip_end.as_ref().map(|f| PosedNeedle::new(&model, f.pose));
-        let mw = 3.5 * volume.voxel_size[0];
-        println!(
-            "visible half width {:.1} um; cost at truth {:.1}, at fit {:?}",
-            hw * 1e6,
-            perception::pose::silhouette_cost(&obs, &truth, mw, hw) * 1e12,
-            fit.as_ref().map(|f| perception::pose::silhouette_cost(&obs, f, mw, hw) * 1e12)
-        );
-        for o in &obs {
-            let t = perception::pose::section_extent(&truth, o.y);
-            let f = fit.as_ref().and_then(|f| perception::pose::section_extent(f, o.y));
-            let fmt = |e: Option<(f64, f64)>| e.map(|(a, b)| format!("[{:.1}, {:.1}]", a * 1e6, b * 1e6)).unwrap_or("-".into());
-            println!("  y {:7.1}: obs {:20} truth {:20} fit {:20}", o.y * 1e6, fmt(o.extent), fmt(t.map(|t| (t.0, t.1))), fmt(f.map(|t| (t.0, t.1))));
-        }
+        print_tip_end_detail(&volume, &model, &seg, &l, gt, p);
     }
     if let (Some(gt), Some(t)) = (&gt, l.result.tip) {
         println!("tip error {:.1} um, depth error {:?} um", (t - gt.tip).norm() * 1e6, l.result.depth.map(|d| (d - gt.depth) * 1e6));

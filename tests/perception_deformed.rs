@@ -138,6 +138,37 @@ struct Tally {
     detect_ms: Vec<f64>,
 }
 
+impl Tally {
+    /// Score one volume's detection against its truth: the curve error per B-scan and each
+    /// ROI's class, box and score. `voxel`: the volume's voxel size; `r`: the needle's radius.
+    fn add(&mut self, gt: &Truth, result: &perception::deformed::DeformedResult, voxel: [f64; 3], r: f64) {
+        let [dx, dy, dz] = voxel;
+        self.detect_ms.push(result.elapsed_ms);
+        // Curve error against the true centreline (the curve follows the top edge: + r in z).
+        for (iy, (class, _, voxel)) in gt.per_bscan.iter().enumerate() {
+            let Some(v) = voxel else { continue };
+            let s = iy as f64 * dy;
+            let e = ((result.curve.x(s) - v.x * dx).powi(2) + (result.curve.z(s) + r - v.z * dz).powi(2)).sqrt() * 1e6;
+            self.curve_err_um.entry(*class).or_default().push(e);
+        }
+        for d in &result.detections {
+            let (gt_class, gt_box, _) = gt.per_bscan[d.roi.bscan];
+            self.rois += 1;
+            *self.positives.entry(gt_class).or_default() += 1;
+            *self.confusion.entry((gt_class, d.class)).or_default() += 1;
+            let overlap = match (d.bbox, gt_box) {
+                (Some(a), Some(b)) => iou(&a, &b),
+                _ => 0.0,
+            };
+            let ok = d.class == gt_class && (gt_class == RoiClass::Nn || overlap >= IOU_THRESHOLD);
+            if d.class == gt_class && gt_class != RoiClass::Nn {
+                self.ious.entry(gt_class).or_default().push(overlap);
+            }
+            self.scored.entry(d.class).or_default().push((d.score, ok));
+        }
+    }
+}
+
 #[test]
 fn deformed_41g_needles_curve_and_roi_detection() {
     let eye = EyeModel::new(EyeParams::builtin(), 3);
@@ -145,7 +176,6 @@ fn deformed_41g_needles_curve_and_roi_detection() {
     let model = NeedleModel::builtin("41g").expect("41g model");
     let options = RenderOptions::default();
     let opts = DeformedOptions::default();
-    let [dx, dy, dz] = scanner.voxel_size();
     let r = model.radius_at(0.0);
     let mut tally = Tally::default();
     let mut render_s = 0.0;
@@ -174,29 +204,7 @@ fn deformed_41g_needles_curve_and_roi_detection() {
                 continue;
             }
         };
-        tally.detect_ms.push(result.elapsed_ms);
-        // Curve error against the true centreline (the curve follows the top edge: + r in z).
-        for (iy, (class, _, voxel)) in gt.per_bscan.iter().enumerate() {
-            let Some(v) = voxel else { continue };
-            let s = iy as f64 * dy;
-            let e = ((result.curve.x(s) - v.x * dx).powi(2) + (result.curve.z(s) + r - v.z * dz).powi(2)).sqrt() * 1e6;
-            tally.curve_err_um.entry(*class).or_default().push(e);
-        }
-        for d in &result.detections {
-            let (gt_class, gt_box, _) = gt.per_bscan[d.roi.bscan];
-            tally.rois += 1;
-            *tally.positives.entry(gt_class).or_default() += 1;
-            *tally.confusion.entry((gt_class, d.class)).or_default() += 1;
-            let overlap = match (d.bbox, gt_box) {
-                (Some(a), Some(b)) => iou(&a, &b),
-                _ => 0.0,
-            };
-            let ok = d.class == gt_class && (gt_class == RoiClass::Nn || overlap >= IOU_THRESHOLD);
-            if d.class == gt_class && gt_class != RoiClass::Nn {
-                tally.ious.entry(gt_class).or_default().push(overlap);
-            }
-            tally.scored.entry(d.class).or_default().push((d.score, ok));
-        }
+        tally.add(&gt, &result, scanner.voxel_size(), r);
     }
     let classes = [RoiClass::Nn, RoiClass::Nar, RoiClass::Nur];
     println!("{VOLUMES} volumes {DIMS:?}, {} ROIs, {} volumes without a curve; render {:.2} s/volume", tally.rois, tally.failures, render_s / VOLUMES as f64);

@@ -54,6 +54,15 @@ pub struct OctSettings {
     pub b_scans: usize,
     pub depth_px: usize,
     pub processing_latency_s: f64,
+    /// The OCT engine's A-scan rate (Hz): a volume takes `a_scans × b_scans` A-scans. The
+    /// built-in scenarios state it; a file without it gets the simulated engine's
+    /// (`devices::oct::A_SCAN_RATE_HZ`, the thesis's 27 kHz).
+    #[serde(default = "simulated_a_scan_rate")]
+    pub a_scan_rate_hz: f64,
+}
+
+fn simulated_a_scan_rate() -> f64 {
+    devices::oct::A_SCAN_RATE_HZ
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -250,6 +259,7 @@ impl Scenario {
         v.range("oct.b_scans", o.b_scans as f64, 4.0, 256.0, "")?;
         v.range("oct.depth_px", o.depth_px as f64, 64.0, 2048.0, "")?;
         v.range("oct.processing_latency_s", o.processing_latency_s, 0.0, 5.0, "s")?;
+        v.range("oct.a_scan_rate_hz", o.a_scan_rate_hz, 1e3, 1e6, "Hz")?;
         if self.perception == PerceptionMode::Image {
             // The steep needle (62° at the workflow pose) shows only ~7 A-scans across its top at
             // the quarter size (128 × 32): too few for its cross-sections and the tip-end

@@ -28,6 +28,30 @@ pub struct Cli {
     pub command: Command,
 }
 
+/// A needle model built into the binary (`specs/needles/NAME.toml`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BuiltinNeedle {
+    /// The straight 30G needle.
+    #[value(name = "30g")]
+    Gauge30,
+    /// The flexible 41G needle.
+    #[value(name = "41g")]
+    Gauge41,
+    /// The microcannula of thesis Ch. 5.
+    Microcannula,
+}
+
+impl BuiltinNeedle {
+    /// Its name in `specs/needles/`.
+    pub fn name(self) -> &'static str {
+        match self {
+            BuiltinNeedle::Gauge30 => "30g",
+            BuiltinNeedle::Gauge41 => "41g",
+            BuiltinNeedle::Microcannula => "microcannula",
+        }
+    }
+}
+
 /// How the log lines on stderr are written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum LogFormat {
@@ -79,9 +103,9 @@ pub enum Command {
         /// Write reperceive.md (every volume) and reperceive.svg (depth against time) here.
         #[arg(long, value_name = "DIR")]
         out: Option<PathBuf>,
-        /// Perceive with this needle model instead of the run's (30g, 41g, microcannula).
-        #[arg(long)]
-        needle: Option<String>,
+        /// Perceive with this built-in needle model instead of the run's.
+        #[arg(long, value_enum)]
+        needle: Option<BuiltinNeedle>,
     },
     /// The safety-case evidence report for this commit (HTML, Markdown, JSON, GSN YAML).
     Report(crate::cli::report::ReportArgs),
@@ -207,4 +231,19 @@ pub struct PivotArgs {
     /// Write the 1 ms time series (t_s, angle_deg, d_rcm_um, lambda) here.
     #[arg(long)]
     pub csv: Option<PathBuf>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::ValueEnum;
+
+    #[test]
+    fn every_builtin_needle_flag_names_a_built_in_model() {
+        for needle in BuiltinNeedle::value_variants() {
+            let model = perception::NeedleModel::builtin(needle.name()).expect("a built-in needle");
+            let flag = needle.to_possible_value().expect("a flag value");
+            assert_eq!(flag.get_name(), needle.name(), "{model:?}");
+        }
+    }
 }

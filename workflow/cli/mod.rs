@@ -57,7 +57,7 @@ pub fn dispatch(cli: Cli) -> Result<ExitStatus> {
         Command::CalibrateOct(a) => crate::cli::calibration::calibrate_oct_cli(&a)?,
         Command::Calibrate(a) => crate::cli::calibration::calibrate_cli(&a, &limits)?,
         Command::Replay { file, verify, svg } => return crate::cli::run::replay_cli(&file, verify, svg.as_deref(), &robot, &limits),
-        Command::Reperceive { file, out, needle } => crate::cli::reperceive::reperceive_cli(&file, out.as_deref(), needle.as_deref())?,
+        Command::Reperceive { file, out, needle } => crate::cli::reperceive::reperceive_cli(&file, out.as_deref(), needle.map(args::BuiltinNeedle::name))?,
         Command::Report(args) => crate::cli::report::run_report_cli(&args)?,
         Command::Bench(command) => bench::bench_cli(command, &robot, &limits)?,
     }

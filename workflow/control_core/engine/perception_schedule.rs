@@ -12,7 +12,7 @@ use devices::oct_device::{PerceptionFaults, ScanRequest, SimulatedScene};
 
 impl Engine<'_> {
     /// Start an OCT acquisition now. The volume is complete after `a_scans × b_scans` A-scans
-    /// at the OCT's A-scan rate (`devices::oct::A_SCAN_RATE_HZ`); its estimate is due after the
+    /// at the scenario's A-scan rate (`[oct] a_scan_rate_hz`); its estimate is due after the
     /// processing latency.
     pub fn request_volume(&mut self) -> u64 {
         self.volume_seq += 1;
@@ -22,7 +22,7 @@ impl Engine<'_> {
             return self.volume_seq;
         }
         let o = &self.scenario.oct;
-        let acquisition = (o.a_scans * o.b_scans) as f64 / devices::oct::A_SCAN_RATE_HZ;
+        let acquisition = (o.a_scans * o.b_scans) as f64 / o.a_scan_rate_hz;
         let latency = o.processing_latency_s + self.active_faults.oct_late;
         self.pending.push_back(PendingResult::Acquiring { volume_seq: self.volume_seq, started_at: self.time, acquired_at: self.time + acquisition, latency });
         self.volume_seq
