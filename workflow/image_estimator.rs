@@ -17,7 +17,7 @@
 //! the retina are also averaged ([`TipTrack`]): one half-resolution volume places a steep
 //! needle's tip along its axis only to a lateral column's worth of its tip-end sections, and the
 //! encoder prediction carries the error of the tip it starts from to the end of the insertion. A
-//! confident tip farther off the track than [`TRACK_GATE`] is rejected, or, at the ILM, where the
+//! confident tip farther off the track than its gate (`[image_estimator] track_gate`) is rejected, or, at the ILM, where the
 //! dimpled retina merges with the tip, taken as undetermined and fused.
 //! A microcannula in the tissue uses Eq. 5.7 with a needle calibration the
 //! estimator makes itself from its first confident volumes above the retina (Ch. 5, averaged over
@@ -51,10 +51,7 @@ use perception::surface::SurfaceGrid;
 use perception::{localize, EstimatorKind, Localization, LocalizeOptions, NeedleCalibration, NeedleKind, NeedleModel, PerceptionResult, Rejection, Volume};
 use std::sync::Arc;
 
-pub use perception::tip_track::{TipTrack, TRACK_GATE};
-
-/// Volumes averaged into the microcannula calibration (thesis Ch. 5: 5).
-const CALIBRATION_VOLUMES: usize = 5;
+pub use perception::tip_track::TipTrack;
 
 /// Why an image estimator could not be set up.
 #[derive(Debug, thiserror::Error)]
@@ -152,8 +149,10 @@ pub struct ImageEstimator {
     /// The last confident tip estimate above the retina (frame O): the anchor of the encoder
     /// prediction. No prediction is fused before there is one.
     anchor: Option<Vector3<f64>>,
-    /// Microcannula: volumes above the retina collected for the calibration, and the result.
+    /// Microcannula: volumes above the retina collected for the calibration, how many it
+    /// averages (thesis Ch. 5: 5), and the result.
     calibration_volumes: Vec<Volume>,
+    calibration_volumes_needed: usize,
     calibration: Option<NeedleCalibration>,
     /// The retinal surface of the anchor volume (above the retina, undeformed), frame S.
     reference_ilm: Option<Arc<SurfaceGrid>>,
@@ -185,6 +184,7 @@ impl ImageEstimator {
     /// depth_px over the 3 × 3 × 2 mm field of `T_WO`.
     pub fn new(needle: &str, dims: [usize; 3]) -> Result<Self, ImageEstimatorError> {
         let model = NeedleModel::builtin(needle).ok_or_else(|| ImageEstimatorError::UnknownNeedle(needle.to_string()))?;
+        let tuning = crate::control_core::tuning::WorkflowTuning::builtin().image_estimator;
         let wrong = if model.kind == NeedleKind::Microcannula { "30g" } else { "microcannula" };
         let wrong_needle = NeedleModel::builtin(wrong).ok_or_else(|| ImageEstimatorError::UnknownNeedle(wrong.to_string()))?;
         // Validate the dimensions once, so a bad scenario fails at construction, not per volume.
@@ -197,9 +197,13 @@ impl ImageEstimator {
             calibration_volumes: Vec::new(),
             calibration: None,
             reference_ilm: None,
-            track: TipTrack::default(),
+            track: TipTrack::new(tuning.track_volumes, tuning.track_gate),
+            calibration_volumes_needed: tuning.calibration_volumes,
             // The ILM is detected to whole voxels: its heights' quantum is the axial voxel size.
-            retina: RetinaTracker::new(RegistrationOptions { height_resolution: SCAN_RANGE_3MM[2] / dims[2].max(1) as f64, ..RegistrationOptions::default() }),
+            retina: RetinaTracker::new(
+                RegistrationOptions { height_resolution: SCAN_RANGE_3MM[2] / dims[2].max(1) as f64, ..RegistrationOptions::default() },
+                tuning.retina_reference_coverage,
+            ),
             last_seen: None,
             dump_rejected: std::env::var_os("SUBRETINAL_DUMP_VOLUMES").map(std::path::PathBuf::from),
         })
@@ -258,7 +262,7 @@ impl ImageEstimator {
                 let predicted = knowledge.encoder.and_then(|e| self.track.predict(&e));
                 innovation = seen_o.zip(predicted).map(|(seen, p)| (seen - p).norm());
                 let ilm = localization.ilm.clone();
-                if innovation.is_some_and(|d| d > TRACK_GATE) {
+                if innovation.is_some_and(|d| d > self.track.gate()) {
                     // The image and the encoders disagree. At the ILM that is the contact itself
                     // (the tip's sections merge with the dimpled retina, so the image places the
                     // tip wrongly): then the tip is undetermined in this volume and the track's
@@ -267,15 +271,17 @@ impl ImageEstimator {
                     let predicted_s = predicted.map(|p| pattern.inverse_transform_point(&Point3::from(p)).coords);
                     let line = localization.axis.as_ref().map(|a| &a.line);
                     let fused = predicted_s.ok_or(Rejection::TipUndetermined).and_then(|p| self.fuse(&volume, &localization, &model, &p, line));
-                    let contact_zone = -(TRACK_GATE + self.options.tissue_contact_margin);
+                    let contact_zone = -(self.track.gate() + self.options.tissue_contact_margin);
                     result = match fused {
                         Ok(f) if f.depth() > contact_zone => self.fused_result(&stamp, &localization, f),
-                        _ => reject(Rejection::OffEncoderTrack { distance: innovation.unwrap_or(f64::NAN), volumes: self.track.len(), gate: TRACK_GATE }),
+                        _ => {
+                            reject(Rejection::OffEncoderTrack { distance: innovation.unwrap_or(f64::NAN), volumes: self.track.len(), gate: self.track.gate() })
+                        }
                     };
                 } else {
                     let track_start = self.track.is_empty();
                     if let (Some(encoder), Some(seen)) = (knowledge.encoder, seen_o) {
-                        // Consistent: the result's tip is the track's mean (see `TRACK_VOLUMES`),
+                        // Consistent: the result's tip is the track's mean (`[image_estimator] track_volumes`),
                         // its depth under the undeformed ILM as a fused one's (Eq. 5.8, 5.9): a
                         // needle tens of µm above the ILM already disturbs this volume's surface
                         // under its tip (measured: 8 µm on the 30G 31 µm above it), which then
@@ -306,7 +312,7 @@ impl ImageEstimator {
                     }
                     if model.kind == NeedleKind::Microcannula && self.calibration.is_none() && fitted == FittedModel::Mounted {
                         self.calibration_volumes.push(volume.clone());
-                        if self.calibration_volumes.len() >= CALIBRATION_VOLUMES {
+                        if self.calibration_volumes.len() >= self.calibration_volumes_needed {
                             self.calibration = perception::calibrate_needle(&self.calibration_volumes, &model, &options).ok();
                             self.calibration_volumes.clear();
                         }

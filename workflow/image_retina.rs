@@ -30,9 +30,6 @@ use nalgebra::{Isometry3, Point3, Vector3};
 use perception::retina_motion::{register, NeedleFootprint, ReferenceSurface, RegistrationOptions, ReliefMotion, SurfaceRegistration};
 use perception::{Localization, PerceptionResult, RetinaMotion};
 
-/// Fewest measured cells (fraction of the grid) for an ILM to become the reference.
-pub const REFERENCE_COVERAGE: f64 = 0.6;
-
 /// The reference ILM (frame S) and the last registration against it.
 struct Reference {
     seq: u64,
@@ -51,6 +48,8 @@ pub struct RetinaFix {
 /// Keeps the reference ILM and registers each later volume's ILM to it (module docs).
 pub struct RetinaTracker {
     options: RegistrationOptions,
+    /// Fewest measured cells (fraction of the grid) for an ILM to become the reference.
+    reference_coverage: f64,
     reference: Option<Reference>,
     /// The last volume's registration (or why there was none), for diagnostics.
     pub last_fix: Option<Result<RetinaFix, String>>,
@@ -58,13 +57,13 @@ pub struct RetinaTracker {
 
 impl Default for RetinaTracker {
     fn default() -> Self {
-        Self::new(RegistrationOptions::default())
+        Self::new(RegistrationOptions::default(), crate::control_core::tuning::WorkflowTuning::builtin().image_estimator.retina_reference_coverage)
     }
 }
 
 impl RetinaTracker {
-    pub fn new(options: RegistrationOptions) -> Self {
-        Self { options, reference: None, last_fix: None }
+    pub fn new(options: RegistrationOptions, reference_coverage: f64) -> Self {
+        Self { options, reference_coverage, reference: None, last_fix: None }
     }
 
     /// The reference volume's sequence number, once there is one.
@@ -112,7 +111,7 @@ impl RetinaTracker {
             return Err("no needle footprint".into());
         }
         let start = std::time::Instant::now();
-        if self.reference.is_none() && ilm.coverage() >= REFERENCE_COVERAGE {
+        if self.reference.is_none() && ilm.coverage() >= self.reference_coverage {
             let surface = ReferenceSurface::new(ilm, footprints, &self.options).map_err(|e| format!("reference: {e}"))?;
             self.reference = Some(Reference { seq: volume_seq, surface, last: None });
         }

@@ -21,18 +21,41 @@ pub struct EncoderTrack {
 /// steps move the needle by 20 µm between volumes, so these errors differ from volume to volume
 /// and their mean is better than the last one alone — and the last one alone is what an encoder
 /// prediction would otherwise start from, for the whole depth under the ILM.
-const TRACK_VOLUMES: usize = 8;
+/// The default of [`TipTrack::new`]'s `volumes` (the workflow's is in specs/workflow.toml).
+pub const TRACK_VOLUMES: usize = 8;
 /// Largest distance (m) between a confident image tip and the track of the earlier volumes
 /// (twice the largest single-volume error above): farther, the image and the encoders disagree.
+/// The default of [`TipTrack::new`]'s `gate`.
 pub const TRACK_GATE: f64 = 50e-6;
 
 /// The tips seen along one axial track, each with the track position it was seen at.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct TipTrack {
     seen: Vec<(Vector3<f64>, f64)>,
+    volumes: usize,
+    gate: f64,
+}
+
+impl Default for TipTrack {
+    fn default() -> Self {
+        Self::new(TRACK_VOLUMES, TRACK_GATE)
+    }
 }
 
 impl TipTrack {
+    /// A track averaging the latest `volumes` tips (at least one), gating tips farther than
+    /// `gate` (m) from it.
+    pub fn new(volumes: usize, gate: f64) -> Self {
+        let volumes = volumes.max(1);
+        Self { seen: Vec::with_capacity(volumes), volumes, gate }
+    }
+
+    /// Largest distance (m) of a confident tip from the track before the image and the
+    /// encoders disagree.
+    pub fn gate(&self) -> f64 {
+        self.gate
+    }
+
     pub fn len(&self) -> usize {
         self.seen.len()
     }
@@ -45,9 +68,9 @@ impl TipTrack {
         self.seen.clear();
     }
 
-    /// Add a tip (frame O) seen at `along` on the track, keeping the latest `TRACK_VOLUMES`.
+    /// Add a tip (frame O) seen at `along` on the track, keeping the latest `volumes`.
     pub fn push(&mut self, tip: Vector3<f64>, along: f64) {
-        if self.seen.len() == TRACK_VOLUMES {
+        if self.seen.len() >= self.volumes {
             self.seen.remove(0);
         }
         self.seen.push((tip, along));
@@ -85,5 +108,19 @@ mod tests {
         assert!((predicted - (Vector3::new(1e-3, 1.5e-3, 1e-3) + axis * at)).norm() < 1e-12, "{predicted:?}");
         track.clear();
         assert!(track.is_empty());
+    }
+
+    #[test]
+    fn a_track_keeps_as_many_tips_as_it_is_given_and_its_gate() {
+        let mut track = TipTrack::new(3, 20e-6);
+        for k in 0..5 {
+            track.push(Vector3::new(k as f64 * 1e-6, 0.0, 0.0), 0.0);
+        }
+        assert_eq!(track.len(), 3);
+        assert_eq!(track.gate(), 20e-6);
+        // The latest three (2, 3, 4 µm) average to 3 µm.
+        let predicted = track.predict(&EncoderTrack { along: 0.0, axis_o: Vector3::z() }).expect("a prediction");
+        assert!((predicted.x - 3e-6).abs() < 1e-15, "{predicted:?}");
+        assert_eq!(TipTrack::new(0, 1e-6).volumes, 1);
     }
 }

@@ -47,6 +47,21 @@ pub struct ScanTuning {
     pub ilm_depth_fraction: f64,
 }
 
+/// `[image_estimator]`: how the image estimator combines volumes (SPEC §5.6, thesis Ch. 5).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageEstimatorTuning {
+    /// Confident tips above the retina averaged along one axial track (the latest this many).
+    pub track_volumes: usize,
+    /// m: largest distance of a confident tip from the track before the image and the encoders
+    /// disagree (twice the largest single-volume error along the axis at half resolution).
+    pub track_gate: f64,
+    /// Volumes above the retina averaged into the microcannula's needle calibration.
+    pub calibration_volumes: usize,
+    /// Fewest measured cells (fraction of the grid) for an ILM to become the retina's reference.
+    pub retina_reference_coverage: f64,
+}
+
 /// `[drive]`: the phases' cycle loop.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -192,6 +207,7 @@ pub struct WorkflowTuning {
     pub planner: PlannerTuning,
     pub drive: DriveTuning,
     pub scan: ScanTuning,
+    pub image_estimator: ImageEstimatorTuning,
     pub approach: ApproachTuning,
     pub trocar_registration: TrocarRegistrationTuning,
     pub rcm: RcmTuning,
@@ -245,6 +261,11 @@ impl WorkflowTuning {
         v.positive("planner.min_cos_incidence", p.min_cos_incidence, 1.0, "")?;
         v.positive("drive.settle_timeout_margin", self.drive.settle_timeout_margin, 60.0, "s")?;
         v.range("scan.ilm_depth_fraction", self.scan.ilm_depth_fraction, 0.05, 0.95, "")?;
+        let e = &self.image_estimator;
+        v.range("image_estimator.track_volumes", e.track_volumes as f64, 1.0, 64.0, "")?;
+        v.positive("image_estimator.track_gate", e.track_gate, 1e-3, "m")?;
+        v.range("image_estimator.calibration_volumes", e.calibration_volumes as f64, 1.0, 50.0, "")?;
+        v.positive("image_estimator.retina_reference_coverage", e.retina_reference_coverage, 1.0, "")?;
         let a = &self.approach;
         v.positive("approach.pre_entry_distance", a.pre_entry_distance, 20e-3, "m")?;
         v.positive("approach.arrival_position", a.arrival_position, 10e-6, "m")?;
