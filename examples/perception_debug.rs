@@ -65,7 +65,7 @@ fn print_segmentation(volume: &perception::Volume, model: &NeedleModel, gt: Opti
     let opts = SegmentationOptions::for_needle(model.diameter, model.tip_diameter());
     let nz = volume.dims[2];
     let stats: Vec<_> = (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), nz, &opts)).collect();
-    let seg = segment(&volume, &stats, &opts);
+    let seg = segment(volume, &stats, &opts);
     println!(
         "segmentation: voted boxes {}, needle boxes {}, needle pts {}, retina pts {}, votes {}, merged {}, tip_at_low_y {}, tip bscan {:?}",
         seg.voted_boxes,
@@ -167,23 +167,23 @@ fn print_tip_end_detail(
     let so = perception::surface::SurfaceOptions::default();
     let ilm = perception::surface::SurfaceGrid::reconstruct(&retina, extent, &so);
     let t0 = std::time::Instant::now();
-    let (obs, hw) = perception::localize::tip_end_observations(&volume, &seg, &line, &model, &ilm, so.tangent_k, volume.meta.distortion.as_ref());
+    let (obs, hw) = perception::localize::tip_end_observations(volume, seg, &line, model, &ilm, so.tangent_k, volume.meta.distortion.as_ref());
     let t1 = std::time::Instant::now();
     let vt = seg.visual_tip.unwrap_or_default();
     let per = volume.voxel_size[1] / line.direction.y.abs();
     let range = (per + model.tip_diameter() / 2.0, 2.0 * per + model.tip_diameter());
-    let _ = perception::pose::fit_tip_end(&obs, &line, &vt, &model, p.pose.roll, range, 3.5 * volume.voxel_size[0], hw);
+    let _ = perception::pose::fit_tip_end(&obs, &line, &vt, model, p.pose.roll, range, 3.5 * volume.voxel_size[0], hw);
     let t2 = std::time::Instant::now();
     let pts: Vec<_> = seg.needle.iter().map(|p| p.position).collect();
-    let _ = perception::pose::estimate_pose(&pts, &line, &vt, &model, &perception::pose::PoseOptions::default());
+    let _ = perception::pose::estimate_pose(&pts, &line, &vt, model, &perception::pose::PoseOptions::default());
     println!(
         "observations {:.2} ms, fit {:.2} ms, sr-icp {:.2} ms",
         (t1 - t0).as_secs_f64() * 1e3,
         (t2 - t1).as_secs_f64() * 1e3,
         t2.elapsed().as_secs_f64() * 1e3
     );
-    let truth = PosedNeedle::new(&model, NeedlePose { tip: gt.tip, axis: gt.axis, roll: gt.roll });
-    let fit = l.tip_end.as_ref().map(|f| PosedNeedle::new(&model, f.pose));
+    let truth = PosedNeedle::new(model, NeedlePose { tip: gt.tip, axis: gt.axis, roll: gt.roll });
+    let fit = l.tip_end.as_ref().map(|f| PosedNeedle::new(model, f.pose));
     let mw = 3.5 * volume.voxel_size[0];
     println!(
         "visible half width {:.1} um; cost at truth {:.1}, at fit {:?}",

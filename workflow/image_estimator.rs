@@ -287,7 +287,7 @@ impl ImageEstimator {
                         // under its tip (measured: 8 µm on the 30G 31 µm above it), which then
                         // also stayed in every fused depth to the end.
                         self.track.push(seen, encoder.along);
-                        let line = localization.axis.as_ref().map(|a| a.line.clone());
+                        let line = localization.axis.as_ref().map(|a| a.line);
                         if let (Some(mean_o), Some(tip_s), Some(ilm)) = (self.track.predict(&encoder), result.tip, ilm.as_deref()) {
                             let mean_s = pattern.inverse_transform_point(&Point3::from(mean_o)).coords;
                             let ilm_z = match (&line, track_start) {

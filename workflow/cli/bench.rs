@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 pub fn bench_cli(command: BenchCommand, robot: &devices::RobotParams, limits: &safety::Limits) -> Result<()> {
     match command {
         BenchCommand::Rcm { steps, json } => {
-            let t = crate::bench::bench_rcm_step(&robot, &limits, steps.max(1));
+            let t = crate::bench::bench_rcm_step(robot, limits, steps.max(1));
             if json {
                 println!("{}", serde_json::to_string_pretty(&t)?);
             } else {
@@ -19,7 +19,7 @@ pub fn bench_cli(command: BenchCommand, robot: &devices::RobotParams, limits: &s
             }
         }
         BenchCommand::Watchdog { ticks, json } => {
-            let t = crate::bench::bench_watchdog_tick(&robot, &limits, ticks.max(1));
+            let t = crate::bench::bench_watchdog_tick(robot, limits, ticks.max(1));
             if json {
                 println!("{}", serde_json::to_string_pretty(&t)?);
             } else {
@@ -47,7 +47,7 @@ pub fn bench_cli(command: BenchCommand, robot: &devices::RobotParams, limits: &s
             if !(10.0..=10_000.0).contains(&rate) {
                 bail_input!("--rate {rate}: must be in [10, 10000] Hz");
             }
-            let r = crate::cli::link_bench::bench_link(&robot, seconds, rate)?;
+            let r = crate::cli::link_bench::bench_link(robot, seconds, rate)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
@@ -71,7 +71,7 @@ pub fn bench_cli(command: BenchCommand, robot: &devices::RobotParams, limits: &s
             if !(seconds > 0.0 && seconds <= 3600.0) {
                 bail_input!("--seconds {seconds}: must be in (0, 3600]");
             }
-            let r = crate::bench::bench_realtime(&robot, &limits, seconds, with_load);
+            let r = crate::bench::bench_realtime(robot, limits, seconds, with_load);
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {

@@ -201,7 +201,7 @@ fn execute_runs(runs: &[PlannedRun], base: &RunConfig, catalogue: &FaultCatalogu
                 bar.set_message(format!("{} failed", failures.load(Ordering::Relaxed)));
                 bar.inc(1);
                 let done = finished.fetch_add(1, Ordering::Relaxed) + 1;
-                if log_every.is_some_and(|every| done % every == 0 || done == runs.len()) {
+                if log_every.is_some_and(|every| done.is_multiple_of(every) || done == runs.len()) {
                     eprintln!("{done}/{} runs, {} failed, {:.0} s", runs.len(), failures.load(Ordering::Relaxed), wall.elapsed().as_secs_f64());
                 }
             });

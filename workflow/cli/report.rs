@@ -82,7 +82,7 @@ fn snapshot_self(dir: &std::path::Path) -> anyhow::Result<std::path::PathBuf> {
 /// Run a subcommand of the snapshot of this executable (so the evidence comes from the same build).
 fn run_self(exe: &std::path::Path, args: &[&str], what: &str) -> anyhow::Result<()> {
     eprintln!("report: running {} {}", exe.display(), args.join(" "));
-    let out = Command::new(&exe).args(args).output().with_context(|| format!("cannot start {}", exe.display()))?;
+    let out = Command::new(exe).args(args).output().with_context(|| format!("cannot start {}", exe.display()))?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
         if err.contains("unrecognized subcommand") || err.contains("unexpected argument") {

@@ -22,7 +22,7 @@ pub fn kin_cli(command: KinCommand, robot: &devices::RobotParams) -> Result<()> 
                     robot.motors.slider_max
                 );
             }
-            let pose = devices::RobotGeometry::from_params(&robot).forward(&q);
+            let pose = devices::RobotGeometry::from_params(robot).forward(&q);
             if json {
                 let out = serde_json::json!({ "tip": pose.tip.as_slice(), "base": pose.base.as_slice(), "axis": pose.axis.as_slice() });
                 println!("{}", serde_json::to_string_pretty(&out)?);
@@ -36,7 +36,7 @@ pub fn kin_cli(command: KinCommand, robot: &devices::RobotParams) -> Result<()> 
         KinCommand::Ik { tip, axis, json } => {
             let t = Vector3::from(parse_vector::<3>(&tip).context("--tip expects x,y,z in metres")?);
             let a = Vector3::from(parse_vector::<3>(&axis).context("--axis expects ux,uy,uz")?);
-            let q = devices::RobotGeometry::from_params(&robot).inverse(&t, &a).context("no inverse-kinematics solution")?;
+            let q = devices::RobotGeometry::from_params(robot).inverse(&t, &a).context("no inverse-kinematics solution")?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "motors": q.as_slice() }))?);
             } else {
@@ -58,7 +58,7 @@ pub fn pivot_cli(args: &PivotArgs, robot: &devices::RobotParams, limits: &safety
         rate_hz: args.rate.unwrap_or(limits.control.rate_hz),
         seed: args.seed,
     };
-    let report = crate::pivot::run_pivot(&settings, &robot, &limits)?;
+    let report = crate::pivot::run_pivot(&settings, robot, limits)?;
     if let Some(path) = &args.csv {
         crate::pivot::write_csv(&report, path).with_context(|| format!("writing {}", path.display()))?;
     }

@@ -149,7 +149,7 @@ pub fn validate_time(text: &str) -> Result<()> {
     };
     let numbers = |s: &str| !s.is_empty() && s.chars().all(|c| c.is_ascii_digit());
     let parts: Vec<&str> = clock.split(':').collect();
-    let ok = days.map_or(true, numbers) && parts.iter().all(|p| numbers(p)) && parts.len() <= 3 && parts.iter().skip(1).all(|p| p.len() <= 2);
+    let ok = days.is_none_or(numbers) && parts.iter().all(|p| numbers(p)) && parts.len() <= 3 && parts.iter().skip(1).all(|p| p.len() <= 2);
     if !ok {
         bail!("--time {text}: expected a Slurm time limit, e.g. 02:00:00 or 1-00:00:00 ([D-]HH:MM:SS, MM or MM:SS)");
     }

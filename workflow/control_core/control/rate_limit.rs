@@ -31,7 +31,7 @@ pub fn dominant_component(m: &[f64; 5], limits: &InputLimits) -> Option<usize> {
     let mut best: Option<(usize, f64)> = None;
     for (i, (&mi, &vi)) in m.iter().zip(limits.v_max.iter()).enumerate() {
         let normalised = if mi.is_finite() { mi.abs() / vi } else { 0.0 };
-        if normalised > 0.0 && best.map_or(true, |(_, b)| normalised > b) {
+        if normalised > 0.0 && best.is_none_or(|(_, b)| normalised > b) {
             best = Some((i, normalised));
         }
     }

@@ -94,7 +94,7 @@ impl SafetyLink {
         match self {
             SafetyLink::Inline(watchdog) => watchdog.raise(trip),
             SafetyLink::Thread(on_thread) => {
-                on_thread.trips.push(trip.clone());
+                on_thread.trips.push(trip);
                 if on_thread.thread.send(WatchdogInput::Raise(trip)).is_err() {
                     on_thread.inputs_lost += 1;
                 }
