@@ -39,3 +39,24 @@ fn faulted_image_run_allocates_nothing_in_its_control_cycles() {
     );
     assert_eq!(summary.control_cycle_allocations, 0);
 }
+
+/// The engine clones each released estimate for the recording and keeps the last usable one: a
+/// rejection's text is shared, so the clone of any rejected result allocates nothing.
+#[test]
+fn cloning_a_rejected_estimate_allocates_nothing() {
+    use perception::{EstimatorKind, PerceptionResult, Rejection};
+    let reasons = [
+        Rejection::NoAcquisition("OCT: no scene for scan 7".into()),
+        Rejection::EstimatorUnavailable("image estimator: unknown needle".into()),
+        Rejection::NoCalibrationFeature { needle: "30g".into() },
+        Rejection::TooNoisy,
+    ];
+    for reason in reasons {
+        let result = PerceptionResult::rejected(7, 1.0, 1.03, reason, EstimatorKind::Image);
+        let before = thread_allocations();
+        let copy = result.clone();
+        let allocations = thread_allocations() - before;
+        assert_eq!(allocations, 0, "cloning {:?} allocated {allocations} times", result.rejected);
+        assert_eq!(copy, result);
+    }
+}

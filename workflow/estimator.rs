@@ -85,7 +85,7 @@ impl Estimator for SimulatedSurrogate {
                 request.sequence,
                 request.ended_at,
                 order.due,
-                perception::Rejection::NoAcquisition(devices::OctDeviceError::NoScene { sequence: request.sequence }.to_string()),
+                perception::Rejection::NoAcquisition(devices::OctDeviceError::NoScene { sequence: request.sequence }.to_string().into()),
                 EstimatorKind::Surrogate,
             ),
         }

@@ -65,12 +65,12 @@ pub enum ImageEstimatorError {
 /// Stands in for an image estimator that could not be set up: every volume is rejected with the
 /// reason, so the run holds and aborts safely instead of moving on estimates it does not have.
 pub struct RejectingEstimator {
-    reason: String,
+    reason: std::sync::Arc<str>,
 }
 
 impl RejectingEstimator {
     pub fn new(reason: impl Into<String>) -> Self {
-        Self { reason: reason.into() }
+        Self { reason: reason.into().into() }
     }
 }
 
@@ -119,7 +119,13 @@ impl Estimator for ImagePipeline {
         let acquisition = match self.oct.acquire(request) {
             Ok(acquisition) => acquisition,
             Err(e) => {
-                return PerceptionResult::rejected(request.sequence, request.ended_at, order.due, Rejection::NoAcquisition(e.to_string()), EstimatorKind::Image)
+                return PerceptionResult::rejected(
+                    request.sequence,
+                    request.ended_at,
+                    order.due,
+                    Rejection::NoAcquisition(e.to_string().into()),
+                    EstimatorKind::Image,
+                )
             }
         };
         // The fault stage: the wrong model fitted, the depth reported too shallow.

@@ -3,8 +3,10 @@
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 
-/// Why a volume could not support an estimate. Lengths in metres.
+/// Why a volume could not support an estimate. Lengths in metres. Texts are shared (`Arc<str>`):
+/// the control cycle clones results to record them, and a clone must not allocate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case", tag = "kind", content = "detail")]
 pub enum Rejection {
@@ -15,9 +17,9 @@ pub enum Rejection {
     /// The tip cannot be determined from this volume alone and no calibration is available.
     TipUndetermined,
     /// The OCT device delivered no volume for the scan (the reason as the device gave it).
-    NoAcquisition(String),
+    NoAcquisition(Arc<str>),
     /// No estimator could be set up (the reason), so every volume is refused.
-    EstimatorUnavailable(String),
+    EstimatorUnavailable(Arc<str>),
     /// The voxel data does not fill the stated dimensions.
     MalformedVolume {
         dims: [usize; 3],
@@ -44,7 +46,7 @@ pub enum Rejection {
     },
     /// The needle model has no body/thin-part feature to calibrate (Ch. 5 needs a microcannula).
     NoCalibrationFeature {
-        needle: String,
+        needle: Arc<str>,
     },
     /// The calibration found no width profile or body axis.
     BodyAxisNotFound,

@@ -35,7 +35,7 @@ fn check_body_dimensions(model: &NeedleModel, d2: f64, l: f64) -> Result<(), Rej
 /// the per-volume results (Ch. 5, Eq. 5.2–5.6).
 pub fn calibrate_needle(volumes: &[Volume], model: &NeedleModel, options: &LocalizeOptions) -> Result<NeedleCalibration, Rejection> {
     if model.kind != NeedleKind::Microcannula {
-        return Err(Rejection::NoCalibrationFeature { needle: model.name.clone() });
+        return Err(Rejection::NoCalibrationFeature { needle: model.name.as_str().into() });
     }
     let mut parts = Vec::new();
     let mut last_err = Rejection::NeedleAbsent;
