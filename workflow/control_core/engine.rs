@@ -24,11 +24,13 @@ use statig::blocking::{IntoStateMachineExt, StateMachine};
 use std::collections::VecDeque;
 
 mod operator_io;
+pub use operator_io::OperatorConsole;
 mod perception_schedule;
 mod phase_context;
 mod transition_records;
 mod trips;
 mod world;
+pub use world::SimulatedTruth;
 
 /// Where recorded values go. The control loop calls it every cycle: implementations must not
 /// block (the MCAP recorder's handle uses a bounded queue and counts drops).
@@ -121,10 +123,6 @@ pub struct Engine<'s> {
     /// The robot: the simulator in-line, or the robot adapter task behind channels.
     pub robot: RobotLink,
     pub eye: EyeModel,
-    /// The true robot mount in W (the controller only knows `nominal_mount`).
-    true_mount: Isometry3<f64>,
-    /// The eye's displacement (fault `eye.translate` / `eye.rotate`), applied to W-points.
-    eye_motion: Isometry3<f64>,
     /// The OCT volume frame in W: where the workflow placed the scan.
     pub t_wo: Isometry3<f64>,
     /// The scan pattern every acquisition asks for (`crate::control_core::scan_plan`).
@@ -168,10 +166,6 @@ pub struct Engine<'s> {
     pub period: f64,
     sink: &'s dyn RecordSink,
     digest: Sha256,
-    pub peaks: Peaks,
-    last_true_tip: Option<Vector3<f64>>,
-    last_true_axis: Option<Vector3<f64>>,
-    last_true_slider: Option<f64>,
     pub trips: Vec<TripEntry>,
     pub transitions: Vec<TransitionRecord>,
     transition_records: transition_records::TransitionRecords,
@@ -197,19 +191,9 @@ pub struct Engine<'s> {
     pub calibration_record: Option<CalibrationRecord>,
     /// Hand-eye residual (mean, max, accepted) of the calibration phase.
     pub calibration_report: Option<(f64, f64, bool)>,
-    /// Ground-truth depth when the insertion ended (m).
-    pub final_true_depth: Option<f64>,
     /// The depth estimate the insertion ended on (m).
     pub final_estimated_depth: Option<f64>,
-    /// Where the RCM point really is in the eye frame (the trocar), set at registration.
-    pub registered_rcm_eye: Option<Vector3<f64>>,
     pub estopped: bool,
-    /// Eye motion still to apply: (motion per second as translation + axis-angle, seconds left).
-    eye_ramp: Option<(Vector3<f64>, Vector3<f64>, f64)>,
-    /// One-shot master spike: until this time.
-    master_spike_until: f64,
-    /// When the link fault's chaos window ends (a run over the robot link with a chaos proxy).
-    link_chaos_until: Option<f64>,
     /// Simulated lockstep time, or the wall clock of `run --realtime`.
     pub clock: Box<dyn ControlClock + 's>,
     /// Heartbeat and state ages per cycle of a real-time run (`None` in lockstep).
@@ -217,19 +201,11 @@ pub struct Engine<'s> {
     /// Where transitions, trips and faults are logged (queued off the control thread when the
     /// orchestra runs).
     pub log: LogPort,
-    /// The operator console, when one is attached (polled once per cycle, never waited on).
-    pub operator: Option<std::sync::mpsc::Receiver<OperatorCommand>>,
-    /// Whether the console takes typed answers (approval, acknowledgement); otherwise the
-    /// phases ask their closures.
-    pub operator_answers: bool,
-    /// An operator command a phase has not consumed yet.
-    operator_pending: Option<OperatorCommand>,
-    /// Operator aborts received so far.
-    operator_aborts: u32,
-    /// Treat SIGINT/SIGTERM as the operator's abort (the CLI's runs; never tests or campaigns).
-    pub abort_on_signal: bool,
-    /// The signal that aborted the run, once one has.
-    aborted_by_signal: Option<&'static str>,
+    /// The operator's side: the console, its answers and aborts (`operator_io`).
+    pub operator: OperatorConsole,
+    /// The simulated world's truth beside the cycle (`world`): never read by the controller, the
+    /// watchdog or perception.
+    pub world: SimulatedTruth,
     /// Heap allocations the control thread made inside [`Engine::step`] so far. Counted only
     /// where [`crate::alloc_count::CountingAllocator`] is the global allocator (the binary, the
     /// allocation test); 0 elsewhere.
@@ -304,8 +280,6 @@ impl<'s> Engine<'s> {
             tuning: *WorkflowTuning::builtin(),
             geometry,
             eye,
-            true_mount,
-            eye_motion: Isometry3::identity(),
             t_wo,
             scan_pattern,
             scene_feed: None,
@@ -330,10 +304,6 @@ impl<'s> Engine<'s> {
             cycle: 0,
             sink,
             digest: Sha256::new(),
-            peaks: Peaks { min_rpe_margin: f64::INFINITY, ..Peaks::default() },
-            last_true_tip: None,
-            last_true_axis: None,
-            last_true_slider: None,
             trips: Vec::with_capacity(TRIPS),
             transitions: Vec::with_capacity(transition_records::TRANSITIONS),
             transition_records: transition_records::TransitionRecords::new(),
@@ -349,22 +319,13 @@ impl<'s> Engine<'s> {
             calibration_outliers_to_place: None,
             calibration_report: None,
             calibration_record: None,
-            final_true_depth: None,
             final_estimated_depth: None,
-            registered_rcm_eye: None,
             estopped: false,
-            eye_ramp: None,
-            master_spike_until: f64::NEG_INFINITY,
-            link_chaos_until: None,
             clock: Box::new(SimulatedClock),
             meter: None,
             log: LogPort::Inline,
-            operator: None,
-            operator_answers: false,
-            operator_pending: None,
-            operator_aborts: 0,
-            abort_on_signal: false,
-            aborted_by_signal: None,
+            operator: OperatorConsole::default(),
+            world: SimulatedTruth::new(true_mount),
             cycle_allocations: 0,
             first_allocating_cycle: None,
             robot_params,
@@ -444,7 +405,7 @@ impl<'s> Engine<'s> {
     /// The true needle pose in the (possibly moved) eye's frame, from the true motor positions.
     pub fn true_pose_in_eye(&self) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
         let pose = self.geometry.forward(&self.robot.true_positions());
-        let to_eye = self.eye_motion.inverse() * self.true_mount;
+        let to_eye = self.world.eye_motion.inverse() * self.world.true_mount;
         let tip = to_eye.transform_point(&Point3::from(pose.tip)).coords;
         let base = to_eye.transform_point(&Point3::from(pose.base)).coords;
         (tip, base, to_eye.transform_vector(&pose.axis))
@@ -493,7 +454,7 @@ impl<'s> Engine<'s> {
         let mut telemetry = ControlTelemetry::default();
         if !stalled {
             let mut shaped = *input;
-            if self.time < self.master_spike_until {
+            if self.time < self.world.master_spike_until {
                 shaped.m[0] += self.active_faults.master_spike;
             }
             let (mut command, t) = self.controller.cycle_after(self.time, periods, &state, &shaped);

@@ -323,7 +323,7 @@ pub fn approve_insertion(engine: &mut Engine, calibration: HandEyeCalibration, a
     if engine.watchdog_alive && heartbeat_fresh {
         engine.dispatch(Event::WatchdogArmed, "watchdog armed");
     }
-    let approved = if engine.operator_answers {
+    let approved = if engine.operator.answers {
         let timeout = engine.scenario.timeouts.approval_s;
         let question = format!("{} [y/n within {timeout:.0} s]", approval_question(engine));
         engine.wait_for_operator(&[OperatorCommand::Approve, OperatorCommand::Reject], timeout, question) == Some(OperatorCommand::Approve)

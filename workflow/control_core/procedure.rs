@@ -264,9 +264,9 @@ pub fn prepare_with<'s>(
         Engine::new(scenario.clone(), config.limits.clone(), config.robot.clone(), eye, robot, perception, FaultTimeline::new(config.faults.clone()), sink)?;
     engine.scene_feed = Some(scene_feed);
     engine.log = log;
-    engine.operator = operator;
-    engine.operator_answers = mode.console && mode.read_stdin;
-    engine.abort_on_signal = mode.abort_on_signal;
+    engine.operator.commands = operator;
+    engine.operator.answers = mode.console && mode.read_stdin;
+    engine.operator.abort_on_signal = mode.abort_on_signal;
     if mode.timing == Timing::WallClock {
         // Real time: the watchdog gets its own thread (SPEC §8), real-time above the control
         // thread on its core, so that after any stall it catches up before the controller runs
@@ -348,7 +348,7 @@ pub fn run_procedure_with<'s>(
         let approval = phases::approve_insertion(&mut engine, calibration, approver)?;
         slider_at_entry = Some(engine.controller.reference()[devices::kinematics::SLIDER]);
         let reached = phases::insert(&mut engine, approval)?;
-        engine.final_true_depth = Some(engine.true_depth());
+        engine.world.final_true_depth = Some(engine.true_depth());
         engine.final_estimated_depth = Some(reached.depth());
         let complete = phases::hold(&mut engine, reached)?;
         phases::retract(&mut engine, complete)?;
@@ -357,8 +357,8 @@ pub fn run_procedure_with<'s>(
     let abort_reason = match &result {
         Ok(()) => None,
         Err(interrupted) => {
-            if engine.final_true_depth.is_none() && slider_at_entry.is_some() {
-                engine.final_true_depth = Some(engine.true_depth());
+            if engine.world.final_true_depth.is_none() && slider_at_entry.is_some() {
+                engine.world.final_true_depth = Some(engine.true_depth());
                 engine.final_estimated_depth = engine.last_estimate.as_ref().and_then(|e| e.depth);
             }
             let reason = match engine.trips.first() {
@@ -415,11 +415,11 @@ fn summarize(engine: &Engine, config: &RunConfig, abort_reason: Option<String>, 
         perception: config.scenario.perception.name().into(),
         target_depth_um: engine.scenario.target_depth_um,
         final_depth_um: engine.final_estimated_depth.map(|d| d * 1e6),
-        true_final_depth_um: engine.final_true_depth.map(|d| d * 1e6),
-        max_d_rcm_um: engine.peaks.d_rcm * 1e6,
-        max_tip_speed_mm_s: engine.peaks.tip_speed * 1e3,
-        peak_depth_um: engine.peaks.min_rpe_margin.is_finite().then_some(engine.peaks.depth * 1e6),
-        min_rpe_margin_um: engine.peaks.min_rpe_margin.is_finite().then_some(engine.peaks.min_rpe_margin * 1e6),
+        true_final_depth_um: engine.world.final_true_depth.map(|d| d * 1e6),
+        max_d_rcm_um: engine.world.peaks.d_rcm * 1e6,
+        max_tip_speed_mm_s: engine.world.peaks.tip_speed * 1e3,
+        peak_depth_um: engine.world.peaks.min_rpe_margin.is_finite().then_some(engine.world.peaks.depth * 1e6),
+        min_rpe_margin_um: engine.world.peaks.min_rpe_margin.is_finite().then_some(engine.world.peaks.min_rpe_margin * 1e6),
         phases: phase_spans(engine),
         trips: engine.trips.clone(),
         faults: config.faults.iter().map(FaultSpec::to_arg).collect(),

@@ -53,7 +53,7 @@ impl Engine<'_> {
             acquired_at,
             tip_eye,
             axis_eye,
-            oct_in_eye: self.eye_motion.inverse() * self.t_wo,
+            oct_in_eye: self.world.eye_motion.inverse() * self.t_wo,
             tip_w,
             axis_w,
             t_wo: self.t_wo,
@@ -104,7 +104,7 @@ impl Engine<'_> {
     /// The true needle tip and axis in the room frame (W at the start of the run).
     pub fn true_pose_in_room(&self) -> (Vector3<f64>, Vector3<f64>) {
         let pose = self.geometry.forward(&self.robot.true_positions());
-        (self.true_mount.transform_point(&Point3::from(pose.tip)).coords, self.true_mount.transform_vector(&pose.axis))
+        (self.world.true_mount.transform_point(&Point3::from(pose.tip)).coords, self.world.true_mount.transform_vector(&pose.axis))
     }
 
     /// What the recording keeps of each acquisition, with the scenario's target depth.

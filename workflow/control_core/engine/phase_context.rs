@@ -27,7 +27,7 @@ impl Engine<'_> {
         self.context.retina_normal = Some(-self.retina_normal_r());
         // Recorded in frame W, with where the RCM point truly is in the eye (the referee's d_rcm).
         let point_w = self.nominal_mount.transform_point(&Point3::from(point_r)).coords;
-        self.registered_rcm_eye = Some(self.true_pose_in_eye().0);
+        self.world.registered_rcm_eye = Some(self.true_pose_in_eye().0);
         self.sink.record(RecordEvent::RcmRegistered { t: self.time, point_w: [point_w.x, point_w.y, point_w.z] });
     }
 
@@ -37,7 +37,7 @@ impl Engine<'_> {
         debug_assert_eq!(self.context.rcm_point, Some(registration.point()));
         self.controller.clear_rcm();
         self.context.rcm_point = None;
-        self.registered_rcm_eye = None;
+        self.world.registered_rcm_eye = None;
         self.context.in_eye = false;
         self.gate_handle.grant(MotionMode::Rcm, false);
     }

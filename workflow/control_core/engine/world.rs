@@ -5,6 +5,52 @@
 use super::*;
 use crate::campaign::faults::DueFault;
 
+/// The simulated world's truth that the engine keeps beside the cycle: the true mount, the eye's
+/// motion, the true tip of the last cycle, the peaks and the final depth the referee judges by,
+/// and the injected faults' windows. Nothing here reaches the controller, the watchdog or
+/// perception.
+pub struct SimulatedTruth {
+    /// The true robot mount in W (the controller only knows `nominal_mount`).
+    pub(super) true_mount: Isometry3<f64>,
+    /// The eye's displacement (fault `eye.translate` / `eye.rotate`), applied to W-points.
+    pub(super) eye_motion: Isometry3<f64>,
+    /// Eye motion still to apply: (motion per second as translation + axis-angle, seconds left).
+    pub(super) eye_ramp: Option<(Vector3<f64>, Vector3<f64>, f64)>,
+    /// The true tip, axis and slider of the last cycle, for the true speeds of this one.
+    pub(super) last_true_tip: Option<Vector3<f64>>,
+    pub(super) last_true_axis: Option<Vector3<f64>>,
+    pub(super) last_true_slider: Option<f64>,
+    /// Where the RCM point really is in the eye frame (the trocar), set at registration.
+    pub(super) registered_rcm_eye: Option<Vector3<f64>>,
+    /// One-shot master spike: until this time.
+    pub(super) master_spike_until: f64,
+    /// When the link fault's chaos window ends (a run over the robot link with a chaos proxy).
+    pub(super) link_chaos_until: Option<f64>,
+    /// Ground-truth depth when the insertion ended (m).
+    pub final_true_depth: Option<f64>,
+    /// The run's true peaks (d_rcm, tip speed, depth, RPE margin).
+    pub peaks: Peaks,
+}
+
+impl SimulatedTruth {
+    /// The world at the start of a run, the robot mounted at `true_mount`.
+    pub(super) fn new(true_mount: Isometry3<f64>) -> Self {
+        Self {
+            true_mount,
+            eye_motion: Isometry3::identity(),
+            eye_ramp: None,
+            last_true_tip: None,
+            last_true_axis: None,
+            last_true_slider: None,
+            registered_rcm_eye: None,
+            master_spike_until: f64::NEG_INFINITY,
+            link_chaos_until: None,
+            final_true_depth: None,
+            peaks: Peaks { min_rpe_margin: f64::INFINITY, ..Peaks::default() },
+        }
+    }
+}
+
 impl Engine<'_> {
     pub(super) fn record_cycle(&mut self, state: &RobotState, telemetry: &ControlTelemetry) {
         let measured = self.geometry.forward(&state.encoders);
@@ -14,25 +60,25 @@ impl Engine<'_> {
         let true_rpe = self.eye.margin_to_rpe(&true_tip);
         // Peaks from ground truth (what really happened to the eye).
         let true_slider = self.robot.true_positions()[devices::kinematics::SLIDER];
-        if let (Some(last_tip), Some(last_axis), Some(last_slider)) = (self.last_true_tip, self.last_true_axis, self.last_true_slider) {
-            self.peaks.tip_speed = self.peaks.tip_speed.max((true_tip - last_tip).norm() / self.period);
-            self.peaks.angular_speed = self.peaks.angular_speed.max(true_axis.angle(&last_axis) / self.period);
-            self.peaks.slider_speed = self.peaks.slider_speed.max((true_slider - last_slider).abs() / self.period);
+        if let (Some(last_tip), Some(last_axis), Some(last_slider)) = (self.world.last_true_tip, self.world.last_true_axis, self.world.last_true_slider) {
+            self.world.peaks.tip_speed = self.world.peaks.tip_speed.max((true_tip - last_tip).norm() / self.period);
+            self.world.peaks.angular_speed = self.world.peaks.angular_speed.max(true_axis.angle(&last_axis) / self.period);
+            self.world.peaks.slider_speed = self.world.peaks.slider_speed.max((true_slider - last_slider).abs() / self.period);
         }
-        self.last_true_tip = Some(true_tip);
-        self.last_true_axis = Some(true_axis);
-        self.last_true_slider = Some(true_slider);
+        self.world.last_true_tip = Some(true_tip);
+        self.world.last_true_axis = Some(true_axis);
+        self.world.last_true_slider = Some(true_slider);
         if self.eye.in_retina_region(&true_tip) {
-            self.peaks.depth = self.peaks.depth.max(true_depth);
-            self.peaks.min_rpe_margin = self.peaks.min_rpe_margin.min(true_rpe);
+            self.world.peaks.depth = self.world.peaks.depth.max(true_depth);
+            self.world.peaks.min_rpe_margin = self.world.peaks.min_rpe_margin.min(true_rpe);
         }
         // The needle's true distance from the registered RCM point (the trocar moves with the
         // eye): the true pose and the trocar both in the eye frame.
-        let true_d_rcm = match self.registered_rcm_eye {
+        let true_d_rcm = match self.world.registered_rcm_eye {
             Some(rcm) => crate::control_core::control::rcm_deviation(&true_tip, &true_base, &rcm),
             None => 0.0,
         };
-        self.peaks.d_rcm = self.peaks.d_rcm.max(true_d_rcm);
+        self.world.peaks.d_rcm = self.world.peaks.d_rcm.max(true_d_rcm);
         let status = self.last_status;
         let nan = f64::NAN;
         let tip = to_w(&measured.tip);
@@ -97,15 +143,15 @@ impl Engine<'_> {
                 }
             }
             if let Some((translation, rotation, duration)) = effect.eye_motion {
-                self.eye_ramp = Some((translation / duration, rotation / duration, duration));
+                self.world.eye_ramp = Some((translation / duration, rotation / duration, duration));
             }
             if let crate::campaign::faults::FaultParams::MasterSpike(spike) = fault.params {
-                self.master_spike_until = self.time + spike.duration_s;
+                self.world.master_spike_until = self.time + spike.duration_s;
             }
             if let Some(switches) = self.robot.link_fault_switches() {
                 if let Some((action, rate, duration)) = effect.link_chaos {
                     switches.chaos.set(action, rate);
-                    self.link_chaos_until = Some(self.time + duration);
+                    self.world.link_chaos_until = Some(self.time + duration);
                 }
                 if effect.kill_server {
                     switches.server_stop.store(true, std::sync::atomic::Ordering::SeqCst);
@@ -113,18 +159,18 @@ impl Engine<'_> {
             }
             self.faults.fired.push((fault, self.time));
         }
-        if self.link_chaos_until.is_some_and(|until| self.time >= until) {
+        if self.world.link_chaos_until.is_some_and(|until| self.time >= until) {
             if let Some(switches) = self.robot.link_fault_switches() {
                 switches.chaos.clear();
             }
-            self.link_chaos_until = None;
+            self.world.link_chaos_until = None;
         }
         // Eye motion is a movement over time, not a jump: apply this cycle's share.
-        if let Some((velocity, angular, left)) = self.eye_ramp {
+        if let Some((velocity, angular, left)) = self.world.eye_ramp {
             let dt = self.period.min(left);
             let step = Isometry3::from_parts(Translation3::from(velocity * dt), UnitQuaternion::from_scaled_axis(angular * dt));
-            self.eye_motion = step * self.eye_motion;
-            self.eye_ramp = if left - dt > 1e-12 { Some((velocity, angular, left - dt)) } else { None };
+            self.world.eye_motion = step * self.world.eye_motion;
+            self.world.eye_ramp = if left - dt > 1e-12 { Some((velocity, angular, left - dt)) } else { None };
         }
     }
 }

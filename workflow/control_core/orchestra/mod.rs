@@ -156,7 +156,7 @@ impl Orchestra {
         let estimator = self.runtime.block_on(self.worker).map_err(|e| OrchestraError::Task("perception worker", e.to_string()))?;
         engine.perception = PerceptionLink::Stopped(estimator);
         engine.log = LogPort::Inline;
-        engine.operator = None;
+        engine.operator.commands = None;
         self.runtime.block_on(self.logger).map_err(|e| OrchestraError::Task("logger", e.to_string()))?;
         stats.log_events_dropped = self.log_dropped.load(Ordering::Relaxed);
         // A console blocked reading stdin must not hold the process.

@@ -45,7 +45,7 @@ pub fn handle_abort(engine: &mut Engine, slider_at_entry: Option<f64>, acknowled
             engine.dispatch(Event::AbortRetractDone, "abort retraction done");
         }
         let acknowledged = engine.state() == (State::Estop {})
-            && if engine.operator_answers {
+            && if engine.operator.answers {
                 let timeout = engine.scenario.timeouts.approval_s;
                 let question = format!("{} [ack within {timeout:.0} s]", acknowledge_question(engine));
                 engine.wait_for_operator(&[OperatorCommand::Acknowledge], timeout, question).is_some()
