@@ -30,7 +30,7 @@ fn faulted_image_run_allocates_nothing_in_its_control_cycles() {
         engine.faults.fired
     );
     assert!(!summary.trips.is_empty() && summary.outcome == Outcome::Aborted, "the fault tripped nothing: {summary:?}");
-    assert!(engine.estimates_released > 20, "only {} estimates released", engine.estimates_released);
+    assert!(engine.perception.estimates_released > 20, "only {} estimates released", engine.perception.estimates_released);
     assert_eq!(summary.cycles, engine.cycle);
     assert_eq!(
         engine.cycle_allocations, 0,

@@ -26,6 +26,7 @@ use std::collections::VecDeque;
 mod operator_io;
 pub use operator_io::OperatorConsole;
 mod perception_schedule;
+pub use perception_schedule::PerceptionSchedule;
 mod phase_context;
 mod transition_records;
 mod trips;
@@ -125,12 +126,6 @@ pub struct Engine<'s> {
     pub eye: EyeModel,
     /// The OCT volume frame in W: where the workflow placed the scan.
     pub t_wo: Isometry3<f64>,
-    /// The scan pattern every acquisition asks for (`crate::control_core::scan_plan`).
-    pub scan_pattern: devices::ScanPattern,
-    /// Where the simulated world publishes each scan's scene for the simulated OCT or the
-    /// surrogate (ground truth: never read by the image estimator); `None` with a device that
-    /// images the world itself.
-    pub scene_feed: Option<devices::oct_device::SceneFeed>,
     // — the control side —
     pub controller: Controller,
     pub nominal_mount: Isometry3<f64>,
@@ -147,19 +142,9 @@ pub struct Engine<'s> {
     supervisor: StateMachine<Supervisor>,
     last_state: State,
     // — perception —
-    /// The perception worker behind channels (the estimator never runs on this thread).
-    pub perception: PerceptionLink<'s>,
-    pending: VecDeque<PendingResult>,
-    volume_seq: u64,
-    pub last_estimate: Option<PerceptionResult>,
-    /// Slider position when the last usable estimate's volume was acquired.
-    pub slider_at_last_estimate: f64,
-    /// Estimates released so far.
-    pub estimates_released: u64,
-    /// While a phase waits for the next estimate: that estimate, once released
-    /// (`capture_next_estimate`).
-    captured_estimate: Option<PerceptionResult>,
-    capture_next_estimate: bool,
+    /// The perception schedule: the worker's link, the acquisitions in flight and the estimates
+    /// released (`perception_schedule`).
+    pub perception: PerceptionSchedule<'s>,
     // — clock and bookkeeping —
     pub time: f64,
     pub cycle: u64,
@@ -175,18 +160,6 @@ pub struct Engine<'s> {
     pub gate_holds: u64,
     /// Cycles skipped by an injected control-loop stall.
     stall_until: f64,
-    last_volume_request: f64,
-    /// Request a volume this often (s) whenever none is outstanding; 0: only on request.
-    pub stream_volumes_every: f64,
-    /// Set by the phases while the needle moves only along its own axis (the RCM phase's
-    /// closing in on the stand-off, the insertion and its hold): the acquisitions then carry an
-    /// [`EncoderTrack`] for the image estimator's averaging and fusion (SPEC §5.6).
-    pub axial_track: bool,
-    /// Injected calibration outliers still to place: (offset m, count); the phases clear it
-    /// when the calibration ends (volumes acquired later get none).
-    pub calibration_outliers_left: Option<(f64, usize)>,
-    /// The same count for volumes acquired before the phases cleared it and released since.
-    calibration_outliers_to_place: Option<(f64, usize)>,
     /// How the calibration phase ran (method, trajectory, volumes, times).
     pub calibration_record: Option<CalibrationRecord>,
     /// Hand-eye residual (mean, max, accepted) of the calibration phase.
@@ -281,8 +254,6 @@ impl<'s> Engine<'s> {
             geometry,
             eye,
             t_wo,
-            scan_pattern,
-            scene_feed: None,
             nominal_mount,
             watchdog: SafetyLink::Inline(Box::new(watchdog)),
             gate,
@@ -292,14 +263,6 @@ impl<'s> Engine<'s> {
             watchdog_alive: true,
             supervisor,
             last_state,
-            perception,
-            pending: VecDeque::with_capacity(PENDING_ACQUISITIONS),
-            volume_seq: 0,
-            last_estimate: None,
-            slider_at_last_estimate: home[devices::kinematics::SLIDER],
-            estimates_released: 0,
-            captured_estimate: None,
-            capture_next_estimate: false,
             time: 0.0,
             cycle: 0,
             sink,
@@ -312,11 +275,6 @@ impl<'s> Engine<'s> {
             last_status: None,
             gate_holds: 0,
             stall_until: f64::NEG_INFINITY,
-            last_volume_request: f64::NEG_INFINITY,
-            stream_volumes_every: 0.0,
-            axial_track: false,
-            calibration_outliers_left: None,
-            calibration_outliers_to_place: None,
             calibration_report: None,
             calibration_record: None,
             final_estimated_depth: None,
@@ -324,6 +282,7 @@ impl<'s> Engine<'s> {
             clock: Box::new(SimulatedClock),
             meter: None,
             log: LogPort::Inline,
+            perception: PerceptionSchedule::new(perception, scan_pattern, home[devices::kinematics::SLIDER]),
             operator: OperatorConsole::default(),
             world: SimulatedTruth::new(true_mount),
             cycle_allocations: 0,

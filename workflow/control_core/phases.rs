@@ -146,10 +146,15 @@ impl Engine<'_> {
 
     /// Wait (holding still) for the outstanding volume's estimate.
     fn wait_for_estimate(&mut self, expect: State, start: f64, timeout: f64) -> PhaseResult<Option<perception::PerceptionResult>> {
-        let before = self.estimates_released;
+        let before = self.perception.estimates_released;
         self.capture_next_estimate();
         let waited =
-            self.drive(expect, start, timeout, |e| if e.estimates_released > before || !e.perception_pending() { Plan::Done } else { input([0.0; 5]) });
+            self.drive(
+                expect,
+                start,
+                timeout,
+                |e| if e.perception.estimates_released > before || !e.perception_pending() { Plan::Done } else { input([0.0; 5]) },
+            );
         let estimate = self.take_captured_estimate();
         waited.map(|()| estimate)
     }
@@ -279,7 +284,7 @@ pub fn rcm_to_target(engine: &mut Engine, registration: RcmRegistration) -> Phas
     // Close in on the stand-off with estimates: never closer than the stand-off by the estimate.
     let mut height = f64::NAN;
     // Moving along the needle only: the estimates average along the track (SPEC §5.6).
-    engine.axial_track = true;
+    engine.perception.axial_track = true;
     for _ in 0..tuning.close_in_attempts {
         engine.settle(state, tuning.close_in_settle)?;
         engine.request_volume();
@@ -293,13 +298,13 @@ pub fn rcm_to_target(engine: &mut Engine, registration: RcmRegistration) -> Phas
         let along = (error / engine.cos_incidence()).clamp(-tuning.close_in_step_max, tuning.close_in_step_max);
         engine.advance_along_needle(state, start, timeout, along, limits)?;
     }
-    engine.axial_track = false;
+    engine.perception.axial_track = false;
     // No estimate leaves the height NaN: that is no confirmation either.
     if height.is_nan() || height < standoff - tuning.standoff_shortfall {
         engine.dispatch(Event::AbortRequested, "no confirmed stand-off above the ILM");
         return Err(interrupted(engine, "no confirmed stand-off above the ILM"));
     }
-    engine.stream_volumes_every = engine.tuning().monitoring.volume_period;
+    engine.perception.stream_volumes_every = engine.tuning().monitoring.volume_period;
     engine.dispatch(Event::PhaseDone(Phase::Rcm), "above the target");
     Ok(AboveTarget { registration, height })
 }
@@ -309,7 +314,7 @@ pub fn approval_question(engine: &Engine) -> String {
     format!(
         "t = {:.2} s: needle {:.0} um above the ILM, calibrated. Approve the insertion to {:.0} um?",
         engine.time,
-        engine.last_estimate.as_ref().and_then(|e| e.depth).map(|d| -d * 1e6).unwrap_or(f64::NAN),
+        engine.perception.last_estimate.as_ref().and_then(|e| e.depth).map(|d| -d * 1e6).unwrap_or(f64::NAN),
         engine.scenario.target_depth_um
     )
 }
@@ -355,8 +360,8 @@ pub fn insert(engine: &mut Engine, approval: InsertionApproval) -> PhaseResult<T
     engine.arm_insertion(&approval, target);
     let registration = approval.calibration.registration;
     // Slider-only from here to the retraction: the estimates average and fuse along the track.
-    engine.axial_track = true;
-    engine.stream_volumes_every = 0.0;
+    engine.perception.axial_track = true;
+    engine.perception.stream_volumes_every = 0.0;
     grant(engine, MotionMode::Insertion)?;
     let slider_at_entry = engine.controller.reference()[SLIDER];
     let cos = engine.cos_incidence();
@@ -400,7 +405,7 @@ pub fn hold(engine: &mut Engine, reached: TargetReached) -> PhaseResult<Injectio
     let _phase = engine.enter_phase("hold");
     engine.hold();
     // Keep watching the tip while it dwells (SR-CONSIST, SR-DEPTH, SR-TIMING).
-    engine.stream_volumes_every = engine.tuning().monitoring.volume_period;
+    engine.perception.stream_volumes_every = engine.tuning().monitoring.volume_period;
     let start = engine.time;
     let end = start + engine.scenario.insertion.dwell_s;
     engine.drive(State::Hold {}, start, engine.scenario.timeouts.hold_s, |e| if e.time >= end { Plan::Done } else { input([0.0; 5]) })?;
@@ -417,7 +422,7 @@ pub fn retract(engine: &mut Engine, complete: InjectionComplete) -> PhaseResult<
     let state = State::Retract {};
     grant(engine, MotionMode::Retract)?;
     engine.disarm_insertion();
-    engine.axial_track = false;
+    engine.perception.axial_track = false;
     let tuning = engine.tuning().retract;
     let slider = engine.slider_limits(engine.limits.speed.retract);
     let arrival = engine.tuning().planner.slider_arrival;
@@ -431,7 +436,7 @@ pub fn retract(engine: &mut Engine, complete: InjectionComplete) -> PhaseResult<
         }
     })?;
     engine.dispatch(Event::NeedleInTissue(false), "tip above the ILM");
-    engine.stream_volumes_every = 0.0;
+    engine.perception.stream_volumes_every = 0.0;
     engine.require_perception(false);
     grant(engine, MotionMode::Rcm)?;
     let limits = engine.inside_limits();

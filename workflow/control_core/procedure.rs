@@ -262,7 +262,7 @@ pub fn prepare_with<'s>(
     };
     let mut engine =
         Engine::new(scenario.clone(), config.limits.clone(), config.robot.clone(), eye, robot, perception, FaultTimeline::new(config.faults.clone()), sink)?;
-    engine.scene_feed = Some(scene_feed);
+    engine.perception.scene_feed = Some(scene_feed);
     engine.log = log;
     engine.operator.commands = operator;
     engine.operator.answers = mode.console && mode.read_stdin;
@@ -359,7 +359,7 @@ pub fn run_procedure_with<'s>(
         Err(interrupted) => {
             if engine.world.final_true_depth.is_none() && slider_at_entry.is_some() {
                 engine.world.final_true_depth = Some(engine.true_depth());
-                engine.final_estimated_depth = engine.last_estimate.as_ref().and_then(|e| e.depth);
+                engine.final_estimated_depth = engine.perception.last_estimate.as_ref().and_then(|e| e.depth);
             }
             let reason = match engine.trips.first() {
                 Some(t) => format!("{}: {}", t.requirement, t.message),
@@ -378,7 +378,7 @@ pub fn run_procedure_with<'s>(
         Some(orchestra) => Some(orchestra.shutdown(&mut engine)?),
         None => None,
     };
-    engine.perception.stop_worker();
+    engine.perception.link.stop_worker();
     engine.log.finish();
     let mut summary = summarize(&engine, config, abort_reason, wall.elapsed().as_secs_f64());
     summary.clock = match mode.timing {

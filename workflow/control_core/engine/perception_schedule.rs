@@ -10,27 +10,91 @@ use crate::estimator::{AcquisitionPictures, PictureRequest, ScanOrder, WorkflowK
 use devices::oct::OctFault;
 use devices::oct_device::{PerceptionFaults, ScanRequest, SimulatedScene};
 
+/// The engine's perception schedule: the link to the perception worker, the acquisitions in
+/// flight, the estimates released and what the phases ask of the next scans.
+pub struct PerceptionSchedule<'s> {
+    /// The perception worker behind channels (the estimator never runs on the control thread).
+    pub link: PerceptionLink<'s>,
+    pub(super) pending: VecDeque<PendingResult>,
+    pub(super) volume_seq: u64,
+    pub last_estimate: Option<PerceptionResult>,
+    /// Slider position when the last usable estimate's volume was acquired.
+    pub slider_at_last_estimate: f64,
+    /// Estimates released so far.
+    pub estimates_released: u64,
+    /// While a phase waits for the next estimate: that estimate, once released
+    /// (`capture_next_estimate`).
+    pub(super) captured_estimate: Option<PerceptionResult>,
+    pub(super) capture_next_estimate: bool,
+    pub(super) last_volume_request: f64,
+    /// Request a volume this often (s) whenever none is outstanding; 0: only on request.
+    pub stream_volumes_every: f64,
+    /// Set by the phases while the needle moves only along its own axis (the RCM phase's
+    /// closing in on the stand-off, the insertion and its hold): the acquisitions then carry an
+    /// [`EncoderTrack`] for the image estimator's averaging and fusion (SPEC §5.6).
+    pub axial_track: bool,
+    /// Injected calibration outliers still to place: (offset m, count); the phases clear it
+    /// when the calibration ends (volumes acquired later get none).
+    pub calibration_outliers_left: Option<(f64, usize)>,
+    /// The same count for volumes acquired before the phases cleared it and released since.
+    pub(super) calibration_outliers_to_place: Option<(f64, usize)>,
+    /// The scan pattern every acquisition asks for (`crate::control_core::scan_plan`).
+    pub scan_pattern: devices::ScanPattern,
+    /// Where the simulated world publishes each scan's scene for the simulated OCT or the
+    /// surrogate (ground truth: never read by the image estimator); `None` with a device that
+    /// images the world itself.
+    pub scene_feed: Option<devices::oct_device::SceneFeed>,
+}
+
+impl<'s> PerceptionSchedule<'s> {
+    /// No scan yet: acquisitions through `link` with `scan_pattern`, the slider at `slider`.
+    pub(super) fn new(link: PerceptionLink<'s>, scan_pattern: devices::ScanPattern, slider: f64) -> Self {
+        Self {
+            link,
+            pending: VecDeque::with_capacity(PENDING_ACQUISITIONS),
+            volume_seq: 0,
+            last_estimate: None,
+            slider_at_last_estimate: slider,
+            estimates_released: 0,
+            captured_estimate: None,
+            capture_next_estimate: false,
+            last_volume_request: f64::NEG_INFINITY,
+            stream_volumes_every: 0.0,
+            axial_track: false,
+            calibration_outliers_left: None,
+            calibration_outliers_to_place: None,
+            scan_pattern,
+            scene_feed: None,
+        }
+    }
+}
+
 impl Engine<'_> {
     /// Start an OCT acquisition now. The volume is complete after `a_scans × b_scans` A-scans
     /// at the scenario's A-scan rate (`[oct] a_scan_rate_hz`); its estimate is due after the
     /// processing latency.
     pub fn request_volume(&mut self) -> u64 {
-        self.volume_seq += 1;
-        self.last_volume_request = self.time;
+        self.perception.volume_seq += 1;
+        self.perception.last_volume_request = self.time;
         if self.active_faults.oct_dropout {
             // The volume never arrives.
-            return self.volume_seq;
+            return self.perception.volume_seq;
         }
         let o = &self.scenario.oct;
         let acquisition = (o.a_scans * o.b_scans) as f64 / o.a_scan_rate_hz;
         let latency = o.processing_latency_s + self.active_faults.oct_late;
-        self.pending.push_back(PendingResult::Acquiring { volume_seq: self.volume_seq, started_at: self.time, acquired_at: self.time + acquisition, latency });
-        self.volume_seq
+        self.perception.pending.push_back(PendingResult::Acquiring {
+            volume_seq: self.perception.volume_seq,
+            started_at: self.time,
+            acquired_at: self.time + acquisition,
+            latency,
+        });
+        self.perception.volume_seq
     }
 
     /// Whether a requested volume's result is still outstanding.
     pub fn perception_pending(&self) -> bool {
-        !self.pending.is_empty()
+        !self.perception.pending.is_empty()
     }
 
     /// The simulated world at the end of a scan (ground truth, for the simulated devices).
@@ -78,7 +142,7 @@ impl Engine<'_> {
     /// moves only along its axis (`axial_track`).
     pub(super) fn encoder_track(&self) -> Option<EncoderTrack> {
         let pose = self.reference_pose();
-        self.axial_track.then(|| EncoderTrack { along: pose.tip.dot(&pose.axis), axis_o: self.believed_axis_o() })
+        self.perception.axial_track.then(|| EncoderTrack { along: pose.tip.dot(&pose.axis), axis_o: self.believed_axis_o() })
     }
 
     /// The needle axis the controller believes (its reference pose in R), in O through the
@@ -96,8 +160,8 @@ impl Engine<'_> {
     /// believes (its reference pose in R), mapped into O through the hand-eye `T_RO` once it is
     /// calibrated, else through the nominal mount and `T_WO` — never through the simulator's truth.
     pub(super) fn predicted_tip_o(&self) -> Option<Vector3<f64>> {
-        let tip = self.last_estimate.as_ref()?.tip?;
-        let advance = self.commanded_slider() - self.slider_at_last_estimate;
+        let tip = self.perception.last_estimate.as_ref()?.tip?;
+        let advance = self.commanded_slider() - self.perception.slider_at_last_estimate;
         Some(tip + self.believed_axis_o() * advance)
     }
 
@@ -114,36 +178,36 @@ impl Engine<'_> {
 
     pub(super) fn progress_perception(&mut self) {
         // Completed acquisitions go to the perception worker.
-        for index in 0..self.pending.len() {
-            if let PendingResult::Acquiring { volume_seq, started_at, acquired_at, latency } = self.pending[index] {
+        for index in 0..self.perception.pending.len() {
+            if let PendingResult::Acquiring { volume_seq, started_at, acquired_at, latency } = self.perception.pending[index] {
                 if acquired_at <= self.time + 1e-12 {
-                    if let Some(feed) = &self.scene_feed {
+                    if let Some(feed) = &self.perception.scene_feed {
                         // A full feed leaves the scan without a scene: its device refuses it.
                         feed.publish(self.scene(volume_seq, acquired_at));
                     }
                     let request = self.picture_request();
                     let due = acquired_at + latency;
                     let order = ScanOrder {
-                        request: ScanRequest { sequence: volume_seq, pattern: self.scan_pattern, started_at, ended_at: acquired_at },
+                        request: ScanRequest { sequence: volume_seq, pattern: self.perception.scan_pattern, started_at, ended_at: acquired_at },
                         knowledge: self.knowledge(),
                         faults: self.perception_faults(),
                         due,
                     };
-                    if let PerceptionLink::Remote(remote) = &self.perception {
+                    if let PerceptionLink::Remote(remote) = &self.perception.link {
                         remote.send(PerceptionJob { order, pictures: request });
                     }
-                    let outliers_armed = self.calibration_outliers_left.is_some();
-                    self.pending[index] = PendingResult::InFlight { volume_seq, due, outliers_armed };
+                    let outliers_armed = self.perception.calibration_outliers_left.is_some();
+                    self.perception.pending[index] = PendingResult::InFlight { volume_seq, due, outliers_armed };
                 }
             }
         }
-        while let Some(PendingResult::InFlight { volume_seq, due, outliers_armed }) = self.pending.front().copied() {
+        while let Some(PendingResult::InFlight { volume_seq, due, outliers_armed }) = self.perception.pending.front().copied() {
             if due > self.time + 1e-12 {
                 break;
             }
-            let PerceptionLink::Remote(remote) = &mut self.perception else {
+            let PerceptionLink::Remote(remote) = &mut self.perception.link else {
                 // A stopped link answers nothing: the volume is lost.
-                self.pending.pop_front();
+                self.perception.pending.pop_front();
                 continue;
             };
             let arrived = match self.clock.timing() {
@@ -156,18 +220,21 @@ impl Engine<'_> {
             match arrived {
                 None => break,
                 Some(None) => {
-                    self.pending.pop_front();
+                    self.perception.pending.pop_front();
                 }
                 Some(Some(PerceptionDone { mut result, pictures, .. })) => {
                     if outliers_armed {
                         self.place_calibration_outlier(volume_seq, &mut result);
                     }
-                    self.pending.pop_front();
+                    self.perception.pending.pop_front();
                     self.release_estimate(result, pictures);
                 }
             }
         }
-        if self.stream_volumes_every > 0.0 && self.pending.is_empty() && self.time - self.last_volume_request >= self.stream_volumes_every {
+        if self.perception.stream_volumes_every > 0.0
+            && self.perception.pending.is_empty()
+            && self.time - self.perception.last_volume_request >= self.perception.stream_volumes_every
+        {
             self.request_volume();
         }
     }
@@ -176,11 +243,11 @@ impl Engine<'_> {
     /// (`calibration.outliers`), for a volume acquired while the fault was in force. The count
     /// goes down in volume order, as the estimates are released.
     fn place_calibration_outlier(&mut self, volume_seq: u64, result: &mut PerceptionResult) {
-        let (Some((offset, left)), Some(tip)) = (self.calibration_outliers_to_place.as_mut(), result.tip.as_mut()) else { return };
+        let (Some((offset, left)), Some(tip)) = (self.perception.calibration_outliers_to_place.as_mut(), result.tip.as_mut()) else { return };
         if *left > 0 && volume_seq.is_multiple_of(3) {
             tip.x += *offset;
             *left -= 1;
-            if let Some(public) = self.calibration_outliers_left.as_mut() {
+            if let Some(public) = self.perception.calibration_outliers_left.as_mut() {
                 public.1 = *left;
             }
         }
@@ -194,7 +261,7 @@ impl Engine<'_> {
         }
         let usable = result.rejected.is_none();
         if usable {
-            self.slider_at_last_estimate = self.commanded_slider();
+            self.perception.slider_at_last_estimate = self.commanded_slider();
         }
         let tip_w = result.tip.map(|t| {
             let w = self.t_wo.transform_point(&Point3::from(t)).coords;
@@ -205,24 +272,24 @@ impl Engine<'_> {
             self.sink.record(RecordEvent::Oct { t: self.time, pictures });
         }
         if usable {
-            self.last_estimate = Some(result.clone());
+            self.perception.last_estimate = Some(result.clone());
         }
-        self.estimates_released += 1;
-        if self.capture_next_estimate {
-            self.captured_estimate = Some(result);
-            self.capture_next_estimate = false;
+        self.perception.estimates_released += 1;
+        if self.perception.capture_next_estimate {
+            self.perception.captured_estimate = Some(result);
+            self.perception.capture_next_estimate = false;
         }
     }
 
     /// Keep the next estimate released (and only that one) for [`Engine::take_captured_estimate`].
     pub(crate) fn capture_next_estimate(&mut self) {
-        self.captured_estimate = None;
-        self.capture_next_estimate = true;
+        self.perception.captured_estimate = None;
+        self.perception.capture_next_estimate = true;
     }
 
     /// The estimate kept since `capture_next_estimate`, if one was released.
     pub(crate) fn take_captured_estimate(&mut self) -> Option<PerceptionResult> {
-        self.capture_next_estimate = false;
-        self.captured_estimate.take()
+        self.perception.capture_next_estimate = false;
+        self.perception.captured_estimate.take()
     }
 }

@@ -131,8 +131,8 @@ impl Engine<'_> {
                 self.watchdog_alive = false;
             }
             if fault.id == crate::campaign::faults::FaultKind::CalibrationOutliers {
-                self.calibration_outliers_left = self.active_faults.calibration_outliers;
-                self.calibration_outliers_to_place = self.active_faults.calibration_outliers;
+                self.perception.calibration_outliers_left = self.active_faults.calibration_outliers;
+                self.perception.calibration_outliers_to_place = self.active_faults.calibration_outliers;
             }
             if let Some(stall) = effect.control_stall {
                 match self.clock.timing() {

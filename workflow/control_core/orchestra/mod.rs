@@ -140,8 +140,11 @@ impl Orchestra {
     /// Close the control core's ends, let the tasks finish, and give the engine its simulator
     /// and estimator back (so the finished engine can still be inspected).
     pub fn shutdown(self, engine: &mut crate::control_core::engine::Engine<'_>) -> Result<OrchestraStats, OrchestraError> {
-        let mut stats =
-            OrchestraStats { robot_messages_lost: engine.robot.lost_messages(), oct_frames_dropped: engine.perception.dropped_frames(), ..Default::default() };
+        let mut stats = OrchestraStats {
+            robot_messages_lost: engine.robot.lost_messages(),
+            oct_frames_dropped: engine.perception.link.dropped_frames(),
+            ..Default::default()
+        };
         if let Some(console) = &self.console {
             console.abort();
         }
@@ -151,10 +154,10 @@ impl Orchestra {
         let robot = self.runtime.block_on(self.robot_task).map_err(|e| OrchestraError::Task("robot adapter", e.to_string()))?;
         engine.robot = RobotLink::Inline(robot);
         let placeholder = PerceptionLink::Stopped(Box::new(crate::image_estimator::RejectingEstimator::new("orchestra shut down")));
-        drop(std::mem::replace(&mut engine.perception, placeholder));
+        drop(std::mem::replace(&mut engine.perception.link, placeholder));
         self.runtime.block_on(self.oct_task).map_err(|e| OrchestraError::Task("OCT adapter", e.to_string()))?;
         let estimator = self.runtime.block_on(self.worker).map_err(|e| OrchestraError::Task("perception worker", e.to_string()))?;
-        engine.perception = PerceptionLink::Stopped(estimator);
+        engine.perception.link = PerceptionLink::Stopped(estimator);
         engine.log = LogPort::Inline;
         engine.operator.commands = None;
         self.runtime.block_on(self.logger).map_err(|e| OrchestraError::Task("logger", e.to_string()))?;

@@ -13,13 +13,13 @@ pub fn calibrate(engine: &mut Engine, above: AboveTarget) -> PhaseResult<HandEye
     let timeout = engine.scenario.timeouts.calibration_s;
     let state = State::Calibration {};
     grant(engine, MotionMode::Rcm)?;
-    let streaming = engine.stream_volumes_every;
-    engine.stream_volumes_every = 0.0;
+    let streaming = engine.perception.stream_volumes_every;
+    engine.perception.stream_volumes_every = 0.0;
     let wall = std::time::Instant::now();
     let settings = engine.scenario.calibration;
     let captures = traverse(engine, state, start, timeout, settings.trajectory)?;
     let Captures { oct_points, robot_points, first_ilm, returned_ilm, volumes } = captures;
-    engine.stream_volumes_every = streaming;
+    engine.perception.stream_volumes_every = streaming;
     let solution = match perception::handeye::solve(settings.method, &oct_points, &robot_points) {
         Ok(solution) => solution,
         Err(e) => {
@@ -65,7 +65,7 @@ pub fn calibrate(engine: &mut Engine, above: AboveTarget) -> PhaseResult<HandEye
     engine.calibration_report = Some((mean, max, true));
     // `calibration.outliers` corrupts the calibration's localizations only: what it has not
     // injected by now never reaches the insertion's estimates.
-    engine.calibration_outliers_left = None;
+    engine.perception.calibration_outliers_left = None;
     let calibration = HandEyeCalibration { registration: above.registration, t_ro, residual_mean: mean, residual_max: max };
     engine.adopt_hand_eye(&calibration);
     engine.dispatch(Event::CalibrationAccepted, "hand-eye calibration accepted");
