@@ -22,9 +22,11 @@ use std::fmt::Write as _;
 
 mod cannula;
 mod noise;
+mod worst_case;
 
 pub use cannula::*;
 pub use noise::*;
+pub use worst_case::*;
 
 /// Half resolution (SPEC §3 allows lower resolutions): 256 A-scans × 64 B-scans × 512 px.
 pub const HALF: [usize; 3] = [256, 64, 512];

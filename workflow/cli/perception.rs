@@ -372,6 +372,30 @@ pub struct BenchPerceptionArgs {
     /// Directory for accuracy.md, accuracy.json and the noise-curve SVGs.
     #[arg(long, default_value = "out/perception")]
     pub out: PathBuf,
+    /// Only the worst-case volumes (blank, saturated, noise only, heavy noise, no needle): what
+    /// the pipeline answers and its time over this many runs each (worst_case.md, .json).
+    #[arg(long, value_name = "RUNS")]
+    pub worst_case: Option<usize>,
+}
+
+/// `bench perception --worst-case RUNS`: the worst-case volumes' answers and times.
+fn bench_worst_case_cli(args: &BenchPerceptionArgs, runs: usize) -> Result<()> {
+    if !(1..=1000).contains(&runs) {
+        crate::bail_input!("--worst-case {runs}: must be in 1..=1000 runs");
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let dims = args.resolution.dims();
+    let bar = indicatif::ProgressBar::new(crate::accuracy::WORST_CASE_VOLUMES as u64);
+    let rows = crate::accuracy::worst_case_timings(dims, runs, &mut || bar.inc(1)).context("worst-case volumes")?;
+    bar.finish_and_clear();
+    let markdown = crate::accuracy::worst_case_markdown(&rows, dims);
+    for (name, content) in [("worst_case.md", markdown.clone()), ("worst_case.json", serde_json::to_string_pretty(&rows)?)] {
+        let path = args.out.join(name);
+        std::fs::write(&path, content).with_context(|| format!("writing {}", path.display()))?;
+    }
+    println!("{markdown}");
+    println!("written: {}/worst_case.md, worst_case.json", args.out.display());
+    Ok(())
 }
 
 /// `subretinal bench perception`: the accuracy report of [`crate::accuracy`] on the simulator's
@@ -387,6 +411,9 @@ pub fn bench_perception_cli(args: &BenchPerceptionArgs) -> Result<()> {
     }
     if args.resolution == Resolution::Quarter {
         crate::bail_input!("--resolution quarter: the pipeline does not localize the needle at 128 × 32 × 256 (too few A-scans across it); use half or full");
+    }
+    if let Some(runs) = args.worst_case {
+        return bench_worst_case_cli(args, runs);
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let config = AccuracyConfig { dims: args.resolution.dims(), volumes: args.volumes, noise_volumes: args.noise_volumes };
