@@ -55,12 +55,6 @@ pub struct RetinaTracker {
     pub last_fix: Option<Result<RetinaFix, String>>,
 }
 
-impl Default for RetinaTracker {
-    fn default() -> Self {
-        Self::new(RegistrationOptions::default(), crate::control_core::tuning::WorkflowTuning::builtin().image_estimator.retina_reference_coverage)
-    }
-}
-
 impl RetinaTracker {
     pub fn new(options: RegistrationOptions, reference_coverage: f64) -> Self {
         Self { options, reference_coverage, reference: None, last_fix: None }

@@ -9,8 +9,74 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use std::time::Instant;
 
+/// The worst-case volumes, rendered one at a time (a full-resolution volume is 67 MB).
+#[derive(Debug, Clone, Copy)]
+enum WorstCase {
+    Nominal,
+    Blank,
+    Saturated,
+    /// Noise only, no structure: Gaussian grey levels `mean ± sigma`, seeded.
+    GaussianNoise {
+        mean: f64,
+        sigma: f64,
+        seed: u64,
+    },
+    /// Noise only: uniform grey levels 0–255.
+    UniformNoise,
+    NeedleFree,
+    /// The nominal scene with Gaussian noise of `sigma` grey levels added.
+    AddedNoise(f64),
+}
+
+const WORST_CASES: [WorstCase; 12] = [
+    WorstCase::Nominal,
+    WorstCase::Blank,
+    WorstCase::Saturated,
+    WorstCase::GaussianNoise { mean: 40.0, sigma: 30.0, seed: 1 },
+    WorstCase::UniformNoise,
+    // Under the noise gate: the pipeline must look for structure in it.
+    WorstCase::GaussianNoise { mean: 30.0, sigma: 10.0, seed: 3 },
+    WorstCase::NeedleFree,
+    WorstCase::AddedNoise(8.0),
+    WorstCase::AddedNoise(16.0),
+    WorstCase::AddedNoise(24.0),
+    WorstCase::AddedNoise(48.0),
+    WorstCase::AddedNoise(96.0),
+];
+
 /// How many volumes [`worst_case_timings`] times.
-pub const WORST_CASE_VOLUMES: usize = 12;
+pub const WORST_CASE_VOLUMES: usize = WORST_CASES.len();
+
+impl WorstCase {
+    fn name(self) -> String {
+        match self {
+            WorstCase::Nominal => "nominal".into(),
+            WorstCase::Blank => "blank".into(),
+            WorstCase::Saturated => "saturated".into(),
+            WorstCase::GaussianNoise { mean, sigma, .. } => format!("noise only, Gaussian {mean} ± {sigma}"),
+            WorstCase::UniformNoise => "noise only, uniform 0–255".into(),
+            WorstCase::NeedleFree => "needle-free retina".into(),
+            WorstCase::AddedNoise(sigma) => format!("speckle + noise σ {sigma}"),
+        }
+    }
+
+    /// This volume of `scene`'s first case; the noise-only ones take the shape and metadata of
+    /// `like` (the nominal volume).
+    fn render(self, scene: &Scene, base: &Case, tip: &Vector3<f64>, like: &Volume) -> Result<Volume, AccuracyError> {
+        Ok(match self {
+            WorstCase::Nominal => like.clone(),
+            WorstCase::Blank => scene.render_at(&Case { fault: OctFault::Blank, ..base.clone() }, tip, true)?,
+            WorstCase::Saturated => scene.render_at(&Case { fault: OctFault::Saturated, ..base.clone() }, tip, true)?,
+            WorstCase::GaussianNoise { mean, sigma, seed } => noise_only(like, seed, |rng| {
+                let z: f64 = StandardNormal.sample(rng);
+                mean + sigma * z
+            }),
+            WorstCase::UniformNoise => noise_only(like, 2, |rng| rng.gen_range(0.0..=255.0)),
+            WorstCase::NeedleFree => scene.render_at(base, tip, false)?,
+            WorstCase::AddedNoise(sigma) => scene.render_at(&Case { noise_sigma: sigma, ..base.clone() }, tip, true)?,
+        })
+    }
+}
 
 /// One worst-case volume: what `localize` answered and how long it took.
 #[derive(Debug, Clone, Serialize)]
@@ -45,34 +111,9 @@ pub fn worst_case_timings(dims: [usize; 3], runs: usize, progress: &mut dyn FnMu
     let scene = Scene::new(&base, dims)?;
     let tip = scene.tip_o(&base);
     let nominal = scene.render_at(&base, &tip, true)?;
-    let mut volumes = vec![
-        ("nominal".to_string(), nominal.clone()),
-        ("blank".to_string(), scene.render_at(&Case { fault: OctFault::Blank, ..base.clone() }, &tip, true)?),
-        ("saturated".to_string(), scene.render_at(&Case { fault: OctFault::Saturated, ..base.clone() }, &tip, true)?),
-        (
-            "noise only, Gaussian 40 ± 30".to_string(),
-            noise_only(&nominal, 1, |rng| {
-                let z: f64 = StandardNormal.sample(rng);
-                40.0 + 30.0 * z
-            }),
-        ),
-        ("noise only, uniform 0–255".to_string(), noise_only(&nominal, 2, |rng| rng.gen_range(0.0..=255.0))),
-        // Under the noise gate: the pipeline must look for structure in it.
-        (
-            "noise only, Gaussian 30 ± 10".to_string(),
-            noise_only(&nominal, 3, |rng| {
-                let z: f64 = StandardNormal.sample(rng);
-                30.0 + 10.0 * z
-            }),
-        ),
-        ("needle-free retina".to_string(), scene.render_at(&base, &tip, false)?),
-    ];
-    for sigma in [8.0, 16.0, 24.0, 48.0, 96.0] {
-        volumes.push((format!("speckle + noise σ {sigma}"), scene.render_at(&Case { noise_sigma: sigma, ..base.clone() }, &tip, true)?));
-    }
-    debug_assert_eq!(volumes.len(), WORST_CASE_VOLUMES);
-    let mut rows = Vec::new();
-    for (name, volume) in volumes {
+    let mut rows = Vec::with_capacity(WORST_CASE_VOLUMES);
+    for case in WORST_CASES {
+        let volume = case.render(&scene, &base, &tip, &nominal)?;
         let mut times = Vec::with_capacity(runs);
         let mut rejected = None;
         for _ in 0..runs {
@@ -82,7 +123,7 @@ pub fn worst_case_timings(dims: [usize; 3], runs: usize, progress: &mut dyn FnMu
             rejected = l.result.rejected;
         }
         rows.push(WorstCaseRow {
-            volume: name,
+            volume: case.name(),
             rejected,
             median_ms: perception::stats::median(&times).unwrap_or(f64::NAN),
             max_ms: perception::stats::quantile(&times, 1.0).unwrap_or(f64::NAN),
