@@ -22,10 +22,12 @@ use std::fmt::Write as _;
 
 mod cannula;
 mod noise;
+mod randomized;
 mod worst_case;
 
 pub use cannula::*;
 pub use noise::*;
+pub use randomized::*;
 pub use worst_case::*;
 
 /// Half resolution (SPEC §3 allows lower resolutions): 256 A-scans × 64 B-scans × 512 px.

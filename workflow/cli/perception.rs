@@ -40,6 +40,39 @@ pub struct SimVolumeArgs {
     /// Output `.nii` or `.nii.gz`; the sidecar `<name>.json` is written beside it.
     #[arg(long)]
     pub out: PathBuf,
+    /// Instead: volume INDEX of the randomized set (`bench perception --randomized`, drawn with
+    /// `--seed` from specs/randomized_volumes.toml), at full resolution unless `--resolution
+    /// half`; its needle model (the drawn bevel) is written beside it as `<name>.needle.toml`.
+    #[arg(long, value_name = "INDEX", conflicts_with_all = ["scenario", "pose", "needle"])]
+    pub randomized: Option<u64>,
+}
+
+/// `sim-volume --randomized INDEX`: the randomized volume, its sidecar and its needle model.
+fn sim_randomized_volume(args: &SimVolumeArgs, index: u64) -> Result<()> {
+    let scale = match args.resolution {
+        None | Some(Resolution::Full) => 1.0,
+        Some(Resolution::Half) => 0.5,
+        Some(Resolution::Quarter) => 0.25,
+    };
+    let draw = devices::oct::RandomizedRanges::builtin().draw(args.seed, index, scale);
+    let volume = draw.render().context("rendering the randomized volume")?;
+    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    perception::io::write_nifti(&args.out, &volume).with_context(|| format!("writing {}", args.out.display()))?;
+    let stem = args.out.to_string_lossy().trim_end_matches(".gz").trim_end_matches(".nii").to_string();
+    let needle_path = PathBuf::from(format!("{stem}.needle.toml"));
+    let needle_toml = toml::to_string(&draw.needle).context("needle model as TOML")?;
+    std::fs::write(&needle_path, needle_toml).with_context(|| format!("writing {}", needle_path.display()))?;
+    let [nx, ny, nz] = volume.dims;
+    println!(
+        "wrote {} ({nx} × {ny} × {nz}, {:?}), {} and {}",
+        args.out.display(),
+        draw.kind,
+        perception::io::sidecar_path(&args.out).display(),
+        needle_path.display()
+    );
+    Ok(())
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -185,6 +218,9 @@ pub fn default_pose(eye: &EyeModel) -> (Vector3<f64>, Vector3<f64>) {
 }
 
 pub fn sim_volume_cli(args: &SimVolumeArgs) -> Result<()> {
+    if let Some(index) = args.randomized {
+        return sim_randomized_volume(args, index);
+    }
     let (scenario, _, _) = crate::cli::run::load_scenario(args.scenario.as_deref())?;
     let eye = EyeModel::new(scenario.eye_params(&EyeParams::builtin()), args.seed);
     let needle = load_needle(args.needle.as_deref().unwrap_or(&scenario.needle))?;
@@ -360,9 +396,10 @@ pub fn perceive_cli(args: &PerceiveArgs) -> Result<()> {
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchPerceptionArgs {
-    /// Volumes above the retina for Table 3.1 (three needles and a short microcannula in turn).
-    #[arg(long, default_value_t = 60)]
-    pub volumes: usize,
+    /// Volumes above the retina for Table 3.1 (three needles and a short microcannula in turn;
+    /// default 60), or with `--randomized` the randomized volumes (default 200).
+    #[arg(long)]
+    pub volumes: Option<usize>,
     /// 30G / 41G volumes per noise level σ = 0, 4, …, 40.
     #[arg(long, default_value_t = 3)]
     pub noise_volumes: usize,
@@ -376,6 +413,52 @@ pub struct BenchPerceptionArgs {
     /// the pipeline answers and its time over this many runs each (worst_case.md, .json).
     #[arg(long, value_name = "RUNS")]
     pub worst_case: Option<usize>,
+    /// Randomized volumes instead (appearance, noise, bevel, pose and scan drawn from
+    /// specs/randomized_volumes.toml or `--ranges`): the pipeline's answers and errors against
+    /// the goals (randomized.md, .json).
+    #[arg(long)]
+    pub randomized: bool,
+    /// Ranges of the randomized volumes (default: the built-in specs/randomized_volumes.toml).
+    #[arg(long, requires = "randomized")]
+    pub ranges: Option<PathBuf>,
+    /// Seed of the randomized set.
+    #[arg(long, default_value_t = 1, requires = "randomized")]
+    pub seed: u64,
+}
+
+/// `bench perception --randomized`: the randomized set's answers, errors and times.
+fn bench_randomized_cli(args: &BenchPerceptionArgs) -> Result<()> {
+    use crate::accuracy::{randomized_markdown, randomized_rows, randomized_summary};
+    let volumes = args.volumes.unwrap_or(200);
+    if !(1..=100_000).contains(&volumes) {
+        crate::bail_input!("--volumes {volumes}: must be in 1..=100000");
+    }
+    let ranges = match &args.ranges {
+        Some(path) => devices::oct::RandomizedRanges::load(path)?,
+        None => devices::oct::RandomizedRanges::builtin(),
+    };
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let (scale, full) = match args.resolution {
+        Resolution::Full => (1.0, true),
+        _ => (0.5, false),
+    };
+    let bar = indicatif::ProgressBar::new(volumes as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} volumes {elapsed_precise} (eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let rows = randomized_rows(&ranges, args.seed, volumes, scale, &mut || bar.inc(1)).context("randomized volumes")?;
+    bar.finish_and_clear();
+    let summary = randomized_summary(&rows, full);
+    let markdown = randomized_markdown(&rows, &summary, args.seed);
+    let json = serde_json::json!({ "summary": summary, "rows": rows });
+    for (name, content) in [("randomized.md", markdown.clone()), ("randomized.json", serde_json::to_string_pretty(&json)?)] {
+        let path = args.out.join(name);
+        std::fs::write(&path, content).with_context(|| format!("writing {}", path.display()))?;
+    }
+    println!("{markdown}");
+    println!("written: {}/randomized.md, randomized.json", args.out.display());
+    Ok(())
 }
 
 /// `bench perception --worst-case RUNS`: the worst-case volumes' answers and times.
@@ -403,8 +486,12 @@ fn bench_worst_case_cli(args: &BenchPerceptionArgs, runs: usize) -> Result<()> {
 /// bar; written as Markdown, JSON and SVG, the Markdown also printed.
 pub fn bench_perception_cli(args: &BenchPerceptionArgs) -> Result<()> {
     use crate::accuracy::{accuracy_report, noise_svgs, report_volumes, AccuracyConfig};
-    if !(1..=2000).contains(&args.volumes) {
-        crate::bail_input!("--volumes {}: must be in 1..=2000", args.volumes);
+    if args.randomized {
+        return bench_randomized_cli(args);
+    }
+    let volumes = args.volumes.unwrap_or(60);
+    if !(1..=2000).contains(&volumes) {
+        crate::bail_input!("--volumes {volumes}: must be in 1..=2000");
     }
     if !(1..=100).contains(&args.noise_volumes) {
         crate::bail_input!("--noise-volumes {}: must be in 1..=100", args.noise_volumes);
@@ -416,7 +503,7 @@ pub fn bench_perception_cli(args: &BenchPerceptionArgs) -> Result<()> {
         return bench_worst_case_cli(args, runs);
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let config = AccuracyConfig { dims: args.resolution.dims(), volumes: args.volumes, noise_volumes: args.noise_volumes };
+    let config = AccuracyConfig { dims: args.resolution.dims(), volumes, noise_volumes: args.noise_volumes };
     let bar = indicatif::ProgressBar::new(report_volumes(&config));
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} volumes {elapsed_precise} (eta {eta})")

@@ -41,6 +41,7 @@
 
 mod galvo;
 mod needle_geometry;
+mod randomized;
 mod render;
 mod retina;
 mod scanner;
@@ -52,10 +53,12 @@ mod tests;
 
 pub use galvo::{AScanRay, GalvoDistortion};
 pub use needle_geometry::{needle_contact, NeedleBend, NeedleContact, NeedleGeometry, NeedleHit, NeedleState};
-pub use render::{ilm_z_in_o, render, render_glass_slide, NoiseSettings, OctFault, RenderOptions};
+pub use randomized::{RandomizedRanges, RandomizedVolume, VolumeKind, DEFAULT_RANDOMIZED_TOML};
+pub use render::{ilm_z_in_o, render, render_glass_slide, GreyNoise, NoiseSettings, NoiseTail, OctFault, RenderOptions};
 pub use retina::{RetinalLayer, TissueAppearance};
 pub use scanner::{OctResolution, OctScanner, A_SCAN_RATE_HZ, SCAN_RANGE_3MM, SCAN_RANGE_4MM};
 pub use slide::{GlassSlide, SlideOrientation};
+pub use speckle::{SpeckleGrain, MAX_AXIAL_TAPS};
 
 /// Why an OCT scanner configuration, a scene or a render request was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

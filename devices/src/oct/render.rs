@@ -7,7 +7,7 @@ use super::needle_geometry::{needle_contact, NeedleContact, NeedleGeometry, Need
 use super::retina::{add_line, fill_retina, ilm_crossing, lin, retina_boundaries, Dimple, Levels, TissueAppearance};
 use super::scanner::OctScanner;
 use super::slide::GlassSlide;
-use super::speckle::{BscanSpeckle, LogCompressor};
+use super::speckle::{BscanSpeckle, LogCompressor, SpeckleGrain};
 use super::{check_range, OctError};
 use crate::eye::EyeModel;
 use nalgebra::{Point3, Unit, Vector3};
@@ -30,18 +30,40 @@ pub struct NoiseSettings {
     pub speckle_looks: u32,
     /// Additive noise at `TissueAppearance::noise_floor_db`.
     pub additive_noise: bool,
+    /// Size of the speckle grain (the resolution cell).
+    pub grain: SpeckleGrain,
+    /// Noise added to the grey levels after log compression (the display chain's own noise,
+    /// or a digitiser's), none by default.
+    pub grey: GreyNoise,
 }
 
 impl Default for NoiseSettings {
     fn default() -> Self {
-        Self { speckle: true, speckle_looks: 1, additive_noise: true }
+        Self { speckle: true, speckle_looks: 1, additive_noise: true, grain: SpeckleGrain::default(), grey: GreyNoise::default() }
     }
 }
 
 impl NoiseSettings {
     pub fn none() -> Self {
-        Self { speckle: false, speckle_looks: 1, additive_noise: false }
+        Self { speckle: false, additive_noise: false, ..Self::default() }
     }
+}
+
+/// Zero-mean noise of `sigma` grey levels added to every voxel after log compression.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct GreyNoise {
+    pub sigma: f64,
+    pub tail: NoiseTail,
+}
+
+/// The distribution of [`GreyNoise`].
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum NoiseTail {
+    #[default]
+    Gaussian,
+    /// Heavier-tailed: a fraction of the voxels (impulses from interference, a failing
+    /// digitiser bit) drawn with `scale` × σ instead of σ — the ε-contaminated Gaussian.
+    Contaminated { fraction: f64, scale: f64 },
 }
 
 /// Image faults of the OCT engine (SPEC §9), applied by the render call.
@@ -99,8 +121,23 @@ impl RenderOptions {
 
     pub fn validate(&self, scanner: &OctScanner) -> Result<(), OctError> {
         check_range("noise.speckle_looks", self.noise.speckle_looks as f64, 1.0, 8.0, "")?;
+        let grain = self.noise.grain;
+        if !(grain.axial_taps % 2 == 1 && (3..=super::speckle::MAX_AXIAL_TAPS).contains(&grain.axial_taps)) {
+            return Err(OctError::InvalidParameter {
+                name: "noise.grain.axial_taps",
+                value: grain.axial_taps as f64,
+                reason: format!("must be odd, in [3, {}] px", super::speckle::MAX_AXIAL_TAPS),
+            });
+        }
+        check_range("noise.grain.lateral_centre", grain.lateral_centre as f64, 1.0 / 3.0, 1.0, "")?;
+        check_range("noise.grey.sigma", self.noise.grey.sigma, 0.0, 128.0, "grey levels")?;
+        if let NoiseTail::Contaminated { fraction, scale } = self.noise.grey.tail {
+            check_range("noise.grey.fraction", fraction, 0.0, 1.0, "")?;
+            check_range("noise.grey.scale", scale, 1.0, 100.0, "")?;
+        }
         let app = &self.appearance;
         check_range("appearance.dynamic_range_db", app.dynamic_range_db, 10.0, 100.0, "dB")?;
+        check_range("appearance.white_db", app.white_db, -30.0, 30.0, "dB")?;
         check_range("appearance.line_width", app.line_width, 0.1e-6, 50e-6, "m")?;
         check_range("appearance.needle_band", app.needle_band, 0.1e-6, 50e-6, "m")?;
         check_range("appearance.glass_group_index", app.glass_group_index, 1.0, 3.0, "")?;
@@ -371,17 +408,17 @@ where
     }
     let app = &options.appearance;
     let noise = options.noise;
-    let compressor = LogCompressor::new(app.dynamic_range_db);
+    let compressor = LogCompressor::new(app.dynamic_range_db, app.white_db);
     let rolloff: Vec<f32> = (0..nz).map(|i| lin(-app.rolloff_db * (i as f64 / nz as f64).powi(2)) as f32).collect();
     let noise_level = if noise.additive_noise { lin(app.noise_floor_db) as f32 } else { 0.0 };
     // Keeps log compression away from log(0) without showing: far below grey 0.
-    let floor = lin(-app.dynamic_range_db - 20.0) as f32;
+    let floor = lin(app.white_db - app.dynamic_range_db - 20.0) as f32;
     let random = noise.speckle || noise.additive_noise;
     let hits: u64 = data
         .par_chunks_mut(bscan_len)
         .enumerate()
         .map(|(iy, bscan)| {
-            let mut generator = random.then(|| BscanSpeckle::new(seed, iy as u64, nz, noise.speckle_looks as usize));
+            let mut generator = random.then(|| BscanSpeckle::new(seed, iy as u64, nz, noise.speckle_looks as usize, noise.grain));
             if let Some(g) = generator.as_mut() {
                 g.push_column();
                 g.push_column();
@@ -425,7 +462,7 @@ where
     if let OctFault::NoiseBurst { sigma, first_bscan, bscan_count } = options.fault {
         let last = first_bscan.saturating_add(bscan_count).min(ny);
         data[first_bscan * bscan_len..last * bscan_len].par_chunks_mut(bscan_len).enumerate().for_each(|(k, bscan)| {
-            let mut generator = BscanSpeckle::new(seed ^ 0x6e6f_6973_655f_6275, (first_bscan + k) as u64, nz, 1);
+            let mut generator = BscanSpeckle::new(seed ^ 0x6e6f_6973_655f_6275, (first_bscan + k) as u64, nz, 1, SpeckleGrain::default());
             let mut gauss = vec![0f32; nz];
             for column in bscan.chunks_mut(nz) {
                 generator.gaussian_column(&mut gauss);
@@ -435,7 +472,33 @@ where
             }
         });
     }
+    if noise.grey.sigma > 0.0 {
+        add_grey_noise(&mut data, bscan_len, nz, seed, noise.grey);
+    }
     (data, hits)
+}
+
+/// Add [`GreyNoise`] to every voxel, one seeded stream per B-scan.
+fn add_grey_noise(data: &mut [u8], bscan_len: usize, nz: usize, seed: u64, noise: GreyNoise) {
+    data.par_chunks_mut(bscan_len).enumerate().for_each(|(iy, bscan)| {
+        let mut generator = BscanSpeckle::new(seed ^ 0x6772_6579_5f6e_6f69, iy as u64, nz, 1, SpeckleGrain::default());
+        let mut gauss = vec![0f32; nz];
+        let mut pick = vec![0f32; nz];
+        for column in bscan.chunks_mut(nz) {
+            generator.gaussian_column(&mut gauss);
+            if let NoiseTail::Contaminated { fraction, scale } = noise.tail {
+                generator.uniform_column(&mut pick);
+                for (g, u) in gauss.iter_mut().zip(&pick) {
+                    if (*u as f64) < fraction {
+                        *g *= scale as f32;
+                    }
+                }
+            }
+            for (v, g) in column.iter_mut().zip(&gauss) {
+                *v = (*v as f64 + noise.sigma * *g as f64).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    });
 }
 
 /// Fill with `base + {0, 1, 2}` from a seeded stream per B-scan.

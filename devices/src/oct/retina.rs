@@ -27,6 +27,8 @@ pub struct RetinalLayer {
 pub struct TissueAppearance {
     /// Range of intensities shown (dB below the level shown as 255).
     pub dynamic_range_db: f64,
+    /// The level shown as 255 (dB): the display's gain; 0 shows a 0 dB reflector as white.
+    pub white_db: f64,
     /// Additive (thermal/shot) noise floor, dB; shows as the grey of the empty vitreous.
     pub noise_floor_db: f64,
     pub vitreous_db: f64,
@@ -75,6 +77,7 @@ impl Default for TissueAppearance {
         let layer = |name, thickness_fraction, level_db, top_line_db| RetinalLayer { name, thickness_fraction, level_db, top_line_db };
         Self {
             dynamic_range_db: 50.0,
+            white_db: 0.0,
             noise_floor_db: -44.0,
             vitreous_db: -55.0,
             ilm_line_db: -3.0,

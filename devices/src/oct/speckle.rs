@@ -15,10 +15,51 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Axial (depth) speckle kernel, binomial 5 taps: about the axial resolution at 2 µm pixels.
+/// Axial (depth) speckle kernel of the default grain, binomial 5 taps: about the axial
+/// resolution at 2 µm pixels.
 const AXIAL: [f32; 5] = [1.0 / 16.0, 4.0 / 16.0, 6.0 / 16.0, 4.0 / 16.0, 1.0 / 16.0];
-/// Lateral kernel across neighbouring A-scans.
-const LATERAL: [f32; 3] = [0.25, 0.5, 0.25];
+/// Longest axial kernel a [`SpeckleGrain`] may ask for.
+pub const MAX_AXIAL_TAPS: usize = 9;
+
+/// Size of the speckle grain: the resolution cell over which the complex field is correlated.
+/// An instrument with a coarser axial resolution (a narrower source spectrum) or a wider beam
+/// waist than the default shows larger grains.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpeckleGrain {
+    /// Binomial axial kernel length: 3, 5, 7 or 9 px.
+    pub axial_taps: usize,
+    /// Weight of the centre A-scan in the 3-tap lateral kernel, in [1/3, 1]: 1 leaves
+    /// neighbouring A-scans uncorrelated, 1/3 correlates them most.
+    pub lateral_centre: f32,
+}
+
+impl Default for SpeckleGrain {
+    fn default() -> Self {
+        Self { axial_taps: AXIAL.len(), lateral_centre: 0.5 }
+    }
+}
+
+impl SpeckleGrain {
+    /// The axial kernel: binomial coefficients of `axial_taps − 1`, summing to 1.
+    fn axial_kernel(&self) -> Vec<f32> {
+        let n = self.axial_taps.clamp(1, MAX_AXIAL_TAPS);
+        let mut row = vec![1.0f64];
+        for _ in 1..n {
+            let mut next = vec![1.0; row.len() + 1];
+            for k in 1..row.len() {
+                next[k] = row[k - 1] + row[k];
+            }
+            row = next;
+        }
+        let total: f64 = row.iter().sum();
+        row.iter().map(|c| (c / total) as f32).collect()
+    }
+
+    fn lateral_kernel(&self) -> [f32; 3] {
+        let c = self.lateral_centre.clamp(1.0 / 3.0, 1.0);
+        [(1.0 - c) / 2.0, c, (1.0 - c) / 2.0]
+    }
+}
 /// Offset (px) between a pixel and the field sample its additive noise uses: beyond the kernel so
 /// noise and speckle of a pixel are independent.
 const NOISE_OFFSET: usize = 11;
@@ -41,28 +82,35 @@ pub(crate) struct BscanSpeckle {
     columns: usize,
     norm: f32,
     axial_norm: f32,
+    axial: Vec<f32>,
+    lateral: [f32; 3],
 }
 
 impl BscanSpeckle {
     /// Stream `bscan` of `seed`: independent of every other B-scan, so rendering order is free.
-    pub(crate) fn new(seed: u64, bscan: u64, nz: usize, looks: usize) -> Self {
+    pub(crate) fn new(seed: u64, bscan: u64, nz: usize, looks: usize, grain: SpeckleGrain) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(bscan);
         let looks = looks.max(1);
-        let sum_axial: f32 = AXIAL.iter().map(|w| w * w).sum();
-        let sum_lateral: f32 = LATERAL.iter().map(|w| w * w).sum();
+        let axial = grain.axial_kernel();
+        let lateral = grain.lateral_kernel();
+        let sum_axial: f32 = axial.iter().map(|w| w * w).sum();
+        let sum_lateral: f32 = lateral.iter().map(|w| w * w).sum();
+        let raw = nz + axial.len() - 1;
         Self {
             nz,
             looks,
             rng,
-            words: vec![0; nz + 4],
-            raw_re: vec![0.0; nz + 4],
-            raw_im: vec![0.0; nz + 4],
+            words: vec![0; raw],
+            raw_re: vec![0.0; raw],
+            raw_im: vec![0.0; raw],
             ring: [vec![0.0; 2 * looks * nz], vec![0.0; 2 * looks * nz], vec![0.0; 2 * looks * nz]],
             ring_noise: [vec![0.0; nz], vec![0.0; nz], vec![0.0; nz]],
             columns: 0,
             norm: 1.0 / (2.0 * sum_axial * sum_lateral * looks as f32),
             axial_norm: 1.0 / (2.0 * sum_axial),
+            axial,
+            lateral,
         }
     }
 
@@ -83,8 +131,8 @@ impl BscanSpeckle {
             let mut column = std::mem::take(&mut self.ring[slot]);
             {
                 let (re_out, im_out) = column[2 * look * nz..2 * (look + 1) * nz].split_at_mut(nz);
-                axial_filter(&self.raw_re, re_out);
-                axial_filter(&self.raw_im, im_out);
+                axial_filter(&self.axial, &self.raw_re, re_out);
+                axial_filter(&self.axial, &self.raw_im, im_out);
             }
             self.ring[slot] = column;
             if look == 0 {
@@ -113,6 +161,7 @@ impl BscanSpeckle {
         let nz = self.nz;
         let c = self.columns;
         let slots = [(c - 3) % 3, (c - 2) % 3, (c - 1) % 3];
+        let lateral = self.lateral;
         out.iter_mut().for_each(|v| *v = 0.0);
         for look in 0..self.looks {
             let part = |s: usize| {
@@ -123,8 +172,8 @@ impl BscanSpeckle {
             let (re1, im1) = part(1);
             let (re2, im2) = part(2);
             for z in 0..nz {
-                let re = LATERAL[0] * re0[z] + LATERAL[1] * re1[z] + LATERAL[2] * re2[z];
-                let im = LATERAL[0] * im0[z] + LATERAL[1] * im1[z] + LATERAL[2] * im2[z];
+                let re = lateral[0] * re0[z] + lateral[1] * re1[z] + lateral[2] * re2[z];
+                let im = lateral[0] * im0[z] + lateral[1] * im1[z] + lateral[2] * im2[z];
                 out[z] += re * re + im * im;
             }
         }
@@ -135,6 +184,14 @@ impl BscanSpeckle {
     /// White exponential noise (mean 1) of the centre column.
     pub(crate) fn noise(&self) -> &[f32] {
         &self.ring_noise[(self.columns - 2) % 3]
+    }
+
+    /// Uniform deviates in [0, 1), one column of `out.len() ≤ nz` values.
+    pub(crate) fn uniform_column(&mut self, out: &mut [f32]) {
+        self.fill_raw();
+        for (v, re) in out.iter_mut().zip(&self.raw_re) {
+            *v = (re / UNIFORM_SCALE + 32_767.5) / 65_536.0;
+        }
     }
 
     /// Unit-variance, near-Gaussian deviates (Irwin–Hall sum of four independent uniforms) for a
@@ -151,16 +208,24 @@ impl BscanSpeckle {
     }
 }
 
+/// `out[z] = Σ kernel[k]·raw[z + k]`; the default 5-tap kernel has its own unrolled loop.
 #[inline]
-fn axial_filter(raw: &[f32], out: &mut [f32]) {
+fn axial_filter(kernel: &[f32], raw: &[f32], out: &mut [f32]) {
     let n = out.len();
-    for z in 0..n {
-        out[z] = AXIAL[0] * raw[z] + AXIAL[1] * raw[z + 1] + AXIAL[2] * raw[z + 2] + AXIAL[3] * raw[z + 3] + AXIAL[4] * raw[z + 4];
+    if let Ok(k) = <&[f32; 5]>::try_from(kernel) {
+        for z in 0..n {
+            out[z] = k[0] * raw[z] + k[1] * raw[z + 1] + k[2] * raw[z + 2] + k[3] * raw[z + 3] + k[4] * raw[z + 4];
+        }
+        return;
+    }
+    for (z, o) in out.iter_mut().enumerate() {
+        *o = kernel.iter().zip(&raw[z..]).fold(0.0, |acc, (w, r)| acc + w * r);
     }
 }
 
-/// Log compression of intensity to u8: `grey = 255·(10·log10 I + DR)/DR`, clamped; intensity 1
-/// (0 dB) is 255. A table on the top 17 bits of the f32 pattern (0.03 dB steps).
+/// Log compression of intensity to u8: `grey = 255·(10·log10 I − W + DR)/DR`, clamped, where the
+/// white level W (dB, 0 by default) is shown as 255 and W − DR as 0. A table on the top 17 bits
+/// of the f32 pattern (0.03 dB steps).
 pub(crate) struct LogCompressor {
     table: Vec<u8>,
     min_key: u32,
@@ -171,17 +236,18 @@ pub(crate) struct LogCompressor {
 const KEY_SHIFT: u32 = 15;
 
 impl LogCompressor {
-    pub(crate) fn new(dynamic_range_db: f64) -> Self {
+    pub(crate) fn new(dynamic_range_db: f64, white_db: f64) -> Self {
         let dr = dynamic_range_db.clamp(1.0, 120.0);
-        let min_intensity = 10f64.powf(-dr / 10.0) as f32;
-        let max_intensity = 1.0f32;
+        let white = white_db.clamp(-60.0, 60.0);
+        let min_intensity = 10f64.powf((white - dr) / 10.0) as f32;
+        let max_intensity = 10f64.powf(white / 10.0) as f32;
         let min_key = min_intensity.to_bits() >> KEY_SHIFT;
         let max_key = max_intensity.to_bits() >> KEY_SHIFT;
         let table = (min_key..=max_key)
             .map(|key| {
                 // Centre of the bucket.
                 let value = f32::from_bits((key << KEY_SHIFT) | (1 << (KEY_SHIFT - 1))) as f64;
-                let grey = 255.0 * (10.0 * value.log10() + dr) / dr;
+                let grey = 255.0 * (10.0 * value.log10() - white + dr) / dr;
                 grey.round().clamp(0.0, 255.0) as u8
             })
             .collect();

@@ -328,7 +328,7 @@ fn same_seed_same_bytes_different_seed_differs_and_thread_count_does_not_matter(
 
 #[test]
 fn speckle_is_exponential_and_correlated() {
-    let mut g = speckle::BscanSpeckle::new(7, 0, 4096, 1);
+    let mut g = speckle::BscanSpeckle::new(7, 0, 4096, 1, speckle::SpeckleGrain::default());
     g.push_column();
     g.push_column();
     let mut samples = Vec::new();
@@ -352,7 +352,7 @@ fn speckle_is_exponential_and_correlated() {
     assert!(corr(1) > 0.5, "lag-1 correlation {}", corr(1));
     assert!(corr(8).abs() < 0.1, "lag-8 correlation {}", corr(8));
     // Four compounded looks: Gamma(4), contrast 1/2.
-    let mut g = speckle::BscanSpeckle::new(7, 1, 4096, 4);
+    let mut g = speckle::BscanSpeckle::new(7, 1, 4096, 4, speckle::SpeckleGrain::default());
     g.push_column();
     g.push_column();
     let mut samples = Vec::new();
