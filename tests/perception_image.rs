@@ -101,7 +101,9 @@ fn perceive_round_trip_on_fixture_volume() {
 /// target along the nominal approach, 62° below horizontal, bevel away from the microscope):
 /// tip and depth error against the sidecar. The tip along the axis comes from the silhouette at
 /// the tip end (`perception::pose::fit_tip_end`): the mantle the OCT sees near the tip does not
-/// fix it (measured at half resolution: tip 1.7 µm, depth 1.9 µm).
+/// fix it. One pose is one phase of the fit's sawtooth along the axis (single volumes at half
+/// resolution: −12…+11 µm, mean −1 µm over the phase, see the test below), so the bound is a
+/// single volume's, not the mean's (measured: tip 6.3 µm, depth 2.6 µm).
 #[test]
 fn sim_volume_perceive_round_trip_tip_error() {
     let dir = temp_dir("roundtrip");
@@ -114,9 +116,7 @@ fn sim_volume_perceive_round_trip_tip_error() {
     let error_um = (Vector3::new(tip[0], tip[1], tip[2]) * 1e-3 - gt.tip).norm() * 1e6;
     let depth_error_um = (report.depth_um.expect("depth") - gt.depth * 1e6).abs();
     println!("simulator round trip (half): tip error {error_um:.1} um, depth error {depth_error_um:.1} um");
-    // Measured 1.7 / 1.9 µm since the section-edge fix (9.3 / 5.5 µm before: the tip-end fit's
-    // forward bias along the axis).
-    assert!(error_um < 5.0, "tip error {error_um:.1} um");
+    assert!(error_um < 12.0, "tip error {error_um:.1} um");
     assert!(depth_error_um < 5.0, "depth error {depth_error_um:.1} um");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -268,6 +268,32 @@ fn image_estimator_rejects_a_tip_off_the_encoder_track() {
     assert!(matches!(&r.rejected, Some(Rejection::OffEncoderTrack { distance, gate, .. }) if distance > gate), "{:?}", r.rejected);
     // Back on the track (the encoders agree again), the volume is accepted.
     assert_eq!(scans.scan(6, scans.tip(-20e-6), OctFault::None, track(-20e-6)).rejected, None);
+}
+
+/// The tip-end fit's error along the needle is a sawtooth in where the tip falls between the
+/// B-scans and columns, and an axial track averages it over that phase: its mean must be near
+/// zero, or the track's tip (and every encoder prediction made from it) keeps the bias to the
+/// end of the insertion. 26 single volumes (no track) with the 30G's tip 4 µm apart along the
+/// nominal approach, over one B-scan spacing and more along the axis: the mean error along the
+/// axis within ±2 µm (it was −4.6 µm with the section edges a quarter column wide).
+#[test]
+fn the_tip_along_the_axis_is_unbiased_over_where_it_falls_between_bscans() {
+    let eye = devices::EyeModel::new(devices::EyeParams::builtin(), 3);
+    let mut scans = SimulatedScans::new(&eye, [256, 64, 512], 3);
+    let axis_o = scans.t_wo.inverse_transform_vector(&nominal_approach(&eye));
+    let errors: Vec<f64> = (0..26)
+        .filter_map(|k| {
+            let tip_w = scans.tip(-250e-6 + k as f64 * 4e-6);
+            let r = scans.scan(k as u64 + 1, tip_w, OctFault::None, None);
+            let tip_o = scans.t_wo.inverse_transform_point(&nalgebra::Point3::from(tip_w)).coords;
+            r.tip.map(|t| (t - tip_o).dot(&axis_o))
+        })
+        .collect();
+    assert!(errors.len() >= 24, "only {} of 26 volumes localized", errors.len());
+    let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+    let (lo, hi) = errors.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &e| (lo.min(e), hi.max(e)));
+    println!("along-axis tip error over the phase: mean {:.2} um, range {:.1} .. {:.1} um", mean * 1e6, lo * 1e6, hi * 1e6);
+    assert!(mean.abs() < 2e-6, "mean along-axis tip error {:.2} um", mean * 1e6);
 }
 
 /// `perceive --deformed` on a simulated 41G volume with the needle above the retina: the curve

@@ -454,6 +454,11 @@ impl ImageEstimator {
         tracing::debug!(
             volume_seq,
             depth_um = ?result.depth.map(|d| d * 1e6),
+            volume_depth_um = ?localization.result.depth.map(|d| d * 1e6),
+            volume_tip_s_um = ?localization.result.tip.map(|t| [t.x * 1e6, t.y * 1e6, t.z * 1e6]),
+            volume_ilm_z_um = ?localization.result.ilm_z_at_tip.map(|z| z * 1e6),
+            tip_z_um = ?result.tip.map(|t| t.z * 1e6),
+            ilm_z_um = ?result.ilm_z_at_tip.map(|z| z * 1e6),
             in_tissue = localization.in_tissue,
             confidence = result.confidence,
             track = self.track.len(),

@@ -12,13 +12,14 @@ use nalgebra::Vector3;
 /// Where a section's lateral edge lies past the centre of its outermost needle column, in
 /// A-scans (`tip_end_observations`). Half a column would be right for a column counted when its
 /// centre lies inside the section; the topmost-above-threshold test also counts the column just
-/// outside a blurred edge, and with half a column the tip-end fit matched these too-wide
-/// sections by placing the tip ahead of the truth along the axis: +4.8…+5.0 µm at full
-/// resolution (3 `subretinal sim-volume` seeds at the workflow pose) and +9.3…+10.7 µm at half
-/// (6 seeds); −5.2…−5.3 and −5.2…−7.6 µm with no pad. A quarter column leaves −0.4…−0.5 µm at
-/// full and +1.1…+2.8 µm at half — the same fraction of a column at both, so a property of the
-/// edge test, not of one resolution.
-const SECTION_EDGE_PAD: f64 = 0.25;
+/// outside a blurred edge, so less. The tip-end fit's error along the axis is a sawtooth in where
+/// the tip falls between the B-scans and columns (its estimate stays put over a few µm of true
+/// motion, then jumps), so the pad is set by the error's mean over that phase — the bias an axial
+/// track's average keeps — not by one pose: swept over 104 µm of the tip along the workflow's
+/// axis in 4 µm steps (half resolution, `subretinal sim-volume` + `perceive`), a quarter column
+/// left −4.6 µm (range −11…+1.5; at a single pose +1.1…+2.8 µm), 0.375 −1.1 µm, 0.4 −0.4 µm
+/// (−5…+6) and −0.7 µm at a second pose 180 µm higher. BENCHMARKS.md has the runs.
+const SECTION_EDGE_PAD: f64 = 0.4;
 
 /// B-scans cut at the tip end of the needle: from 3 ahead of the visual tip's B-scan to 8 behind
 /// it, the lateral extent of the needle's top surface seen in each (the topmost contour's
