@@ -144,6 +144,18 @@ impl SimulatedScans {
     /// Scan `seq` of the 30G with its tip at `tip` (W = eye frame, the eye at rest) on the
     /// nominal approach, under `fault`, with what the workflow knows (`encoder`).
     fn scan(&mut self, seq: u64, tip: Vector3<f64>, fault: OctFault, encoder: Option<EncoderTrack>) -> perception::PerceptionResult {
+        self.scan_with(seq, tip, fault, encoder, PerceptionFaults::default())
+    }
+
+    /// As [`Self::scan`], with the perception fault stage's `faults`.
+    fn scan_with(
+        &mut self,
+        seq: u64,
+        tip: Vector3<f64>,
+        fault: OctFault,
+        encoder: Option<EncoderTrack>,
+        faults: PerceptionFaults,
+    ) -> perception::PerceptionResult {
         let axis = nominal_approach(&self.eye);
         let scene = SimulatedScene {
             sequence: seq,
@@ -162,7 +174,7 @@ impl SimulatedScans {
         let order = ScanOrder {
             request: ScanRequest { sequence: seq, pattern: self.pattern, started_at: 0.9, ended_at: 1.0 },
             knowledge: WorkflowKnowledge { t_wo: self.t_wo, predicted_tip_o: None, encoder },
-            faults: PerceptionFaults::default(),
+            faults,
             due: 1.25,
         };
         self.pipeline.estimate(&order)
@@ -294,6 +306,31 @@ fn the_tip_along_the_axis_is_unbiased_over_where_it_falls_between_bscans() {
     let (lo, hi) = errors.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &e| (lo.min(e), hi.max(e)));
     println!("along-axis tip error over the phase: mean {:.2} um, range {:.1} .. {:.1} um", mean * 1e6, lo * 1e6, hi * 1e6);
     assert!(mean.abs() < 2e-6, "mean along-axis tip error {:.2} um", mean * 1e6);
+}
+
+/// The `perception.wrong_needle` fault on the image pipeline: the 30G fitted with the
+/// microcannula's model converges (SR-ICP fits any radius) onto a misplaced tip, but the radius
+/// its own points show is the 30G's, not the model's 117.5 µm thin part: every volume is refused
+/// as `NeedleModelMismatch`, and the same volumes under the mounted model are not.
+#[test]
+fn a_wrong_needle_model_is_refused_by_the_radius_the_needle_shows() {
+    let eye = devices::EyeModel::new(devices::EyeParams::builtin(), 2);
+    let mut scans = SimulatedScans::new(&eye, [256, 64, 512], 2);
+    let wrong = PerceptionFaults { wrong_needle: true, ..PerceptionFaults::default() };
+    for (k, along) in [-200e-6, -120e-6, -40e-6].into_iter().enumerate() {
+        let tip = scans.tip(along);
+        let mounted = scans.scan(2 * k as u64 + 1, tip, OctFault::None, None);
+        assert!(!matches!(mounted.rejected, Some(Rejection::NeedleModelMismatch { .. })), "mounted model at {along}: {:?}", mounted.rejected);
+        let r = scans.scan_with(2 * k as u64 + 2, tip, OctFault::None, None, wrong);
+        println!("wrong model at {:.0} um: {:?}", along * 1e6, r.rejected);
+        match r.rejected {
+            Some(Rejection::NeedleModelMismatch { seen, model, tolerance }) => {
+                assert!((seen - 155e-6).abs() < 15e-6 && (model - 117.5e-6).abs() < 1e-9 && (seen - model).abs() > tolerance, "{:?}", r.rejected)
+            }
+            other => panic!("wrong model at {along}: {other:?}"),
+        }
+        assert!(r.depth.is_none() && r.confidence == 0.0);
+    }
 }
 
 /// `perceive --deformed` on a simulated 41G volume with the needle above the retina: the curve

@@ -70,6 +70,13 @@ pub enum Rejection {
         volumes: usize,
         gate: f64,
     },
+    /// The visible needle's radius (`seen`, from its own points) exceeds the CAD model's
+    /// (`model`) by more than the data resolve (`tolerance`): the model is of a thinner needle.
+    NeedleModelMismatch {
+        seen: f64,
+        model: f64,
+        tolerance: f64,
+    },
 }
 
 impl std::fmt::Display for Rejection {
@@ -108,6 +115,9 @@ impl std::fmt::Display for Rejection {
             Rejection::NoRetinaUnderPrediction => write!(f, "no retinal surface under the predicted tip"),
             Rejection::OffEncoderTrack { distance, volumes, gate } => {
                 write!(f, "image tip {:.0} um from the encoder track of {volumes} volumes (gate {:.0} um)", distance * 1e6, gate * 1e6)
+            }
+            Rejection::NeedleModelMismatch { seen, model, tolerance } => {
+                write!(f, "visible needle radius {:.1} um is not the model's {:.1} um (tolerance {:.1} um)", seen * 1e6, model * 1e6, tolerance * 1e6)
             }
         }
     }

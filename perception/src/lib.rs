@@ -29,6 +29,7 @@ pub mod handeye;
 pub mod io;
 pub mod localize;
 pub mod micro_trajectory;
+pub mod model_fit;
 pub mod needle;
 pub mod pose;
 pub mod quality;

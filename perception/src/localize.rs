@@ -158,7 +158,8 @@ fn rejection(volume_seq: u64, acquired_at: f64, reason: Rejection, timings: Stag
 /// clock over it.
 ///
 /// The stages, in order: the front end (checks, quality gates, segmentation), the retinal
-/// surfaces, the axis, the pose and its tip-end fit, the tissue-contact check, the tip's placement
+/// surfaces, the axis, the pose and its tip-end fit, whether the model is the needle in view
+/// (`model_fit`), the tissue-contact check, the tip's placement
 /// (from the pose, or by Eq. 5.7 from a calibration) and its depth and confidence.
 pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&NeedleCalibration>, options: &LocalizeOptions) -> Localization {
     let start = Instant::now();
@@ -179,7 +180,7 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     let axis = stages.axis(&mut timings);
     let (pose, tip_end) = stages.pose(axis.as_ref(), &ilm, &mut timings);
 
-    let in_tissue = match stages.tissue_contact(visual_depth, pose.as_ref(), axis.as_ref(), &ilm) {
+    let in_tissue = match stages.model_fit(pose.as_ref()).and_then(|()| stages.tissue_contact(visual_depth, pose.as_ref(), axis.as_ref(), &ilm)) {
         Ok(in_tissue) => in_tissue,
         Err(reason) => {
             timings.total_ms = ms(start);

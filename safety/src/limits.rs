@@ -61,6 +61,12 @@ pub struct SafetyLimits {
     /// itself is wrong somewhere, whichever of its fields the controller would use.
     #[serde(default = "default_depth_agreement_tolerance")]
     pub depth_agreement_tolerance: f64,
+    /// SR-CONSIST: consecutive volumes that perception refuses because the needle in view is
+    /// not its CAD model (`Rejection::NeedleModelMismatch`) before the model is taken as wrong.
+    /// More than one, so an isolated mismatch (a thin needle's radius poorly resolved in one
+    /// volume: the microcannula's 32G thin part, 2–6 of 84 volumes a run) only drops the volume.
+    #[serde(default = "default_model_mismatch_volumes")]
+    pub model_mismatch_volumes: u32,
     pub calibration_max_mean: f64,
     pub calibration_max_max: f64,
     /// SR-CAL: largest change of the ILM height under the tip between the first capture of the
@@ -130,6 +136,9 @@ fn default_retina_radius() -> f64 {
 
 fn default_depth_agreement_tolerance() -> f64 {
     5e-6
+}
+fn default_model_mismatch_volumes() -> u32 {
+    3
 }
 
 fn default_speed_window() -> f64 {
@@ -274,6 +283,7 @@ impl Limits {
         v.positive("safety.heartbeat_timeout", f.heartbeat_timeout, 1.0, "s")?;
         v.positive("safety.consistency_tolerance", f.consistency_tolerance, 1e-3, "m")?;
         v.positive("safety.depth_agreement_tolerance", f.depth_agreement_tolerance, 1e-4, "m")?;
+        v.range("safety.model_mismatch_volumes", f.model_mismatch_volumes as f64, 1.0, 100.0, "volumes")?;
         v.positive("safety.calibration_max_mean", f.calibration_max_mean, 1e-3, "m")?;
         v.positive("safety.calibration_max_max", f.calibration_max_max, 1e-3, "m")?;
         v.positive("safety.calibration_max_eye_motion", f.calibration_max_eye_motion, 1e-3, "m")?;

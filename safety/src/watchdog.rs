@@ -384,7 +384,9 @@ impl Watchdog {
             let depth = result.depth.filter(|_| usable);
             let (rpe_margin, ilm_z_at_tip) = (result.rpe_margin, result.ilm_z_at_tip);
             let retina_motion = result.retina_motion;
+            let model = self.consist.check_model(result.rejected.as_ref());
             self.apply(RequirementId::Timing, timing, status);
+            self.apply(RequirementId::Consist, model, status);
             if let Some(motion) = retina_motion {
                 let (displacement, verdict) = self.consist.check_eye_rotation(&motion, context);
                 if displacement.is_some() {

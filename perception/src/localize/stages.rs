@@ -170,6 +170,21 @@ impl<'a> Stages<'a> {
         Some(fit)
     }
 
+    /// Whether the posed CAD model is the needle in view ([`crate::model_fit`]): the radius the
+    /// needle points show must not exceed the model's tip-part radius. A flexible needle is not
+    /// a rigid cylinder and is not checked; a volume whose points do not resolve it passes.
+    pub fn model_fit(&self, pose: Option<&PoseEstimate>) -> Result<(), Rejection> {
+        let Some(p) = pose.filter(|_| self.model.kind != NeedleKind::Flexible) else {
+            return Ok(());
+        };
+        let points: Vec<Vector3<f64>> = self.seg.needle.iter().map(|p| p.position).collect();
+        let posed = crate::shape::PosedNeedle::new(self.model, p.pose);
+        match crate::model_fit::check_radius(&points, &posed, f64::INFINITY, self.volume.voxel_size[2]) {
+            Some(c) if !c.fits() => Err(Rejection::NeedleModelMismatch { seen: c.seen, model: c.model, tolerance: c.tolerance }),
+            _ => Ok(()),
+        }
+    }
+
     /// Whether the tip is in the tissue; `PoseInconsistentWithNeedle` when the pose's tip is in
     /// the tissue under a visual tip too far above the ILM for that.
     pub fn tissue_contact(

@@ -7,7 +7,7 @@ use crate::limits::Limits;
 use crate::motion::KinematicHistory;
 use crate::requirement::Verdict;
 use nalgebra::{Point3, Vector3};
-use perception::RetinaMotion;
+use perception::{Rejection, RetinaMotion};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ConsistMonitor {
@@ -26,6 +26,10 @@ pub struct ConsistMonitor {
     /// The retina's motion reported by the first volume after the RCM was registered: the eye's
     /// pose the RCM point belongs to. (reference volume, lateral translation, twist)
     rotation_reference: Option<(u64, Vector3<f64>, f64)>,
+    /// Consecutive volumes refused as not showing the CAD model at which SR-CONSIST trips.
+    pub model_mismatch_volumes: u32,
+    /// Volumes so refused since the last usable result.
+    model_mismatches: u32,
 }
 
 impl ConsistMonitor {
@@ -38,7 +42,34 @@ impl ConsistMonitor {
             trocar_sigmas: limits.safety.trocar_motion_sigmas,
             retina_radius: limits.safety.retina_radius,
             rotation_reference: None,
+            model_mismatch_volumes: limits.safety.model_mismatch_volumes,
+            model_mismatches: 0,
         }
+    }
+
+    /// Model check: perception refuses a volume whose visible needle is not its CAD model
+    /// (`Rejection::NeedleModelMismatch`). A model of another needle places the tip wrongly in
+    /// every volume, so `model_mismatch_volumes` such refusals with no usable result between
+    /// them trip; a usable result clears the count, other refusals leave it.
+    pub fn check_model(&mut self, rejected: Option<&Rejection>) -> Verdict {
+        match rejected {
+            None => self.model_mismatches = 0,
+            Some(Rejection::NeedleModelMismatch { .. }) => self.model_mismatches += 1,
+            Some(_) => {}
+        }
+        let Some(Rejection::NeedleModelMismatch { seen, model, .. }) = rejected.filter(|_| self.model_mismatches >= self.model_mismatch_volumes) else {
+            return Verdict::Nominal;
+        };
+        Verdict::violation(
+            (seen - model).abs(),
+            0.0,
+            crate::inline_text!(
+                "the needle in view is not perception's model: radius {:.1} µm against {:.1} µm in {} volumes running",
+                seen * 1e6,
+                model * 1e6,
+                self.model_mismatches
+            ),
+        )
     }
 
     /// Eye-rotation check: the trocar, fixed in the eye, must stay within `trocar_tolerance` of

@@ -72,6 +72,46 @@ fn consistency_trips_on_a_depth_that_disagrees_with_its_own_tip_and_ilm() {
     assert!(trip.is_some_and(|t| t.message.contains("disagrees with its own tip and ILM")));
 }
 
+/// Volumes refused because the needle in view is not perception's CAD model trip SR-CONSIST
+/// once `model_mismatch_volumes` (3 in specs/limits.toml) come with no usable result between
+/// them; a usable result clears the count, so isolated refusals never trip.
+#[test]
+fn consistency_trips_on_consecutive_volumes_that_do_not_show_the_needle_model() {
+    let he = hand_eye();
+    let c = SafetyContext { hand_eye: Some(he), rcm_point: Some(rcm_point()), ..ctx(MotionMode::Rcm, true) };
+    let still = |_: f64| base_motors();
+    let tip_o = he.t_ro.inverse_transform_point(&Point3::from(geometry().forward(&quantise(&base_motors())).tip)).coords;
+    let mismatch = |seq: u64, at: f64| {
+        PerceptionResult::rejected(
+            seq,
+            at,
+            at + 0.25,
+            perception::Rejection::NeedleModelMismatch { seen: 156e-6, model: 117.5e-6, tolerance: 15e-6 },
+            EstimatorKind::Image,
+        )
+    };
+    assert_eq!(l_model_mismatch_volumes(), 3);
+    let mut wd = watchdog();
+    let mut ls = Lockstep::new();
+    run(&mut wd, &mut ls, 1000, MotionMode::Rcm, &c, still);
+    // Two refusals, a usable result, two more: never three in a row.
+    for (seq, usable) in [(1, false), (2, false), (3, true), (4, false), (5, false)] {
+        let at = ls.time - 0.05;
+        wd.on_perception(&if usable { tip_result(seq, at, tip_o) } else { mismatch(seq, at) });
+        let s = ls.tick(&mut wd, still(ls.time), MotionMode::Rcm, &c);
+        assert!(!s.tripped, "volume {seq}: {:?}", wd.latched_trip());
+    }
+    wd.on_perception(&mismatch(6, ls.time - 0.05));
+    let s = ls.tick(&mut wd, still(ls.time), MotionMode::Rcm, &c);
+    let trip = wd.latched_trip().cloned();
+    assert_eq!(s.latched.map(|t| t.requirement), Some(RequirementId::Consist), "{trip:?}");
+    assert!(trip.is_some_and(|t| t.message.contains("not perception's model")));
+}
+
+fn l_model_mismatch_volumes() -> u32 {
+    safety::Limits::builtin().safety.model_mismatch_volumes
+}
+
 /// The retina's motion in frame O that a rotation of the globe by `rotation` (axis · angle, frame
 /// R) about `centre` gives at the retinal point `point` (frame R), as a registration reports it.
 fn retina_motion_of(rotation: Vector3<f64>, centre: Vector3<f64>, point: Vector3<f64>, uncertainty: f64) -> perception::RetinaMotion {
