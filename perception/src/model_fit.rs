@@ -53,7 +53,7 @@ impl RadiusCheck {
 /// The radius of the needle seen in `points` (frame O) against the radius of the posed model
 /// `needle`'s tip part. Uses the points where the posed model's mantle is intact (behind the
 /// bevel at their angle about the axis, by a radius more) up to `reach` behind the tip and
-/// within the tip part; `voxel` is the points' quantum (m). `None` with too few points or a
+/// a diameter inside the tip part; `voxel` is the points' quantum (m). `None` with too few points or a
 /// degenerate arc.
 pub fn check_radius(points: &[Vector3<f64>], needle: &PosedNeedle, reach: f64, voxel: f64) -> Option<RadiusCheck> {
     let n = needle.pose.axis.try_normalize(1e-12)?;
@@ -70,7 +70,9 @@ pub fn check_radius(points: &[Vector3<f64>], needle: &PosedNeedle, reach: f64, v
             let cos = q.x / q.norm().max(1e-12);
             // The bevel cuts the mantle at angle θ up to r(1 − cos θ)/tan β behind the tip.
             let intact = behind >= r_model * (1.0 - cos) / tan + r_model;
-            let in_tip_part = behind <= reach && (needle.model.radius_at(behind) - r_model).abs() < 1e-9;
+            // A diameter short of the tip part's end, so a tip misplaced along the axis does not
+            // bring a microcannula's taper into the arc.
+            let in_tip_part = behind <= reach && (needle.model.radius_at(behind + 2.0 * r_model) - r_model).abs() < 1e-9;
             (intact && in_tip_part).then_some(q)
         })
         .collect();
