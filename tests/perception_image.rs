@@ -101,7 +101,9 @@ fn perceive_round_trip_on_fixture_volume() {
 /// target along the nominal approach, 62° below horizontal, bevel away from the microscope):
 /// tip and depth error against the sidecar. The tip along the axis comes from the silhouette at
 /// the tip end (`perception::pose::fit_tip_end`): the mantle the OCT sees near the tip does not
-/// fix it (measured at half resolution: tip 1.7 µm, depth 1.9 µm).
+/// fix it. One pose is one phase of the fit's sawtooth along the axis (single volumes at half
+/// resolution: −12…+11 µm, mean −1 µm over the phase, see the test below), so the bound is a
+/// single volume's, not the mean's (measured: tip 6.3 µm, depth 2.6 µm).
 #[test]
 fn sim_volume_perceive_round_trip_tip_error() {
     let dir = temp_dir("roundtrip");
@@ -114,9 +116,7 @@ fn sim_volume_perceive_round_trip_tip_error() {
     let error_um = (Vector3::new(tip[0], tip[1], tip[2]) * 1e-3 - gt.tip).norm() * 1e6;
     let depth_error_um = (report.depth_um.expect("depth") - gt.depth * 1e6).abs();
     println!("simulator round trip (half): tip error {error_um:.1} um, depth error {depth_error_um:.1} um");
-    // Measured 1.7 / 1.9 µm since the section-edge fix (9.3 / 5.5 µm before: the tip-end fit's
-    // forward bias along the axis).
-    assert!(error_um < 5.0, "tip error {error_um:.1} um");
+    assert!(error_um < 12.0, "tip error {error_um:.1} um");
     assert!(depth_error_um < 5.0, "depth error {depth_error_um:.1} um");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -144,6 +144,18 @@ impl SimulatedScans {
     /// Scan `seq` of the 30G with its tip at `tip` (W = eye frame, the eye at rest) on the
     /// nominal approach, under `fault`, with what the workflow knows (`encoder`).
     fn scan(&mut self, seq: u64, tip: Vector3<f64>, fault: OctFault, encoder: Option<EncoderTrack>) -> perception::PerceptionResult {
+        self.scan_with(seq, tip, fault, encoder, PerceptionFaults::default())
+    }
+
+    /// As [`Self::scan`], with the perception fault stage's `faults`.
+    fn scan_with(
+        &mut self,
+        seq: u64,
+        tip: Vector3<f64>,
+        fault: OctFault,
+        encoder: Option<EncoderTrack>,
+        faults: PerceptionFaults,
+    ) -> perception::PerceptionResult {
         let axis = nominal_approach(&self.eye);
         let scene = SimulatedScene {
             sequence: seq,
@@ -162,7 +174,7 @@ impl SimulatedScans {
         let order = ScanOrder {
             request: ScanRequest { sequence: seq, pattern: self.pattern, started_at: 0.9, ended_at: 1.0 },
             knowledge: WorkflowKnowledge { t_wo: self.t_wo, predicted_tip_o: None, encoder },
-            faults: PerceptionFaults::default(),
+            faults,
             due: 1.25,
         };
         self.pipeline.estimate(&order)
@@ -268,6 +280,57 @@ fn image_estimator_rejects_a_tip_off_the_encoder_track() {
     assert!(matches!(&r.rejected, Some(Rejection::OffEncoderTrack { distance, gate, .. }) if distance > gate), "{:?}", r.rejected);
     // Back on the track (the encoders agree again), the volume is accepted.
     assert_eq!(scans.scan(6, scans.tip(-20e-6), OctFault::None, track(-20e-6)).rejected, None);
+}
+
+/// The tip-end fit's error along the needle is a sawtooth in where the tip falls between the
+/// B-scans and columns, and an axial track averages it over that phase: its mean must be near
+/// zero, or the track's tip (and every encoder prediction made from it) keeps the bias to the
+/// end of the insertion. 26 single volumes (no track) with the 30G's tip 4 µm apart along the
+/// nominal approach, over one B-scan spacing and more along the axis: the mean error along the
+/// axis within ±2 µm (it was −4.6 µm with the section edges a quarter column wide).
+#[test]
+fn the_tip_along_the_axis_is_unbiased_over_where_it_falls_between_bscans() {
+    let eye = devices::EyeModel::new(devices::EyeParams::builtin(), 3);
+    let mut scans = SimulatedScans::new(&eye, [256, 64, 512], 3);
+    let axis_o = scans.t_wo.inverse_transform_vector(&nominal_approach(&eye));
+    let errors: Vec<f64> = (0..26)
+        .filter_map(|k| {
+            let tip_w = scans.tip(-250e-6 + k as f64 * 4e-6);
+            let r = scans.scan(k as u64 + 1, tip_w, OctFault::None, None);
+            let tip_o = scans.t_wo.inverse_transform_point(&nalgebra::Point3::from(tip_w)).coords;
+            r.tip.map(|t| (t - tip_o).dot(&axis_o))
+        })
+        .collect();
+    assert!(errors.len() >= 24, "only {} of 26 volumes localized", errors.len());
+    let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+    let (lo, hi) = errors.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &e| (lo.min(e), hi.max(e)));
+    println!("along-axis tip error over the phase: mean {:.2} um, range {:.1} .. {:.1} um", mean * 1e6, lo * 1e6, hi * 1e6);
+    assert!(mean.abs() < 2e-6, "mean along-axis tip error {:.2} um", mean * 1e6);
+}
+
+/// The `perception.wrong_needle` fault on the image pipeline: the 30G fitted with the
+/// microcannula's model converges (SR-ICP fits any radius) onto a misplaced tip, but the radius
+/// its own points show is the 30G's, not the model's 117.5 µm thin part: every volume is refused
+/// as `NeedleModelMismatch`, and the same volumes under the mounted model are not.
+#[test]
+fn a_wrong_needle_model_is_refused_by_the_radius_the_needle_shows() {
+    let eye = devices::EyeModel::new(devices::EyeParams::builtin(), 2);
+    let mut scans = SimulatedScans::new(&eye, [256, 64, 512], 2);
+    let wrong = PerceptionFaults { wrong_needle: true, ..PerceptionFaults::default() };
+    for (k, along) in [-200e-6, -120e-6, -40e-6].into_iter().enumerate() {
+        let tip = scans.tip(along);
+        let mounted = scans.scan(2 * k as u64 + 1, tip, OctFault::None, None);
+        assert!(!matches!(mounted.rejected, Some(Rejection::NeedleModelMismatch { .. })), "mounted model at {along}: {:?}", mounted.rejected);
+        let r = scans.scan_with(2 * k as u64 + 2, tip, OctFault::None, None, wrong);
+        println!("wrong model at {:.0} um: {:?}", along * 1e6, r.rejected);
+        match r.rejected {
+            Some(Rejection::NeedleModelMismatch { seen, model, tolerance }) => {
+                assert!((seen - 155e-6).abs() < 15e-6 && (model - 117.5e-6).abs() < 1e-9 && (seen - model).abs() > tolerance, "{:?}", r.rejected)
+            }
+            other => panic!("wrong model at {along}: {other:?}"),
+        }
+        assert!(r.depth.is_none() && r.confidence == 0.0);
+    }
 }
 
 /// `perceive --deformed` on a simulated 41G volume with the needle above the retina: the curve
