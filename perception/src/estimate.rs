@@ -14,13 +14,6 @@ pub enum Rejection {
     Saturated,
     TooNoisy,
     NeedleAbsent,
-    /// Needle cross-sections are in view (`seen`), but too few of them form one needle
-    /// (`on_needle`) to localize it from (`needed`).
-    NeedleNotLocalized {
-        seen: usize,
-        on_needle: usize,
-        needed: usize,
-    },
     /// The tip cannot be determined from this volume alone and no calibration is available.
     TipUndetermined,
     /// The OCT device delivered no volume for the scan (the reason as the device gave it).
@@ -93,9 +86,6 @@ impl std::fmt::Display for Rejection {
             Rejection::Saturated => write!(f, "saturated volume"),
             Rejection::TooNoisy => write!(f, "noise too high for a reliable estimate"),
             Rejection::NeedleAbsent => write!(f, "no needle in the field"),
-            Rejection::NeedleNotLocalized { seen, on_needle, needed } => {
-                write!(f, "needle in view but not localizable: {seen} needle cross-sections seen, {on_needle} on one needle, {needed} needed")
-            }
             Rejection::TipUndetermined => write!(f, "tip not determinable without a needle calibration"),
             Rejection::NoAcquisition(s) => write!(f, "no acquisition: {s}"),
             Rejection::EstimatorUnavailable(s) => write!(f, "{s}"),

@@ -90,7 +90,7 @@ impl<'a> Stages<'a> {
                     return (None, 0.0);
                 }
                 let coarse = SurfaceGrid::sampled(&retina, extent, &options.surface);
-                let pts = rpe_points(volume, &coarse, &options.surface, quality.threshold);
+                let pts = rpe_points(volume, &coarse, &options.surface, quality.background + 60.0);
                 let rpe_opts = SurfaceOptions { cell: options.surface.rpe_cell, ..options.surface.clone() };
                 (Some(SurfaceGrid::reconstruct(&pts, extent, &rpe_opts)), ms(t_r))
             },

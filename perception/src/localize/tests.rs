@@ -58,8 +58,7 @@ fn rejections() {
     let mut saturated = base.render().0;
     saturated.data.iter_mut().for_each(|v| *v = 255);
     assert_eq!(localize(&saturated, &model(), None, &opts).result.rejected, Some(Rejection::Saturated));
-    // σ 40 still localizes within 5.2 µm here (the threshold follows the noise); σ 60 does not.
-    let noisy = Scene { noise_sigma: 60.0, ..base.clone() }.render().0;
+    let noisy = Scene { noise_sigma: 40.0, ..base.clone() }.render().0;
     assert_eq!(localize(&noisy, &model(), None, &opts).result.rejected, Some(Rejection::TooNoisy));
     let absent = Scene { needle: None, ..base.clone() }.render().0;
     let l = localize(&absent, &model(), None, &opts);

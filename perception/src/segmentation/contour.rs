@@ -82,13 +82,11 @@ pub(super) fn first_at_least(col: &[u8], from: usize, t: u8) -> Option<usize> {
     chunks.remainder().iter().position(|&v| v >= t).map(|k| base + k)
 }
 
-/// Topmost filtered-contour depth (voxels) of column x, searching from depth `from` through at
-/// most `max_candidates` above-threshold voxels.
+/// Topmost filtered-contour depth (voxels) of column x, searching from depth `from`.
 #[inline]
-pub(super) fn topmost_in_column(bscan: &[u8], nx: usize, nz: usize, x: usize, mut from: usize, t: u8, max_candidates: usize) -> Option<u32> {
+fn topmost_in_column(bscan: &[u8], nx: usize, nz: usize, x: usize, mut from: usize, t: u8) -> Option<u32> {
     let col = &bscan[x * nz..(x + 1) * nz];
-    for _ in 0..max_candidates {
-        let c = first_at_least(col, from, t)?;
+    while let Some(c) = first_at_least(col, from, t) {
         if let Some(z) = first_filtered_near(bscan, nx, nz, x, c, t) {
             return Some(z as u32);
         }
@@ -110,7 +108,7 @@ pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, margin: usize,
     out.resize(nx, None);
     let last = nx.saturating_sub(1);
     for x in (0..nx).step_by(COARSE).chain(std::iter::once(last)) {
-        out[x] = topmost_in_column(bscan, nx, nz, x, 0, t, usize::MAX);
+        out[x] = topmost_in_column(bscan, nx, nz, x, 0, t);
     }
     for x in 0..nx {
         if x % COARSE == 0 || x == last {
@@ -123,7 +121,7 @@ pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, margin: usize,
             (Some(a), None) | (None, Some(a)) => (a as usize).saturating_sub(margin),
             (None, None) => 0,
         };
-        out[x] = topmost_in_column(bscan, nx, nz, x, start, t, usize::MAX);
+        out[x] = topmost_in_column(bscan, nx, nz, x, start, t);
     }
 }
 
@@ -133,6 +131,6 @@ pub fn topmost_columns(bscan: &[u8], nx: usize, nz: usize, t: u8, x0: usize, x1:
     out.clear();
     out.resize(nx, None);
     for (x, o) in out.iter_mut().enumerate().take(x1.min(nx.saturating_sub(1)) + 1).skip(x0) {
-        *o = topmost_in_column(bscan, nx, nz, x, 0, t, usize::MAX);
+        *o = topmost_in_column(bscan, nx, nz, x, 0, t);
     }
 }
