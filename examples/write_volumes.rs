@@ -113,6 +113,9 @@ fn localize_dir(dir: &Path, runs: usize, needle: &str) -> Result<()> {
     for path in &files {
         let volume = read_nifti(path).with_context(|| format!("reading {}", path.display()))?;
         let truth = volume.meta.ground_truth.clone().with_context(|| format!("{}: no ground truth in the sidecar", path.display()))?;
+        // A randomized volume carries its own needle (its drawn bevel) beside it.
+        let own = path.with_extension("needle.toml");
+        let model = if own.exists() { NeedleModel::load(&own).with_context(|| format!("needle model {}", own.display()))? } else { model.clone() };
         let mut last = None;
         let mut per_file = Vec::new();
         for _ in 0..runs {

@@ -6,7 +6,8 @@
 #
 #   benches/peer/run.sh [N volumes, default 8] [RUNS per volume, default 3]
 #
-# Environment: PEER_SOURCE=auto|sim-volume|example (default auto), PEER_THREADS (default 2: the
+# Environment: PEER_SOURCE=auto|sim-volume|example|randomized (default auto; randomized: the first
+# N undistorted needle volumes of `sim-volume --randomized`, each with its own needle model), PEER_THREADS (default 2: the
 # SPEC's 2-core target; RAYON_NUM_THREADS / OMP_NUM_THREADS are set from it), PEER_DIR (default
 # target/peer-volumes).
 #
@@ -42,7 +43,21 @@ fi
 cargo build --release --quiet --example write_volumes
 source="${PEER_SOURCE:-auto}"
 rm -rf "$dir" && mkdir -p "$dir"
-if [ "$source" != example ]; then
+if [ "$source" = randomized ]; then
+    cargo build --release --quiet
+    i=0; kept=0
+    while [ "$kept" -lt "$n" ] && [ "$i" -lt $((20 * n + 20)) ]; do
+        f="$(printf '%s/vol_%03d.nii' "$dir" "$kept")"
+        if target/release/subretinal sim-volume --randomized "$i" --seed 1 --out "$f" | grep -q '(.*Needle)' \
+            && "$venv/bin/python" -c 'import json,sys; d=json.load(open(sys.argv[1])); sys.exit(d["distortion"] is not None or not (d.get("ground_truth") or {}).get("needle_visible"))' "${f%.nii}.json"; then
+            kept=$((kept + 1))
+        else
+            rm -f "${f%.nii}".*
+        fi
+        i=$((i + 1))
+    done
+fi
+if [ "$source" != example ] && [ "$source" != randomized ]; then
     if cargo run --release --quiet -- sim-volume --needle 30g --resolution full --seed 1 --out "$dir/vol_000.nii" >/dev/null 2>"$dir/sim-volume.err" \
         && "$venv/bin/python" -c 'import json,sys; sys.exit(json.load(open(sys.argv[1]))["distortion"] is not None)' "$dir/vol_000.json"; then
         for i in $(seq 1 $((n - 1))); do
@@ -63,7 +78,8 @@ fi
 rm -f "$dir/sim-volume.err"
 
 # --- Both chains on the same files ----------------------------------------------------------
-echo "== machine: $(nproc) cores visible, threads $threads, load $(cut -d' ' -f1-3 /proc/loadavg); $(date -u +%FT%TZ); volumes: $source, $n × full 512×128×1024"
+size="512×128×1024"; [ "$source" = randomized ] && size="512×(64–128)×1024"
+echo "== machine: $(nproc) cores visible, threads $threads, load $(cut -d' ' -f1-3 /proc/loadavg); $(date -u +%FT%TZ); volumes: $source, $n × full $size"
 rust_out="$(target/release/examples/write_volumes localize "$dir" "$runs" 30g)"
 echo "$rust_out" | grep -v '^RESULT'
 py_out="$("$venv/bin/python" benches/peer/localize_peer.py "$dir" "$runs" 0.31)"
