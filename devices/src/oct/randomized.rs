@@ -229,17 +229,18 @@ impl RandomizedRanges {
         eye.retina.ilm_radius = u(self.eye.ilm_radius);
         eye.globe.radius = eye.retina.ilm_radius + 1e-3;
         eye.retina.thickness = u(self.eye.retina_thickness);
-        let appearance = self.draw_appearance(&mut u);
+        let mut appearance = self.draw_appearance(&mut u);
         let noise = self.draw_noise(&mut u);
         let nd = &self.needle;
         let mut needle = NeedleModel::builtin(&nd.model).expect("validated: a built-in needle");
         needle.bevel_deg = u(nd.bevel_deg);
-        let mut appearance = appearance;
         appearance.needle_db = u(nd.reflectivity_db);
         appearance.needle_shadow_db = u(nd.shadow_db);
         appearance.mirror_db = u(nd.mirror_db);
         let (elevation_deg, yaw_deg, roll_deg, height) = (u(nd.elevation_deg), u(nd.yaw_deg), u(nd.roll_deg), u(nd.height));
         let tip_fraction = [u(nd.tip_x_fraction), u(nd.tip_y_fraction)];
+        // Drawn for every volume, so that the stream (and every later draw) does not depend on
+        // which volumes are noise only.
         let noise_mean = u([10.0, 120.0]);
         let noise_sigma = u([5.0, 60.0]);
         let n = index + 1;
@@ -284,18 +285,11 @@ impl RandomizedRanges {
             layer.level_db += u([-a.layer_level_jitter_db, a.layer_level_jitter_db]);
             layer.thickness_fraction *= 1.0 + u([-a.layer_thickness_jitter, a.layer_thickness_jitter]);
         }
+        // Renormalised to sum to 1 exactly: the last layer takes what the others leave.
         let total: f64 = app.retina_layers.iter().map(|l| l.thickness_fraction).sum();
-        let count = app.retina_layers.len();
-        for (i, layer) in app.retina_layers.iter_mut().enumerate() {
-            layer.thickness_fraction /= total;
-            // The fractions must sum to 1 exactly: the last layer takes the rounding.
-            if i + 1 == count {
-                layer.thickness_fraction = 0.0;
-            }
-        }
-        let rest: f64 = app.retina_layers.iter().map(|l| l.thickness_fraction).sum();
-        if let Some(last) = app.retina_layers.last_mut() {
-            last.thickness_fraction = 1.0 - rest;
+        if let Some((last, others)) = app.retina_layers.split_last_mut() {
+            others.iter_mut().for_each(|layer| layer.thickness_fraction /= total);
+            last.thickness_fraction = 1.0 - others.iter().map(|l| l.thickness_fraction).sum::<f64>();
         }
         app.ilm_line_db = u(a.ilm_line_db);
         app.rpe_db = u(a.rpe_db);

@@ -461,27 +461,21 @@ where
         .sum();
     if let OctFault::NoiseBurst { sigma, first_bscan, bscan_count } = options.fault {
         let last = first_bscan.saturating_add(bscan_count).min(ny);
-        data[first_bscan * bscan_len..last * bscan_len].par_chunks_mut(bscan_len).enumerate().for_each(|(k, bscan)| {
-            let mut generator = BscanSpeckle::new(seed ^ 0x6e6f_6973_655f_6275, (first_bscan + k) as u64, nz, 1, SpeckleGrain::default());
-            let mut gauss = vec![0f32; nz];
-            for column in bscan.chunks_mut(nz) {
-                generator.gaussian_column(&mut gauss);
-                for (v, g) in column.iter_mut().zip(&gauss) {
-                    *v = (*v as f64 + sigma * *g as f64).round().clamp(0.0, 255.0) as u8;
-                }
-            }
-        });
+        let burst = GreyNoise { sigma, tail: NoiseTail::Gaussian };
+        add_grey_noise(&mut data[first_bscan * bscan_len..last * bscan_len], bscan_len, nz, first_bscan, seed ^ 0x6e6f_6973_655f_6275, burst);
     }
     if noise.grey.sigma > 0.0 {
-        add_grey_noise(&mut data, bscan_len, nz, seed, noise.grey);
+        add_grey_noise(&mut data, bscan_len, nz, 0, seed ^ 0x6772_6579_5f6e_6f69, noise.grey);
     }
     (data, hits)
 }
 
-/// Add [`GreyNoise`] to every voxel, one seeded stream per B-scan.
-fn add_grey_noise(data: &mut [u8], bscan_len: usize, nz: usize, seed: u64, noise: GreyNoise) {
-    data.par_chunks_mut(bscan_len).enumerate().for_each(|(iy, bscan)| {
-        let mut generator = BscanSpeckle::new(seed ^ 0x6772_6579_5f6e_6f69, iy as u64, nz, 1, SpeckleGrain::default());
+/// Add `noise` to every voxel of the B-scans in `data` (`bscan_len` voxels each, `nz` per
+/// A-scan), the first being B-scan `first_bscan`: one seeded stream per B-scan, so which B-scans
+/// are noisy never changes the noise of the others.
+fn add_grey_noise(data: &mut [u8], bscan_len: usize, nz: usize, first_bscan: usize, seed: u64, noise: GreyNoise) {
+    data.par_chunks_mut(bscan_len).enumerate().for_each(|(k, bscan)| {
+        let mut generator = BscanSpeckle::new(seed, (first_bscan + k) as u64, nz, 1, SpeckleGrain::default());
         let mut gauss = vec![0f32; nz];
         let mut pick = vec![0f32; nz];
         for column in bscan.chunks_mut(nz) {
