@@ -52,10 +52,9 @@ impl RadiusCheck {
 
 /// The radius of the needle seen in `points` (frame O) against the radius of the posed model
 /// `needle`'s tip part. Uses the points where the posed model's mantle is intact (behind the
-/// bevel at their angle about the axis, by a radius more) up to `reach` behind the tip and
-/// a diameter inside the tip part; `voxel` is the points' quantum (m). `None` with too few points or a
-/// degenerate arc.
-pub fn check_radius(points: &[Vector3<f64>], needle: &PosedNeedle, reach: f64, voxel: f64) -> Option<RadiusCheck> {
+/// bevel at their angle about the axis, by a radius more) and a diameter inside the tip part;
+/// `voxel` is the points' quantum (m). `None` with too few points or a degenerate arc.
+pub fn check_radius(points: &[Vector3<f64>], needle: &PosedNeedle, voxel: f64) -> Option<RadiusCheck> {
     let n = needle.pose.axis.try_normalize(1e-12)?;
     let (r_model, tan) = (needle.r_tip, needle.tan_bevel.max(1e-3));
     let e_t = needle.e_t;
@@ -72,7 +71,7 @@ pub fn check_radius(points: &[Vector3<f64>], needle: &PosedNeedle, reach: f64, v
             let intact = behind >= r_model * (1.0 - cos) / tan + r_model;
             // A diameter short of the tip part's end, so a tip misplaced along the axis does not
             // bring a microcannula's taper into the arc.
-            let in_tip_part = behind <= reach && (needle.model.radius_at(behind + 2.0 * r_model) - r_model).abs() < 1e-9;
+            let in_tip_part = (needle.model.radius_at(behind + 2.0 * r_model) - r_model).abs() < 1e-9;
             (intact && in_tip_part).then_some(q)
         })
         .collect();
@@ -161,15 +160,15 @@ mod tests {
         let pose = NeedlePose { tip, axis: n, roll: std::f64::consts::PI };
         let thirty = PosedNeedle::new(&NeedleModel::builtin("30g").expect("30G"), pose);
         let points = mantle(thirty.axis_origin, n, thirty.e_t, 155e-6);
-        let right = check_radius(&points, &thirty, 3e-3, 3.9e-6).expect("a radius");
+        let right = check_radius(&points, &thirty, 3.9e-6).expect("a radius");
         assert!((right.seen - 155e-6).abs() < 1e-6 && right.fits(), "{right:?}");
         let cannula = PosedNeedle::new(&NeedleModel::builtin("microcannula").expect("microcannula"), pose);
-        let wrong = check_radius(&points, &cannula, 3e-3, 3.9e-6).expect("a radius");
+        let wrong = check_radius(&points, &cannula, 3.9e-6).expect("a radius");
         assert!(!wrong.fits(), "a 30G seen as the microcannula's 117.5 µm thin part: {wrong:?}");
         // A needle narrower than its model is not conclusive: the 30G's model on a 117.5 µm arc.
         let thin = mantle(thirty.axis_origin, n, thirty.e_t, 117.5e-6);
-        let narrower = check_radius(&thin, &thirty, 3e-3, 3.9e-6).expect("a radius");
+        let narrower = check_radius(&thin, &thirty, 3.9e-6).expect("a radius");
         assert!((narrower.seen - 117.5e-6).abs() < 1e-6 && narrower.fits(), "{narrower:?}");
-        assert!(check_radius(&points[..10], &thirty, 3e-3, 3.9e-6).is_none());
+        assert!(check_radius(&points[..10], &thirty, 3.9e-6).is_none());
     }
 }

@@ -65,6 +65,8 @@ pub(super) struct Stages<'a> {
     pub visual_tip: Vector3<f64>,
     /// Neighbours of a tangent plane on the surfaces (`SurfaceOptions::tangent_k`).
     pub k: usize,
+    /// The needle cluster's points (frame O), for the pose and the model check.
+    needle_points: Vec<Vector3<f64>>,
 }
 
 impl<'a> Stages<'a> {
@@ -72,7 +74,8 @@ impl<'a> Stages<'a> {
     pub fn new(volume: &'a Volume, model: &'a NeedleModel, options: &'a LocalizeOptions, seg: &'a Segmentation) -> Self {
         let distortion = volume.meta.distortion.as_ref();
         let visual_tip = seg.visual_tip.unwrap_or_default();
-        Self { volume, model, options, seg, distortion, visual_tip, k: options.surface.tangent_k }
+        let needle_points = seg.needle.iter().map(|p| p.position).collect();
+        Self { volume, model, options, seg, distortion, visual_tip, k: options.surface.tangent_k, needle_points }
     }
 
     /// The ILM from the retina's points and, in parallel, the RPE, whose search window needs only
@@ -130,11 +133,11 @@ impl<'a> Stages<'a> {
         let (seg, model, options) = (self.seg, self.model, self.options);
         let visual_tip = self.visual_tip;
         let t_p = Instant::now();
-        let needle_pts: Vec<Vector3<f64>> = seg.needle.iter().map(|p| p.position).collect();
-        let mut pose = axis.and_then(|a| estimate_pose(&needle_pts, &a.line, &visual_tip, model, &options.pose));
+        let needle_pts = &self.needle_points;
+        let mut pose = axis.and_then(|a| estimate_pose(needle_pts, &a.line, &visual_tip, model, &options.pose));
         let mut tip_end = None;
         let axial_rms = match (&pose, axis) {
-            (Some(p), Some(a)) => axial_constraint(&needle_pts, &a.line, &visual_tip, &p.pose, model, options.pose.max_residual, AXIAL_PROBE).sqrt(),
+            (Some(p), Some(a)) => axial_constraint(needle_pts, &a.line, &visual_tip, &p.pose, model, options.pose.max_residual, AXIAL_PROBE).sqrt(),
             _ => f64::INFINITY,
         };
         if let (Some(p), false) = (pose.as_mut(), seg.merged_with_retina || axial_rms >= MIN_AXIAL_RMS) {
@@ -177,9 +180,8 @@ impl<'a> Stages<'a> {
         let Some(p) = pose.filter(|_| self.model.kind != NeedleKind::Flexible) else {
             return Ok(());
         };
-        let points: Vec<Vector3<f64>> = self.seg.needle.iter().map(|p| p.position).collect();
         let posed = crate::shape::PosedNeedle::new(self.model, p.pose);
-        match crate::model_fit::check_radius(&points, &posed, f64::INFINITY, self.volume.voxel_size[2]) {
+        match crate::model_fit::check_radius(&self.needle_points, &posed, self.volume.voxel_size[2]) {
             Some(c) if !c.fits() => Err(Rejection::NeedleModelMismatch { seen: c.seen, model: c.model, tolerance: c.tolerance }),
             _ => Ok(()),
         }
