@@ -47,6 +47,24 @@ pub struct SimVolumeArgs {
     pub randomized: Option<u64>,
 }
 
+/// A progress bar over `len` volumes.
+fn volume_bar(len: u64) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} volumes {elapsed_precise} (eta {eta})")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar
+}
+
+/// Write `volume` and its sidecar to `out`, creating its folder.
+fn write_volume(out: &Path, volume: &perception::Volume) -> Result<()> {
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    perception::io::write_nifti(out, volume).with_context(|| format!("writing {}", out.display()))
+}
+
 /// `sim-volume --randomized INDEX`: the randomized volume, its sidecar and its needle model.
 fn sim_randomized_volume(args: &SimVolumeArgs, index: u64) -> Result<()> {
     let scale = match args.resolution {
@@ -56,10 +74,7 @@ fn sim_randomized_volume(args: &SimVolumeArgs, index: u64) -> Result<()> {
     };
     let draw = devices::oct::RandomizedRanges::builtin().draw(args.seed, index, scale);
     let volume = draw.render().context("rendering the randomized volume")?;
-    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-    }
-    perception::io::write_nifti(&args.out, &volume).with_context(|| format!("writing {}", args.out.display()))?;
+    write_volume(&args.out, &volume)?;
     let stem = args.out.to_string_lossy().trim_end_matches(".gz").trim_end_matches(".nii").to_string();
     let needle_path = PathBuf::from(format!("{stem}.needle.toml"));
     let needle_toml = toml::to_string(&draw.needle).context("needle model as TOML")?;
@@ -248,10 +263,7 @@ pub fn sim_volume_cli(args: &SimVolumeArgs) -> Result<()> {
             );
         }
     }
-    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-    }
-    perception::io::write_nifti(&args.out, &volume).with_context(|| format!("writing {}", args.out.display()))?;
+    write_volume(&args.out, &volume)?;
     let [nx, ny, nz] = volume.dims;
     println!("wrote {} ({nx} × {ny} × {nz}) and {}", args.out.display(), perception::io::sidecar_path(&args.out).display());
     if let Some(gt) = &volume.meta.ground_truth {
@@ -442,11 +454,7 @@ fn bench_randomized_cli(args: &BenchPerceptionArgs) -> Result<()> {
         Resolution::Full => (1.0, true),
         _ => (0.5, false),
     };
-    let bar = indicatif::ProgressBar::new(volumes as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} volumes {elapsed_precise} (eta {eta})")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
+    let bar = volume_bar(volumes as u64);
     let rows = randomized_rows(&ranges, args.seed, volumes, scale, &mut || bar.inc(1)).context("randomized volumes")?;
     bar.finish_and_clear();
     let summary = randomized_summary(&rows, full);
@@ -468,7 +476,7 @@ fn bench_worst_case_cli(args: &BenchPerceptionArgs, runs: usize) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let dims = args.resolution.dims();
-    let bar = indicatif::ProgressBar::new(crate::accuracy::WORST_CASE_VOLUMES as u64);
+    let bar = volume_bar(crate::accuracy::WORST_CASE_VOLUMES as u64);
     let rows = crate::accuracy::worst_case_timings(dims, runs, &mut || bar.inc(1)).context("worst-case volumes")?;
     bar.finish_and_clear();
     let markdown = crate::accuracy::worst_case_markdown(&rows, dims);
@@ -504,11 +512,7 @@ pub fn bench_perception_cli(args: &BenchPerceptionArgs) -> Result<()> {
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let config = AccuracyConfig { dims: args.resolution.dims(), volumes, noise_volumes: args.noise_volumes };
-    let bar = indicatif::ProgressBar::new(report_volumes(&config));
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} volumes {elapsed_precise} (eta {eta})")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
+    let bar = volume_bar(report_volumes(&config));
     let report = accuracy_report(config, &mut || bar.inc(1)).context("perception accuracy sweep")?;
     bar.finish_and_clear();
     let markdown = report.markdown();
