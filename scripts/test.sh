@@ -20,4 +20,6 @@ if ! target/python/bin/python3 -c 'import mcap, zstandard, PIL' >/dev/null 2>&1;
     (python3 -m venv target/python && target/python/bin/pip install -q mcap zstandard pillow) || echo "warning: could not set up target/python" >&2
 fi
 export SUBRETINAL_PYTHON="$PWD/target/python/bin/python3"
+# candle (the learned detector) re-reads /proc/cpuinfo per matrix product when this is unset.
+export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-$(nproc)}"
 cargo test --workspace --release

@@ -21,11 +21,15 @@ use serde::Serialize;
 use std::fmt::Write as _;
 
 mod cannula;
+mod deformed;
+mod deformed_eval;
 mod noise;
 mod randomized;
 mod worst_case;
 
 pub use cannula::*;
+pub use deformed::*;
+pub use deformed_eval::*;
 pub use noise::*;
 pub use randomized::*;
 pub use worst_case::*;
@@ -46,6 +50,8 @@ pub enum AccuracyError {
     NoGroundTruth(String),
     #[error("case {0}: the tip must be above the ILM and the needle visible for Table 3.1")]
     CaseNotAbove(String),
+    #[error("learned ROI detector: {0}")]
+    Detector(String),
 }
 
 /// One simulated acquisition.

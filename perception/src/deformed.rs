@@ -19,15 +19,17 @@
 //!    needle), NAR (needle above retina) or NUR (needle under retina, interacting with tissue) with
 //!    a bounding box.
 //!
-//! **The detector is not RetinaNet.** The thesis trains a RetinaNet (ResNet-18, focal loss) on
-//! 3000 annotated ex-vivo B-scans on a GPU; this crate has neither. [`classify_roi`] is a
-//! classical, hand-designed rule on measured image evidence, in this order: a needle cross-section
-//! above the ILM (stage 1's run) → NAR; else a shadow in the retina under the predicted position
-//! (the metal attenuates the tissue below it, thesis Fig. 5.3), with its onset giving the needle's
-//! top → NUR; else NN. The box is the needle's circular cross-section of the CAD radius
-//! ([`NeedleModel`]) placed on the detected top. Its numbers on simulated volumes are in
-//! `tests/perception_deformed.rs` and BENCHMARKS.md; they say nothing about real tissue.
+//! **Two detectors** ([`RoiDetector`]): the learned one of [`crate::detector`] (thesis §6.3.2: a
+//! RetinaNet-style one-stage network with focal loss, trained on simulated crops; the default)
+//! and [`classify_roi`], a classical, hand-designed rule on measured image evidence, in this
+//! order: a needle cross-section above the ILM (stage 1's run) → NAR; else a shadow in the
+//! retina under the predicted position (the metal attenuates the tissue below it, thesis
+//! Fig. 5.3), with its onset giving the needle's top → NUR; else NN. The classical box is the
+//! needle's circular cross-section of the CAD radius ([`NeedleModel`]) placed on the detected
+//! top. Their numbers on simulated volumes are in `subretinal bench deformed` and BENCHMARKS.md;
+//! they say nothing about real tissue.
 
+use crate::detector::{crop_roi, LearnedDetector};
 use crate::geometry::SplitMix64;
 use crate::needle::NeedleModel;
 use crate::volume::Volume;
@@ -46,6 +48,17 @@ pub enum DeformedError {
     NoConsensus { needed: usize },
     #[error("invalid option `{name}` = {value}")]
     InvalidOption { name: &'static str, value: f64 },
+    #[error("learned ROI detector: {0}")]
+    Detector(String),
+}
+
+/// The classifier of stage 3.
+#[derive(Clone, Copy)]
+pub enum RoiDetector<'a> {
+    /// The rule of [`classify_roi`].
+    Classical,
+    /// The trained network of [`crate::detector`].
+    Learned(&'a LearnedDetector),
 }
 
 /// Parameters of the stage. Lengths in metres.
@@ -170,6 +183,8 @@ pub struct DeformedResult {
     /// ILM depth (pixels) per B-scan and A-scan (running median of the top boundary).
     pub ilm: Vec<Vec<f64>>,
     pub elapsed_ms: f64,
+    /// Of which stage 3 (cropping and classifying the ROIs).
+    pub detector_ms: f64,
 }
 
 /// Per-B-scan analysis of stage 1.
@@ -341,7 +356,7 @@ pub fn roi_for(volume: &Volume, curve: &NeedleCurve, iy: usize, opts: &DeformedO
     Some(Roi { bscan: iy, x0, z0, w, h })
 }
 
-/// The classical detector on one ROI (see the module doc: not RetinaNet). `predicted` is the
+/// The classical detector on one ROI (see the module doc). `predicted` is the
 /// curve's top-edge prediction (pixels) in this B-scan; `radius_px` the needle radius in
 /// (lateral, axial) pixels.
 fn classify_roi(volume: &Volume, roi: &Roi, analysis: &Bscan, predicted: (f64, f64), radius_px: (f64, f64), opts: &DeformedOptions) -> Detection {
@@ -442,7 +457,7 @@ fn shadow_onset(volume: &Volume, iy: usize, ix: usize, ilm: f64, reference: f64,
 }
 
 /// Run the three stages on one raw volume (see the module doc).
-pub fn detect_deformed(volume: &Volume, needle: &NeedleModel, opts: &DeformedOptions) -> Result<DeformedResult, DeformedError> {
+pub fn detect_deformed(volume: &Volume, needle: &NeedleModel, opts: &DeformedOptions, detector: RoiDetector) -> Result<DeformedResult, DeformedError> {
     let t0 = Instant::now();
     let [nx, ny, nz] = volume.dims;
     if nx < 16 || ny < 5 || nz < 32 {
@@ -473,17 +488,38 @@ pub fn detect_deformed(volume: &Volume, needle: &NeedleModel, opts: &DeformedOpt
     // out of the image or far above the retina ("ignored", thesis §6.3.1).
     let [s_lo, s_hi] = curve.s_range;
     let tip_at_hi = curve.z(s_hi) >= curve.z(s_lo);
-    let detections: Vec<Detection> = (0..ny)
-        .filter_map(|iy| {
+    let rois: Vec<Roi> = (0..ny)
+        .filter(|&iy| {
             let s = iy as f64 * sy;
-            if (tip_at_hi && s < s_lo - 0.5 * sy) || (!tip_at_hi && s > s_hi + 0.5 * sy) {
-                return None;
-            }
-            let roi = roi_for(volume, &curve, iy, opts)?;
-            Some(classify_roi(volume, &roi, &analyses[iy], (curve.x(s) / sx, curve.z(s) / sz), (radius / sx, radius / sz), opts))
+            !((tip_at_hi && s < s_lo - 0.5 * sy) || (!tip_at_hi && s > s_hi + 0.5 * sy))
         })
+        .filter_map(|iy| roi_for(volume, &curve, iy, opts))
         .collect();
-    Ok(DeformedResult { points, curve, detections, ilm: analyses.into_iter().map(|a| a.ilm).collect(), elapsed_ms: t0.elapsed().as_secs_f64() * 1e3 })
+    let t_detect = Instant::now();
+    let detections = match detector {
+        RoiDetector::Classical => rois
+            .iter()
+            .map(|roi| {
+                let s = roi.bscan as f64 * sy;
+                classify_roi(volume, roi, &analyses[roi.bscan], (curve.x(s) / sx, curve.z(s) / sz), (radius / sx, radius / sz), opts)
+            })
+            .collect(),
+        RoiDetector::Learned(net) => {
+            let failed = |e: crate::detector::DetectorError| DeformedError::Detector(e.to_string());
+            let crops = rois.iter().map(|roi| crop_roi(volume, roi)).collect::<Result<Vec<_>, _>>().map_err(failed)?;
+            let verdicts = net.detect(&crops).map_err(failed)?;
+            rois.iter().zip(verdicts).map(|(roi, v)| Detection { roi: *roi, class: v.class, score: v.score as f64, bbox: v.pixel_box(roi) }).collect()
+        }
+    };
+    let detector_ms = t_detect.elapsed().as_secs_f64() * 1e3;
+    Ok(DeformedResult {
+        points,
+        curve,
+        detections,
+        ilm: analyses.into_iter().map(|a| a.ilm).collect(),
+        elapsed_ms: t0.elapsed().as_secs_f64() * 1e3,
+        detector_ms,
+    })
 }
 
 #[cfg(test)]
@@ -519,8 +555,8 @@ mod tests {
         let model = NeedleModel::builtin("41g").unwrap();
         let meta = VolumeMeta { distortion: None, scan_range: [3e-3, 3e-3, 2e-3], acquired_at: 0.0, acquisition_time: 0.0, ground_truth: None };
         let tiny = Volume { dims: [8, 4, 16], voxel_size: [1e-5; 3], data: vec![0; 8 * 4 * 16], meta: meta.clone() };
-        assert!(matches!(detect_deformed(&tiny, &model, &DeformedOptions::default()), Err(DeformedError::VolumeTooSmall { .. })));
+        assert!(matches!(detect_deformed(&tiny, &model, &DeformedOptions::default(), RoiDetector::Classical), Err(DeformedError::VolumeTooSmall { .. })));
         let blank = Volume { dims: [64, 8, 64], voxel_size: [3e-3 / 64.0, 3e-3 / 8.0, 2e-3 / 64.0], data: vec![0; 64 * 8 * 64], meta };
-        assert!(matches!(detect_deformed(&blank, &model, &DeformedOptions::default()), Err(DeformedError::TooFewPoints { .. })));
+        assert!(matches!(detect_deformed(&blank, &model, &DeformedOptions::default(), RoiDetector::Classical), Err(DeformedError::TooFewPoints { .. })));
     }
 }

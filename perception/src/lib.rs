@@ -21,6 +21,7 @@
 pub mod axis;
 pub mod calibration;
 pub mod deformed;
+pub mod detector;
 pub mod distortion;
 pub mod estimate;
 pub mod fusion;

@@ -109,6 +109,9 @@ pub enum Command {
     },
     /// The safety-case evidence report for this commit (HTML, Markdown, JSON, GSN YAML).
     Report(crate::cli::report::ReportArgs),
+    /// Train the learned ROI detector of `perceive --deformed` (thesis §6.3.2) on simulated
+    /// crops and score it on the test split.
+    TrainDetector(crate::cli::detector::TrainDetectorArgs),
     /// Benchmarks (see BENCHMARKS.md).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -137,6 +140,9 @@ pub enum CampaignMerge {
 
 #[derive(Subcommand)]
 pub enum BenchCommand {
+    /// The deformed-needle ROI detectors (learned and classical) on the test split: per-class
+    /// AP, recall, mean IoU, needle-present rate, ms per ROI and volume.
+    Deformed(crate::cli::detector::BenchDeformedArgs),
     /// Run time of one RCM step (Algorithm 1) along a pivot: median, p99, max.
     Rcm {
         #[arg(long, default_value_t = 200_000)]

@@ -67,6 +67,7 @@ pub fn bench_cli(command: BenchCommand, robot: &devices::RobotParams, limits: &s
             }
         }
         BenchCommand::Perception(a) => crate::cli::perception::bench_perception_cli(&a)?,
+        BenchCommand::Deformed(a) => crate::cli::detector::bench_deformed_cli(&a)?,
         BenchCommand::Realtime { seconds, with_load, json } => {
             if !(seconds > 0.0 && seconds <= 3600.0) {
                 bail_input!("--seconds {seconds}: must be in (0, 3600]");

@@ -6,6 +6,7 @@ pub mod args;
 pub mod bench;
 pub mod calibration;
 pub mod campaign;
+pub mod detector;
 pub mod exit_status;
 pub mod link_bench;
 pub mod perception;
@@ -59,6 +60,7 @@ pub fn dispatch(cli: Cli) -> Result<ExitStatus> {
         Command::Replay { file, verify, svg } => return crate::cli::run::replay_cli(&file, verify, svg.as_deref(), &robot, &limits),
         Command::Reperceive { file, out, needle } => crate::cli::reperceive::reperceive_cli(&file, out.as_deref(), needle.map(args::BuiltinNeedle::name))?,
         Command::Report(args) => crate::cli::report::run_report_cli(&args)?,
+        Command::TrainDetector(args) => crate::cli::detector::train_detector_cli(&args)?,
         Command::Bench(command) => bench::bench_cli(command, &robot, &limits)?,
     }
     Ok(ExitStatus::Done)

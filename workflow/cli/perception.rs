@@ -128,6 +128,19 @@ pub struct PerceiveArgs {
     /// (Eq. 6.5) and the NN / NAR / NUR detector instead of the rigid-needle pipeline.
     #[arg(long)]
     pub deformed: bool,
+    /// The ROI detector of `--deformed`: the learned one (thesis §6.3.2; the shipped weights,
+    /// or --weights) or the classical rule.
+    #[arg(long, value_enum, default_value_t = DetectorChoice::Learned, requires = "deformed")]
+    pub detector: DetectorChoice,
+    /// Learned-detector weights (safetensors, as `train-detector` writes).
+    #[arg(long, value_name = "FILE", requires = "deformed")]
+    pub weights: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DetectorChoice {
+    Learned,
+    Classical,
 }
 
 /// `perceive --deformed`: the Ch. 6 curve and detections.
@@ -154,8 +167,14 @@ pub struct DeformedDetection {
 }
 
 fn deformed_cli(args: &PerceiveArgs, volume: &perception::Volume, needle: &NeedleModel) -> Result<()> {
-    use perception::deformed::{detect_deformed, DeformedOptions, RoiClass};
-    let r = detect_deformed(volume, needle, &DeformedOptions::default()).with_context(|| format!("deformed-needle detection in {}", args.file.display()))?;
+    use perception::deformed::{detect_deformed, DeformedOptions, RoiClass, RoiDetector};
+    let learned = match args.detector {
+        DetectorChoice::Learned => Some(crate::cli::detector::learned_detector(args.weights.as_deref())?),
+        DetectorChoice::Classical => None,
+    };
+    let detector = learned.as_ref().map_or(RoiDetector::Classical, RoiDetector::Learned);
+    let r = detect_deformed(volume, needle, &DeformedOptions::default(), detector)
+        .with_context(|| format!("deformed-needle detection in {}", args.file.display()))?;
     let mm = |c: [f64; 3], scale: [f64; 3]| [c[0] * scale[0], c[1] * scale[1], c[2] * scale[2]];
     // Coefficients of a quadratic in metres → the same curve in millimetres.
     let scale = [1e-3, 1.0, 1e3];
@@ -186,10 +205,11 @@ fn deformed_cli(args: &PerceiveArgs, volume: &perception::Volume, needle: &Needl
         return Ok(());
     }
     println!(
-        "{} ({:?}, needle {}): deformed-needle detection (thesis Ch. 6; a classical detector, not RetinaNet)",
+        "{} ({:?}, needle {}): deformed-needle detection (thesis Ch. 6; {} ROI detector)",
         args.file.display(),
         volume.dims,
-        needle.name
+        needle.name,
+        if learned.is_some() { "the learned" } else { "the classical" }
     );
     println!("  curve x(s) = {:.4e} s² + {:.4} s + {:.4} mm", report.curve_a[0], report.curve_a[1], report.curve_a[2]);
     println!(
