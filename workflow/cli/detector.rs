@@ -66,7 +66,7 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
 /// Load the weights to score: a file, or the shipped ones.
 pub fn learned_detector(weights: Option<&Path>) -> Result<LearnedDetector> {
     match weights {
-        Some(p) => LearnedDetector::from_file(p).with_context(|| format!("loading detector weights {}", p.display())),
+        Some(p) => Ok(LearnedDetector::from_file(p)?),
         None => LearnedDetector::builtin().context("loading the shipped detector weights"),
     }
 }

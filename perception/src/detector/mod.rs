@@ -35,8 +35,12 @@ const BUILTIN_WEIGHTS: &[u8] = include_bytes!("../../weights/roi_detector.safete
 
 #[derive(Debug, thiserror::Error)]
 pub enum DetectorError {
-    #[error("detector weights {path}: {source}")]
-    Weights { path: String, source: candle_core::Error },
+    #[error("detector weights {path}")]
+    Weights {
+        path: String,
+        #[source]
+        source: candle_core::Error,
+    },
     #[error("detector network: {0}")]
     Network(#[from] candle_core::Error),
     #[error("ROI {roi:?} is outside the volume {dims:?}")]
