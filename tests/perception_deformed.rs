@@ -25,8 +25,7 @@ fn curve_median(tally: &DetectionTally, class: RoiClass) -> f64 {
 }
 
 fn recall(m: &DetectorMetrics, class: RoiClass) -> f64 {
-    let name = subretinal::accuracy::roi_class_name(class);
-    m.classes.iter().find(|c| c.class == name).map_or(f64::NAN, |c| c.recall)
+    m.class(class).recall
 }
 
 #[test]

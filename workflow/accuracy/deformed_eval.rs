@@ -176,8 +176,13 @@ pub struct DetectorMetrics {
 }
 
 impl DetectorMetrics {
+    /// One class's figures (`classes` is in [`ROI_CLASSES`] order).
+    pub fn class(&self, class: RoiClass) -> &ClassMetrics {
+        &self.classes[ROI_CLASSES.iter().position(|&c| c == class).unwrap_or(0)]
+    }
+
     pub fn ap(&self, class: RoiClass) -> f64 {
-        self.classes.iter().find(|c| c.class == roi_class_name(class)).map_or(f64::NAN, |c| c.ap)
+        self.class(class).ap
     }
 }
 

@@ -167,7 +167,7 @@ pub struct DeformedDetection {
 }
 
 fn deformed_cli(args: &PerceiveArgs, volume: &perception::Volume, needle: &NeedleModel) -> Result<()> {
-    use perception::deformed::{detect_deformed, DeformedOptions, RoiClass, RoiDetector};
+    use perception::deformed::{detect_deformed, DeformedOptions, RoiDetector};
     let learned = match args.detector {
         DetectorChoice::Learned => Some(crate::cli::detector::learned_detector(args.weights.as_deref())?),
         DetectorChoice::Classical => None,
@@ -178,18 +178,10 @@ fn deformed_cli(args: &PerceiveArgs, volume: &perception::Volume, needle: &Needl
     let mm = |c: [f64; 3], scale: [f64; 3]| [c[0] * scale[0], c[1] * scale[1], c[2] * scale[2]];
     // Coefficients of a quadratic in metres → the same curve in millimetres.
     let scale = [1e-3, 1.0, 1e3];
-    let class_name = |c: RoiClass| match c {
-        RoiClass::Nn => "NN",
-        RoiClass::Nar => "NAR",
-        RoiClass::Nur => "NUR",
-    };
+    use crate::accuracy::{roi_class_name, ROI_CLASSES};
     let mut counts = [0usize; 3];
     for d in &r.detections {
-        counts[match d.class {
-            RoiClass::Nn => 0,
-            RoiClass::Nar => 1,
-            RoiClass::Nur => 2,
-        }] += 1;
+        counts[ROI_CLASSES.iter().position(|&c| c == d.class).unwrap_or(0)] += 1;
     }
     let report = DeformedReport {
         curve_a: mm(r.curve.a, scale),
@@ -197,7 +189,11 @@ fn deformed_cli(args: &PerceiveArgs, volume: &perception::Volume, needle: &Needl
         curve_inliers: r.curve.inliers,
         points: r.points.len(),
         counts,
-        detections: r.detections.iter().map(|d| DeformedDetection { bscan: d.roi.bscan, class: class_name(d.class), score: d.score, bbox: d.bbox }).collect(),
+        detections: r
+            .detections
+            .iter()
+            .map(|d| DeformedDetection { bscan: d.roi.bscan, class: roi_class_name(d.class), score: d.score, bbox: d.bbox })
+            .collect(),
         elapsed_ms: r.elapsed_ms,
     };
     if args.json {
