@@ -7,6 +7,12 @@ mod common;
 
 use subretinal::control_core::procedure::{run_procedure_in, RunConfig, RunMode, RunSummary};
 
+// The tests of this file run one at a time (`common::one_at_a_time`). Two of them run on the
+// wall clock with the control thread at SCHED_FIFO on a pinned CPU and memory locked, which is
+// process-wide: another test's `mlockall` or its simulated-time threads on the same two cores
+// would stall that thread and trip SR-TIMING where no fault was injected.
+use common::one_at_a_time;
+
 fn config(scenario: &str, seed: u64, faults: &[&str]) -> RunConfig {
     common::builtin_config(scenario, seed, faults)
 }
@@ -21,6 +27,7 @@ fn run(config: &RunConfig, mode: RunMode) -> RunSummary {
 /// control outputs, bit for bit, and nothing is lost on the channels.
 #[test]
 fn orchestrated_nominal_run_matches_lockstep_bit_for_bit() {
+    let _one = one_at_a_time();
     let config = config("nominal", 3, &[]);
     let inline = run(&config, RunMode::LOCKSTEP);
     let orchestrated = run(&config, RunMode::ORCHESTRATED);
@@ -39,6 +46,7 @@ fn orchestrated_nominal_run_matches_lockstep_bit_for_bit() {
 /// faults the worker, with the same effect as in-line: same digest, same trips, same outcome.
 #[test]
 fn orchestrated_faults_match_lockstep() {
+    let _one = one_at_a_time();
     for fault in ["encoder.freeze@phase=insertion+1", "oct.blank@phase=insertion+0.5", "motor.runaway@phase=rcm+2"] {
         let config = config("nominal", 5, &[fault]);
         let inline = run(&config, RunMode::LOCKSTEP);
@@ -57,6 +65,7 @@ fn orchestrated_faults_match_lockstep() {
 /// (in held control cycles) into a safe abort: the insertion is never started.
 #[test]
 fn unanswered_approval_times_out_into_a_safe_abort() {
+    let _one = one_at_a_time();
     let mut config = config("nominal", 2, &[]);
     config.scenario.timeouts.approval_s = 2.0;
     // stdin of a test is not the operator: the console is attached, nothing is typed.
@@ -77,6 +86,7 @@ fn unanswered_approval_times_out_into_a_safe_abort() {
 /// simulated duration) and a run that aborts at once still ends in a safe state.
 #[test]
 fn realtime_orchestra_is_paced_by_the_wall_clock() {
+    let _one = one_at_a_time();
     let config = config("nominal", 1, &["config.target_below_rpe@t=0"]);
     let summary = run(&config, RunMode::realtime(false));
     println!("{} cycles, {:.3} s simulated in {:.3} s wall, {:?}", summary.cycles, summary.simulated_s, summary.wall_s, summary.orchestra);
@@ -96,6 +106,7 @@ fn realtime_orchestra_is_paced_by_the_wall_clock() {
 /// real-time statistics.
 #[test]
 fn a_real_50_ms_stall_of_the_control_thread_trips_and_ends_safely_recorded() {
+    let _one = one_at_a_time();
     let dir = std::env::temp_dir().join(format!("subretinal-rt-stall-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let path = dir.join("run.mcap");
@@ -110,11 +121,15 @@ fn a_real_50_ms_stall_of_the_control_thread_trips_and_ends_safely_recorded() {
     assert!(summary.safe_state_reached, "{}", summary.final_state);
     let timing = summary.trips.first().expect("a trip");
     assert_eq!(timing.requirement.as_str(), "SR-TIMING", "{timing:?}");
-    assert!((1.0..1.0 + 0.05).contains(&timing.t), "tripped at {} s, during the stall", timing.t);
+    assert!((1.0..1.0 + 0.05).contains(&timing.t), "tripped at {} s, during the stall: {timing:?}, {:?}", timing.t, summary.realtime);
     assert!(timing.measured > timing.limit && timing.message.contains("no control cycle"), "{timing:?}");
     let rt = summary.realtime.as_ref().expect("real-time statistics");
+    println!(
+        "{} cycles, {:.3} s simulated; wake-up {:?}, state age {:?}, lost {}",
+        summary.cycles, summary.simulated_s, rt.wake_up, rt.state_age, rt.lost_periods
+    );
     assert!(rt.lost_periods >= 49, "the stall's periods are counted: {}", rt.lost_periods);
-    assert!(rt.wake_up.samples > 1000 && rt.state_age.samples > 1000);
+    assert!(rt.wake_up.samples > 1000 && rt.state_age.samples > 1000, "{rt:?}");
     let contents = subretinal::recording::read_recording(std::path::Path::new(&file)).expect("recording readable");
     assert_eq!(dropped, 0);
     assert!(contents.is_complete(), "{:?}", contents.truncated);

@@ -17,13 +17,10 @@ mod common;
 
 const BIN: &str = env!("CARGO_BIN_EXE_subretinal");
 
-/// The tests of this file run one at a time: two of them measure wall-clock reactions, which the
-/// others' thousands of loopback exchanges on the same two cores would delay.
-static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
-    ONE_AT_A_TIME.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-}
+// The tests of this file run one at a time (`common::one_at_a_time`): two of them measure
+// wall-clock reactions, which the others' thousands of loopback exchanges on the same two cores
+// would delay.
+use common::one_at_a_time;
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("subretinal-link-{name}-{}", std::process::id()));
@@ -209,7 +206,17 @@ fn no_forged_replayed_or_corrupt_command_is_ever_executed() {
     // And the client's for the reports.
     assert!(c.forged <= down.forged && c.forged + 5 >= down.forged, "client counted {} of {} forged reports", c.forged, down.forged);
     assert!(c.corrupt <= down.corrupted && c.corrupt + 5 >= down.corrupted, "client counted {} of {} corrupted reports", c.corrupt, down.corrupted);
-    assert!(c.replies_lost > 0 && c.replies_lost < exchanges / 4, "{} lost exchanges", c.replies_lost);
+    // An exchange is lost to a dropped, held-back, corrupted or forged datagram either way, or to
+    // a reply later than the 5 ms timeout (delays are 0.5-3 ms, but a loaded machine adds its
+    // own): the link recovers after each, so the losses stay within what was injected plus a
+    // tenth of the exchanges.
+    let injected = |i: &devices::link::chaos::Injected| i.dropped + i.reordered + i.corrupted + i.forged;
+    let attributable = injected(&up) + injected(&down);
+    assert!(
+        c.replies_lost > 0 && c.replies_lost <= attributable + exchanges / 10,
+        "{} lost exchanges for {attributable} injected losses in {exchanges}",
+        c.replies_lost
+    );
 }
 
 /// The robot behind the server, stepped, gives the in-process lockstep run's digest: one
@@ -342,6 +349,7 @@ fn client_killed_server_holds_within_its_timeout() {
         .arg("--out")
         .arg(dir.join("run"))
         .stdout(Stdio::null())
+        .stderr(std::fs::File::create(dir.join("client.stderr")).expect("client's stderr file"))
         .stdin(Stdio::null())
         .spawn()
         .expect("client run starts");
@@ -353,7 +361,11 @@ fn client_killed_server_holds_within_its_timeout() {
         executed += tail.read(&server.log).len();
         std::thread::sleep(Duration::from_millis(10));
     }
-    assert!(executed >= 100, "only {executed} commands executed");
+    if executed < 100 {
+        let status = client.try_wait().ok().flatten();
+        let stderr = std::fs::read_to_string(dir.join("client.stderr")).unwrap_or_default();
+        panic!("only {executed} commands executed; the client ended by itself ({status:?}):\n{stderr}");
+    }
     let _ = client.kill();
     client.wait().expect("reaped");
     std::thread::sleep(Duration::from_millis(100));

@@ -29,3 +29,12 @@ pub fn scratch(prefix: &str, name: &str) -> std::path::PathBuf {
     std::fs::create_dir_all(&dir).expect("scratch dir");
     dir
 }
+
+/// Held by a test that must not run beside the others of its binary (libtest runs them on
+/// several threads): one measuring wall-clock reactions, or one whose real-time layout
+/// (`mlockall`, SCHED_FIFO threads pinned to one CPU) is process-wide.
+#[allow(dead_code)]
+pub fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    ONE_AT_A_TIME.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
