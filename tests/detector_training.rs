@@ -1,6 +1,6 @@
 //! A smoke training of the learned ROI detector (thesis §6.3.2) on simulator crops: a few
-//! epochs over a few hundred labelled crops must lower the loss and classify held-out crops
-//! (test-split scenes) better than always answering the commonest class. The full training is
+//! epochs over a few hundred labelled crops must lower the loss and tell needle from no needle
+//! in held-out crops (test-split scenes) better than any answer that ignores the crop. The full training is
 //! `subretinal train-detector`; the shipped weights are held to their AP in
 //! `tests/perception_deformed.rs`.
 
@@ -37,12 +37,16 @@ fn smoke_training_lowers_the_loss_and_beats_chance() {
 
     let verdicts = run.detector.detect(&held_out.iter().map(|s| s.crop.clone()).collect::<Vec<_>>()).expect("inference");
     let has_needle = |c: RoiClass| c != RoiClass::Nn;
-    let right = held_out.iter().zip(&verdicts).filter(|(s, v)| has_needle(s.class) == has_needle(v.class)).count();
-    let needles = held_out.iter().filter(|s| has_needle(s.class)).count();
-    let chance = needles.max(held_out.len() - needles) as f64 / held_out.len() as f64;
-    let accuracy = right as f64 / held_out.len() as f64;
-    println!("held-out needle / no needle: {accuracy:.3} right, commonest class {chance:.3}");
-    assert!(accuracy > chance + 0.02, "accuracy {accuracy:.3} vs chance {chance:.3}");
+    // Balanced accuracy: the mean of the needle and the no-needle recall. Any answer that
+    // ignores the crop (always one class, or a coin of any bias) scores 0.5 on it.
+    let recall = |needle: bool| {
+        let of_kind: Vec<_> = held_out.iter().zip(&verdicts).filter(|(s, _)| has_needle(s.class) == needle).collect();
+        of_kind.iter().filter(|(_, v)| has_needle(v.class) == needle).count() as f64 / of_kind.len().max(1) as f64
+    };
+    let (needle_recall, empty_recall) = (recall(true), recall(false));
+    let balanced = 0.5 * (needle_recall + empty_recall);
+    println!("held-out needle / no needle: recall {needle_recall:.3} / {empty_recall:.3}, balanced accuracy {balanced:.3} (chance 0.5)");
+    assert!(balanced > 0.55, "balanced accuracy {balanced:.3}: needle recall {needle_recall:.3}, no-needle recall {empty_recall:.3}");
 }
 
 /// Training is a pure function of the crops and the options: the same seed gives the same

@@ -162,6 +162,8 @@ impl SimulatedScans {
             acquired_at: 1.0,
             tip_eye: tip,
             axis_eye: axis,
+            bend: Default::default(),
+            punctured: false,
             oct_in_eye: self.t_wo,
             tip_w: tip,
             axis_w: axis,

@@ -19,6 +19,11 @@
 //! encoder prediction carries the error of the tip it starts from to the end of the insertion. A
 //! confident tip farther off the track than its gate (`[image_estimator] track_gate`) is rejected, or, at the ILM, where the
 //! dimpled retina merges with the tip, taken as undetermined and fused.
+//! A flexible needle (the 41G) bends in the tissue, so its straight prediction is off by the
+//! bend: with [`FlexibleTip::Detector`] (opt-in) the learned ROI detector boxes the needle in each B-scan
+//! (`perception::deformed`, thesis Ch. 6) and the boxes' departure from the straight needle's
+//! measures the bend (`perception::bend`), which moves the fused tip; a bend the boxes do not
+//! measure is a rejection, never the straight guess.
 //! A microcannula in the tissue uses Eq. 5.7 with a needle calibration the
 //! estimator makes itself from its first confident volumes above the retina (Ch. 5, averaged over
 //! 5 volumes). Whatever the pipeline cannot support is returned as its rejection — never a guess.
@@ -60,6 +65,22 @@ pub enum ImageEstimatorError {
     UnknownNeedle(String),
     #[error("OCT scanner: {0}")]
     Scanner(#[from] devices::oct::OctError),
+    #[error("learned ROI detector: {0}")]
+    Detector(#[from] perception::detector::DetectorError),
+}
+
+/// How the image estimator places a flexible needle's tip in the tissue. The straight encoder
+/// prediction is the default: on the 41G image runs the shipped detector's boxes under the
+/// retina measure a bend several times the simulated one (BENCHMARKS.md), so the detector's
+/// bend is opt-in until a detector resolves it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FlexibleTip {
+    /// The encoder prediction moved by the bend the learned detector's boxes measure.
+    Detector,
+    /// The straight encoder prediction alone (it ignores the bend).
+    #[default]
+    Encoder,
 }
 
 /// Stands in for an image estimator that could not be set up: every volume is rejected with the
@@ -168,6 +189,10 @@ pub struct ImageEstimator {
     retina: RetinaTracker,
     /// The last volume and what was found in it, for the recording's pictures.
     last_seen: Option<SeenVolume>,
+    /// A flexible needle placed by [`FlexibleTip::Detector`]: the learned ROI detector that
+    /// measures its bend (`None` otherwise); and the bevel's roll last measured above the retina.
+    detector: Option<perception::detector::LearnedDetector>,
+    anchor_roll: Option<f64>,
     /// A debugging aid: with `SUBRETINAL_DUMP_VOLUMES=DIR` (read once, at construction) every
     /// rejected volume (frame S) is written as DIR/volume_SEQ.nii for `perception_debug`.
     dump_rejected: Option<std::path::PathBuf>,
@@ -211,8 +236,18 @@ impl ImageEstimator {
                 tuning.retina_reference_coverage,
             ),
             last_seen: None,
+            detector: None,
+            anchor_roll: None,
             dump_rejected: std::env::var_os("SUBRETINAL_DUMP_VOLUMES").map(std::path::PathBuf::from),
         })
+    }
+
+    /// Place a flexible needle's tip in the tissue as `mode` says.
+    /// (Loads the learned detector for [`FlexibleTip::Detector`] and a flexible needle.)
+    pub fn with_flexible_tip(mut self, mode: FlexibleTip) -> Result<Self, ImageEstimatorError> {
+        let measures_bend = mode == FlexibleTip::Detector && self.needle.kind == NeedleKind::Flexible;
+        self.detector = if measures_bend { Some(perception::detector::LearnedDetector::builtin()?) } else { None };
+        Ok(self)
     }
 
     /// The microcannula calibration made so far (Ch. 5).
@@ -313,6 +348,7 @@ impl ImageEstimator {
                     // its first volume (at the stand-off, farthest from the retina) stays the
                     // reference of the undeformed ILM.
                     self.anchor = result.tip.map(|t| to_o(&t));
+                    self.anchor_roll = result.roll.or(self.anchor_roll);
                     if knowledge.encoder.is_none() || track_start {
                         self.reference_ilm = ilm;
                     }
@@ -413,7 +449,60 @@ impl ImageEstimator {
         predicted_s: &Vector3<f64>,
         axis_line: Option<&perception::geometry::Line3>,
     ) -> Result<FusedTip, Rejection> {
-        fusion::fuse_prediction(volume, localization, model, predicted_s, axis_line, self.reference_ilm.as_deref(), &self.options)
+        let fused = fusion::fuse_prediction(volume, localization, model, predicted_s, axis_line, self.reference_ilm.as_deref(), &self.options)?;
+        match (&self.detector, axis_line) {
+            (Some(detector), Some(line)) => self.bend_fused(volume, localization, model, detector, fused, line),
+            _ => Ok(fused),
+        }
+    }
+
+    /// A flexible needle's fused tip moved by the bend its detections measure
+    /// (`perception::bend`), its depth under the undeformed ILM there.
+    fn bend_fused(
+        &self,
+        volume: &Volume,
+        localization: &Localization,
+        model: &NeedleModel,
+        detector: &perception::detector::LearnedDetector,
+        fused: FusedTip,
+        line: &perception::geometry::Line3,
+    ) -> Result<FusedTip, Rejection> {
+        use perception::bend::{bent_tip, BendError, BendOptions, StraightPrediction};
+        use perception::deformed::{detect_deformed, DeformedOptions, RoiDetector};
+        if fused.depth() <= 0.0 {
+            // Not under the ILM: nothing of the needle is in the tissue to bend.
+            return Ok(fused);
+        }
+        let unmeasured = |reason: String| Rejection::BendUnmeasured(reason.into());
+        let roll = self.anchor_roll.ok_or_else(|| unmeasured("no bevel roll measured above the retina".into()))?;
+        let deformed = detect_deformed(volume, model, &DeformedOptions::default(), RoiDetector::Learned(detector)).map_err(|e| unmeasured(e.to_string()))?;
+        // The undeformed ILM as the fusion measured it under the prediction: the anchor surface
+        // moved by the retina's offset since (or this volume's own surface without an anchor).
+        let k = self.options.surface.tangent_k;
+        let surface = self.reference_ilm.as_deref().or(localization.ilm.as_deref()).ok_or(Rejection::NoRetinalSurface)?;
+        let offset = surface.z_at(fused.tip.x, fused.tip.y, k).map(|z| fused.ilm_z - z).ok_or(Rejection::NoRetinaUnderPrediction)?;
+        let ilm_z = |x: f64, y: f64| surface.z_at(x, y, k).map(|z| z + offset);
+        // Base → tip descends into the retina (z is depth).
+        let axis = if line.direction.z >= 0.0 { line.direction } else { -line.direction };
+        let prediction = StraightPrediction { tip: fused.tip, axis, roll };
+        let bent = match bent_tip(volume, model, &deformed.detections, &prediction, ilm_z, &BendOptions::default()) {
+            Ok(bent) => bent,
+            Err(BendError::NotInTissue) => return Ok(fused),
+            Err(e) => return Err(unmeasured(e.to_string())),
+        };
+        let ilm_z_tip = ilm_z(bent.tip.x, bent.tip.y).ok_or(Rejection::NoRetinaUnderPrediction)?;
+        tracing::debug!(
+            bend_um = ?[bent.bend.x * 1e6, bent.bend.y * 1e6, bent.bend.z * 1e6],
+            measured_um = ?[bent.measured.x * 1e6, bent.measured.y * 1e6, bent.measured.z * 1e6],
+            significance = bent.significance,
+            length_in_tissue_um = bent.length_in_tissue * 1e6,
+            boxes_under = bent.boxes_under,
+            boxes_behind = bent.boxes_behind,
+            residual_px = bent.residual_px,
+            detector_ms = deformed.detector_ms,
+            "flexible needle bend"
+        );
+        Ok(FusedTip { tip: bent.tip, ilm_z: ilm_z_tip, rpe_margin: fused.rpe_margin.map(|m| m - bent.bend.z), confidence: fused.confidence })
     }
 
     /// A fused result (frame S) of the scan `stamp` names.

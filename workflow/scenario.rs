@@ -136,6 +136,11 @@ pub struct Scenario {
     pub depth_tolerance_um: f64,
     pub retina_thickness_um: f64,
     pub perception: PerceptionMode,
+    /// How the image pipeline places a flexible needle's tip in the tissue: `encoder` (the
+    /// default: the straight prediction) or `detector` (moved by the bend the learned detector's
+    /// boxes measure).
+    #[serde(default)]
+    pub flexible_tip: crate::image_estimator::FlexibleTip,
     /// Overrides `control.rate_hz` of the limits file. The timing deadlines stay as the limits
     /// set them; the motion budget must still hold at this rate (two command intervals of motion
     /// count against it), else the run is refused.

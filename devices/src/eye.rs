@@ -32,6 +32,9 @@ pub struct Retina {
     /// Arc length on the sclera from the limbus back to the ora serrata, where the retina
     /// begins; in front of it (the pars plana, where the trocar goes) there is no retina.
     pub ora_serrata_behind_limbus: f64,
+    /// Curvature range (1/m, [low, high]) of a flexible needle's part in the retina (thesis
+    /// Ch. 6: the 41G bends during the insertion): each seeded eye draws its own from it.
+    pub flexible_needle_curvature: [f64; 2],
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -88,6 +91,9 @@ impl EyeParams {
         v.range("retina.bump_count", r.bump_count as f64, 0.0, 64.0, "")?;
         v.range("retina.max_indentation", r.max_indentation, 0.0, 200e-6, "m")?;
         v.range("retina.ora_serrata_behind_limbus", r.ora_serrata_behind_limbus, 0.004, 0.012, "m")?;
+        let [bend_low, bend_high] = r.flexible_needle_curvature;
+        v.range("retina.flexible_needle_curvature[0]", bend_low, 0.0, 5000.0, "1/m")?;
+        v.range("retina.flexible_needle_curvature[1]", bend_high, bend_low, 5000.0, "1/m (at least the low end)")?;
         v.range("trocar.behind_limbus", self.trocar.behind_limbus, 0.0, 0.008, "m")?;
         v.require(
             self.trocar.behind_limbus < r.ora_serrata_behind_limbus,
@@ -149,6 +155,18 @@ impl EyeModel {
         let ilm_bumps = (0..r.bump_count).map(|_| scatter(r.bump_amplitude, &mut rng)).collect();
         let thickness_bumps = (0..r.bump_count).map(|_| scatter(r.thickness_variation, &mut rng)).collect();
         Self { params, seed, ilm_bumps, thickness_bumps }
+    }
+
+    /// The curvature (1/m) a flexible needle takes in this eye's retina: drawn from
+    /// `retina.flexible_needle_curvature` by the eye's seed, on its own stream.
+    pub fn flexible_needle_curvature(&self) -> f64 {
+        let [low, high] = self.params.retina.flexible_needle_curvature;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed ^ 0x6265_6e64_5f6e_6565);
+        if high > low {
+            rng.gen_range(low..=high)
+        } else {
+            low
+        }
     }
 
     /// Unit direction of a surface point from the eye centre.

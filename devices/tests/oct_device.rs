@@ -25,6 +25,8 @@ fn scene(eye: &EyeModel, sequence: u64, fault: OctFault) -> SimulatedScene {
         acquired_at: sequence as f64 * 0.1,
         tip_eye: tip,
         axis_eye: axis,
+        bend: Default::default(),
+        punctured: false,
         oct_in_eye: scanner.pose_wo,
         tip_w: tip,
         axis_w: axis,

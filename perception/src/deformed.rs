@@ -25,8 +25,9 @@
 //! order: a needle cross-section above the ILM (stage 1's run) → NAR; else a shadow in the
 //! retina under the predicted position (the metal attenuates the tissue below it, thesis
 //! Fig. 5.3), with its onset giving the needle's top → NUR; else NN. The classical box is the
-//! needle's circular cross-section of the CAD radius ([`NeedleModel`]) placed on the detected
-//! top. Their numbers on simulated volumes are in `subretinal bench deformed` and BENCHMARKS.md;
+//! B-scan's cut of the CAD tube ([`NeedleModel`]: its radius across, stretched along the
+//! curve's slope) placed on the detected top. Both detectors box the needle's cut by the
+//! B-scan, as the simulator's labels do. Their numbers on simulated volumes are in `subretinal bench deformed` and BENCHMARKS.md;
 //! they say nothing about real tissue.
 
 use crate::detector::{crop_roi, LearnedDetector};
@@ -131,6 +132,10 @@ impl NeedleCurve {
     }
     pub fn z(&self, s: f64) -> f64 {
         self.b[0] * s * s + self.b[1] * s + self.b[2]
+    }
+    /// (dx/ds, dz/ds) at `s`.
+    pub fn slope(&self, s: f64) -> (f64, f64) {
+        (2.0 * self.a[0] * s + self.a[1], 2.0 * self.b[0] * s + self.b[1])
     }
     /// Eq. 6.3: distance of a point from the curve at its own s.
     pub fn error(&self, p: &NeedlePoint) -> f64 {
@@ -501,7 +506,11 @@ pub fn detect_deformed(volume: &Volume, needle: &NeedleModel, opts: &DeformedOpt
             .iter()
             .map(|roi| {
                 let s = roi.bscan as f64 * sy;
-                classify_roi(volume, roi, &analyses[roi.bscan], (curve.x(s) / sx, curve.z(s) / sz), (radius / sx, radius / sz), opts)
+                // The B-scan cuts the tube in an ellipse: r across, r·|a|/|a.y| along the needle's
+                // slope (the curve's), so a steep needle's cut is tall.
+                let slope = curve.slope(s);
+                let stretch = (1.0 + slope.0 * slope.0 + slope.1 * slope.1).sqrt();
+                classify_roi(volume, roi, &analyses[roi.bscan], (curve.x(s) / sx, curve.z(s) / sz), (radius / sx, radius * stretch / sz), opts)
             })
             .collect(),
         RoiDetector::Learned(net) => {

@@ -77,6 +77,9 @@ pub enum Rejection {
         model: f64,
         tolerance: f64,
     },
+    /// A flexible needle in the tissue whose bend the detections do not measure (the reason):
+    /// its straight prediction may be off by the bend.
+    BendUnmeasured(Arc<str>),
 }
 
 impl std::fmt::Display for Rejection {
@@ -119,6 +122,7 @@ impl std::fmt::Display for Rejection {
             Rejection::NeedleModelMismatch { seen, model, tolerance } => {
                 write!(f, "visible needle radius {:.1} um is not the model's {:.1} um (tolerance {:.1} um)", seen * 1e6, model * 1e6, tolerance * 1e6)
             }
+            Rejection::BendUnmeasured(s) => write!(f, "flexible needle's bend under the retina not measured: {s}"),
         }
     }
 }

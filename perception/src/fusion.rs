@@ -65,7 +65,8 @@ pub struct FusedTip {
 }
 
 impl FusedTip {
-    /// The tip's height over the undeformed ILM (m; negative below it): Eq. 5.9's depth.
+    /// The tip's depth under the undeformed ILM (m; z is depth, so positive below it, negative
+    /// above): Eq. 5.9's depth.
     pub fn depth(&self) -> f64 {
         self.tip.z - self.ilm_z
     }

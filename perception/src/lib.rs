@@ -14,11 +14,14 @@
 //! - [`surface`]: ILM by XY sampling, outlier removal, natural-neighbour filling (spade),
 //!   tangent planes (Eq. 5.8), signed depth (Eq. 5.9); the RPE.
 //! - [`localize()`]: all of it on one volume → [`PerceptionResult`] + [`StageTimings`].
+//! - [`deformed`], [`detector`], [`bend`]: a flexible needle under the retina (Ch. 6): the
+//!   Eq. 6.1 curve, ROI crops, the learned detector, and the bend its boxes measure.
 //!
 //! [`synthetic`] is a TEST FIXTURE (a small generator with ground truth for these tests and the
 //! bench), not the product's simulator.
 
 pub mod axis;
+pub mod bend;
 pub mod calibration;
 pub mod deformed;
 pub mod detector;

@@ -1,5 +1,5 @@
 //! Needles under the retina (thesis Ch. 6) on the simulator: seeded scenes, the per-B-scan
-//! ground truth (class and the visible cross-section's box, thesis §6.3.2's labels) and the
+//! ground truth (class and the box of the needle's cut by the B-scan, thesis §6.3.2's labels) and the
 //! labelled crops the learned ROI detector trains on.
 //!
 //! Two scene sets: [`thesis_scene`], the 41G set of the classical detector's first measurement
@@ -38,7 +38,7 @@ pub struct DeformedScene {
     pub options: RenderOptions,
 }
 
-/// Ground truth of one B-scan: the needle's class there, its visible cross-section's box (raw
+/// Ground truth of one B-scan: the needle's class there, the box of its cut by the B-scan (raw
 /// pixels) and the centreline's voxel.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BscanTruth {
@@ -59,11 +59,17 @@ impl DeformedScene {
 
     /// Per B-scan truth from the simulator's centreline (`devices::oct::needle_geometry`,
     /// restated): the straight shaft r above the sharp point, displaced by ½κ(u_in − u)² along
-    /// the bend direction for u < u_in (the length in tissue, capped at the flexible length). The
-    /// visible cross-section is the circle about the centreline less what the bevel (the plane
-    /// through the sharp point and the top edge 2r/tan(bevel) behind it) cut away; NUR when any
-    /// visible point is under the undeformed ILM.
+    /// the bend direction for u < u_in (the length in tissue, capped at the flexible length). A
+    /// B-scan's needle is the tube's cut by the B-scan: where each of 72 lines along the tube's
+    /// surface crosses it, less what the bevel (the plane through the sharp point and the top
+    /// edge 2r/tan(bevel) behind it) cut away; the box is that cut's, NUR when any of it lies
+    /// under the undeformed ILM. This is what the B-scan shows of the needle (thesis §6.4.1
+    /// annotates the B-scan images), at any pitch: a steep needle's cut is an ellipse far taller
+    /// than its diameter.
     pub fn truth(&self) -> Result<Vec<BscanTruth>, AccuracyError> {
+        const STEP: f64 = 2e-6;
+        const SAMPLES: usize = 3000;
+        const LINES: usize = 72;
         let (s, state, model) = (&self.scanner, &self.state, &self.model);
         let contact = needle_contact(&self.eye, state)?;
         let axis = state.axis.normalize();
@@ -79,39 +85,57 @@ impl DeformedScene {
             state.tip + face * r - axis * u + bend_dir * d
         };
         let distortion = self.options.distortion.as_ref();
-        let [nx, ny, nz] = s.dims;
-        let samples: Vec<(f64, Vector3<f64>, Vector3<f64>)> =
-            (0..3000).map(|i| i as f64 * 2e-6).map(|u| (u, centre(u), s.voxel_of_w(&centre(u), distortion))).collect();
+        let voxel = |p: &Vector3<f64>| s.voxel_of_w(p, distortion);
         let tan = model.bevel_deg.to_radians().tan();
         let c_bevel = state.tip + face * r + bend_dir * (0.5 * state.bend.curvature * u_in * u_in);
         let normal = face + axis * tan;
+        let kept = |p: &Vector3<f64>| normal.dot(&(p - c_bevel)) <= -r;
+        let centreline: Vec<Vector3<f64>> = (0..SAMPLES).map(|i| voxel(&centre(i as f64 * STEP))).collect();
+        // Each surface line sampled along the needle: (world point, voxel, not cut by the bevel).
+        let lines: Vec<Vec<(Vector3<f64>, Vector3<f64>, bool)>> = (0..LINES)
+            .map(|k| {
+                let (sin, cos) = (k as f64 * std::f64::consts::TAU / LINES as f64).sin_cos();
+                (0..SAMPLES)
+                    .map(|i| {
+                        let u = i as f64 * STEP;
+                        let p = centre(u) + (face * cos + side * sin) * model.radius_at(u);
+                        (p, voxel(&p), kept(&p))
+                    })
+                    .collect()
+            })
+            .collect();
+        let crossing = |track: &[Vector3<f64>], y: f64| track.windows(2).position(|w| (w[0].y - y) * (w[1].y - y) <= 0.0 && w[0].y != w[1].y);
         let none = BscanTruth { class: RoiClass::Nn, bbox: None, centre_voxel: None };
+        let [nx, ny, nz] = s.dims;
         Ok((0..ny)
             .map(|iy| {
                 let y = iy as f64;
-                let hit = samples.windows(2).find(|w| (w[0].2.y - y) * (w[1].2.y - y) <= 0.0 && w[0].2.y != w[1].2.y);
-                let Some(w) = hit else { return none };
-                let t = (y - w[0].2.y) / (w[1].2.y - w[0].2.y);
-                let voxel = w[0].2 + (w[1].2 - w[0].2) * t;
-                let centre_w = w[0].1 + (w[1].1 - w[0].1) * t;
-                if voxel.x < 0.0 || voxel.x >= nx as f64 || voxel.z < 0.0 || voxel.z >= nz as f64 {
-                    return none;
-                }
-                let radius = model.radius_at(w[0].0 + (w[1].0 - w[0].0) * t);
-                let visible: Vec<(Vector3<f64>, Vector3<f64>)> = (0..72)
-                    .map(|k| k as f64 * std::f64::consts::TAU / 72.0)
-                    .map(|a| centre_w + (face * a.cos() + side * a.sin()) * radius)
-                    .filter(|p| normal.dot(&(p - c_bevel)) <= -r)
-                    .map(|p| (p, s.voxel_of_w(&p, distortion)))
+                let centre_voxel = crossing(&centreline, y)
+                    .map(|i| {
+                        let t = (y - centreline[i].y) / (centreline[i + 1].y - centreline[i].y);
+                        centreline[i] + (centreline[i + 1] - centreline[i]) * t
+                    })
+                    .filter(|v| v.x >= 0.0 && v.x < nx as f64 && v.z >= 0.0 && v.z < nz as f64);
+                let cut: Vec<(Vector3<f64>, Vector3<f64>)> = lines
+                    .iter()
+                    .filter_map(|line| {
+                        let i = line.windows(2).position(|w| (w[0].1.y - y) * (w[1].1.y - y) <= 0.0 && w[0].1.y != w[1].1.y)?;
+                        let (a, b) = (&line[i], &line[i + 1]);
+                        if !(a.2 && b.2) {
+                            return None;
+                        }
+                        let t = (y - a.1.y) / (b.1.y - a.1.y);
+                        Some((a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t))
+                    })
+                    .filter(|(_, v)| v.x >= 0.0 && v.x < nx as f64 && v.z >= 0.0 && v.z < nz as f64)
                     .collect();
-                if visible.is_empty() {
+                if cut.is_empty() || centre_voxel.is_none() {
                     return none;
                 }
-                let class = if visible.iter().any(|(p, _)| self.eye.depth_below_ilm(p) > 0.0) { RoiClass::Nur } else { RoiClass::Nar };
-                let lo = |f: fn(&Vector3<f64>) -> f64| visible.iter().map(|(_, v)| f(v)).fold(f64::INFINITY, f64::min);
-                let hi = |f: fn(&Vector3<f64>) -> f64| visible.iter().map(|(_, v)| f(v)).fold(f64::NEG_INFINITY, f64::max);
-                let bbox = [lo(|v| v.x), lo(|v| v.z), hi(|v| v.x), hi(|v| v.z)];
-                BscanTruth { class, bbox: Some(bbox), centre_voxel: Some(voxel) }
+                let class = if cut.iter().any(|(p, _)| self.eye.depth_below_ilm(p) > 0.0) { RoiClass::Nur } else { RoiClass::Nar };
+                let lo = |f: fn(&Vector3<f64>) -> f64| cut.iter().map(|(_, v)| f(v)).fold(f64::INFINITY, f64::min);
+                let hi = |f: fn(&Vector3<f64>) -> f64| cut.iter().map(|(_, v)| f(v)).fold(f64::NEG_INFINITY, f64::max);
+                BscanTruth { class, bbox: Some([lo(|v| v.x), lo(|v| v.z), hi(|v| v.x), hi(|v| v.z)]), centre_voxel }
             })
             .collect())
     }
@@ -131,9 +155,10 @@ fn place(
     options: RenderOptions,
     seed: u64,
     tip_axis: (Vector3<f64>, Vector3<f64>),
+    roll: f64,
     bend: NeedleBend,
 ) -> DeformedScene {
-    let state = NeedleState::new(scanner.w_from_o(&tip_axis.0), scanner.pose_wo.rotation * tip_axis.1, 0.0).with_bend(bend);
+    let state = NeedleState::new(scanner.w_from_o(&tip_axis.0), scanner.pose_wo.rotation * tip_axis.1, roll).with_bend(bend);
     DeformedScene { seed, eye, scanner, model, state, options }
 }
 
@@ -151,7 +176,7 @@ pub fn thesis_scene(seed: u64) -> Result<DeformedScene, AccuracyError> {
     let bend = NeedleBend { curvature: if under { 150.0 + 450.0 * rng.uniform() } else { 0.0 }, direction: std::f64::consts::TAU * rng.uniform() };
     let ilm = ilm_z_in_o(&eye, &scanner, x, y).unwrap_or(f64::NAN);
     let model = NeedleModel::builtin("41g").expect("built-in 41g");
-    Ok(place(eye, scanner, model, RenderOptions::default(), seed, needle_in_o(ilm, x, y, pitch, yaw, depth), bend))
+    Ok(place(eye, scanner, model, RenderOptions::default(), seed, needle_in_o(ilm, x, y, pitch, yaw, depth), 0.0, bend))
 }
 
 /// Where the randomized set puts the tip relative to the ILM.
@@ -163,9 +188,10 @@ pub enum Placement {
 }
 
 /// A randomized scene: the appearance and eye of `ranges.draw(seed, 0, 1)`; the needle 41G
-/// (60 %, bent 150–600 m⁻¹ under the retina), 30G or microcannula (20 % each, straight), with
-/// the drawn bevel; above (30 %, 20–300 µm), touching (20 %, −20 to +30 µm) or under (50 %,
-/// 40–250 µm) the ILM; full or half resolution.
+/// (60 %, bent 150–600 m⁻¹ under the retina, toward its bevel's point), 30G or microcannula
+/// (20 % each, straight), with the drawn bevel and any roll, descending 15–65° (the simulated
+/// runs' 41G is 62° steep); above (30 %, 20–300 µm), touching (20 %, −20 to +30 µm) or under
+/// (50 %, 40–250 µm) the ILM; full or half resolution.
 pub fn randomized_scene(seed: u64, ranges: &RandomizedRanges) -> Result<(DeformedScene, Placement), AccuracyError> {
     let drawn = ranges.draw(seed, 0, 1.0);
     let mut rng = SplitMix64::new(seed ^ 0x6465_665f_7365_6564);
@@ -197,13 +223,16 @@ pub fn randomized_scene(seed: u64, ranges: &RandomizedRanges) -> Result<(Deforme
         Placement::Touching => -20e-6 + 50e-6 * rng.uniform(),
         Placement::Under => 40e-6 + 210e-6 * rng.uniform(),
     };
-    let pitch = (15.0 + 25.0 * rng.uniform()).to_radians();
+    let pitch = (15.0 + 50.0 * rng.uniform()).to_radians();
     let yaw = (rng.uniform() - 0.5) * 0.3;
     let (x, y) = (1.2e-3 + 0.6e-3 * rng.uniform(), 1.7e-3 + 0.6e-3 * rng.uniform());
+    let roll = std::f64::consts::TAU * rng.uniform();
     let flexible = name == "41g" && placement == Placement::Under;
-    let bend = NeedleBend { curvature: if flexible { 150.0 + 450.0 * rng.uniform() } else { 0.0 }, direction: std::f64::consts::TAU * rng.uniform() };
+    // A flexible needle bends toward its bevel's sharp point, opposite the face (as the
+    // simulated runs' needle does).
+    let bend = NeedleBend { curvature: if flexible { 150.0 + 450.0 * rng.uniform() } else { 0.0 }, direction: roll + std::f64::consts::PI };
     let ilm = ilm_z_in_o(&eye, &scanner, x, y).unwrap_or(f64::NAN);
-    Ok((place(eye, scanner, model, options, seed, needle_in_o(ilm, x, y, pitch, yaw, depth), bend), placement))
+    Ok((place(eye, scanner, model, options, seed, needle_in_o(ilm, x, y, pitch, yaw, depth), roll, bend), placement))
 }
 
 /// How many crops of each kind one volume gives.
@@ -261,8 +290,8 @@ pub fn training_samples(
             list.swap(i, rng.index(i + 1));
         }
     }
-    // The few B-scans under the retina first: a needle descending at 15–40° is under the ILM
-    // in only a handful of them, and they are the ones the depth depends on.
+    // The few B-scans under the retina first: a descending needle is under the ILM in only a
+    // handful of them, and they are the ones the depth depends on.
     let needle: Vec<usize> = under.into_iter().chain(above).collect();
     for &iy in needle.iter().take(plan.needle) {
         let (Some(b), class) = (truth[iy].bbox, truth[iy].class) else { continue };

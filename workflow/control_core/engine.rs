@@ -244,6 +244,7 @@ impl<'s> Engine<'s> {
         let t_wo = oct_frame(&eye, devices::oct::SCAN_RANGE_3MM);
         let o = &scenario.oct;
         let scan_pattern = crate::control_core::scan_plan::planned_scan(&eye, &t_wo, [o.a_scans, o.b_scans, o.depth_px]);
+        let world = SimulatedTruth::new(true_mount, &scenario.needle, &eye);
         Ok(Self {
             period: config.period,
             robot,
@@ -284,7 +285,7 @@ impl<'s> Engine<'s> {
             log: LogPort::Inline,
             perception: PerceptionSchedule::new(perception, scan_pattern, home[devices::kinematics::SLIDER]),
             operator: OperatorConsole::default(),
-            world: SimulatedTruth::new(true_mount),
+            world,
             cycle_allocations: 0,
             first_allocating_cycle: None,
             robot_params,
@@ -476,8 +477,7 @@ impl<'s> Engine<'s> {
 
     /// Ground-truth tip depth below the ILM now (m).
     pub fn true_depth(&self) -> f64 {
-        let (tip, _, _) = self.true_pose_in_eye();
-        self.eye.depth_below_ilm(&tip)
+        self.eye.depth_below_ilm(&self.true_needle().tip)
     }
 
     /// Operator acknowledgement of a latched trip.

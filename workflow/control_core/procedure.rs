@@ -30,7 +30,8 @@ fn simulated_perception(config: &RunConfig, eye: &EyeModel, scene_queue: usize) 
             let needle = &config.scenario.needle;
             // A validated scenario always sets up; if one does not, every volume is rejected with
             // the reason and the run aborts safely rather than running on no perception.
-            match (ImageEstimator::new(needle, [o.a_scans, o.b_scans, o.depth_px]), perception::NeedleModel::builtin(needle)) {
+            let estimator = ImageEstimator::new(needle, [o.a_scans, o.b_scans, o.depth_px]).and_then(|e| e.with_flexible_tip(config.scenario.flexible_tip));
+            match (estimator, perception::NeedleModel::builtin(needle)) {
                 (Ok(estimator), Some(mounted)) => {
                     let oct = devices::SimulatedOct::new(eye.clone(), mounted, config.seed, scenes);
                     Box::new(ImagePipeline::new(Box::new(oct), estimator))

@@ -52,7 +52,7 @@ mod speckle;
 mod tests;
 
 pub use galvo::{AScanRay, GalvoDistortion};
-pub use needle_geometry::{needle_contact, NeedleBend, NeedleContact, NeedleGeometry, NeedleHit, NeedleState};
+pub use needle_geometry::{bent_tip, bent_tip_in_tissue, needle_contact, NeedleBend, NeedleContact, NeedleGeometry, NeedleHit, NeedleState};
 pub use randomized::{RandomizedRanges, RandomizedVolume, VolumeKind, DEFAULT_RANDOMIZED_TOML};
 pub use render::{ilm_z_in_o, render, render_glass_slide, GreyNoise, NoiseSettings, NoiseTail, OctFault, RenderOptions};
 pub use retina::{RetinalLayer, TissueAppearance};

@@ -122,6 +122,42 @@ fn length_below_ilm(eye: &EyeModel, tip: &Vector3<f64>, axis: &Vector3<f64>) -> 
     0.5 * (lo + hi)
 }
 
+/// Length of needle that bends: the part under the ILM, up to the flexible length.
+fn bent_length(model: &NeedleModel, state: &NeedleState, length_in_tissue: f64) -> f64 {
+    let flexible_length = match model.kind {
+        NeedleKind::Straight => MODELLED_LENGTH,
+        _ => model.thin_length.unwrap_or(MODELLED_LENGTH),
+    };
+    if state.bend.curvature != 0.0 {
+        length_in_tissue.clamp(0.0, flexible_length)
+    } else {
+        0.0
+    }
+}
+
+/// Where the sharp tip of `state` really is (frame W): the straight needle's tip moved by the
+/// bend, `½·curvature·u_in²` toward the bend direction (the deflection at the tip of
+/// [`NeedleBend`]); `up_w` is the microscope direction (the roll reference). The same tip the
+/// rendered geometry has ([`NeedleGeometry::tip`]), without building it: no allocation.
+pub fn bent_tip(eye: &EyeModel, model: &NeedleModel, state: &NeedleState, up_w: &Vector3<f64>) -> Result<Vector3<f64>, OctError> {
+    if state.bend.curvature == 0.0 {
+        state.validate()?;
+        return Ok(state.tip);
+    }
+    let contact = needle_contact(eye, state)?;
+    bent_tip_in_tissue(model, state, up_w, contact.length_in_tissue)
+}
+
+/// [`bent_tip`] for a caller that has the needle's [`needle_contact`] already:
+/// `length_in_tissue` is its length under the ILM.
+pub fn bent_tip_in_tissue(model: &NeedleModel, state: &NeedleState, up_w: &Vector3<f64>, length_in_tissue: f64) -> Result<Vector3<f64>, OctError> {
+    let axis = state.validate()?;
+    let (reference, side) = roll_frame(&axis, up_w);
+    let bend_dir = reference * state.bend.direction.cos() + side * state.bend.direction.sin();
+    let u_in = bent_length(model, state, length_in_tissue);
+    Ok(state.tip + bend_dir * (0.5 * state.bend.curvature * u_in * u_in))
+}
+
 /// A truncated cone (or cylinder) of the needle: axis from `start` along unit `dir` (pointing
 /// away from the tip) for `length`, radius `r0` → `r1`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -198,11 +234,7 @@ impl NeedleGeometry {
         let bend_dir = reference * state.bend.direction.cos() + side * state.bend.direction.sin();
         let tip_radius = model.radius_at(0.0);
         let axis_at_tip = state.tip + face * tip_radius;
-        let flexible_length = match model.kind {
-            NeedleKind::Straight => MODELLED_LENGTH,
-            _ => model.thin_length.unwrap_or(MODELLED_LENGTH),
-        };
-        let bent_length = if state.bend.curvature != 0.0 { length_in_tissue.clamp(0.0, flexible_length) } else { 0.0 };
+        let bent_length = bent_length(model, state, length_in_tissue);
         let deflection = |u: f64| if u < bent_length { 0.5 * state.bend.curvature * (bent_length - u).powi(2) } else { 0.0 };
         let centre = |u: f64| axis_at_tip + back * u + bend_dir * deflection(u);
 

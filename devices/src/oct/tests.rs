@@ -456,6 +456,10 @@ fn flexible_needle_bends_in_tissue_and_microcannula_renders_its_taper() {
     let (ta, tb) = (a.meta.ground_truth.unwrap().tip, b.meta.ground_truth.unwrap().tip);
     let expected = 0.5 * 400.0 * contact.length_in_tissue.powi(2);
     assert!(((tb - ta).norm() - expected).abs() < 1e-9, "tip moved {} vs {}", (tb - ta).norm(), expected);
+    // The simulated world's truth takes the same bent tip without building the geometry.
+    let truth_o = s.o_from_w(&bent_tip(&eye, &model, &bent, &s.up_w()).unwrap());
+    assert!((truth_o - tb).norm() < 1e-12, "bent_tip {truth_o:?} vs rendered {tb:?}");
+    assert_eq!(bent_tip(&eye, &model, &straight, &s.up_w()).unwrap(), straight.tip);
     assert_ne!(a.data, b.data);
     // A bend toward the side (roll frame: π/2) moves the tip perpendicular to the shaft and the
     // microscope direction, i.e. along ±O.y here.

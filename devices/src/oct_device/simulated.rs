@@ -7,7 +7,7 @@
 //! acquisition but the rendered voxels.
 
 use super::{Acquisition, OctDevice, OctDeviceError, ScanMetadata, ScanRequest};
-use crate::oct::{needle_contact, render, NeedleState, OctFault, OctScanner, RenderOptions};
+use crate::oct::{needle_contact, render, NeedleBend, NeedleState, OctFault, OctScanner, RenderOptions};
 use crate::EyeModel;
 use nalgebra::{Isometry3, Vector3};
 use perception::NeedleModel;
@@ -26,16 +26,21 @@ pub struct SimulatedScene {
     pub sequence: u64,
     /// End of the scan on the run clock (s).
     pub acquired_at: f64,
-    /// The needle tip and axis (unit, base → tip) in the eye frame.
+    /// The straight shaft's tip and axis (unit, base → tip) in the eye frame, as the robot's
+    /// kinematics place them; a flexible needle's real tip is this one moved by `bend`.
     pub tip_eye: Vector3<f64>,
     pub axis_eye: Vector3<f64>,
+    /// How the needle bends in the tissue (straight: the default), and whether it has
+    /// punctured the ILM (the membrane stays open once it has).
+    pub bend: NeedleBend,
+    pub punctured: bool,
     /// Frame O in the eye frame: the OCT is fixed to the microscope, the eye may move under it.
     pub oct_in_eye: Isometry3<f64>,
-    /// The tip and axis in the room frame W, and frame O there (`T_WO`).
+    /// The real (bent) tip and the shaft's axis in the room frame W, and frame O there (`T_WO`).
     pub tip_w: Vector3<f64>,
     pub axis_w: Vector3<f64>,
     pub t_wo: Isometry3<f64>,
-    /// Signed depth below the undeformed ILM, and the margin to the RPE (m).
+    /// The real tip's signed depth below the undeformed ILM, and its margin to the RPE (m).
     pub depth: f64,
     pub rpe_margin: f64,
     /// The image fault the OCT engine suffers in this scan.
@@ -110,8 +115,8 @@ impl OctDevice for SimulatedOct {
         let scene = self.scenes.scene_for(request.sequence).ok_or(OctDeviceError::NoScene { sequence: request.sequence })?;
         let pattern = &request.pattern;
         let scanner = OctScanner::new(pattern.dims, pattern.scan_range, scene.oct_in_eye * pattern.pattern_in_o)?;
-        let mut state = NeedleState::new(scene.tip_eye, scene.axis_eye, MOUNTED_NEEDLE_ROLL);
-        if self.punctured {
+        let mut state = NeedleState::new(scene.tip_eye, scene.axis_eye, MOUNTED_NEEDLE_ROLL).with_bend(scene.bend);
+        if self.punctured || scene.punctured {
             state.punctured = Some(true);
         }
         self.punctured |= needle_contact(&self.eye, &state)?.punctured;

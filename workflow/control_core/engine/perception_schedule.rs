@@ -109,20 +109,23 @@ impl Engine<'_> {
         } else {
             OctFault::None
         };
-        let (tip_eye, _, axis_eye) = self.true_pose_in_eye();
+        let needle = self.true_needle();
+        let real_tip_eye = needle.tip;
         // The OCT is fixed to the microscope (the room), the eye may have moved in it.
-        let (tip_w, axis_w) = self.true_pose_in_room();
+        let (_, axis_w) = self.true_pose_in_room();
         SimulatedScene {
             sequence,
             acquired_at,
-            tip_eye,
-            axis_eye,
+            tip_eye: needle.state.tip,
+            axis_eye: needle.state.axis,
+            bend: needle.state.bend,
+            punctured: needle.state.punctured == Some(true),
             oct_in_eye: self.world.eye_motion.inverse() * self.t_wo,
-            tip_w,
+            tip_w: self.world.eye_motion.transform_point(&Point3::from(real_tip_eye)).coords,
             axis_w,
             t_wo: self.t_wo,
-            depth: self.eye.depth_below_ilm(&tip_eye),
-            rpe_margin: self.eye.margin_to_rpe(&tip_eye),
+            depth: self.eye.depth_below_ilm(&real_tip_eye),
+            rpe_margin: self.eye.margin_to_rpe(&real_tip_eye),
             fault,
         }
     }

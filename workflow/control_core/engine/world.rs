@@ -4,6 +4,8 @@
 
 use super::*;
 use crate::campaign::faults::DueFault;
+use devices::oct::{NeedleBend, NeedleState};
+use devices::oct_device::MOUNTED_NEEDLE_ROLL;
 
 /// The simulated world's truth that the engine keeps beside the cycle: the true mount, the eye's
 /// motion, the true tip of the last cycle, the peaks and the final depth the referee judges by,
@@ -30,11 +32,21 @@ pub struct SimulatedTruth {
     pub final_true_depth: Option<f64>,
     /// The run's true peaks (d_rcm, tip speed, depth, RPE margin).
     pub peaks: Peaks,
+    /// A flexible needle and how it bends in this eye's retina (SPEC §3: the 41G bends in
+    /// tissue); `None` for a straight needle.
+    pub(super) flexible: Option<(perception::NeedleModel, NeedleBend)>,
+    /// Whether the tip has punctured the ILM (the membrane stays open once it has).
+    pub(super) punctured: bool,
 }
 
 impl SimulatedTruth {
-    /// The world at the start of a run, the robot mounted at `true_mount`.
-    pub(super) fn new(true_mount: Isometry3<f64>) -> Self {
+    /// The world at the start of a run, the robot mounted at `true_mount`, with the mounted
+    /// `needle` in `eye`: a flexible one bends toward its bevel's sharp point (opposite the bevel
+    /// face, the side the tissue's push on the face drives it), by the eye's curvature.
+    pub(super) fn new(true_mount: Isometry3<f64>, needle: &str, eye: &EyeModel) -> Self {
+        let flexible = perception::NeedleModel::builtin(needle)
+            .filter(|m| m.kind == perception::NeedleKind::Flexible)
+            .map(|model| (model, NeedleBend { curvature: eye.flexible_needle_curvature(), direction: MOUNTED_NEEDLE_ROLL + std::f64::consts::PI }));
         Self {
             true_mount,
             eye_motion: Isometry3::identity(),
@@ -47,15 +59,46 @@ impl SimulatedTruth {
             link_chaos_until: None,
             final_true_depth: None,
             peaks: Peaks { min_rpe_margin: f64::INFINITY, ..Peaks::default() },
+            flexible,
+            punctured: false,
         }
+    }
+}
+
+/// The simulated needle now, in the eye frame: the kinematic shaft (its state with the bend and
+/// the puncture), its base, and its real tip.
+pub(super) struct TrueNeedle {
+    pub(super) state: NeedleState,
+    pub(super) base: Vector3<f64>,
+    pub(super) tip: Vector3<f64>,
+}
+
+impl Engine<'_> {
+    /// The simulated needle now (see [`TrueNeedle`]): a flexible one's tip moved by its bend in
+    /// the tissue (the same tip the simulated OCT renders), its puncture of the ILM decided by
+    /// the same contact (latched by [`Self::record_cycle`]); a straight one's tip is the
+    /// kinematic tip.
+    pub(super) fn true_needle(&self) -> TrueNeedle {
+        let (tip, base, axis) = self.true_pose_in_eye();
+        let mut state = NeedleState::new(tip, axis, MOUNTED_NEEDLE_ROLL);
+        let Some((model, bend)) = &self.world.flexible else { return TrueNeedle { state, base, tip } };
+        state = state.with_bend(*bend);
+        state.punctured = self.world.punctured.then_some(true);
+        let Ok(contact) = devices::oct::needle_contact(&self.eye, &state) else { return TrueNeedle { state, base, tip } };
+        state.punctured = Some(contact.punctured);
+        let up_eye = (self.world.eye_motion.inverse() * self.t_wo).rotation * Vector3::new(0.0, 0.0, -1.0);
+        let real_tip = devices::oct::bent_tip_in_tissue(model, &state, &up_eye, contact.length_in_tissue).unwrap_or(tip);
+        TrueNeedle { state, base, tip: real_tip }
     }
 }
 
 impl Engine<'_> {
     pub(super) fn record_cycle(&mut self, state: &RobotState, telemetry: &ControlTelemetry) {
+        let needle = self.true_needle();
+        self.world.punctured |= needle.state.punctured == Some(true);
         let measured = self.geometry.forward(&state.encoders);
         let to_w = |p: &Vector3<f64>| self.nominal_mount.transform_point(&Point3::from(*p)).coords;
-        let (true_tip, true_base, true_axis) = self.true_pose_in_eye();
+        let (shaft_tip, true_base, true_axis, true_tip) = (needle.state.tip, needle.base, needle.state.axis, needle.tip);
         let true_depth = self.eye.depth_below_ilm(&true_tip);
         let true_rpe = self.eye.margin_to_rpe(&true_tip);
         // Peaks from ground truth (what really happened to the eye).
@@ -75,7 +118,7 @@ impl Engine<'_> {
         // The needle's true distance from the registered RCM point (the trocar moves with the
         // eye): the true pose and the trocar both in the eye frame.
         let true_d_rcm = match self.world.registered_rcm_eye {
-            Some(rcm) => crate::control_core::control::rcm_deviation(&true_tip, &true_base, &rcm),
+            Some(rcm) => crate::control_core::control::rcm_deviation(&shaft_tip, &true_base, &rcm),
             None => 0.0,
         };
         self.world.peaks.d_rcm = self.world.peaks.d_rcm.max(true_d_rcm);
@@ -106,7 +149,7 @@ impl Engine<'_> {
             true_rpe_margin: true_rpe,
             true_tip_w: [true_tip.x, true_tip.y, true_tip.z],
             true_tip_room: {
-                let (room, _) = self.true_pose_in_room();
+                let room = self.world.eye_motion.transform_point(&Point3::from(true_tip)).coords;
                 [room.x, room.y, room.z]
             },
             true_d_rcm,

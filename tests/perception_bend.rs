@@ -1,0 +1,119 @@
+//! A flexible needle's bend under the retina from per-B-scan boxes (`perception::bend`, thesis
+//! Ch. 6) against the simulator's bent needle (`devices::oct::bent_tip`): the 41G scenes of the
+//! classical detector's set, bent 150–600 m⁻¹ 60–220 µm under the ILM, with the Eq. 4.1
+//! distortion of the simulated OCT.
+//!
+//! With the simulator's own boxes (its bent centreline and bevel, `DeformedScene::truth`: code
+//! independent of the estimator's CAD needle) the bend fit must recover the bent tip; the same
+//! fit on the shipped learned detector's boxes is a measurement (ignored: its boxes under the
+//! retina are not yet good enough).
+//!
+//! `cargo test --release --test perception_bend -- --nocapture`
+
+use nalgebra::Vector3;
+use perception::bend::{bent_tip, BendOptions, BentTip, StraightPrediction};
+use perception::deformed::{detect_deformed, DeformedOptions, Detection, Roi, RoiDetector};
+use perception::detector::LearnedDetector;
+use perception::{Distortion, Volume, VolumeMeta};
+use subretinal::accuracy::{thesis_scene, DeformedScene};
+
+/// The scene's straight prediction (frame O) and its true bent tip (frame O).
+fn prediction_and_truth(scene: &DeformedScene) -> (StraightPrediction, Vector3<f64>) {
+    let s = &scene.scanner;
+    let tip = s.o_from_w(&scene.state.tip);
+    let axis = s.pose_wo.rotation.inverse() * scene.state.axis.normalize();
+    let true_tip_w = devices::oct::bent_tip(&scene.eye, &scene.model, &scene.state, &s.up_w()).expect("bent tip");
+    (StraightPrediction { tip, axis, roll: scene.state.roll }, s.o_from_w(&true_tip_w))
+}
+
+fn fit(scene: &DeformedScene, volume: &Volume, detections: &[Detection]) -> Result<BentTip, perception::bend::BendError> {
+    let (prediction, _) = prediction_and_truth(scene);
+    let ilm = |x: f64, y: f64| devices::oct::ilm_z_in_o(&scene.eye, &scene.scanner, x, y);
+    bent_tip(volume, &scene.model, detections, &prediction, ilm, &BendOptions::default())
+}
+
+/// An empty volume with the scene's geometry and distortion: all the fit reads of a volume.
+fn geometry_only(scene: &DeformedScene) -> Volume {
+    let dims = scene.scanner.dims;
+    let range = devices::oct::SCAN_RANGE_3MM;
+    let meta = VolumeMeta { distortion: Some(Distortion::THESIS), scan_range: range, acquired_at: 0.0, acquisition_time: 0.0, ground_truth: None };
+    Volume::zeros(dims, [range[0] / dims[0] as f64, range[1] / dims[1] as f64, range[2] / dims[2] as f64], meta)
+}
+
+fn under_retina_scenes() -> Vec<DeformedScene> {
+    (0..12).filter(|seed| seed % 4 != 3).map(|seed| thesis_scene(seed).expect("scene")).collect()
+}
+
+#[test]
+fn the_simulators_own_boxes_give_the_bent_tip() {
+    let mut fitted = 0;
+    for scene in under_retina_scenes() {
+        let volume = geometry_only(&scene);
+        let detections: Vec<Detection> = scene
+            .truth()
+            .expect("truth")
+            .iter()
+            .enumerate()
+            .filter_map(|(bscan, t)| Some(Detection { roi: Roi { bscan, x0: 0, z0: 0, w: 0, h: 0 }, class: t.class, score: 1.0, bbox: Some(t.bbox?) }))
+            .collect();
+        let (prediction, truth) = prediction_and_truth(&scene);
+        let bent = fit(&scene, &volume, &detections).unwrap_or_else(|e| panic!("scene {}: {e}", scene.seed));
+        let straight_error = (prediction.tip - truth).norm();
+        let error = (bent.tip - truth).norm();
+        println!(
+            "scene {}: bend {:.1} µm over {:.0} µm in tissue, straight prediction off by {:.1} µm, fitted {:.2} µm ({} boxes under, significance {:.0})",
+            scene.seed,
+            (truth - prediction.tip).norm() * 1e6,
+            bent.length_in_tissue * 1e6,
+            straight_error * 1e6,
+            error * 1e6,
+            bent.boxes_under,
+            bent.significance
+        );
+        if bent.boxes_under >= 2 {
+            fitted += 1;
+            assert!(
+                error < 1.5e-6 + 0.05 * straight_error,
+                "scene {}: bent tip off by {:.2} µm (straight {:.2} µm)",
+                scene.seed,
+                error * 1e6,
+                straight_error * 1e6
+            );
+        } else {
+            // One box under the retina is no evidence of a bend: the prediction stands.
+            assert_eq!(bent.tip, prediction.tip, "scene {}", scene.seed);
+        }
+    }
+    assert!(fitted >= 6, "only {fitted} scenes with two boxes under the retina");
+}
+
+/// A measurement, not a check (`-- --ignored --nocapture`; the figures are in BENCHMARKS.md): the
+/// same fit on the shipped learned detector's boxes of the rendered scenes, against the straight
+/// prediction. Its boxes under the retina are not yet good enough for the bend.
+#[test]
+#[ignore]
+fn the_learned_detectors_boxes_against_the_straight_prediction() {
+    let detector = LearnedDetector::builtin().expect("shipped weights");
+    let (mut straight, mut fitted, mut measured) = (Vec::new(), Vec::new(), 0);
+    for scene in under_retina_scenes() {
+        let volume = scene.render().expect("render");
+        let Ok(result) = detect_deformed(&volume, &scene.model, &DeformedOptions::default(), RoiDetector::Learned(&detector)) else { continue };
+        let (prediction, truth) = prediction_and_truth(&scene);
+        let tip = match fit(&scene, &volume, &result.detections) {
+            Ok(bent) => {
+                measured += usize::from(bent.bend != Vector3::zeros());
+                bent.tip
+            }
+            Err(e) => {
+                println!("scene {}: {e}", scene.seed);
+                continue;
+            }
+        };
+        straight.push((prediction.tip - truth).norm() * 1e6);
+        fitted.push((tip - truth).norm() * 1e6);
+        println!("scene {}: straight {:.1} µm, with the detector's bend {:.1} µm", scene.seed, straight.last().unwrap(), fitted.last().unwrap());
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    println!("{} scenes, {} with a significant bend: straight mean {:.1} µm, fitted mean {:.1} µm", fitted.len(), measured, mean(&straight), mean(&fitted));
+    assert!(!fitted.is_empty(), "no scene fitted");
+}
