@@ -238,6 +238,24 @@ fn nominal_image_run_reaches_target() {
     assert_image_run_reaches_target("nominal_image", 1);
 }
 
+/// A calibration capture whose volume perception refuses takes another at the same pose
+/// (`[calibration] capture_attempts`), so one bad volume costs neither the capture nor the run.
+/// On `nominal_image` seed 24 one capture's volume is refused (its tip-end fit misses the
+/// sections; taken as it was, that tip lay 63 µm off and SR-CAL refused the calibration): every
+/// capture still gets its tip, with one volume more than captures, and the run reaches the target.
+#[test]
+fn a_refused_calibration_volume_is_taken_again() {
+    let config = common::builtin_config("nominal_image", 24, &[]);
+    let summary = subretinal::control_core::procedure::run_quiet(&config).expect("run");
+    let record = summary.calibration.as_ref().and_then(|c| c.run).expect("calibration record");
+    println!("{} captures, {} volumes, {} localized; {} {:?}", record.captures, record.volumes, record.localized, summary.outcome, summary.true_final_depth_um);
+    assert_eq!(record.localized, record.captures, "every capture got its tip");
+    assert!(record.volumes > record.captures, "this seed's calibration has a refused volume, taken again");
+    assert_eq!(summary.outcome, subretinal::control_core::procedure::Outcome::Done, "{:?}", summary.abort_reason);
+    let error = (summary.true_final_depth_um.expect("final depth") - summary.target_depth_um).abs();
+    assert!(error <= 5.0, "true final depth off the target by {error:.1} um");
+}
+
 /// The 41G on the image pipeline (`needle_41g_image`) ends `done` with |true final depth −
 /// target| ≤ 10 µm: at the ILM every volume must not be rejected as "needle pose inconsistent
 /// with the visible needle" (that trips SR-TIMING), and at the stand-off the tip-end fit must not

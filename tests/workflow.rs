@@ -140,7 +140,8 @@ fn calibration_phase_runs_each_method_on_each_trajectory() {
                 record.wall_s
             );
             assert!(cal.accepted && summary.outcome == subretinal::control_core::procedure::Outcome::Done, "{} #{trajectory}: {summary:?}", method.name());
-            assert_eq!((record.method, record.trajectory, record.volumes), (method, trajectory, 32));
+            assert_eq!((record.method, record.trajectory, record.captures, record.localized), (method, trajectory, 32, 32));
+            assert!(record.volumes >= record.captures);
             let error = (summary.true_final_depth_um.expect("depth") - summary.target_depth_um).abs();
             assert!(error <= 10.0, "{} #{trajectory}: {error:.1} um off the target", method.name());
         }

@@ -67,7 +67,7 @@ impl SurrogateEstimator {
             OctFault::Saturated => return reject(Rejection::Saturated),
             // The thesis's needle-tip errors grow past σ ≈ 24 (Fig. 4.11); the surrogate refuses
             // beyond it, conservatively: the image pipeline holds to an added σ of 32 and its
-            // TooNoisy gate refuses from about 34 (`perception::QualityGates::max_noise_sigma`).
+            // TooNoisy gate refuses from about 36 (`perception::QualityGates::min_contrast_to_noise`).
             OctFault::NoiseBurst { sigma, .. } if sigma > 24.0 => return reject(Rejection::TooNoisy),
             OctFault::NoiseBurst { sigma, .. } => Some(sigma),
             OctFault::None | OctFault::NeedleAbsent => None,

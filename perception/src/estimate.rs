@@ -14,6 +14,13 @@ pub enum Rejection {
     Saturated,
     TooNoisy,
     NeedleAbsent,
+    /// Needle cross-sections are in view (`seen`), but too few of them form one needle
+    /// (`on_needle`) to localize it from (`needed`).
+    NeedleNotLocalized {
+        seen: usize,
+        on_needle: usize,
+        needed: usize,
+    },
     /// The tip cannot be determined from this volume alone and no calibration is available.
     TipUndetermined,
     /// The OCT device delivered no volume for the scan (the reason as the device gave it).
@@ -31,6 +38,13 @@ pub enum Rejection {
     PoseInconsistentWithNeedle,
     /// The fitted needle pose disagrees with the visual tip.
     PoseInconsistentWithVisualTip,
+    /// The CAD needle's silhouette at the tip end, at its best fit, misses the observed section
+    /// extents by `rms`, more than `limit` (`LocalizeOptions::max_tip_end_misfit_columns` A-scan
+    /// spacings): what ends there is most likely not the tip.
+    TipEndMisfit {
+        rms: f64,
+        limit: f64,
+    },
     PoseNotConverged,
     /// No ILM under the tip to measure the depth from.
     NoRetinaUnderTip,
@@ -89,6 +103,9 @@ impl std::fmt::Display for Rejection {
             Rejection::Saturated => write!(f, "saturated volume"),
             Rejection::TooNoisy => write!(f, "noise too high for a reliable estimate"),
             Rejection::NeedleAbsent => write!(f, "no needle in the field"),
+            Rejection::NeedleNotLocalized { seen, on_needle, needed } => {
+                write!(f, "needle in view but not localizable: {seen} needle cross-sections seen, {on_needle} on one needle, {needed} needed")
+            }
             Rejection::TipUndetermined => write!(f, "tip not determinable without a needle calibration"),
             Rejection::NoAcquisition(s) => write!(f, "no acquisition: {s}"),
             Rejection::EstimatorUnavailable(s) => write!(f, "{s}"),
@@ -96,6 +113,9 @@ impl std::fmt::Display for Rejection {
             Rejection::InvalidVoxelSize(size) => write!(f, "invalid voxel size {size:?}"),
             Rejection::PoseInconsistentWithNeedle => write!(f, "needle pose inconsistent with the visible needle"),
             Rejection::PoseInconsistentWithVisualTip => write!(f, "needle pose inconsistent with the visual tip"),
+            Rejection::TipEndMisfit { rms, limit } => {
+                write!(f, "the needle model's tip end misses the visible sections by {:.1} um rms (limit {:.1} um)", rms * 1e6, limit * 1e6)
+            }
             Rejection::PoseNotConverged => write!(f, "needle pose did not converge"),
             Rejection::NoRetinaUnderTip => write!(f, "no retinal surface under the tip"),
             Rejection::BodyDiameterMismatch { fitted, model } => {

@@ -101,15 +101,26 @@ pub fn read_nifti(path: &Path) -> Result<Volume, VolumeIoError> {
 /// NIfTI stores x fastest; [`Volume`] stores z fastest (A-scan major).
 fn nifti_to_ascan_major(src: &[u8], [nx, ny, nz]: [usize; 3]) -> Vec<u8> {
     let mut data = vec![0u8; src.len()];
-    for z in 0..nz {
-        for y in 0..ny {
-            let row = &src[(z * ny + y) * nx..(z * ny + y + 1) * nx];
-            for (x, &v) in row.iter().enumerate() {
-                data[(y * nx + x) * nz + z] = v;
+    for y in 0..ny {
+        for_each_in_tiles(nz, nx, |z, x| data[(y * nx + x) * nz + z] = src[(z * ny + y) * nx + x]);
+    }
+    data
+}
+
+/// Every (z, x) of an nz × nx slice, tile by tile: a transpose between x-fastest and z-fastest
+/// order then touches a few cache lines per tile on both sides, not one per voxel on one side
+/// (a full-resolution volume's transpose goes from about 300 ms to a few tens).
+fn for_each_in_tiles(nz: usize, nx: usize, mut f: impl FnMut(usize, usize)) {
+    const TILE: usize = 32;
+    for z0 in (0..nz).step_by(TILE) {
+        for x0 in (0..nx).step_by(TILE) {
+            for z in z0..(z0 + TILE).min(nz) {
+                for x in x0..(x0 + TILE).min(nx) {
+                    f(z, x);
+                }
             }
         }
     }
-    data
 }
 
 /// The dimensions, voxel size (m) and data offset of a NIfTI-1 header of a u8 3-D volume.
@@ -325,13 +336,8 @@ pub fn write_nifti(path: &Path, volume: &Volume) -> Result<(), VolumeIoError> {
     }
     h[344..348].copy_from_slice(b"n+1\0");
     let out = &mut h[DATA_OFFSET..];
-    for z in 0..nz {
-        for y in 0..ny {
-            let row = &mut out[(z * ny + y) * nx..(z * ny + y + 1) * nx];
-            for (x, v) in row.iter_mut().enumerate() {
-                *v = volume.data[(y * nx + x) * nz + z];
-            }
-        }
+    for y in 0..ny {
+        for_each_in_tiles(nz, nx, |z, x| out[(z * ny + y) * nx + x] = volume.data[(y * nx + x) * nz + z]);
     }
     write_file(path, &h)?;
     write_sidecar(path, &volume.meta)
@@ -409,6 +415,22 @@ mod tests {
 
     fn small() -> Volume {
         Scene::needle_above_retina([64, 8, 128], 2).render().0
+    }
+
+    /// On disk x runs fastest, then y, then z (NIfTI-1); in memory z (A-scan major). Dimensions
+    /// that are not multiples of the transpose's tile size check its edges.
+    #[test]
+    fn nifti_voxels_lie_x_fastest_on_disk() {
+        let [nx, ny, nz] = [37, 5, 45];
+        let mut volume = Scene::needle_above_retina([nx, ny, nz], 2).render().0;
+        volume.data = (0..nx * ny * nz).map(|i| (i * 7 % 251) as u8).collect();
+        let path = tmp("layout.nii");
+        write_nifti(&path, &volume).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        for (x, y, z) in [(0, 0, 0), (36, 0, 0), (0, 4, 0), (0, 0, 44), (36, 4, 44), (17, 2, 33), (31, 1, 32), (32, 3, 31)] {
+            assert_eq!(bytes[DATA_OFFSET + (z * ny + y) * nx + x], volume.data[(y * nx + x) * nz + z], "({x}, {y}, {z})");
+        }
+        assert_eq!(read_nifti(&path).unwrap().data, volume.data);
     }
 
     #[test]

@@ -53,6 +53,12 @@ pub struct LocalizeOptions {
     pub min_needle_boxes: usize,
     /// The tip is taken as in the tissue when it is less than this above the ILM.
     pub tissue_contact_margin: f64,
+    /// Largest rms misfit of the tip-end silhouette fit, in A-scan spacings: the section extents
+    /// are measured in whole A-scans, so the CAD silhouette of the true tip end matches them to
+    /// within about one; beyond this the fit has mostly found something else, and the volume is
+    /// refused (`TipEndMisfit`) rather than a tip reported that may be tens of µm off (the
+    /// trade on the randomized volumes is in BENCHMARKS.md).
+    pub max_tip_end_misfit_columns: f64,
     /// Whether to reconstruct the RPE.
     pub rpe: bool,
     pub volume_seq: u64,
@@ -70,6 +76,7 @@ impl Default for LocalizeOptions {
             gates: QualityGates::default(),
             min_needle_boxes: 4,
             tissue_contact_margin: 15e-6,
+            max_tip_end_misfit_columns: 1.5,
             rpe: true,
             volume_seq: 0,
             seed: 0x5EED,
@@ -180,7 +187,11 @@ pub fn localize(volume: &Volume, model: &NeedleModel, calibration: Option<&Needl
     let axis = stages.axis(&mut timings);
     let (pose, tip_end) = stages.pose(axis.as_ref(), &ilm, &mut timings);
 
-    let in_tissue = match stages.model_fit(pose.as_ref()).and_then(|()| stages.tissue_contact(visual_depth, pose.as_ref(), axis.as_ref(), &ilm)) {
+    let in_tissue = match stages
+        .tip_end_fits(tip_end.as_ref())
+        .and_then(|()| stages.model_fit(pose.as_ref()))
+        .and_then(|()| stages.tissue_contact(visual_depth, pose.as_ref(), axis.as_ref(), &ilm))
+    {
         Ok(in_tissue) => in_tissue,
         Err(reason) => {
             timings.total_ms = ms(start);

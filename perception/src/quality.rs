@@ -5,37 +5,48 @@
 use crate::estimate::Rejection;
 use crate::segmentation::BscanStats;
 
-/// Gate limits in grey levels of the u8 volume.
+/// Gate limits, each relative to the volume's own levels (never a grey level that fits one
+/// instrument).
 #[derive(Debug, Clone, PartialEq)]
 pub struct QualityGates {
-    /// Blank: fewer than this fraction of sampled voxels are brighter than background + the
-    /// segmentation's structure contrast.
-    pub min_structure_fraction: f64,
     /// Saturated: more than this fraction of sampled voxels at ≥ 250.
     pub max_saturated_fraction: f64,
-    /// Too noisy: the median B-scan background σ exceeds this. The σ measured on the u8 volume
-    /// grows slower than the σ added (the dark vitreous clips at 0): on the OCT simulator's
-    /// volumes an added σ of 32 reads 26.2–27.3 and 36 reads 28.3. Up to an added 32 the tip
-    /// error is unchanged (mean 3.3–3.7, max 7.1 µm over 9 volumes); at 36 it reaches 18 µm, at
-    /// 40 the needle is lost (`tests/perception_accuracy.rs`, `noise_robustness_curve`). The gate
-    /// sits between the two, so the accepted range is where the estimate holds.
-    pub max_noise_sigma: f64,
+    /// Blank: fewer than this fraction of the sampled A-scans show a surface above the noise
+    /// (median over B-scans). The retina spans the field, so a usable volume shows one in nearly
+    /// every A-scan; noise alone — however bright — in almost none, since the threshold sits above
+    /// the noise by its own spread and the 3×3 median removes isolated voxels.
+    pub min_surface_fraction: f64,
+    /// Too noisy: the brightest structures stand less than this many noise σ above the
+    /// background (median over B-scans; a B-scan below it on its own is a burst). The
+    /// segmentation's threshold follows the noise up, so what noise takes is the contrast between
+    /// the needle's top surface and it. On the simulator's volumes the ratio at the thesis's
+    /// limit of a stable tip error, an added σ of 24 (§4.4, Fig. 4.11), lies above this gate,
+    /// which refuses only noisier volumes (the noise curve of `bench perception`, BENCHMARKS.md).
+    pub min_contrast_to_noise: f64,
 }
 
 impl Default for QualityGates {
     fn default() -> Self {
-        Self { min_structure_fraction: 2e-3, max_saturated_fraction: 0.15, max_noise_sigma: 27.5 }
+        Self { max_saturated_fraction: 0.15, min_surface_fraction: 0.3, min_contrast_to_noise: 7.0 }
     }
 }
 
-/// Measured image quality.
+/// Measured image quality (grey levels; medians over the B-scans).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct QualityReport {
+    /// The vitreous' median.
     pub background: f64,
-    /// Noise level: median over B-scans of the vitreous noise σ.
+    /// Noise level: the vitreous noise σ.
     pub noise_sigma: f64,
-    pub structure_fraction: f64,
+    /// The brightest structures' level.
+    pub bright: f64,
+    /// (bright − background) / noise σ.
+    pub contrast_to_noise: f64,
+    pub surface_fraction: f64,
+    /// Mean over B-scans.
     pub saturated_fraction: f64,
+    /// The segmentation's threshold: above the noise by the noise's own spread.
+    pub threshold: f64,
 }
 
 /// Summarise the per-B-scan statistics (computed once, on every 16th A-scan, for the thresholds).
@@ -45,13 +56,23 @@ pub fn assess(stats: &[BscanStats]) -> QualityReport {
         v.sort_by(f64::total_cmp);
         v.get(v.len() / 2).copied().unwrap_or(0.0)
     };
-    let mean = |f: &dyn Fn(&BscanStats) -> f64| stats.iter().map(f).sum::<f64>() / stats.len().max(1) as f64;
+    let background = median(&|s| s.background);
+    let noise_sigma = median(&|s| s.noise);
+    let bright = median(&|s| s.bright);
     QualityReport {
-        background: median(&|s| s.background),
-        noise_sigma: median(&|s| s.noise),
-        structure_fraction: mean(&|s| s.structure),
-        saturated_fraction: mean(&|s| s.saturated),
+        background,
+        noise_sigma,
+        bright,
+        contrast_to_noise: contrast_to_noise(bright, background, noise_sigma),
+        surface_fraction: median(&|s| s.surface),
+        saturated_fraction: stats.iter().map(|s| s.saturated).sum::<f64>() / stats.len().max(1) as f64,
+        threshold: median(&|s| s.threshold as f64),
     }
+}
+
+/// (bright − background) / σ, with σ at least one grey level (a noise-free volume's σ reads 0).
+fn contrast_to_noise(bright: f64, background: f64, sigma: f64) -> f64 {
+    (bright - background).max(0.0) / sigma.max(1.0)
 }
 
 /// Apply the gates.
@@ -59,11 +80,11 @@ pub fn gate(report: &QualityReport, gates: &QualityGates) -> Result<(), Rejectio
     if report.saturated_fraction > gates.max_saturated_fraction {
         return Err(Rejection::Saturated);
     }
-    if report.noise_sigma > gates.max_noise_sigma {
-        return Err(Rejection::TooNoisy);
-    }
-    if report.structure_fraction < gates.min_structure_fraction {
+    if report.surface_fraction < gates.min_surface_fraction {
         return Err(Rejection::Blank);
+    }
+    if report.contrast_to_noise < gates.min_contrast_to_noise {
+        return Err(Rejection::TooNoisy);
     }
     Ok(())
 }
@@ -72,9 +93,14 @@ pub fn gate(report: &QualityReport, gates: &QualityGates) -> Result<(), Rejectio
 /// of a volume) leaves the volume's median noise clean but can cut the needle's cluster in two,
 /// and a tip placed at the cut is a confident wrong answer (measured: 800 µm off with
 /// confidence 0.76 for a σ 60 burst on two B-scans behind the tip). The same gate as the
-/// volume's: on clean volumes no B-scan reads more than 2.1 over the volume's median.
-pub fn burst_bscans(stats: &[BscanStats], gates: &QualityGates) -> Vec<usize> {
-    stats.iter().enumerate().filter(|(_, s)| s.noise > gates.max_noise_sigma).map(|(i, _)| i).collect()
+/// volume's, on each B-scan's own noise against the volume's levels.
+pub fn burst_bscans(stats: &[BscanStats], report: &QualityReport, gates: &QualityGates) -> Vec<usize> {
+    stats
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| contrast_to_noise(report.bright, report.background, s.noise) < gates.min_contrast_to_noise)
+        .map(|(i, _)| i)
+        .collect()
 }
 
 /// Whether a volume with noise-burst B-scans can still be trusted: only when every burst lies
@@ -89,14 +115,15 @@ pub fn bursts_clear_of_tip(bursts: &[usize], tip_bscan: Option<usize>, tip_at_lo
     bursts.iter().all(|&b| if tip_at_low_y { b + 1 < tip } else { b > tip + 1 })
 }
 
-/// Confidence factor for the measured noise: 1 up to `clean` σ, falling as the square to 0.5 at
-/// the gate. Within the gate the estimate holds, but a volume near it is nearer to the σ where
-/// the needle's top surface starts to be lost in the noise (thesis §4.4: the needle tip method's
-/// error "remains stable before σ = 24, and steadily increases with more noise").
+/// Confidence factor for the measured noise: 1 down to twice the gate's contrast-to-noise
+/// ratio, falling as the square to 0.5 at the gate. Within the gate the estimate holds, but a
+/// volume near it is nearer to the noise where the needle's top surface starts to be lost
+/// (thesis §4.4: the needle tip method's error "remains stable before σ = 24, and steadily
+/// increases with more noise").
 pub fn noise_confidence(report: &QualityReport, gates: &QualityGates) -> f64 {
-    const CLEAN_SIGMA: f64 = 15.0;
-    let span = (gates.max_noise_sigma - CLEAN_SIGMA).max(1e-9);
-    let excess = ((report.noise_sigma - CLEAN_SIGMA) / span).clamp(0.0, 1.0);
+    let clean = 2.0 * gates.min_contrast_to_noise;
+    let span = (clean - gates.min_contrast_to_noise).max(1e-9);
+    let excess = ((clean - report.contrast_to_noise) / span).clamp(0.0, 1.0);
     1.0 - 0.5 * excess * excess
 }
 
@@ -104,17 +131,25 @@ pub fn noise_confidence(report: &QualityReport, gates: &QualityGates) -> f64 {
 mod tests {
     use super::*;
 
-    fn report(noise_sigma: f64) -> QualityReport {
-        QualityReport { background: 20.0, noise_sigma, structure_fraction: 0.05, saturated_fraction: 0.0 }
+    fn report(contrast_to_noise: f64) -> QualityReport {
+        QualityReport {
+            background: 20.0,
+            noise_sigma: 10.0,
+            bright: 20.0 + 10.0 * contrast_to_noise,
+            contrast_to_noise,
+            surface_fraction: 0.9,
+            saturated_fraction: 0.0,
+            threshold: 45.0,
+        }
     }
 
     #[test]
     fn gates_reject_with_their_reason() {
         let g = QualityGates::default();
-        assert_eq!(gate(&report(12.0), &g), Ok(()));
-        assert_eq!(gate(&report(g.max_noise_sigma + 0.1), &g), Err(Rejection::TooNoisy));
-        assert_eq!(gate(&QualityReport { saturated_fraction: 0.5, ..report(12.0) }, &g), Err(Rejection::Saturated));
-        assert_eq!(gate(&QualityReport { structure_fraction: 0.0, ..report(12.0) }, &g), Err(Rejection::Blank));
+        assert_eq!(gate(&report(20.0), &g), Ok(()));
+        assert_eq!(gate(&report(g.min_contrast_to_noise - 0.1), &g), Err(Rejection::TooNoisy));
+        assert_eq!(gate(&QualityReport { saturated_fraction: 0.5, ..report(20.0) }, &g), Err(Rejection::Saturated));
+        assert_eq!(gate(&QualityReport { surface_fraction: 0.0, ..report(20.0) }, &g), Err(Rejection::Blank));
     }
 
     #[test]
@@ -135,20 +170,20 @@ mod tests {
     }
 
     #[test]
-    fn burst_bscans_are_those_over_the_gate() {
+    fn burst_bscans_are_those_whose_own_noise_fails_the_gate() {
         let g = QualityGates::default();
-        let clean = BscanStats { background: 20.0, sigma: 5.0, threshold: 60, noise: 11.5, saturated: 0.0, structure: 0.05 };
-        let stats = [clean.clone(), BscanStats { noise: g.max_noise_sigma + 1.0, ..clean.clone() }, clean];
-        assert_eq!(burst_bscans(&stats, &g), vec![1]);
+        let clean = BscanStats { background: 20.0, ceiling: 30.0, bright: 220.0, threshold: 45, noise: 11.5, saturated: 0.0, surface: 0.9 };
+        let stats = [clean, BscanStats { noise: 200.0 / g.min_contrast_to_noise + 1.0, ..clean }, clean];
+        assert_eq!(burst_bscans(&stats, &assess(&stats), &g), vec![1]);
     }
 
     #[test]
     fn noise_confidence_falls_monotonically_to_one_half_at_the_gate() {
         let g = QualityGates::default();
-        assert_eq!(noise_confidence(&report(10.0), &g), 1.0);
+        assert_eq!(noise_confidence(&report(3.0 * g.min_contrast_to_noise), &g), 1.0);
         let mut last = 1.0;
         for k in 0..=40 {
-            let c = noise_confidence(&report(15.0 + (g.max_noise_sigma - 15.0) * k as f64 / 40.0), &g);
+            let c = noise_confidence(&report(g.min_contrast_to_noise * (2.0 - k as f64 / 40.0)), &g);
             assert!(c <= last && c >= 0.5, "{c} after {last}");
             last = c;
         }

@@ -17,11 +17,13 @@
 mod cloud;
 mod contour;
 mod groups;
+mod stats;
 #[cfg(test)]
 mod tests;
 
 pub use cloud::{cluster_from_votes, voxel_grid};
 pub use contour::{topmost_columns, topmost_contour};
+pub use stats::{bscan_stats, BscanStats};
 
 use crate::distortion;
 use crate::geometry::Ellipse;
@@ -33,11 +35,16 @@ use rayon::prelude::*;
 /// Tuning of the segmentation. Lengths in metres.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SegmentationOptions {
-    /// Threshold = background level + max(k·σ_background, `min_contrast`).
-    pub threshold_k: f64,
-    pub min_contrast: f64,
-    /// Contrast above background that counts as structure (for the blank-volume gate).
-    pub structure_contrast: f64,
+    /// Threshold = the 90th percentile of the vitreous' 3×3 medians + k × (that − their median)
+    /// ([`bscan_stats`]): above the median-filtered noise by a multiple of its own spread,
+    /// whatever the instrument's noise floor, log-compression range or speckle.
+    pub threshold_spread: f64,
+    /// … and at least this many grey levels above that percentile …
+    pub min_margin: f64,
+    /// … and at least this fraction of the way from the background to the brightest structures'
+    /// level: on a clean, high-contrast volume the noise rule alone would put the threshold low on
+    /// the surfaces' rising edges, where speckle moves the first voxel over it most.
+    pub bright_fraction: f64,
     /// Largest depth step between neighbouring columns inside one contour group: this many
     /// metres, or `max_contour_slope` × the column spacing if that is more (a steep needle's
     /// cross-section is a tall ellipse whose top arc climbs faster than 20 µm per column on a
@@ -63,9 +70,9 @@ impl SegmentationOptions {
     /// Defaults for a needle of outer diameter `diameter` and thinnest diameter `thin`.
     pub fn for_needle(diameter: f64, thin: f64) -> Self {
         Self {
-            threshold_k: 5.0,
-            min_contrast: 40.0,
-            structure_contrast: 60.0,
+            threshold_spread: 2.0,
+            min_margin: 3.0,
+            bright_fraction: 0.2,
             max_contour_step: 20e-6,
             max_contour_slope: 2.0,
             min_group_columns: 6,
@@ -104,19 +111,6 @@ impl BoundingBox {
     }
 }
 
-/// Per-B-scan statistics used for the threshold (and the noise gate).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct BscanStats {
-    pub background: f64,
-    pub sigma: f64,
-    pub threshold: u8,
-    /// Noise σ estimated in the vitreous (grey levels).
-    pub noise: f64,
-    /// Fractions of the sampled voxels at ≥ 250, and brighter than background + structure contrast.
-    pub saturated: f64,
-    pub structure: f64,
-}
-
 /// One surface point of the cloud P = (x, y, z, b).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SurfacePoint {
@@ -144,59 +138,6 @@ pub struct Segmentation {
     /// The needle's cluster was joined to the retina's (contact or in tissue).
     pub merged_with_retina: bool,
     pub stats: Vec<BscanStats>,
-}
-
-/// Threshold statistics of one B-scan from a subsample (every 16th A-scan): background level and
-/// spread from the low quantiles (the vitreous and the needle's shadow dominate them).
-pub fn bscan_stats(bscan: &[u8], nz: usize, opts: &SegmentationOptions) -> BscanStats {
-    let mut hist = [0u32; 256];
-    let nx = bscan.len() / nz.max(1);
-    for x in (0..nx).step_by(16) {
-        for &v in &bscan[x * nz..(x + 1) * nz] {
-            hist[v as usize] += 1;
-        }
-    }
-    let total: u32 = hist.iter().sum();
-    let quantile = |q: f64| -> f64 {
-        let target = (q * total as f64) as u32;
-        let mut acc = 0u32;
-        for (v, &c) in hist.iter().enumerate() {
-            acc += c;
-            if acc > target {
-                return v as f64;
-            }
-        }
-        255.0
-    };
-    let (p5, p25) = (quantile(0.05), quantile(0.25));
-    let sigma = ((p25 - p5) / 0.971).max(1.0);
-    let background = p25 + 0.674 * sigma;
-    let threshold = (background + (opts.threshold_k * sigma).max(opts.min_contrast)).clamp(1.0, 255.0) as u8;
-    // Noise level from the top rows (vitreous): median |Δ| of neighbouring voxels along z; for
-    // Gaussian noise median|Δ| = 0.954 σ. Unlike the low quantiles it is not hidden by the
-    // clipping at 0 of a dark background.
-    let rows = (nz / 10).max(4).min(nz);
-    let mut diff_hist = [0u32; 256];
-    for x in (0..nx).step_by(16) {
-        let col = &bscan[x * nz..x * nz + rows];
-        for w in col.windows(2) {
-            diff_hist[w[0].abs_diff(w[1]) as usize] += 1;
-        }
-    }
-    let total_d: u32 = diff_hist.iter().sum();
-    let mut acc = 0;
-    let mut median_diff = 0.0;
-    for (v, &c) in diff_hist.iter().enumerate() {
-        acc += c;
-        if acc * 2 > total_d {
-            median_diff = v as f64;
-            break;
-        }
-    }
-    let saturated = hist[250..].iter().sum::<u32>() as f64 / total.max(1) as f64;
-    let level = (background + opts.structure_contrast).min(255.0) as usize;
-    let structure = hist[level..].iter().sum::<u32>() as f64 / total.max(1) as f64;
-    BscanStats { background, sigma, threshold, noise: median_diff / 0.954, saturated, structure }
 }
 
 /// Run segmentation on a volume. `stats` are the per-B-scan threshold statistics (from

@@ -10,8 +10,10 @@ use super::*;
 pub struct NoiseCurve {
     pub raw: Vec<NoisePoint>,
     pub gated: Vec<NoisePoint>,
-    /// Measured noise σ (the gate's quantity) per added σ: (min, max) over the volumes.
+    /// Measured noise σ per added σ: (min, max) over the volumes.
     pub measured: Vec<(f64, f64)>,
+    /// Measured contrast-to-noise ratio (the TooNoisy gate's quantity) per added σ: (min, max).
+    pub contrast_to_noise: Vec<(f64, f64)>,
 }
 
 /// Error vs additive noise (thesis Fig. 4.11): σ = 0…40 in steps of 4 over `per_sigma` 30G and
@@ -20,12 +22,13 @@ pub fn noise_curve(per_sigma: usize, dims: [usize; 3], progress: &mut dyn FnMut(
     let base: Vec<Case> = above_cases(3 * per_sigma).into_iter().filter(|c| !is_cannula(c.needle)).take(per_sigma).collect();
     let gated_options = LocalizeOptions::default();
     let mut raw_options = LocalizeOptions::default();
-    raw_options.gates.max_noise_sigma = f64::INFINITY;
-    let mut curve = NoiseCurve { raw: Vec::new(), gated: Vec::new(), measured: Vec::new() };
+    raw_options.gates.min_contrast_to_noise = 0.0;
+    let mut curve = NoiseCurve { raw: Vec::new(), gated: Vec::new(), measured: Vec::new(), contrast_to_noise: Vec::new() };
     for k in 0..=10 {
         let sigma = 4.0 * k as f64;
         let (mut raw, mut gated) = (Vec::new(), Vec::new());
         let mut measured = (f64::INFINITY, f64::NEG_INFINITY);
+        let mut contrast = (f64::INFINITY, f64::NEG_INFINITY);
         for c in &base {
             let case = Case { noise_sigma: sigma, ..c.clone() };
             let (v, gt) = render_case(&case, dims)?;
@@ -34,6 +37,7 @@ pub fn noise_curve(per_sigma: usize, dims: [usize; 3], progress: &mut dyn FnMut(
                 let l = localize(&v, &model, None, options);
                 if let Some(q) = &l.quality {
                     measured = (measured.0.min(q.noise_sigma), measured.1.max(q.noise_sigma));
+                    contrast = (contrast.0.min(q.contrast_to_noise), contrast.1.max(q.contrast_to_noise));
                 }
                 if let (Some(t), None) = (l.result.tip, &l.result.rejected) {
                     errors.push((t - gt.tip).norm() * 1e6);
@@ -48,6 +52,7 @@ pub fn noise_curve(per_sigma: usize, dims: [usize; 3], progress: &mut dyn FnMut(
         curve.raw.push(point(&raw));
         curve.gated.push(point(&gated));
         curve.measured.push(measured);
+        curve.contrast_to_noise.push(contrast);
     }
     Ok(curve)
 }
@@ -101,15 +106,19 @@ pub fn noise_markdown(curve: &NoiseCurve) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "Noise robustness (OctFault::noise_burst on every B-scan): raw = TooNoisy gate off, gated = default gates (max measured σ {})\n",
-        LocalizeOptions::default().gates.max_noise_sigma
+        "Noise robustness (OctFault::noise_burst on every B-scan): raw = TooNoisy gate off, gated = default gates (contrast-to-noise ≥ {})\n",
+        LocalizeOptions::default().gates.min_contrast_to_noise
     );
     let _ = writeln!(
         s,
-        "| added σ | measured σ | raw accepted | raw mean µm | raw max µm | gated accepted | gated mean µm | gated max µm |\n|---|---|---|---|---|---|---|---|"
+        "| added σ | measured σ | contrast-to-noise | raw accepted | raw mean µm | raw max µm | gated accepted | gated mean µm | gated max µm |\n|---|---|---|---|---|---|---|---|---|"
     );
-    for ((r, g), m) in curve.raw.iter().zip(&curve.gated).zip(&curve.measured) {
-        let _ = writeln!(s, "| {:.0} | {:.1}–{:.1} | {}/{} | {:.2} | {:.2} | {}/{} | {:.2} | {:.2} |", r.0, m.0, m.1, r.3, r.4, r.1, r.2, g.3, g.4, g.1, g.2);
+    for (((r, g), m), c) in curve.raw.iter().zip(&curve.gated).zip(&curve.measured).zip(&curve.contrast_to_noise) {
+        let _ = writeln!(
+            s,
+            "| {:.0} | {:.1}–{:.1} | {:.1}–{:.1} | {}/{} | {:.2} | {:.2} | {}/{} | {:.2} | {:.2} |",
+            r.0, m.0, m.1, c.0, c.1, r.3, r.4, r.1, r.2, g.3, g.4, g.1, g.2
+        );
     }
     s
 }

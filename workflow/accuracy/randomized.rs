@@ -184,20 +184,22 @@ pub fn randomized_markdown(rows: &[RandomizedRow], s: &RandomizedSummary, seed: 
     let _ = writeln!(out, "| unusable refused | {}/{} (slowest {:.1} ms) | 100 %, ≤ 5 ms |", s.unusable_refused, s.unusable, s.max_unusable_ms);
     let _ = writeln!(out, "| needle-free refused | {}/{} | 100 % |", s.needle_free_refused, s.needle_free);
     let _ = writeln!(out, "| time per volume median / p95 / max | {:.1} / {:.1} / {:.1} ms | ≤ 25 ms median, ≤ 30 ms max |", s.median_ms, s.p95_ms, s.max_ms);
-    let mut reasons: Vec<(String, usize)> = Vec::new();
+    // One line per kind of refusal (its measured values vary), with the first one's text.
+    let mut reasons: Vec<(std::mem::Discriminant<Rejection>, String, usize)> = Vec::new();
     for r in rows.iter().filter(|r| r.needle_in_view) {
         if let Some(j) = &r.rejected {
-            let name = j.to_string();
-            match reasons.iter_mut().find(|(n, _)| *n == name) {
-                Some((_, c)) => *c += 1,
-                None => reasons.push((name, 1)),
+            let kind = std::mem::discriminant(j);
+            match reasons.iter_mut().find(|(k, _, _)| *k == kind) {
+                Some((_, _, c)) => *c += 1,
+                None => reasons.push((kind, j.to_string(), 1)),
             }
         }
     }
     if !reasons.is_empty() {
         let _ = writeln!(out, "\nNeedle in view but refused, by reason:\n");
-        for (name, count) in &reasons {
-            let _ = writeln!(out, "- {count} × {name}");
+        for (_, first, count) in &reasons {
+            let example = if *count > 1 { " (the first of them)" } else { "" };
+            let _ = writeln!(out, "- {count} × {first}{example}");
         }
     }
     let bad: Vec<&RandomizedRow> = rows

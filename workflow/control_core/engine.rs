@@ -83,9 +83,12 @@ pub struct Peaks {
 pub struct CalibrationRecord {
     pub method: perception::handeye::Method,
     pub trajectory: u8,
-    /// Volumes requested (one per trajectory point).
+    /// Captures made: one per trajectory point and one back at the start.
+    pub captures: usize,
+    /// Volumes requested for them: one per capture, more where perception refused a volume
+    /// and the capture took another (`[calibration] capture_attempts`).
     pub volumes: usize,
-    /// Of those, tips localized (not rejected).
+    /// Captures that got a tip localized (not rejected).
     pub localized: usize,
     pub simulated_s: f64,
     pub wall_s: f64,

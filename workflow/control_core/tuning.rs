@@ -136,6 +136,10 @@ pub struct CalibrationTuning {
     pub capture_settle: f64,
     /// m: excursions of the trajectory below this are not travelled back.
     pub min_excursion: f64,
+    /// Volumes at most per capture: a volume perception refuses (no tip, or one it cannot
+    /// stand behind) is taken again at the same pose, so one bad volume does not cost the
+    /// capture. A tip perception delivers is never taken again: its errors are SR-CAL's to judge.
+    pub capture_attempts: u32,
 }
 
 /// `[approval]`.
@@ -292,6 +296,7 @@ impl WorkflowTuning {
         v.positive("calibration.translation_speed", c.translation_speed, 5e-3, "m/s")?;
         v.range("calibration.capture_settle", c.capture_settle, 0.0, 10.0, "s")?;
         v.positive("calibration.min_excursion", c.min_excursion, 10e-6, "m")?;
+        v.range("calibration.capture_attempts", c.capture_attempts as f64, 1.0, 10.0, "")?;
         v.range("approval.settle", self.approval.settle, 0.0, 10.0, "s")?;
         let i = &self.insertion;
         // A zero settle without an estimate would ask for volumes as fast as the loop runs.

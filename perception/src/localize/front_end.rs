@@ -52,13 +52,19 @@ pub(super) fn front_end(
     let t1 = Instant::now();
     let seg = segment(volume, &stats, &seg_opts);
     t.segmentation_ms = ms(t1);
-    let bursts = burst_bscans(&stats, &options.gates);
+    let bursts = burst_bscans(&stats, &report, &options.gates);
     let needle_found = seg.boxes.len() >= options.min_needle_boxes && seg.visual_tip.is_some();
     if !bursts.is_empty() && !bursts_clear_of_tip(&bursts, seg.tip_bscan.filter(|_| needle_found), seg.tip_at_low_y) {
         return Err((Rejection::TooNoisy, Some(report)));
     }
     if seg.boxes.len() < options.min_needle_boxes || seg.visual_tip.is_none() {
-        return Err((Rejection::NeedleAbsent, Some(report)));
+        // Needle-shaped cross-sections seen anywhere in the volume mean a needle is in view:
+        // refusing it as absent would tell the workflow the wrong thing.
+        let reason = match seg.voted_boxes {
+            0 => Rejection::NeedleAbsent,
+            seen => Rejection::NeedleNotLocalized { seen, on_needle: seg.boxes.len(), needed: options.min_needle_boxes },
+        };
+        return Err((reason, Some(report)));
     }
     Ok((seg, report))
 }

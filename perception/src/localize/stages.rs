@@ -93,7 +93,7 @@ impl<'a> Stages<'a> {
                     return (None, 0.0);
                 }
                 let coarse = SurfaceGrid::sampled(&retina, extent, &options.surface);
-                let pts = rpe_points(volume, &coarse, &options.surface, quality.background + 60.0);
+                let pts = rpe_points(volume, &coarse, &options.surface, quality.threshold);
                 let rpe_opts = SurfaceOptions { cell: options.surface.rpe_cell, ..options.surface.clone() };
                 (Some(SurfaceGrid::reconstruct(&pts, extent, &rpe_opts)), ms(t_r))
             },
@@ -171,6 +171,16 @@ impl<'a> Stages<'a> {
         p.shift = fit.shift;
         p.roll = fit.roll;
         Some(fit)
+    }
+
+    /// Whether the tip-end fit that placed the tip along the axis matches the sections it was
+    /// fitted to (`LocalizeOptions::max_tip_end_misfit_columns`); no fit passes.
+    pub fn tip_end_fits(&self, tip_end: Option<&TipEndFit>) -> Result<(), Rejection> {
+        let limit = self.options.max_tip_end_misfit_columns * self.volume.voxel_size[0];
+        match tip_end {
+            Some(fit) if fit.rms > limit => Err(Rejection::TipEndMisfit { rms: fit.rms, limit }),
+            _ => Ok(()),
+        }
     }
 
     /// Whether the posed CAD model is the needle in view ([`crate::model_fit`]): the radius the

@@ -58,7 +58,8 @@ fn rejections() {
     let mut saturated = base.render().0;
     saturated.data.iter_mut().for_each(|v| *v = 255);
     assert_eq!(localize(&saturated, &model(), None, &opts).result.rejected, Some(Rejection::Saturated));
-    let noisy = Scene { noise_sigma: 40.0, ..base.clone() }.render().0;
+    // The threshold follows the noise up, so the gate refuses only well past the thesis's σ 24.
+    let noisy = Scene { noise_sigma: 60.0, ..base.clone() }.render().0;
     assert_eq!(localize(&noisy, &model(), None, &opts).result.rejected, Some(Rejection::TooNoisy));
     let absent = Scene { needle: None, ..base.clone() }.render().0;
     let l = localize(&absent, &model(), None, &opts);

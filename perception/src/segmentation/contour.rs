@@ -4,37 +4,51 @@
 /// The filtered binary (3×3 median of the binary image, then 3×3 Gaussian 1-2-1 ≥ ½) for
 /// column x at rows c−1 … c+3, from one read of the 5 × 9 binary neighbourhood. Returns the
 /// first of those rows that is set.
+///
+/// The neighbourhood is held as five 9-bit masks (bit j: row c−3+j), so the medians are
+/// population counts; fewer than five set voxels in it (an isolated speckle or noise voxel, the
+/// commonest candidate) cannot make any median set.
 #[inline]
 fn first_filtered_near(bscan: &[u8], nx: usize, nz: usize, x: usize, c: usize, t: u8) -> Option<usize> {
     // Binary window: columns x−2..=x+2, rows c−3..=c+5 (clamped at the borders).
-    let mut bin = [[0u8; 9]; 5];
-    for (i, row) in bin.iter_mut().enumerate() {
+    let mut bin = [0u16; 5];
+    let interior = c >= 3 && c + 6 <= nz;
+    for (i, mask) in bin.iter_mut().enumerate() {
         let xx = (x as isize + i as isize - 2).clamp(0, nx as isize - 1) as usize;
         let col = &bscan[xx * nz..(xx + 1) * nz];
-        for (j, b) in row.iter_mut().enumerate() {
-            let zz = (c as isize + j as isize - 3).clamp(0, nz as isize - 1) as usize;
-            *b = (col[zz] >= t) as u8;
+        if interior {
+            for (j, &v) in col[c - 3..c + 6].iter().enumerate() {
+                *mask |= ((v >= t) as u16) << j;
+            }
+        } else {
+            for j in 0..9 {
+                let zz = (c as isize + j as isize - 3).clamp(0, nz as isize - 1) as usize;
+                *mask |= ((col[zz] >= t) as u16) << j;
+            }
         }
     }
-    // Median (majority of 9) at columns x−1..=x+1 (i = 1..=3), rows c−2..=c+4 (j = 1..=7).
-    let mut med = [[0u8; 9]; 5];
+    if bin.iter().map(|m| m.count_ones()).sum::<u32>() < 5 {
+        return None;
+    }
+    // Median (majority of 9) at columns x−1..=x+1 (i = 1..=3), rows c−2..=c+4 (j = 1..=7):
+    // med[i] bit j.
+    let mut med = [0u16; 5];
     for i in 1..=3 {
         for j in 1..=7 {
-            let mut count = 0;
-            for di in 0..3 {
-                for dj in 0..3 {
-                    count += bin[i + di - 1][j + dj - 1];
-                }
-            }
-            med[i][j] = (count >= 5) as u8;
+            let window = |m: u16| ((m >> (j - 1)) & 7).count_ones();
+            let count = window(bin[i - 1]) + window(bin[i]) + window(bin[i + 1]);
+            med[i] |= ((count >= 5) as u16) << j;
         }
+    }
+    if med[1] | med[2] | med[3] == 0 {
+        return None;
     }
     const W: [u32; 3] = [1, 2, 1];
     for j in 2..=6 {
         let mut acc = 0;
         for di in 0..3 {
             for dj in 0..3 {
-                acc += W[di] * W[dj] * med[1 + di][j + dj - 1] as u32;
+                acc += W[di] * W[dj] * ((med[1 + di] >> (j + dj - 1)) & 1) as u32;
             }
         }
         let z = c as isize + j as isize - 3;
@@ -82,11 +96,13 @@ pub(super) fn first_at_least(col: &[u8], from: usize, t: u8) -> Option<usize> {
     chunks.remainder().iter().position(|&v| v >= t).map(|k| base + k)
 }
 
-/// Topmost filtered-contour depth (voxels) of column x, searching from depth `from`.
+/// Topmost filtered-contour depth (voxels) of column x, searching from depth `from` through at
+/// most `max_candidates` above-threshold voxels.
 #[inline]
-fn topmost_in_column(bscan: &[u8], nx: usize, nz: usize, x: usize, mut from: usize, t: u8) -> Option<u32> {
+pub(super) fn topmost_in_column(bscan: &[u8], nx: usize, nz: usize, x: usize, mut from: usize, t: u8, max_candidates: usize) -> Option<u32> {
     let col = &bscan[x * nz..(x + 1) * nz];
-    while let Some(c) = first_at_least(col, from, t) {
+    for _ in 0..max_candidates {
+        let c = first_at_least(col, from, t)?;
         if let Some(z) = first_filtered_near(bscan, nx, nz, x, c, t) {
             return Some(z as u32);
         }
@@ -108,7 +124,7 @@ pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, margin: usize,
     out.resize(nx, None);
     let last = nx.saturating_sub(1);
     for x in (0..nx).step_by(COARSE).chain(std::iter::once(last)) {
-        out[x] = topmost_in_column(bscan, nx, nz, x, 0, t);
+        out[x] = topmost_in_column(bscan, nx, nz, x, 0, t, usize::MAX);
     }
     for x in 0..nx {
         if x % COARSE == 0 || x == last {
@@ -121,7 +137,7 @@ pub fn topmost_contour(bscan: &[u8], nx: usize, nz: usize, t: u8, margin: usize,
             (Some(a), None) | (None, Some(a)) => (a as usize).saturating_sub(margin),
             (None, None) => 0,
         };
-        out[x] = topmost_in_column(bscan, nx, nz, x, start, t);
+        out[x] = topmost_in_column(bscan, nx, nz, x, start, t, usize::MAX);
     }
 }
 
@@ -131,6 +147,55 @@ pub fn topmost_columns(bscan: &[u8], nx: usize, nz: usize, t: u8, x0: usize, x1:
     out.clear();
     out.resize(nx, None);
     for (x, o) in out.iter_mut().enumerate().take(x1.min(nx.saturating_sub(1)) + 1).skip(x0) {
-        *o = topmost_in_column(bscan, nx, nz, x, 0, t);
+        *o = topmost_in_column(bscan, nx, nz, x, 0, t, usize::MAX);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The filter written out voxel by voxel (the definition `first_filtered_near` computes).
+    fn first_filtered_near_by_definition(bscan: &[u8], nx: usize, nz: usize, x: usize, c: usize, t: u8) -> Option<usize> {
+        let at = |i: isize, j: isize| -> u32 {
+            let xx = (x as isize + i).clamp(0, nx as isize - 1) as usize;
+            let zz = (c as isize + j).clamp(0, nz as isize - 1) as usize;
+            (bscan[xx * nz + zz] >= t) as u32
+        };
+        // Window rows j are relative to c; the clamping is of the binary window's own rows.
+        let median = |i: isize, j: isize| -> u32 {
+            let count: u32 = (-1..=1).flat_map(|di| (-1..=1).map(move |dj| (di, dj))).map(|(di, dj)| at(i + di, j + dj)).sum();
+            (count >= 5) as u32
+        };
+        const W: [u32; 3] = [1, 2, 1];
+        for j in -1..=3isize {
+            let acc: u32 =
+                (0..3).flat_map(|di| (0..3).map(move |dj| (di, dj))).map(|(di, dj)| W[di] * W[dj] * median(di as isize - 1, j + dj as isize - 1)).sum();
+            let z = c as isize + j;
+            if acc >= 8 && z >= 0 && (z as usize) < nz {
+                return Some(z as usize);
+            }
+        }
+        None
+    }
+
+    /// On random B-scans of every density, at every column and candidate row (borders
+    /// included), the mask form gives the definition's answer.
+    #[test]
+    fn the_mask_filter_is_the_filter_by_definition() {
+        let mut rng = crate::geometry::SplitMix64::new(41);
+        for density in [0.05, 0.3, 0.5, 0.7, 0.95] {
+            let (nx, nz) = (9, 24);
+            let bscan: Vec<u8> = (0..nx * nz).map(|_| if (rng.next_u64() % 1000) as f64 / 1000.0 < density { 200 } else { 10 }).collect();
+            for x in 0..nx {
+                for c in 0..nz {
+                    assert_eq!(
+                        first_filtered_near(&bscan, nx, nz, x, c, 100),
+                        first_filtered_near_by_definition(&bscan, nx, nz, x, c, 100),
+                        "density {density}, x {x}, c {c}"
+                    );
+                }
+            }
+        }
     }
 }

@@ -58,8 +58,10 @@ impl Capture {
     }
 }
 
-/// Largest vitreous noise σ (grey levels) at which a calibration volume is still localized.
-pub const CALIBRATION_MAX_NOISE_SIGMA: f64 = 48.0;
+/// Lowest contrast-to-noise ratio at which a calibration volume is still localized: below the
+/// insertion-time gate's 7, so the calibration sweep of Fig. 4.11 (to an added σ of 40, which
+/// reads 7.3 on the simulator's volumes) is localized.
+pub const CALIBRATION_MIN_CONTRAST_TO_NOISE: f64 = 4.0;
 
 /// Marker ball radius (0.5 mm diameter, thesis §4.4).
 pub const BALL_RADIUS: f64 = 0.25e-3;
@@ -189,10 +191,10 @@ impl CalibrationSim {
             options.fault = OctFault::noise_burst(sigma);
         }
         // The calibration's own noise gate: the sweep of Fig. 4.11 goes to σ = 40, past the
-        // insertion-time TooNoisy gate (20); a noisy calibration is caught by its residual
-        // (SR-CAL) instead. No RPE is needed here.
+        // insertion-time TooNoisy gate; a noisy calibration is caught by its residual (SR-CAL)
+        // instead. No RPE is needed here.
         let mut localize_options = LocalizeOptions { rpe: false, seed, ..LocalizeOptions::default() };
-        localize_options.gates.max_noise_sigma = localize_options.gates.max_noise_sigma.max(CALIBRATION_MAX_NOISE_SIGMA);
+        localize_options.gates.min_contrast_to_noise = localize_options.gates.min_contrast_to_noise.min(CALIBRATION_MIN_CONTRAST_TO_NOISE);
         let mut rng = SplitMix64::new(seed ^ 0xBA11);
         let mut previous: Option<Vector3<f64>> = None;
         for (k, d) in path.iter().enumerate() {

@@ -18,7 +18,7 @@ pub fn calibrate(engine: &mut Engine, above: AboveTarget) -> PhaseResult<HandEye
     let wall = std::time::Instant::now();
     let settings = engine.scenario.calibration;
     let captures = traverse(engine, state, start, timeout, settings.trajectory)?;
-    let Captures { oct_points, robot_points, first_ilm, returned_ilm, volumes } = captures;
+    let Captures { oct_points, robot_points, first_ilm, returned_ilm, captures, volumes } = captures;
     engine.perception.stream_volumes_every = streaming;
     let solution = match perception::handeye::solve(settings.method, &oct_points, &robot_points) {
         Ok(solution) => solution,
@@ -32,6 +32,7 @@ pub fn calibrate(engine: &mut Engine, above: AboveTarget) -> PhaseResult<HandEye
     engine.calibration_record = Some(CalibrationRecord {
         method: settings.method,
         trajectory: settings.trajectory,
+        captures,
         volumes,
         localized: oct_points.len(),
         simulated_s: engine.time - start,
@@ -75,12 +76,13 @@ pub fn calibrate(engine: &mut Engine, above: AboveTarget) -> PhaseResult<HandEye
 
 /// What the calibration's traversal captured: the OCT and robot tips of every localized
 /// capture, the ILM height under the tip at the first capture and back at the same tip position,
-/// and the volumes of the captures.
+/// and the volumes the captures took (repeats included).
 struct Captures {
     oct_points: Vec<Vector3<f64>>,
     robot_points: Vec<Vector3<f64>>,
     first_ilm: Option<f64>,
     returned_ilm: Option<f64>,
+    captures: usize,
     volumes: usize,
 }
 
@@ -94,20 +96,25 @@ fn traverse(engine: &mut Engine, state: State, start: f64, timeout: f64, traject
     // The ILM height under the tip at each capture: the retina must not move while the robot
     // is calibrated against the OCT (a moving eye means a moving patient).
     let mut ilm_heights: Vec<f64> = Vec::new();
-    let capture = |engine: &mut Engine, oct: &mut Vec<Vector3<f64>>, robot: &mut Vec<Vector3<f64>>, ilm: &mut Vec<f64>| -> PhaseResult<()> {
+    // A capture: up to `capture_attempts` volumes at one pose, until perception delivers a tip.
+    // Returns the volumes it took.
+    let capture = |engine: &mut Engine, oct: &mut Vec<Vector3<f64>>, robot: &mut Vec<Vector3<f64>>, ilm: &mut Vec<f64>| -> PhaseResult<usize> {
         engine.settle(state, tuning.capture_settle)?;
-        engine.request_volume();
         let tip_r = engine.commanded_pose().tip;
-        if let Some(estimate) = engine.wait_for_estimate(state, start, timeout)? {
-            if let (Some(tip_o), None) = (estimate.tip, &estimate.rejected) {
-                oct.push(tip_o);
-                robot.push(tip_r);
-                ilm.extend(estimate.ilm_z_at_tip);
+        for attempt in 1..=tuning.capture_attempts as usize {
+            engine.request_volume();
+            if let Some(estimate) = engine.wait_for_estimate(state, start, timeout)? {
+                if let (Some(tip_o), None) = (estimate.tip, &estimate.rejected) {
+                    oct.push(tip_o);
+                    robot.push(tip_r);
+                    ilm.extend(estimate.ilm_z_at_tip);
+                    return Ok(attempt);
+                }
             }
         }
-        Ok(())
+        Ok(tuning.capture_attempts as usize)
     };
-    capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
+    let mut volumes = capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
     // The micro-trajectory's steps in the needle frame: X forward, Z back along the needle
     // (away from the retina), Y across it.
     let path = micro_trajectory(trajectory, [1.0, 1.0, -1.0]).map_err(|e| interrupted(engine, &e.to_string()))?;
@@ -115,7 +122,7 @@ fn traverse(engine: &mut Engine, state: State, start: f64, timeout: f64, traject
         let delta = step[1] - step[0];
         let Some(component) = (0..3).max_by(|&i, &j| delta[i].abs().total_cmp(&delta[j].abs())) else { continue };
         engine.step_tip_along(state, start, timeout, component, delta[component], &limits)?;
-        capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
+        volumes += capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
     }
     // Back to the start, axis by axis, and one more volume there: at the same tip position the
     // ILM height must be what it was at the first capture unless the eye moved (the retina's
@@ -136,7 +143,7 @@ fn traverse(engine: &mut Engine, state: State, start: f64, timeout: f64, traject
         keep_seeing(engine)?;
     }
     let before_return = ilm_heights.len();
-    capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
+    volumes += capture(engine, &mut oct_points, &mut robot_points, &mut ilm_heights)?;
     let returned_ilm = (ilm_heights.len() > before_return).then(|| ilm_heights[ilm_heights.len() - 1]);
     // And out to the trajectory's end again: the insertion starts from there, farther back along
     // the needle, so the image pipeline sees the needle above the retina in more volumes before
@@ -147,7 +154,7 @@ fn traverse(engine: &mut Engine, state: State, start: f64, timeout: f64, traject
             keep_seeing(engine)?;
         }
     }
-    Ok(Captures { oct_points, robot_points, first_ilm, returned_ilm, volumes: path.len() + 1 })
+    Ok(Captures { oct_points, robot_points, first_ilm, returned_ilm, captures: path.len() + 1, volumes })
 }
 
 /// SR-CAL refuses the calibration of residual (mean, max): the trip, the supervisor's
