@@ -1,38 +1,58 @@
 //! The pipeline on volumes it was not tuned to (`specs/randomized_volumes.toml`): what it refuses
-//! there must mostly be what it would have got wrong.
+//! there must mostly be what it would have got wrong, and a refusal must not say that a needle
+//! in view is absent.
 
 use devices::oct::{RandomizedRanges, VolumeKind};
-use perception::localize::{localize, LocalizeOptions};
+use perception::localize::{localize, Localization, LocalizeOptions};
+use perception::volume::GroundTruth;
 use perception::Rejection;
+use std::sync::OnceLock;
 
-/// The tip-end gate (`LocalizeOptions::max_tip_end_misfit_columns`) on the first 24 volumes of
-/// the randomized set at full resolution: it is exercised (bevels turned sideways and bright
-/// speckle at the tip end make misfits), at least three quarters of the fits it refuses had
-/// placed the tip more than 10 µm from the truth, and more of them than of the fits it keeps.
-/// (It is not a perfect classifier: on the whole set of 200 it also refuses 11 fits within
-/// 10 µm for 55 beyond; BENCHMARKS.md.)
+/// One localized volume of the randomized set.
+struct Localized {
+    index: u64,
+    kind: VolumeKind,
+    truth: Option<GroundTruth>,
+    localization: Localization,
+}
+
+/// The first 25 volumes of the randomized set (seed 1, full resolution) with the default
+/// options, rendered and localized once for the tests of this file.
+fn first_volumes() -> &'static [Localized] {
+    static VOLUMES: OnceLock<Vec<Localized>> = OnceLock::new();
+    VOLUMES.get_or_init(|| {
+        let ranges = RandomizedRanges::builtin();
+        let options = LocalizeOptions::default();
+        (0..25)
+            .map(|index| {
+                let draw = ranges.draw(1, index, 1.0);
+                let volume = draw.render().expect("randomized volume renders");
+                let localization = localize(&volume, &draw.needle, None, &options);
+                Localized { index, kind: draw.kind, truth: volume.meta.ground_truth.clone(), localization }
+            })
+            .collect()
+    })
+}
+
+/// The tip-end gate (`LocalizeOptions::max_tip_end_misfit_columns`) on the needle volumes among
+/// the first 24: it is exercised (bevels turned sideways and bright speckle at the tip end make
+/// misfits), at least three quarters of the fits it refuses had placed the tip more than 10 µm
+/// from the truth, and more of them than of the fits it keeps. (It is not a perfect classifier:
+/// on the whole set of 200 it also refuses 11 fits within 10 µm for 55 beyond; BENCHMARKS.md.)
 #[test]
 fn the_tip_end_gate_refuses_mostly_fits_that_missed_the_tip() {
-    let ranges = RandomizedRanges::builtin();
-    let options = LocalizeOptions::default();
     let (mut refused, mut kept) = (Vec::new(), Vec::new());
-    for index in 0..24 {
-        let draw = ranges.draw(1, index, 1.0);
-        if draw.kind != VolumeKind::Needle {
-            continue;
-        }
-        let volume = draw.render().expect("randomized volume renders");
-        let truth = volume.meta.ground_truth.clone().expect("the renderer's truth");
-        let l = localize(&volume, &draw.needle, None, &options);
-        let Some(fit) = l.tip_end.as_ref() else { continue };
+    for v in first_volumes().iter().filter(|v| v.index < 24 && v.kind == VolumeKind::Needle) {
+        let truth = v.truth.as_ref().expect("the renderer's truth");
+        let Some(fit) = v.localization.tip_end.as_ref() else { continue };
         let error_um = (fit.pose.tip - truth.tip).norm() * 1e6;
         let rms_um = fit.rms * 1e6;
-        match &l.result.rejected {
+        match &v.localization.result.rejected {
             Some(Rejection::TipEndMisfit { rms, limit }) => {
-                assert!(rms > limit && (rms - fit.rms).abs() < 1e-12, "#{index}: {rms} over {limit}");
-                refused.push((index, rms_um, error_um));
+                assert!(rms > limit && (rms - fit.rms).abs() < 1e-12, "#{}: {rms} over {limit}", v.index);
+                refused.push((v.index, rms_um, error_um));
             }
-            _ => kept.push((index, rms_um, error_um)),
+            _ => kept.push((v.index, rms_um, error_um)),
         }
     }
     println!("refused (index, rms µm, tip error µm): {refused:.1?}\nkept: {kept:.1?}");
@@ -41,4 +61,27 @@ fn the_tip_end_gate_refuses_mostly_fits_that_missed_the_tip() {
     let (refused_off, kept_off) = (share_off(&refused), share_off(&kept));
     println!("more than 10 µm off: {:.0} % of the refused fits, {:.0} % of the kept", 100.0 * refused_off, 100.0 * kept_off);
     assert!(refused_off >= 0.75 && refused_off > kept_off, "the gate refuses good fits: refused {refused:?}, kept {kept:?}");
+}
+
+/// A needle in view is never refused as absent, the retina alone always is: among the first 25
+/// volumes are needles whose shaft leaves the top of the range (only its mirror ghost and the
+/// bevel face show), which must be refused for what they are, and the set's first needle-free
+/// volume (index 24).
+#[test]
+fn a_needle_in_view_is_never_refused_as_absent() {
+    let mut above_range = 0;
+    let mut needle_free = 0;
+    for v in first_volumes() {
+        let rejected = v.localization.result.rejected.as_ref();
+        let in_view = v.kind == VolumeKind::Needle && v.truth.as_ref().is_some_and(|t| t.needle_visible);
+        if in_view {
+            assert!(rejected != Some(&Rejection::NeedleAbsent), "#{}: a needle in view refused as absent", v.index);
+            above_range += usize::from(matches!(rejected, Some(Rejection::NeedleAboveRange { .. })));
+        } else if v.kind == VolumeKind::NeedleFree {
+            assert_eq!(rejected, Some(&Rejection::NeedleAbsent), "#{}: the retina alone", v.index);
+            needle_free += 1;
+        }
+    }
+    println!("{above_range} needles refused as above the range, {needle_free} needle-free volumes refused as absent");
+    assert!(above_range >= 1 && needle_free >= 1, "the set exercises both: {above_range} above the range, {needle_free} needle-free");
 }

@@ -21,6 +21,14 @@ pub enum Rejection {
         on_needle: usize,
         needed: usize,
     },
+    /// The needle is in view with its shaft above the imaging range: `ghosts` of its sections
+    /// show only as their mirror ghost (thesis Fig. 3.1b), `on_needle` in range, fewer than the
+    /// `needed` to localize it from (only the bevel face may be in range).
+    NeedleAboveRange {
+        ghosts: usize,
+        on_needle: usize,
+        needed: usize,
+    },
     /// The tip cannot be determined from this volume alone and no calibration is available.
     TipUndetermined,
     /// The OCT device delivered no volume for the scan (the reason as the device gave it).
@@ -105,6 +113,9 @@ impl std::fmt::Display for Rejection {
             Rejection::NeedleAbsent => write!(f, "no needle in the field"),
             Rejection::NeedleNotLocalized { seen, on_needle, needed } => {
                 write!(f, "needle in view but not localizable: {seen} needle cross-sections seen, {on_needle} on one needle, {needed} needed")
+            }
+            Rejection::NeedleAboveRange { ghosts, on_needle, needed } => {
+                write!(f, "needle in view with its shaft above the imaging range: {ghosts} sections seen only as their mirror ghost, {on_needle} in range, {needed} needed")
             }
             Rejection::TipUndetermined => write!(f, "tip not determinable without a needle calibration"),
             Rejection::NoAcquisition(s) => write!(f, "no acquisition: {s}"),

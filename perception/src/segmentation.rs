@@ -130,6 +130,9 @@ pub struct Segmentation {
     pub boxes: Vec<BoundingBox>,
     /// All voted boxes of the volume before clustering (raw), for diagnostics.
     pub voted_boxes: usize,
+    /// Needle-sized arcs that open upward, dropped from the cloud: the mirror ghost of a needle
+    /// whose shaft is above the imaging range (thesis Fig. 3.1b), so evidence of a needle in view.
+    pub mirror_ghosts: usize,
     pub visual_tip: Option<Vector3<f64>>,
     /// B-scan of the visual tip, and whether the tip end is at the low-y end of the cluster.
     pub tip_bscan: Option<usize>,
@@ -147,6 +150,7 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
     let results: Vec<BscanResult> = (0..ny).into_par_iter().map(|y| segment_bscan(volume, y, stats[y], opts)).collect();
     let mut raw = Vec::with_capacity(results.iter().map(|r| r.points.len()).sum());
     let mut boxes = Vec::new();
+    let mirror_ghosts = results.iter().map(|r| r.mirror_ghosts).sum();
     for r in results {
         let offset = raw.len();
         raw.extend(r.points);
@@ -164,7 +168,7 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
     let tolerance = opts.cluster_tolerance.max(1.6 * volume.voxel_size[1]);
     let (label, votes) = cluster_from_votes(&voxels, tolerance);
     let voted_boxes = boxes.len();
-    let mut seg = Segmentation { voted_boxes, stats: stats.to_vec(), ..Default::default() };
+    let mut seg = Segmentation { voted_boxes, mirror_ghosts, stats: stats.to_vec(), ..Default::default() };
     let Some((needle_id, &needle_votes)) = votes.iter().enumerate().max_by_key(|(i, v)| (**v, usize::MAX - *i)) else {
         seg.retina = voxels;
         return seg;

@@ -58,11 +58,16 @@ pub(super) fn front_end(
         return Err((Rejection::TooNoisy, Some(report)));
     }
     if seg.boxes.len() < options.min_needle_boxes || seg.visual_tip.is_none() {
-        // Needle-shaped cross-sections seen anywhere in the volume mean a needle is in view:
-        // refusing it as absent would tell the workflow the wrong thing.
-        let reason = match seg.voted_boxes {
-            0 => Rejection::NeedleAbsent,
-            seen => Rejection::NeedleNotLocalized { seen, on_needle: seg.boxes.len(), needed: options.min_needle_boxes },
+        // Needle-shaped cross-sections seen anywhere in the volume, or the mirror ghosts of as
+        // many, mean a needle is in view: refusing it as absent would tell the workflow the wrong
+        // thing.
+        let (on_needle, needed) = (seg.boxes.len(), options.min_needle_boxes);
+        let reason = if seg.mirror_ghosts >= needed {
+            Rejection::NeedleAboveRange { ghosts: seg.mirror_ghosts, on_needle, needed }
+        } else if seg.voted_boxes > 0 {
+            Rejection::NeedleNotLocalized { seen: seg.voted_boxes, on_needle, needed }
+        } else {
+            Rejection::NeedleAbsent
         };
         return Err((reason, Some(report)));
     }

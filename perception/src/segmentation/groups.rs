@@ -11,6 +11,8 @@ use nalgebra::Vector3;
 pub(super) struct BscanResult {
     pub points: Vec<SurfacePoint>,
     pub boxes: Vec<BoundingBox>,
+    /// Contour groups dropped as the mirror ghost of a needle above the range.
+    pub mirror_ghosts: usize,
 }
 
 /// Segment B-scan `y`: its topmost contour cut into contour groups, an ellipse fitted to each group
@@ -25,6 +27,7 @@ pub(super) fn segment_bscan(volume: &Volume, y: usize, stats: BscanStats, opts: 
     topmost_contour(bscan, nx, nz, stats.threshold, (4.0 * max_step).ceil() as usize + 4, &mut top);
     let mut points = Vec::with_capacity(nx);
     let mut boxes = Vec::new();
+    let mut mirror_ghosts = 0;
     let mut x = 0;
     let mut fit_buf: Vec<[f64; 2]> = Vec::with_capacity(nx);
     while x < nx {
@@ -73,6 +76,7 @@ pub(super) fn segment_bscan(volume: &Volume, y: usize, stats: BscanStats, opts: 
                 // in the B-scans farther from the tip, reaches the ILM.
                 if needle_sized && e.center[1] < mean_z {
                     points.truncate(first_point);
+                    mirror_ghosts += 1;
                     x = end;
                     continue;
                 }
@@ -95,5 +99,5 @@ pub(super) fn segment_bscan(volume: &Volume, y: usize, stats: BscanStats, opts: 
         }
         x = end;
     }
-    BscanResult { points, boxes }
+    BscanResult { points, boxes, mirror_ghosts }
 }

@@ -56,6 +56,18 @@ fn segments_needle_and_visual_tip_near_truth() {
 /// A volume of 4 identical B-scans showing one needle-like arc (half ellipse, semi-axes
 /// 150 µm) whose top is `top` (m) below the top of the imaging range.
 fn arc_volume(top: f64) -> Volume {
+    arc_volume_with(|u| top + 150e-6 * (1.0 - (1.0 - u * u).sqrt()))
+}
+
+/// The same arc upside down, its lowest point `bottom` (m) below the top of the range: the
+/// mirror ghost of a needle's top arc above the range.
+fn ghost_arc_volume(bottom: f64) -> Volume {
+    arc_volume_with(|u| bottom - 150e-6 * (1.0 - (1.0 - u * u).sqrt()))
+}
+
+/// 4 identical B-scans with a bright 8-voxel line along z(u), u the lateral offset from the
+/// centre in semi-axes (150 µm), |u| < 0.9.
+fn arc_volume_with(z_of: impl Fn(f64) -> f64) -> Volume {
     let dims = [256, 4, 256];
     let voxel = [5.86e-6, 23e-6, 1.95e-6];
     let meta = crate::volume::VolumeMeta {
@@ -67,12 +79,12 @@ fn arc_volume(top: f64) -> Volume {
     };
     let mut v = Volume::zeros(dims, voxel, meta);
     v.data.iter_mut().for_each(|x| *x = 20);
-    let (xc, a, b) = (128.0 * voxel[0], 150e-6, 150e-6);
+    let (xc, a) = (128.0 * voxel[0], 150e-6);
     for y in 0..4 {
         for x in 0..256 {
             let u = (x as f64 * voxel[0] - xc) / a;
             if u.abs() < 0.9 {
-                let z = top + b - b * (1.0 - u * u).sqrt();
+                let z = z_of(u);
                 let k0 = (z / voxel[2]).round() as usize;
                 for k in k0..(k0 + 8).min(256) {
                     let i = v.index(x, y, k);
@@ -105,13 +117,25 @@ fn reflection_and_minor_axis_filters() {
     assert_eq!(segment(&lower, &stats_of(&lower, &narrow), &narrow).voted_boxes, 0);
 }
 
+/// A needle-sized arc that opens upward is the mirror ghost of a needle above the range: not
+/// voted, not in the cloud, but counted as the needle's evidence; a needle arc is not.
+#[test]
+fn a_mirror_ghost_is_counted_not_voted() {
+    let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
+    let ghost = ghost_arc_volume(300e-6);
+    let seg = segment(&ghost, &stats_of(&ghost, &opts), &opts);
+    assert_eq!((seg.voted_boxes, seg.mirror_ghosts, seg.needle.len() + seg.retina.len()), (0, 4, 0));
+    let needle = arc_volume(100e-6);
+    assert_eq!(segment(&needle, &stats_of(&needle, &opts), &opts).mirror_ghosts, 0);
+}
+
 #[test]
 fn retina_alone_gives_no_votes() {
     let scene = Scene { needle: None, ..Scene::needle_above_retina([512, 32, 512], 9) };
     let (volume, _) = scene.render();
     let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
     let seg = segment(&volume, &stats_of(&volume, &opts), &opts);
-    assert_eq!(seg.needle_votes, 0);
+    assert_eq!((seg.needle_votes, seg.mirror_ghosts), (0, 0));
     assert!(seg.visual_tip.is_none());
     assert!(seg.retina.len() > 1000);
 }
