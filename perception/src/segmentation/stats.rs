@@ -36,22 +36,33 @@ fn median9(p: [u8; 9]) -> u8 {
     p4
 }
 
-/// Adds every value of `values` to `hist`, through four interleaved histograms so that runs of
-/// equal values (a blank or saturated B-scan, the flat vitreous) do not serialise on one counter.
-fn count_into(hist: &mut [u32; 256], values: &[u8]) {
-    let mut parts = [[0u32; 256]; 4];
-    let mut chunks = values.chunks_exact(4);
-    for c in &mut chunks {
-        parts[0][c[0] as usize] += 1;
-        parts[1][c[1] as usize] += 1;
-        parts[2][c[2] as usize] += 1;
-        parts[3][c[3] as usize] += 1;
+/// A histogram of grey levels kept as four interleaved ones, so that runs of equal values (a
+/// blank or saturated B-scan, the flat vitreous) do not serialise on one counter; merged once,
+/// after every column of the B-scan is counted.
+struct InterleavedHistogram([[u32; 256]; 4]);
+
+impl InterleavedHistogram {
+    fn new() -> Self {
+        Self([[0; 256]; 4])
     }
-    for &v in chunks.remainder() {
-        parts[0][v as usize] += 1;
+
+    fn count(&mut self, values: &[u8]) {
+        let parts = &mut self.0;
+        let mut chunks = values.chunks_exact(4);
+        for c in &mut chunks {
+            parts[0][c[0] as usize] += 1;
+            parts[1][c[1] as usize] += 1;
+            parts[2][c[2] as usize] += 1;
+            parts[3][c[3] as usize] += 1;
+        }
+        for &v in chunks.remainder() {
+            parts[0][v as usize] += 1;
+        }
     }
-    for (k, h) in hist.iter_mut().enumerate() {
-        *h += parts[0][k] + parts[1][k] + parts[2][k] + parts[3][k];
+
+    fn merged(&self) -> [u32; 256] {
+        let p = &self.0;
+        std::array::from_fn(|k| p[0][k] + p[1][k] + p[2][k] + p[3][k])
     }
 }
 
@@ -105,14 +116,14 @@ fn quantile(hist: &[u32; 256], total: u32, q: f64) -> f64 {
 pub fn bscan_stats(bscan: &[u8], nz: usize, opts: &SegmentationOptions) -> BscanStats {
     let nx = bscan.len() / nz.max(1);
     let rows = (nz / 10).max(4).min(nz);
-    let mut all = [0u32; 256];
-    let mut vitreous = [0u32; 256];
+    let mut all = InterleavedHistogram::new();
+    let mut vitreous = InterleavedHistogram::new();
     let mut medians = [0u32; 256];
     let mut diff = [0u32; 256];
     for x in (0..nx).step_by(SAMPLE_STEP) {
         let column = &bscan[x * nz..(x + 1) * nz];
-        count_into(&mut all, column);
-        count_into(&mut vitreous, &column[..rows]);
+        all.count(column);
+        vitreous.count(&column[..rows]);
         for w in column[..rows].windows(2) {
             diff[w[0].abs_diff(w[1]) as usize] += 1;
         }
@@ -126,6 +137,7 @@ pub fn bscan_stats(bscan: &[u8], nz: usize, opts: &SegmentationOptions) -> Bscan
             medians[median9(window) as usize] += 1;
         }
     }
+    let (all, vitreous) = (all.merged(), vitreous.merged());
     let total: u32 = all.iter().sum();
     let total_vitreous: u32 = vitreous.iter().sum();
     let total_medians: u32 = medians.iter().sum();
