@@ -40,8 +40,6 @@ pub struct QualityReport {
     pub noise_sigma: f64,
     /// The brightest structures' level.
     pub bright: f64,
-    /// (bright − background) / noise σ.
-    pub contrast_to_noise: f64,
     pub surface_fraction: f64,
     /// Mean over B-scans.
     pub saturated_fraction: f64,
@@ -56,17 +54,20 @@ pub fn assess(stats: &[BscanStats]) -> QualityReport {
         v.sort_by(f64::total_cmp);
         v.get(v.len() / 2).copied().unwrap_or(0.0)
     };
-    let background = median(&|s| s.background);
-    let noise_sigma = median(&|s| s.noise);
-    let bright = median(&|s| s.bright);
     QualityReport {
-        background,
-        noise_sigma,
-        bright,
-        contrast_to_noise: contrast_to_noise(bright, background, noise_sigma),
+        background: median(&|s| s.background),
+        noise_sigma: median(&|s| s.noise),
+        bright: median(&|s| s.bright),
         surface_fraction: median(&|s| s.surface),
         saturated_fraction: stats.iter().map(|s| s.saturated).sum::<f64>() / stats.len().max(1) as f64,
         threshold: median(&|s| s.threshold as f64),
+    }
+}
+
+impl QualityReport {
+    /// (bright − background) / noise σ: the TooNoisy gate's quantity.
+    pub fn contrast_to_noise(&self) -> f64 {
+        contrast_to_noise(self.bright, self.background, self.noise_sigma)
     }
 }
 
@@ -83,7 +84,7 @@ pub fn gate(report: &QualityReport, gates: &QualityGates) -> Result<(), Rejectio
     if report.surface_fraction < gates.min_surface_fraction {
         return Err(Rejection::Blank);
     }
-    if report.contrast_to_noise < gates.min_contrast_to_noise {
+    if report.contrast_to_noise() < gates.min_contrast_to_noise {
         return Err(Rejection::TooNoisy);
     }
     Ok(())
@@ -123,7 +124,7 @@ pub fn bursts_clear_of_tip(bursts: &[usize], tip_bscan: Option<usize>, tip_at_lo
 pub fn noise_confidence(report: &QualityReport, gates: &QualityGates) -> f64 {
     let clean = 2.0 * gates.min_contrast_to_noise;
     let span = (clean - gates.min_contrast_to_noise).max(1e-9);
-    let excess = ((clean - report.contrast_to_noise) / span).clamp(0.0, 1.0);
+    let excess = ((clean - report.contrast_to_noise()) / span).clamp(0.0, 1.0);
     1.0 - 0.5 * excess * excess
 }
 
@@ -136,7 +137,6 @@ mod tests {
             background: 20.0,
             noise_sigma: 10.0,
             bright: 20.0 + 10.0 * contrast_to_noise,
-            contrast_to_noise,
             surface_fraction: 0.9,
             saturated_fraction: 0.0,
             threshold: 45.0,

@@ -37,7 +37,7 @@ pub fn noise_curve(per_sigma: usize, dims: [usize; 3], progress: &mut dyn FnMut(
                 let l = localize(&v, &model, None, options);
                 if let Some(q) = &l.quality {
                     measured = (measured.0.min(q.noise_sigma), measured.1.max(q.noise_sigma));
-                    contrast = (contrast.0.min(q.contrast_to_noise), contrast.1.max(q.contrast_to_noise));
+                    contrast = (contrast.0.min(q.contrast_to_noise()), contrast.1.max(q.contrast_to_noise()));
                 }
                 if let (Some(t), None) = (l.result.tip, &l.result.rejected) {
                     errors.push((t - gt.tip).norm() * 1e6);
