@@ -4,33 +4,15 @@
 //! distortion of the simulated OCT.
 //!
 //! With the simulator's own boxes (its bent centreline and bevel, `DeformedScene::truth`: code
-//! independent of the estimator's CAD needle) the bend fit must recover the bent tip; the same
-//! fit on the shipped learned detector's boxes is a measurement (ignored: its boxes under the
-//! retina are not yet good enough).
+//! independent of the estimator's CAD needle) the bend fit must recover the bent tip. The same
+//! fit on the shipped learned detector's boxes is a measurement, the example
+//! `bend_from_detector`.
 //!
 //! `cargo test --release --test perception_bend -- --nocapture`
 
-use nalgebra::Vector3;
-use perception::bend::{bent_tip, BendOptions, BentTip, StraightPrediction};
-use perception::deformed::{detect_deformed, DeformedOptions, Detection, Roi, RoiDetector};
-use perception::detector::LearnedDetector;
+use perception::deformed::{Detection, Roi};
 use perception::{Distortion, Volume, VolumeMeta};
 use subretinal::accuracy::{thesis_scene, DeformedScene};
-
-/// The scene's straight prediction (frame O) and its true bent tip (frame O).
-fn prediction_and_truth(scene: &DeformedScene) -> (StraightPrediction, Vector3<f64>) {
-    let s = &scene.scanner;
-    let tip = s.o_from_w(&scene.state.tip);
-    let axis = s.pose_wo.rotation.inverse() * scene.state.axis.normalize();
-    let true_tip_w = devices::oct::bent_tip(&scene.eye, &scene.model, &scene.state, &s.up_w()).expect("bent tip");
-    (StraightPrediction { tip, axis, roll: scene.state.roll }, s.o_from_w(&true_tip_w))
-}
-
-fn fit(scene: &DeformedScene, volume: &Volume, detections: &[Detection]) -> Result<BentTip, perception::bend::BendError> {
-    let (prediction, _) = prediction_and_truth(scene);
-    let ilm = |x: f64, y: f64| devices::oct::ilm_z_in_o(&scene.eye, &scene.scanner, x, y);
-    bent_tip(volume, &scene.model, detections, &prediction, ilm, &BendOptions::default())
-}
 
 /// An empty volume with the scene's geometry and distortion: all the fit reads of a volume.
 fn geometry_only(scene: &DeformedScene) -> Volume {
@@ -56,8 +38,8 @@ fn the_simulators_own_boxes_give_the_bent_tip() {
             .enumerate()
             .filter_map(|(bscan, t)| Some(Detection { roi: Roi { bscan, x0: 0, z0: 0, w: 0, h: 0 }, class: t.class, score: 1.0, bbox: Some(t.bbox?) }))
             .collect();
-        let (prediction, truth) = prediction_and_truth(&scene);
-        let bent = fit(&scene, &volume, &detections).unwrap_or_else(|e| panic!("scene {}: {e}", scene.seed));
+        let (prediction, truth) = scene.straight_prediction_and_truth().expect("prediction");
+        let bent = scene.fit_bend(&volume, &detections).unwrap_or_else(|e| panic!("scene {}: {e}", scene.seed));
         let straight_error = (prediction.tip - truth).norm();
         let error = (bent.tip - truth).norm();
         println!(
@@ -85,35 +67,4 @@ fn the_simulators_own_boxes_give_the_bent_tip() {
         }
     }
     assert!(fitted >= 6, "only {fitted} scenes with two boxes under the retina");
-}
-
-/// A measurement, not a check (`-- --ignored --nocapture`; the figures are in BENCHMARKS.md): the
-/// same fit on the shipped learned detector's boxes of the rendered scenes, against the straight
-/// prediction. Its boxes under the retina are not yet good enough for the bend.
-#[test]
-#[ignore]
-fn the_learned_detectors_boxes_against_the_straight_prediction() {
-    let detector = LearnedDetector::builtin().expect("shipped weights");
-    let (mut straight, mut fitted, mut measured) = (Vec::new(), Vec::new(), 0);
-    for scene in under_retina_scenes() {
-        let volume = scene.render().expect("render");
-        let Ok(result) = detect_deformed(&volume, &scene.model, &DeformedOptions::default(), RoiDetector::Learned(&detector)) else { continue };
-        let (prediction, truth) = prediction_and_truth(&scene);
-        let tip = match fit(&scene, &volume, &result.detections) {
-            Ok(bent) => {
-                measured += usize::from(bent.bend != Vector3::zeros());
-                bent.tip
-            }
-            Err(e) => {
-                println!("scene {}: {e}", scene.seed);
-                continue;
-            }
-        };
-        straight.push((prediction.tip - truth).norm() * 1e6);
-        fitted.push((tip - truth).norm() * 1e6);
-        println!("scene {}: straight {:.1} µm, with the detector's bend {:.1} µm", scene.seed, straight.last().unwrap(), fitted.last().unwrap());
-    }
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
-    println!("{} scenes, {} with a significant bend: straight mean {:.1} µm, fitted mean {:.1} µm", fitted.len(), measured, mean(&straight), mean(&fitted));
-    assert!(!fitted.is_empty(), "no scene fitted");
 }

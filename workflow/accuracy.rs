@@ -52,6 +52,8 @@ pub enum AccuracyError {
     CaseNotAbove(String),
     #[error("learned ROI detector: {0}")]
     Detector(String),
+    #[error("bend fit: {0}")]
+    Bend(#[from] perception::bend::BendError),
 }
 
 /// One simulated acquisition.

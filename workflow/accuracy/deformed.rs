@@ -11,11 +11,12 @@
 
 use super::AccuracyError;
 use devices::oct::RandomizedRanges;
-use devices::oct::{ilm_z_in_o, needle_contact, render, NeedleBend, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
+use devices::oct::{bent_tip, ilm_z_in_o, needle_contact, render, NeedleBend, NeedleState, OctFault, OctScanner, RenderOptions, SCAN_RANGE_3MM};
 use devices::{EyeModel, EyeParams};
 use nalgebra::Vector3;
-use perception::deformed::Roi;
+use perception::bend::{BendOptions, BentTip, StraightPrediction};
 use perception::deformed::{DeformedOptions, PixelBox, RoiClass};
+use perception::deformed::{Detection, Roi};
 use perception::detector::train::TrainingSample;
 use perception::detector::{crop_roi, INPUT_H, INPUT_W};
 use perception::geometry::SplitMix64;
@@ -50,6 +51,24 @@ pub struct BscanTruth {
 impl DeformedScene {
     pub fn render(&self) -> Result<Volume, AccuracyError> {
         Ok(render(&self.eye, &self.model, Some(&self.state), &self.scanner, &self.options, self.seed)?)
+    }
+
+    /// The straight prediction `perception::bend` measures a bend against (the shaft's tip, axis
+    /// and roll, frame O) and the true bent tip (frame O) it is scored by.
+    pub fn straight_prediction_and_truth(&self) -> Result<(StraightPrediction, Vector3<f64>), AccuracyError> {
+        let s = &self.scanner;
+        let tip = s.o_from_w(&self.state.tip);
+        let axis = s.pose_wo.rotation.inverse() * self.state.axis.normalize();
+        let true_tip_w = bent_tip(&self.eye, &self.model, &self.state, &s.up_w())?;
+        Ok((StraightPrediction { tip, axis, roll: self.state.roll }, s.o_from_w(&true_tip_w)))
+    }
+
+    /// `perception::bend::bent_tip` on `detections` of `volume` against the scene's straight
+    /// prediction, with the scene's true undeformed ILM.
+    pub fn fit_bend(&self, volume: &Volume, detections: &[Detection]) -> Result<BentTip, AccuracyError> {
+        let (prediction, _) = self.straight_prediction_and_truth()?;
+        let ilm = |x: f64, y: f64| ilm_z_in_o(&self.eye, &self.scanner, x, y);
+        Ok(perception::bend::bent_tip(volume, &self.model, detections, &prediction, ilm, &BendOptions::default())?)
     }
 
     /// The undeformed ILM's z (frame O) at O (x, y).
