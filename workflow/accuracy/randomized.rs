@@ -64,14 +64,15 @@ impl RandomizedRow {
     /// The draws in one line, for the table of failures.
     fn describe(&self) -> String {
         format!(
-            "#{} {} B-scans, bevel {:.0}°, elevation {:.0}°, yaw {:.0}°, roll {:.0}°, {:.0} µm above the ILM, grey σ {:.1}{}, DR {:.0} dB, white {:+.1} dB, speckle {} px{}",
+            "#{} {} B-scans, bevel {:.0}°, elevation {:.0}°, yaw {:.0}°, roll {:.0}°, {:.0} µm {} the ILM, grey σ {:.1}{}, DR {:.0} dB, white {:+.1} dB, speckle {} px{}",
             self.index,
             self.bscans,
             self.bevel_deg,
             self.elevation_deg,
             self.yaw_deg,
             self.roll_deg,
-            self.height_um,
+            self.height_um.abs(),
+            if self.height_um >= 0.0 { "above" } else { "under" },
             self.grey_sigma,
             if self.heavy_tailed { " heavy-tailed" } else { "" },
             self.dynamic_range_db,
@@ -86,6 +87,8 @@ impl RandomizedRow {
 #[derive(Debug, Clone, Serialize)]
 pub struct RandomizedSummary {
     pub dims_full_scale: bool,
+    /// The in-tissue set: the needles' tips under the ILM.
+    pub in_tissue: bool,
     pub volumes: usize,
     pub needle_in_view: usize,
     pub localized: usize,
@@ -106,19 +109,22 @@ pub struct RandomizedSummary {
     pub off_by_10um_confident: usize,
 }
 
-/// Volume `0..volumes` of the set drawn with `seed` at `scale` of full resolution, each rendered
+/// Volume `0..volumes` of the set drawn with `seed` at `scale` of full resolution (with
+/// `in_tissue`, the needles' tips under the ILM: [`RandomizedVolume::in_tissue`]), each rendered
 /// and localized once; `progress` is called once per volume.
 pub fn randomized_rows(
     ranges: &RandomizedRanges,
     seed: u64,
     volumes: usize,
     scale: f64,
+    in_tissue: bool,
     progress: &mut dyn FnMut(),
 ) -> Result<Vec<RandomizedRow>, AccuracyError> {
     let options = LocalizeOptions::default();
     let mut rows = Vec::with_capacity(volumes);
     for index in 0..volumes as u64 {
-        let draw = ranges.draw(seed, index, scale);
+        let drawn = ranges.draw(seed, index, scale);
+        let draw = if in_tissue && drawn.kind == VolumeKind::Needle { drawn.in_tissue() } else { drawn };
         let volume = draw.render()?;
         let mut row = RandomizedRow::new(index, &draw);
         let truth = volume.meta.ground_truth.clone();
@@ -140,7 +146,7 @@ pub fn randomized_rows(
     Ok(rows)
 }
 
-pub fn randomized_summary(rows: &[RandomizedRow], full: bool) -> RandomizedSummary {
+pub fn randomized_summary(rows: &[RandomizedRow], full: bool, in_tissue: bool) -> RandomizedSummary {
     let in_view: Vec<&RandomizedRow> = rows.iter().filter(|r| r.needle_in_view).collect();
     let tips: Vec<f64> = in_view.iter().filter_map(|r| r.tip_error_um).collect();
     let depths: Vec<f64> = in_view.iter().filter_map(|r| r.depth_error_um).collect();
@@ -150,6 +156,7 @@ pub fn randomized_summary(rows: &[RandomizedRow], full: bool) -> RandomizedSumma
     let q = |v: &[f64], p: f64| perception::stats::quantile(v, p).unwrap_or(f64::NAN);
     RandomizedSummary {
         dims_full_scale: full,
+        in_tissue,
         volumes: rows.len(),
         needle_in_view: in_view.len(),
         localized: tips.len(),
@@ -173,13 +180,16 @@ pub fn randomized_summary(rows: &[RandomizedRow], full: bool) -> RandomizedSumma
 pub fn randomized_markdown(rows: &[RandomizedRow], s: &RandomizedSummary, seed: u64) -> String {
     let pct = |a: usize, b: usize| if b == 0 { f64::NAN } else { 100.0 * a as f64 / b as f64 };
     let mut out = format!(
-        "## Randomized volumes ({} volumes, seed {seed}, {} resolution)\n\n| | value | goal |\n|---|---:|---|\n",
+        "## Randomized volumes ({} volumes, seed {seed}, {} resolution{})\n\n| | value | goal |\n|---|---:|---|\n",
         s.volumes,
-        if s.dims_full_scale { "full" } else { "reduced" }
+        if s.dims_full_scale { "full" } else { "reduced" },
+        if s.in_tissue { ", the needles' tips in the tissue" } else { "" }
     );
+    // The in-tissue goal is the thesis's Ch. 5 figure.
+    let goal = if s.in_tissue { "≤ 5 / ≤ 16.5 µm" } else { "≤ 3 / ≤ 10 µm" };
     let _ = writeln!(out, "| needle in view, localized | {}/{} ({:.1} %) | ≥ 99 % |", s.localized, s.needle_in_view, pct(s.localized, s.needle_in_view));
-    let _ = writeln!(out, "| tip error mean / max | {:.2} / {:.2} µm | ≤ 3 / ≤ 10 µm |", s.tip.ae, s.tip.me);
-    let _ = writeln!(out, "| depth error mean / max | {:.2} / {:.2} µm | ≤ 3 / ≤ 10 µm |", s.depth.ae, s.depth.me);
+    let _ = writeln!(out, "| tip error mean / max | {:.2} / {:.2} µm | {goal} |", s.tip.ae, s.tip.me);
+    let _ = writeln!(out, "| depth error mean / max | {:.2} / {:.2} µm | {goal} |", s.depth.ae, s.depth.me);
     let _ = writeln!(out, "| estimates > 10 µm off (of them with confidence ≥ 0.5) | {} ({}) | 0 |", s.off_by_10um, s.off_by_10um_confident);
     let _ = writeln!(out, "| unusable refused | {}/{} (slowest {:.1} ms) | 100 %, ≤ 5 ms |", s.unusable_refused, s.unusable, s.max_unusable_ms);
     let _ = writeln!(out, "| needle-free refused | {}/{} | 100 % |", s.needle_free_refused, s.needle_free);
@@ -233,9 +243,9 @@ mod tests {
         let mut seen = 0;
         // The first 25 volumes of the set at half resolution: 23 with a needle, the 20th unusable
         // (blank) and the 25th needle-free.
-        let rows = randomized_rows(&ranges, 1, 25, 0.5, &mut || seen += 1).expect("renders");
+        let rows = randomized_rows(&ranges, 1, 25, 0.5, false, &mut || seen += 1).expect("renders");
         assert_eq!(seen, 25);
-        let s = randomized_summary(&rows, false);
+        let s = randomized_summary(&rows, false, false);
         assert_eq!((s.unusable, s.needle_free), (1, 1), "{rows:?}");
         for r in rows.iter().filter(|r| r.kind.unusable()) {
             assert!(matches!(r.rejected, Some(Rejection::Blank | Rejection::Saturated | Rejection::TooNoisy)), "{r:?}");

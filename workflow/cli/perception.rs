@@ -45,6 +45,10 @@ pub struct SimVolumeArgs {
     /// half`; its needle model (the drawn bevel) is written beside it as `<name>.needle.toml`.
     #[arg(long, value_name = "INDEX", conflicts_with_all = ["scenario", "pose", "needle"])]
     pub randomized: Option<u64>,
+    /// With `--randomized`: the volume of the in-tissue set (the needle's tip in the retina,
+    /// as `bench perception --randomized --in-tissue` draws it).
+    #[arg(long, requires = "randomized")]
+    pub in_tissue: bool,
 }
 
 /// A progress bar over `len` volumes.
@@ -72,7 +76,8 @@ fn sim_randomized_volume(args: &SimVolumeArgs, index: u64) -> Result<()> {
         Some(Resolution::Half) => 0.5,
         Some(Resolution::Quarter) => 0.25,
     };
-    let draw = devices::oct::RandomizedRanges::builtin().draw(args.seed, index, scale);
+    let drawn = devices::oct::RandomizedRanges::builtin().draw(args.seed, index, scale);
+    let draw = if args.in_tissue && drawn.kind == devices::oct::VolumeKind::Needle { drawn.in_tissue() } else { drawn };
     let volume = draw.render().context("rendering the randomized volume")?;
     write_volume(&args.out, &volume)?;
     let stem = args.out.to_string_lossy().trim_end_matches(".gz").trim_end_matches(".nii").to_string();
@@ -452,6 +457,10 @@ pub struct BenchPerceptionArgs {
     /// Seed of the randomized set.
     #[arg(long, default_value_t = 1, requires = "randomized")]
     pub seed: u64,
+    /// The randomized set with each needle's tip in the retina instead (its depth, band and
+    /// shadow drawn from the ranges' `needle.depth_in_tissue_fraction`, `in_tissue_*_db`).
+    #[arg(long, requires = "randomized")]
+    pub in_tissue: bool,
 }
 
 /// `bench perception --randomized`: the randomized set's answers, errors and times.
@@ -471,9 +480,9 @@ fn bench_randomized_cli(args: &BenchPerceptionArgs) -> Result<()> {
         _ => (0.5, false),
     };
     let bar = volume_bar(volumes as u64);
-    let rows = randomized_rows(&ranges, args.seed, volumes, scale, &mut || bar.inc(1)).context("randomized volumes")?;
+    let rows = randomized_rows(&ranges, args.seed, volumes, scale, args.in_tissue, &mut || bar.inc(1)).context("randomized volumes")?;
     bar.finish_and_clear();
-    let summary = randomized_summary(&rows, full);
+    let summary = randomized_summary(&rows, full, args.in_tissue);
     let markdown = randomized_markdown(&rows, &summary, args.seed);
     let json = serde_json::json!({ "summary": summary, "rows": rows });
     for (name, content) in [("randomized.md", markdown.clone()), ("randomized.json", serde_json::to_string_pretty(&json)?)] {

@@ -53,7 +53,7 @@ mod tests;
 
 pub use galvo::{AScanRay, GalvoDistortion};
 pub use needle_geometry::{bent_tip, bent_tip_in_tissue, needle_contact, NeedleBend, NeedleContact, NeedleGeometry, NeedleHit, NeedleState};
-pub use randomized::{RandomizedRanges, RandomizedVolume, VolumeKind, DEFAULT_RANDOMIZED_TOML};
+pub use randomized::{InTissueDraw, RandomizedRanges, RandomizedVolume, VolumeKind, DEFAULT_RANDOMIZED_TOML};
 pub use render::{ilm_z_in_o, render, render_glass_slide, GreyNoise, NoiseSettings, NoiseTail, OctFault, RenderOptions};
 pub use retina::{RetinalLayer, TissueAppearance};
 pub use scanner::{OctResolution, OctScanner, A_SCAN_RATE_HZ, SCAN_RANGE_3MM, SCAN_RANGE_4MM};

@@ -82,6 +82,9 @@ pub struct NeedleRanges {
     pub height: Range,
     pub tip_x_fraction: Range,
     pub tip_y_fraction: Range,
+    pub depth_in_tissue_fraction: Range,
+    pub in_tissue_gain_db: Range,
+    pub in_tissue_shadow_db: Range,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -140,8 +143,20 @@ pub struct RandomizedVolume {
     pub elevation_deg: f64,
     pub yaw_deg: f64,
     pub roll_deg: f64,
+    /// The tip above the undeformed ILM (m; negative: under it).
     pub height: f64,
     pub tip_fraction: [f64; 2],
+    /// The draws of the in-tissue variant ([`RandomizedVolume::in_tissue`]).
+    pub in_tissue: InTissueDraw,
+}
+
+/// What the in-tissue variant of a volume changes: the tip's depth past the ILM's give, as a
+/// fraction of the retina's thickness under it, and the needle's band and shadow in the tissue.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InTissueDraw {
+    pub depth_fraction: f64,
+    pub gain_db: f64,
+    pub shadow_db: f64,
 }
 
 impl RandomizedRanges {
@@ -209,6 +224,9 @@ impl RandomizedRanges {
         range("needle.height", nd.height, 0.0, 1.5e-3, "m")?;
         range("needle.tip_x_fraction", nd.tip_x_fraction, 0.05, 0.95, "")?;
         range("needle.tip_y_fraction", nd.tip_y_fraction, 0.05, 0.95, "")?;
+        range("needle.depth_in_tissue_fraction", nd.depth_in_tissue_fraction, 0.0, 0.95, "of the retina's thickness")?;
+        range("needle.in_tissue_gain_db", nd.in_tissue_gain_db, -10.0, 20.0, "dB")?;
+        range("needle.in_tissue_shadow_db", nd.in_tissue_shadow_db, -30.0, 0.0, "dB")?;
         v.range("mix.unusable_every", self.mix.unusable_every as f64, 2.0, 1e6, "")?;
         v.range("mix.needle_free_every", self.mix.needle_free_every as f64, 2.0, 1e6, "")?;
         Ok(())
@@ -243,6 +261,8 @@ impl RandomizedRanges {
         // which volumes are noise only.
         let noise_mean = u([10.0, 120.0]);
         let noise_sigma = u([5.0, 60.0]);
+        // Last, so that the set's other draws do not depend on them.
+        let in_tissue = InTissueDraw { depth_fraction: u(nd.depth_in_tissue_fraction), gain_db: u(nd.in_tissue_gain_db), shadow_db: u(nd.in_tissue_shadow_db) };
         let n = index + 1;
         let kind = if n % self.mix.unusable_every == 0 {
             match (n / self.mix.unusable_every) % 3 {
@@ -275,6 +295,7 @@ impl RandomizedRanges {
             roll_deg,
             height,
             tip_fraction,
+            in_tissue,
         }
     }
 
@@ -317,6 +338,18 @@ impl RandomizedRanges {
 }
 
 impl RandomizedVolume {
+    /// The same volume with the tip in the retina, past the ILM's give (`max_indentation`, so
+    /// the ILM is punctured) by `in_tissue.depth_fraction` of the retina's thickness left under
+    /// it, with the drawn band and shadow there.
+    pub fn in_tissue(&self) -> RandomizedVolume {
+        let mut v = self.clone();
+        let retina = &self.eye.retina;
+        v.height = -(retina.max_indentation + self.in_tissue.depth_fraction * (retina.thickness - retina.max_indentation).max(0.0));
+        v.options.appearance.needle_in_tissue_gain_db = self.in_tissue.gain_db;
+        v.options.appearance.needle_in_tissue_shadow_db = self.in_tissue.shadow_db;
+        v
+    }
+
     /// Descent of the shaft below the horizontal by the elevation, its yaw off the B-scan
     /// direction; the base toward +y (the tip in the low-y B-scans), frame O.
     pub fn axis_o(&self) -> Vector3<f64> {
@@ -419,5 +452,24 @@ mod tests {
         let noise = r.draw(1, 19, 0.25);
         assert!(noise.kind.unusable());
         assert_eq!(noise.render().expect("renders").data.len(), noise.dims.iter().product::<usize>());
+    }
+
+    #[test]
+    fn the_in_tissue_variant_has_punctured_the_ilm_and_keeps_the_other_draws() {
+        let r = RandomizedRanges::builtin();
+        let draws: Vec<RandomizedVolume> = (0..40).map(|i| r.draw(1, i, 0.25)).filter(|d| d.kind == VolumeKind::Needle).collect();
+        for d in &draws {
+            let t = d.in_tissue();
+            let retina = &d.eye.retina;
+            assert!(-t.height >= retina.max_indentation && -t.height <= retina.thickness, "{} under a {} thick retina", -t.height, retina.thickness);
+            assert_eq!((t.elevation_deg, t.roll_deg, t.needle.bevel_deg, t.dims), (d.elevation_deg, d.roll_deg, d.needle.bevel_deg, d.dims));
+            let (g, s) = (t.options.appearance.needle_in_tissue_gain_db, t.options.appearance.needle_in_tissue_shadow_db);
+            assert!((0.0..=6.0).contains(&g) && (-8.0..=-2.0).contains(&s), "{g} {s}");
+        }
+        let t = draws[0].in_tissue();
+        let truth = t.render().expect("renders").meta.ground_truth.expect("a needle was drawn");
+        let under = truth.tip.z - truth.ilm_z_at_tip;
+        assert!((under + t.height).abs() < 1e-9, "the tip {under} under the ILM, drawn {}", -t.height);
+        assert!(truth.needle_visible);
     }
 }
