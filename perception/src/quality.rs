@@ -90,6 +90,31 @@ pub fn gate(report: &QualityReport, gates: &QualityGates) -> Result<(), Rejectio
     Ok(())
 }
 
+/// B-scans apart that the probe of [`decisive_refusal`] reads first.
+pub const PROBE_STEP: usize = 4;
+
+/// The refusal that a probe of every [`PROBE_STEP`]-th B-scan makes certain, before the others
+/// are read: every probed B-scan saturated, without a surface, or with its own contrast to noise
+/// under the gate. A volume the whole gate passes has at least half its B-scans with a surface,
+/// and its typical B-scan within the saturation and noise limits, so all the probed ones fail
+/// together only where the volume is unusable throughout (blank, saturated, noise only; the
+/// reason may be another of the gate's where several fail); anything else reads the rest and is
+/// gated as a whole. This bounds such a refusal's cost by the probe's, whatever the noise.
+pub fn decisive_refusal(probe: &[BscanStats], gates: &QualityGates) -> Option<Rejection> {
+    if probe.is_empty() {
+        return None;
+    }
+    if probe.iter().all(|s| s.saturated > gates.max_saturated_fraction) {
+        Some(Rejection::Saturated)
+    } else if probe.iter().all(|s| s.surface < gates.min_surface_fraction) {
+        Some(Rejection::Blank)
+    } else if probe.iter().all(|s| contrast_to_noise(s.bright, s.background, s.noise) < gates.min_contrast_to_noise) {
+        Some(Rejection::TooNoisy)
+    } else {
+        None
+    }
+}
+
 /// B-scans too noisy by themselves: a noise burst on some B-scans (SPEC §9 `oct.noise` on part
 /// of a volume) leaves the volume's median noise clean but can cut the needle's cluster in two,
 /// and a tip placed at the cut is a confident wrong answer (measured: 800 µm off with
@@ -150,6 +175,28 @@ mod tests {
         assert_eq!(gate(&report(g.min_contrast_to_noise - 0.1), &g), Err(Rejection::TooNoisy));
         assert_eq!(gate(&QualityReport { saturated_fraction: 0.5, ..report(20.0) }, &g), Err(Rejection::Saturated));
         assert_eq!(gate(&QualityReport { surface_fraction: 0.0, ..report(20.0) }, &g), Err(Rejection::Blank));
+    }
+
+    #[test]
+    fn a_probe_refuses_only_what_fails_throughout() {
+        let g = QualityGates::default();
+        let clean = BscanStats { background: 20.0, ceiling: 30.0, bright: 220.0, threshold: 45, noise: 11.5, saturated: 0.0, surface: 0.9 };
+        let blank = BscanStats { surface: 0.0, ..clean };
+        let saturated = BscanStats { saturated: 0.9, ..clean };
+        let noisy = BscanStats { noise: 200.0 / g.min_contrast_to_noise + 1.0, ..clean };
+        assert_eq!(decisive_refusal(&[blank; 8], &g), Some(Rejection::Blank));
+        assert_eq!(decisive_refusal(&[saturated; 8], &g), Some(Rejection::Saturated));
+        assert_eq!(decisive_refusal(&[noisy; 8], &g), Some(Rejection::TooNoisy));
+        // One usable B-scan among the probed ones: the whole volume is read and gated.
+        let mut mixed = [blank; 8];
+        mixed[5] = clean;
+        assert_eq!(decisive_refusal(&mixed, &g), None);
+        assert_eq!(decisive_refusal(&[clean; 8], &g), None);
+        assert_eq!(decisive_refusal(&[], &g), None);
+        // Whatever the probe refuses, the whole gate refuses too (the same reason).
+        for stats in [[blank; 8], [saturated; 8], [noisy; 8]] {
+            assert_eq!(gate(&assess(&stats), &g).err(), decisive_refusal(&stats, &g));
+        }
     }
 
     #[test]

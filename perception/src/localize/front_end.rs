@@ -5,7 +5,7 @@
 use super::{LocalizeOptions, StageTimings};
 use crate::estimate::Rejection;
 use crate::needle::NeedleModel;
-use crate::quality::{assess, burst_bscans, bursts_clear_of_tip, gate, QualityReport};
+use crate::quality::{assess, burst_bscans, bursts_clear_of_tip, decisive_refusal, gate, QualityReport, PROBE_STEP};
 use crate::segmentation::{bscan_stats, segment, BscanStats, Segmentation, SegmentationOptions};
 use crate::volume::Volume;
 use rayon::prelude::*;
@@ -45,7 +45,17 @@ pub(super) fn front_end(
     let seg_opts = segmentation_options(model, options);
     let t0 = Instant::now();
     let nz = volume.dims[2];
-    let stats: Vec<BscanStats> = (0..volume.dims[1]).into_par_iter().map(|y| bscan_stats(volume.bscan(y), nz, &seg_opts)).collect();
+    let stats_of = |y: usize| bscan_stats(volume.bscan(y), nz, &seg_opts);
+    // A probe of every PROBE_STEP-th B-scan first: an unusable volume is refused on it alone.
+    let ny = volume.dims[1];
+    let probe: Vec<BscanStats> = (0..ny).into_par_iter().step_by(PROBE_STEP).map(stats_of).collect();
+    if let Some(reason) = decisive_refusal(&probe, &options.gates) {
+        t.quality_ms = ms(t0);
+        return Err((reason, Some(assess(&probe))));
+    }
+    let rest: Vec<BscanStats> = (0..ny).into_par_iter().filter(|y| y % PROBE_STEP != 0).map(stats_of).collect();
+    let (mut probed, mut others) = (probe.into_iter(), rest.into_iter());
+    let stats: Vec<BscanStats> = (0..ny).filter_map(|y| if y % PROBE_STEP == 0 { probed.next() } else { others.next() }).collect();
     let report = assess(&stats);
     t.quality_ms = ms(t0);
     gate(&report, &options.gates).map_err(|r| (r, Some(report)))?;
