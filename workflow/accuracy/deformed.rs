@@ -53,20 +53,24 @@ impl DeformedScene {
         Ok(render(&self.eye, &self.model, Some(&self.state), &self.scanner, &self.options, self.seed)?)
     }
 
-    /// The straight prediction `perception::bend` measures a bend against (the shaft's tip, axis
-    /// and roll, frame O) and the true bent tip (frame O) it is scored by.
+    /// The straight prediction `perception::bend` measures a bend against: the shaft's tip, axis
+    /// and roll (frame O).
+    pub fn straight_prediction(&self) -> StraightPrediction {
+        let s = &self.scanner;
+        StraightPrediction { tip: s.o_from_w(&self.state.tip), axis: s.pose_wo.rotation.inverse() * self.state.axis.normalize(), roll: self.state.roll }
+    }
+
+    /// The straight prediction and the true bent tip (frame O) it is scored by.
     pub fn straight_prediction_and_truth(&self) -> Result<(StraightPrediction, Vector3<f64>), AccuracyError> {
         let s = &self.scanner;
-        let tip = s.o_from_w(&self.state.tip);
-        let axis = s.pose_wo.rotation.inverse() * self.state.axis.normalize();
         let true_tip_w = bent_tip(&self.eye, &self.model, &self.state, &s.up_w())?;
-        Ok((StraightPrediction { tip, axis, roll: self.state.roll }, s.o_from_w(&true_tip_w)))
+        Ok((self.straight_prediction(), s.o_from_w(&true_tip_w)))
     }
 
     /// `perception::bend::bent_tip` on `detections` of `volume` against the scene's straight
     /// prediction, with the scene's true undeformed ILM.
     pub fn fit_bend(&self, volume: &Volume, detections: &[Detection]) -> Result<BentTip, AccuracyError> {
-        let (prediction, _) = self.straight_prediction_and_truth()?;
+        let prediction = self.straight_prediction();
         let ilm = |x: f64, y: f64| ilm_z_in_o(&self.eye, &self.scanner, x, y);
         Ok(perception::bend::bent_tip(volume, &self.model, detections, &prediction, ilm, &BendOptions::default())?)
     }

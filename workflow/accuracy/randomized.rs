@@ -124,7 +124,7 @@ pub fn randomized_rows(
     let mut rows = Vec::with_capacity(volumes);
     for index in 0..volumes as u64 {
         let drawn = ranges.draw(seed, index, scale);
-        let draw = if in_tissue && drawn.kind == VolumeKind::Needle { drawn.in_tissue() } else { drawn };
+        let draw = if in_tissue { drawn.in_tissue() } else { drawn };
         let volume = draw.render()?;
         let mut row = RandomizedRow::new(index, &draw);
         let truth = volume.meta.ground_truth.clone();

@@ -77,7 +77,7 @@ fn sim_randomized_volume(args: &SimVolumeArgs, index: u64) -> Result<()> {
         Some(Resolution::Quarter) => 0.25,
     };
     let drawn = devices::oct::RandomizedRanges::builtin().draw(args.seed, index, scale);
-    let draw = if args.in_tissue && drawn.kind == devices::oct::VolumeKind::Needle { drawn.in_tissue() } else { drawn };
+    let draw = if args.in_tissue { drawn.in_tissue() } else { drawn };
     let volume = draw.render().context("rendering the randomized volume")?;
     write_volume(&args.out, &volume)?;
     let stem = args.out.to_string_lossy().trim_end_matches(".gz").trim_end_matches(".nii").to_string();

@@ -340,9 +340,12 @@ impl RandomizedRanges {
 impl RandomizedVolume {
     /// The same volume with the tip in the retina, past the ILM's give (`max_indentation`, so
     /// the ILM is punctured) by `in_tissue.depth_fraction` of the retina's thickness left under
-    /// it, with the drawn band and shadow there.
+    /// it, with the drawn band and shadow there. A volume without a needle stays as it is.
     pub fn in_tissue(&self) -> RandomizedVolume {
         let mut v = self.clone();
+        if self.kind != VolumeKind::Needle {
+            return v;
+        }
         let retina = &self.eye.retina;
         v.height = -(retina.max_indentation + self.in_tissue.depth_fraction * (retina.thickness - retina.max_indentation).max(0.0));
         v.options.appearance.needle_in_tissue_gain_db = self.in_tissue.gain_db;
@@ -471,5 +474,7 @@ mod tests {
         let under = truth.tip.z - truth.ilm_z_at_tip;
         assert!((under + t.height).abs() < 1e-9, "the tip {under} under the ILM, drawn {}", -t.height);
         assert!(truth.needle_visible);
+        let free = r.draw(1, 24, 0.25);
+        assert_eq!((free.kind, free.in_tissue()), (VolumeKind::NeedleFree, free.clone()), "no needle to move");
     }
 }

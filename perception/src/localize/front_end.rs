@@ -53,9 +53,7 @@ pub(super) fn front_end(
         t.quality_ms = ms(t0);
         return Err((reason, Some(assess(&probe))));
     }
-    let rest: Vec<BscanStats> = (0..ny).into_par_iter().filter(|y| y % PROBE_STEP != 0).map(stats_of).collect();
-    let (mut probed, mut others) = (probe.into_iter(), rest.into_iter());
-    let stats: Vec<BscanStats> = (0..ny).filter_map(|y| if y % PROBE_STEP == 0 { probed.next() } else { others.next() }).collect();
+    let stats: Vec<BscanStats> = (0..ny).into_par_iter().map(|y| if y % PROBE_STEP == 0 { probe[y / PROBE_STEP] } else { stats_of(y) }).collect();
     let report = assess(&stats);
     t.quality_ms = ms(t0);
     gate(&report, &options.gates).map_err(|r| (r, Some(report)))?;
