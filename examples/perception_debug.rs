@@ -4,7 +4,7 @@
 //!
 //! ```text
 //! subretinal sim-volume --resolution half --out /tmp/v.nii.gz
-//! cargo run --release --example perception_debug -- /tmp/v.nii.gz [30g]
+//! cargo run --release --example perception_debug -- /tmp/v.nii.gz [30g | NAME.needle.toml]
 //! ```
 
 use anyhow::{Context, Result};
@@ -167,8 +167,10 @@ fn print_tip_end_detail(
     let so = perception::surface::SurfaceOptions::default();
     let ilm = perception::surface::SurfaceGrid::reconstruct(&retina, extent, &so);
     let t0 = std::time::Instant::now();
-    let (obs, hw) = perception::localize::tip_end_observations(volume, seg, &line, model, &ilm, so.tangent_k, volume.meta.distortion.as_ref());
+    let (obs, hws) = perception::localize::tip_end_observations(volume, seg, &line, model, &ilm, so.tangent_k, volume.meta.distortion.as_ref());
     let t1 = std::time::Instant::now();
+    println!("visible half-width candidates {:.1?} um", hws.iter().map(|h| h * 1e6).collect::<Vec<_>>());
+    let hw = hws.first().copied().unwrap_or(f64::INFINITY);
     let vt = seg.visual_tip.unwrap_or_default();
     let per = volume.voxel_size[1] / line.direction.y.abs();
     let range = (per + model.tip_diameter() / 2.0, 2.0 * per + model.tip_diameter());
@@ -185,15 +187,17 @@ fn print_tip_end_detail(
     let truth = PosedNeedle::new(model, NeedlePose { tip: gt.tip, axis: gt.axis, roll: gt.roll });
     let fit = l.tip_end.as_ref().map(|f| PosedNeedle::new(model, f.pose));
     let mw = 3.5 * volume.voxel_size[0];
+    let vis = perception::pose::Visibility::from_half_width(&line.direction, r, hw);
     println!(
-        "visible half width {:.1} um; cost at truth {:.1}, at fit {:?}",
+        "visible half width {:.1} um (least facing {:.3}); cost at truth {:.1}, at fit {:?}",
         hw * 1e6,
-        perception::pose::silhouette_cost(&obs, &truth, mw, hw) * 1e12,
-        fit.as_ref().map(|f| perception::pose::silhouette_cost(&obs, f, mw, hw) * 1e12)
+        vis.min_facing,
+        perception::pose::silhouette_cost(&obs, &truth, mw, vis) * 1e12,
+        fit.as_ref().map(|f| perception::pose::silhouette_cost(&obs, f, mw, vis) * 1e12)
     );
     for o in &obs {
-        let t = perception::pose::section_extent(&truth, o.y);
-        let f = fit.as_ref().and_then(|f| perception::pose::section_extent(f, o.y));
+        let t = perception::pose::visible_section_extent(&truth, o.y, vis);
+        let f = fit.as_ref().and_then(|f| perception::pose::visible_section_extent(f, o.y, vis));
         let fmt = |e: Option<(f64, f64)>| e.map(|(a, b)| format!("[{:.1}, {:.1}]", a * 1e6, b * 1e6)).unwrap_or("-".into());
         println!("  y {:7.1}: obs {:20} truth {:20} fit {:20}", o.y * 1e6, fmt(o.extent), fmt(t.map(|t| (t.0, t.1))), fmt(f.map(|t| (t.0, t.1))));
     }
@@ -208,7 +212,11 @@ fn main() -> Result<()> {
         return write_calibration_volume(args.get(1).context("calib OUT")?, args.get(2).map(|r| r.parse()).transpose()?.unwrap_or(0.0));
     }
     let path = args.first().context("usage: perception_debug FILE [needle]")?;
-    let model = NeedleModel::builtin(args.get(1).map(String::as_str).unwrap_or("30g")).context("needle")?;
+    let name = args.get(1).map(String::as_str).unwrap_or("30g");
+    let model = match NeedleModel::builtin(name) {
+        Some(m) => m,
+        None => NeedleModel::load(std::path::Path::new(name)).with_context(|| format!("needle {name}: neither built in nor a needle TOML"))?,
+    };
     let volume = read_nifti(std::path::Path::new(path))?;
     let gt = volume.meta.ground_truth.clone();
     println!("dims {:?}, voxel {:?} um", volume.dims, volume.voxel_size.map(|v| v * 1e6));

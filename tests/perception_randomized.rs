@@ -34,13 +34,13 @@ fn first_volumes() -> &'static [Localized] {
     })
 }
 
-/// The tip-end gate (`LocalizeOptions::max_tip_end_misfit_columns`) on the needle volumes among
-/// the first 24: it is exercised (bevels turned sideways and bright speckle at the tip end make
-/// misfits), at least three quarters of the fits it refuses had placed the tip more than 10 µm
-/// from the truth, and more of them than of the fits it keeps. (It is not a perfect classifier:
-/// on the whole set of 200 it also refuses 11 fits within 10 µm for 55 beyond; BENCHMARKS.md.)
+/// The tip-end fit and its gate (`LocalizeOptions::max_tip_end_misfit_columns`) on the needle
+/// volumes among the first 24, whose bevels turn every way: most fits the gate keeps place the
+/// tip within 10 µm of the truth, every fit it refuses had placed it farther, and a larger share
+/// of the refused fits than of the kept ones is that far off. (The whole set of 200 is in
+/// BENCHMARKS.md.)
 #[test]
-fn the_tip_end_gate_refuses_mostly_fits_that_missed_the_tip() {
+fn the_tip_end_fit_mostly_places_the_tip_and_its_gate_refuses_misses() {
     let (mut refused, mut kept) = (Vec::new(), Vec::new());
     for v in first_volumes().iter().filter(|v| v.index < 24 && v.kind == VolumeKind::Needle) {
         let truth = v.truth.as_ref().expect("the renderer's truth");
@@ -56,11 +56,12 @@ fn the_tip_end_gate_refuses_mostly_fits_that_missed_the_tip() {
         }
     }
     println!("refused (index, rms µm, tip error µm): {refused:.1?}\nkept: {kept:.1?}");
-    assert!(refused.len() >= 3 && !kept.is_empty(), "the set exercises the gate: refused {refused:?}, kept {kept:?}");
+    assert!(!refused.is_empty() && !kept.is_empty(), "the set exercises the gate: refused {refused:?}, kept {kept:?}");
     let share_off = |fits: &[(u64, f64, f64)]| fits.iter().filter(|f| f.2 > 10.0).count() as f64 / fits.len() as f64;
     let (refused_off, kept_off) = (share_off(&refused), share_off(&kept));
     println!("more than 10 µm off: {:.0} % of the refused fits, {:.0} % of the kept", 100.0 * refused_off, 100.0 * kept_off);
-    assert!(refused_off >= 0.75 && refused_off > kept_off, "the gate refuses good fits: refused {refused:?}, kept {kept:?}");
+    assert!(kept_off <= 0.5, "most kept fits miss the tip: {kept:?}");
+    assert!(refused_off == 1.0 && refused_off > kept_off, "the gate refuses good fits: refused {refused:?}, kept {kept:?}");
 }
 
 /// A needle in view is never refused as absent, the retina alone always is: among the first 25

@@ -17,7 +17,9 @@ use crate::geometry::{levenberg_marquardt, Line3};
 use crate::needle::NeedleModel;
 use crate::shape::{roll_reference, NeedlePose, PosedNeedle};
 use nalgebra::{Rotation3, Vector3};
-use rayon::prelude::*;
+
+mod silhouette;
+pub use silhouette::{fit_tip_end, section_extent, silhouette_cost, visible_section_extent, SectionObservation, TipEndFit, Visibility};
 
 /// How Eq. 3.7 is solved.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -93,7 +95,7 @@ pub fn crop_by_plane(points: &[Vector3<f64>], axis: &Line3, visual_tip: &Vector3
     (kept, l)
 }
 
-fn pose_from(axis: &Line3, p_v: &Vector3<f64>, model: &NeedleModel, shift: f64, roll: f64) -> PosedNeedle {
+pub(crate) fn pose_from(axis: &Line3, p_v: &Vector3<f64>, model: &NeedleModel, shift: f64, roll: f64) -> PosedNeedle {
     let n = axis.direction;
     let origin = p_v + n * shift;
     let e_t = crate::shape::tip_direction(&n, roll);
@@ -247,213 +249,11 @@ mod tests {
         assert!(e1 < 25e-6 && e2 < 25e-6, "{} {}", e1 * 1e6, e2 * 1e6);
     }
 
-    /// A steep needle (62° below horizontal, bevel away from the microscope) crossing the
-    /// B-scans: far behind the tip a section is the full diameter about the axis, ahead of the
-    /// tip there is none; the silhouette fit recovers the tip along the axis from exact
-    /// sections of a known pose, started from a visual tip two B-scans behind.
-    #[test]
-    fn tip_end_silhouette_recovers_the_tip_of_a_steep_needle() {
-        let model = NeedleModel::builtin("30g").unwrap();
-        let axis = Vector3::new(0.0, -62f64.to_radians().cos(), 62f64.to_radians().sin());
-        let truth = PosedNeedle::new(&model, NeedlePose { tip: Vector3::new(1.5e-3, 1.5e-3, 1.0e-3), axis, roll: std::f64::consts::PI });
-        let r = model.tip_diameter() / 2.0;
-        let (lo, hi, cx) = section_extent(&truth, 2.5e-3).unwrap();
-        assert!((hi - lo - 2.0 * r).abs() < 0.5e-6 && (0.5 * (lo + hi) - cx).abs() < 0.5e-6, "{lo} {hi} {cx}");
-        assert!(section_extent(&truth, 1.45e-3).is_none());
-        let observations: Vec<SectionObservation> = (0..14)
-            .map(|k| {
-                let y = 1.45e-3 + k as f64 * 23.4e-6;
-                SectionObservation { y, extent: section_extent(&truth, y).map(|(a, b, _)| (a, b)) }
-            })
-            .collect();
-        let line = Line3 { point: truth.axis_origin, direction: axis };
-        let visual_tip = truth.pose.tip - axis * (2.0 * 23.4e-6 / axis.y.abs());
-        let per = 23.4e-6 / axis.y.abs();
-        let fit = fit_tip_end(&observations, &line, &visual_tip, &model, 0.3, (per + r, 2.0 * per + 2.0 * r), 1e-6, r).unwrap();
-        let err = (fit.pose.tip - truth.pose.tip).norm();
-        println!("silhouette fit: tip error {:.2} µm, roll {:.1}°", err * 1e6, fit.roll.to_degrees());
-        assert!(err < 2e-6, "{} µm", err * 1e6);
-    }
-
     #[test]
     fn icp_6dof_baseline_runs() {
         let (e, _) = run(PoseMethod::Icp6Dof, false, 7);
         assert!(e < 50e-6, "{} µm", e * 1e6);
     }
-}
-
-/// What one B-scan near the tip shows of the needle from above: the true-frame y of the B-scan
-/// and the lateral extent `(x_min, x_max)` of the needle's top surface in it, `None` when the
-/// B-scan shows no needle there.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SectionObservation {
-    pub y: f64,
-    pub extent: Option<(f64, f64)>,
-}
-
-/// The tip-end silhouette fit (after SR-ICP) and its result.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TipEndFit {
-    pub pose: NeedlePose,
-    /// Shift along the axis from the visual tip's projection p_v and roll (as in Eq. 3.8).
-    pub shift: f64,
-    pub roll: f64,
-    /// RMS lateral mismatch per B-scan edge (m).
-    pub rms: f64,
-    pub sections: usize,
-}
-
-/// Lateral extent `(x_min, x_max, x_centre)` of the cross-section of the posed needle's bevelled
-/// tip part (cylinder of radius r_tip ∩ the bevel half-space, see `shape`) by the plane y = c,
-/// or `None` when the plane misses the solid. The cylinder's boundary in the plane is swept by
-/// the angle θ about the axis; the points on the solid side of the bevel plane and the two
-/// points where the bevel face's chord meets the mantle bound the (convex) section.
-pub fn section_extent(needle: &PosedNeedle, c: f64) -> Option<(f64, f64, f64)> {
-    const STEPS: usize = 64;
-    static ANGLES: std::sync::OnceLock<[(f64, f64); STEPS]> = std::sync::OnceLock::new();
-    let angles = ANGLES.get_or_init(|| std::array::from_fn(|k| (k as f64 * std::f64::consts::TAU / STEPS as f64).sin_cos()));
-    let n = needle.pose.axis;
-    if n.y.abs() < 0.05 {
-        return None;
-    }
-    let a = needle.e_t;
-    let b = n.cross(&a);
-    let r = needle.r_tip;
-    let origin = needle.axis_origin;
-    let x_centre = origin.x - n.x * (origin.y - c) / n.y;
-    // Boundary point at angle θ: origin − n·t + r(cos θ·a + sin θ·b), with t from y = c; it is in
-    // the solid when s·tan β + q_t − r ≥ 0 (s = t behind the tip plane, q_t = r cos θ).
-    let (ty0, tya, tyb) = ((origin.y - c) / n.y, r * a.y / n.y, r * b.y / n.y);
-    let (xa, xb) = (r * a.x - n.x * tya, r * b.x - n.x * tyb);
-    let x0 = origin.x - n.x * ty0;
-    let tan = needle.tan_bevel;
-    let at = |(sin, cos): (f64, f64)| -> (f64, f64) {
-        let t = ty0 + cos * tya + sin * tyb;
-        (x0 + cos * xa + sin * xb, t * tan + r * cos - r)
-    };
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    let mut prev = at(angles[STEPS - 1]);
-    for &sc in angles {
-        let cur = at(sc);
-        if cur.1 >= 0.0 {
-            lo = lo.min(cur.0);
-            hi = hi.max(cur.0);
-        }
-        if (cur.1 >= 0.0) != (prev.1 >= 0.0) {
-            let f = prev.1 / (prev.1 - cur.1);
-            let x = prev.0 + f * (cur.0 - prev.0);
-            lo = lo.min(x);
-            hi = hi.max(x);
-        }
-        prev = cur;
-    }
-    (lo <= hi).then_some((lo, hi, x_centre))
-}
-
-/// Sum over the B-scans of the squared mismatch of the two lateral edges between what is seen and
-/// what the posed CAD model shows (an absent section counts as an empty extent at the section's
-/// centre); see [`fit_tip_end`].
-pub fn silhouette_cost(observations: &[SectionObservation], needle: &PosedNeedle, min_width: f64, visible_half_width: f64) -> f64 {
-    let n = needle.pose.axis;
-    let mut sum = 0.0;
-    for o in observations {
-        let centre = needle.axis_origin.x - n.x * (needle.axis_origin.y - o.y) / n.y;
-        let model_extent = section_extent(needle, o.y).map(|(lo, hi, cx)| (lo.max(cx - visible_half_width), hi.min(cx + visible_half_width)));
-        sum += match (o.extent, model_extent) {
-            (Some((ol, oh)), Some((ml, mh))) => (ol - ml).powi(2) + (oh - mh).powi(2),
-            // Seen where the model has no section: as if the section had shrunk to its centre.
-            (Some((ol, oh)), None) => (ol - centre).powi(2) + (oh - centre).powi(2),
-            // Not seen: only the part of the model's width beyond what can go unseen counts, so
-            // the cost does not jump when a small section crosses the detection limit.
-            (None, Some((ml, mh))) => 0.5 * (mh - ml - min_width).max(0.0).powi(2),
-            (None, None) => 0.0,
-        };
-    }
-    sum
-}
-
-/// Refine the tip along the axis (and the roll) by the needle's silhouette in the B-scans at
-/// its tip end. SR-ICP's point-to-surface cost (Eq. 3.7) cannot place the tip of a needle whose
-/// visible surface near the tip is its round mantle (the bevel facing away from the
-/// microscope): the mantle is invariant under a shift along the axis, so nothing there stops the
-/// CAD model from sliding past the visual tip. What does fix the tip is where the needle is *not*
-/// seen: in the B-scans that cut the tip, the visible cross-section is a cap whose width grows
-/// from zero at the tip, and the B-scans ahead of it show nothing. This fit finds the shift δ and
-/// roll φ (the unknowns of Eq. 3.8, same parametrisation) whose CAD cross-sections
-/// ([`section_extent`]) match the observed lateral extents, by a coarse-to-fine grid search over
-/// shifts from `shift_range.0` behind to `shift_range.1` ahead of p_v; extents narrower than `min_width` (the segmentation's filters erase
-/// them) count as not seen, and wider ones are clipped to `visible_half_width` about the section
-/// centre (the steep flanks of the cross-section are too oblique to show).
-#[allow(clippy::too_many_arguments)]
-pub fn fit_tip_end(
-    observations: &[SectionObservation],
-    axis: &Line3,
-    visual_tip: &Vector3<f64>,
-    model: &NeedleModel,
-    roll_start: f64,
-    shift_range: (f64, f64),
-    min_width: f64,
-    visible_half_width: f64,
-) -> Option<TipEndFit> {
-    if observations.iter().filter(|o| o.extent.is_some()).count() < 2 || axis.direction.y.abs() < 0.05 {
-        return None;
-    }
-    let p_v = axis.project(visual_tip);
-    let d0 = 0.0;
-    let cost = |shift: f64, roll: f64| -> f64 { silhouette_cost(observations, &pose_from(axis, &p_v, model, shift, roll), min_width, visible_half_width) };
-    // Coarse: the whole roll circle and the shift range (rolls in parallel). The cost is not
-    // convex (sections appear and vanish at the tip), so the best few distinct coarse minima are
-    // each refined coarse-to-fine, and the best refined one wins.
-    const ROLLS: usize = 12;
-    const STARTS: usize = 3;
-    let coarse_shift = 8e-6;
-    let roll_step = std::f64::consts::TAU / ROLLS as f64;
-    let shifts = ((shift_range.0 + shift_range.1) / coarse_shift).ceil() as i32;
-    let mut coarse: Vec<(f64, f64, f64)> = (0..ROLLS)
-        .into_par_iter()
-        .flat_map_iter(|j| {
-            let roll = roll_start + j as f64 * roll_step;
-            (0..=shifts).map(move |i| {
-                let shift = d0 - shift_range.0 + i as f64 * coarse_shift;
-                (cost(shift, roll), shift, roll)
-            })
-        })
-        .collect();
-    coarse.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.total_cmp(&b.2)));
-    let mut starts: Vec<(f64, f64, f64)> = Vec::with_capacity(STARTS);
-    for c in coarse {
-        if starts.len() == STARTS {
-            break;
-        }
-        let distinct = starts.iter().all(|s| (s.1 - c.1).abs() > 2.5 * coarse_shift || (s.2 - c.2).abs() > 1.5 * roll_step);
-        if distinct {
-            starts.push(c);
-        }
-    }
-    let refine = |start: (f64, f64, f64)| {
-        let mut best = start;
-        let (mut ds, mut rs) = (2.0 * coarse_shift, roll_step);
-        for _ in 0..7 {
-            let centre = best;
-            for i in -2..=2 {
-                for j in -2..=2 {
-                    let (shift, roll) = (centre.1 + ds * i as f64 / 2.0, centre.2 + rs * j as f64 / 2.0);
-                    let c = cost(shift, roll);
-                    if c < best.0 {
-                        best = (c, shift, roll);
-                    }
-                }
-            }
-            ds /= 2.0;
-            rs /= 2.0;
-        }
-        best
-    };
-    let best = starts.into_par_iter().map(refine).reduce(|| (f64::INFINITY, d0, roll_start), |a, b| if b.0 < a.0 { b } else { a });
-    let (c, shift, roll) = best;
-    let roll = roll.rem_euclid(std::f64::consts::TAU);
-    let needle = pose_from(axis, &p_v, model, shift, roll);
-    Some(TipEndFit { pose: needle.pose, shift, roll, rms: (c / (2 * observations.len()) as f64).sqrt(), sections: observations.len() })
 }
 
 /// How firmly the SR-ICP points fix the tip along the axis: the smaller of the mean squared

@@ -154,7 +154,7 @@ impl<'a> Stages<'a> {
         // The refined axis (SR-ICP's 6-DOF polish); its point: the axis point behind the tip.
         let r_tip = model.tip_diameter() / 2.0;
         let line = Line3 { point: p.pose.tip - crate::shape::tip_direction(&p.pose.axis, p.pose.roll) * r_tip, direction: p.pose.axis };
-        let (observations, half_width) = tip_end_observations(volume, seg, &line, model, ilm, self.k, self.distortion);
+        let (observations, half_widths) = tip_end_observations(volume, seg, &line, model, ilm, self.k, self.distortion);
         let sy = volume.voxel_size[1];
         // The tip lies at most about two B-scans ahead of its first visible section (`tip_lead`;
         // the tip's side of the bevel is undecided, hence a diameter more either way), but no
@@ -166,7 +166,12 @@ impl<'a> Stages<'a> {
         let lead = tip_lead(sy, &line.direction, model.tip_diameter());
         let range = (lead.0, lead.1.min(visual_tip_reach(model, sy)));
         let min_width = 3.5 * volume.voxel_size[0];
-        let fit = fit_tip_end(&observations, &line, &self.visual_tip, model, p.pose.roll, range, min_width, half_width)?;
+        // Where the full section's visible half-width is not measured, each candidate is fitted
+        // and the one that matches the sections best wins.
+        let fit = half_widths
+            .iter()
+            .filter_map(|&half_width| fit_tip_end(&observations, &line, &self.visual_tip, model, p.pose.roll, range, min_width, half_width))
+            .min_by(|a, b| a.rms.total_cmp(&b.rms))?;
         p.pose = fit.pose;
         p.shift = fit.shift;
         p.roll = fit.roll;
