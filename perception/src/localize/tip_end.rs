@@ -10,11 +10,13 @@ use crate::volume::{Distortion, Volume};
 use nalgebra::Vector3;
 
 /// Where a section's lateral edge lies past the centre of its outermost needle column, in
-/// A-scans (`tip_end_observations`): half a column, for a column counted when its centre lies
-/// inside the section. The tip-end fit's error along the axis is a sawtooth in where the tip falls
-/// between the B-scans and columns (its estimate stays put over a few µm of true motion, then
-/// jumps); an axial track averages it over that phase, so what matters is the error's mean over
-/// the phase, which `tests/perception_image.rs` holds within ±2 µm (BENCHMARKS.md has the sweeps).
+/// A-scans (`tip_end_observations`). Half a column would be right for a column counted when its
+/// centre lies inside the section; the topmost-above-threshold test also counts the column just
+/// outside a blurred edge, so a little less. The tip-end fit's error along the axis is a sawtooth
+/// in where the tip falls between the B-scans and columns (its estimate stays put over a few µm of
+/// true motion, then jumps); an axial track averages it over that phase, so the pad is set by the
+/// error's mean over the phase, which `tests/perception_image.rs` holds within ±2 µm, and by the
+/// workflow's final depths (BENCHMARKS.md has the sweeps and runs).
 const SECTION_EDGE_PAD: f64 = 0.45;
 
 /// Length along the axis (m) over which the full cross-section's visible half-width is measured,
