@@ -260,7 +260,7 @@ pub fn bent_tip(
     // The deepest NUR box must lie on the predicted needle near its tip: within the bevel (whose
     // sliver near the point may be too small to box) and one B-scan's worth of needle.
     let deepest_u = pairs.iter().filter(|p| p.class == RoiClass::Nur).map(|p| p.u).fold(f64::INFINITY, f64::min);
-    let allowed = 2.0 * model.radius_at(0.0) / model.bevel_deg.to_radians().tan().max(1e-3) + spacing_along;
+    let allowed = model.bevel_length() + spacing_along;
     if deepest_u > allowed {
         return Err(BendError::DeepestBoxOffTip { distance_um: deepest_u * 1e6, allowed_um: allowed * 1e6 });
     }

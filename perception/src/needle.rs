@@ -118,6 +118,12 @@ impl NeedleModel {
         }
     }
 
+    /// Length (m) of the bevel along the axis, d / tan β with d the tip part's diameter (β
+    /// floored so that a flat bevel stays finite): behind it a section is the whole tube.
+    pub fn bevel_length(&self) -> f64 {
+        self.tip_diameter() / self.bevel_deg.to_radians().tan().max(1e-3)
+    }
+
     /// Outer radius at distance `u` behind the tip along the axis (m), ignoring the bevel.
     pub fn radius_at(&self, u: f64) -> f64 {
         match self.kind {

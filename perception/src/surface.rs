@@ -167,8 +167,14 @@ impl SurfaceGrid {
 
     /// Surface z under (x, y): the tangent plane of Eq. 5.8 evaluated at (x, y).
     pub fn z_at(&self, x: f64, y: f64, k: usize) -> Option<f64> {
+        self.tangent_height(x, y, k).map(|height| height(x, y))
+    }
+
+    /// The tangent plane at (x, y) ([`Self::tangent_plane`]) as a height: its z at any (x′, y′),
+    /// for points near (x, y) that should be compared with the surface where they lie.
+    pub fn tangent_height(&self, x: f64, y: f64, k: usize) -> Option<impl Fn(f64, f64) -> f64> {
         let (o, n) = self.tangent_plane(x, y, k)?;
-        Some(o.z - (n.x * (x - o.x) + n.y * (y - o.y)) / n.z)
+        Some(move |x: f64, y: f64| o.z - (n.x * (x - o.x) + n.y * (y - o.y)) / n.z)
     }
 
     /// Signed depth of `p` below the surface along z (Eq. 5.9): positive under it.

@@ -58,8 +58,7 @@ pub fn tip_end_observations(
         let c_true = correct(centre);
         // The ILM's tangent plane under the section's centre, evaluated at each column: a
         // curved or tilted retina beside the centre may lie higher than the ILM at the centre.
-        let (plane_o, plane_n) = ilm.tangent_plane(c_true.x, c_true.y, k)?;
-        let ilm_z_at = |p: &Vector3<f64>| plane_o.z - (plane_n.x * (p.x - plane_o.x) + plane_n.y * (p.y - plane_o.y)) / plane_n.z;
+        let ilm_z_at = ilm.tangent_height(c_true.x, c_true.y, k)?;
         let threshold = seg.stats.get(j)?.threshold;
         let x0 = ((centre.x - r - 4.0 * sx) / sx).floor().max(0.0) as usize;
         let x1 = (((centre.x + r + 4.0 * sx) / sx).ceil().max(0.0) as usize).min(nx - 1);
@@ -68,7 +67,7 @@ pub fn tip_end_observations(
             let z = top[x]? as f64 * sz;
             let p = correct(Vector3::new(x as f64 * sx, y_raw, z));
             let foot = line.project(&p);
-            (line.distance(&p) <= r + tol && p.z - foot.z <= tol && p.z < ilm_z_at(&p) - 20e-6).then_some(p)
+            (line.distance(&p) <= r + tol && p.z - foot.z <= tol && p.z < ilm_z_at(p.x, p.y) - 20e-6).then_some(p)
         };
         // The run of needle columns nearest the section's centre.
         let mut best: Option<(usize, usize, f64)> = None;
@@ -104,8 +103,7 @@ pub fn tip_end_observations(
     // tip lies) the section is the whole cylinder, whatever the roll — where it lies wholly in
     // the imaging range (above it the B-scan shows the shaft's mirror ghost or a part of it).
     let per_bscan = sy / n.y.abs();
-    let bevel_length = model.tip_diameter() / model.bevel_deg.to_radians().tan().max(1e-3);
-    let first_far = ((bevel_length + r) / per_bscan).ceil() as isize;
+    let first_far = ((model.bevel_length() + r) / per_bscan).ceil() as isize;
     let last_far = first_far + ((FULL_SECTION_SPAN / per_bscan).ceil() as isize).max(1);
     let in_range = |j: &usize| {
         let t = (line.point.y - *j as f64 * sy) / n.y;
