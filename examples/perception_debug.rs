@@ -9,7 +9,7 @@
 
 use anyhow::{Context, Result};
 use perception::io::read_nifti;
-use perception::segmentation::{bscan_stats, segment, SegmentationOptions};
+use perception::segmentation::{bscan_stats, SegmentationOptions};
 use perception::{localize, LocalizeOptions, NeedleModel};
 
 /// `calib OUT [ROLL_DEG]`: the devices-renderer volume of the hand-eye calibration scene
@@ -65,7 +65,9 @@ fn print_segmentation(volume: &perception::Volume, model: &NeedleModel, gt: Opti
     let opts = SegmentationOptions::for_needle(model.diameter, model.tip_diameter());
     let nz = volume.dims[2];
     let stats: Vec<_> = (0..volume.dims[1]).map(|y| bscan_stats(volume.bscan(y), nz, &opts)).collect();
-    let seg = segment(volume, &stats, &opts);
+    // As the front end segments it (the mirror ghosts mirrored back where the needle is mostly
+    // above the range).
+    let seg = perception::localize::segment_needle(volume, &stats, &opts, model, &LocalizeOptions::default());
     println!(
         "segmentation: voted boxes {}, needle boxes {}, needle pts {}, retina pts {}, votes {}, merged {}, tip_at_low_y {}, tip bscan {:?}",
         seg.voted_boxes,
@@ -98,7 +100,8 @@ fn print_segmentation(volume: &perception::Volume, model: &NeedleModel, gt: Opti
         let [sx, sy, sz] = volume.voxel_size;
         let mut top = Vec::new();
         let span: usize = std::env::var("SPAN").ok().and_then(|v| v.parse().ok()).unwrap_or(4);
-        for y in tb.saturating_sub(3)..(tb + span).min(volume.dims[1]) {
+        let from: usize = std::env::var("FROM").ok().and_then(|v| v.parse().ok()).unwrap_or(tb.saturating_sub(3));
+        for y in from..(from + span + 3).min(volume.dims[1]) {
             perception::segmentation::topmost_contour(volume.bscan(y), nx, nz, stats[y].threshold, 20, &mut top);
             let x0 = ((gt.tip.x - 220e-6) / sx).max(0.0) as usize;
             let x1 = (((gt.tip.x + 220e-6) / sx) as usize).min(nx - 1);
@@ -203,6 +206,30 @@ fn print_tip_end_detail(
     }
 }
 
+/// The needle points above the range (its mirror ghost mirrored back) against the true needle's
+/// top surface in the same A-scan: their mean and spread of depth offset.
+fn print_ghost_offsets(model: &NeedleModel, seg: &perception::segmentation::Segmentation, gt: &perception::GroundTruth) {
+    use perception::shape::{NeedlePose, PosedNeedle};
+    let truth = PosedNeedle::new(model, NeedlePose { tip: gt.tip, axis: gt.axis, roll: gt.roll });
+    let offsets: Vec<f64> = seg
+        .needle
+        .iter()
+        .filter(|p| p.position.z < 0.0)
+        .filter_map(|p| {
+            let origin = nalgebra::Vector3::new(p.position.x, p.position.y, -3e-3);
+            let t = truth.first_hit(&origin, &nalgebra::Vector3::z(), 4e-3, 0.2e-6)?;
+            Some(p.position.z - (origin.z + t))
+        })
+        .collect();
+    if offsets.is_empty() {
+        return;
+    }
+    let n = offsets.len() as f64;
+    let mean = offsets.iter().sum::<f64>() / n;
+    let sd = (offsets.iter().map(|o| (o - mean).powi(2)).sum::<f64>() / n).sqrt();
+    println!("ghost points vs the true top surface: {} of them, offset mean {:+.1} sd {:.1} um", offsets.len(), mean * 1e6, sd * 1e6);
+}
+
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.first().map(String::as_str) == Some("time") {
@@ -224,6 +251,9 @@ fn main() -> Result<()> {
         println!("truth: tip {:.1?} um, axis {:.4?}, depth {:.1} um", (gt.tip * 1e6).as_slice(), gt.axis.as_slice(), gt.depth * 1e6);
     }
     let seg = print_segmentation(&volume, &model, gt.as_ref());
+    if let Some(gt) = &gt {
+        print_ghost_offsets(&model, &seg, gt);
+    }
     let l = print_localization(&volume, &model, gt.as_ref());
     if let (Some(gt), Some(p)) = (&gt, &l.pose) {
         print_tip_end_detail(&volume, &model, &seg, &l, gt, p);

@@ -5,7 +5,7 @@
 use devices::oct::{RandomizedRanges, VolumeKind};
 use perception::localize::{localize, Localization, LocalizeOptions};
 use perception::volume::GroundTruth;
-use perception::Rejection;
+use perception::{NeedleModel, Rejection};
 use std::sync::OnceLock;
 
 /// One localized volume of the randomized set.
@@ -13,6 +13,7 @@ struct Localized {
     index: u64,
     kind: VolumeKind,
     truth: Option<GroundTruth>,
+    needle: NeedleModel,
     localization: Localization,
 }
 
@@ -28,7 +29,7 @@ fn first_volumes() -> &'static [Localized] {
                 let draw = ranges.draw(1, index, 1.0);
                 let volume = draw.render().expect("randomized volume renders");
                 let localization = localize(&volume, &draw.needle, None, &options);
-                Localized { index, kind: draw.kind, truth: volume.meta.ground_truth.clone(), localization }
+                Localized { index, kind: draw.kind, truth: volume.meta.ground_truth.clone(), needle: draw.needle.clone(), localization }
             })
             .collect()
     })
@@ -64,25 +65,41 @@ fn the_tip_end_fit_mostly_places_the_tip_and_its_gate_refuses_misses() {
     assert!(refused_off == 1.0 && refused_off > kept_off, "the gate refuses good fits: refused {refused:?}, kept {kept:?}");
 }
 
-/// A needle in view is never refused as absent, the retina alone always is: among the first 25
-/// volumes are needles whose shaft leaves the top of the range (only its mirror ghost and the
-/// bevel face show), which must be refused for what they are, and the set's first needle-free
-/// volume (index 24).
+/// Whether the true needle's mantle behind its bevel is above the top of the imaging range: the
+/// range shows the bevel face alone, the shaft only as its mirror ghost.
+fn only_bevel_face_in_range(truth: &GroundTruth, needle: &NeedleModel) -> bool {
+    let r = needle.tip_diameter() / 2.0;
+    let behind_bevel = truth.tip - truth.axis * (needle.bevel_length() + r);
+    let top_of_tube = behind_bevel.z - r / (1.0 - truth.axis.z * truth.axis.z).sqrt();
+    top_of_tube < 0.0
+}
+
+/// A needle in view is never refused as absent, the retina alone always is; a needle of which
+/// the range shows the bevel face alone (its shaft only as its mirror ghost) is localized from the
+/// ghost mirrored back and the bevel face, mostly within 10 µm. Among the first 25 volumes are such needles and the set's first
+/// needle-free volume (index 24).
 #[test]
 fn a_needle_in_view_is_never_refused_as_absent() {
-    let mut above_range = 0;
+    let mut above_range = Vec::new();
     let mut needle_free = 0;
     for v in first_volumes() {
         let rejected = v.localization.result.rejected.as_ref();
-        let in_view = v.kind == VolumeKind::Needle && v.truth.as_ref().is_some_and(|t| t.needle_visible);
-        if in_view {
+        let truth = v.truth.as_ref().filter(|t| v.kind == VolumeKind::Needle && t.needle_visible);
+        if let Some(truth) = truth {
             assert!(rejected != Some(&Rejection::NeedleAbsent), "#{}: a needle in view refused as absent", v.index);
-            above_range += usize::from(matches!(rejected, Some(Rejection::NeedleAboveRange { .. })));
+            if only_bevel_face_in_range(truth, &v.needle) {
+                let error_um = v.localization.result.tip.map(|t| (t - truth.tip).norm() * 1e6);
+                above_range.push((v.index, rejected.cloned(), error_um));
+            }
         } else if v.kind == VolumeKind::NeedleFree {
             assert_eq!(rejected, Some(&Rejection::NeedleAbsent), "#{}: the retina alone", v.index);
             needle_free += 1;
         }
     }
-    println!("{above_range} needles refused as above the range, {needle_free} needle-free volumes refused as absent");
-    assert!(above_range >= 1 && needle_free >= 1, "the set exercises both: {above_range} above the range, {needle_free} needle-free");
+    println!("bevel face alone in range (index, rejection, tip error µm): {above_range:.1?}; {needle_free} needle-free volumes refused as absent");
+    assert!(above_range.len() >= 4 && needle_free >= 1, "the set exercises both: {above_range:?} above the range, {needle_free} needle-free");
+    let localized: Vec<f64> = above_range.iter().filter_map(|a| a.2).collect();
+    let within_10 = localized.iter().filter(|e| **e <= 10.0).count();
+    assert!(4 * localized.len() >= 3 * above_range.len(), "most needles above the range are localized: {above_range:?}");
+    assert!(2 * within_10 > localized.len(), "most of them within 10 µm: {above_range:?}");
 }

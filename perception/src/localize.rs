@@ -22,6 +22,7 @@ mod noise_tests;
 mod tests;
 
 pub use calibrate::{calibrate_needle, BODY_DIMENSION_TOLERANCE};
+pub use front_end::segment_needle;
 pub use tip_end::tip_end_observations;
 
 use crate::axis::AxisEstimate;

@@ -9,6 +9,10 @@
 //! the visual tip as the centroid of that cluster in its first B-scan (at the tip end), and the
 //! retina as the remaining surface points.
 //!
+//! A needle-sized arc that opens upward is the mirror ghost of a needle above the range (thesis
+//! Fig. 3.1b): counted and left out of the cloud, or, assembled again with [`Ghosts::MirroredBack`]
+//! where the range shows too little of the needle, mirrored back to where the needle is.
+//!
 //! Speed: the binary image and its filters are never materialised. Each column is searched for
 //! its first raw above-threshold voxel with a vectorisable chunked scan, and the filtered binary
 //! is evaluated only around such candidates, so a column costs about one read of the voxels above
@@ -105,6 +109,11 @@ impl BoundingBox {
     pub fn width(&self) -> f64 {
         self.x_max - self.x_min
     }
+    /// Whether the box is a mirror ghost mirrored back above the range (its top is above zero
+    /// delay), not a section seen directly.
+    pub fn is_mirrored(&self) -> bool {
+        self.z_top < 0.0
+    }
     /// Middle of the top border, p_i of Eq. 3.2 (raw coordinates).
     pub fn top_middle(&self) -> Vector3<f64> {
         Vector3::new(0.5 * (self.x_min + self.x_max), self.y, self.z_top)
@@ -144,21 +153,82 @@ pub struct Segmentation {
 }
 
 /// Run segmentation on a volume. `stats` are the per-B-scan threshold statistics (from
-/// [`bscan_stats`], computed once for the quality gates too).
+/// [`bscan_stats`], computed once for the quality gates too). Mirror ghosts are counted and
+/// dropped.
 pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions) -> Segmentation {
+    segment_bscans(volume, stats, opts).assemble(volume, opts, Ghosts::Dropped)
+}
+
+/// What to do with the mirror ghosts of a needle whose shaft is above the imaging range.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ghosts {
+    /// Counted, and left out of the cloud: the needle in range is seen directly.
+    Dropped,
+    /// Mirrored back above the range and voted as the needle's shaft: for a needle of which the
+    /// range shows the bevel face alone, the ghost is the only view of the shaft, and so of its
+    /// axis.
+    MirroredBack,
+}
+
+/// Every B-scan's contour groups, before the volume's cloud is assembled from them.
+pub struct BscanSegments {
+    results: Vec<BscanResult>,
+    stats: Vec<BscanStats>,
+}
+
+/// The contour groups of every B-scan, in parallel.
+pub fn segment_bscans(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions) -> BscanSegments {
     let [_, ny, _] = volume.dims;
-    let results: Vec<BscanResult> = (0..ny).into_par_iter().map(|y| segment_bscan(volume, y, stats[y], opts)).collect();
-    let mut raw = Vec::with_capacity(results.iter().map(|r| r.points.len()).sum());
-    let mut boxes = Vec::new();
-    let mirror_ghosts = results.iter().map(|r| r.mirror_ghosts).sum();
-    for r in results {
-        let offset = raw.len();
-        raw.extend(r.points);
-        boxes.extend(r.boxes.into_iter().map(|mut b| {
-            b.first_point += offset;
-            b
-        }));
+    let results = (0..ny).into_par_iter().map(|y| segment_bscan(volume, y, stats[y], opts)).collect();
+    BscanSegments { results, stats: stats.to_vec() }
+}
+
+impl BscanSegments {
+    /// The volume's cloud, its clusters, the needle and its visual tip, with the mirror ghosts
+    /// as `ghosts` says.
+    pub fn assemble(&self, volume: &Volume, opts: &SegmentationOptions, ghosts: Ghosts) -> Segmentation {
+        let mirrored = ghosts == Ghosts::MirroredBack;
+        let count = |r: &BscanResult| r.points.len() + if mirrored { r.ghost_points.len() } else { 0 };
+        let mut raw = Vec::with_capacity(self.results.iter().map(count).sum());
+        let mut boxes = Vec::new();
+        let mirror_ghosts = self.results.iter().map(|r| r.mirror_ghosts).sum();
+        for r in &self.results {
+            let offset = raw.len();
+            if mirrored && !r.ghost_flank.is_empty() {
+                // The flank's points, mirrored among the ghost points, leave the direct ones.
+                let flank = &r.ghost_flank;
+                raw.extend(r.points.iter().enumerate().filter(|(i, _)| flank.binary_search(&(*i as u32)).is_err()).map(|(_, p)| *p));
+                let kept_before = |i: usize| i - flank.partition_point(|&f| (f as usize) < i);
+                boxes.extend(r.boxes.iter().map(|b| BoundingBox { first_point: kept_before(b.first_point) + offset, ..b.clone() }));
+            } else {
+                raw.extend_from_slice(&r.points);
+                boxes.extend(r.boxes.iter().map(|b| BoundingBox { first_point: b.first_point + offset, ..b.clone() }));
+            }
+            if mirrored {
+                let offset = raw.len();
+                raw.extend_from_slice(&r.ghost_points);
+                boxes.extend(r.ghost_boxes.iter().map(|b| BoundingBox { first_point: b.first_point + offset, ..b.clone() }));
+            }
+        }
+        assemble_cloud(volume, raw, boxes, mirror_ghosts, &self.stats, opts, mirrored)
     }
+}
+
+/// Clustering and the needle from a volume's raw points and voted boxes (`ghosts_mirrored`: with
+/// the mirror ghosts mirrored back among them).
+fn assemble_cloud(
+    volume: &Volume,
+    mut raw: Vec<SurfacePoint>,
+    boxes: Vec<BoundingBox>,
+    mirror_ghosts: usize,
+    stats: &[BscanStats],
+    opts: &SegmentationOptions,
+    ghosts_mirrored: bool,
+) -> Segmentation {
+    let ny = volume.dims[1];
+    // Mirrored ghosts that do not join the needle (another needle's, or the retina's upturned
+    // arcs taken for ghosts) are left out: nothing of the retina lies above zero delay.
+    let is_retina = |p: &SurfacePoint| !ghosts_mirrored || p.position.z >= 0.0;
     if let Some(d) = &volume.meta.distortion {
         for p in &mut raw {
             p.position = distortion::correct(d, &p.position);
@@ -170,7 +240,7 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
     let voted_boxes = boxes.len();
     let mut seg = Segmentation { voted_boxes, mirror_ghosts, stats: stats.to_vec(), ..Default::default() };
     let Some((needle_id, &needle_votes)) = votes.iter().enumerate().max_by_key(|(i, v)| (**v, usize::MAX - *i)) else {
-        seg.retina = voxels;
+        seg.retina = voxels.into_iter().filter(is_retina).collect();
         return seg;
     };
     seg.needle_votes = needle_votes;
@@ -193,23 +263,95 @@ pub fn segment(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions
     for (p, l) in voxels.iter().zip(&label) {
         if *l == needle_id && (!seg.merged_with_retina || p.vote) {
             seg.needle.push(*p);
-        } else {
+        } else if is_retina(p) {
             seg.retina.push(*p);
         }
     }
     seg.boxes = boxes.into_iter().filter(|b| label[voxel_of[b.first_point] as usize] == needle_id).collect();
-    // Visual tip: centroid of the cluster in its first B-scan at the tip end. The tip end is the
-    // end of the cluster that does not touch the edge of the scan (the needle enters the field
-    // from outside); if undecidable, the lowest B-scan as in the thesis.
-    let (bmin, bmax) = seg.needle.iter().fold((u32::MAX, 0), |a, p| (a.0.min(p.bscan), a.1.max(p.bscan)));
-    let low_touches = bmin == 0;
-    let high_touches = bmax as usize + 1 >= ny;
-    seg.tip_at_low_y = !low_touches || high_touches;
-    let tip_bscan = if seg.tip_at_low_y { bmin } else { bmax };
-    let slice: Vec<&SurfacePoint> = seg.needle.iter().filter(|p| p.bscan == tip_bscan).collect();
-    if !slice.is_empty() {
-        seg.visual_tip = Some(slice.iter().fold(Vector3::zeros(), |a, p| a + p.position) / slice.len() as f64);
-        seg.tip_bscan = Some(tip_bscan as usize);
-    }
+    seg.locate_visual_tip(ny);
     seg
+}
+
+impl Segmentation {
+    /// Visual tip: centroid of the needle cluster in its first B-scan at the tip end. The tip end
+    /// is the end of the cluster that does not touch the edge of the scan (the needle enters the
+    /// field from outside); if undecidable, the lowest B-scan as in the thesis.
+    fn locate_visual_tip(&mut self, ny: usize) {
+        let (bmin, bmax) = self.needle.iter().fold((u32::MAX, 0), |a, p| (a.0.min(p.bscan), a.1.max(p.bscan)));
+        let low_touches = bmin == 0;
+        let high_touches = bmax as usize + 1 >= ny;
+        self.tip_at_low_y = !low_touches || high_touches;
+        let tip_bscan = if self.tip_at_low_y { bmin } else { bmax };
+        let slice: Vec<&SurfacePoint> = self.needle.iter().filter(|p| p.bscan == tip_bscan).collect();
+        if !slice.is_empty() {
+            self.visual_tip = Some(slice.iter().fold(Vector3::zeros(), |a, p| a + p.position) / slice.len() as f64);
+            self.tip_bscan = Some(tip_bscan as usize);
+        }
+    }
+
+    /// Grow the needle along `axis` past its tip end through the surface points inside its tube
+    /// (at most `radius` from the axis), then place the visual tip again. For a needle seen above
+    /// the range only as its mirror ghost, the ghost mirrored back and the part the range shows
+    /// directly (the bevel face) need not touch: where the tube crosses zero delay its section's
+    /// top is above the range and its steep flanks unseen, over an axial length of the tube's
+    /// vertical thickness 2r / √(1 − n_z²) over its slope |n_z|. So the tube's point groups
+    /// (chained within `tolerance`) that begin within that length plus `tolerance` ahead of the
+    /// tip end and reach up to within that thickness of zero delay join. A surface outside the
+    /// tube is never reached, nor one inside it deeper or farther ahead (the retina where the
+    /// axis meets it).
+    pub fn extend_along_axis(&mut self, axis: &crate::geometry::Line3, radius: f64, tolerance: f64, ny: usize) {
+        let Some(visual_tip) = self.visual_tip else { return };
+        let n = axis.direction;
+        let along = |p: &Vector3<f64>| (p - axis.point).dot(&n);
+        // `ahead`: +1 when the tip end lies toward +n from the needle's body.
+        let t_tip = along(&visual_tip);
+        let mean_t = self.needle.iter().map(|p| along(&p.position)).sum::<f64>() / self.needle.len().max(1) as f64;
+        let ahead = if t_tip >= mean_t { 1.0 } else { -1.0 };
+        let nz = n.z.abs().clamp(0.1, 0.995);
+        let thickness = 2.0 * radius / (1.0 - nz * nz).sqrt();
+        let gap = thickness / nz + tolerance;
+        let (inside, rest): (Vec<SurfacePoint>, Vec<SurfacePoint>) = self.retina.drain(..).partition(|p| {
+            let ahead_by = (along(&p.position) - t_tip) * ahead;
+            axis.distance(&p.position) <= radius && ahead_by > -tolerance
+        });
+        self.retina = rest;
+        for group in chained_groups(&inside, tolerance) {
+            let nearest = group.iter().map(|&k| (along(&inside[k].position) - t_tip) * ahead).fold(f64::INFINITY, f64::min);
+            let at_zero_delay = group.iter().any(|&k| inside[k].position.z <= thickness);
+            if nearest <= gap && at_zero_delay {
+                self.needle.extend(group.iter().map(|&k| inside[k]));
+            } else {
+                self.retina.extend(group.iter().map(|&k| inside[k]));
+            }
+        }
+        self.locate_visual_tip(ny);
+    }
+}
+
+/// The groups of `points` chained within `tolerance` (connected components, by index).
+fn chained_groups(points: &[SurfacePoint], tolerance: f64) -> Vec<Vec<usize>> {
+    let tol2 = tolerance * tolerance;
+    let mut group_of = vec![usize::MAX; points.len()];
+    let mut groups = Vec::new();
+    for seed in 0..points.len() {
+        if group_of[seed] != usize::MAX {
+            continue;
+        }
+        let id = groups.len();
+        group_of[seed] = id;
+        let mut members = vec![seed];
+        let mut next = 0;
+        while next < members.len() {
+            let p = points[members[next]].position;
+            next += 1;
+            for (k, q) in points.iter().enumerate() {
+                if group_of[k] == usize::MAX && (q.position - p).norm_squared() <= tol2 {
+                    group_of[k] = id;
+                    members.push(k);
+                }
+            }
+        }
+        groups.push(members);
+    }
+    groups
 }

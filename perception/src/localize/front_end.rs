@@ -3,10 +3,11 @@
 //! segmentation.
 
 use super::{LocalizeOptions, StageTimings};
+use crate::axis::needle_axis;
 use crate::estimate::Rejection;
 use crate::needle::NeedleModel;
 use crate::quality::{assess, burst_bscans, bursts_clear_of_tip, decisive_refusal, gate, QualityReport, PROBE_STEP};
-use crate::segmentation::{bscan_stats, segment, BscanStats, Segmentation, SegmentationOptions};
+use crate::segmentation::{bscan_stats, segment_bscans, BscanStats, Ghosts, Segmentation, SegmentationOptions};
 use crate::volume::Volume;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -31,6 +32,43 @@ fn check_volume(volume: &Volume) -> Result<(), Rejection> {
         return Err(Rejection::InvalidVoxelSize(volume.voxel_size));
     }
     Ok(())
+}
+
+/// Whether the segmentation found the needle: enough boxes on it, and its visual tip.
+fn needle_found(seg: &Segmentation, options: &LocalizeOptions) -> bool {
+    seg.boxes.len() >= options.min_needle_boxes && seg.visual_tip.is_some()
+}
+
+/// The segmentation of a volume that passed the quality gates, with the mirror ghosts dropped —
+/// or, for a needle not found without them or barely (fewer than twice the boxes a needle needs,
+/// and more ghosts than boxes: the shaft mostly above the range), mirrored back where they extend the needle seen directly (if any):
+/// then the needle's cluster is grown along the
+/// ghosts' axis to the part the range shows directly (`Segmentation::extend_along_axis`), which
+/// may be its bevel face alone.
+pub fn segment_needle(volume: &Volume, stats: &[BscanStats], seg_opts: &SegmentationOptions, model: &NeedleModel, options: &LocalizeOptions) -> Segmentation {
+    let bscans = segment_bscans(volume, stats, seg_opts);
+    let seg = bscans.assemble(volume, seg_opts, Ghosts::Dropped);
+    let enough_ghosts = seg.mirror_ghosts >= options.min_needle_boxes;
+    let thin_direct_view = seg.boxes.len() < 2 * options.min_needle_boxes && seg.mirror_ghosts > seg.boxes.len();
+    if !enough_ghosts || (needle_found(&seg, options) && !thin_direct_view) {
+        return seg;
+    }
+    let mut mirrored = bscans.assemble(volume, seg_opts, Ghosts::MirroredBack);
+    // The ghosts must extend the needle seen directly (as many of them on it as make a needle,
+    // and most of its direct boxes kept), not make a needle of their own or lie apart from it:
+    // upturned arcs of the retina also pass as ghosts, and mirrored back they cluster apart.
+    let ghosts_kept = mirrored.boxes.iter().filter(|b| b.is_mirrored()).count();
+    let direct_kept = mirrored.boxes.len() - ghosts_kept;
+    let extends = ghosts_kept >= options.min_needle_boxes && 2 * direct_kept >= seg.boxes.len();
+    if !needle_found(&mirrored, options) || (needle_found(&seg, options) && !extends) {
+        return seg;
+    }
+    let distortion = volume.meta.distortion.as_ref();
+    if let Some(axis) = needle_axis(&mirrored.boxes, model.diameter, distortion, mirrored.tip_at_low_y, options.axis_threshold, options.seed) {
+        let tolerance = seg_opts.cluster_tolerance.max(1.6 * volume.voxel_size[1]);
+        mirrored.extend_along_axis(&axis.line, 0.5 * model.diameter + options.axis_threshold, tolerance, volume.dims[1]);
+    }
+    mirrored
 }
 
 /// Checks, gates and segmentation of one volume: the segmentation and the quality report, or the
@@ -58,14 +96,14 @@ pub(super) fn front_end(
     t.quality_ms = ms(t0);
     gate(&report, &options.gates).map_err(|r| (r, Some(report)))?;
     let t1 = Instant::now();
-    let seg = segment(volume, &stats, &seg_opts);
+    let seg = segment_needle(volume, &stats, &seg_opts, model, options);
     t.segmentation_ms = ms(t1);
     let bursts = burst_bscans(&stats, &report, &options.gates);
-    let needle_found = seg.boxes.len() >= options.min_needle_boxes && seg.visual_tip.is_some();
+    let needle_found = needle_found(&seg, options);
     if !bursts.is_empty() && !bursts_clear_of_tip(&bursts, seg.tip_bscan.filter(|_| needle_found), seg.tip_at_low_y) {
         return Err((Rejection::TooNoisy, Some(report)));
     }
-    if seg.boxes.len() < options.min_needle_boxes || seg.visual_tip.is_none() {
+    if !needle_found {
         // Needle-shaped cross-sections seen anywhere in the volume, or the mirror ghosts of as
         // many, mean a needle is in view: refusing it as absent would tell the workflow the wrong
         // thing.

@@ -308,7 +308,9 @@ impl<'a> Stages<'a> {
 
         let rpe_margin = rpe.and_then(|g| g.z_at(tip.x, tip.y, k)).map(|z| z - tip.z);
 
-        let box_conf = (self.seg.boxes.len() as f64 / 20.0).min(1.0);
+        // Sections seen directly: a mirror ghost mirrored back fixes the axis, not the tip.
+        let direct_boxes = self.seg.boxes.iter().filter(|b| !b.is_mirrored()).count();
+        let box_conf = (direct_boxes as f64 / 20.0).min(1.0);
         let surface_conf = if depth.is_some() { ilm.coverage().clamp(0.0, 1.0).sqrt() } else { 0.0 };
         let confidence = (placed.fit_confidence * box_conf * surface_conf * noise_confidence(quality, &self.options.gates)).clamp(0.0, 1.0);
         Some(PerceptionResult {

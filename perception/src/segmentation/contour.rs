@@ -111,6 +111,19 @@ pub(super) fn topmost_in_column(bscan: &[u8], nx: usize, nz: usize, x: usize, mu
     None
 }
 
+/// Deepest row of the filtered binary's run that starts at row `top` of column x, followed at
+/// most `max_rows` down: the lower edge of the bright band whose upper edge the topmost contour
+/// found. A mirror ghost is the A-scan reflected about zero delay, so its lower edge is the
+/// conjugate of the surface's own rising edge (the band's tail lies above it).
+pub fn band_lower_edge(bscan: &[u8], nx: usize, nz: usize, x: usize, top: usize, t: u8, max_rows: usize) -> usize {
+    let set = |z: usize| first_filtered_near(bscan, nx, nz, x, z + 1, t) == Some(z);
+    let mut z = top;
+    while z + 1 < nz && z - top < max_rows && set(z + 1) {
+        z += 1;
+    }
+    z
+}
+
 /// Topmost filtered-contour depth (voxels) of every column of one B-scan, coarse to fine: every
 /// `COARSE`-th column is scanned from the top; a column between two coarse ones starts
 /// `margin` voxels above the shallower of their surfaces. Any contour group wide enough to be

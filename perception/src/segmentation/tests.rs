@@ -56,18 +56,26 @@ fn segments_needle_and_visual_tip_near_truth() {
 /// A volume of 4 identical B-scans showing one needle-like arc (half ellipse, semi-axes
 /// 150 µm) whose top is `top` (m) below the top of the imaging range.
 fn arc_volume(top: f64) -> Volume {
-    arc_volume_with(|u| top + 150e-6 * (1.0 - (1.0 - u * u).sqrt()))
+    arc_volume_with(|u| top + 150e-6 * (1.0 - (1.0 - u * u).sqrt()), Band::Below)
 }
 
 /// The same arc upside down, its lowest point `bottom` (m) below the top of the range: the
 /// mirror ghost of a needle's top arc above the range.
 fn ghost_arc_volume(bottom: f64) -> Volume {
-    arc_volume_with(|u| bottom - 150e-6 * (1.0 - (1.0 - u * u).sqrt()))
+    arc_volume_with(|u| bottom - 150e-6 * (1.0 - (1.0 - u * u).sqrt()), Band::Below)
+}
+
+/// Where a bright line's 8 voxels lie from its depth z(u): below it (a surface seen directly),
+/// or above it (a mirror ghost, whose band is reflected with the A-scan).
+#[derive(Clone, Copy)]
+enum Band {
+    Below,
+    Above,
 }
 
 /// 4 identical B-scans with a bright 8-voxel line along z(u), u the lateral offset from the
 /// centre in semi-axes (150 µm), |u| < 0.9.
-fn arc_volume_with(z_of: impl Fn(f64) -> f64) -> Volume {
+fn arc_volume_with(z_of: impl Fn(f64) -> f64, band: Band) -> Volume {
     let dims = [256, 4, 256];
     let voxel = [5.86e-6, 23e-6, 1.95e-6];
     let meta = crate::volume::VolumeMeta {
@@ -85,8 +93,12 @@ fn arc_volume_with(z_of: impl Fn(f64) -> f64) -> Volume {
             let u = (x as f64 * voxel[0] - xc) / a;
             if u.abs() < 0.9 {
                 let z = z_of(u);
-                let k0 = (z / voxel[2]).round() as usize;
-                for k in k0..(k0 + 8).min(256) {
+                let k = (z / voxel[2]).round() as usize;
+                let rows = match band {
+                    Band::Below => k..(k + 8).min(256),
+                    Band::Above => k.saturating_sub(7)..k + 1,
+                };
+                for k in rows {
                     let i = v.index(x, y, k);
                     v.data[i] = 230;
                 }
@@ -129,6 +141,31 @@ fn a_mirror_ghost_is_counted_not_voted() {
     assert_eq!(segment(&needle, &stats_of(&needle, &opts), &opts).mirror_ghosts, 0);
 }
 
+/// Mirrored back, a mirror ghost is the needle above the range: its boxes are voted and its
+/// points lie on the needle's top arc, at minus the depth of the ghost band's lower edge.
+#[test]
+fn a_mirror_ghost_mirrored_back_lies_on_the_needle_above_the_range() {
+    let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
+    let needle_top = |u: f64| -300e-6 + 150e-6 * (1.0 - (1.0 - u * u).sqrt());
+    let ghost = arc_volume_with(|u| -needle_top(u), Band::Above);
+    let bscans = segment_bscans(&ghost, &stats_of(&ghost, &opts), &opts);
+    let dropped = bscans.assemble(&ghost, &opts, Ghosts::Dropped);
+    assert_eq!((dropped.voted_boxes, dropped.mirror_ghosts, dropped.needle.len()), (0, 4, 0));
+    let mirrored = bscans.assemble(&ghost, &opts, Ghosts::MirroredBack);
+    assert_eq!((mirrored.voted_boxes, mirrored.boxes.len()), (4, 4));
+    assert!(mirrored.needle.len() > 40 && mirrored.visual_tip.is_some_and(|t| t.z < -200e-6), "{:?}", mirrored.visual_tip);
+    let (xc, a, sz) = (128.0 * ghost.voxel_size[0], 150e-6, ghost.voxel_size[2]);
+    for b in &mirrored.boxes {
+        assert!((b.z_top - needle_top(0.0)).abs() <= 2.0 * sz, "box top {} µm", b.z_top * 1e6);
+    }
+    // The voxelised cloud averages points within a leaf, so its points are compared to the arc
+    // within that leaf's depth span.
+    for p in &mirrored.needle {
+        let u = ((p.position.x - xc) / a).clamp(-0.9, 0.9);
+        assert!((p.position.z - needle_top(u)).abs() <= opts.leaf, "point {:?} vs {}", p.position * 1e6, needle_top(u) * 1e6);
+    }
+}
+
 #[test]
 fn retina_alone_gives_no_votes() {
     let scene = Scene { needle: None, ..Scene::needle_above_retina([512, 32, 512], 9) };
@@ -138,4 +175,49 @@ fn retina_alone_gives_no_votes() {
     assert_eq!((seg.needle_votes, seg.mirror_ghosts), (0, 0));
     assert!(seg.visual_tip.is_none());
     assert!(seg.retina.len() > 1000);
+}
+
+/// A point `t` (m) along the line through `origin` with direction `n`, pushed `off` across it.
+fn along_line(origin: Vector3<f64>, n: Vector3<f64>, t: f64, off: f64, bscan_spacing: f64) -> SurfacePoint {
+    let across = n.cross(&Vector3::x()).normalize();
+    let position = origin + n * t + across * off;
+    SurfacePoint { position, vote: false, bscan: (position.y / bscan_spacing).round() as u32 }
+}
+
+/// Grown along the axis, the needle takes the part of its tube that the range shows directly
+/// past an unseen stretch (and its visual tip moves there), but neither a surface outside the
+/// tube nor one inside it deeper than where the tube crosses zero delay.
+#[test]
+fn the_needle_grows_along_its_axis_into_its_own_tube_only() {
+    let n = Vector3::new(0.0, -0.6, 0.8);
+    let origin = Vector3::new(1.5e-3, 1.5e-3, 300e-6);
+    let (radius, tolerance, sy) = (165e-6, 50e-6, 20e-6);
+    let line = crate::geometry::Line3 { point: origin, direction: n };
+    let steps = |from: f64, to: f64| (0..).map(move |k| from + k as f64 * 10e-6).take_while(move |t| *t <= to);
+    let ghost: Vec<SurfacePoint> = steps(-900e-6, -600e-6).map(|t| SurfacePoint { vote: true, ..along_line(origin, n, t, 100e-6, sy) }).collect();
+    // Seen directly: the bevel face, 300 µm of the axis ahead of the ghost's end, in range.
+    let direct: Vec<SurfacePoint> = steps(-300e-6, 0.0).map(|t| along_line(origin, n, t, -50e-6, sy)).collect();
+    // Beside the tube, and in it far ahead and deep (the retina where the axis meets it).
+    let beside: Vec<SurfacePoint> = steps(-300e-6, 0.0).map(|t| along_line(origin, n, t, 400e-6, sy)).collect();
+    let deep: Vec<SurfacePoint> = steps(900e-6, 1000e-6).map(|t| along_line(origin, n, t, 0.0, sy)).collect();
+    let mut seg = Segmentation { needle: ghost.clone(), retina: [direct.clone(), beside.clone(), deep.clone()].concat(), ..Default::default() };
+    let ny = 200;
+    seg.locate_visual_tip(ny);
+    let before = seg.visual_tip.expect("visual tip");
+    assert!((before - (origin + n * -600e-6)).norm() < 120e-6, "{before:?}");
+    seg.extend_along_axis(&line, radius, tolerance, ny);
+    assert_eq!(seg.needle.len(), ghost.len() + direct.len());
+    assert_eq!(seg.retina.len(), beside.len() + deep.len());
+    let tip = seg.visual_tip.expect("visual tip");
+    assert!((tip - (origin - line.direction.cross(&Vector3::x()).normalize() * 50e-6)).norm() < 30e-6, "visual tip {:?}", tip * 1e6);
+    // A tube seen directly down to the tip: the retina just past the unseen length but deep is
+    // left alone.
+    let shallow_origin = Vector3::new(1.5e-3, 1.5e-3, 600e-6);
+    let cluster: Vec<SurfacePoint> = steps(-900e-6, 0.0).map(|t| SurfacePoint { vote: true, ..along_line(shallow_origin, n, t, 0.0, sy) }).collect();
+    let retina: Vec<SurfacePoint> = steps(200e-6, 300e-6).map(|t| along_line(shallow_origin, n, t, 0.0, sy)).collect();
+    assert!(retina.iter().all(|p| p.position.z > 2.0 * radius / 0.6));
+    let mut seg = Segmentation { needle: cluster.clone(), retina: retina.clone(), ..Default::default() };
+    seg.locate_visual_tip(ny);
+    seg.extend_along_axis(&crate::geometry::Line3 { point: shallow_origin, direction: n }, radius, tolerance, ny);
+    assert_eq!((seg.needle.len(), seg.retina.len()), (cluster.len(), retina.len()));
 }
