@@ -171,19 +171,19 @@ pub enum Ghosts {
 }
 
 /// Every B-scan's contour groups, before the volume's cloud is assembled from them.
-pub struct BscanSegments {
+pub struct BscanSegments<'a> {
     results: Vec<BscanResult>,
-    stats: Vec<BscanStats>,
+    stats: &'a [BscanStats],
 }
 
 /// The contour groups of every B-scan, in parallel.
-pub fn segment_bscans(volume: &Volume, stats: &[BscanStats], opts: &SegmentationOptions) -> BscanSegments {
+pub fn segment_bscans<'a>(volume: &Volume, stats: &'a [BscanStats], opts: &SegmentationOptions) -> BscanSegments<'a> {
     let [_, ny, _] = volume.dims;
     let results = (0..ny).into_par_iter().map(|y| segment_bscan(volume, y, stats[y], opts)).collect();
-    BscanSegments { results, stats: stats.to_vec() }
+    BscanSegments { results, stats }
 }
 
-impl BscanSegments {
+impl BscanSegments<'_> {
     /// The volume's cloud, its clusters, the needle and its visual tip, with the mirror ghosts
     /// as `ghosts` says.
     pub fn assemble(&self, volume: &Volume, opts: &SegmentationOptions, ghosts: Ghosts) -> Segmentation {
@@ -210,7 +210,7 @@ impl BscanSegments {
                 boxes.extend(r.ghost_boxes.iter().map(|b| BoundingBox { first_point: b.first_point + offset, ..b.clone() }));
             }
         }
-        assemble_cloud(volume, raw, boxes, mirror_ghosts, &self.stats, opts, mirrored)
+        assemble_cloud(volume, raw, boxes, mirror_ghosts, self.stats, opts, mirrored)
     }
 }
 
@@ -315,43 +315,23 @@ impl Segmentation {
             axis.distance(&p.position) <= radius && ahead_by > -tolerance
         });
         self.retina = rest;
-        for group in chained_groups(&inside, tolerance) {
-            let nearest = group.iter().map(|&k| (along(&inside[k].position) - t_tip) * ahead).fold(f64::INFINITY, f64::min);
-            let at_zero_delay = group.iter().any(|&k| inside[k].position.z <= thickness);
-            if nearest <= gap && at_zero_delay {
-                self.needle.extend(group.iter().map(|&k| inside[k]));
+        // The tube's point groups: its points chained within `tolerance`, each a seed.
+        let seeds: Vec<SurfacePoint> = inside.iter().map(|p| SurfacePoint { vote: true, ..*p }).collect();
+        let (group_of, groups) = cluster_from_votes(&seeds, tolerance);
+        let mut nearest = vec![f64::INFINITY; groups.len()];
+        let mut reaches_zero_delay = vec![false; groups.len()];
+        for (p, &g) in inside.iter().zip(&group_of) {
+            let g = g as usize;
+            nearest[g] = nearest[g].min((along(&p.position) - t_tip) * ahead);
+            reaches_zero_delay[g] |= p.position.z <= thickness;
+        }
+        for (p, &g) in inside.iter().zip(&group_of) {
+            if nearest[g as usize] <= gap && reaches_zero_delay[g as usize] {
+                self.needle.push(*p);
             } else {
-                self.retina.extend(group.iter().map(|&k| inside[k]));
+                self.retina.push(*p);
             }
         }
         self.locate_visual_tip(ny);
     }
-}
-
-/// The groups of `points` chained within `tolerance` (connected components, by index).
-fn chained_groups(points: &[SurfacePoint], tolerance: f64) -> Vec<Vec<usize>> {
-    let tol2 = tolerance * tolerance;
-    let mut group_of = vec![usize::MAX; points.len()];
-    let mut groups = Vec::new();
-    for seed in 0..points.len() {
-        if group_of[seed] != usize::MAX {
-            continue;
-        }
-        let id = groups.len();
-        group_of[seed] = id;
-        let mut members = vec![seed];
-        let mut next = 0;
-        while next < members.len() {
-            let p = points[members[next]].position;
-            next += 1;
-            for (k, q) in points.iter().enumerate() {
-                if group_of[k] == usize::MAX && (q.position - p).norm_squared() <= tol2 {
-                    group_of[k] = id;
-                    members.push(k);
-                }
-            }
-        }
-        groups.push(members);
-    }
-    groups
 }

@@ -40,9 +40,9 @@ fn needle_found(seg: &Segmentation, options: &LocalizeOptions) -> bool {
 }
 
 /// The segmentation of a volume that passed the quality gates, with the mirror ghosts dropped —
-/// or, for a needle not found without them or barely (fewer than twice the boxes a needle needs,
-/// and more ghosts than boxes: the shaft mostly above the range), mirrored back where they extend the needle seen directly (if any):
-/// then the needle's cluster is grown along the
+/// or, for a needle not found without them or barely (fewer than twice the boxes a needle
+/// needs, and more ghosts than boxes: the shaft mostly above the range), mirrored back where
+/// they extend the needle seen directly (if any). Then the needle's cluster is grown along the
 /// ghosts' axis to the part the range shows directly (`Segmentation::extend_along_axis`), which
 /// may be its bevel face alone.
 pub fn segment_needle(volume: &Volume, stats: &[BscanStats], seg_opts: &SegmentationOptions, model: &NeedleModel, options: &LocalizeOptions) -> Segmentation {

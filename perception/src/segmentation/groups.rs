@@ -6,6 +6,7 @@ use super::{BoundingBox, BscanStats, SegmentationOptions, SurfacePoint};
 use crate::geometry::{fit_ellipse, Ellipse};
 use crate::volume::Volume;
 use nalgebra::Vector3;
+use std::cmp::Ordering;
 
 /// Result of one B-scan.
 pub(super) struct BscanResult {
@@ -120,9 +121,10 @@ enum Group {
 
 /// The end (exclusive) of the contour group that starts at column `start`: the connected run of
 /// topmost pixels, neighbours at most `max_step` rows apart. A group that has climbed to the top
-/// of the range (`top_rows`) also ends where its contour leaves it downward: there a needle crossing the top of the
-/// range meets its own mirror ghost (the contour falls to zero delay along the ghost and rises
-/// from it along the needle seen directly), and the two halves are judged apart.
+/// of the range (`top_rows`) also ends where its contour leaves it downward: there a needle
+/// crossing the top of the range meets its own mirror ghost (the contour falls to zero delay
+/// along the ghost and rises from it along the needle seen directly), and the two halves are
+/// judged apart.
 fn group_end(top: &[Option<u32>], start: usize, max_step: f64, top_rows: f64) -> usize {
     let first = top[start].map_or(0.0, |z| z as f64);
     let mut prev = first;
@@ -145,23 +147,36 @@ fn classify_group(points: &[[f64; 2]], sx: f64, opts: &SegmentationOptions) -> G
     if points.len() < opts.min_group_columns || width >= 2.0 * opts.minor_axis_max {
         return Group::Other;
     }
-    let Some(e) = fit_ellipse(points) else { return Group::Other };
-    let m_e = 2.0 * e.semi_minor;
+    let Some(arc) = NeedleArc::fit(points, opts) else { return Group::Other };
     let z_top = points.iter().map(|p| p[1]).fold(f64::MAX, f64::min);
-    let mean_z = points.iter().map(|p| p[1]).sum::<f64>() / points.len() as f64;
-    // Eq. 3.1: minor-axis filter and reflection filter; plus the arc must be the top of the
-    // ellipse (the needle's half-ellipse opens downward, the retina's arcs do not).
-    let needle_sized = m_e < opts.minor_axis_max && m_e > opts.minor_axis_min;
     // The mirror ghost of a needle above the imaging range (thesis Fig. 3.1b) is the needle's top
     // arc upside down: a needle-sized arc that opens upward. It is an artefact, neither needle nor
     // retina: left out of the cloud, so that the needle's cluster does not grow along it into the
     // retina where the ghost, deeper in the B-scans farther from the tip, reaches the ILM.
-    if needle_sized && e.center[1] < mean_z {
-        Group::MirrorGhost
-    } else if needle_sized && z_top > opts.reflection_margin && e.center[1] > mean_z {
-        Group::Needle(e)
-    } else {
-        Group::Other
+    match arc.opening {
+        Ordering::Less => Group::MirrorGhost,
+        Ordering::Greater if z_top > opts.reflection_margin => Group::Needle(arc.ellipse),
+        _ => Group::Other,
+    }
+}
+
+/// A contour group's ellipse that passes the minor-axis filter of Eq. 3.1, and which way the
+/// arc opens: the ellipse's centre below the points' mean depth (`Greater`, the top of the
+/// ellipse, as a needle's half-ellipse is), above it (`Less`, upside down) or level.
+struct NeedleArc {
+    ellipse: Ellipse,
+    opening: Ordering,
+}
+
+impl NeedleArc {
+    /// The arc of `points` (x, z in metres), or None when no ellipse fits or it is not
+    /// needle-sized (m_t > m_e > the lower bound that rejects noise specks).
+    fn fit(points: &[[f64; 2]], opts: &SegmentationOptions) -> Option<Self> {
+        let ellipse = fit_ellipse(points)?;
+        let m_e = 2.0 * ellipse.semi_minor;
+        let mean_z = points.iter().map(|p| p[1]).sum::<f64>() / points.len() as f64;
+        let opening = ellipse.center[1].partial_cmp(&mean_z).unwrap_or(Ordering::Equal);
+        (m_e < opts.minor_axis_max && m_e > opts.minor_axis_min).then_some(Self { ellipse, opening })
     }
 }
 
@@ -221,15 +236,10 @@ fn mirrored_ghost(
     let [sx, sy, sz] = voxel_size;
     fit_buf.clear();
     fit_buf.extend(lower_edges.map(|(x, z)| [x as f64 * sx, -(z as f64) * sz]));
-    let e = fit_ellipse(fit_buf)?;
-    let m_e = 2.0 * e.semi_minor;
-    let mean_z = fit_buf.iter().map(|p| p[1]).sum::<f64>() / fit_buf.len() as f64;
-    if !(m_e < opts.minor_axis_max && m_e > opts.minor_axis_min && e.center[1] > mean_z) {
-        return None;
-    }
+    let arc = NeedleArc::fit(fit_buf, opts).filter(|a| a.opening == Ordering::Greater)?;
     let (x_min, x_max) = fit_buf.iter().fold((f64::MAX, f64::MIN), |a, p| (a.0.min(p[0]), a.1.max(p[0])));
     let (z_top, z_bottom) = fit_buf.iter().fold((f64::MAX, f64::MIN), |a, p| (a.0.min(p[1]), a.1.max(p[1])));
-    Some(BoundingBox { bscan: y, y: y as f64 * sy, x_min, x_max, z_top, z_bottom, ellipse: e, first_point })
+    Some(BoundingBox { bscan: y, y: y as f64 * sy, x_min, x_max, z_top, z_bottom, ellipse: arc.ellipse, first_point })
 }
 
 #[cfg(test)]

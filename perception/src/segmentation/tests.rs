@@ -148,7 +148,8 @@ fn a_mirror_ghost_mirrored_back_lies_on_the_needle_above_the_range() {
     let opts = SegmentationOptions::for_needle(0.31e-3, 0.31e-3);
     let needle_top = |u: f64| -300e-6 + 150e-6 * (1.0 - (1.0 - u * u).sqrt());
     let ghost = arc_volume_with(|u| -needle_top(u), Band::Above);
-    let bscans = segment_bscans(&ghost, &stats_of(&ghost, &opts), &opts);
+    let stats = stats_of(&ghost, &opts);
+    let bscans = segment_bscans(&ghost, &stats, &opts);
     let dropped = bscans.assemble(&ghost, &opts, Ghosts::Dropped);
     assert_eq!((dropped.voted_boxes, dropped.mirror_ghosts, dropped.needle.len()), (0, 4, 0));
     let mirrored = bscans.assemble(&ghost, &opts, Ghosts::MirroredBack);
