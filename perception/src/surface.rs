@@ -104,8 +104,9 @@ impl SurfaceGrid {
     /// Reconstruct from surface points (frame O, m) over a field `extent` = (x, y) size.
     pub fn reconstruct(points: &[Vector3<f64>], extent: [f64; 2], opts: &SurfaceOptions) -> Self {
         let (nx, ny, samples, cell_of) = sample_cells(points, extent, opts.cell);
-        // Statistical outlier removal.
-        let keep = statistical_inliers(&samples, opts.outlier_k, opts.outlier_alpha);
+        let grid = CellSamples::new(nx, ny, opts.cell, samples, &cell_of);
+        let keep = statistical_inliers(&grid, opts.outlier_k, opts.outlier_alpha);
+        let samples = grid.samples;
         let mut z = vec![f64::NAN; nx * ny];
         let mut measured = vec![false; nx * ny];
         let mut kept = Vec::new();
@@ -214,27 +215,89 @@ fn sample_cells(points: &[Vector3<f64>], extent: [f64; 2], cell: f64) -> (usize,
     (nx, ny, samples, cell_of)
 }
 
-/// Mean distance to the k nearest neighbours; keep those within μ + α·σ (Rusu et al.).
-fn statistical_inliers(samples: &[[f64; 3]], k: usize, alpha: f64) -> Vec<bool> {
+/// Statistical outlier removal (Rusu et al.): each sample's mean 3-D distance to its k nearest
+/// samples; keep those within μ + α·σ of the samples' mean.
+fn statistical_inliers(grid: &CellSamples, k: usize, alpha: f64) -> Vec<bool> {
+    let samples = &grid.samples;
     if samples.len() <= k + 1 {
         return vec![true; samples.len()];
     }
-    let Ok(tree) = ImmutableKdTree::<f64, 3>::new_from_slice(samples) else {
-        return vec![true; samples.len()];
-    };
-    let Some(kq) = NonZeroUsize::new(k + 1) else {
-        return vec![true; samples.len()];
-    };
-    let mean_d: Vec<f64> = samples
-        .par_iter()
-        .map(|s| {
-            let nn = tree.query(s).nearest_n::<SquaredEuclidean<f64>>(kq).execute();
-            nn.iter().skip(1).map(|n| n.distance.sqrt()).sum::<f64>() / k as f64
+    let mean_d: Vec<f64> = (0..samples.len())
+        .into_par_iter()
+        .map_init(Vec::new, |nearest, i| {
+            grid.nearest_squared_distances(i, k, nearest);
+            nearest.iter().map(|d2| d2.sqrt()).sum::<f64>() / k as f64
         })
         .collect();
     let mu = mean_d.iter().sum::<f64>() / mean_d.len() as f64;
     let sigma = (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / mean_d.len() as f64).sqrt();
     mean_d.iter().map(|d| *d <= mu + alpha * sigma).collect()
+}
+
+/// The uniform XY sampling's samples with, per grid cell, the index of its sample: one sample
+/// per cell at the cell's centre, so a sample's nearest neighbours in 3-D are found ring by
+/// ring of cells around its own, with no tree.
+struct CellSamples {
+    nx: usize,
+    ny: usize,
+    cell: f64,
+    samples: Vec<[f64; 3]>,
+    sample_at: Vec<u32>,
+}
+
+impl CellSamples {
+    fn new(nx: usize, ny: usize, cell: f64, samples: Vec<[f64; 3]>, cell_of: &[usize]) -> Self {
+        let mut sample_at = vec![u32::MAX; nx * ny];
+        for (i, &c) in cell_of.iter().enumerate() {
+            sample_at[c] = i as u32;
+        }
+        Self { nx, ny, cell, samples, sample_at }
+    }
+
+    /// The squared 3-D distances (ascending) from sample `i` to its `k` nearest other samples.
+    /// A cell r rings out (Chebyshev) has its centre at least r cells away in XY, so the search
+    /// stops after the ring where the k-th distance found is under the next ring's XY distance.
+    fn nearest_squared_distances(&self, i: usize, k: usize, nearest: &mut Vec<f64>) {
+        nearest.clear();
+        let s = self.samples[i];
+        let (cx, cy) = (((s[0] / self.cell) as usize).min(self.nx - 1), ((s[1] / self.cell) as usize).min(self.ny - 1));
+        let consider = |nearest: &mut Vec<f64>, j: u32| {
+            if j == u32::MAX || j as usize == i {
+                return;
+            }
+            let o = self.samples[j as usize];
+            let d2 = (s[0] - o[0]).powi(2) + (s[1] - o[1]).powi(2) + (s[2] - o[2]).powi(2);
+            if nearest.len() == k && d2 >= nearest[k - 1] {
+                return;
+            }
+            let at = nearest.partition_point(|&d| d <= d2);
+            if nearest.len() == k {
+                nearest.pop();
+            }
+            nearest.insert(at, d2);
+        };
+        let max_ring = self.nx.max(self.ny);
+        for r in 1..=max_ring {
+            let (x0, x1) = (cx as isize - r as isize, cx as isize + r as isize);
+            let (y0, y1) = (cy as isize - r as isize, cy as isize + r as isize);
+            for y in y0..=y1 {
+                if y < 0 || y as usize >= self.ny {
+                    continue;
+                }
+                let row = y as usize * self.nx;
+                let step = if y == y0 || y == y1 { 1 } else { (x1 - x0) as usize };
+                for x in (x0..=x1).step_by(step.max(1)) {
+                    if x >= 0 && (x as usize) < self.nx {
+                        consider(nearest, self.sample_at[row + x as usize]);
+                    }
+                }
+            }
+            let next_ring = (r + 1) as f64 * self.cell * (1.0 - 1e-9);
+            if nearest.len() == k && nearest[k - 1] < next_ring * next_ring {
+                break;
+            }
+        }
+    }
 }
 
 /// RPE points: in every `stride`-th A-scan of every B-scan, the brightest band (5-voxel box
@@ -315,6 +378,41 @@ mod tests {
     use super::*;
     use crate::segmentation::{bscan_stats, segment, SegmentationOptions};
     use crate::synthetic::Scene;
+
+    /// On sampled grids with empty cells and outliers in z, the ring-by-ring search finds the
+    /// same k nearest distances as a kd-tree over the samples.
+    #[test]
+    fn the_ring_search_finds_the_kd_trees_nearest_samples() {
+        let mut rng = crate::geometry::SplitMix64::new(7);
+        for (nx, ny, fill, k) in [(20, 15, 0.9, 8), (12, 30, 0.5, 8), (9, 9, 0.2, 3), (40, 3, 0.7, 20)] {
+            let cell = 40e-6;
+            let draws: Vec<(u64, u64)> = (0..nx * ny).map(|_| (rng.next_u64() % 1000, rng.next_u64() % 20)).collect();
+            let points: Vec<Vector3<f64>> = (0..nx * ny)
+                .filter(|&c| draws[c].0 as f64 / 1000.0 < fill)
+                .map(|c| {
+                    let outlier = draws[c].1 == 0;
+                    let z = 1e-3 + 30e-6 * ((c % nx) as f64 * 0.3).sin() + if outlier { 300e-6 } else { 0.0 };
+                    Vector3::new(((c % nx) as f64 + 0.3) * cell, ((c / nx) as f64 + 0.6) * cell, z)
+                })
+                .collect();
+            let (gx, gy, samples, cell_of) = sample_cells(&points, [nx as f64 * cell, ny as f64 * cell], cell);
+            let grid = CellSamples::new(gx, gy, cell, samples.clone(), &cell_of);
+            if samples.len() <= k {
+                continue;
+            }
+            let tree = ImmutableKdTree::<f64, 3>::new_from_slice(&samples).unwrap();
+            let mut nearest = Vec::new();
+            for (i, s) in samples.iter().enumerate() {
+                grid.nearest_squared_distances(i, k, &mut nearest);
+                let expected: Vec<f64> =
+                    tree.query(s).nearest_n::<SquaredEuclidean<f64>>(NonZeroUsize::new(k + 1).unwrap()).execute().iter().skip(1).map(|n| n.distance).collect();
+                assert_eq!(nearest.len(), k);
+                for (a, b) in nearest.iter().zip(&expected) {
+                    assert!((a - b).abs() <= 1e-12 * b.max(1e-18), "grid {nx}×{ny}, sample {i}: {nearest:?} vs {expected:?}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn ilm_and_rpe_recovered_under_the_needle_shadow() {
