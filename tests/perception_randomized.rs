@@ -103,3 +103,34 @@ fn a_needle_in_view_is_never_refused_as_absent() {
     assert!(4 * localized.len() >= 3 * above_range.len(), "most needles above the range are localized: {above_range:?}");
     assert!(2 * within_10 > localized.len(), "most of them within 10 µm: {above_range:?}");
 }
+
+/// A needle whose tip is in the retina is never reported above it. Split from the retina, the
+/// needle's part above the ILM would give a pose whose tip lies where that part ends, hundreds
+/// of µm from the tip in the tissue, and on four of these eighteen volumes (the in-tissue set,
+/// seed 1, #24–#41) the downstream checks would pass it. A needle that enters the retina
+/// continues from the ILM through every height, and the split holds only for one that stays
+/// clear of it: each of them is refused, or (its in-tissue part seen) placed within the thesis's
+/// 16.5 µm.
+#[test]
+fn a_needle_in_the_tissue_is_not_reported_above_it() {
+    let ranges = RandomizedRanges::builtin();
+    let options = LocalizeOptions::default();
+    let mut refused = 0;
+    for index in 24..42 {
+        let draw = ranges.draw(1, index, 1.0).in_tissue();
+        if draw.kind != VolumeKind::Needle {
+            continue;
+        }
+        let volume = draw.render().expect("randomized volume renders");
+        let truth = volume.meta.ground_truth.clone().expect("the renderer's truth");
+        let l = localize(&volume, &draw.needle, None, &options);
+        match l.result.tip {
+            Some(tip) => {
+                let error_um = (tip - truth.tip).norm() * 1e6;
+                assert!(error_um <= 16.5, "#{index}: a tip {error_um:.1} µm off, {:.0} µm deep", truth.depth * 1e6);
+            }
+            None => refused += 1,
+        }
+    }
+    assert!(refused >= 10, "the set holds needles in the tissue: {refused} refused");
+}

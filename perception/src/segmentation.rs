@@ -21,12 +21,14 @@
 mod cloud;
 mod contour;
 mod groups;
+mod split;
 mod stats;
 #[cfg(test)]
 mod tests;
 
 pub use cloud::{cluster_from_votes, voxel_grid};
 pub use contour::{topmost_columns, topmost_contour};
+pub use split::RetinaSplit;
 pub use stats::{bscan_stats, BscanStats};
 
 use crate::distortion;

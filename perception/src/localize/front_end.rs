@@ -5,9 +5,9 @@
 use super::{LocalizeOptions, StageTimings};
 use crate::axis::needle_axis;
 use crate::estimate::Rejection;
-use crate::needle::NeedleModel;
+use crate::needle::{NeedleKind, NeedleModel};
 use crate::quality::{assess, burst_bscans, bursts_clear_of_tip, decisive_refusal, gate, QualityReport, PROBE_STEP};
-use crate::segmentation::{bscan_stats, segment_bscans, BscanStats, Ghosts, Segmentation, SegmentationOptions};
+use crate::segmentation::{bscan_stats, segment_bscans, BscanStats, Ghosts, RetinaSplit, Segmentation, SegmentationOptions};
 use crate::volume::Volume;
 use rayon::prelude::*;
 use std::time::Instant;
@@ -39,13 +39,32 @@ fn needle_found(seg: &Segmentation, options: &LocalizeOptions) -> bool {
     seg.boxes.len() >= options.min_needle_boxes && seg.visual_tip.is_some()
 }
 
+/// The segmentation of a volume that passed the quality gates ([`segment_with_ghosts`]), and a
+/// straight needle whose cluster joined the retina's split from it where it stays clear of the
+/// ILM (`Segmentation::split_from_retina`).
+pub fn segment_needle(volume: &Volume, stats: &[BscanStats], seg_opts: &SegmentationOptions, model: &NeedleModel, options: &LocalizeOptions) -> Segmentation {
+    let mut seg = segment_with_ghosts(volume, stats, seg_opts, model, options);
+    if seg.merged_with_retina && model.kind == NeedleKind::Straight {
+        let distortion = volume.meta.distortion.as_ref();
+        if let Some(axis) = needle_axis(&seg.boxes, model.diameter, distortion, seg.tip_at_low_y, options.axis_threshold, options.seed) {
+            let split = RetinaSplit {
+                radius: 0.5 * model.diameter + options.axis_threshold,
+                margin: options.tissue_contact_margin,
+                tolerance: seg_opts.cluster_tolerance.max(1.6 * volume.voxel_size[1]),
+            };
+            seg.split_from_retina(&axis.line, &split, volume.dims[1]);
+        }
+    }
+    seg
+}
+
 /// The segmentation of a volume that passed the quality gates, with the mirror ghosts dropped —
 /// or, for a needle not found without them or barely (fewer than twice the boxes a needle
 /// needs, and more ghosts than boxes: the shaft mostly above the range), mirrored back where
 /// they extend the needle seen directly (if any). Then the needle's cluster is grown along the
 /// ghosts' axis to the part the range shows directly (`Segmentation::extend_along_axis`), which
 /// may be its bevel face alone.
-pub fn segment_needle(volume: &Volume, stats: &[BscanStats], seg_opts: &SegmentationOptions, model: &NeedleModel, options: &LocalizeOptions) -> Segmentation {
+fn segment_with_ghosts(volume: &Volume, stats: &[BscanStats], seg_opts: &SegmentationOptions, model: &NeedleModel, options: &LocalizeOptions) -> Segmentation {
     let bscans = segment_bscans(volume, stats, seg_opts);
     let seg = bscans.assemble(volume, seg_opts, Ghosts::Dropped);
     let enough_ghosts = seg.mirror_ghosts >= options.min_needle_boxes;

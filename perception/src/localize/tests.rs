@@ -82,3 +82,38 @@ fn straight_needle_in_tissue_is_undetermined() {
     assert_eq!(l.result.rejected, Some(Rejection::TipUndetermined), "{:?}", l.result);
     assert!(l.result.tip.is_none() && l.result.depth.is_none() && l.result.confidence == 0.0);
 }
+
+/// The scene's needle with its tip `height` (m) above the ILM under it (negative: in the tissue).
+fn needle_at_height(seed: u64, height: f64) -> (Volume, crate::volume::GroundTruth) {
+    let mut scene = Scene::needle_above_retina([512, 96, 512], seed);
+    let (m, pose) = scene.needle.clone().unwrap();
+    let ilm = scene.ilm_z(pose.tip.x, pose.tip.y).unwrap();
+    scene.needle = Some((m, NeedlePose { tip: Vector3::new(pose.tip.x, pose.tip.y, ilm - height), ..pose }));
+    let (volume, truth) = scene.render();
+    (volume, truth.unwrap())
+}
+
+/// A needle a few tens of µm above the ILM comes within the clustering tolerance of the retina
+/// and its cluster joins the retina's; split again, it is localized, not declined as in the
+/// tissue, while a needle touching the ILM or in the tissue still is.
+#[test]
+fn a_needle_just_above_the_ilm_is_localized_and_one_touching_it_is_not() {
+    let seg_opts = SegmentationOptions::for_needle(model().diameter, model().tip_diameter());
+    for (seed, height) in [(21u64, 32e-6), (22, 34e-6), (23, 36e-6)] {
+        let (volume, truth) = needle_at_height(seed, height);
+        let stats: Vec<_> = (0..volume.dims[1]).map(|y| crate::segmentation::bscan_stats(volume.bscan(y), volume.dims[2], &seg_opts)).collect();
+        assert!(crate::segmentation::segment(&volume, &stats, &seg_opts).merged_with_retina, "{} µm above: the clusters stayed apart", height * 1e6);
+        let l = localize(&volume, &model(), None, &LocalizeOptions::default());
+        let r = &l.result;
+        assert!(r.rejected.is_none(), "{} µm above: {:?}", height * 1e6, r.rejected);
+        let tip_err = (r.tip.unwrap() - truth.tip).norm();
+        let depth_err = (r.depth.unwrap() - truth.depth).abs();
+        println!("{} µm above: tip {:.1} µm, depth {:.1} µm off", height * 1e6, tip_err * 1e6, depth_err * 1e6);
+        assert!(tip_err < 10e-6 && depth_err < 10e-6, "{} µm above: tip {:.1} µm, depth {:.1} µm off", height * 1e6, tip_err * 1e6, depth_err * 1e6);
+    }
+    for (seed, height) in [(24u64, 0.0), (25, -20e-6), (26, -60e-6)] {
+        let (volume, _) = needle_at_height(seed, height);
+        let l = localize(&volume, &model(), None, &LocalizeOptions::default());
+        assert_eq!(l.result.rejected, Some(Rejection::TipUndetermined), "{} µm above: {:?}", height * 1e6, l.result);
+    }
+}
