@@ -5,9 +5,9 @@
 /// column x at rows c−1 … c+3, from one read of the 5 × 9 binary neighbourhood. Returns the
 /// first of those rows that is set.
 ///
-/// The neighbourhood is held as five 9-bit masks (bit j: row c−3+j), so the medians are
-/// population counts; fewer than five set voxels in it (an isolated speckle or noise voxel, the
-/// commonest candidate) cannot make any median set.
+/// The neighbourhood is held as five 9-bit masks (bit j: row c−3+j), so the medians and the
+/// Gaussian are bit-sliced sums over all the rows at once; fewer than five set voxels in it (an
+/// isolated speckle or noise voxel, the commonest candidate) cannot make any median set.
 #[inline]
 fn first_filtered_near(bscan: &[u8], nx: usize, nz: usize, x: usize, c: usize, t: u8) -> Option<usize> {
     // Binary window: columns x−2..=x+2, rows c−3..=c+5 (clamped at the borders).
@@ -17,9 +17,7 @@ fn first_filtered_near(bscan: &[u8], nx: usize, nz: usize, x: usize, c: usize, t
         let xx = (x as isize + i as isize - 2).clamp(0, nx as isize - 1) as usize;
         let col = &bscan[xx * nz..(xx + 1) * nz];
         if interior {
-            for (j, &v) in col[c - 3..c + 6].iter().enumerate() {
-                *mask |= ((v >= t) as u16) << j;
-            }
+            *mask = at_least_mask9(&col[c - 3..c + 6], t);
         } else {
             for j in 0..9 {
                 let zz = (c as isize + j as isize - 3).clamp(0, nz as isize - 1) as usize;
@@ -30,50 +28,105 @@ fn first_filtered_near(bscan: &[u8], nx: usize, nz: usize, x: usize, c: usize, t
     if bin.iter().map(|m| m.count_ones()).sum::<u32>() < 5 {
         return None;
     }
-    // Median (majority of 9) at columns x−1..=x+1 (i = 1..=3), rows c−2..=c+4 (j = 1..=7):
-    // med[i] bit j.
-    let mut med = [0u16; 5];
-    for i in 1..=3 {
-        for j in 1..=7 {
-            let window = |m: u16| ((m >> (j - 1)) & 7).count_ones();
-            let count = window(bin[i - 1]) + window(bin[i]) + window(bin[i + 1]);
-            med[i] |= ((count >= 5) as u16) << j;
-        }
-    }
+    // Median (majority of 9) at columns x−1..=x+1 (i = 1..=3), rows c−2..=c+4 (j = 1..=7), all
+    // rows at once: bit j of med[i].
+    let med = [0, majority_of_nine(bin[0], bin[1], bin[2]), majority_of_nine(bin[1], bin[2], bin[3]), majority_of_nine(bin[2], bin[3], bin[4])];
     if med[1] | med[2] | med[3] == 0 {
         return None;
     }
-    const W: [u32; 3] = [1, 2, 1];
-    for j in 2..=6 {
-        let mut acc = 0;
-        for di in 0..3 {
-            for dj in 0..3 {
-                acc += W[di] * W[dj] * ((med[1 + di] >> (j + dj - 1)) & 1) as u32;
-            }
-        }
-        let z = c as isize + j as isize - 3;
-        if acc >= 8 && z >= 0 && (z as usize) < nz {
-            return Some(z as usize);
-        }
-    }
-    None
+    // Gaussian 1-2-1 × 1-2-1 of the medians ≥ ½ at rows c−1..=c+3 (j = 2..=6), within the volume.
+    let mut rows = gaussian_at_least_half(med[1], med[2], med[3]) & 0b111_1100;
+    rows &= u16::MAX.checked_shl((3usize.saturating_sub(c)) as u32).unwrap_or(0);
+    let last = (nz + 3).saturating_sub(c); // bits j < last have z = c + j − 3 < nz
+    rows &= if last >= 16 { u16::MAX } else { (1u16 << last) - 1 };
+    (rows != 0).then(|| c + rows.trailing_zeros() as usize - 3)
 }
 
-/// Whether any byte of `word` is ≥ t (SWAR: eight bytes per test, no carries between bytes).
-/// For t ≤ 128 a byte b < 128 gets bit 7 from b + (128 − t) iff b ≥ t, and bytes ≥ 128 are
-/// caught by their own bit 7; for t > 128 the byte needs bit 7 and its low 7 bits ≥ t − 128.
+/// The per-row 3-sum of a column's binary mask as a 2-bit count (bit-sliced: low, high), row j
+/// counting bits j−1, j, j+1.
 #[inline]
-pub(super) fn any_byte_at_least(word: u64, t: u8) -> bool {
+fn vertical_three(m: u16) -> (u16, u16) {
+    let (up, down) = (m << 1, m >> 1);
+    (up ^ m ^ down, (up & m) | (down & (up ^ m)))
+}
+
+/// Rows (bits) where at least 5 of the 9 binary voxels of the 3 × 3 window centred on the
+/// middle column `b` are set: bit-sliced sums of the three columns' vertical 3-sums.
+#[inline]
+fn majority_of_nine(a: u16, b: u16, c: u16) -> u16 {
+    let ((a0, a1), (b0, b1), (c0, c1)) = (vertical_three(a), vertical_three(b), vertical_three(c));
+    // a + b: 0..6 in (t2 t1 t0).
+    let t0 = a0 ^ b0;
+    let k0 = a0 & b0;
+    let t1 = a1 ^ b1 ^ k0;
+    let t2 = (a1 & b1) | (k0 & (a1 ^ b1));
+    // + c: 0..9 in (u3 u2 u1 u0).
+    let u0 = t0 ^ c0;
+    let k1 = t0 & c0;
+    let u1 = t1 ^ c1 ^ k1;
+    let k2 = (t1 & c1) | (k1 & (t1 ^ c1));
+    let (u2, u3) = (t2 ^ k2, t2 & k2);
+    (u3 | (u2 & (u1 | u0))) & 0b1111_1110
+}
+
+/// Rows (bits) where the 1-2-1 × 1-2-1 Gaussian (weights summing to 16) of the three median
+/// columns reaches 8: bit-sliced vertical sums (0..4), then left + 2 · middle + right (0..16).
+#[inline]
+fn gaussian_at_least_half(left: u16, middle: u16, right: u16) -> u16 {
+    let vertical = |m: u16| {
+        let (up, down) = (m << 1, m >> 1);
+        let (p0, p1) = (up ^ down, up & down);
+        (p0, p1 ^ m, p1 & m)
+    };
+    let ((a0, a1, a2), (w0, w1, w2), (b0, b1, b2)) = (vertical(left), vertical(middle), vertical(right));
+    // left + right: 0..8 in (s3 s2 s1 s0); s0 cannot reach 8 and is not formed.
+    let k0 = a0 & b0;
+    let s1 = a1 ^ b1 ^ k0;
+    let k1 = (a1 & b1) | (k0 & (a1 ^ b1));
+    let s2 = a2 ^ b2 ^ k1;
+    let s3 = (a2 & b2) | (k1 & (a2 ^ b2));
+    // + 2 · middle (its bits one place up): ≥ 8 when bit 3 or bit 4 of the sum is set.
+    let t1k = s1 & w0;
+    let k2 = (s2 & w1) | (t1k & (s2 ^ w1));
+    let t3 = s3 ^ w2 ^ k2;
+    let k3 = (s3 & w2) | (k2 & (s3 ^ w2));
+    t3 | k3
+}
+
+/// Bit j set where `bytes[j]` ≥ t, for the 9 bytes of a binary window's column: the first eight
+/// in one word (SWAR, [`bytes_at_least`]), their flags gathered into a byte by one multiply.
+#[inline]
+fn at_least_mask9(bytes: &[u8], t: u8) -> u16 {
+    let mut word = [0u8; 8];
+    word.copy_from_slice(&bytes[..8]);
+    let flags = (bytes_at_least(u64::from_le_bytes(word), t) >> 7) & 0x0101_0101_0101_0101;
+    // Byte k's flag (bit 8k) lands on bit 56 + k; the other products fall below bit 56 or
+    // beyond bit 63.
+    let low = (flags.wrapping_mul(0x0102_0408_1020_4080) >> 56) as u16;
+    low | ((bytes[8] >= t) as u16) << 8
+}
+
+/// Bit 7 of each byte of the result set where that byte of `word` is ≥ t, the other bits clear
+/// (SWAR: no carries between bytes). For t ≤ 128 a byte b < 128 gets bit 7 from b + (128 − t)
+/// iff b ≥ t, and bytes ≥ 128 bring their own bit 7; for t > 128 the byte needs bit 7 and its
+/// low 7 bits ≥ t − 128.
+#[inline]
+fn bytes_at_least(word: u64, t: u8) -> u64 {
     const L: u64 = 0x0101_0101_0101_0101;
     const H: u64 = 0x8080_8080_8080_8080;
     if t == 0 {
-        return true;
-    }
-    if t <= 128 {
-        ((word & !H).wrapping_add(L * (128 - t as u64)) | word) & H != 0
+        H
+    } else if t <= 128 {
+        ((word & !H).wrapping_add(L * (128 - t as u64)) | word) & H
     } else {
-        ((word & !H).wrapping_add(L * (256 - t as u64)) & word & H) != 0
+        (word & !H).wrapping_add(L * (256 - t as u64)) & word & H
     }
+}
+
+/// Whether any byte of `word` is ≥ t (SWAR: eight bytes per test, [`bytes_at_least`]).
+#[inline]
+pub(super) fn any_byte_at_least(word: u64, t: u8) -> bool {
+    bytes_at_least(word, t) != 0
 }
 
 /// First index ≥ `from` with value ≥ t, testing 32 bytes at a time as four 64-bit words.
@@ -192,12 +245,24 @@ mod tests {
         None
     }
 
+    /// The gathered mask of nine bytes is their comparisons one by one, for every threshold.
+    #[test]
+    fn the_nine_byte_mask_is_the_bytes_compared_one_by_one() {
+        let mut rng = crate::geometry::SplitMix64::new(5);
+        for _ in 0..20_000 {
+            let bytes: Vec<u8> = (0..9).map(|_| (rng.next_u64() & 0xFF) as u8).collect();
+            let t = (rng.next_u64() & 0xFF) as u8;
+            let expected = bytes.iter().enumerate().fold(0u16, |m, (j, &b)| m | ((b >= t) as u16) << j);
+            assert_eq!(at_least_mask9(&bytes, t), expected, "{bytes:?} ≥ {t}");
+        }
+    }
+
     /// On random B-scans of every density, at every column and candidate row (borders
     /// included), the mask form gives the definition's answer.
     #[test]
     fn the_mask_filter_is_the_filter_by_definition() {
         let mut rng = crate::geometry::SplitMix64::new(41);
-        for density in [0.05, 0.3, 0.5, 0.7, 0.95] {
+        for density in [0.05, 0.3, 0.5, 0.6, 0.7, 0.95].repeat(4) {
             let (nx, nz) = (9, 24);
             let bscan: Vec<u8> = (0..nx * nz).map(|_| if (rng.next_u64() % 1000) as f64 / 1000.0 < density { 200 } else { 10 }).collect();
             for x in 0..nx {
