@@ -5,9 +5,9 @@
 //! top to bottom, contour groups (connected runs of the topmost contour), an ellipse fit per group
 //! with the minor-axis filter m_e < m_t and the reflection filter of Eq. 3.1, and the groups'
 //! bounding boxes. Then the whole volume: a point cloud (x, y, z, vote), a voxel grid with a fixed
-//! origin, Euclidean clustering on a kd-tree (kiddo), the needle as the cluster with most votes,
-//! the visual tip as the centroid of that cluster in its first B-scan (at the tip end), and the
-//! retina as the remaining surface points.
+//! origin, Euclidean clustering on a grid of cells the tolerance wide, the needle as the cluster
+//! with most votes, the visual tip as the centroid of that cluster in its first B-scan (at the
+//! tip end), and the retina as the remaining surface points.
 //!
 //! A needle-sized arc that opens upward is the mirror ghost of a needle above the range (thesis
 //! Fig. 3.1b): counted and left out of the cloud, or, assembled again with [`Ghosts::MirroredBack`]
