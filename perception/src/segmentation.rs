@@ -73,6 +73,14 @@ pub struct SegmentationOptions {
 }
 
 impl SegmentationOptions {
+    /// The clustering tolerance on a volume whose B-scans are `bscan_spacing` apart: t, or 1.6
+    /// spacings where that is more, so that a needle's sections in neighbouring B-scans chain.
+    pub fn clustering_tolerance(&self, bscan_spacing: f64) -> f64 {
+        self.cluster_tolerance.max(1.6 * bscan_spacing)
+    }
+}
+
+impl SegmentationOptions {
     /// Defaults for a needle of outer diameter `diameter` and thinnest diameter `thin`.
     pub fn for_needle(diameter: f64, thin: f64) -> Self {
         Self {
@@ -237,7 +245,7 @@ fn assemble_cloud(
         }
     }
     let (voxels, voxel_of) = voxel_grid(&raw, opts.leaf);
-    let tolerance = opts.cluster_tolerance.max(1.6 * volume.voxel_size[1]);
+    let tolerance = opts.clustering_tolerance(volume.voxel_size[1]);
     let (label, votes) = cluster_from_votes(&voxels, tolerance);
     let voted_boxes = boxes.len();
     let mut seg = Segmentation { voted_boxes, mirror_ghosts, stats: stats.to_vec(), ..Default::default() };

@@ -104,9 +104,9 @@ impl SurfaceGrid {
     /// Reconstruct from surface points (frame O, m) over a field `extent` = (x, y) size.
     pub fn reconstruct(points: &[Vector3<f64>], extent: [f64; 2], opts: &SurfaceOptions) -> Self {
         let (nx, ny, samples, cell_of) = sample_cells(points, extent, opts.cell);
-        let grid = CellSamples::new(nx, ny, opts.cell, samples, &cell_of);
+        let grid = CellSamples::new(nx, ny, opts.cell, samples, cell_of);
         let keep = statistical_inliers(&grid, opts.outlier_k, opts.outlier_alpha);
-        let samples = grid.samples;
+        let CellSamples { samples, cell_of, .. } = grid;
         let mut z = vec![f64::NAN; nx * ny];
         let mut measured = vec![false; nx * ny];
         let mut kept = Vec::new();
@@ -242,16 +242,18 @@ struct CellSamples {
     ny: usize,
     cell: f64,
     samples: Vec<[f64; 3]>,
+    /// Per sample its cell, and per cell its sample (`u32::MAX`: empty).
+    cell_of: Vec<usize>,
     sample_at: Vec<u32>,
 }
 
 impl CellSamples {
-    fn new(nx: usize, ny: usize, cell: f64, samples: Vec<[f64; 3]>, cell_of: &[usize]) -> Self {
+    fn new(nx: usize, ny: usize, cell: f64, samples: Vec<[f64; 3]>, cell_of: Vec<usize>) -> Self {
         let mut sample_at = vec![u32::MAX; nx * ny];
         for (i, &c) in cell_of.iter().enumerate() {
             sample_at[c] = i as u32;
         }
-        Self { nx, ny, cell, samples, sample_at }
+        Self { nx, ny, cell, samples, cell_of, sample_at }
     }
 
     /// The squared 3-D distances (ascending) from sample `i` to its `k` nearest other samples.
@@ -260,7 +262,7 @@ impl CellSamples {
     fn nearest_squared_distances(&self, i: usize, k: usize, nearest: &mut Vec<f64>) {
         nearest.clear();
         let s = self.samples[i];
-        let (cx, cy) = (((s[0] / self.cell) as usize).min(self.nx - 1), ((s[1] / self.cell) as usize).min(self.ny - 1));
+        let (cx, cy) = (self.cell_of[i] % self.nx, self.cell_of[i] / self.nx);
         let consider = |nearest: &mut Vec<f64>, j: u32| {
             if j == u32::MAX || j as usize == i {
                 return;
@@ -396,7 +398,7 @@ mod tests {
                 })
                 .collect();
             let (gx, gy, samples, cell_of) = sample_cells(&points, [nx as f64 * cell, ny as f64 * cell], cell);
-            let grid = CellSamples::new(gx, gy, cell, samples.clone(), &cell_of);
+            let grid = CellSamples::new(gx, gy, cell, samples.clone(), cell_of);
             if samples.len() <= k {
                 continue;
             }

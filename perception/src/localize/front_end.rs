@@ -45,17 +45,26 @@ fn needle_found(seg: &Segmentation, options: &LocalizeOptions) -> bool {
 pub fn segment_needle(volume: &Volume, stats: &[BscanStats], seg_opts: &SegmentationOptions, model: &NeedleModel, options: &LocalizeOptions) -> Segmentation {
     let mut seg = segment_with_ghosts(volume, stats, seg_opts, model, options);
     if seg.merged_with_retina && model.kind == NeedleKind::Straight {
-        let distortion = volume.meta.distortion.as_ref();
-        if let Some(axis) = needle_axis(&seg.boxes, model.diameter, distortion, seg.tip_at_low_y, options.axis_threshold, options.seed) {
+        if let Some(axis) = boxes_axis(&seg, volume, model, options) {
             let split = RetinaSplit {
-                radius: 0.5 * model.diameter + options.axis_threshold,
+                radius: tube_radius(model, options),
                 margin: options.tissue_contact_margin,
-                tolerance: seg_opts.cluster_tolerance.max(1.6 * volume.voxel_size[1]),
+                tolerance: seg_opts.clustering_tolerance(volume.voxel_size[1]),
             };
             seg.split_from_retina(&axis.line, &split, volume.dims[1]);
         }
     }
     seg
+}
+
+/// The axis of the segmentation's needle boxes (Eq. 3.2), as the later stages fit it.
+fn boxes_axis(seg: &Segmentation, volume: &Volume, model: &NeedleModel, options: &LocalizeOptions) -> Option<crate::axis::AxisEstimate> {
+    needle_axis(&seg.boxes, model.diameter, volume.meta.distortion.as_ref(), seg.tip_at_low_y, options.axis_threshold, options.seed)
+}
+
+/// Radius of the needle's tube about a fitted axis: the needle's radius and the axis' tolerance.
+fn tube_radius(model: &NeedleModel, options: &LocalizeOptions) -> f64 {
+    0.5 * model.diameter + options.axis_threshold
 }
 
 /// The segmentation of a volume that passed the quality gates, with the mirror ghosts dropped —
@@ -82,10 +91,9 @@ fn segment_with_ghosts(volume: &Volume, stats: &[BscanStats], seg_opts: &Segment
     if !needle_found(&mirrored, options) || (needle_found(&seg, options) && !extends) {
         return seg;
     }
-    let distortion = volume.meta.distortion.as_ref();
-    if let Some(axis) = needle_axis(&mirrored.boxes, model.diameter, distortion, mirrored.tip_at_low_y, options.axis_threshold, options.seed) {
-        let tolerance = seg_opts.cluster_tolerance.max(1.6 * volume.voxel_size[1]);
-        mirrored.extend_along_axis(&axis.line, 0.5 * model.diameter + options.axis_threshold, tolerance, volume.dims[1]);
+    if let Some(axis) = boxes_axis(&mirrored, volume, model, options) {
+        let tolerance = seg_opts.clustering_tolerance(volume.voxel_size[1]);
+        mirrored.extend_along_axis(&axis.line, tube_radius(model, options), tolerance, volume.dims[1]);
     }
     mirrored
 }

@@ -10,12 +10,7 @@ use rayon::slice::ParallelSliceMut;
 /// min-bound − leaf/2). Each voxel keeps the centroid of its points, the OR of their votes and the
 /// smallest B-scan index. Returns the voxels and, per input point, its voxel index.
 pub fn voxel_grid(points: &[SurfacePoint], leaf: f64) -> (Vec<SurfacePoint>, Vec<u32>) {
-    // 21 bits per axis (offset so negative cells sort correctly): ±20 m at a 20 µm leaf.
-    let key = |p: &Vector3<f64>| -> u64 {
-        let cell = |v: f64| (((v / leaf).floor() as i64 + (1 << 20)).clamp(0, (1 << 21) - 1)) as u64;
-        (cell(p.y) << 42) | (cell(p.x) << 21) | cell(p.z)
-    };
-    let mut order: Vec<(u64, u32)> = points.iter().enumerate().map(|(i, p)| (key(&p.position), i as u32)).collect();
+    let mut order: Vec<(u64, u32)> = points.iter().enumerate().map(|(i, p)| (CellKey::of(&p.position, leaf).0, i as u32)).collect();
     order.par_sort_unstable();
     let mut voxels = Vec::new();
     let mut voxel_of = vec![0u32; points.len()];
@@ -40,6 +35,43 @@ pub fn voxel_grid(points: &[SurfacePoint], leaf: f64) -> (Vec<SurfacePoint>, Vec
     (voxels, voxel_of)
 }
 
+/// A cubic cell of a fixed-origin grid, packed in a key that sorts by y, then x, then z (the
+/// B-scans in order): 21 bits per axis, offset so that negative cells sort correctly (±20 m at a
+/// 20 µm side).
+#[derive(Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+struct CellKey(u64);
+
+impl CellKey {
+    const BITS: u32 = 21;
+    const MASK: u64 = (1 << Self::BITS) - 1;
+
+    /// The cell of `p` on the grid of cells `side` wide.
+    fn of(p: &Vector3<f64>, side: f64) -> Self {
+        let cell = |v: f64| ((v / side).floor() as i64 + (1 << (Self::BITS - 1))).clamp(0, Self::MASK as i64);
+        Self::pack([cell(p.y), cell(p.x), cell(p.z)])
+    }
+
+    /// The key of cell indices (y, x, z), each in 0..2²¹.
+    fn pack(c: [i64; 3]) -> Self {
+        Self(((c[0] as u64) << (2 * Self::BITS)) | ((c[1] as u64) << Self::BITS) | c[2] as u64)
+    }
+
+    fn unpack(self) -> [i64; 3] {
+        [(self.0 >> (2 * Self::BITS)) as i64, ((self.0 >> Self::BITS) & Self::MASK) as i64, (self.0 & Self::MASK) as i64]
+    }
+
+    /// The 27 cells around this one (itself included) that lie on the grid, in a fixed order;
+    /// None off the grid.
+    fn around(self) -> [Option<Self>; 27] {
+        let centre = self.unpack();
+        std::array::from_fn(|k| {
+            let offset = [k as i64 / 9 - 1, (k as i64 / 3) % 3 - 1, k as i64 % 3 - 1];
+            let cell = [centre[0] + offset[0], centre[1] + offset[1], centre[2] + offset[2]];
+            cell.iter().all(|&c| (0..=Self::MASK as i64).contains(&c)).then(|| Self::pack(cell))
+        })
+    }
+}
+
 /// Euclidean cluster extraction (Eq. 4.2), grown only from voted points: a cluster without votes
 /// can never be the needle, so the (large) retina is not traversed unless it is connected to the
 /// needle. Returns per point its cluster id (u32::MAX: not reached) and the clusters' vote
@@ -52,7 +84,7 @@ pub fn voxel_grid(points: &[SurfacePoint], leaf: f64) -> (Vec<SurfacePoint>, Vec
 pub fn cluster_from_votes(points: &[SurfacePoint], tolerance: f64) -> (Vec<u32>, Vec<usize>) {
     let mut label = vec![u32::MAX; points.len()];
     let mut votes = Vec::new();
-    if points.is_empty() || !(tolerance > 0.0) {
+    if points.is_empty() || tolerance.is_nan() || tolerance <= 0.0 {
         return (label, votes);
     }
     let mut cells = ReachGrid::new(points, tolerance);
@@ -82,8 +114,8 @@ pub fn cluster_from_votes(points: &[SurfacePoint], tolerance: f64) -> (Vec<u32>,
 /// Points binned in cubic cells of side `tolerance`, each cell a run of the point indices still
 /// unreached.
 struct ReachGrid {
-    /// (cell key, first member, members still in it), sorted by key.
-    cells: Vec<(u64, u32, u32)>,
+    /// (cell, first member, members still in it), sorted by cell.
+    cells: Vec<(CellKey, u32, u32)>,
     members: Vec<u32>,
     /// Per point: its cell and its place in `members`.
     cell_of: Vec<u32>,
@@ -93,20 +125,10 @@ struct ReachGrid {
 }
 
 impl ReachGrid {
-    /// The cell of coordinate v, 21 bits per axis (offset so negative cells sort correctly).
-    fn cell(side: f64, v: f64) -> i64 {
-        ((v / side).floor() as i64 + (1 << 20)).clamp(0, (1 << 21) - 1)
-    }
-
-    fn key(c: [i64; 3]) -> u64 {
-        ((c[0] as u64) << 42) | ((c[1] as u64) << 21) | c[2] as u64
-    }
-
     fn new(points: &[SurfacePoint], side: f64) -> Self {
-        let cell3 = |p: &Vector3<f64>| [Self::cell(side, p.x), Self::cell(side, p.y), Self::cell(side, p.z)];
-        let mut order: Vec<(u64, u32)> = points.iter().enumerate().map(|(i, p)| (Self::key(cell3(&p.position)), i as u32)).collect();
+        let mut order: Vec<(CellKey, u32)> = points.iter().enumerate().map(|(i, p)| (CellKey::of(&p.position, side), i as u32)).collect();
         order.par_sort_unstable();
-        let mut cells: Vec<(u64, u32, u32)> = Vec::new();
+        let mut cells: Vec<(CellKey, u32, u32)> = Vec::new();
         let mut cell_of = vec![0u32; points.len()];
         let mut slot_of = vec![0u32; points.len()];
         let members: Vec<u32> = order.iter().map(|&(_, i)| i).collect();
@@ -139,23 +161,9 @@ impl ReachGrid {
         if let Some(around) = self.around[c] {
             return around;
         }
-        let key = self.cells[c].0;
-        let centre = [(key >> 42) as i64, ((key >> 21) & ((1 << 21) - 1)) as i64, (key & ((1 << 21) - 1)) as i64];
-        let mut around = [u32::MAX; 27];
-        let mut k = 0;
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    let cell = [centre[0] + dx, centre[1] + dy, centre[2] + dz];
-                    if cell.iter().all(|&c| (0..1 << 21).contains(&c)) {
-                        if let Ok(found) = self.cells.binary_search_by_key(&Self::key(cell), |cell| cell.0) {
-                            around[k] = found as u32;
-                        }
-                    }
-                    k += 1;
-                }
-            }
-        }
+        let cells = &self.cells;
+        let around =
+            self.cells[c].0.around().map(|key| key.and_then(|key| cells.binary_search_by_key(&key, |cell| cell.0).ok()).map_or(u32::MAX, |i| i as u32));
         self.around[c] = Some(around);
         around
     }

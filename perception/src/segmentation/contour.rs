@@ -28,14 +28,13 @@ fn first_filtered_near(bscan: &[u8], nx: usize, nz: usize, x: usize, c: usize, t
     if bin.iter().map(|m| m.count_ones()).sum::<u32>() < 5 {
         return None;
     }
-    // Median (majority of 9) at columns x−1..=x+1 (i = 1..=3), rows c−2..=c+4 (j = 1..=7), all
-    // rows at once: bit j of med[i].
-    let med = [0, majority_of_nine(bin[0], bin[1], bin[2]), majority_of_nine(bin[1], bin[2], bin[3]), majority_of_nine(bin[2], bin[3], bin[4])];
-    if med[1] | med[2] | med[3] == 0 {
+    // Median (majority of 9) at columns x−1, x, x+1, rows c−2..=c+4 (bits 1..=7), all rows at once.
+    let [left, centre, right] = [0, 1, 2].map(|i| majority_of_nine(bin[i], bin[i + 1], bin[i + 2]));
+    if left | centre | right == 0 {
         return None;
     }
     // Gaussian 1-2-1 × 1-2-1 of the medians ≥ ½ at rows c−1..=c+3 (j = 2..=6), within the volume.
-    let mut rows = gaussian_at_least_half(med[1], med[2], med[3]) & 0b111_1100;
+    let mut rows = gaussian_at_least_half(left, centre, right) & 0b111_1100;
     rows &= u16::MAX.checked_shl((3usize.saturating_sub(c)) as u32).unwrap_or(0);
     let last = (nz + 3).saturating_sub(c); // bits j < last have z = c + j − 3 < nz
     rows &= if last >= 16 { u16::MAX } else { (1u16 << last) - 1 };

@@ -34,8 +34,7 @@ struct IlmBeside {
 impl IlmBeside {
     fn measure(outside: &[[f64; 2]], x_min: f64, x_max: f64, width: f64) -> Self {
         let side = |lo: f64, hi: f64| {
-            let mut xs: Vec<f64> = outside.iter().filter(|p| p[0] >= lo && p[0] <= hi).map(|p| p[0]).collect();
-            let mut zs: Vec<f64> = outside.iter().filter(|p| p[0] >= lo && p[0] <= hi).map(|p| p[1]).collect();
+            let (mut xs, mut zs): (Vec<f64>, Vec<f64>) = outside.iter().filter(|p| p[0] >= lo && p[0] <= hi).map(|p| (p[0], p[1])).unzip();
             Some((crate::stats::upper_median_in_place(&mut xs)?, crate::stats::upper_median_in_place(&mut zs)?))
         };
         Self { left: side(x_min - width, x_min), right: side(x_max, x_max + width) }
